@@ -1,0 +1,333 @@
+"""Reading and writing the artifacts of a map directory (docs/artifacts.md).
+
+A map directory holds ``viewpoints.parquet`` and ``tags.parquet`` (the tag map itself), and
+optionally ``proposals.parquet``, ``pose_graph_nodes.parquet``, ``pose_graph_edges.parquet``,
+``mesh.ply`` and ``manifest.json``. The column contract of each Parquet file is
+``schemas/<artifact>.schema.json``; every file tagmap writes carries that definition under the
+``tagmap`` key of its Parquet schema metadata. Files written by other tools load when they have
+the required columns (types are cast, optional columns filled with their defaults); a file of a
+newer major schema version is refused with a clear message. Every write is atomic.
+"""
+
+from __future__ import annotations
+
+import datetime as _dt
+import functools
+import json
+import os
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+import tagmap
+from tagmap.atomic import atomic_path, write_text_atomic
+from tagmap.errors import InputError, SchemaError
+from tagmap.tag_map import TagMap
+from tagmap.viewpoints import COLUMN_ORDER, ViewpointTable
+
+SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+METADATA_KEY = b"tagmap"
+READ_MAJOR = 1
+
+VIEWPOINTS_FILE = "viewpoints.parquet"
+TAGS_FILE = "tags.parquet"
+PROPOSALS_FILE = "proposals.parquet"
+POSE_GRAPH_NODES_FILE = "pose_graph_nodes.parquet"
+POSE_GRAPH_EDGES_FILE = "pose_graph_edges.parquet"
+MANIFEST_FILE = "manifest.json"
+MESH_FILE = "mesh.ply"
+
+CONVENTIONS = {
+    "pose": "T_world_cam: camera-to-world 4x4, row-major",
+    "camera_axes": "OpenCV: x right, y down, z forward",
+    "pixel_centers": "top-left pixel centre at (0.5, 0.5) (COLMAP)",
+    "world_up": "unknown",
+    "document": "docs/conventions.md",
+}
+UNITS = {"length": "m", "angle": "rad", "depth": "m", "confidence": "probability in [0, 1]"}
+
+_TYPES = {
+    "string": pa.string(),
+    "float64": pa.float64(),
+    "float32": pa.float32(),
+    "int32": pa.int32(),
+    "bool": pa.bool_(),
+    "fixed_size_list<float64>[16]": pa.list_(pa.float64(), 16),
+}
+
+
+@functools.cache
+def load_schema(artifact: str) -> dict:
+    """The versioned schema document of an artifact (``schemas/<artifact>.schema.json``)."""
+    path = SCHEMA_DIR / f"{artifact}.schema.json"
+    return json.loads(path.read_text())
+
+
+def arrow_schema(artifact: str, include_optional: bool = True) -> pa.Schema:
+    doc = load_schema(artifact)
+    fields = [
+        pa.field(c["name"], _TYPES[c["type"]], nullable=c["nullable"])
+        for c in doc["columns"]
+        if include_optional or c["required"]
+    ]
+    meta = {"artifact": artifact, "schema_version": doc["schema_version"], "schema": doc}
+    return pa.schema(fields, metadata={METADATA_KEY: json.dumps(meta).encode()})
+
+
+def _check_version(path: Path, table_schema: pa.Schema, artifact: str) -> None:
+    meta = table_schema.metadata or {}
+    if METADATA_KEY not in meta:
+        return  # written by another tool: validate columns only
+    info = json.loads(meta[METADATA_KEY])
+    version = str(info.get("schema_version", "1.0"))
+    major = int(version.split(".")[0])
+    if major > READ_MAJOR:
+        raise SchemaError(
+            f"{path}: {info.get('artifact', artifact)} schema version {version} is newer than this "
+            f"tagmap {tagmap.__version__} reads (major {READ_MAJOR}); upgrade tagmap to read it"
+        )
+    if info.get("artifact", artifact) != artifact:
+        raise SchemaError(f"{path}: holds a {info.get('artifact')!r} artifact, expected {artifact!r}")
+
+
+def conform(table: pa.Table, artifact: str, path: Path | str = "<table>") -> pa.Table:
+    """Cast ``table`` to the artifact's schema: required columns must exist, optional ones are
+    filled with their defaults, extra columns are kept after the schema's columns."""
+    path = Path(path)
+    doc = load_schema(artifact)
+    n = table.num_rows
+    arrays, fields = [], []
+    for c in doc["columns"]:
+        typ = _TYPES[c["type"]]
+        if c["name"] in table.column_names:
+            col = table.column(c["name"])
+            try:
+                if c["type"].startswith("fixed_size_list") and not pa.types.is_fixed_size_list(col.type):
+                    col = _to_fixed_list(col, 16, path, c["name"])
+                col = col.cast(typ)
+            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+                raise SchemaError(
+                    f"{path}: column {c['name']!r} has type {col.type}, expected {c['type']}: {exc}"
+                ) from None
+            if not c["nullable"] and col.null_count:
+                raise SchemaError(f"{path}: column {c['name']!r} has {col.null_count} null values; it must not")
+        elif c["required"]:
+            raise SchemaError(
+                f"{path}: missing required column {c['name']!r} ({c['type']}); see schemas/{artifact}.schema.json"
+            )
+        else:
+            if c["name"] == "score":
+                continue  # optional column without a default: absent stays absent
+            default = c.get("default")
+            col = pa.array([default] * n, type=typ) if default is not None else pa.nulls(n, type=typ)
+            if default is None and c["type"].startswith("float"):
+                col = pa.array(np.full(n, np.nan), type=typ)
+        arrays.append(col)
+        fields.append(pa.field(c["name"], typ, nullable=c["nullable"]))
+    known = {c["name"] for c in doc["columns"]}
+    for name in table.column_names:
+        if name not in known:
+            arrays.append(table.column(name))
+            fields.append(table.schema.field(name))
+    meta = arrow_schema(artifact).metadata
+    return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=meta))
+
+
+def _to_fixed_list(col: pa.ChunkedArray, size: int, path: Path, name: str) -> pa.Array:
+    values = col.to_pylist()
+    bad = [i for i, v in enumerate(values) if v is None or len(v) != size]
+    if bad:
+        raise SchemaError(f"{path}: column {name!r} row {bad[0]} does not hold {size} numbers")
+    return pa.FixedSizeListArray.from_arrays(pa.array(np.asarray(values, dtype=np.float64).ravel()), size)
+
+
+def write_table(path: str | os.PathLike, table: pa.Table, artifact: str) -> Path:
+    """Validate and write one artifact atomically (zstd-compressed Parquet)."""
+    path = Path(path)
+    table = conform(table, artifact, path)
+    with atomic_path(path) as tmp:
+        pq.write_table(table, tmp, compression="zstd")
+    return path
+
+
+def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
+    path = Path(path)
+    if not path.exists():
+        raise InputError(f"{path}: not found; a map directory needs {artifact}.parquet")
+    try:
+        schema = pq.read_schema(path)
+    except (pa.ArrowInvalid, OSError) as exc:
+        raise InputError(f"{path}: not a readable Parquet file ({exc}); re-export it") from None
+    _check_version(path, schema, artifact)
+    return conform(pq.read_table(path), artifact, path)
+
+
+# --- viewpoints --------------------------------------------------------------------------------
+def viewpoints_to_arrow(vt: ViewpointTable) -> pa.Table:
+    n = len(vt)
+    cols = {}
+    for name in COLUMN_ORDER:
+        a = getattr(vt, name)
+        if name == "T_world_cam":
+            cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(n * 16)), 16)
+        elif a.dtype == object:
+            cols[name] = pa.array(list(a), type=pa.string())
+        else:
+            cols[name] = pa.array(a)
+    return conform(pa.table(cols), "viewpoints")
+
+
+def viewpoints_from_arrow(table: pa.Table) -> ViewpointTable:
+    n = table.num_rows
+    kw: dict[str, Any] = {}
+    for name in COLUMN_ORDER:
+        col = table.column(name)
+        if name == "T_world_cam":
+            flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+            kw[name] = flat.reshape(n, 4, 4)
+        elif name in ("viewpoint_id", "image_path", "filter_reason"):
+            kw[name] = np.array(col.to_pylist(), dtype=object)
+        else:
+            kw[name] = col.to_numpy(zero_copy_only=False)
+    return ViewpointTable(**kw)
+
+
+def write_viewpoints(path: str | os.PathLike, vt: ViewpointTable) -> Path:
+    return write_table(path, viewpoints_to_arrow(vt), "viewpoints")
+
+
+def read_viewpoints(path: str | os.PathLike) -> ViewpointTable:
+    table = read_table(path, "viewpoints")
+    try:
+        return viewpoints_from_arrow(table)
+    except ValueError as exc:
+        raise SchemaError(f"{path}: {exc}") from None
+
+
+# --- tags ----------------------------------------------------------------------------------------
+def tags_to_arrow(tm: TagMap) -> pa.Table:
+    tags, vids, conf = tm.pairs()
+    conf_arr = pa.array(conf, type=pa.float32(), mask=np.isnan(conf))
+    return conform(pa.table({"tag": pa.array(tags, pa.string()), "viewpoint_id": pa.array(list(vids), pa.string()),
+                             "confidence": conf_arr}), "tags")
+
+
+def write_tags(path: str | os.PathLike, tm: TagMap) -> Path:
+    return write_table(path, tags_to_arrow(tm), "tags")
+
+
+def tagmap_from_tables(vt: ViewpointTable, tags: pa.Table, path: Path | str = TAGS_FILE) -> TagMap:
+    vids = tags.column("viewpoint_id").to_pylist()
+    unknown = sorted({v for v in vids if v not in vt})
+    if unknown:
+        raise SchemaError(f"{path}: viewpoint_id {unknown[0]!r} (and {len(unknown) - 1} more) not in viewpoints.parquet")
+    conf = tags.column("confidence").to_pylist()
+    return TagMap(vt, tags.column("tag").to_pylist(), vids, conf)
+
+
+# --- proposals and pose graph -----------------------------------------------------------------------
+def write_proposals(path: str | os.PathLike, table: pa.Table) -> Path:
+    return write_table(path, table, "proposals")
+
+
+def read_proposals(path: str | os.PathLike) -> pa.Table:
+    return read_table(path, "proposals")
+
+
+def write_pose_graph(map_dir: str | os.PathLike, nodes: pa.Table, edges: pa.Table) -> None:
+    d = Path(map_dir)
+    write_table(d / POSE_GRAPH_NODES_FILE, nodes, "pose_graph_nodes")
+    write_table(d / POSE_GRAPH_EDGES_FILE, edges, "pose_graph_edges")
+
+
+def read_pose_graph(map_dir: str | os.PathLike) -> tuple[pa.Table, pa.Table] | None:
+    d = Path(map_dir)
+    n, e = d / POSE_GRAPH_NODES_FILE, d / POSE_GRAPH_EDGES_FILE
+    if not n.exists():
+        return None
+    if not e.exists():
+        raise InputError(f"{e}: missing; a pose graph needs both {n.name} and {e.name}")
+    return read_table(n, "pose_graph_nodes"), read_table(e, "pose_graph_edges")
+
+
+# --- manifest ----------------------------------------------------------------------------------------
+def build_manifest(**sections: Any) -> dict:
+    """A manifest with the fixed sections filled in; ``sections`` add or override keys."""
+    manifest = {
+        "schema_version": load_schema("manifest")["schema_version"],
+        "tagmap_version": tagmap.__version__,
+        "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "conventions": dict(CONVENTIONS),
+        "units": dict(UNITS),
+        "artifacts": {
+            name: {"artifact": name.split(".")[0], "schema_version": load_schema(name.split(".")[0])["schema_version"]}
+            for name in (VIEWPOINTS_FILE, TAGS_FILE, PROPOSALS_FILE, POSE_GRAPH_NODES_FILE, POSE_GRAPH_EDGES_FILE)
+        },
+    }
+    for key, value in sections.items():
+        if isinstance(value, Mapping) and isinstance(manifest.get(key), dict):
+            manifest[key] = {**manifest[key], **value}
+        else:
+            manifest[key] = value
+    return manifest
+
+
+def write_manifest(path: str | os.PathLike, manifest: Mapping) -> Path:
+    write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=False, default=_json_default) + "\n")
+    return Path(path)
+
+
+def read_manifest(path: str | os.PathLike) -> dict | None:
+    path = Path(path)
+    if not path.exists():
+        return None
+    try:
+        manifest = json.loads(path.read_text())
+    except json.JSONDecodeError as exc:
+        raise InputError(f"{path}: not valid JSON ({exc}); rebuild the map") from None
+    version = str(manifest.get("schema_version", "1.0"))
+    if int(version.split(".")[0]) > READ_MAJOR:
+        raise SchemaError(f"{path}: manifest schema version {version} is newer than this tagmap reads; upgrade tagmap")
+    return manifest
+
+
+def _json_default(o: Any) -> Any:
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+# --- whole map directories -------------------------------------------------------------------------------
+def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = None) -> Path:
+    """Write ``viewpoints.parquet``, ``tags.parquet`` and (when given) ``manifest.json``."""
+    d = Path(map_dir)
+    d.mkdir(parents=True, exist_ok=True)
+    write_viewpoints(d / VIEWPOINTS_FILE, tm.viewpoints)
+    write_tags(d / TAGS_FILE, tm)
+    if manifest is not None:
+        write_manifest(d / MANIFEST_FILE, manifest)
+    return d
+
+
+def load_map(map_dir: str | os.PathLike) -> TagMap:
+    """Load the tag map of a map directory (viewpoints + tags)."""
+    d = Path(map_dir)
+    if not d.is_dir():
+        raise InputError(f"{d}: not a map directory; build one with `luigi --module pipeline BuildTagMap`")
+    vt = read_viewpoints(d / VIEWPOINTS_FILE)
+    tags = read_table(d / TAGS_FILE, "tags")
+    return tagmap_from_tables(vt, tags, d / TAGS_FILE)
+
+
+def disk_bytes(map_dir: str | os.PathLike, names: tuple[str, ...] = (VIEWPOINTS_FILE, TAGS_FILE)) -> dict[str, int]:
+    d = Path(map_dir)
+    sizes = {n: (d / n).stat().st_size for n in names if (d / n).exists()}
+    sizes["total"] = sum(sizes.values())
+    return sizes

@@ -1,0 +1,59 @@
+"""The tagger interface.
+
+A tagger takes a batch of images and returns, per image, (tag, confidence) pairs. It declares a
+stable id and version (written to the manifest), its vocabulary and its device. Taggers are
+found by name through the ``tagmap.taggers`` entry-point group (see docs/taggers.md); every
+entry point names a ``Tagger`` subclass whose constructor takes keyword options only.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import ClassVar, Sequence
+
+import numpy as np
+
+
+@dataclass
+class TaggerInput:
+    """One image to tag.
+
+    image:  RGB, uint8, shape (H, W, 3).
+    labels: optional per-pixel instance ids, uint16 (H, W), 0 = none (labels tagger).
+    path:   where the image came from, for messages and reports.
+    """
+
+    image: np.ndarray
+    labels: np.ndarray | None = None
+    path: str | None = None
+
+
+TagList = list[tuple[str, float]]
+
+
+class Tagger:
+    """Base class. Subclasses set ``name`` and ``version`` and implement ``tag_batch``."""
+
+    name: ClassVar[str] = "base"
+    version: ClassVar[str] = "0"
+
+    def __init__(self, device: str = "cpu") -> None:
+        self.device = device
+
+    @property
+    def tagger_id(self) -> str:
+        """Stable id written to the manifest, e.g. ``efficientnet-lite0@1``."""
+        return f"{self.name}@{self.version}"
+
+    @property
+    def vocabulary(self) -> list[str]:
+        """Every tag this tagger can emit."""
+        raise NotImplementedError
+
+    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
+        """Per input, the (tag, confidence) pairs it fires, confidence in [0, 1]."""
+        raise NotImplementedError
+
+    def describe(self) -> dict:
+        """JSON-serialisable description for the manifest (id, version, options)."""
+        return {"name": self.name, "version": self.version, "id": self.tagger_id, "device": self.device}
