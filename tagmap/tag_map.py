@@ -63,6 +63,7 @@ class TagMap:
             first[1:] = (codes[1:] != codes[:-1]) | (rows[1:] != rows[:-1])
             codes, rows, conf = codes[first], rows[first], conf[first]
         self._tag_names: list[str] = [str(t) for t in uniq]
+        self._pair_codes = codes.astype(np.int32)
         self._pair_rows = rows.astype(np.int32)
         self._pair_conf = conf.astype(np.float32)
         bounds = np.searchsorted(codes, np.arange(len(uniq) + 1))
@@ -117,14 +118,11 @@ class TagMap:
 
     def tags_of(self, viewpoint_id: str) -> list[str]:
         row = self.viewpoints.row_of(viewpoint_id)
-        return [t for t in self._tag_names if row in set(self.observations(t, kept_only=False).rows.tolist())]
+        return [self._tag_names[c] for c in self._pair_codes[self._pair_rows == row]]
 
     def pairs(self) -> tuple[list[str], np.ndarray, np.ndarray]:
         """All (tag, viewpoint_id, confidence) rows, sorted by tag then viewpoint row."""
-        tags: list[str] = []
-        for t in self._tag_names:
-            a, b = self._slices[t]
-            tags.extend([t] * (b - a))
+        tags = [self._tag_names[c] for c in self._pair_codes]
         vids = self.viewpoints.viewpoint_id[self._pair_rows] if len(self._pair_rows) else np.array([], dtype=object)
         return tags, vids, self._pair_conf.copy()
 
@@ -162,7 +160,7 @@ class TagMap:
     def nbytes(self) -> dict[str, int]:
         """Bytes in memory: viewpoint columns, the (tag, viewpoint) pairs and the tag index."""
         index = sum(len(t.encode()) + 8 + 8 for t in self._tag_names)  # name + two slice bounds
-        pairs = self._pair_rows.nbytes + self._pair_conf.nbytes
+        pairs = self._pair_rows.nbytes + self._pair_conf.nbytes  # codes are derivable from the slices
         vps = self.viewpoints.nbytes()
         return {"viewpoints": vps, "tag_pairs": pairs, "tag_index": index, "total": vps + pairs + index}
 
