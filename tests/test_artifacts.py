@@ -196,3 +196,11 @@ def test_schemas_are_plain_json():
     for name in ("viewpoints", "tags", "proposals", "pose_graph_nodes", "pose_graph_edges", "manifest"):
         doc = json.loads((artifacts.SCHEMA_DIR / f"{name}.schema.json").read_text())
         assert doc["artifact"] == name and doc["schema_version"] == "1.0"
+
+
+def test_docs_list_every_schema_column():
+    docs = (artifacts.SCHEMA_DIR.parent / "docs" / "artifacts.md").read_text()
+    for name in ("viewpoints", "tags", "proposals", "pose_graph_nodes", "pose_graph_edges"):
+        doc = json.loads((artifacts.SCHEMA_DIR / f"{name}.schema.json").read_text())
+        for c in doc["columns"]:
+            assert f"| `{c['name']}` | {c['type']} |" in docs, (name, c["name"])
