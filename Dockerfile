@@ -1,0 +1,36 @@
+# tagmap batch pipeline image: `docker run ... tagmap BuildTagMap --scene-dir /data/scene --out-dir /data/out --local-scheduler`
+#
+# Installs exactly what `make setup` installs: requirements.txt with constraints.txt, then the project
+# itself (no dependencies of its own). From PyPI, torch==2.13.0 resolves to the CUDA build, which is
+# what GPU batch runs need (run with `--gpus all`); on the project's CPU machines `make setup` takes a
+# local CPU wheel instead. open3d-cpu 0.20 needs Debian's libusb-1.0-0.
+FROM python:3.11-slim-bookworm
+
+ENV PYTHONDONTWRITEBYTECODE=1 \
+    PYTHONUNBUFFERED=1 \
+    PIP_NO_CACHE_DIR=1 \
+    PIP_DISABLE_PIP_VERSION_CHECK=1 \
+    OMP_NUM_THREADS=1
+
+RUN apt-get update \
+    && apt-get install -y --no-install-recommends libusb-1.0-0=2:1.0.26-1 libgomp1=12.2.0-14+deb12u1 \
+    && rm -rf /var/lib/apt/lists/*
+
+RUN useradd --create-home --uid 1000 tagmap
+WORKDIR /opt/tagmap
+
+# Dependencies first (cached layer): the same pinned files as `make setup`.
+COPY requirements.txt constraints.txt ./
+RUN pip install -r requirements.txt -c constraints.txt
+
+COPY pyproject.toml README.md luigi.cfg pipeline.py ./
+COPY tagmap ./tagmap
+COPY tasks ./tasks
+COPY schemas ./schemas
+COPY data ./data
+RUN pip install --no-deps -e . && pip check
+
+USER 1000:1000
+# luigi reads ./luigi.cfg: keep the working directory at the project so [retcode] and [tagger] apply.
+ENTRYPOINT ["luigi", "--module", "pipeline"]
+CMD ["--help"]
