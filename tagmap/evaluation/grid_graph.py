@@ -1,0 +1,223 @@
+"""The grid graph of a scene: free-space nodes at a fixed spacing joined by collision-free edges.
+
+Paper, appendix "Grid Graph Construction": nodes on a 0.5 m grid spanning the scene geometry are
+kept when they lie inside the scene - the mean distance to their nearest geometry vertices is at
+most 2 m and they lie on the inner side of those vertices' normals (mean of the dot products of
+vertex-to-node vectors with the normals). Grid neighbours are joined when the straight segment
+between them does not hit the mesh. Shortest paths on this graph approximate how far an agent
+travels between two places (P2E / E2P in ``metrics.py``).
+
+Normals here point into free space (the side a camera sees the surface from), which is how the
+procedural generator writes its mesh (``docs/scene-format.md``) and how the ScanNet surface is
+oriented (``scannet.py``). Collision checks are batched through one open3d ``RaycastingScene``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from functools import cached_property
+from itertools import product
+
+import numpy as np
+import open3d as o3d
+import scipy.sparse as sp
+from scipy.spatial import cKDTree
+
+DEFAULT_SPACING_M = 0.5
+DEFAULT_MAX_MEAN_DISTANCE_M = 2.0
+DEFAULT_K_NEIGHBORS = 16
+# A segment counts as blocked when the mesh is hit this much before its end: endpoints may lie on
+# a surface (the nearest point of an object box touches the object).
+DEFAULT_HIT_TOLERANCE_M = 0.02
+
+
+@dataclass
+class SceneGeometry:
+    """Ground-truth geometry of a scene.
+
+    vertices:  (V, 3) points on the surfaces (mesh vertices or dense surface samples), metres.
+    normals:   (V, 3) unit normals pointing into free space.
+    mesh_vertices, triangles: the triangle mesh that blocks lines of sight (may differ from the
+               sample points: a procedural mesh has few, large triangles).
+    """
+
+    vertices: np.ndarray
+    normals: np.ndarray
+    mesh_vertices: np.ndarray
+    triangles: np.ndarray
+
+    def __post_init__(self) -> None:
+        self.vertices = np.asarray(self.vertices, dtype=np.float64).reshape(-1, 3)
+        self.normals = np.asarray(self.normals, dtype=np.float64).reshape(-1, 3)
+        self.mesh_vertices = np.asarray(self.mesh_vertices, dtype=np.float32).reshape(-1, 3)
+        self.triangles = np.asarray(self.triangles, dtype=np.uint32).reshape(-1, 3)
+        if len(self.vertices) != len(self.normals):
+            raise ValueError("vertices and normals differ in length")
+        if len(self.vertices) == 0 or len(self.triangles) == 0:
+            raise ValueError("scene geometry has no vertices or no triangles")
+
+    @classmethod
+    def from_mesh(cls, mesh: o3d.geometry.TriangleMesh, samples_per_m2: float = 400.0,
+                  min_samples: int = 20000, max_samples: int = 2_000_000, seed: int = 0) -> "SceneGeometry":
+        """Sample a triangle mesh densely (large flat triangles have no interior vertices) and
+        take the sample normals from the triangles (their winding must face free space)."""
+        mesh = o3d.geometry.TriangleMesh(mesh)
+        mesh.compute_triangle_normals()
+        area = float(mesh.get_surface_area())
+        n = int(np.clip(area * samples_per_m2, min_samples, max_samples))
+        o3d.utility.random.seed(seed)
+        pcd = mesh.sample_points_uniformly(number_of_points=n, use_triangle_normal=True)
+        return cls(np.asarray(pcd.points), np.asarray(pcd.normals),
+                   np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+
+    @property
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return self.vertices.min(axis=0), self.vertices.max(axis=0)
+
+    @cached_property
+    def raycaster(self) -> o3d.t.geometry.RaycastingScene:
+        scene = o3d.t.geometry.RaycastingScene()
+        scene.add_triangles(o3d.core.Tensor(self.mesh_vertices), o3d.core.Tensor(self.triangles))
+        return scene
+
+    @cached_property
+    def kdtree(self) -> cKDTree:
+        return cKDTree(self.vertices)
+
+    def segments_free(self, a: np.ndarray, b: np.ndarray, tolerance_m: float = DEFAULT_HIT_TOLERANCE_M,
+                      batch: int = 1_000_000) -> np.ndarray:
+        """Per segment a[i] -> b[i], True when the mesh is not hit before ``b`` (minus a tolerance)."""
+        a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
+        b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
+        d = b - a
+        length = np.linalg.norm(d, axis=1)
+        free = np.ones(len(a), dtype=bool)
+        ok = length > tolerance_m
+        idx = np.flatnonzero(ok)
+        for s in range(0, len(idx), batch):
+            part = idx[s:s + batch]
+            dirs = d[part] / length[part, None]
+            rays = np.concatenate([a[part], dirs], axis=1).astype(np.float32)
+            hit = self.raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+            free[part] = ~(hit < length[part] - tolerance_m)
+        return free
+
+
+@dataclass
+class GridGraph:
+    """Free-space nodes (N, 3) and a symmetric sparse adjacency (N x N) of edge lengths in metres."""
+
+    nodes: np.ndarray
+    adjacency: sp.csr_matrix
+    spacing: float
+    geometry: SceneGeometry | None = field(default=None, repr=False)
+
+    def __len__(self) -> int:
+        return len(self.nodes)
+
+    @property
+    def n_edges(self) -> int:
+        return int(self.adjacency.nnz // 2)
+
+    def segments_free(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """Line-of-sight test against the scene mesh (all free when the graph has no geometry)."""
+        if self.geometry is None:
+            return np.ones(len(np.asarray(a).reshape(-1, 3)), dtype=bool)
+        return self.geometry.segments_free(a, b)
+
+    @classmethod
+    def from_edges(cls, nodes: np.ndarray, edges: np.ndarray, lengths: np.ndarray | None = None,
+                   spacing: float = DEFAULT_SPACING_M, geometry: SceneGeometry | None = None) -> "GridGraph":
+        """A graph from explicit undirected edges (i, j); lengths default to Euclidean distances."""
+        nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 3)
+        edges = np.asarray(edges, dtype=np.int64).reshape(-1, 2)
+        if lengths is None:
+            lengths = np.linalg.norm(nodes[edges[:, 0]] - nodes[edges[:, 1]], axis=1)
+        n = len(nodes)
+        rows = np.concatenate([edges[:, 0], edges[:, 1]])
+        cols = np.concatenate([edges[:, 1], edges[:, 0]])
+        vals = np.concatenate([lengths, lengths]).astype(np.float64)
+        adjacency = sp.csr_matrix((vals, (rows, cols)), shape=(n, n))
+        return cls(nodes, adjacency, spacing, geometry)
+
+
+def grid_points(lo: np.ndarray, hi: np.ndarray, spacing: float) -> tuple[np.ndarray, tuple[int, int, int]]:
+    """Points of a regular grid covering [lo, hi], centred so the margin is equal on both sides.
+
+    Returns the (N, 3) points in C order of the (nx, ny, nz) index grid, and that shape."""
+    lo, hi = np.asarray(lo, float), np.asarray(hi, float)
+    counts = np.floor((hi - lo) / spacing).astype(int) + 1
+    origin = lo + ((hi - lo) - (counts - 1) * spacing) / 2.0
+    axes = [origin[i] + spacing * np.arange(counts[i]) for i in range(3)]
+    grid = np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
+    return grid, (int(counts[0]), int(counts[1]), int(counts[2]))
+
+
+def inside_scene(points: np.ndarray, geometry: SceneGeometry, k: int = DEFAULT_K_NEIGHBORS,
+                 max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M, min_side_m: float = 1e-3) -> np.ndarray:
+    """The paper's InsideScene test, vectorised over points.
+
+    A point is inside when the mean distance to its ``k`` nearest geometry vertices is at most
+    ``max_mean_distance_m`` and the mean of (point - vertex) . normal over them is above
+    ``min_side_m`` (1 mm), i.e. it lies on the free-space side of the nearby surface; a point on
+    the surface itself is not inside."""
+    points = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0, dtype=bool)
+    k = min(k, len(geometry.vertices))
+    dist, idx = geometry.kdtree.query(points, k=k)
+    dist, idx = dist.reshape(len(points), k), idx.reshape(len(points), k)
+    near = dist.mean(axis=1) <= max_mean_distance_m
+    offsets = points[:, None, :] - geometry.vertices[idx]
+    side = np.einsum("nkd,nkd->nk", offsets, geometry.normals[idx]).mean(axis=1)
+    return near & (side > min_side_m)
+
+
+def _neighbour_offsets(connectivity: int) -> np.ndarray:
+    """Half of the neighbour offsets (each undirected edge once): 6- or 26-connectivity."""
+    if connectivity == 6:
+        return np.array([[1, 0, 0], [0, 1, 0], [0, 0, 1]])
+    if connectivity == 26:
+        offs = [o for o in product((-1, 0, 1), repeat=3) if o > (0, 0, 0)]
+        return np.array(offs)
+    raise ValueError("connectivity must be 6 or 26")
+
+
+def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M,
+                     k: int = DEFAULT_K_NEIGHBORS, max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
+                     connectivity: int = 26, within_boxes: np.ndarray | None = None) -> GridGraph:
+    """Algorithm "Scene Grid Graph Generation" of the paper.
+
+    ``connectivity`` 26 (default) joins diagonal neighbours too, so path lengths approximate
+    Euclidean distances in free space instead of Manhattan ones; 6 is the axis-only grid.
+    ``within_boxes`` (M, 6), optional: keep only nodes inside at least one of these boxes (for
+    procedural apartments, the rooms' boxes: their mesh is closed, and the outside of the outer
+    walls, which faces away from the rooms, would otherwise also pass the normal test).
+    """
+    lo, hi = geometry.bounds
+    points, shape = grid_points(lo, hi, spacing)
+    keep = inside_scene(points, geometry, k=k, max_mean_distance_m=max_mean_distance_m)
+    if within_boxes is not None and len(within_boxes):
+        boxes = np.asarray(within_boxes, dtype=np.float64).reshape(-1, 6)
+        in_any = ((points[:, None, :] >= boxes[None, :, :3]) & (points[:, None, :] <= boxes[None, :, 3:])).all(2).any(1)
+        keep &= in_any
+    grid_index = np.full(len(points), -1, dtype=np.int64)
+    grid_index[keep] = np.arange(int(keep.sum()))
+    nodes = points[keep]
+    ijk = np.stack(np.unravel_index(np.flatnonzero(keep), shape), axis=1)
+    src_list, dst_list = [], []
+    dims = np.array(shape)
+    for off in _neighbour_offsets(connectivity):
+        nb = ijk + off
+        valid = ((nb >= 0) & (nb < dims)).all(axis=1)
+        nb_flat = np.ravel_multi_index(nb[valid].T, shape)
+        dst = grid_index[nb_flat]
+        src = np.flatnonzero(valid)
+        has = dst >= 0
+        src_list.append(src[has])
+        dst_list.append(dst[has])
+    src = np.concatenate(src_list) if src_list else np.zeros(0, np.int64)
+    dst = np.concatenate(dst_list) if dst_list else np.zeros(0, np.int64)
+    free = geometry.segments_free(nodes[src], nodes[dst]) if len(src) else np.zeros(0, bool)
+    edges = np.stack([src[free], dst[free]], axis=1)
+    return GridGraph.from_edges(nodes, edges, spacing=spacing, geometry=geometry)
