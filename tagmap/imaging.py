@@ -1,0 +1,138 @@
+"""Image loading with clear errors: RGB photos, depth maps and per-pixel label images.
+
+Every loader decodes the whole file (``Image.load()``), so a truncated or corrupt file fails here,
+with an :class:`~tagmap.errors.InputError` naming the file, instead of later inside a model or a
+voxel grid. Pixels are returned as they are stored: no EXIF rotation is applied, because SfM and
+the intrinsics of every supported dataset refer to the stored pixel grid.
+
+Conventions (docs/conventions.md): depth is metres along the camera z axis, 0 or NaN = invalid;
+label images hold instance ids, 0 = none.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+from PIL import Image, ImageFile, UnidentifiedImageError
+
+from tagmap.errors import InputError
+
+PathLike = str | os.PathLike
+
+# 16-bit and 32-bit integer modes Pillow uses for single-channel PNG / PGM / TIFF files.
+_INTEGER_MODES = {"I;16", "I;16B", "I;16L", "I;16N", "I", "L", "1", "P"}
+_FLOAT_MODES = {"F"}
+
+
+def _open_decoded(path: PathLike, what: str) -> Image.Image:
+    """Open ``path`` and decode every pixel; raise InputError naming the file on any failure."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: {what} not found (check the path)")
+    if ImageFile.LOAD_TRUNCATED_IMAGES:
+        # Someone switched Pillow to pad truncated files with grey; we want to know instead.
+        ImageFile.LOAD_TRUNCATED_IMAGES = False
+    try:
+        img = Image.open(p)
+        img.load()
+    except UnidentifiedImageError:
+        raise InputError(f"{p}: not a readable image file (unknown or corrupt format); re-export the {what}") from None
+    except (OSError, SyntaxError, ValueError) as exc:
+        # Pillow raises OSError("image file is truncated ...") for cut-off JPEG/PNG data.
+        raise InputError(f"{p}: {what} is truncated or corrupt ({exc}); re-copy or re-export the file") from None
+    return img
+
+
+def load_rgb(path: PathLike) -> np.ndarray:
+    """Load an image file as RGB uint8 ``(H, W, 3)``.
+
+    Grey, palette, RGBA and 16-bit files are converted to 8-bit RGB (alpha is dropped).
+    """
+    img = _open_decoded(path, "image")
+    if img.mode in ("I;16", "I;16B", "I;16L", "I;16N", "I"):
+        # 16-bit grey: scale to 8 bits instead of clipping (Pillow's convert would clip at 255).
+        grey = np.asarray(img).astype(np.float64)
+        top = 65535.0 if img.mode.startswith("I;16") else max(float(grey.max()), 1.0)
+        grey8 = np.clip(np.rint(grey / top * 255.0), 0, 255).astype(np.uint8)
+        return np.repeat(grey8[:, :, None], 3, axis=2)
+    if img.mode != "RGB":
+        img = img.convert("RGB")
+    rgb = np.asarray(img, dtype=np.uint8)
+    if rgb.ndim != 3 or rgb.shape[2] != 3 or rgb.shape[0] == 0 or rgb.shape[1] == 0:
+        raise InputError(f"{path}: image has shape {rgb.shape}, expected (H, W, 3)")
+    return np.ascontiguousarray(rgb)
+
+
+def load_depth(path: PathLike, scale: float = 1000.0) -> np.ndarray:
+    """Load a depth map as float32 metres ``(H, W)``; 0 and NaN mark invalid pixels.
+
+    - 16-bit integer images (PNG, PGM, TIFF; millimetres for ``scale=1000``) are divided by
+      ``scale`` (stored units per metre).
+    - Float images (32-bit TIFF, mode ``F``) and ``.npy`` arrays are taken as metres already
+      (``scale`` is ignored for them); negative and infinite values become 0 (invalid).
+    """
+    p = Path(path)
+    if not scale > 0:
+        raise InputError(f"{p}: depth scale must be positive (stored units per metre), got {scale}")
+    if p.suffix.lower() == ".npy":
+        if not p.is_file():
+            raise InputError(f"{p}: depth map not found (check the path)")
+        try:
+            arr = np.load(p, allow_pickle=False)
+        except (OSError, ValueError) as exc:
+            raise InputError(f"{p}: unreadable .npy depth map ({exc}); re-export it") from None
+        depth = np.asarray(arr, dtype=np.float32)
+        is_float = np.issubdtype(arr.dtype, np.floating)
+        if not is_float:
+            depth = depth / np.float32(scale)
+    else:
+        img = _open_decoded(p, "depth map")
+        if img.mode in _FLOAT_MODES:
+            depth = np.asarray(img, dtype=np.float32)
+        elif img.mode in _INTEGER_MODES and len(img.getbands()) == 1:
+            raw = np.asarray(img)
+            if raw.size and int(raw.min()) < 0:
+                raise InputError(f"{p}: depth map has negative integer values; expected unsigned 16-bit depth")
+            depth = raw.astype(np.float32) / np.float32(scale)
+        else:
+            raise InputError(
+                f"{p}: depth map has {img.mode} pixels ({len(img.getbands())} channels); "
+                "expected a single-channel 16-bit PNG in millimetres or a float TIFF in metres"
+            )
+    if depth.ndim != 2:
+        raise InputError(f"{p}: depth map has shape {depth.shape}, expected (H, W)")
+    depth = depth.copy()
+    depth[~np.isfinite(depth) & ~np.isnan(depth)] = 0.0  # +-inf -> invalid
+    depth[depth < 0] = 0.0
+    return depth
+
+
+def load_labels(path: PathLike) -> np.ndarray:
+    """Load a per-pixel instance-id image as uint16 ``(H, W)``; 0 = no instance.
+
+    Accepts single-channel 8- or 16-bit PNG (the scene folder format writes 16-bit).
+    """
+    img = _open_decoded(path, "label image")
+    if len(img.getbands()) != 1 or img.mode not in _INTEGER_MODES:
+        raise InputError(
+            f"{path}: label image has {img.mode} pixels ({len(img.getbands())} channels); "
+            "expected a single-channel 16-bit PNG of instance ids"
+        )
+    raw = np.asarray(img)  # palette ("P") images give their indices, which are the ids
+    if raw.size and (int(raw.min()) < 0 or int(raw.max()) > 65535):
+        raise InputError(f"{path}: label ids outside 0..65535; expected uint16 instance ids")
+    return raw.astype(np.uint16)
+
+
+def image_size(path: PathLike) -> tuple[int, int]:
+    """``(width, height)`` of an image file without decoding its pixels (header only)."""
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: image not found (check the path)")
+    try:
+        with Image.open(p) as img:
+            return int(img.width), int(img.height)
+    except (UnidentifiedImageError, OSError) as exc:
+        raise InputError(f"{p}: not a readable image file ({exc})") from None
