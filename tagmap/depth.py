@@ -1,0 +1,183 @@
+"""Depth images and per-viewpoint depth statistics.
+
+Depth is metres along the camera z axis; 0 or NaN is invalid (docs/conventions.md). A viewpoint's
+statistics (mean, median, 80th percentile of valid depth) come from the first source available:
+
+1. ``sensor``: its depth image;
+2. ``mesh_raycast``: the mesh rendered from its pose with open3d's ``RaycastingScene``;
+3. ``sfm_points``: the camera-frame depths of the SfM points it observes.
+
+The far plane of a viewpoint is its 80th percentile (the paper's choice), capped by
+``far_cap_m`` (outdoor sets have huge depths). Pipeline stage 4 uses these numbers for the depth
+filter (drop views whose mean or median is under 0.6 m).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from tagmap.errors import InputError, TagmapError
+from tagmap.viewpoints import Intrinsics
+
+DEFAULT_FAR_CAP_M = 10.0
+SOURCES = ("sensor", "mesh_raycast", "sfm_points", "none")
+
+
+def load_depth_m(path: str | Path, depth_scale: float | None = 1000.0, depth_max_m: float | None = None) -> np.ndarray:
+    """Read a depth image as float32 metres (invalid = 0).
+
+    16-bit PNG / PGM: stored value / ``depth_scale`` (1000 for millimetres). ``.npy`` and float
+    TIFF: stored value / ``depth_scale`` (use 1.0 for metres). NaN, inf, negative values and
+    depths beyond ``depth_max_m`` become 0.
+    """
+    p = Path(path)
+    scale = 1000.0 if depth_scale is None else float(depth_scale)
+    try:
+        if p.suffix.lower() == ".npy":
+            raw = np.load(p, allow_pickle=False)
+        else:
+            with Image.open(p) as im:
+                im.load()
+                raw = np.asarray(im)
+    except FileNotFoundError:
+        raise InputError(f"{p}: depth image not found; check the depth folder or drop --depth") from None
+    except Exception as e:  # PIL raises many types for truncated / corrupt files
+        raise InputError(f"{p}: unreadable depth image ({type(e).__name__}: {e}); replace or remove the file") from None
+    if raw.ndim == 3:
+        raise InputError(f"{p}: depth image has {raw.shape[2]} channels; expected a single-channel 16-bit or float image")
+    depth = raw.astype(np.float32) / np.float32(scale)
+    bad = ~np.isfinite(depth) | (depth < 0)
+    if depth_max_m is not None:
+        bad |= depth > depth_max_m
+    depth[bad] = 0.0
+    return depth
+
+
+def depth_statistics(depth_m: np.ndarray) -> dict[str, float]:
+    """Mean, median, 80th percentile of the valid (finite, > 0) depths, and the valid fraction.
+
+    With no valid pixel the statistics are NaN and ``valid_fraction`` is 0.
+    """
+    d = np.asarray(depth_m, dtype=np.float64).reshape(-1)
+    valid = d[np.isfinite(d) & (d > 0)]
+    frac = float(valid.size / d.size) if d.size else 0.0
+    if valid.size == 0:
+        return {"mean": float("nan"), "median": float("nan"), "p80": float("nan"), "valid_fraction": frac}
+    return {
+        "mean": float(valid.mean()),
+        "median": float(np.median(valid)),
+        "p80": float(np.percentile(valid, 80)),
+        "valid_fraction": frac,
+    }
+
+
+@dataclass
+class ViewDepthStats:
+    """Depth statistics of one viewpoint and where they came from."""
+
+    frame_id: str
+    mean: float
+    median: float
+    p80: float
+    valid_fraction: float
+    source: str  # one of SOURCES
+    far_m: float  # p80 capped by far_cap_m (NaN when no depth at all)
+
+    def to_dict(self) -> dict:
+        return dict(vars(self))
+
+
+def camera_depths(points_world: np.ndarray, T_world_cam: np.ndarray) -> np.ndarray:
+    """z (metres along the optical axis) of world points in a camera with pose ``T_world_cam``."""
+    T_cam_world = np.linalg.inv(np.asarray(T_world_cam, dtype=np.float64))
+    pts = np.asarray(points_world, dtype=np.float64).reshape(-1, 3)
+    return pts @ T_cam_world[2, :3] + T_cam_world[2, 3]
+
+
+def raycast_depth(scene, T_world_cam: np.ndarray, intrinsics: Intrinsics, max_width: int = 160) -> np.ndarray:
+    """z-depth image (metres, 0 = no hit) of an open3d ``RaycastingScene`` seen from a camera.
+
+    Renders at a reduced resolution (at most ``max_width`` pixels wide, same aspect ratio):
+    statistics need no more, and it keeps 200 views fast.
+    """
+    import open3d as o3d
+
+    w = min(int(intrinsics.width), int(max_width))
+    h = max(1, int(round(intrinsics.height * w / intrinsics.width)))
+    k = intrinsics.scaled(w, h)
+    # Pixel centres in COLMAP's convention: pixel (u, v) has its centre at (u + 0.5, v + 0.5).
+    uu, vv = np.meshgrid(np.arange(w) + 0.5, np.arange(h) + 0.5)
+    dirs_cam = np.stack([(uu - k.cx) / k.fx, (vv - k.cy) / k.fy, np.ones_like(uu)], axis=-1)
+    T = np.asarray(T_world_cam, dtype=np.float64)
+    dirs_world = dirs_cam @ T[:3, :3].T
+    origins = np.broadcast_to(T[:3, 3], dirs_world.shape)
+    rays = np.concatenate([origins, dirs_world], axis=-1).astype(np.float32)
+    hit = scene.cast_rays(o3d.core.Tensor(rays))
+    # Directions have unit z in the camera frame, so the ray parameter is the z-depth.
+    t = hit["t_hit"].numpy().astype(np.float32)
+    t[~np.isfinite(t)] = 0.0
+    return t
+
+
+def make_raycasting_scene(mesh):
+    """An open3d RaycastingScene holding a legacy or tensor triangle mesh."""
+    import open3d as o3d
+
+    tmesh = mesh if isinstance(mesh, o3d.t.geometry.TriangleMesh) else o3d.t.geometry.TriangleMesh.from_legacy(mesh)
+    if tmesh.triangle.indices.shape[0] == 0:
+        raise TagmapError("the mesh has no triangles: cannot raycast depth statistics from it")
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(tmesh.to(o3d.core.Dtype.Float32) if hasattr(tmesh, "to") else tmesh)
+    return scene
+
+
+def viewpoint_depth_stats(
+    frames,
+    poses: Mapping[str, np.ndarray] | None = None,
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+    mesh=None,
+    sfm_points: Mapping[str, np.ndarray] | None = None,
+    *,
+    depth_scale: float | None = None,
+    depth_max_m: float | None = None,
+    far_cap_m: float = DEFAULT_FAR_CAP_M,
+    raycast_width: int = 160,
+    progress: bool = True,
+) -> dict[str, ViewDepthStats]:
+    """Per-frame depth statistics, from sensor depth, else a mesh raycast, else SfM points.
+
+    frames:      a ``FrameTable`` (or a list of ``Frame``).
+    poses:       camera-to-world per frame id (default: the frames' own poses).
+    intrinsics:  per frame id (default: the frames' own intrinsics); needed for raycasts.
+    mesh:        open3d triangle mesh in the same metric world frame, or None.
+    sfm_points:  per frame id, the (N, 3) world points the frame observes (``SfmResult.points_by_frame()``).
+    Frames without a pose are skipped unless they have sensor depth.
+    """
+    frame_list = list(frames)
+    scale = depth_scale if depth_scale is not None else getattr(frames, "depth_scale", None)
+    cap = depth_max_m if depth_max_m is not None else getattr(frames, "depth_max_m", None)
+    poses = dict(poses) if poses is not None else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
+    intrinsics = dict(intrinsics) if intrinsics is not None else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
+    scene = make_raycasting_scene(mesh) if mesh is not None else None
+    out: dict[str, ViewDepthStats] = {}
+    for f in tqdm(frame_list, desc="depth statistics", unit="view", disable=not progress, leave=False):
+        fid = f.frame_id
+        source, depth_values = "none", None
+        if f.depth_path is not None:
+            source, depth_values = "sensor", load_depth_m(f.depth_path, scale, cap)
+        elif scene is not None and fid in poses and fid in intrinsics:
+            source, depth_values = "mesh_raycast", raycast_depth(scene, poses[fid], intrinsics[fid], raycast_width)
+        elif sfm_points is not None and fid in poses and fid in sfm_points and len(sfm_points[fid]):
+            source, depth_values = "sfm_points", camera_depths(sfm_points[fid], poses[fid])
+        stats = depth_statistics(depth_values) if depth_values is not None else depth_statistics(np.zeros(0))
+        if depth_values is not None and stats["valid_fraction"] == 0.0 and source != "sensor":
+            source = "none"
+        far = min(stats["p80"], far_cap_m) if np.isfinite(stats["p80"]) else float("nan")
+        out[fid] = ViewDepthStats(fid, stats["mean"], stats["median"], stats["p80"], stats["valid_fraction"], source, far)
+    return out

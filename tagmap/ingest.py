@@ -1,0 +1,299 @@
+"""Ingest: any supported input folder -> one validated canonical ``FrameTable``.
+
+``ingest_scene`` detects the format (or takes ``input_format``), reads it with the matching reader
+(``tagmap.readers``), selects frames (``stride``, ``max_frames``), then validates every frame up
+front so a bad input stops the run before any work is spent, with one line naming the file and
+the fix:
+
+- the folder is missing or holds nothing usable;
+- an image is unreadable or truncated (fully decoded, not just its header);
+- a depth image is unreadable, all zeros, or of another aspect ratio than its image (the same
+  aspect ratio at another size is accepted: consumers scale the intrinsics to the depth size);
+- a pose has NaN/inf or is not rigid (``tagmap.viewpoints.check_rigid``);
+- a labels image is unreadable or of another size than its image;
+- a COLMAP model has no registered images (raised by the reader).
+
+With ``skip_bad_frames`` a bad frame is dropped instead and its reason recorded in
+``FrameTable.dropped``. No Luigi here: the pipeline's ingest task calls this and writes the
+table with ``tagmap.frames.write_frame_table``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+from PIL import Image
+from tqdm import tqdm
+
+from tagmap.depth import load_depth_m
+from tagmap.errors import InputError
+from tagmap.frames import DroppedFrame, Frame, FrameTable
+from tagmap.readers import FORMATS, detect_format
+from tagmap.viewpoints import check_rigid
+
+POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
+# Real trackers store slightly non-orthonormal rotations (7-Scenes KinectFusion: |R R^T - I| up to
+# 5e-4), so the rigidity check is loose and accepted poses are re-orthonormalised (nearest
+# rotation, SVD); a scale or shear beyond this tolerance is an error.
+RIGID_TOLERANCE = 1e-2
+
+
+def orthonormalize_pose(T: np.ndarray) -> np.ndarray:
+    """The nearest rigid transform: rotation projected onto SO(3) by SVD, translation kept."""
+    T = np.array(T, dtype=np.float64).reshape(4, 4)
+    U, _, Vt = np.linalg.svd(T[:3, :3])
+    R = U @ Vt
+    if np.linalg.det(R) < 0:  # cannot happen after check_rigid; kept for safety
+        U[:, -1] *= -1
+        R = U @ Vt
+    out = np.eye(4)
+    out[:3, :3], out[:3, 3] = R, T[:3, 3]
+    return out
+
+
+class _BadFrame(Exception):
+    """A frame-level problem: the file it concerns and the one-line message."""
+
+    def __init__(self, path: str, message: str) -> None:
+        super().__init__(message)
+        self.path = path
+        self.message = message
+
+
+def _image_loader() -> Callable[[str], np.ndarray]:
+    """``tagmap.imaging.load_rgb`` when the taggers helper provides it, else PIL with a full decode."""
+    try:
+        from tagmap.imaging import load_rgb  # type: ignore[import-not-found]
+
+        return lambda p: np.asarray(load_rgb(p))
+    except ImportError:
+        def load(path: str) -> np.ndarray:
+            with Image.open(path) as im:
+                im.load()  # decodes everything: a truncated file fails here, not later
+                return np.asarray(im.convert("RGB"))
+
+        return load
+
+
+def _check_image(frame: Frame, load_rgb: Callable[[str], np.ndarray]) -> tuple[int, int]:
+    path = frame.image_path
+    if not Path(path).is_file():
+        raise _BadFrame(path, f"{path}: image not found; restore the file or remove it from the input")
+    try:
+        rgb = load_rgb(path)
+    except InputError as e:
+        raise _BadFrame(path, str(e)) from None
+    except Exception as e:
+        raise _BadFrame(path, f"{path}: unreadable or truncated image ({type(e).__name__}: {e}); replace or remove the file") from None
+    h, w = rgb.shape[:2]
+    return w, h
+
+
+def _same_aspect(w1: int, h1: int, w2: int, h2: int, tol: float = 0.01) -> bool:
+    return abs(w1 / h1 - w2 / h2) <= tol * (w1 / h1)
+
+
+def _check_frame(frame: Frame, table: FrameTable, load_rgb: Callable[[str], np.ndarray]) -> Frame:
+    """Validate one frame; returns it (intrinsics scaled to the decoded image size if needed)."""
+    w, h = _check_image(frame, load_rgb)
+    intr = frame.intrinsics
+    if intr is not None and (intr.width, intr.height) != (w, h):
+        if not _same_aspect(w, h, intr.width, intr.height):
+            raise _BadFrame(frame.image_path, f"{frame.image_path}: image is {w}x{h} but its intrinsics are for "
+                            f"{intr.width}x{intr.height} (other aspect ratio); fix the intrinsics or the image")
+        intr = intr.scaled(w, h)
+    if frame.depth_path is not None:
+        dpath = frame.depth_path
+        if not Path(dpath).is_file():
+            raise _BadFrame(dpath, f"{dpath}: depth image not found; restore it or remove the depth folder")
+        try:
+            depth = load_depth_m(dpath, table.depth_scale, table.depth_max_m)
+        except InputError as e:
+            raise _BadFrame(dpath, str(e)) from None
+        dh, dw = depth.shape
+        if not _same_aspect(w, h, dw, dh):
+            raise _BadFrame(dpath, f"{dpath}: depth is {dw}x{dh} but the image is {w}x{h} (other aspect ratio); "
+                            "register the depth to the colour image")
+        if not np.any(depth > 0):
+            raise _BadFrame(dpath, f"{dpath}: depth image is all zeros (no valid depth); replace it or use --skip-bad-frames")
+    if frame.labels_path is not None:
+        lpath = frame.labels_path
+        try:
+            with Image.open(lpath) as im:
+                im.load()
+                lsize = im.size
+        except Exception as e:
+            raise _BadFrame(lpath, f"{lpath}: unreadable labels image ({type(e).__name__}); rewrite it as a 16-bit PNG") from None
+        if lsize != (w, h):
+            raise _BadFrame(lpath, f"{lpath}: labels are {lsize[0]}x{lsize[1]} but the image is {w}x{h}; render labels at the image size")
+    if intr is not frame.intrinsics:
+        frame = Frame(frame.frame_id, frame.image_path, frame.depth_path, frame.labels_path, frame.T_world_cam, intr)
+    return frame
+
+
+def _pose_file_of(table: FrameTable, frame: Frame) -> str:
+    """The file a frame's pose came from, for messages."""
+    if table.source_format == "7scenes":
+        p = Path(frame.image_path)
+        return str(p.with_name(p.name.split(".color.")[0] + ".pose.txt"))
+    if table.source_format == "nerfstudio":
+        return table.extra.get("transforms", frame.image_path)
+    if table.source_format == "scene_folder":
+        return str(Path(table.scene_dir or ".") / "cameras.json")
+    if table.source_format == "colmap":
+        return table.extra.get("colmap_model", frame.image_path)
+    return frame.image_path
+
+
+def _read_scene_folder(scene: Path) -> FrameTable:
+    from tagmap.scenes.scene_folder import read_scene_folder
+
+    sf = read_scene_folder(scene, check_files=False)
+    frames = [
+        Frame(
+            frame_id=f.frame_id,
+            image_path=str(Path(f.image_path).resolve()),
+            depth_path=None if f.depth_path is None else str(Path(f.depth_path).resolve()),
+            labels_path=None if f.labels_path is None else str(Path(f.labels_path).resolve()),
+            T_world_cam=f.T_world_cam,
+            intrinsics=f.intrinsics,
+        )
+        for f in sf.frames
+    ]
+    instances = scene / "instances.json"
+    return FrameTable(
+        frames=frames,
+        source_format="scene_folder",
+        depth_scale=float(sf.depth_scale),
+        pose_convention="camera_to_world OpenCV (tagmap scene folder)",
+        world_up=None if sf.world_up is None else [float(v) for v in np.asarray(sf.world_up).reshape(3)],
+        instances_path=str(instances) if instances.is_file() else None,
+        mesh_path=None if sf.mesh_path is None else str(Path(sf.mesh_path).resolve()),
+        scene_dir=str(scene),
+    )
+
+
+def read_input(
+    scene: Path,
+    input_format: str,
+    depth_scale: float | None,
+    pose_convention: str | None,
+    intrinsics_file: str | Path | None,
+    undistort_dir: str | Path | None,
+    images_dir: str | Path | None,
+) -> FrameTable:
+    """Dispatch to the reader of ``input_format`` (no validation)."""
+    if input_format == "7scenes":
+        from tagmap.readers.sevenscenes import read_sevenscenes
+
+        return read_sevenscenes(scene, pose_convention=pose_convention)
+    if input_format == "colmap":
+        from tagmap.readers.colmap_model import read_colmap_model
+
+        return read_colmap_model(scene, images_dir=images_dir, undistort_dir=undistort_dir)
+    if input_format == "nerfstudio":
+        from tagmap.readers.nerfstudio import read_nerfstudio
+
+        return read_nerfstudio(scene, depth_scale=depth_scale)
+    if input_format == "scene_folder":
+        return _read_scene_folder(scene)
+    from tagmap.readers.image_folder import read_image_folder
+
+    return read_image_folder(scene, intrinsics_file=intrinsics_file, depth_scale=depth_scale)
+
+
+def ingest_scene(
+    scene_dir: str | Path,
+    input_format: str = "auto",
+    depth_scale: float | None = None,
+    depth_max_m: float | None = None,
+    pose_convention: str | None = None,
+    intrinsics_file: str | Path | None = None,
+    skip_bad_frames: bool = False,
+    max_frames: int | None = None,
+    stride: int = 1,
+    *,
+    undistort_dir: str | Path | None = None,
+    images_dir: str | Path | None = None,
+    ignore_poses: bool = False,
+    progress: bool = True,
+) -> FrameTable:
+    """Read and validate a scene folder into the canonical frame table.
+
+    input_format:    "auto" or one of ``tagmap.readers.FORMATS``.
+    depth_scale:     stored depth units per metre (default: the format's own, 1000 for mm PNG).
+    depth_max_m:     depths beyond this are invalid (recorded; applied wherever depth is read).
+    pose_convention: "camera_to_world" / "world_to_camera" for 7-Scenes-style pose files.
+    intrinsics_file: pinhole intrinsics for an image folder (else SfM estimates them).
+    skip_bad_frames: drop bad frames with their reason instead of stopping.
+    max_frames, stride: take every ``stride``-th frame, then at most ``max_frames`` of them.
+    undistort_dir:   cache folder for undistorted images of a non-pinhole COLMAP model.
+    images_dir:      image folder of a COLMAP model when it is not ``images/`` beside ``sparse/``.
+    ignore_poses:    drop given poses (e.g. to run SfM on an RGB-D sequence and compare).
+    """
+    scene = Path(scene_dir).expanduser().resolve()
+    if not scene.exists():
+        raise InputError(f"{scene}: scene folder not found; check the --scene-dir path")
+    if not scene.is_dir():
+        raise InputError(f"{scene}: not a folder; --scene-dir must name the scene folder")
+    if not any(p for p in scene.iterdir() if not p.name.startswith(".")):
+        raise InputError(f"{scene}: scene folder is empty; put images (or an RGB-D / COLMAP / nerfstudio scene) in it")
+    if input_format == "auto":
+        input_format = detect_format(scene)
+    elif input_format not in FORMATS:
+        raise InputError(f"input format {input_format!r} is unknown; use auto or one of {', '.join(FORMATS)}")
+    if pose_convention is not None and pose_convention not in POSE_CONVENTIONS:
+        raise InputError(f"pose convention {pose_convention!r} is unknown; use one of {', '.join(POSE_CONVENTIONS)}")
+    if stride < 1:
+        raise InputError(f"stride must be >= 1 (got {stride})")
+    if depth_max_m is not None and not depth_max_m > 0:
+        raise InputError(f"depth_max_m must be positive (got {depth_max_m})")
+
+    table = read_input(scene, input_format, depth_scale, pose_convention, intrinsics_file, undistort_dir, images_dir)
+    if depth_scale is not None:
+        table.depth_scale = float(depth_scale)
+    if table.depth_scale is None and any(f.depth_path for f in table.frames):
+        table.depth_scale = 1000.0
+    table.depth_max_m = depth_max_m
+    frames = table.frames[::stride]
+    if max_frames is not None:
+        frames = frames[: int(max_frames)]
+    if ignore_poses:
+        frames = [Frame(f.frame_id, f.image_path, f.depth_path, f.labels_path, None, f.intrinsics) for f in frames]
+        table.extra["poses_ignored"] = True
+    if not frames:
+        raise InputError(f"{scene}: no frames to ingest ({input_format}); check the folder contents, --stride and --max-frames")
+
+    load_rgb = _image_loader()
+    kept: list[Frame] = []
+    dropped: list[DroppedFrame] = list(table.dropped)
+    for frame in tqdm(frames, desc="ingest: checking frames", unit="frame", disable=not progress, leave=False):
+        try:
+            if frame.T_world_cam is not None:
+                reason = check_rigid(frame.T_world_cam, tol=RIGID_TOLERANCE)
+                if reason is not None:
+                    where = _pose_file_of(table, frame)
+                    raise _BadFrame(where, f"{where}: {reason} (frame {frame.frame_id}); fix the pose or use --skip-bad-frames")
+                frame.T_world_cam = orthonormalize_pose(frame.T_world_cam)
+            kept.append(_check_frame(frame, table, load_rgb))
+        except _BadFrame as bad:
+            if not skip_bad_frames:
+                raise InputError(bad.message) from None
+            dropped.append(DroppedFrame(frame.frame_id, bad.path, bad.message))
+    if not kept:
+        raise InputError(f"{scene}: every frame was bad (first: {dropped[0].reason})")
+    with_pose = [f.T_world_cam is not None for f in kept]
+    if any(with_pose) and not all(with_pose):
+        missing = kept[with_pose.index(False)]
+        if not skip_bad_frames:
+            raise InputError(f"{_pose_file_of(table, missing)}: no pose for frame {missing.frame_id} while other frames have one; "
+                             "add the pose or use --skip-bad-frames")
+        dropped.extend(DroppedFrame(f.frame_id, _pose_file_of(table, f), "no pose while other frames have one")
+                       for f in kept if f.T_world_cam is None)
+        kept = [f for f in kept if f.T_world_cam is not None]
+    table.frames = kept
+    table.dropped = dropped
+    table.extra.update({"stride": stride, "max_frames": max_frames})
+    return table

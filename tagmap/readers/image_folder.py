@@ -1,0 +1,59 @@
+"""A plain folder of images (``images/`` or the folder itself), optionally with ``depth/``.
+
+Depth images have the same stems as the images (``depth/0001.png`` for ``images/0001.jpg``).
+Intrinsics come from ``intrinsics_file`` (``--intrinsics``; one camera for all images, the size
+scaled per image when it differs with the same aspect ratio), else SfM estimates them. Poses always
+come from SfM.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from tagmap.errors import InputError
+from tagmap.frames import Frame, FrameTable
+from tagmap.readers import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
+
+
+def read_image_folder(scene_dir: str | Path, intrinsics_file: str | Path | None = None, depth_scale: float | None = None) -> FrameTable:
+    scene = Path(scene_dir).resolve()
+    if not scene.is_dir():
+        raise InputError(f"{scene}: scene folder not found; pass an existing folder of images")
+    image_dir = scene / "images" if list_images(scene / "images") else scene
+    images = list_images(image_dir)
+    if not images:
+        raise InputError(f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another --input-format")
+    depth_dir = scene / "depth"
+    depth_by_stem: dict[str, Path] = {}
+    if depth_dir.is_dir():
+        for p in depth_dir.iterdir():
+            if p.suffix.lower() in DEPTH_EXTENSIONS and not p.name.startswith("."):
+                depth_by_stem.setdefault(p.stem, p)
+    intr = None
+    if intrinsics_file is not None:
+        intr = read_intrinsics_file(intrinsics_file, *image_size(images[0]))
+    frames = []
+    for img in images:
+        k = intr
+        if intr is not None:
+            w, h = image_size(img)
+            if (w, h) != (intr.width, intr.height):
+                if abs(w / h - intr.width / intr.height) > 1e-3:
+                    raise InputError(
+                        f"{img}: size {w}x{h} does not match the intrinsics' {intr.width}x{intr.height} aspect ratio; "
+                        f"fix {intrinsics_file} or resize the image"
+                    )
+                k = intr.scaled(w, h)
+        depth = depth_by_stem.get(img.stem)
+        frames.append(Frame(frame_id=img.stem, image_path=str(img), depth_path=str(depth) if depth else None, intrinsics=k))
+    if depth_by_stem and not all(f.depth_path for f in frames):
+        missing = next(f for f in frames if not f.depth_path)
+        raise InputError(f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or remove depth/")
+    return FrameTable(
+        frames=frames,
+        source_format="image_folder",
+        depth_scale=(1000.0 if depth_scale is None else depth_scale) if depth_by_stem else None,
+        pose_convention=None,
+        scene_dir=str(scene),
+        extra={"intrinsics_file": str(intrinsics_file) if intrinsics_file else None},
+    )
