@@ -343,3 +343,488 @@ def _json_default(o: Any) -> Any:
     if hasattr(o, "to_dict"):
         return o.to_dict()
     raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+# --------------------------------------------------------------------------------------------
+# stages
+# --------------------------------------------------------------------------------------------
+FRAMES_FILE = "frames.json"
+POSES_FILE = "poses.parquet"
+POSES_RECORD = "poses.json"
+DEPTH_VIEWPOINTS_FILE = "viewpoints.parquet"
+DEPTH_RECORD = "depth.json"
+TAGGING_FILE = "tag_rows.json"
+TAGGING_RECORD = "tagging.json"
+POSE_GRAPH_RECORD = "pose_graph.json"
+PROPOSALS_RECORD = "proposals.json"
+POSE_MODES = ("auto", "sfm", "sfm-aligned")
+
+
+def run_ingest(scene_dir: str | os.PathLike, out_stage: Path, params: Mapping[str, Any]):
+    """Stage 1: read the scene into one canonical frame table (``frames.json``)."""
+    from tagmap.frames import write_frame_table
+    from tagmap.ingest import ingest_scene
+
+    frames = ingest_scene(scene_dir, **dict(params))
+    if len(frames) == 0:
+        raise InputError(f"{scene_dir}: no usable frames; add images to the folder (or drop --max-frames/--stride)")
+    write_frame_table(out_stage / FRAMES_FILE, frames)
+    return frames
+
+
+def read_frames(ingest_stage: Path):
+    from tagmap.frames import read_frame_table
+
+    return read_frame_table(Path(ingest_stage) / FRAMES_FILE)
+
+
+def _viewpoints_from_poses(frames, poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Any]):
+    from tagmap.viewpoints import Viewpoint, ViewpointTable
+
+    scene_dir = Path(frames.scene_dir) if frames.scene_dir else None
+    vps = []
+    for f in frames:
+        if f.frame_id not in poses:
+            continue
+        image_path = f.image_path
+        if scene_dir is not None:
+            with contextlib.suppress(ValueError):
+                image_path = Path(f.image_path).resolve().relative_to(scene_dir.resolve()).as_posix()
+        vps.append(Viewpoint(f.frame_id, image_path, poses[f.frame_id], intrinsics[f.frame_id]))
+    return ViewpointTable.from_viewpoints(vps)
+
+
+def check_poses(frames) -> None:
+    """Refuse NaN or non-rigid given poses with the frame named."""
+    from tagmap.viewpoints import check_rigid
+
+    for f in frames:
+        if f.T_world_cam is None:
+            continue
+        reason = check_rigid(f.T_world_cam)
+        if reason is not None:
+            raise InputError(f"{f.image_path}: {reason} for frame {f.frame_id}; fix its pose file or pass --poses sfm")
+
+
+def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
+    """Similarity (s, R, t) with dst ~ s R src + t, least squares (Umeyama 1991)."""
+    src = np.asarray(src, dtype=np.float64)
+    dst = np.asarray(dst, dtype=np.float64)
+    mu_s, mu_d = src.mean(0), dst.mean(0)
+    xs, xd = src - mu_s, dst - mu_d
+    cov = xd.T @ xs / len(src)
+    U, S, Vt = np.linalg.svd(cov)
+    D = np.eye(3)
+    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
+        D[2, 2] = -1
+    R = U @ D @ Vt
+    var_s = (xs ** 2).sum() / len(src)
+    s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
+    t = mu_d - s * R @ mu_s
+    return s, R, t
+
+
+def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[[str], None] = print) -> dict:
+    """Stage 2: camera poses. Given poses skip SfM (and say so); else pycolmap SfM.
+
+    ``params["poses"]``: ``auto`` uses given poses when every frame has one, else SfM; ``sfm``
+    ignores given poses; ``sfm-aligned`` runs SfM and then moves the metric SfM result rigidly
+    onto the given poses (rotation + translation fitted to the camera centres, the SfM scale is
+    kept and the residual scale reported), so a map from SfM is comparable with ground truth.
+    Writes ``poses.parquet`` (viewpoints without depth statistics), ``poses.json`` and, when SfM
+    ran, the COLMAP model under ``sparse/``.
+    """
+    from tagmap.artifacts import write_viewpoints
+
+    mode = params.get("poses", "auto")
+    if mode not in POSE_MODES:
+        raise InputError(f"--poses {mode!r}: unknown; use one of {', '.join(POSE_MODES)}")
+    check_poses(frames)
+    record: dict[str, Any] = {"mode": mode, "world_up": frames.world_up}
+    if mode == "auto" and frames.has_poses and frames.has_intrinsics:
+        message = f"poses given by the input ({frames.source_format}); SfM skipped"
+        log(message)
+        vt = _viewpoints_from_poses(frames, frames.poses(), frames.intrinsics())
+        record.update(source="given", sfm_ran=False, message=message, scale=1.0,
+                      scale_source=f"given poses ({frames.pose_convention or frames.source_format}), metric",
+                      n_registered=len(vt), n_frames=len(frames))
+    else:
+        from dataclasses import replace
+
+        from tagmap.sfm import run_sfm
+
+        sfm_frames = frames.with_frames([replace(f, T_world_cam=None) for f in frames])
+        sfm_params = {k: v for k, v in params.items() if k != "poses"}
+        result = run_sfm(sfm_frames, out_stage, **sfm_params)
+        poses = dict(result.poses)
+        record.update(source="sfm", sfm_ran=True, scale=float(result.scale), scale_source=result.scale_source,
+                      n_registered=len(poses), n_frames=len(frames),
+                      unregistered=sorted(set(frames.frame_ids) - set(poses)),
+                      message=f"SfM registered {len(poses)}/{len(frames)} frames")
+        if not (frames.world_up and mode == "sfm-aligned"):
+            record["world_up"] = None
+        if mode == "sfm-aligned":
+            given = frames.poses()
+            common = [fid for fid in poses if fid in given]
+            if len(common) < 3:
+                raise InputError(f"{frames.scene_dir}: --poses sfm-aligned needs given poses for at least 3 registered frames")
+            src = np.stack([poses[f][:3, 3] for f in common])
+            dst = np.stack([given[f][:3, 3] for f in common])
+            s, R, _t = umeyama_sim3(src, dst)
+            # rigid part only: SfM's metric scale (fitted to depth or --scale) stays as it is
+            A = np.eye(4)
+            A[:3, :3] = R
+            A[:3, 3] = dst.mean(0) - R @ src.mean(0)
+            poses = {fid: A @ T for fid, T in poses.items()}
+            err = np.linalg.norm(np.stack([poses[f][:3, 3] for f in common]) - dst, axis=1)
+            record.update(aligned_to_given=True, alignment_residual_scale=s,
+                          alignment_median_centre_error_m=float(np.median(err)),
+                          points_transform=A.reshape(16).tolist())
+        vt = _viewpoints_from_poses(frames, poses, dict(result.intrinsics))
+        _write_sfm_points(out_stage, result, np.asarray(record.get("points_transform", np.eye(4).reshape(16))).reshape(4, 4))
+    write_viewpoints(out_stage / POSES_FILE, vt)
+    write_json(out_stage / POSES_RECORD, record)
+    return record
+
+
+SFM_POINTS_FILE = "sfm_points.npz"
+
+
+def _write_sfm_points(out_stage: Path, result, transform: np.ndarray) -> None:
+    """Keep the SfM points (world, metric) and which frames observe them, for stages 3 and 4."""
+    by_frame = result.points_by_frame() if hasattr(result, "points_by_frame") else {}
+    arrays = {}
+    for fid, pts in by_frame.items():
+        pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
+        arrays[f"frame/{fid}"] = pts @ transform[:3, :3].T + transform[:3, 3]
+    points = getattr(result, "points", None)
+    if points is not None:
+        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
+        arrays["all"] = pts @ transform[:3, :3].T + transform[:3, 3]
+    with atomic_path(out_stage / SFM_POINTS_FILE, suffix=".npz") as tmp:
+        np.savez(tmp, **arrays)
+
+
+def read_sfm_points(poses_stage: Path) -> tuple[np.ndarray | None, dict[str, np.ndarray] | None]:
+    p = Path(poses_stage) / SFM_POINTS_FILE
+    if not p.exists():
+        return None, None
+    with np.load(p) as z:
+        by_frame = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("frame/")}
+        points = z["all"] if "all" in z.files else None
+    return points, by_frame
+
+
+def read_poses(poses_stage: Path):
+    from tagmap.artifacts import read_viewpoints
+
+    return read_viewpoints(Path(poses_stage) / POSES_FILE), read_json(Path(poses_stage) / POSES_RECORD)
+
+
+MESH_FILE = "mesh.ply"
+
+
+def run_mesh(frames, viewpoints, sfm_points, out_stage: Path, params: Mapping[str, Any]):
+    """Stage 3: the scene mesh (TSDF fusion of depth, else Poisson on SfM points); empty = error."""
+    from tagmap.mesh import build_mesh, write_mesh_atomic
+
+    mesh = build_mesh(frames, viewpoints, sfm_points=sfm_points, **dict(params))
+    n_tri = len(mesh.triangles) if hasattr(mesh, "triangles") else 0
+    if n_tri == 0:
+        raise TagmapError(f"{frames.scene_dir}: the mesh came out empty; check depth scale (--depth-scale) and poses")
+    write_mesh_atomic(mesh, out_stage / MESH_FILE)
+    return {"n_vertices": len(mesh.vertices), "n_triangles": n_tri}
+
+
+def read_mesh(mesh_stage: Path):
+    import open3d as o3d
+
+    return o3d.io.read_triangle_mesh(str(Path(mesh_stage) / MESH_FILE))
+
+
+def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, params: Mapping[str, Any]) -> dict:
+    """Stage 4: per-viewpoint depth statistics (sensor, else mesh raycast, else SfM points), far
+    plane = 80th percentile (capped), and the depth filter (mean or median under ``min_depth_m``)."""
+    from tagmap.artifacts import write_viewpoints
+    from tagmap.depth import viewpoint_depth_stats
+    from tagmap.filters import depth_filter
+
+    ids = [str(v) for v in viewpoints.viewpoint_id]
+    poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
+    intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
+    sub = frames.with_frames([frames.by_id(vid) for vid in ids])
+    stats = viewpoint_depth_stats(sub, poses, intr, mesh=mesh, sfm_points=sfm_points,
+                                  far_cap_m=float(params.get("far_cap_m", 10.0)), progress=True)
+    mean = np.array([stats[v].mean for v in ids], dtype=np.float64)
+    median = np.array([stats[v].median for v in ids], dtype=np.float64)
+    p80 = np.array([stats[v].p80 for v in ids], dtype=np.float64)
+    far = np.array([stats[v].far_m for v in ids], dtype=np.float64)
+    vt = viewpoints.select(np.arange(len(ids)))
+    vt.depth_mean_m[:] = mean
+    vt.depth_median_m[:] = median
+    vt.depth_p80_m[:] = p80
+    vt.far_m[:] = far
+    if params.get("depth_filter", True):
+        result = depth_filter(mean, median, min_depth_m=float(params.get("min_depth_m", 0.6)))
+        kept, reasons = _filter_result(result, len(ids))
+    else:
+        kept, reasons = np.ones(len(ids), dtype=bool), [None] * len(ids)
+    vt.kept[:] = kept
+    vt.filter_reason[:] = np.array(reasons, dtype=object)
+    write_viewpoints(out_stage / DEPTH_VIEWPOINTS_FILE, vt)
+    sources = {v: stats[v].source for v in ids}
+    record = {"n_viewpoints": len(ids), "n_kept": int(kept.sum()),
+              "sources": sorted(set(sources.values())), "source_by_viewpoint": sources}
+    write_json(out_stage / DEPTH_RECORD, record)
+    return record
+
+
+def _filter_result(result: Any, n: int) -> tuple[np.ndarray, list[str | None]]:
+    """Accept the depth filter's (kept, reasons) or a plain kept mask."""
+    if isinstance(result, tuple) and len(result) == 2:
+        kept, reasons = result
+        kept = np.asarray(kept, dtype=bool).reshape(n)
+        reasons = [None if k else (r or "depth filter") for k, r in zip(kept, list(reasons))]
+        return kept, reasons
+    kept = np.asarray(getattr(result, "kept", result), dtype=bool).reshape(n)
+    reasons = list(getattr(result, "reasons", [None if k else "depth filter" for k in kept]))
+    return kept, [None if k else (r or "depth filter") for k, r in zip(kept, reasons)]
+
+
+def read_depth_viewpoints(depth_stage: Path):
+    from tagmap.artifacts import read_viewpoints
+
+    return read_viewpoints(Path(depth_stage) / DEPTH_VIEWPOINTS_FILE)
+
+
+def default_tagger_name(frames) -> str:
+    """``labels`` for label-carrying scene folders, else the offline ImageNet tagger."""
+    return "labels" if frames.has_labels and frames.instances_path else "efficientnet-lite0"
+
+
+def tagger_options(name: str, frames, params: Mapping[str, Any]) -> dict:
+    """Constructor options of the named tagger from the pipeline parameters (None = default)."""
+    if name == "labels":
+        keys = ("min_pixel_fraction", "false_positive_rate", "false_negative_rate", "seed")
+        opts = {k: params.get(f"labels_{k}") for k in keys}
+        opts["instances"] = frames.instances_path
+    elif name in ("ram", "ram_plus"):
+        opts = {"checkpoint": params.get("checkpoint"), "model_config": params.get("config"),
+                "tag_list": params.get("tag_list"), "thresholds": params.get("thresholds"),
+                "batch_size": params.get("batch_size")}
+    else:
+        opts = {}
+    if name != "labels":
+        opts["device"] = params.get("device")
+    return {k: v for k, v in opts.items() if v not in (None, "")}
+
+
+def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: Mapping[str, Any],
+                progress: Progress | None = None) -> dict:
+    """Stage 5: tag the kept viewpoints with the (crop-ensembled) tagger in fixed batches.
+
+    Chunk files go to ``partial_dir`` (one per batch, atomic) so a killed run resumes there;
+    the merged rows are written to ``out_stage`` and ``partial_dir`` is removed at the end.
+    """
+    from tagmap.imaging import load_labels, load_rgb
+    from tagmap.taggers import create_tagger
+    from tagmap.taggers.base import TaggerInput
+
+    name = params.get("tagger") or "auto"
+    if name == "auto":
+        name = default_tagger_name(frames)
+    if name == "labels" and not frames.has_labels:
+        raise InputError(f"{frames.scene_dir}: --tagger labels needs labels/ images (a label-carrying scene folder); "
+                         "pass another --tagger")
+    options = tagger_options(name, frames, params)
+    tagger = create_tagger(name, **options)
+    engine = tagger
+    crops = tuple(float(c) for c in params.get("crop_fractions") or ())
+    if params.get("crop_ensemble", True) and crops:
+        from tagmap.filters import CropEnsemble
+
+        engine = CropEnsemble(tagger, crop_fractions=crops)
+    kept_rows = np.flatnonzero(viewpoints.kept)
+    items = []
+    for i in kept_rows:
+        f = frames.by_id(str(viewpoints.viewpoint_id[i]))
+        items.append(TagItem(f.frame_id, f.image_path, f.labels_path))
+
+    def load(item: TagItem) -> TaggerInput:
+        labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
+        return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
+
+    rows = tag_in_chunks(items, engine.tag_batch, load, partial_dir, int(params.get("batch_size") or 8), progress)
+    write_json(out_stage / TAGGING_FILE, {"rows": [list(r) for r in rows]})
+    record = {"tagger": tagger.describe(), "tagger_id": tagger.tagger_id, "tagger_name": name,
+              "options": options, "crop_ensemble": engine is not tagger, "crop_fractions": list(crops),
+              "n_tagged": len(items), "n_rows": len(rows)}
+    write_json(out_stage / TAGGING_RECORD, record)
+    return record
+
+
+def read_tag_rows(tagging_stage: Path) -> list[TagRow]:
+    return [tuple(r) for r in read_json(Path(tagging_stage) / TAGGING_FILE)["rows"]]
+
+
+def run_export(viewpoints, rows: Sequence[TagRow], out_stage: Path) -> dict:
+    """Stage 6: ``viewpoints.parquet`` and ``tags.parquet`` (the tag map)."""
+    from tagmap.artifacts import save_map
+    from tagmap.tag_map import TagMap
+
+    tm = TagMap(viewpoints, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows])
+    save_map(out_stage, tm)
+    return {"n_viewpoints": len(viewpoints), "n_kept": int(viewpoints.kept.sum()), "n_tags": len(tm),
+            "n_pairs": tm.n_pairs}
+
+
+def read_exported_map(export_stage: Path):
+    from tagmap.artifacts import load_map
+
+    return load_map(export_stage)
+
+
+def run_pose_graph(tag_map, mesh, out_stage: Path, params: Mapping[str, Any]) -> dict:
+    """Stage 7: nodes at the kept viewpoints' centres, collision-free edges within a radius."""
+    from tagmap.artifacts import write_pose_graph
+    from tagmap.posegraph import build_pose_graph
+
+    nodes, edges, info = build_pose_graph(tag_map.viewpoints, mesh, radius_m=float(params.get("radius_m", 2.0)))
+    write_pose_graph(out_stage, nodes, edges)
+    info = dict(info or {})
+    write_json(out_stage / POSE_GRAPH_RECORD, info)
+    return info
+
+
+def localization_params(params: Mapping[str, Any]):
+    from tagmap.localize import LocalizationParams
+
+    return LocalizationParams.from_dict({k: v for k, v in params.items() if v is not None})
+
+
+def run_proposals(tag_map, out_stage: Path, params: Mapping[str, Any]) -> dict:
+    """Stage 8: proposals of every tag (``proposals.parquet``)."""
+    from tagmap.artifacts import PROPOSALS_FILE, write_proposals
+    from tagmap.localize import localize_all
+
+    lp = localization_params(params)
+    table = localize_all(tag_map, lp, progress=True)
+    write_proposals(out_stage / PROPOSALS_FILE, table)
+    record = {"params": lp.to_dict(), "n_proposals": table.num_rows,
+              "n_tags_with_proposals": len(set(table.column("tag").to_pylist()))}
+    write_json(out_stage / PROPOSALS_RECORD, record)
+    return record
+
+
+# --------------------------------------------------------------------------------------------
+# manifest and publishing
+# --------------------------------------------------------------------------------------------
+def build_run_manifest(
+    scene_dir: str | os.PathLike,
+    frames,
+    fingerprint: Mapping[str, Any],
+    stage_params: Mapping[str, Mapping[str, Any]],
+    stage_hashes: Mapping[str, str],
+    poses_record: Mapping[str, Any],
+    depth_record: Mapping[str, Any],
+    tagging_record: Mapping[str, Any],
+    pose_graph_record: Mapping[str, Any],
+    proposals_record: Mapping[str, Any],
+) -> dict:
+    """The manifest of a pipeline run: every stage's parameters, the tagger, inputs, scale, up."""
+    from tagmap.artifacts import CONVENTIONS, build_manifest
+
+    world_up = poses_record.get("world_up")
+    conventions = dict(CONVENTIONS)
+    conventions["world_up"] = (
+        {"vector": list(world_up), "source": "input (ground truth / gravity)"} if world_up
+        else {"vector": None, "source": "SfM frame (up unknown)"}
+    )
+    dropped = [vars(d) for d in frames.dropped]
+    return build_manifest(
+        scene={"scene_dir": str(Path(scene_dir).resolve()), "input_format": frames.source_format,
+               "fingerprint": fingerprint.get("sha256"), "n_frames": len(frames), "dropped_frames": dropped,
+               "frames": frames.metadata()},
+        conventions=conventions,
+        tagger={**dict(tagging_record.get("tagger", {})), "id": tagging_record.get("tagger_id"),
+                "options": tagging_record.get("options"), "crop_ensemble": tagging_record.get("crop_ensemble"),
+                "crop_fractions": tagging_record.get("crop_fractions")},
+        parameters={stage: dict(p) for stage, p in stage_params.items()},
+        stages={stage: {"hash": h, "dir": f"{STAGES_DIR}/{stage}-{h}"} for stage, h in stage_hashes.items()},
+        inputs={"scene": dict(fingerprint)},
+        scale={k: poses_record.get(k) for k in ("source", "scale", "scale_source", "sfm_ran", "n_registered",
+                                                 "n_frames", "aligned_to_given", "alignment_residual_scale",
+                                                 "alignment_median_centre_error_m") if k in poses_record},
+        depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources")},
+        pose_graph=dict(pose_graph_record),
+        proposals={k: v for k, v in proposals_record.items() if k != "params"},
+    )
+
+
+def copy_file_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    with atomic_path(dst) as tmp:
+        shutil.copyfile(src, tmp)
+
+
+def replace_dir_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> None:
+    """Copy folder ``src`` to ``dst``, replacing an old ``dst`` by two renames."""
+    dst = Path(dst)
+    tmp = dst.parent / f".{dst.name}.tmp-{_host_pid_tag()}-{uuid.uuid4().hex[:6]}"
+    shutil.copytree(src, tmp)
+    old = None
+    if dst.exists():
+        old = dst.parent / f".{dst.name}.old-{_host_pid_tag()}-{uuid.uuid4().hex[:6]}"
+        os.rename(dst, old)
+    os.rename(tmp, dst)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+
+
+def publish(out_dir: str | os.PathLike, files: Mapping[str, Path], dirs: Mapping[str, Path | None],
+            manifest: Mapping[str, Any]) -> None:
+    """Copy the final artifacts to their fixed names in OUT (each atomically), then the manifest.
+
+    ``files``: final name -> stage file; ``dirs``: final folder name -> stage folder, or None to
+    remove a folder a previous configuration published (e.g. ``sparse/`` when SfM no longer runs).
+    """
+    from tagmap.artifacts import MANIFEST_FILE, write_manifest
+
+    out = Path(out_dir)
+    for name, src in files.items():
+        copy_file_atomic(src, out / name)
+    for name, src in dirs.items():
+        if src is not None and Path(src).is_dir():
+            replace_dir_atomic(src, out / name)
+        elif (out / name).is_dir():
+            shutil.rmtree(out / name)
+    write_manifest(out / MANIFEST_FILE, manifest)
+    for p in out.iterdir():  # temporaries of an interrupted publish
+        if p.name.startswith(".") and (".tmp" in p.name or ".old-" in p.name):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+
+
+def write_build_status(out_dir: str | os.PathLike, status: str, run_hash: str | None, message: str = "",
+                       scene_dir: str | None = None) -> None:
+    write_json(Path(out_dir) / BUILD_STATUS, {"status": status, "run_hash": run_hash, "message": message,
+                                              "scene_dir": scene_dir, "utc": _utc_now()})
+
+
+def read_build_status(out_dir: str | os.PathLike) -> dict | None:
+    p = Path(out_dir) / BUILD_STATUS
+    if not p.exists():
+        return None
+    try:
+        return read_json(p)
+    except json.JSONDecodeError:
+        return None
+
+
+def leftover_temporaries(out_dir: str | os.PathLike) -> list[Path]:
+    """Temporary files or folders under OUT (none should remain after a successful build)."""
+    out = Path(out_dir)
+    found = []
+    for p in out.rglob("*"):
+        n = p.name
+        if (n.startswith(".") and (".tmp" in n or ".old-" in n)) or n.endswith(".partial") or "-luigi-tmp-" in n:
+            found.append(p)
+    return found

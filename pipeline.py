@@ -1,0 +1,235 @@
+"""The tagmap batch pipeline (Luigi): scene folder -> map directory.
+
+One scene::
+
+    luigi --module pipeline BuildTagMap --scene-dir SCENE --out-dir OUT [--tagger NAME] --local-scheduler
+
+runs the stages ingest -> poses (SfM, or skipped when the input has poses) -> mesh -> depth
+filter -> tagging -> export -> pose graph -> proposals, each one task with one atomic folder
+``OUT/stages/<stage>-<hash>/``, then publishes the final artifacts with fixed names in OUT
+(``viewpoints.parquet``, ``tags.parquet``, ``proposals.parquet``, ``pose_graph_nodes.parquet``,
+``pose_graph_edges.parquet``, ``mesh.ply``, ``sparse/`` when SfM ran, ``manifest.json``). The
+first run ends with Luigi's summary::
+
+    ===== Luigi Execution Summary =====
+    Scheduled 9 tasks of which:
+    * 9 ran successfully:
+        - 1 BuildTagMap(...)
+        - 1 tagmap.DepthFilter(...)
+        ...
+    This progress looks :) because there were no failed tasks or missing dependencies
+
+and a re-run of the finished scene does nothing (``* 1 complete ones were encountered`` /
+``Did not run any tasks``) in seconds. A changed parameter rebuilds only the stages it affects.
+
+Many scenes (one failed scene does not stop the others; a per-scene summary at the end, and a
+non-zero exit when any failed)::
+
+    luigi --module pipeline BuildTagMaps --scenes-file scenes.txt --out-root MAPS --local-scheduler
+    luigi --module pipeline BuildTagMaps --scenes-glob 'data/*/' --out-root MAPS --workers 2 --local-scheduler
+
+    tagmap BuildTagMaps: 3 scenes, 2 built, 1 failed
+      ok      /data/a -> MAPS/a
+      ok      /data/b -> MAPS/b
+      FAILED  /data/c -> MAPS/c: InputError: /data/c: scene folder is empty; ...
+
+Several machines: start ``luigid --port 8082`` on one and run the same command without
+``--local-scheduler`` (``--scheduler-host HOST``) on each; every task runs exactly once. Exit codes
+come from ``[retcode]`` in luigi.cfg (a failure exits non-zero). Every parameter: luigi.cfg and
+docs/pipeline.md.
+"""
+
+from __future__ import annotations
+
+import atexit
+import glob
+import hashlib
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import luigi
+
+from tagmap import build
+from tasks.base import PipelineParameters, StageOptions, install_error_reporting
+from tasks.depth_filter import DepthFilter
+from tasks.export import Export
+from tasks.ingest import Ingest
+from tasks.mesh import Mesh
+from tasks.pose_graph import PoseGraph
+from tasks.poses import Poses
+from tasks.proposals import Proposals
+from tasks.tagging import Tagging
+
+__all__ = ["BuildTagMap", "BuildTagMaps", "Ingest", "Poses", "Mesh", "DepthFilter", "Tagging", "Export",
+           "PoseGraph", "Proposals"]
+
+REPO_CONFIG = Path(__file__).resolve().parent / "luigi.cfg"
+
+
+def _use_repo_config() -> None:
+    """Read the project's luigi.cfg when the caller has none of their own (any working folder)."""
+    if os.environ.get("LUIGI_CONFIG_PATH") or Path("luigi.cfg").exists() or not REPO_CONFIG.exists():
+        return
+    luigi.configuration.add_config_path(str(REPO_CONFIG))
+
+
+_use_repo_config()
+install_error_reporting()
+
+STAGE_TASKS = {"ingest": Ingest, "poses": Poses, "mesh": Mesh, "depth": DepthFilter, "tagging": Tagging,
+               "export": Export, "pose_graph": PoseGraph, "proposals": Proposals}
+FINAL_FILES = {  # final name in OUT -> (stage, file in the stage folder)
+    "viewpoints.parquet": ("export", "viewpoints.parquet"),
+    "tags.parquet": ("export", "tags.parquet"),
+    "proposals.parquet": ("proposals", "proposals.parquet"),
+    "pose_graph_nodes.parquet": ("pose_graph", "pose_graph_nodes.parquet"),
+    "pose_graph_edges.parquet": ("pose_graph", "pose_graph_edges.parquet"),
+    "mesh.ply": ("mesh", "mesh.ply"),
+}
+
+
+class PublishedTarget(luigi.Target):
+    """OUT holds the final artifacts of exactly this configuration (``build-status.json``)."""
+
+    def __init__(self, out_dir: str, run_hash: str) -> None:
+        self.out_dir = Path(out_dir)
+        self.run_hash = run_hash
+
+    def exists(self) -> bool:
+        status = build.read_build_status(self.out_dir)
+        if not status or status.get("status") != "ok" or status.get("run_hash") != self.run_hash:
+            return False
+        return all((self.out_dir / name).exists() for name in (*FINAL_FILES, "manifest.json"))
+
+
+class BuildTagMap(PipelineParameters):
+    """Build the map directory of one scene (all eight stages, then publish)."""
+
+    task_namespace = ""
+
+    def requires(self) -> dict[str, luigi.Task]:
+        return {stage: self.clone(cls) for stage, cls in STAGE_TASKS.items()}
+
+    @property
+    def stage_hashes(self) -> dict[str, str]:
+        return {stage: task.stage_hash for stage, task in self.requires().items()}
+
+    @property
+    def run_hash(self) -> str:
+        return build.config_hash("build", {}, self.stage_hashes)
+
+    def output(self) -> PublishedTarget:
+        return PublishedTarget(self.out_dir, self.run_hash)
+
+    def run(self) -> None:
+        self.set_status_message("publishing the map")
+        paths = {stage: target.path for stage, target in self.input().items()}
+        frames = build.read_frames(paths["ingest"])
+        _, poses_record = build.read_poses(paths["poses"])
+        manifest = build.build_run_manifest(
+            self.scene_dir, frames, build.fingerprint_inputs(self.scene_dir), self.all_stage_params(),
+            self.stage_hashes, poses_record,
+            build.read_json(paths["depth"] / build.DEPTH_RECORD),
+            build.read_json(paths["tagging"] / build.TAGGING_RECORD),
+            build.read_json(paths["pose_graph"] / build.POSE_GRAPH_RECORD),
+            build.read_json(paths["proposals"] / build.PROPOSALS_RECORD),
+        )
+        files = {name: paths[stage] / file for name, (stage, file) in FINAL_FILES.items()}
+        sparse = paths["poses"] / "sparse"
+        build.publish(self.out_dir, files, {"sparse": sparse if sparse.is_dir() else None}, manifest)
+        build.write_build_status(self.out_dir, "ok", self.run_hash, "built", str(Path(self.scene_dir).resolve()))
+        build.append_build_log(self.out_dir, "build", self.run_hash, "published")
+        self.set_status_message("done")
+
+    def on_failure(self, exception: BaseException) -> str:
+        from tagmap.errors import TagmapError
+
+        if isinstance(exception, TagmapError):
+            return f"{type(exception).__name__}: {exception}"
+        return super().on_failure(exception)
+
+
+def scene_out_name(scene_dir: str, taken: set[str]) -> str:
+    """The scene's folder name, made unique with a short hash of its path when needed."""
+    path = Path(scene_dir).resolve()
+    name = path.name or "scene"
+    if name in taken:
+        name = f"{name}-{hashlib.sha256(str(path).encode()).hexdigest()[:6]}"
+    taken.add(name)
+    return name
+
+
+class BuildTagMaps(StageOptions, luigi.WrapperTask):
+    """Build many scenes: ``--scenes-file`` (one folder per line, # comments) or ``--scenes-glob``.
+
+    Each scene's map goes to ``OUT_ROOT/<scene folder name>``. A failed scene does not stop the
+    others; the per-scene summary is printed at the end and the exit is non-zero if any failed.
+    """
+
+    task_namespace = ""
+
+    scenes_file = luigi.OptionalStrParameter(default=None, description="text file, one scene folder per line")
+    scenes_glob = luigi.OptionalStrParameter(default=None, description="glob pattern of scene folders")
+    out_root = luigi.Parameter(description="folder for the map directories, one per scene")
+
+    def scene_dirs(self) -> list[str]:
+        from tagmap.errors import InputError
+
+        scenes: list[str] = []
+        if self.scenes_file:
+            p = Path(self.scenes_file)
+            if not p.is_file():
+                raise InputError(f"{p}: scenes file not found; pass a text file with one scene folder per line")
+            base = p.resolve().parent
+            for line in p.read_text().splitlines():
+                line = line.split("#", 1)[0].strip()
+                if line:
+                    scenes.append(str((base / line).resolve()) if not os.path.isabs(line) else line)
+        if self.scenes_glob:
+            scenes.extend(sorted(str(Path(s).resolve()) for s in glob.glob(self.scenes_glob) if Path(s).is_dir()))
+        if not scenes:
+            raise InputError("BuildTagMaps: no scenes; pass --scenes-file FILE or --scenes-glob PATTERN that names scene folders")
+        return list(dict.fromkeys(scenes))
+
+    def scene_tasks(self) -> list[BuildTagMap]:
+        taken: set[str] = set()
+        return [self.clone(BuildTagMap, scene_dir=s, out_dir=str(Path(self.out_root) / scene_out_name(s, taken)))
+                for s in self.scene_dirs()]
+
+    def requires(self) -> list[BuildTagMap]:
+        tasks = self.scene_tasks()
+        _register_summary(self, tasks)
+        return tasks
+
+
+_SUMMARIES: dict[str, list[tuple[str, str]]] = {}
+
+
+def _register_summary(wrapper: BuildTagMaps, tasks: list[BuildTagMap]) -> None:
+    if not _SUMMARIES:
+        atexit.register(_print_summaries)
+    _SUMMARIES[wrapper.task_id] = [(t.scene_dir, t.out_dir) for t in tasks]
+
+
+def scenes_summary(scenes: list[tuple[str, str]]) -> tuple[str, int]:
+    """The per-scene summary text and the number of scenes that did not build."""
+    lines, n_ok = [], 0
+    for scene_dir, out_dir in scenes:
+        status = build.read_build_status(out_dir) or {}
+        if status.get("status") == "ok" and status.get("scene_dir") == str(Path(scene_dir).resolve()):
+            n_ok += 1
+            lines.append(f"  ok      {scene_dir} -> {out_dir}")
+        else:
+            lines.append(f"  FAILED  {scene_dir} -> {out_dir}: {status.get('message') or 'not built'}")
+    n_failed = len(scenes) - n_ok
+    head = f"tagmap BuildTagMaps: {len(scenes)} scenes, {n_ok} built, {n_failed} failed"
+    return "\n".join([head, *lines]), n_failed
+
+
+def _print_summaries() -> None:
+    for scenes in _SUMMARIES.values():
+        text, _ = scenes_summary(scenes)
+        print(text, file=sys.stderr, flush=True)
+
