@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import pickle
+import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
@@ -76,6 +77,22 @@ def _torch_load(path: Path, weights_only: bool) -> Any:
         return torch.load(path, map_location="cpu", weights_only=weights_only)
 
 
+def _looks_like_torch_file(path: Path) -> bool:
+    """A torch.save file is a zip archive (torch >= 1.6) or starts with a pickle protocol byte."""
+    if zipfile.is_zipfile(path):
+        return True
+    with path.open("rb") as handle:
+        return handle.read(1) == b"\x80"
+
+
+def _weights_only_reason(exc: Exception) -> str:
+    """The useful part of torch's long weights-only error, e.g. 'Unsupported global: GLOBAL argparse.Namespace'."""
+    for line in str(exc).splitlines():
+        if "Unsupported global" in line:
+            return line.strip().removeprefix("WeightsUnpickler error: ").split(" was not an allowed global")[0]
+    return "it stores objects other than tensors"
+
+
 def extract_state_dict(container: Any, path: str | Path) -> dict[str, torch.Tensor]:
     """The model state dict inside a checkpoint: its ``'model'`` entry (upstream's layout), a
     ``'state_dict'`` entry, or the dict itself when it maps names to tensors."""
@@ -99,13 +116,14 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     path = Path(path)
     if not path.is_file():
         raise InputError(f"{path}: checkpoint not found; pass the path of ram_swin_large_14m.pth / ram_plus_swin_large_14m.pth")
+    if not _looks_like_torch_file(path):
+        raise InputError(f"{path}: not a torch checkpoint (neither a torch.save zip archive nor a pickle); download the file again")
     try:
         container = _torch_load(path, weights_only=True)
     except pickle.UnpicklingError as exc:
-        first_line = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise UnsafeCheckpointError(
-            f"{path}: does not load with torch.load(weights_only=True) ({first_line}). If you trust this "
-            f"file, convert it once to a weights-only file: {conversion_command(path)} "
+            f"{path}: does not load with torch.load(weights_only=True) ({_weights_only_reason(exc)}). If you "
+            f"trust this file, convert it once to a weights-only file: {conversion_command(path)} "
             "and pass the new file as --checkpoint"
         ) from exc
     except (RuntimeError, EOFError, OSError, ValueError) as exc:
