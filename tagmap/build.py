@@ -378,7 +378,27 @@ def read_frames(ingest_stage: Path):
     return read_frame_table(Path(ingest_stage) / FRAMES_FILE)
 
 
-def _viewpoints_from_poses(frames, poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Any]):
+def _moved(path: str, tmp: Path, final: str | None) -> str:
+    """A path inside the temporary stage folder, as it will be after the rename to ``final``."""
+    if final is None:
+        return path
+    try:
+        return str(Path(final) / Path(path).relative_to(tmp))
+    except ValueError:
+        return path
+
+
+def resolve_image_path(frames, image_path: str) -> str:
+    """A viewpoint's image path (relative to the scene folder when possible) made absolute."""
+    p = Path(image_path)
+    if p.is_absolute() or not frames.scene_dir:
+        return str(p)
+    return str(Path(frames.scene_dir) / p)
+
+
+def _viewpoints_from_poses(frames, poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Any],
+                           image_paths: Mapping[str, str] | None = None):
+    """Viewpoints of the posed frames (image paths relative to the scene folder when inside it)."""
     from tagmap.viewpoints import Viewpoint, ViewpointTable
 
     scene_dir = Path(frames.scene_dir) if frames.scene_dir else None
@@ -386,10 +406,10 @@ def _viewpoints_from_poses(frames, poses: Mapping[str, np.ndarray], intrinsics: 
     for f in frames:
         if f.frame_id not in poses:
             continue
-        image_path = f.image_path
+        image_path = (image_paths or {}).get(f.frame_id, f.image_path)
         if scene_dir is not None:
             with contextlib.suppress(ValueError):
-                image_path = Path(f.image_path).resolve().relative_to(scene_dir.resolve()).as_posix()
+                image_path = Path(image_path).resolve().relative_to(scene_dir.resolve()).as_posix()
         vps.append(Viewpoint(f.frame_id, image_path, poses[f.frame_id], intrinsics[f.frame_id]))
     return ViewpointTable.from_viewpoints(vps)
 
@@ -454,13 +474,18 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
         from tagmap.sfm import run_sfm
 
         sfm_frames = frames.with_frames([replace(f, T_world_cam=None) for f in frames])
-        sfm_params = {k: v for k, v in params.items() if k != "poses"}
+        sfm_params = {k: v for k, v in params.items() if k not in ("poses", "final_dir")}
         result = run_sfm(sfm_frames, out_stage, **sfm_params)
+        for leftover in ("database.db", "database.db-wal", "database.db-shm"):
+            (out_stage / leftover).unlink(missing_ok=True)  # large and not needed after mapping
         poses = dict(result.poses)
+        summary = result.summary()
+        summary.pop("model_dir", None)
         record.update(source="sfm", sfm_ran=True, scale=float(result.scale), scale_source=result.scale_source,
-                      n_registered=len(poses), n_frames=len(frames),
-                      unregistered=sorted(set(frames.frame_ids) - set(poses)),
-                      message=f"SfM registered {len(poses)}/{len(frames)} frames")
+                      n_registered=len(poses), n_frames=len(frames), unregistered=list(result.unregistered),
+                      sfm=summary, message=f"SfM registered {len(poses)}/{len(frames)} frames "
+                                           f"(scale {result.scale:.4g}, {result.scale_source})")
+        log(record["message"])
         if not (frames.world_up and mode == "sfm-aligned"):
             record["world_up"] = None
         if mode == "sfm-aligned":
@@ -480,7 +505,9 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
             record.update(aligned_to_given=True, alignment_residual_scale=s,
                           alignment_median_centre_error_m=float(np.median(err)),
                           points_transform=A.reshape(16).tolist())
-        vt = _viewpoints_from_poses(frames, poses, dict(result.intrinsics))
+        final_dir = params.get("final_dir")
+        image_paths = {fid: _moved(p, out_stage, final_dir) for fid, p in result.image_paths.items()}
+        vt = _viewpoints_from_poses(frames, poses, dict(result.intrinsics), image_paths)
         _write_sfm_points(out_stage, result, np.asarray(record.get("points_transform", np.eye(4).reshape(16))).reshape(4, 4))
     write_viewpoints(out_stage / POSES_FILE, vt)
     write_json(out_stage / POSES_RECORD, record)
@@ -492,15 +519,12 @@ SFM_POINTS_FILE = "sfm_points.npz"
 
 def _write_sfm_points(out_stage: Path, result, transform: np.ndarray) -> None:
     """Keep the SfM points (world, metric) and which frames observe them, for stages 3 and 4."""
-    by_frame = result.points_by_frame() if hasattr(result, "points_by_frame") else {}
     arrays = {}
-    for fid, pts in by_frame.items():
+    for fid, pts in result.points_by_frame().items():
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
         arrays[f"frame/{fid}"] = pts @ transform[:3, :3].T + transform[:3, 3]
-    points = getattr(result, "points", None)
-    if points is not None:
-        pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        arrays["all"] = pts @ transform[:3, :3].T + transform[:3, 3]
+    pts = np.asarray(result.points_xyz, dtype=np.float64).reshape(-1, 3)
+    arrays["all"] = pts @ transform[:3, :3].T + transform[:3, 3]
     with atomic_path(out_stage / SFM_POINTS_FILE, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
 
@@ -547,7 +571,7 @@ def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, para
     plane = 80th percentile (capped), and the depth filter (mean or median under ``min_depth_m``)."""
     from tagmap.artifacts import write_viewpoints
     from tagmap.depth import viewpoint_depth_stats
-    from tagmap.filters import depth_filter
+    from tagmap.filters import depth_filter_arrays
 
     ids = [str(v) for v in viewpoints.viewpoint_id]
     poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
@@ -565,8 +589,7 @@ def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, para
     vt.depth_p80_m[:] = p80
     vt.far_m[:] = far
     if params.get("depth_filter", True):
-        result = depth_filter(mean, median, min_depth_m=float(params.get("min_depth_m", 0.6)))
-        kept, reasons = _filter_result(result, len(ids))
+        kept, reasons = depth_filter_arrays(mean, median, min_depth_m=float(params.get("min_depth_m", 0.6)))
     else:
         kept, reasons = np.ones(len(ids), dtype=bool), [None] * len(ids)
     vt.kept[:] = kept
@@ -577,18 +600,6 @@ def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, para
               "sources": sorted(set(sources.values())), "source_by_viewpoint": sources}
     write_json(out_stage / DEPTH_RECORD, record)
     return record
-
-
-def _filter_result(result: Any, n: int) -> tuple[np.ndarray, list[str | None]]:
-    """Accept the depth filter's (kept, reasons) or a plain kept mask."""
-    if isinstance(result, tuple) and len(result) == 2:
-        kept, reasons = result
-        kept = np.asarray(kept, dtype=bool).reshape(n)
-        reasons = [None if k else (r or "depth filter") for k, r in zip(kept, list(reasons))]
-        return kept, reasons
-    kept = np.asarray(getattr(result, "kept", result), dtype=bool).reshape(n)
-    reasons = list(getattr(result, "reasons", [None if k else "depth filter" for k in kept]))
-    return kept, [None if k else (r or "depth filter") for k, r in zip(kept, reasons)]
 
 
 def read_depth_viewpoints(depth_stage: Path):
@@ -648,7 +659,7 @@ def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: 
     items = []
     for i in kept_rows:
         f = frames.by_id(str(viewpoints.viewpoint_id[i]))
-        items.append(TagItem(f.frame_id, f.image_path, f.labels_path))
+        items.append(TagItem(f.frame_id, resolve_image_path(frames, str(viewpoints.image_path[i])), f.labels_path))
 
     def load(item: TagItem) -> TaggerInput:
         labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
