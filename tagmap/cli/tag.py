@@ -1,0 +1,112 @@
+"""``tagmap tag``: run a tagger on image files and print each image's tags with confidences."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+from tagmap.errors import InputError
+
+DEFAULT_TAGGER = "efficientnet-lite0"
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "tag",
+        help="tag image files with a tagger (efficientnet-lite0, ram, ram_plus, labels, or a plug-in)",
+        description=(
+            "Tag image files and print each image's tags with confidences. Options map to the "
+            "tagger's constructor keywords; --option KEY=VALUE passes any other one. "
+            "The labels tagger reads labels/<name>.png beside images/<name>.png of a scene folder "
+            "and that folder's instances.json unless --instances or --label-table is given."
+        ),
+    )
+    p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
+    p.add_argument("--tagger", default=DEFAULT_TAGGER, help=f"tagger name (default {DEFAULT_TAGGER}; see docs/taggers.md)")
+    p.add_argument("--json", action="store_true", help='print [{"image": PATH, "tags": [{"tag": T, "confidence": C}, ...]}, ...]')
+    p.add_argument("--checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
+    p.add_argument("--model-config", help="model config JSON (e.g. a tiny RAM config)")
+    p.add_argument("--tag-list", help="tag list TXT, one tag per line")
+    p.add_argument("--thresholds", help="per-tag thresholds TXT, one per line")
+    p.add_argument("--crop-ensemble", action="store_true", help="keep only tags the full image and its 5%% and 10%% centre crops agree on")
+    p.add_argument("--device", help="torch device (cpu, cuda, ...)")
+    p.add_argument("--batch-size", type=int, help="images per forward pass")
+    p.add_argument("--instances", help="labels tagger: instances.json (id -> class)")
+    p.add_argument("--label-table", help="labels tagger: JSON/TSV id -> tag table")
+    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
+                   help="any other constructor option (VALUE parsed as JSON when it can be), repeatable")
+    p.set_defaults(func=run)
+
+
+def _parse_option(text: str) -> tuple[str, Any]:
+    key, sep, value = text.partition("=")
+    if not sep or not key.strip():
+        raise InputError(f"--option {text!r}: expected KEY=VALUE")
+    try:
+        parsed: Any = json.loads(value)
+    except json.JSONDecodeError:
+        parsed = value
+    return key.strip().replace("-", "_"), parsed
+
+
+def _labels_path(image: Path) -> Path:
+    """``<scene>/labels/<stem>.png`` for ``<scene>/images/<stem>.*``; else ``<stem>.labels.png`` beside it."""
+    if image.parent.name == "images":
+        return image.parent.parent / "labels" / f"{image.stem}.png"
+    return image.with_name(f"{image.stem}.labels.png")
+
+
+def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
+    """Constructor keywords from the command line (only the options actually given)."""
+    options: dict[str, Any] = {}
+    for flag, key in (("checkpoint", "checkpoint"), ("model_config", "model_config"), ("tag_list", "tag_list"),
+                      ("thresholds", "thresholds"), ("device", "device"), ("batch_size", "batch_size"),
+                      ("instances", "instances"), ("label_table", "label_table")):
+        value = getattr(args, flag)
+        if value is not None:
+            options[key] = value
+    for text in args.option:
+        key, value = _parse_option(text)
+        options[key] = value
+    if args.tagger == "labels" and "instances" not in options and "label_table" not in options:
+        scene = Path(args.images[0]).resolve().parent.parent
+        if not (scene / "instances.json").is_file():
+            raise InputError(f"{args.images[0]}: the labels tagger needs --instances or --label-table (no {scene / 'instances.json'})")
+        options["instances"] = str(scene / "instances.json")
+    return options
+
+
+def run(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from tagmap.filters import CropEnsemble
+    from tagmap.imaging import load_labels, load_rgb
+    from tagmap.taggers import TaggerInput, create_tagger
+
+    tagger = create_tagger(args.tagger, **tagger_options(args))
+    if args.crop_ensemble:
+        tagger = CropEnsemble(tagger)
+    batch = max(int(getattr(tagger, "batch_size", None) or 8), 1)
+    results: list[dict[str, Any]] = []
+    with tqdm(total=len(args.images), desc=f"tagging ({tagger.tagger_id})", unit="img", file=sys.stderr,
+              disable=len(args.images) < 2 or not sys.stderr.isatty()) as bar:
+        for start in range(0, len(args.images), batch):
+            paths = args.images[start : start + batch]
+            inputs = []
+            for path in paths:
+                labels = load_labels(_labels_path(Path(path))) if args.tagger == "labels" else None
+                inputs.append(TaggerInput(image=load_rgb(path), labels=labels, path=str(path)))
+            for path, tags in zip(paths, tagger.tag_batch(inputs)):
+                results.append({"image": str(path), "tags": [{"tag": t, "confidence": round(float(c), 6)} for t, c in tags]})
+            bar.update(len(paths))
+    if args.json:
+        json.dump(results, sys.stdout, indent=1)
+        sys.stdout.write("\n")
+    else:
+        for rec in results:
+            tags = ", ".join(f"{t['tag']} {t['confidence']:.3f}" for t in rec["tags"]) or "(no tags)"
+            print(f"{rec['image']}: {tags}")
+    return 0

@@ -1,0 +1,146 @@
+"""Tagger-agnostic filters: the crop ensemble and the depth filter (paper, Sec. 3 / appendix).
+
+- :class:`CropEnsemble` wraps any tagger: the full image plus centred crops that remove 5 % and
+  10 % of each border; a tag survives only if the full image AND every crop report it, with the
+  full image's confidence (as the authors' code does). All crops of a call go through the
+  wrapped tagger in one ``tag_batch`` call, so a frame's crops share a forward pass.
+- :func:`depth_filter` drops frames whose mean or median valid depth is under 0.6 m (views of a
+  wall or a cupboard door from close up, whose frusta would smear every tag across the room).
+  Depth statistics come from :func:`tagmap.depth.depth_statistics`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Iterator, Sequence
+
+import numpy as np
+
+from tagmap.errors import InputError
+from tagmap.taggers.base import Tagger, TaggerInput, TagList
+
+DEFAULT_CROP_FRACTIONS = (0.05, 0.10)
+DEFAULT_MIN_DEPTH_M = 0.6
+
+
+def centre_crop_box(width: int, height: int, fraction: float) -> tuple[int, int, int, int]:
+    """``(left, top, right, bottom)`` of the centred crop that removes ``fraction`` of each border."""
+    dx = int(round(width * fraction))
+    dy = int(round(height * fraction))
+    return dx, dy, width - dx, height - dy
+
+
+def crop_input(item: TaggerInput, fraction: float) -> TaggerInput:
+    """``item`` cropped by ``fraction`` on every border (its label image too, when present)."""
+    h, w = item.image.shape[:2]
+    left, top, right, bottom = centre_crop_box(w, h, fraction)
+    labels = None
+    if item.labels is not None:
+        if item.labels.shape[:2] != (h, w):
+            raise InputError(f"{item.path or '<image>'}: label image {item.labels.shape[:2]} and image {(h, w)} differ in size")
+        labels = item.labels[top:bottom, left:right]
+    return TaggerInput(image=item.image[top:bottom, left:right], labels=labels, path=item.path)
+
+
+@contextlib.contextmanager
+def _scaled_batch_size(tagger: Tagger, factor: int) -> Iterator[None]:
+    """Let a tagger with a ``batch_size`` take ``factor`` times as many images per forward pass,
+    so the full image and its crops of one frame always share a batch."""
+    original = getattr(tagger, "batch_size", None)
+    if not isinstance(original, int) or isinstance(original, bool):
+        yield
+        return
+    tagger.batch_size = original * factor
+    try:
+        yield
+    finally:
+        tagger.batch_size = original
+
+
+class CropEnsemble(Tagger):
+    """Keep a tag only when the full image and every centred crop report it (paper's ensemble).
+
+    ``tag_batch`` hands the wrapped tagger ``(1 + len(crop_fractions)) * N`` inputs in one call,
+    frame by frame (full image, then its crops) and, if the tagger has a ``batch_size``,
+    multiplies it for the call so that each forward pass holds whole frames.
+    """
+
+    name = "crop-ensemble"
+    version = "1"
+
+    def __init__(self, tagger: Tagger, crop_fractions: Sequence[float] = DEFAULT_CROP_FRACTIONS) -> None:
+        super().__init__(device=getattr(tagger, "device", "cpu"))
+        fractions = tuple(float(f) for f in crop_fractions)
+        if not fractions or any(not 0.0 < f < 0.5 for f in fractions):
+            raise InputError(f"crop fractions must be in (0, 0.5), got {crop_fractions}")
+        self.tagger = tagger
+        self.crop_fractions = fractions
+
+    @property
+    def tagger_id(self) -> str:
+        return f"{self.tagger.tagger_id}+crops({','.join(f'{f:g}' for f in self.crop_fractions)})"
+
+    @property
+    def batch_size(self) -> int | None:
+        return getattr(self.tagger, "batch_size", None)
+
+    @property
+    def vocabulary(self) -> list[str]:
+        return self.tagger.vocabulary
+
+    def describe(self) -> dict:
+        d = self.tagger.describe()
+        d.update(id=self.tagger_id, crop_ensemble={"crop_fractions": list(self.crop_fractions), "rule": "full AND all crops"})
+        return d
+
+    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
+        views_per_frame = 1 + len(self.crop_fractions)
+        expanded: list[TaggerInput] = []
+        for item in inputs:
+            expanded.append(item)
+            expanded.extend(crop_input(item, f) for f in self.crop_fractions)
+        with _scaled_batch_size(self.tagger, views_per_frame):
+            tagged = self.tagger.tag_batch(expanded)
+        if len(tagged) != len(expanded):
+            raise RuntimeError(f"{self.tagger.tagger_id} returned {len(tagged)} results for {len(expanded)} inputs")
+        result: list[TagList] = []
+        for k in range(len(inputs)):
+            full, *crops = tagged[k * views_per_frame : (k + 1) * views_per_frame]
+            agreed = set.intersection(*({t for t, _ in c} for c in crops)) if crops else set()
+            result.append([(t, c) for t, c in full if t in agreed])
+        return result
+
+
+def depth_filter(mean_m: float, median_m: float, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> str | None:
+    """Why a frame is dropped for being too close to what it sees, or None to keep it.
+
+    A frame is dropped when its mean or its median valid depth is under ``min_depth_m``;
+    a frame with no valid depth (NaN statistics) is dropped too ("no valid depth").
+    """
+    if math.isnan(mean_m) or math.isnan(median_m):
+        return "no valid depth"
+    reasons = []
+    if mean_m < min_depth_m:
+        reasons.append(f"mean depth {mean_m:.2f} m < {min_depth_m:g} m")
+    if median_m < min_depth_m:
+        reasons.append(f"median depth {median_m:.2f} m < {min_depth_m:g} m")
+    return "; ".join(reasons) or None
+
+
+def depth_filter_arrays(mean_m: np.ndarray, median_m: np.ndarray, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> tuple[np.ndarray, list[str | None]]:
+    """Vectorised :func:`depth_filter` over frames: ``(keep bool (N,), reasons)``.
+
+    ``reasons[i]`` is None for a kept frame and the same string :func:`depth_filter` gives
+    otherwise.
+    """
+    mean_m = np.asarray(mean_m, dtype=np.float64)
+    median_m = np.asarray(median_m, dtype=np.float64)
+    if mean_m.shape != median_m.shape:
+        raise ValueError(f"mean and median arrays differ in shape: {mean_m.shape} vs {median_m.shape}")
+    no_depth = np.isnan(mean_m) | np.isnan(median_m)
+    keep = ~no_depth & (mean_m >= min_depth_m) & (median_m >= min_depth_m)
+    reasons: list[str | None] = [None] * mean_m.size
+    for i in np.flatnonzero(~keep):  # only dropped frames need a message
+        reasons[i] = depth_filter(float(mean_m.flat[i]), float(median_m.flat[i]), min_depth_m)
+    return keep, reasons
