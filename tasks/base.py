@@ -9,7 +9,6 @@ The domain work is in ``tagmap.build``; these classes only wire parameters, targ
 
 from __future__ import annotations
 
-import functools
 import logging
 import sys
 from pathlib import Path
@@ -160,8 +159,11 @@ class StageTask(PipelineParameters):
         """The values this stage's result depends on (besides its upstream stages)."""
         return self.stage_param_values(self.stage)
 
-    @functools.cached_property
+    @property
     def stage_hash(self) -> str:
+        """Not cached: Luigi reuses task instances across runs in one process, and an edited
+        scene must change the hash (the input fingerprint itself is cached on names, sizes and
+        modification times)."""
         upstream = {name: task.stage_hash for name, task in self.requires().items()}
         return build.config_hash(self.stage, self.own_config(), upstream)
 

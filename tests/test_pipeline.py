@@ -1,0 +1,248 @@
+"""The Luigi pipeline: stage hashing, stage folders, chunked tagging, and real end-to-end runs.
+
+End-to-end runs use 7-Scenes with ground-truth poses + depth (20 frames, every 10th of the 200)
+and the project's procedural apartment with the labels tagger.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+import luigi
+import numpy as np
+import pytest
+
+import pipeline
+from pipeline_helpers import final_artifacts, procedural_scene, sevenscenes_subset, stages_run
+from tagmap import build
+from tagmap.errors import InputError
+
+DOWNSTREAM_OF_DEPTH = ["depth", "tagging", "export", "pose_graph", "proposals"]
+
+
+def _build(task: luigi.Task, workers: int = 1) -> luigi.execution_summary.LuigiRunResult:
+    return luigi.build([task], local_scheduler=True, detailed_summary=True, workers=workers, log_level="WARNING")
+
+
+# --- constructed cases ------------------------------------------------------------------------
+def test_config_hash_depends_on_params_and_upstream():
+    a = build.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "x"})
+    assert a == build.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "x"})
+    assert a != build.config_hash("depth", {"min_depth_m": 0.7}, {"mesh": "x"})
+    assert a != build.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "y"})
+    assert a != build.config_hash("tagging", {"min_depth_m": 0.6}, {"mesh": "x"})
+    assert len(a) == build.HASH_LENGTH
+
+
+def test_changed_parameter_changes_exactly_the_affected_stage_hashes(tmp_path):
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "a.txt").write_text("x")
+    base = pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(tmp_path / "out"))
+    h0 = base.stage_hashes
+
+    def changed(**kw):
+        h = pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(tmp_path / "out"), **kw).stage_hashes
+        return sorted(s for s in h if h[s] != h0[s])
+
+    assert changed(min_depth_m=0.8) == sorted(DOWNSTREAM_OF_DEPTH)
+    assert changed(crop_ensemble=False) == sorted(["tagging", "export", "proposals"])
+    assert changed(graph_radius_m=3.0) == ["pose_graph"]
+    assert changed(dbscan_eps_m=0.5) == ["proposals"]
+    assert changed(far_cap_m=5.0) == sorted(DOWNSTREAM_OF_DEPTH)  # far planes and the localization cap
+    assert changed(stride=2) == sorted(build.STAGES)
+    (scene / "a.txt").write_text("y")  # an edited input re-ingests everything
+    assert sorted(s for s, h in pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(tmp_path / "out"))
+                  .stage_hashes.items() if h != h0[s]) == sorted(build.STAGES)
+
+
+def test_building_stage_dir_is_all_or_nothing(tmp_path):
+    final = tmp_path / "stages" / "mesh-abc"
+    with pytest.raises(RuntimeError):
+        with build.building_stage_dir(final) as tmp:
+            (tmp / "mesh.ply").write_text("half")
+            raise RuntimeError("killed")
+    assert not final.exists() and not list((tmp_path / "stages").iterdir())
+    with build.building_stage_dir(final, {"stage": "mesh"}) as tmp:
+        (tmp / "mesh.ply").write_text("whole")
+    assert build.stage_complete(final) and (final / "mesh.ply").read_text() == "whole"
+
+
+def test_claim_out_dir_refuses_another_scene(tmp_path):
+    a, b, out = tmp_path / "a", tmp_path / "b", tmp_path / "out"
+    for d, text in ((a, "A"), (b, "B")):
+        d.mkdir()
+        (d / "img.txt").write_text(text)
+    build.claim_out_dir(out, a, build.fingerprint_inputs(a))
+    build.claim_out_dir(out, a, build.fingerprint_inputs(a))  # same scene: fine
+    with pytest.raises(InputError, match="belongs to another scene"):
+        build.claim_out_dir(out, b, build.fingerprint_inputs(b))
+    moved = tmp_path / "a_moved"
+    a.rename(moved)  # same contents elsewhere: same scene
+    build.claim_out_dir(out, moved, build.fingerprint_inputs(moved))
+    stranger = tmp_path / "stranger"
+    stranger.mkdir()
+    (stranger / "notes.txt").write_text("mine")
+    with pytest.raises(InputError, match="not made by this pipeline"):
+        build.claim_out_dir(stranger, a.parent / "a_moved", build.fingerprint_inputs(moved))
+
+
+def test_tag_in_chunks_resumes_only_missing_batches(tmp_path):
+    items = [build.TagItem(f"v{i}", f"img{i}") for i in range(7)]
+    calls: list[list[str]] = []
+
+    def tag_batch(inputs):
+        calls.append([it.viewpoint_id for it in inputs])
+        return [[(f"tag{int(it.viewpoint_id[1:]) % 3}", 0.5 + 0.01 * int(it.viewpoint_id[1:]))] for it in inputs]
+
+    full = build.tag_in_chunks(items, tag_batch, lambda it: it, tmp_path / "a", batch_size=3)
+    assert calls == [["v0", "v1", "v2"], ["v3", "v4", "v5"], ["v6"]]
+    assert full[4] == ("tag1", "v4", pytest.approx(0.54))
+    # a killed run left chunk 0 and chunk 2: only batch 1 is tagged again, same rows
+    part = tmp_path / "b"
+    part.mkdir()
+    for k in (0, 2):
+        (part / build.chunk_name(k)).write_text((tmp_path / "a" / build.chunk_name(k)).read_text())
+    (part / ".chunk-00001.json.x.tmp").write_text("half-written")
+    calls.clear()
+    resumed = build.tag_in_chunks(items, tag_batch, lambda it: it, part, batch_size=3)
+    assert calls == [["v3", "v4", "v5"]]
+    assert resumed == full
+    assert not list(part.glob(".*tmp*"))
+    # a chunk for other frames (another kept set) is not reused
+    calls.clear()
+    build.tag_in_chunks(items[1:], tag_batch, lambda it: it, part, batch_size=3)
+    assert calls[0] == ["v1", "v2", "v3"]
+
+
+def test_umeyama_recovers_a_similarity():
+    rng = np.random.default_rng(0)
+    src = rng.normal(size=(30, 3))
+    angle = 0.7
+    R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
+    dst = 2.5 * src @ R.T + np.array([1.0, -2.0, 0.5])
+    s, R_est, t = build.umeyama_sim3(src, dst)
+    assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
+
+
+# --- real data end to end ------------------------------------------------------------------------
+@pytest.fixture(scope="module")
+def kitchen20(sevenscenes, tmp_path_factory) -> Path:
+    return sevenscenes_subset(sevenscenes, tmp_path_factory.mktemp("kitchen") / "redkitchen20", every=10, count=20)
+
+
+@pytest.fixture(scope="module")
+def kitchen_map(kitchen20, tmp_path_factory) -> tuple[Path, float]:
+    out = tmp_path_factory.mktemp("kitchen_map") / "out"
+    t0 = time.perf_counter()
+    result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
+    return out, time.perf_counter() - t0
+
+
+def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
+    from tagmap.artifacts import load_map, read_manifest, read_pose_graph, read_proposals
+    from tagmap.readers.sevenscenes import read_pose_file
+
+    out, _ = kitchen_map
+    tm = load_map(out)
+    vps = tm.viewpoints
+    assert len(vps) == 20
+    # poses are the ground truth, as given (SfM skipped and said so)
+    for i, vid in enumerate(vps.viewpoint_id):
+        assert np.allclose(vps.T_world_cam[i], read_pose_file(kitchen20 / "frames" / f"{vid}.pose.txt"), atol=1e-4)
+    assert np.all(vps.fx == 585.0) and np.all(vps.width == 640)
+    # depth statistics from the sensor; far plane = p80 (under the 10 m cap)
+    assert np.all((vps.depth_median_m > 0.3) & (vps.depth_median_m < 4.0))
+    assert np.allclose(vps.far_m, np.minimum(vps.depth_p80_m, 10.0))
+    dropped = ~vps.kept
+    assert np.all((vps.depth_mean_m[dropped] < 0.6) | (vps.depth_median_m[dropped] < 0.6))
+    assert np.all((vps.depth_mean_m[vps.kept] >= 0.6) & (vps.depth_median_m[vps.kept] >= 0.6))
+    assert vps.kept.sum() >= 10
+    # tags from the default offline tagger on kept viewpoints only, proposals for the tags
+    assert len(tm) > 0
+    for t in tm.unique_tags():
+        assert set(tm.viewpoints_for(t, kept_only=False)) <= set(vps.viewpoint_id[vps.kept])
+    props = read_proposals(out / "proposals.parquet").to_pandas()
+    assert set(props["tag"]) <= set(tm.unique_tags()) and len(props) > 0
+    nodes, edges = read_pose_graph(out)
+    assert nodes.num_rows == int(vps.kept.sum())
+    assert np.all(edges.column("length_m").to_numpy() <= 2.0 + 1e-9)
+    manifest = read_manifest(out / "manifest.json")
+    assert set(manifest["parameters"]) == set(build.STAGES)
+    assert manifest["parameters"]["depth"]["min_depth_m"] == 0.6
+    assert manifest["parameters"]["proposals"]["voxel_size_m"] == 0.2
+    assert manifest["tagger"]["id"].startswith("efficientnet-lite0")
+    assert manifest["scale"]["source"] == "given" and manifest["scale"]["sfm_ran"] is False
+    assert manifest["inputs"]["scene"]["sha256"] == build.fingerprint_inputs(kitchen20)["sha256"]
+    assert manifest["conventions"]["world_up"]["source"]
+    assert (out / "mesh.ply").stat().st_size > 10_000
+    assert not (out / "sparse").exists()
+    assert build.leftover_temporaries(out) == []
+    log = build.read_build_log(out)
+    assert any(e["event"] == "note" and "SfM skipped" in e["message"] for e in log)
+
+
+def test_rerun_of_finished_scene_does_nothing_quickly(kitchen20, kitchen_map):
+    out, _ = kitchen_map
+    before = stages_run(out)
+    mtimes = {p.name: p.stat().st_mtime_ns for p in out.glob("*.parquet")}
+    t0 = time.perf_counter()
+    result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
+    elapsed = time.perf_counter() - t0
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS_WITH_RETRY or \
+        result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
+    assert "complete ones were encountered" in result.summary_text and "ran successfully" not in result.summary_text
+    assert stages_run(out) == before
+    assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.parquet")} == mtimes
+    assert elapsed < 10.0
+
+
+def test_changed_min_depth_rebuilds_only_affected_stages(kitchen20, kitchen_map, tmp_path):
+    import shutil
+
+    out0, _ = kitchen_map
+    out = tmp_path / "out"
+    shutil.copytree(out0, out)  # keep the module's map as it is for the other tests
+    n_before = len(stages_run(out))
+    result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out), min_depth_m=1.2))
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
+    assert stages_run(out)[n_before:] == DOWNSTREAM_OF_DEPTH
+    from tagmap.artifacts import load_map, read_manifest
+
+    vps = load_map(out).viewpoints
+    assert np.all((vps.depth_mean_m[vps.kept] >= 1.2) & (vps.depth_median_m[vps.kept] >= 1.2))
+    assert read_manifest(out / "manifest.json")["parameters"]["depth"]["min_depth_m"] == 1.2
+    # going back to the old value reuses the old stage folders and republishes the old artifacts
+    result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
+    assert stages_run(out)[n_before:] == DOWNSTREAM_OF_DEPTH
+    a, b = final_artifacts(out0), final_artifacts(out)
+    for name in a:
+        assert a[name].equals(b[name]), name
+
+
+@pytest.fixture(scope="module")
+def apartment(tmp_path_factory) -> Path:
+    return procedural_scene(tmp_path_factory.mktemp("apartment") / "apartment", seed=3, n_rooms=2, n_frames=12)
+
+
+def test_procedural_scene_with_labels_tagger_and_two_workers(apartment, tmp_path):
+    from tagmap.artifacts import load_map, read_manifest, read_proposals
+
+    out = tmp_path / "out"
+    result = _build(pipeline.BuildTagMap(scene_dir=str(apartment), out_dir=str(out)), workers=2)
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
+    assert sorted(set(stages_run(out))) == sorted(build.STAGES)
+    assert len(stages_run(out)) == len(build.STAGES)  # each stage exactly once
+    tm = load_map(out)
+    instances = json.loads((apartment / "instances.json").read_text())["instances"]
+    classes = {i["class"] for i in instances}
+    assert tm.unique_tags() and set(tm.unique_tags()) <= classes
+    manifest = read_manifest(out / "manifest.json")
+    assert manifest["tagger"]["id"].startswith("labels")
+    assert manifest["conventions"]["world_up"]["vector"] == [0, 0, 1]
+    props = read_proposals(out / "proposals.parquet").to_pandas()
+    assert len(props) > 0
