@@ -127,7 +127,13 @@ def test_wall_blocks_the_straight_line():
     assert d < straight + 2 * 3.5
     assert not g.segments_free(g.nodes[[a]], g.nodes[[b]])[0]
     # without a gap the two halves are not connected at all
-    closed = build_grid_graph(room_with_wall(gap_at_y=False), spacing=0.5)
+    closed_geom = room_with_wall(gap_at_y=False)
+    closed = build_grid_graph(closed_geom, spacing=0.5, largest_component=False)
     a2 = np.argmin(np.linalg.norm(closed.nodes - [0.75, 0.75, 1.25], axis=1))
     b2 = np.argmin(np.linalg.norm(closed.nodes - [3.25, 0.75, 1.25], axis=1))
     assert np.isinf(distances_to_set(closed, np.array([a2]))[b2])
+    # by default only the largest connected part is kept (here: one half of the room)
+    pruned = build_grid_graph(closed_geom, spacing=0.5)
+    assert 0 < len(pruned) < len(closed)
+    side = pruned.nodes[:, 0] < 2.0
+    assert side.all() or (~side).all()

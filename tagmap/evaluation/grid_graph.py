@@ -21,6 +21,7 @@ from itertools import product
 import numpy as np
 import open3d as o3d
 import scipy.sparse as sp
+from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
 DEFAULT_SPACING_M = 0.5
@@ -125,6 +126,11 @@ class GridGraph:
             return np.ones(len(np.asarray(a).reshape(-1, 3)), dtype=bool)
         return self.geometry.segments_free(a, b)
 
+    def subgraph(self, keep: np.ndarray) -> "GridGraph":
+        """The graph on the nodes where ``keep`` (bool mask) is True, renumbered in order."""
+        idx = np.flatnonzero(keep)
+        return GridGraph(self.nodes[idx], self.adjacency[idx][:, idx].tocsr(), self.spacing, self.geometry)
+
     @classmethod
     def from_edges(cls, nodes: np.ndarray, edges: np.ndarray, lengths: np.ndarray | None = None,
                    spacing: float = DEFAULT_SPACING_M, geometry: SceneGeometry | None = None) -> "GridGraph":
@@ -185,7 +191,8 @@ def _neighbour_offsets(connectivity: int) -> np.ndarray:
 
 def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M,
                      k: int = DEFAULT_K_NEIGHBORS, max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
-                     connectivity: int = 26, within_boxes: np.ndarray | None = None) -> GridGraph:
+                     connectivity: int = 26, within_boxes: np.ndarray | None = None,
+                     largest_component: bool = True) -> GridGraph:
     """Algorithm "Scene Grid Graph Generation" of the paper.
 
     ``connectivity`` 26 (default) joins diagonal neighbours too, so path lengths approximate
@@ -193,6 +200,10 @@ def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M
     ``within_boxes`` (M, 6), optional: keep only nodes inside at least one of these boxes (for
     procedural apartments, the rooms' boxes: their mesh is closed, and the outside of the outer
     walls, which faces away from the rooms, would otherwise also pass the normal test).
+    ``largest_component`` (default): keep only the largest connected set of nodes, the space an
+    agent moves in. Nodes that pass the local inside test but are sealed off (inside furniture
+    that stands against a wall, whose nearest samples are the wall's) would otherwise make every
+    label that holds one unreachable (E2P = inf).
     """
     lo, hi = geometry.bounds
     points, shape = grid_points(lo, hi, spacing)
@@ -220,4 +231,12 @@ def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M
     dst = np.concatenate(dst_list) if dst_list else np.zeros(0, np.int64)
     free = geometry.segments_free(nodes[src], nodes[dst]) if len(src) else np.zeros(0, bool)
     edges = np.stack([src[free], dst[free]], axis=1)
-    return GridGraph.from_edges(nodes, edges, spacing=spacing, geometry=geometry)
+    graph = GridGraph.from_edges(nodes, edges, spacing=spacing, geometry=geometry)
+    if largest_component and len(nodes):
+        graph = graph.subgraph(_largest_component(graph))
+    return graph
+
+
+def _largest_component(graph: GridGraph) -> np.ndarray:
+    _, labels = connected_components(graph.adjacency, directed=False)
+    return labels == np.argmax(np.bincount(labels))

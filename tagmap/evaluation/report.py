@@ -1,0 +1,156 @@
+"""Evaluation reports: ``report.json``, a Markdown table laid out like the paper's tables, and a
+precision / recall plot (PNG). Every file is written atomically.
+
+``report.json``::
+
+    {"kind": "objects", "thresholds_m": [0.1, 0.5, 1.0, 2.0],
+     "precision": {"1.0": {"mean": 0.46, "per_class": {"bed": 0.65, ...}}, ...},
+     "recall":    {"1.0": {"mean": 0.65, "per_class": {...}}, ...},
+     "skipped_proposals": 0, "skipped_labels": 2,
+     "counts": {"classes": .., "proposals": .., "instances": .., "per_class": {...}},
+     "scenes": [{"name": .., "gt": .., "grid_nodes": .., "grid_edges": ..}], ...}
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Mapping, Sequence
+
+from tagmap.atomic import atomic_path, write_text_atomic
+from tagmap.evaluation.metrics import ClassDistances, precision_recall, thresholds_for
+
+# The paper's Tag Map rows (RAM, Matterport3D; tables 1 and 2): reference for comparisons.
+PAPER_TAG_MAP = {
+    "objects": {"precision": {"0.1": 0.28, "0.5": 0.39, "1.0": 0.46, "2.0": 0.53},
+                "recall": {"0.1": 0.13, "0.5": 0.42, "1.0": 0.65, "2.0": 0.82}},
+    "regions": {"precision": {"0.5": 0.46, "1.0": 0.50, "2.0": 0.54, "3.0": 0.56},
+                "recall": {"0.5": 0.11, "1.0": 0.22, "2.0": 0.44, "3.0": 0.64}},
+}
+PAPER_ROW_NAME = "Tag Map, paper (RAM, Matterport3D)"
+
+
+def build_report(per_class: Mapping[str, ClassDistances], kind: str, scenes: Sequence[Mapping] = (),
+                 extra: Mapping | None = None) -> dict:
+    thresholds = thresholds_for(kind)
+    pr = precision_recall(per_class, thresholds)
+    report = {
+        "kind": kind,
+        "thresholds_m": list(thresholds),
+        "precision": pr["precision"],
+        "recall": pr["recall"],
+        "skipped_proposals": pr["counts"]["skipped_proposals"],
+        "skipped_labels": pr["counts"]["skipped_labels"],
+        "counts": pr["counts"],
+        "scenes": list(scenes),
+        "paper_tag_map": PAPER_TAG_MAP[kind],
+    }
+    if extra:
+        report.update(extra)
+    return report
+
+
+def _fmt(v: float | None) -> str:
+    return "-" if v is None or (isinstance(v, float) and math.isnan(v)) else f"{v:.2f}"
+
+
+def markdown_table(rows: Sequence[tuple[str, Mapping]], kind: str) -> str:
+    """Rows of (name, report-like {"precision": {t: {"mean"}}, "recall": ...}) as the paper lays
+    out its tables: precision at the four thresholds, then recall at the same thresholds."""
+    ts = [str(float(t)) for t in thresholds_for(kind)]
+    title = "Object" if kind == "objects" else "Region"
+    head = f"| {title} Precision-Recall | " + " | ".join(f"P@{t} m" for t in ts) + " | " + " | ".join(f"R@{t} m" for t in ts) + " |"
+    sep = "|" + "---|" * (1 + 2 * len(ts))
+    lines = [head, sep]
+    for name, rep in rows:
+        vals = []
+        for metric in ("precision", "recall"):
+            for t in ts:
+                entry = rep.get(metric, {}).get(t)
+                vals.append(_fmt(entry.get("mean") if isinstance(entry, Mapping) else entry))
+        lines.append(f"| {name} | " + " | ".join(vals) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def per_class_table(report: Mapping) -> str:
+    """The paper's class-wise table (appendix): one row per class."""
+    kind = report["kind"]
+    ts = [str(float(t)) for t in thresholds_for(kind)]
+    classes = sorted(report["counts"]["per_class"])
+    rows = []
+    for c in classes:
+        rows.append((c, {m: {t: {"mean": report[m][t]["per_class"].get(c)} for t in ts} for m in ("precision", "recall")}))
+    return markdown_table(rows, kind)
+
+
+def report_markdown(report: Mapping, name: str = "Tag Map (this map)") -> str:
+    kind = report["kind"]
+    paper = {m: {t: {"mean": v} for t, v in PAPER_TAG_MAP[kind][m].items()} for m in ("precision", "recall")}
+    c = report["counts"]
+    text = [f"# Evaluation: {kind}\n",
+            markdown_table([(name, report), (PAPER_ROW_NAME, paper)], kind),
+            f"\n{c['classes']} classes, {c['proposals']} proposals ({report['skipped_proposals']} skipped: no grid node), "
+            f"{c['instances']} labelled instances ({report['skipped_labels']} skipped). Mean over classes; "
+            "precision has no entry for a class without proposals, whose instances count as recall 0.\n",
+            "\n## Per class\n\n", per_class_table(report)]
+    return "".join(text)
+
+
+def plot_precision_recall(report: Mapping, path: str | Path) -> Path:
+    """Mean precision and recall against the threshold (per-class curves faint)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ts = report["thresholds_m"]
+    keys = [str(float(t)) for t in ts]
+    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
+    for metric, colour in (("precision", "tab:blue"), ("recall", "tab:orange")):
+        per_class = {}
+        for k in keys:
+            for c, v in report[metric][k]["per_class"].items():
+                per_class.setdefault(c, []).append(v)
+        for vals in per_class.values():
+            if len(vals) == len(keys):
+                ax.plot(ts, vals, color=colour, alpha=0.12, lw=1)
+        means = [report[metric][k]["mean"] for k in keys]
+        ax.plot(ts, [float("nan") if m is None else m for m in means], "o-", color=colour, lw=2, label=f"{metric} (mean)")
+        paper = report.get("paper_tag_map", {}).get(metric)
+        if paper:
+            ax.plot(ts, [paper.get(k, float("nan")) for k in keys], "--", color=colour, lw=1, label=f"{metric}, paper")
+    ax.set_xlabel("threshold [m]")
+    ax.set_ylabel("share")
+    ax.set_ylim(0, 1.02)
+    ax.set_title(f"{report['kind']}: precision (P2E < t) and recall (E2P < t)")
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+def write_report(out_dir: str | Path, report: Mapping, name: str = "Tag Map (this map)") -> dict[str, Path]:
+    """``report.json``, ``report.md`` and ``precision_recall.png`` in ``out_dir``."""
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(out / "report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
+    write_text_atomic(out / "report.md", report_markdown(report, name))
+    plot_precision_recall(report, out / "precision_recall.png")
+    return {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "precision_recall.png"}
+
+
+def _json_default(o):
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, Path):
+        return str(o)
+    raise TypeError(type(o).__name__)
