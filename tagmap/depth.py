@@ -129,11 +129,15 @@ def make_raycasting_scene(mesh):
     """An open3d RaycastingScene holding a legacy or tensor triangle mesh."""
     import open3d as o3d
 
-    tmesh = mesh if isinstance(mesh, o3d.t.geometry.TriangleMesh) else o3d.t.geometry.TriangleMesh.from_legacy(mesh)
-    if tmesh.triangle.indices.shape[0] == 0:
+    if isinstance(mesh, o3d.t.geometry.TriangleMesh):
+        verts, tris = mesh.vertex.positions.numpy(), mesh.triangle.indices.numpy()
+    else:
+        verts, tris = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+    if len(tris) == 0:
         raise TagmapError("the mesh has no triangles: cannot raycast depth statistics from it")
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(tmesh.to(o3d.core.Dtype.Float32) if hasattr(tmesh, "to") else tmesh)
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(tris, dtype=np.uint32)))
     return scene
 
 

@@ -1,0 +1,218 @@
+"""Scene mesh (open3d): TSDF fusion of depth, else Poisson on SfM points.
+
+- ``tsdf`` (frames have depth): the tensor ``VoxelBlockGrid`` integrates every depth image from
+  its pose, then marching cubes extracts the surface. (The legacy ``ScalableTSDFVolume`` returns
+  an EMPTY mesh in open3d 0.20, so it is not used.)
+- ``poisson`` (no depth): screened Poisson reconstruction of the SfM points, with normals
+  estimated from neighbours and oriented towards a camera that observed each point (a point seen
+  from a camera lies on a surface facing it), then trimmed where the point support is low
+  (density quantile) and cropped to the points' bounds.
+
+An empty result is an error (``TagmapError``), never an output. The mesh is metric, in the world
+frame of the poses. ``write_mesh_atomic`` writes a PLY so a crash never leaves half a file.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Mapping
+
+import numpy as np
+from tqdm import tqdm
+
+from tagmap.atomic import atomic_path
+from tagmap.depth import load_depth_m
+from tagmap.errors import InputError, TagmapError
+from tagmap.viewpoints import Intrinsics
+
+METHODS = ("auto", "tsdf", "poisson")
+DEFAULT_VOXEL_SIZE_M = 0.03
+DEFAULT_DEPTH_MAX_M = 5.0
+
+
+def _o3d_intrinsic(k: Intrinsics):
+    """open3d's 3x3 K: it puts pixel centres at integers, COLMAP at +0.5, hence the half-pixel shift."""
+    import open3d as o3d
+
+    return o3d.core.Tensor(np.array([[k.fx, 0, k.cx - 0.5], [0, k.fy, k.cy - 0.5], [0, 0, 1]], dtype=np.float64))
+
+
+def tsdf_mesh(
+    frames,
+    poses: Mapping[str, np.ndarray],
+    intrinsics: Mapping[str, Intrinsics],
+    voxel_size_m: float = DEFAULT_VOXEL_SIZE_M,
+    depth_max_m: float = DEFAULT_DEPTH_MAX_M,
+    depth_scale: float | None = 1000.0,
+    block_resolution: int = 8,
+    block_count: int = 20000,
+    trunc_voxel_multiplier: float = 4.0,
+    with_color: bool = True,
+    progress: bool = True,
+):
+    """Fuse the depth images of ``frames`` (those with a pose) into a TSDF and extract a legacy mesh."""
+    import open3d as o3d
+    from PIL import Image
+
+    o3c = o3d.core
+    device = o3c.Device("CPU:0")
+    names, dtypes, channels = ["tsdf", "weight"], [o3c.float32, o3c.float32], [[1], [1]]
+    if with_color:
+        names.append("color"), dtypes.append(o3c.float32), channels.append([3])
+    vbg = o3d.t.geometry.VoxelBlockGrid(names, dtypes, channels, voxel_size=float(voxel_size_m),
+                                        block_resolution=int(block_resolution), block_count=int(block_count), device=device)
+    used = [f for f in frames if f.depth_path is not None and f.frame_id in poses and f.frame_id in intrinsics]
+    if not used:
+        raise TagmapError("TSDF fusion needs frames with depth images and poses; none has both")
+    for f in tqdm(used, desc="mesh: TSDF fusion", unit="frame", disable=not progress, leave=False):
+        depth_np = load_depth_m(f.depth_path, depth_scale, depth_max_m)
+        h, w = depth_np.shape
+        k = intrinsics[f.frame_id].scaled(w, h)
+        K = _o3d_intrinsic(k)
+        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(poses[f.frame_id], dtype=np.float64)))
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_np)))
+        coords = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
+        if with_color:
+            with Image.open(f.image_path) as im:
+                rgb = np.asarray(im.convert("RGB").resize((w, h), Image.BILINEAR), dtype=np.float32) / 255.0
+            color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
+            vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
+        else:
+            vbg.integrate(coords, depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
+    return vbg.extract_triangle_mesh().to_legacy()
+
+
+def poisson_mesh(
+    points_xyz: np.ndarray,
+    viewer_centers: np.ndarray,
+    poisson_depth: int = 8,
+    density_quantile: float = 0.05,
+    knn: int = 20,
+    outlier_std: float = 2.0,
+    crop_margin: float = 0.05,
+):
+    """Poisson surface of points, normals oriented towards ``viewer_centers`` (one per point).
+
+    viewer_centers: (N, 3) the centre of a camera that observed each point.
+    density_quantile: vertices whose Poisson density is below this quantile are removed (the
+    surface Poisson invents far from any point).
+    """
+    import open3d as o3d
+
+    pts = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
+    views = np.asarray(viewer_centers, dtype=np.float64).reshape(-1, 3)
+    if len(pts) < 50:
+        raise TagmapError(f"Poisson meshing needs at least 50 SfM points (got {len(pts)}); give depth or more images")
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=knn, std_ratio=outlier_std)
+    views = views[np.asarray(kept, dtype=np.int64)]
+    pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
+    normals = np.asarray(pcd.normals)
+    to_view = views - np.asarray(pcd.points)
+    flip = np.einsum("ij,ij->i", normals, to_view) < 0
+    normals[flip] *= -1.0
+    pcd.normals = o3d.utility.Vector3dVector(normals)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=int(poisson_depth))
+    densities = np.asarray(densities)
+    if len(densities):
+        mesh.remove_vertices_by_mask(densities < np.quantile(densities, density_quantile))
+    lo, hi = np.asarray(pcd.points).min(0), np.asarray(pcd.points).max(0)
+    pad = crop_margin * (hi - lo)
+    mesh = mesh.crop(o3d.geometry.AxisAlignedBoundingBox(lo - pad, hi + pad))
+    mesh.remove_unreferenced_vertices()
+    return mesh
+
+
+def build_mesh(
+    frames,
+    poses: Mapping[str, np.ndarray] | None = None,
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+    *,
+    sfm=None,
+    points_xyz: np.ndarray | None = None,
+    viewer_centers: np.ndarray | None = None,
+    voxel_size_m: float = DEFAULT_VOXEL_SIZE_M,
+    depth_max_m: float | None = None,
+    depth_scale: float | None = None,
+    method: str = "auto",
+    poisson_depth: int = 8,
+    density_quantile: float = 0.05,
+    progress: bool = True,
+):
+    """The scene mesh from depth (TSDF) or SfM points (Poisson); never empty.
+
+    frames:      ``FrameTable`` (or list of ``Frame``); poses/intrinsics default to the frames' own.
+    sfm:         an ``SfmResult`` giving points and their observing frames for Poisson; or pass
+                 ``points_xyz`` with ``viewer_centers`` (one camera centre per point) directly.
+    voxel_size_m: TSDF voxel (0.02-0.04 m is sensible indoors).
+    depth_max_m: depth cap for fusion (default: the table's cap, else 5 m).
+    method:      "auto" (TSDF when every frame has depth, else Poisson), "tsdf", "poisson".
+    """
+    if method not in METHODS:
+        raise InputError(f"mesh method {method!r} is unknown; use one of {', '.join(METHODS)}")
+    frame_list = list(frames)
+    poses = dict(poses) if poses is not None else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
+    intrinsics = dict(intrinsics) if intrinsics is not None else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
+    if sfm is not None:
+        poses = {**sfm.poses, **poses} if poses else dict(sfm.poses)
+        intrinsics = {**sfm.intrinsics, **intrinsics} if intrinsics else dict(sfm.intrinsics)
+    has_depth = bool(frame_list) and all(f.depth_path is not None for f in frame_list)
+    if method == "auto":
+        method = "tsdf" if has_depth else "poisson"
+    cap = depth_max_m if depth_max_m is not None else (getattr(frames, "depth_max_m", None) or DEFAULT_DEPTH_MAX_M)
+    scale = depth_scale if depth_scale is not None else getattr(frames, "depth_scale", None)
+    if method == "tsdf":
+        mesh = tsdf_mesh(frame_list, poses, intrinsics, voxel_size_m=voxel_size_m, depth_max_m=cap,
+                         depth_scale=scale, progress=progress)
+    else:
+        if points_xyz is None:
+            if sfm is None:
+                raise TagmapError("Poisson meshing needs SfM points (no depth images): pass sfm= or points_xyz=")
+            points_xyz, viewer_centers = sfm_points_with_viewers(sfm)
+        elif viewer_centers is None:
+            raise TagmapError("points_xyz needs viewer_centers (a camera centre per point) to orient normals")
+        mesh = poisson_mesh(points_xyz, viewer_centers, poisson_depth=poisson_depth, density_quantile=density_quantile)
+    if len(mesh.triangles) == 0:
+        raise TagmapError(f"the {method} mesh is empty; check poses, depth scale and --depth-max-m "
+                          "(or give more images / depth)")
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def sfm_points_with_viewers(sfm) -> tuple[np.ndarray, np.ndarray]:
+    """Per SfM point its position and the centre of the first camera observing it."""
+    centers = sfm.camera_centers()
+    first = np.full(len(sfm.points_xyz), -1, dtype=np.int64)
+    # First observation per point (observations are grouped by point).
+    idx = np.arange(len(sfm.obs_point))[::-1]
+    first[sfm.obs_point[idx]] = idx
+    have = first >= 0
+    viewers = np.array([centers[sfm.obs_frame[i]] for i in first[have]]).reshape(-1, 3)
+    return sfm.points_xyz[have], viewers
+
+
+def write_mesh_atomic(mesh, path: str | os.PathLike) -> Path:
+    """Write a triangle mesh as binary PLY atomically (refuses an empty mesh)."""
+    import open3d as o3d
+
+    if len(mesh.triangles) == 0:
+        raise TagmapError(f"{path}: refusing to write an empty mesh")
+    final = Path(path)
+    with atomic_path(final, suffix=".ply") as tmp:
+        if not o3d.io.write_triangle_mesh(str(tmp), mesh, write_ascii=False, compressed=False):
+            raise TagmapError(f"{final}: open3d could not write the mesh; check the folder is writable")
+    return final
+
+
+def read_mesh(path: str | os.PathLike):
+    """Read a triangle mesh; a missing or empty file is an ``InputError``."""
+    import open3d as o3d
+
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: mesh not found; re-run the mesh stage")
+    mesh = o3d.io.read_triangle_mesh(str(p))
+    if len(mesh.triangles) == 0:
+        raise InputError(f"{p}: mesh has no triangles; re-run the mesh stage or replace the file")
+    return mesh
