@@ -1,0 +1,137 @@
+"""Bad input through the real `luigi --module pipeline` CLI: one clear line naming the file and
+the fix, a non-zero exit, and no partial artifact in OUT."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from pipeline_helpers import run_luigi, sevenscenes_subset
+from tagmap import build
+
+FINAL = ("viewpoints.parquet", "tags.parquet", "proposals.parquet", "manifest.json", "mesh.ply")
+
+
+def _error_lines(stderr: str) -> list[str]:
+    return [line for line in stderr.splitlines() if line.startswith("tagmap: error: ")]
+
+
+def _assert_clean_failure(proc, out: Path, must_name: str, fix_words: tuple[str, ...]) -> str:
+    assert proc.returncode != 0, proc.stdout + proc.stderr
+    lines = _error_lines(proc.stderr)
+    assert len(lines) == 1, proc.stderr[-3000:]
+    line = lines[0]
+    assert must_name in line, line
+    assert any(w in line for w in fix_words), line
+    assert "Traceback" not in proc.stderr
+    for name in FINAL:
+        assert not (out / name).exists(), name
+    stages = out / "stages"
+    if stages.exists():
+        assert not [p for p in stages.iterdir() if p.name.startswith(".")]  # no temporary stage folders
+    return line
+
+
+@pytest.fixture()
+def small_kitchen(sevenscenes, tmp_path) -> Path:
+    return sevenscenes_subset(sevenscenes, tmp_path / "kitchen3", every=50, count=3)
+
+
+def _build_args(scene: Path, out: Path, *extra: str) -> list[str]:
+    return ["BuildTagMap", "--scene-dir", str(scene), "--out-dir", str(out), "--local-scheduler", *extra]
+
+
+def test_empty_scene_folder(tmp_path):
+    scene, out = tmp_path / "empty", tmp_path / "out"
+    scene.mkdir()
+    proc = run_luigi(_build_args(scene, out))
+    _assert_clean_failure(proc, out, str(scene), ("put the images", "pass another"))
+
+
+def test_missing_scene_folder(tmp_path):
+    scene, out = tmp_path / "nowhere", tmp_path / "out"
+    proc = run_luigi(_build_args(scene, out))
+    _assert_clean_failure(proc, out, str(scene), ("--scene-dir",))
+
+
+def test_truncated_image(small_kitchen, tmp_path):
+    bad = sorted((small_kitchen / "frames").glob("*.color.jpg"))[1]
+    data = bad.read_bytes()
+    bad.write_bytes(data[: len(data) // 3])
+    out = tmp_path / "out"
+    proc = run_luigi(_build_args(small_kitchen, out))
+    _assert_clean_failure(proc, out, bad.name, ("replace", "re-copy", "re-export", "remove"))
+
+
+def test_depth_of_another_aspect_ratio(small_kitchen, tmp_path):
+    bad = sorted((small_kitchen / "frames").glob("*.depth.png"))[0]
+    depth = np.asarray(Image.open(bad))
+    Image.fromarray(depth[:, :320].copy()).save(bad)  # 320x480: other aspect ratio than 640x480 RGB
+    out = tmp_path / "out"
+    proc = run_luigi(_build_args(small_kitchen, out))
+    _assert_clean_failure(proc, out, bad.name, ("register the depth",))
+
+
+def test_all_zero_depth_stops_and_skip_bad_frames_drops_it(small_kitchen, tmp_path):
+    bad = sorted((small_kitchen / "frames").glob("*.depth.png"))[2]
+    Image.fromarray(np.zeros((480, 640), dtype=np.uint16)).save(bad)
+    out = tmp_path / "out"
+    proc = run_luigi(_build_args(small_kitchen, out))
+    _assert_clean_failure(proc, out, bad.name, ("--skip-bad-frames",))
+    # with --skip-bad-frames the frame is dropped with its reason and ingest goes on
+    out2 = tmp_path / "out2"
+    proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(small_kitchen), "--out-dir", str(out2),
+                      "--skip-bad-frames", "--local-scheduler"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (ingest,) = [p for p in (out2 / "stages").iterdir() if p.name.startswith("ingest-")]
+    frames = json.loads((ingest / "frames.json").read_text())
+    assert len(frames["frames"]) == 2
+    assert [d["path"] for d in frames["dropped"]] == [str(bad)]
+    assert "all zeros" in frames["dropped"][0]["reason"]
+
+
+def test_nan_pose(small_kitchen, tmp_path):
+    bad = sorted((small_kitchen / "frames").glob("*.pose.txt"))[1]
+    pose = np.loadtxt(bad)
+    pose[0, 3] = np.nan
+    np.savetxt(bad, pose)
+    out = tmp_path / "out"
+    proc = run_luigi(_build_args(small_kitchen, out))
+    _assert_clean_failure(proc, out, bad.name, ("fix the pose", "--skip-bad-frames"))
+
+
+def test_non_rigid_pose(small_kitchen, tmp_path):
+    bad = sorted((small_kitchen / "frames").glob("*.pose.txt"))[0]
+    pose = np.loadtxt(bad)
+    pose[:3, :3] *= 1.5
+    np.savetxt(bad, pose)
+    out = tmp_path / "out"
+    proc = run_luigi(_build_args(small_kitchen, out))
+    _assert_clean_failure(proc, out, bad.name, ("fix the pose",))
+
+
+def test_out_dir_of_another_scene_is_refused(sevenscenes, tmp_path):
+    a = sevenscenes_subset(sevenscenes, tmp_path / "a", every=50, count=2)
+    b = sevenscenes_subset(sevenscenes, tmp_path / "b", every=60, count=2)
+    out = tmp_path / "out"
+    proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    record = (out / build.SCENE_RECORD).read_text()
+    proc = run_luigi(_build_args(b, out))
+    line = _assert_clean_failure(proc, out, str(out), ("choose another --out-dir",))
+    assert "belongs to another scene" in line
+    assert (out / build.SCENE_RECORD).read_text() == record  # still scene a's
+    assert not (out / build.BUILD_STATUS).exists()  # nothing of b's written into a's folder
+
+
+def test_unknown_tagger_is_one_clear_line(small_kitchen, tmp_path):
+    out = tmp_path / "out"
+    proc = run_luigi(["tagmap.Tagging", "--scene-dir", str(small_kitchen), "--out-dir", str(out),
+                      "--tagger", "no-such-tagger", "--local-scheduler"])
+    assert proc.returncode != 0
+    lines = _error_lines(proc.stderr)
+    assert lines and "no-such-tagger" in lines[0] and "available taggers" in lines[0]
