@@ -1,0 +1,55 @@
+"""The Dockerfile: hadolint passes and it installs exactly what `make setup` installs."""
+
+from __future__ import annotations
+
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+DOCKERFILE = REPO / "Dockerfile"
+
+
+def _hadolint() -> str:
+    exe = Path(sys.executable).with_name("hadolint")
+    return str(exe) if exe.exists() else (shutil.which("hadolint") or "hadolint")
+
+
+def test_hadolint_passes():
+    proc = subprocess.run([_hadolint(), str(DOCKERFILE)], capture_output=True, text=True, timeout=60)
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+
+
+def _pip_installs(text: str) -> list[str]:
+    """The argument lists of every `pip install` in a Makefile recipe or Dockerfile RUN line."""
+    found = []
+    for m in re.finditer(r"pip install ([^\n&;]*)", text.replace("\\\n", " ")):
+        args = [a for a in m.group(1).split() if a not in ("-q", "--quiet", "--upgrade", "pip", ">/dev/null")]
+        found.append(" ".join(args))
+    return found
+
+
+def test_dockerfile_installs_the_same_requirements_as_make_setup():
+    docker = _pip_installs(DOCKERFILE.read_text())
+    make = _pip_installs((REPO / "Makefile").read_text())
+    assert "-r requirements.txt -c constraints.txt" in make
+    assert "-r requirements.txt -c constraints.txt" in docker
+    assert "--no-deps -e ." in make and "--no-deps -e ." in docker
+    # no other package sneaks in: every install line of the image is one of make setup's
+    assert set(docker) <= set(make), (docker, make)
+    text = DOCKERFILE.read_text()
+    assert "COPY requirements.txt constraints.txt" in text
+
+
+def test_dockerfile_runs_the_pipeline_as_non_root_with_libusb():
+    text = DOCKERFILE.read_text()
+    users = re.findall(r"^USER\s+(\S+)", text, flags=re.M)
+    assert users and users[-1].split(":")[0] not in ("root", "0")
+    assert re.search(r"apt-get install[^\n]*libusb-1\.0-0", text)
+    entry = re.findall(r"^ENTRYPOINT\s+(.+)$", text, flags=re.M)
+    assert entry == ['["luigi", "--module", "pipeline"]']
+    # what the image copies is what the package needs at run time (and luigi.cfg for [retcode])
+    for needed in ("pyproject.toml", "luigi.cfg", "pipeline.py", "tagmap", "tasks", "schemas", "data"):
+        assert re.search(rf"^COPY[^\n]*\b{re.escape(needed)}\b", text, flags=re.M), needed
