@@ -55,7 +55,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--repeats", type=int, default=7)
     parser.add_argument("--images", type=int, default=16, help="images per timed run (multiple of 8)")
     parser.add_argument("--threads", type=int, default=1)
+    parser.add_argument("--quick", action="store_true", help="3 repeats of 8 images (benchmarks/run_all.py --quick)")
     args = parser.parse_args(argv)
+    if args.quick:
+        args.repeats, args.images = 3, 8
     torch.set_num_threads(args.threads)
 
     rows = []

@@ -25,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         COMMAND,
         help="convert a RAM / RAM++ checkpoint that needs full unpickling into a weights-only file",
-        description=__doc__.splitlines()[0].split(": ", 1)[-1],
+        description="Unpickle a RAM / RAM++ checkpoint once (explicit --trust-checkpoint) and write its tensors as a weights-only file, atomically.",
     )
     parser.add_argument("source", metavar="IN.pth", help="checkpoint to convert (e.g. ram_swin_large_14m.pth)")
     parser.add_argument("target", metavar="OUT.pth", help="weights-only file to write")

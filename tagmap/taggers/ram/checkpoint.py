@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import logging
 import pickle
+import shlex
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -38,7 +39,7 @@ def conversion_command(path: str | Path) -> str:
     """The command a user runs once to turn a pickled checkpoint into a weights-only one."""
     source = Path(path)
     target = source.with_name(source.stem + "_weights_only" + (source.suffix or ".pth"))
-    return f"tagmap convert-ram-checkpoint --trust-checkpoint {source} {target}"
+    return f"tagmap convert-ram-checkpoint --trust-checkpoint {shlex.quote(str(source))} {shlex.quote(str(target))}"
 
 
 class UnsafeCheckpointError(TagmapError):

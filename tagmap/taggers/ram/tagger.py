@@ -99,11 +99,12 @@ class _RamTaggerBase(Tagger):
         model_config: str | Path | None = None,
         tag_list: str | Path | None = None,
         thresholds: str | Path | None = None,
-        device: str = "cpu",
-        batch_size: int = 8,
+        device: str | None = "cpu",
+        batch_size: int | None = 8,
         autocast: bool = True,
     ) -> None:
-        super().__init__(device=device)
+        super().__init__(device=device or "cpu")
+        batch_size = 8 if batch_size is None else int(batch_size)
         model_label = "RAM++" if self.plus else "RAM"
         if checkpoint is None:
             raise InputError(
