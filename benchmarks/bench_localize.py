@@ -1,0 +1,132 @@
+"""Benchmark: all-tag localization on a synthetic map (issue 2).
+
+N viewpoints (N in 1k, 2k, 5k, 10k) stand at random over a 20 x 20 m area (camera height
+1.2-1.8 m, random yaw, pitch within +-0.3 rad), 640x480, fx = fy = 525, near 0.2 m, far 3 m.
+1000 tags, each a random point in the area (z 0.3-2.7 m), given to exactly the viewpoints whose
+frustum contains the point. Prints per N: (tag, viewpoint) pairs, time of ``localize_all``,
+its peak traced memory (tracemalloc, a second run), ratios to N = 1k, and bytes of the tag map on
+disk and in memory per viewpoint. Targets: 1k x 1000 tags <= 10 s; time near linear in pairs;
+peak < 4 GB at 10k.
+
+    .venv/bin/python benchmarks/bench_localize.py [--quick] [--tags 1000] [--no-memory]
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import sys
+import tempfile
+import time
+import tracemalloc
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from tagmap import artifacts  # noqa: E402
+from tagmap.localize import LocalizationParams, localize_all  # noqa: E402
+from tagmap.tag_map import TagMap  # noqa: E402
+from tagmap.viewpoints import ViewpointTable  # noqa: E402
+
+WIDTH, HEIGHT, F, FAR, NEAR = 640, 480, 525.0, 3.0, 0.2
+AREA_M = 20.0
+
+
+def look_poses(centres: np.ndarray, yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
+    """Camera-to-world OpenCV poses looking along (yaw, pitch), world +z up, no roll."""
+    f = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], axis=1)
+    right = np.cross(f, [0.0, 0.0, 1.0])
+    right /= np.linalg.norm(right, axis=1, keepdims=True)
+    down = np.cross(f, right)
+    T = np.tile(np.eye(4), (len(centres), 1, 1))
+    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3] = right, down, f, centres
+    return T
+
+
+def synthetic_map(n_viewpoints: int, n_tags: int = 1000, seed: int = 0) -> TagMap:
+    rng = np.random.default_rng(seed)
+    centres = np.column_stack([rng.uniform(0, AREA_M, (n_viewpoints, 2)), rng.uniform(1.2, 1.8, n_viewpoints)])
+    T = look_poses(centres, rng.uniform(-np.pi, np.pi, n_viewpoints), rng.uniform(-0.3, 0.3, n_viewpoints))
+    n = n_viewpoints
+    vt = ViewpointTable(
+        viewpoint_id=[f"v{i:05d}" for i in range(n)], image_path=[f"images/{i:05d}.png" for i in range(n)],
+        T_world_cam=T, fx=np.full(n, F), fy=np.full(n, F), cx=np.full(n, WIDTH / 2), cy=np.full(n, HEIGHT / 2),
+        width=np.full(n, WIDTH), height=np.full(n, HEIGHT), near_m=np.full(n, NEAR), far_m=np.full(n, FAR),
+        depth_mean_m=np.full(n, 2.0), depth_median_m=np.full(n, 2.0), depth_p80_m=np.full(n, FAR),
+        kept=np.ones(n, bool), filter_reason=[None] * n,
+    )
+    points = np.column_stack([rng.uniform(0, AREA_M, (n_tags, 2)), rng.uniform(0.3, 2.7, n_tags)])
+    tag_idx, view_idx = [], []
+    for a in range(0, n, 500):  # (views x points) projections, 500 views at a time
+        Tc = T[a:a + 500]
+        R, t = Tc[:, :3, :3], Tc[:, :3, 3]
+        cam = np.einsum("vji,vpj->vpi", R, points[None, :, :] - t[:, None, :])
+        z = cam[..., 2]
+        u = F * cam[..., 0] / np.where(z > 0, z, 1) + WIDTH / 2
+        v = F * cam[..., 1] / np.where(z > 0, z, 1) + HEIGHT / 2
+        inside = (z >= NEAR) & (z <= FAR) & (u >= 0) & (u <= WIDTH) & (v >= 0) & (v <= HEIGHT)
+        vi, pi = np.nonzero(inside)
+        view_idx.append(vi + a)
+        tag_idx.append(pi)
+    view_idx, tag_idx = np.concatenate(view_idx), np.concatenate(tag_idx)
+    names = np.array([f"tag{i:04d}" for i in range(n_tags)], dtype=object)
+    conf = rng.uniform(0.3, 1.0, len(tag_idx))
+    return TagMap(vt, names[tag_idx], vt.viewpoint_id[view_idx], conf)
+
+
+def bench_one(n: int, n_tags: int, memory: bool) -> dict:
+    tm = synthetic_map(n, n_tags)
+    params = LocalizationParams()
+    gc.collect()
+    t0 = time.perf_counter()
+    proposals = localize_all(tm, params)
+    seconds = time.perf_counter() - t0
+    peak = float("nan")
+    if memory:
+        gc.collect()
+        tracemalloc.start()
+        localize_all(tm, params)
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    with tempfile.TemporaryDirectory() as d:
+        artifacts.save_map(d, tm)
+        disk = artifacts.disk_bytes(d)["total"]
+    mem = tm.nbytes()["total"]
+    return {
+        "n": n, "pairs": tm.n_pairs, "tags_with_views": len(tm.tag_counts()), "proposals": proposals.num_rows,
+        "seconds": seconds, "peak_bytes": peak, "disk_per_view": disk / n, "mem_per_view": mem / n,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="only N = 1k and 2k")
+    ap.add_argument("--tags", type=int, default=1000)
+    ap.add_argument("--no-memory", action="store_true", help="skip the tracemalloc run (halves the time)")
+    args = ap.parse_args(argv)
+    sizes = [1000, 2000] if args.quick else [1000, 2000, 5000, 10000]
+    rows = []
+    print(f"# localize_all: {args.tags} tags, 640x480 f=525 far {FAR} m, {AREA_M:.0f}x{AREA_M:.0f} m, "
+          f"voxel {LocalizationParams().voxel_size_m} m", flush=True)
+    header = (f"{'N':>6} {'pairs':>8} {'props':>6} {'time_s':>8} {'x_time':>7} {'x_pairs':>7} "
+              f"{'peak_MB':>8} {'disk_B/view':>11} {'mem_B/view':>10}")
+    print(header, flush=True)
+    for n in sizes:
+        r = bench_one(n, args.tags, not args.no_memory)
+        rows.append(r)
+        base = rows[0]
+        print(f"{r['n']:>6} {r['pairs']:>8} {r['proposals']:>6} {r['seconds']:>8.2f} "
+              f"{r['seconds'] / base['seconds']:>7.2f} {r['pairs'] / base['pairs']:>7.2f} "
+              f"{r['peak_bytes'] / 2**20:>8.1f} {r['disk_per_view']:>11.1f} {r['mem_per_view']:>10.1f}", flush=True)
+    ok_time = rows[0]["seconds"] <= 10.0
+    print(f"# target 1k x {args.tags} tags <= 10 s: {'met' if ok_time else 'MISSED'} ({rows[0]['seconds']:.2f} s)")
+    if not args.no_memory:
+        peak = max(r["peak_bytes"] for r in rows)
+        print(f"# peak traced memory {peak / 2**30:.2f} GB (target < 4 GB at 10k)")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
