@@ -95,13 +95,14 @@ def test_full_size_key_set_loads_strictly_and_ignores_captioning(ram_reference, 
             device="meta",
         )
         for row in rows
-        if row["kind"] == "param"  # stored buffers are compared by value in the tiny tests
+        # Swin buffers are compared by value in the tiny tests; captioning buffers are ignored.
+        if row["kind"] == "param" or row["group"].startswith("captioning")
     }
     model = _meta_model(plus)
     report = load_into_model(model, state_dict, "full-size layout")
     assert set(report.consumed) == {name for name, _ in model.named_parameters()}
-    captioning = {row["key"] for row in rows if row["kind"] == "param" and row["group"].startswith("captioning")}
-    assert set(report.ignored_captioning) == captioning
+    captioning = {row["key"] for row in rows if row["group"].startswith("captioning")}
+    assert set(report.ignored_captioning) == captioning and len(captioning) == (641 if not plus else 0)
     assert len(report.consumed) + len(report.ignored_captioning) == len(state_dict)
 
     # Renamed legacy head keys load too; a missing or reshaped key is an error naming it.
