@@ -55,6 +55,7 @@ DOOR_WIDTH_M = 0.9
 DOOR_HEIGHT_M = 2.1
 CAMERA_HEIGHT_M = 1.5
 WALL_CLEARANCE_M = 0.9  # the orbit keeps the camera this far from the walls
+MAX_ORBIT_M = 0.7  # semi-axes of the look-around orbit (small: overlap between frames)
 
 # Room classes in the order rooms are added (RAM tags); repeated classes get "bedroom 2" names.
 ROOM_CLASS_ORDER = (
@@ -611,7 +612,8 @@ class _Placer:
 
 def _orbit_axes(room: Room) -> tuple[float, float]:
     x0, y0, _, x1, y1, _ = room.box
-    return (max(0.35, (x1 - x0) / 2 - WALL_CLEARANCE_M), max(0.35, (y1 - y0) / 2 - WALL_CLEARANCE_M))
+    half_x, half_y = (x1 - x0) / 2 - WALL_CLEARANCE_M, (y1 - y0) / 2 - WALL_CLEARANCE_M
+    return (float(np.clip(half_x, 0.35, MAX_ORBIT_M)), float(np.clip(half_y, 0.35, MAX_ORBIT_M)))
 
 
 def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, int], Door]) -> np.ndarray:
@@ -619,8 +621,9 @@ def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, in
     the centre, camera looking at the centre), joined by straight walks through the doors.
 
     The orbit of a room starts where the entry door's ray from the centre meets the ellipse and
-    ends opposite the exit door, so the camera looks where it walks at both joins; it takes the
-    longer way round (at least half a turn) so every wall is seen.
+    ends opposite the exit door, so the camera looks where it walks at both joins. It takes the
+    shorter way round unless that is under a quarter turn; the first and last rooms get half a
+    turn, a single room a full turn.
     """
     samples: list[np.ndarray] = []
 
@@ -648,15 +651,17 @@ def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, in
         phi_exit = ray_angle(room, exit_.centre_xy) + math.pi if exit_ is not None else None
         if entry is not None:
             phi_start = ray_angle(room, entry.centre_xy)
+        elif phi_exit is not None:
+            phi_start = phi_exit - math.pi  # first room: half a turn, ending opposite the exit
         else:
-            phi_start = phi_exit if phi_exit is not None else 0.0
+            phi_start = 0.0
         if phi_exit is None:
-            sweep = 2 * math.pi
-        elif entry is None:
-            sweep = 2 * math.pi
+            sweep = math.pi if entry is not None else 2 * math.pi  # last room: half a turn
         else:
             ccw = (phi_exit - phi_start) % (2 * math.pi)
-            sweep = ccw if ccw >= math.pi else ccw - 2 * math.pi  # the longer way round
+            sweep = ccw if ccw <= math.pi else ccw - 2 * math.pi  # the shorter way round ...
+            if abs(sweep) < math.pi / 2:  # ... unless it would hardly look around
+                sweep = sweep - math.copysign(2 * math.pi, sweep) if sweep != 0 else 2 * math.pi
         start_xy = orbit_point(room, phi_start)
         if entry is not None and prev_end is not None:
             door_xy = entry.centre_xy
@@ -673,9 +678,6 @@ def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, in
         xy = room.centre_xy + np.column_stack([ax * np.cos(phis), ay * np.sin(phis)])
         look = room.centre_xy - xy
         yaw = np.arctan2(look[:, 1], look[:, 0])
-        if entry is not None:
-            # Blend from the walking direction into the inward look over the first samples.
-            pass
         samples.append(np.column_stack([xy, yaw]))
         end_xy = xy[-1]
         if exit_ is not None:
@@ -1068,7 +1070,7 @@ def camera_pose(x: float, y: float, z: float, yaw: float, pitch: float) -> np.nd
     return T
 
 
-def walkthrough_poses(apartment: Apartment, n_frames: int, metres_per_radian: float = 1.2,
+def walkthrough_poses(apartment: Apartment, n_frames: int, metres_per_radian: float = 0.6,
                       camera_height: float = CAMERA_HEIGHT_M) -> np.ndarray:
     """``n_frames`` camera-to-world poses spaced evenly along the walk, where a metre of walking
     counts as much as ``1/metres_per_radian`` radians of turning (so both overlap between frames);
