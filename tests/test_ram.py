@@ -372,3 +372,34 @@ def test_full_size_swin_forward_shape():
         logits = model.forward_logits(torch.randn(1, 3, 384, 384), intermediates)
     assert intermediates["swin_out_with_avg_token"].shape == (1, 145, 1536)
     assert logits.shape == (1, 4585) and torch.isfinite(logits).all()
+
+
+# ---------------------------------------------------------------- end to end through `tagmap tag`
+
+
+@pytest.mark.parametrize("name", list(MODELS))
+def test_tagmap_tag_command_reproduces_reference_tags_from_photo_files(ram_reference, shared_data, tmp_path, capsys, name):
+    import json
+
+    from PIL import Image
+
+    _, stem = MODELS[name]
+    ref = np.load(ram_reference / f"{stem}_io.npz")
+    pets_crop = tmp_path / "pets_crop.png"  # lossless, so the crop reaches the tagger unchanged
+    Image.fromarray(np.asarray(Image.open(shared_data / "coral-tflite" / "images" / "pets.jpg").convert("RGB"))[100:260, 150:350]).save(pets_crop)
+    photos = [
+        shared_data / "7scenes_redkitchen_tsdf_subset" / "frames" / "frame-000000.color.jpg",
+        shared_data / "coral-tflite" / "images" / "grace_hopper.bmp",
+        shared_data / "coral-tflite" / "images" / "hot_dog.jpg",
+        pets_crop,
+    ]
+    argv = ["tag", "--tagger", name, "--checkpoint", str(ram_reference / f"{stem}.pth"),
+            "--model-config", str(ram_reference / f"{stem}_config.json"), *map(str, photos), "--json"]
+    assert tagmap_main(argv) == 0
+    records = json.loads(capsys.readouterr().out)
+    assert [r["image"] for r in records] == [str(p) for p in photos]
+    assert [" | ".join(t["tag"] for t in r["tags"]) for r in records] == list(ref["tags"])
+    tag_index = {t: i for i, t in enumerate(ref["tag_list"])}
+    for row, record in enumerate(records):
+        for item in record["tags"]:
+            assert abs(item["confidence"] - ref["probs"][row, tag_index[item["tag"]]]) <= 2e-6
