@@ -275,12 +275,14 @@ def tag_in_chunks(
     chunk_dir: str | os.PathLike,
     batch_size: int,
     progress: Progress | None = None,
+    stats: dict[str, int] | None = None,
 ) -> list[TagRow]:
     """Tag ``items`` in fixed batches of ``batch_size``; one chunk file per batch.
 
     Batch k always holds items[k*B:(k+1)*B], so an interrupted run resumes exactly: a chunk file
     whose frame list matches is reused, every other batch is tagged and its chunk written
-    atomically. Returns all (tag, viewpoint_id, confidence) rows in item order.
+    atomically. Returns all (tag, viewpoint_id, confidence) rows in item order; ``stats`` (when
+    given) receives the number of batches reused from chunk files and tagged now.
     """
     if batch_size < 1:
         raise InputError(f"batch size {batch_size}: must be at least 1; pass --batch-size 1 or more")
@@ -289,6 +291,7 @@ def tag_in_chunks(
     remove_stale_temporaries(chunk_dir)
     n_batches = math.ceil(len(items) / batch_size)
     rows: list[TagRow] = []
+    counts = {"batches": n_batches, "reused": 0, "tagged": 0}
     from tqdm import tqdm
 
     bar = tqdm(total=len(items), desc="tagging", unit="img", file=sys.stderr, leave=False,
@@ -307,6 +310,9 @@ def tag_in_chunks(
                        "tags": [[[str(t), None if c is None or not np.isfinite(c) else float(c)] for t, c in out]
                                 for out in outputs]}
                 write_text_atomic(path, json.dumps(doc) + "\n")
+                counts["tagged"] += 1
+            else:
+                counts["reused"] += 1
             for vid, tags in zip(doc["viewpoint_ids"], doc["tags"]):
                 rows.extend((t, vid, c) for t, c in tags)
             bar.update(len(batch))
@@ -314,6 +320,8 @@ def tag_in_chunks(
                 progress(min((k + 1) * batch_size, len(items)), len(items), f"tagged batch {k + 1}/{n_batches}")
     finally:
         bar.close()
+        if stats is not None:
+            stats.update(counts)
     return rows
 
 
@@ -523,19 +531,24 @@ def _write_sfm_points(out_stage: Path, result, transform: np.ndarray) -> None:
     for fid, pts in result.points_by_frame().items():
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
         arrays[f"frame/{fid}"] = pts @ transform[:3, :3].T + transform[:3, 3]
-    pts = np.asarray(result.points_xyz, dtype=np.float64).reshape(-1, 3)
-    arrays["all"] = pts @ transform[:3, :3].T + transform[:3, 3]
+    from tagmap.mesh import sfm_points_with_viewers
+
+    pts, viewers = sfm_points_with_viewers(result)
+    arrays["points"] = np.asarray(pts, dtype=np.float64).reshape(-1, 3) @ transform[:3, :3].T + transform[:3, 3]
+    arrays["viewers"] = np.asarray(viewers, dtype=np.float64).reshape(-1, 3) @ transform[:3, :3].T + transform[:3, 3]
     with atomic_path(out_stage / SFM_POINTS_FILE, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
 
 
-def read_sfm_points(poses_stage: Path) -> tuple[np.ndarray | None, dict[str, np.ndarray] | None]:
+def read_sfm_points(poses_stage: Path) -> tuple[dict[str, np.ndarray] | None, dict[str, np.ndarray] | None]:
+    """``({"points", "viewers"}, {frame_id: points it observes})`` of the poses stage, or Nones
+    when SfM did not run."""
     p = Path(poses_stage) / SFM_POINTS_FILE
     if not p.exists():
         return None, None
     with np.load(p) as z:
         by_frame = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("frame/")}
-        points = z["all"] if "all" in z.files else None
+        points = {"points": z["points"], "viewers": z["viewers"]}
     return points, by_frame
 
 
@@ -548,16 +561,26 @@ def read_poses(poses_stage: Path):
 MESH_FILE = "mesh.ply"
 
 
-def run_mesh(frames, viewpoints, sfm_points, out_stage: Path, params: Mapping[str, Any]):
-    """Stage 3: the scene mesh (TSDF fusion of depth, else Poisson on SfM points); empty = error."""
+def run_mesh(frames, viewpoints, sfm_points: Mapping[str, np.ndarray] | None, out_stage: Path,
+             params: Mapping[str, Any]) -> dict:
+    """Stage 3: the scene mesh (TSDF fusion of depth, else Poisson on SfM points); empty = error.
+
+    ``sfm_points``: ``{"points": (N, 3), "viewers": (N, 3)}`` from the poses stage (Poisson only).
+    """
     from tagmap.mesh import build_mesh, write_mesh_atomic
 
-    mesh = build_mesh(frames, viewpoints, sfm_points=sfm_points, **dict(params))
-    n_tri = len(mesh.triangles) if hasattr(mesh, "triangles") else 0
-    if n_tri == 0:
-        raise TagmapError(f"{frames.scene_dir}: the mesh came out empty; check depth scale (--depth-scale) and poses")
+    ids = [str(v) for v in viewpoints.viewpoint_id]
+    sub = frames.with_frames([frames.by_id(v) for v in ids])
+    poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
+    intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
+    points = viewers = None
+    if sfm_points is not None and len(sfm_points.get("points", ())):
+        points, viewers = sfm_points["points"], sfm_points["viewers"]
+    mesh = build_mesh(sub, poses, intr, points_xyz=points, viewer_centers=viewers,
+                      **{k: v for k, v in params.items() if v is not None})
     write_mesh_atomic(mesh, out_stage / MESH_FILE)
-    return {"n_vertices": len(mesh.vertices), "n_triangles": n_tri}
+    return {"n_vertices": len(mesh.vertices), "n_triangles": len(mesh.triangles),
+            "method": "tsdf" if sub.has_depth else "poisson"}
 
 
 def read_mesh(mesh_stage: Path):
@@ -623,6 +646,8 @@ def tagger_options(name: str, frames, params: Mapping[str, Any]) -> dict:
         opts = {"checkpoint": params.get("checkpoint"), "model_config": params.get("config"),
                 "tag_list": params.get("tag_list"), "thresholds": params.get("thresholds"),
                 "batch_size": params.get("batch_size")}
+    elif name == "efficientnet-lite0":
+        opts = {"batch_size": params.get("batch_size"), "num_threads": params.get("threads")}
     else:
         opts = {}
     if name != "labels":
@@ -631,7 +656,7 @@ def tagger_options(name: str, frames, params: Mapping[str, Any]) -> dict:
 
 
 def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: Mapping[str, Any],
-                progress: Progress | None = None) -> dict:
+                progress: Progress | None = None, stats: dict[str, int] | None = None) -> dict:
     """Stage 5: tag the kept viewpoints with the (crop-ensembled) tagger in fixed batches.
 
     Chunk files go to ``partial_dir`` (one per batch, atomic) so a killed run resumes there;
@@ -665,7 +690,8 @@ def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: 
         labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
-    rows = tag_in_chunks(items, engine.tag_batch, load, partial_dir, int(params.get("batch_size") or 8), progress)
+    rows = tag_in_chunks(items, engine.tag_batch, load, partial_dir, int(params.get("batch_size") or 8), progress,
+                         stats)
     write_json(out_stage / TAGGING_FILE, {"rows": [list(r) for r in rows]})
     record = {"tagger": tagger.describe(), "tagger_id": tagger.tagger_id, "tagger_name": name,
               "options": options, "crop_ensemble": engine is not tagger, "crop_fractions": list(crops),

@@ -27,10 +27,10 @@ STAGE_PARAMETERS: dict[str, tuple[str, ...]] = {
                "skip_bad_frames", "max_frames", "stride"),
     "poses": ("poses", "sfm_matching", "sfm_camera_mode", "sfm_max_image_size", "sfm_min_registered", "sfm_seed",
               "scale", "assume_metric"),
-    "mesh": ("mesh_voxel_m", "mesh_depth_trunc_m", "mesh_poisson_depth"),
+    "mesh": ("mesh_voxel_m", "mesh_depth_max_m", "mesh_poisson_depth"),
     "depth": ("depth_filter", "min_depth_m", "far_cap_m"),
     "tagging": ("tagger", "tagger_checkpoint", "tagger_config", "tag_list", "thresholds", "tagger_device",
-                "batch_size", "crop_ensemble", "crop_fractions", "labels_min_pixel_fraction",
+                "tagger_threads", "batch_size", "crop_ensemble", "crop_fractions", "labels_min_pixel_fraction",
                 "labels_false_positive_rate", "labels_false_negative_rate", "labels_seed"),
     "export": (),
     "pose_graph": ("graph_radius_m",),
@@ -70,8 +70,8 @@ class StageOptions(luigi.Task):
     assume_metric = luigi.BoolParameter(default=False, description="accept the SfM model as metric without depth or --scale")
 
     # 3 mesh
-    mesh_voxel_m = luigi.FloatParameter(default=0.02, description="TSDF voxel size in metres")
-    mesh_depth_trunc_m = luigi.FloatParameter(default=4.0, description="TSDF: ignore depth beyond this many metres")
+    mesh_voxel_m = luigi.FloatParameter(default=0.03, description="TSDF voxel size in metres")
+    mesh_depth_max_m = luigi.OptionalFloatParameter(default=None, description="TSDF: ignore depth beyond this many metres (default: --depth-max-m, else 5)")
     mesh_poisson_depth = luigi.IntParameter(default=8, description="Poisson octree depth (no depth images)")
 
     # 4 depth filter
@@ -86,6 +86,7 @@ class StageOptions(luigi.Task):
     tag_list = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="tag-list"), description="RAM tag list file")
     thresholds = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="thresholds"), description="RAM per-tag thresholds file")
     tagger_device = luigi.Parameter(default="cpu", config_path=dict(section="tagger", name="device"), description="torch device of the tagger")
+    tagger_threads = luigi.OptionalIntParameter(default=None, config_path=dict(section="tagger", name="threads"), description="torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)")
     batch_size = luigi.IntParameter(default=8, config_path=dict(section="tagger", name="batch-size"), description="images per tagging batch (= per chunk file)")
     crop_ensemble = luigi.BoolParameter(default=True, parsing=EXPLICIT, description="keep a tag only when the full image and both crops agree")
     crop_fractions = luigi.Parameter(default="0.05,0.10", description="crop ensemble margins (fractions of the image side), comma-separated")

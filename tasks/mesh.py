@@ -21,8 +21,8 @@ class Mesh(StageTask):
     def build(self, tmp: Path) -> dict[str, Any]:
         frames = build.read_frames(self.input_path("ingest"))
         viewpoints, _ = build.read_poses(self.input_path("poses"))
-        points, by_frame = build.read_sfm_points(self.input_path("poses"))
+        points, _ = build.read_sfm_points(self.input_path("poses"))
         p = self.stage_param_values(self.stage)
-        params = {"voxel_size_m": p["mesh_voxel_m"], "depth_trunc_m": p["mesh_depth_trunc_m"],
+        params = {"voxel_size_m": p["mesh_voxel_m"], "depth_max_m": p["mesh_depth_max_m"],
                   "poisson_depth": p["mesh_poisson_depth"]}
         return build.run_mesh(frames, viewpoints, points, tmp, params)
