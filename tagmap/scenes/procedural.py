@@ -932,28 +932,33 @@ def _build_room_structure(rooms: list[Room], doors: list[Door], materials: Mater
 # --- texturing and rendering ------------------------------------------------------------------
 
 
-_NOISE_SIZE = 1024
+_NOISE_SIZE = 256  # small enough to stay in cache; periods of 256 cells are far beyond a room
 _NOISE_MASK = _NOISE_SIZE - 1
 # A fixed lattice of random values (seeded constant, part of the generator's definition).
 _NOISE_TABLE = np.random.default_rng(20240917).random((_NOISE_SIZE, _NOISE_SIZE), dtype=np.float32)
+_NOISE_FLAT = _NOISE_TABLE.ravel()
 
 
 def _lattice(iu: np.ndarray, iv: np.ndarray, salt: np.ndarray) -> np.ndarray:
     """Pseudo-random value in [0, 1) per integer lattice point and salt (table lookup)."""
-    return _NOISE_TABLE[(iv + salt * 151) & _NOISE_MASK, (iu + salt * 73) & _NOISE_MASK]
+    flat = ((iv + salt * 151) & _NOISE_MASK) * _NOISE_SIZE + ((iu + salt * 73) & _NOISE_MASK)
+    return np.take(_NOISE_FLAT, flat)
 
 
 def _value_noise(u: np.ndarray, v: np.ndarray, salt: np.ndarray) -> np.ndarray:
     """2D value noise in [0, 1] with smooth (quintic) interpolation."""
     fu, fv = np.floor(u), np.floor(v)
-    iu, iv = fu.astype(np.int32), fv.astype(np.int32)
     su, sv = u - fu, v - fv
     su = su * su * su * (su * (su * 6 - 15) + 10)
     sv = sv * sv * sv * (sv * (sv * 6 - 15) + 10)
-    n00 = _lattice(iu, iv, salt)
-    n10 = _lattice(iu + 1, iv, salt)
-    n01 = _lattice(iu, iv + 1, salt)
-    n11 = _lattice(iu + 1, iv + 1, salt)
+    col0 = (fu.astype(np.int32) + salt * 73) & _NOISE_MASK
+    row0 = ((fv.astype(np.int32) + salt * 151) & _NOISE_MASK) * _NOISE_SIZE
+    col1 = (col0 + 1) & _NOISE_MASK
+    row1 = (row0 + _NOISE_SIZE) & (_NOISE_SIZE * _NOISE_SIZE - 1)
+    n00 = np.take(_NOISE_FLAT, row0 + col0)
+    n10 = np.take(_NOISE_FLAT, row0 + col1)
+    n01 = np.take(_NOISE_FLAT, row1 + col0)
+    n11 = np.take(_NOISE_FLAT, row1 + col1)
     return (n00 + (n10 - n00) * su) * (1 - sv) + (n01 + (n11 - n01) * su) * sv
 
 
@@ -1010,41 +1015,43 @@ def shade_hits(points: np.ndarray, normals: np.ndarray, material_ids: np.ndarray
     uu = u * freq + offset[:, 0] + w * np.float32(0.731)
     vv = v * freq + offset[:, 1] + w * np.float32(0.519)
     noise = _fbm(uu, vv, salt, fp_m * freq, octaves=5)
-    mix = noise
-    plank = pattern == PATTERN_PLANKS
-    if np.any(plank):
+    mix = noise.copy()
+    # Pattern layers, each computed only on the points of materials that use it.
+    sel = np.flatnonzero(pattern == PATTERN_PLANKS)
+    if sel.size:
         # Boards run along u, one row of boards per ``scale`` of v, staggered seams every 1.2 m.
-        row = np.floor(v / scale)
+        su_, sv_, sc, sa, fp = u[sel], v[sel], scale[sel], salt[sel], fp_m[sel]
+        row = np.floor(sv_ / sc)
         row_i = row.astype(np.int32)
         zero = np.zeros_like(row_i)
-        along = (u + _lattice(row_i, zero, salt + 5) * np.float32(1.2)) / np.float32(1.2)
+        along = (su_ + _lattice(row_i, zero, sa + 5) * np.float32(1.2)) / np.float32(1.2)
         board = np.floor(along)
-        jitter = _lattice(row_i, board.astype(np.int32), salt + 1)
-        grain = _fbm(uu * 0.25, vv * 4.0, salt + 3, fp_m * freq * 4.0, octaves=3)
-        seam = np.maximum(_edge(v / scale - row, 0.06, fp_m / scale), _edge(along - board, 0.01, fp_m / 1.2))
-        value = 0.25 + 0.45 * jitter + 0.5 * (grain - 0.5) + 0.35 * (noise - 0.5)
-        mix = np.where(plank, value * (1 - seam) + seam, mix)
-    tiles = pattern == PATTERN_TILES
-    if np.any(tiles):
-        cu, cv = np.floor(u / scale), np.floor(v / scale)
-        jitter = _lattice(cu.astype(np.int32), cv.astype(np.int32), salt + 1)
-        grout = np.maximum(_edge(u / scale - cu, 0.05, fp_m / scale), _edge(v / scale - cv, 0.05, fp_m / scale))
-        value = 0.15 + 0.45 * jitter + 0.6 * (noise - 0.5)
-        mix = np.where(tiles, value * (1 - grout) + 0.95 * grout, mix)
-    spots = pattern == PATTERN_SPOTS
-    if np.any(spots):
-        blobs = _fbm(uu * 1.7 + 5.0, vv * 1.7 + 9.0, salt + 11, fp_m * freq * 1.7, octaves=3)
+        jitter = _lattice(row_i, board.astype(np.int32), sa + 1)
+        grain = _fbm(uu[sel] * 0.25, vv[sel] * 4.0, sa + 3, fp * freq[sel] * 4.0, octaves=3)
+        seam = np.maximum(_edge(sv_ / sc - row, 0.06, fp / sc), _edge(along - board, 0.01, fp / 1.2))
+        value = 0.25 + 0.45 * jitter + 0.5 * (grain - 0.5) + 0.35 * (noise[sel] - 0.5)
+        mix[sel] = value * (1 - seam) + seam
+    sel = np.flatnonzero(pattern == PATTERN_TILES)
+    if sel.size:
+        su_, sv_, sc, fp = u[sel] / scale[sel], v[sel] / scale[sel], scale[sel], fp_m[sel] / scale[sel]
+        cu, cv = np.floor(su_), np.floor(sv_)
+        jitter = _lattice(cu.astype(np.int32), cv.astype(np.int32), salt[sel] + 1)
+        grout = np.maximum(_edge(su_ - cu, 0.05, fp), _edge(sv_ - cv, 0.05, fp))
+        value = 0.15 + 0.45 * jitter + 0.6 * (noise[sel] - 0.5)
+        mix[sel] = value * (1 - grout) + 0.95 * grout
+    sel = np.flatnonzero(pattern == PATTERN_SPOTS)
+    if sel.size:
+        blobs = _fbm(uu[sel] * 1.7 + 5.0, vv[sel] * 1.7 + 9.0, salt[sel] + 11, fp_m[sel] * freq[sel] * 1.7, octaves=3)
         spot = np.clip((blobs - 0.5) * 6.0, 0.0, 1.0)
-        value = 0.15 + 0.55 * spot + 0.45 * (noise - 0.5)
-        mix = np.where(spots, value, mix)
-    stripes = pattern == PATTERN_STRIPES
-    if np.any(stripes):
-        stripe_coord = np.where(axis == 2, p[:, 0], u) / scale  # vertical stripes on walls
+        mix[sel] = 0.15 + 0.55 * spot + 0.45 * (noise[sel] - 0.5)
+    sel = np.flatnonzero(pattern == PATTERN_STRIPES)
+    if sel.size:
+        sc = scale[sel]
+        stripe_coord = np.where(axis[sel] == 2, p[sel, 0], u[sel]) / sc  # vertical stripes on walls
         cell = np.floor(stripe_coord)
-        jitter = _lattice(cell.astype(np.int32), np.zeros_like(cell, dtype=np.int32), salt + 1)
-        band = _edge(stripe_coord - cell, 0.5, fp_m / scale)
-        value = 0.2 + 0.35 * band + 0.25 * jitter + 0.5 * (noise - 0.5)
-        mix = np.where(stripes, value, mix)
+        jitter = _lattice(cell.astype(np.int32), np.zeros_like(cell, dtype=np.int32), salt[sel] + 1)
+        band = _edge(stripe_coord - cell, 0.5, fp_m[sel] / sc)
+        mix[sel] = 0.2 + 0.35 * band + 0.25 * jitter + 0.5 * (noise[sel] - 0.5)
     mix = np.clip(mix, 0.0, 1.0)[:, None]
     albedo = mats["colour_a"][material_ids] * (1 - mix) + mats["colour_b"][material_ids] * mix
 
@@ -1215,6 +1222,9 @@ def render_walkthrough(apartment: Apartment, out_dir: str | os.PathLike, n_frame
 
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; the scene folder gets normal permissions
     try:
         for sub in ("images", "depth", "labels"):
             (tmp / sub).mkdir()

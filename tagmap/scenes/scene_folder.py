@@ -34,6 +34,7 @@ INSTANCES_FORMAT = "tagmap-scene-instances"
 FORMAT_VERSION = 1
 INSTANCE_KINDS = ("object", "region")
 MAX_INSTANCE_ID = 65535
+PNG_COMPRESS_LEVEL = 3  # fast zlib level: renders are written many at a time
 
 
 @dataclass
@@ -420,11 +421,11 @@ def write_uint16_png(path: str | os.PathLike, array: np.ndarray) -> None:
     from PIL import Image
 
     arr = np.ascontiguousarray(array, dtype=np.uint16)
-    Image.fromarray(arr).save(path, format="PNG")
+    Image.fromarray(arr).save(path, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
 
 
 def write_rgb_png(path: str | os.PathLike, array: np.ndarray) -> None:
     """Write an RGB uint8 (H, W, 3) image as PNG."""
     from PIL import Image
 
-    Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(path, format="PNG")
+    Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(path, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
