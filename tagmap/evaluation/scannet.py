@@ -137,7 +137,8 @@ class _NumpyOnlyUnpickler(pickle.Unpickler):
 
     ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
                ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-               ("numpy._core.multiarray", "scalar"), ("collections", "OrderedDict")}
+               ("numpy._core.multiarray", "scalar"), ("collections", "OrderedDict"),
+               ("_codecs", "encode")}  # how protocol-2 pickles store raw bytes
 
     def find_class(self, module: str, name: str):
         if (module, name) in self.ALLOWED:
@@ -263,7 +264,7 @@ class VertexSurface:
         return self.geometry.raycaster
 
     @classmethod
-    def build(cls, vertices: np.ndarray, floor_mask: np.ndarray, spacing_m: float = 0.5,
+    def build(cls, vertices: np.ndarray, floor_mask: np.ndarray, spacing_m: float = 0.75,
               head_height_m: float = HEAD_HEIGHT_M, knn: int = 20) -> "VertexSurface":
         vertices = np.asarray(vertices, dtype=np.float64)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vertices))

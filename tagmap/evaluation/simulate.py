@@ -119,18 +119,19 @@ def scene_instances(scene: MMDet3DScene) -> list[SceneInstance]:
     return out
 
 
-def simulate_views(prefix: str | os.PathLike, out_dir: str | os.PathLike, spacing_m: float = 1.0,
+def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os.PathLike, spacing_m: float = 1.0,
                    n_yaws: int = 8, pitch_deg: float = -20.0, scale: float = 0.25,
                    include_real_images: bool = True, write_mesh: bool = True, progress: bool = True) -> Path:
     """Write a scene folder of simulated views through an mmdet3d scene (see the module doc).
 
+    ``prefix``: the mmdet3d prefix, or an already read scene (its surface is reused).
     ``spacing_m``: grid step of the standing points; ``scale``: image size relative to the
     dataset's colour camera (ScanNet 1296x968 -> 324x242 at 0.25). The folder is built in a
     temporary sibling and renamed into place, so a crash leaves no half-written scene.
     """
     from tqdm import tqdm
 
-    scene = read_mmdet3d(prefix)
+    scene = prefix if isinstance(prefix, MMDet3DScene) else read_mmdet3d(prefix)
     if n_yaws < 1 or not spacing_m > 0 or not 0 < scale <= 1:
         raise InputError("simulate-views: --yaws must be >= 1, --spacing > 0 and --scale in (0, 1]")
     base = scene.intrinsics or Intrinsics(1169.6, 1167.1, 646.3, 489.9, 1296, 968)
