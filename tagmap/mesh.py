@@ -49,6 +49,7 @@ def tsdf_mesh(
     block_count: int = 20000,
     trunc_voxel_multiplier: float = 4.0,
     with_color: bool = True,
+    weight_threshold: float = 0.5,
     progress: bool = True,
 ):
     """Fuse the depth images of ``frames`` (those with a pose) into a TSDF and extract a legacy mesh."""
@@ -65,14 +66,18 @@ def tsdf_mesh(
     used = [f for f in frames if f.depth_path is not None and f.frame_id in poses and f.frame_id in intrinsics]
     if not used:
         raise TagmapError("TSDF fusion needs frames with depth images and poses; none has both")
+    n_fused = 0
     for f in tqdm(used, desc="mesh: TSDF fusion", unit="frame", disable=not progress, leave=False):
         depth_np = load_depth_m(f.depth_path, depth_scale, depth_max_m)
         h, w = depth_np.shape
         k = intrinsics[f.frame_id].scaled(w, h)
         K = _o3d_intrinsic(k)
         extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(poses[f.frame_id], dtype=np.float64)))
+        if not np.any(depth_np > 0):
+            continue  # nothing within the cap: open3d would abort ("no block is touched")
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_np)))
         coords = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
+        n_fused += 1
         if with_color:
             with Image.open(f.image_path) as im:
                 rgb = np.asarray(im.convert("RGB").resize((w, h), Image.BILINEAR), dtype=np.float32) / 255.0
@@ -80,7 +85,11 @@ def tsdf_mesh(
             vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
         else:
             vbg.integrate(coords, depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
-    return vbg.extract_triangle_mesh().to_legacy()
+    if n_fused == 0:
+        return o3d.geometry.TriangleMesh()  # build_mesh turns this into a clear error
+    # open3d's default weight threshold (3; the test is weight > threshold) drops surfaces seen by 3 frames or fewer: far too
+    # strict for a sparse set of views (10 frames of 7-Scenes lost ~60 % of the surface).
+    return vbg.extract_triangle_mesh(weight_threshold=float(weight_threshold)).to_legacy()
 
 
 def poisson_mesh(
