@@ -280,6 +280,12 @@ def test_tag_list_and_thresholds_from_files_override_the_config(ram_reference, s
     with pytest.raises(InputError, match="short.txt: 10 tags"):
         RamTagger(checkpoint=ram_reference / "tiny_ram.pth", model_config=ram_reference / "tiny_ram_config.json",
                   tag_list=tmp_path / "short.txt")
+    # Fewer thresholds than tags: the rest take upstream's default 0.68.
+    (tmp_path / "thr60.txt").write_text("\n".join(thresholds[:60]), encoding="utf-8")
+    partial = RamTagger(checkpoint=ram_reference / "tiny_ram.pth", model_config=ram_reference / "tiny_ram_config.json",
+                        thresholds=tmp_path / "thr60.txt")
+    np.testing.assert_array_equal(partial.thresholds.numpy()[60:], np.float32(0.68))
+    np.testing.assert_array_equal(partial.thresholds.numpy()[:60], ref["thresholds"][:60])
     (tmp_path / "bad_thr.txt").write_text("0.65\nabc\n", encoding="utf-8")
     with pytest.raises(InputError, match=r"bad_thr.txt:2: 'abc' is not a number"):
         RamTagger(checkpoint=ram_reference / "tiny_ram.pth", model_config=ram_reference / "tiny_ram_config.json",

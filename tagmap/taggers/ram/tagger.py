@@ -15,7 +15,7 @@ from __future__ import annotations
 import logging
 import sys
 from pathlib import Path
-from typing import Any, ClassVar, Sequence
+from typing import ClassVar, Sequence
 
 import numpy as np
 import torch
@@ -105,7 +105,6 @@ class _RamTaggerBase(Tagger):
     ) -> None:
         super().__init__(device=device or "cpu")
         batch_size = 8 if batch_size is None else int(batch_size)
-        model_label = "RAM++" if self.plus else "RAM"
         if checkpoint is None:
             raise InputError(
                 f"the {self.name} tagger needs --checkpoint PTH ({'ram_plus_swin_large_14m.pth' if self.plus else 'ram_swin_large_14m.pth'})"
@@ -117,52 +116,7 @@ class _RamTaggerBase(Tagger):
         self.checkpoint_path = str(checkpoint)
         self.model_config_path = str(model_config) if model_config is not None else None
 
-        config: dict[str, Any] = {}
-        tags: list[str] | None = read_tag_list(tag_list) if tag_list is not None else None
-        values: list[float] | None = read_thresholds(thresholds) if thresholds is not None else None
-        if model_config is not None:
-            architecture, config = RamArchitecture.from_config_json(model_config)
-            if architecture.plus != self.plus:
-                other = "ram_plus" if architecture.plus else "ram"
-                raise InputError(
-                    f"{model_config}: is a {'RAM++' if architecture.plus else 'RAM'} config but the {self.name} "
-                    f"tagger was chosen; use --tagger {other}"
-                )
-            if tags is None and config.get("tags") is not None:
-                tags = [str(t) for t in config["tags"]]
-            if values is None and config.get("thresholds") is not None:
-                values = [float(v) for v in config["thresholds"]]
-            if tags is None:
-                raise InputError(f"{model_config}: has no 'tags'; pass --tag-list TXT")
-            if len(tags) != architecture.num_tags:
-                raise InputError(
-                    f"{tag_list or model_config}: {len(tags)} tags but the config's model has "
-                    f"{architecture.num_tags}; pass the tag list that belongs to the checkpoint"
-                )
-        else:
-            if tags is None or values is None:
-                raise InputError(
-                    f"the full-size {model_label} model needs --tag-list ram_tag_list.txt and --thresholds "
-                    "ram_tag_list_threshold.txt (the files distributed with the checkpoint), or --model-config JSON"
-                )
-            architecture = RamArchitecture.full_size(num_tags=len(tags), plus=self.plus)
-        if values is None:
-            values = []
-        if len(values) > len(tags):
-            raise InputError(
-                f"{thresholds or model_config}: {len(values)} thresholds for {len(tags)} tags; "
-                "pass the thresholds file that belongs to the tag list"
-            )
-        # Upstream starts every tag at 0.68 and overwrites line by line from the threshold file.
-        threshold_values = values + [DEFAULT_THRESHOLD] * (len(tags) - len(values))
-        if len(values) < len(tags):
-            LOG.warning(
-                "%s: %d thresholds for %d tags; the rest use %.2f as upstream does",
-                thresholds or model_config,
-                len(values),
-                len(tags),
-                DEFAULT_THRESHOLD,
-            )
+        architecture, tags, threshold_values = self._architecture_and_vocabulary(model_config, tag_list, thresholds)
         self.architecture = architecture
         self.tags = tags
         self.thresholds = torch.tensor(threshold_values, dtype=torch.float32)
@@ -179,6 +133,61 @@ class _RamTaggerBase(Tagger):
         model, self.load_report = build_and_load(architecture, state_dict, checkpoint)
         del state_dict
         self.model: RamModel = model.to(self.device)
+
+    @classmethod
+    def _architecture_and_vocabulary(
+        cls, model_config: str | Path | None, tag_list: str | Path | None, thresholds: str | Path | None
+    ) -> tuple[RamArchitecture, list[str], list[float]]:
+        """The sizes to build, the tag names and one threshold per tag.
+
+        With a model config: its sizes, and its tags / thresholds unless files are given. Without:
+        the official full size, with the tag list and thresholds files both required.
+        """
+        tags: list[str] | None = read_tag_list(tag_list) if tag_list is not None else None
+        values: list[float] | None = read_thresholds(thresholds) if thresholds is not None else None
+        if model_config is not None:
+            architecture, config = RamArchitecture.from_config_json(model_config)
+            if architecture.plus != cls.plus:
+                other = "ram_plus" if architecture.plus else "ram"
+                raise InputError(
+                    f"{model_config}: is a {'RAM++' if architecture.plus else 'RAM'} config but the {cls.name} "
+                    f"tagger was chosen; use --tagger {other}"
+                )
+            if tags is None and config.get("tags") is not None:
+                tags = [str(t) for t in config["tags"]]
+            if values is None and config.get("thresholds") is not None:
+                values = [float(v) for v in config["thresholds"]]
+            if tags is None:
+                raise InputError(f"{model_config}: has no 'tags'; pass --tag-list TXT")
+            if len(tags) != architecture.num_tags:
+                raise InputError(
+                    f"{tag_list or model_config}: {len(tags)} tags but the config's model has "
+                    f"{architecture.num_tags}; pass the tag list that belongs to the checkpoint"
+                )
+        else:
+            if tags is None or values is None:
+                raise InputError(
+                    f"the full-size {'RAM++' if cls.plus else 'RAM'} model needs --tag-list ram_tag_list.txt and "
+                    "--thresholds ram_tag_list_threshold.txt (the files distributed with the checkpoint), "
+                    "or --model-config JSON"
+                )
+            architecture = RamArchitecture.full_size(num_tags=len(tags), plus=cls.plus)
+        values = values or []
+        if len(values) > len(tags):
+            raise InputError(
+                f"{thresholds or model_config}: {len(values)} thresholds for {len(tags)} tags; "
+                "pass the thresholds file that belongs to the tag list"
+            )
+        if len(values) < len(tags):
+            # Upstream starts every tag at 0.68 and overwrites line by line from the threshold file.
+            LOG.warning(
+                "%s: %d thresholds for %d tags; the rest use %.2f as upstream does",
+                thresholds or model_config,
+                len(values),
+                len(tags),
+                DEFAULT_THRESHOLD,
+            )
+        return architecture, tags, values + [DEFAULT_THRESHOLD] * (len(tags) - len(values))
 
     @property
     def vocabulary(self) -> list[str]:
