@@ -1,0 +1,97 @@
+"""The whole evaluation on a small procedural apartment with noise-free label tags: map built
+without Luigi, `tagmap evaluate` through the CLI, report files, and answers that must change when
+the proposals are wrong."""
+
+from __future__ import annotations
+
+import json
+
+import pyarrow as pa
+import pytest
+
+from tagmap.cli import main
+from tagmap.scenes.scene_folder import read_scene_folder
+
+
+@pytest.fixture(scope="module")
+def scene_and_map(tmp_path_factory):
+    from tagmap.evaluation.mapping import build_map
+    from tagmap.scenes.procedural import generate_scene
+
+    root = tmp_path_factory.mktemp("e2e")
+    scene = generate_scene(root / "scene", seed=3, n_rooms=2, n_frames=20, width=160, height=120, progress=False)
+    map_dir = root / "map"
+    tm, proposals = build_map(scene, map_dir)
+    return scene, map_dir, tm, proposals
+
+
+def test_evaluate_cli_writes_report_json_markdown_and_plot(scene_and_map, tmp_path):
+    scene, map_dir, tm, proposals = scene_and_map
+    assert (map_dir / "proposals.parquet").is_file() and proposals.num_rows > 0
+    rc = main(["evaluate", str(map_dir), "--gt", str(scene), "--kind", "objects", "--out", str(tmp_path / "rep")])
+    assert rc == 0
+    report = json.loads((tmp_path / "rep" / "report.json").read_text())
+    assert set(report["precision"]) == {"0.1", "0.5", "1.0", "2.0"} == set(report["recall"])
+    for metric in ("precision", "recall"):
+        for entry in report[metric].values():
+            assert set(entry) == {"mean", "per_class"}
+    assert report["skipped_proposals"] >= 0 and report["skipped_labels"] >= 0
+    # noise-free tags: every labelled class was tagged, so recall has an entry per class
+    classes = {i.class_name for i in read_scene_folder(scene).instances if i.kind == "object"}
+    assert set(report["recall"]["1.0"]["per_class"]) == classes
+    # precision and recall grow with the threshold
+    for metric in ("precision", "recall"):
+        means = [report[metric][t]["mean"] for t in ("0.1", "0.5", "1.0", "2.0")]
+        assert means == sorted(means)
+    assert report["recall"]["2.0"]["mean"] >= 0.8
+    assert report["precision"]["2.0"]["mean"] >= 0.7
+    md = (tmp_path / "rep" / "report.md").read_text()
+    assert "| Object Precision-Recall | P@0.1 m |" in md and "Tag Map, paper (RAM, Matterport3D)" in md
+    assert (tmp_path / "rep" / "precision_recall.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_regions_are_evaluated_from_room_labels(scene_and_map, tmp_path):
+    scene, map_dir, _, _ = scene_and_map
+    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--kind", "regions", "--out", str(tmp_path / "r")]) == 0
+    report = json.loads((tmp_path / "r" / "report.json").read_text())
+    assert set(report["precision"]) == {"0.5", "1.0", "2.0", "3.0"}
+    assert report["counts"]["instances"] == 2  # two rooms
+    assert report["precision"]["3.0"]["mean"] >= 0.5
+
+
+def _shifted(proposals: pa.Table, dx: float) -> pa.Table:
+    cols = {name: proposals.column(name) for name in proposals.column_names}
+    for c in ("xmin", "xmax"):
+        cols[c] = pa.array(proposals.column(c).to_numpy() + dx)
+    return pa.table(cols)
+
+
+def test_wrong_proposals_score_worse(scene_and_map):
+    from tagmap.evaluation.ground_truth import load_ground_truth
+    from tagmap.evaluation.metrics import precision_recall
+    from tagmap.evaluation.scene_eval import evaluate_scene
+
+    scene, _, _, proposals = scene_and_map
+    gt = load_ground_truth(scene)
+    good = precision_recall(evaluate_scene(gt, proposals, "objects").per_class, [1.0])
+    # the same boxes with their tags rotated among proposals: right places, wrong classes
+    tags = proposals.column("tag").to_pylist()
+    uniq = sorted(set(tags))
+    rot = {t: uniq[(i + 1) % len(uniq)] for i, t in enumerate(uniq)}
+    swapped = proposals.set_column(proposals.column_names.index("tag"), "tag", pa.array([rot[t] for t in tags]))
+    bad = precision_recall(evaluate_scene(gt, swapped, "objects").per_class, [1.0])
+    assert bad["precision"]["1.0"]["mean"] < good["precision"]["1.0"]["mean"] - 0.2
+    # boxes moved 100 m away get no grid node: all skipped, and every instance misses
+    far = evaluate_scene(gt, _shifted(proposals, 100.0), "objects")
+    pr = precision_recall(far.per_class, [2.0])
+    assert pr["counts"]["skipped_proposals"] == pr["counts"]["proposals"] > 0
+    assert pr["precision"]["2.0"]["mean"] is None and pr["recall"]["2.0"]["mean"] == 0.0
+
+
+def test_user_errors_exit_2(scene_and_map, shared_data, tmp_path, capsys):
+    _, map_dir, _, _ = scene_and_map
+    prefix = shared_data / "scannet_scene0000_00_mmdet3d" / "instance_data" / "scene0000_00"
+    assert main(["evaluate", str(map_dir), "--gt", str(prefix), "--kind", "regions"]) == 2
+    assert "has no region labels" in capsys.readouterr().err
+    assert main(["evaluate", str(map_dir), "--gt", str(tmp_path / "missing")]) == 2
+    assert main(["evaluate", str(tmp_path / "no_map"), "--gt", str(prefix)]) == 2
