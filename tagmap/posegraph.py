@@ -1,0 +1,309 @@
+"""The pose graph: where a camera has been is free space, so paths between camera centres are
+walkable. Distances between places (points or boxes) run over this graph (paper, section 3.3).
+
+Nodes are the kept viewpoints' camera centres; an edge joins two nodes within ``radius_m`` whose
+straight segment does not cross the scene mesh (when one is given), weighted by its length.
+A distance query enters and leaves the graph at the nearest node that the place (the query point,
+or the point of a box nearest to the node) sees along a free line:
+total = leg + shortest path + leg. Unreachable places (disconnected components, or no node in a
+free line) give ``inf``.
+
+Collision tests are batched ray casts against an open3d ``RaycastingScene``.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+import pyarrow as pa
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, dijkstra
+from scipy.spatial import cKDTree
+
+from tagmap import artifacts
+from tagmap.errors import InputError
+from tagmap.viewpoints import ViewpointTable
+
+# Hits closer than this to either end of a segment do not block it (a box face or a camera may
+# sit on a surface).
+DEFAULT_FREE_LINE_TOLERANCE_M = 0.05
+
+
+def as_tensor_mesh(mesh: Any):
+    """An open3d tensor TriangleMesh from a tensor or legacy mesh (or a path); None if empty."""
+    if mesh is None:
+        return None
+    import open3d as o3d
+
+    if isinstance(mesh, (str, os.PathLike)):
+        path = Path(mesh)
+        if not path.exists():
+            raise InputError(f"{path}: mesh not found")
+        mesh = o3d.t.io.read_triangle_mesh(str(path))
+    if isinstance(mesh, o3d.geometry.TriangleMesh):
+        mesh = o3d.t.geometry.TriangleMesh.from_legacy(mesh)
+    if not isinstance(mesh, o3d.t.geometry.TriangleMesh):
+        raise TypeError(f"expected an open3d TriangleMesh, got {type(mesh).__name__}")
+    if "indices" not in mesh.triangle or mesh.triangle.indices.shape[0] == 0:
+        return None
+    # RaycastingScene wants float32 vertices and uint32 indices
+    vertices = mesh.vertex.positions.numpy().astype(np.float32)
+    triangles = mesh.triangle.indices.numpy().astype(np.uint32)
+    out = o3d.t.geometry.TriangleMesh()
+    out.vertex.positions = o3d.core.Tensor(vertices)
+    out.triangle.indices = o3d.core.Tensor(triangles)
+    return out
+
+
+class SegmentTester:
+    """Batched free-line tests of straight segments against a triangle mesh."""
+
+    def __init__(self, mesh: Any = None, tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M) -> None:
+        self.mesh = as_tensor_mesh(mesh)
+        self.tolerance_m = float(tolerance_m)
+        self._scene = None
+        if self.mesh is not None:
+            import open3d as o3d
+
+            self._scene = o3d.t.geometry.RaycastingScene()
+            self._scene.add_triangles(self.mesh)
+
+    def free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
+        """(k,) bool: True where the segment start->end crosses no triangle (within tolerance)."""
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+        out = np.ones(len(starts), dtype=bool)
+        if self._scene is None or len(starts) == 0:
+            return out
+        import open3d as o3d
+
+        d = ends - starts
+        length = np.linalg.norm(d, axis=1)
+        test = length > 2 * self.tolerance_m
+        if not test.any():
+            return out
+        u = d[test] / length[test, None]
+        origin = starts[test] + u * self.tolerance_m
+        span = length[test] - 2 * self.tolerance_m
+        rays = np.concatenate([origin, u], axis=1).astype(np.float32)
+        t_hit = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        out[np.flatnonzero(test)] = ~(t_hit < span)
+        return out
+
+
+@dataclass
+class GraphPath:
+    """One distance query's answer (JSON-friendly through ``to_dict``)."""
+
+    length_m: float
+    reachable: bool
+    entry_node: int | None = None
+    exit_node: int | None = None
+    entry_leg_m: float = math.nan
+    exit_leg_m: float = math.nan
+    graph_m: float = math.nan
+    nodes: list[int] = field(default_factory=list)
+    reason: str | None = None
+
+    def to_dict(self) -> dict:
+        def num(x: float) -> float | None:
+            return None if (x is None or not math.isfinite(x)) else float(x)
+
+        return {
+            "length_m": num(self.length_m), "reachable": self.reachable, "entry_node": self.entry_node,
+            "exit_node": self.exit_node, "entry_leg_m": num(self.entry_leg_m), "exit_leg_m": num(self.exit_leg_m),
+            "graph_m": num(self.graph_m), "n_path_nodes": len(self.nodes), "reason": self.reason,
+        }
+
+
+def _place(p: Any) -> tuple[np.ndarray, np.ndarray]:
+    """A point (3 numbers) or a box (6 numbers: xmin, ymin, zmin, xmax, ymax, zmax) -> (lo, hi)."""
+    a = np.asarray(p, dtype=np.float64).reshape(-1)
+    if a.shape == (3,):
+        return a, a
+    if a.shape == (6,):
+        lo, hi = a[:3], a[3:]
+        if np.any(hi < lo):
+            raise ValueError(f"box {a.tolist()} has max < min")
+        return lo, hi
+    raise ValueError(f"a place is 3 numbers (point) or 6 (box), got {a.size}")
+
+
+class PoseGraph:
+    """Camera centres joined by collision-free edges; shortest paths between places."""
+
+    def __init__(
+        self, positions: np.ndarray, src: np.ndarray, dst: np.ndarray, length_m: np.ndarray,
+        node_ids: np.ndarray | None = None, viewpoint_ids: Sequence[str | None] | None = None,
+        mesh: Any = None, free_line_tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
+    ) -> None:
+        """``src``/``dst`` are row indices into ``positions`` (not node ids)."""
+        self.positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
+        n = len(self.positions)
+        self.node_ids = np.arange(n, dtype=np.int64) if node_ids is None else np.asarray(node_ids, dtype=np.int64)
+        self.viewpoint_ids = list(viewpoint_ids) if viewpoint_ids is not None else [None] * n
+        self.src = np.asarray(src, dtype=np.int64)
+        self.dst = np.asarray(dst, dtype=np.int64)
+        self.length_m = np.asarray(length_m, dtype=np.float64)
+        self.tester = SegmentTester(mesh, free_line_tolerance_m)
+        # zero-length edges would vanish in a sparse matrix: keep them with a tiny weight
+        w = np.maximum(self.length_m, 1e-12)
+        self.matrix = coo_matrix((np.r_[w, w], (np.r_[self.src, self.dst], np.r_[self.dst, self.src])), shape=(n, n)).tocsr()
+        self.n_components, self.component = connected_components(self.matrix, directed=False)
+        self._tree = cKDTree(self.positions) if n else None
+
+    # --- construction -------------------------------------------------------------------------------
+    @classmethod
+    def from_tables(cls, nodes: pa.Table, edges: pa.Table, mesh: Any = None, **kw) -> "PoseGraph":
+        nodes = artifacts.conform(nodes, "pose_graph_nodes")
+        edges = artifacts.conform(edges, "pose_graph_edges")
+        node_ids = nodes.column("node_id").to_numpy().astype(np.int64)
+        if len(np.unique(node_ids)) != len(node_ids):
+            raise InputError("pose_graph_nodes.parquet: node_id values are not unique; rebuild the pose graph")
+        positions = np.column_stack([nodes.column(c).to_numpy() for c in ("x", "y", "z")]) if len(node_ids) else np.zeros((0, 3))
+        order = np.argsort(node_ids)
+        src_id = edges.column("src").to_numpy().astype(np.int64)
+        dst_id = edges.column("dst").to_numpy().astype(np.int64)
+        pos_s = np.searchsorted(node_ids[order], src_id)
+        pos_d = np.searchsorted(node_ids[order], dst_id)
+        ok = (pos_s < len(order)) & (pos_d < len(order))
+        ok[ok] &= (node_ids[order][pos_s[ok]] == src_id[ok]) & (node_ids[order][pos_d[ok]] == dst_id[ok])
+        if not ok.all():
+            bad = int(np.flatnonzero(~ok)[0])
+            raise InputError(
+                f"pose_graph_edges.parquet: edge {bad} ({src_id[bad]} -> {dst_id[bad]}) names a node that "
+                "pose_graph_nodes.parquet lacks; rebuild the pose graph"
+            )
+        return cls(
+            positions, order[pos_s], order[pos_d], edges.column("length_m").to_numpy(), node_ids,
+            nodes.column("viewpoint_id").to_pylist(), mesh=mesh, **kw,
+        )
+
+    @classmethod
+    def load(cls, map_dir: str | os.PathLike, **kw) -> "PoseGraph | None":
+        """The map directory's pose graph (None when it has none), with ``mesh.ply`` if present."""
+        d = Path(map_dir)
+        tables = artifacts.read_pose_graph(d)
+        if tables is None:
+            return None
+        mesh_path = d / artifacts.MESH_FILE
+        mesh = mesh_path if mesh_path.exists() else None
+        return cls.from_tables(*tables, mesh=mesh, **kw)
+
+    def to_tables(self) -> tuple[pa.Table, pa.Table]:
+        nodes = pa.table({
+            "node_id": pa.array(self.node_ids.astype(np.int32)),
+            "viewpoint_id": pa.array(self.viewpoint_ids, pa.string()),
+            "x": pa.array(self.positions[:, 0]), "y": pa.array(self.positions[:, 1]), "z": pa.array(self.positions[:, 2]),
+        })
+        edges = pa.table({
+            "src": pa.array(self.node_ids[self.src].astype(np.int32)),
+            "dst": pa.array(self.node_ids[self.dst].astype(np.int32)),
+            "length_m": pa.array(self.length_m),
+        })
+        return artifacts.conform(nodes, "pose_graph_nodes"), artifacts.conform(edges, "pose_graph_edges")
+
+    # --- queries ---------------------------------------------------------------------------------------
+    @property
+    def n_nodes(self) -> int:
+        return len(self.positions)
+
+    @property
+    def n_edges(self) -> int:
+        return len(self.src)
+
+    @property
+    def has_mesh(self) -> bool:
+        return self.tester.mesh is not None
+
+    def entry(self, place: Any, chunk: int = 512) -> tuple[int | None, float]:
+        """The nearest node (row) with a free line to ``place`` and the leg length (None, inf if none).
+
+        For a box, the leg starts at the box point nearest to the node (0 inside the box).
+        """
+        lo, hi = _place(place)
+        if self.n_nodes == 0:
+            return None, math.inf
+        nearest = np.clip(self.positions, lo, hi)
+        legs = np.linalg.norm(self.positions - nearest, axis=1)
+        order = np.lexsort((np.arange(self.n_nodes), legs))
+        for a in range(0, len(order), chunk):
+            rows = order[a:a + chunk]
+            free = self.tester.free(nearest[rows], self.positions[rows])
+            if free.any():
+                r = int(rows[np.argmax(free)])
+                return r, float(legs[r])
+        return None, math.inf
+
+    def path(self, place_a: Any, place_b: Any) -> GraphPath:
+        """Shortest walk from ``place_a`` to ``place_b`` (points or boxes) over the graph."""
+        ea, la = self.entry(place_a)
+        eb, lb = self.entry(place_b)
+        if ea is None or eb is None:
+            which = "first" if ea is None else "second"
+            return GraphPath(math.inf, False, ea, eb, la, lb, reason=f"no pose-graph node has a free line to the {which} place")
+        if self.component[ea] != self.component[eb]:
+            return GraphPath(math.inf, False, ea, eb, la, lb,
+                             reason="the places enter different, unconnected parts of the pose graph")
+        dist, pred = dijkstra(self.matrix, directed=False, indices=ea, return_predecessors=True)
+        g = float(dist[eb])
+        nodes = [eb]
+        while nodes[-1] != ea:
+            nodes.append(int(pred[nodes[-1]]))
+        nodes.reverse()
+        return GraphPath(la + g + lb, True, ea, eb, la, lb, g, [int(self.node_ids[r]) for r in nodes])
+
+    def path_length(self, point_a: Any, point_b: Any) -> float:
+        """Path length in metres between two points (inf when unreachable)."""
+        return self.path(point_a, point_b).length_m
+
+    def point_box_length(self, point: Any, box: Any) -> float:
+        return self.path(point, box).length_m
+
+    def box_box_length(self, box_a: Any, box_b: Any) -> float:
+        return self.path(box_a, box_b).length_m
+
+    def info(self) -> dict:
+        sizes = np.bincount(self.component) if self.n_nodes else np.zeros(0, dtype=np.int64)
+        return {
+            "n_nodes": self.n_nodes, "n_edges": self.n_edges, "n_components": int(self.n_components),
+            "component_sizes": sorted((int(x) for x in sizes), reverse=True), "has_mesh": self.has_mesh,
+        }
+
+
+def build_pose_graph(
+    viewpoints: ViewpointTable, mesh: Any = None, radius_m: float = 2.0,
+    free_line_tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
+) -> tuple[pa.Table, pa.Table, dict]:
+    """Nodes at kept viewpoints' camera centres; edges between nodes within ``radius_m`` whose
+    straight segment is free of the mesh (batched ray casts), weighted by length.
+
+    Returns (nodes, edges, info) with info = n_nodes, n_edges, n_components, component_sizes.
+    """
+    if not (radius_m > 0):
+        raise InputError(f"pose graph radius must be > 0 m (got {radius_m})")
+    rows = np.flatnonzero(viewpoints.kept)
+    positions = viewpoints.T_world_cam[rows, :3, 3]
+    n = len(rows)
+    if n:
+        pairs = cKDTree(positions).query_pairs(radius_m, output_type="ndarray").astype(np.int64)
+    else:
+        pairs = np.zeros((0, 2), dtype=np.int64)
+    pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
+    tester = SegmentTester(mesh, free_line_tolerance_m)
+    free = tester.free(positions[pairs[:, 0]], positions[pairs[:, 1]]) if len(pairs) else np.zeros(0, bool)
+    pairs = pairs[free]
+    lengths = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1) if len(pairs) else np.zeros(0)
+    graph = PoseGraph(positions, pairs[:, 0], pairs[:, 1], lengths,
+                      viewpoint_ids=[str(v) for v in viewpoints.viewpoint_id[rows]])
+    nodes, edges = graph.to_tables()
+    info = graph.info()
+    info["has_mesh"] = tester.mesh is not None
+    info["radius_m"] = float(radius_m)
+    info["n_blocked_pairs"] = int((~free).sum())
+    return nodes, edges, info
