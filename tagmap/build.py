@@ -452,13 +452,22 @@ def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, n
     return s, R, t
 
 
+def similarity_pose(T_world_cam: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """A camera-to-world pose moved by the similarity x -> s R x + t (stays rigid)."""
+    out = np.eye(4)
+    out[:3, :3] = R @ T_world_cam[:3, :3]
+    out[:3, 3] = s * R @ T_world_cam[:3, 3] + t
+    return out
+
+
 def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[[str], None] = print) -> dict:
     """Stage 2: camera poses. Given poses skip SfM (and say so); else pycolmap SfM.
 
     ``params["poses"]``: ``auto`` uses given poses when every frame has one, else SfM; ``sfm``
     ignores given poses; ``sfm-aligned`` runs SfM and then moves the metric SfM result rigidly
-    onto the given poses (rotation + translation fitted to the camera centres, the SfM scale is
-    kept and the residual scale reported), so a map from SfM is comparable with ground truth.
+    onto the given poses (a similarity fitted to the camera centres; the residual scale, i.e. the
+    error of SfM's own metric scale, and the centre error are recorded), so a map from SfM is in
+    the ground-truth frame and comparable with it.
     Writes ``poses.parquet`` (viewpoints without depth statistics), ``poses.json`` and, when SfM
     ran, the COLMAP model under ``sparse/``.
     """
@@ -503,16 +512,19 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
                 raise InputError(f"{frames.scene_dir}: --poses sfm-aligned needs given poses for at least 3 registered frames")
             src = np.stack([poses[f][:3, 3] for f in common])
             dst = np.stack([given[f][:3, 3] for f in common])
-            s, R, _t = umeyama_sim3(src, dst)
-            # rigid part only: SfM's metric scale (fitted to depth or --scale) stays as it is
-            A = np.eye(4)
-            A[:3, :3] = R
-            A[:3, 3] = dst.mean(0) - R @ src.mean(0)
-            poses = {fid: A @ T for fid, T in poses.items()}
+            s, R, t = umeyama_sim3(src, dst)
+            poses = {fid: similarity_pose(T, s, R, t) for fid, T in poses.items()}
             err = np.linalg.norm(np.stack([poses[f][:3, 3] for f in common]) - dst, axis=1)
+            S = np.eye(4)
+            S[:3, :3], S[:3, 3] = s * R, t
             record.update(aligned_to_given=True, alignment_residual_scale=s,
                           alignment_median_centre_error_m=float(np.median(err)),
-                          points_transform=A.reshape(16).tolist())
+                          scale=float(result.scale) * s,
+                          scale_source=f"{result.scale_source}, then a similarity fit to the given poses "
+                                       f"(residual scale {s:.4f})",
+                          points_transform=S.reshape(16).tolist())
+            log(f"SfM aligned to the given poses: residual scale {s:.4f}, "
+                f"median camera-centre error {np.median(err) * 100:.1f} cm")
         final_dir = params.get("final_dir")
         image_paths = {fid: _moved(p, out_stage, final_dir) for fid, p in result.image_paths.items()}
         vt = _viewpoints_from_poses(frames, poses, dict(result.intrinsics), image_paths)

@@ -60,7 +60,7 @@ class StageOptions(luigi.Task):
 
     # 2 poses
     poses = luigi.ChoiceParameter(default="auto", choices=list(build.POSE_MODES),
-                                  description="auto: given poses when present, else SfM; sfm: ignore given poses; sfm-aligned: SfM, then moved rigidly onto the given poses")
+                                  description="auto: given poses when present, else SfM; sfm: ignore given poses; sfm-aligned: SfM, then a similarity fit onto the given poses")
     sfm_matching = luigi.Parameter(default="auto", description="SfM matching: auto, sequential, exhaustive")
     sfm_camera_mode = luigi.Parameter(default="auto", description="SfM cameras: auto, single, per_image")
     sfm_max_image_size = luigi.IntParameter(default=1024, description="SfM works on images downscaled to this longest side")
