@@ -124,8 +124,8 @@ class WindowAttention(nn.Module):
 
     def compute_buffers(self) -> None:
         """Fill ``relative_position_index`` from the window size (on the parameters' device)."""
-        device = self.relative_position_bias_table.device
-        self.relative_position_index = relative_position_index(self.window_size, device=device)
+        device = self.relative_position_bias_table.device  # computed on CPU (cheap, also for meta models)
+        self.relative_position_index = relative_position_index(self.window_size).to(device)
 
     def forward(self, x: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """x: (B*nW, N, C); mask: (nW, N, N) additive or None."""
@@ -176,8 +176,8 @@ class SwinBlock(nn.Module):
         self.attn.compute_buffers()
         if self.shift_size > 0:
             device = self.attn.relative_position_bias_table.device
-            self.attn_mask = shift_attention_mask(
-                self.resolution, self.resolution, self.window_size, self.shift_size, device=device
+            self.attn_mask = shift_attention_mask(self.resolution, self.resolution, self.window_size, self.shift_size).to(
+                device
             )
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
