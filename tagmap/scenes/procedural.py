@@ -485,6 +485,11 @@ def _to_world(local: Box, origin_xy: np.ndarray, inward: np.ndarray, z_base: flo
             float(c[:, 0].max()), float(c[:, 1].max()), z_base + local[5])
 
 
+def _union(boxes: Sequence[Box]) -> Box:
+    b = np.asarray(boxes, dtype=np.float64)
+    return tuple(float(x) for x in (*b[:, :3].min(axis=0), *b[:, 3:].max(axis=0)))  # type: ignore[return-value]
+
+
 def _boxes_overlap(a: Box, b: Box, margin: float = 0.0) -> bool:
     return all(a[i] < b[i + 3] + margin and b[i] < a[i + 3] + margin for i in range(3))
 
@@ -604,7 +609,11 @@ class _Placer:
         centre = np.array([(parent[0] + parent[3]) / 2, (parent[1] + parent[4]) / 2])
         back_offset = -(pd - d) / 2 + 0.03  # pushed towards the back (the wall)
         start = centre - along * w / 2 - inward * d / 2 + inward * back_offset
-        return [(_to_world(b, start, inward, parent[5]), role) for b, role in _parts(spec.shape, w, d, h)]
+        parts = [(_to_world(b, start, inward, parent[5]), role) for b, role in _parts(spec.shape, w, d, h)]
+        whole = _union([p for p, _ in parts])
+        if any(_boxes_overlap(whole, o, 0.0) for o in self.occupied if tuple(o) != tuple(parent)):
+            return None  # e.g. a lamp on a nightstand under a window
+        return parts
 
 
 # --- walk -------------------------------------------------------------------------------------
@@ -787,7 +796,9 @@ def generate_apartment(seed: int = 0, n_rooms: int = 4, room_classes: Sequence[s
                 child_parts = placer.place_on_top(child, item.box, inward)
                 if child_parts is None:
                     continue
-                furniture.append(_add_furniture(child, child_parts, next_id, room, materials, mesh, rng))
+                child_item = _add_furniture(child, child_parts, next_id, room, materials, mesh, rng)
+                furniture.append(child_item)
+                placer.occupied.append(child_item.box)
                 next_id += 1
             chair_sides = _chair_sides(spec.chairs, item.box)
             for side, offset in chair_sides:
