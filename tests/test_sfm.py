@@ -1,0 +1,182 @@
+"""SfM with metric scale: constructed cases for the maths, real image sets for pycolmap.
+
+Real-data runs stay small (<= 30 frames, <= 640 px) to keep CI time low; the figures they print
+(-s) are quoted in the closing notes.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from PIL import Image
+
+from tagmap.depth import viewpoint_depth_stats
+from tagmap.errors import InputError, TagmapError
+from tagmap.ingest import ingest_scene
+from tagmap.sfm import SfmResult, apply_sfm, robust_scale, run_sfm, sample_depth_at, similarity_align
+
+
+def _rotation(axis, angle) -> np.ndarray:
+    axis = np.asarray(axis, float) / np.linalg.norm(axis)
+    K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+    return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def centre_errors(result: SfmResult, gt_table) -> tuple[float, np.ndarray]:
+    """Similarity scale to ground truth and camera-centre errors (m) after that fit."""
+    ids = sorted(result.poses)
+    src = np.array([result.poses[i][:3, 3] for i in ids])
+    dst = np.array([gt_table.by_id(i).T_world_cam[:3, 3] for i in ids])
+    s, R, t = similarity_align(src, dst)
+    return s, np.linalg.norm(s * src @ R.T + t - dst, axis=1)
+
+
+# --- constructed cases ---------------------------------------------------------------------------
+
+
+def test_similarity_align_recovers_a_known_transform():
+    rng = np.random.default_rng(0)
+    src = rng.uniform(-1, 1, (20, 3))
+    R = _rotation([1, 2, 3], 0.7)
+    dst = 2.5 * src @ R.T + np.array([1.0, -2.0, 0.5])
+    s, R_est, t = similarity_align(src, dst)
+    assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1, -2, 0.5])
+    # a mirrored target still yields a proper rotation (det +1), never a reflection
+    s2, R2, _ = similarity_align(src, dst * np.array([1, 1, -1]))
+    assert np.linalg.det(R2) == pytest.approx(1.0)
+    with pytest.raises(ValueError):
+        similarity_align(src[:2], dst[:2])
+
+
+def test_robust_scale_rejects_outliers():
+    rng = np.random.default_rng(1)
+    z = rng.uniform(0.5, 3.0, 1000)
+    d = 0.2 * z * np.exp(rng.normal(0, 0.01, z.size))  # 1 % noise
+    bad = rng.random(z.size) < 0.3
+    d[bad] = rng.uniform(0.05, 5.0, bad.sum())  # 30 % gross outliers (wrong surface, edges)
+    d[:50] = 0.0  # invalid sensor depth is ignored
+    fit = robust_scale(d, z)
+    assert fit.scale == pytest.approx(0.2, rel=0.005)
+    assert fit.n_samples == 950 and fit.n_inliers < 0.85 * fit.n_samples
+    with pytest.raises(TagmapError, match="cannot fit a metric scale"):
+        robust_scale(d[:60], z[:60])
+
+
+def test_sample_depth_at_skips_depth_edges():
+    depth = np.full((20, 20), 2.0, np.float32)
+    depth[:, 10:] = 4.0  # a depth edge at column 10
+    depth[15, 15] = 0.0  # a hole
+    xy = np.array([[5.5, 5.5], [9.7, 5.0], [14.5, 5.5], [15.2, 15.9], [0.5, 0.5]])
+    out = sample_depth_at(depth, xy)
+    assert np.allclose(out, [2.0, 0.0, 4.0, 0.0, 0.0])  # edge, hole and image border are invalid
+
+
+def test_refuses_without_metric_source_before_any_work(tmp_path):
+    for i in range(3):
+        Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / f"{i}.png")
+    frames = ingest_scene(tmp_path, progress=False)
+    with pytest.raises(TagmapError, match="no metric scale; pass --scale"):
+        run_sfm(frames, tmp_path / "work", progress=False)
+    assert not (tmp_path / "work").exists()
+    with pytest.raises(InputError, match="--scale must be a positive"):
+        run_sfm(frames, tmp_path / "work", scale=-1.0, progress=False)
+
+
+def test_unmatchable_images_give_input_error(tmp_path):
+    rng = np.random.default_rng(2)
+    scene = tmp_path / "noise"
+    scene.mkdir()
+    for i in range(4):
+        Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(scene / f"{i}.png")
+    frames = ingest_scene(scene, progress=False)
+    with pytest.raises(InputError) as e:
+        run_sfm(frames, tmp_path / "work", scale=1.0, max_image_size=160, progress=False)
+    assert str(scene) in str(e.value) and "\n" not in str(e.value)
+
+
+# --- real data ---------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def sevenscenes_sfm(sevenscenes, tmp_path_factory):
+    """25 7-Scenes frames spread over the whole trajectory, images + depth + K, poses withheld."""
+    gt = ingest_scene(sevenscenes, stride=8, progress=False)
+    frames = ingest_scene(sevenscenes, stride=8, ignore_poses=True, progress=False)
+    work = tmp_path_factory.mktemp("sfm7")
+    result = run_sfm(frames, work, max_image_size=640, progress=False)
+    return gt, frames, result, work
+
+
+def test_sevenscenes_sfm_metric_from_depth(sevenscenes_sfm):
+    gt, frames, result, _ = sevenscenes_sfm
+    assert len(frames) == 25 and not frames.has_poses
+    assert result.n_registered >= 0.95 * len(frames)
+    assert result.scale_source == "depth_fit"
+    s_gt, err = centre_errors(result, gt)
+    print(f"\n7-Scenes SfM: {result.n_registered}/{len(frames)} registered, median centre error "
+          f"{100 * np.median(err):.1f} cm (max {100 * err.max():.1f}), fitted scale {result.scale:.4f}, "
+          f"similarity scale to GT {s_gt:.4f}, scale fit {result.scale_fit}")
+    assert np.median(err) <= 0.05
+    assert abs(s_gt - 1.0) <= 0.02  # the depth-fitted model is metric to within 2 %
+    assert result.scale_fit["n_inliers"] > 1000
+    reproj = [r["mean_error_px"] for r in result.reprojection.values()]
+    assert np.median(reproj) < 2.0
+    assert all(k.width == 640 and k.height == 480 for k in result.intrinsics.values())
+
+
+def test_sevenscenes_sfm_outputs_persist_and_agree(sevenscenes_sfm):
+    import pycolmap
+
+    gt, frames, result, work = sevenscenes_sfm
+    rec = pycolmap.Reconstruction()
+    rec.read(str(work / "sparse"))
+    assert rec.num_reg_images() == result.n_registered
+    for im in rec.images.values():
+        fid = im.name.split("/")[-1].split(".color")[0]
+        assert np.allclose(im.projection_center(), result.poses[fid][:3, 3], atol=1e-9)  # written model is metric
+    result.save(work / "result")
+    back = SfmResult.load(work / "result")
+    assert back.scale == result.scale and set(back.poses) == set(result.poses)
+    assert np.array_equal(back.points_xyz, result.points_xyz) and list(back.obs_frame) == list(result.obs_frame)
+    posed = apply_sfm(frames, result)
+    assert posed.has_poses and len(posed) == result.n_registered
+    # SfM-point depths agree with the sensor: both are metric
+    by_frame = result.points_by_frame()
+    no_depth = [type(f)(f.frame_id, f.image_path, None, None, f.T_world_cam, f.intrinsics) for f in posed]
+    from_points = viewpoint_depth_stats(no_depth, sfm_points=by_frame, progress=False)
+    from_sensor = viewpoint_depth_stats(posed, progress=False)
+    ratio = np.median([from_points[i].median / from_sensor[i].median for i in from_points])
+    assert from_points[posed[0].frame_id].source == "sfm_points" and 0.85 < ratio < 1.15
+
+
+def test_tum_office_images_only_with_scale(shared_data, tmp_path):
+    frames = ingest_scene(shared_data / "tum_fr3_office_superglue" / "rgb", progress=False)
+    result = run_sfm(frames, tmp_path, scale=2.0, max_image_size=640, progress=False)
+    print(f"\nTUM office: {result.n_registered}/{len(frames)} registered, cameras {result.options['camera_models']}")
+    assert result.n_registered >= 16 and result.scale_source == "given" and result.scale == 2.0
+    # unknown intrinsics -> SIMPLE_RADIAL estimated, undistorted to PINHOLE copies of the images
+    assert result.options["camera_models"] == ["SIMPLE_RADIAL"]
+    k = next(iter(result.intrinsics.values()))
+    assert 400 < k.fx < 700 and abs(k.fx - k.fy) < 1e-6
+    first = next(iter(result.image_paths.values()))
+    assert "undistorted" in first and Image.open(first).size == (k.width, k.height)
+
+
+def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
+    frames = ingest_scene(shared_data / "sacre_coeur_hloc" / "mapping", progress=False)
+    result = run_sfm(frames, tmp_path, assume_metric=True, max_image_size=640, progress=False)
+    print(f"\nSacre Coeur: {result.n_registered}/{len(frames)} registered, {len(result.points_xyz)} points")
+    assert result.n_registered >= 8 and result.scale_source == "metric_declared"
+    sizes = {(k.width, k.height, round(k.fx)) for k in result.intrinsics.values()}
+    assert len(sizes) > 1  # internet photos: one camera per image
+
+
+@pytest.mark.slow
+def test_sevenscenes_100_frames_sequential(sevenscenes, tmp_path):
+    gt = ingest_scene(sevenscenes, stride=2, progress=False)
+    frames = ingest_scene(sevenscenes, stride=2, ignore_poses=True, progress=False)
+    result = run_sfm(frames, tmp_path, matching="auto", progress=False)
+    s_gt, err = centre_errors(result, gt)
+    print(f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt {s_gt:.4f}")
+    assert result.options["matching"] == "sequential"
+    assert result.n_registered >= 95 and np.median(err) <= 0.05 and abs(s_gt - 1) <= 0.02
