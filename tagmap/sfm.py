@@ -328,6 +328,7 @@ def run_sfm(
     sequential_overlap: int = 10,
     max_num_features: int = 8192,
     refine_focal_length: bool | None = None,
+    colmap_log_level: int = 1,
 ) -> SfmResult:
     """Estimate camera poses (and intrinsics) of ``frames`` with pycolmap, in metres.
 
@@ -341,6 +342,8 @@ def run_sfm(
     use_known_intrinsics: when every frame has intrinsics, fix the camera model to PINHOLE with them.
     refine_focal_length: refine focal lengths in bundle adjustment (default: only when the
                     intrinsics are not known).
+    colmap_log_level: COLMAP's glog threshold while running (0 info, 1 warnings, 2 errors); the
+                    tqdm bars show progress, so the per-image INFO chatter is off by default.
     """
     import pycolmap
 
@@ -371,6 +374,20 @@ def run_sfm(
     for stale in (database, work / "database.db-wal", work / "database.db-shm"):
         stale.unlink(missing_ok=True)
     pycolmap.set_random_seed(int(seed))
+    previous_log_level = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(colmap_log_level)
+    try:
+        return _run(pycolmap, frames, work, image_root, names, frame_of_name, database, n, needed, matching,
+                    camera_mode, max_image_size, seed, scale, progress, use_known_intrinsics, num_threads,
+                    sequential_overlap, max_num_features, refine_focal_length)
+    finally:
+        pycolmap.logging.minloglevel = previous_log_level
+
+
+def _run(pycolmap, frames, work, image_root, names, frame_of_name, database, n, needed, matching, camera_mode,
+         max_image_size, seed, scale, progress, use_known_intrinsics, num_threads, sequential_overlap,
+         max_num_features, refine_focal_length) -> SfmResult:
+    """The body of ``run_sfm`` once inputs are checked (logging level set by the caller)."""
 
     bar = tqdm(total=4, desc="sfm", unit="stage", disable=not progress, leave=False)
     # 1. Features. Known, shared intrinsics become a fixed-model PINHOLE prior.
