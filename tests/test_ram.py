@@ -368,16 +368,25 @@ def test_cuda_float32_and_autocast(ram_reference, name):
 
 
 @pytest.mark.slow
-def test_full_size_swin_forward_shape():
-    """Swin-L 384 with random weights (slow on CPU): (B, 145, 1536) tokens, 4585 logits."""
+def test_full_size_checkpoint_round_trip(shared_data, tmp_path):
+    """Full-size RAM++ (Swin-L 384, 4585 tags) with random weights: saved as upstream lays out a
+    checkpoint, loaded through the tagger with the real tag files, same logits as the source model."""
     torch.manual_seed(0)
-    model = RamModel(RamArchitecture.full_size(num_tags=4585, plus=True)).eval()
-    model.compute_buffers()
+    source = RamModel(RamArchitecture.full_size(num_tags=4585, plus=True)).eval()
+    source.compute_buffers()
+    pixel_values = torch.randn(1, 3, 384, 384)
+    intermediates: dict[str, torch.Tensor] = {}
     with torch.inference_mode():
-        intermediates: dict[str, torch.Tensor] = {}
-        logits = model.forward_logits(torch.randn(1, 3, 384, 384), intermediates)
+        expected = source.forward_logits(pixel_values, intermediates)
     assert intermediates["swin_out_with_avg_token"].shape == (1, 145, 1536)
-    assert logits.shape == (1, 4585) and torch.isfinite(logits).all()
+    torch.save({"model": source.state_dict()}, tmp_path / "ram_plus_full.pth")
+    del source
+    vocabulary = shared_data / "ram-vocabulary"
+    tagger = RamPlusTagger(checkpoint=tmp_path / "ram_plus_full.pth", tag_list=vocabulary / "ram_tag_list.txt",
+                           thresholds=vocabulary / "ram_tag_list_threshold.txt")
+    assert len(tagger.load_report.consumed) == 367 and len(tagger.load_report.checked_buffers) == 35
+    logits = tagger.forward_logits(pixel_values)
+    assert logits.shape == (1, 4585) and torch.equal(logits, expected)
 
 
 # ---------------------------------------------------------------- end to end through `tagmap tag`
