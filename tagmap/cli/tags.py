@@ -1,0 +1,27 @@
+"""`tagmap tags MAP_DIR`: the map's tags with the number of viewpoints that saw each."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("tags", help="list the tags of a map with viewpoint counts", description=__doc__.splitlines()[0])
+    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
+    p.add_argument("--json", action="store_true", help="print a JSON object {tag: count}")
+    p.add_argument("--include-dropped", action="store_true", help="also count viewpoints that were filtered out")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tagmap import artifacts
+
+    tm = artifacts.load_map(args.map_dir)
+    counts = tm.tag_counts(kept_only=not args.include_dropped)
+    if args.json:
+        print(json.dumps(counts, indent=2))
+        return 0
+    for tag, n in counts.items():
+        print(f"{n:>7}  {tag}")
+    return 0
