@@ -331,3 +331,31 @@ def test_frame_table_rejects_foreign_json(tmp_path):
         read_frame_table(p)
     t = FrameTable(frames=[Frame("a", "/x/a.png")], source_format="image_folder")
     assert FrameTable.from_json(t.to_json()).frames[0].T_world_cam is None
+
+
+def test_colmap_non_pinhole_camera_is_undistorted(shared_data, tmp_path):
+    """A SIMPLE_RADIAL copy of the Maupertuis model: images undistorted to PINHOLE in the cache."""
+    import pycolmap
+
+    src = shared_data / "maupertuis_colmap_kapture"
+    scene = tmp_path / "radial"
+    (scene / "sparse").mkdir(parents=True)
+    (scene / "images").symlink_to(src / "images")
+    rec = pycolmap.Reconstruction()
+    rec.read_text(str(src / "sparse"))
+    cam = rec.cameras[1]
+    f, cx, cy = cam.params
+    radial = pycolmap.Camera.create_from_model_name(1, "SIMPLE_RADIAL", f, cam.width, cam.height)
+    radial.params = [f, cx, cy, 0.02]
+    rec.cameras[1] = radial
+    rec.write_binary(str(scene / "sparse"))
+    cache = tmp_path / "cache"
+    table = ingest_scene(scene, undistort_dir=cache, progress=False)
+    assert table.extra["undistorted_from"] == ["SIMPLE_RADIAL"]
+    assert len(table) == 4 and all(Path(fr.image_path).is_relative_to(cache) for fr in table)
+    k = table[0].intrinsics
+    assert Image.open(table[0].image_path).size == (k.width, k.height)
+    assert k.fx == pytest.approx(k.fy) and abs(k.fx - f) / f < 0.1  # PINHOLE, about the same focal length
+    given = ingest_scene(src, progress=False)
+    for a, b in zip(table, given):  # undistortion does not move the cameras
+        assert np.allclose(a.T_world_cam, b.T_world_cam, atol=1e-9)
