@@ -230,12 +230,12 @@ def test_sift_finds_many_features(scene):
 
     options = pycolmap.FeatureExtractionOptions()
     options.num_threads = 1
-    sift = pycolmap.Sift(options, device=pycolmap.Device.cpu)
+    extractor = pycolmap.FeatureExtractor.create(options, device=pycolmap.Device.cpu)
     counts = []
     for frame in (scene.frames[0], scene.frames[N_FRAMES // 2], scene.frames[-1]):
-        gray = np.asarray(Image.fromarray(load_image(frame)).convert("L"), dtype=np.float32) / 255.0
-        keypoints, _ = sift.extract(np.ascontiguousarray(gray))
-        counts.append(len(keypoints))
+        gray = np.asarray(Image.fromarray(load_image(frame)).convert("L"))
+        keypoints, _ = extractor.extract_from_uint8_array(np.ascontiguousarray(gray))
+        counts.append(len(np.asarray(keypoints)))
     assert min(counts) > 250, counts
 
 
@@ -407,8 +407,9 @@ def _register_fraction(scene_dir: Path, work: Path) -> float:
 
 
 def test_sfm_registers_a_short_walkthrough(tmp_path):
+    """Two rooms, 30 frames through the door: pycolmap registers at least 90 % (measured: all)."""
     out = tmp_path / "sfm_scene"
-    render_walkthrough(generate_apartment(seed=0, n_rooms=2), out, n_frames=20, width=320, height=240, progress=False)
+    render_walkthrough(generate_apartment(seed=0, n_rooms=2), out, n_frames=30, width=320, height=240, progress=False)
     assert _register_fraction(out, tmp_path) >= 0.9
 
 
