@@ -95,3 +95,35 @@ def test_user_errors_exit_2(scene_and_map, shared_data, tmp_path, capsys):
     assert "has no region labels" in capsys.readouterr().err
     assert main(["evaluate", str(map_dir), "--gt", str(tmp_path / "missing")]) == 2
     assert main(["evaluate", str(tmp_path / "no_map"), "--gt", str(prefix)]) == 2
+
+
+def test_memory_formulas_and_tag_map_bytes(scene_and_map, tmp_path):
+    from tagmap.evaluation.memory import compare_scenes, openmask3d_bytes, openscene_bytes, tag_map_memory_bytes
+
+    assert openscene_bytes(1000) == 1000 * 768 * 2
+    assert openmask3d_bytes(1000, 3) == 3 * (768 * 2 + 125)
+    scene, map_dir, tm, _ = scene_and_map
+    mem = tag_map_memory_bytes(tm)
+    assert mem > tm.n_pairs * 8  # at least the (row, confidence) pairs
+    rows = compare_scenes([scene], tmp_path / "mem", progress=False)
+    (row,) = rows
+    assert row.n_viewpoints == 20 and row.n_tags == len(tm)
+    assert row.openscene_bytes > 100 * row.tag_map_memory_bytes  # orders of magnitude apart
+    assert row.scene_volume_m3 > 1.0
+    assert {p.name for p in (tmp_path / "mem").iterdir()} >= {"memory.json", "memory.md", "memory.png", "maps"}
+
+
+def test_ablation_variants_change_the_map(scene_and_map, tmp_path):
+    from tagmap.evaluation.ablations import Variant, run_ablations
+    from tagmap.evaluation.mapping import MapOptions
+    from tagmap.localize import LocalizationParams
+
+    scene, _, _, _ = scene_and_map
+    variants = [Variant("full"), Variant("top-1", params=LocalizationParams(top_k=1)),
+                Variant("noisy", MapOptions(crop_ensemble=False, false_positive_rate=0.3, seed=1))]
+    res = run_ablations([scene], variants, tmp_path / "abl", progress=False)
+    objs = {name: v["objects"] for name, v in res["variants"].items()}
+    # many false-positive tags: proposals for classes whose instances are elsewhere
+    assert objs["noisy"]["counts"]["proposals"] > objs["full"]["counts"]["proposals"]
+    assert objs["noisy"]["precision"]["1.0"]["mean"] < objs["full"]["precision"]["1.0"]["mean"]
+    assert "| top-1 |" in (tmp_path / "abl" / "ablations.md").read_text()

@@ -73,7 +73,7 @@ def scannet_density(vertices: np.ndarray) -> float:
     return len(vertices) / occupied_voxels(vertices, DENSITY_VOXEL_M)
 
 
-def mesh_surface_points(mesh_path: str | Path, samples_per_m2: float = 2500.0) -> np.ndarray:
+def mesh_surface_points(mesh_path: str | Path, samples_per_m2: float = 1600.0) -> np.ndarray:
     """Dense uniform samples of a mesh's surface (for voxel counts)."""
     import open3d as o3d
 
