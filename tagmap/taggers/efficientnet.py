@@ -104,6 +104,39 @@ def view_boxes(width: int, height: int, grid: int) -> np.ndarray:
     return np.concatenate([full, crops], axis=0)
 
 
+# (conv, batch norm) attribute pairs of the efficientnet-lite-pytorch modules, in forward order
+_CONV_BN_PAIRS = (("_conv_stem", "_bn0"), ("_conv_head", "_bn1"), ("_expand_conv", "_bn0"),
+                  ("_depthwise_conv", "_bn1"), ("_project_conv", "_bn2"))
+
+
+def _fold_batch_norms(model) -> int:
+    """Fold every inference-mode BatchNorm into the convolution before it (same outputs, fewer
+    memory passes: on CPU the separate BN and ReLU6 passes cost about a third of the time) and
+    make ReLU6 in-place. Returns the number of folded pairs."""
+    import torch
+    from torch import nn
+    from torch.nn.utils.fusion import fuse_conv_bn_weights
+
+    folded = 0
+    for module in model.modules():
+        for conv_name, bn_name in _CONV_BN_PAIRS:
+            conv, bn = getattr(module, conv_name, None), getattr(module, bn_name, None)
+            if not isinstance(conv, nn.Conv2d) or not isinstance(bn, nn.BatchNorm2d):
+                continue
+            weight, bias = fuse_conv_bn_weights(conv.weight, conv.bias, bn.running_mean, bn.running_var,
+                                                bn.eps, bn.weight, bn.bias)
+            conv.weight = weight
+            conv.bias = bias
+            setattr(module, bn_name, nn.Identity())
+            folded += 1
+        if isinstance(getattr(module, "_swish", None), nn.ReLU6):
+            module._swish = nn.ReLU6(inplace=True)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.requires_grad_(False)
+    return folded
+
+
 class EfficientNetLite0Tagger(Tagger):
     """Multi-label tags from EfficientNet-Lite0 over the full image plus a grid of crops.
 
@@ -177,6 +210,7 @@ class EfficientNetLite0Tagger(Tagger):
         except Exception as exc:  # noqa: BLE001 - any load failure is the same user-facing problem
             raise InputError(f"{self.weights_path}: not an EfficientNet-Lite0 state_dict ({exc})") from None
         model.eval()
+        _fold_batch_norms(model)
         return model.to(self._torch_device)
 
     @property
