@@ -352,7 +352,8 @@ def run_sfm(
         raise InputError(f"{frames.scene_dir}: SfM needs at least 2 images (got {n}); add images or give poses")
     if scale is not None and not (np.isfinite(scale) and scale > 0):
         raise InputError(f"--scale must be a positive number (got {scale})")
-    if scale is None and not frames.has_depth and not assume_metric:
+    any_depth = any(f.depth_path is not None for f in frames)
+    if scale is None and not any_depth and not assume_metric:
         raise TagmapError(
             f"{frames.scene_dir}: SfM without depth has no metric scale; pass --scale (metres per SfM unit), "
             "add depth/ images, or declare the model metric (--assume-metric)"
@@ -469,7 +470,7 @@ def _run(pycolmap, frames, work, image_root, names, frame_of_name, database, n, 
     fit = None
     if scale is not None:
         metres_per_unit, source = float(scale), "given"
-    elif frames.has_depth:
+    elif any(f.depth_path is not None for f in frames):  # frames without depth just add no samples
         sensor, sfm_z = _keypoint_depth_pairs(rec, image_to_frame, frames.depth_scale, frames.depth_max_m, progress)
         fit = robust_scale(sensor, sfm_z)
         metres_per_unit, source = fit.scale, "depth_fit"

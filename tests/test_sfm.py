@@ -180,3 +180,24 @@ def test_sevenscenes_100_frames_sequential(sevenscenes, tmp_path):
     print(f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt {s_gt:.4f}")
     assert result.options["matching"] == "sequential"
     assert result.n_registered >= 95 and np.median(err) <= 0.05 and abs(s_gt - 1) <= 0.02
+
+
+def test_sfm_result_from_a_given_colmap_model(shared_data):
+    """Maupertuis: points, observations and reprojection errors as COLMAP reports them."""
+    from tagmap.readers.colmap_model import find_model_dir
+    from tagmap.sfm import sfm_result_from_model
+
+    scene = shared_data / "maupertuis_colmap_kapture"
+    frames = ingest_scene(scene, progress=False)
+    result = sfm_result_from_model(find_model_dir(scene), frames)
+    assert result.n_registered == 4 and len(result.points_xyz) == 1039
+    assert len(result.obs_point) == 3355  # "num_observations" of the model
+    errs = np.concatenate([[r["mean_error_px"]] * r["n_points"] for r in result.reprojection.values()])
+    assert 0.2 < errs.mean() < 0.5  # the model's mean reprojection error is 0.34 px
+    assert all(np.allclose(result.poses[f.frame_id], f.T_world_cam) for f in frames)
+    by_frame = result.points_by_frame()
+    assert sum(len(v) for v in by_frame.values()) == 3355
+    stats = viewpoint_depth_stats(frames, sfm_points=by_frame, progress=False)
+    assert all(s.source == "sfm_points" and s.median > 0 for s in stats.values())
+    doubled = sfm_result_from_model(find_model_dir(scene), frames, scale=2.0, scale_source="given")
+    assert np.allclose(doubled.points_xyz, 2.0 * result.points_xyz)
