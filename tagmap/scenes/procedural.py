@@ -737,8 +737,8 @@ def generate_apartment(seed: int = 0, n_rooms: int = 4, room_classes: Sequence[s
     half_t = WALL_THICKNESS_M / 2
     rooms: list[Room] = []
     for i, (r, c) in enumerate(cells):
-        box = (float(col_x[c] + half_t), float(row_y[r] + half_t), 0.0,
-               float(col_x[c + 1] - half_t), float(row_y[r + 1] - half_t), height)
+        box = (round(float(col_x[c] + half_t), 6), round(float(row_y[r] + half_t), 6), 0.0,
+               round(float(col_x[c + 1] - half_t), 6), round(float(row_y[r + 1] - half_t), 6), height)
         rooms.append(Room(i, names[i], classes[i], box, (r, c), instance_id=i + 1))
 
     # Doors: between consecutive rooms of the walk (snake order) and some other neighbours.
