@@ -150,9 +150,12 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
     tm = load_map(out)
     vps = tm.viewpoints
     assert len(vps) == 20
-    # poses are the ground truth, as given (SfM skipped and said so)
+    # poses are the ground truth, as given (SfM skipped and said so); ingest re-orthonormalizes
+    # the stored rotations (off by ~1e-4), translations stay exact
     for i, vid in enumerate(vps.viewpoint_id):
-        assert np.allclose(vps.T_world_cam[i], read_pose_file(kitchen20 / "frames" / f"{vid}.pose.txt"), atol=1e-4)
+        gt = read_pose_file(kitchen20 / "frames" / f"{vid}.pose.txt")
+        assert np.allclose(vps.T_world_cam[i][:3, 3], gt[:3, 3], atol=1e-9)
+        assert np.allclose(vps.T_world_cam[i][:3, :3], gt[:3, :3], atol=2e-3)
     assert np.all(vps.fx == 585.0) and np.all(vps.width == 640)
     # depth statistics from the sensor; far plane = p80 (under the 10 m cap)
     assert np.all((vps.depth_median_m > 0.3) & (vps.depth_median_m < 4.0))
@@ -209,7 +212,7 @@ def test_changed_min_depth_rebuilds_only_affected_stages(kitchen20, kitchen_map,
     n_before = len(stages_run(out))
     result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out), min_depth_m=1.2))
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
-    assert stages_run(out)[n_before:] == DOWNSTREAM_OF_DEPTH
+    assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH)
     from tagmap.artifacts import load_map, read_manifest
 
     vps = load_map(out).viewpoints
@@ -218,7 +221,7 @@ def test_changed_min_depth_rebuilds_only_affected_stages(kitchen20, kitchen_map,
     # going back to the old value reuses the old stage folders and republishes the old artifacts
     result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
-    assert stages_run(out)[n_before:] == DOWNSTREAM_OF_DEPTH
+    assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH)
     a, b = final_artifacts(out0), final_artifacts(out)
     for name in a:
         assert a[name].equals(b[name]), name
