@@ -3,7 +3,8 @@
 N viewpoints (N in 1k, 2k, 5k, 10k) stand at random over a 20 x 20 m area (camera height
 1.2-1.8 m, random yaw, pitch within +-0.3 rad), 640x480, fx = fy = 525, near 0.2 m, far 3 m.
 1000 tags, each a random point in the area (z 0.3-2.7 m), given to exactly the viewpoints whose
-frustum contains the point. Prints per N: (tag, viewpoint) pairs, time of ``localize_all``,
+frustum contains the point. Prints per N: (tag, viewpoint) pairs, wall and CPU time of
+``localize_all`` (CPU time is what a shared machine's load does not inflate),
 its peak traced memory (tracemalloc, a second run), ratios to N = 1k, and bytes of the tag map on
 disk and in memory per viewpoint. Targets: 1k x 1000 tags <= 10 s; time near linear in pairs;
 peak < 4 GB at 10k.
@@ -80,9 +81,9 @@ def bench_one(n: int, n_tags: int, memory: bool) -> dict:
     tm = synthetic_map(n, n_tags)
     params = LocalizationParams()
     gc.collect()
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     proposals = localize_all(tm, params)
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     peak = float("nan")
     if memory:
         gc.collect()
@@ -96,7 +97,7 @@ def bench_one(n: int, n_tags: int, memory: bool) -> dict:
     mem = tm.nbytes()["total"]
     return {
         "n": n, "pairs": tm.n_pairs, "tags_with_views": len(tm.tag_counts()), "proposals": proposals.num_rows,
-        "seconds": seconds, "peak_bytes": peak, "disk_per_view": disk / n, "mem_per_view": mem / n,
+        "seconds": seconds, "cpu_seconds": cpu_seconds, "peak_bytes": peak, "disk_per_view": disk / n, "mem_per_view": mem / n,
     }
 
 
@@ -110,14 +111,14 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     print(f"# localize_all: {args.tags} tags, 640x480 f=525 far {FAR} m, {AREA_M:.0f}x{AREA_M:.0f} m, "
           f"voxel {LocalizationParams().voxel_size_m} m", flush=True)
-    header = (f"{'N':>6} {'pairs':>8} {'props':>6} {'time_s':>8} {'x_time':>7} {'x_pairs':>7} "
+    header = (f"{'N':>6} {'pairs':>8} {'props':>6} {'time_s':>8} {'cpu_s':>7} {'x_time':>7} {'x_pairs':>7} "
               f"{'peak_MB':>8} {'disk_B/view':>11} {'mem_B/view':>10}")
     print(header, flush=True)
     for n in sizes:
         r = bench_one(n, args.tags, not args.no_memory)
         rows.append(r)
         base = rows[0]
-        print(f"{r['n']:>6} {r['pairs']:>8} {r['proposals']:>6} {r['seconds']:>8.2f} "
+        print(f"{r['n']:>6} {r['pairs']:>8} {r['proposals']:>6} {r['seconds']:>8.2f} {r['cpu_seconds']:>7.2f} "
               f"{r['seconds'] / base['seconds']:>7.2f} {r['pairs'] / base['pairs']:>7.2f} "
               f"{r['peak_bytes'] / 2**20:>8.1f} {r['disk_per_view']:>11.1f} {r['mem_per_view']:>10.1f}", flush=True)
     ok_time = rows[0]["seconds"] <= 10.0
