@@ -461,8 +461,9 @@ def _run(pycolmap, frames, work, image_root, names, frame_of_name, database, n, 
     rec = max(models.values(), key=lambda r: r.num_reg_images())
     n_reg = rec.num_reg_images()
     if n_reg < needed:
-        raise InputError(f"{image_root}: SfM registered only {n_reg} of {n} images (at least {needed} required); "
-                         "add overlapping images or lower --min-registered")
+        sizes = sorted((r.num_reg_images() for r in models.values()), reverse=True)
+        raise InputError(f"{image_root}: SfM registered only {n_reg} of {n} images (at least {needed} required; "
+                         f"model sizes {sizes}); add overlapping images or lower --min-registered")
 
     # 4. Metric scale.
     bar.set_description("sfm: metric scale")
