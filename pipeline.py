@@ -125,6 +125,7 @@ class BuildTagMap(PipelineParameters):
 
     def run(self) -> None:
         self.set_status_message("publishing the map")
+        build.remove_stale_stage_temporaries(self.out_dir)
         paths = {stage: target.path for stage, target in self.input().items()}
         frames = build.read_frames(paths["ingest"])
         _, poses_record = build.read_poses(paths["poses"])

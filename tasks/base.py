@@ -189,6 +189,7 @@ class StageTask(PipelineParameters):
 
     def run(self) -> None:
         self.set_status_message(f"{self.stage}: running ({self.stage_hash})")
+        build.remove_stale_stage_temporaries(self.out_dir)  # left by killed runs (dead pids only)
         build.append_build_log(self.out_dir, self.stage, self.stage_hash, "start")
         record = {"stage": self.stage, "hash": self.stage_hash, "params": self.own_config(),
                   "upstream": {n: t.stage_hash for n, t in self.requires().items()}}
