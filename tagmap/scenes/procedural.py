@@ -74,12 +74,12 @@ PATTERN_NOISE, PATTERN_PLANKS, PATTERN_TILES, PATTERN_SPOTS, PATTERN_STRIPES = r
 PALETTES: dict[str, tuple[int, Sequence[tuple[float, float, float]], float, float, float]] = {
     "wood_floor": (PATTERN_PLANKS, [(0.55, 0.38, 0.22), (0.68, 0.50, 0.32), (0.45, 0.30, 0.18)], 0.45, 2.0, 0.16),
     "tile_floor": (PATTERN_TILES, [(0.78, 0.78, 0.74), (0.62, 0.66, 0.70), (0.70, 0.62, 0.55)], 0.40, 3.0, 0.30),
-    "carpet": (PATTERN_NOISE, [(0.50, 0.42, 0.40), (0.40, 0.45, 0.52), (0.52, 0.50, 0.38)], 0.60, 4.0, 0.0),
+    "carpet": (PATTERN_NOISE, [(0.50, 0.42, 0.40), (0.40, 0.45, 0.52), (0.52, 0.50, 0.38)], 0.65, 7.0, 0.0),
     "wallpaper_spots": (PATTERN_SPOTS, [(0.86, 0.82, 0.72), (0.78, 0.84, 0.86), (0.88, 0.80, 0.80)], 0.55, 3.0, 0.0),
     "wallpaper_stripes": (PATTERN_STRIPES, [(0.84, 0.80, 0.70), (0.74, 0.80, 0.74), (0.80, 0.78, 0.86)], 0.45, 2.5, 0.22),
-    "plaster": (PATTERN_NOISE, [(0.88, 0.86, 0.80), (0.80, 0.84, 0.86), (0.86, 0.82, 0.78)], 0.55, 2.5, 0.0),
+    "plaster": (PATTERN_NOISE, [(0.88, 0.86, 0.80), (0.80, 0.84, 0.86), (0.86, 0.82, 0.78)], 0.60, 5.0, 0.0),
     "wall_tiles": (PATTERN_TILES, [(0.80, 0.86, 0.88), (0.86, 0.86, 0.82)], 0.40, 3.0, 0.20),
-    "ceiling": (PATTERN_NOISE, [(0.92, 0.92, 0.90)], 0.45, 2.0, 0.0),
+    "ceiling": (PATTERN_NOISE, [(0.92, 0.92, 0.90)], 0.50, 4.0, 0.0),
     "wood": (PATTERN_PLANKS, [(0.50, 0.32, 0.18), (0.62, 0.45, 0.28), (0.36, 0.24, 0.16)], 0.45, 3.0, 0.10),
     "fabric": (PATTERN_NOISE, [(0.30, 0.38, 0.55), (0.55, 0.28, 0.25), (0.35, 0.50, 0.35), (0.50, 0.48, 0.45)], 0.65, 5.0, 0.0),
     "white_appliance": (PATTERN_NOISE, [(0.86, 0.87, 0.88), (0.80, 0.80, 0.78)], 0.35, 3.0, 0.0),
@@ -504,7 +504,7 @@ WALL_INWARD = (np.array([0.0, 1.0]), np.array([-1.0, 0.0]), np.array([0.0, -1.0]
 
 def _wall_geometry(room: Room, side: int) -> tuple[np.ndarray, float]:
     """Origin (start corner, xy) and length of wall ``side`` (0: y=ymin, 1: x=xmax, 2: y=ymax,
-    3: x=xmin), walking along it with the room on the left... i.e. along = inward rotated -90."""
+    3: x=xmin); the wall runs from the origin along ``inward`` rotated by -90 degrees."""
     x0, y0, _, x1, y1, _ = room.box
     if side == 0:
         return np.array([x0, y0]), x1 - x0
@@ -518,11 +518,9 @@ def _wall_geometry(room: Room, side: int) -> tuple[np.ndarray, float]:
 class _Placer:
     """Places furniture in one room without overlaps, out of door zones and off the walk."""
 
-    def __init__(self, apartment_rooms: list[Room], room: Room, doors: list[Door], walk_xy: np.ndarray,
-                 exterior_sides: list[int], rng: np.random.Generator) -> None:
+    def __init__(self, room: Room, doors: list[Door], walk_xy: np.ndarray, rng: np.random.Generator) -> None:
         self.room = room
         self.rng = rng
-        self.exterior_sides = exterior_sides
         self.occupied: list[Box] = []
         self.walk_xy = walk_xy
         h = room.box[5]
@@ -777,7 +775,7 @@ def generate_apartment(seed: int = 0, n_rooms: int = 4, room_classes: Sequence[s
     next_id = n_rooms + 1
     for room in rooms:
         exterior = _exterior_sides(room, rooms)
-        placer = _Placer(rooms, room, doors, walk[:, :2], exterior, rng)
+        placer = _Placer(room, doors, walk[:, :2], rng)
         specs = list(ROOM_FURNITURE[room.class_name])
         if exterior and rng.random() < 0.85:
             specs.append(WINDOW)
@@ -989,8 +987,8 @@ def _fbm(u: np.ndarray, v: np.ndarray, salt: np.ndarray, footprint: np.ndarray, 
         u = u * np.float32(2.03) + np.float32(17.1)
         v = v * np.float32(2.03) + np.float32(31.7)
         cell /= 2.03
-        amplitude *= 0.62
-    return np.float32(0.5) + total * np.float32(1.6 / norm)
+        amplitude *= 0.72
+    return np.float32(0.5) + total * np.float32(2.2 / norm)
 
 
 def _edge(frac: np.ndarray, width: float, footprint: np.ndarray) -> np.ndarray:
