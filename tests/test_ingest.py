@@ -116,6 +116,7 @@ def test_nerfstudio_fixture_reproduces_sevenscenes_poses(sevenscenes, tmp_path):
     (scene / "transforms.json").write_text(json.dumps(doc))
     table = ingest_scene(scene, progress=False)
     assert table.source_format == "nerfstudio" and len(table) == len(gt) == 8
+    assert table[0].frame_id == "frame-000000.color"  # the file stem
     for a, b, entry in zip(table, gt, doc["frames"]):
         assert np.allclose(a.T_world_cam, b.T_world_cam, atol=1e-12)
         assert Path(a.image_path).resolve() == Path(b.image_path).resolve()
@@ -152,6 +153,9 @@ def test_image_folder_with_intrinsics_file(shared_data, tmp_path):
     assert table.frame_ids == sorted(table.frame_ids)  # capture order (timestamps)
     # without intrinsics SfM estimates them
     assert ingest_scene(rgb, progress=False, max_frames=3)[0].intrinsics is None
+    # the parent folder works too: images are found in its rgb/ subfolder
+    parent = ingest_scene(rgb.parent, progress=False)
+    assert parent.source_format == "image_folder" and parent.frame_ids == table.frame_ids
 
 
 def test_read_intrinsics_file_forms(tmp_path):

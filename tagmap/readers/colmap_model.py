@@ -104,8 +104,8 @@ def read_colmap_model(
     if model_dir is None:
         raise InputError(f"{scene}: no COLMAP model (cameras + images files in sparse/0, sparse or the folder itself)")
     if images_dir is None:
-        root = model_dir.parent.parent if model_dir.parent.name == "sparse" else model_dir.parent if model_dir != scene else scene
-        candidates = [root / "images", scene / "images", root]
+        # images/ beside sparse/ (the scene folder), or beside the model folder when it was given directly
+        candidates = [scene / "images", scene.parent / "images", scene.parent.parent / "images"]
         images = next((c for c in candidates if c.is_dir() and any(c.iterdir())), None)
         if images is None:
             raise InputError(f"{scene}: COLMAP model found but no images/ folder beside it; pass the image folder explicitly")

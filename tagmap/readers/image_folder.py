@@ -1,4 +1,4 @@
-"""A plain folder of images (``images/`` or the folder itself), optionally with ``depth/``.
+"""A plain folder of images (``images/``, ``rgb/``, ``color/`` or the folder itself), optionally with ``depth/``.
 
 Depth images have the same stems as the images (``depth/0001.png`` for ``images/0001.jpg``).
 Intrinsics come from ``intrinsics_file`` (``--intrinsics``; one camera for all images, the size
@@ -14,12 +14,14 @@ from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
 
+IMAGE_SUBFOLDERS = ("images", "rgb", "color")
+
 
 def read_image_folder(scene_dir: str | Path, intrinsics_file: str | Path | None = None, depth_scale: float | None = None) -> FrameTable:
     scene = Path(scene_dir).resolve()
     if not scene.is_dir():
         raise InputError(f"{scene}: scene folder not found; pass an existing folder of images")
-    image_dir = scene / "images" if list_images(scene / "images") else scene
+    image_dir = next((scene / sub for sub in IMAGE_SUBFOLDERS if list_images(scene / sub)), scene)
     images = list_images(image_dir)
     if not images:
         raise InputError(f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another --input-format")

@@ -77,12 +77,15 @@ def read_nerfstudio(scene_dir: str | Path, transforms_file: str = "transforms.js
         depth = entry.get("depth_file_path")
         has_depth |= depth is not None
         frames.append(Frame(
-            frame_id=Path(entry["file_path"]).with_suffix("").as_posix().replace("./", ""),
+            frame_id=Path(entry["file_path"]).stem,
             image_path=str(image),
             depth_path=str((scene / depth).resolve()) if depth else None,
             T_world_cam=opengl_to_opencv(T_gl),
             intrinsics=_intrinsics(entry, doc, image, src),
         ))
+    if len({f.frame_id for f in frames}) < len(frames):  # same stems in several folders: keep the path
+        for f, entry in zip(frames, entries):
+            f.frame_id = Path(entry["file_path"]).with_suffix("").as_posix().lstrip("./")
     if depth_scale is None and has_depth:
         factor = doc.get("depth_unit_scale_factor")
         depth_scale = 1.0 / float(factor) if factor else 1000.0
