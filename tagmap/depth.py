@@ -59,6 +59,20 @@ def load_depth_m(path: str | Path, depth_scale: float | None = 1000.0, depth_max
     return depth
 
 
+def default_depth_scale(path: str | Path) -> float:
+    """The natural depth scale of a file: 1 for float images (metres), 1000 for integer ones (mm)."""
+    p = Path(path)
+    try:
+        if p.suffix.lower() == ".npy":
+            kind = np.load(p, mmap_mode="r", allow_pickle=False).dtype.kind
+        else:
+            with Image.open(p) as im:
+                kind = "f" if im.mode == "F" else "u"
+    except Exception:
+        return 1000.0  # unreadable: validation reports it with the file named
+    return 1.0 if kind == "f" else 1000.0
+
+
 def depth_statistics(depth_m: np.ndarray) -> dict[str, float]:
     """Mean, median, 80th percentile of the valid (finite, > 0) depths, and the valid fraction.
 

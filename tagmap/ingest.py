@@ -27,7 +27,7 @@ import numpy as np
 from PIL import Image
 from tqdm import tqdm
 
-from tagmap.depth import load_depth_m
+from tagmap.depth import default_depth_scale, load_depth_m
 from tagmap.errors import InputError
 from tagmap.frames import DroppedFrame, Frame, FrameTable
 from tagmap.readers import FORMATS, detect_format
@@ -255,7 +255,8 @@ def ingest_scene(
     if depth_scale is not None:
         table.depth_scale = float(depth_scale)
     if table.depth_scale is None and any(f.depth_path for f in table.frames):
-        table.depth_scale = 1000.0
+        # float depth images are metres, integer ones millimetres, unless --depth-scale says otherwise
+        table.depth_scale = default_depth_scale(next(f.depth_path for f in table.frames if f.depth_path))
     table.depth_max_m = depth_max_m
     frames = table.frames[::stride]
     if max_frames is not None:

@@ -363,3 +363,19 @@ def test_colmap_non_pinhole_camera_is_undistorted(shared_data, tmp_path):
     given = ingest_scene(src, progress=False)
     for a, b in zip(table, given):  # undistortion does not move the cameras
         assert np.allclose(a.T_world_cam, b.T_world_cam, atol=1e-9)
+
+
+def test_image_folder_with_float_metre_depth(tmp_path):
+    scene = tmp_path / "s"
+    (scene / "images").mkdir(parents=True)
+    (scene / "depth").mkdir()
+    for i in range(2):
+        Image.fromarray(_rgb(seed=i)).save(scene / "images" / f"{i}.png")
+        np.save(scene / "depth" / f"{i}.npy", np.full((48, 64), 1.25, np.float32))
+    t = ingest_scene(scene, progress=False)
+    assert t.has_depth and t.depth_scale == 1.0  # float depth: metres
+    t = ingest_scene(scene, depth_scale=0.5, progress=False)
+    assert t.depth_scale == 0.5
+    (scene / "depth" / "1.npy").unlink()
+    with pytest.raises(InputError, match="no depth image for 1.png"):
+        ingest_scene(scene, progress=False)

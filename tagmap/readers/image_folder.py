@@ -54,7 +54,7 @@ def read_image_folder(scene_dir: str | Path, intrinsics_file: str | Path | None 
     return FrameTable(
         frames=frames,
         source_format="image_folder",
-        depth_scale=(1000.0 if depth_scale is None else depth_scale) if depth_by_stem else None,
+        depth_scale=depth_scale if depth_by_stem else None,  # None: ingest picks it from the file type
         pose_convention=None,
         scene_dir=str(scene),
         extra={"intrinsics_file": str(intrinsics_file) if intrinsics_file else None},
