@@ -127,3 +127,30 @@ def test_ablation_variants_change_the_map(scene_and_map, tmp_path):
     assert objs["noisy"]["counts"]["proposals"] > objs["full"]["counts"]["proposals"]
     assert objs["noisy"]["precision"]["1.0"]["mean"] < objs["full"]["precision"]["1.0"]["mean"]
     assert "| top-1 |" in (tmp_path / "abl" / "ablations.md").read_text()
+
+
+def test_box_file_ground_truth_matches_the_scene_folder(scene_and_map, tmp_path):
+    import shutil
+
+    from tagmap.errors import InputError
+    from tagmap.evaluation.ground_truth import load_ground_truth
+    from tagmap.evaluation.metrics import precision_recall
+    from tagmap.evaluation.scene_eval import evaluate_scene
+
+    scene, _, _, proposals = scene_and_map
+    sf = read_scene_folder(scene)
+    shutil.copy(scene / "mesh.ply", tmp_path / "scene_mesh.ply")
+    doc = {"format": "tagmap-gt-boxes", "version": 1, "mesh": "scene_mesh.ply",
+           "instances": [{"class": i.class_name, "kind": i.kind, "box": list(i.box)} for i in sf.instances],
+           "within": [[a - 0.05 for a in r.box[:3]] + [b + 0.05 for b in r.box[3:]] for r in sf.rooms]}
+    (tmp_path / "gt.json").write_text(json.dumps(doc))
+    from_file = load_ground_truth(tmp_path / "gt.json")
+    from_folder = load_ground_truth(scene)
+    for kind in ("objects", "regions"):
+        a = precision_recall(evaluate_scene(from_file, proposals, kind).per_class, [1.0])
+        b = precision_recall(evaluate_scene(from_folder, proposals, kind).per_class, [1.0])
+        assert a["precision"] == b["precision"] and a["recall"] == b["recall"]
+    doc["instances"][0]["box"] = [1, 1, 1, 0, 0, 0]
+    (tmp_path / "bad.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="bad box"):
+        load_ground_truth(tmp_path / "bad.json")
