@@ -60,7 +60,7 @@ def test_luigid_two_workers_build_each_scene_once(three_scenes, tmp_path):
         _wait_for_port(port)
         cmd = [LUIGI, "--module", "pipeline", "BuildTagMaps", "--scenes-file", str(scenes_file),
                "--out-root", str(maps), "--scheduler-host", "127.0.0.1", "--scheduler-port", str(port),
-               "--tagger-threads", "1", "--worker-keep-alive"]
+               "--tagger-threads", "1", "--worker-keep-alive", "--no-lock"]  # two workers, one machine
         workers = [subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                                     text=True) for _ in range(2)]
         outputs = [w.communicate(timeout=600) for w in workers]
