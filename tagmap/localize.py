@@ -23,6 +23,7 @@ scikit-learn's (``grid_dbscan``; the tests prove it gives the same labels, in th
 from __future__ import annotations
 
 import math
+import sys
 from dataclasses import asdict, dataclass, field
 from typing import Iterable, Sequence
 
@@ -233,7 +234,7 @@ class FrustumVoxels:
         if progress:
             from tqdm import tqdm
 
-            iterator = tqdm(rows, desc="frustum voxels", unit="view", file=__import__("sys").stderr)
+            iterator = tqdm(rows, desc="frustum voxels", unit="view", file=sys.stderr)
         for r in iterator:
             ijk = frustum_voxel_ijk(
                 viewpoints.T_world_cam[r], viewpoints.fx[r], viewpoints.fy[r], viewpoints.cx[r], viewpoints.cy[r],
@@ -334,6 +335,32 @@ def _dbscan_dense(local: np.ndarray, shape: tuple[int, int, int], offsets: np.nd
     return _dbscan_dense_layers(local, np.ones((1, len(local)), dtype=bool), shape, offsets, r, min_samples)[0]
 
 
+def _ball_counts(occ: np.ndarray, offsets: np.ndarray, strides: np.ndarray, m: int) -> np.ndarray:
+    """Per flat cell, the occupied cells at ``offsets`` (valid at cells at least r from the faces).
+
+    The ball is split into runs along the last axis: for each (di, dj) a run of half-width
+    h = max |dk|; run sums W_h are built once per h, then one shifted add per (di, dj) column
+    (16 adds instead of 33 for eps = 2 cells).
+    """
+    total = len(occ)
+    dtype = np.uint8 if len(offsets) < 255 else np.uint16
+    columns: dict[tuple[int, int], int] = {}
+    for di, dj, dk in offsets.tolist():
+        columns[(di, dj)] = max(columns.get((di, dj), 0), abs(dk))
+    runs: dict[int, np.ndarray] = {0: occ.astype(dtype)}
+    for h in range(1, max(columns.values()) + 1):
+        w = runs[h - 1].copy()
+        w[h:total - h] += occ[2 * h:]  # + cell at +h
+        w[h:total - h] += occ[:total - 2 * h]  # + cell at -h
+        runs[h] = w
+    count = np.zeros(total, dtype=dtype)
+    target = count[m:total - m]
+    for (di, dj), h in columns.items():
+        o = int(di * strides[0] + dj * strides[1])
+        target += runs[h][m + o:total - m + o]
+    return count
+
+
 def _dbscan_dense_layers(
     local: np.ndarray, member: np.ndarray, shape: tuple[int, int, int], offsets: np.ndarray, r: int, min_samples: int
 ) -> np.ndarray:
@@ -359,10 +386,7 @@ def _dbscan_dense_layers(
     m = int(np.abs(flat_offsets).max())
     occ = np.zeros(total, dtype=np.uint8)
     occ[flat] = 1
-    count = np.zeros(total, dtype=np.uint8 if len(offsets) < 255 else np.uint16)
-    target = count[m:total - m]
-    for o in flat_offsets:
-        target += occ[m + o:total - m + o]
+    count = _ball_counts(occ, offsets, strides, m)
     is_core = count[flat] >= min_samples
     labels = np.full((n_layers, n), -1, dtype=np.int64)
     if not is_core.any():
@@ -653,8 +677,6 @@ def localize_all(
         frustum_voxels = FrustumVoxels.compute(tm.viewpoints, rows, params, progress=progress)
     iterator: Iterable[str] = tag_list
     if progress:
-        import sys
-
         from tqdm import tqdm
 
         iterator = tqdm(tag_list, desc="localize tags", unit="tag", file=sys.stderr)
