@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import logging
 import sys
+import time
 from pathlib import Path
 from typing import Any, ClassVar
 
@@ -190,13 +191,15 @@ class StageTask(PipelineParameters):
     def run(self) -> None:
         self.set_status_message(f"{self.stage}: running ({self.stage_hash})")
         build.remove_stale_stage_temporaries(self.out_dir)  # left by killed runs (dead pids only)
+        started = time.perf_counter()
         build.append_build_log(self.out_dir, self.stage, self.stage_hash, "start")
         record = {"stage": self.stage, "hash": self.stage_hash, "params": self.own_config(),
                   "upstream": {n: t.stage_hash for n, t in self.requires().items()}}
         with build.building_stage_dir(self.stage_path, record) as tmp:
             info = self.build(tmp) or {}
             record["result"] = info
-        build.append_build_log(self.out_dir, self.stage, self.stage_hash, "done")
+        build.append_build_log(self.out_dir, self.stage, self.stage_hash, "done",
+                               seconds=round(time.perf_counter() - started, 3))
         self.set_progress_percentage(100)
         self.set_status_message(f"{self.stage}: done")
 
