@@ -160,6 +160,12 @@ def test_tum_office_images_only_with_scale(shared_data, tmp_path):
     assert 400 < k.fx < 700 and abs(k.fx - k.fy) < 1e-6
     first = next(iter(result.image_paths.values()))
     assert "undistorted" in first and Image.open(first).size == (k.width, k.height)
+    # the undistorted output is itself a COLMAP scene (COLMAP 4 binary model + images) that ingests
+    again = ingest_scene(tmp_path / "undistorted", progress=False)
+    assert again.source_format == "colmap" and len(again) == result.n_registered
+    for f in again:
+        assert np.allclose(f.T_world_cam, result.poses[f.frame_id], atol=1e-6)
+        assert f.intrinsics == result.intrinsics[f.frame_id]
 
 
 def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
