@@ -166,6 +166,17 @@ def test_tum_office_images_only_with_scale(shared_data, tmp_path):
     for f in again:
         assert np.allclose(f.T_world_cam, result.poses[f.frame_id], atol=1e-6)
         assert f.intrinsics == result.intrinsics[f.frame_id]
+    # no depth: Poisson mesh on the SfM points; its raycast depths agree with the points' depths
+    from tagmap.mesh import build_mesh
+
+    posed = apply_sfm(frames, result)
+    mesh = build_mesh(posed, sfm=result, progress=False)
+    assert len(mesh.triangles) > 1000
+    from_mesh = viewpoint_depth_stats(posed, mesh=mesh, progress=False)
+    from_points = viewpoint_depth_stats(posed, sfm_points=result.points_by_frame(), progress=False)
+    ratio = np.median([from_mesh[f].median / from_points[f].median for f in posed.frame_ids])
+    print(f"TUM Poisson mesh: {len(mesh.triangles)} triangles, mesh/points median depth ratio {ratio:.3f}")
+    assert {s.source for s in from_mesh.values()} == {"mesh_raycast"} and 0.8 < ratio < 1.25
 
 
 def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
