@@ -101,8 +101,11 @@ class LocalizationParams:
 
     @classmethod
     def from_dict(cls, d: dict) -> "LocalizationParams":
+        """From ``to_dict`` output or a manifest's stage parameters (unknown keys and None values
+        other than ``top_k`` are ignored, so defaults apply)."""
         known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: (tuple(v) if k == "levels" else v) for k, v in d.items() if k in known})
+        return cls(**{k: (tuple(v) if k == "levels" else v) for k, v in d.items()
+                      if k in known and (v is not None or k == "top_k")})
 
 
 # --- voxel keys ------------------------------------------------------------------------------------

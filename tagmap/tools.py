@@ -241,7 +241,7 @@ class TagMapTools:
 
 def _params_from_manifest(manifest: dict | None) -> LocalizationParams:
     params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
-    for key in ("localize", "localization", "Localize"):
+    for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
             try:
                 return LocalizationParams.from_dict(params[key])

@@ -85,7 +85,7 @@ def test_localize_all_writes_proposals_atomically(map_dir, capsys):
     assert {r[0] for r in rows} == {"mug", "lamp", "sofa"}
     assert pq.read_schema(path).metadata[b"tagmap"]
     manifest = json.loads((map_dir / "manifest.json").read_text())
-    assert manifest["parameters"]["localize"]["voxel_size_m"] == 0.25
+    assert manifest["parameters"]["proposals"]["voxel_size_m"] == 0.25
     assert "wrote" in capsys.readouterr().err
 
 

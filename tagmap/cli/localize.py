@@ -2,8 +2,8 @@
 
 With TAG: prints that tag's region proposals, most votes first (`--json`: a JSON array of objects
 with the columns of proposals.parquet). With `--all`: localizes every tag in one pass and writes
-MAP_DIR/proposals.parquet atomically (and records the parameters in manifest.json when the map
-has one). Localization is computed fresh with the parameters given here (defaults: the paper's).
+MAP_DIR/proposals.parquet atomically (and records the parameters under `parameters.proposals`
+of manifest.json when the map has one). Localization is computed fresh with the parameters given here (defaults: the paper's).
 """
 
 from __future__ import annotations
@@ -87,7 +87,8 @@ def run(args: argparse.Namespace) -> int:
         out = artifacts.write_proposals(d / artifacts.PROPOSALS_FILE, table)
         manifest = artifacts.read_manifest(d / artifacts.MANIFEST_FILE)
         if manifest is not None:
-            manifest.setdefault("parameters", {})["localize"] = params.to_dict()
+            # the pipeline's stage that writes proposals.parquet is "proposals"
+            manifest.setdefault("parameters", {})["proposals"] = params.to_dict()
             artifacts.write_manifest(d / artifacts.MANIFEST_FILE, manifest)
         n_tags = len(set(table.column("tag").to_pylist()))
         print(f"wrote {out}: {table.num_rows} proposals of {n_tags}/{len(tm)} tags in "
