@@ -154,3 +154,23 @@ def test_box_file_ground_truth_matches_the_scene_folder(scene_and_map, tmp_path)
     (tmp_path / "bad.json").write_text(json.dumps(doc))
     with pytest.raises(InputError, match="bad box"):
         load_ground_truth(tmp_path / "bad.json")
+
+
+def test_crop_ensemble_filters_false_positives_only_with_per_crop_noise(scene_and_map):
+    from tagmap.evaluation.mapping import MapOptions, load_frames, tag_frames
+
+    scene, _, _, _ = scene_and_map
+    frames = load_frames(scene)
+    noisy = dict(false_positive_rate=0.3, seed=2)
+    plain = tag_frames(frames, scene, MapOptions(crop_ensemble=False, **noisy)).n_pairs
+    same_noise = tag_frames(frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False, **noisy)).n_pairs
+    own_noise = tag_frames(frames, scene, MapOptions(crop_ensemble=True, **noisy)).n_pairs
+    clean_map = tag_frames(frames, scene, MapOptions(crop_ensemble=True))
+    clean = clean_map.n_pairs
+    # crops that repeat the frame's noise keep all its false positives; with independent noise a
+    # false positive survives only if both crops draw it too (0.3 ** 2 of them)
+    assert same_noise <= plain and same_noise - clean > 20
+    assert own_noise - clean < 0.3 * (same_noise - clean)
+    clean_b = tag_frames(frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False)).pairs()
+    clean_a = clean_map.pairs()
+    assert clean_a[0] == clean_b[0] and list(clean_a[1]) == list(clean_b[1])  # no noise: the same tags

@@ -12,17 +12,18 @@ from __future__ import annotations
 import sys
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 
 from tagmap import artifacts
 from tagmap.depth import depth_statistics
-from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, depth_filter
+from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, crop_input, depth_filter
 from tagmap.localize import LocalizationParams, localize_all
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 from tagmap.tag_map import TagMap
-from tagmap.taggers.base import TaggerInput
+from tagmap.taggers.base import TaggerInput, TagList
 from tagmap.taggers.labels import LabelsTagger
 from tagmap.viewpoints import DEFAULT_NEAR_M, Viewpoint, ViewpointTable
 
@@ -38,9 +39,36 @@ class MapOptions:
     false_negative_rate: float = 0.0
     min_pixel_fraction: float = 0.005
     seed: int = 0
+    independent_crop_noise: bool = True
 
     def to_dict(self) -> dict:
         return dict(vars(self))
+
+
+class CropsWithOwnNoise(CropEnsemble):
+    """The crop ensemble, with each crop tagged under its own key (``path#crop0.05``).
+
+    The labels tagger seeds its noise by image path, so plain crops of one frame would repeat
+    the frame's false positives exactly and the ensemble could never filter them. A real
+    tagger's hallucinations differ between crops (that is why the paper's ensemble raises
+    precision); a distinct key per crop models that.
+    """
+
+    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
+        views = 1 + len(self.crop_fractions)
+        expanded: list[TaggerInput] = []
+        for item in inputs:
+            expanded.append(item)
+            for f in self.crop_fractions:
+                crop = crop_input(item, f)
+                expanded.append(TaggerInput(crop.image, crop.labels, f"{item.path}#crop{f:g}"))
+        tagged = self.tagger.tag_batch(expanded)
+        out: list[TagList] = []
+        for k in range(len(inputs)):
+            full, *crops = tagged[k * views:(k + 1) * views]
+            agreed = set.intersection(*({t for t, _ in c} for c in crops))
+            out.append([(t, c) for t, c in full if t in agreed])
+        return out
 
 
 @dataclass
@@ -86,7 +114,7 @@ def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptio
                           false_positive_rate=options.false_positive_rate,
                           false_negative_rate=options.false_negative_rate, seed=options.seed)
     if options.crop_ensemble:
-        tagger = CropEnsemble(tagger)
+        tagger = CropsWithOwnNoise(tagger) if options.independent_crop_noise else CropEnsemble(tagger)
     kept = [fd for fd, vp in zip(frames, vps) if vp.kept]
     tags, vids, conf = [], [], []
     batch = 16
