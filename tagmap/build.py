@@ -481,9 +481,25 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
     if mode == "auto" and frames.has_poses and frames.has_intrinsics:
         message = f"poses given by the input ({frames.source_format}); SfM skipped"
         log(message)
-        vt = _viewpoints_from_poses(frames, frames.poses(), frames.intrinsics())
-        record.update(source="given", sfm_ran=False, message=message, scale=1.0,
-                      scale_source=f"given poses ({frames.pose_convention or frames.source_format}), metric",
+        poses, scale, scale_source = frames.poses(), 1.0, f"given poses ({frames.pose_convention or frames.source_format}), metric"
+        model = frames.extra.get("colmap_model") if frames.source_format == "colmap" else None
+        if model is not None:
+            # a COLMAP model is metric only when the user says so (or gives the scale)
+            if params.get("scale") is not None:
+                scale, scale_source = float(params["scale"]), "given (--scale) on the input COLMAP model"
+            elif params.get("assume_metric"):
+                scale_source = "metric_declared (--assume-metric) for the input COLMAP model"
+            else:
+                raise InputError(f"{model}: a COLMAP model has no metric scale; pass --scale (metres per model "
+                                 "unit) or --assume-metric if it is already in metres")
+            poses = {fid: similarity_pose(T, scale, np.eye(3), np.zeros(3)) for fid, T in poses.items()}
+            from tagmap.sfm import sfm_result_from_model
+
+            points = sfm_result_from_model(model, frames, scale=scale, scale_source=scale_source)
+            _write_sfm_points(out_stage, points, np.eye(4))  # mesh (Poisson) and depth statistics need them
+            record["sfm_points_from"] = str(model)
+        vt = _viewpoints_from_poses(frames, poses, frames.intrinsics())
+        record.update(source="given", sfm_ran=False, message=message, scale=scale, scale_source=scale_source,
                       n_registered=len(vt), n_frames=len(frames))
     else:
         from dataclasses import replace

@@ -249,3 +249,91 @@ def test_procedural_scene_with_labels_tagger_and_two_workers(apartment, tmp_path
     assert manifest["conventions"]["world_up"]["vector"] == [0, 0, 1]
     props = read_proposals(out / "proposals.parquet").to_pandas()
     assert len(props) > 0
+
+
+# --- configuration -----------------------------------------------------------------------------
+def test_luigi_cfg_documents_every_parameter_and_sets_exit_codes():
+    import configparser
+
+    text = (Path(pipeline.__file__).parent / "luigi.cfg").read_text()
+    import re
+
+    for name in pipeline.BuildTagMap.get_param_names():
+        assert re.search(rf"^#\s+{name}\b|[/ ]{name}\b", text, flags=re.M), f"luigi.cfg does not document {name}"
+    for name in pipeline.BuildTagMaps.get_param_names():
+        assert name in text, name
+    cfg = configparser.ConfigParser()
+    cfg.read_string(text)
+    assert int(cfg["retcode"]["task_failed"]) > 0 and int(cfg["retcode"]["scheduling_error"]) > 0
+    assert cfg["core"]["autoload_range"] == "false"
+    assert int(cfg["resources"]["gpu"]) == 1
+    assert pipeline.Tagging.resources == {"gpu": 1}
+    for option in ("device", "batch-size"):
+        assert option in cfg["tagger"]
+    for documented in ("checkpoint:", "config:", "tag-list:", "thresholds:"):
+        assert f"# {documented}" in text
+
+
+def test_tagger_section_of_luigi_cfg_feeds_the_ram_options(tmp_path, monkeypatch):
+    cfg = tmp_path / "luigi.cfg"
+    cfg.write_text("[tagger]\ncheckpoint: /models/ram.pth\ntag-list: /models/tags.txt\nthresholds: /models/th.txt\n"
+                   "config: /models/ram.json\n")
+    luigi.configuration.add_config_path(str(cfg))
+    try:
+        task = pipeline.BuildTagMap(scene_dir=str(tmp_path), out_dir=str(tmp_path / "out"))
+        assert task.tagger_checkpoint == "/models/ram.pth" and task.tag_list == "/models/tags.txt"
+        assert task.thresholds == "/models/th.txt" and task.tagger_config == "/models/ram.json"
+        opts = build.tagger_options("ram", None, {"checkpoint": task.tagger_checkpoint, "config": task.tagger_config,
+                                                  "tag_list": task.tag_list, "thresholds": task.thresholds,
+                                                  "batch_size": 4, "device": "cpu"})
+        assert opts == {"checkpoint": "/models/ram.pth", "model_config": "/models/ram.json",
+                        "tag_list": "/models/tags.txt", "thresholds": "/models/th.txt", "batch_size": 4,
+                        "device": "cpu"}
+    finally:
+        config = luigi.configuration.get_config()
+        config._config_paths.remove(str(cfg))
+        config.reload()
+
+
+# --- SfM and a COLMAP model through the poses stage ------------------------------------------------
+def test_sfm_on_images_and_depth_registers_and_is_accurate(sevenscenes, tmp_path):
+    """Images + depth only (GT poses ignored), 24 frames at reduced size: >= 95 % registered, scale
+    fitted to depth within 2 % of the similarity scale to ground truth, median centre error <= 5 cm."""
+    scene = sevenscenes_subset(sevenscenes, tmp_path / "kitchen24", every=8, count=24)
+    out = tmp_path / "out"
+    task = pipeline.Poses(scene_dir=str(scene), out_dir=str(out), poses="sfm-aligned", sfm_max_image_size=480)
+    result = _build(task)
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
+    record = json.loads((task.stage_path / build.POSES_RECORD).read_text())
+    print("SfM 24 frames:", {k: record[k] for k in ("n_registered", "alignment_residual_scale",
+                                                    "alignment_median_centre_error_m")})
+    assert record["sfm_ran"] and record["n_registered"] >= 0.95 * 24
+    assert abs(record["alignment_residual_scale"] - 1.0) <= 0.02
+    assert record["alignment_median_centre_error_m"] <= 0.05
+    assert (task.stage_path / "sparse").is_dir()
+    assert not (task.stage_path / "database.db").exists()
+
+
+def test_colmap_model_input_needs_a_scale_then_builds(shared_data, tmp_path):
+    import shutil
+
+    from pipeline_helpers import run_luigi
+
+    scene = Path(shutil.copytree(shared_data / "maupertuis_colmap_kapture", tmp_path / "maupertuis"))
+    out = tmp_path / "out"
+    proc = run_luigi(["tagmap.Proposals", "--scene-dir", str(scene), "--out-dir", str(out), "--local-scheduler"])
+    assert proc.returncode != 0
+    assert any("--assume-metric" in line for line in proc.stderr.splitlines() if line.startswith("tagmap: error:"))
+    out2 = tmp_path / "out2"
+    task = pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(out2), assume_metric=True, far_cap_m=10.0,
+                                depth_filter=False)
+    result = _build(task)
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
+    from tagmap.artifacts import load_map, read_manifest
+
+    vps = load_map(out2).viewpoints
+    assert len(vps) == 4
+    manifest = read_manifest(out2 / "manifest.json")
+    assert "metric_declared" in manifest["scale"]["scale_source"]
+    assert manifest["scene"]["input_format"] == "colmap"
+    assert (out2 / "mesh.ply").exists()
