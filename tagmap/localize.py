@@ -29,6 +29,7 @@ from typing import Iterable, Sequence
 
 import numpy as np
 import pyarrow as pa
+from scipy import ndimage
 from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 
@@ -373,8 +374,6 @@ def _dbscan_dense_layers(
     each row what ``grid_dbscan(local[member[l]])`` gives (placed back at the member cells; -1 at
     non-members). Layers never connect: offsets act on the three spatial axes only.
     """
-    from scipy import ndimage
-
     n_layers, n = member.shape
     cells = shape[0] * shape[1] * shape[2]
     strides = np.array([shape[1] * shape[2], shape[2], 1], dtype=np.int64)
@@ -581,13 +580,16 @@ def _tag_proposals(
         order = np.argsort(lab, kind="stable")
         lab = lab[order]
         centres = voxel_centers(ijk_all[in_cluster][order], s)
-        starts = np.flatnonzero(np.r_[True, lab[1:] != lab[:-1]])
+        change = np.empty(len(lab), dtype=bool)
+        change[0] = True
+        np.not_equal(lab[1:], lab[:-1], out=change[1:])
+        starts = np.flatnonzero(change)
         bmin = np.minimum.reduceat(centres, starts, axis=0)
         bmax = np.maximum.reduceat(centres, starts, axis=0)
         flat = bmax - bmin <= 1e-12
         bmin = np.where(flat, bmin - s / 2, bmin)
         bmax = np.where(flat, bmax + s / 2, bmax)
-        n_vox = np.diff(np.r_[starts, len(lab)])
+        n_vox = np.diff(np.append(starts, len(lab)))
         found["level"].append(np.full(len(starts), level))
         found["votes"].append(np.full(len(starts), thr))
         found["bmin"].append(bmin)
