@@ -104,6 +104,34 @@ def view_boxes(width: int, height: int, grid: int) -> np.ndarray:
     return np.concatenate([full, crops], axis=0)
 
 
+_MALLOC_TUNED = False
+
+
+def keep_freed_memory_for_reuse() -> bool:
+    """Ask glibc malloc to keep freed large blocks instead of unmapping them (idempotent).
+
+    By default glibc serves every allocation over its mmap threshold with a fresh mmap and
+    unmaps it on free, so each forward pass page-faults its activations in again: measured
+    here, 23k minor faults and 47 ms of kernel time per 224 px view at 120 views per pass
+    (more than the 30-35 ms of compute), 12 faults and 0 ms with this setting. The cost is
+    that the process keeps its peak heap. Only on glibc (Linux); elsewhere it does nothing and
+    returns False.
+    """
+    global _MALLOC_TUNED
+    if _MALLOC_TUNED:
+        return True
+    try:
+        import ctypes
+
+        libc = ctypes.CDLL("libc.so.6")
+        M_TRIM_THRESHOLD, M_MMAP_THRESHOLD = -1, -3
+        ok = bool(libc.mallopt(M_MMAP_THRESHOLD, 1 << 30)) and bool(libc.mallopt(M_TRIM_THRESHOLD, (1 << 31) - 1))
+    except (OSError, AttributeError):
+        return False
+    _MALLOC_TUNED = ok
+    return ok
+
+
 # (conv, batch norm) attribute pairs of the efficientnet-lite-pytorch modules, in forward order
 _CONV_BN_PAIRS = (("_conv_stem", "_bn0"), ("_conv_head", "_bn1"), ("_expand_conv", "_bn0"),
                   ("_depthwise_conv", "_bn1"), ("_project_conv", "_bn2"))
@@ -149,6 +177,9 @@ class EfficientNetLite0Tagger(Tagger):
                         caller's setting is respected.
       weights           path of an EfficientNet-Lite0 state_dict (default: the packaged one).
       tag_table         path of an ImageNet-to-tag TSV (default: data/imagenet_to_tag.tsv).
+      keep_freed_memory on CPU, let malloc keep freed activations for the next pass instead of
+                        page-faulting them in again (see :func:`keep_freed_memory_for_reuse`;
+                        a process-wide glibc setting).
     """
 
     name = "efficientnet-lite0"
@@ -164,6 +195,7 @@ class EfficientNetLite0Tagger(Tagger):
         num_threads: int | None = None,
         weights: str | Path | None = None,
         tag_table: str | Path | None = None,
+        keep_freed_memory: bool = True,
     ) -> None:
         import torch
 
@@ -195,6 +227,7 @@ class EfficientNetLite0Tagger(Tagger):
         except (RuntimeError, TypeError) as exc:
             raise InputError(f"unknown torch device {device!r}: {exc}") from None
         self._incidence = torch.from_numpy(incidence).to(self._torch_device)
+        self.malloc_tuned = keep_freed_memory_for_reuse() if keep_freed_memory and self._torch_device.type == "cpu" else False
         self.model = self._build_model()
 
     def _build_model(self):
@@ -225,6 +258,7 @@ class EfficientNetLite0Tagger(Tagger):
             grid=self.grid,
             views_per_image=1 + self.grid**2,
             weights=self.weights_path.name,
+            malloc_keeps_freed_memory=self.malloc_tuned,
             tag_table_sha256=hashlib.sha256(self.tag_table_path.read_bytes()).hexdigest(),
         )
         return d
