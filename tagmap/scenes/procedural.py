@@ -56,6 +56,7 @@ DOOR_HEIGHT_M = 2.1
 CAMERA_HEIGHT_M = 1.5
 WALL_CLEARANCE_M = 0.9  # the orbit keeps the camera this far from the walls
 MAX_ORBIT_M = 0.7  # semi-axes of the look-around orbit (small: overlap between frames)
+MIN_ORBIT_SWEEP_RAD = math.pi / 2  # an orbit shorter than this goes the long way round instead
 
 # Room classes in the order rooms are added (RAM tags); repeated classes get "bedroom 2" names.
 ROOM_CLASS_ORDER = (
@@ -667,7 +668,7 @@ def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, in
         else:
             ccw = (phi_exit - phi_start) % (2 * math.pi)
             sweep = ccw if ccw <= math.pi else ccw - 2 * math.pi  # the shorter way round ...
-            if abs(sweep) < math.pi / 2:  # ... unless it would hardly look around
+            if abs(sweep) < MIN_ORBIT_SWEEP_RAD:  # ... unless it would hardly look around
                 sweep = sweep - math.copysign(2 * math.pi, sweep) if sweep != 0 else 2 * math.pi
         start_xy = orbit_point(room, phi_start)
         if entry is not None and prev_end is not None:
