@@ -220,6 +220,13 @@ class _OneLineTagmapErrors(logging.Filter):
             record.args = ()
             record.exc_info = None
             record.exc_text = None
+        elif "due to error in" in str(record.msg):
+            # a scheduling-time error (e.g. BuildTagMaps' scenes file): Luigi logs the formatted
+            # traceback inside the message; keep only the TagmapError's message
+            lines = [ln for ln in record.getMessage().splitlines() if ln.strip()]
+            if len(lines) > 1 and lines[-1].startswith("tagmap.errors."):
+                record.msg = f"{lines[0]} {lines[-1].split(': ', 1)[-1]}"
+                record.args = ()
         return True
 
 
@@ -229,6 +236,11 @@ def install_error_reporting() -> None:
         return
     install_error_reporting._done = True  # type: ignore[attr-defined]
     logger.addFilter(_OneLineTagmapErrors())
+
+    @luigi.Task.event_handler(luigi.Event.BROKEN_TASK)
+    def _report_broken(task: luigi.Task, exception: BaseException) -> None:
+        if isinstance(exception, TagmapError):
+            print(f"tagmap: error: {exception}", file=sys.stderr, flush=True)
 
     @luigi.Task.event_handler(luigi.Event.FAILURE)
     def _report(task: luigi.Task, exception: BaseException) -> None:

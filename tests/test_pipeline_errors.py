@@ -135,3 +135,34 @@ def test_unknown_tagger_is_one_clear_line(small_kitchen, tmp_path):
     assert proc.returncode != 0
     lines = _error_lines(proc.stderr)
     assert lines and "no-such-tagger" in lines[0] and "available taggers" in lines[0]
+
+
+def test_build_tag_maps_one_failed_scene_does_not_stop_the_others(tmp_path):
+    from pipeline_helpers import procedural_scene
+
+    good = procedural_scene(tmp_path / "scenes" / "flat", seed=2, n_rooms=2, n_frames=6, width=128, height=96)
+    empty = tmp_path / "scenes" / "empty"
+    empty.mkdir()
+    scenes_file = tmp_path / "scenes.txt"
+    scenes_file.write_text(f"{empty}\n# a comment\nscenes/flat\n")  # relative paths: to the file's folder
+    maps = tmp_path / "maps"
+    proc = run_luigi(["BuildTagMaps", "--scenes-file", str(scenes_file), "--out-root", str(maps),
+                      "--local-scheduler", "--tagger-threads", "1"])
+    assert proc.returncode != 0
+    assert (maps / "flat" / "tags.parquet").exists() and (maps / "flat" / "manifest.json").exists()
+    assert not (maps / "empty" / "tags.parquet").exists()
+    assert "tagmap BuildTagMaps: 2 scenes, 1 built, 1 failed" in proc.stderr
+    failed = [line for line in proc.stderr.splitlines() if line.strip().startswith("FAILED")]
+    assert len(failed) == 1 and str(empty) in failed[0] and "scene folder is empty" in failed[0]
+    assert any(line.strip().startswith("ok") and str(good) in line for line in proc.stderr.splitlines())
+    # the glob form picks up both folders the same way
+    proc = run_luigi(["BuildTagMaps", "--scenes-glob", str(tmp_path / "scenes" / "*"), "--out-root", str(maps),
+                      "--local-scheduler"])
+    assert proc.returncode != 0 and "2 scenes, 1 built, 1 failed" in proc.stderr
+
+
+def test_build_tag_maps_without_scenes_is_a_clear_error(tmp_path):
+    proc = run_luigi(["BuildTagMaps", "--scenes-file", str(tmp_path / "missing.txt"), "--out-root",
+                      str(tmp_path / "maps"), "--local-scheduler"])
+    assert proc.returncode != 0
+    assert "missing.txt: scenes file not found" in proc.stderr
