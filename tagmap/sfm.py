@@ -20,13 +20,14 @@ the pipeline. Also ``similarity_align`` (Umeyama) for tests and benchmarks.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import math
 import os
 import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any, Iterator, Mapping
 
 import numpy as np
 from tqdm import tqdm
@@ -311,6 +312,17 @@ def _write_model(rec, target: Path) -> None:
     shutil.rmtree(old, ignore_errors=True)
 
 
+@contextlib.contextmanager
+def _colmap_log_level(pycolmap, level: int) -> Iterator[None]:
+    """COLMAP's glog threshold set to ``level`` for the duration of a run, then restored."""
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(level)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
 def run_sfm(
     frames: FrameTable,
     work_dir: str | os.PathLike,
@@ -375,149 +387,135 @@ def run_sfm(
     for stale in (database, work / "database.db-wal", work / "database.db-shm"):
         stale.unlink(missing_ok=True)
     pycolmap.set_random_seed(int(seed))
-    previous_log_level = pycolmap.logging.minloglevel
-    pycolmap.logging.minloglevel = int(colmap_log_level)
-    try:
-        return _run(pycolmap, frames, work, image_root, names, frame_of_name, database, n, needed, matching,
-                    camera_mode, max_image_size, seed, scale, progress, use_known_intrinsics, num_threads,
-                    sequential_overlap, max_num_features, refine_focal_length)
-    finally:
-        pycolmap.logging.minloglevel = previous_log_level
+    with _colmap_log_level(pycolmap, colmap_log_level):
+        bar = tqdm(total=4, desc="sfm", unit="stage", disable=not progress, leave=False)
+        # 1. Features. Known, shared intrinsics become a fixed-model PINHOLE prior.
+        reader = pycolmap.ImageReaderOptions()
+        intr = [f.intrinsics for f in frames]
+        known = use_known_intrinsics and all(k is not None for k in intr)
+        shared = known and len({(k.fx, k.fy, k.cx, k.cy, k.width, k.height) for k in intr}) == 1
+        if known:
+            reader.camera_model = "PINHOLE"
+            if shared:
+                k = intr[0]
+                reader.camera_params = f"{k.fx},{k.fy},{k.cx},{k.cy}"
+        mode = {
+            "single": pycolmap.CameraMode.SINGLE,
+            "per_image": pycolmap.CameraMode.PER_IMAGE,
+            "auto": pycolmap.CameraMode.SINGLE if shared else (pycolmap.CameraMode.PER_IMAGE if known else pycolmap.CameraMode.AUTO),
+        }[camera_mode]
+        extraction = pycolmap.FeatureExtractionOptions()
+        extraction.max_image_size = int(max_image_size)
+        extraction.num_threads = int(num_threads)
+        extraction.sift.max_num_features = int(max_num_features)
+        bar.set_description("sfm: extracting features")
+        pycolmap.extract_features(str(database), str(image_root), image_names=names, camera_mode=mode,
+                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        if known and not shared:
+            _set_database_cameras(database, frame_of_name)
+        bar.update(1)
 
+        # 2. Matching.
+        bar.set_description(f"sfm: {matching} matching")
+        match_opts = pycolmap.FeatureMatchingOptions()
+        match_opts.num_threads = int(num_threads)
+        if matching == "exhaustive":
+            pycolmap.match_exhaustive(str(database), matching_options=match_opts, device=pycolmap.Device.cpu)
+        else:
+            pairing = pycolmap.SequentialPairingOptions()
+            pairing.overlap = int(sequential_overlap)
+            pycolmap.match_sequential(str(database), matching_options=match_opts, pairing_options=pairing, device=pycolmap.Device.cpu)
+        bar.update(1)
 
-def _run(pycolmap, frames, work, image_root, names, frame_of_name, database, n, needed, matching, camera_mode,
-         max_image_size, seed, scale, progress, use_known_intrinsics, num_threads, sequential_overlap,
-         max_num_features, refine_focal_length) -> SfmResult:
-    """The body of ``run_sfm`` once inputs are checked (logging level set by the caller)."""
+        # 3. Incremental mapping; keep the model with the most registered images.
+        bar.set_description("sfm: incremental mapping")
+        opts = pycolmap.IncrementalPipelineOptions()
+        opts.random_seed = int(seed)
+        opts.mapper.random_seed = int(seed)
+        opts.triangulation.random_seed = int(seed)
+        opts.num_threads = int(num_threads)
+        opts.min_model_size = int(min(opts.min_model_size, max(2, needed)))
+        if refine_focal_length is None:
+            # Given intrinsics are trusted as calibrated. Refining them lets bundle adjustment trade
+            # focal length against depth: on 7-Scenes it moved f from 585 to 538 and biased the
+            # depth-fitted scale by 3 % (fixed: 0.8 %).
+            refine_focal_length = not known
+        opts.ba_refine_focal_length = bool(refine_focal_length)
+        opts.mapper.abs_pose_refine_focal_length = bool(refine_focal_length)
+        if known:
+            opts.ba_refine_principal_point = False
+            opts.ba_refine_extra_params = False
+        models_dir = work / "models"
+        shutil.rmtree(models_dir, ignore_errors=True)
+        models_dir.mkdir()
+        reg_bar = tqdm(total=n, desc="sfm: registered images", unit="img", disable=not progress, leave=False)
+        models = pycolmap.incremental_mapping(str(database), str(image_root), str(models_dir), options=opts,
+                                              next_image_callback=lambda: reg_bar.update(1))
+        reg_bar.close()
+        bar.update(1)
+        if not models:
+            raise InputError(f"{image_root}: SfM built no model from {n} images (too few matches); "
+                             "use overlapping, textured images or give poses")
+        rec = max(models.values(), key=lambda r: r.num_reg_images())
+        n_reg = rec.num_reg_images()
+        if n_reg < needed:
+            sizes = sorted((r.num_reg_images() for r in models.values()), reverse=True)
+            raise InputError(f"{image_root}: SfM registered only {n_reg} of {n} images (at least {needed} required; "
+                             f"model sizes {sizes}); add overlapping images or lower --min-registered")
 
-    bar = tqdm(total=4, desc="sfm", unit="stage", disable=not progress, leave=False)
-    # 1. Features. Known, shared intrinsics become a fixed-model PINHOLE prior.
-    reader = pycolmap.ImageReaderOptions()
-    intr = [f.intrinsics for f in frames]
-    known = use_known_intrinsics and all(k is not None for k in intr)
-    shared = known and len({(k.fx, k.fy, k.cx, k.cy, k.width, k.height) for k in intr}) == 1
-    if known:
-        reader.camera_model = "PINHOLE"
-        if shared:
-            k = intr[0]
-            reader.camera_params = f"{k.fx},{k.fy},{k.cx},{k.cy}"
-    mode = {
-        "single": pycolmap.CameraMode.SINGLE,
-        "per_image": pycolmap.CameraMode.PER_IMAGE,
-        "auto": pycolmap.CameraMode.SINGLE if shared else (pycolmap.CameraMode.PER_IMAGE if known else pycolmap.CameraMode.AUTO),
-    }[camera_mode]
-    extraction = pycolmap.FeatureExtractionOptions()
-    extraction.max_image_size = int(max_image_size)
-    extraction.num_threads = int(num_threads)
-    extraction.sift.max_num_features = int(max_num_features)
-    bar.set_description("sfm: extracting features")
-    pycolmap.extract_features(str(database), str(image_root), image_names=names, camera_mode=mode,
-                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
-    if known and not shared:
-        _set_database_cameras(database, frame_of_name)
-    bar.update(1)
+        # 4. Metric scale.
+        bar.set_description("sfm: metric scale")
+        image_to_frame = {iid: frame_of_name[im.name] for iid, im in rec.images.items() if im.has_pose and im.name in frame_of_name}
+        fit = None
+        if scale is not None:
+            metres_per_unit, source = float(scale), "given"
+        elif any(f.depth_path is not None for f in frames):  # frames without depth just add no samples
+            sensor, sfm_z = _keypoint_depth_pairs(rec, image_to_frame, frames.depth_scale, frames.depth_max_m, progress)
+            fit = robust_scale(sensor, sfm_z)
+            metres_per_unit, source = fit.scale, "depth_fit"
+        else:
+            metres_per_unit, source = 1.0, "metric_declared"
+        rec.transform(pycolmap.Sim3d(metres_per_unit, pycolmap.Rotation3d(), np.zeros(3)))
+        _write_model(rec, work / "sparse")
+        shutil.rmtree(models_dir, ignore_errors=True)
 
-    # 2. Matching.
-    bar.set_description(f"sfm: {matching} matching")
-    match_opts = pycolmap.FeatureMatchingOptions()
-    match_opts.num_threads = int(num_threads)
-    if matching == "exhaustive":
-        pycolmap.match_exhaustive(str(database), matching_options=match_opts, device=pycolmap.Device.cpu)
-    else:
-        pairing = pycolmap.SequentialPairingOptions()
-        pairing.overlap = int(sequential_overlap)
-        pycolmap.match_sequential(str(database), matching_options=match_opts, pairing_options=pairing, device=pycolmap.Device.cpu)
-    bar.update(1)
+        # 5. PINHOLE intrinsics: undistort when the estimated camera has distortion.
+        image_paths = {f.frame_id: f.image_path for f in image_to_frame.values()}
+        camera_models = {rec.cameras[rec.images[iid].camera_id].model_name for iid in image_to_frame}
+        intrinsics_rec = rec
+        undistorted = None
+        if camera_models - set(PINHOLE_MODELS):
+            bar.set_description("sfm: undistorting to PINHOLE")
+            undistorted = work / "undistorted"
+            shutil.rmtree(undistorted, ignore_errors=True)
+            pycolmap.undistort_images(str(undistorted), str(work / "sparse"), str(image_root), output_type="COLMAP")
+            intrinsics_rec = read_reconstruction(undistorted / "sparse")
+            image_paths = {f.frame_id: str(undistorted / "images" / Path(f.image_path).relative_to(image_root))
+                           for f in image_to_frame.values()}
+        intrinsics = {}
+        by_name = {im.name: im for im in intrinsics_rec.images.values()}
+        for iid, frame in image_to_frame.items():
+            cam = intrinsics_rec.cameras[by_name[rec.images[iid].name].camera_id]
+            intrinsics[frame.frame_id] = pinhole_intrinsics(cam)
+        bar.update(1)
+        bar.close()
 
-    # 3. Incremental mapping; keep the model with the most registered images.
-    bar.set_description("sfm: incremental mapping")
-    opts = pycolmap.IncrementalPipelineOptions()
-    opts.random_seed = int(seed)
-    opts.mapper.random_seed = int(seed)
-    opts.triangulation.random_seed = int(seed)
-    opts.num_threads = int(num_threads)
-    opts.min_model_size = int(min(opts.min_model_size, max(2, needed)))
-    if refine_focal_length is None:
-        # Given intrinsics are trusted as calibrated. Refining them lets bundle adjustment trade
-        # focal length against depth: on 7-Scenes it moved f from 585 to 538 and biased the
-        # depth-fitted scale by 3 % (fixed: 0.8 %).
-        refine_focal_length = not known
-    opts.ba_refine_focal_length = bool(refine_focal_length)
-    opts.mapper.abs_pose_refine_focal_length = bool(refine_focal_length)
-    if known:
-        opts.ba_refine_principal_point = False
-        opts.ba_refine_extra_params = False
-    models_dir = work / "models"
-    shutil.rmtree(models_dir, ignore_errors=True)
-    models_dir.mkdir()
-    reg_bar = tqdm(total=n, desc="sfm: registered images", unit="img", disable=not progress, leave=False)
-    models = pycolmap.incremental_mapping(str(database), str(image_root), str(models_dir), options=opts,
-                                          next_image_callback=lambda: reg_bar.update(1))
-    reg_bar.close()
-    bar.update(1)
-    if not models:
-        raise InputError(f"{image_root}: SfM built no model from {n} images (too few matches); "
-                         "use overlapping, textured images or give poses")
-    rec = max(models.values(), key=lambda r: r.num_reg_images())
-    n_reg = rec.num_reg_images()
-    if n_reg < needed:
-        sizes = sorted((r.num_reg_images() for r in models.values()), reverse=True)
-        raise InputError(f"{image_root}: SfM registered only {n_reg} of {n} images (at least {needed} required; "
-                         f"model sizes {sizes}); add overlapping images or lower --min-registered")
-
-    # 4. Metric scale.
-    bar.set_description("sfm: metric scale")
-    image_to_frame = {iid: frame_of_name[im.name] for iid, im in rec.images.items() if im.has_pose and im.name in frame_of_name}
-    fit = None
-    if scale is not None:
-        metres_per_unit, source = float(scale), "given"
-    elif any(f.depth_path is not None for f in frames):  # frames without depth just add no samples
-        sensor, sfm_z = _keypoint_depth_pairs(rec, image_to_frame, frames.depth_scale, frames.depth_max_m, progress)
-        fit = robust_scale(sensor, sfm_z)
-        metres_per_unit, source = fit.scale, "depth_fit"
-    else:
-        metres_per_unit, source = 1.0, "metric_declared"
-    rec.transform(pycolmap.Sim3d(metres_per_unit, pycolmap.Rotation3d(), np.zeros(3)))
-    _write_model(rec, work / "sparse")
-    shutil.rmtree(models_dir, ignore_errors=True)
-
-    # 5. PINHOLE intrinsics: undistort when the estimated camera has distortion.
-    image_paths = {f.frame_id: f.image_path for f in image_to_frame.values()}
-    camera_models = {rec.cameras[rec.images[iid].camera_id].model_name for iid in image_to_frame}
-    intrinsics_rec = rec
-    undistorted = None
-    if camera_models - set(PINHOLE_MODELS):
-        bar.set_description("sfm: undistorting to PINHOLE")
-        undistorted = work / "undistorted"
-        shutil.rmtree(undistorted, ignore_errors=True)
-        pycolmap.undistort_images(str(undistorted), str(work / "sparse"), str(image_root), output_type="COLMAP")
-        intrinsics_rec = read_reconstruction(undistorted / "sparse")
-        image_paths = {f.frame_id: str(undistorted / "images" / Path(f.image_path).relative_to(image_root))
-                       for f in image_to_frame.values()}
-    intrinsics = {}
-    by_name = {im.name: im for im in intrinsics_rec.images.values()}
-    for iid, frame in image_to_frame.items():
-        cam = intrinsics_rec.cameras[by_name[rec.images[iid].name].camera_id]
-        intrinsics[frame.frame_id] = pinhole_intrinsics(cam)
-    bar.update(1)
-    bar.close()
-
-    xyz, rgb, obs_point, obs_frame = _extract_points(rec, image_to_frame)
-    registered_ids = {f.frame_id for f in image_to_frame.values()}
-    return SfmResult(
-        poses={f.frame_id: cam_to_world(rec.images[iid]) for iid, f in image_to_frame.items()},
-        intrinsics=intrinsics,
-        image_paths=image_paths,
-        points_xyz=xyz, points_rgb=rgb, obs_point=obs_point, obs_frame=obs_frame,
-        scale=metres_per_unit, scale_source=source, n_frames=n,
-        model_dir=str(work / "sparse"),
-        reprojection=_reprojection_stats(rec, image_to_frame),
-        scale_fit=None if fit is None else fit.to_dict(),
-        unregistered=[f.frame_id for f in frames if f.frame_id not in registered_ids],
-        options={"matching": matching, "camera_mode": camera_mode, "max_image_size": max_image_size,
-                 "seed": seed, "known_intrinsics": bool(known), "camera_models": sorted(camera_models),
-                 "undistorted_dir": None if undistorted is None else str(undistorted)},
-    )
+        xyz, rgb, obs_point, obs_frame = _extract_points(rec, image_to_frame)
+        registered_ids = {f.frame_id for f in image_to_frame.values()}
+        return SfmResult(
+            poses={f.frame_id: cam_to_world(rec.images[iid]) for iid, f in image_to_frame.items()},
+            intrinsics=intrinsics,
+            image_paths=image_paths,
+            points_xyz=xyz, points_rgb=rgb, obs_point=obs_point, obs_frame=obs_frame,
+            scale=metres_per_unit, scale_source=source, n_frames=n,
+            model_dir=str(work / "sparse"),
+            reprojection=_reprojection_stats(rec, image_to_frame),
+            scale_fit=None if fit is None else fit.to_dict(),
+            unregistered=[f.frame_id for f in frames if f.frame_id not in registered_ids],
+            options={"matching": matching, "camera_mode": camera_mode, "max_image_size": max_image_size,
+                     "seed": seed, "known_intrinsics": bool(known), "camera_models": sorted(camera_models),
+                     "undistorted_dir": None if undistorted is None else str(undistorted)},
+        )
 
 
 def _set_database_cameras(database: Path, frame_of_name: Mapping[str, Frame]) -> None:

@@ -218,3 +218,31 @@ def test_sfm_result_from_a_given_colmap_model(shared_data):
     assert all(s.source == "sfm_points" and s.median > 0 for s in stats.values())
     doubled = sfm_result_from_model(find_model_dir(scene), frames, scale=2.0, scale_source="given")
     assert np.allclose(doubled.points_xyz, 2.0 * result.points_xyz)
+
+
+def test_known_per_image_intrinsics_go_into_the_database(tmp_path):
+    """Frames with different known intrinsics: one PINHOLE camera each, with the given values."""
+    import pycolmap
+
+    from tagmap.frames import Frame
+    from tagmap.sfm import _set_database_cameras
+    from tagmap.viewpoints import Intrinsics
+
+    rng = np.random.default_rng(3)
+    ks = {"a.png": Intrinsics(100.0, 101.0, 40.0, 30.0, 80, 60), "b.png": Intrinsics(120.0, 119.0, 41.0, 29.0, 80, 60)}
+    for name in ks:
+        Image.fromarray(rng.integers(0, 255, (60, 80, 3), dtype=np.uint8)).save(tmp_path / name)
+    db_path = tmp_path / "db.db"
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = "PINHOLE"
+    pycolmap.extract_features(str(db_path), str(tmp_path), image_names=list(ks), camera_mode=pycolmap.CameraMode.PER_IMAGE,
+                              reader_options=reader, device=pycolmap.Device.cpu)
+    _set_database_cameras(db_path, {n: Frame(n, str(tmp_path / n), intrinsics=k) for n, k in ks.items()})
+    db = pycolmap.Database.open(str(db_path))
+    try:
+        for image in db.read_all_images():
+            cam = db.read_camera(image.camera_id)
+            k = ks[image.name]
+            assert cam.model_name == "PINHOLE" and np.allclose(cam.params, [k.fx, k.fy, k.cx, k.cy])
+    finally:
+        db.close()
