@@ -58,9 +58,11 @@ def tsdf_mesh(
 
     o3c = o3d.core
     device = o3c.Device("CPU:0")
-    names, dtypes, channels = ["tsdf", "weight"], [o3c.float32, o3c.float32], [[1], [1]]
+    names, channels = ["tsdf", "weight"], [[1], [1]]
     if with_color:
-        names.append("color"), dtypes.append(o3c.float32), channels.append([3])
+        names.append("color")
+        channels.append([3])
+    dtypes = [o3c.float32] * len(names)
     vbg = o3d.t.geometry.VoxelBlockGrid(names, dtypes, channels, voxel_size=float(voxel_size_m),
                                         block_resolution=int(block_resolution), block_count=int(block_count), device=device)
     used = [f for f in frames if f.depth_path is not None and f.frame_id in poses and f.frame_id in intrinsics]
