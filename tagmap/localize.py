@@ -49,6 +49,9 @@ _EPS_RTOL = 1e-9
 _CHUNK_CELLS = 1 << 20
 # Largest dense lookup grid grid_dbscan allocates; beyond it, sorted-key lookup is used.
 _DENSE_CELLS = 1 << 23
+# A tag's votes are counted with bincount over all voxels when it has more than 1/ratio of
+# their number of votes, else by sorting its votes (np.unique); both give the same result.
+_BINCOUNT_RATIO = 8
 
 
 @dataclass(frozen=True)
@@ -553,10 +556,20 @@ def _tag_proposals(
     ids = np.concatenate(parts)
     if len(ids) == 0:
         return None
-    uniq, inverse, counts = np.unique(ids, return_inverse=True, return_counts=True)
+    n_grid = len(fv.voxel_keys)
+    if len(ids) * _BINCOUNT_RATIO > n_grid:
+        # many votes: counting over all the map's voxels beats sorting the votes
+        full = np.bincount(ids, minlength=n_grid)
+        uniq = np.flatnonzero(full)
+        counts = full[uniq]
+        if params.weight_by_confidence:
+            w = np.bincount(ids, weights=np.repeat(weights, [len(p) for p in parts]), minlength=n_grid)[uniq]
+    else:
+        uniq, inverse, counts = np.unique(ids, return_inverse=True, return_counts=True)
+        if params.weight_by_confidence:
+            w = np.bincount(inverse, weights=np.repeat(weights, [len(p) for p in parts]), minlength=len(uniq))
     max_votes = int(counts.max())
     if params.weight_by_confidence:
-        w = np.bincount(inverse, weights=np.repeat(weights, [len(p) for p in parts]), minlength=len(uniq))
         w_max = float(w.max())
     s = params.voxel_size_m
     eps_cells = params.dbscan_eps_m / s

@@ -240,6 +240,18 @@ def test_deterministic_and_independent_of_order_and_of_other_tags(crossing):
     assert one.equals(a.filter(pa_equal(a, "tag", "mug")))
     with pytest.raises(TagmapError, match="not in the map"):
         localize_tag(tm, "sofa")
+    # votes counted by bincount over all voxels or by sorting: the same table, weighted or not
+    import tagmap.localize as loc
+
+    for params in (LocalizationParams(), LocalizationParams(weight_by_confidence=True)):
+        tables = []
+        for ratio in (0, 10**9):
+            old, loc._BINCOUNT_RATIO = loc._BINCOUNT_RATIO, ratio
+            try:
+                tables.append(localize_all(tm, params))
+            finally:
+                loc._BINCOUNT_RATIO = old
+        assert tables[0].equals(tables[1]) and tables[0].num_rows >= 3
 
 
 def pa_equal(t, col, value):
