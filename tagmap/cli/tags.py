@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
+import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -22,6 +24,10 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(counts, indent=2))
         return 0
-    for tag, n in counts.items():
-        print(f"{n:>7}  {tag}")
+    try:
+        for tag, n in counts.items():
+            print(f"{n:>7}  {tag}")
+        sys.stdout.flush()
+    except BrokenPipeError:  # `tagmap tags MAP | head`: the reader left; not an error
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
     return 0
