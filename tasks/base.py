@@ -257,10 +257,13 @@ def install_error_reporting() -> None:
 
 
 def _owns(out_dir: str, scene_dir: str) -> bool:
-    """True when OUT has no scene record or one naming this scene (never write into another's)."""
-    record = Path(out_dir) / build.SCENE_RECORD
+    """True when OUT is this scene's: its record names this scene, or it has no record and holds
+    nothing but this pipeline's bookkeeping. Never write a status into someone else's folder."""
+    out = Path(out_dir)
+    record = out / build.SCENE_RECORD
     if not record.exists():
-        return True
+        ours = {build.BUILD_STATUS, build.BUILD_LOG, build.STAGES_DIR}
+        return not out.exists() or all(p.name in ours or p.name.startswith(".") for p in out.iterdir())
     try:
         return build.read_json(record).get("scene_dir") == str(Path(scene_dir).resolve())
     except ValueError:

@@ -128,6 +128,15 @@ def test_out_dir_of_another_scene_is_refused(sevenscenes, tmp_path):
     assert not (out / build.BUILD_STATUS).exists()  # nothing of b's written into a's folder
 
 
+def test_out_dir_not_made_by_the_pipeline_is_refused_and_left_alone(small_kitchen, tmp_path):
+    out = tmp_path / "my_documents"
+    out.mkdir()
+    (out / "notes.txt").write_text("precious")
+    proc = run_luigi(_build_args(small_kitchen, out))
+    _assert_clean_failure(proc, out, str(out), ("choose an empty or new --out-dir",))
+    assert sorted(p.name for p in out.iterdir()) == ["notes.txt"]
+
+
 def test_unknown_tagger_is_one_clear_line(small_kitchen, tmp_path):
     out = tmp_path / "out"
     proc = run_luigi(["tagmap.Tagging", "--scene-dir", str(small_kitchen), "--out-dir", str(out),
