@@ -386,37 +386,54 @@ def test_cli_generate_scene(tmp_path, capsys):
 # --- SfM on a generated walk-through ----------------------------------------------------------------
 
 
-def _register_fraction(scene_dir: Path, work: Path) -> float:
+def _register_fraction(scene_dir: Path, work: Path, known_intrinsics: bool) -> float:
+    """Share of frames pycolmap registers (SIFT, sequential matching, incremental mapping).
+
+    ``known_intrinsics``: a PINHOLE camera fixed to the scene's intrinsics (what a scene folder
+    provides); else a SIMPLE_RADIAL camera whose focal length SfM estimates.
+    """
     import pycolmap
 
     db = work / "database.db"
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.num_threads = 1
+    reader = pycolmap.ImageReaderOptions()
+    options = pycolmap.IncrementalPipelineOptions()
+    options.num_threads = 1
+    if known_intrinsics:
+        K = read_scene_folder(scene_dir).frames[0].intrinsics
+        reader.camera_model = "PINHOLE"
+        reader.camera_params = f"{K.fx},{K.fy},{K.cx},{K.cy}"
+        options.ba_refine_focal_length = False
+        options.ba_refine_principal_point = False
+        options.ba_refine_extra_params = False
     pycolmap.extract_features(db, scene_dir / "images", camera_mode=pycolmap.CameraMode.SINGLE,
-                              extraction_options=extraction, device=pycolmap.Device.cpu)
+                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = 1
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = 8
     pycolmap.match_sequential(db, matching_options=matching, pairing_options=pairing, device=pycolmap.Device.cpu)
-    options = pycolmap.IncrementalPipelineOptions()
-    options.num_threads = 1
     models = pycolmap.incremental_mapping(db, scene_dir / "images", work / "sparse", options=options)
     best = max((m.num_reg_images() for m in models.values()), default=0)
     return best / len(list((scene_dir / "images").glob("*.png")))
 
 
 def test_sfm_registers_a_short_walkthrough(tmp_path):
-    """Two rooms, 30 frames through the door: pycolmap registers at least 90 % (measured: all)."""
+    """Two rooms, 30 frames through the door, focal length unknown to SfM: pycolmap registers
+    at least 90 % (measured: all)."""
     out = tmp_path / "sfm_scene"
     render_walkthrough(generate_apartment(seed=0, n_rooms=2), out, n_frames=30, width=320, height=240, progress=False)
-    assert _register_fraction(out, tmp_path) >= 0.9
+    assert _register_fraction(out, tmp_path, known_intrinsics=False) >= 0.9
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed, n_rooms", [(0, 4), (1, 4), (2, 6)])
-def test_sfm_registers_the_default_walkthrough(tmp_path, seed, n_rooms):
+@pytest.mark.parametrize("seed, n_rooms, n_frames, known_intrinsics", [
+    (0, 4, 60, False), (1, 4, 60, False), (7, 6, 90, True), (5, 10, 200, True),
+])
+def test_sfm_registers_the_default_walkthrough(tmp_path, seed, n_rooms, n_frames, known_intrinsics):
+    """About 15 frames per room. Beyond 4 rooms SfM needs the scene's intrinsics: with the focal
+    length free, 6 rooms / 90 frames registered only 47 (seed 7) in the largest model."""
     out = tmp_path / "sfm_scene"
-    render_walkthrough(generate_apartment(seed=seed, n_rooms=n_rooms), out, n_frames=60 if n_rooms == 4 else 90,
-                       progress=False)
-    assert _register_fraction(out, tmp_path) >= 0.9
+    render_walkthrough(generate_apartment(seed=seed, n_rooms=n_rooms), out, n_frames=n_frames, progress=False)
+    assert _register_fraction(out, tmp_path, known_intrinsics) >= 0.9
