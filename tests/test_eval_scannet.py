@@ -123,5 +123,8 @@ def test_simulate_views_writes_a_scene_folder_the_labels_tagger_reads(scene, sca
     for f in sf.frames:
         tags |= {t for t, _ in tagger.tag_batch([TaggerInput(np.zeros((1, 1, 3), np.uint8), load_labels(f), str(f.image_path))])[0]}
     assert "floor" in tags and len(tags) >= 5
+    from tagmap.ingest import ingest_scene
+
+    ingest_scene(out, progress=False)  # the pipeline's ingest accepts the folder (every frame has depth)
     gt = load_ground_truth(out)  # scene.json points back at the mmdet3d boxes
     assert gt.source.startswith("mmdet3d:") and len(gt.of_kind("objects")) == 27

@@ -121,12 +121,15 @@ def scene_instances(scene: MMDet3DScene) -> list[SceneInstance]:
 
 def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os.PathLike, spacing_m: float = 1.0,
                    n_yaws: int = 8, pitch_deg: float = -20.0, scale: float = 0.25,
-                   include_real_images: bool = True, write_mesh: bool = True, progress: bool = True) -> Path:
+                   include_real_images: bool = True, write_mesh: bool = True, progress: bool = True,
+                   min_valid_depth_fraction: float = 0.2) -> Path:
     """Write a scene folder of simulated views through an mmdet3d scene (see the module doc).
 
     ``prefix``: the mmdet3d prefix, or an already read scene (its surface is reused).
     ``spacing_m``: grid step of the standing points; ``scale``: image size relative to the
-    dataset's colour camera (ScanNet 1296x968 -> 324x242 at 0.25). The folder is built in a
+    dataset's colour camera (ScanNet 1296x968 -> 324x242 at 0.25). Walk frames whose rendered
+    depth is valid on less than ``min_valid_depth_fraction`` of the pixels (looking out of the
+    scan through a gap) are left out: the pipeline refuses frames without depth. The folder is built in a
     temporary sibling and renamed into place, so a crash leaves no half-written scene.
     """
     from tqdm import tqdm
@@ -161,11 +164,15 @@ def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os
         for sub in ("images", "depth", "labels"):
             (tmp / sub).mkdir()
         records = []
+        skipped: list[str] = []
         frames = [(f"{i:06d}", T, None) for i, T in enumerate(poses)]
         if include_real_images:
             frames += [(f"real_{Path(im.path).stem}", im.T_world_cam, im.path) for im in scene.images if Path(im.path).is_file()]
         for frame_id, T, real in tqdm(frames, desc="simulate views", unit="frame", disable=not progress, file=sys.stderr):
             rgb, depth, labels = renderer.render(T)
+            if real is None and (depth > 0).mean() < min_valid_depth_fraction:
+                skipped.append(frame_id)
+                continue
             if real is not None:
                 from PIL import Image
 
@@ -187,6 +194,7 @@ def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os
             "format": "tagmap-simulated-views", "version": SIMULATION_VERSION,
             "gt_source": str(Path(scene.prefix).resolve()), "scene_id": scene.scene_id,
             "standing_points": int(len(points)), "spacing_m": spacing_m, "n_yaws": n_yaws, "pitch_deg": pitch_deg,
+            "skipped_frames_no_depth": skipped,
             "head_height_m": HEAD_HEIGHT_M, "width": w, "height": h, "real_images": include_real_images,
             "visibility": "raycast z-buffer of per-vertex splats (tagmap.evaluation.scannet.VertexSurface)",
         }
