@@ -33,12 +33,19 @@ SHARED = Path(os.environ.get("TAGMAP_SHARED_DATA", Path(__file__).resolve().pare
 FRAMES = SHARED / "7scenes_redkitchen_tsdf_subset" / "frames"
 
 
-def _seconds(tagger, inputs: list[TaggerInput], batch: int) -> float:
-    """Wall time of tagging ``inputs`` in calls of ``batch`` images."""
-    t0 = time.perf_counter()
+def _times(tagger, inputs: list[TaggerInput], batch: int) -> tuple[float, float]:
+    """(wall, CPU) seconds of tagging ``inputs`` in calls of ``batch`` images.
+
+    CPU time (user + system of this process) is what the work costs; on a machine shared with
+    other jobs wall time also holds the waits for a core."""
+    wall, cpu = time.perf_counter(), time.process_time()
     for start in range(0, len(inputs), batch):
         tagger.tag_batch(inputs[start : start + batch])
-    return time.perf_counter() - t0
+    return time.perf_counter() - wall, time.process_time() - cpu
+
+
+def _seconds(tagger, inputs: list[TaggerInput], batch: int) -> float:
+    return _times(tagger, inputs, batch)[0]
 
 
 def images_per_second(tagger, inputs: list[TaggerInput], batch: int, repeats: int) -> float:
@@ -47,19 +54,21 @@ def images_per_second(tagger, inputs: list[TaggerInput], batch: int, repeats: in
     return statistics.median(len(inputs) / _seconds(tagger, inputs, batch) for _ in range(repeats))
 
 
-def paired_rates(single, ensemble, inputs: list[TaggerInput], batch: int, repeats: int) -> tuple[float, float, float]:
-    """Median images/s of ``single`` and ``ensemble`` and the median per-repetition cost ratio.
+def paired_rates(single, ensemble, inputs: list[TaggerInput], batch: int, repeats: int) -> tuple[float, ...]:
+    """Median wall images/s of ``single`` and ``ensemble``, and the median per-repetition cost
+    ratio ensemble / single in wall time and in CPU time.
 
     The two are timed alternately, so on a shared machine both see the same background load
-    and the ratio is much steadier than a ratio of separately measured medians."""
-    _seconds(single, inputs, batch)
-    _seconds(ensemble, inputs, batch)
-    t_single, t_ensemble = [], []
-    for _ in range(repeats):
-        t_single.append(_seconds(single, inputs, batch))
-        t_ensemble.append(_seconds(ensemble, inputs, batch))
-    ratio = statistics.median(e / s for s, e in zip(t_single, t_ensemble))
-    return len(inputs) / statistics.median(t_single), len(inputs) / statistics.median(t_ensemble), ratio
+    and the ratios are much steadier than a ratio of separately measured medians."""
+    _times(single, inputs, batch)
+    _times(ensemble, inputs, batch)
+    pairs = [(_times(single, inputs, batch), _times(ensemble, inputs, batch)) for _ in range(repeats)]
+    wall_single = statistics.median(s[0] for s, _ in pairs)
+    wall_ensemble = statistics.median(e[0] for _, e in pairs)
+    wall_ratio = statistics.median(e[0] / s[0] for s, e in pairs)
+    cpu_ratio = statistics.median(e[1] / s[1] for s, e in pairs)
+    cpu_ms = statistics.median(s[1] for s, _ in pairs) / len(inputs) * 1000.0
+    return len(inputs) / wall_single, len(inputs) / wall_ensemble, wall_ratio, cpu_ratio, cpu_ms
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -94,13 +103,14 @@ def main(argv: list[str] | None = None) -> int:
         labels_rate = images_per_second(labels_tagger, label_inputs, 8, args.repeats)
 
     print()
-    print("| tagger | batch | single pass img/s | crop ensemble img/s | ensemble cost (x one pass) |")
-    print("| --- | --- | --- | --- | --- |")
-    for batch, single, ensemble, cost in rows:
-        print(f"| efficientnet-lite0 (full + 2x2 grid) | {batch} | {single:.2f} | {ensemble:.2f} | {cost:.2f} |")
-    print(f"| labels (640x480, 200 ids) | 8 | {labels_rate:.1f} | | |")
-    worst = max(cost for *_, cost in rows)
-    print(f"\nensemble cost at most {worst:.2f}x one pass ({'within' if worst <= 3.2 else 'OVER'} the 3.2x budget)")
+    print("| tagger | batch | single pass img/s | crop ensemble img/s | ensemble cost, wall (x one pass) | ensemble cost, CPU time | single pass CPU ms/img |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for batch, single, ensemble, wall_cost, cpu_cost, cpu_ms in rows:
+        print(f"| efficientnet-lite0 (full + 2x2 grid) | {batch} | {single:.2f} | {ensemble:.2f} | {wall_cost:.2f} | {cpu_cost:.2f} | {cpu_ms:.0f} |")
+    print(f"| labels (640x480, 200 ids) | 8 | {labels_rate:.1f} | | | | |")
+    worst = max(row[4] for row in rows)
+    print(f"\nensemble CPU cost at most {worst:.2f}x one pass ({'within' if worst <= 3.2 else 'OVER'} the 3.2x budget); "
+          "wall-time ratios also carry the machine's background load")
     return 0
 
 
