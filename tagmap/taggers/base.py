@@ -51,7 +51,11 @@ class Tagger:
         raise NotImplementedError
 
     def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
-        """Per input, the (tag, confidence) pairs it fires, confidence in [0, 1]."""
+        """Per input, the (tag, confidence) pairs it fires, confidence in [0, 1].
+
+        Model taggers split ``inputs`` into forward passes of ``self.batch_size`` images, read at
+        call time: ``filters.CropEnsemble`` scales it so that one pass holds whole frames.
+        """
         raise NotImplementedError
 
     def describe(self) -> dict:
