@@ -404,7 +404,7 @@ def _dbscan_dense_layers(
     core_entries = np.flatnonzero(is_core)
     core_layer = layer_of[core_entries]
     core_local = local[point_of[core_entries]]
-    lab = np.zeros(total, dtype=np.int64)
+    lab = np.zeros(total, dtype=np.int32)
     n_lab = 0
     bounds = np.searchsorted(core_layer, np.arange(n_layers + 1))
     for layer in range(n_layers):
@@ -579,13 +579,16 @@ def _tag_proposals(
         member = np.stack([
             (w >= level * w_max * (1 - 1e-9)) & (w > 0) if level > 0 else (counts >= 1) for level in params.levels
         ])
+        layer_of_level = np.arange(len(params.levels))
     else:
-        member = counts[None, :] >= np.asarray(thresholds)[:, None]
+        # levels with the same vote threshold (few viewpoints) select the same voxels: cluster once
+        distinct, layer_of_level = np.unique(np.asarray(thresholds), return_inverse=True)
+        member = counts[None, :] >= distinct[:, None]
     ijk_all = fv.voxel_ijk[uniq]
     labels_all = multi_level_dbscan(ijk_all, member, eps_cells, int(params.dbscan_min_samples))
     for li, level in enumerate(params.levels):
         thr = thresholds[li]
-        labels = labels_all[li]
+        labels = labels_all[layer_of_level[li]]
         in_cluster = labels >= 0
         if not in_cluster.any():
             continue
