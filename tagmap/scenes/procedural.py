@@ -326,6 +326,7 @@ class Spec:
 
 
 CHAIR = Spec("chair", (0.45, 0.48, 0.9), "around", "chair", "wood")
+OFFICE_CHAIR = Spec("office chair", (0.55, 0.55, 1.0), "front", "chair", "fabric")  # in front of a desk
 ROOM_FURNITURE: dict[str, tuple[Spec, ...]] = {
     "kitchen": (
         Spec("fridge", (0.7, 0.68, 1.8), "wall", "fridge", "white_appliance"),
@@ -365,7 +366,7 @@ ROOM_FURNITURE: dict[str, tuple[Spec, ...]] = {
     "office": (
         Spec("office desk", (1.4, 0.7, 0.75), "wall", "table", "wood",
              on_top=(Spec("computer monitor", (0.6, 0.2, 0.45), "top", "monitor", "screen"),)),
-        Spec("office chair", (0.55, 0.55, 1.0), "front", "chair", "fabric"),
+        OFFICE_CHAIR,
         Spec("bookshelf", (1.0, 0.35, 1.9), "wall", "bookshelf", "wood"),
         Spec("houseplant", (0.45, 0.45, 1.0), "wall", "plant", "leaves", probability=0.7),
         Spec("lamp", (0.4, 0.4, 1.6), "wall", "lamp", "shade", probability=0.6),
@@ -860,7 +861,7 @@ def _chair_sides(n_chairs: int, table: Box) -> list[tuple[int, float]]:
 def _place_desk_chair(placer: _Placer, desk: Furniture, inward: np.ndarray, instance_id: int, room: Room,
                       materials: MaterialTable, mesh: MeshBuilder, rng: np.random.Generator,
                       furniture: list[Furniture]) -> None:
-    spec = ROOM_FURNITURE["office"][1]
+    spec = OFFICE_CHAIR
     # The side of the desk that faces the room: inward (0,1) -> chair on the +y side, facing -y.
     side = {(0.0, 1.0): 2, (-1.0, 0.0): 3, (0.0, -1.0): 0, (1.0, 0.0): 1}[(float(inward[0]), float(inward[1]))]
     parts = placer.place_facing(spec, desk.box, side, 0.0)
