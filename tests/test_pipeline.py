@@ -337,3 +337,30 @@ def test_colmap_model_input_needs_a_scale_then_builds(shared_data, tmp_path):
     assert "metric_declared" in manifest["scale"]["scale_source"]
     assert manifest["scene"]["input_format"] == "colmap"
     assert (out2 / "mesh.ply").exists()
+
+
+# --- full-size runs (make test-all) --------------------------------------------------------------
+@pytest.mark.slow
+def test_sevenscenes_all_200_frames_gt_poses(sevenscenes, tmp_path):
+    from tagmap.artifacts import load_map
+
+    out = tmp_path / "out"
+    result = _build(pipeline.BuildTagMap(scene_dir=str(sevenscenes), out_dir=str(out), tagger_threads=1))
+    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
+    tm = load_map(out)
+    assert len(tm.viewpoints) == 200 and tm.viewpoints.kept.sum() >= 100 and len(tm) > 0
+    assert build.leftover_temporaries(out) == []
+
+
+@pytest.mark.slow
+def test_demo_runs_and_draws(tmp_path):
+    import subprocess
+    import sys
+
+    proc = subprocess.run([sys.executable, "-m", "tagmap.demo", "--out", str(tmp_path / "demo"), "--frames", "24",
+                           "--rooms", "2"], cwd=Path(pipeline.__file__).parent, capture_output=True, text=True,
+                          timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    assert "localize_tag(" in proc.stdout and "tags (" in proc.stdout
+    png = tmp_path / "demo" / "demo.png"
+    assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
