@@ -47,7 +47,6 @@ import hashlib
 import os
 import sys
 from pathlib import Path
-from typing import Any
 
 import luigi
 

@@ -612,9 +612,9 @@ def run_mesh(frames, viewpoints, sfm_points: Mapping[str, np.ndarray] | None, ou
 
 
 def read_mesh(mesh_stage: Path):
-    import open3d as o3d
+    from tagmap.mesh import read_mesh as _read
 
-    return o3d.io.read_triangle_mesh(str(Path(mesh_stage) / MESH_FILE))
+    return _read(Path(mesh_stage) / MESH_FILE)
 
 
 def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, params: Mapping[str, Any]) -> dict:

@@ -46,9 +46,12 @@ def _build_args(scene: Path, out: Path, *extra: str) -> list[str]:
 
 
 def test_empty_scene_folder(tmp_path):
+    """Also run from a folder without luigi.cfg: pipeline.py falls back to the project's, so the
+    exit status is still non-zero."""
     scene, out = tmp_path / "empty", tmp_path / "out"
     scene.mkdir()
-    proc = run_luigi(_build_args(scene, out))
+    proc = run_luigi(_build_args(scene, out), cwd=tmp_path)
+    assert proc.returncode == 30
     _assert_clean_failure(proc, out, str(scene), ("put the images", "pass another"))
 
 
