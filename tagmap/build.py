@@ -464,12 +464,14 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
     """Stage 2: camera poses. Given poses skip SfM (and say so); else pycolmap SfM.
 
     ``params["poses"]``: ``auto`` uses given poses when every frame has one, else SfM; ``sfm``
-    ignores given poses; ``sfm-aligned`` runs SfM and then moves the metric SfM result rigidly
-    onto the given poses (a similarity fitted to the camera centres; the residual scale, i.e. the
-    error of SfM's own metric scale, and the centre error are recorded), so a map from SfM is in
-    the ground-truth frame and comparable with it.
-    Writes ``poses.parquet`` (viewpoints without depth statistics), ``poses.json`` and, when SfM
-    ran, the COLMAP model under ``sparse/``.
+    ignores given poses; ``sfm-aligned`` runs SfM and then moves the metric SfM result onto the
+    given poses with a similarity fitted to the camera centres (its residual scale, i.e. the error
+    of SfM's own metric scale, and the centre error are recorded), so a map from SfM is in the
+    ground-truth frame and comparable with it. A COLMAP model given as input needs ``scale`` or
+    ``assume_metric``; its points feed the mesh and depth statistics.
+    Writes ``poses.parquet`` (viewpoints without depth statistics), ``poses.json``,
+    ``sfm_points.npz`` (SfM or input-model points) and, when SfM ran, the COLMAP model under
+    ``sparse/`` (in SfM's metric frame, before any alignment).
     """
     from tagmap.artifacts import write_viewpoints
 
