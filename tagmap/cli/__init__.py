@@ -45,6 +45,9 @@ def main(argv: list[str] | None = None) -> int:
     except TagmapError as exc:
         print(f"tagmap {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except BrokenPipeError:  # e.g. `tagmap tags OUT | head`
+        sys.stderr.close()
+        return 0
 
 
 if __name__ == "__main__":  # pragma: no cover
