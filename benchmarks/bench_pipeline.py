@@ -1,12 +1,13 @@
 """Benchmark: BuildTagMap on 7-Scenes redkitchen (the 200 frames of ../shared/data).
 
-    python benchmarks/bench_pipeline.py [--frames 200] [--sfm-frames 50] [--quick] [--keep DIR]
+    python benchmarks/bench_pipeline.py [--frames 200] [--sfm-frames 50] [--repeat 1] [--quick] [--keep DIR]
 
 Prints (1) seconds per stage, total and the no-op re-run of BuildTagMap with the ground-truth
 poses + depth and the default offline tagger; (2) SfM on images + depth (poses ignored, scale fitted
 to depth, then a similarity fit to the ground truth to measure it) vs the given poses: seconds of
 the poses stage and of the whole build, frames registered, residual scale, median camera-centre
-error. ``--quick`` uses 20 frames (10 for SfM). Figures, not a timed test.
+error. ``--repeat N`` builds N times from scratch and prints medians (the no-op re-run: 5 times).
+``--quick`` uses 20 frames (10 for SfM). Figures, not a timed test.
 """
 
 from __future__ import annotations
@@ -50,6 +51,7 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=N_AVAILABLE, help="frames for the GT-pose build (stride over the 200)")
     parser.add_argument("--sfm-frames", type=int, default=50, help="frames for the SfM comparison")
+    parser.add_argument("--repeat", type=int, default=1, help="builds from scratch per configuration (medians)")
     parser.add_argument("--quick", action="store_true", help="20 frames, 10 for SfM")
     parser.add_argument("--keep", default=None, help="keep the map directories in this folder")
     args = parser.parse_args(argv)
@@ -64,39 +66,47 @@ def main(argv: list[str] | None = None) -> int:
     root = Path(args.keep) if args.keep else Path(tempfile.mkdtemp(prefix="bench_pipeline_"))
     root.mkdir(parents=True, exist_ok=True)
     try:
+        import numpy as np
+
         stride = max(1, N_AVAILABLE // frames)
-        out = root / f"gt_{frames}"
-        shutil.rmtree(out, ignore_errors=True)
-        total = _run(SCENE, out, stride=stride, max_frames=frames)
-        stages = _stage_seconds(out)
-        noop = _run(SCENE, out, stride=stride, max_frames=frames)
+        runs = []
+        for _ in range(max(1, args.repeat)):
+            out = root / f"gt_{frames}"
+            shutil.rmtree(out, ignore_errors=True)
+            total = _run(SCENE, out, stride=stride, max_frames=frames)
+            runs.append((total, _stage_seconds(out)))
+        noops = [_run(SCENE, out, stride=stride, max_frames=frames) for _ in range(5)]
+        n = len(runs)
         print(f"BuildTagMap, 7-Scenes redkitchen, {frames} frames (stride {stride}), GT poses + depth, "
-              f"efficientnet-lite0 + crop ensemble, 1 torch thread")
+              f"efficientnet-lite0 + crop ensemble, 1 torch thread; median of {n} build(s)")
         print(f"{'stage':<12} {'seconds':>8}")
-        for stage, sec in stages.items():
-            print(f"{stage:<12} {sec:>8.1f}")
-        print(f"{'total':<12} {total:>8.1f}   (wall, including scheduling and publishing)")
-        print(f"{'no-op rerun':<12} {noop:>8.2f}")
+        for stage in runs[0][1]:
+            print(f"{stage:<12} {np.median([r[1][stage] for r in runs]):>8.1f}")
+        print(f"{'total':<12} {np.median([r[0] for r in runs]):>8.1f}   (wall, including scheduling and publishing)")
+        print(f"{'no-op rerun':<12} {np.median(noops):>8.2f}   (median of 5)")
 
-        print(f"\nposes: SfM on images + depth vs given poses, {sfm_frames} frames, same build otherwise")
+        print(f"\nposes: SfM on images + depth vs given poses, {sfm_frames} frames, same build otherwise; "
+              f"median of {n}")
         sfm_stride = max(1, N_AVAILABLE // sfm_frames)
-        rows = []
-        for mode in ("auto", "sfm-aligned"):
-            o = root / f"poses_{mode}_{sfm_frames}"
-            shutil.rmtree(o, ignore_errors=True)
-            t = _run(SCENE, o, stride=sfm_stride, max_frames=sfm_frames, poses=mode)
-            from tagmap.artifacts import read_manifest
+        from tagmap.artifacts import read_manifest
 
-            scale = read_manifest(o / "manifest.json")["scale"]
-            rows.append((mode, _stage_seconds(o).get("poses", float("nan")), t, scale))
         print(f"{'poses':<12} {'poses s':>8} {'build s':>8} {'registered':>11} {'resid. scale':>12} {'median err':>10}")
-        for mode, sec, t, scale in rows:
+        for mode in ("auto", "sfm-aligned"):
+            results = []
+            for _ in range(max(1, args.repeat)):
+                o = root / f"poses_{mode}_{sfm_frames}"
+                shutil.rmtree(o, ignore_errors=True)
+                t = _run(SCENE, o, stride=sfm_stride, max_frames=sfm_frames, poses=mode)
+                results.append((_stage_seconds(o).get("poses", float("nan")), t, read_manifest(o / "manifest.json")["scale"]))
+            scale = results[len(results) // 2][2]
             label = "given" if mode == "auto" else "SfM"
             reg = f"{scale.get('n_registered')}/{scale.get('n_frames')}"
-            resid = scale.get("alignment_residual_scale")
-            err = scale.get("alignment_median_centre_error_m")
-            print(f"{label:<12} {sec:>8.1f} {t:>8.1f} {reg:>11} {('%.4f' % resid) if resid else '-':>12} "
-                  f"{('%.1f cm' % (100 * err)) if err is not None else '-':>10}")
+            resid = [r[2].get("alignment_residual_scale") for r in results]
+            err = [r[2].get("alignment_median_centre_error_m") for r in results]
+            resid_txt = "%.4f" % np.median(resid) if resid[0] is not None else "-"
+            err_txt = "%.1f cm" % (100 * np.median(err)) if err[0] is not None else "-"
+            print(f"{label:<12} {np.median([r[0] for r in results]):>8.1f} {np.median([r[1] for r in results]):>8.1f} "
+                  f"{reg:>11} {resid_txt:>12} {err_txt:>10}")
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)
