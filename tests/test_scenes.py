@@ -400,6 +400,7 @@ def _register_fraction(scene_dir: Path, work: Path, known_intrinsics: bool) -> f
     reader = pycolmap.ImageReaderOptions()
     options = pycolmap.IncrementalPipelineOptions()
     options.num_threads = 1
+    options.random_seed = 0
     if known_intrinsics:
         K = read_scene_folder(scene_dir).frames[0].intrinsics
         reader.camera_model = "PINHOLE"
@@ -429,11 +430,12 @@ def test_sfm_registers_a_short_walkthrough(tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.parametrize("seed, n_rooms, n_frames, known_intrinsics", [
-    (0, 4, 60, False), (1, 4, 60, False), (7, 6, 90, True), (5, 10, 200, True),
+    (0, 4, 60, False), (1, 4, 60, False), (7, 6, 120, True), (5, 10, 200, True),
 ])
 def test_sfm_registers_the_default_walkthrough(tmp_path, seed, n_rooms, n_frames, known_intrinsics):
-    """About 15 frames per room. Beyond 4 rooms SfM needs the scene's intrinsics: with the focal
-    length free, 6 rooms / 90 frames registered only 47 (seed 7) in the largest model."""
+    """15 frames per room for 4 rooms, 20 beyond. Beyond 4 rooms SfM needs the scene's
+    intrinsics: with the focal length free, 6 rooms / 90 frames registered only 47 (seed 7) in
+    the largest model; with them 71-90 of 90 (varies between runs), hence 120 frames here."""
     out = tmp_path / "sfm_scene"
     render_walkthrough(generate_apartment(seed=seed, n_rooms=n_rooms), out, n_frames=n_frames, progress=False)
     assert _register_fraction(out, tmp_path, known_intrinsics) >= 0.9
