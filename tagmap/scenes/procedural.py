@@ -1212,8 +1212,9 @@ def render_walkthrough(apartment: Apartment, out_dir: str | os.PathLike, n_frame
     """Render ``n_frames`` along the apartment's walk and write the scene folder ``out_dir``.
 
     Frames are spread evenly along the walk, so fewer frames mean larger steps between them:
-    for pycolmap SfM use about 15 frames per room (60 for 4 rooms: every frame registered on
-    seeds 0-4), more for big houses; the labels tagger and the evaluation need no overlap.
+    for pycolmap SfM use about 15 frames per room up to 4 rooms (60 for 4 rooms: every frame
+    registered on seeds 0-4) and 20 beyond, with the scene's intrinsics given to SfM; the
+    labels tagger and the evaluation need no overlap.
 
     Everything is rendered into a temporary sibling folder that replaces ``out_dir`` at the end
     (an existing scene folder there is replaced; any other non-empty folder is refused), so a
