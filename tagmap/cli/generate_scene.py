@@ -23,7 +23,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to write (new, empty, or an earlier scene folder)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the layout and furniture (default 0)")
     p.add_argument("--rooms", type=int, default=4, help="number of rooms, 1 to 10 (default 4)")
-    p.add_argument("--frames", type=int, default=60, help="frames along the walk-through (default 60)")
+    p.add_argument("--frames", type=int, default=60,
+                   help="frames along the walk-through (default 60; for SfM about 15 per room, 20 beyond 4 rooms)")
     p.add_argument("--width", type=int, default=320, help="image width in pixels (default 320)")
     p.add_argument("--height", type=int, default=240, help="image height in pixels (default 240)")
     p.add_argument("--hfov", type=float, default=80.0, help="horizontal field of view in degrees (default 80)")
