@@ -59,11 +59,8 @@ class Viewpoint:
         return self.T_world_cam[:3, 3].copy()
 
 
-def check_rigid(T: np.ndarray, tol: float = 2e-3) -> str | None:
-    """None if ``T`` is a finite rigid 4x4 transform, else a short reason.
-
-    The default tolerance admits real tracker poses (7-Scenes rotations drift by up to 5e-4).
-    """
+def check_rigid(T: np.ndarray, tol: float = 1e-4) -> str | None:
+    """None if ``T`` is a finite rigid 4x4 transform, else a short reason."""
     T = np.asarray(T, dtype=np.float64)
     if T.shape != (4, 4):
         return f"pose has shape {T.shape}, expected 4x4"
