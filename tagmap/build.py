@@ -434,24 +434,6 @@ def check_poses(frames) -> None:
             raise InputError(f"{f.image_path}: {reason} for frame {f.frame_id}; fix its pose file or pass --poses sfm")
 
 
-def umeyama_sim3(src: np.ndarray, dst: np.ndarray) -> tuple[float, np.ndarray, np.ndarray]:
-    """Similarity (s, R, t) with dst ~ s R src + t, least squares (Umeyama 1991)."""
-    src = np.asarray(src, dtype=np.float64)
-    dst = np.asarray(dst, dtype=np.float64)
-    mu_s, mu_d = src.mean(0), dst.mean(0)
-    xs, xd = src - mu_s, dst - mu_d
-    cov = xd.T @ xs / len(src)
-    U, S, Vt = np.linalg.svd(cov)
-    D = np.eye(3)
-    if np.linalg.det(U) * np.linalg.det(Vt) < 0:
-        D[2, 2] = -1
-    R = U @ D @ Vt
-    var_s = (xs ** 2).sum() / len(src)
-    s = float(np.trace(np.diag(S) @ D) / var_s) if var_s > 0 else 1.0
-    t = mu_d - s * R @ mu_s
-    return s, R, t
-
-
 def similarity_pose(T_world_cam: np.ndarray, s: float, R: np.ndarray, t: np.ndarray) -> np.ndarray:
     """A camera-to-world pose moved by the similarity x -> s R x + t (stays rigid)."""
     out = np.eye(4)
@@ -506,7 +488,7 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
     else:
         from dataclasses import replace
 
-        from tagmap.sfm import run_sfm
+        from tagmap.sfm import run_sfm, similarity_align
 
         sfm_frames = frames.with_frames([replace(f, T_world_cam=None) for f in frames])
         sfm_params = {k: v for k, v in params.items() if k not in ("poses", "final_dir")}
@@ -530,7 +512,7 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
                 raise InputError(f"{frames.scene_dir}: --poses sfm-aligned needs given poses for at least 3 registered frames")
             src = np.stack([poses[f][:3, 3] for f in common])
             dst = np.stack([given[f][:3, 3] for f in common])
-            s, R, t = umeyama_sim3(src, dst)
+            s, R, t = similarity_align(src, dst)
             poses = {fid: similarity_pose(T, s, R, t) for fid, T in poses.items()}
             err = np.linalg.norm(np.stack([poses[f][:3, 3] for f in common]) - dst, axis=1)
             S = np.eye(4)

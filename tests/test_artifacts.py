@@ -204,3 +204,16 @@ def test_docs_list_every_schema_column():
         doc = json.loads((artifacts.SCHEMA_DIR / f"{name}.schema.json").read_text())
         for c in doc["columns"]:
             assert f"| `{c['name']}` | {c['type']} |" in docs, (name, c["name"])
+
+
+def test_artifacts_get_ordinary_permissions(tmp_path, small_map):
+    """Atomic writes must not leave mkstemp's owner-only mode (shared or Docker-mounted outputs)."""
+    import os
+    import stat
+
+    artifacts.save_map(tmp_path, small_map, artifacts.build_manifest())
+    mask = os.umask(0)
+    os.umask(mask)
+    for name in ("viewpoints.parquet", "tags.parquet", "manifest.json"):
+        mode = stat.S_IMODE((tmp_path / name).stat().st_mode)
+        assert mode == 0o666 & ~mask, (name, oct(mode))

@@ -17,6 +17,7 @@ import pytest
 import pipeline
 from pipeline_helpers import final_artifacts, procedural_scene, sevenscenes_subset, stages_run
 from tagmap import build
+from tagmap.sfm import similarity_align
 from tagmap.errors import InputError
 
 DOWNSTREAM_OF_DEPTH = ["depth", "tagging", "export", "pose_graph", "proposals"]
@@ -123,7 +124,7 @@ def test_umeyama_recovers_a_similarity():
     angle = 0.7
     R = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0], [0, 0, 1]])
     dst = 2.5 * src @ R.T + np.array([1.0, -2.0, 0.5])
-    s, R_est, t = build.umeyama_sim3(src, dst)
+    s, R_est, t = similarity_align(src, dst)
     assert s == pytest.approx(2.5) and np.allclose(R_est, R) and np.allclose(t, [1.0, -2.0, 0.5])
 
 
