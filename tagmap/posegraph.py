@@ -241,9 +241,16 @@ class PoseGraph:
         return None, math.inf
 
     def path(self, place_a: Any, place_b: Any) -> GraphPath:
-        """Shortest walk from ``place_a`` to ``place_b`` (points or boxes) over the graph."""
+        """Shortest walk from ``place_a`` to ``place_b`` (points or boxes) over the graph.
+
+        Places that overlap (intersecting boxes, a point inside a box) are 0 m apart: no walk is
+        needed, whichever nodes their legs would enter the graph at.
+        """
         ea, la = self.entry(place_a)
         eb, lb = self.entry(place_b)
+        (lo_a, hi_a), (lo_b, hi_b) = _place(place_a), _place(place_b)
+        if np.all(lo_a <= hi_b) and np.all(lo_b <= hi_a):
+            return GraphPath(0.0, True, ea, eb, 0.0, 0.0, 0.0, [], reason="the places overlap")
         if ea is None or eb is None:
             which = "first" if ea is None else "second"
             return GraphPath(math.inf, False, ea, eb, la, lb, reason=f"no pose-graph node has a free line to the {which} place")

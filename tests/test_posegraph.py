@@ -108,6 +108,18 @@ def test_box_aware_legs():
         g.entry([1, 2])
 
 
+def test_overlapping_places_are_zero_apart():
+    g = graph_of([(0, 0, 1), (1, 0, 1), (2, 0, 1)])
+    # two long boxes that overlap around x = 1, each nearest to a different end node
+    a, b = [-0.5, -0.2, 0.5, 1.2, 0.2, 1.5], [0.8, -0.2, 0.5, 2.5, 0.2, 1.5]
+    p = g.path(a, b)
+    assert p.reachable and p.length_m == 0.0 and p.reason == "the places overlap"
+    assert g.point_box_length((1.0, 0.0, 1.0), b) == 0.0
+    # touching is overlapping; a 1 cm gap is not
+    assert g.box_box_length(a, [1.2, -0.2, 0.5, 2.5, 0.2, 1.5]) == 0.0
+    assert g.box_box_length(a, [1.21, -0.2, 0.5, 2.5, 0.2, 1.5]) > 0.0
+
+
 def test_kept_viewpoints_only_and_weights_from_tables():
     g = graph_of([(0, 0, 1), (1, 0, 1), (2, 0, 1)], kept=np.array([True, False, True]), radius=1.1)
     assert g.n_nodes == 2 and g.n_edges == 0 and g.viewpoint_ids == ["v0", "v2"]
