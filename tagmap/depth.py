@@ -23,6 +23,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from tagmap.errors import InputError, TagmapError
+from tagmap.imaging import read_depth_raw
 from tagmap.viewpoints import Intrinsics
 
 DEFAULT_FAR_CAP_M = 10.0
@@ -30,31 +31,23 @@ SOURCES = ("sensor", "mesh_raycast", "sfm_points", "none")
 
 
 def load_depth_m(path: str | Path, depth_scale: float | None = 1000.0, depth_max_m: float | None = None) -> np.ndarray:
-    """Read a depth image as float32 metres (invalid = 0).
+    """Read a depth image as float32 metres (invalid = 0), decoded by ``imaging.read_depth_raw``.
 
-    16-bit PNG / PGM: stored value / ``depth_scale`` (1000 for millimetres). ``.npy`` and float
-    TIFF: stored value / ``depth_scale`` (use 1.0 for metres). NaN, inf, negative values and
-    depths beyond ``depth_max_m`` become 0.
+    Every stored value is divided by ``depth_scale`` (stored units per metre: 1000 for millimetre
+    PNGs, 1.0 for float images in metres; ``default_depth_scale`` picks the natural one), so an
+    explicit user scale applies to float files too. NaN, inf, negative values and depths beyond
+    ``depth_max_m`` become 0.
     """
     p = Path(path)
     scale = 1000.0 if depth_scale is None else float(depth_scale)
-    try:
-        if p.suffix.lower() == ".npy":
-            raw = np.load(p, allow_pickle=False)
-        else:
-            with Image.open(p) as im:
-                im.load()
-                raw = np.asarray(im)
-    except FileNotFoundError:
-        raise InputError(f"{p}: depth image not found; check the depth folder or drop --depth") from None
-    except Exception as e:  # PIL raises many types for truncated / corrupt files
-        raise InputError(f"{p}: unreadable depth image ({type(e).__name__}: {e}); replace or remove the file") from None
-    if raw.ndim == 3:
-        raise InputError(f"{p}: depth image has {raw.shape[2]} channels; expected a single-channel 16-bit or float image")
-    depth = raw.astype(np.float32) / np.float32(scale)
-    bad = ~np.isfinite(depth) | (depth < 0)
-    if depth_max_m is not None:
-        bad |= depth > depth_max_m
+    if not p.is_file():
+        raise InputError(f"{p}: depth image not found; check the depth folder or drop --depth")
+    raw, _ = read_depth_raw(p)
+    with np.errstate(invalid="ignore"):
+        depth = raw.astype(np.float32) / np.float32(scale)
+        bad = ~np.isfinite(depth) | (depth < 0)
+        if depth_max_m is not None:
+            bad |= depth > depth_max_m
     depth[bad] = 0.0
     return depth
 

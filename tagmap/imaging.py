@@ -65,17 +65,14 @@ def load_rgb(path: PathLike) -> np.ndarray:
     return np.ascontiguousarray(rgb)
 
 
-def load_depth(path: PathLike, scale: float = 1000.0) -> np.ndarray:
-    """Load a depth map as float32 metres ``(H, W)``; 0 and NaN mark invalid pixels.
+def read_depth_raw(path: PathLike) -> tuple[np.ndarray, bool]:
+    """Decode a depth map without converting units: ``(values (H, W), is_float)``.
 
-    - 16-bit integer images (PNG, PGM, TIFF; millimetres for ``scale=1000``) are divided by
-      ``scale`` (stored units per metre).
-    - Float images (32-bit TIFF, mode ``F``) and ``.npy`` arrays are taken as metres already
-      (``scale`` is ignored for them); negative and infinite values become 0 (invalid).
+    The one depth decoder of the project: 16-bit / 32-bit integer images (PNG, PGM, TIFF), float
+    images (mode ``F``) and ``.npy`` arrays; anything unreadable, truncated or multi-channel raises
+    InputError naming the file.
     """
     p = Path(path)
-    if not scale > 0:
-        raise InputError(f"{p}: depth scale must be positive (stored units per metre), got {scale}")
     if p.suffix.lower() == ".npy":
         if not p.is_file():
             raise InputError(f"{p}: depth map not found (check the path)")
@@ -83,27 +80,38 @@ def load_depth(path: PathLike, scale: float = 1000.0) -> np.ndarray:
             arr = np.load(p, allow_pickle=False)
         except (OSError, ValueError) as exc:
             raise InputError(f"{p}: unreadable .npy depth map ({exc}); re-export it") from None
-        depth = np.asarray(arr, dtype=np.float32)
-        is_float = np.issubdtype(arr.dtype, np.floating)
-        if not is_float:
-            depth = depth / np.float32(scale)
+        is_float = bool(np.issubdtype(arr.dtype, np.floating))
     else:
         img = _open_decoded(p, "depth map")
         if img.mode in _FLOAT_MODES:
-            depth = np.asarray(img, dtype=np.float32)
+            arr, is_float = np.asarray(img, dtype=np.float32), True
         elif img.mode in _INTEGER_MODES and len(img.getbands()) == 1:
-            raw = np.asarray(img)
-            if raw.size and int(raw.min()) < 0:
+            arr, is_float = np.asarray(img), False
+            if arr.size and int(arr.min()) < 0:
                 raise InputError(f"{p}: depth map has negative integer values; expected unsigned 16-bit depth")
-            depth = raw.astype(np.float32) / np.float32(scale)
         else:
             raise InputError(
                 f"{p}: depth map has {img.mode} pixels ({len(img.getbands())} channels); "
                 "expected a single-channel 16-bit PNG in millimetres or a float TIFF in metres"
             )
-    if depth.ndim != 2:
-        raise InputError(f"{p}: depth map has shape {depth.shape}, expected (H, W)")
-    depth = depth.copy()
+    if arr.ndim != 2:
+        raise InputError(f"{p}: depth map has shape {arr.shape}, expected (H, W)")
+    return arr, is_float
+
+
+def load_depth(path: PathLike, scale: float = 1000.0) -> np.ndarray:
+    """Load a depth map as float32 metres ``(H, W)``; 0 and NaN mark invalid pixels.
+
+    - 16-bit integer images (PNG, PGM, TIFF; millimetres for ``scale=1000``) are divided by
+      ``scale`` (stored units per metre).
+    - Float images (32-bit TIFF, mode ``F``) and float ``.npy`` arrays are taken as metres already
+      (``scale`` is ignored for them); negative and infinite values become 0 (invalid).
+    """
+    p = Path(path)
+    if not scale > 0:
+        raise InputError(f"{p}: depth scale must be positive (stored units per metre), got {scale}")
+    raw, is_float = read_depth_raw(p)
+    depth = raw.astype(np.float32) if is_float else raw.astype(np.float32) / np.float32(scale)
     depth[~np.isfinite(depth) & ~np.isnan(depth)] = 0.0  # +-inf -> invalid
     depth[depth < 0] = 0.0
     return depth

@@ -47,7 +47,7 @@ def test_load_depth_m_scale_cap_and_errors(tmp_path):
     np.save(tmp_path / "m.npy", np.array([[1.25, np.nan], [-1.0, 2.0]], dtype=np.float32))
     assert np.allclose(load_depth_m(tmp_path / "m.npy", 1.0), [[1.25, 0], [0, 2.0]])
     (tmp_path / "bad.png").write_bytes(b"garbage")
-    with pytest.raises(InputError, match="bad.png: unreadable depth image"):
+    with pytest.raises(InputError, match="bad.png: not a readable image file.*re-export the depth map"):
         load_depth_m(tmp_path / "bad.png")
 
 
