@@ -23,7 +23,7 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import tagmap
-from tagmap.atomic import atomic_path, write_text_atomic
+from tagmap.atomic import atomic_path, json_default, write_text_atomic
 from tagmap.errors import InputError, SchemaError
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import COLUMN_ORDER, ViewpointTable
@@ -276,7 +276,7 @@ def build_manifest(**sections: Any) -> dict:
 
 
 def write_manifest(path: str | os.PathLike, manifest: Mapping) -> Path:
-    write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=False, default=_json_default) + "\n")
+    write_text_atomic(path, json.dumps(manifest, indent=2, sort_keys=False, default=json_default) + "\n")
     return Path(path)
 
 
@@ -294,14 +294,6 @@ def read_manifest(path: str | os.PathLike) -> dict | None:
     return manifest
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
 # --- whole map directories -------------------------------------------------------------------------------

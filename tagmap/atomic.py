@@ -6,7 +6,7 @@ import contextlib
 import os
 import tempfile
 from pathlib import Path
-from typing import Iterator
+from typing import Any, Iterator
 
 
 @contextlib.contextmanager
@@ -38,6 +38,32 @@ def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
     return mask
+
+
+def json_default(o: Any) -> Any:
+    """``json.dumps(default=...)`` for the values artifacts and stage records hold: numpy scalars
+    and arrays, paths, sets and tuples, and objects with ``to_dict()``."""
+    import numpy as np
+
+    if isinstance(o, np.generic):
+        return o.item()
+    if isinstance(o, np.ndarray):
+        return o.tolist()
+    if isinstance(o, os.PathLike):
+        return os.fspath(o)
+    if isinstance(o, (set, frozenset, tuple)):
+        return list(o)
+    if hasattr(o, "to_dict"):
+        return o.to_dict()
+    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
+
+
+def save_figure_atomic(fig: Any, path: str | os.PathLike) -> Path:
+    """Save a matplotlib figure as PNG atomically."""
+    path = Path(path)
+    with atomic_path(path, suffix=".png") as tmp:
+        fig.savefig(tmp, format="png")
+    return path
 
 
 def write_bytes_atomic(path: str | os.PathLike, data: bytes) -> None:

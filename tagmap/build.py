@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from tagmap.atomic import atomic_path, remove_stale_temporaries, write_text_atomic
+from tagmap.atomic import atomic_path, json_default, remove_stale_temporaries, write_text_atomic
 from tagmap.errors import InputError, TagmapError
 
 Progress = Callable[[int, int, str], None]
@@ -60,7 +60,7 @@ HASH_LENGTH = 12
 # --------------------------------------------------------------------------------------------
 def canonical_json(value: Any) -> str:
     """Deterministic JSON (sorted keys, no whitespace) of parameters, for hashing."""
-    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=_json_default)
+    return json.dumps(value, sort_keys=True, separators=(",", ":"), default=json_default)
 
 
 def config_hash(stage: str, params: Mapping[str, Any], upstream: Mapping[str, str] | None = None) -> str:
@@ -174,7 +174,7 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
     try:
         yield tmp
         write_text_atomic(tmp / STAGE_RECORD, json.dumps({**(record or {}), "finished_utc": _utc_now()},
-                                                         indent=1, default=_json_default) + "\n")
+                                                         indent=1, default=json_default) + "\n")
         remove_stale_temporaries(tmp)
         try:
             os.rename(tmp, final)
@@ -246,7 +246,7 @@ def read_json(path: str | os.PathLike) -> dict:
 
 
 def write_json(path: str | os.PathLike, value: Any) -> None:
-    write_text_atomic(path, json.dumps(value, indent=1, default=_json_default) + "\n")
+    write_text_atomic(path, json.dumps(value, indent=1, default=json_default) + "\n")
 
 
 # --------------------------------------------------------------------------------------------
@@ -339,18 +339,6 @@ def _utc_now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    if isinstance(o, (set, frozenset, tuple)):
-        return list(o)
-    if hasattr(o, "to_dict"):
-        return o.to_dict()
-    raise TypeError(f"not JSON-serialisable: {type(o).__name__}")
 
 
 # --------------------------------------------------------------------------------------------

@@ -123,10 +123,9 @@ def draw(map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: 
     ax.set_title(f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)")
     ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
     fig.tight_layout()
-    from tagmap.atomic import atomic_path
+    from tagmap.atomic import save_figure_atomic
 
-    with atomic_path(png, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
+    save_figure_atomic(fig, png)
     plt.close(fig)
     return png
 

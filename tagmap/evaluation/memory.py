@@ -123,7 +123,7 @@ def plot_memory(rows: list[MemoryRow], path: str | Path) -> Path:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from tagmap.atomic import atomic_path
+    from tagmap.atomic import save_figure_atomic
 
     rows = sorted(rows, key=lambda r: r.scene_volume_m3)
     x = [r.scene_volume_m3 for r in rows]
@@ -141,11 +141,9 @@ def plot_memory(rows: list[MemoryRow], path: str | Path) -> Path:
     ax.grid(alpha=0.3, which="both")
     ax.legend(fontsize=7)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
+    save_figure_atomic(fig, path)
     plt.close(fig)
-    return path
+    return Path(path)
 
 
 def compare_scenes(scene_dirs: list[str | Path], out_dir: str | Path, density_prefix: str | Path | None = None,

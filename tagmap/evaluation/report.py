@@ -18,7 +18,7 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from tagmap.atomic import atomic_path, write_text_atomic
+from tagmap.atomic import json_default, save_figure_atomic, write_text_atomic
 from tagmap.evaluation.metrics import ClassDistances, precision_recall, thresholds_for
 
 # The paper's Tag Map rows (RAM, Matterport3D; tables 1 and 2): reference for comparisons.
@@ -127,30 +127,17 @@ def plot_precision_recall(report: Mapping, path: str | Path) -> Path:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
     fig.tight_layout()
-    path = Path(path)
-    with atomic_path(path, suffix=".png") as tmp:
-        fig.savefig(tmp, format="png")
+    save_figure_atomic(fig, path)
     plt.close(fig)
-    return path
+    return Path(path)
 
 
 def write_report(out_dir: str | Path, report: Mapping, name: str = "Tag Map (this map)") -> dict[str, Path]:
     """``report.json``, ``report.md`` and ``precision_recall.png`` in ``out_dir``."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "report.json", json.dumps(report, indent=2, default=_json_default) + "\n")
+    write_text_atomic(out / "report.json", json.dumps(report, indent=2, default=json_default) + "\n")
     write_text_atomic(out / "report.md", report_markdown(report, name))
     plot_precision_recall(report, out / "precision_recall.png")
     return {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "precision_recall.png"}
 
-
-def _json_default(o):
-    import numpy as np
-
-    if isinstance(o, np.generic):
-        return o.item()
-    if isinstance(o, np.ndarray):
-        return o.tolist()
-    if isinstance(o, Path):
-        return str(o)
-    raise TypeError(type(o).__name__)
