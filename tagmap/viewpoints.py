@@ -59,6 +59,21 @@ class Viewpoint:
         return self.T_world_cam[:3, 3].copy()
 
 
+def look_at(centre, forward, up=(0.0, 0.0, 1.0)) -> np.ndarray:
+    """Camera-to-world pose of a camera at ``centre`` looking along ``forward`` (OpenCV axes:
+    z = forward, x = right, y = down when ``up`` is the world's up)."""
+    f = np.asarray(forward, dtype=np.float64)
+    f = f / np.linalg.norm(f)
+    right = np.cross(f, np.asarray(up, dtype=np.float64))
+    norm = np.linalg.norm(right)
+    if norm < 1e-9:
+        raise ValueError("forward is parallel to up: the camera's roll is undefined")
+    right /= norm
+    T = np.eye(4)
+    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, np.cross(f, right), f, centre
+    return T
+
+
 def check_rigid(T: np.ndarray, tol: float = 1e-4) -> str | None:
     """None if ``T`` is a finite rigid 4x4 transform, else a short reason."""
     T = np.asarray(T, dtype=np.float64)

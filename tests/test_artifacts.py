@@ -217,3 +217,16 @@ def test_artifacts_get_ordinary_permissions(tmp_path, small_map):
     for name in ("viewpoints.parquet", "tags.parquet", "manifest.json"):
         mode = stat.S_IMODE((tmp_path / name).stat().st_mode)
         assert mode == 0o666 & ~mask, (name, oct(mode))
+
+
+def test_look_at_gives_opencv_camera_to_world():
+    from tagmap.viewpoints import look_at
+
+    T = look_at([1.0, 2.0, 1.5], [0.0, 1.0, 0.0])  # at 1.5 m, looking along +y, world z up
+    assert check_rigid(T) is None
+    np.testing.assert_allclose(T[:3, 2], [0, 1, 0], atol=1e-12)  # z = forward
+    np.testing.assert_allclose(T[:3, 1], [0, 0, -1], atol=1e-12)  # y = down
+    np.testing.assert_allclose(T[:3, 0], [1, 0, 0], atol=1e-12)  # x = right
+    np.testing.assert_allclose(T[:3, 3], [1, 2, 1.5])
+    with pytest.raises(ValueError, match="parallel"):
+        look_at([0, 0, 0], [0, 0, 1])

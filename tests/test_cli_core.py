@@ -14,16 +14,9 @@ from tagmap import artifacts
 from tagmap.cli import main
 from tagmap.localize import LocalizationParams, localize_all
 from tagmap.tag_map import TagMap
-from tagmap.viewpoints import ViewpointTable
+from tagmap.viewpoints import ViewpointTable, look_at
 
 
-def look_at(centre, forward, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    f = np.asarray(forward, float) / np.linalg.norm(forward)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, np.cross(f, right), f, centre
-    return T
 
 
 POSES = [look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]), look_at([50, 50, 0], [1, 0, 0]),

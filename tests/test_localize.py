@@ -21,20 +21,11 @@ from tagmap.localize import (
     localize_tag, multi_level_dbscan,
 )
 from tagmap.tag_map import TagMap
-from tagmap.viewpoints import ViewpointTable
+from tagmap.viewpoints import ViewpointTable, look_at
 
 S = 0.2  # voxel size of the default grid
 
 
-def look_at(centre, forward, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    """Camera-to-world OpenCV pose at ``centre`` looking along ``forward``."""
-    f = np.asarray(forward, float) / np.linalg.norm(forward)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    down = np.cross(f, right)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, down, f, centre
-    return T
 
 
 def table(poses, far=4.0, fx=200.0, w=100, h=100, cx=None, cy=None, kept=None, ids=None) -> ViewpointTable:

@@ -14,16 +14,9 @@ from tagmap.localize import localize_all
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tools import TagMapTools, tool_schemas
-from tagmap.viewpoints import ViewpointTable
+from tagmap.viewpoints import ViewpointTable, look_at
 
 
-def look_at(centre, forward, up=(0.0, 0.0, 1.0)) -> np.ndarray:
-    f = np.asarray(forward, float) / np.linalg.norm(forward)
-    right = np.cross(f, up)
-    right /= np.linalg.norm(right)
-    T = np.eye(4)
-    T[:3, 0], T[:3, 1], T[:3, 2], T[:3, 3] = right, np.cross(f, right), f, centre
-    return T
 
 
 def viewpoints(poses) -> ViewpointTable:
