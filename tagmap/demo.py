@@ -72,11 +72,22 @@ def build_map(scene_dir: Path, map_dir: Path, workers: int = 1) -> None:
 
 
 def pick_tags(tools, instances: list[dict], n: int = 2) -> list[str]:
-    """The ``n`` object tags seen from the most viewpoints (regions are rooms: less telling)."""
+    """Object tags seen from the most viewpoints (regions are rooms: less telling) whose best
+    proposal boxes do not overlap, so the distance between them is a real walk."""
     objects = {i["class"] for i in instances if i.get("kind") == "object"}
-    counts = [t for t in tools.list_tags()["tags"] if t["tag"] in objects and t["tag"] != "window"]
-    with_proposals = [t["tag"] for t in counts if tools.localize_tag(t["tag"])["proposals"]]
-    return with_proposals[:n]
+    counts = [t["tag"] for t in tools.list_tags()["tags"] if t["tag"] in objects and t["tag"] != "window"]
+    picked: list[tuple[str, np.ndarray, np.ndarray]] = []
+    for tag in counts:
+        if len(picked) == n:
+            break
+        proposals = tools.localize_tag(tag)["proposals"]
+        if not proposals:
+            continue
+        box = proposals[0]["box"]
+        lo, hi = np.asarray(box["min"], dtype=float), np.asarray(box["max"], dtype=float)
+        if not any(np.all(lo <= h) and np.all(l <= hi) for _, l, h in picked):
+            picked.append((tag, lo, hi))
+    return [t for t, _, _ in picked]
 
 
 def draw(map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: list[dict], rooms: list[dict],
