@@ -353,8 +353,8 @@ def test_sevenscenes_all_200_frames_gt_poses(sevenscenes, tmp_path):
     assert build.leftover_temporaries(out) == []
 
 
-@pytest.mark.slow
 def test_demo_runs_and_draws(tmp_path):
+    """What `make demo` runs (smaller): every stage through SfM, tags, two localizations, a picture."""
     import subprocess
     import sys
 
@@ -363,5 +363,6 @@ def test_demo_runs_and_draws(tmp_path):
                           timeout=900)
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "localize_tag(" in proc.stdout and "tags (" in proc.stdout
+    assert "registered by SfM" in proc.stdout
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
