@@ -40,6 +40,25 @@ def _umask() -> int:
     return mask
 
 
+def replace_dir(new: str | os.PathLike, final: str | os.PathLike) -> Path:
+    """Put the finished folder ``new`` under the name ``final`` by renames: an existing ``final``
+    is first moved aside to a hidden ``.NAME.old-<host>-<pid>-<id>`` and deleted afterwards, so
+    ``final`` is always either the old or the new folder, complete."""
+    import shutil
+    import socket
+    import uuid
+
+    new, final = Path(new), Path(final)
+    old = None
+    if final.exists():
+        old = final.parent / f".{final.name}.old-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        os.replace(final, old)
+    os.replace(new, final)
+    if old is not None:
+        shutil.rmtree(old, ignore_errors=True)
+    return final
+
+
 def json_default(o: Any) -> Any:
     """``json.dumps(default=...)`` for the values artifacts and stage records hold: numpy scalars
     and arrays, paths, sets and tuples, and objects with ``to_dict()``."""

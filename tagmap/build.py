@@ -40,7 +40,7 @@ from typing import Any, Callable, Iterator, Mapping, Sequence
 
 import numpy as np
 
-from tagmap.atomic import atomic_path, json_default, remove_stale_temporaries, write_text_atomic
+from tagmap.atomic import atomic_path, json_default, remove_stale_temporaries, replace_dir, write_text_atomic
 from tagmap.errors import InputError, TagmapError
 
 Progress = Callable[[int, int, str], None]
@@ -808,13 +808,7 @@ def replace_dir_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     dst = Path(dst)
     tmp = dst.parent / f".{dst.name}.tmp-{_host_pid_tag()}-{uuid.uuid4().hex[:6]}"
     shutil.copytree(src, tmp)
-    old = None
-    if dst.exists():
-        old = dst.parent / f".{dst.name}.old-{_host_pid_tag()}-{uuid.uuid4().hex[:6]}"
-        os.rename(dst, old)
-    os.rename(tmp, dst)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
+    replace_dir(tmp, dst)
 
 
 def publish(out_dir: str | os.PathLike, files: Mapping[str, Path], dirs: Mapping[str, Path | None],

@@ -230,3 +230,17 @@ def test_look_at_gives_opencv_camera_to_world():
     np.testing.assert_allclose(T[:3, 3], [1, 2, 1.5])
     with pytest.raises(ValueError, match="parallel"):
         look_at([0, 0, 0], [0, 0, 1])
+
+
+def test_replace_dir_swaps_whole_folders(tmp_path):
+    from tagmap.atomic import replace_dir
+
+    final = tmp_path / "scene"
+    final.mkdir()
+    (final / "old.txt").write_text("old")
+    new = tmp_path / ".scene.new"
+    new.mkdir()
+    (new / "new.txt").write_text("new")
+    replace_dir(new, final)
+    assert sorted(p.name for p in final.iterdir()) == ["new.txt"]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]  # nothing moved aside is left

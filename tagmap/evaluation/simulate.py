@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
+from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.evaluation.ground_truth import read_nyu40_table
 from tagmap.evaluation.scannet import HEAD_HEIGHT_M, MMDet3DScene, read_mmdet3d
@@ -199,13 +200,7 @@ def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os
             "visibility": "raycast z-buffer of per-vertex splats (tagmap.evaluation.scannet.VertexSurface)",
         }
         (tmp / "scene.json").write_text(json.dumps(params, indent=1) + "\n")
-        old = None
-        if out_dir.exists():
-            old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}.tmp"
-            os.replace(out_dir, old)
-        os.replace(tmp, out_dir)
-        if old is not None:
-            shutil.rmtree(old, ignore_errors=True)
+        replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -33,6 +33,7 @@ from typing import Sequence
 
 import numpy as np
 
+from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.scenes.scene_folder import (
     CAMERAS_FILE,
@@ -1273,24 +1274,11 @@ def render_walkthrough(apartment: Apartment, out_dir: str | os.PathLike, n_frame
             "n_instances": len(apartment.rooms) + len(apartment.furniture),
         }
         (tmp / SCENE_PARAMS_FILE).write_text(json.dumps(params, indent=1) + "\n")
-        _replace_folder(tmp, out_dir)
+        replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
     return out_dir
-
-
-def _replace_folder(new: Path, final: Path) -> None:
-    """Move ``new`` to ``final``; an existing ``final`` is moved aside first, then deleted."""
-    old = None
-    if final.exists():
-        old = final.parent / f".{final.name}.old-{os.getpid()}.tmp"
-        if old.exists():
-            shutil.rmtree(old)
-        os.replace(final, old)
-    os.replace(new, final)
-    if old is not None:
-        shutil.rmtree(old, ignore_errors=True)
 
 
 def generate_scene(out_dir: str | os.PathLike, seed: int = 0, n_rooms: int = 4, n_frames: int = 60,
