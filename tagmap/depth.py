@@ -24,6 +24,7 @@ from tqdm import tqdm
 
 from tagmap.errors import InputError, TagmapError
 from tagmap.imaging import read_depth_raw
+from tagmap.raycast import raycasting_scene
 from tagmap.viewpoints import Intrinsics
 
 DEFAULT_FAR_CAP_M = 10.0
@@ -142,10 +143,7 @@ def make_raycasting_scene(mesh):
         verts, tris = np.asarray(mesh.vertices), np.asarray(mesh.triangles)
     if len(tris) == 0:
         raise TagmapError("the mesh has no triangles: cannot raycast depth statistics from it")
-    scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(verts, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(tris, dtype=np.uint32)))
-    return scene
+    return raycasting_scene(verts, tris)
 
 
 def viewpoint_depth_stats(

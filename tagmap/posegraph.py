@@ -27,6 +27,7 @@ from scipy.spatial import cKDTree
 
 from tagmap import artifacts
 from tagmap.errors import InputError
+from tagmap.raycast import raycasting_scene, segments_free
 from tagmap.viewpoints import ViewpointTable
 
 # Hits closer than this to either end of a segment do not block it (a box face or a camera may
@@ -68,32 +69,14 @@ class SegmentTester:
         self.tolerance_m = float(tolerance_m)
         self._scene = None
         if self.mesh is not None:
-            import open3d as o3d
-
-            self._scene = o3d.t.geometry.RaycastingScene()
-            self._scene.add_triangles(self.mesh)
+            self._scene = raycasting_scene(self.mesh.vertex.positions.numpy(), self.mesh.triangle.indices.numpy())
 
     def free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
-        """(k,) bool: True where the segment start->end crosses no triangle (within tolerance)."""
-        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
-        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
-        out = np.ones(len(starts), dtype=bool)
-        if self._scene is None or len(starts) == 0:
-            return out
-        import open3d as o3d
-
-        d = ends - starts
-        length = np.linalg.norm(d, axis=1)
-        test = length > 2 * self.tolerance_m
-        if not test.any():
-            return out
-        u = d[test] / length[test, None]
-        origin = starts[test] + u * self.tolerance_m
-        span = length[test] - 2 * self.tolerance_m
-        rays = np.concatenate([origin, u], axis=1).astype(np.float32)
-        t_hit = self._scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        out[np.flatnonzero(test)] = ~(t_hit < span)
-        return out
+        """(k,) bool: True where the segment start->end crosses no triangle (hits within the
+        tolerance of either end do not count)."""
+        if self._scene is None:
+            return np.ones(len(np.asarray(starts).reshape(-1, 3)), dtype=bool)
+        return segments_free(self._scene, starts, ends, self.tolerance_m, self.tolerance_m)
 
 
 @dataclass

@@ -24,6 +24,8 @@ import scipy.sparse as sp
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from tagmap.raycast import raycasting_scene, segments_free
+
 DEFAULT_SPACING_M = 0.5
 DEFAULT_MAX_MEAN_DISTANCE_M = 2.0
 DEFAULT_K_NEIGHBORS = 16
@@ -77,9 +79,7 @@ class SceneGeometry:
 
     @cached_property
     def raycaster(self) -> o3d.t.geometry.RaycastingScene:
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(self.mesh_vertices), o3d.core.Tensor(self.triangles))
-        return scene
+        return raycasting_scene(self.mesh_vertices, self.triangles)
 
     @cached_property
     def kdtree(self) -> cKDTree:
@@ -88,20 +88,7 @@ class SceneGeometry:
     def segments_free(self, a: np.ndarray, b: np.ndarray, tolerance_m: float = DEFAULT_HIT_TOLERANCE_M,
                       batch: int = 1_000_000) -> np.ndarray:
         """Per segment a[i] -> b[i], True when the mesh is not hit before ``b`` (minus a tolerance)."""
-        a = np.asarray(a, dtype=np.float64).reshape(-1, 3)
-        b = np.asarray(b, dtype=np.float64).reshape(-1, 3)
-        d = b - a
-        length = np.linalg.norm(d, axis=1)
-        free = np.ones(len(a), dtype=bool)
-        ok = length > tolerance_m
-        idx = np.flatnonzero(ok)
-        for s in range(0, len(idx), batch):
-            part = idx[s:s + batch]
-            dirs = d[part] / length[part, None]
-            rays = np.concatenate([a[part], dirs], axis=1).astype(np.float32)
-            hit = self.raycaster.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-            free[part] = ~(hit < length[part] - tolerance_m)
-        return free
+        return segments_free(self.raycaster, a, b, end_tolerance_m=tolerance_m, batch=batch)
 
 
 @dataclass

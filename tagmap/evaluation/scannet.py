@@ -34,6 +34,7 @@ import open3d as o3d
 from scipy.spatial import cKDTree
 
 from tagmap.errors import InputError
+from tagmap.raycast import raycasting_scene
 from tagmap.evaluation.grid_graph import SceneGeometry
 from tagmap.viewpoints import Intrinsics
 
@@ -274,8 +275,7 @@ class VertexSurface:
         d, _ = tree.query(vertices, k=5)
         half = np.clip(d[:, 1:].mean(axis=1), 0.01, 0.06)
         corners, tris = splat_mesh(vertices, normals, half)
-        scene = o3d.t.geometry.RaycastingScene()
-        scene.add_triangles(o3d.core.Tensor(corners.astype(np.float32)), o3d.core.Tensor(tris.astype(np.uint32)))
+        scene = raycasting_scene(corners, tris)
         standing = standing_points(vertices, floor_mask, scene, spacing_m, head_height_m)
         votes = np.zeros(len(vertices))
         for p in standing:

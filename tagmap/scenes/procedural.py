@@ -34,6 +34,7 @@ from typing import Sequence
 import numpy as np
 
 from tagmap.atomic import replace_dir
+from tagmap.raycast import raycasting_scene
 from tagmap.errors import InputError
 from tagmap.scenes.scene_folder import (
     CAMERAS_FILE,
@@ -1123,9 +1124,7 @@ class Renderer:
         self.apartment = apartment
         self.intrinsics = intrinsics
         self.supersample = int(supersample)
-        self.scene = o3d.t.geometry.RaycastingScene()
-        self.scene.add_triangles(o3d.core.Tensor(apartment.vertices.astype(np.float32)),
-                                 o3d.core.Tensor(apartment.triangles.astype(np.uint32)))
+        self.scene = raycasting_scene(apartment.vertices, apartment.triangles)
         self.centre_dirs = self._camera_dirs(1)
         self.sample_dirs = self._camera_dirs(self.supersample) if self.supersample > 1 else self.centre_dirs
 

@@ -1,0 +1,45 @@
+"""Ray casting against a triangle mesh (open3d ``RaycastingScene``): the one place that builds a
+scene from vertex and triangle arrays and tests straight segments for collisions. Used by the
+pose graph, the depth statistics, the evaluation's grid graph, the ScanNet simulation and the
+procedural renderer."""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def raycasting_scene(vertices: np.ndarray, triangles: np.ndarray):
+    """An open3d ``t.geometry.RaycastingScene`` holding one mesh (float32 vertices, uint32 indices)."""
+    import open3d as o3d
+
+    scene = o3d.t.geometry.RaycastingScene()
+    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    return scene
+
+
+def segments_free(scene, starts: np.ndarray, ends: np.ndarray, start_tolerance_m: float = 0.0,
+                  end_tolerance_m: float = 0.0, batch: int = 1_000_000) -> np.ndarray:
+    """(k,) bool: True where the segment ``starts[i] -> ends[i]`` crosses no triangle.
+
+    Hits within ``start_tolerance_m`` of the start or ``end_tolerance_m`` of the end do not block
+    (a camera or a box face may sit on a surface); segments no longer than the two tolerances
+    together are free. Rays are cast in batches of ``batch``.
+    """
+    import open3d as o3d
+
+    starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+    ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+    free = np.ones(len(starts), dtype=bool)
+    d = ends - starts
+    length = np.linalg.norm(d, axis=1)
+    idx = np.flatnonzero(length > start_tolerance_m + end_tolerance_m)
+    for s in range(0, len(idx), batch):
+        part = idx[s:s + batch]
+        u = d[part] / length[part, None]
+        origin = starts[part] + u * start_tolerance_m
+        span = length[part] - start_tolerance_m - end_tolerance_m
+        rays = np.concatenate([origin, u], axis=1).astype(np.float32)
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        free[part] = ~(t_hit < span)
+    return free
