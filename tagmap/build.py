@@ -152,7 +152,9 @@ def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fing
 # stage directories
 # --------------------------------------------------------------------------------------------
 def stage_dir(out_dir: str | os.PathLike, stage: str, stage_hash: str) -> Path:
-    return Path(out_dir) / STAGES_DIR / f"{stage}-{stage_hash}"
+    """A stage's folder, absolute: paths recorded inside stage outputs (undistorted images under
+    OUT) must not depend on the working folder, nor be read against the scene folder."""
+    return Path(out_dir).absolute() / STAGES_DIR / f"{stage}-{stage_hash}"
 
 
 def _host_pid_tag() -> str:

@@ -340,6 +340,33 @@ def test_colmap_model_input_needs_a_scale_then_builds(shared_data, tmp_path):
     assert (out2 / "mesh.ply").exists()
 
 
+def test_photos_only_build_with_paths_relative_to_the_working_folder(sevenscenes, tmp_path):
+    """`--scene-dir photos --out-dir out` from the folder above both: SfM undistorts to PINHOLE
+    inside OUT, and tagging must find those images (they were once looked up under photos/out/)."""
+    import shutil
+
+    from pipeline_helpers import run_luigi
+
+    photos = tmp_path / "photos"
+    photos.mkdir()
+    for color in sorted((sevenscenes / "frames").glob("frame-*.color.jpg"))[::10][:20]:
+        shutil.copyfile(color, photos / color.name.replace(".color", ""))  # plain photos, no 7-Scenes names
+    proc = run_luigi(["BuildTagMap", "--scene-dir", "photos", "--out-dir", "out", "--assume-metric",
+                      "--sfm-max-image-size", "320", "--local-scheduler"], cwd=tmp_path)
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    from tagmap.artifacts import load_map, read_manifest
+
+    out = tmp_path / "out"
+    manifest = read_manifest(out / "manifest.json")
+    assert manifest["scale"]["sfm_ran"] is True
+    vps = load_map(out).viewpoints
+    assert len(vps) >= 15
+    undistorted = [p for p in vps.image_path if "undistorted" in p]
+    assert undistorted, "SfM on photos estimates a distorted camera and undistorts it"
+    for p in undistorted:
+        assert Path(p).is_absolute() and Path(p).is_file() and Path(p).is_relative_to(out.resolve())
+
+
 # --- full-size runs (make test-all) --------------------------------------------------------------
 @pytest.mark.slow
 def test_sevenscenes_all_200_frames_gt_poses(sevenscenes, tmp_path):
