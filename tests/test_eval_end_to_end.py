@@ -82,10 +82,15 @@ def test_wrong_proposals_score_worse(scene_and_map):
     bad = precision_recall(evaluate_scene(gt, swapped, "objects").per_class, [1.0])
     assert bad["precision"]["1.0"]["mean"] < good["precision"]["1.0"]["mean"] - 0.2
     # boxes moved 100 m away get no grid node: all skipped, and every instance misses
-    far = evaluate_scene(gt, _shifted(proposals, 100.0), "objects")
+    far = evaluate_scene(gt, _shifted(proposals, 100.0), "objects", protocol="tagmap")
     pr = precision_recall(far.per_class, [2.0])
     assert pr["counts"]["skipped_proposals"] == pr["counts"]["proposals"] > 0
     assert pr["precision"]["2.0"]["mean"] is None and pr["recall"]["2.0"]["mean"] == 0.0
+    # under the authors' protocol a class whose proposals have no node drops out of recall too
+    far_a = evaluate_scene(gt, _shifted(proposals, 100.0), "objects", protocol="authors")
+    pr_a = precision_recall(far_a.per_class, [2.0])
+    assert pr_a["counts"]["skipped_proposals"] == pr_a["counts"]["proposals"] > 0
+    assert pr_a["precision"]["2.0"]["mean"] is None and pr_a["recall"]["2.0"]["mean"] is None
 
 
 def test_user_errors_exit_2(scene_and_map, shared_data, tmp_path, capsys):

@@ -6,12 +6,17 @@
   any proposal of its class.
 - Distances to a node set come from one multi-source Dijkstra (scipy's ``min_only=True``: one
   virtual source joined to every target), O(E log N) per set: no all-pairs table.
-- A node that cannot reach the set has distance inf, so its proposal / instance misses every
-  threshold. Proposals and instances with no nodes are skipped and counted.
+- A node that cannot reach the set has distance inf. ``unreachable="miss"`` (protocol
+  ``tagmap``): the mean is inf, so its proposal / instance misses every threshold;
+  ``"ignore"`` (the authors' code): the mean runs over the nodes that reach the set, inf only
+  when none does. Proposals and instances with no nodes are skipped (NaN) and counted.
 - Precision@t = share of (evaluated) proposals with P2E < t; recall@t = share of (evaluated)
-  instances with E2P < t. A class with no proposals gets E2P = inf for its instances (recall 0)
-  and no precision entry. Over several scenes, values are pooled per class and then averaged
-  over classes.
+  instances with E2P < t (``comparison="<="`` counts P2E = t too). A class with no proposals
+  (or none with nodes): ``no_proposals="recall_zero"`` gives E2P = inf for its instances
+  (recall 0), ``"drop"`` (the authors') E2P = NaN, so the class has no recall entry; it has no
+  precision entry either way. A class whose instances have no node at all:
+  ``no_gt_nodes="miss"`` gives its proposals P2E = inf, ``"skip"`` (the authors') NaN. Over
+  several scenes, values are pooled per class and then averaged over classes.
 """
 
 from __future__ import annotations
@@ -45,12 +50,27 @@ def distances_to_set(graph: GridGraph, targets: np.ndarray) -> np.ndarray:
     return dijkstra(graph.adjacency, directed=False, indices=targets, min_only=True)
 
 
-def mean_distance(dist: np.ndarray, node_sets: Sequence[np.ndarray]) -> np.ndarray:
-    """Mean of ``dist`` over each node set (NaN for an empty set: skipped)."""
+UNREACHABLE_RULES = ("miss", "ignore")
+NO_PROPOSAL_RULES = ("recall_zero", "drop")
+NO_GT_NODE_RULES = ("miss", "skip")
+COMPARISONS = ("<", "<=")
+
+
+def mean_distance(dist: np.ndarray, node_sets: Sequence[np.ndarray], unreachable: str = "miss") -> np.ndarray:
+    """Mean of ``dist`` over each node set (NaN for an empty set: skipped).
+
+    ``unreachable="ignore"``: the mean over the finite values only (inf when there is none)."""
+    if unreachable not in UNREACHABLE_RULES:
+        raise ValueError(f"unreachable must be one of {UNREACHABLE_RULES}")
     out = np.full(len(node_sets), np.nan)
     for i, nodes in enumerate(node_sets):
         if len(nodes):
-            out[i] = dist[nodes].mean()
+            d = dist[nodes]
+            if unreachable == "ignore":
+                finite = d[np.isfinite(d)]
+                out[i] = finite.mean() if len(finite) else np.inf
+            else:
+                out[i] = d.mean()
     return out
 
 
@@ -80,13 +100,29 @@ class ClassDistances:
 
 def class_distances(graph: GridGraph, class_name: str, proposal_nodes: Sequence[np.ndarray],
                     instance_nodes: Sequence[np.ndarray], proposal_ids: Sequence[str] = (),
-                    instance_ids: Sequence[int] = ()) -> ClassDistances:
-    """P2E and E2P for one class of one scene, from the node sets already assigned."""
+                    instance_ids: Sequence[int] = (), unreachable: str = "miss",
+                    no_proposals: str = "recall_zero", no_gt_nodes: str = "miss") -> ClassDistances:
+    """P2E and E2P for one class of one scene, from the node sets already assigned.
+
+    The defaults are protocol ``tagmap``; the authors' code is ``unreachable="ignore"``,
+    ``no_proposals="drop"``, ``no_gt_nodes="skip"`` (module docstring)."""
+    if no_proposals not in NO_PROPOSAL_RULES:
+        raise ValueError(f"no_proposals must be one of {NO_PROPOSAL_RULES}")
+    if no_gt_nodes not in NO_GT_NODE_RULES:
+        raise ValueError(f"no_gt_nodes must be one of {NO_GT_NODE_RULES}")
     all_instance = np.concatenate([np.asarray(n, np.int64) for n in instance_nodes]) if instance_nodes else np.zeros(0, np.int64)
     all_proposal = np.concatenate([np.asarray(n, np.int64) for n in proposal_nodes]) if proposal_nodes else np.zeros(0, np.int64)
-    p2e = mean_distance(distances_to_set(graph, all_instance), proposal_nodes) if len(proposal_nodes) else np.zeros(0)
+    if not len(proposal_nodes):
+        p2e = np.zeros(0)
+    elif len(all_instance) == 0 and no_gt_nodes == "skip":
+        p2e = np.full(len(proposal_nodes), np.nan)
+    else:
+        p2e = mean_distance(distances_to_set(graph, all_instance), proposal_nodes, unreachable)
     if len(instance_nodes) and len(all_proposal):
-        e2p = mean_distance(distances_to_set(graph, all_proposal), instance_nodes)
+        e2p = mean_distance(distances_to_set(graph, all_proposal), instance_nodes, unreachable)
+    elif no_proposals == "drop":
+        # no proposal (or none with nodes): E2P is undefined, the class has no recall entry
+        e2p = np.full(len(instance_nodes), np.nan)
     else:
         # no proposal (or none with nodes): every evaluated instance misses every threshold
         e2p = np.array([np.inf if len(n) else np.nan for n in instance_nodes], dtype=np.float64)
@@ -102,25 +138,29 @@ def pool(per_scene: Iterable[Mapping[str, ClassDistances]]) -> dict[str, ClassDi
     return dict(sorted(pooled.items()))
 
 
-def _share_below(values: np.ndarray, t: float) -> float | None:
+def _share_below(values: np.ndarray, t: float, comparison: str = "<") -> float | None:
     v = values[~np.isnan(values)]
     if len(v) == 0:
         return None
-    return float((v < t).mean())
+    return float(((v <= t) if comparison == "<=" else (v < t)).mean())
 
 
-def precision_recall(per_class: Mapping[str, ClassDistances], thresholds: Sequence[float]) -> dict:
+def precision_recall(per_class: Mapping[str, ClassDistances], thresholds: Sequence[float],
+                     comparison: str = "<") -> dict:
     """``{"precision": {t: {"mean", "per_class"}}, "recall": {...}, "counts": {...}}``.
 
     Threshold keys are strings of the metres ("1.0"). ``mean`` averages over the classes that
-    have an entry (None when none has)."""
+    have an entry (None when none has). ``comparison``: ``"<"`` (P2E / E2P under the threshold)
+    or ``"<="``."""
+    if comparison not in COMPARISONS:
+        raise ValueError(f"comparison must be one of {COMPARISONS}")
     out: dict = {"precision": {}, "recall": {}}
     for t in thresholds:
         key = str(float(t))
         for metric, attr in (("precision", "p2e"), ("recall", "e2p")):
             values = {}
             for name, cd in per_class.items():
-                v = _share_below(getattr(cd, attr), float(t))
+                v = _share_below(getattr(cd, attr), float(t), comparison)
                 if v is not None:
                     values[name] = v
             mean = float(np.mean(list(values.values()))) if values else None

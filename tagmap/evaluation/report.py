@@ -8,7 +8,8 @@ precision / recall plot (PNG). Every file is written atomically.
      "recall":    {"1.0": {"mean": 0.65, "per_class": {...}}, ...},
      "skipped_proposals": 0, "skipped_labels": 2,
      "counts": {"classes": .., "proposals": .., "instances": .., "per_class": {...}},
-     "scenes": [{"name": .., "gt": .., "grid_nodes": .., "grid_edges": ..}], ...}
+     "scenes": [{"name": .., "gt": .., "grid_nodes": .., "grid_edges": ..}],
+     "protocol": {"name": "authors", "constants": {...}, "overrides": {...}}, ...}
 """
 
 from __future__ import annotations
@@ -32,9 +33,10 @@ PAPER_ROW_NAME = "Tag Map, paper (RAM, Matterport3D)"
 
 
 def build_report(per_class: Mapping[str, ClassDistances], kind: str, scenes: Sequence[Mapping] = (),
-                 extra: Mapping | None = None) -> dict:
+                 extra: Mapping | None = None, protocol=None) -> dict:
+    """``protocol`` (an ``EvalProtocol``): its threshold comparison is applied and it is recorded."""
     thresholds = thresholds_for(kind)
-    pr = precision_recall(per_class, thresholds)
+    pr = precision_recall(per_class, thresholds, protocol.threshold_comparison if protocol is not None else "<")
     report = {
         "kind": kind,
         "thresholds_m": list(thresholds),
@@ -46,6 +48,8 @@ def build_report(per_class: Mapping[str, ClassDistances], kind: str, scenes: Seq
         "scenes": list(scenes),
         "paper_tag_map": PAPER_TAG_MAP[kind],
     }
+    if protocol is not None:
+        report["protocol"] = protocol.to_dict()
     if extra:
         report.update(extra)
     return report
@@ -88,11 +92,16 @@ def report_markdown(report: Mapping, name: str = "Tag Map (this map)") -> str:
     kind = report["kind"]
     paper = {m: {t: {"mean": v} for t, v in PAPER_TAG_MAP[kind][m].items()} for m in ("precision", "recall")}
     c = report["counts"]
+    proto = report.get("protocol")
+    drop = bool(proto) and proto["constants"].get("class_without_proposals") == "drop"
     text = [f"# Evaluation: {kind}\n",
+            (f"\nProtocol `{proto['name']}`: " + ", ".join(f"{k}={v}" for k, v in proto["constants"].items()) + "\n\n")
+            if proto else "",
             markdown_table([(name, report), (PAPER_ROW_NAME, paper)], kind),
             f"\n{c['classes']} classes, {c['proposals']} proposals ({report['skipped_proposals']} skipped: no grid node), "
             f"{c['instances']} labelled instances ({report['skipped_labels']} skipped). Mean over classes; "
-            "precision has no entry for a class without proposals, whose instances count as recall 0.\n",
+            "precision has no entry for a class without proposals, "
+            + ("which has no recall entry either.\n" if drop else "whose instances count as recall 0.\n"),
             "\n## Per class\n\n", per_class_table(report)]
     return "".join(text)
 
