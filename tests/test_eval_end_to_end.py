@@ -179,3 +179,52 @@ def test_crop_ensemble_filters_false_positives_only_with_per_crop_noise(scene_an
     clean_b = tag_frames(frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False)).pairs()
     clean_a = clean_map.pairs()
     assert clean_a[0] == clean_b[0] and list(clean_a[1]) == list(clean_b[1])  # no noise: the same tags
+
+
+def test_evaluate_names_its_protocol_and_every_constant(scene_and_map, tmp_path, capsys):
+    from tagmap.evaluation.protocol import AUTHORS, TAGMAP
+
+    scene, map_dir, _, _ = scene_and_map
+    assert main(["evaluate", str(map_dir), "--gt", str(scene)]) == 0  # default: authors, default folder
+    report = json.loads((map_dir / "evaluation-objects-authors" / "report.json").read_text())
+    assert report["protocol"]["name"] == "authors" and report["protocol"]["constants"] == AUTHORS.constants()
+    md = (map_dir / "evaluation-objects-authors" / "report.md").read_text()
+    assert "Protocol `authors`: spacing_m=0.5, lattice_origin=min_corner" in md and "connectivity=6" in md
+    assert "Protocol `authors`" in capsys.readouterr().out
+    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol", "tagmap", "--out", str(tmp_path / "t")]) == 0
+    tagmap_report = json.loads((tmp_path / "t" / "report.json").read_text())
+    assert tagmap_report["protocol"]["constants"] == TAGMAP.constants() and tagmap_report["protocol"]["overrides"] == {}
+    assert tagmap_report["precision"] != report["precision"] or tagmap_report["recall"] != report["recall"]
+    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol-option", "connectivity=26",
+                 "--protocol-option", "threshold_comparison=<=", "--out", str(tmp_path / "o")]) == 0
+    over = json.loads((tmp_path / "o" / "report.json").read_text())["protocol"]
+    assert over["name"] == "authors+connectivity=26,threshold_comparison=<="
+    assert over["overrides"] == {"connectivity": 26, "threshold_comparison": "<="}
+    capsys.readouterr()
+    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol-option", "neighbours=26"]) == 2
+    assert "unknown option 'neighbours'" in capsys.readouterr().err
+    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol-option", "connectivity=8"]) == 2
+    assert "connectivity=8: choose one of 6, 26" in capsys.readouterr().err
+
+
+def test_a_class_without_proposals_drops_out_or_counts_zero(scene_and_map):
+    from tagmap.evaluation.ground_truth import load_ground_truth
+    from tagmap.evaluation.metrics import precision_recall
+    from tagmap.evaluation.scene_eval import evaluate_scene
+
+    scene, _, _, proposals = scene_and_map
+    gt = load_ground_truth(scene)
+    tags = proposals.column("tag").to_pylist()
+    gone = sorted(set(tags) & set(gt.classes("objects")))[0]
+    kept = proposals.filter(pa.array([t != gone for t in tags]))
+    for protocol in ("authors", "tagmap"):
+        full = precision_recall(evaluate_scene(gt, proposals, "objects", protocol=protocol).per_class, [2.0])
+        less = precision_recall(evaluate_scene(gt, kept, "objects", protocol=protocol).per_class, [2.0])
+        assert gone in full["recall"]["2.0"]["per_class"] and gone in full["precision"]["2.0"]["per_class"]
+        assert gone not in less["precision"]["2.0"]["per_class"]
+        if protocol == "tagmap":
+            assert less["recall"]["2.0"]["per_class"][gone] == 0.0
+        else:
+            assert gone not in less["recall"]["2.0"]["per_class"]
+        others = {c: v for c, v in full["recall"]["2.0"]["per_class"].items() if c != gone}
+        assert {c: v for c, v in less["recall"]["2.0"]["per_class"].items() if c != gone} == others

@@ -24,11 +24,12 @@ import sys
 from pathlib import Path
 
 PROTOCOLS = ("authors", "tagmap")  # tagmap.evaluation.protocol.PROTOCOL_NAMES (not imported here: numpy-free)
+DESCRIPTION = __doc__.split("\n\n", 1)[1].replace("``", "")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser("evaluate", help="precision/recall of a map's proposals against ground truth (paper sec. 4)",
-                              description=__doc__.split("\n\n", 1)[1],
+                              description=DESCRIPTION,
                               formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet, tags.parquet, proposals.parquet)")
     p.add_argument("--gt", required=True, metavar="GT",
