@@ -130,6 +130,13 @@ def main(argv: list[str] | None = None) -> int:
     if not (args.quick or args.no_ablation):
         variants = [("authors", AUTHORS)] + ablation_variants(AUTHORS, TAGMAP)[1:]
         variants.append(("threshold comparison (<=)", AUTHORS.with_options(threshold_comparison="<=")))
+        # readings of the inside test other than the authors' config, and the lattice's phase
+        variants.append(("inside test as issue 13 read it (k=5, share > 20 %, mean distance <= 1 m)",
+                         AUTHORS.with_options(inside_k=5, inside_min_fraction=0.2, inside_max_mean_distance_m=1.0)))
+        variants.append(("inside test as the paper words it (mean dot > 0)",
+                         AUTHORS.with_options(inside_rule="mean_dot", inside_min_mean_dot_m=0.0)))
+        for pad in (0.0, 0.2, 0.3, 0.4):
+            variants.append((f"lattice shifted: outer pad {pad:g} m (authors 0.1)", AUTHORS.with_options(lattice_outer_pad_m=pad)))
         variants.append(("tagmap", TAGMAP))
         variants += [(f"tagmap, {title}", p) for title, p in ablation_variants(TAGMAP, AUTHORS)[1:]]
         variants.append(("tagmap, threshold comparison (<=)", TAGMAP.with_options(threshold_comparison="<=")))
