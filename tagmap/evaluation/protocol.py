@@ -14,7 +14,7 @@ Grid graph (``grid_graph.py``)
     ``spacing_m``: lattice spacing (both 0.5 m).
     ``lattice_origin``: ``"centred"`` (points centred in the geometry's bounds, equal margins) or
     ``"min_corner"`` (authors: anchored at the bounds' minimum minus ``lattice_outer_pad_m``,
-    ``ceil(extent / spacing)`` points per axis).
+    ``ceil((max - min + 2 pad) / spacing)`` points per axis, the last may stop short of max + pad).
     ``connectivity``: 6 (authors: axis neighbours only) or 26 (diagonals too).
     ``edge_length``: ``"hops"`` (authors: a path is its number of edges times the spacing) or
     ``"euclidean"`` (each edge its length).
