@@ -645,7 +645,7 @@ def tagger_options(name: str, frames, params: Mapping[str, Any]) -> dict:
         opts = {k: params.get(f"labels_{k}") for k in keys}
         opts["instances"] = frames.instances_path
     elif name in ("ram", "ram_plus"):
-        opts = {"checkpoint": params.get("checkpoint"), "model_config": params.get("config"),
+        opts = {"model": params.get("model"), "checkpoint": params.get("checkpoint"), "model_config": params.get("config"),
                 "tag_list": params.get("tag_list"), "thresholds": params.get("thresholds"),
                 "batch_size": params.get("batch_size")}
     elif name == "efficientnet-lite0":

@@ -30,7 +30,7 @@ STAGE_PARAMETERS: dict[str, tuple[str, ...]] = {
               "scale", "assume_metric"),
     "mesh": ("mesh_voxel_m", "mesh_depth_max_m", "mesh_poisson_depth"),
     "depth": ("depth_filter", "min_depth_m", "far_cap_m"),
-    "tagging": ("tagger", "tagger_checkpoint", "tagger_config", "tag_list", "thresholds", "tagger_device",
+    "tagging": ("tagger", "tagger_model", "tagger_checkpoint", "tagger_config", "tag_list", "thresholds", "tagger_device",
                 "tagger_threads", "batch_size", "crop_ensemble", "crop_fractions", "labels_min_pixel_fraction",
                 "labels_false_positive_rate", "labels_false_negative_rate", "labels_seed"),
     "export": (),
@@ -38,6 +38,9 @@ STAGE_PARAMETERS: dict[str, tuple[str, ...]] = {
     "proposals": ("voxel_size_m", "levels", "dbscan_eps_m", "dbscan_min_samples", "far_cap_m",
                   "max_frustum_voxels", "weight_by_confidence", "top_k"),
 }
+
+# parameters that are left out of a stage's values (and hash) while unset
+HASH_NEUTRAL_WHEN_UNSET = frozenset({"tagger_model"})
 
 EXPLICIT = luigi.BoolParameter.EXPLICIT_PARSING
 
@@ -82,6 +85,7 @@ class StageOptions(luigi.Task):
 
     # 5 tagging
     tagger = luigi.Parameter(default="auto", description="tagger name (entry point group tagmap.taggers); auto: labels for scene folders with labels, else efficientnet-lite0")
+    tagger_model = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="model"), description="ram/ram_plus: a model registered with `tagmap models` (default: ram_plus_swin_large_14m / ram_swin_large_14m); --tagger-checkpoint wins")
     tagger_checkpoint = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="checkpoint"), description="RAM/RAM++ checkpoint")
     tagger_config = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="config"), description="RAM/RAM++ model config")
     tag_list = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="tag-list"), description="RAM tag list file")
@@ -113,6 +117,8 @@ class StageOptions(luigi.Task):
         values: dict[str, Any] = {}
         for name in STAGE_PARAMETERS[stage]:
             value = getattr(self, name)
+            if name in HASH_NEUTRAL_WHEN_UNSET and value is None:
+                continue  # added later: unset, it leaves the hashes of existing maps as they were
             if name in ("crop_fractions", "levels"):
                 value = parse_floats(value, name)
             values[name] = value

@@ -32,7 +32,7 @@ class Tagging(StageTask):
         frames = build.read_frames(self.input_path("ingest"))
         viewpoints = build.read_depth_viewpoints(self.input_path("depth"))
         p = self.stage_param_values(self.stage)
-        params = {"tagger": p["tagger"], "checkpoint": p["tagger_checkpoint"], "config": p["tagger_config"],
+        params = {"tagger": p["tagger"], "model": p.get("tagger_model"), "checkpoint": p["tagger_checkpoint"], "config": p["tagger_config"],
                   "tag_list": p["tag_list"], "thresholds": p["thresholds"], "device": p["tagger_device"], "threads": p["tagger_threads"],
                   "batch_size": p["batch_size"], "crop_ensemble": p["crop_ensemble"],
                   "crop_fractions": p["crop_fractions"],

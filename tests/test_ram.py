@@ -296,8 +296,19 @@ def test_wrong_files_give_clear_errors(ram_reference, shared_data, tmp_path):
     vocabulary = shared_data / "ram-vocabulary"
     with pytest.raises(InputError, match="use --tagger ram_plus"):
         RamTagger(checkpoint=ram_reference / "tiny_ram_plus.pth", model_config=ram_reference / "tiny_ram_plus_config.json")
-    with pytest.raises(InputError, match="needs --tag-list"):
+    # A checkpoint alone takes the official tag list and thresholds shipped in data/ram/ ...
+    with pytest.raises(InputError, match="label_embed has 64 rows but 4585 tags"):
         RamTagger(checkpoint=ram_reference / "tiny_ram.pth")
+    # ... one of the two files alone is not enough
+    with pytest.raises(InputError, match="needs --tag-list"):
+        RamTagger(checkpoint=ram_reference / "tiny_ram.pth", tag_list=vocabulary / "ram_tag_list.txt")
+    # a RAM++ file given to the RAM tagger and the reverse (upstream issue #129) are named as such
+    with pytest.raises(InputError, match=r"tiny_ram_plus.pth: this is a RAM\+\+ checkpoint: use --tagger ram_plus"):
+        RamTagger(checkpoint=ram_reference / "tiny_ram_plus.pth")
+    with pytest.raises(InputError, match=r"this is a RAM\+\+ checkpoint: use --tagger ram_plus"):
+        RamTagger(checkpoint=ram_reference / "tiny_ram_plus.pth", model_config=ram_reference / "tiny_ram_config.json")
+    with pytest.raises(InputError, match="tiny_ram.pth: this is a RAM checkpoint: use --tagger ram"):
+        RamPlusTagger(checkpoint=ram_reference / "tiny_ram.pth")
     # Full size with the real 4585-tag list, but a tiny checkpoint: the label_embed rows disagree.
     with pytest.raises(InputError, match="label_embed has 64 rows but 4585 tags"):
         RamTagger(checkpoint=ram_reference / "tiny_ram.pth", tag_list=vocabulary / "ram_tag_list.txt",

@@ -13,9 +13,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import torch
-
-from tagmap.atomic import atomic_path
 from tagmap.errors import InputError, TagmapError
 
 COMMAND = "convert-ram-checkpoint"
@@ -44,12 +41,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def convert(source: str | Path, target: str | Path, trust_checkpoint: bool, drop_captioning: bool = False) -> int:
     """Convert ``source`` into a weights-only ``target``; returns the number of tensors written."""
-    from tagmap.taggers.ram.checkpoint import (
-        CAPTIONING_PREFIXES,
-        extract_state_dict,
-        load_full_container,
-        read_checkpoint,
-    )
+    from tagmap.taggers.ram.checkpoint import convert_to_weights_only
 
     source, target = Path(source), Path(target)
     if not source.is_file():
@@ -62,17 +54,8 @@ def convert(source: str | Path, target: str | Path, trust_checkpoint: bool, drop
         )
     if target.resolve() == source.resolve():
         raise InputError(f"{target}: OUT must differ from IN; write the weights-only file under a new name")
-    try:
-        container = load_full_container(source)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure is reported as one line
-        raise InputError(f"{source}: cannot be read by torch.load ({type(exc).__name__}: {exc})") from exc
-    state_dict = extract_state_dict(container, source)
-    if drop_captioning:
-        state_dict = {k: v for k, v in state_dict.items() if not k.startswith(CAPTIONING_PREFIXES)}
-    with atomic_path(target) as tmp:
-        torch.save({"model": state_dict}, tmp)
-    written = read_checkpoint(target)  # proves OUT loads with weights_only=True
-    return len(written)
+    count, _ = convert_to_weights_only(source, target, drop_captioning=drop_captioning)
+    return count
 
 
 def run(args: argparse.Namespace) -> int:

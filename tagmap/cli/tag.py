@@ -21,12 +21,20 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "Tag image files and print each image's tags with confidences. Options map to the "
             "tagger's constructor keywords; --option KEY=VALUE passes any other one. "
             "The labels tagger reads labels/<name>.png beside images/<name>.png of a scene folder "
-            "and that folder's instances.json unless --instances or --label-table is given."
+            "and that folder's instances.json unless --instances or --label-table is given. "
+            "--tagger ram_plus (or ram) alone uses the model registered with `tagmap models download`."
         ),
+        epilog=("examples:\n  tagmap tag photo.jpg\n  tagmap models download ram_plus_swin_large_14m && "
+                "tagmap tag --tagger ram_plus photo.jpg --json\n"
+                "  tagmap tag --tagger ram --checkpoint ram_swin_large_14m.pth photo.jpg"),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
     p.add_argument("--tagger", default=DEFAULT_TAGGER, help=f"tagger name (default {DEFAULT_TAGGER}; see docs/taggers.md)")
     p.add_argument("--json", action="store_true", help='print [{"image": PATH, "tags": [{"tag": T, "confidence": C}, ...]}, ...]')
+    p.add_argument("--tagger-model", metavar="NAME",
+                   help="ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
+                        "ram_swin_large_14m); --checkpoint wins")
     p.add_argument("--checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
     p.add_argument("--model-config", help="model config JSON (e.g. a tiny RAM config)")
     p.add_argument("--tag-list", help="tag list TXT, one tag per line")
@@ -62,7 +70,7 @@ def _labels_path(image: Path) -> Path:
 def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
     """Constructor keywords from the command line (only the options actually given)."""
     options: dict[str, Any] = {}
-    for flag, key in (("checkpoint", "checkpoint"), ("model_config", "model_config"), ("tag_list", "tag_list"),
+    for flag, key in (("tagger_model", "model"), ("checkpoint", "checkpoint"), ("model_config", "model_config"), ("tag_list", "tag_list"),
                       ("thresholds", "thresholds"), ("device", "device"), ("batch_size", "batch_size"),
                       ("instances", "instances"), ("label_table", "label_table")):
         value = getattr(args, flag)

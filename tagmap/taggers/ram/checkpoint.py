@@ -128,7 +128,12 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
             "and pass the new file as --checkpoint"
         ) from exc
     except (RuntimeError, EOFError, OSError, ValueError) as exc:
-        raise InputError(f"{path}: not a readable torch checkpoint ({exc}); download the file again") from exc
+        reason = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+        raise InputError(
+            f"{path}: not a readable torch checkpoint ({reason}); the usual causes are a truncated download "
+            "(upstream RAM issue #105) or a git-lfs pointer file saved instead of the checkpoint "
+            "(\"invalid load key, 'v'\", upstream issue #17): download the file again"
+        ) from exc
     return extract_state_dict(container, path)
 
 
@@ -227,3 +232,27 @@ def load_full_container(path: str | Path) -> Any:
     """Unpickle a checkpoint WITHOUT weights_only (runs code from the file): only for conversion
     of a file the user has explicitly trusted."""
     return _torch_load(Path(path), weights_only=False)
+
+
+def convert_to_weights_only(source: str | Path, target: str | Path, drop_captioning: bool = False) -> tuple[int, int]:
+    """Unpickle ``source`` fully (runs code from the file: only on the user's explicit trust) and
+    write its model tensors as ``{"model": state_dict}`` to ``target``, atomically; checks that
+    ``target`` loads weights-only. Returns (tensors written, captioning tensors dropped)."""
+    from tagmap.atomic import atomic_path
+
+    source, target = Path(source), Path(target)
+    try:
+        container = load_full_container(source)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is reported as one line
+        raise InputError(f"{source}: cannot be read by torch.load ({type(exc).__name__}: {exc})") from exc
+    state_dict = extract_state_dict(container, source)
+    del container
+    dropped = 0
+    if drop_captioning:
+        kept = {k: v for k, v in state_dict.items() if not k.startswith(CAPTIONING_PREFIXES)}
+        dropped = len(state_dict) - len(kept)
+        state_dict = kept
+    with atomic_path(target) as tmp:
+        torch.save({"model": state_dict}, tmp)
+    written = read_checkpoint(target)  # proves the result loads with weights_only=True
+    return len(written), dropped

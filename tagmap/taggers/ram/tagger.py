@@ -23,6 +23,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from tagmap.errors import InputError
+from tagmap.models.checks import checkpoint_kind, wrong_tagger_message
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 from tagmap.taggers.ram.checkpoint import LoadReport, build_and_load, read_checkpoint
 from tagmap.taggers.ram.model import DEFAULT_THRESHOLD, RamArchitecture, RamModel
@@ -102,13 +103,27 @@ class _RamTaggerBase(Tagger):
         device: str | None = "cpu",
         batch_size: int | None = 8,
         autocast: bool = True,
+        model: str | None = None,
     ) -> None:
         super().__init__(device=device or "cpu")
         batch_size = 8 if batch_size is None else int(batch_size)
+        self.model_info: dict | None = None
         if checkpoint is None:
-            raise InputError(
-                f"the {self.name} tagger needs --checkpoint PTH ({'ram_plus_swin_large_14m.pth' if self.plus else 'ram_swin_large_14m.pth'})"
-            )
+            # A registered model (tagmap models download/add): its checkpoint, config, tag list and
+            # thresholds; paths given explicitly still win.
+            from tagmap.models import resolve
+
+            resolved = resolve(model, self.name)
+            checkpoint = resolved.checkpoint
+            model_config = model_config if model_config is not None else resolved.model_config
+            tag_list = tag_list if tag_list is not None else resolved.tag_list
+            thresholds = thresholds if thresholds is not None else resolved.thresholds
+            self.model_info = resolved.info
+        elif model_config is None and tag_list is None and thresholds is None:
+            # an explicit full-size checkpoint: the official tag list and thresholds shipped in data/
+            from tagmap.models import shipped_vocabulary
+
+            tag_list, thresholds = shipped_vocabulary()
         if batch_size < 1:
             raise InputError(f"batch_size must be at least 1, got {batch_size}")
         self.batch_size = int(batch_size)
@@ -122,6 +137,9 @@ class _RamTaggerBase(Tagger):
         self.thresholds = torch.tensor(threshold_values, dtype=torch.float32)
 
         state_dict = read_checkpoint(checkpoint)
+        wrong = wrong_tagger_message(checkpoint, checkpoint_kind(state_dict), self.name)
+        if wrong:
+            raise InputError(wrong)
         if "label_embed" in state_dict and state_dict["label_embed"].shape[0] != architecture.label_embed_rows:
             rows = state_dict["label_embed"].shape[0]
             per_tag = f" ({architecture.descriptions_per_tag} descriptions per tag)" if self.plus else ""
@@ -248,6 +266,7 @@ class _RamTaggerBase(Tagger):
                 "batch_size": self.batch_size,
                 "autocast": self.use_autocast and torch.device(self.device).type == "cuda",
                 "ignored_captioning_keys": len(self.load_report.ignored_captioning),
+                "model": self.model_info,
             }
         )
         return description
