@@ -22,6 +22,7 @@ from tagmap.taggers.efficientnet import (
     TAG_TABLE_FILE,
     EfficientNetLite0Tagger,
     load_imagenet_classes,
+    load_indoor_table,
     load_tag_table,
     view_boxes,
 )
@@ -159,6 +160,9 @@ def test_lite0_multilabel_is_max_over_views_of_summed_class_probabilities(lite0,
     np.testing.assert_allclose(probs.sum(axis=1), 1.0, atol=1e-4)
     table = load_tag_table()
     vocab = lite0.vocabulary
+    # classes implausible in a room count only where the model is confident (implausible_floor)
+    implausible = np.array([not ok for ok, _ in load_indoor_table()])
+    probs = np.where(implausible & (probs < lite0.implausible_floor), 0.0, probs)
     expected = np.zeros(len(vocab))
     for j, tag in enumerate(vocab):
         classes = [c for c, tags in enumerate(table) if tag in tags]
@@ -203,7 +207,7 @@ def test_lite0_options_and_errors(shared_data, tmp_path):
         EfficientNetLite0Tagger(weights=tmp_path / "w.pth")
     t = EfficientNetLite0Tagger(grid=0, probability_floor=0.5)
     d = t.describe()
-    assert d["id"] == "efficientnet-lite0@1" and d["views_per_image"] == 1 and len(d["tag_table_sha256"]) == 64
+    assert d["id"] == "efficientnet-lite0@2" and d["views_per_image"] == 1 and len(d["tag_table_sha256"]) == 64
     cat = load_rgb(shared_data / "coral-tflite" / "images" / "cat.bmp")
     assert all(c >= 0.5 for _, c in t.tag_batch([TaggerInput(cat)])[0])
     with pytest.raises(InputError, match="expected RGB uint8"):

@@ -30,6 +30,7 @@ from tagmap.taggers.base import Tagger, TaggerInput, TagList
 REPO_DATA = Path(__file__).resolve().parents[2] / "data"
 CLASSES_FILE = REPO_DATA / "imagenet_classes.txt"
 TAG_TABLE_FILE = REPO_DATA / "imagenet_to_tag.tsv"
+INDOOR_FILE = REPO_DATA / "imagenet_indoor.tsv"
 INPUT_SIZE = 224
 NUM_CLASSES = 1000
 
@@ -69,6 +70,27 @@ def load_tag_table(path: str | Path = TAG_TABLE_FILE) -> list[list[str]]:
     missing = [i for i, t in enumerate(table) if t is None]
     if missing:
         raise InputError(f"{p}: no row for ImageNet class index(es) {missing[:5]}{' ...' if len(missing) > 5 else ''}")
+    return table  # type: ignore[return-value]
+
+
+def load_indoor_table(path: str | Path = INDOOR_FILE) -> list[tuple[bool, str]]:
+    """Per ImageNet class index: (plausible in a room, reason when not), from ``data/imagenet_indoor.tsv``."""
+    p = Path(path)
+    try:
+        lines = [ln for ln in p.read_text(encoding="utf-8").splitlines() if ln.strip() and not ln.startswith("#")]
+    except OSError as exc:
+        raise InputError(f"{p}: cannot read the indoor-plausibility table ({exc})") from None
+    table: list[tuple[bool, str] | None] = [None] * NUM_CLASSES
+    if not lines or lines[0].split("\t")[:3] != ["index", "imagenet_class", "indoor"]:
+        raise InputError(f"{p}: first row must be the header 'index<TAB>imagenet_class<TAB>indoor<TAB>reason'")
+    for row in lines[1:]:
+        parts = row.split("\t")
+        if len(parts) < 3 or not parts[0].isdigit() or not 0 <= int(parts[0]) < NUM_CLASSES or parts[2] not in ("0", "1"):
+            raise InputError(f"{p}: row {row!r} is not 'index<TAB>class<TAB>0|1<TAB>reason'")
+        table[int(parts[0])] = (parts[2] == "1", parts[3] if len(parts) > 3 else "")
+    missing = [i for i, t in enumerate(table) if t is None]
+    if missing:
+        raise InputError(f"{p}: no row for ImageNet class index(es) {missing[:5]}")
     return table  # type: ignore[return-value]
 
 
@@ -172,6 +194,10 @@ class EfficientNetLite0Tagger(Tagger):
       device            torch device ("cpu", "cuda", "cuda:1", ...).
       batch_size        input images per forward pass (each brings ``1 + grid**2`` views).
       probability_floor minimum tag probability (max over views) for a tag to be reported.
+      implausible_floor an ImageNet class that is implausible in a room (animals, vehicles,
+                        landforms, outdoor structures: ``data/imagenet_indoor.tsv``) counts in a
+                        view only with at least this probability, i.e. when the model is confident
+                        (0.5: it prefers the class over all others together); None: like the rest.
       grid              crops per side of the crop grid (0 = full image only).
       num_threads       if set, ``torch.set_num_threads`` for this process; otherwise the
                         caller's setting is respected.
@@ -183,7 +209,7 @@ class EfficientNetLite0Tagger(Tagger):
     """
 
     name = "efficientnet-lite0"
-    version = "1"
+    version = "2"  # 2: implausible-indoors classes count only when confident
 
     def __init__(
         self,
@@ -191,6 +217,7 @@ class EfficientNetLite0Tagger(Tagger):
         device: str = "cpu",
         batch_size: int = 8,
         probability_floor: float = 0.1,
+        implausible_floor: float | None = 0.5,
         grid: int = 2,
         num_threads: int | None = None,
         weights: str | Path | None = None,
@@ -206,6 +233,9 @@ class EfficientNetLite0Tagger(Tagger):
             raise InputError(f"probability_floor must be in (0, 1], got {probability_floor}")
         self.batch_size = int(batch_size)
         self.probability_floor = float(probability_floor)
+        if implausible_floor is not None and not 0.0 < float(implausible_floor) <= 1.0:
+            raise InputError(f"implausible_floor must be in (0, 1] or None, got {implausible_floor}")
+        self.implausible_floor = None if implausible_floor is None else float(implausible_floor)
         self.grid = int(grid)
         view_boxes(INPUT_SIZE, INPUT_SIZE, self.grid)  # validates grid
         if num_threads is not None:
@@ -227,6 +257,8 @@ class EfficientNetLite0Tagger(Tagger):
         except (RuntimeError, TypeError) as exc:
             raise InputError(f"unknown torch device {device!r}: {exc}") from None
         self._incidence = torch.from_numpy(incidence).to(self._torch_device)
+        indoor = np.array([ok for ok, _ in load_indoor_table()], dtype=bool)
+        self._implausible = torch.from_numpy(~indoor).to(self._torch_device)
         self.malloc_tuned = keep_freed_memory_for_reuse() if keep_freed_memory and self._torch_device.type == "cpu" else False
         self.model = self._build_model()
 
@@ -255,11 +287,13 @@ class EfficientNetLite0Tagger(Tagger):
         d.update(
             batch_size=self.batch_size,
             probability_floor=self.probability_floor,
+            implausible_floor=self.implausible_floor,
             grid=self.grid,
             views_per_image=1 + self.grid**2,
             weights=self.weights_path.name,
             malloc_keeps_freed_memory=self.malloc_tuned,
             tag_table_sha256=hashlib.sha256(self.tag_table_path.read_bytes()).hexdigest(),
+            indoor_table_sha256=hashlib.sha256(INDOOR_FILE.read_bytes()).hexdigest(),
         )
         return d
 
@@ -307,6 +341,8 @@ class EfficientNetLite0Tagger(Tagger):
             chunk = inputs[start : start + self.batch_size]
             views = np.concatenate([self._views(i.image, i.path) for i in chunk])
             probs = self._forward(views)  # (len(chunk) * V, 1000), all views of the chunk in one pass
+            if self.implausible_floor is not None:
+                probs = torch.where(self._implausible & (probs < self.implausible_floor), 0.0, probs)
             per_tag = torch.clamp(probs @ self._incidence, max=1.0).reshape(len(chunk), n_views, -1)
             out.append(per_tag.amax(dim=1).cpu().numpy())
         return np.concatenate(out) if out else np.zeros((0, len(self._vocabulary)), np.float32)
