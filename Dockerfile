@@ -16,7 +16,14 @@ RUN apt-get update \
     && apt-get install -y --no-install-recommends libusb-1.0-0=2:1.0.26-1 libgomp1=12.2.0-14+deb12u1 \
     && rm -rf /var/lib/apt/lists/*
 
-RUN useradd --create-home --uid 1000 tagmap
+RUN useradd --create-home --uid 1000 tagmap \
+    && mkdir -p /models \
+    && chown 1000:1000 /models
+# RAM / RAM++ checkpoints (huggingface_hub cache) and tagmap's model records, in one volume that
+# outlives containers: `--entrypoint tagmap ... models download ram_plus_swin_large_14m` once.
+ENV HF_HOME=/models/huggingface \
+    TAGMAP_MODELS=/models/tagmap
+VOLUME /models
 WORKDIR /opt/tagmap
 
 # Dependencies first (cached layer): the same pinned files as `make setup`.

@@ -53,3 +53,11 @@ def test_dockerfile_runs_the_pipeline_as_non_root_with_libusb():
     # what the image copies is what the package needs at run time (and luigi.cfg for [retcode])
     for needed in ("pyproject.toml", "luigi.cfg", "pipeline.py", "tagmap", "tasks", "schemas", "data"):
         assert re.search(rf"^COPY[^\n]*\b{re.escape(needed)}\b", text, flags=re.M), needed
+
+
+def test_dockerfile_keeps_models_in_a_volume_the_user_owns():
+    """`tagmap models download` in one container, `--tagger ram_plus` in the next (README)."""
+    text = DOCKERFILE.read_text()
+    assert re.search(r"^VOLUME /models$", text, flags=re.M)
+    assert "chown 1000:1000 /models" in text
+    assert "HF_HOME=/models/huggingface" in text and "TAGMAP_MODELS=/models/tagmap" in text

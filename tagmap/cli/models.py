@@ -163,6 +163,10 @@ def run_download(args: argparse.Namespace) -> int:
     except DownloadInterrupted as exc:
         print(f"tagmap models: {exc}", file=sys.stderr)
         return 130
+    except KeyboardInterrupt:
+        print(f"tagmap models: interrupted; run `tagmap models download {args.name}` again (a partial download "
+              "is kept and resumed)", file=sys.stderr)
+        return 130
     source = record["source"]
     if source.get("resumed_from_bytes"):
         print(f"  resumed after {source['resumed_from_bytes']} bytes already downloaded", file=sys.stderr)

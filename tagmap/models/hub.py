@@ -94,7 +94,7 @@ def _hub_error(source: HubSource, filename: str, exc: Exception, fix: str) -> Ta
     """One line for anything huggingface_hub or the network raises."""
     from huggingface_hub import errors
 
-    where = f"{source.repo_type} {source.repo_id}, file {filename}, revision {source.revision} at {endpoint()}"
+    where = f"{source.repo_type} repository {source.repo_id}, file {filename}, revision {source.revision} at {endpoint()}"
     if isinstance(exc, errors.GatedRepoError):
         return InputError(f"{where}: the repository is gated: accept its terms on the hub and log in "
                           f"(HF_TOKEN or `hf auth login`), then run again")
