@@ -15,6 +15,12 @@ $(STAMP): requirements.txt constraints.txt pyproject.toml
 	    (apt-get install -y -qq libusb-1.0-0 >/dev/null 2>&1 || (apt-get update -qq && apt-get install -y -qq libusb-1.0-0 >/dev/null)); \
 	  else echo "WARNING: libusb-1.0-0 is missing; install it (apt-get install libusb-1.0-0) or open3d will not import"; fi; \
 	fi
+	@if ! command -v chromium >/dev/null; then \
+	  if command -v apt-get >/dev/null && [ "$$(id -u)" = 0 ]; then \
+	    echo "installing Debian's chromium (tagmap view's browser test needs it)"; \
+	    (DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null 2>&1 || (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq chromium >/dev/null)); \
+	  else echo "WARNING: chromium is missing; install it (apt-get install chromium) or tagmap view's browser test is skipped"; fi; \
+	fi
 	@test -x $(PY) || python3 -m venv $(VENV)
 	$(PY) -m pip install -q --upgrade pip >/dev/null
 	$(PY) -m pip install -q -r requirements.txt -c constraints.txt
