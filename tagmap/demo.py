@@ -10,7 +10,9 @@
    the map is in the scene's frame, and the ``labels`` tagger (instance ids -> class names);
 3. prints the tags, localizes two of them through the tool API (``tagmap.tools``);
 4. writes ``OUT/demo.png``: top-down view of the mesh, the rooms, the camera path (kept and
-   dropped views), the proposal boxes of the two tags and their ground-truth boxes.
+   dropped views), the proposal boxes of the two tags and their ground-truth boxes;
+5. ends with ``OUT/view.html`` (``tagmap view``: the 3D viewer, one offline file) and
+   ``OUT/topdown.png`` (``tagmap topdown``) and prints where they are.
 
 Takes one to a few minutes on 2 cores. The map itself is ``OUT/map`` (a normal map directory:
 ``tagmap tags OUT/map``, ``tagmap localize OUT/map fridge``).
@@ -92,53 +94,40 @@ def pick_tags(tools, instances: list[dict], n: int = 2) -> list[str]:
 
 def draw(map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: list[dict], rooms: list[dict],
          png: Path) -> Path:
-    """Top-down picture: mesh points, rooms, camera path, proposals vs ground-truth boxes."""
-    import matplotlib
+    """Top-down picture (``tagmap.viz.plotting``, as ``tagmap topdown`` draws it): mesh sliced by
+    height, rooms, camera path, the best proposal of each tag and its ground-truth boxes (dashed)."""
+    from tagmap.viz.plotting import TAG_COLOURS, Outline, TopdownOptions, save, topdown_figure
+    from tagmap.viz.scene import MapScene
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-    from matplotlib.patches import Rectangle
+    scene = MapScene.open(map_dir)
+    outlines = [Outline(room["box"], room["name"], "0.3", ":", 0.8, label_inside_top=True) for room in rooms]
+    legend = {}
+    for tag, colour in zip(localized, TAG_COLOURS):
+        outlines += [Outline(i["box"], None, colour, "--", 1.5) for i in instances if i["class"] == tag]
+        top = localized[tag]["proposals"][0]
+        legend[tag] = f"{tag}: proposal {top['id']} (votes {top['votes']}); dashed = ground truth"
+    vps = scene.viewpoints
+    options = TopdownOptions(tags=list(localized), max_proposals=1, outlines=outlines, tag_legend=legend,
+                             title=f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)")
+    fig, _ = topdown_figure(scene, options)
+    return save(fig, png)
 
-    from tagmap.artifacts import read_viewpoints
-    from tagmap.mesh import read_mesh
 
-    fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
-    mesh = read_mesh(map_dir / "mesh.ply")
-    v = np.asarray(mesh.vertices)
-    wall = v[(v[:, 2] > 0.3) & (v[:, 2] < 2.0)]
-    if len(wall) > 40000:
-        wall = wall[np.random.default_rng(0).choice(len(wall), 40000, replace=False)]
-    ax.scatter(wall[:, 0], wall[:, 1], s=0.2, c="0.65", label="mesh (0.3-2 m)", rasterized=True)
-    for room in rooms:
-        x0, y0, _, x1, y1, _ = room["box"]
-        ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec="0.3", lw=0.8, ls=":"))
-        ax.text((x0 + x1) / 2, y1 - 0.25, room["name"], ha="center", va="top", fontsize=9, color="0.3")
-    vps = read_viewpoints(map_dir / "viewpoints.parquet")
-    c = vps.camera_centers
-    ax.plot(c[:, 0], c[:, 1], "-", c="tab:blue", lw=0.8, alpha=0.6)
-    ax.scatter(c[vps.kept, 0], c[vps.kept, 1], s=12, c="tab:blue", label="camera (kept)", zorder=3)
-    if (~vps.kept).any():
-        ax.scatter(c[~vps.kept, 0], c[~vps.kept, 1], s=20, marker="x", c="tab:red", label="camera (depth filter)", zorder=3)
-    colors = ["tab:orange", "tab:green", "tab:purple", "tab:brown"]
-    for (tag, result), color in zip(localized.items(), colors):
-        for inst in (i for i in instances if i["class"] == tag):
-            x0, y0, _, x1, y1, _ = inst["box"]
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=False, ec=color, lw=1.5, ls="--"))
-        for k, p in enumerate(result["proposals"][:1]):
-            (x0, y0, _), (x1, y1, _) = p["box"]["min"], p["box"]["max"]
-            ax.add_patch(Rectangle((x0, y0), x1 - x0, y1 - y0, fill=True, fc=color, alpha=0.25, ec=color, lw=2,
-                                   label=f"{tag}: proposal {p['id']} (votes {p['votes']}); dashed = ground truth"))
-    ax.set_aspect("equal")
-    ax.set_xlabel("x (m)")
-    ax.set_ylabel("y (m)")
-    ax.set_title(f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)")
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
-    fig.tight_layout()
-    from tagmap.atomic import save_figure_atomic
+def write_views(map_dir: Path, out: Path, tag: str | None = None, ask_json: Path | None = None) -> tuple[Path, Path]:
+    """``OUT/view.html`` (``tagmap view``) and ``OUT/topdown.png`` (``tagmap topdown``) of the map."""
+    from tagmap.viz.plotting import TopdownOptions, write_topdown
+    from tagmap.viz.scene import MapScene, read_ask_json
+    from tagmap.viz.viewer import write_view
 
-    save_figure_atomic(fig, png)
-    plt.close(fig)
-    return png
+    scene = MapScene.open(map_dir)
+    ask = read_ask_json(ask_json) if ask_json else None
+    info = write_view(scene, out / "view.html", tag=tag, ask=ask)
+    tags = [tag] if tag else []
+    write_topdown(scene, out / "topdown.png", TopdownOptions(tags=tags, ask=ask))
+    print(f"viewer: {out / 'view.html'} ({info['bytes'] / 1e6:.1f} MB, mesh {info['n_triangles']:,} of "
+          f"{info['n_triangles_original']:,} triangles; open it in a browser, offline)")
+    print(f"top-down: {out / 'topdown.png'}")
+    return out / "view.html", out / "topdown.png"
 
 
 def box_centre_error(proposal: dict, instances: list[dict], tag: str) -> float:
@@ -195,6 +184,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nregion_region_dist({a!r}, {b!r}): {json.dumps(d)}")
     png = draw(map_dir, scene, localized, instances, rooms, out / "demo.png")
     print(f"\npicture: {png}\ntotal {time.perf_counter() - t0:.0f} s")
+    write_views(map_dir, out, tag=next(iter(localized), None))
     return 0
 
 

@@ -393,3 +393,6 @@ def test_demo_runs_and_draws(tmp_path):
     assert "registered by SfM" in proc.stdout
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+    view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both
+    assert f"viewer: {view}" in proc.stdout and f"top-down: {top}" in proc.stdout
+    assert 5_000_000 < view.stat().st_size <= 20_000_000 and top.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"

@@ -118,32 +118,10 @@ def memory_markdown(rows: list[MemoryRow]) -> str:
 
 
 def plot_memory(rows: list[MemoryRow], path: str | Path) -> Path:
-    import matplotlib
+    """The memory plot (``tagmap.viz.plotting``, the one plotting module): bytes over scene size."""
+    from tagmap.viz.plotting import plot_memory as _plot
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    from tagmap.atomic import save_figure_atomic
-
-    rows = sorted(rows, key=lambda r: r.scene_volume_m3)
-    x = [r.scene_volume_m3 for r in rows]
-    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
-    for attr, label, style in (("openscene_bytes", "OpenScene-style (768 fp16 / point)", "s-"),
-                               ("openmask3d_bytes", "OpenMask3D-style (768 fp16 + mask / instance)", "^-"),
-                               ("tag_map_memory_bytes", "tag map (in memory)", "o-"),
-                               ("tag_map_disk_bytes", "tag map (Parquet on disk)", "o--")):
-        ax.plot(x, [getattr(r, attr) for r in rows], style, label=label, ms=4)
-    ax.set_xscale("log")
-    ax.set_yscale("log")
-    ax.set_xlabel("scene size: voxel volume at 0.2 m [m³]")
-    ax.set_ylabel("bytes")
-    ax.set_title("Map memory over scene size")
-    ax.grid(alpha=0.3, which="both")
-    ax.legend(fontsize=7)
-    fig.tight_layout()
-    save_figure_atomic(fig, path)
-    plt.close(fig)
-    return Path(path)
+    return _plot(rows, path)
 
 
 def compare_scenes(scene_dirs: list[str | Path], out_dir: str | Path, density_prefix: str | Path | None = None,

@@ -18,8 +18,9 @@ import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
-from tagmap.atomic import json_default, save_figure_atomic, write_text_atomic
+from tagmap.atomic import json_default, write_text_atomic
 from tagmap.evaluation.metrics import ClassDistances, precision_recall, thresholds_for
+from tagmap.viz.plotting import plot_precision_recall  # noqa: F401  (the one plotting module; kept importable here)
 
 # The paper's Tag Map rows (RAM, Matterport3D; tables 1 and 2): reference for comparisons.
 PAPER_TAG_MAP = {
@@ -95,41 +96,6 @@ def report_markdown(report: Mapping, name: str = "Tag Map (this map)") -> str:
             "precision has no entry for a class without proposals, whose instances count as recall 0.\n",
             "\n## Per class\n\n", per_class_table(report)]
     return "".join(text)
-
-
-def plot_precision_recall(report: Mapping, path: str | Path) -> Path:
-    """Mean precision and recall against the threshold (per-class curves faint)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    ts = report["thresholds_m"]
-    keys = [str(float(t)) for t in ts]
-    fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
-    for metric, colour in (("precision", "tab:blue"), ("recall", "tab:orange")):
-        per_class = {}
-        for k in keys:
-            for c, v in report[metric][k]["per_class"].items():
-                per_class.setdefault(c, []).append(v)
-        for vals in per_class.values():
-            if len(vals) == len(keys):
-                ax.plot(ts, vals, color=colour, alpha=0.12, lw=1)
-        means = [report[metric][k]["mean"] for k in keys]
-        ax.plot(ts, [float("nan") if m is None else m for m in means], "o-", color=colour, lw=2, label=f"{metric} (mean)")
-        paper = report.get("paper_tag_map", {}).get(metric)
-        if paper:
-            ax.plot(ts, [paper.get(k, float("nan")) for k in keys], "--", color=colour, lw=1, label=f"{metric}, paper")
-    ax.set_xlabel("threshold [m]")
-    ax.set_ylabel("share")
-    ax.set_ylim(0, 1.02)
-    ax.set_title(f"{report['kind']}: precision (P2E < t) and recall (E2P < t)")
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    save_figure_atomic(fig, path)
-    plt.close(fig)
-    return Path(path)
 
 
 def write_report(out_dir: str | Path, report: Mapping, name: str = "Tag Map (this map)") -> dict[str, Path]:

@@ -1,0 +1,53 @@
+"""`tagmap topdown MAP_DIR [--tag TAG ...] [--path ASK_JSON] -o map.png`: a top-down picture of a map.
+
+An orthographic view along the world's up vector with a floor-plan look: mesh surface samples
+sliced by height above the floor (floor light grey; 0.25 m to 1.9 m above it, walls and
+furniture, dark grey), the proposals of the given tags (outlines seen from above, labelled with
+id and votes), the cameras with their viewing directions, the pose graph, the path and goal of
+`tagmap ask --json`, and a scale bar. Up comes from the manifest's conventions.world_up; when it is
+unknown it is estimated (the cameras' mean up, refined by the mesh's floor) and said in one line.
+
+example:
+  tagmap topdown demo_out/map --tag fridge --tag bed -o map.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("topdown", help="write a top-down floor-plan picture (PNG) of a map",
+                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
+    p.add_argument("-o", "--output", default="topdown.png", metavar="PNG", help="PNG file to write (default topdown.png)")
+    p.add_argument("--tag", action="append", default=[], metavar="TAG", help="draw this tag's proposals (repeatable)")
+    p.add_argument("--path", metavar="ASK_JSON", help="draw the goal and path of `tagmap ask --json` output")
+    p.add_argument("--best-only", action="store_true", help="draw only each tag's best proposal")
+    p.add_argument("--no-graph", action="store_true", help="leave the pose graph out")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from tagmap.errors import InputError
+    from tagmap.viz.plotting import TopdownOptions, write_topdown
+    from tagmap.viz.scene import MapScene, read_ask_json
+
+    if not str(args.output).lower().endswith(".png"):
+        raise InputError(f"-o {args.output}: the picture is a PNG; give a file name ending in .png")
+    ask = read_ask_json(args.path) if args.path else None
+    scene = MapScene.open(args.map_dir)
+    tags = [scene.require_tag(t) for t in args.tag]
+    if ask is not None and ask.goal and ask.goal.get("tag"):
+        goal_tag = scene.resolve_tag(str(ask.goal["tag"]))
+        if goal_tag and goal_tag not in tags:
+            tags.append(goal_tag)
+    up = scene.world_up()
+    if not up.known:
+        print(f"tagmap topdown: {up.note()}", file=sys.stderr)
+    info = write_topdown(scene, args.output, TopdownOptions(tags=tags, ask=ask, max_proposals=1 if args.best_only else None,
+                                                            show_graph=not args.no_graph))
+    print(f"wrote {info['path']}: {info.get('n_boxes', 0)} boxes of {len(tags)} tags, "
+          f"{info.get('n_viewpoints', 0)} cameras, scale bar {info['scale_bar_m']:g} m", file=sys.stderr)
+    return 0
