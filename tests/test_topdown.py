@@ -113,23 +113,33 @@ def test_cli_topdown_says_when_up_was_estimated(tmp_path):
     lines = [line for line in proc.stderr.splitlines() if "estimated" in line]
     assert len(lines) == 1 and "world up is unknown" in lines[0]
     assert out.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    bad = tagmap_cli("topdown", d, "--tag", "piano", "-o", out)
-    assert bad.returncode == 2 and "--tag 'piano'" in bad.stderr and "Traceback" not in bad.stderr
-    known = tagmap_cli("topdown", make_room_map(tmp_path / "room"), "--tag", "chair", "-o", tmp_path / "b.png")
-    assert known.returncode == 0 and "estimated" not in known.stderr
 
 
-def test_cli_topdown_draws_an_ask_path(tmp_path):
+def test_cli_topdown_errors_and_known_up(tmp_path, capsys):
+    from tagmap.cli import main
+
+    d = make_room_map(tmp_path / "room")
+    assert main(["topdown", str(d), "--tag", "piano", "-o", str(tmp_path / "a.png")]) == 2
+    err = capsys.readouterr().err
+    assert "--tag 'piano'" in err and "nearest tags" in err and not (tmp_path / "a.png").exists()
+    assert main(["topdown", str(d), "-o", str(tmp_path / "a.jpg")]) == 2 and ".png" in capsys.readouterr().err
+    assert main(["topdown", str(d), "--tag", "chair", "-o", str(tmp_path / "b.png")]) == 0
+    assert "estimated" not in capsys.readouterr().err
+
+
+def test_cli_topdown_draws_an_ask_path(tmp_path, capsys):
     d = make_room_map(tmp_path / "room")
     ask = tmp_path / "ask.json"
     ask.write_text(json.dumps({"goal": {"tag": "sofa", "proposal_id": "sofa#0", "box": list(PROPOSALS["sofa"][0][2]),
                                         "votes": 5, "point": [4.9, 1.5, 0.4]},
                                "path": {"length_m": 2.0, "points": [[3, 2, 1.4], [4.9, 1.5, 0.4]]}}))
-    proc = tagmap_cli("topdown", d, "--path", ask, "-o", tmp_path / "p.png")
-    assert proc.returncode == 0 and "1 boxes of 1 tags" in proc.stderr, proc.stderr  # the goal's tag is drawn
+    from tagmap.cli import main
+
+    assert main(["topdown", str(d), "--path", str(ask), "-o", str(tmp_path / "p.png")]) == 0
+    assert "1 boxes of 1 tags" in capsys.readouterr().err  # the goal's tag is drawn
     ask.write_text(json.dumps({"goal": {"box": [1, 2, 3]}, "path": None}))
-    bad = tagmap_cli("topdown", d, "--path", ask, "-o", tmp_path / "q.png")
-    assert bad.returncode == 2 and "goal.box must be 6 finite numbers" in bad.stderr
+    assert main(["topdown", str(d), "--path", str(ask), "-o", str(tmp_path / "q.png")]) == 2
+    assert "goal.box must be 6 finite numbers" in capsys.readouterr().err
 
 
 # --- evaluation plots --------------------------------------------------------------------------------------------
