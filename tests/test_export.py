@@ -155,3 +155,15 @@ def test_export_refuses_bad_arguments(room, tmp_path):
     assert bad.returncode == 2 and "should end in .glb" in bad.stderr
     bad = tagmap_cli("export", room, "--format", "ply", "-o", tmp_path / "x.ply", "--tag", "piano")
     assert bad.returncode == 2 and "--tag 'piano'" in bad.stderr and not (tmp_path / "x.ply").exists()
+
+
+def test_ply_header_stays_ascii_for_any_tag(tmp_path):
+    from plyfile import PlyData
+
+    d = make_room_map(tmp_path / "m", proposals={"café table": [("café table#0", 3, (1, 1, 0, 2, 2, 1))]},
+                      tag_views={"café table": range(4)}, with_graph=False, with_images=False, with_mesh=False)
+    out = tmp_path / "m.ply"
+    assert tagmap_cli("export", d, "--format", "ply", "-o", out).returncode == 0
+    ply = PlyData.read(str(out))
+    assert "box 0: caf\\xe9 table#0 (tag caf\\xe9 table, votes 3)" in ply.comments
+    assert (ply["edge"].data["box_index"] == 0).sum() == 12

@@ -203,3 +203,13 @@ def test_browser_error_hook_reports_a_failing_script(page, tmp_path):
     broken.write_text(page.read_text().replace("</body>", "<script>undefinedFunction();</script></body>"))
     dom = dump_dom(tmp_path, broken.as_uri())
     assert "undefinedFunction" in errors_of(dom)
+
+
+def test_view_accepts_nan_fields_in_an_ask_answer(room, tmp_path):
+    ask = tmp_path / "ask.json"  # Python's json writes NaN; the page's JSON must not carry it
+    ask.write_text('{"goal": {"tag": "sofa", "proposal_id": "sofa#0", "box": [4, 0.3, 0, 5.8, 1.1, 0.8], '
+                   '"point": [4.9, 1.5, 0.4], "yaw_rad": NaN}, "path": null}')
+    from tagmap.viz.scene import read_ask_json
+
+    data = page_data(build_view(MapScene.open(room), ask=read_ask_json(ask))[0])
+    assert data["ask"]["goal"]["yaw_rad"] is None and data["ask"]["path"] is None

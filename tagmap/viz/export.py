@@ -93,7 +93,9 @@ def gather(scene: MapScene, tags: Sequence[str] = (), ask: AskResult | None = No
 
 # --- PLY -------------------------------------------------------------------------------------------------------
 def _comment(text: str) -> str:
-    return "comment " + " ".join(str(text).split())  # one line, no control characters
+    """One header line: PLY headers are ASCII, so other characters are escaped (\\xe9, \\u00e9)."""
+    line = " ".join(str(text).split())
+    return "comment " + line.encode("ascii", "backslashreplace").decode("ascii")
 
 
 def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> dict:

@@ -27,7 +27,7 @@ from typing import Any
 import numpy as np
 
 import tagmap
-from tagmap.errors import TagmapError
+from tagmap.errors import InputError, TagmapError
 from tagmap.viz.scene import FRUSTUM_DEPTH_M, MAX_FRUSTA_PER_TAG, AskResult, MapScene, frustum_corners, up_basis
 
 MAX_TRIANGLES = 200_000
@@ -80,7 +80,11 @@ def _round(v: float, nd: int = 4) -> float:
 
 def initial_tag(scene: MapScene, tag: str | None, ask: AskResult | None, props: dict) -> str | None:
     if tag:
-        return scene.require_tag(tag)
+        resolved = scene.require_tag(tag)
+        if resolved not in scene.tag_counts():
+            raise InputError(f"--tag {tag!r}: only viewpoints dropped by a filter saw it, so it has no region "
+                             "and is not listed; pick another tag (tagmap tags MAP)")
+        return resolved
     if ask is not None and ask.goal and ask.goal.get("tag"):
         resolved = scene.resolve_tag(str(ask.goal["tag"]))
         if resolved:
@@ -135,9 +139,20 @@ def view_data(scene: MapScene, tag: str | None = None, ask: AskResult | None = N
         "mesh": None,
     }
     if ask is not None:
-        data["ask"] = {"query": ask.query, "goal": ask.goal, "length_m": ask.path_length_m,
+        data["ask"] = {"query": ask.query, "goal": _finite(ask.goal), "length_m": _finite(ask.path_length_m),
                        "path": None if ask.path_points is None else np.round(ask.path_points, 4).tolist()}
     return data
+
+
+def _finite(obj: Any) -> Any:
+    """``obj`` with NaN and infinities as None (the page's JSON has no NaN; Python's json writes it)."""
+    if isinstance(obj, float):
+        return obj if np.isfinite(obj) else None
+    if isinstance(obj, dict):
+        return {k: _finite(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [_finite(v) for v in obj]
+    return obj
 
 
 def mesh_block(scene: MapScene, max_triangles: int) -> dict | None:
