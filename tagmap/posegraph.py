@@ -62,18 +62,38 @@ def as_tensor_mesh(mesh: Any):
 
 
 class SegmentTester:
-    """Batched free-line tests of straight segments against a triangle mesh."""
+    """Batched free-line tests of straight segments against a triangle mesh.
+
+    A mesh given as a path is read on the first test (``TagMapTools.open`` does not pay for
+    open3d and the mesh until a distance or a goal needs them); mesh objects are converted now.
+    """
 
     def __init__(self, mesh: Any = None, tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M) -> None:
-        self.mesh = as_tensor_mesh(mesh)
         self.tolerance_m = float(tolerance_m)
+        self._source = mesh
+        self._loaded = False
+        self._mesh = None
         self._scene = None
-        if self.mesh is not None:
-            self._scene = raycasting_scene(self.mesh.vertex.positions.numpy(), self.mesh.triangle.indices.numpy())
+        if mesh is not None and not isinstance(mesh, (str, os.PathLike)):
+            self._load()
+
+    def _load(self) -> None:
+        if self._loaded:
+            return
+        self._mesh = as_tensor_mesh(self._source)
+        if self._mesh is not None:
+            self._scene = raycasting_scene(self._mesh.vertex.positions.numpy(), self._mesh.triangle.indices.numpy())
+        self._loaded = True
+
+    @property
+    def mesh(self):
+        self._load()
+        return self._mesh
 
     def free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """(k,) bool: True where the segment start->end crosses no triangle (hits within the
         tolerance of either end do not count)."""
+        self._load()
         if self._scene is None:
             return np.ones(len(np.asarray(starts).reshape(-1, 3)), dtype=bool)
         return segments_free(self._scene, starts, ends, self.tolerance_m, self.tolerance_m)
@@ -247,6 +267,11 @@ class PoseGraph:
             nodes.append(int(pred[nodes[-1]]))
         nodes.reverse()
         return GraphPath(la + g + lb, True, ea, eb, la, lb, g, [int(self.node_ids[r]) for r in nodes])
+
+    def node_positions(self, node_ids: Sequence[int]) -> np.ndarray:
+        """(k, 3) positions of nodes given by node id (as ``GraphPath.nodes`` lists them)."""
+        row_of = {int(n): r for r, n in enumerate(self.node_ids)}
+        return self.positions[[row_of[int(n)] for n in node_ids]].reshape(-1, 3)
 
     def path_length(self, point_a: Any, point_b: Any) -> float:
         """Path length in metres between two points (inf when unreachable)."""

@@ -4,18 +4,25 @@
 ``region_region_dist(r1, r2)`` and ``point_region_dist(p, r)`` measure between regions (proposal
 ids) and points (x, y, z in metres): over the scene's pose graph when the map has one, else the
 Euclidean distance between boxes (0 when they overlap); every answer says which method it used.
-``list_tags()`` lists the vocabulary of the map. Every result is a JSON-serialisable dict; errors an
-LLM can recover from are results too (``found: false`` with a message), never exceptions.
+``search_tags(text, k)`` finds tags by meaning (for maps whose prompt lists only the most-seen
+tags); ``set_navigation_goal(target)`` turns a proposal (or a point) into a goal a robot can drive
+to, with the path there from the start; ``list_tags()`` lists the vocabulary of the map.
+
+Tags are looked up through ``tagmap.llm.resolver``: exact after normalisation, else snapped to the
+tag nearest by meaning above a documented cosine (results then carry ``requested`` and ``used``),
+else ``found: false`` with ``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable
+dict; errors an LLM can recover from are results too (``found: false`` or ``error``), never
+exceptions.
 
 ``tool_schemas()`` gives OpenAI Chat Completions function-tool definitions and ``call(name, args)``
-dispatches a tool call (``args`` as the JSON string the API delivers, or a dict), so an LLM client
-plugs in without glue.
+validates (``tagmap.llm.validation``) and dispatches a tool call (``args`` as the JSON string the
+API delivers, or a dict), so an LLM client plugs in without glue.
 """
 
 from __future__ import annotations
 
-import difflib
 import json
+import logging
 import math
 import os
 from pathlib import Path
@@ -25,11 +32,16 @@ import numpy as np
 import pyarrow as pa
 
 from tagmap import artifacts
-from tagmap.localize import LocalizationParams, localize_tag as _localize_tag
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 
 N_NEAREST_TAGS = 5
+MAX_PROPOSALS = 20  # per localize_tag result (the rest are counted, not listed)
+MAX_SEARCH_K = 50
+MAX_LIST_TAGS = 500
+MAX_RESULT_CHARS = 16_000
+
+log = logging.getLogger("tagmap")
 
 
 def _f(x: float) -> float:
@@ -47,12 +59,17 @@ class TagMapTools:
 
     def __init__(
         self, tag_map: TagMap, proposals: pa.Table | None = None, pose_graph: PoseGraph | None = None,
-        params: LocalizationParams | None = None,
+        params=None, map_dir: str | os.PathLike | None = None, resolver=None,
     ) -> None:
-        """``proposals`` None: each tag is localized on first use with ``params`` (default ones)."""
+        """``proposals`` None: each tag is localized on first use with ``params`` (default ones).
+        ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
+        from tagmap.localize import LocalizationParams
+
         self.tag_map = tag_map
         self.params = params or LocalizationParams()
         self.pose_graph = pose_graph
+        self.map_dir = Path(map_dir) if map_dir is not None else None
+        self._resolver = resolver
         self._by_tag: dict[str, list[dict]] = {}
         self._precomputed = proposals is not None
         if proposals is not None:
@@ -60,59 +77,110 @@ class TagMapTools:
                 self._by_tag.setdefault(row["tag"], []).append(row)
             for rows in self._by_tag.values():
                 rows.sort(key=lambda r: int(r["proposal_id"].rsplit("#", 1)[1]))
+        self._start: np.ndarray | None = None
+        self._start_viewpoint: str | None = None
+        self.goal: dict | None = None
+        self.path: dict | None = None
+        self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
 
     @classmethod
-    def open(cls, map_dir: str | os.PathLike, params: LocalizationParams | None = None) -> "TagMapTools":
+    def open(cls, map_dir: str | os.PathLike, params=None) -> "TagMapTools":
         """Load a map directory: the tag map, ``proposals.parquet`` when present (else proposals
         are computed lazily, with ``params`` or the manifest's localization parameters), and the
-        pose graph (with ``mesh.ply``) when present."""
+        pose graph when present (its ``mesh.ply`` is read on the first free-line test)."""
         d = Path(map_dir)
         tm = artifacts.load_map(d)
         proposals_path = d / artifacts.PROPOSALS_FILE
         proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
         if params is None:
             params = _params_from_manifest(artifacts.read_manifest(d / artifacts.MANIFEST_FILE))
-        return cls(tm, proposals, PoseGraph.load(d), params)
+        return cls(tm, proposals, PoseGraph.load(d), params, map_dir=d)
+
+    # --- the resolver ------------------------------------------------------------------------------------
+    @property
+    def resolver(self):
+        """The map's ``TagResolver`` (tags most-seen first; embedding cache beside the map)."""
+        if self._resolver is None:
+            from tagmap.llm.paths import cache_dir
+            from tagmap.llm.resolver import TagResolver
+
+            counts = self.tag_map.tag_counts()
+            tags = list(counts) + [t for t in self.tag_map.unique_tags() if t not in counts]
+            self._resolver = TagResolver(tags, cache_dir(self.map_dir) if self.map_dir is not None else None)
+        return self._resolver
+
+    # --- start of paths ----------------------------------------------------------------------------------
+    def set_start(self, point: Any = None, viewpoint_id: str | None = None) -> None:
+        """Where paths to a goal start: a point, a viewpoint's camera centre, or (neither) the
+        first kept viewpoint."""
+        from tagmap.errors import InputError
+
+        if point is not None and viewpoint_id is not None:
+            raise InputError("give a start point or a start viewpoint, not both")
+        if viewpoint_id is not None:
+            vps = self.tag_map.viewpoints
+            if viewpoint_id not in vps:
+                raise InputError(f"--start-viewpoint {viewpoint_id!r}: no such viewpoint in the map "
+                                 f"(ids look like {vps.viewpoint_id[0]!r})" if len(vps) else "the map has no viewpoints")
+            self._start = vps.camera_centers[vps.row_of(viewpoint_id)].astype(np.float64)
+            self._start_viewpoint = str(viewpoint_id)
+            return
+        if point is not None:
+            p, err = self._point(point)
+            if err:
+                raise InputError(f"--start {point!r}: give three finite numbers x,y,z in metres")
+            self._start, self._start_viewpoint = p, None
+            return
+        self._start, self._start_viewpoint = None, None
+
+    @property
+    def start(self) -> tuple[np.ndarray | None, str | None]:
+        """(start point, its viewpoint id or None); default: the first kept viewpoint."""
+        if self._start is not None:
+            return self._start, self._start_viewpoint
+        vps = self.tag_map.viewpoints
+        kept = np.flatnonzero(vps.kept)
+        if not len(kept):
+            return None, None
+        return vps.camera_centers[kept[0]].astype(np.float64), str(vps.viewpoint_id[kept[0]])
 
     # --- helpers ---------------------------------------------------------------------------------------
     def _proposals_of(self, tag: str) -> list[dict]:
         if tag not in self._by_tag:
-            self._by_tag[tag] = [] if self._precomputed else _localize_tag(self.tag_map, tag, self.params).to_pylist()
+            if self._precomputed:
+                self._by_tag[tag] = []
+            else:
+                from tagmap.localize import localize_tag as _localize_tag
+
+                self._by_tag[tag] = _localize_tag(self.tag_map, tag, self.params).to_pylist()
         return self._by_tag[tag]
 
-    def _resolve_tag(self, tag: str) -> str | None:
-        if tag in self.tag_map:
-            return tag
-        norm = " ".join(str(tag).strip().lower().replace("_", " ").split())
-        for t in self.tag_map.unique_tags():
-            if " ".join(t.lower().replace("_", " ").split()) == norm:
-                return t
-        return None
+    def _not_in_map(self, tag: str, resolution=None) -> dict:
+        res = resolution or self._resolve(tag)
+        return {"found": False, "tag": tag, "message": f"{tag!r} is not in the map", "nearest_tags": res.nearest_tags()}
 
-    def _not_in_map(self, tag: str) -> dict:
-        tags = list(self.tag_map.tag_counts().keys()) or self.tag_map.unique_tags()
-        nearest = difflib.get_close_matches(str(tag).lower(), tags, n=N_NEAREST_TAGS, cutoff=0.0)
-        return {"found": False, "tag": tag, "message": f"{tag!r} is not in the map", "nearest_tags": nearest}
+    def _resolve(self, tag: str):
+        return self.resolver.resolve(str(tag), N_NEAREST_TAGS)
 
-    def _region(self, region_id: str) -> tuple[np.ndarray | None, dict | None]:
-        """((lo, hi) box, None) for a proposal id, or (None, error result)."""
+    def _region(self, region_id: str) -> tuple[np.ndarray | None, dict | None, dict | None]:
+        """((lo, hi) box, proposal row, None) for a proposal id, or (None, None, error result)."""
         rid = str(region_id)
         tag, sep, k = rid.rpartition("#")
-        resolved = self._resolve_tag(tag) if sep else None
-        if resolved is None:
+        res = self._resolve(tag) if sep and tag else None
+        if res is None or not res.found:
             msg = (f"{rid!r} is not a region of the map; regions are proposal ids from localize_tag, "
                    "such as 'fridge#0'")
             out = {"found": False, "region": rid, "message": msg}
-            if sep and tag:
-                out["nearest_tags"] = self._not_in_map(tag)["nearest_tags"]
-            return None, out
-        rows = self._proposals_of(resolved)
+            if res is not None:
+                out["nearest_tags"] = res.nearest_tags()
+            return None, None, out
+        rows = self._proposals_of(res.used)
         for r in rows:
-            if r["proposal_id"] == f"{resolved}#{k}":
-                return np.array([[r["xmin"], r["ymin"], r["zmin"]], [r["xmax"], r["ymax"], r["zmax"]]]), None
-        ids = [r["proposal_id"] for r in rows]
-        return None, {"found": False, "region": rid,
-                      "message": f"{rid!r} is not a region of the map; {resolved!r} has regions {ids}"}
+            if r["proposal_id"] == f"{res.used}#{k}":
+                return np.array([[r["xmin"], r["ymin"], r["zmin"]], [r["xmax"], r["ymax"], r["zmax"]]]), r, None
+        ids = [r["proposal_id"] for r in rows][:MAX_PROPOSALS]
+        return None, None, {"found": False, "region": rid,
+                            "message": f"{rid!r} is not a region of the map; {res.used!r} has regions {ids}"}
 
     @staticmethod
     def _point(p: Any) -> tuple[np.ndarray | None, dict | None]:
@@ -148,11 +216,13 @@ class TagMapTools:
     # --- the tools -----------------------------------------------------------------------------------------
     def localize_tag(self, tag: str) -> dict:
         """Region proposals of a tag, most votes first; unknown tags list the nearest tags."""
-        resolved = self._resolve_tag(tag)
-        if resolved is None:
-            return self._not_in_map(tag)
+        res = self._resolve(tag)
+        if not res.found:
+            return self._not_in_map(tag, res)
+        resolved = res.used
+        rows = self._proposals_of(resolved)
         props = []
-        for r in self._proposals_of(resolved):
+        for r in rows[:MAX_PROPOSALS]:
             lo = [r["xmin"], r["ymin"], r["zmin"]]
             hi = [r["xmax"], r["ymax"], r["zmax"]]
             p = {
@@ -167,18 +237,25 @@ class TagMapTools:
             props.append(p)
         out = {"found": True, "tag": resolved, "n_viewpoints": len(self.tag_map.observations(resolved).rows),
                "units": "m", "proposals": props}
-        if resolved != tag:
+        if res.snapped:
+            out.update(requested=str(tag), used=resolved, similarity=res.score,
+                       message=f"{tag!r} is not a tag of the map; used the nearest by meaning, {resolved!r}")
+        elif resolved != tag:
             out["matched"] = f"{tag!r} matched the map's tag {resolved!r}"
+        if len(rows) > MAX_PROPOSALS:
+            out.update(n_proposals=len(rows), truncated=True)
         if not props:
             out["message"] = f"{resolved!r} is in the map but no region was found (too few viewpoints agree)"
+        if resolved not in self.localized:
+            self.localized.append(resolved)
         return out
 
     def region_region_dist(self, r1: str, r2: str) -> dict:
         """Distance between two regions (proposal ids) in metres."""
-        a, err = self._region(r1)
+        a, _, err = self._region(r1)
         if err:
             return err
-        b, err = self._region(r2)
+        b, _, err = self._region(r2)
         if err:
             return err
         return self._distance(a, b, {"region_1": r1, "region_2": r2})
@@ -188,58 +265,149 @@ class TagMapTools:
         pt, err = self._point(p)
         if err:
             return err
-        b, err = self._region(r)
+        b, _, err = self._region(r)
         if err:
             return err
         return self._distance(np.stack([pt, pt]), b, {"point": [_f(v) for v in pt], "region": r})
 
     def list_tags(self) -> dict:
-        """Every tag of the map with the number of (kept) viewpoints that saw it."""
+        """Every tag of the map with the number of (kept) viewpoints that saw it (most-seen first;
+        at most ``MAX_LIST_TAGS``, the rest through ``search_tags``)."""
         counts = self.tag_map.tag_counts()
-        return {"n_tags": len(counts), "tags": [{"tag": t, "n_viewpoints": n} for t, n in counts.items()]}
+        out = {"n_tags": len(counts),
+               "tags": [{"tag": t, "n_viewpoints": n} for t, n in list(counts.items())[:MAX_LIST_TAGS]]}
+        if len(counts) > MAX_LIST_TAGS:
+            out.update(truncated=True, message=f"the {MAX_LIST_TAGS} most-seen tags; find others with search_tags")
+        return out
+
+    def search_tags(self, text: str, k: int = 10) -> dict:
+        """The ``k`` tags of the map nearest to ``text`` by meaning, with cosine scores."""
+        k = max(1, min(int(k), MAX_SEARCH_K))
+        counts = self.tag_map.tag_counts()
+        results = [{"tag": t, "score": s, "n_viewpoints": counts.get(t, 0)} for t, s in self.resolver.nearest(str(text), k)]
+        return {"found": bool(results), "query": str(text), "results": results}
+
+    def navigation_goal(self, target: Any) -> dict:
+        """The goal for a proposal id (or a point): where to stand, facing what, and the path there.
+
+        Goal point: with a pose graph, the node ``PoseGraph.entry(box)`` picks (the nearest node with
+        a free line to the box); without one, the camera centre of the kept viewpoint nearest to the
+        box among those that saw the tag. ``yaw_rad``: heading about world +z from the goal point to
+        the box centre (0 = +x, counter-clockwise). A point target is the goal point itself (or its
+        entry node when the map has a graph).
+        """
+        if isinstance(target, str):
+            box, row, err = self._region(target)
+            if err:
+                return err
+            tag, pid, votes = row["tag"], row["proposal_id"], int(row["votes"])
+            box6 = np.r_[box[0], box[1]]
+        else:
+            pt, err = self._point(target)
+            if err:
+                return err
+            tag = pid = votes = None
+            box6 = np.r_[pt, pt]
+        centre = (box6[:3] + box6[3:]) / 2
+        point, vid, method = None, None, None
+        pg = self.pose_graph
+        if pg is not None and pg.n_nodes:
+            r, _leg = pg.entry(box6)
+            if r is not None:
+                point, vid, method = pg.positions[r].astype(np.float64), pg.viewpoint_ids[r], "pose_graph"
+        if point is None and tag is not None:
+            vps = self.tag_map.viewpoints
+            rows = self.tag_map.observations(tag).rows
+            if len(rows):
+                c = vps.camera_centers[rows]
+                d = np.linalg.norm(c - np.clip(c, box6[:3], box6[3:]), axis=1)
+                best = int(rows[int(np.argmin(d))])
+                point, vid, method = vps.camera_centers[best].astype(np.float64), str(vps.viewpoint_id[best]), "viewpoint"
+        if point is None:
+            if tag is not None:
+                return {"found": False, "target": target, "message": f"no free-space point from which {pid!r} is reachable"}
+            point, method = centre.copy(), "point"
+        dxy = centre[:2] - point[:2]
+        yaw = math.atan2(dxy[1], dxy[0]) if float(np.hypot(*dxy)) > 1e-6 else None
+        goal = {"tag": tag, "proposal_id": pid, "box": [_f(v) for v in box6], "votes": votes,
+                "point": [_f(v) for v in point], "viewpoint_id": vid,
+                "yaw_rad": None if yaw is None else _f(yaw), "method": method}
+        start, start_vid = self.start
+        path = None
+        message = None
+        if start is not None:
+            if pg is not None and pg.n_nodes:
+                gp = pg.path(start, point)
+                if gp.reachable:
+                    mids = pg.node_positions(gp.nodes) if gp.nodes else np.zeros((0, 3))
+                    pts = np.vstack([start[None], mids, point[None]])
+                    keep = np.r_[True, np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)]
+                    path = {"length_m": _f(gp.length_m), "points": [[_f(v) for v in p] for p in pts[keep]],
+                            "method": "pose_graph"}
+                else:
+                    message = f"no path from the start to the goal: {gp.reason}"
+            else:
+                path = {"length_m": _f(np.linalg.norm(point - start)),
+                        "points": [[_f(v) for v in start], [_f(v) for v in point]], "method": "straight_line"}
+            if path is not None:
+                path["start"] = [_f(v) for v in start]
+                path["start_viewpoint_id"] = start_vid
+        out = {"found": True, "goal": goal, "path": path}
+        if message:
+            out["message"] = message
+        return out
+
+    def set_navigation_goal(self, target: Any) -> dict:
+        """Set the navigation goal to a proposal id (or a point); returns the goal and the path."""
+        out = self.navigation_goal(target)
+        if out.get("found"):
+            self.goal, self.path = out["goal"], out["path"]
+        return out
 
     # --- LLM plumbing --------------------------------------------------------------------------------------
     @staticmethod
-    def tool_schemas(include_list_tags: bool = False) -> list[dict]:
+    def tool_schemas(include_list_tags: bool = False, include_llm_tools: bool = False) -> list[dict]:
         """OpenAI Chat Completions ``tools`` entries (see the module function)."""
-        return tool_schemas(include_list_tags)
+        return tool_schemas(include_list_tags, include_llm_tools)
 
     def _dispatch(self) -> dict[str, Callable[..., dict]]:
         return {
             "localize_tag": self.localize_tag, "region_region_dist": self.region_region_dist,
             "point_region_dist": self.point_region_dist, "list_tags": self.list_tags,
+            "search_tags": self.search_tags, "set_navigation_goal": self.set_navigation_goal,
         }
 
     def call(self, name: str, arguments: str | dict | None = None) -> dict:
-        """Run one tool call; ``arguments`` is the JSON string from the API, a dict, or None."""
+        """Run one tool call; ``arguments`` is the JSON string from the API, a dict, or None.
+        Bad calls (unknown tool, bad JSON, wrong types or sizes) are ``{"error": ...}`` results."""
+        from tagmap.llm.validation import ArgumentError, validate
+
         tools = self._dispatch()
-        if name not in tools:
-            return {"error": f"unknown tool {name!r}; available: {sorted(tools)}"}
-        if arguments is None or arguments == "":
-            args: Any = {}
-        elif isinstance(arguments, str):
-            try:
-                args = json.loads(arguments)
-            except json.JSONDecodeError as exc:
-                return {"error": f"arguments of {name} are not valid JSON: {exc}"}
-        else:
-            args = arguments
-        if not isinstance(args, dict):
-            return {"error": f"arguments of {name} must be a JSON object"}
-        schema = next((s["function"]["parameters"] for s in tool_schemas(include_list_tags=True)
-                       if s["function"]["name"] == name))
-        missing = [k for k in schema.get("required", []) if k not in args]
-        extra = [k for k in args if k not in schema["properties"]]
-        if missing or extra:
-            return {"error": f"{name} takes {sorted(schema['properties'])}; missing {missing}, unexpected {extra}"}
-        return tools[name](**args)
+        if not isinstance(name, str) or name not in tools:
+            return {"error": f"unknown tool {str(name)[:64]!r}; available: {sorted(tools)}"}
+        schema = next(s["function"]["parameters"] for s in tool_schemas(True, True) if s["function"]["name"] == name)
+        try:
+            args = validate(name, arguments, schema)
+        except ArgumentError as exc:
+            return {"error": str(exc)}
+        try:
+            return tools[name](**args)
+        except Exception as exc:  # a tool result, not a crash of the conversation
+            log.warning("tool %s failed: %s: %s", name, type(exc).__name__, exc)
+            return {"error": f"{name} failed: {type(exc).__name__}: {exc}"}
 
     def call_json(self, name: str, arguments: str | dict | None = None) -> str:
-        """``call`` serialised, the content of a ``tool`` message."""
-        return json.dumps(self.call(name, arguments))
+        """``call`` serialised (bounded to ``MAX_RESULT_CHARS``), the content of a ``tool`` message."""
+        text = json.dumps(self.call(name, arguments), allow_nan=False, default=str)
+        if len(text) > MAX_RESULT_CHARS:
+            text = json.dumps({"truncated": True, "message": f"the result had {len(text)} characters; "
+                               f"here are the first {MAX_RESULT_CHARS // 2}", "head": text[: MAX_RESULT_CHARS // 2]})
+        return text
 
 
-def _params_from_manifest(manifest: dict | None) -> LocalizationParams:
+def _params_from_manifest(manifest: dict | None):
+    from tagmap.localize import LocalizationParams
+
     params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
     for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
@@ -250,18 +418,23 @@ def _params_from_manifest(manifest: dict | None) -> LocalizationParams:
     return LocalizationParams()
 
 
-def tool_schemas(include_list_tags: bool = False) -> list[dict]:
-    """OpenAI Chat Completions ``tools`` entries for the paper's three tools (plus list_tags)."""
-    region = {"type": "string", "description": "A region id returned by localize_tag, such as 'fridge#0'."}
+def tool_schemas(include_list_tags: bool = False, include_llm_tools: bool = False) -> list[dict]:
+    """OpenAI Chat Completions ``tools`` entries for the paper's three tools, plus ``list_tags``
+    and the two tools of the LLM loop (``search_tags``, ``set_navigation_goal``) when asked."""
+    region = {"type": "string", "maxLength": 256,
+              "description": "A region id returned by localize_tag, such as 'fridge#0'."}
+    point = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3,
+             "description": "A point [x, y, z] in metres, world frame."}
     tools = [
         {"type": "function", "function": {
             "name": "localize_tag",
             "description": ("Find where a tag (an object or place name from the map's vocabulary) is in the "
                             "scene. Returns region proposals with ids, votes (how many viewpoints agree; more "
-                            "is more confident) and axis-aligned boxes in metres. An unknown tag returns "
-                            "found=false and the nearest tags of the map."),
+                            "is more confident) and axis-aligned boxes in metres. A word that is not a tag is "
+                            "matched to the tag nearest in meaning (the result then has 'requested' and "
+                            "'used'), or returns found=false and the nearest tags of the map."),
             "parameters": {"type": "object", "properties": {
-                "tag": {"type": "string", "description": "The tag to localize, such as 'fridge'."}},
+                "tag": {"type": "string", "maxLength": 256, "description": "The tag to localize, such as 'fridge'."}},
                 "required": ["tag"], "additionalProperties": False}}},
         {"type": "function", "function": {
             "name": "region_region_dist",
@@ -275,8 +448,7 @@ def tool_schemas(include_list_tags: bool = False) -> list[dict]:
             "description": ("Distance in metres from a point to a region: the walking path length over the "
                             "pose graph when the map has one, else the straight-line distance to the box."),
             "parameters": {"type": "object", "properties": {
-                "p": {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3,
-                      "description": "The point [x, y, z] in metres, world frame."},
+                "p": {**point, "description": "The point [x, y, z] in metres, world frame."},
                 "r": region}, "required": ["p", "r"], "additionalProperties": False}}},
     ]
     if include_list_tags:
@@ -284,4 +456,26 @@ def tool_schemas(include_list_tags: bool = False) -> list[dict]:
             "name": "list_tags",
             "description": "List every tag of the map with the number of viewpoints that saw it.",
             "parameters": {"type": "object", "properties": {}, "required": [], "additionalProperties": False}}})
+    if include_llm_tools:
+        tools += [
+            {"type": "function", "function": {
+                "name": "search_tags",
+                "description": ("Find the map's tags nearest in meaning to a word or phrase (all tags, also those "
+                                "not listed in the prompt), best first, with cosine similarity scores."),
+                "parameters": {"type": "object", "properties": {
+                    "text": {"type": "string", "maxLength": 256, "description": "What to look for, such as 'sofa'."},
+                    "k": {"type": "integer", "minimum": 1, "maximum": MAX_SEARCH_K,
+                          "description": f"How many tags to return (default 10, at most {MAX_SEARCH_K})."}},
+                    "required": ["text"], "additionalProperties": False}}},
+            {"type": "function", "function": {
+                "name": "set_navigation_goal",
+                "description": ("Set the robot's navigation goal to a region (a proposal id from localize_tag) or "
+                                "to a point. Returns the goal (a free-space point from which the region is "
+                                "reachable, the heading that faces it) and the path from the robot's start, "
+                                "with its length in metres and its waypoints."),
+                "parameters": {"type": "object", "properties": {
+                    "target": {"anyOf": [region, point],
+                               "description": "a proposal id such as 'fridge#0', or a point [x, y, z] in metres"}},
+                    "required": ["target"], "additionalProperties": False}}},
+        ]
     return tools

@@ -72,11 +72,21 @@ def test_localize_tag_matches_localization_and_is_json(crossing_map):
     assert tools.localize_tag("coffee_table")["found"]
 
 
-def test_unknown_tag_lists_the_nearest_tags(crossing_map):
-    out = TagMapTools(crossing_map).localize_tag("sofas")
-    assert out == {"found": False, "tag": "sofas", "message": "'sofas' is not in the map",
-                   "nearest_tags": out["nearest_tags"]}
-    assert out["nearest_tags"][0] == "sofa" and set(out["nearest_tags"]) <= {"sofa", "mug", "coffee table"}
+def test_unknown_tags_snap_by_meaning_or_list_the_nearest_by_meaning(crossing_map):
+    """Meaning, not spelling (this test replaced a difflib one on purpose): 'couch' is the map's
+    'sofa' (cosine 0.86, above the resolver's threshold), and the result says so; 'fridge' is like
+    nothing in the map, so it is not found and the nearest tags are ranked by meaning."""
+    tools = TagMapTools(crossing_map)
+    out = tools.localize_tag("couch")
+    assert out["found"] and out["tag"] == "sofa" and out["requested"] == "couch" and out["used"] == "sofa"
+    assert out["similarity"] >= 0.8 and [p["id"] for p in out["proposals"]] == ["sofa#0"]
+    miss = tools.localize_tag("fridge")
+    assert miss == {"found": False, "tag": "fridge", "message": "'fridge' is not in the map",
+                    "nearest_tags": miss["nearest_tags"]}
+    assert sorted(miss["nearest_tags"]) == ["coffee table", "mug", "sofa"]
+    scores = dict(tools.resolver.nearest("fridge", 3))
+    assert miss["nearest_tags"] == sorted(scores, key=lambda t: -scores[t])
+    assert "requested" not in tools.localize_tag("mug") and tools.localize_tag("mug")["tag"] == "mug"
 
 
 def test_euclidean_distances_between_boxes(box_map):
@@ -97,8 +107,9 @@ def test_bad_regions_and_points_are_results(box_map):
     assert not r["found"] and "mug#0" in r["message"]
     r = box_map.region_region_dist("fridge", "sofa#0")
     assert not r["found"] and "proposal ids" in r["message"]
-    r = box_map.region_region_dist("fridg#0", "sofa#0")
+    r = box_map.region_region_dist("printer#0", "sofa#0")
     assert not r["found"] and "nearest_tags" in r
+    assert box_map.region_region_dist("couch#0", "mug#0")["distance_m"] == pytest.approx(2.0)  # snapped
     assert not box_map.point_region_dist([1, 2], "mug#0")["found"]
     assert not box_map.point_region_dist(["a", 1, 2], "mug#0")["found"]
     assert box_map.point_region_dist({"x": 0.5, "y": 0.5, "z": 3}, "mug#0")["distance_m"] == pytest.approx(2.0)
@@ -149,6 +160,10 @@ def test_tool_schemas_and_dispatch(box_map):
     assert "error" in box_map.call("localize_tag", "{not json")
     assert "error" in box_map.call("localize_tag", {"tag": "mug", "k": 2})
     assert "error" in box_map.call("localize_tag", {})
+    assert "error" in box_map.call("localize_tag", {"tag": 3})
+    assert "error" in box_map.call("localize_tag", {"tag": "x" * 300})
+    assert "error" in box_map.call("point_region_dist", {"p": [0, 0, [1]], "r": "mug#0"})
+    assert "error" in box_map.call("point_region_dist", '{"p": [0, 0, NaN], "r": "mug#0"}')
     assert json.loads(box_map.call_json("localize_tag", {"tag": "mug"}))["found"]
 
 
