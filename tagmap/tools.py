@@ -398,7 +398,12 @@ class TagMapTools:
 
     def call_json(self, name: str, arguments: str | dict | None = None) -> str:
         """``call`` serialised (bounded to ``MAX_RESULT_CHARS``), the content of a ``tool`` message."""
-        text = json.dumps(self.call(name, arguments), allow_nan=False, default=str)
+        return self.result_json(self.call(name, arguments))
+
+    @staticmethod
+    def result_json(result: dict) -> str:
+        """A tool result as JSON text of at most about ``MAX_RESULT_CHARS`` characters."""
+        text = json.dumps(result, allow_nan=False, default=str)
         if len(text) > MAX_RESULT_CHARS:
             text = json.dumps({"truncated": True, "message": f"the result had {len(text)} characters; "
                                f"here are the first {MAX_RESULT_CHARS // 2}", "head": text[: MAX_RESULT_CHARS // 2]})
