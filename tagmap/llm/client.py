@@ -170,9 +170,14 @@ class ChatSession:
 
     def ask(self, text: str) -> TurnResult:
         """Send one user message and run the tool loop until the model answers."""
-        text = str(text)
-        if len(text) > MAX_USER_CHARS:
-            text = text[:MAX_USER_CHARS]
+        n_before = len(self.messages)
+        try:
+            return self._turn(str(text)[:MAX_USER_CHARS])
+        except LLMUnavailable:
+            del self.messages[n_before:]  # a failed turn leaves the conversation as it was
+            raise
+
+    def _turn(self, text: str) -> TurnResult:
         self._append({"role": "user", "content": text})
         result = TurnResult("", 0, 0)
         while True:

@@ -1,0 +1,110 @@
+"""`tagmap ask MAP "QUERY"`: one request to a map, answered by an LLM with the map's tools, or
+by the offline baseline (`--no-llm`, and whenever no LLM server is configured).
+
+With a server (`--base-url`, TAGMAP_LLM_BASE_URL / OPENAI_BASE_URL, or [llm] base_url in
+$XDG_CONFIG_HOME/tagmap/config.toml; key from TAGMAP_LLM_API_KEY or OPENAI_API_KEY) the model reads
+the map's tags in the paper's prompt, calls localize_tag / region_region_dist / point_region_dist /
+search_tags and sets a navigation goal; the conversation is saved as JSONL under MAP/transcripts/.
+`--json` prints one object: query, answer, suggested_tags, goal, path, tool_calls, transcript,
+map_dir, run_hash, mode (docs/llm.md). Exit status 3: the LLM server could not be reached or kept
+failing; 2: bad input.
+
+examples:
+  tagmap ask demo_out/map "please heat up my lunch" --no-llm
+  tagmap ask demo_out/map "go to the fridge" --json --start-viewpoint frame_000010
+  tagmap ask demo_out/map "somewhere to sleep" --base-url http://127.0.0.1:8080/v1 --model qwen2.5
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+
+EXIT_LLM_UNAVAILABLE = 3
+
+
+def add_llm_arguments(p: argparse.ArgumentParser) -> None:
+    g = p.add_argument_group("LLM server (any OpenAI-compatible Chat Completions API)")
+    g.add_argument("--no-llm", action="store_true", help="use the offline baseline, even if a server is configured")
+    g.add_argument("--base-url", metavar="URL", help="server API root, e.g. http://127.0.0.1:8080/v1 "
+                   "(default: TAGMAP_LLM_BASE_URL, OPENAI_BASE_URL, or the config file)")
+    g.add_argument("--model", metavar="NAME", help="model name (default: TAGMAP_LLM_MODEL, the config file, "
+                   "or the server's only model)")
+    g.add_argument("--timeout", type=float, metavar="S", help="seconds to wait for each answer (default 60)")
+    g.add_argument("--max-retries", type=int, metavar="N", help="retries on 429/5xx/dropped connections, with "
+                   "exponential backoff (default 3)")
+    g.add_argument("--max-steps", type=int, metavar="N", help="model requests per turn before it must answer (default 8)")
+    g.add_argument("--transcript", metavar="PATH", help="write the conversation here (JSONL; default "
+                   "MAP/transcripts/, or the XDG state folder when MAP is read-only)")
+    s = p.add_argument_group("where the robot starts (paths to the goal begin here)")
+    s.add_argument("--start", metavar="X,Y,Z", help="a point in metres (default: the first kept viewpoint)")
+    s.add_argument("--start-viewpoint", metavar="ID", help="a viewpoint's camera centre")
+
+
+def parse_start(text: str | None):
+    from tagmap.errors import InputError
+
+    if text is None:
+        return None
+    try:
+        xyz = [float(v) for v in text.replace(" ", "").split(",")]
+    except ValueError:
+        xyz = []
+    if len(xyz) != 3:
+        raise InputError(f"--start {text!r}: give three numbers x,y,z in metres, e.g. --start 1.0,2.5,0.0")
+    return xyz
+
+
+def llm_config(args: argparse.Namespace):
+    from tagmap.llm import config
+
+    return config.resolve(args.base_url, args.model, args.timeout, args.max_retries, args.max_steps)
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser("ask", help="ask a map for a navigation goal (LLM or offline baseline)",
+                              description=__doc__.split("\n\nexamples:")[0],
+                              epilog="examples:" + __doc__.split("examples:")[1],
+                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
+    p.add_argument("query", metavar="QUERY", help="what the user asks, e.g. \"please heat up my lunch\"")
+    p.add_argument("--json", action="store_true", help="print one JSON object (see above)")
+    add_llm_arguments(p)
+    p.set_defaults(func=run)
+
+
+def format_goal(res: dict) -> str:
+    g, path = res.get("goal"), res.get("path")
+    if not g:
+        return "goal: none set"
+    what = f"{g['tag']} ({g['proposal_id']}, {g['votes']} votes)" if g.get("proposal_id") else "a point"
+    x, y, z = g["point"]
+    yaw = "" if g.get("yaw_rad") is None else f", facing {g['yaw_rad']:.2f} rad"
+    where = f" (viewpoint {g['viewpoint_id']})" if g.get("viewpoint_id") else ""
+    line = f"goal: {what}: stand at [{x:.2f}, {y:.2f}, {z:.2f}]{where}{yaw}"
+    if path:
+        line += f"; path {path['length_m']:.2f} m, {len(path['points'])} waypoints ({path['method']})"
+    return line
+
+
+def run(args: argparse.Namespace) -> int:
+    from tagmap.llm import api
+    from tagmap.llm.client import LLMUnavailable
+
+    start = parse_start(args.start)
+    config = None if args.no_llm else llm_config(args)
+    try:
+        res = api.ask(args.map_dir, args.query, no_llm=args.no_llm, config=config, start=start,
+                      start_viewpoint=args.start_viewpoint, transcript=args.transcript)
+    except LLMUnavailable as exc:
+        print(f"tagmap ask: error: {exc}", file=sys.stderr)
+        return EXIT_LLM_UNAVAILABLE
+    if args.json:
+        print(json.dumps(res, indent=2))
+        return 0
+    print(res["answer"])
+    print(format_goal(res))
+    if res.get("transcript"):
+        print(f"transcript: {res['transcript']}", file=sys.stderr)
+    return 0
