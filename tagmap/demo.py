@@ -195,6 +195,13 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nregion_region_dist({a!r}, {b!r}): {json.dumps(d)}")
     png = draw(map_dir, scene, localized, instances, rooms, out / "demo.png")
     print(f"\npicture: {png}\ntotal {time.perf_counter() - t0:.0f} s")
+    # a request without an explicit goal object, answered offline (what `tagmap ask --no-llm` prints)
+    from tagmap.cli.ask import format_goal
+    from tagmap.llm import ask
+
+    query = "please heat up my lunch"
+    res = ask(map_dir, query, no_llm=True)
+    print(f"\ntagmap ask {map_dir} {query!r} --no-llm\n  {res['answer']}\n  {format_goal(res)}")
     return 0
 
 

@@ -62,9 +62,13 @@ def read_generic(path: str | Path = GENERIC_FILE) -> set[str]:
 
 
 def _stem(word: str) -> str:
-    for suffix in ("es", "s"):
-        if len(word) > 3 + len(suffix) and word.endswith(suffix):
-            return word[: -len(suffix)]
+    """A plural's singular, roughly (dishes -> dish, bottles -> bottle, batteries -> battery)."""
+    if len(word) > 4 and word.endswith("ies"):
+        return word[:-3] + "y"
+    if len(word) > 4 and word.endswith(("ches", "shes", "xes", "sses")):
+        return word[:-2]
+    if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
+        return word[:-1]
     return word
 
 

@@ -20,6 +20,13 @@ from typing import Annotated
 
 from pydantic import Field
 
+Tag = Annotated[str, Field(max_length=256, description="A tag of the map, such as 'fridge'.")]
+Region = Annotated[str, Field(max_length=256, description="A region id from localize_tag, such as 'fridge#0'.")]
+Point = Annotated[list[float], Field(min_length=3, max_length=3, description="[x, y, z] in metres, world frame.")]
+Text = Annotated[str, Field(max_length=256, description="What to look for.")]
+K = Annotated[int, Field(ge=1, le=50, description="How many tags (default 10).")]
+Target = Annotated[Region | Point, Field(description="a proposal id such as 'fridge#0', or a point [x, y, z] in metres")]
+
 PROMPT_URI = "tagmap://prompt"
 TAGS_URI = "tagmap://tags"
 
@@ -45,10 +52,6 @@ def build_server(map_dir: str | os.PathLike, tools=None):
             raise ToolError(out["error"])
         return tools.result_json(out)
 
-    Tag = Annotated[str, Field(max_length=256, description="A tag of the map, such as 'fridge'.")]
-    Region = Annotated[str, Field(max_length=256, description="A region id from localize_tag, such as 'fridge#0'.")]
-    Point = Annotated[list[float], Field(min_length=3, max_length=3, description="[x, y, z] in metres, world frame.")]
-
     @app.tool(description=descriptions["localize_tag"], structured_output=False)
     def localize_tag(tag: Tag) -> str:
         return run("localize_tag", {"tag": tag})
@@ -62,13 +65,11 @@ def build_server(map_dir: str | os.PathLike, tools=None):
         return run("point_region_dist", {"p": p, "r": r})
 
     @app.tool(description=descriptions["search_tags"], structured_output=False)
-    def search_tags(text: Annotated[str, Field(max_length=256, description="What to look for.")],
-                    k: Annotated[int, Field(ge=1, le=50, description="How many tags (default 10).")] = 10) -> str:
+    def search_tags(text: Text, k: K = 10) -> str:
         return run("search_tags", {"text": text, "k": k})
 
     @app.tool(description=descriptions["set_navigation_goal"], structured_output=False)
-    def set_navigation_goal(target: Annotated[Region | Point, Field(
-            description="a proposal id such as 'fridge#0', or a point [x, y, z] in metres")]) -> str:
+    def set_navigation_goal(target: Target) -> str:
         return run("set_navigation_goal", {"target": target})
 
     @app.tool(description=descriptions["list_tags"], structured_output=False)

@@ -1,0 +1,190 @@
+"""Helpers of the LLM tests: a stub OpenAI-compatible Chat Completions server on 127.0.0.1 (real
+HTTP, driven by the real ``openai`` client), a guard that fails any connection beyond 127.0.0.1,
+and the synthetic query map."""
+
+from __future__ import annotations
+
+import ipaddress
+import json
+import os
+import socket
+import threading
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from pathlib import Path
+from typing import Any, Callable
+
+import pytest
+
+os.environ["HF_HUB_OFFLINE"] = "1"
+os.environ["TRANSFORMERS_OFFLINE"] = "1"
+
+
+# --- no network beyond 127.0.0.1 ------------------------------------------------------------------------
+class NetworkUsed(AssertionError):
+    pass
+
+
+def _loopback(address: Any) -> bool:
+    if isinstance(address, (str, bytes)):  # AF_UNIX path
+        return True
+    host = address[0]
+    if host in ("localhost",):
+        return True
+    try:
+        return ipaddress.ip_address(host).is_loopback
+    except ValueError:
+        return False
+
+
+@pytest.fixture
+def no_network(monkeypatch):
+    """Any socket connection to an address other than loopback fails the test (and is recorded)."""
+    attempts: list = []
+    real_connect, real_connect_ex = socket.socket.connect, socket.socket.connect_ex
+
+    def connect(self, address):
+        if not _loopback(address):
+            attempts.append(address)
+            raise NetworkUsed(f"connection to {address} attempted: tests stay on 127.0.0.1")
+        return real_connect(self, address)
+
+    def connect_ex(self, address):
+        if not _loopback(address):
+            attempts.append(address)
+            raise NetworkUsed(f"connection to {address} attempted: tests stay on 127.0.0.1")
+        return real_connect_ex(self, address)
+
+    monkeypatch.setattr(socket.socket, "connect", connect)
+    monkeypatch.setattr(socket.socket, "connect_ex", connect_ex)
+    yield attempts
+    assert not attempts, f"network beyond 127.0.0.1 was used: {attempts}"
+
+
+def offline_env(**extra: str) -> dict:
+    """Environment for CLI subprocesses: offline hub, proxies to a dead loopback port (so any HTTP
+    beyond 127.0.0.1 fails), no LLM server unless the test sets one."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("OPENAI_", "TAGMAP_LLM_"))}
+    env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", OMP_NUM_THREADS="1",
+               HTTP_PROXY="http://127.0.0.1:9", HTTPS_PROXY="http://127.0.0.1:9", ALL_PROXY="http://127.0.0.1:9",
+               NO_PROXY="127.0.0.1,localhost", no_proxy="127.0.0.1,localhost")
+    env.update(extra)
+    return env
+
+
+# --- the stub server -------------------------------------------------------------------------------------
+def completion(content: str | None = None, tool_calls: list[dict] | None = None, model: str = "stub-model") -> dict:
+    msg: dict = {"role": "assistant", "content": content}
+    if tool_calls:
+        msg["tool_calls"] = tool_calls
+    return {"id": "chatcmpl-stub", "object": "chat.completion", "created": 1700000000, "model": model,
+            "choices": [{"index": 0, "message": msg, "finish_reason": "tool_calls" if tool_calls else "stop"}],
+            "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15}}
+
+
+def call(call_id: str, name: str, arguments: Any) -> dict:
+    args = arguments if isinstance(arguments, str) else json.dumps(arguments)
+    return {"id": call_id, "type": "function", "function": {"name": name, "arguments": args}}
+
+
+class Reply:
+    """What the stub answers to one request: a JSON body, an HTTP error, or silence."""
+
+    def __init__(self, body: dict | None = None, status: int = 200, hang_s: float = 0.0) -> None:
+        self.body, self.status, self.hang_s = body, status, hang_s
+
+
+Script = Callable[[dict], "Reply | dict"]
+
+
+class StubServer:
+    """Answers POST /chat/completions from a list of scripted steps (each a Reply, a dict body, or
+    a function of the request body); records every request (body and headers)."""
+
+    def __init__(self, steps: list, models: list[str] | None = None) -> None:
+        self.steps = list(steps)
+        self.models = models or ["stub-model"]
+        self.requests: list[dict] = []
+        self.errors: list[BaseException] = []
+        self.headers: list[dict] = []
+        self._release = threading.Event()
+        stub = self
+
+        class Handler(BaseHTTPRequestHandler):
+            def log_message(self, *a):  # quiet
+                pass
+
+            def _send(self, status: int, body: dict) -> None:
+                data = json.dumps(body).encode()
+                self.send_response(status)
+                self.send_header("Content-Type", "application/json")
+                self.send_header("Content-Length", str(len(data)))
+                self.end_headers()
+                self.wfile.write(data)
+
+            def do_GET(self):
+                if self.path.rstrip("/").endswith("/models"):
+                    self._send(200, {"object": "list", "data": [{"id": m, "object": "model", "created": 0,
+                                                                 "owned_by": "stub"} for m in stub.models]})
+                else:
+                    self._send(404, {"error": {"message": "not found"}})
+
+            def do_POST(self):
+                n = int(self.headers.get("Content-Length", 0))
+                body = json.loads(self.rfile.read(n) or b"{}")
+                stub.requests.append(body)
+                stub.headers.append({k.lower(): v for k, v in self.headers.items()})
+                if not self.path.rstrip("/").endswith("/chat/completions") or not stub.steps:
+                    self._send(500 if stub.steps == [] else 404, {"error": {"message": "no scripted step left"}})
+                    return
+                step = stub.steps.pop(0)
+                try:
+                    reply = step(body) if callable(step) else step
+                except Exception as exc:  # an assertion of the script: fail the test, not retry
+                    stub.errors.append(exc)
+                    data = json.dumps({"error": {"message": f"script failed: {exc!r}"}}).encode()
+                    self.send_response(400)
+                    self.send_header("x-should-retry", "false")
+                    self.send_header("Content-Length", str(len(data)))
+                    self.end_headers()
+                    self.wfile.write(data)
+                    return
+                if isinstance(reply, dict):
+                    reply = Reply(reply)
+                if reply.hang_s:
+                    stub._release.wait(reply.hang_s)
+                    return
+                self._send(reply.status, reply.body if reply.body is not None else {"error": {"message": f"HTTP {reply.status}"}})
+
+        self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
+        self.httpd.daemon_threads = True
+        self.thread = threading.Thread(target=self.httpd.serve_forever, daemon=True)
+
+    @property
+    def base_url(self) -> str:
+        return f"http://127.0.0.1:{self.httpd.server_address[1]}/v1"
+
+    def __enter__(self) -> "StubServer":
+        self.thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._release.set()
+        self.httpd.shutdown()
+        self.httpd.server_close()
+        if self.errors:
+            raise self.errors[0]
+
+
+def free_port() -> int:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+# --- maps ------------------------------------------------------------------------------------------------
+def query_map(tmp_path_factory) -> Path:
+    from tagmap.llm.synthetic import build_query_map
+
+    return build_query_map(tmp_path_factory.mktemp("qmap") / "map", seed=0)

@@ -1,0 +1,79 @@
+"""all-MiniLM-L6-v2 in numpy equals sentence-transformers; the resolver snaps by meaning above its
+threshold; embedding caches are keyed by model and tag list and fall back to XDG folders."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from llm_helpers import no_network  # noqa: F401
+from tagmap.llm import paths
+from tagmap.llm.embedding import MiniLM, default_model_dir
+from tagmap.llm.resolver import SNAP_THRESHOLD, TagResolver, tag_list_hash
+
+pytestmark = pytest.mark.usefixtures("no_network")
+
+TEXTS = ["fridge", "refrigerator", "Please heat up my lunch", "coffee table", "", "x" * 2000,
+         "Can you go downstairs to meet the pizza delivery driver?", "tv", "ÜBER café 東京", "barbecue grill"]
+
+
+@pytest.fixture(scope="module")
+def model():
+    return MiniLM()
+
+
+def test_numpy_minilm_equals_sentence_transformers(model):
+    from sentence_transformers import SentenceTransformer
+
+    ref = SentenceTransformer(str(default_model_dir()), device="cpu").encode(TEXTS, batch_size=4)
+    ours = model.encode(TEXTS, batch_size=3)  # other batches: padding must not change a row
+    assert ours.shape == (len(TEXTS), 384) and ours.dtype == np.float32
+    assert np.abs(ours - ref).max() < 1e-5
+    assert np.allclose(np.linalg.norm(ours, axis=1), 1.0, atol=1e-5)
+
+
+def test_resolver_exact_meaning_or_nearest(model):
+    r = TagResolver(["couch", "fridge", "toilet bowl", "side table", "kitchen"], model=model)
+    assert r.resolve("  Side_Table ").used == "side table" and r.resolve("Fridge").method == "exact"
+    sofa = r.resolve("sofa")
+    assert sofa.used == "couch" and sofa.method == "meaning" and sofa.score >= SNAP_THRESHOLD
+    assert r.resolve("refrigerator").used == "fridge" and r.resolve("toilet").used == "toilet bowl"
+    table = r.resolve("table")  # related, not the same thing: not snapped (cosine 0.77)
+    assert not table.found and table.nearest_tags()[0] == "side table" and table.score < SNAP_THRESHOLD
+    printer = r.resolve("printer")
+    assert not printer.found and len(printer.nearest) == 5
+    scores = [s for _, s in printer.nearest]
+    assert scores == sorted(scores, reverse=True)
+    assert not r.resolve("   ").found
+
+
+def test_tag_embeddings_are_cached_by_model_and_tag_list(tmp_path, model):
+    tags = ["couch", "fridge", "mug"]
+    r = TagResolver(tags, cache_dir=tmp_path, model=model)
+    e = r.embeddings
+    path = r.cache_path()
+    assert path.exists() and tag_list_hash(tags) in path.name and model.model_id in path.name
+    assert np.allclose(e, model.encode(tags), atol=1e-6)
+    # the cache is what a second resolver reads (order of the tags does not matter)
+    np.save(path, np.load(path) * 0 + 1)  # marked, still the right shape
+    again = TagResolver(["mug", "couch", "fridge"], cache_dir=tmp_path, model=model)
+    assert np.all(again.embeddings == 1)
+    # another tag list: another file
+    other = TagResolver(tags + ["sink"], cache_dir=tmp_path, model=model)
+    assert other.cache_path() != path and other.embeddings.shape == (4, 384)
+    # a broken cache is recomputed
+    path.write_bytes(b"junk")
+    assert np.allclose(TagResolver(tags, cache_dir=tmp_path, model=model).embeddings, e, atol=1e-6)
+
+
+def test_read_only_maps_use_the_xdg_folders(tmp_path, monkeypatch):
+    mapd = tmp_path / "map"
+    mapd.mkdir()
+    assert paths.cache_dir(mapd) == mapd / "cache" and paths.transcripts_dir(mapd) == mapd / "transcripts"
+    monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path / "xc"))
+    monkeypatch.setenv("XDG_STATE_HOME", str(tmp_path / "xs"))
+    real = paths._writable
+    monkeypatch.setattr(paths, "_writable", lambda d: False if mapd in d.parents or d == mapd else real(d))
+    c, t = paths.cache_dir(mapd), paths.transcripts_dir(mapd)
+    assert c.parent == tmp_path / "xc" / "tagmap" / "maps" and c.name.startswith("map-")
+    assert t.parent == tmp_path / "xs" / "tagmap" / "transcripts" and t.name == c.name
