@@ -2,6 +2,7 @@
 
 Each benchmark module exposes ``main(argv=None)``; this runner passes ``--quick`` when called with
 ``--quick``. Benchmarks print figures; they are never timed tests.
+(bench_llm: fresh-process ``tagmap ask --no-llm`` < 3 s, warm query < 100 ms, baseline vs plain MiniLM.)
 """
 
 from __future__ import annotations

@@ -119,3 +119,8 @@ def test_the_network_guard_refuses_outside_addresses(no_network):
     finally:
         s.close()
     no_network.clear()  # the attempt was the point of this test
+
+
+def test_localize_names_the_nearest_tags_by_meaning(qmap):
+    p = tagmap("localize", qmap, "sofa")
+    assert p.returncode == 2 and "nearest tags by meaning: couch (0.86)" in p.stderr

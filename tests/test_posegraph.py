@@ -153,3 +153,19 @@ def test_round_trip_through_map_directory_with_mesh(tmp_path):
     assert rows[2][2] == pytest.approx(math.sqrt(2))
     n_df = duckdb.sql(f"SELECT node_id, viewpoint_id, x FROM '{tmp_path / 'pose_graph_nodes.parquet'}'").df()
     assert list(n_df["viewpoint_id"]) == ["v0", "v1", "v2", "v3"]
+
+
+def test_a_mesh_file_is_read_on_the_first_free_line_test(tmp_path):
+    """PoseGraph.load (and so TagMapTools.open) leaves mesh.ply unread until a path needs it;
+    then the wall blocks as it does for a mesh given as an object."""
+    from tagmap import artifacts
+
+    A, B, D = (0, 0, 1), (2, 0, 1), (1, 1, 1)
+    nodes, edges, _ = build_pose_graph(viewpoints_at([A, B, D]), mesh=wall(), radius_m=2.1)
+    artifacts.write_pose_graph(tmp_path, nodes, edges)
+    o3d.io.write_triangle_mesh(str(tmp_path / artifacts.MESH_FILE), wall())
+    g = PoseGraph.load(tmp_path)
+    assert g.tester._loaded is False
+    row, leg = g.entry([2.0, 0.5, 1.0])  # B is nearest; the wall (x 0.95-1.05) does not stand between
+    assert g.tester._loaded is True and g.has_mesh and row == 1
+    assert g.path_length(A, B) == pytest.approx(2 * math.sqrt(2))

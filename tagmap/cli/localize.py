@@ -97,8 +97,9 @@ def run(args: argparse.Namespace) -> int:
     if args.tag not in tm:
         from tagmap.tools import TagMapTools
 
-        near = TagMapTools(tm).localize_tag(args.tag).get("nearest_tags", [])
-        raise InputError(f"{args.tag!r} is not in the map ({d / artifacts.TAGS_FILE}); nearest tags: {', '.join(near)}")
+        near = TagMapTools(tm, map_dir=d).resolver.nearest(args.tag, 5)  # by meaning (tagmap.llm.resolver)
+        raise InputError(f"{args.tag!r} is not in the map ({d / artifacts.TAGS_FILE}); nearest tags by meaning: "
+                         + ", ".join(f"{t} ({s:.2f})" for t, s in near))
     table = localize_all(tm, params, tags=[args.tag], progress=args.progress)
     if args.json:
         print(json.dumps(_json_rows(table), indent=2))
