@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -39,12 +40,28 @@ def _env() -> dict:
 
 
 def _fresh(args: list[str]) -> float:
+    """Wall seconds of a fresh process (its CPU seconds, user + system, are appended to _LAST_CPU)."""
+    r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.perf_counter()
     p = subprocess.run([sys.executable, *args], capture_output=True, text=True, env=_env())
     dt = time.perf_counter() - t0
+    r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
     if p.returncode != 0:
         raise SystemExit(f"bench_llm: {' '.join(args[:3])} failed: {p.stderr.strip()[-300:]}")
+    _LAST_CPU.append((r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime))
     return dt
+
+
+_LAST_CPU: list[float] = []
+
+
+def _runs(n: int, make) -> tuple[float, float]:
+    """(median wall, median CPU) seconds of n fresh processes ``make(i)``."""
+    walls, cpus = [], []
+    for i in range(n):
+        walls.append(_fresh(make(i)))
+        cpus.append(_LAST_CPU[-1])
+    return statistics.median(walls), statistics.median(cpus)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -62,11 +79,10 @@ def main(argv: list[str] | None = None) -> int:
         from tagmap import artifacts
 
         n_tags = len(artifacts.load_map(m100))
-        cold = _fresh([*cli, "ask", str(m100), QUERIES[0], "--no-llm"])
-        warm = [_fresh([*cli, "ask", str(m100), QUERIES[i % len(QUERIES)], "--no-llm"]) for i in range(n)]
-        api = [_fresh(["-c", f"from tagmap.llm import ask; ask({str(m100)!r}, {QUERIES[i % len(QUERIES)]!r}, no_llm=True)"])
-               for i in range(n)]
-        helps = [_fresh([*cli, "--help"]) for _ in range(n)]
+        cold = _runs(1, lambda i: [*cli, "ask", str(m100), QUERIES[0], "--no-llm"])
+        warm = _runs(n, lambda i: [*cli, "ask", str(m100), QUERIES[i % len(QUERIES)], "--no-llm"])
+        api = _runs(n, lambda i: ["-c", f"from tagmap.llm import ask; ask({str(m100)!r}, {QUERIES[i % len(QUERIES)]!r}, no_llm=True)"])
+        helps = _runs(n, lambda i: [*cli, "--help"])
         from tagmap.llm import api as llm_api
 
         tools = llm_api.open_tools(m100)
@@ -76,21 +92,21 @@ def main(argv: list[str] | None = None) -> int:
             t0 = time.perf_counter()
             llm_api.ask(m100, QUERIES[i % len(QUERIES)], no_llm=True, tools=tools)
             times.append(time.perf_counter() - t0)
-        print(f"latency, {n_tags}-tag synthetic map, medians of {n} fresh processes (target < 3 s):")
-        print(f"  tagmap ask --no-llm, fresh process, embedding cache cold : {cold:6.2f} s (one run)")
-        print(f"  tagmap ask --no-llm, fresh process, cache warm           : {statistics.median(warm):6.2f} s")
-        print(f"  tagmap.llm.ask(no_llm=True), fresh python process        : {statistics.median(api):6.2f} s")
-        print(f"  tagmap --help (imports of every CLI subcommand)          : {statistics.median(helps):6.2f} s")
+        print(f"latency, {n_tags}-tag synthetic map, medians of {n} fresh processes (target < 3 s), wall / CPU:")
+        print(f"  tagmap ask --no-llm, fresh process, embedding cache cold : {cold[0]:6.2f} s / {cold[1]:5.2f} s (one run)")
+        print(f"  tagmap ask --no-llm, fresh process, cache warm           : {warm[0]:6.2f} s / {warm[1]:5.2f} s")
+        print(f"  tagmap.llm.ask(no_llm=True), fresh python process        : {api[0]:6.2f} s / {api[1]:5.2f} s")
+        print(f"  tagmap --help (imports of every CLI subcommand)          : {helps[0]:6.2f} s / {helps[1]:5.2f} s")
         print(f"  warm query, map open (target < 100 ms)                   : {1000 * statistics.median(times):6.1f} ms "
               f"(median of {len(times)})")
 
-        load = [_fresh(["-c", "from tagmap.llm.embedding import MiniLM; MiniLM().encode(['fridge'])"]) for _ in range(n)]
-        st = [_fresh(["-c", "from sentence_transformers import SentenceTransformer as S; "
-                            "from tagmap.llm.embedding import default_model_dir as d; "
-                            "S(str(d()), device='cpu').encode(['fridge'])"]) for _ in range(max(1, n // 2))]
-        print("\nall-MiniLM-L6-v2, fresh process: import, load, one embedding:")
-        print(f"  numpy + tokenizers + safetensors (tagmap.llm.embedding)  : {statistics.median(load):6.2f} s")
-        print(f"  sentence-transformers                                    : {statistics.median(st):6.2f} s")
+        load = _runs(n, lambda i: ["-c", "from tagmap.llm.embedding import MiniLM; MiniLM().encode(['fridge'])"])
+        st = _runs(max(1, n // 2), lambda i: ["-c", "from sentence_transformers import SentenceTransformer as S; "
+                                                    "from tagmap.llm.embedding import default_model_dir as d; "
+                                                    "S(str(d()), device='cpu').encode(['fridge'])"])
+        print("\nall-MiniLM-L6-v2, fresh process: import, load, one embedding (wall / CPU):")
+        print(f"  numpy + tokenizers + safetensors (tagmap.llm.embedding)  : {load[0]:6.2f} s / {load[1]:5.2f} s")
+        print(f"  sentence-transformers                                    : {st[0]:6.2f} s / {st[1]:5.2f} s")
         if not args.quick:
             from tagmap.llm.embedding import MiniLM
 

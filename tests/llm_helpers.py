@@ -15,9 +15,6 @@ from typing import Any, Callable
 
 import pytest
 
-os.environ["HF_HUB_OFFLINE"] = "1"
-os.environ["TRANSFORMERS_OFFLINE"] = "1"
-
 
 # --- no network beyond 127.0.0.1 ------------------------------------------------------------------------
 class NetworkUsed(AssertionError):
@@ -38,7 +35,10 @@ def _loopback(address: Any) -> bool:
 
 @pytest.fixture
 def no_network(monkeypatch):
-    """Any socket connection to an address other than loopback fails the test (and is recorded)."""
+    """Any socket connection to an address other than loopback fails the test (and is recorded);
+    the Hugging Face libraries are told to stay offline."""
+    monkeypatch.setenv("HF_HUB_OFFLINE", "1")
+    monkeypatch.setenv("TRANSFORMERS_OFFLINE", "1")
     attempts: list = []
     real_connect, real_connect_ex = socket.socket.connect, socket.socket.connect_ex
 

@@ -11,7 +11,7 @@ failing; 2: bad input.
 
 examples:
   tagmap ask demo_out/map "please heat up my lunch" --no-llm
-  tagmap ask demo_out/map "go to the fridge" --json --start-viewpoint frame_000010
+  tagmap ask demo_out/map "go to the fridge" --json --start-viewpoint 000010
   tagmap ask demo_out/map "somewhere to sleep" --base-url http://127.0.0.1:8080/v1 --model qwen2.5
 """
 
