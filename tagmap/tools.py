@@ -106,7 +106,8 @@ class TagMapTools:
 
             counts = self.tag_map.tag_counts()
             tags = list(counts) + [t for t in self.tag_map.unique_tags() if t not in counts]
-            self._resolver = TagResolver(tags, cache_dir(self.map_dir) if self.map_dir is not None else None)
+            d = self.map_dir
+            self._resolver = TagResolver(tags, (lambda: cache_dir(d)) if d is not None else None)
         return self._resolver
 
     # --- start of paths ----------------------------------------------------------------------------------

@@ -77,3 +77,18 @@ def test_read_only_maps_use_the_xdg_folders(tmp_path, monkeypatch):
     c, t = paths.cache_dir(mapd), paths.transcripts_dir(mapd)
     assert c.parent == tmp_path / "xc" / "tagmap" / "maps" and c.name.startswith("map-")
     assert t.parent == tmp_path / "xs" / "tagmap" / "transcripts" and t.name == c.name
+
+
+def test_exact_lookups_write_nothing_into_the_map(tmp_path):
+    from tagmap import artifacts
+    from tagmap.tools import TagMapTools
+    from test_tools import viewpoints
+    from tagmap.tag_map import TagMap
+    from tagmap.viewpoints import look_at
+
+    tm = TagMap.from_dict(viewpoints([look_at([0, 0, 0], [1, 0, 0])]), {"mug": ["v0"]})
+    artifacts.save_map(tmp_path, tm)
+    tools = TagMapTools.open(tmp_path)
+    assert tools.localize_tag("MUG")["found"] and not (tmp_path / "cache").exists()
+    tools.localize_tag("cup")  # by meaning: the embeddings are cached beside the map
+    assert len(list((tmp_path / "cache").glob("tag_embeddings-*.npy"))) == 1

@@ -75,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         transcript.write("session", map_dir=str(Path(args.map_dir)), run_hash=api.run_hash(args.map_dir), mode="chat",
                          server=config.public())
         session = ChatSession(tools, config, system_prompt(tools.resolver.tags), transcript)
-        api._pick_model(session)
+        api.pick_model(session)
     interactive = sys.stdin.isatty()
     rl = _readline() if interactive else None
     if interactive:

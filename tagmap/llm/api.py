@@ -47,7 +47,7 @@ def no_server_note() -> str:
             f"{config_file()}); running the offline baseline (--no-llm)")
 
 
-def _pick_model(session) -> None:
+def pick_model(session) -> None:
     """No model configured: use the server's only model, else say which to choose from."""
     from tagmap.errors import InputError
 
@@ -126,7 +126,7 @@ def ask(map_dir: str | os.PathLike, query: str, *, no_llm: bool = False, method:
                 tr.write("session", map_dir=str(Path(map_dir)), run_hash=run_hash(map_dir), mode="llm",
                          server=config.public())
             session = ChatSession(tools, config, system_prompt(tools.resolver.tags), tr)
-            _pick_model(session)
+            pick_model(session)
             turn = session.ask(query)
             out.update(answer=turn.answer, suggested_tags=list(tools.localized), goal=tools.goal, path=tools.path,
                        tool_calls=turn.tool_calls)

@@ -29,7 +29,7 @@ import logging
 import os
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
+from typing import Callable, Sequence
 
 import numpy as np
 
@@ -72,13 +72,17 @@ def tag_list_hash(tags: Sequence[str]) -> str:
 class TagResolver:
     """Exact, then by-meaning lookups in one vocabulary (tags in the order given: most-seen first)."""
 
-    def __init__(self, tags: Sequence[str], cache_dir: str | os.PathLike | None = None, model=None) -> None:
+    def __init__(self, tags: Sequence[str], cache_dir: "str | os.PathLike | Callable[[], Path] | None" = None,
+                 model=None) -> None:
+        """``cache_dir``: where embeddings are cached (a folder, or a function giving it, called on
+        the first cache access so that exact lookups create nothing), None for memory only."""
         self.tags = list(dict.fromkeys(str(t) for t in tags))
         self._set = set(self.tags)
         self._norm: dict[str, str] = {}
         for t in self.tags:
             self._norm.setdefault(normalise(t), t)
-        self.cache_dir = Path(cache_dir) if cache_dir is not None else None
+        self._cache_dir_src = cache_dir
+        self._cache_dir: Path | None = None
         self._model = model
         self._emb: np.ndarray | None = None
 
@@ -90,6 +94,13 @@ class TagResolver:
 
             self._model = shared_model()
         return self._model
+
+    @property
+    def cache_dir(self) -> Path | None:
+        if self._cache_dir is None and self._cache_dir_src is not None:
+            src = self._cache_dir_src
+            self._cache_dir = Path(src() if callable(src) else src)
+        return self._cache_dir
 
     def cache_path(self) -> Path | None:
         if self.cache_dir is None:
