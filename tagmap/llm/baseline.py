@@ -112,45 +112,46 @@ class Baseline:
         self._use_emb: tuple[np.ndarray, np.ndarray] | None = None
         self._words = [_words(t) for t in self.tags]
 
-    def _use_parts(self) -> tuple[list[str], np.ndarray]:
-        """Texts compared with a request: each use whole, and each of its comma-separated
-        clauses ("towel: dries hands, wipes up water" -> the whole, "dries hands", "wipes up
-        water"), with the row of their tag."""
-        texts, owner = [], []
-        for i, use in enumerate(self.use_text):
-            if not use:
-                continue
-            texts.append(use)
-            owner.append(i)
-            _head, _, rest = use.partition(":")
-            clauses = [c.strip() for c in re.split(r"[,;]", rest) if c.strip()]
-            if len(clauses) > 1:
-                texts += clauses
-                owner += [i] * len(clauses)
-        return texts, np.asarray(owner, dtype=np.int64)
+    @staticmethod
+    def _split(use: str) -> list[str]:
+        """A use line whole, then each of its comma-separated clauses ("towel: dries hands, wipes
+        up water" -> the line, "dries hands", "wipes up water")."""
+        _head, _, rest = use.partition(":")
+        clauses = [c.strip() for c in re.split(r"[,;]", rest) if c.strip()]
+        return [use] + (clauses if len(clauses) > 1 else [])
 
     @property
     def use_embeddings(self) -> tuple[np.ndarray, np.ndarray]:
-        """(embeddings of the use texts, their tag rows), cached beside the map."""
+        """(embeddings of the map's tags' use texts, the tag row of each).
+
+        Every line of the uses table is embedded once per user and model, in
+        ``$XDG_CACHE_HOME/tagmap/use_embeddings-<model>-<table hash>.npy`` (the same table serves
+        every map), so a map's first query only embeds its tag names."""
         if self._use_emb is None:
-            texts, owner = self._use_parts()
-            key = hashlib.sha256(json.dumps(texts).encode()).hexdigest()[:16]
             hidden = self.resolver.model.hidden
-            path = None
-            if self.resolver.cache_dir is not None:
-                path = self.resolver.cache_dir / f"use_embeddings-{self.resolver.model.model_id}-{key}.npy"
+            table = sorted(self.uses.items())
+            texts, keys = [], []
+            for key, use in table:
+                parts = self._split(use)
+                texts += parts
+                keys += [key] * len(parts)
+            digest = hashlib.sha256(json.dumps(texts).encode()).hexdigest()[:16]
+            from tagmap.llm.paths import user_cache_dir
+
+            path = user_cache_dir() / f"use_embeddings-{self.resolver.model.model_id}-{digest}.npy"
             emb = None
-            if path is not None and path.is_file():
+            if path.is_file():
                 try:
                     a = np.load(path, allow_pickle=False)
-                    emb = a if a.shape == (len(texts), hidden) else None
+                    emb = a if a.shape == (len(texts), hidden) and a.dtype == np.float32 else None
                 except (OSError, ValueError):
                     emb = None
             if emb is None:
                 emb = self.resolver.encode(texts) if texts else np.zeros((0, hidden), np.float32)
-                if path is not None:
-                    TagResolver._write_cache(path, emb)
-            self._use_emb = (emb, owner)
+                TagResolver._write_cache(path, emb)
+            row_of = {normalise(t): i for i, t in enumerate(self.tags) if self.use_text[i]}
+            pick = [j for j, k in enumerate(keys) if k in row_of]
+            self._use_emb = (emb[pick], np.asarray([row_of[keys[j]] for j in pick], dtype=np.int64))
         return self._use_emb
 
     def scores(self, query: str) -> tuple[np.ndarray, list[list[str]]]:

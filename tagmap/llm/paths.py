@@ -37,6 +37,11 @@ def _xdg(var: str, default: str) -> Path:
     return Path(v) if v and os.path.isabs(v) else Path.home() / default
 
 
+def user_cache_dir() -> Path:
+    """``$XDG_CACHE_HOME/tagmap`` (default ``~/.cache/tagmap``): caches not tied to one map."""
+    return _xdg("XDG_CACHE_HOME", ".cache") / "tagmap"
+
+
 def cache_dir(map_dir: str | os.PathLike) -> Path:
     """``MAP/cache`` if writable, else the XDG cache folder of this map."""
     d = Path(map_dir) / CACHE_DIR
