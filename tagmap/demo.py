@@ -184,7 +184,17 @@ def main(argv: list[str] | None = None) -> int:
         print(f"\nregion_region_dist({a!r}, {b!r}): {json.dumps(d)}")
     png = draw(map_dir, scene, localized, instances, rooms, out / "demo.png")
     print(f"\npicture: {png}\ntotal {time.perf_counter() - t0:.0f} s")
-    write_views(map_dir, out, tag=next(iter(localized), None))
+    # a request without an explicit goal object, answered offline (what `tagmap ask --no-llm` prints)
+    from tagmap.atomic import json_default, write_text_atomic
+    from tagmap.cli.ask import format_goal
+    from tagmap.llm import ask
+
+    query = "please heat up my lunch"
+    res = ask(map_dir, query, no_llm=True)
+    print(f"\ntagmap ask {map_dir} {query!r} --no-llm\n  {res['answer']}\n  {format_goal(res)}")
+    ask_json = out / "ask.json"  # the path and goal drawn by the viewer and the top-down image
+    write_text_atomic(ask_json, json.dumps(res, indent=1, default=json_default) + "\n")
+    write_views(map_dir, out, tag=(res.get("goal") or {}).get("tag") or next(iter(localized), None), ask_json=ask_json)
     return 0
 
 
