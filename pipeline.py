@@ -61,8 +61,18 @@ from tasks.poses import Poses
 from tasks.proposals import Proposals
 from tasks.tagging import Tagging
 
-__all__ = ["BuildTagMap", "BuildTagMaps", "Ingest", "Poses", "Mesh", "DepthFilter", "Tagging", "Export",
-           "PoseGraph", "Proposals"]
+__all__ = [
+    "BuildTagMap",
+    "BuildTagMaps",
+    "Ingest",
+    "Poses",
+    "Mesh",
+    "DepthFilter",
+    "Tagging",
+    "Export",
+    "PoseGraph",
+    "Proposals",
+]
 
 REPO_CONFIG = Path(__file__).resolve().parent / "luigi.cfg"
 
@@ -77,8 +87,16 @@ def _use_repo_config() -> None:
 _use_repo_config()
 install_error_reporting()
 
-STAGE_TASKS = {"ingest": Ingest, "poses": Poses, "mesh": Mesh, "depth": DepthFilter, "tagging": Tagging,
-               "export": Export, "pose_graph": PoseGraph, "proposals": Proposals}
+STAGE_TASKS = {
+    "ingest": Ingest,
+    "poses": Poses,
+    "mesh": Mesh,
+    "depth": DepthFilter,
+    "tagging": Tagging,
+    "export": Export,
+    "pose_graph": PoseGraph,
+    "proposals": Proposals,
+}
 FINAL_FILES = {  # final name in OUT -> (stage, file in the stage folder)
     "viewpoints.parquet": ("export", "viewpoints.parquet"),
     "tags.parquet": ("export", "tags.parquet"),
@@ -129,8 +147,12 @@ class BuildTagMap(PipelineParameters):
         frames = build.read_frames(paths["ingest"])
         _, poses_record = build.read_poses(paths["poses"])
         manifest = build.build_run_manifest(
-            self.scene_dir, frames, build.fingerprint_inputs(self.scene_dir), self.all_stage_params(),
-            self.stage_hashes, poses_record,
+            self.scene_dir,
+            frames,
+            build.fingerprint_inputs(self.scene_dir),
+            self.all_stage_params(),
+            self.stage_hashes,
+            poses_record,
             build.read_json(paths["depth"] / build.DEPTH_RECORD),
             build.read_json(paths["tagging"] / build.TAGGING_RECORD),
             build.read_json(paths["pose_graph"] / build.POSE_GRAPH_RECORD),
@@ -190,13 +212,17 @@ class BuildTagMaps(StageOptions, luigi.WrapperTask):
         if self.scenes_glob:
             scenes.extend(sorted(str(Path(s).resolve()) for s in glob.glob(self.scenes_glob) if Path(s).is_dir()))
         if not scenes:
-            raise InputError("BuildTagMaps: no scenes; pass --scenes-file FILE or --scenes-glob PATTERN that names scene folders")
+            raise InputError(
+                "BuildTagMaps: no scenes; pass --scenes-file FILE or --scenes-glob PATTERN that names scene folders"
+            )
         return list(dict.fromkeys(scenes))
 
     def scene_tasks(self) -> list[BuildTagMap]:
         taken: set[str] = set()
-        return [self.clone(BuildTagMap, scene_dir=s, out_dir=str(Path(self.out_root) / scene_out_name(s, taken)))
-                for s in self.scene_dirs()]
+        return [
+            self.clone(BuildTagMap, scene_dir=s, out_dir=str(Path(self.out_root) / scene_out_name(s, taken)))
+            for s in self.scene_dirs()
+        ]
 
     def requires(self) -> list[BuildTagMap]:
         tasks = self.scene_tasks()
@@ -232,4 +258,3 @@ def _print_summaries() -> None:
     for scenes in _SUMMARIES.values():
         text, _ = scenes_summary(scenes)
         print(text, file=sys.stderr, flush=True)
-

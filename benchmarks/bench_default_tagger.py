@@ -124,26 +124,36 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from tagmap.taggers.base import TaggerInput
+
     torch.set_num_threads(1)
     truth = scannet_truth(args.min_share)
     implausible_only = implausible_only_tags()
-    unlabelled = {"Mip-NeRF 360 kitchen (25 photos)": photos(MIPNERF, "*.png", 1),
-                  "7-Scenes redkitchen (every 10th of 200)": photos(SEVENSCENES, "*.color.jpg", 10)}
+    unlabelled = {
+        "Mip-NeRF 360 kitchen (25 photos)": photos(MIPNERF, "*.png", 1),
+        "7-Scenes redkitchen (every 10th of 200)": photos(SEVENSCENES, "*.color.jpg", 10),
+    }
     results: dict = {"min_share": args.min_share, "images": [t["name"] for t in truth], "configs": {}}
     for config_name, config in CONFIGS.items():
         for mode, tagger in make_taggers(config).items():
             key = f"{config_name}, {mode}"
             outputs = tagger.tag_batch([TaggerInput(image=t["rgb"], path=t["name"]) for t in truth])
             table, false_tags, reported = per_class(truth, outputs)
-            entry = {"per_class": table, "false_tags": false_tags, "reported": reported,
-                     "tags_per_image": [[t for t, _ in o] for o in outputs], "unlabelled": {}}
+            entry = {
+                "per_class": table,
+                "false_tags": false_tags,
+                "reported": reported,
+                "tags_per_image": [[t for t, _ in o] for o in outputs],
+                "unlabelled": {},
+            }
             for label, images in unlabelled.items():
                 outs = tagger.tag_batch([TaggerInput(image=im) for im in images])
                 counts = Counter(t for o in outs for t, _ in o)
-                entry["unlabelled"][label] = {"images": len(images), "reported": sum(counts.values()),
-                                              "from_implausible_classes": sum(c for t, c in counts.items()
-                                                                              if t in implausible_only),
-                                              "top": counts.most_common(12)}
+                entry["unlabelled"][label] = {
+                    "images": len(images),
+                    "reported": sum(counts.values()),
+                    "from_implausible_classes": sum(c for t, c in counts.items() if t in implausible_only),
+                    "top": counts.most_common(12),
+                }
             results["configs"][key] = entry
     print_report(results)
     if args.json:
@@ -162,15 +172,28 @@ def implausible_only_tags() -> set[str]:
 
 def print_report(results: dict) -> None:
     configs = results["configs"]
-    classes = sorted({c for e in configs.values() for c in e["per_class"]},
-                     key=lambda c: -max(e["per_class"].get(c, [0, 0])[0] for e in configs.values()))
-    print(f"ScanNet scene0000_00, {len(results['images'])} real images, classes covering >= "
-          f"{results['min_share']:.0%} of the pixels; cell = images where the class is present / found")
+    classes = sorted(
+        {c for e in configs.values() for c in e["per_class"]},
+        key=lambda c: -max(e["per_class"].get(c, [0, 0])[0] for e in configs.values()),
+    )
+    print(
+        f"ScanNet scene0000_00, {len(results['images'])} real images, classes covering >= "
+        f"{results['min_share']:.0%} of the pixels; cell = images where the class is present / found"
+    )
     header = ["class", *configs]
-    rows = [[c, *[("{1}/{0}".format(*e["per_class"][c]) if c in e["per_class"] else "-") for e in configs.values()]]
-            for c in classes]
-    rows.append(["found, all classes", *[f"{sum(v[1] for v in e['per_class'].values())}/"
-                                         f"{sum(v[0] for v in e['per_class'].values())}" for e in configs.values()]])
+    rows = [
+        [c, *[("{1}/{0}".format(*e["per_class"][c]) if c in e["per_class"] else "-") for e in configs.values()]]
+        for c in classes
+    ]
+    rows.append(
+        [
+            "found, all classes",
+            *[
+                f"{sum(v[1] for v in e['per_class'].values())}/{sum(v[0] for v in e['per_class'].values())}"
+                for e in configs.values()
+            ],
+        ]
+    )
     rows.append(["false tags", *[str(len(e["false_tags"])) for e in configs.values()]])
     rows.append(["reported tags", *[str(e["reported"]) for e in configs.values()]])
     widths = [max(len(str(r[i])) for r in rows + [header]) for i in range(len(header))]
@@ -180,7 +203,9 @@ def print_report(results: dict) -> None:
         print(f"\n{key}: false tags: {', '.join(e['false_tags']) or '(none)'}")
         for label, u in e["unlabelled"].items():
             top = ", ".join(f"{t} {n}" for t, n in u["top"])
-            print(f"  {label}: {u['reported']} tags, {u['from_implausible_classes']} from indoor-implausible classes; top: {top}")
+            print(
+                f"  {label}: {u['reported']} tags, {u['from_implausible_classes']} from indoor-implausible classes; top: {top}"
+            )
 
 
 if __name__ == "__main__":

@@ -71,8 +71,13 @@ def main(argv: list[str] | None = None) -> int:
         t1 = time.perf_counter()
         tm, proposals = build_map(d, out / "maps" / d.name, options)
         t2 = time.perf_counter()
-        info = {"name": d.name, "frames": len(tm.viewpoints), "kept": int(tm.viewpoints.kept.sum()), "tags": len(tm),
-                "proposals": proposals.num_rows}
+        info = {
+            "name": d.name,
+            "frames": len(tm.viewpoints),
+            "kept": int(tm.viewpoints.kept.sum()),
+            "tags": len(tm),
+            "proposals": proposals.num_rows,
+        }
         scenes.append(("procedural", load_ground_truth(d), proposals, info))
         timings[d.name] = {"generate_s": t1 - t0, "map_s": t2 - t1}
         print(f"{d.name}: {info} ({t1 - t0:.0f} s generate, {t2 - t1:.0f} s map)", file=sys.stderr)
@@ -83,8 +88,13 @@ def main(argv: list[str] | None = None) -> int:
     t1 = time.perf_counter()
     tm, proposals = build_map(sim, out / "maps" / sim.name, options)
     t2 = time.perf_counter()
-    info = {"name": sim.name, "frames": len(tm.viewpoints), "kept": int(tm.viewpoints.kept.sum()), "tags": len(tm),
-            "proposals": proposals.num_rows}
+    info = {
+        "name": sim.name,
+        "frames": len(tm.viewpoints),
+        "kept": int(tm.viewpoints.kept.sum()),
+        "tags": len(tm),
+        "proposals": proposals.num_rows,
+    }
     scenes.append(("scannet", load_ground_truth(sim), proposals, info))
     timings[sim.name] = {"simulate_s": t1 - t0, "map_s": t2 - t1}
 
@@ -102,16 +112,23 @@ def main(argv: list[str] | None = None) -> int:
                     per_table[(dataset, kind)].append(ev.per_class)
                     infos[(dataset, kind)].append({**inf, "grid_nodes": ev.graph_nodes, "grid_edges": ev.graph_edges})
             timings.setdefault("evaluate", {}).setdefault(protocol.name, {})[inf["name"]] = {
-                "graph_s": t_eval - t_graph, "score_s": time.perf_counter() - t_eval}
-        return {t: build_report(pool(per_table[t]), t[1], scenes=infos[t], protocol=protocol)
-                for t in TABLES if per_table[t]}
+                "graph_s": t_eval - t_graph,
+                "score_s": time.perf_counter() - t_eval,
+            }
+        return {
+            t: build_report(pool(per_table[t]), t[1], scenes=infos[t], protocol=protocol)
+            for t in TABLES
+            if per_table[t]
+        }
 
     reports = {}
     for protocol in (AUTHORS, TAGMAP):
         reports[protocol.name] = score(protocol)
         for (dataset, kind), rep in reports[protocol.name].items():
             label = f"{n_scenes} apartments" if dataset == "procedural" else "ScanNet scene0000_00 simulated"
-            write_report(out / protocol.name / f"{dataset}_{kind}", rep, f"Tag Map, labels ({label}), protocol {protocol.name}")
+            write_report(
+                out / protocol.name / f"{dataset}_{kind}", rep, f"Tag Map, labels ({label}), protocol {protocol.name}"
+            )
 
     text = []
     for kind in ("objects", "regions"):
@@ -120,7 +137,11 @@ def main(argv: list[str] | None = None) -> int:
         for dataset in ("procedural", "scannet"):
             for name in ("authors", "tagmap"):
                 if (dataset, kind) in reports[name]:
-                    label = f"procedural ({n_scenes} apartments)" if dataset == "procedural" else "ScanNet scene0000_00 sim."
+                    label = (
+                        f"procedural ({n_scenes} apartments)"
+                        if dataset == "procedural"
+                        else "ScanNet scene0000_00 sim."
+                    )
                     rows.append((f"{label}, protocol {name}", reports[name][(dataset, kind)]))
         rows.append((PAPER_ROW_NAME, paper))
         text.append(f"\n{kind}\n" + markdown_table(rows, kind))
@@ -131,37 +152,63 @@ def main(argv: list[str] | None = None) -> int:
         variants = [("authors", AUTHORS)] + ablation_variants(AUTHORS, TAGMAP)[1:]
         variants.append(("threshold comparison (<=)", AUTHORS.with_options(threshold_comparison="<=")))
         # readings of the inside test other than the authors' config, and the lattice's phase
-        variants.append(("inside test as issue 13 read it (k=5, share > 20 %, mean distance <= 1 m)",
-                         AUTHORS.with_options(inside_k=5, inside_min_fraction=0.2, inside_max_mean_distance_m=1.0)))
-        variants.append(("inside test as the paper words it (mean dot > 0)",
-                         AUTHORS.with_options(inside_rule="mean_dot", inside_min_mean_dot_m=0.0)))
+        variants.append(
+            (
+                "inside test as issue 13 read it (k=5, share > 20 %, mean distance <= 1 m)",
+                AUTHORS.with_options(inside_k=5, inside_min_fraction=0.2, inside_max_mean_distance_m=1.0),
+            )
+        )
+        variants.append(
+            (
+                "inside test as the paper words it (mean dot > 0)",
+                AUTHORS.with_options(inside_rule="mean_dot", inside_min_mean_dot_m=0.0),
+            )
+        )
         for pad in (0.0, 0.2, 0.3, 0.4):
-            variants.append((f"lattice shifted: outer pad {pad:g} m (authors 0.1)", AUTHORS.with_options(lattice_outer_pad_m=pad)))
+            variants.append(
+                (f"lattice shifted: outer pad {pad:g} m (authors 0.1)", AUTHORS.with_options(lattice_outer_pad_m=pad))
+            )
         variants.append(("tagmap", TAGMAP))
         variants += [(f"tagmap, {title}", p) for title, p in ablation_variants(TAGMAP, AUTHORS)[1:]]
         variants.append(("tagmap, threshold comparison (<=)", TAGMAP.with_options(threshold_comparison="<=")))
         for title, protocol in variants:
             print(f"ablation: {title}", file=sys.stderr)
             reps = reports.get(protocol.name) or score(protocol)
-            ablation[title] = {"protocol": protocol.to_dict(),
-                               **{f"{d}_{k}": {m: {t: v["mean"] for t, v in r[m].items()} for m in ("precision", "recall")}
-                                  for (d, k), r in reps.items()}}
+            ablation[title] = {
+                "protocol": protocol.to_dict(),
+                **{
+                    f"{d}_{k}": {m: {t: v["mean"] for t, v in r[m].items()} for m in ("precision", "recall")}
+                    for (d, k), r in reps.items()
+                },
+            }
         out.mkdir(parents=True, exist_ok=True)
         (out / "ablation.json").write_text(json.dumps(ablation, indent=2) + "\n")
         (out / "ablation.md").write_text(ablation_markdown(ablation))
         print(ablation_markdown(ablation))
 
     summary = {
-        f"{name}/{d}_{k}": {"precision@0.5": r["precision"]["0.5"]["mean"], "recall@0.5": r["recall"]["0.5"]["mean"],
-                           "precision@1.0": r["precision"]["1.0"]["mean"], "recall@1.0": r["recall"]["1.0"]["mean"],
-                           "skipped_proposals": r["skipped_proposals"], "skipped_labels": r["skipped_labels"],
-                           "classes": r["counts"]["classes"], "proposals": r["counts"]["proposals"],
-                           "instances": r["counts"]["instances"]}
-        for name, reps in reports.items() for (d, k), r in reps.items()
+        f"{name}/{d}_{k}": {
+            "precision@0.5": r["precision"]["0.5"]["mean"],
+            "recall@0.5": r["recall"]["0.5"]["mean"],
+            "precision@1.0": r["precision"]["1.0"]["mean"],
+            "recall@1.0": r["recall"]["1.0"]["mean"],
+            "skipped_proposals": r["skipped_proposals"],
+            "skipped_labels": r["skipped_labels"],
+            "classes": r["counts"]["classes"],
+            "proposals": r["counts"]["proposals"],
+            "instances": r["counts"]["instances"],
+        }
+        for name, reps in reports.items()
+        for (d, k), r in reps.items()
     }
     summary["timings_s"] = timings
-    summary["config"] = {"apartments": n_scenes, "rooms": rooms, "frames": frames, "size": [w, h],
-                         "map_options": options.to_dict()}
+    summary["config"] = {
+        "apartments": n_scenes,
+        "rooms": rooms,
+        "frames": frames,
+        "size": [w, h],
+        "map_options": options.to_dict(),
+    }
     out.mkdir(parents=True, exist_ok=True)
     (out / "summary.json").write_text(json.dumps(summary, indent=2) + "\n")
     print(json.dumps({k: v for k, v in summary.items() if k != "timings_s"}, indent=1))
@@ -170,6 +217,7 @@ def main(argv: list[str] | None = None) -> int:
 
 def ablation_markdown(ablation: dict) -> str:
     """One table per evaluated table: P and R at each threshold per variant."""
+
     def fmt(v):
         return "-" if v is None else f"{v:.2f}"
 
@@ -179,11 +227,23 @@ def ablation_markdown(ablation: dict) -> str:
         if not rows:
             continue
         ts = list(rows[0][1]["precision"])
-        text.append(f"\n## {table}\n\n| variant | " + " | ".join(f"P@{t}" for t in ts) + " | "
-                    + " | ".join(f"R@{t}" for t in ts) + " |\n|" + "---|" * (1 + 2 * len(ts)) + "\n")
+        text.append(
+            f"\n## {table}\n\n| variant | "
+            + " | ".join(f"P@{t}" for t in ts)
+            + " | "
+            + " | ".join(f"R@{t}" for t in ts)
+            + " |\n|"
+            + "---|" * (1 + 2 * len(ts))
+            + "\n"
+        )
         for title, r in rows:
-            text.append(f"| {title} | " + " | ".join(fmt(r["precision"][t]) for t in ts) + " | "
-                        + " | ".join(fmt(r["recall"][t]) for t in ts) + " |\n")
+            text.append(
+                f"| {title} | "
+                + " | ".join(fmt(r["precision"][t]) for t in ts)
+                + " | "
+                + " | ".join(fmt(r["recall"][t]) for t in ts)
+                + " |\n"
+            )
     return "".join(text)
 
 

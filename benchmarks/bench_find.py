@@ -31,10 +31,48 @@ from tagmap import artifacts  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
 from tagmap.viewpoints import ViewpointTable, look_at  # noqa: E402
 
-VOCABULARY = ["fridge", "microwave", "oven", "sink", "chair", "table", "sofa", "bed", "lamp", "television", "desk",
-              "bookshelf", "plant", "window", "door", "rug", "dresser", "mirror", "toilet", "bathtub", "shower",
-              "cabinet", "stool", "armchair", "pillow", "blanket", "curtain", "clock", "picture frame", "vase",
-              "laptop", "keyboard", "monitor", "printer", "trash can", "fan", "radiator", "shelf", "box", "basket"]
+VOCABULARY = [
+    "fridge",
+    "microwave",
+    "oven",
+    "sink",
+    "chair",
+    "table",
+    "sofa",
+    "bed",
+    "lamp",
+    "television",
+    "desk",
+    "bookshelf",
+    "plant",
+    "window",
+    "door",
+    "rug",
+    "dresser",
+    "mirror",
+    "toilet",
+    "bathtub",
+    "shower",
+    "cabinet",
+    "stool",
+    "armchair",
+    "pillow",
+    "blanket",
+    "curtain",
+    "clock",
+    "picture frame",
+    "vase",
+    "laptop",
+    "keyboard",
+    "monitor",
+    "printer",
+    "trash can",
+    "fan",
+    "radiator",
+    "shelf",
+    "box",
+    "basket",
+]
 N_VIEWS = 20
 
 
@@ -47,17 +85,31 @@ def room_viewpoints(rng: np.random.Generator) -> ViewpointTable:
         target = np.array([3.0, 2.0, 0.8]) + rng.uniform(-0.8, 0.8, 3) * [1, 1, 0.3]
         poses.append(look_at(c, target - c))
     return ViewpointTable(
-        viewpoint_id=[f"v{i:02d}" for i in range(n)], image_path=[f"images/{i:02d}.png" for i in range(n)],
-        T_world_cam=np.stack(poses), fx=np.full(n, 260.0), fy=np.full(n, 260.0), cx=np.full(n, 160.0),
-        cy=np.full(n, 120.0), width=np.full(n, 320), height=np.full(n, 240), near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0), depth_mean_m=np.full(n, 2.0), depth_median_m=np.full(n, 2.0),
-        depth_p80_m=np.full(n, 3.0), kept=np.ones(n, bool), filter_reason=[None] * n)
+        viewpoint_id=[f"v{i:02d}" for i in range(n)],
+        image_path=[f"images/{i:02d}.png" for i in range(n)],
+        T_world_cam=np.stack(poses),
+        fx=np.full(n, 260.0),
+        fy=np.full(n, 260.0),
+        cx=np.full(n, 160.0),
+        cy=np.full(n, 120.0),
+        width=np.full(n, 320),
+        height=np.full(n, 240),
+        near_m=np.full(n, 0.2),
+        far_m=np.full(n, 4.0),
+        depth_mean_m=np.full(n, 2.0),
+        depth_median_m=np.full(n, 2.0),
+        depth_p80_m=np.full(n, 3.0),
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
+    )
 
 
 def synthetic_proposals(tags: list[str], views: dict, rng: np.random.Generator) -> pa.Table:
     """1-3 boxes per tag inside the room, votes falling with rank (as proposals.parquet holds them)."""
-    cols: dict[str, list] = {k: [] for k in ("tag", "proposal_id", "votes", "level", "n_voxels",
-                                             "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")}
+    cols: dict[str, list] = {
+        k: []
+        for k in ("tag", "proposal_id", "votes", "level", "n_voxels", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
+    }
     for t in tags:
         for k in range(int(rng.integers(1, 4))):
             size = rng.uniform(0.3, 1.5, 3)
@@ -127,18 +179,27 @@ def main(argv: list[str] | None = None) -> int:
     try:
         t0 = time.perf_counter()
         stats = generate(root, n_maps)
-        print(f"generated {n_maps} maps ({stats['with_proposals']} with proposals.parquet, {stats['without']} "
-              f"without; {stats['fridge']} with fridge and microwave) in {time.perf_counter() - t0:.1f} s (not timed)")
+        print(
+            f"generated {n_maps} maps ({stats['with_proposals']} with proposals.parquet, {stats['without']} "
+            f"without; {stats['fridge']} with fridge and microwave) in {time.perf_counter() - t0:.1f} s (not timed)"
+        )
         rows = []
         t, res = timed(lambda: find(root, "fridge"), repeat)
-        rows.append(("find ROOT fridge", t, f"{len(res.matches)} proposals in {res.n_maps_with_tag} maps, "
-                                            f"{res.n_localized} localized on the fly"))
+        rows.append(
+            (
+                "find ROOT fridge",
+                t,
+                f"{len(res.matches)} proposals in {res.n_maps_with_tag} maps, {res.n_localized} localized on the fly",
+            )
+        )
         t, res = timed(lambda: find(root, "FRIDGE", near="microwave", within_m=2.0), repeat)
         rows.append(("find ROOT FRIDGE --near microwave --within 2", t, f"{len(res.matches)} proposals (euclidean)"))
         t, res = timed(lambda: find(root, "piano"), repeat)
         rows.append(("find ROOT piano (in no map)", t, f"{len(res.matches)} proposals"))
         exe = Path(sys.executable).with_name("tagmap")
-        t, proc = timed(lambda: subprocess.run([str(exe), "find", str(root), "fridge", "--json"], capture_output=True), repeat)
+        t, proc = timed(
+            lambda: subprocess.run([str(exe), "find", str(root), "fridge", "--json"], capture_output=True), repeat
+        )
         rows.append(("tagmap find ROOT fridge --json (fresh process)", t, f"exit {proc.returncode}"))
         t, (table, info) = timed(lambda: catalog(root), 1)
         rows.append(("catalog ROOT (one run)", t, f"{table.num_rows} rows, {info['n_localized']} maps localized"))

@@ -30,13 +30,22 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-QUERIES = ["please heat up my lunch", "go to the fridge", "somewhere to sleep", "get me something to read",
-           "take out the trash"]
+QUERIES = [
+    "please heat up my lunch",
+    "go to the fridge",
+    "somewhere to sleep",
+    "get me something to read",
+    "take out the trash",
+]
 
 
 def _env() -> dict:
-    return {**os.environ, "OMP_NUM_THREADS": "1", "HF_HUB_OFFLINE": "1",
-            **{k: "" for k in ("TAGMAP_LLM_BASE_URL", "OPENAI_BASE_URL")}}
+    return {
+        **os.environ,
+        "OMP_NUM_THREADS": "1",
+        "HF_HUB_OFFLINE": "1",
+        **{k: "" for k in ("TAGMAP_LLM_BASE_URL", "OPENAI_BASE_URL")},
+    }
 
 
 def _fresh(args: list[str]) -> float:
@@ -81,7 +90,13 @@ def main(argv: list[str] | None = None) -> int:
         n_tags = len(artifacts.load_map(m100))
         cold = _runs(1, lambda i: [*cli, "ask", str(m100), QUERIES[0], "--no-llm"])
         warm = _runs(n, lambda i: [*cli, "ask", str(m100), QUERIES[i % len(QUERIES)], "--no-llm"])
-        api = _runs(n, lambda i: ["-c", f"from tagmap.llm import ask; ask({str(m100)!r}, {QUERIES[i % len(QUERIES)]!r}, no_llm=True)"])
+        api = _runs(
+            n,
+            lambda i: [
+                "-c",
+                f"from tagmap.llm import ask; ask({str(m100)!r}, {QUERIES[i % len(QUERIES)]!r}, no_llm=True)",
+            ],
+        )
         helps = _runs(n, lambda i: [*cli, "--help"])
         from tagmap.llm import api as llm_api
 
@@ -93,17 +108,27 @@ def main(argv: list[str] | None = None) -> int:
             llm_api.ask(m100, QUERIES[i % len(QUERIES)], no_llm=True, tools=tools)
             times.append(time.perf_counter() - t0)
         print(f"latency, {n_tags}-tag synthetic map, medians of {n} fresh processes (target < 3 s), wall / CPU:")
-        print(f"  tagmap ask --no-llm, fresh process, embedding cache cold : {cold[0]:6.2f} s / {cold[1]:5.2f} s (one run)")
+        print(
+            f"  tagmap ask --no-llm, fresh process, embedding cache cold : {cold[0]:6.2f} s / {cold[1]:5.2f} s (one run)"
+        )
         print(f"  tagmap ask --no-llm, fresh process, cache warm           : {warm[0]:6.2f} s / {warm[1]:5.2f} s")
         print(f"  tagmap.llm.ask(no_llm=True), fresh python process        : {api[0]:6.2f} s / {api[1]:5.2f} s")
         print(f"  tagmap --help (imports of every CLI subcommand)          : {helps[0]:6.2f} s / {helps[1]:5.2f} s")
-        print(f"  warm query, map open (target < 100 ms)                   : {1000 * statistics.median(times):6.1f} ms "
-              f"(median of {len(times)})")
+        print(
+            f"  warm query, map open (target < 100 ms)                   : {1000 * statistics.median(times):6.1f} ms "
+            f"(median of {len(times)})"
+        )
 
         load = _runs(n, lambda i: ["-c", "from tagmap.llm.embedding import MiniLM; MiniLM().encode(['fridge'])"])
-        st = _runs(max(1, n // 2), lambda i: ["-c", "from sentence_transformers import SentenceTransformer as S; "
-                                                    "from tagmap.llm.embedding import default_model_dir as d; "
-                                                    "S(str(d()), device='cpu').encode(['fridge'])"])
+        st = _runs(
+            max(1, n // 2),
+            lambda i: [
+                "-c",
+                "from sentence_transformers import SentenceTransformer as S; "
+                "from tagmap.llm.embedding import default_model_dir as d; "
+                "S(str(d()), device='cpu').encode(['fridge'])",
+            ],
+        )
         print("\nall-MiniLM-L6-v2, fresh process: import, load, one embedding (wall / CPU):")
         print(f"  numpy + tokenizers + safetensors (tagmap.llm.embedding)  : {load[0]:6.2f} s / {load[1]:5.2f} s")
         print(f"  sentence-transformers                                    : {st[0]:6.2f} s / {st[1]:5.2f} s")
@@ -117,7 +142,9 @@ def main(argv: list[str] | None = None) -> int:
                 model = MiniLM()
                 t0 = time.perf_counter()
                 model.encode(names)
-                print(f"  embedding RAM's {len(names)} tags (cold cache of a RAM map) : {time.perf_counter() - t0:6.2f} s")
+                print(
+                    f"  embedding RAM's {len(names)} tags (cold cache of a RAM map) : {time.perf_counter() - t0:6.2f} s"
+                )
 
         from tagmap.llm.queries import HOUSEHOLD_QUERIES, PAPER_QUERIES, evaluate, read_queries
 
@@ -127,9 +154,11 @@ def main(argv: list[str] | None = None) -> int:
             qs = read_queries(f)
             b = evaluate(m0, qs, "baseline")
             p = evaluate(m0, qs, "plain")
-            print(f"  {name:<31}: offline baseline {b['n_success']:>2}/{b['n_queries']} "
-                  f"({100 * b['success_rate']:.0f} %), plain MiniLM on tag names {p['n_success']:>2}/{p['n_queries']} "
-                  f"({100 * p['success_rate']:.0f} %)")
+            print(
+                f"  {name:<31}: offline baseline {b['n_success']:>2}/{b['n_queries']} "
+                f"({100 * b['success_rate']:.0f} %), plain MiniLM on tag names {p['n_success']:>2}/{p['n_queries']} "
+                f"({100 * p['success_rate']:.0f} %)"
+            )
     return 0
 
 

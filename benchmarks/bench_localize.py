@@ -52,16 +52,27 @@ def synthetic_map(n_viewpoints: int, n_tags: int = 1000, seed: int = 0) -> TagMa
     T = look_poses(centres, rng.uniform(-np.pi, np.pi, n_viewpoints), rng.uniform(-0.3, 0.3, n_viewpoints))
     n = n_viewpoints
     vt = ViewpointTable(
-        viewpoint_id=[f"v{i:05d}" for i in range(n)], image_path=[f"images/{i:05d}.png" for i in range(n)],
-        T_world_cam=T, fx=np.full(n, F), fy=np.full(n, F), cx=np.full(n, WIDTH / 2), cy=np.full(n, HEIGHT / 2),
-        width=np.full(n, WIDTH), height=np.full(n, HEIGHT), near_m=np.full(n, NEAR), far_m=np.full(n, FAR),
-        depth_mean_m=np.full(n, 2.0), depth_median_m=np.full(n, 2.0), depth_p80_m=np.full(n, FAR),
-        kept=np.ones(n, bool), filter_reason=[None] * n,
+        viewpoint_id=[f"v{i:05d}" for i in range(n)],
+        image_path=[f"images/{i:05d}.png" for i in range(n)],
+        T_world_cam=T,
+        fx=np.full(n, F),
+        fy=np.full(n, F),
+        cx=np.full(n, WIDTH / 2),
+        cy=np.full(n, HEIGHT / 2),
+        width=np.full(n, WIDTH),
+        height=np.full(n, HEIGHT),
+        near_m=np.full(n, NEAR),
+        far_m=np.full(n, FAR),
+        depth_mean_m=np.full(n, 2.0),
+        depth_median_m=np.full(n, 2.0),
+        depth_p80_m=np.full(n, FAR),
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
     )
     points = np.column_stack([rng.uniform(0, AREA_M, (n_tags, 2)), rng.uniform(0.3, 2.7, n_tags)])
     tag_idx, view_idx = [], []
     for a in range(0, n, 500):  # (views x points) projections, 500 views at a time
-        Tc = T[a:a + 500]
+        Tc = T[a : a + 500]
         R, t = Tc[:, :3, :3], Tc[:, :3, 3]
         cam = np.einsum("vji,vpj->vpi", R, points[None, :, :] - t[:, None, :])
         z = cam[..., 2]
@@ -96,8 +107,15 @@ def bench_one(n: int, n_tags: int, memory: bool) -> dict:
         disk = artifacts.disk_bytes(d)["total"]
     mem = tm.nbytes()["total"]
     return {
-        "n": n, "pairs": tm.n_pairs, "tags_with_views": len(tm.tag_counts()), "proposals": proposals.num_rows,
-        "seconds": seconds, "cpu_seconds": cpu_seconds, "peak_bytes": peak, "disk_per_view": disk / n, "mem_per_view": mem / n,
+        "n": n,
+        "pairs": tm.n_pairs,
+        "tags_with_views": len(tm.tag_counts()),
+        "proposals": proposals.num_rows,
+        "seconds": seconds,
+        "cpu_seconds": cpu_seconds,
+        "peak_bytes": peak,
+        "disk_per_view": disk / n,
+        "mem_per_view": mem / n,
     }
 
 
@@ -109,18 +127,26 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     sizes = [1000, 2000] if args.quick else [1000, 2000, 5000, 10000]
     rows = []
-    print(f"# localize_all: {args.tags} tags, 640x480 f=525 far {FAR} m, {AREA_M:.0f}x{AREA_M:.0f} m, "
-          f"voxel {LocalizationParams().voxel_size_m} m", flush=True)
-    header = (f"{'N':>6} {'pairs':>8} {'props':>6} {'time_s':>8} {'cpu_s':>7} {'x_time':>7} {'x_pairs':>7} "
-              f"{'peak_MB':>8} {'disk_B/view':>11} {'mem_B/view':>10}")
+    print(
+        f"# localize_all: {args.tags} tags, 640x480 f=525 far {FAR} m, {AREA_M:.0f}x{AREA_M:.0f} m, "
+        f"voxel {LocalizationParams().voxel_size_m} m",
+        flush=True,
+    )
+    header = (
+        f"{'N':>6} {'pairs':>8} {'props':>6} {'time_s':>8} {'cpu_s':>7} {'x_time':>7} {'x_pairs':>7} "
+        f"{'peak_MB':>8} {'disk_B/view':>11} {'mem_B/view':>10}"
+    )
     print(header, flush=True)
     for n in sizes:
         r = bench_one(n, args.tags, not args.no_memory)
         rows.append(r)
         base = rows[0]
-        print(f"{r['n']:>6} {r['pairs']:>8} {r['proposals']:>6} {r['seconds']:>8.2f} {r['cpu_seconds']:>7.2f} "
-              f"{r['seconds'] / base['seconds']:>7.2f} {r['pairs'] / base['pairs']:>7.2f} "
-              f"{r['peak_bytes'] / 2**20:>8.1f} {r['disk_per_view']:>11.1f} {r['mem_per_view']:>10.1f}", flush=True)
+        print(
+            f"{r['n']:>6} {r['pairs']:>8} {r['proposals']:>6} {r['seconds']:>8.2f} {r['cpu_seconds']:>7.2f} "
+            f"{r['seconds'] / base['seconds']:>7.2f} {r['pairs'] / base['pairs']:>7.2f} "
+            f"{r['peak_bytes'] / 2**20:>8.1f} {r['disk_per_view']:>11.1f} {r['mem_per_view']:>10.1f}",
+            flush=True,
+        )
     ok_time = rows[0]["seconds"] <= 10.0
     print(f"# target 1k x {args.tags} tags <= 10 s: {'met' if ok_time else 'MISSED'} ({rows[0]['seconds']:.2f} s)")
     if not args.no_memory:

@@ -33,8 +33,12 @@ def _run(scene: Path, out: Path, **params) -> float:
     import pipeline
 
     t0 = time.perf_counter()
-    result = luigi.build([pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(out), tagger_threads=1, **params)],
-                         local_scheduler=True, detailed_summary=True, log_level="WARNING")
+    result = luigi.build(
+        [pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(out), tagger_threads=1, **params)],
+        local_scheduler=True,
+        detailed_summary=True,
+        log_level="WARNING",
+    )
     elapsed = time.perf_counter() - t0
     if result.status.name not in ("SUCCESS", "SUCCESS_WITH_RETRY"):
         raise SystemExit(f"BuildTagMap failed:\n{result.summary_text}")
@@ -49,7 +53,9 @@ def _stage_seconds(out: Path) -> dict[str, float]:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--frames", type=int, default=N_AVAILABLE, help="frames for the GT-pose build (stride over the 200)")
+    parser.add_argument(
+        "--frames", type=int, default=N_AVAILABLE, help="frames for the GT-pose build (stride over the 200)"
+    )
     parser.add_argument("--sfm-frames", type=int, default=50, help="frames for the SfM comparison")
     parser.add_argument("--repeat", type=int, default=1, help="builds from scratch per configuration (medians)")
     parser.add_argument("--quick", action="store_true", help="20 frames, 10 for SfM")
@@ -77,16 +83,19 @@ def main(argv: list[str] | None = None) -> int:
             runs.append((total, _stage_seconds(out)))
         noops = [_run(SCENE, out, stride=stride, max_frames=frames) for _ in range(5)]
         n = len(runs)
-        print(f"BuildTagMap, 7-Scenes redkitchen, {frames} frames (stride {stride}), GT poses + depth, "
-              f"efficientnet-lite0 + crop ensemble, 1 torch thread; median of {n} build(s)")
+        print(
+            f"BuildTagMap, 7-Scenes redkitchen, {frames} frames (stride {stride}), GT poses + depth, "
+            f"efficientnet-lite0 + crop ensemble, 1 torch thread; median of {n} build(s)"
+        )
         print(f"{'stage':<12} {'seconds':>8}")
         for stage in runs[0][1]:
             print(f"{stage:<12} {np.median([r[1][stage] for r in runs]):>8.1f}")
         print(f"{'total':<12} {np.median([r[0] for r in runs]):>8.1f}   (wall, including scheduling and publishing)")
         print(f"{'no-op rerun':<12} {np.median(noops):>8.2f}   (median of 5)")
 
-        print(f"\nposes: SfM on images + depth vs given poses, {sfm_frames} frames, same build otherwise; "
-              f"median of {n}")
+        print(
+            f"\nposes: SfM on images + depth vs given poses, {sfm_frames} frames, same build otherwise; median of {n}"
+        )
         sfm_stride = max(1, N_AVAILABLE // sfm_frames)
         from tagmap.artifacts import read_manifest
 
@@ -97,7 +106,9 @@ def main(argv: list[str] | None = None) -> int:
                 o = root / f"poses_{mode}_{sfm_frames}"
                 shutil.rmtree(o, ignore_errors=True)
                 t = _run(SCENE, o, stride=sfm_stride, max_frames=sfm_frames, poses=mode)
-                results.append((_stage_seconds(o).get("poses", float("nan")), t, read_manifest(o / "manifest.json")["scale"]))
+                results.append(
+                    (_stage_seconds(o).get("poses", float("nan")), t, read_manifest(o / "manifest.json")["scale"])
+                )
             scale = results[len(results) // 2][2]
             label = "given" if mode == "auto" else "SfM"
             reg = f"{scale.get('n_registered')}/{scale.get('n_frames')}"
@@ -105,8 +116,10 @@ def main(argv: list[str] | None = None) -> int:
             err = [r[2].get("alignment_median_centre_error_m") for r in results]
             resid_txt = "%.4f" % np.median(resid) if resid[0] is not None else "-"
             err_txt = "%.1f cm" % (100 * np.median(err)) if err[0] is not None else "-"
-            print(f"{label:<12} {np.median([r[0] for r in results]):>8.1f} {np.median([r[1] for r in results]):>8.1f} "
-                  f"{reg:>11} {resid_txt:>12} {err_txt:>10}")
+            print(
+                f"{label:<12} {np.median([r[0] for r in results]):>8.1f} {np.median([r[1] for r in results]):>8.1f} "
+                f"{reg:>11} {resid_txt:>12} {err_txt:>10}"
+            )
     finally:
         if not args.keep:
             shutil.rmtree(root, ignore_errors=True)

@@ -22,7 +22,10 @@ import torch
 from tagmap.taggers.base import TaggerInput
 from tagmap.taggers.ram import RamPlusTagger, RamTagger
 
-REFERENCE = Path(os.environ.get("TAGMAP_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data")) / "ram-reference"
+REFERENCE = (
+    Path(os.environ.get("TAGMAP_SHARED_DATA", Path(__file__).resolve().parents[2] / "shared" / "data"))
+    / "ram-reference"
+)
 
 
 def images_per_second(tagger, inputs: list[TaggerInput], repeats: int) -> float:
@@ -83,7 +86,9 @@ def main(argv: list[str] | None = None) -> int:
                 )
             )
 
-    print(f"RAM tiny configuration, CPU, {args.threads} thread(s), median of {args.repeats} runs of {args.images} images")
+    print(
+        f"RAM tiny configuration, CPU, {args.threads} thread(s), median of {args.repeats} runs of {args.images} images"
+    )
     print(f"{'tagger':<9} {'size':>4} {'tags':>4} {'batch':>5} {'images/s':>9} {'model-only/s':>12}")
     for name, size, tags, batch_size, rate, model_rate in rows:
         print(f"{name:<9} {size:>4} {tags:>4} {batch_size:>5} {rate:>9.1f} {model_rate:>12.1f}")

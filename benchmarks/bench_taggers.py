@@ -85,8 +85,10 @@ def main(argv: list[str] | None = None) -> int:
 
     paths = sorted(FRAMES.glob("frame-*.color.jpg"))[:: max(1, 200 // args.images)][: args.images]
     inputs = [TaggerInput(image=load_rgb(p), path=str(p)) for p in paths]
-    print(f"{len(inputs)} 7-Scenes frames 640x480, {args.threads} torch thread(s), device {args.device}, "
-          f"median of {args.repeats} runs")
+    print(
+        f"{len(inputs)} 7-Scenes frames 640x480, {args.threads} torch thread(s), device {args.device}, "
+        f"median of {args.repeats} runs"
+    )
 
     rows = []
     for batch in (1, 8):
@@ -99,18 +101,26 @@ def main(argv: list[str] | None = None) -> int:
         table.write_text(json.dumps({str(i): f"c{i % 40}" for i in range(1, 201)}))
         labels_tagger = create_tagger("labels", label_table=table)
         rng = np.random.default_rng(0)
-        label_inputs = [TaggerInput(i.image, rng.integers(0, 201, size=(480, 640)).astype(np.uint16), i.path) for i in inputs]
+        label_inputs = [
+            TaggerInput(i.image, rng.integers(0, 201, size=(480, 640)).astype(np.uint16), i.path) for i in inputs
+        ]
         labels_rate = images_per_second(labels_tagger, label_inputs, 8, args.repeats)
 
     print()
-    print("| tagger | batch | single pass img/s | crop ensemble img/s | ensemble cost, wall (x one pass) | ensemble cost, CPU time | single pass CPU ms/img |")
+    print(
+        "| tagger | batch | single pass img/s | crop ensemble img/s | ensemble cost, wall (x one pass) | ensemble cost, CPU time | single pass CPU ms/img |"
+    )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for batch, single, ensemble, wall_cost, cpu_cost, cpu_ms in rows:
-        print(f"| efficientnet-lite0 (full + 2x2 grid) | {batch} | {single:.2f} | {ensemble:.2f} | {wall_cost:.2f} | {cpu_cost:.2f} | {cpu_ms:.0f} |")
+        print(
+            f"| efficientnet-lite0 (full + 2x2 grid) | {batch} | {single:.2f} | {ensemble:.2f} | {wall_cost:.2f} | {cpu_cost:.2f} | {cpu_ms:.0f} |"
+        )
     print(f"| labels (640x480, 200 ids) | 8 | {labels_rate:.1f} | | | | |")
     worst = max(row[4] for row in rows)
-    print(f"\nensemble CPU cost at most {worst:.2f}x one pass ({'within' if worst <= 3.2 else 'OVER'} the 3.2x budget); "
-          "wall-time ratios also carry the machine's background load")
+    print(
+        f"\nensemble CPU cost at most {worst:.2f}x one pass ({'within' if worst <= 3.2 else 'OVER'} the 3.2x budget); "
+        "wall-time ratios also carry the machine's background load"
+    )
     return 0
 
 

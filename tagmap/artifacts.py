@@ -211,8 +211,16 @@ def read_viewpoints(path: str | os.PathLike) -> ViewpointTable:
 def tags_to_arrow(tm: TagMap) -> pa.Table:
     tags, vids, conf = tm.pairs()
     conf_arr = pa.array(conf, type=pa.float32(), mask=np.isnan(conf))
-    return conform(pa.table({"tag": pa.array(tags, pa.string()), "viewpoint_id": pa.array(list(vids), pa.string()),
-                             "confidence": conf_arr}), "tags")
+    return conform(
+        pa.table(
+            {
+                "tag": pa.array(tags, pa.string()),
+                "viewpoint_id": pa.array(list(vids), pa.string()),
+                "confidence": conf_arr,
+            }
+        ),
+        "tags",
+    )
 
 
 def write_tags(path: str | os.PathLike, tm: TagMap) -> Path:
@@ -223,7 +231,9 @@ def tagmap_from_tables(vt: ViewpointTable, tags: pa.Table, path: Path | str = TA
     vids = tags.column("viewpoint_id").to_pylist()
     unknown = sorted({v for v in vids if v not in vt})
     if unknown:
-        raise SchemaError(f"{path}: viewpoint_id {unknown[0]!r} (and {len(unknown) - 1} more) not in viewpoints.parquet")
+        raise SchemaError(
+            f"{path}: viewpoint_id {unknown[0]!r} (and {len(unknown) - 1} more) not in viewpoints.parquet"
+        )
     conf = tags.column("confidence").to_pylist()
     return TagMap(vt, tags.column("tag").to_pylist(), vids, conf)
 
@@ -292,8 +302,6 @@ def read_manifest(path: str | os.PathLike) -> dict | None:
     if int(version.split(".")[0]) > READ_MAJOR:
         raise SchemaError(f"{path}: manifest schema version {version} is newer than this tagmap reads; upgrade tagmap")
     return manifest
-
-
 
 
 # --- whole map directories -------------------------------------------------------------------------------

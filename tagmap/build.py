@@ -96,8 +96,12 @@ def _fingerprint_cached(scene_dir: str, listing: tuple[tuple[str, int, int], ...
             for block in iter(lambda: fh.read(1 << 20), b""):
                 h.update(block)
         total += size
-    return {"sha256": h.hexdigest(), "n_files": len(listing), "n_bytes": total,
-            "method": "sha256 over relative file names, sizes and contents (hidden files excluded)"}
+    return {
+        "sha256": h.hexdigest(),
+        "n_files": len(listing),
+        "n_bytes": total,
+        "method": "sha256 over relative file names, sizes and contents (hidden files excluded)",
+    }
 
 
 def fingerprint_inputs(scene_dir: str | os.PathLike) -> dict:
@@ -113,7 +117,9 @@ def fingerprint_inputs(scene_dir: str | os.PathLike) -> dict:
         raise InputError(f"{d}: is a file, not a scene folder; pass the folder that holds the images as --scene-dir")
     listing = tuple(_listing(d))
     if not listing:
-        raise InputError(f"{d}: scene folder is empty; put the images (and depth/poses) in it or pass another --scene-dir")
+        raise InputError(
+            f"{d}: scene folder is empty; put the images (and depth/poses) in it or pass another --scene-dir"
+        )
     return dict(_fingerprint_cached(str(d), listing))
 
 
@@ -131,7 +137,9 @@ def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fing
         try:
             record = json.loads(record_path.read_text())
         except json.JSONDecodeError:
-            raise InputError(f"{record_path}: unreadable scene record; delete {out} or choose another --out-dir") from None
+            raise InputError(
+                f"{record_path}: unreadable scene record; delete {out} or choose another --out-dir"
+            ) from None
         if record.get("scene_dir") != scene and record.get("fingerprint") != fingerprint.get("sha256"):
             raise InputError(
                 f"{out}: this out directory belongs to another scene ({record.get('scene_dir')}); "
@@ -143,8 +151,11 @@ def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fing
         raise InputError(
             f"{out}: out directory is not empty and was not made by this pipeline; choose an empty or new --out-dir"
         )
-    write_text_atomic(record_path, json.dumps({"scene_dir": scene, "fingerprint": fingerprint.get("sha256"),
-                                               "claimed_utc": _utc_now()}, indent=1) + "\n")
+    write_text_atomic(
+        record_path,
+        json.dumps({"scene_dir": scene, "fingerprint": fingerprint.get("sha256"), "claimed_utc": _utc_now()}, indent=1)
+        + "\n",
+    )
     return record_path
 
 
@@ -175,8 +186,10 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
     tmp.mkdir()
     try:
         yield tmp
-        write_text_atomic(tmp / STAGE_RECORD, json.dumps({**(record or {}), "finished_utc": _utc_now()},
-                                                         indent=1, default=json_default) + "\n")
+        write_text_atomic(
+            tmp / STAGE_RECORD,
+            json.dumps({**(record or {}), "finished_utc": _utc_now()}, indent=1, default=json_default) + "\n",
+        )
         remove_stale_temporaries(tmp)
         try:
             os.rename(tmp, final)
@@ -227,8 +240,20 @@ def append_build_log(out_dir: str | os.PathLike, stage: str, stage_hash: str, ev
     """Append one JSON line to OUT/build-log.jsonl (which stage ran, where, when)."""
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    line = canonical_json({"stage": stage, "hash": stage_hash, "event": event, "host": socket.gethostname(),
-                           "pid": os.getpid(), "utc": _utc_now(), **info}) + "\n"
+    line = (
+        canonical_json(
+            {
+                "stage": stage,
+                "hash": stage_hash,
+                "event": event,
+                "host": socket.gethostname(),
+                "pid": os.getpid(),
+                "utc": _utc_now(),
+                **info,
+            }
+        )
+        + "\n"
+    )
     fd = os.open(out / BUILD_LOG, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
     try:
         os.write(fd, line.encode())
@@ -296,11 +321,18 @@ def tag_in_chunks(
     counts = {"batches": n_batches, "reused": 0, "tagged": 0}
     from tqdm import tqdm
 
-    bar = tqdm(total=len(items), desc="tagging", unit="img", file=sys.stderr, leave=False,
-               disable=None if sys.stderr.isatty() else False, mininterval=1.0)
+    bar = tqdm(
+        total=len(items),
+        desc="tagging",
+        unit="img",
+        file=sys.stderr,
+        leave=False,
+        disable=None if sys.stderr.isatty() else False,
+        mininterval=1.0,
+    )
     try:
         for k in range(n_batches):
-            batch = list(items[k * batch_size:(k + 1) * batch_size])
+            batch = list(items[k * batch_size : (k + 1) * batch_size])
             ids = [it.viewpoint_id for it in batch]
             path = chunk_dir / chunk_name(k)
             doc = _read_chunk(path, ids)
@@ -308,9 +340,13 @@ def tag_in_chunks(
                 outputs = tag_batch([load_input(it) for it in batch])
                 if len(outputs) != len(batch):
                     raise TagmapError(f"tagger returned {len(outputs)} results for a batch of {len(batch)} images")
-                doc = {"viewpoint_ids": ids,
-                       "tags": [[[str(t), None if c is None or not np.isfinite(c) else float(c)] for t, c in out]
-                                for out in outputs]}
+                doc = {
+                    "viewpoint_ids": ids,
+                    "tags": [
+                        [[str(t), None if c is None or not np.isfinite(c) else float(c)] for t, c in out]
+                        for out in outputs
+                    ],
+                }
                 write_text_atomic(path, json.dumps(doc) + "\n")
                 counts["tagged"] += 1
             else:
@@ -339,8 +375,6 @@ def _read_chunk(path: Path, ids: list[str]) -> dict | None:
 
 def _utc_now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-
-
 
 
 # --------------------------------------------------------------------------------------------
@@ -394,8 +428,9 @@ def resolve_image_path(frames, image_path: str) -> str:
     return str(Path(frames.scene_dir) / p)
 
 
-def _viewpoints_from_poses(frames, poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Any],
-                           image_paths: Mapping[str, str] | None = None):
+def _viewpoints_from_poses(
+    frames, poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Any], image_paths: Mapping[str, str] | None = None
+):
     """Viewpoints of the posed frames (image paths relative to the scene folder when inside it)."""
     from tagmap.viewpoints import Viewpoint, ViewpointTable
 
@@ -455,7 +490,11 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
     if mode == "auto" and frames.has_poses and frames.has_intrinsics:
         message = f"poses given by the input ({frames.source_format}); SfM skipped"
         log(message)
-        poses, scale, scale_source = frames.poses(), 1.0, f"given poses ({frames.pose_convention or frames.source_format}), metric"
+        poses, scale, scale_source = (
+            frames.poses(),
+            1.0,
+            f"given poses ({frames.pose_convention or frames.source_format}), metric",
+        )
         model = frames.extra.get("colmap_model") if frames.source_format == "colmap" else None
         if model is not None:
             # a COLMAP model is metric only when the user says so (or gives the scale)
@@ -464,8 +503,10 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
             elif params.get("assume_metric"):
                 scale_source = "metric_declared (--assume-metric) for the input COLMAP model"
             else:
-                raise InputError(f"{model}: a COLMAP model has no metric scale; pass --scale (metres per model "
-                                 "unit) or --assume-metric if it is already in metres")
+                raise InputError(
+                    f"{model}: a COLMAP model has no metric scale; pass --scale (metres per model "
+                    "unit) or --assume-metric if it is already in metres"
+                )
             poses = {fid: similarity_pose(T, scale, np.eye(3), np.zeros(3)) for fid, T in poses.items()}
             from tagmap.sfm import sfm_result_from_model
 
@@ -473,8 +514,15 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
             _write_sfm_points(out_stage, points, np.eye(4))  # mesh (Poisson) and depth statistics need them
             record["sfm_points_from"] = str(model)
         vt = _viewpoints_from_poses(frames, poses, frames.intrinsics())
-        record.update(source="given", sfm_ran=False, message=message, scale=scale, scale_source=scale_source,
-                      n_registered=len(vt), n_frames=len(frames))
+        record.update(
+            source="given",
+            sfm_ran=False,
+            message=message,
+            scale=scale,
+            scale_source=scale_source,
+            n_registered=len(vt),
+            n_frames=len(frames),
+        )
     else:
         from dataclasses import replace
 
@@ -488,10 +536,18 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
         poses = dict(result.poses)
         summary = result.summary()
         summary.pop("model_dir", None)
-        record.update(source="sfm", sfm_ran=True, scale=float(result.scale), scale_source=result.scale_source,
-                      n_registered=len(poses), n_frames=len(frames), unregistered=list(result.unregistered),
-                      sfm=summary, message=f"SfM registered {len(poses)}/{len(frames)} frames "
-                                           f"(scale {result.scale:.4g}, {result.scale_source})")
+        record.update(
+            source="sfm",
+            sfm_ran=True,
+            scale=float(result.scale),
+            scale_source=result.scale_source,
+            n_registered=len(poses),
+            n_frames=len(frames),
+            unregistered=list(result.unregistered),
+            sfm=summary,
+            message=f"SfM registered {len(poses)}/{len(frames)} frames "
+            f"(scale {result.scale:.4g}, {result.scale_source})",
+        )
         log(record["message"])
         if not (frames.world_up and mode == "sfm-aligned"):
             record["world_up"] = None
@@ -499,7 +555,9 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
             given = frames.poses()
             common = [fid for fid in poses if fid in given]
             if len(common) < 3:
-                raise InputError(f"{frames.scene_dir}: --poses sfm-aligned needs given poses for at least 3 registered frames")
+                raise InputError(
+                    f"{frames.scene_dir}: --poses sfm-aligned needs given poses for at least 3 registered frames"
+                )
             src = np.stack([poses[f][:3, 3] for f in common])
             dst = np.stack([given[f][:3, 3] for f in common])
             s, R, t = similarity_align(src, dst)
@@ -507,18 +565,25 @@ def run_poses(frames, out_stage: Path, params: Mapping[str, Any], log: Callable[
             err = np.linalg.norm(np.stack([poses[f][:3, 3] for f in common]) - dst, axis=1)
             S = np.eye(4)
             S[:3, :3], S[:3, 3] = s * R, t
-            record.update(aligned_to_given=True, alignment_residual_scale=s,
-                          alignment_median_centre_error_m=float(np.median(err)),
-                          scale=float(result.scale) * s,
-                          scale_source=f"{result.scale_source}, then a similarity fit to the given poses "
-                                       f"(residual scale {s:.4f})",
-                          points_transform=S.reshape(16).tolist())
-            log(f"SfM aligned to the given poses: residual scale {s:.4f}, "
-                f"median camera-centre error {np.median(err) * 100:.1f} cm")
+            record.update(
+                aligned_to_given=True,
+                alignment_residual_scale=s,
+                alignment_median_centre_error_m=float(np.median(err)),
+                scale=float(result.scale) * s,
+                scale_source=f"{result.scale_source}, then a similarity fit to the given poses "
+                f"(residual scale {s:.4f})",
+                points_transform=S.reshape(16).tolist(),
+            )
+            log(
+                f"SfM aligned to the given poses: residual scale {s:.4f}, "
+                f"median camera-centre error {np.median(err) * 100:.1f} cm"
+            )
         final_dir = params.get("final_dir")
         image_paths = {fid: _moved(p, out_stage, final_dir) for fid, p in result.image_paths.items()}
         vt = _viewpoints_from_poses(frames, poses, dict(result.intrinsics), image_paths)
-        _write_sfm_points(out_stage, result, np.asarray(record.get("points_transform", np.eye(4).reshape(16))).reshape(4, 4))
+        _write_sfm_points(
+            out_stage, result, np.asarray(record.get("points_transform", np.eye(4).reshape(16))).reshape(4, 4)
+        )
     write_viewpoints(out_stage / POSES_FILE, vt)
     write_json(out_stage / POSES_RECORD, record)
     return record
@@ -563,8 +628,9 @@ def read_poses(poses_stage: Path):
 MESH_FILE = "mesh.ply"
 
 
-def run_mesh(frames, viewpoints, sfm_points: Mapping[str, np.ndarray] | None, out_stage: Path,
-             params: Mapping[str, Any]) -> dict:
+def run_mesh(
+    frames, viewpoints, sfm_points: Mapping[str, np.ndarray] | None, out_stage: Path, params: Mapping[str, Any]
+) -> dict:
     """Stage 3: the scene mesh (TSDF fusion of depth, else Poisson on SfM points); empty = error.
 
     ``sfm_points``: ``{"points": (N, 3), "viewers": (N, 3)}`` from the poses stage (Poisson only).
@@ -578,11 +644,20 @@ def run_mesh(frames, viewpoints, sfm_points: Mapping[str, np.ndarray] | None, ou
     points = viewers = None
     if sfm_points is not None and len(sfm_points.get("points", ())):
         points, viewers = sfm_points["points"], sfm_points["viewers"]
-    mesh = build_mesh(sub, poses, intr, points_xyz=points, viewer_centers=viewers,
-                      **{k: v for k, v in params.items() if v is not None})
+    mesh = build_mesh(
+        sub,
+        poses,
+        intr,
+        points_xyz=points,
+        viewer_centers=viewers,
+        **{k: v for k, v in params.items() if v is not None},
+    )
     write_mesh_atomic(mesh, out_stage / MESH_FILE)
-    return {"n_vertices": len(mesh.vertices), "n_triangles": len(mesh.triangles),
-            "method": "tsdf" if sub.has_depth else "poisson"}
+    return {
+        "n_vertices": len(mesh.vertices),
+        "n_triangles": len(mesh.triangles),
+        "method": "tsdf" if sub.has_depth else "poisson",
+    }
 
 
 def read_mesh(mesh_stage: Path):
@@ -602,8 +677,15 @@ def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, para
     poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
     intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
     sub = frames.with_frames([frames.by_id(vid) for vid in ids])
-    stats = viewpoint_depth_stats(sub, poses, intr, mesh=mesh, sfm_points=sfm_points,
-                                  far_cap_m=float(params.get("far_cap_m", 10.0)), progress=True)
+    stats = viewpoint_depth_stats(
+        sub,
+        poses,
+        intr,
+        mesh=mesh,
+        sfm_points=sfm_points,
+        far_cap_m=float(params.get("far_cap_m", 10.0)),
+        progress=True,
+    )
     mean = np.array([stats[v].mean for v in ids], dtype=np.float64)
     median = np.array([stats[v].median for v in ids], dtype=np.float64)
     p80 = np.array([stats[v].p80 for v in ids], dtype=np.float64)
@@ -621,8 +703,12 @@ def run_depth_filter(frames, viewpoints, mesh, sfm_points, out_stage: Path, para
     vt.filter_reason[:] = np.array(reasons, dtype=object)
     write_viewpoints(out_stage / DEPTH_VIEWPOINTS_FILE, vt)
     sources = {v: stats[v].source for v in ids}
-    record = {"n_viewpoints": len(ids), "n_kept": int(kept.sum()),
-              "sources": sorted(set(sources.values())), "source_by_viewpoint": sources}
+    record = {
+        "n_viewpoints": len(ids),
+        "n_kept": int(kept.sum()),
+        "sources": sorted(set(sources.values())),
+        "source_by_viewpoint": sources,
+    }
     write_json(out_stage / DEPTH_RECORD, record)
     return record
 
@@ -645,9 +731,14 @@ def tagger_options(name: str, frames, params: Mapping[str, Any]) -> dict:
         opts = {k: params.get(f"labels_{k}") for k in keys}
         opts["instances"] = frames.instances_path
     elif name in ("ram", "ram_plus"):
-        opts = {"model": params.get("model"), "checkpoint": params.get("checkpoint"), "model_config": params.get("config"),
-                "tag_list": params.get("tag_list"), "thresholds": params.get("thresholds"),
-                "batch_size": params.get("batch_size")}
+        opts = {
+            "model": params.get("model"),
+            "checkpoint": params.get("checkpoint"),
+            "model_config": params.get("config"),
+            "tag_list": params.get("tag_list"),
+            "thresholds": params.get("thresholds"),
+            "batch_size": params.get("batch_size"),
+        }
     elif name == "efficientnet-lite0":
         opts = {"batch_size": params.get("batch_size"), "num_threads": params.get("threads")}
     else:
@@ -657,8 +748,15 @@ def tagger_options(name: str, frames, params: Mapping[str, Any]) -> dict:
     return {k: v for k, v in opts.items() if v not in (None, "")}
 
 
-def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: Mapping[str, Any],
-                progress: Progress | None = None, stats: dict[str, int] | None = None) -> dict:
+def run_tagging(
+    frames,
+    viewpoints,
+    out_stage: Path,
+    partial_dir: Path,
+    params: Mapping[str, Any],
+    progress: Progress | None = None,
+    stats: dict[str, int] | None = None,
+) -> dict:
     """Stage 5: tag the kept viewpoints with the (crop-ensembled) tagger in fixed batches.
 
     Chunk files go to ``partial_dir`` (one per batch, atomic) so a killed run resumes there;
@@ -672,8 +770,10 @@ def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: 
     if name == "auto":
         name = default_tagger_name(frames)
     if name == "labels" and not frames.has_labels:
-        raise InputError(f"{frames.scene_dir}: --tagger labels needs labels/ images (a label-carrying scene folder); "
-                         "pass another --tagger")
+        raise InputError(
+            f"{frames.scene_dir}: --tagger labels needs labels/ images (a label-carrying scene folder); "
+            "pass another --tagger"
+        )
     options = tagger_options(name, frames, params)
     tagger = create_tagger(name, **options)
     engine = tagger
@@ -692,12 +792,20 @@ def run_tagging(frames, viewpoints, out_stage: Path, partial_dir: Path, params: 
         labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
-    rows = tag_in_chunks(items, engine.tag_batch, load, partial_dir, int(params.get("batch_size") or 8), progress,
-                         stats)
+    rows = tag_in_chunks(
+        items, engine.tag_batch, load, partial_dir, int(params.get("batch_size") or 8), progress, stats
+    )
     write_json(out_stage / TAGGING_FILE, {"rows": [list(r) for r in rows]})
-    record = {"tagger": tagger.describe(), "tagger_id": tagger.tagger_id, "tagger_name": name,
-              "options": options, "crop_ensemble": engine is not tagger, "crop_fractions": list(crops),
-              "n_tagged": len(items), "n_rows": len(rows)}
+    record = {
+        "tagger": tagger.describe(),
+        "tagger_id": tagger.tagger_id,
+        "tagger_name": name,
+        "options": options,
+        "crop_ensemble": engine is not tagger,
+        "crop_fractions": list(crops),
+        "n_tagged": len(items),
+        "n_rows": len(rows),
+    }
     write_json(out_stage / TAGGING_RECORD, record)
     return record
 
@@ -713,8 +821,12 @@ def run_export(viewpoints, rows: Sequence[TagRow], out_stage: Path) -> dict:
 
     tm = TagMap(viewpoints, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows])
     save_map(out_stage, tm)
-    return {"n_viewpoints": len(viewpoints), "n_kept": int(viewpoints.kept.sum()), "n_tags": len(tm),
-            "n_pairs": tm.n_pairs}
+    return {
+        "n_viewpoints": len(viewpoints),
+        "n_kept": int(viewpoints.kept.sum()),
+        "n_tags": len(tm),
+        "n_pairs": tm.n_pairs,
+    }
 
 
 def read_exported_map(export_stage: Path):
@@ -749,8 +861,11 @@ def run_proposals(tag_map, out_stage: Path, params: Mapping[str, Any]) -> dict:
     lp = localization_params(params)
     table = localize_all(tag_map, lp, progress=True)
     write_proposals(out_stage / PROPOSALS_FILE, table)
-    record = {"params": lp.to_dict(), "n_proposals": table.num_rows,
-              "n_tags_with_proposals": len(set(table.column("tag").to_pylist()))}
+    record = {
+        "params": lp.to_dict(),
+        "n_proposals": table.num_rows,
+        "n_tags_with_proposals": len(set(table.column("tag").to_pylist())),
+    }
     write_json(out_stage / PROPOSALS_RECORD, record)
     return record
 
@@ -776,24 +891,46 @@ def build_run_manifest(
     world_up = poses_record.get("world_up")
     conventions = dict(CONVENTIONS)
     conventions["world_up"] = (
-        {"vector": list(world_up), "source": "input (ground truth / gravity)"} if world_up
+        {"vector": list(world_up), "source": "input (ground truth / gravity)"}
+        if world_up
         else {"vector": None, "source": "SfM frame (up unknown)"}
     )
     dropped = [vars(d) for d in frames.dropped]
     return build_manifest(
-        scene={"scene_dir": str(Path(scene_dir).resolve()), "input_format": frames.source_format,
-               "fingerprint": fingerprint.get("sha256"), "n_frames": len(frames), "dropped_frames": dropped,
-               "frames": frames.metadata()},
+        scene={
+            "scene_dir": str(Path(scene_dir).resolve()),
+            "input_format": frames.source_format,
+            "fingerprint": fingerprint.get("sha256"),
+            "n_frames": len(frames),
+            "dropped_frames": dropped,
+            "frames": frames.metadata(),
+        },
         conventions=conventions,
-        tagger={**dict(tagging_record.get("tagger", {})), "id": tagging_record.get("tagger_id"),
-                "options": tagging_record.get("options"), "crop_ensemble": tagging_record.get("crop_ensemble"),
-                "crop_fractions": tagging_record.get("crop_fractions")},
+        tagger={
+            **dict(tagging_record.get("tagger", {})),
+            "id": tagging_record.get("tagger_id"),
+            "options": tagging_record.get("options"),
+            "crop_ensemble": tagging_record.get("crop_ensemble"),
+            "crop_fractions": tagging_record.get("crop_fractions"),
+        },
         parameters={stage: dict(p) for stage, p in stage_params.items()},
         stages={stage: {"hash": h, "dir": f"{STAGES_DIR}/{stage}-{h}"} for stage, h in stage_hashes.items()},
         inputs={"scene": dict(fingerprint)},
-        scale={k: poses_record.get(k) for k in ("source", "scale", "scale_source", "sfm_ran", "n_registered",
-                                                 "n_frames", "aligned_to_given", "alignment_residual_scale",
-                                                 "alignment_median_centre_error_m") if k in poses_record},
+        scale={
+            k: poses_record.get(k)
+            for k in (
+                "source",
+                "scale",
+                "scale_source",
+                "sfm_ran",
+                "n_registered",
+                "n_frames",
+                "aligned_to_given",
+                "alignment_residual_scale",
+                "alignment_median_centre_error_m",
+            )
+            if k in poses_record
+        },
         depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources")},
         pose_graph=dict(pose_graph_record),
         proposals={k: v for k, v in proposals_record.items() if k != "params"},
@@ -813,8 +950,9 @@ def replace_dir_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> None:
     replace_dir(tmp, dst)
 
 
-def publish(out_dir: str | os.PathLike, files: Mapping[str, Path], dirs: Mapping[str, Path | None],
-            manifest: Mapping[str, Any]) -> None:
+def publish(
+    out_dir: str | os.PathLike, files: Mapping[str, Path], dirs: Mapping[str, Path | None], manifest: Mapping[str, Any]
+) -> None:
     """Copy the final artifacts to their fixed names in OUT (each atomically), then the manifest.
 
     ``files``: final name -> stage file; ``dirs``: final folder name -> stage folder, or None to
@@ -836,10 +974,13 @@ def publish(out_dir: str | os.PathLike, files: Mapping[str, Path], dirs: Mapping
             shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
 
 
-def write_build_status(out_dir: str | os.PathLike, status: str, run_hash: str | None, message: str = "",
-                       scene_dir: str | None = None) -> None:
-    write_json(Path(out_dir) / BUILD_STATUS, {"status": status, "run_hash": run_hash, "message": message,
-                                              "scene_dir": scene_dir, "utc": _utc_now()})
+def write_build_status(
+    out_dir: str | os.PathLike, status: str, run_hash: str | None, message: str = "", scene_dir: str | None = None
+) -> None:
+    write_json(
+        Path(out_dir) / BUILD_STATUS,
+        {"status": status, "run_hash": run_hash, "message": message, "scene_dir": scene_dir, "utc": _utc_now()},
+    )
 
 
 def read_build_status(out_dir: str | os.PathLike) -> dict | None:

@@ -111,7 +111,9 @@ class MapEntry:
         if self.has_proposals_file:
             if self._proposals is None:
                 self._proposals = artifacts.read_proposals(self.map_dir / artifacts.PROPOSALS_FILE)
-            return self._proposals.filter(pc.is_in(self._proposals.column("tag"), value_set=pa.array(tags, pa.string())))
+            return self._proposals.filter(
+                pc.is_in(self._proposals.column("tag"), value_set=pa.array(tags, pa.string()))
+            )
         from tagmap.localize import localize_all
 
         todo = [t for t in tags if t not in self._localized]
@@ -149,8 +151,9 @@ class FindResult:
     skipped: list[tuple[str, str]]
 
 
-def find(root: str | os.PathLike, tag: str, near: str | None = None, within_m: float | None = None,
-         progress: bool = False) -> FindResult:
+def find(
+    root: str | os.PathLike, tag: str, near: str | None = None, within_m: float | None = None, progress: bool = False
+) -> FindResult:
     """Proposals of ``tag`` in every map below ``root``; with ``near``, each with its nearest
     proposal of ``near`` (``region_region_dist``), kept only within ``within_m`` metres when given."""
     if within_m is not None and near is None:
@@ -162,8 +165,9 @@ def find(root: str | os.PathLike, tag: str, near: str | None = None, within_m: f
     root = Path(root)
     dirs = list(iter_map_dirs(root))
     if not dirs:
-        raise InputError(f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet "
-                         "and tags.parquet)")
+        raise InputError(
+            f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet and tags.parquet)"
+        )
     iterator: Any = dirs
     if progress:
         from tqdm import tqdm
@@ -201,8 +205,16 @@ def _find_in_map(entry: MapEntry, tag: str, near: str | None, within_m: float | 
     base = {"scene": entry.scene, "map_dir": str(entry.map_dir.resolve())}
     if not near:
         for r in own:
-            out.append({**base, "tag": r["tag"], "proposal_id": r["proposal_id"], "box": _box(r),
-                        "votes": int(r["votes"]), "near": None})
+            out.append(
+                {
+                    **base,
+                    "tag": r["tag"],
+                    "proposal_id": r["proposal_id"],
+                    "box": _box(r),
+                    "votes": int(r["votes"]),
+                    "near": None,
+                }
+            )
         return out
     others = [r for r in rows if r["tag"] in near_tags and r["proposal_id"] not in {o["proposal_id"] for o in own}]
     if not own or not others:
@@ -218,8 +230,16 @@ def _find_in_map(entry: MapEntry, tag: str, near: str | None, within_m: float | 
                 best = {"proposal_id": o["proposal_id"], "distance_m": float(d["distance_m"]), "method": d["method"]}
         if best is None or (within_m is not None and best["distance_m"] > within_m):
             continue
-        out.append({**base, "tag": r["tag"], "proposal_id": r["proposal_id"], "box": _box(r), "votes": int(r["votes"]),
-                    "near": best})
+        out.append(
+            {
+                **base,
+                "tag": r["tag"],
+                "proposal_id": r["proposal_id"],
+                "box": _box(r),
+                "votes": int(r["votes"]),
+                "near": best,
+            }
+        )
     return out
 
 
@@ -228,8 +248,9 @@ def _tools_for(entry: MapEntry, proposals: pa.Table):
     from tagmap.posegraph import PoseGraph
     from tagmap.tools import TagMapTools
 
-    return TagMapTools(entry.tag_map(), proposals, PoseGraph.load(entry.map_dir),
-                       map_localization_params(entry.manifest()))
+    return TagMapTools(
+        entry.tag_map(), proposals, PoseGraph.load(entry.map_dir), map_localization_params(entry.manifest())
+    )
 
 
 # --- catalog -------------------------------------------------------------------------------------------------
@@ -246,7 +267,8 @@ def _manifest_fields(m: dict | None) -> dict:
     tagger = sub("tagger")
     scale = sub("scale")
     return {
-        "tagmap_version": m.get("tagmap_version"), "created_utc": m.get("created_utc"),
+        "tagmap_version": m.get("tagmap_version"),
+        "created_utc": m.get("created_utc"),
         "run_hash": m.get("run_hash") if isinstance(m.get("run_hash"), str) else None,
         "tagger": tagger.get("id") or tagger.get("name"),
         "input_format": sub("scene").get("input_format"),
@@ -276,15 +298,27 @@ def catalog_rows(entry: MapEntry, localize: bool = True) -> list[dict]:
         plist = sorted(props.get(tag, []), key=lambda r: _rank(r["proposal_id"]))
         best = plist[0] if plist else None
         row = {
-            "scene": entry.scene, "map_dir": str(entry.map_dir.resolve()), "tag": tag, "tag_normalised": normalise_tag(tag),
-            "n_viewpoints": int(counts_kept.get(tag, 0)), "n_viewpoints_all": int(counts_all[tag]),
+            "scene": entry.scene,
+            "map_dir": str(entry.map_dir.resolve()),
+            "tag": tag,
+            "tag_normalised": normalise_tag(tag),
+            "n_viewpoints": int(counts_kept.get(tag, 0)),
+            "n_viewpoints_all": int(counts_all[tag]),
             "mean_confidence": float(conf.mean()) if len(conf) else None,
             "n_proposals": len(plist) if source != "none" else None,
             "best_proposal_id": best["proposal_id"] if best else None,
             "best_votes": int(best["votes"]) if best else None,
-            **{f"best_{c}": (float(best[c]) if best else None) for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")},
-            "map_n_viewpoints": int(len(vt)), "map_n_kept": int(vt.kept.sum()), "map_n_tags": int(len(tm)),
-            "proposals_source": source, "has_pose_graph": graph, "has_mesh": mesh, **mf,
+            **{
+                f"best_{c}": (float(best[c]) if best else None)
+                for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
+            },
+            "map_n_viewpoints": int(len(vt)),
+            "map_n_kept": int(vt.kept.sum()),
+            "map_n_tags": int(len(tm)),
+            "proposals_source": source,
+            "has_pose_graph": graph,
+            "has_mesh": mesh,
+            **mf,
         }
         rows.append(row)
     return rows
@@ -295,8 +329,9 @@ def catalog(root: str | os.PathLike, localize: bool = True, progress: bool = Fal
     root = Path(root)
     dirs = list(iter_map_dirs(root))
     if not dirs:
-        raise InputError(f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet "
-                         "and tags.parquet)")
+        raise InputError(
+            f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet and tags.parquet)"
+        )
     iterator: Any = dirs
     if progress:
         from tqdm import tqdm

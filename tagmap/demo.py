@@ -62,13 +62,18 @@ def build_map(scene_dir: Path, map_dir: Path, workers: int = 1) -> None:
 
     import pipeline
 
-    task = pipeline.BuildTagMap(scene_dir=str(scene_dir), out_dir=str(map_dir), poses="sfm-aligned",
-                                tagger="labels", tagger_threads=1)
+    task = pipeline.BuildTagMap(
+        scene_dir=str(scene_dir), out_dir=str(map_dir), poses="sfm-aligned", tagger="labels", tagger_threads=1
+    )
     t0 = time.perf_counter()
     result = luigi.build([task], local_scheduler=True, detailed_summary=True, workers=workers, log_level="WARNING")
-    if result.status not in (luigi.execution_summary.LuigiStatusCode.SUCCESS,
-                             luigi.execution_summary.LuigiStatusCode.SUCCESS_WITH_RETRY):
-        status = json.loads((map_dir / "build-status.json").read_text()) if (map_dir / "build-status.json").exists() else {}
+    if result.status not in (
+        luigi.execution_summary.LuigiStatusCode.SUCCESS,
+        luigi.execution_summary.LuigiStatusCode.SUCCESS_WITH_RETRY,
+    ):
+        status = (
+            json.loads((map_dir / "build-status.json").read_text()) if (map_dir / "build-status.json").exists() else {}
+        )
         raise SystemExit(f"demo: BuildTagMap failed: {status.get('message') or result.summary_text}")
     print(f"map: {map_dir} in {time.perf_counter() - t0:.0f} s")
 
@@ -92,8 +97,9 @@ def pick_tags(tools, instances: list[dict], n: int = 2) -> list[str]:
     return [t for t, _, _ in picked]
 
 
-def draw(map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: list[dict], rooms: list[dict],
-         png: Path) -> Path:
+def draw(
+    map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: list[dict], rooms: list[dict], png: Path
+) -> Path:
     """Top-down picture (``tagmap.viz.plotting``, as ``tagmap topdown`` draws it): mesh sliced by
     height, rooms, camera path, the best proposal of each tag and its ground-truth boxes (dashed)."""
     from tagmap.viz.plotting import TAG_COLOURS, Outline, TopdownOptions, save, topdown_figure
@@ -107,8 +113,13 @@ def draw(map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: 
         top = localized[tag]["proposals"][0]
         legend[tag] = f"{tag}: proposal {top['id']} (votes {top['votes']}); dashed = ground truth"
     vps = scene.viewpoints
-    options = TopdownOptions(tags=list(localized), max_proposals=1, outlines=outlines, tag_legend=legend,
-                             title=f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)")
+    options = TopdownOptions(
+        tags=list(localized),
+        max_proposals=1,
+        outlines=outlines,
+        tag_legend=legend,
+        title=f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)",
+    )
     fig, _ = topdown_figure(scene, options)
     return save(fig, png)
 
@@ -124,8 +135,10 @@ def write_views(map_dir: Path, out: Path, tag: str | None = None, ask_json: Path
     info = write_view(scene, out / "view.html", tag=tag, ask=ask)
     tags = [tag] if tag else []
     write_topdown(scene, out / "topdown.png", TopdownOptions(tags=tags, ask=ask))
-    print(f"viewer: {out / 'view.html'} ({info['bytes'] / 1e6:.1f} MB, mesh {info['n_triangles']:,} of "
-          f"{info['n_triangles_original']:,} triangles; open it in a browser, offline)")
+    print(
+        f"viewer: {out / 'view.html'} ({info['bytes'] / 1e6:.1f} MB, mesh {info['n_triangles']:,} of "
+        f"{info['n_triangles_original']:,} triangles; open it in a browser, offline)"
+    )
     print(f"top-down: {out / 'topdown.png'}")
     return out / "view.html", out / "topdown.png"
 
@@ -160,9 +173,11 @@ def main(argv: list[str] | None = None) -> int:
 
     manifest = read_manifest(map_dir / "manifest.json") or {}
     scale = manifest.get("scale", {})
-    print(f"poses: {scale.get('n_registered')}/{scale.get('n_frames')} frames registered by SfM; "
-          f"scale {scale.get('scale_source')}; median camera-centre error vs the rendered poses "
-          f"{100 * (scale.get('alignment_median_centre_error_m') or float('nan')):.1f} cm")
+    print(
+        f"poses: {scale.get('n_registered')}/{scale.get('n_frames')} frames registered by SfM; "
+        f"scale {scale.get('scale_source')}; median camera-centre error vs the rendered poses "
+        f"{100 * (scale.get('alignment_median_centre_error_m') or float('nan')):.1f} cm"
+    )
     doc = json.loads((scene / "instances.json").read_text())
     instances, rooms = doc["instances"], doc.get("rooms", [])
     tools = TagMapTools.open(map_dir)
@@ -175,9 +190,11 @@ def main(argv: list[str] | None = None) -> int:
         localized[tag] = result
         top = result["proposals"][0]
         err = box_centre_error(top, instances, tag)
-        print(f"\nlocalize_tag({tag!r}): {len(result['proposals'])} proposals; best {top['id']} votes {top['votes']} "
-              f"centre {np.round(top['center'], 2).tolist()} size {np.round(top['size'], 2).tolist()} m; "
-              f"{err:.2f} m from the nearest ground-truth {tag}")
+        print(
+            f"\nlocalize_tag({tag!r}): {len(result['proposals'])} proposals; best {top['id']} votes {top['votes']} "
+            f"centre {np.round(top['center'], 2).tolist()} size {np.round(top['size'], 2).tolist()} m; "
+            f"{err:.2f} m from the nearest ground-truth {tag}"
+        )
     if len(localized) == 2:
         a, b = (r["proposals"][0]["id"] for r in localized.values())
         d = tools.region_region_dist(a, b)

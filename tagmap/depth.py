@@ -171,8 +171,16 @@ def viewpoint_depth_stats(
     frame_list = list(frames)
     scale = depth_scale if depth_scale is not None else getattr(frames, "depth_scale", None)
     cap = depth_max_m if depth_max_m is not None else getattr(frames, "depth_max_m", None)
-    poses = dict(poses) if poses is not None else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
-    intrinsics = dict(intrinsics) if intrinsics is not None else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
+    poses = (
+        dict(poses)
+        if poses is not None
+        else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
+    )
+    intrinsics = (
+        dict(intrinsics)
+        if intrinsics is not None
+        else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
+    )
     scene = make_raycasting_scene(mesh) if mesh is not None else None
     out: dict[str, ViewDepthStats] = {}
     for f in tqdm(frame_list, desc="depth statistics", unit="view", disable=not progress, leave=False):
@@ -188,5 +196,7 @@ def viewpoint_depth_stats(
         if depth_values is not None and stats["valid_fraction"] == 0.0 and source != "sensor":
             source = "none"
         far = min(stats["p80"], far_cap_m) if np.isfinite(stats["p80"]) else float("nan")
-        out[fid] = ViewDepthStats(fid, stats["mean"], stats["median"], stats["p80"], stats["valid_fraction"], source, far)
+        out[fid] = ViewDepthStats(
+            fid, stats["mean"], stats["median"], stats["p80"], stats["valid_fraction"], source, far
+        )
     return out

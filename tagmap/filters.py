@@ -38,7 +38,9 @@ def crop_input(item: TaggerInput, fraction: float) -> TaggerInput:
     labels = None
     if item.labels is not None:
         if item.labels.shape[:2] != (h, w):
-            raise InputError(f"{item.path or '<image>'}: label image {item.labels.shape[:2]} and image {(h, w)} differ in size")
+            raise InputError(
+                f"{item.path or '<image>'}: label image {item.labels.shape[:2]} and image {(h, w)} differ in size"
+            )
         labels = item.labels[top:bottom, left:right]
     return TaggerInput(image=item.image[top:bottom, left:right], labels=labels, path=item.path)
 
@@ -91,7 +93,9 @@ class CropEnsemble(Tagger):
 
     def describe(self) -> dict:
         d = self.tagger.describe()
-        d.update(id=self.tagger_id, crop_ensemble={"crop_fractions": list(self.crop_fractions), "rule": "full AND all crops"})
+        d.update(
+            id=self.tagger_id, crop_ensemble={"crop_fractions": list(self.crop_fractions), "rule": "full AND all crops"}
+        )
         return d
 
     def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
@@ -128,7 +132,9 @@ def depth_filter(mean_m: float, median_m: float, min_depth_m: float = DEFAULT_MI
     return "; ".join(reasons) or None
 
 
-def depth_filter_arrays(mean_m: np.ndarray, median_m: np.ndarray, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> tuple[np.ndarray, list[str | None]]:
+def depth_filter_arrays(
+    mean_m: np.ndarray, median_m: np.ndarray, min_depth_m: float = DEFAULT_MIN_DEPTH_M
+) -> tuple[np.ndarray, list[str | None]]:
     """Vectorised :func:`depth_filter` over frames: ``(keep bool (N,), reasons)``.
 
     ``reasons[i]`` is None for a kept frame and the same string :func:`depth_filter` gives

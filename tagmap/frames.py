@@ -75,16 +75,28 @@ class Frame:
             depth_path=d.get("depth_path"),
             labels_path=d.get("labels_path"),
             T_world_cam=None if pose is None else np.asarray(pose, dtype=np.float64).reshape(4, 4),
-            intrinsics=None if intr is None else Intrinsics(
-                float(intr["fx"]), float(intr["fy"]), float(intr["cx"]), float(intr["cy"]),
-                int(intr["width"]), int(intr["height"]),
+            intrinsics=None
+            if intr is None
+            else Intrinsics(
+                float(intr["fx"]),
+                float(intr["fy"]),
+                float(intr["cx"]),
+                float(intr["cy"]),
+                int(intr["width"]),
+                int(intr["height"]),
             ),
         )
 
 
 def _intrinsics_to_dict(k: Intrinsics) -> dict[str, Any]:
-    return {"fx": float(k.fx), "fy": float(k.fy), "cx": float(k.cx), "cy": float(k.cy),
-            "width": int(k.width), "height": int(k.height)}
+    return {
+        "fx": float(k.fx),
+        "fy": float(k.fy),
+        "cx": float(k.cx),
+        "cy": float(k.cy),
+        "width": int(k.width),
+        "height": int(k.height),
+    }
 
 
 @dataclass
@@ -205,9 +217,13 @@ class FrameTable(Sequence[Frame]):
         except json.JSONDecodeError as e:
             raise InputError(f"{path}: not a valid frame table JSON ({e}); re-run the ingest stage") from None
         if doc.get("format") != FRAME_TABLE_FORMAT:
-            raise InputError(f"{path}: not a tagmap frame table (format {doc.get('format')!r}); re-run the ingest stage")
+            raise InputError(
+                f"{path}: not a tagmap frame table (format {doc.get('format')!r}); re-run the ingest stage"
+            )
         if int(doc.get("version", 0)) > FRAME_TABLE_VERSION:
-            raise InputError(f"{path}: frame table version {doc['version']} is newer than this tagmap reads; upgrade tagmap")
+            raise InputError(
+                f"{path}: frame table version {doc['version']} is newer than this tagmap reads; upgrade tagmap"
+            )
         return cls(
             frames=[Frame.from_dict(f) for f in doc["frames"]],
             dropped=[DroppedFrame(**d) for d in doc.get("dropped", [])],
@@ -217,8 +233,14 @@ class FrameTable(Sequence[Frame]):
 
 
 _META_FIELDS = (
-    "source_format", "depth_scale", "depth_max_m", "pose_convention", "world_up",
-    "instances_path", "mesh_path", "scene_dir",
+    "source_format",
+    "depth_scale",
+    "depth_max_m",
+    "pose_convention",
+    "world_up",
+    "instances_path",
+    "mesh_path",
+    "scene_dir",
 )
 
 

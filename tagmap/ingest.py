@@ -69,6 +69,7 @@ def _image_loader() -> Callable[[str], np.ndarray]:
 
         return lambda p: np.asarray(load_rgb(p))
     except ImportError:
+
         def load(path: str) -> np.ndarray:
             with Image.open(path) as im:
                 im.load()  # decodes everything: a truncated file fails here, not later
@@ -86,7 +87,9 @@ def _check_image(frame: Frame, load_rgb: Callable[[str], np.ndarray]) -> tuple[i
     except InputError as e:
         raise _BadFrame(path, str(e)) from None
     except Exception as e:
-        raise _BadFrame(path, f"{path}: unreadable or truncated image ({type(e).__name__}: {e}); replace or remove the file") from None
+        raise _BadFrame(
+            path, f"{path}: unreadable or truncated image ({type(e).__name__}: {e}); replace or remove the file"
+        ) from None
     h, w = rgb.shape[:2]
     return w, h
 
@@ -101,8 +104,11 @@ def _check_frame(frame: Frame, table: FrameTable, load_rgb: Callable[[str], np.n
     intr = frame.intrinsics
     if intr is not None and (intr.width, intr.height) != (w, h):
         if not _same_aspect(w, h, intr.width, intr.height):
-            raise _BadFrame(frame.image_path, f"{frame.image_path}: image is {w}x{h} but its intrinsics are for "
-                            f"{intr.width}x{intr.height} (other aspect ratio); fix the intrinsics or the image")
+            raise _BadFrame(
+                frame.image_path,
+                f"{frame.image_path}: image is {w}x{h} but its intrinsics are for "
+                f"{intr.width}x{intr.height} (other aspect ratio); fix the intrinsics or the image",
+            )
         intr = intr.scaled(w, h)
     if frame.depth_path is not None:
         dpath = frame.depth_path
@@ -114,10 +120,15 @@ def _check_frame(frame: Frame, table: FrameTable, load_rgb: Callable[[str], np.n
             raise _BadFrame(dpath, str(e)) from None
         dh, dw = depth.shape
         if not _same_aspect(w, h, dw, dh):
-            raise _BadFrame(dpath, f"{dpath}: depth is {dw}x{dh} but the image is {w}x{h} (other aspect ratio); "
-                            "register the depth to the colour image")
+            raise _BadFrame(
+                dpath,
+                f"{dpath}: depth is {dw}x{dh} but the image is {w}x{h} (other aspect ratio); "
+                "register the depth to the colour image",
+            )
         if not np.any(depth > 0):
-            raise _BadFrame(dpath, f"{dpath}: depth image is all zeros (no valid depth); replace it or use --skip-bad-frames")
+            raise _BadFrame(
+                dpath, f"{dpath}: depth image is all zeros (no valid depth); replace it or use --skip-bad-frames"
+            )
     if frame.labels_path is not None:
         lpath = frame.labels_path
         try:
@@ -125,9 +136,14 @@ def _check_frame(frame: Frame, table: FrameTable, load_rgb: Callable[[str], np.n
                 im.load()
                 lsize = im.size
         except Exception as e:
-            raise _BadFrame(lpath, f"{lpath}: unreadable labels image ({type(e).__name__}); rewrite it as a 16-bit PNG") from None
+            raise _BadFrame(
+                lpath, f"{lpath}: unreadable labels image ({type(e).__name__}); rewrite it as a 16-bit PNG"
+            ) from None
         if lsize != (w, h):
-            raise _BadFrame(lpath, f"{lpath}: labels are {lsize[0]}x{lsize[1]} but the image is {w}x{h}; render labels at the image size")
+            raise _BadFrame(
+                lpath,
+                f"{lpath}: labels are {lsize[0]}x{lsize[1]} but the image is {w}x{h}; render labels at the image size",
+            )
     if intr is not frame.intrinsics:
         frame = Frame(frame.frame_id, frame.image_path, frame.depth_path, frame.labels_path, frame.T_world_cam, intr)
     return frame
@@ -265,7 +281,9 @@ def ingest_scene(
         frames = [Frame(f.frame_id, f.image_path, f.depth_path, f.labels_path, None, f.intrinsics) for f in frames]
         table.extra["poses_ignored"] = True
     if not frames:
-        raise InputError(f"{scene}: no frames to ingest ({input_format}); check the folder contents, --stride and --max-frames")
+        raise InputError(
+            f"{scene}: no frames to ingest ({input_format}); check the folder contents, --stride and --max-frames"
+        )
 
     load_rgb = _image_loader()
     kept: list[Frame] = []
@@ -276,7 +294,9 @@ def ingest_scene(
                 reason = check_rigid(frame.T_world_cam, tol=RIGID_TOLERANCE)
                 if reason is not None:
                     where = _pose_file_of(table, frame)
-                    raise _BadFrame(where, f"{where}: {reason} (frame {frame.frame_id}); fix the pose or use --skip-bad-frames")
+                    raise _BadFrame(
+                        where, f"{where}: {reason} (frame {frame.frame_id}); fix the pose or use --skip-bad-frames"
+                    )
                 frame.T_world_cam = orthonormalize_pose(frame.T_world_cam)
             kept.append(_check_frame(frame, table, load_rgb))
         except _BadFrame as bad:
@@ -289,10 +309,15 @@ def ingest_scene(
     if any(with_pose) and not all(with_pose):
         missing = kept[with_pose.index(False)]
         if not skip_bad_frames:
-            raise InputError(f"{_pose_file_of(table, missing)}: no pose for frame {missing.frame_id} while other frames have one; "
-                             "add the pose or use --skip-bad-frames")
-        dropped.extend(DroppedFrame(f.frame_id, _pose_file_of(table, f), "no pose while other frames have one")
-                       for f in kept if f.T_world_cam is None)
+            raise InputError(
+                f"{_pose_file_of(table, missing)}: no pose for frame {missing.frame_id} while other frames have one; "
+                "add the pose or use --skip-bad-frames"
+            )
+        dropped.extend(
+            DroppedFrame(f.frame_id, _pose_file_of(table, f), "no pose while other frames have one")
+            for f in kept
+            if f.T_world_cam is None
+        )
         kept = [f for f in kept if f.T_world_cam is not None]
     table.frames = kept
     table.dropped = dropped

@@ -108,8 +108,13 @@ class LocalizationParams:
         """From ``to_dict`` output or a manifest's stage parameters (unknown keys and None values
         other than ``top_k`` are ignored, so defaults apply)."""
         known = {f for f in cls.__dataclass_fields__}
-        return cls(**{k: (tuple(v) if k == "levels" else v) for k, v in d.items()
-                      if k in known and (v is not None or k == "top_k")})
+        return cls(
+            **{
+                k: (tuple(v) if k == "levels" else v)
+                for k, v in d.items()
+                if k in known and (v is not None or k == "top_k")
+            }
+        )
 
 
 # --- voxel keys ------------------------------------------------------------------------------------
@@ -153,8 +158,16 @@ def frustum_voxel_estimate(fx, fy, width, height, near, far, voxel_size_m) -> np
 
 
 def frustum_voxel_ijk(
-    T_world_cam: np.ndarray, fx: float, fy: float, cx: float, cy: float, width: int, height: int,
-    near: float, far: float, voxel_size_m: float,
+    T_world_cam: np.ndarray,
+    fx: float,
+    fy: float,
+    cx: float,
+    cy: float,
+    width: int,
+    height: int,
+    near: float,
+    far: float,
+    voxel_size_m: float,
 ) -> np.ndarray:
     """(n, 3) indices of the global-grid voxels whose centres lie in one frustum, sorted (i, j, k).
 
@@ -184,7 +197,7 @@ def frustum_voxel_ijk(
     slab = max(1, _CHUNK_CELLS // max(1, nj * nk))
     parts = []
     for a in range(0, len(ci), slab):
-        ii = ci[a:a + slab]
+        ii = ci[a : a + slab]
         cam = [
             Rt[r, 0] * ii[:, None, None] + Rt[r, 1] * cj[None, :, None] + Rt[r, 2] * ck[None, None, :] + offset[r]
             for r in range(3)
@@ -224,8 +237,13 @@ class FrustumVoxels:
         near, far = effective_planes(viewpoints, params)
         s = params.voxel_size_m
         need = frustum_voxel_estimate(
-            viewpoints.fx[rows], viewpoints.fy[rows], viewpoints.width[rows], viewpoints.height[rows],
-            near[rows], far[rows], s,
+            viewpoints.fx[rows],
+            viewpoints.fy[rows],
+            viewpoints.width[rows],
+            viewpoints.height[rows],
+            near[rows],
+            far[rows],
+            s,
         )
         too_big = np.flatnonzero(need > params.max_frustum_voxels)
         if len(too_big):
@@ -244,8 +262,16 @@ class FrustumVoxels:
             iterator = tqdm(rows, desc="frustum voxels", unit="view", file=sys.stderr)
         for r in iterator:
             ijk = frustum_voxel_ijk(
-                viewpoints.T_world_cam[r], viewpoints.fx[r], viewpoints.fy[r], viewpoints.cx[r], viewpoints.cy[r],
-                int(viewpoints.width[r]), int(viewpoints.height[r]), near[r], far[r], s,
+                viewpoints.T_world_cam[r],
+                viewpoints.fx[r],
+                viewpoints.fy[r],
+                viewpoints.cx[r],
+                viewpoints.cy[r],
+                int(viewpoints.width[r]),
+                int(viewpoints.height[r]),
+                near[r],
+                far[r],
+                s,
             )
             keys_per_row.append(pack_keys(ijk))
         lengths = np.array([len(k) for k in keys_per_row], dtype=np.int64)
@@ -253,7 +279,7 @@ class FrustumVoxels:
         voxel_keys, inverse = np.unique(all_keys, return_inverse=True)
         inverse = inverse.astype(np.int32 if len(voxel_keys) < 2**31 else np.int64)
         bounds = np.concatenate([[0], np.cumsum(lengths)])
-        ids_of = {int(r): inverse[bounds[i]:bounds[i + 1]] for i, r in enumerate(rows)}
+        ids_of = {int(r): inverse[bounds[i] : bounds[i + 1]] for i, r in enumerate(rows)}
         return cls(s, voxel_keys, unpack_keys(voxel_keys), ids_of)
 
     def nbytes(self) -> int:
@@ -293,9 +319,7 @@ def _neighbour_table(ijk: np.ndarray, offsets: np.ndarray, dense_limit: int) -> 
     return np.where(sorted_keys[pos] == q, order[pos], -1)
 
 
-def grid_dbscan(
-    ijk: np.ndarray, eps_cells: float, min_samples: int, dense_limit: int = _DENSE_CELLS
-) -> np.ndarray:
+def grid_dbscan(ijk: np.ndarray, eps_cells: float, min_samples: int, dense_limit: int = _DENSE_CELLS) -> np.ndarray:
     """DBSCAN of points on an integer grid; the same labels as scikit-learn's DBSCAN.
 
     ``ijk`` are (n, 3) integer cells (unique); neighbours are cells within ``eps_cells`` (distance
@@ -334,10 +358,15 @@ def _number_clusters(labels_of_core: np.ndarray, core_idx: np.ndarray, n: int) -
 
 def _forward(offsets: np.ndarray) -> np.ndarray:
     """The offsets that are lexicographically positive (one of each +-d pair)."""
-    return offsets[(offsets[:, 0] > 0) | ((offsets[:, 0] == 0) & ((offsets[:, 1] > 0) | ((offsets[:, 1] == 0) & (offsets[:, 2] > 0))))]
+    return offsets[
+        (offsets[:, 0] > 0)
+        | ((offsets[:, 0] == 0) & ((offsets[:, 1] > 0) | ((offsets[:, 1] == 0) & (offsets[:, 2] > 0))))
+    ]
 
 
-def _dbscan_dense(local: np.ndarray, shape: tuple[int, int, int], offsets: np.ndarray, r: int, min_samples: int) -> np.ndarray:
+def _dbscan_dense(
+    local: np.ndarray, shape: tuple[int, int, int], offsets: np.ndarray, r: int, min_samples: int
+) -> np.ndarray:
     """grid_dbscan on a dense grid; ``local`` are cells at least ``r`` from the grid's faces."""
     return _dbscan_dense_layers(local, np.ones((1, len(local)), dtype=bool), shape, offsets, r, min_samples)[0]
 
@@ -357,14 +386,14 @@ def _ball_counts(occ: np.ndarray, offsets: np.ndarray, strides: np.ndarray, m: i
     runs: dict[int, np.ndarray] = {0: occ.astype(dtype)}
     for h in range(1, max(columns.values()) + 1):
         w = runs[h - 1].copy()
-        w[h:total - h] += occ[2 * h:]  # + cell at +h
-        w[h:total - h] += occ[:total - 2 * h]  # + cell at -h
+        w[h : total - h] += occ[2 * h :]  # + cell at +h
+        w[h : total - h] += occ[: total - 2 * h]  # + cell at -h
         runs[h] = w
     count = np.zeros(total, dtype=dtype)
-    target = count[m:total - m]
+    target = count[m : total - m]
     for (di, dj), h in columns.items():
         o = int(di * strides[0] + dj * strides[1])
-        target += runs[h][m + o:total - m + o]
+        target += runs[h][m + o : total - m + o]
     return count
 
 
@@ -496,7 +525,10 @@ def _dbscan_gather(ijk: np.ndarray, eps_cells: float, min_samples: int, dense_li
     if len(core_idx) == 0:
         return labels
     # core-core edges; half the offsets suffice for an undirected graph
-    forward = np.flatnonzero((offsets[:, 0] > 0) | ((offsets[:, 0] == 0) & ((offsets[:, 1] > 0) | ((offsets[:, 1] == 0) & (offsets[:, 2] > 0)))))
+    forward = np.flatnonzero(
+        (offsets[:, 0] > 0)
+        | ((offsets[:, 0] == 0) & ((offsets[:, 1] > 0) | ((offsets[:, 1] == 0) & (offsets[:, 2] > 0))))
+    )
     core_rank = np.cumsum(core) - 1
     nf = nbr[core_idx][:, forward]
     valid = nf >= 0
@@ -576,9 +608,9 @@ def _tag_proposals(
     found: dict[str, list] = {k: [] for k in ("level", "votes", "bmin", "bmax", "n_voxels", "score")}
     thresholds = [_level_threshold(level, max_votes) for level in params.levels]
     if params.weight_by_confidence:
-        member = np.stack([
-            (w >= level * w_max * (1 - 1e-9)) & (w > 0) if level > 0 else (counts >= 1) for level in params.levels
-        ])
+        member = np.stack(
+            [(w >= level * w_max * (1 - 1e-9)) & (w > 0) if level > 0 else (counts >= 1) for level in params.levels]
+        )
         layer_of_level = np.arange(len(params.levels))
     else:
         # levels with the same vote threshold (few viewpoints) select the same voxels: cluster once
@@ -637,7 +669,10 @@ def _tag_proposals(
     sort_keys.append(-votes)
     rank = np.lexsort(tuple(sort_keys))
     out = {
-        "level": level[rank], "votes": votes[rank], "bmin": bmin[rank], "bmax": bmax[rank],
+        "level": level[rank],
+        "votes": votes[rank],
+        "bmin": bmin[rank],
+        "bmax": bmax[rank],
         "n_voxels": n_voxels[rank],
     }
     if score is not None:
@@ -666,8 +701,12 @@ def _to_table(results: Sequence[tuple[str, dict]], weighted: bool) -> pa.Table:
         "proposal_id": pa.array(pids, pa.string()),
         "votes": pa.array(cat("votes", np.int32)),
         "level": pa.array(cat("level", np.float32)),
-        "xmin": pa.array(bmin[:, 0]), "ymin": pa.array(bmin[:, 1]), "zmin": pa.array(bmin[:, 2]),
-        "xmax": pa.array(bmax[:, 0]), "ymax": pa.array(bmax[:, 1]), "zmax": pa.array(bmax[:, 2]),
+        "xmin": pa.array(bmin[:, 0]),
+        "ymin": pa.array(bmin[:, 1]),
+        "zmin": pa.array(bmin[:, 2]),
+        "xmax": pa.array(bmax[:, 0]),
+        "ymax": pa.array(bmax[:, 1]),
+        "zmax": pa.array(bmax[:, 2]),
         "n_voxels": pa.array(cat("n_voxels", np.int32)),
     }
     if weighted:
@@ -681,8 +720,11 @@ def empty_proposals(weighted: bool = False) -> pa.Table:
 
 # --- public API -------------------------------------------------------------------------------------------
 def localize_all(
-    tm: TagMap, params: LocalizationParams = LocalizationParams(), progress: bool = False,
-    tags: Iterable[str] | None = None, frustum_voxels: FrustumVoxels | None = None,
+    tm: TagMap,
+    params: LocalizationParams = LocalizationParams(),
+    progress: bool = False,
+    tags: Iterable[str] | None = None,
+    frustum_voxels: FrustumVoxels | None = None,
 ) -> pa.Table:
     """Proposals of every tag of the map (or of ``tags``), rows sorted by tag then rank k.
 

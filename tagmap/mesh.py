@@ -63,8 +63,15 @@ def tsdf_mesh(
         names.append("color")
         channels.append([3])
     dtypes = [o3c.float32] * len(names)
-    vbg = o3d.t.geometry.VoxelBlockGrid(names, dtypes, channels, voxel_size=float(voxel_size_m),
-                                        block_resolution=int(block_resolution), block_count=int(block_count), device=device)
+    vbg = o3d.t.geometry.VoxelBlockGrid(
+        names,
+        dtypes,
+        channels,
+        voxel_size=float(voxel_size_m),
+        block_resolution=int(block_resolution),
+        block_count=int(block_count),
+        device=device,
+    )
     used = [f for f in frames if f.depth_path is not None and f.frame_id in poses and f.frame_id in intrinsics]
     if not used:
         raise TagmapError("TSDF fusion needs frames with depth images and poses; none has both")
@@ -78,7 +85,9 @@ def tsdf_mesh(
         if not np.any(depth_np > 0):
             continue  # nothing within the cap: open3d would abort ("no block is touched")
         depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_np)))
-        coords = vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
+        coords = vbg.compute_unique_block_coordinates(
+            depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier
+        )
         n_fused += 1
         if with_color:
             with Image.open(f.image_path) as im:
@@ -163,8 +172,16 @@ def build_mesh(
     if method not in METHODS:
         raise InputError(f"mesh method {method!r} is unknown; use one of {', '.join(METHODS)}")
     frame_list = list(frames)
-    poses = dict(poses) if poses is not None else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
-    intrinsics = dict(intrinsics) if intrinsics is not None else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
+    poses = (
+        dict(poses)
+        if poses is not None
+        else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
+    )
+    intrinsics = (
+        dict(intrinsics)
+        if intrinsics is not None
+        else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
+    )
     if sfm is not None:
         poses = {**sfm.poses, **poses} if poses else dict(sfm.poses)
         intrinsics = {**sfm.intrinsics, **intrinsics} if intrinsics else dict(sfm.intrinsics)
@@ -174,8 +191,15 @@ def build_mesh(
     cap = depth_max_m if depth_max_m is not None else (getattr(frames, "depth_max_m", None) or DEFAULT_DEPTH_MAX_M)
     scale = depth_scale if depth_scale is not None else getattr(frames, "depth_scale", None)
     if method == "tsdf":
-        mesh = tsdf_mesh(frame_list, poses, intrinsics, voxel_size_m=voxel_size_m, depth_max_m=cap,
-                         depth_scale=scale, progress=progress)
+        mesh = tsdf_mesh(
+            frame_list,
+            poses,
+            intrinsics,
+            voxel_size_m=voxel_size_m,
+            depth_max_m=cap,
+            depth_scale=scale,
+            progress=progress,
+        )
     else:
         if points_xyz is None:
             if sfm is None:
@@ -185,8 +209,9 @@ def build_mesh(
             raise TagmapError("points_xyz needs viewer_centers (a camera centre per point) to orient normals")
         mesh = poisson_mesh(points_xyz, viewer_centers, poisson_depth=poisson_depth, density_quantile=density_quantile)
     if len(mesh.triangles) == 0:
-        raise TagmapError(f"the {method} mesh is empty; check poses, depth scale and --depth-max-m "
-                          "(or give more images / depth)")
+        raise TagmapError(
+            f"the {method} mesh is empty; check poses, depth scale and --depth-max-m (or give more images / depth)"
+        )
     mesh.compute_vertex_normals()
     return mesh
 

@@ -118,9 +118,15 @@ class GraphPath:
             return None if (x is None or not math.isfinite(x)) else float(x)
 
         return {
-            "length_m": num(self.length_m), "reachable": self.reachable, "entry_node": self.entry_node,
-            "exit_node": self.exit_node, "entry_leg_m": num(self.entry_leg_m), "exit_leg_m": num(self.exit_leg_m),
-            "graph_m": num(self.graph_m), "n_path_nodes": len(self.nodes), "reason": self.reason,
+            "length_m": num(self.length_m),
+            "reachable": self.reachable,
+            "entry_node": self.entry_node,
+            "exit_node": self.exit_node,
+            "entry_leg_m": num(self.entry_leg_m),
+            "exit_leg_m": num(self.exit_leg_m),
+            "graph_m": num(self.graph_m),
+            "n_path_nodes": len(self.nodes),
+            "reason": self.reason,
         }
 
 
@@ -141,9 +147,15 @@ class PoseGraph:
     """Camera centres joined by collision-free edges; shortest paths between places."""
 
     def __init__(
-        self, positions: np.ndarray, src: np.ndarray, dst: np.ndarray, length_m: np.ndarray,
-        node_ids: np.ndarray | None = None, viewpoint_ids: Sequence[str | None] | None = None,
-        mesh: Any = None, free_line_tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
+        self,
+        positions: np.ndarray,
+        src: np.ndarray,
+        dst: np.ndarray,
+        length_m: np.ndarray,
+        node_ids: np.ndarray | None = None,
+        viewpoint_ids: Sequence[str | None] | None = None,
+        mesh: Any = None,
+        free_line_tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
     ) -> None:
         """``src``/``dst`` are row indices into ``positions`` (not node ids)."""
         self.positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
@@ -156,7 +168,9 @@ class PoseGraph:
         self.tester = SegmentTester(mesh, free_line_tolerance_m)
         # zero-length edges would vanish in a sparse matrix: keep them with a tiny weight
         w = np.maximum(self.length_m, 1e-12)
-        self.matrix = coo_matrix((np.r_[w, w], (np.r_[self.src, self.dst], np.r_[self.dst, self.src])), shape=(n, n)).tocsr()
+        self.matrix = coo_matrix(
+            (np.r_[w, w], (np.r_[self.src, self.dst], np.r_[self.dst, self.src])), shape=(n, n)
+        ).tocsr()
         self.n_components, self.component = connected_components(self.matrix, directed=False)
         self._tree = cKDTree(self.positions) if n else None
 
@@ -168,7 +182,11 @@ class PoseGraph:
         node_ids = nodes.column("node_id").to_numpy().astype(np.int64)
         if len(np.unique(node_ids)) != len(node_ids):
             raise InputError("pose_graph_nodes.parquet: node_id values are not unique; rebuild the pose graph")
-        positions = np.column_stack([nodes.column(c).to_numpy() for c in ("x", "y", "z")]) if len(node_ids) else np.zeros((0, 3))
+        positions = (
+            np.column_stack([nodes.column(c).to_numpy() for c in ("x", "y", "z")])
+            if len(node_ids)
+            else np.zeros((0, 3))
+        )
         order = np.argsort(node_ids)
         src_id = edges.column("src").to_numpy().astype(np.int64)
         dst_id = edges.column("dst").to_numpy().astype(np.int64)
@@ -183,8 +201,14 @@ class PoseGraph:
                 "pose_graph_nodes.parquet lacks; rebuild the pose graph"
             )
         return cls(
-            positions, order[pos_s], order[pos_d], edges.column("length_m").to_numpy(), node_ids,
-            nodes.column("viewpoint_id").to_pylist(), mesh=mesh, **kw,
+            positions,
+            order[pos_s],
+            order[pos_d],
+            edges.column("length_m").to_numpy(),
+            node_ids,
+            nodes.column("viewpoint_id").to_pylist(),
+            mesh=mesh,
+            **kw,
         )
 
     @classmethod
@@ -199,16 +223,22 @@ class PoseGraph:
         return cls.from_tables(*tables, mesh=mesh, **kw)
 
     def to_tables(self) -> tuple[pa.Table, pa.Table]:
-        nodes = pa.table({
-            "node_id": pa.array(self.node_ids.astype(np.int32)),
-            "viewpoint_id": pa.array(self.viewpoint_ids, pa.string()),
-            "x": pa.array(self.positions[:, 0]), "y": pa.array(self.positions[:, 1]), "z": pa.array(self.positions[:, 2]),
-        })
-        edges = pa.table({
-            "src": pa.array(self.node_ids[self.src].astype(np.int32)),
-            "dst": pa.array(self.node_ids[self.dst].astype(np.int32)),
-            "length_m": pa.array(self.length_m),
-        })
+        nodes = pa.table(
+            {
+                "node_id": pa.array(self.node_ids.astype(np.int32)),
+                "viewpoint_id": pa.array(self.viewpoint_ids, pa.string()),
+                "x": pa.array(self.positions[:, 0]),
+                "y": pa.array(self.positions[:, 1]),
+                "z": pa.array(self.positions[:, 2]),
+            }
+        )
+        edges = pa.table(
+            {
+                "src": pa.array(self.node_ids[self.src].astype(np.int32)),
+                "dst": pa.array(self.node_ids[self.dst].astype(np.int32)),
+                "length_m": pa.array(self.length_m),
+            }
+        )
         return artifacts.conform(nodes, "pose_graph_nodes"), artifacts.conform(edges, "pose_graph_edges")
 
     # --- queries ---------------------------------------------------------------------------------------
@@ -236,7 +266,7 @@ class PoseGraph:
         legs = np.linalg.norm(self.positions - nearest, axis=1)
         order = np.lexsort((np.arange(self.n_nodes), legs))
         for a in range(0, len(order), chunk):
-            rows = order[a:a + chunk]
+            rows = order[a : a + chunk]
             free = self.tester.free(nearest[rows], self.positions[rows])
             if free.any():
                 r = int(rows[np.argmax(free)])
@@ -256,10 +286,19 @@ class PoseGraph:
             return GraphPath(0.0, True, ea, eb, 0.0, 0.0, 0.0, [], reason="the places overlap")
         if ea is None or eb is None:
             which = "first" if ea is None else "second"
-            return GraphPath(math.inf, False, ea, eb, la, lb, reason=f"no pose-graph node has a free line to the {which} place")
+            return GraphPath(
+                math.inf, False, ea, eb, la, lb, reason=f"no pose-graph node has a free line to the {which} place"
+            )
         if self.component[ea] != self.component[eb]:
-            return GraphPath(math.inf, False, ea, eb, la, lb,
-                             reason="the places enter different, unconnected parts of the pose graph")
+            return GraphPath(
+                math.inf,
+                False,
+                ea,
+                eb,
+                la,
+                lb,
+                reason="the places enter different, unconnected parts of the pose graph",
+            )
         dist, pred = dijkstra(self.matrix, directed=False, indices=ea, return_predecessors=True)
         g = float(dist[eb])
         nodes = [eb]
@@ -286,13 +325,18 @@ class PoseGraph:
     def info(self) -> dict:
         sizes = np.bincount(self.component) if self.n_nodes else np.zeros(0, dtype=np.int64)
         return {
-            "n_nodes": self.n_nodes, "n_edges": self.n_edges, "n_components": int(self.n_components),
-            "component_sizes": sorted((int(x) for x in sizes), reverse=True), "has_mesh": self.has_mesh,
+            "n_nodes": self.n_nodes,
+            "n_edges": self.n_edges,
+            "n_components": int(self.n_components),
+            "component_sizes": sorted((int(x) for x in sizes), reverse=True),
+            "has_mesh": self.has_mesh,
         }
 
 
 def build_pose_graph(
-    viewpoints: ViewpointTable, mesh: Any = None, radius_m: float = 2.0,
+    viewpoints: ViewpointTable,
+    mesh: Any = None,
+    radius_m: float = 2.0,
     free_line_tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
 ) -> tuple[pa.Table, pa.Table, dict]:
     """Nodes at kept viewpoints' camera centres; edges between nodes within ``radius_m`` whose
@@ -314,8 +358,9 @@ def build_pose_graph(
     free = tester.free(positions[pairs[:, 0]], positions[pairs[:, 1]]) if len(pairs) else np.zeros(0, bool)
     pairs = pairs[free]
     lengths = np.linalg.norm(positions[pairs[:, 0]] - positions[pairs[:, 1]], axis=1) if len(pairs) else np.zeros(0)
-    graph = PoseGraph(positions, pairs[:, 0], pairs[:, 1], lengths,
-                      viewpoint_ids=[str(v) for v in viewpoints.viewpoint_id[rows]])
+    graph = PoseGraph(
+        positions, pairs[:, 0], pairs[:, 1], lengths, viewpoint_ids=[str(v) for v in viewpoints.viewpoint_id[rows]]
+    )
     nodes, edges = graph.to_tables()
     info = graph.info()
     info["has_mesh"] = tester.mesh is not None

@@ -13,13 +13,21 @@ def raycasting_scene(vertices: np.ndarray, triangles: np.ndarray):
     import open3d as o3d
 
     scene = o3d.t.geometry.RaycastingScene()
-    scene.add_triangles(o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
-                        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)))
+    scene.add_triangles(
+        o3d.core.Tensor(np.ascontiguousarray(vertices, dtype=np.float32)),
+        o3d.core.Tensor(np.ascontiguousarray(triangles, dtype=np.uint32)),
+    )
     return scene
 
 
-def segments_free(scene, starts: np.ndarray, ends: np.ndarray, start_tolerance_m: float = 0.0,
-                  end_tolerance_m: float = 0.0, batch: int = 1_000_000) -> np.ndarray:
+def segments_free(
+    scene,
+    starts: np.ndarray,
+    ends: np.ndarray,
+    start_tolerance_m: float = 0.0,
+    end_tolerance_m: float = 0.0,
+    batch: int = 1_000_000,
+) -> np.ndarray:
     """(k,) bool: True where the segment ``starts[i] -> ends[i]`` crosses no triangle.
 
     Hits within ``start_tolerance_m`` of the start or ``end_tolerance_m`` of the end do not block
@@ -35,7 +43,7 @@ def segments_free(scene, starts: np.ndarray, ends: np.ndarray, start_tolerance_m
     length = np.linalg.norm(d, axis=1)
     idx = np.flatnonzero(length > start_tolerance_m + end_tolerance_m)
     for s in range(0, len(idx), batch):
-        part = idx[s:s + batch]
+        part = idx[s : s + batch]
         u = d[part] / length[part, None]
         origin = starts[part] + u * start_tolerance_m
         span = length[part] - start_tolerance_m - end_tolerance_m

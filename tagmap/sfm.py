@@ -125,16 +125,27 @@ class SfmResult:
         out.mkdir(parents=True, exist_ok=True)
         with atomic_path(out / POINTS_FILE, suffix=".npz") as tmp:
             with open(tmp, "wb") as fh:
-                np.savez(fh, points_xyz=self.points_xyz, points_rgb=self.points_rgb,
-                         obs_point=self.obs_point, obs_frame=self.obs_frame.astype(str))
+                np.savez(
+                    fh,
+                    points_xyz=self.points_xyz,
+                    points_rgb=self.points_rgb,
+                    obs_point=self.obs_point,
+                    obs_frame=self.obs_frame.astype(str),
+                )
         doc = {
-            "format": "tagmap-sfm-result", "version": 1,
+            "format": "tagmap-sfm-result",
+            "version": 1,
             "poses": {k: [float(v) for v in T.reshape(16)] for k, T in self.poses.items()},
             "intrinsics": {k: vars(i) for k, i in self.intrinsics.items()},
             "image_paths": self.image_paths,
-            "scale": self.scale, "scale_source": self.scale_source, "n_frames": self.n_frames,
-            "model_dir": self.model_dir, "reprojection": self.reprojection, "scale_fit": self.scale_fit,
-            "unregistered": self.unregistered, "options": self.options,
+            "scale": self.scale,
+            "scale_source": self.scale_source,
+            "n_frames": self.n_frames,
+            "model_dir": self.model_dir,
+            "reprojection": self.reprojection,
+            "scale_fit": self.scale_fit,
+            "unregistered": self.unregistered,
+            "options": self.options,
         }
         write_text_atomic(out / RESULT_FILE, json.dumps(doc, indent=1, default=float))
         return out / RESULT_FILE
@@ -151,11 +162,18 @@ class SfmResult:
             poses={k: np.asarray(v, dtype=np.float64).reshape(4, 4) for k, v in doc["poses"].items()},
             intrinsics={k: Intrinsics(**v) for k, v in doc["intrinsics"].items()},
             image_paths=doc["image_paths"],
-            points_xyz=pts["points_xyz"], points_rgb=pts["points_rgb"],
-            obs_point=pts["obs_point"], obs_frame=pts["obs_frame"].astype(object),
-            scale=float(doc["scale"]), scale_source=doc["scale_source"], n_frames=int(doc["n_frames"]),
-            model_dir=doc.get("model_dir"), reprojection=doc.get("reprojection", {}),
-            scale_fit=doc.get("scale_fit"), unregistered=doc.get("unregistered", []), options=doc.get("options", {}),
+            points_xyz=pts["points_xyz"],
+            points_rgb=pts["points_rgb"],
+            obs_point=pts["obs_point"],
+            obs_frame=pts["obs_frame"].astype(object),
+            scale=float(doc["scale"]),
+            scale_source=doc["scale_source"],
+            n_frames=int(doc["n_frames"]),
+            model_dir=doc.get("model_dir"),
+            reprojection=doc.get("reprojection", {}),
+            scale_fit=doc.get("scale_fit"),
+            unregistered=doc.get("unregistered", []),
+            options=doc.get("options", {}),
         )
 
 
@@ -176,7 +194,7 @@ def similarity_align(src_points: np.ndarray, dst_points: np.ndarray) -> tuple[fl
     if np.linalg.det(U) * np.linalg.det(Vt) < 0:
         S[2, 2] = -1.0
     R = U @ S @ Vt
-    var_s = (xs ** 2).sum() / len(src)
+    var_s = (xs**2).sum() / len(src)
     s = float(np.trace(np.diag(D) @ S) / var_s)
     t = mu_d - s * R @ mu_s
     return s, R, t
@@ -229,8 +247,9 @@ def sample_depth_at(depth: np.ndarray, xy: np.ndarray, radius: int = 2, max_rela
     return out
 
 
-def _keypoint_depth_pairs(rec, image_to_frame: Mapping[int, Frame], depth_scale: float | None,
-                          depth_max_m: float | None, progress: bool) -> tuple[np.ndarray, np.ndarray]:
+def _keypoint_depth_pairs(
+    rec, image_to_frame: Mapping[int, Frame], depth_scale: float | None, depth_max_m: float | None, progress: bool
+) -> tuple[np.ndarray, np.ndarray]:
     """(sensor depth, SfM depth) at every triangulated keypoint of every registered frame with depth."""
     sensor_all, sfm_all = [], []
     items = [(iid, f) for iid, f in image_to_frame.items() if f.depth_path is not None]
@@ -284,8 +303,11 @@ def _reprojection_stats(rec, image_to_frame: Mapping[int, Frame]) -> dict[str, d
         cam_pts = xyz @ cfw[:, :3].T + cfw[:, 3]
         proj = np.asarray(rec.cameras[image.camera_id].img_from_cam(cam_pts), dtype=np.float64)
         err = np.linalg.norm(proj - xy, axis=1)
-        out[frame.frame_id] = {"n_points": int(len(pts2d)), "mean_error_px": float(err.mean()),
-                               "median_error_px": float(np.median(err))}
+        out[frame.frame_id] = {
+            "n_points": int(len(pts2d)),
+            "mean_error_px": float(err.mean()),
+            "median_error_px": float(np.median(err)),
+        }
     return out
 
 
@@ -402,15 +424,24 @@ def run_sfm(
         mode = {
             "single": pycolmap.CameraMode.SINGLE,
             "per_image": pycolmap.CameraMode.PER_IMAGE,
-            "auto": pycolmap.CameraMode.SINGLE if shared else (pycolmap.CameraMode.PER_IMAGE if known else pycolmap.CameraMode.AUTO),
+            "auto": pycolmap.CameraMode.SINGLE
+            if shared
+            else (pycolmap.CameraMode.PER_IMAGE if known else pycolmap.CameraMode.AUTO),
         }[camera_mode]
         extraction = pycolmap.FeatureExtractionOptions()
         extraction.max_image_size = int(max_image_size)
         extraction.num_threads = int(num_threads)
         extraction.sift.max_num_features = int(max_num_features)
         bar.set_description("sfm: extracting features")
-        pycolmap.extract_features(str(database), str(image_root), image_names=names, camera_mode=mode,
-                                  reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+        pycolmap.extract_features(
+            str(database),
+            str(image_root),
+            image_names=names,
+            camera_mode=mode,
+            reader_options=reader,
+            extraction_options=extraction,
+            device=pycolmap.Device.cpu,
+        )
         if known and not shared:
             _set_database_cameras(database, frame_of_name)
         bar.update(1)
@@ -424,7 +455,9 @@ def run_sfm(
         else:
             pairing = pycolmap.SequentialPairingOptions()
             pairing.overlap = int(sequential_overlap)
-            pycolmap.match_sequential(str(database), matching_options=match_opts, pairing_options=pairing, device=pycolmap.Device.cpu)
+            pycolmap.match_sequential(
+                str(database), matching_options=match_opts, pairing_options=pairing, device=pycolmap.Device.cpu
+            )
         bar.update(1)
 
         # 3. Incremental mapping; keep the model with the most registered images.
@@ -449,23 +482,30 @@ def run_sfm(
         shutil.rmtree(models_dir, ignore_errors=True)
         models_dir.mkdir()
         reg_bar = tqdm(total=n, desc="sfm: registered images", unit="img", disable=not progress, leave=False)
-        models = pycolmap.incremental_mapping(str(database), str(image_root), str(models_dir), options=opts,
-                                              next_image_callback=lambda: reg_bar.update(1))
+        models = pycolmap.incremental_mapping(
+            str(database), str(image_root), str(models_dir), options=opts, next_image_callback=lambda: reg_bar.update(1)
+        )
         reg_bar.close()
         bar.update(1)
         if not models:
-            raise InputError(f"{image_root}: SfM built no model from {n} images (too few matches); "
-                             "use overlapping, textured images or give poses")
+            raise InputError(
+                f"{image_root}: SfM built no model from {n} images (too few matches); "
+                "use overlapping, textured images or give poses"
+            )
         rec = max(models.values(), key=lambda r: r.num_reg_images())
         n_reg = rec.num_reg_images()
         if n_reg < needed:
             sizes = sorted((r.num_reg_images() for r in models.values()), reverse=True)
-            raise InputError(f"{image_root}: SfM registered only {n_reg} of {n} images (at least {needed} required; "
-                             f"model sizes {sizes}); add overlapping images or lower --min-registered")
+            raise InputError(
+                f"{image_root}: SfM registered only {n_reg} of {n} images (at least {needed} required; "
+                f"model sizes {sizes}); add overlapping images or lower --min-registered"
+            )
 
         # 4. Metric scale.
         bar.set_description("sfm: metric scale")
-        image_to_frame = {iid: frame_of_name[im.name] for iid, im in rec.images.items() if im.has_pose and im.name in frame_of_name}
+        image_to_frame = {
+            iid: frame_of_name[im.name] for iid, im in rec.images.items() if im.has_pose and im.name in frame_of_name
+        }
         fit = None
         if scale is not None:
             metres_per_unit, source = float(scale), "given"
@@ -490,8 +530,10 @@ def run_sfm(
             shutil.rmtree(undistorted, ignore_errors=True)
             pycolmap.undistort_images(str(undistorted), str(work / "sparse"), str(image_root), output_type="COLMAP")
             intrinsics_rec = read_reconstruction(undistorted / "sparse")
-            image_paths = {f.frame_id: str(undistorted / "images" / Path(f.image_path).relative_to(image_root))
-                           for f in image_to_frame.values()}
+            image_paths = {
+                f.frame_id: str(undistorted / "images" / Path(f.image_path).relative_to(image_root))
+                for f in image_to_frame.values()
+            }
         intrinsics = {}
         by_name = {im.name: im for im in intrinsics_rec.images.values()}
         for iid, frame in image_to_frame.items():
@@ -506,15 +548,26 @@ def run_sfm(
             poses={f.frame_id: cam_to_world(rec.images[iid]) for iid, f in image_to_frame.items()},
             intrinsics=intrinsics,
             image_paths=image_paths,
-            points_xyz=xyz, points_rgb=rgb, obs_point=obs_point, obs_frame=obs_frame,
-            scale=metres_per_unit, scale_source=source, n_frames=n,
+            points_xyz=xyz,
+            points_rgb=rgb,
+            obs_point=obs_point,
+            obs_frame=obs_frame,
+            scale=metres_per_unit,
+            scale_source=source,
+            n_frames=n,
             model_dir=str(work / "sparse"),
             reprojection=_reprojection_stats(rec, image_to_frame),
             scale_fit=None if fit is None else fit.to_dict(),
             unregistered=[f.frame_id for f in frames if f.frame_id not in registered_ids],
-            options={"matching": matching, "camera_mode": camera_mode, "max_image_size": max_image_size,
-                     "seed": seed, "known_intrinsics": bool(known), "camera_models": sorted(camera_models),
-                     "undistorted_dir": None if undistorted is None else str(undistorted)},
+            options={
+                "matching": matching,
+                "camera_mode": camera_mode,
+                "max_image_size": max_image_size,
+                "seed": seed,
+                "known_intrinsics": bool(known),
+                "camera_models": sorted(camera_models),
+                "undistorted_dir": None if undistorted is None else str(undistorted),
+            },
         )
 
 
@@ -536,8 +589,9 @@ def _set_database_cameras(database: Path, frame_of_name: Mapping[str, Frame]) ->
         db.close()
 
 
-def sfm_result_from_model(model_dir: str | os.PathLike, frames: FrameTable, scale: float = 1.0,
-                          scale_source: str = "metric_declared") -> SfmResult:
+def sfm_result_from_model(
+    model_dir: str | os.PathLike, frames: FrameTable, scale: float = 1.0, scale_source: str = "metric_declared"
+) -> SfmResult:
     """An ``SfmResult`` from an existing COLMAP model (given-poses input), for Poisson meshing and
     SfM-point depth statistics. Images are matched to frames by file stem."""
     rec = read_reconstruction(Path(model_dir))
@@ -546,15 +600,24 @@ def sfm_result_from_model(model_dir: str | os.PathLike, frames: FrameTable, scal
 
         rec.transform(pycolmap.Sim3d(float(scale), pycolmap.Rotation3d(), np.zeros(3)))
     by_stem = {f.frame_id: f for f in frames}
-    image_to_frame = {iid: by_stem[im.name.rsplit(".", 1)[0]] for iid, im in rec.images.items()
-                      if im.has_pose and im.name.rsplit(".", 1)[0] in by_stem}
+    image_to_frame = {
+        iid: by_stem[im.name.rsplit(".", 1)[0]]
+        for iid, im in rec.images.items()
+        if im.has_pose and im.name.rsplit(".", 1)[0] in by_stem
+    }
     xyz, rgb, obs_point, obs_frame = _extract_points(rec, image_to_frame)
     return SfmResult(
         poses={f.frame_id: cam_to_world(rec.images[iid]) for iid, f in image_to_frame.items()},
         intrinsics={f.frame_id: f.intrinsics for f in image_to_frame.values() if f.intrinsics is not None},
         image_paths={f.frame_id: f.image_path for f in image_to_frame.values()},
-        points_xyz=xyz, points_rgb=rgb, obs_point=obs_point, obs_frame=obs_frame,
-        scale=float(scale), scale_source=scale_source, n_frames=len(frames), model_dir=str(model_dir),
+        points_xyz=xyz,
+        points_rgb=rgb,
+        obs_point=obs_point,
+        obs_frame=obs_frame,
+        scale=float(scale),
+        scale_source=scale_source,
+        n_frames=len(frames),
+        model_dir=str(model_dir),
         reprojection=_reprojection_stats(rec, image_to_frame),
     )
 
@@ -567,8 +630,16 @@ def apply_sfm(frames: FrameTable, result: SfmResult) -> FrameTable:
     kept, dropped = [], list(frames.dropped)
     for f in frames:
         if f.frame_id in result.poses:
-            kept.append(Frame(f.frame_id, result.image_paths.get(f.frame_id, f.image_path), f.depth_path,
-                              f.labels_path, result.poses[f.frame_id], result.intrinsics[f.frame_id]))
+            kept.append(
+                Frame(
+                    f.frame_id,
+                    result.image_paths.get(f.frame_id, f.image_path),
+                    f.depth_path,
+                    f.labels_path,
+                    result.poses[f.frame_id],
+                    result.intrinsics[f.frame_id],
+                )
+            )
         else:
             dropped.append(DroppedFrame(f.frame_id, f.image_path, "not registered by SfM"))
     extra = dict(frames.extra)

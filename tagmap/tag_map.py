@@ -72,7 +72,9 @@ class TagMap:
         }
 
     @classmethod
-    def from_dict(cls, viewpoints: ViewpointTable, tag_to_views: Mapping[str, Mapping[str, float | None] | Iterable[str]]):
+    def from_dict(
+        cls, viewpoints: ViewpointTable, tag_to_views: Mapping[str, Mapping[str, float | None] | Iterable[str]]
+    ):
         """``{tag: {viewpoint_id: confidence or None}}`` or ``{tag: [viewpoint_id, ...]}``."""
         t, v, c = [], [], []
         for tag, views in tag_to_views.items():

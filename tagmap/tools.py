@@ -58,8 +58,13 @@ class TagMapTools:
     """Tool calls over one tag map, its proposals and (optionally) its pose graph."""
 
     def __init__(
-        self, tag_map: TagMap, proposals: pa.Table | None = None, pose_graph: PoseGraph | None = None,
-        params=None, map_dir: str | os.PathLike | None = None, resolver=None,
+        self,
+        tag_map: TagMap,
+        proposals: pa.Table | None = None,
+        pose_graph: PoseGraph | None = None,
+        params=None,
+        map_dir: str | os.PathLike | None = None,
+        resolver=None,
     ) -> None:
         """``proposals`` None: each tag is localized on first use with ``params`` (default ones).
         ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
@@ -121,8 +126,12 @@ class TagMapTools:
         if viewpoint_id is not None:
             vps = self.tag_map.viewpoints
             if viewpoint_id not in vps:
-                raise InputError(f"--start-viewpoint {viewpoint_id!r}: no such viewpoint in the map "
-                                 f"(ids look like {vps.viewpoint_id[0]!r})" if len(vps) else "the map has no viewpoints")
+                raise InputError(
+                    f"--start-viewpoint {viewpoint_id!r}: no such viewpoint in the map "
+                    f"(ids look like {vps.viewpoint_id[0]!r})"
+                    if len(vps)
+                    else "the map has no viewpoints"
+                )
             self._start = vps.camera_centers[vps.row_of(viewpoint_id)].astype(np.float64)
             self._start_viewpoint = str(viewpoint_id)
             return
@@ -169,8 +178,7 @@ class TagMapTools:
         tag, sep, k = rid.rpartition("#")
         res = self._resolve(tag) if sep and tag else None
         if res is None or not res.found:
-            msg = (f"{rid!r} is not a region of the map; regions are proposal ids from localize_tag, "
-                   "such as 'fridge#0'")
+            msg = f"{rid!r} is not a region of the map; regions are proposal ids from localize_tag, such as 'fridge#0'"
             out = {"found": False, "region": rid, "message": msg}
             if res is not None:
                 out["nearest_tags"] = res.nearest_tags()
@@ -180,8 +188,15 @@ class TagMapTools:
             if r["proposal_id"] == f"{res.used}#{k}":
                 return np.array([[r["xmin"], r["ymin"], r["zmin"]], [r["xmax"], r["ymax"], r["zmax"]]]), r, None
         ids = [r["proposal_id"] for r in rows][:MAX_PROPOSALS]
-        return None, None, {"found": False, "region": rid,
-                            "message": f"{rid!r} is not a region of the map; {res.used!r} has regions {ids}"}
+        return (
+            None,
+            None,
+            {
+                "found": False,
+                "region": rid,
+                "message": f"{rid!r} is not a region of the map; {res.used!r} has regions {ids}",
+            },
+        )
 
     @staticmethod
     def _point(p: Any) -> tuple[np.ndarray | None, dict | None]:
@@ -206,8 +221,11 @@ class TagMapTools:
             path = self.pose_graph.path(place(a), place(b))
             out.update(method="pose_graph", euclidean_m=_f(euclid))
             if path.reachable:
-                out.update(distance_m=_f(path.length_m), reachable=True,
-                           path={k: v for k, v in path.to_dict().items() if k != "reason"})
+                out.update(
+                    distance_m=_f(path.length_m),
+                    reachable=True,
+                    path={k: v for k, v in path.to_dict().items() if k != "reason"},
+                )
             else:
                 out.update(distance_m=None, reachable=False, message=path.reason)
             return out
@@ -227,7 +245,9 @@ class TagMapTools:
             lo = [r["xmin"], r["ymin"], r["zmin"]]
             hi = [r["xmax"], r["ymax"], r["zmax"]]
             p = {
-                "id": r["proposal_id"], "votes": int(r["votes"]), "level": _f(r["level"]),
+                "id": r["proposal_id"],
+                "votes": int(r["votes"]),
+                "level": _f(r["level"]),
                 "box": {"min": [_f(v) for v in lo], "max": [_f(v) for v in hi]},
                 "center": [_f((a + b) / 2) for a, b in zip(lo, hi)],
                 "size": [_f(b - a) for a, b in zip(lo, hi)],
@@ -236,11 +256,20 @@ class TagMapTools:
             if r.get("score") is not None and not (isinstance(r["score"], float) and math.isnan(r["score"])):
                 p["score"] = _f(r["score"])
             props.append(p)
-        out = {"found": True, "tag": resolved, "n_viewpoints": len(self.tag_map.observations(resolved).rows),
-               "units": "m", "proposals": props}
+        out = {
+            "found": True,
+            "tag": resolved,
+            "n_viewpoints": len(self.tag_map.observations(resolved).rows),
+            "units": "m",
+            "proposals": props,
+        }
         if res.snapped:
-            out.update(requested=str(tag), used=resolved, similarity=res.score,
-                       message=f"{tag!r} is not a tag of the map; used the nearest by meaning, {resolved!r}")
+            out.update(
+                requested=str(tag),
+                used=resolved,
+                similarity=res.score,
+                message=f"{tag!r} is not a tag of the map; used the nearest by meaning, {resolved!r}",
+            )
         elif resolved != tag:
             out["matched"] = f"{tag!r} matched the map's tag {resolved!r}"
         if len(rows) > MAX_PROPOSALS:
@@ -275,8 +304,10 @@ class TagMapTools:
         """Every tag of the map with the number of (kept) viewpoints that saw it (most-seen first;
         at most ``MAX_LIST_TAGS``, the rest through ``search_tags``)."""
         counts = self.tag_map.tag_counts()
-        out = {"n_tags": len(counts),
-               "tags": [{"tag": t, "n_viewpoints": n} for t, n in list(counts.items())[:MAX_LIST_TAGS]]}
+        out = {
+            "n_tags": len(counts),
+            "tags": [{"tag": t, "n_viewpoints": n} for t, n in list(counts.items())[:MAX_LIST_TAGS]],
+        }
         if len(counts) > MAX_LIST_TAGS:
             out.update(truncated=True, message=f"the {MAX_LIST_TAGS} most-seen tags; find others with search_tags")
         return out
@@ -285,7 +316,9 @@ class TagMapTools:
         """The ``k`` tags of the map nearest to ``text`` by meaning, with cosine scores."""
         k = max(1, min(int(k), MAX_SEARCH_K))
         counts = self.tag_map.tag_counts()
-        results = [{"tag": t, "score": s, "n_viewpoints": counts.get(t, 0)} for t, s in self.resolver.nearest(str(text), k)]
+        results = [
+            {"tag": t, "score": s, "n_viewpoints": counts.get(t, 0)} for t, s in self.resolver.nearest(str(text), k)
+        ]
         return {"found": bool(results), "query": str(text), "results": results}
 
     def navigation_goal(self, target: Any) -> dict:
@@ -323,16 +356,31 @@ class TagMapTools:
                 c = vps.camera_centers[rows]
                 d = np.linalg.norm(c - np.clip(c, box6[:3], box6[3:]), axis=1)
                 best = int(rows[int(np.argmin(d))])
-                point, vid, method = vps.camera_centers[best].astype(np.float64), str(vps.viewpoint_id[best]), "viewpoint"
+                point, vid, method = (
+                    vps.camera_centers[best].astype(np.float64),
+                    str(vps.viewpoint_id[best]),
+                    "viewpoint",
+                )
         if point is None:
             if tag is not None:
-                return {"found": False, "target": target, "message": f"no free-space point from which {pid!r} is reachable"}
+                return {
+                    "found": False,
+                    "target": target,
+                    "message": f"no free-space point from which {pid!r} is reachable",
+                }
             point, method = centre.copy(), "point"
         dxy = centre[:2] - point[:2]
         yaw = math.atan2(dxy[1], dxy[0]) if float(np.hypot(*dxy)) > 1e-6 else None
-        goal = {"tag": tag, "proposal_id": pid, "box": [_f(v) for v in box6], "votes": votes,
-                "point": [_f(v) for v in point], "viewpoint_id": vid,
-                "yaw_rad": None if yaw is None else _f(yaw), "method": method}
+        goal = {
+            "tag": tag,
+            "proposal_id": pid,
+            "box": [_f(v) for v in box6],
+            "votes": votes,
+            "point": [_f(v) for v in point],
+            "viewpoint_id": vid,
+            "yaw_rad": None if yaw is None else _f(yaw),
+            "method": method,
+        }
         start, start_vid = self.start
         path = None
         message = None
@@ -343,13 +391,19 @@ class TagMapTools:
                     mids = pg.node_positions(gp.nodes) if gp.nodes else np.zeros((0, 3))
                     pts = np.vstack([start[None], mids, point[None]])
                     keep = np.r_[True, np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)]
-                    path = {"length_m": _f(gp.length_m), "points": [[_f(v) for v in p] for p in pts[keep]],
-                            "method": "pose_graph"}
+                    path = {
+                        "length_m": _f(gp.length_m),
+                        "points": [[_f(v) for v in p] for p in pts[keep]],
+                        "method": "pose_graph",
+                    }
                 else:
                     message = f"no path from the start to the goal: {gp.reason}"
             else:
-                path = {"length_m": _f(np.linalg.norm(point - start)),
-                        "points": [[_f(v) for v in start], [_f(v) for v in point]], "method": "straight_line"}
+                path = {
+                    "length_m": _f(np.linalg.norm(point - start)),
+                    "points": [[_f(v) for v in start], [_f(v) for v in point]],
+                    "method": "straight_line",
+                }
             if path is not None:
                 path["start"] = [_f(v) for v in start]
                 path["start_viewpoint_id"] = start_vid
@@ -373,9 +427,12 @@ class TagMapTools:
 
     def _dispatch(self) -> dict[str, Callable[..., dict]]:
         return {
-            "localize_tag": self.localize_tag, "region_region_dist": self.region_region_dist,
-            "point_region_dist": self.point_region_dist, "list_tags": self.list_tags,
-            "search_tags": self.search_tags, "set_navigation_goal": self.set_navigation_goal,
+            "localize_tag": self.localize_tag,
+            "region_region_dist": self.region_region_dist,
+            "point_region_dist": self.point_region_dist,
+            "list_tags": self.list_tags,
+            "search_tags": self.search_tags,
+            "set_navigation_goal": self.set_navigation_goal,
         }
 
     def call(self, name: str, arguments: str | dict | None = None) -> dict:
@@ -406,8 +463,13 @@ class TagMapTools:
         """A tool result as JSON text of at most about ``MAX_RESULT_CHARS`` characters."""
         text = json.dumps(result, allow_nan=False, default=str)
         if len(text) > MAX_RESULT_CHARS:
-            text = json.dumps({"truncated": True, "message": f"the result had {len(text)} characters; "
-                               f"here are the first {MAX_RESULT_CHARS // 2}", "head": text[: MAX_RESULT_CHARS // 2]})
+            text = json.dumps(
+                {
+                    "truncated": True,
+                    "message": f"the result had {len(text)} characters; here are the first {MAX_RESULT_CHARS // 2}",
+                    "head": text[: MAX_RESULT_CHARS // 2],
+                }
+            )
         return text
 
 
@@ -427,61 +489,144 @@ def _params_from_manifest(manifest: dict | None):
 def tool_schemas(include_list_tags: bool = False, include_llm_tools: bool = False) -> list[dict]:
     """OpenAI Chat Completions ``tools`` entries for the paper's three tools, plus ``list_tags``
     and the two tools of the LLM loop (``search_tags``, ``set_navigation_goal``) when asked."""
-    region = {"type": "string", "maxLength": 256,
-              "description": "A region id returned by localize_tag, such as 'fridge#0'."}
-    point = {"type": "array", "items": {"type": "number"}, "minItems": 3, "maxItems": 3,
-             "description": "A point [x, y, z] in metres, world frame."}
+    region = {
+        "type": "string",
+        "maxLength": 256,
+        "description": "A region id returned by localize_tag, such as 'fridge#0'.",
+    }
+    point = {
+        "type": "array",
+        "items": {"type": "number"},
+        "minItems": 3,
+        "maxItems": 3,
+        "description": "A point [x, y, z] in metres, world frame.",
+    }
     tools = [
-        {"type": "function", "function": {
-            "name": "localize_tag",
-            "description": ("Find where a tag (an object or place name from the map's vocabulary) is in the "
-                            "scene. Returns region proposals with ids, votes (how many viewpoints agree; more "
-                            "is more confident) and axis-aligned boxes in metres. A word that is not a tag is "
-                            "matched to the tag nearest in meaning (the result then has 'requested' and "
-                            "'used'), or returns found=false and the nearest tags of the map."),
-            "parameters": {"type": "object", "properties": {
-                "tag": {"type": "string", "maxLength": 256, "description": "The tag to localize, such as 'fridge'."}},
-                "required": ["tag"], "additionalProperties": False}}},
-        {"type": "function", "function": {
-            "name": "region_region_dist",
-            "description": ("Distance in metres between two regions: the walking path length over the "
-                            "scene's pose graph when the map has one, else the straight-line distance between "
-                            "their boxes (0 when they overlap). The result names the method used."),
-            "parameters": {"type": "object", "properties": {"r1": region, "r2": region},
-                           "required": ["r1", "r2"], "additionalProperties": False}}},
-        {"type": "function", "function": {
-            "name": "point_region_dist",
-            "description": ("Distance in metres from a point to a region: the walking path length over the "
-                            "pose graph when the map has one, else the straight-line distance to the box."),
-            "parameters": {"type": "object", "properties": {
-                "p": {**point, "description": "The point [x, y, z] in metres, world frame."},
-                "r": region}, "required": ["p", "r"], "additionalProperties": False}}},
+        {
+            "type": "function",
+            "function": {
+                "name": "localize_tag",
+                "description": (
+                    "Find where a tag (an object or place name from the map's vocabulary) is in the "
+                    "scene. Returns region proposals with ids, votes (how many viewpoints agree; more "
+                    "is more confident) and axis-aligned boxes in metres. A word that is not a tag is "
+                    "matched to the tag nearest in meaning (the result then has 'requested' and "
+                    "'used'), or returns found=false and the nearest tags of the map."
+                ),
+                "parameters": {
+                    "type": "object",
+                    "properties": {
+                        "tag": {
+                            "type": "string",
+                            "maxLength": 256,
+                            "description": "The tag to localize, such as 'fridge'.",
+                        }
+                    },
+                    "required": ["tag"],
+                    "additionalProperties": False,
+                },
+            },
+        },
+        {
+            "type": "function",
+            "function": {
+                "name": "region_region_dist",
+                "description": (
+                    "Distance in metres between two regions: the walking path length over the "
+                    "scene's pose graph when the map has one, else the straight-line distance between "
+                    "their boxes (0 when they overlap). The result names the method used."
+                ),
+                "parameters": {
+                    "type": "object",
+                    "properties": {"r1": region, "r2": region},
+                    "required": ["r1", "r2"],
+                    "additionalProperties": False,
+                },
+            },
+        },
+        {
+            "type": "function",
+            "function": {
+                "name": "point_region_dist",
+                "description": (
+                    "Distance in metres from a point to a region: the walking path length over the "
+                    "pose graph when the map has one, else the straight-line distance to the box."
+                ),
+                "parameters": {
+                    "type": "object",
+                    "properties": {
+                        "p": {**point, "description": "The point [x, y, z] in metres, world frame."},
+                        "r": region,
+                    },
+                    "required": ["p", "r"],
+                    "additionalProperties": False,
+                },
+            },
+        },
     ]
     if include_list_tags:
-        tools.append({"type": "function", "function": {
-            "name": "list_tags",
-            "description": "List every tag of the map with the number of viewpoints that saw it.",
-            "parameters": {"type": "object", "properties": {}, "required": [], "additionalProperties": False}}})
+        tools.append(
+            {
+                "type": "function",
+                "function": {
+                    "name": "list_tags",
+                    "description": "List every tag of the map with the number of viewpoints that saw it.",
+                    "parameters": {"type": "object", "properties": {}, "required": [], "additionalProperties": False},
+                },
+            }
+        )
     if include_llm_tools:
         tools += [
-            {"type": "function", "function": {
-                "name": "search_tags",
-                "description": ("Find the map's tags nearest in meaning to a word or phrase (all tags, also those "
-                                "not listed in the prompt), best first, with cosine similarity scores."),
-                "parameters": {"type": "object", "properties": {
-                    "text": {"type": "string", "maxLength": 256, "description": "What to look for, such as 'sofa'."},
-                    "k": {"type": "integer", "minimum": 1, "maximum": MAX_SEARCH_K,
-                          "description": f"How many tags to return (default 10, at most {MAX_SEARCH_K})."}},
-                    "required": ["text"], "additionalProperties": False}}},
-            {"type": "function", "function": {
-                "name": "set_navigation_goal",
-                "description": ("Set the robot's navigation goal to a region (a proposal id from localize_tag) or "
-                                "to a point. Returns the goal (a free-space point from which the region is "
-                                "reachable, the heading that faces it) and the path from the robot's start, "
-                                "with its length in metres and its waypoints."),
-                "parameters": {"type": "object", "properties": {
-                    "target": {"anyOf": [region, point],
-                               "description": "a proposal id such as 'fridge#0', or a point [x, y, z] in metres"}},
-                    "required": ["target"], "additionalProperties": False}}},
+            {
+                "type": "function",
+                "function": {
+                    "name": "search_tags",
+                    "description": (
+                        "Find the map's tags nearest in meaning to a word or phrase (all tags, also those "
+                        "not listed in the prompt), best first, with cosine similarity scores."
+                    ),
+                    "parameters": {
+                        "type": "object",
+                        "properties": {
+                            "text": {
+                                "type": "string",
+                                "maxLength": 256,
+                                "description": "What to look for, such as 'sofa'.",
+                            },
+                            "k": {
+                                "type": "integer",
+                                "minimum": 1,
+                                "maximum": MAX_SEARCH_K,
+                                "description": f"How many tags to return (default 10, at most {MAX_SEARCH_K}).",
+                            },
+                        },
+                        "required": ["text"],
+                        "additionalProperties": False,
+                    },
+                },
+            },
+            {
+                "type": "function",
+                "function": {
+                    "name": "set_navigation_goal",
+                    "description": (
+                        "Set the robot's navigation goal to a region (a proposal id from localize_tag) or "
+                        "to a point. Returns the goal (a free-space point from which the region is "
+                        "reachable, the heading that faces it) and the path from the robot's start, "
+                        "with its length in metres and its waypoints."
+                    ),
+                    "parameters": {
+                        "type": "object",
+                        "properties": {
+                            "target": {
+                                "anyOf": [region, point],
+                                "description": "a proposal id such as 'fridge#0', or a point [x, y, z] in metres",
+                            }
+                        },
+                        "required": ["target"],
+                        "additionalProperties": False,
+                    },
+                },
+            },
         ]
     return tools

@@ -188,8 +188,12 @@ class ViewpointTable:
             image_path=str(self.image_path[i]),
             T_world_cam=self.T_world_cam[i].copy(),
             intrinsics=Intrinsics(
-                float(self.fx[i]), float(self.fy[i]), float(self.cx[i]), float(self.cy[i]),
-                int(self.width[i]), int(self.height[i]),
+                float(self.fx[i]),
+                float(self.fy[i]),
+                float(self.cx[i]),
+                float(self.cy[i]),
+                int(self.width[i]),
+                int(self.height[i]),
             ),
             near_m=float(self.near_m[i]),
             far_m=float(self.far_m[i]),
@@ -239,6 +243,20 @@ class ViewpointTable:
 
 
 COLUMN_ORDER = (
-    "viewpoint_id", "image_path", "T_world_cam", "fx", "fy", "cx", "cy", "width", "height",
-    "near_m", "far_m", "depth_mean_m", "depth_median_m", "depth_p80_m", "kept", "filter_reason",
+    "viewpoint_id",
+    "image_path",
+    "T_world_cam",
+    "fx",
+    "fy",
+    "cx",
+    "cy",
+    "width",
+    "height",
+    "near_m",
+    "far_m",
+    "depth_mean_m",
+    "depth_median_m",
+    "depth_p80_m",
+    "kept",
+    "filter_reason",
 )

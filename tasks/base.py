@@ -24,19 +24,57 @@ logger = logging.getLogger("luigi-interface")
 
 # Which pipeline parameters each stage's result depends on (keys of its config hash).
 STAGE_PARAMETERS: dict[str, tuple[str, ...]] = {
-    "ingest": ("input_format", "depth_scale", "depth_max_m", "pose_convention", "intrinsics_file",
-               "skip_bad_frames", "max_frames", "stride"),
-    "poses": ("poses", "sfm_matching", "sfm_camera_mode", "sfm_max_image_size", "sfm_min_registered", "sfm_seed",
-              "scale", "assume_metric"),
+    "ingest": (
+        "input_format",
+        "depth_scale",
+        "depth_max_m",
+        "pose_convention",
+        "intrinsics_file",
+        "skip_bad_frames",
+        "max_frames",
+        "stride",
+    ),
+    "poses": (
+        "poses",
+        "sfm_matching",
+        "sfm_camera_mode",
+        "sfm_max_image_size",
+        "sfm_min_registered",
+        "sfm_seed",
+        "scale",
+        "assume_metric",
+    ),
     "mesh": ("mesh_voxel_m", "mesh_depth_max_m", "mesh_poisson_depth"),
     "depth": ("depth_filter", "min_depth_m", "far_cap_m"),
-    "tagging": ("tagger", "tagger_model", "tagger_checkpoint", "tagger_config", "tag_list", "thresholds", "tagger_device",
-                "tagger_threads", "batch_size", "crop_ensemble", "crop_fractions", "labels_min_pixel_fraction",
-                "labels_false_positive_rate", "labels_false_negative_rate", "labels_seed"),
+    "tagging": (
+        "tagger",
+        "tagger_model",
+        "tagger_checkpoint",
+        "tagger_config",
+        "tag_list",
+        "thresholds",
+        "tagger_device",
+        "tagger_threads",
+        "batch_size",
+        "crop_ensemble",
+        "crop_fractions",
+        "labels_min_pixel_fraction",
+        "labels_false_positive_rate",
+        "labels_false_negative_rate",
+        "labels_seed",
+    ),
     "export": (),
     "pose_graph": ("graph_radius_m",),
-    "proposals": ("voxel_size_m", "levels", "dbscan_eps_m", "dbscan_min_samples", "far_cap_m",
-                  "max_frustum_voxels", "weight_by_confidence", "top_k"),
+    "proposals": (
+        "voxel_size_m",
+        "levels",
+        "dbscan_eps_m",
+        "dbscan_min_samples",
+        "far_cap_m",
+        "max_frustum_voxels",
+        "weight_by_confidence",
+        "top_k",
+    ),
 }
 
 # parameters that are left out of a stage's values (and hash) while unset
@@ -52,63 +90,128 @@ class StageOptions(luigi.Task):
     task_namespace = "tagmap"
 
     # 1 ingest
-    input_format = luigi.ChoiceParameter(default="auto", description="input format, detected by default",
-                                         choices=["auto", "image_folder", "colmap", "7scenes", "nerfstudio", "scene_folder"])
-    depth_scale = luigi.OptionalFloatParameter(default=None, description="stored depth units per metre (1000 = mm PNG, 1 = metres); default: the format's")
-    depth_max_m = luigi.OptionalFloatParameter(default=None, description="depth readings beyond this many metres are invalid")
-    pose_convention = luigi.OptionalStrParameter(default=None, description="how the input stores poses (see docs/pipeline.md); default: the format's")
-    intrinsics_file = luigi.OptionalStrParameter(default=None, description="pinhole intrinsics file for an image folder")
-    skip_bad_frames = luigi.BoolParameter(default=False, description="drop unreadable frames / all-zero depth with a reason instead of stopping")
+    input_format = luigi.ChoiceParameter(
+        default="auto",
+        description="input format, detected by default",
+        choices=["auto", "image_folder", "colmap", "7scenes", "nerfstudio", "scene_folder"],
+    )
+    depth_scale = luigi.OptionalFloatParameter(
+        default=None, description="stored depth units per metre (1000 = mm PNG, 1 = metres); default: the format's"
+    )
+    depth_max_m = luigi.OptionalFloatParameter(
+        default=None, description="depth readings beyond this many metres are invalid"
+    )
+    pose_convention = luigi.OptionalStrParameter(
+        default=None, description="how the input stores poses (see docs/pipeline.md); default: the format's"
+    )
+    intrinsics_file = luigi.OptionalStrParameter(
+        default=None, description="pinhole intrinsics file for an image folder"
+    )
+    skip_bad_frames = luigi.BoolParameter(
+        default=False, description="drop unreadable frames / all-zero depth with a reason instead of stopping"
+    )
     max_frames = luigi.OptionalIntParameter(default=None, description="use at most this many frames (after stride)")
     stride = luigi.IntParameter(default=1, description="use every Nth frame")
 
     # 2 poses
-    poses = luigi.ChoiceParameter(default="auto", choices=list(build.POSE_MODES),
-                                  description="auto: given poses when present, else SfM; sfm: ignore given poses; sfm-aligned: SfM, then a similarity fit onto the given poses")
+    poses = luigi.ChoiceParameter(
+        default="auto",
+        choices=list(build.POSE_MODES),
+        description="auto: given poses when present, else SfM; sfm: ignore given poses; sfm-aligned: SfM, then a similarity fit onto the given poses",
+    )
     sfm_matching = luigi.Parameter(default="auto", description="SfM matching: auto, sequential, exhaustive")
     sfm_camera_mode = luigi.Parameter(default="auto", description="SfM cameras: auto, single, per_image")
-    sfm_max_image_size = luigi.IntParameter(default=1024, description="SfM works on images downscaled to this longest side")
-    sfm_min_registered = luigi.FloatParameter(default=0.5, description="fail when SfM registers fewer than this fraction of frames")
+    sfm_max_image_size = luigi.IntParameter(
+        default=1024, description="SfM works on images downscaled to this longest side"
+    )
+    sfm_min_registered = luigi.FloatParameter(
+        default=0.5, description="fail when SfM registers fewer than this fraction of frames"
+    )
     sfm_seed = luigi.IntParameter(default=0, description="SfM random seed")
     scale = luigi.OptionalFloatParameter(default=None, description="multiply SfM translations by this to get metres")
-    assume_metric = luigi.BoolParameter(default=False, description="accept the SfM model as metric without depth or --scale")
+    assume_metric = luigi.BoolParameter(
+        default=False, description="accept the SfM model as metric without depth or --scale"
+    )
 
     # 3 mesh
     mesh_voxel_m = luigi.FloatParameter(default=0.03, description="TSDF voxel size in metres")
-    mesh_depth_max_m = luigi.OptionalFloatParameter(default=None, description="TSDF: ignore depth beyond this many metres (default: --depth-max-m, else 5)")
+    mesh_depth_max_m = luigi.OptionalFloatParameter(
+        default=None, description="TSDF: ignore depth beyond this many metres (default: --depth-max-m, else 5)"
+    )
     mesh_poisson_depth = luigi.IntParameter(default=8, description="Poisson octree depth (no depth images)")
 
     # 4 depth filter
-    depth_filter = luigi.BoolParameter(default=True, parsing=EXPLICIT, description="drop viewpoints whose mean or median depth is under --min-depth-m")
+    depth_filter = luigi.BoolParameter(
+        default=True, parsing=EXPLICIT, description="drop viewpoints whose mean or median depth is under --min-depth-m"
+    )
     min_depth_m = luigi.FloatParameter(default=0.6, description="depth filter threshold in metres (paper: 0.6)")
     far_cap_m = luigi.FloatParameter(default=10.0, description="far plane cap in metres (far = min(p80 depth, cap))")
 
     # 5 tagging
-    tagger = luigi.Parameter(default="auto", description="tagger name (entry point group tagmap.taggers); auto: labels for scene folders with labels, else efficientnet-lite0")
-    tagger_model = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="model"), description="ram/ram_plus: a model registered with `tagmap models` (default: ram_plus_swin_large_14m / ram_swin_large_14m); --tagger-checkpoint wins")
-    tagger_checkpoint = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="checkpoint"), description="RAM/RAM++ checkpoint")
-    tagger_config = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="config"), description="RAM/RAM++ model config")
-    tag_list = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="tag-list"), description="RAM tag list file")
-    thresholds = luigi.OptionalStrParameter(default=None, config_path=dict(section="tagger", name="thresholds"), description="RAM per-tag thresholds file")
-    tagger_device = luigi.Parameter(default="cpu", config_path=dict(section="tagger", name="device"), description="torch device of the tagger")
-    tagger_threads = luigi.OptionalIntParameter(default=None, config_path=dict(section="tagger", name="threads"), description="torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)")
-    batch_size = luigi.IntParameter(default=8, config_path=dict(section="tagger", name="batch-size"), description="images per tagging batch (= per chunk file)")
-    crop_ensemble = luigi.BoolParameter(default=True, parsing=EXPLICIT, description="keep a tag only when the full image and both crops agree")
-    crop_fractions = luigi.Parameter(default="0.05,0.10", description="crop ensemble margins (fractions of the image side), comma-separated")
-    labels_min_pixel_fraction = luigi.OptionalFloatParameter(default=None, description="labels tagger: minimum share of pixels of an instance")
-    labels_false_positive_rate = luigi.OptionalFloatParameter(default=None, description="labels tagger: simulated false positive rate")
-    labels_false_negative_rate = luigi.OptionalFloatParameter(default=None, description="labels tagger: simulated false negative rate")
+    tagger = luigi.Parameter(
+        default="auto",
+        description="tagger name (entry point group tagmap.taggers); auto: labels for scene folders with labels, else efficientnet-lite0",
+    )
+    tagger_model = luigi.OptionalStrParameter(
+        default=None,
+        config_path=dict(section="tagger", name="model"),
+        description="ram/ram_plus: a model registered with `tagmap models` (default: ram_plus_swin_large_14m / ram_swin_large_14m); --tagger-checkpoint wins",
+    )
+    tagger_checkpoint = luigi.OptionalStrParameter(
+        default=None, config_path=dict(section="tagger", name="checkpoint"), description="RAM/RAM++ checkpoint"
+    )
+    tagger_config = luigi.OptionalStrParameter(
+        default=None, config_path=dict(section="tagger", name="config"), description="RAM/RAM++ model config"
+    )
+    tag_list = luigi.OptionalStrParameter(
+        default=None, config_path=dict(section="tagger", name="tag-list"), description="RAM tag list file"
+    )
+    thresholds = luigi.OptionalStrParameter(
+        default=None, config_path=dict(section="tagger", name="thresholds"), description="RAM per-tag thresholds file"
+    )
+    tagger_device = luigi.Parameter(
+        default="cpu", config_path=dict(section="tagger", name="device"), description="torch device of the tagger"
+    )
+    tagger_threads = luigi.OptionalIntParameter(
+        default=None,
+        config_path=dict(section="tagger", name="threads"),
+        description="torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)",
+    )
+    batch_size = luigi.IntParameter(
+        default=8,
+        config_path=dict(section="tagger", name="batch-size"),
+        description="images per tagging batch (= per chunk file)",
+    )
+    crop_ensemble = luigi.BoolParameter(
+        default=True, parsing=EXPLICIT, description="keep a tag only when the full image and both crops agree"
+    )
+    crop_fractions = luigi.Parameter(
+        default="0.05,0.10", description="crop ensemble margins (fractions of the image side), comma-separated"
+    )
+    labels_min_pixel_fraction = luigi.OptionalFloatParameter(
+        default=None, description="labels tagger: minimum share of pixels of an instance"
+    )
+    labels_false_positive_rate = luigi.OptionalFloatParameter(
+        default=None, description="labels tagger: simulated false positive rate"
+    )
+    labels_false_negative_rate = luigi.OptionalFloatParameter(
+        default=None, description="labels tagger: simulated false negative rate"
+    )
     labels_seed = luigi.OptionalIntParameter(default=None, description="labels tagger: noise seed")
 
     # 7 pose graph
-    graph_radius_m = luigi.FloatParameter(default=2.0, description="pose graph: join viewpoints closer than this with a free line")
+    graph_radius_m = luigi.FloatParameter(
+        default=2.0, description="pose graph: join viewpoints closer than this with a free line"
+    )
 
     # 8 proposals
     voxel_size_m = luigi.FloatParameter(default=0.2, description="localization voxel size in metres")
     levels = luigi.Parameter(default="0,0.25,0.5,0.75", description="normalized vote levels, comma-separated")
     dbscan_eps_m = luigi.FloatParameter(default=0.4, description="DBSCAN eps in metres")
     dbscan_min_samples = luigi.IntParameter(default=5, description="DBSCAN min_samples")
-    max_frustum_voxels = luigi.IntParameter(default=2_000_000, description="refuse a frustum needing more voxels than this")
+    max_frustum_voxels = luigi.IntParameter(
+        default=2_000_000, description="refuse a frustum needing more voxels than this"
+    )
     weight_by_confidence = luigi.BoolParameter(default=False, description="weight votes by tag confidence")
     top_k = luigi.OptionalIntParameter(default=None, description="use only the K most confident viewpoints of a tag")
 
@@ -131,7 +234,9 @@ class StageOptions(luigi.Task):
 class PipelineParameters(StageOptions):
     """The stage parameters plus the scene folder and the map directory of one scene."""
 
-    scene_dir = luigi.Parameter(description="scene folder (images, RGB-D sequence, COLMAP model, transforms.json or a label-carrying scene folder)")
+    scene_dir = luigi.Parameter(
+        description="scene folder (images, RGB-D sequence, COLMAP model, transforms.json or a label-carrying scene folder)"
+    )
     out_dir = luigi.Parameter(description="map directory to write (final artifacts) with stage folders under stages/")
 
 
@@ -141,7 +246,9 @@ def parse_floats(text: str, name: str) -> list[float]:
     except ValueError:
         from tagmap.errors import InputError
 
-        raise InputError(f"--{name.replace('_', '-')} {text!r}: expected comma-separated numbers, e.g. 0.05,0.10") from None
+        raise InputError(
+            f"--{name.replace('_', '-')} {text!r}: expected comma-separated numbers, e.g. 0.05,0.10"
+        ) from None
 
 
 class StageTarget(luigi.Target):
@@ -199,13 +306,18 @@ class StageTask(PipelineParameters):
         build.remove_stale_stage_temporaries(self.out_dir)  # left by killed runs (dead pids only)
         started = time.perf_counter()
         build.append_build_log(self.out_dir, self.stage, self.stage_hash, "start")
-        record = {"stage": self.stage, "hash": self.stage_hash, "params": self.own_config(),
-                  "upstream": {n: t.stage_hash for n, t in self.requires().items()}}
+        record = {
+            "stage": self.stage,
+            "hash": self.stage_hash,
+            "params": self.own_config(),
+            "upstream": {n: t.stage_hash for n, t in self.requires().items()},
+        }
         with build.building_stage_dir(self.stage_path, record) as tmp:
             info = self.build(tmp) or {}
             record["result"] = info
-        build.append_build_log(self.out_dir, self.stage, self.stage_hash, "done",
-                               seconds=round(time.perf_counter() - started, 3))
+        build.append_build_log(
+            self.out_dir, self.stage, self.stage_hash, "done", seconds=round(time.perf_counter() - started, 3)
+        )
         self.set_progress_percentage(100)
         self.set_status_message(f"{self.stage}: done")
 
@@ -256,8 +368,9 @@ def install_error_reporting() -> None:
         scene_dir = getattr(task, "scene_dir", None)
         if out_dir and scene_dir and _owns(out_dir, scene_dir):
             try:
-                build.write_build_status(out_dir, "failed", None, f"{type(exception).__name__}: {exception}",
-                                         str(Path(scene_dir).resolve()))
+                build.write_build_status(
+                    out_dir, "failed", None, f"{type(exception).__name__}: {exception}", str(Path(scene_dir).resolve())
+                )
             except OSError:
                 pass
 

@@ -37,5 +37,9 @@ class Ingest(StageTask):
 
     def build(self, tmp: Path) -> dict[str, Any]:
         frames = build.run_ingest(self.scene_dir, tmp, self.stage_param_values(self.stage))
-        return {"n_frames": len(frames), "source_format": frames.source_format, "n_dropped": len(frames.dropped),
-                "dropped": [vars(d) for d in frames.dropped]}
+        return {
+            "n_frames": len(frames),
+            "source_format": frames.source_format,
+            "n_dropped": len(frames.dropped),
+            "dropped": [vars(d) for d in frames.dropped],
+        }

@@ -23,6 +23,9 @@ class Mesh(StageTask):
         viewpoints, _ = build.read_poses(self.input_path("poses"))
         points, _ = build.read_sfm_points(self.input_path("poses"))
         p = self.stage_param_values(self.stage)
-        params = {"voxel_size_m": p["mesh_voxel_m"], "depth_max_m": p["mesh_depth_max_m"],
-                  "poisson_depth": p["mesh_poisson_depth"]}
+        params = {
+            "voxel_size_m": p["mesh_voxel_m"],
+            "depth_max_m": p["mesh_depth_max_m"],
+            "poisson_depth": p["mesh_poisson_depth"],
+        }
         return build.run_mesh(frames, viewpoints, points, tmp, params)

@@ -20,10 +20,17 @@ class Poses(StageTask):
     def build(self, tmp: Path) -> dict[str, Any]:
         frames = build.read_frames(self.input_path("ingest"))
         params = self.stage_param_values(self.stage)
-        sfm = {"poses": params["poses"], "matching": params["sfm_matching"], "camera_mode": params["sfm_camera_mode"],
-               "max_image_size": params["sfm_max_image_size"], "min_registered": params["sfm_min_registered"],
-               "seed": params["sfm_seed"], "scale": params["scale"], "assume_metric": params["assume_metric"],
-               "final_dir": str(self.stage_path)}
+        sfm = {
+            "poses": params["poses"],
+            "matching": params["sfm_matching"],
+            "camera_mode": params["sfm_camera_mode"],
+            "max_image_size": params["sfm_max_image_size"],
+            "min_registered": params["sfm_min_registered"],
+            "seed": params["sfm_seed"],
+            "scale": params["scale"],
+            "assume_metric": params["assume_metric"],
+            "final_dir": str(self.stage_path),
+        }
 
         def log(message: str) -> None:
             self.set_status_message(f"poses: {message}")

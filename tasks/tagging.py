@@ -32,17 +32,32 @@ class Tagging(StageTask):
         frames = build.read_frames(self.input_path("ingest"))
         viewpoints = build.read_depth_viewpoints(self.input_path("depth"))
         p = self.stage_param_values(self.stage)
-        params = {"tagger": p["tagger"], "model": p.get("tagger_model"), "checkpoint": p["tagger_checkpoint"], "config": p["tagger_config"],
-                  "tag_list": p["tag_list"], "thresholds": p["thresholds"], "device": p["tagger_device"], "threads": p["tagger_threads"],
-                  "batch_size": p["batch_size"], "crop_ensemble": p["crop_ensemble"],
-                  "crop_fractions": p["crop_fractions"],
-                  **{k: p[k] for k in p if k.startswith("labels_")}}
+        params = {
+            "tagger": p["tagger"],
+            "model": p.get("tagger_model"),
+            "checkpoint": p["tagger_checkpoint"],
+            "config": p["tagger_config"],
+            "tag_list": p["tag_list"],
+            "thresholds": p["thresholds"],
+            "device": p["tagger_device"],
+            "threads": p["tagger_threads"],
+            "batch_size": p["batch_size"],
+            "crop_ensemble": p["crop_ensemble"],
+            "crop_fractions": p["crop_fractions"],
+            **{k: p[k] for k in p if k.startswith("labels_")},
+        }
         stats: dict[str, int] = {}
-        record = build.run_tagging(frames, viewpoints, tmp, self.partial_path, params, progress=self.progress,
-                                   stats=stats)
-        build.append_build_log(self.out_dir, self.stage, self.stage_hash, "note",
-                               message=f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} "
-                                       f"from chunk files", **stats)
+        record = build.run_tagging(
+            frames, viewpoints, tmp, self.partial_path, params, progress=self.progress, stats=stats
+        )
+        build.append_build_log(
+            self.out_dir,
+            self.stage,
+            self.stage_hash,
+            "note",
+            message=f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files",
+            **stats,
+        )
         return {k: record[k] for k in ("tagger_id", "n_tagged", "n_rows", "crop_ensemble")}
 
     def run(self) -> None:

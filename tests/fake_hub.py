@@ -74,10 +74,17 @@ class FakeHub:
     def cdn_url(self) -> str:
         return f"http://127.0.0.1:{self.cdn.server_address[1]}"
 
-    def add_repo(self, repo_id: str, files: dict[str, bytes | Path], repo_type: str = "model",
-                 lfs_suffixes: tuple[str, ...] = (".pth",)) -> Repo:
+    def add_repo(
+        self,
+        repo_id: str,
+        files: dict[str, bytes | Path],
+        repo_type: str = "model",
+        lfs_suffixes: tuple[str, ...] = (".pth",),
+    ) -> Repo:
         data = {name: (Path(v).read_bytes() if isinstance(v, Path) else v) for name, v in files.items()}
-        commit = hashlib.sha1(repr(sorted((k, hashlib.sha256(v).hexdigest()) for k, v in data.items())).encode()).hexdigest()
+        commit = hashlib.sha1(
+            repr(sorted((k, hashlib.sha256(v).hexdigest()) for k, v in data.items())).encode()
+        ).hexdigest()
         repo = Repo(repo_id, repo_type, commit, data, {n for n in data if n.endswith(lfs_suffixes)})
         for name in repo.lfs:
             self.blobs[hashlib.sha256(data[name]).hexdigest()] = data[name]
@@ -121,7 +128,9 @@ class FakeHub:
             def do_GET(self) -> None:
                 self._serve(body=True)
 
-            def _send(self, entry: Logged, status: int, headers: dict[str, str], body: bytes = b"", send_body: bool = True) -> None:
+            def _send(
+                self, entry: Logged, status: int, headers: dict[str, str], body: bytes = b"", send_body: bool = True
+            ) -> None:
                 entry.status = status
                 self.send_response(status)
                 for k, v in headers.items():
@@ -168,13 +177,21 @@ class FakeHub:
                 if filename in repo.lfs:
                     sha = repo.announced_sha256.get(filename, hashlib.sha256(data).hexdigest())
                     real = hashlib.sha256(data).hexdigest()
-                    headers = {"Location": f"{hub.cdn_url}/blobs/{real}?X-Amz-Signature=test",
-                               "X-Repo-Commit": repo.commit, "X-Linked-Etag": f'"{sha}"',
-                               "X-Linked-Size": str(len(data)), "ETag": f'"{git_blob_sha1(b"pointer " + sha.encode())}"',
-                               "Accept-Ranges": "bytes"}
+                    headers = {
+                        "Location": f"{hub.cdn_url}/blobs/{real}?X-Amz-Signature=test",
+                        "X-Repo-Commit": repo.commit,
+                        "X-Linked-Etag": f'"{sha}"',
+                        "X-Linked-Size": str(len(data)),
+                        "ETag": f'"{git_blob_sha1(b"pointer " + sha.encode())}"',
+                        "Accept-Ranges": "bytes",
+                    }
                     return self._send(entry, 302, headers, b"", False)
-                headers = {"ETag": f'"{git_blob_sha1(data)}"', "X-Repo-Commit": repo.commit,
-                           "Content-Type": "application/octet-stream", "Accept-Ranges": "bytes"}
+                headers = {
+                    "ETag": f'"{git_blob_sha1(data)}"',
+                    "X-Repo-Commit": repo.commit,
+                    "Content-Type": "application/octet-stream",
+                    "Accept-Ranges": "bytes",
+                }
                 self._send(entry, 200, headers, data, body)
 
             def _serve_cdn(self, entry: Logged, body: bool) -> None:

@@ -64,9 +64,16 @@ def offline_env(**extra: str) -> dict:
     """Environment for CLI subprocesses: offline hub, proxies to a dead loopback port (so any HTTP
     beyond 127.0.0.1 fails), no LLM server unless the test sets one."""
     env = {k: v for k, v in os.environ.items() if not k.startswith(("OPENAI_", "TAGMAP_LLM_"))}
-    env.update(HF_HUB_OFFLINE="1", TRANSFORMERS_OFFLINE="1", OMP_NUM_THREADS="1",
-               HTTP_PROXY="http://127.0.0.1:9", HTTPS_PROXY="http://127.0.0.1:9", ALL_PROXY="http://127.0.0.1:9",
-               NO_PROXY="127.0.0.1,localhost", no_proxy="127.0.0.1,localhost")
+    env.update(
+        HF_HUB_OFFLINE="1",
+        TRANSFORMERS_OFFLINE="1",
+        OMP_NUM_THREADS="1",
+        HTTP_PROXY="http://127.0.0.1:9",
+        HTTPS_PROXY="http://127.0.0.1:9",
+        ALL_PROXY="http://127.0.0.1:9",
+        NO_PROXY="127.0.0.1,localhost",
+        no_proxy="127.0.0.1,localhost",
+    )
     env.update(extra)
     return env
 
@@ -76,9 +83,14 @@ def completion(content: str | None = None, tool_calls: list[dict] | None = None,
     msg: dict = {"role": "assistant", "content": content}
     if tool_calls:
         msg["tool_calls"] = tool_calls
-    return {"id": "chatcmpl-stub", "object": "chat.completion", "created": 1700000000, "model": model,
-            "choices": [{"index": 0, "message": msg, "finish_reason": "tool_calls" if tool_calls else "stop"}],
-            "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15}}
+    return {
+        "id": "chatcmpl-stub",
+        "object": "chat.completion",
+        "created": 1700000000,
+        "model": model,
+        "choices": [{"index": 0, "message": msg, "finish_reason": "tool_calls" if tool_calls else "stop"}],
+        "usage": {"prompt_tokens": 10, "completion_tokens": 5, "total_tokens": 15},
+    }
 
 
 def call(call_id: str, name: str, arguments: Any) -> dict:
@@ -123,8 +135,15 @@ class StubServer:
 
             def do_GET(self):
                 if self.path.rstrip("/").endswith("/models"):
-                    self._send(200, {"object": "list", "data": [{"id": m, "object": "model", "created": 0,
-                                                                 "owned_by": "stub"} for m in stub.models]})
+                    self._send(
+                        200,
+                        {
+                            "object": "list",
+                            "data": [
+                                {"id": m, "object": "model", "created": 0, "owned_by": "stub"} for m in stub.models
+                            ],
+                        },
+                    )
                 else:
                     self._send(404, {"error": {"message": "not found"}})
 
@@ -153,7 +172,10 @@ class StubServer:
                 if reply.hang_s:
                     stub._release.wait(reply.hang_s)
                     return
-                self._send(reply.status, reply.body if reply.body is not None else {"error": {"message": f"HTTP {reply.status}"}})
+                self._send(
+                    reply.status,
+                    reply.body if reply.body is not None else {"error": {"message": f"HTTP {reply.status}"}},
+                )
 
         self.httpd = ThreadingHTTPServer(("127.0.0.1", 0), Handler)
         self.httpd.daemon_threads = True

@@ -31,21 +31,31 @@ def sevenscenes_subset(src: Path, dst: Path, every: int = 10, count: int = 20) -
     return dst
 
 
-def procedural_scene(dst: Path, seed: int = 1, n_rooms: int = 2, n_frames: int = 10,
-                     width: int = 160, height: int = 120) -> Path:
+def procedural_scene(
+    dst: Path, seed: int = 1, n_rooms: int = 2, n_frames: int = 10, width: int = 160, height: int = 120
+) -> Path:
     """A small label-carrying procedural apartment (the project's own generator)."""
     from tagmap.scenes.procedural import generate_scene
 
-    return generate_scene(dst, seed=seed, n_rooms=n_rooms, n_frames=n_frames, width=width, height=height,
-                          progress=False)
+    return generate_scene(
+        dst, seed=seed, n_rooms=n_rooms, n_frames=n_frames, width=width, height=height, progress=False
+    )
 
 
-def run_luigi(args: list[str], cwd: Path | None = None, timeout: float = 600, env: dict | None = None,
-              **popen) -> subprocess.CompletedProcess:
+def run_luigi(
+    args: list[str], cwd: Path | None = None, timeout: float = 600, env: dict | None = None, **popen
+) -> subprocess.CompletedProcess:
     """Run the ``luigi`` CLI of this venv (``--module pipeline`` prepended)."""
     full_env = {**os.environ, "OMP_NUM_THREADS": "1", **(env or {})}
-    return subprocess.run([LUIGI, "--module", "pipeline", *args], cwd=cwd or REPO, env=full_env,
-                          capture_output=True, text=True, timeout=timeout, **popen)
+    return subprocess.run(
+        [LUIGI, "--module", "pipeline", *args],
+        cwd=cwd or REPO,
+        env=full_env,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        **popen,
+    )
 
 
 def stages_run(out_dir: Path) -> list[str]:

@@ -29,17 +29,48 @@ def _pose(tx: float, yaw: float = 0.0) -> np.ndarray:
 def small_map() -> TagMap:
     K = Intrinsics(525.0, 525.0, 320.0, 240.0, 640, 480)
     vps = [
-        Viewpoint("frame-000", "images/000.jpg", _pose(0.0), K, far_m=3.0, depth_mean_m=1.5, depth_median_m=1.4, depth_p80_m=3.0),
-        Viewpoint("frame-001", "images/001.jpg", _pose(0.5, 0.3), K, far_m=2.5, depth_mean_m=1.2, depth_median_m=1.1, depth_p80_m=2.5),
-        Viewpoint("frame-002", "images/002.jpg", _pose(1.0, -0.2), K, far_m=2.0, depth_mean_m=0.4, depth_median_m=0.5,
-                  depth_p80_m=2.0, kept=False, filter_reason="mean depth 0.40 m < 0.6 m"),
+        Viewpoint(
+            "frame-000",
+            "images/000.jpg",
+            _pose(0.0),
+            K,
+            far_m=3.0,
+            depth_mean_m=1.5,
+            depth_median_m=1.4,
+            depth_p80_m=3.0,
+        ),
+        Viewpoint(
+            "frame-001",
+            "images/001.jpg",
+            _pose(0.5, 0.3),
+            K,
+            far_m=2.5,
+            depth_mean_m=1.2,
+            depth_median_m=1.1,
+            depth_p80_m=2.5,
+        ),
+        Viewpoint(
+            "frame-002",
+            "images/002.jpg",
+            _pose(1.0, -0.2),
+            K,
+            far_m=2.0,
+            depth_mean_m=0.4,
+            depth_median_m=0.5,
+            depth_p80_m=2.0,
+            kept=False,
+            filter_reason="mean depth 0.40 m < 0.6 m",
+        ),
     ]
     vt = ViewpointTable.from_viewpoints(vps)
-    return TagMap.from_dict(vt, {
-        "fridge": {"frame-000": 0.9, "frame-001": 0.7},
-        "chair": {"frame-001": None, "frame-002": 0.8},
-        "table": ["frame-000"],
-    })
+    return TagMap.from_dict(
+        vt,
+        {
+            "fridge": {"frame-000": 0.9, "frame-001": 0.7},
+            "chair": {"frame-001": None, "frame-002": 0.8},
+            "table": ["frame-000"],
+        },
+    )
 
 
 def test_tag_map_queries(small_map):
@@ -127,7 +158,9 @@ def test_duckdb_and_pandas_read_without_tagmap(tmp_path, small_map):
             WHERE v.kept GROUP BY t.tag ORDER BY n DESC, t.tag"""
     ).fetchall()
     assert rows == [("fridge", 2), ("chair", 1), ("table", 1)]
-    pose = con.execute(f"SELECT T_world_cam FROM '{tmp_path}/viewpoints.parquet' WHERE viewpoint_id = 'frame-001'").fetchone()[0]
+    pose = con.execute(
+        f"SELECT T_world_cam FROM '{tmp_path}/viewpoints.parquet' WHERE viewpoint_id = 'frame-001'"
+    ).fetchone()[0]
     np.testing.assert_allclose(np.array(pose).reshape(4, 4), _pose(0.5, 0.3))
     df = pd.read_parquet(tmp_path / "viewpoints.parquet")
     assert df.loc[df.viewpoint_id == "frame-002", "filter_reason"].item().startswith("mean depth")
@@ -140,12 +173,23 @@ def test_duckdb_and_pandas_read_without_tagmap(tmp_path, small_map):
 def test_foreign_map_directory_loads(tmp_path):
     """A map written by another tool, with only the required columns and loose types, loads."""
     poses = [list(_pose(x).ravel()) for x in (0.0, 1.0)]
-    pq.write_table(pa.table({
-        "viewpoint_id": ["a", "b"], "image_path": ["a.png", "b.png"], "T_world_cam": poses,  # variable-size lists
-        "fx": [500, 500], "fy": [500, 500], "cx": [320, 320], "cy": [240, 240],  # ints
-        "width": [640, 640], "height": [480, 480],  # int64
-        "far_m": [3.0, 3.0],  # float64
-    }), tmp_path / "viewpoints.parquet")
+    pq.write_table(
+        pa.table(
+            {
+                "viewpoint_id": ["a", "b"],
+                "image_path": ["a.png", "b.png"],
+                "T_world_cam": poses,  # variable-size lists
+                "fx": [500, 500],
+                "fy": [500, 500],
+                "cx": [320, 320],
+                "cy": [240, 240],  # ints
+                "width": [640, 640],
+                "height": [480, 480],  # int64
+                "far_m": [3.0, 3.0],  # float64
+            }
+        ),
+        tmp_path / "viewpoints.parquet",
+    )
     pq.write_table(pa.table({"tag": ["mug", "mug"], "viewpoint_id": ["a", "b"]}), tmp_path / "tags.parquet")
     tm = artifacts.load_map(tmp_path)
     assert tm.viewpoints_for("mug") == ["a", "b"]

@@ -17,20 +17,33 @@ from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 
 
-
-
-POSES = [look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]), look_at([50, 50, 0], [1, 0, 0]),
-         look_at([1, 1, 0], [0, 1, 0])]
+POSES = [
+    look_at([0, 0, 0], [1, 0, 0]),
+    look_at([2, -2, 0], [0, 1, 0]),
+    look_at([50, 50, 0], [1, 0, 0]),
+    look_at([1, 1, 0], [0, 1, 0]),
+]
 
 
 def small_map(kept=(True, True, True, False)) -> TagMap:
     n = len(POSES)
     vt = ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)], image_path=[f"images/{i}.png" for i in range(n)],
-        T_world_cam=np.stack(POSES), fx=np.full(n, 200.0), fy=np.full(n, 200.0), cx=np.full(n, 50.0),
-        cy=np.full(n, 50.0), width=np.full(n, 100), height=np.full(n, 100), near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0), depth_mean_m=np.ones(n), depth_median_m=np.ones(n), depth_p80_m=np.full(n, 4.0),
-        kept=np.array(kept), filter_reason=[None if k else "mean depth 0.10 m < 0.6 m" for k in kept],
+        viewpoint_id=[f"v{i}" for i in range(n)],
+        image_path=[f"images/{i}.png" for i in range(n)],
+        T_world_cam=np.stack(POSES),
+        fx=np.full(n, 200.0),
+        fy=np.full(n, 200.0),
+        cx=np.full(n, 50.0),
+        cy=np.full(n, 50.0),
+        width=np.full(n, 100),
+        height=np.full(n, 100),
+        near_m=np.full(n, 0.2),
+        far_m=np.full(n, 4.0),
+        depth_mean_m=np.ones(n),
+        depth_median_m=np.ones(n),
+        depth_p80_m=np.full(n, 4.0),
+        kept=np.array(kept),
+        filter_reason=[None if k else "mean depth 0.10 m < 0.6 m" for k in kept],
     )
     return TagMap.from_dict(vt, {"mug": {"v0": 0.9, "v1": 0.8, "v2": 0.4}, "sofa": ["v2", "v3"], "lamp": ["v1"]})
 
@@ -57,7 +70,19 @@ def test_localize_tag_json_and_text(map_dir, capsys):
     assert rows == ref
     assert [r["proposal_id"] for r in rows] == ["mug#0", "mug#1"]
     assert rows[0]["votes"] >= rows[1]["votes"]
-    assert set(rows[0]) == {"tag", "proposal_id", "votes", "level", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax", "n_voxels"}
+    assert set(rows[0]) == {
+        "tag",
+        "proposal_id",
+        "votes",
+        "level",
+        "xmin",
+        "ymin",
+        "zmin",
+        "xmax",
+        "ymax",
+        "zmax",
+        "n_voxels",
+    }
     assert main(["localize", str(map_dir), "mug"]) == 0
     out = capsys.readouterr().out
     assert "mug#0" in out and "mug#1" in out
@@ -123,17 +148,33 @@ def test_map_written_by_another_tool_loads_and_localizes(tmp_path, capsys):
     vt = tm.viewpoints
     d = tmp_path / "foreign"
     d.mkdir()
-    pq.write_table(pa.table({
-        "viewpoint_id": list(vt.viewpoint_id), "image_path": list(vt.image_path),
-        "T_world_cam": [list(T.ravel()) for T in vt.T_world_cam],
-        "fx": vt.fx, "fy": vt.fy, "cx": vt.cx, "cy": vt.cy, "width": vt.width.astype(np.int64),
-        "height": vt.height.astype(np.int64), "near_m": vt.near_m.astype(np.float64), "far_m": vt.far_m,
-        "depth_mean_m": vt.depth_mean_m, "depth_median_m": vt.depth_median_m, "depth_p80_m": vt.depth_p80_m,
-        "kept": vt.kept, "filter_reason": pa.nulls(len(vt), pa.string()),
-    }), d / "viewpoints.parquet")
+    pq.write_table(
+        pa.table(
+            {
+                "viewpoint_id": list(vt.viewpoint_id),
+                "image_path": list(vt.image_path),
+                "T_world_cam": [list(T.ravel()) for T in vt.T_world_cam],
+                "fx": vt.fx,
+                "fy": vt.fy,
+                "cx": vt.cx,
+                "cy": vt.cy,
+                "width": vt.width.astype(np.int64),
+                "height": vt.height.astype(np.int64),
+                "near_m": vt.near_m.astype(np.float64),
+                "far_m": vt.far_m,
+                "depth_mean_m": vt.depth_mean_m,
+                "depth_median_m": vt.depth_median_m,
+                "depth_p80_m": vt.depth_p80_m,
+                "kept": vt.kept,
+                "filter_reason": pa.nulls(len(vt), pa.string()),
+            }
+        ),
+        d / "viewpoints.parquet",
+    )
     tags, vids, conf = tm.pairs()
-    pq.write_table(pa.table({"tag": tags, "viewpoint_id": list(vids), "confidence": conf.astype(np.float64)}),
-                   d / "tags.parquet")
+    pq.write_table(
+        pa.table({"tag": tags, "viewpoint_id": list(vids), "confidence": conf.astype(np.float64)}), d / "tags.parquet"
+    )
     assert main(["localize", str(d), "sofa", "--json"]) == 0
     rows = json.loads(capsys.readouterr().out)
     assert rows == localize_all(tm, tags=["sofa"]).to_pylist() and rows

@@ -22,12 +22,16 @@ from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
 REPO = Path(__file__).resolve().parents[1]
 
-KITCHEN = {"Fridge": [("Fridge#0", 6, (0.2, 3.2, 0.0, 0.9, 3.9, 1.8))],
-           "microwave": [("microwave#0", 4, (1.2, 3.4, 0.9, 1.6, 3.8, 1.2))],
-           "chair": [("chair#0", 3, (2.0, 2.0, 0.0, 2.5, 2.5, 0.9))]}
+KITCHEN = {
+    "Fridge": [("Fridge#0", 6, (0.2, 3.2, 0.0, 0.9, 3.9, 1.8))],
+    "microwave": [("microwave#0", 4, (1.2, 3.4, 0.9, 1.6, 3.8, 1.2))],
+    "chair": [("chair#0", 3, (2.0, 2.0, 0.0, 2.5, 2.5, 0.9))],
+}
 KITCHEN_VIEWS = {"Fridge": range(0, 6), "microwave": range(2, 8), "chair": range(4, 9)}
-BEDROOM = {"bed": [("bed#0", 7, (0.3, 0.3, 0.0, 2.3, 1.9, 0.6)), ("bed#1", 2, (4.0, 3.0, 0.0, 4.5, 3.5, 0.5))],
-           "chair": [("chair#0", 5, (5.0, 3.0, 0.0, 5.5, 3.5, 0.9))]}
+BEDROOM = {
+    "bed": [("bed#0", 7, (0.3, 0.3, 0.0, 2.3, 1.9, 0.6)), ("bed#1", 2, (4.0, 3.0, 0.0, 4.5, 3.5, 0.5))],
+    "chair": [("chair#0", 5, (5.0, 3.0, 0.0, 5.5, 3.5, 0.9))],
+}
 BEDROOM_VIEWS = {"bed": range(0, 9), "chair": range(3, 6)}
 
 
@@ -35,12 +39,27 @@ BEDROOM_VIEWS = {"bed": range(0, 9), "chair": range(3, 6)}
 def root(tmp_path_factory) -> Path:
     r = tmp_path_factory.mktemp("maps")
     make_room_map(r / "room", with_images=False)  # chair, coffee table, sofa, window; pose graph
-    make_room_map(r / "kitchen", proposals=KITCHEN, tag_views=KITCHEN_VIEWS, with_graph=False, with_images=False,
-                  with_mesh=False)
-    make_room_map(r / "bedroom", proposals=BEDROOM, tag_views=BEDROOM_VIEWS, with_graph=False, with_images=False,
-                  with_mesh=False, manifest=False)  # another tool's map: no manifest
-    make_room_map(r / "site" / "flat 3", proposals={}, with_proposals=False, with_graph=False, with_images=False,
-                  with_mesh=False, tag_views={"fridge": range(0, 12), "coffee_table": range(0, 12)})
+    make_room_map(
+        r / "kitchen", proposals=KITCHEN, tag_views=KITCHEN_VIEWS, with_graph=False, with_images=False, with_mesh=False
+    )
+    make_room_map(
+        r / "bedroom",
+        proposals=BEDROOM,
+        tag_views=BEDROOM_VIEWS,
+        with_graph=False,
+        with_images=False,
+        with_mesh=False,
+        manifest=False,
+    )  # another tool's map: no manifest
+    make_room_map(
+        r / "site" / "flat 3",
+        proposals={},
+        with_proposals=False,
+        with_graph=False,
+        with_images=False,
+        with_mesh=False,
+        tag_views={"fridge": range(0, 12), "coffee_table": range(0, 12)},
+    )
     # not maps, or not to be entered
     make_room_map(r / "room" / "stages" / "proposals-abc", with_images=False, with_graph=False, with_mesh=False)
     make_room_map(r / ".hidden", with_images=False, with_graph=False, with_mesh=False)
@@ -101,7 +120,9 @@ def test_cli_find(root):
     proc = tagmap_cli("find", root, "fridge", "--near", "microwave", "--within", "1", "--json")
     assert proc.returncode == 0, proc.stderr
     out = json.loads(proc.stdout)
-    assert [(m["scene"], m["proposal_id"], m["near"]["proposal_id"]) for m in out] == [("kitchen", "Fridge#0", "microwave#0")]
+    assert [(m["scene"], m["proposal_id"], m["near"]["proposal_id"]) for m in out] == [
+        ("kitchen", "Fridge#0", "microwave#0")
+    ]
     assert set(out[0]) == {"scene", "map_dir", "tag", "proposal_id", "box", "votes", "near"}
     assert "skipped broken" in proc.stderr and "1 proposals of 'fridge'" in proc.stderr
     text = tagmap_cli("find", root, "bed")
@@ -124,19 +145,28 @@ def catalog_file(root, tmp_path_factory) -> Path:
 def test_catalog_rows(root, catalog_file):
     t = pq.read_table(catalog_file)
     meta = json.loads(t.schema.metadata[b"tagmap"])
-    assert meta["artifact"] == "catalog" and meta["schema"] == json.loads((REPO / "schemas" / "catalog.schema.json").read_text())
+    assert meta["artifact"] == "catalog" and meta["schema"] == json.loads(
+        (REPO / "schemas" / "catalog.schema.json").read_text()
+    )
     rows = t.to_pylist()
     keys = [(r["scene"], r["tag"]) for r in rows]
     assert len(keys) == len(set(keys)) == 4 + 3 + 2 + 2
     room = {r["tag"]: r for r in rows if r["scene"] == "room"}
     assert room["chair"]["n_viewpoints"] == 8 and room["chair"]["n_proposals"] == 2
     assert room["chair"]["best_proposal_id"] == "chair#0" and room["chair"]["best_votes"] == 8
-    assert [room["chair"][f"best_{c}"] for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")] == list(PROPOSALS["chair"][0][2])
+    assert [room["chair"][f"best_{c}"] for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")] == list(
+        PROPOSALS["chair"][0][2]
+    )
     assert room["window"]["n_proposals"] == 0 and room["window"]["best_proposal_id"] is None
-    assert room["chair"]["has_pose_graph"] and room["chair"]["has_mesh"] and room["chair"]["world_up"] == "[0.0, 0.0, 1.0]"
+    assert (
+        room["chair"]["has_pose_graph"] and room["chair"]["has_mesh"] and room["chair"]["world_up"] == "[0.0, 0.0, 1.0]"
+    )
     assert room["chair"]["proposals_source"] == "proposals.parquet" and room["chair"]["tagmap_version"]
     flat = [r for r in rows if r["scene"] == "site/flat 3"]
-    assert {r["proposals_source"] for r in flat} == {"localized"} and {r["tag_normalised"] for r in flat} == {"fridge", "coffee table"}
+    assert {r["proposals_source"] for r in flat} == {"localized"} and {r["tag_normalised"] for r in flat} == {
+        "fridge",
+        "coffee table",
+    }
     bedroom = [r for r in rows if r["scene"] == "bedroom"]
     assert {r["tagmap_version"] for r in bedroom} == {None}  # no manifest: its fields are null
     table, info = catalog(root, localize=False)
@@ -153,8 +183,8 @@ def test_catalog_schema_is_documented():
 
 def documented_queries() -> list[str]:
     text = (REPO / "docs" / "artifacts.md").read_text()
-    section = text[text.index("### DuckDB over the maps and the catalog"):]
-    section = section[:section.index("### `catalog.parquet`")]
+    section = text[text.index("### DuckDB over the maps and the catalog") :]
+    section = section[: section.index("### `catalog.parquet`")]
     return re.findall(r"```sql\n(.*?)```", section, re.S)
 
 

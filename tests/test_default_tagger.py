@@ -25,11 +25,32 @@ def index_of(name: str) -> int:
 def test_indoor_table_by_class_meaning():
     table = load_indoor_table()
     assert len(table) == 1000
-    for name in ("forklift", "jeep", "snowplow", "lawn mower", "gas pump", "volcano", "golden retriever", "tabby",
-                 "suspension bridge", "daisy"):
+    for name in (
+        "forklift",
+        "jeep",
+        "snowplow",
+        "lawn mower",
+        "gas pump",
+        "volcano",
+        "golden retriever",
+        "tabby",
+        "suspension bridge",
+        "daisy",
+    ):
         assert table[index_of(name)][0] is False, name
-    for name in ("refrigerator", "studio couch", "dining table", "desk", "television", "library", "bannister",
-                 "bathtub", "bucket", "pizza", "mousetrap"):
+    for name in (
+        "refrigerator",
+        "studio couch",
+        "dining table",
+        "desk",
+        "television",
+        "library",
+        "bannister",
+        "bathtub",
+        "bucket",
+        "pizza",
+        "mousetrap",
+    ):
         assert table[index_of(name)][0] is True, name
 
 

@@ -19,7 +19,9 @@ K = Intrinsics(100.0, 100.0, 80.0, 60.0, 160, 120)
 def _plane_mesh(z: float, half: float = 50.0) -> o3d.geometry.TriangleMesh:
     """A large square in the plane Z = z (world), facing -z."""
     v = np.array([[-half, -half, z], [half, -half, z], [half, half, z], [-half, half, z]])
-    return o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]])))
+    return o3d.geometry.TriangleMesh(
+        o3d.utility.Vector3dVector(v), o3d.utility.Vector3iVector(np.array([[0, 1, 2], [0, 2, 3]]))
+    )
 
 
 def _pose(t=(0.0, 0.0, 0.0)) -> np.ndarray:
@@ -68,8 +70,10 @@ def test_sensor_source_on_sevenscenes_and_far_cap(sevenscenes):
 
 def test_mesh_raycast_source_on_a_plane():
     mesh = _plane_mesh(2.0)
-    frames = [Frame("a", "/x/a.png", T_world_cam=_pose(), intrinsics=K),
-              Frame("b", "/x/b.png", T_world_cam=_pose((0.3, 0.0, -1.0)), intrinsics=K)]
+    frames = [
+        Frame("a", "/x/a.png", T_world_cam=_pose(), intrinsics=K),
+        Frame("b", "/x/b.png", T_world_cam=_pose((0.3, 0.0, -1.0)), intrinsics=K),
+    ]
     stats = viewpoint_depth_stats(frames, mesh=mesh, progress=False)
     assert stats["a"].source == "mesh_raycast"
     assert stats["a"].median == pytest.approx(2.0, abs=1e-5) and stats["a"].mean == pytest.approx(2.0, abs=1e-5)
@@ -83,8 +87,9 @@ def test_mesh_raycast_z_depth_of_tilted_camera():
     c, s = np.cos(np.pi / 4), np.sin(np.pi / 4)
     T = _pose()
     T[:3, :3] = np.array([[c, 0, s], [0, 1, 0], [-s, 0, c]])
-    stats = viewpoint_depth_stats([Frame("t", "/x/t.png", T_world_cam=T, intrinsics=K)], mesh=_plane_mesh(2.0),
-                                  raycast_width=161, progress=False)
+    stats = viewpoint_depth_stats(
+        [Frame("t", "/x/t.png", T_world_cam=T, intrinsics=K)], mesh=_plane_mesh(2.0), raycast_width=161, progress=False
+    )
     assert stats["t"].source == "mesh_raycast"
     assert stats["t"].median == pytest.approx(2 * np.sqrt(2), rel=0.03)
 
@@ -102,7 +107,9 @@ def test_sfm_points_source_and_none():
 
 def test_sensor_beats_mesh_and_table_scale(tmp_path):
     Image.fromarray(np.full((12, 16), 700, np.uint16)).save(tmp_path / "d.png")
-    table = FrameTable([Frame("a", "/x/a.png", depth_path=str(tmp_path / "d.png"), T_world_cam=_pose(), intrinsics=K)],
-                       depth_scale=500.0)
+    table = FrameTable(
+        [Frame("a", "/x/a.png", depth_path=str(tmp_path / "d.png"), T_world_cam=_pose(), intrinsics=K)],
+        depth_scale=500.0,
+    )
     stats = viewpoint_depth_stats(table, mesh=_plane_mesh(2.0), progress=False)
     assert stats["a"].source == "sensor" and stats["a"].median == pytest.approx(1.4)

@@ -124,8 +124,11 @@ def test_ablation_variants_change_the_map(scene_and_map, tmp_path):
     from tagmap.localize import LocalizationParams
 
     scene, _, _, _ = scene_and_map
-    variants = [Variant("full"), Variant("top-1", params=LocalizationParams(top_k=1)),
-                Variant("noisy", MapOptions(crop_ensemble=False, false_positive_rate=0.3, seed=1))]
+    variants = [
+        Variant("full"),
+        Variant("top-1", params=LocalizationParams(top_k=1)),
+        Variant("noisy", MapOptions(crop_ensemble=False, false_positive_rate=0.3, seed=1)),
+    ]
     res = run_ablations([scene], variants, tmp_path / "abl", progress=False)
     objs = {name: v["objects"] for name, v in res["variants"].items()}
     # many false-positive tags: proposals for classes whose instances are elsewhere
@@ -145,9 +148,13 @@ def test_box_file_ground_truth_matches_the_scene_folder(scene_and_map, tmp_path)
     scene, _, _, proposals = scene_and_map
     sf = read_scene_folder(scene)
     shutil.copy(scene / "mesh.ply", tmp_path / "scene_mesh.ply")
-    doc = {"format": "tagmap-gt-boxes", "version": 1, "mesh": "scene_mesh.ply",
-           "instances": [{"class": i.class_name, "kind": i.kind, "box": list(i.box)} for i in sf.instances],
-           "within": [[a - 0.05 for a in r.box[:3]] + [b + 0.05 for b in r.box[3:]] for r in sf.rooms]}
+    doc = {
+        "format": "tagmap-gt-boxes",
+        "version": 1,
+        "mesh": "scene_mesh.ply",
+        "instances": [{"class": i.class_name, "kind": i.kind, "box": list(i.box)} for i in sf.instances],
+        "within": [[a - 0.05 for a in r.box[:3]] + [b + 0.05 for b in r.box[3:]] for r in sf.rooms],
+    }
     (tmp_path / "gt.json").write_text(json.dumps(doc))
     from_file = load_ground_truth(tmp_path / "gt.json")
     from_folder = load_ground_truth(scene)
@@ -168,7 +175,9 @@ def test_crop_ensemble_filters_false_positives_only_with_per_crop_noise(scene_an
     frames = load_frames(scene)
     noisy = dict(false_positive_rate=0.3, seed=2)
     plain = tag_frames(frames, scene, MapOptions(crop_ensemble=False, **noisy)).n_pairs
-    same_noise = tag_frames(frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False, **noisy)).n_pairs
+    same_noise = tag_frames(
+        frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False, **noisy)
+    ).n_pairs
     own_noise = tag_frames(frames, scene, MapOptions(crop_ensemble=True, **noisy)).n_pairs
     clean_map = tag_frames(frames, scene, MapOptions(crop_ensemble=True))
     clean = clean_map.n_pairs
@@ -191,12 +200,29 @@ def test_evaluate_names_its_protocol_and_every_constant(scene_and_map, tmp_path,
     md = (map_dir / "evaluation-objects-authors" / "report.md").read_text()
     assert "Protocol `authors`: spacing_m=0.5, lattice_origin=min_corner" in md and "connectivity=6" in md
     assert "Protocol `authors`" in capsys.readouterr().out
-    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol", "tagmap", "--out", str(tmp_path / "t")]) == 0
+    assert (
+        main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol", "tagmap", "--out", str(tmp_path / "t")]) == 0
+    )
     tagmap_report = json.loads((tmp_path / "t" / "report.json").read_text())
     assert tagmap_report["protocol"]["constants"] == TAGMAP.constants() and tagmap_report["protocol"]["overrides"] == {}
     assert tagmap_report["precision"] != report["precision"] or tagmap_report["recall"] != report["recall"]
-    assert main(["evaluate", str(map_dir), "--gt", str(scene), "--protocol-option", "connectivity=26",
-                 "--protocol-option", "threshold_comparison=<=", "--out", str(tmp_path / "o")]) == 0
+    assert (
+        main(
+            [
+                "evaluate",
+                str(map_dir),
+                "--gt",
+                str(scene),
+                "--protocol-option",
+                "connectivity=26",
+                "--protocol-option",
+                "threshold_comparison=<=",
+                "--out",
+                str(tmp_path / "o"),
+            ]
+        )
+        == 0
+    )
     over = json.loads((tmp_path / "o" / "report.json").read_text())["protocol"]
     assert over["name"] == "authors+connectivity=26,threshold_comparison=<="
     assert over["overrides"] == {"connectivity": 26, "threshold_comparison": "<="}

@@ -45,8 +45,9 @@ def test_corridor_distances_and_p2e_e2p():
     g = corridor()
     d = distances_to_set(g, np.array([10]))
     np.testing.assert_allclose(d, 5.0 - np.arange(11) * 0.5)
-    cd = class_distances(g, "fridge", proposal_nodes=[np.array([0, 1]), np.array([9, 10])],
-                         instance_nodes=[np.array([10])])
+    cd = class_distances(
+        g, "fridge", proposal_nodes=[np.array([0, 1]), np.array([9, 10])], instance_nodes=[np.array([10])]
+    )
     np.testing.assert_allclose(cd.p2e, [4.75, 0.25])
     np.testing.assert_allclose(cd.e2p, [0.0])  # the instance's node is a proposal node
     cd2 = class_distances(g, "fridge", [np.array([0, 1])], [np.array([10]), np.array([4])])
@@ -88,8 +89,10 @@ def test_skipped_and_missing_classes():
 
 def test_thresholds_are_strict_and_pooling_is_per_class():
     a = {"bed": ClassDistances("bed", np.array([0.5, 2.0]), np.array([0.2]))}
-    b = {"bed": ClassDistances("bed", np.array([0.1]), np.array([3.0])),
-         "sofa": ClassDistances("sofa", np.array([0.0]), np.array([0.0]))}
+    b = {
+        "bed": ClassDistances("bed", np.array([0.1]), np.array([3.0])),
+        "sofa": ClassDistances("sofa", np.array([0.0]), np.array([0.0])),
+    }
     pooled = pool([a, b])
     pr = precision_recall(pooled, [0.5, 1.0])
     assert pr["precision"]["0.5"]["per_class"]["bed"] == pytest.approx(1 / 3)  # 0.5 is not < 0.5
@@ -107,10 +110,14 @@ def test_grid_points_cover_bounds_centred():
 
 def test_inside_scene_uses_distance_and_normal_side():
     geom = room_with_wall()
-    pts = np.array([[1.0, 1.0, 1.2],  # in the room
-                    [6.5, 2.0, 1.2],  # outside the room, next to its wall (wrong side)
-                    [30.0, 30.0, 30.0],  # far away
-                    [2.0, 1.0, 1.2]])  # inside the wall box (its normals point away)
+    pts = np.array(
+        [
+            [1.0, 1.0, 1.2],  # in the room
+            [6.5, 2.0, 1.2],  # outside the room, next to its wall (wrong side)
+            [30.0, 30.0, 30.0],  # far away
+            [2.0, 1.0, 1.2],
+        ]
+    )  # inside the wall box (its normals point away)
     assert inside_scene(pts, geom).tolist() == [True, False, False, False]
 
 

@@ -53,17 +53,34 @@ def wall_geometry() -> SceneGeometry:
 
 
 def test_presets_hold_the_authors_lattice_config_and_our_earlier_constants():
-    assert (AUTHORS.connectivity, AUTHORS.edge_length, AUTHORS.inside_k, AUTHORS.inside_min_fraction,
-            AUTHORS.inside_max_mean_distance_m, AUTHORS.lattice_outer_pad_m) == (6, "hops", 10, 0.0, 2.0, 0.1)
+    assert (
+        AUTHORS.connectivity,
+        AUTHORS.edge_length,
+        AUTHORS.inside_k,
+        AUTHORS.inside_min_fraction,
+        AUTHORS.inside_max_mean_distance_m,
+        AUTHORS.lattice_outer_pad_m,
+    ) == (6, "hops", 10, 0.0, 2.0, 0.1)
     assert AUTHORS.proposal_fallback == "voxel" and AUTHORS.proposal_min_extent_factor == pytest.approx(2.828)
-    assert (AUTHORS.unreachable_nodes, AUTHORS.class_without_proposals, AUTHORS.threshold_comparison) == \
-        ("ignore", "drop", "<")
-    assert (TAGMAP.connectivity, TAGMAP.edge_length, TAGMAP.inside_k, TAGMAP.inside_rule, TAGMAP.proposal_fallback,
-            TAGMAP.class_without_proposals) == (26, "euclidean", 16, "mean_dot", "pad", "recall_zero")
+    assert (AUTHORS.unreachable_nodes, AUTHORS.class_without_proposals, AUTHORS.threshold_comparison) == (
+        "ignore",
+        "drop",
+        "<",
+    )
+    assert (
+        TAGMAP.connectivity,
+        TAGMAP.edge_length,
+        TAGMAP.inside_k,
+        TAGMAP.inside_rule,
+        TAGMAP.proposal_fallback,
+        TAGMAP.class_without_proposals,
+    ) == (26, "euclidean", 16, "mean_dot", "pad", "recall_zero")
     assert get_protocol().name == "authors"
     p = get_protocol("authors", dict([parse_option("connectivity=26"), parse_option("threshold_comparison=<=")]))
     assert p.name == "authors+connectivity=26,threshold_comparison=<=" and p.overrides() == {
-        "connectivity": 26, "threshold_comparison": "<="}
+        "connectivity": 26,
+        "threshold_comparison": "<=",
+    }
     assert p.to_dict()["constants"]["inside_k"] == 10 and p.base == "authors"
     assert parse_option("largest_component=true") == ("largest_component", True)
     assert parse_option("proposal_pad_m=none") == ("proposal_pad_m", None)
@@ -97,12 +114,15 @@ def tiny_room() -> SceneGeometry:
     return SceneGeometry.from_mesh(inward_box([0, 0, 0], [1.5, 1.5, 0.3]), samples_per_m2=2000)
 
 
-@pytest.mark.parametrize("connectivity, edge_length, diagonal_m, edges", [
-    (26, "euclidean", np.sqrt(0.5), 6),  # 4 sides + 2 diagonals, a diagonal is 0.707 m long
-    (26, "hops", 0.5, 6),  # the diagonal is one hop: 0.5 m
-    (6, "hops", 1.0, 4),  # two hops round the corner
-    (6, "euclidean", 1.0, 4),
-])
+@pytest.mark.parametrize(
+    "connectivity, edge_length, diagonal_m, edges",
+    [
+        (26, "euclidean", np.sqrt(0.5), 6),  # 4 sides + 2 diagonals, a diagonal is 0.707 m long
+        (26, "hops", 0.5, 6),  # the diagonal is one hop: 0.5 m
+        (6, "hops", 1.0, 4),  # two hops round the corner
+        (6, "euclidean", 1.0, 4),
+    ],
+)
 def test_hop_count_and_euclidean_lengths_differ_on_a_diagonal(connectivity, edge_length, diagonal_m, edges):
     g = build_grid_graph(tiny_room(), spacing=0.5, connectivity=connectivity, edge_length=edge_length)
     np.testing.assert_allclose(np.sort(g.nodes[:, :2], axis=0)[[0, -1]], [[0.5, 0.5], [1.0, 1.0]])
@@ -123,8 +143,17 @@ def test_hop_count_and_euclidean_lengths_differ_on_a_diagonal(connectivity, edge
 
 def test_authors_graph_weights_are_exact_hops():
     room = SceneGeometry.from_mesh(inward_box([0, 0, 0], [1.5, 1.5, 0.6]), samples_per_m2=2000)
-    g = build_grid_graph(room, spacing=0.5, connectivity=6, edge_length="hops", lattice_origin="min_corner",
-                         inside_rule="fraction", k=10, largest_component=False, line_end_tolerance_m=0.0)
+    g = build_grid_graph(
+        room,
+        spacing=0.5,
+        connectivity=6,
+        edge_length="hops",
+        lattice_origin="min_corner",
+        inside_rule="fraction",
+        k=10,
+        largest_component=False,
+        line_end_tolerance_m=0.0,
+    )
     # lattice x, y in {-0.1, 0.4, 0.9, 1.4}, z in {-0.1, 0.4}: the 3 x 3 x 1 points inside the room
     assert len(g) == 9 and g.n_edges == 12
     np.testing.assert_allclose(np.unique(g.nodes[:, 0]), [0.4, 0.9, 1.4])
@@ -168,12 +197,16 @@ def test_inside_rules_on_a_constructed_mesh():
     """A room with a solid cabinet standing in it (triangle normals face free space)."""
     mesh = inward_box([0, 0, 0], [4, 4, 2.5]) + solid_box([1, 1, 0], [2, 2, 1])
     geom = SceneGeometry.from_mesh(mesh, samples_per_m2=400)
-    pts = np.array([[3.0, 3.0, 1.2],  # in the room
-                    [1.5, 1.5, 0.8],  # inside the cabinet, under its top: every nearby normal faces away
-                    [5.0, 2.0, 1.2],  # behind the room's wall (its normals face the room)
-                    [3.0, 3.0, 0.0005],  # 0.5 mm above the floor
-                    [3.0, 3.0, 0.0],  # on the floor
-                    [30.0, 30.0, 30.0]])  # far away
+    pts = np.array(
+        [
+            [3.0, 3.0, 1.2],  # in the room
+            [1.5, 1.5, 0.8],  # inside the cabinet, under its top: every nearby normal faces away
+            [5.0, 2.0, 1.2],  # behind the room's wall (its normals face the room)
+            [3.0, 3.0, 0.0005],  # 0.5 mm above the floor
+            [3.0, 3.0, 0.0],  # on the floor
+            [30.0, 30.0, 30.0],
+        ]
+    )  # far away
     assert inside_scene_fraction(pts, geom, k=10).tolist() == [True, False, False, True, True, False]
     # the mean-dot rule needs more than 1 mm of free space in front of the surface
     assert inside_scene(pts, geom, k=16).tolist() == [True, False, False, False, False, False]
@@ -275,8 +308,10 @@ def scannet_gt(shared_data):
 def gt_boxes_as_proposals(gt) -> pa.Table:
     labels = gt.of_kind("objects")
     boxes = np.array([lab.box for lab in labels])
-    cols = {"tag": pa.array([lab.class_name for lab in labels]),
-            "proposal_id": pa.array([f"{lab.class_name}#{i}" for i, lab in enumerate(labels)])}
+    cols = {
+        "tag": pa.array([lab.class_name for lab in labels]),
+        "proposal_id": pa.array([f"{lab.class_name}#{i}" for i, lab in enumerate(labels)]),
+    }
     for j, c in enumerate(("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")):
         cols[c] = pa.array(boxes[:, j])
     return pa.table(cols)
@@ -301,7 +336,9 @@ def test_scannet_grid_graphs_follow_their_protocols(scannet_gt):
     # the authors keep sealed-off nodes (they are left out of the means); tagmap prunes them
     assert connected_components(ga.adjacency, directed=False)[0] > 1
     assert connected_components(gt_.adjacency, directed=False)[0] == 1
-    assert (np.abs(gt_.nodes[gt_.adjacency.tocoo().row] - gt_.nodes[gt_.adjacency.tocoo().col]) > 0.25).sum(1).max() == 3
+    assert (np.abs(gt_.nodes[gt_.adjacency.tocoo().row] - gt_.nodes[gt_.adjacency.tocoo().col]) > 0.25).sum(
+        1
+    ).max() == 3
     # the ground-truth boxes as proposals: every proposal node is a labelled node of its class
     # (inside the box, or within 1 m with a free line), so P2E = 0 under both protocols
     proposals = gt_boxes_as_proposals(scannet_gt)

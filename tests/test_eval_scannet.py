@@ -43,8 +43,23 @@ def test_reader_shapes_and_names(scene):
     assert scene.scene_id == "scene0000_00"
     assert scene.vertices.shape == (81369, 3) and len(scene.semantic) == 81369
     assert scene.boxes.shape == (27, 6)
-    assert sorted(set(scene.box_names)) == sorted({"window", "table", "counter", "curtain", "desk", "cabinet", "sink",
-                                                   "garbagebin", "sofa", "refrigerator", "toilet", "bed", "door"})
+    assert sorted(set(scene.box_names)) == sorted(
+        {
+            "window",
+            "table",
+            "counter",
+            "curtain",
+            "desk",
+            "cabinet",
+            "sink",
+            "garbagebin",
+            "sofa",
+            "refrigerator",
+            "toilet",
+            "bed",
+            "door",
+        }
+    )
     assert scene.box_names.count("cabinet") == 7
     assert scene.intrinsics.width == 1296 and scene.intrinsics.height == 968
     assert len(scene.images) == 3
@@ -113,15 +128,19 @@ def test_simulate_views_writes_a_scene_folder_the_labels_tagger_reads(scene, sca
     from tagmap.taggers.base import TaggerInput
     from tagmap.taggers.labels import LabelsTagger
 
-    out = simulate_views(scene, tmp_path / "sim", spacing_m=2.5, n_yaws=2,
-                         scale=0.1, write_mesh=False, progress=False)
+    out = simulate_views(scene, tmp_path / "sim", spacing_m=2.5, n_yaws=2, scale=0.1, write_mesh=False, progress=False)
     sf = read_scene_folder(out, require_instances=True)
     assert any(f.frame_id.startswith("real_") for f in sf.frames)
     assert {i.class_name for i in sf.instances} >= {"refrigerator", "bed", "toilet", "wall", "floor"}
     tagger = LabelsTagger(instances=out / "instances.json")
     tags = set()
     for f in sf.frames:
-        tags |= {t for t, _ in tagger.tag_batch([TaggerInput(np.zeros((1, 1, 3), np.uint8), load_labels(f), str(f.image_path))])[0]}
+        tags |= {
+            t
+            for t, _ in tagger.tag_batch(
+                [TaggerInput(np.zeros((1, 1, 3), np.uint8), load_labels(f), str(f.image_path))]
+            )[0]
+        }
     assert "floor" in tags and len(tags) >= 5
     from tagmap.ingest import ingest_scene
 

@@ -48,8 +48,11 @@ def test_ply_round_trip(room, graph, tmp_path):
     kinds = np.bincount(e["kind"], minlength=4)
     assert kinds.tolist() == [12 * N_BOXES, 8 * N_VIEWS, len(graph[1]), 0]
     # header comments map box index -> proposal id
-    ids = {int(m.group(1)): m.group(2) for m in
-           (re.match(r"box (\d+): (.+) \(tag .+, votes \d+\)$", c) for c in ply.comments) if m}
+    ids = {
+        int(m.group(1)): m.group(2)
+        for m in (re.match(r"box (\d+): (.+) \(tag .+, votes \d+\)$", c) for c in ply.comments)
+        if m
+    }
     assert sorted(ids.values()) == sorted(pid for rows in PROPOSALS.values() for pid, _, _ in rows)
     for index, pid in ids.items():
         box = next(b for rows in PROPOSALS.values() for p, _, b in rows if p == pid)
@@ -87,9 +90,14 @@ def test_glb_round_trip(room, graph, tmp_path):
     np.testing.assert_allclose(T[:3, :3] @ [0, 0, 1], [0, 1, 0], atol=1e-9)
     # node extras carry tag and votes (read from the GLB's JSON chunk)
     data = out.read_bytes()
-    doc = json.loads(data[20:20 + struct.unpack("<I", data[12:16])[0]])
+    doc = json.loads(data[20 : 20 + struct.unpack("<I", data[12:16])[0]])
     node = next(n for n in doc["nodes"] if n.get("name") == "chair#0")
-    assert node["extras"] == {"tag": "chair", "proposal_id": "chair#0", "votes": 8, "box": list(PROPOSALS["chair"][0][2])}
+    assert node["extras"] == {
+        "tag": "chair",
+        "proposal_id": "chair#0",
+        "votes": 8,
+        "box": list(PROPOSALS["chair"][0][2]),
+    }
 
 
 def test_export_of_one_tag(room, tmp_path):
@@ -160,8 +168,14 @@ def test_export_refuses_bad_arguments(room, tmp_path):
 def test_ply_header_stays_ascii_for_any_tag(tmp_path):
     from plyfile import PlyData
 
-    d = make_room_map(tmp_path / "m", proposals={"café table": [("café table#0", 3, (1, 1, 0, 2, 2, 1))]},
-                      tag_views={"café table": range(4)}, with_graph=False, with_images=False, with_mesh=False)
+    d = make_room_map(
+        tmp_path / "m",
+        proposals={"café table": [("café table#0", 3, (1, 1, 0, 2, 2, 1))]},
+        tag_views={"café table": range(4)},
+        with_graph=False,
+        with_images=False,
+        with_mesh=False,
+    )
     out = tmp_path / "m.ply"
     assert tagmap_cli("export", d, "--format", "ply", "-o", out).returncode == 0
     ply = PlyData.read(str(out))

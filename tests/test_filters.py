@@ -27,7 +27,9 @@ def _frame() -> TaggerInput:
     labels = np.zeros((H, W), np.uint16)
     labels[0:5, 100:200] = 1  # top rows 0..4: removed by both crops
     labels[195:200, 0:10] = 1
-    labels[100:110, 25:35] = 2  # columns 25..34: inside the 5 % crop (starts at 20), outside the 10 % crop (starts at 40)
+    labels[100:110, 25:35] = (
+        2  # columns 25..34: inside the 5 % crop (starts at 20), outside the 10 % crop (starts at 40)
+    )
     labels[80:120, 150:250] = 3
     labels[90:100, 260:300] = 4
     image = np.zeros((H, W, 3), np.uint8)

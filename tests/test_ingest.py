@@ -32,7 +32,9 @@ def _pose(tx: float = 0.0) -> np.ndarray:
     return T
 
 
-def make_sevenscenes(root: Path, n: int = 3, w: int = 64, h: int = 48, depth_size: tuple[int, int] | None = None) -> Path:
+def make_sevenscenes(
+    root: Path, n: int = 3, w: int = 64, h: int = 48, depth_size: tuple[int, int] | None = None
+) -> Path:
     """A 7-Scenes-style folder: colour PNGs, uint16 mm depth, camera-to-world pose files, K file."""
     root.mkdir(parents=True, exist_ok=True)
     dw, dh = depth_size or (w, h)
@@ -88,11 +90,13 @@ def test_maupertuis_colmap_text_model(shared_data):
     for line in lines[::2]:
         tok = line.split()
         qw, qx, qy, qz, tx, ty, tz = map(float, tok[1:8])
-        R = np.array([
-            [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
-            [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
-            [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
-        ])
+        R = np.array(
+            [
+                [1 - 2 * (qy * qy + qz * qz), 2 * (qx * qy - qz * qw), 2 * (qx * qz + qy * qw)],
+                [2 * (qx * qy + qz * qw), 1 - 2 * (qx * qx + qz * qz), 2 * (qy * qz - qx * qw)],
+                [2 * (qx * qz - qy * qw), 2 * (qy * qz + qx * qw), 1 - 2 * (qx * qx + qy * qy)],
+            ]
+        )
         f = table.by_id(tok[9].rsplit(".", 1)[0])
         assert np.allclose(f.T_world_cam[:3, 3], -R.T @ np.array([tx, ty, tz]), atol=1e-4)
         assert np.allclose(f.T_world_cam[:3, :3], R.T, atol=1e-4)
@@ -104,12 +108,23 @@ def test_nerfstudio_fixture_reproduces_sevenscenes_poses(sevenscenes, tmp_path):
     scene = tmp_path / "ns"
     scene.mkdir()
     doc = {
-        "camera_model": "OPENCV", "fl_x": 585.0, "fl_y": 585.0, "cx": 320.0, "cy": 240.0, "w": 640, "h": 480,
-        "k1": 0.0, "k2": 0.0, "p1": 0.0, "p2": 0.0,
+        "camera_model": "OPENCV",
+        "fl_x": 585.0,
+        "fl_y": 585.0,
+        "cx": 320.0,
+        "cy": 240.0,
+        "w": 640,
+        "h": 480,
+        "k1": 0.0,
+        "k2": 0.0,
+        "p1": 0.0,
+        "p2": 0.0,
         "frames": [
-            {"file_path": os.path.relpath(f.image_path, scene),
-             "depth_file_path": os.path.relpath(f.depth_path, scene),
-             "transform_matrix": (f.T_world_cam @ GL_TO_CV).tolist()}  # OpenCV -> OpenGL axes
+            {
+                "file_path": os.path.relpath(f.image_path, scene),
+                "depth_file_path": os.path.relpath(f.depth_path, scene),
+                "transform_matrix": (f.T_world_cam @ GL_TO_CV).tolist(),
+            }  # OpenCV -> OpenGL axes
             for f in gt
         ],
     }
@@ -130,7 +145,10 @@ def test_nerfstudio_camera_angle_and_distortion(tmp_path):
     scene = tmp_path / "ns"
     (scene / "images").mkdir(parents=True)
     Image.fromarray(_rgb(80, 60)).save(scene / "images" / "a.png")
-    doc = {"camera_angle_x": 2 * np.arctan(40 / 100.0), "frames": [{"file_path": "images/a", "transform_matrix": np.eye(4).tolist()}]}
+    doc = {
+        "camera_angle_x": 2 * np.arctan(40 / 100.0),
+        "frames": [{"file_path": "images/a", "transform_matrix": np.eye(4).tolist()}],
+    }
     (scene / "transforms.json").write_text(json.dumps(doc))
     table = ingest_scene(scene, progress=False)
     k = table[0].intrinsics
@@ -183,8 +201,16 @@ def test_scene_folder_through_its_reader(tmp_path):
         write_uint16_png(scene / "labels" / f"{fid}.png", np.ones((48, 64), np.uint16))
         records.append(frame_record(fid, _pose(0.5 * i), k))
     write_cameras_json(scene, records)
-    (scene / "instances.json").write_text(json.dumps({"format": "tagmap-scene-instances", "version": 1, "instances": [
-        {"id": 1, "class": "fridge", "kind": "object", "room": None, "box": [0, 0, 0, 1, 1, 1]}], "rooms": []}))
+    (scene / "instances.json").write_text(
+        json.dumps(
+            {
+                "format": "tagmap-scene-instances",
+                "version": 1,
+                "instances": [{"id": 1, "class": "fridge", "kind": "object", "room": None, "box": [0, 0, 0, 1, 1, 1]}],
+                "rooms": [],
+            }
+        )
+    )
     assert detect_format(scene) == "scene_folder"
     table = ingest_scene(scene, progress=False)
     assert table.source_format == "scene_folder" and table.has_poses and table.has_depth and table.has_labels

@@ -35,8 +35,17 @@ def test_household_requests_land_on_the_right_objects(qmap, query, tags):
     assert res["mode"] == "baseline" and goal["tag"] in tags and res["suggested_tags"][0] == goal["tag"]
     assert _overlaps(goal["box"], truth[goal["tag"]])  # the region is where the object really is
     assert res["path"]["length_m"] > 0 and res["path"]["method"] == "pose_graph"
-    assert set(res) >= {"query", "answer", "suggested_tags", "goal", "path", "tool_calls", "transcript", "map_dir",
-                        "run_hash"}
+    assert set(res) >= {
+        "query",
+        "answer",
+        "suggested_tags",
+        "goal",
+        "path",
+        "tool_calls",
+        "transcript",
+        "map_dir",
+        "run_hash",
+    }
     assert res["transcript"] is None and res["tool_calls"] >= 2
 
 
@@ -45,7 +54,10 @@ def test_baseline_beats_plain_minilm_on_the_paper_queries(qmap):
     assert len(queries) == 25 and queries[21]["acceptable"] == ["table tennis", "table"]
     base = evaluate(qmap, queries, "baseline")
     plain = evaluate(qmap, queries, "plain")
-    assert base["n_success"] >= 20 and base["n_success"] >= plain["n_success"] + 4, (base["n_success"], plain["n_success"])
+    assert base["n_success"] >= 20 and base["n_success"] >= plain["n_success"] + 4, (
+        base["n_success"],
+        plain["n_success"],
+    )
     held_out = evaluate(qmap, read_queries(HOUSEHOLD_QUERIES), "baseline")
     assert held_out["n_success"] >= 20
 
@@ -56,7 +68,9 @@ def test_generic_and_held_tags_are_not_goals():
     assert held_phrases("Take my phone and charge it") == [["phone"]]
     assert held_phrases("please refill my water bottles") == [["water", "bottle"]]
     top = b.rank("Take my phone and charge it", k=7)
-    assert top[0]["tag"] == "charger" and {"held by the user"} <= set(next(t["why"] for t in top if t["tag"] == "phone"))
+    assert top[0]["tag"] == "charger" and {"held by the user"} <= set(
+        next(t["why"] for t in top if t["tag"] == "phone")
+    )
     assert b.rank("I want to sleep", k=1)[0]["tag"] == "bed"  # 'sleep' is a generic tag, not a place
     assert b.rank("refill my water bottle", k=1)[0]["tag"] == "faucet"
     assert "named in the request" in b.rank("go to the bed", k=1)[0]["why"]

@@ -24,8 +24,13 @@ def qmap(tmp_path_factory):
 
 
 def tagmap(*args, **env):
-    return subprocess.run([sys.executable, "-c", MAIN, *map(str, args)], capture_output=True, text=True,
-                          env=offline_env(**env), timeout=180)
+    return subprocess.run(
+        [sys.executable, "-c", MAIN, *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=offline_env(**env),
+        timeout=180,
+    )
 
 
 def test_ask_without_a_server_runs_the_baseline_and_says_so(qmap, tmp_path):
@@ -33,8 +38,18 @@ def test_ask_without_a_server_runs_the_baseline_and_says_so(qmap, tmp_path):
     assert p.returncode == 0, p.stderr
     assert "no LLM server configured" in p.stderr and "--no-llm" in p.stderr
     res = json.loads(p.stdout)
-    assert list(res) == ["query", "answer", "suggested_tags", "goal", "path", "tool_calls", "transcript", "map_dir",
-                         "run_hash", "mode"]
+    assert list(res) == [
+        "query",
+        "answer",
+        "suggested_tags",
+        "goal",
+        "path",
+        "tool_calls",
+        "transcript",
+        "map_dir",
+        "run_hash",
+        "mode",
+    ]
     assert res["goal"]["tag"] == "microwave" and res["mode"] == "baseline" and res["transcript"] is None
     assert set(res["goal"]) == {"tag", "proposal_id", "box", "votes", "point", "viewpoint_id", "yaw_rad", "method"}
     assert set(res["path"]) >= {"length_m", "points"}
@@ -44,13 +59,16 @@ def test_ask_without_a_server_runs_the_baseline_and_says_so(qmap, tmp_path):
     assert json.loads((tmp_path / "b.jsonl").read_text().splitlines()[-1])["goal"]["tag"] == "fridge"
 
 
-@pytest.mark.parametrize("args, words", [
-    (["ask", "/nonexistent/map", "hi", "--no-llm"], "not a map directory"),
-    (["ask", "{map}", "   ", "--no-llm"], "the query is empty"),
-    (["ask", "{map}", "hi", "--start", "1,x,3"], "--start '1,x,3'"),
-    (["ask", "{map}", "hi", "--base-url", "ftp://x"], "give an http(s) URL"),
-    (["eval-queries", "{map}", "--queries", "/nonexistent.tsv"], "queries file not found"),
-])
+@pytest.mark.parametrize(
+    "args, words",
+    [
+        (["ask", "/nonexistent/map", "hi", "--no-llm"], "not a map directory"),
+        (["ask", "{map}", "   ", "--no-llm"], "the query is empty"),
+        (["ask", "{map}", "hi", "--start", "1,x,3"], "--start '1,x,3'"),
+        (["ask", "{map}", "hi", "--base-url", "ftp://x"], "give an http(s) URL"),
+        (["eval-queries", "{map}", "--queries", "/nonexistent.tsv"], "queries file not found"),
+    ],
+)
 def test_bad_input_is_one_line_and_exit_2(qmap, args, words):
     p = tagmap(*[a.replace("{map}", str(qmap)) for a in args])
     assert p.returncode == 2 and words in p.stderr and "Traceback" not in p.stderr
@@ -75,16 +93,26 @@ def test_server_configuration_precedence(tmp_path):
     assert llm_config.resolve(env={"OPENAI_API_KEY": "sk-x"}, file=tmp_path / "none.toml") is None  # a key alone
     c = llm_config.resolve(env={"MY_KEY": "k-file"}, file=f)
     assert (c.base_url, c.model, c.api_key) == ("http://file-host:1/v1", "file-model", "k-file")
-    c = llm_config.resolve(env={"OPENAI_BASE_URL": "http://env-host:2/v1", "TAGMAP_LLM_MODEL": "env-model",
-                                "TAGMAP_LLM_API_KEY": "k-env", "MY_KEY": "k-file"}, file=f)
+    c = llm_config.resolve(
+        env={
+            "OPENAI_BASE_URL": "http://env-host:2/v1",
+            "TAGMAP_LLM_MODEL": "env-model",
+            "TAGMAP_LLM_API_KEY": "k-env",
+            "MY_KEY": "k-file",
+        },
+        file=f,
+    )
     assert (c.base_url, c.model, c.api_key) == ("http://env-host:2/v1", "env-model", "k-env")
     assert c.sources == {"base_url": "$OPENAI_BASE_URL", "model": "$TAGMAP_LLM_MODEL"} | {
-        k: v for k, v in c.sources.items() if k not in ("base_url", "model")}
-    c = llm_config.resolve("http://flag-host:3/v1", "flag-model", env={"TAGMAP_LLM_BASE_URL": "http://env-host:2/v1"},
-                           file=f)
+        k: v for k, v in c.sources.items() if k not in ("base_url", "model")
+    }
+    c = llm_config.resolve(
+        "http://flag-host:3/v1", "flag-model", env={"TAGMAP_LLM_BASE_URL": "http://env-host:2/v1"}, file=f
+    )
     assert (c.base_url, c.model) == ("http://flag-host:3/v1", "flag-model") and c.api_key == llm_config.NO_KEY
     assert "k-" not in repr(c) and "user:pw" not in json.dumps(
-        llm_config.resolve("http://user:pw@h:4/v1?key=1", env={}, file=f).public())
+        llm_config.resolve("http://user:pw@h:4/v1?key=1", env={}, file=f).public()
+    )
     f.write_text("[llm\n")
     with pytest.raises(Exception, match="not valid TOML"):
         llm_config.resolve(env={}, file=f)
@@ -102,8 +130,10 @@ def test_prompt_budget_for_large_vocabularies(shared_data):
 
 
 def test_building_the_parser_imports_no_llm_packages():
-    code = ("import sys; from tagmap.cli import build_parser; build_parser(); "
-            "print([m for m in ('openai', 'mcp', 'tokenizers', 'safetensors', 'tagmap.llm.client') if m in sys.modules])")
+    code = (
+        "import sys; from tagmap.cli import build_parser; build_parser(); "
+        "print([m for m in ('openai', 'mcp', 'tokenizers', 'safetensors', 'tagmap.llm.client') if m in sys.modules])"
+    )
     p = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, env=offline_env(), timeout=120)
     assert p.stdout.strip() == "[]", p.stdout + p.stderr
     for cmd in ("ask", "chat", "mcp", "eval-queries"):

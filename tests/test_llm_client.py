@@ -43,7 +43,9 @@ def test_scripted_tool_turns_run_on_the_map_and_results_go_back_in_the_right_mes
         assert results["call_b"] == direct.localize_tag("kitchen")
         seen["fridge"] = results["call_a"]["proposals"][0]["id"]
         seen["kitchen"] = results["call_b"]["proposals"][0]["id"]
-        return completion(tool_calls=[call("call_c", "region_region_dist", {"r1": seen["fridge"], "r2": seen["kitchen"]})])
+        return completion(
+            tool_calls=[call("call_c", "region_region_dist", {"r1": seen["fridge"], "r2": seen["kitchen"]})]
+        )
 
     def step3(body):
         d = tool_messages(body)["call_c"]
@@ -59,16 +61,35 @@ def test_scripted_tool_turns_run_on_the_map_and_results_go_back_in_the_right_mes
     def step1(body):
         system = body["messages"][0]
         assert system["role"] == "system" and "You are a helpful robot assistant." in system["content"]
-        assert "- fridge\n" in system["content"] and body["messages"][1] == {"role": "user", "content": "get me a cold drink"}
+        assert "- fridge\n" in system["content"] and body["messages"][1] == {
+            "role": "user",
+            "content": "get me a cold drink",
+        }
         assert {t["function"]["name"] for t in body["tools"]} == {
-            "localize_tag", "region_region_dist", "point_region_dist", "search_tags", "set_navigation_goal"}
-        return completion(tool_calls=[call("call_a", "localize_tag", {"tag": "fridge"}),
-                                      call("call_b", "localize_tag", {"tag": "kitchen"})])
+            "localize_tag",
+            "region_region_dist",
+            "point_region_dist",
+            "search_tags",
+            "set_navigation_goal",
+        }
+        return completion(
+            tool_calls=[
+                call("call_a", "localize_tag", {"tag": "fridge"}),
+                call("call_b", "localize_tag", {"tag": "kitchen"}),
+            ]
+        )
 
     transcript = tmp_path / "t.jsonl"
     with StubServer([step1, step2, step3, step4]) as stub:
-        res = ask(qmap, "get me a cold drink", base_url=stub.base_url, model="stub-model", api_key=KEY,
-                  transcript=transcript, start_viewpoint="v0000")
+        res = ask(
+            qmap,
+            "get me a cold drink",
+            base_url=stub.base_url,
+            model="stub-model",
+            api_key=KEY,
+            transcript=transcript,
+            start_viewpoint="v0000",
+        )
     assert len(stub.requests) == 4 and not stub.steps
     assert all(r["model"] == "stub-model" for r in stub.requests)
     assert stub.headers[0]["authorization"] == f"Bearer {KEY}"  # the key goes to the server only
@@ -85,17 +106,32 @@ def test_scripted_tool_turns_run_on_the_map_and_results_go_back_in_the_right_mes
     recs = read_transcript(transcript)
     assert recs[0]["type"] == "session" and recs[0]["server"]["api_key"] == "set"
     msgs = [r["message"] for r in recs if r["type"] == "message"]
-    assert [m["role"] for m in msgs] == ["system", "user", "assistant", "tool", "tool", "assistant", "tool",
-                                        "assistant", "tool", "assistant"]
+    assert [m["role"] for m in msgs] == [
+        "system",
+        "user",
+        "assistant",
+        "tool",
+        "tool",
+        "assistant",
+        "tool",
+        "assistant",
+        "tool",
+        "assistant",
+    ]
     assert recs[-1]["type"] == "result" and recs[-1]["goal"] == res["goal"]
 
 
 def test_malformed_tool_calls_come_back_as_errors_and_the_turn_goes_on(qmap):
     deep = {"target": [[[[[1.0]]]]]}
-    bad = [call("c1", "fly_to_the_moon", {}), call("c2", "localize_tag", "{not json"),
-           call("c3", "localize_tag", {"tag": 5}), call("c4", "point_region_dist", {"p": [1, 2], "r": "fridge#0"}),
-           call("c5", "set_navigation_goal", deep), call("c6", "localize_tag", {"tag": "fridge", "x": 1}),
-           call("c7", "localize_tag", {"tag": "y" * 5000})]
+    bad = [
+        call("c1", "fly_to_the_moon", {}),
+        call("c2", "localize_tag", "{not json"),
+        call("c3", "localize_tag", {"tag": 5}),
+        call("c4", "point_region_dist", {"p": [1, 2], "r": "fridge#0"}),
+        call("c5", "set_navigation_goal", deep),
+        call("c6", "localize_tag", {"tag": "fridge", "x": 1}),
+        call("c7", "localize_tag", {"tag": "y" * 5000}),
+    ]
     errors = {}
 
     def step2(body):
@@ -143,14 +179,33 @@ def test_the_only_model_of_a_server_is_used_when_none_is_configured(qmap):
 
 
 def _cli(args, **env):
-    return subprocess.run([sys.executable, "-c", "import sys; from tagmap.cli import main; sys.exit(main())", *args],
-                          capture_output=True, text=True, env=offline_env(**env), timeout=120)
+    return subprocess.run(
+        [sys.executable, "-c", "import sys; from tagmap.cli import main; sys.exit(main())", *args],
+        capture_output=True,
+        text=True,
+        env=offline_env(**env),
+        timeout=120,
+    )
 
 
 def test_a_server_that_never_answers_times_out_with_one_clear_line(qmap):
     with StubServer([Reply(hang_s=30)]) as stub:
-        p = _cli(["ask", str(qmap), "go to the fridge", "--base-url", stub.base_url, "--model", "m",
-                  "--timeout", "1", "--max-retries", "0"], OPENAI_API_KEY=KEY)
+        p = _cli(
+            [
+                "ask",
+                str(qmap),
+                "go to the fridge",
+                "--base-url",
+                stub.base_url,
+                "--model",
+                "m",
+                "--timeout",
+                "1",
+                "--max-retries",
+                "0",
+            ],
+            OPENAI_API_KEY=KEY,
+        )
     assert p.returncode == 3, p.stderr
     lines = [ln for ln in p.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and lines[0].startswith("tagmap ask: error: the LLM server at") and "within 1 s" in lines[0]
@@ -158,8 +213,20 @@ def test_a_server_that_never_answers_times_out_with_one_clear_line(qmap):
 
 
 def test_an_unreachable_server_is_one_line_and_exit_3(qmap):
-    p = _cli(["ask", str(qmap), "hi", "--base-url", f"http://127.0.0.1:{free_port()}/v1", "--model", "m",
-              "--max-retries", "0"], TAGMAP_LLM_API_KEY=KEY)
+    p = _cli(
+        [
+            "ask",
+            str(qmap),
+            "hi",
+            "--base-url",
+            f"http://127.0.0.1:{free_port()}/v1",
+            "--model",
+            "m",
+            "--max-retries",
+            "0",
+        ],
+        TAGMAP_LLM_API_KEY=KEY,
+    )
     assert p.returncode == 3
     lines = p.stderr.strip().splitlines()
     assert len(lines) == 1 and "cannot reach the LLM server at http://127.0.0.1:" in lines[0] and KEY not in p.stderr
@@ -172,11 +239,26 @@ def test_chat_follow_ups_share_the_conversation(qmap, tmp_path):
         return completion("The couch is in the living room.")
 
     with StubServer([completion("Probably in the kitchen."), second]) as stub:
-        p = subprocess.run([sys.executable, "-c", "import sys; from tagmap.cli import main; sys.exit(main())",
-                            "chat", str(qmap), "--base-url", stub.base_url, "--model", "m",
-                            "--transcript", str(tmp_path / "chat.jsonl")],
-                           input="where is the fridge?\n/goal\nand the couch?\n/tags 3\n/quit\n", capture_output=True,
-                           text=True, env=offline_env(OPENAI_API_KEY=KEY), timeout=120)
+        p = subprocess.run(
+            [
+                sys.executable,
+                "-c",
+                "import sys; from tagmap.cli import main; sys.exit(main())",
+                "chat",
+                str(qmap),
+                "--base-url",
+                stub.base_url,
+                "--model",
+                "m",
+                "--transcript",
+                str(tmp_path / "chat.jsonl"),
+            ],
+            input="where is the fridge?\n/goal\nand the couch?\n/tags 3\n/quit\n",
+            capture_output=True,
+            text=True,
+            env=offline_env(OPENAI_API_KEY=KEY),
+            timeout=120,
+        )
     assert p.returncode == 0, p.stderr
     out = p.stdout.splitlines()
     assert out[0] == "Probably in the kitchen." and out[1] == "goal: none set"

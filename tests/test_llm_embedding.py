@@ -13,8 +13,18 @@ from tagmap.llm.resolver import SNAP_THRESHOLD, TagResolver, tag_list_hash
 
 pytestmark = pytest.mark.usefixtures("no_network")
 
-TEXTS = ["fridge", "refrigerator", "Please heat up my lunch", "coffee table", "", "x" * 2000,
-         "Can you go downstairs to meet the pizza delivery driver?", "tv", "ÜBER café 東京", "barbecue grill"]
+TEXTS = [
+    "fridge",
+    "refrigerator",
+    "Please heat up my lunch",
+    "coffee table",
+    "",
+    "x" * 2000,
+    "Can you go downstairs to meet the pizza delivery driver?",
+    "tv",
+    "ÜBER café 東京",
+    "barbecue grill",
+]
 
 
 @pytest.fixture(scope="module")

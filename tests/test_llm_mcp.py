@@ -22,9 +22,11 @@ async def _round_trip(map_dir) -> dict:
     from mcp import ClientSession
     from mcp.client.stdio import StdioServerParameters, stdio_client
 
-    params = StdioServerParameters(command=sys.executable, env=offline_env(),
-                                   args=["-c", "import sys; from tagmap.cli import main; sys.exit(main())",
-                                         "mcp", str(map_dir)])
+    params = StdioServerParameters(
+        command=sys.executable,
+        env=offline_env(),
+        args=["-c", "import sys; from tagmap.cli import main; sys.exit(main())", "mcp", str(map_dir)],
+    )
     out = {}
     async with stdio_client(params) as (read, write):
         async with ClientSession(read, write) as s:
@@ -45,8 +47,14 @@ async def _round_trip(map_dir) -> dict:
 
 def test_mcp_stdio_round_trip(qmap):
     out = anyio.run(_round_trip, qmap)
-    assert out["tools"] == ["list_tags", "localize_tag", "point_region_dist", "region_region_dist", "search_tags",
-                            "set_navigation_goal"]
+    assert out["tools"] == [
+        "list_tags",
+        "localize_tag",
+        "point_region_dist",
+        "region_region_dist",
+        "search_tags",
+        "set_navigation_goal",
+    ]
     loc = json.loads(out["localize"].content[0].text)
     assert not out["localize"].is_error and loc["tag"] == "fridge" and loc["requested"] == "refrigerator"
     goal = json.loads(out["goal"].content[0].text)

@@ -17,8 +17,14 @@ from sklearn.cluster import DBSCAN
 from tagmap import artifacts
 from tagmap.errors import TagmapError
 from tagmap.localize import (
-    FrustumVoxels, LocalizationParams, _level_threshold, frustum_voxel_ijk, grid_dbscan, localize_all,
-    localize_tag, multi_level_dbscan,
+    FrustumVoxels,
+    LocalizationParams,
+    _level_threshold,
+    frustum_voxel_ijk,
+    grid_dbscan,
+    localize_all,
+    localize_tag,
+    multi_level_dbscan,
 )
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
@@ -26,17 +32,25 @@ from tagmap.viewpoints import ViewpointTable, look_at
 S = 0.2  # voxel size of the default grid
 
 
-
-
 def table(poses, far=4.0, fx=200.0, w=100, h=100, cx=None, cy=None, kept=None, ids=None) -> ViewpointTable:
     n = len(poses)
     return ViewpointTable(
-        viewpoint_id=ids or [f"v{i}" for i in range(n)], image_path=[f"img{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses), fx=np.full(n, fx), fy=np.full(n, fx),
-        cx=np.full(n, w / 2 if cx is None else cx), cy=np.full(n, h / 2 if cy is None else cy),
-        width=np.full(n, w), height=np.full(n, h), near_m=np.full(n, 0.2), far_m=np.broadcast_to(far, n),
-        depth_mean_m=np.full(n, 1.0), depth_median_m=np.full(n, 1.0), depth_p80_m=np.broadcast_to(far, n),
-        kept=np.ones(n, bool) if kept is None else kept, filter_reason=[None] * n,
+        viewpoint_id=ids or [f"v{i}" for i in range(n)],
+        image_path=[f"img{i}.png" for i in range(n)],
+        T_world_cam=np.stack(poses),
+        fx=np.full(n, fx),
+        fy=np.full(n, fx),
+        cx=np.full(n, w / 2 if cx is None else cx),
+        cy=np.full(n, h / 2 if cy is None else cy),
+        width=np.full(n, w),
+        height=np.full(n, h),
+        near_m=np.full(n, 0.2),
+        far_m=np.broadcast_to(far, n),
+        depth_mean_m=np.full(n, 1.0),
+        depth_median_m=np.full(n, 1.0),
+        depth_p80_m=np.broadcast_to(far, n),
+        kept=np.ones(n, bool) if kept is None else kept,
+        filter_reason=[None] * n,
     )
 
 
@@ -72,11 +86,16 @@ def rows_of(t) -> list[dict]:
 
 # --- the frustum ---------------------------------------------------------------------------------------
 def test_frustum_voxels_match_projection_oracle():
-    vt = table([look_at([0.3, -0.1, 1.0], [1, 0.4, -0.2]), look_at([0, 0, 0], [0, 0, 1], up=(0, -1, 0))],
-               far=2.5, cx=30.0, cy=70.0)
+    vt = table(
+        [look_at([0.3, -0.1, 1.0], [1, 0.4, -0.2]), look_at([0, 0, 0], [0, 0, 1], up=(0, -1, 0))],
+        far=2.5,
+        cx=30.0,
+        cy=70.0,
+    )
     for row in range(2):
-        got = frustum_voxel_ijk(vt.T_world_cam[row], vt.fx[row], vt.fy[row], vt.cx[row], vt.cy[row],
-                                100, 100, 0.2, 2.5, S)
+        got = frustum_voxel_ijk(
+            vt.T_world_cam[row], vt.fx[row], vt.fy[row], vt.cx[row], vt.cy[row], 100, 100, 0.2, 2.5, S
+        )
         assert set(map(tuple, got)) == oracle_voxels(vt, row, 2.5)
         assert len(got) > 100
 
@@ -106,8 +125,9 @@ def test_principal_point_off_centre_shifts_the_frustum():
 @pytest.fixture
 def crossing():
     """A at the origin looking +x; B at (2, -2, 0) looking +y: they cross around (2, 0, 0)."""
-    vt = table([look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]),
-                look_at([50, 50, 0], [1, 0, 0])], far=4.0)
+    vt = table(
+        [look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]), look_at([50, 50, 0], [1, 0, 0])], far=4.0
+    )
     return vt
 
 
@@ -185,10 +205,12 @@ def test_kept_false_never_votes_and_nan_far_uses_the_cap(crossing):
     capped = table([look_at([0, 0, 0], [1, 0, 0])], far=3.0)
     p = LocalizationParams(far_cap_m=3.0)
     assert localize_all(TagMap.from_dict(nan_far, {"t": ["v0"]}), p).equals(
-        localize_all(TagMap.from_dict(capped, {"t": ["v0"]}), p))
+        localize_all(TagMap.from_dict(capped, {"t": ["v0"]}), p)
+    )
     far = table([look_at([0, 0, 0], [1, 0, 0])], far=8.0)
     assert localize_all(TagMap.from_dict(far, {"t": ["v0"]}), p).equals(
-        localize_all(TagMap.from_dict(capped, {"t": ["v0"]}), p))
+        localize_all(TagMap.from_dict(capped, {"t": ["v0"]}), p)
+    )
 
 
 def test_refuses_a_frustum_that_needs_too_many_voxels():
@@ -301,8 +323,19 @@ def test_proposals_round_trip_with_duckdb_and_pandas(tmp_path, crossing):
     artifacts.write_proposals(path, t)
     assert artifacts.read_proposals(path).equals(t)
     df = pd.read_parquet(path)
-    assert list(df.columns[:11]) == ["tag", "proposal_id", "votes", "level", "xmin", "ymin", "zmin",
-                                      "xmax", "ymax", "zmax", "n_voxels"]
+    assert list(df.columns[:11]) == [
+        "tag",
+        "proposal_id",
+        "votes",
+        "level",
+        "xmin",
+        "ymin",
+        "zmin",
+        "xmax",
+        "ymax",
+        "zmax",
+        "n_voxels",
+    ]
     assert df["votes"].dtype == np.int32 and df["xmin"].dtype == np.float64
     rows = duckdb.sql(f"SELECT proposal_id, votes, xmin FROM '{path}' ORDER BY votes DESC, proposal_id").fetchall()
     assert rows[0][0] == "mug#0" and rows[0][1] == 2

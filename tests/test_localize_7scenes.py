@@ -37,11 +37,22 @@ def kitchen(sevenscenes):
     far = np.array([np.percentile(d[d > 0], 80) for d in depth])
     n = len(ids)
     vt = ViewpointTable(
-        viewpoint_id=ids, image_path=[f"frames/{i}.color.jpg" for i in ids], T_world_cam=T,
-        fx=np.full(n, FX), fy=np.full(n, FY), cx=np.full(n, CX), cy=np.full(n, CY),
-        width=np.full(n, W), height=np.full(n, H), near_m=np.full(n, NEAR), far_m=far,
-        depth_mean_m=[d[d > 0].mean() for d in depth], depth_median_m=[np.median(d[d > 0]) for d in depth],
-        depth_p80_m=far, kept=np.ones(n, bool), filter_reason=[None] * n,
+        viewpoint_id=ids,
+        image_path=[f"frames/{i}.color.jpg" for i in ids],
+        T_world_cam=T,
+        fx=np.full(n, FX),
+        fy=np.full(n, FY),
+        cx=np.full(n, CX),
+        cy=np.full(n, CY),
+        width=np.full(n, W),
+        height=np.full(n, H),
+        near_m=np.full(n, NEAR),
+        far_m=far,
+        depth_mean_m=[d[d > 0].mean() for d in depth],
+        depth_median_m=[np.median(d[d > 0]) for d in depth],
+        depth_p80_m=far,
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
     )
     return vt, depth
 
@@ -98,8 +109,10 @@ def test_highest_vote_proposal_is_near_the_point(kitchen):
     assert np.all(sees.sum(0) >= 1)  # the source frame sees its own point
     dist, diag = top_box_distances(vt, sees, points)
     within = dist <= 0.5
-    print(f"7-Scenes: {within.mean():.0%} of {N_POINTS} points within 0.5 m of their top box; "
-          f"median views {np.median(sees.sum(0)):.0f}, median box diagonal {np.nanmedian(diag):.2f} m")
+    print(
+        f"7-Scenes: {within.mean():.0%} of {N_POINTS} points within 0.5 m of their top box; "
+        f"median views {np.median(sees.sum(0)):.0f}, median box diagonal {np.nanmedian(diag):.2f} m"
+    )
     assert within.mean() >= 0.9
     assert np.nanmedian(diag) < 3.0  # boxes are local, not the whole kitchen
 

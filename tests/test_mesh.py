@@ -82,8 +82,14 @@ def test_poisson_through_build_mesh_with_an_sfm_result():
     poses = {"a": _pose((-0.5, 0.2, 1.2)), "b": _pose((0.5, 0.2, 1.2))}
     obs_point = np.r_[np.arange(len(pts)), np.arange(0, len(pts), 2)]
     obs_frame = np.array(["a"] * len(pts) + ["b"] * len(range(0, len(pts), 2)), dtype=object)
-    sfm = SimpleNamespace(points_xyz=pts, obs_point=obs_point, obs_frame=obs_frame, poses=poses,
-                          intrinsics={"a": K, "b": K}, camera_centers=lambda: {k: T[:3, 3] for k, T in poses.items()})
+    sfm = SimpleNamespace(
+        points_xyz=pts,
+        obs_point=obs_point,
+        obs_frame=obs_frame,
+        poses=poses,
+        intrinsics={"a": K, "b": K},
+        camera_centers=lambda: {k: T[:3, 3] for k, T in poses.items()},
+    )
     xyz, viewers = sfm_points_with_viewers(sfm)
     assert len(xyz) == len(pts) and np.allclose(viewers[0], poses["a"][:3, 3])
     frames = FrameTable([Frame("a", "/x/a.png"), Frame("b", "/x/b.png")])

@@ -43,23 +43,38 @@ def sha256(data: bytes) -> str:
 def vocabulary_files(config_path: Path) -> dict[str, bytes]:
     """The tiny model's tag list and thresholds as upstream writes them (one per line, no final newline)."""
     config = json.loads(config_path.read_text())
-    return {"ram_tag_list.txt": "\n".join(config["tags"]).encode(),
-            "ram_tag_list_threshold.txt": "\n".join(repr(float(t)) for t in config["thresholds"]).encode()}
+    return {
+        "ram_tag_list.txt": "\n".join(config["tags"]).encode(),
+        "ram_tag_list_threshold.txt": "\n".join(repr(float(t)) for t in config["thresholds"]).encode(),
+    }
 
 
 def repo_files(reference: Path, stem: str) -> dict[str, bytes]:
     config = reference / f"{stem}_config.json"
-    return {f"{stem}.pth": (reference / f"{stem}.pth").read_bytes(), f"{stem}_config.json": config.read_bytes(),
-            **vocabulary_files(config)}
+    return {
+        f"{stem}.pth": (reference / f"{stem}.pth").read_bytes(),
+        f"{stem}_config.json": config.read_bytes(),
+        **vocabulary_files(config),
+    }
 
 
-def spec(name: str, tagger: str, repo_id: str, files: dict[str, bytes], checkpoint: str, repo_type: str = "model") -> dict:
+def spec(
+    name: str, tagger: str, repo_id: str, files: dict[str, bytes], checkpoint: str, repo_type: str = "model"
+) -> dict:
     config = next(k for k in files if k.endswith("_config.json"))
-    return {"name": name, "tagger": tagger, "title": f"tiny reference {tagger} (test)", "licence": "test data",
-            "source": {"repo_id": repo_id, "filename": checkpoint, "repo_type": repo_type},
-            "model_config": {"repo_file": config, "sha256": sha256(files[config])},
-            "tag_list": {"repo_file": "ram_tag_list.txt", "sha256": sha256(files["ram_tag_list.txt"])},
-            "thresholds": {"repo_file": "ram_tag_list_threshold.txt", "sha256": sha256(files["ram_tag_list_threshold.txt"])}}
+    return {
+        "name": name,
+        "tagger": tagger,
+        "title": f"tiny reference {tagger} (test)",
+        "licence": "test data",
+        "source": {"repo_id": repo_id, "filename": checkpoint, "repo_type": repo_type},
+        "model_config": {"repo_file": config, "sha256": sha256(files[config])},
+        "tag_list": {"repo_file": "ram_tag_list.txt", "sha256": sha256(files["ram_tag_list.txt"])},
+        "thresholds": {
+            "repo_file": "ram_tag_list_threshold.txt",
+            "sha256": sha256(files["ram_tag_list_threshold.txt"]),
+        },
+    }
 
 
 class Env:
@@ -83,16 +98,24 @@ class Env:
 
     def environ(self, **extra: str) -> dict[str, str]:
         env = {k: v for k, v in os.environ.items() if not k.startswith(("HF_", "TAGMAP_MODELS", "XDG_"))}
-        env.update(HF_ENDPOINT=self.hub.endpoint, HF_HOME=str(self.hf_home), HF_TOKEN=TOKEN,
-                   HF_HUB_DISABLE_TELEMETRY="1", TAGMAP_MODELS=str(self.models), OMP_NUM_THREADS="1",
-                   PYTHONPATH=os.pathsep.join([str(NETGUARD), env.get("PYTHONPATH", "")]).rstrip(os.pathsep),
-                   TAGMAP_NETGUARD_LOG=str(self.netlog), NO_PROXY="127.0.0.1,localhost")
+        env.update(
+            HF_ENDPOINT=self.hub.endpoint,
+            HF_HOME=str(self.hf_home),
+            HF_TOKEN=TOKEN,
+            HF_HUB_DISABLE_TELEMETRY="1",
+            TAGMAP_MODELS=str(self.models),
+            OMP_NUM_THREADS="1",
+            PYTHONPATH=os.pathsep.join([str(NETGUARD), env.get("PYTHONPATH", "")]).rstrip(os.pathsep),
+            TAGMAP_NETGUARD_LOG=str(self.netlog),
+            NO_PROXY="127.0.0.1,localhost",
+        )
         env.update(extra)
         return env
 
     def tagmap(self, *args: str, timeout: float = 180, **extra: str) -> subprocess.CompletedProcess:
-        return subprocess.run([TAGMAP, *args], env=self.environ(**extra), cwd=self.root, capture_output=True,
-                              text=True, timeout=timeout)
+        return subprocess.run(
+            [TAGMAP, *args], env=self.environ(**extra), cwd=self.root, capture_output=True, text=True, timeout=timeout
+        )
 
     def record(self, name: str) -> dict:
         return json.loads((self.models / f"{name}.json").read_text())
@@ -143,7 +166,9 @@ def test_download_goes_through_the_hub_cache_and_records_source_and_hashes(downl
     # the checkpoint lives in huggingface_hub's cache layout: snapshots/<commit>/file -> blobs/<sha256>
     snapshot = env.storage(TINY_PLUS_REPO) / "snapshots" / repo.commit / "tiny_ram_plus.pth"
     assert Path(record["checkpoint"]["path"]) == snapshot
-    assert snapshot.is_symlink() and snapshot.resolve() == (env.storage(TINY_PLUS_REPO) / "blobs" / sha256(data)).resolve()
+    assert (
+        snapshot.is_symlink() and snapshot.resolve() == (env.storage(TINY_PLUS_REPO) / "blobs" / sha256(data)).resolve()
+    )
     assert (env.storage(TINY_PLUS_REPO) / "refs" / "main").read_text() == repo.commit
     assert not list(env.storage(TINY_PLUS_REPO).glob("blobs/*.incomplete"))
     for key in ("tag_list", "thresholds", "model_config"):
@@ -186,11 +211,17 @@ def test_list_and_verify(downloaded):
     assert rows["tiny_ram_plus_test"]["status"] == "present"
     assert rows["ram_plus_swin_large_14m"]["status"] == "not downloaded"
     assert rows["ram_plus_swin_large_14m"]["source"] == (
-        "https://huggingface.co/xinyu1205/recognize-anything-plus-model/blob/main/ram_plus_swin_large_14m.pth")
-    assert rows["ram_swin_large_14m"]["source"].startswith("https://huggingface.co/spaces/xinyu1205/Recognize_Anything-Tag2Text/")
+        "https://huggingface.co/xinyu1205/recognize-anything-plus-model/blob/main/ram_plus_swin_large_14m.pth"
+    )
+    assert rows["ram_swin_large_14m"]["source"].startswith(
+        "https://huggingface.co/spaces/xinyu1205/Recognize_Anything-Tag2Text/"
+    )
     assert rows["efficientnet-lite0"]["status"] == "installed"
     text = env.tagmap("models", "list")
-    assert f"models folder: {env.models}" in text.stdout and "tagmap models download ram_plus_swin_large_14m" in text.stdout
+    assert (
+        f"models folder: {env.models}" in text.stdout
+        and "tagmap models download ram_plus_swin_large_14m" in text.stdout
+    )
     verified = env.tagmap("models", "verify", "tiny_ram_plus_test")
     assert verified.returncode == 0, verified.stderr
     assert "ok: strict layout" in verified.stderr and "ok: hash equals the hub's" in verified.stderr
@@ -201,8 +232,9 @@ def test_tag_by_name_reproduces_the_reference_tags_offline(downloaded, ram_refer
     env = downloaded
     ref = np.load(ram_reference / "tiny_ram_plus_io.npz")
     photo = shared_data / "7scenes_redkitchen_tsdf_subset" / "frames" / "frame-000000.color.jpg"
-    result = env.tagmap("tag", "--tagger", "ram_plus", "--tagger-model", "tiny_ram_plus_test", str(photo), "--json",
-                        HF_HUB_OFFLINE="1")
+    result = env.tagmap(
+        "tag", "--tagger", "ram_plus", "--tagger-model", "tiny_ram_plus_test", str(photo), "--json", HF_HUB_OFFLINE="1"
+    )
     assert result.returncode == 0, result.stderr
     tags = [t["tag"] for t in json.loads(result.stdout)[0]["tags"]]
     assert " | ".join(tags) == str(ref["tags"][0])
@@ -215,13 +247,19 @@ def test_missing_model_names_the_download_command(fresh, shared_data):
     assert result.returncode == 2
     lines = result.stderr.strip().splitlines()
     assert len(lines) == 1 and "Traceback" not in result.stderr
-    assert "model ram_plus_swin_large_14m is not downloaded: run `tagmap models download ram_plus_swin_large_14m`" in lines[0]
+    assert (
+        "model ram_plus_swin_large_14m is not downloaded: run `tagmap models download ram_plus_swin_large_14m`"
+        in lines[0]
+    )
     ram = fresh.tagmap("tag", "--tagger", "ram", str(photo))
     assert ram.returncode == 2 and "tagmap models download ram_swin_large_14m" in ram.stderr
     wrong = fresh.tagmap("tag", "--tagger", "ram", "--tagger-model", "tiny_ram_plus_test", str(photo))
     assert wrong.returncode == 2 and "use --tagger ram_plus" in wrong.stderr
     unknown = fresh.tagmap("models", "download", "no_such_model")
-    assert unknown.returncode == 2 and "unknown model 'no_such_model'; known models: ram_plus_swin_large_14m" in unknown.stderr
+    assert (
+        unknown.returncode == 2
+        and "unknown model 'no_such_model'; known models: ram_plus_swin_large_14m" in unknown.stderr
+    )
     fresh.assert_loopback_only()
 
 
@@ -238,8 +276,14 @@ def test_interrupted_download_resumes_where_it_stopped(fresh):
     blob = sha256(data)
     fresh.hub.stall_after[blob] = 1_500_000  # the CDN sends 1.5 MB, then waits
     partial = fresh.storage(TINY_PLUS_REPO) / "blobs" / f"{blob}.incomplete"
-    proc = subprocess.Popen([TAGMAP, "models", "download", "tiny_ram_plus_test"], env=fresh.environ(),
-                            cwd=fresh.root, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    proc = subprocess.Popen(
+        [TAGMAP, "models", "download", "tiny_ram_plus_test"],
+        env=fresh.environ(),
+        cwd=fresh.root,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    )
     deadline = time.monotonic() + 120
     while not (partial.exists() and partial.stat().st_size >= 1 << 20):
         assert proc.poll() is None and time.monotonic() < deadline, "the download did not start"
@@ -350,7 +394,10 @@ def test_verify_and_the_tagger_catch_a_file_truncated_after_download(fresh, shar
     assert tagged.returncode == 2 and "changed since it was verified" in tagged.stderr
     verified = fresh.tagmap("models", "verify", "tiny_ram_plus_test")
     assert verified.returncode == 2 and "Traceback" not in verified.stderr
-    assert f"truncated download: {(size - 40_000) / 1e6:.2f} of {size / 1e6:.2f} MB (upstream RAM issue #105)" in verified.stderr
+    assert (
+        f"truncated download: {(size - 40_000) / 1e6:.2f} of {size / 1e6:.2f} MB (upstream RAM issue #105)"
+        in verified.stderr
+    )
     assert fresh.record("tiny_ram_plus_test")["verification"]["ok"] is False
     tagged = fresh.tagmap("tag", "--tagger", "ram_plus", "--tagger-model", "tiny_ram_plus_test", str(photo))
     assert tagged.returncode == 2 and "failed verification (" in tagged.stderr
@@ -361,9 +408,23 @@ def test_pipeline_builds_a_map_with_tagger_ram_plus_by_name(downloaded, ram_refe
     env = downloaded
     scene = sevenscenes_subset(sevenscenes, tmp_path / "kitchen", every=10, count=4)
     out = tmp_path / "out"
-    result = run_luigi(["BuildTagMap", "--scene-dir", str(scene), "--out-dir", str(out), "--tagger", "ram_plus",
-                        "--tagger-model", "tiny_ram_plus_test", "--crop-ensemble", "false", "--local-scheduler"],
-                       env=env.environ(HF_HUB_OFFLINE="1"))
+    result = run_luigi(
+        [
+            "BuildTagMap",
+            "--scene-dir",
+            str(scene),
+            "--out-dir",
+            str(out),
+            "--tagger",
+            "ram_plus",
+            "--tagger-model",
+            "tiny_ram_plus_test",
+            "--crop-ensemble",
+            "false",
+            "--local-scheduler",
+        ],
+        env=env.environ(HF_HUB_OFFLINE="1"),
+    )
     assert result.returncode == 0, result.stderr[-3000:]
     import pyarrow.parquet as pq
 
@@ -387,8 +448,19 @@ def test_pipeline_builds_a_map_with_tagger_ram_plus_by_name(downloaded, ram_refe
 
 def test_pipeline_without_the_model_names_the_download_command(fresh, sevenscenes, tmp_path):
     scene = sevenscenes_subset(sevenscenes, tmp_path / "kitchen", every=10, count=2)
-    result = run_luigi(["BuildTagMap", "--scene-dir", str(scene), "--out-dir", str(tmp_path / "out"), "--tagger",
-                        "ram_plus", "--local-scheduler"], env=fresh.environ())
+    result = run_luigi(
+        [
+            "BuildTagMap",
+            "--scene-dir",
+            str(scene),
+            "--out-dir",
+            str(tmp_path / "out"),
+            "--tagger",
+            "ram_plus",
+            "--local-scheduler",
+        ],
+        env=fresh.environ(),
+    )
     assert result.returncode != 0
     assert "run `tagmap models download ram_plus_swin_large_14m`" in result.stdout + result.stderr
     fresh.assert_loopback_only()
@@ -409,8 +481,7 @@ def test_add_names_the_common_failures_in_one_line(models_folder, ram_reference,
 
     name = "ram_plus_swin_large_14m"
     pointer = tmp_path / "ram_plus_swin_large_14m.pth"
-    pointer.write_text("version https://git-lfs.github.com/spec/v1\n"
-                       "oid sha256:" + "0" * 64 + "\nsize 3011377321\n")
+    pointer.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:" + "0" * 64 + "\nsize 3011377321\n")
     with pytest.raises(InputError) as info:
         add(name, pointer)
     message = str(info.value)
@@ -426,8 +497,11 @@ def test_add_names_the_common_failures_in_one_line(models_folder, ram_reference,
     with pytest.raises(InputError, match=r"this is a RAM checkpoint: use --tagger ram"):
         add(name, ram_reference / "tiny_ram.pth")
     # the built-in model is checked against the full-size layout: the tiny file does not pass
-    with pytest.raises(InputError, match=r"does not match the RAM\+\+ architecture being built \(384 px.*"
-                                         r"label_embed \(816, 512\) vs model \(233835, 512\)"):
+    with pytest.raises(
+        InputError,
+        match=r"does not match the RAM\+\+ architecture being built \(384 px.*"
+        r"label_embed \(816, 512\) vs model \(233835, 512\)",
+    ):
         add(name, ram_reference / "tiny_ram_plus.pth")
     assert not list(models_folder.glob("*.json")) if models_folder.exists() else True
 
@@ -436,8 +510,13 @@ def test_cli_add_bad_file_is_one_line_exit_2(tmp_path, ram_reference):
     pointer = tmp_path / "ram_swin_large_14m.pth"
     pointer.write_text("version https://git-lfs.github.com/spec/v1\noid sha256:" + "1" * 64 + "\nsize 5630000000\n")
     env = {**os.environ, "TAGMAP_MODELS": str(tmp_path / "models")}
-    result = subprocess.run([TAGMAP, "models", "add", "ram_swin_large_14m", str(pointer)], env=env,
-                            capture_output=True, text=True, timeout=120)
+    result = subprocess.run(
+        [TAGMAP, "models", "add", "ram_swin_large_14m", str(pointer)],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert result.returncode == 2
     assert result.stderr.count("\n") == 1 and result.stderr.startswith("tagmap models: error: ")
     assert "git-lfs pointer" in result.stderr
@@ -457,8 +536,13 @@ def _meta_state_dict(tsv: Path) -> dict[str, torch.Tensor]:
     return out
 
 
-@pytest.mark.parametrize("name,tsv", [("ram_plus_swin_large_14m", "full_size_state_dict_ram_plus_swin_l_384.tsv"),
-                                      ("ram_swin_large_14m", "full_size_state_dict_ram_swin_l_384.tsv")])
+@pytest.mark.parametrize(
+    "name,tsv",
+    [
+        ("ram_plus_swin_large_14m", "full_size_state_dict_ram_plus_swin_l_384.tsv"),
+        ("ram_swin_large_14m", "full_size_state_dict_ram_swin_l_384.tsv"),
+    ],
+)
 def test_builtin_layout_check_is_exact_for_the_full_size_models(ram_reference, name, tsv):
     from tagmap.models import get_spec
     from tagmap.models.registry import check_layout, small_files
@@ -475,23 +559,35 @@ def test_builtin_layout_check_is_exact_for_the_full_size_models(ram_reference, n
     for broken, what in (
         ({k: v for k, v in full.items() if k != "visual_encoder.layers.2.blocks.17.mlp.fc2.bias"}, "1 missing keys"),
         ({**full, "visual_encoder.extra.weight": torch.empty(3, device="meta")}, "1 unexpected keys"),
-        ({**full, "image_proj.weight": torch.empty(512, 1024, device="meta")}, "image_proj.weight (512, 1024) vs model (512, 1536)"),
+        (
+            {**full, "image_proj.weight": torch.empty(512, 1024, device="meta")},
+            "image_proj.weight (512, 1024) vs model (512, 1536)",
+        ),
     ):
-        with pytest.raises(InputError, match=r"does not match the RAM\+* architecture .*" + what.replace("(", r"\(").replace(")", r"\)")):
+        with pytest.raises(
+            InputError,
+            match=r"does not match the RAM\+* architecture .*" + what.replace("(", r"\(").replace(")", r"\)"),
+        ):
             check_layout(spec, broken, files, tsv)
-    tiny = torch.load(ram_reference / ("tiny_ram_plus.pth" if "plus" in name else "tiny_ram.pth"), weights_only=True)["model"]
+    tiny = torch.load(ram_reference / ("tiny_ram_plus.pth" if "plus" in name else "tiny_ram.pth"), weights_only=True)[
+        "model"
+    ]
     with pytest.raises(InputError):
         check_layout(spec, tiny, files, "tiny")
 
 
 def test_the_network_guard_records_what_goes_beyond_loopback(fresh):
     """The guard the other tests rely on is not vacuous: a lookup or connection elsewhere is refused and logged."""
-    code = ("import socket\n"
-            "for target in (('192.0.2.1', 80), ('huggingface.co', 443)):\n"
-            "    try: socket.create_connection(target, timeout=0.5)\n"
-            "    except OSError as e: print(type(e).__name__)\n"
-            "socket.create_connection(('127.0.0.1', %d), timeout=2).close()\n" % fresh.hub.hub.server_address[1])
-    result = subprocess.run([sys.executable, "-c", code], env=fresh.environ(), capture_output=True, text=True, timeout=60)
+    code = (
+        "import socket\n"
+        "for target in (('192.0.2.1', 80), ('huggingface.co', 443)):\n"
+        "    try: socket.create_connection(target, timeout=0.5)\n"
+        "    except OSError as e: print(type(e).__name__)\n"
+        "socket.create_connection(('127.0.0.1', %d), timeout=2).close()\n" % fresh.hub.hub.server_address[1]
+    )
+    result = subprocess.run(
+        [sys.executable, "-c", code], env=fresh.environ(), capture_output=True, text=True, timeout=60
+    )
     assert result.returncode == 0, result.stderr
     logged = fresh.netlog.read_text()
     assert "192.0.2.1" in logged and "huggingface.co" in logged and "127.0.0.1" not in logged

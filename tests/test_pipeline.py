@@ -55,8 +55,11 @@ def test_changed_parameter_changes_exactly_the_affected_stage_hashes(tmp_path):
     assert changed(far_cap_m=5.0) == sorted(DOWNSTREAM_OF_DEPTH)  # far planes and the localization cap
     assert changed(stride=2) == sorted(build.STAGES)
     (scene / "a.txt").write_text("y")  # an edited input re-ingests everything
-    assert sorted(s for s, h in pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(tmp_path / "out"))
-                  .stage_hashes.items() if h != h0[s]) == sorted(build.STAGES)
+    assert sorted(
+        s
+        for s, h in pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(tmp_path / "out")).stage_hashes.items()
+        if h != h0[s]
+    ) == sorted(build.STAGES)
 
 
 def test_building_stage_dir_is_all_or_nothing(tmp_path):
@@ -196,8 +199,10 @@ def test_rerun_of_finished_scene_does_nothing_quickly(kitchen20, kitchen_map):
     t0 = time.perf_counter()
     result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
     elapsed = time.perf_counter() - t0
-    assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS_WITH_RETRY or \
-        result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
+    assert (
+        result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS_WITH_RETRY
+        or result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
+    )
     assert "complete ones were encountered" in result.summary_text and "ran successfully" not in result.summary_text
     assert stages_run(out) == before
     assert {p.name: p.stat().st_mtime_ns for p in out.glob("*.parquet")} == mtimes
@@ -277,19 +282,35 @@ def test_luigi_cfg_documents_every_parameter_and_sets_exit_codes():
 
 def test_tagger_section_of_luigi_cfg_feeds_the_ram_options(tmp_path, monkeypatch):
     cfg = tmp_path / "luigi.cfg"
-    cfg.write_text("[tagger]\ncheckpoint: /models/ram.pth\ntag-list: /models/tags.txt\nthresholds: /models/th.txt\n"
-                   "config: /models/ram.json\n")
+    cfg.write_text(
+        "[tagger]\ncheckpoint: /models/ram.pth\ntag-list: /models/tags.txt\nthresholds: /models/th.txt\n"
+        "config: /models/ram.json\n"
+    )
     luigi.configuration.add_config_path(str(cfg))
     try:
         task = pipeline.BuildTagMap(scene_dir=str(tmp_path), out_dir=str(tmp_path / "out"))
         assert task.tagger_checkpoint == "/models/ram.pth" and task.tag_list == "/models/tags.txt"
         assert task.thresholds == "/models/th.txt" and task.tagger_config == "/models/ram.json"
-        opts = build.tagger_options("ram", None, {"checkpoint": task.tagger_checkpoint, "config": task.tagger_config,
-                                                  "tag_list": task.tag_list, "thresholds": task.thresholds,
-                                                  "batch_size": 4, "device": "cpu"})
-        assert opts == {"checkpoint": "/models/ram.pth", "model_config": "/models/ram.json",
-                        "tag_list": "/models/tags.txt", "thresholds": "/models/th.txt", "batch_size": 4,
-                        "device": "cpu"}
+        opts = build.tagger_options(
+            "ram",
+            None,
+            {
+                "checkpoint": task.tagger_checkpoint,
+                "config": task.tagger_config,
+                "tag_list": task.tag_list,
+                "thresholds": task.thresholds,
+                "batch_size": 4,
+                "device": "cpu",
+            },
+        )
+        assert opts == {
+            "checkpoint": "/models/ram.pth",
+            "model_config": "/models/ram.json",
+            "tag_list": "/models/tags.txt",
+            "thresholds": "/models/th.txt",
+            "batch_size": 4,
+            "device": "cpu",
+        }
     finally:
         config = luigi.configuration.get_config()
         config._config_paths.remove(str(cfg))
@@ -306,8 +327,10 @@ def test_sfm_on_images_and_depth_registers_and_is_accurate(sevenscenes, tmp_path
     result = _build(task)
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
     record = json.loads((task.stage_path / build.POSES_RECORD).read_text())
-    print("SfM 24 frames:", {k: record[k] for k in ("n_registered", "alignment_residual_scale",
-                                                    "alignment_median_centre_error_m")})
+    print(
+        "SfM 24 frames:",
+        {k: record[k] for k in ("n_registered", "alignment_residual_scale", "alignment_median_centre_error_m")},
+    )
     assert record["sfm_ran"] and record["n_registered"] >= 0.95 * 24
     assert abs(record["alignment_residual_scale"] - 1.0) <= 0.02
     assert record["alignment_median_centre_error_m"] <= 0.05
@@ -326,8 +349,9 @@ def test_colmap_model_input_needs_a_scale_then_builds(shared_data, tmp_path):
     assert proc.returncode != 0
     assert any("--assume-metric" in line for line in proc.stderr.splitlines() if line.startswith("tagmap: error:"))
     out2 = tmp_path / "out2"
-    task = pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(out2), assume_metric=True, far_cap_m=10.0,
-                                depth_filter=False)
+    task = pipeline.BuildTagMap(
+        scene_dir=str(scene), out_dir=str(out2), assume_metric=True, far_cap_m=10.0, depth_filter=False
+    )
     result = _build(task)
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
     from tagmap.artifacts import load_map, read_manifest
@@ -351,8 +375,20 @@ def test_photos_only_build_with_paths_relative_to_the_working_folder(sevenscenes
     photos.mkdir()
     for color in sorted((sevenscenes / "frames").glob("frame-*.color.jpg"))[::10][:20]:
         shutil.copyfile(color, photos / color.name.replace(".color", ""))  # plain photos, no 7-Scenes names
-    proc = run_luigi(["BuildTagMap", "--scene-dir", "photos", "--out-dir", "out", "--assume-metric",
-                      "--sfm-max-image-size", "320", "--local-scheduler"], cwd=tmp_path)
+    proc = run_luigi(
+        [
+            "BuildTagMap",
+            "--scene-dir",
+            "photos",
+            "--out-dir",
+            "out",
+            "--assume-metric",
+            "--sfm-max-image-size",
+            "320",
+            "--local-scheduler",
+        ],
+        cwd=tmp_path,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     from tagmap.artifacts import load_map, read_manifest
 
@@ -385,9 +421,13 @@ def test_demo_runs_and_draws(tmp_path):
     import subprocess
     import sys
 
-    proc = subprocess.run([sys.executable, "-m", "tagmap.demo", "--out", str(tmp_path / "demo"), "--frames", "24",
-                           "--rooms", "2"], cwd=Path(pipeline.__file__).parent, capture_output=True, text=True,
-                          timeout=900)
+    proc = subprocess.run(
+        [sys.executable, "-m", "tagmap.demo", "--out", str(tmp_path / "demo"), "--frames", "24", "--rooms", "2"],
+        cwd=Path(pipeline.__file__).parent,
+        capture_output=True,
+        text=True,
+        timeout=900,
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "localize_tag(" in proc.stdout and "tags (" in proc.stdout
     assert "registered by SfM" in proc.stdout

@@ -87,8 +87,17 @@ def test_all_zero_depth_stops_and_skip_bad_frames_drops_it(small_kitchen, tmp_pa
     _assert_clean_failure(proc, out, bad.name, ("--skip-bad-frames",))
     # with --skip-bad-frames the frame is dropped with its reason and ingest goes on
     out2 = tmp_path / "out2"
-    proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(small_kitchen), "--out-dir", str(out2),
-                      "--skip-bad-frames", "--local-scheduler"])
+    proc = run_luigi(
+        [
+            "tagmap.Ingest",
+            "--scene-dir",
+            str(small_kitchen),
+            "--out-dir",
+            str(out2),
+            "--skip-bad-frames",
+            "--local-scheduler",
+        ]
+    )
     assert proc.returncode == 0, proc.stderr[-3000:]
     (ingest,) = [p for p in (out2 / "stages").iterdir() if p.name.startswith("ingest-")]
     frames = json.loads((ingest / "frames.json").read_text())
@@ -142,8 +151,18 @@ def test_out_dir_not_made_by_the_pipeline_is_refused_and_left_alone(small_kitche
 
 def test_unknown_tagger_is_one_clear_line(small_kitchen, tmp_path):
     out = tmp_path / "out"
-    proc = run_luigi(["tagmap.Tagging", "--scene-dir", str(small_kitchen), "--out-dir", str(out),
-                      "--tagger", "no-such-tagger", "--local-scheduler"])
+    proc = run_luigi(
+        [
+            "tagmap.Tagging",
+            "--scene-dir",
+            str(small_kitchen),
+            "--out-dir",
+            str(out),
+            "--tagger",
+            "no-such-tagger",
+            "--local-scheduler",
+        ]
+    )
     assert proc.returncode != 0
     lines = _error_lines(proc.stderr)
     assert lines and "no-such-tagger" in lines[0] and "available taggers" in lines[0]
@@ -158,8 +177,18 @@ def test_build_tag_maps_one_failed_scene_does_not_stop_the_others(tmp_path):
     scenes_file = tmp_path / "scenes.txt"
     scenes_file.write_text(f"{empty}\n# a comment\nscenes/flat\n")  # relative paths: to the file's folder
     maps = tmp_path / "maps"
-    proc = run_luigi(["BuildTagMaps", "--scenes-file", str(scenes_file), "--out-root", str(maps),
-                      "--local-scheduler", "--tagger-threads", "1"])
+    proc = run_luigi(
+        [
+            "BuildTagMaps",
+            "--scenes-file",
+            str(scenes_file),
+            "--out-root",
+            str(maps),
+            "--local-scheduler",
+            "--tagger-threads",
+            "1",
+        ]
+    )
     assert proc.returncode != 0
     assert (maps / "flat" / "tags.parquet").exists() and (maps / "flat" / "manifest.json").exists()
     assert not (maps / "empty" / "tags.parquet").exists()
@@ -168,13 +197,22 @@ def test_build_tag_maps_one_failed_scene_does_not_stop_the_others(tmp_path):
     assert len(failed) == 1 and str(empty) in failed[0] and "scene folder is empty" in failed[0]
     assert any(line.strip().startswith("ok") and str(good) in line for line in proc.stderr.splitlines())
     # the glob form picks up both folders the same way
-    proc = run_luigi(["BuildTagMaps", "--scenes-glob", str(tmp_path / "scenes" / "*"), "--out-root", str(maps),
-                      "--local-scheduler"])
+    proc = run_luigi(
+        ["BuildTagMaps", "--scenes-glob", str(tmp_path / "scenes" / "*"), "--out-root", str(maps), "--local-scheduler"]
+    )
     assert proc.returncode != 0 and "2 scenes, 1 built, 1 failed" in proc.stderr
 
 
 def test_build_tag_maps_without_scenes_is_a_clear_error(tmp_path):
-    proc = run_luigi(["BuildTagMaps", "--scenes-file", str(tmp_path / "missing.txt"), "--out-root",
-                      str(tmp_path / "maps"), "--local-scheduler"])
+    proc = run_luigi(
+        [
+            "BuildTagMaps",
+            "--scenes-file",
+            str(tmp_path / "missing.txt"),
+            "--out-root",
+            str(tmp_path / "maps"),
+            "--local-scheduler",
+        ]
+    )
     assert proc.returncode != 0
     assert "missing.txt: scenes file not found" in proc.stderr

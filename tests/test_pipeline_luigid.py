@@ -52,17 +52,38 @@ def test_luigid_two_workers_build_each_scene_once(three_scenes, tmp_path):
     scenes_file.write_text("# three small scenes\n" + "\n".join(str(s) for s in three_scenes) + "\n")
     maps = tmp_path / "maps"
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    scheduler = subprocess.Popen([LUIGID, "--port", str(port), "--address", "127.0.0.1",
-                                  "--state-path", str(tmp_path / "luigid-state.pickle")],
-                                 cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                                 start_new_session=True)
+    scheduler = subprocess.Popen(
+        [LUIGID, "--port", str(port), "--address", "127.0.0.1", "--state-path", str(tmp_path / "luigid-state.pickle")],
+        cwd=REPO,
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     try:
         _wait_for_port(port)
-        cmd = [LUIGI, "--module", "pipeline", "BuildTagMaps", "--scenes-file", str(scenes_file),
-               "--out-root", str(maps), "--scheduler-host", "127.0.0.1", "--scheduler-port", str(port),
-               "--tagger-threads", "1", "--worker-keep-alive", "--no-lock"]  # two workers, one machine
-        workers = [subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                    text=True) for _ in range(2)]
+        cmd = [
+            LUIGI,
+            "--module",
+            "pipeline",
+            "BuildTagMaps",
+            "--scenes-file",
+            str(scenes_file),
+            "--out-root",
+            str(maps),
+            "--scheduler-host",
+            "127.0.0.1",
+            "--scheduler-port",
+            str(port),
+            "--tagger-threads",
+            "1",
+            "--worker-keep-alive",
+            "--no-lock",
+        ]  # two workers, one machine
+        workers = [
+            subprocess.Popen(cmd, cwd=REPO, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for _ in range(2)
+        ]
         outputs = [w.communicate(timeout=600) for w in workers]
         codes = [w.returncode for w in workers]
     finally:

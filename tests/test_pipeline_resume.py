@@ -20,8 +20,20 @@ BATCH = 2
 
 def _args(scene: Path, out: Path) -> list[str]:
     # depth filter off: every frame is tagged, so there are N_FRAMES / BATCH chunk files
-    return ["BuildTagMap", "--scene-dir", str(scene), "--out-dir", str(out), "--local-scheduler",
-            "--batch-size", str(BATCH), "--tagger-threads", "1", "--depth-filter", "false"]
+    return [
+        "BuildTagMap",
+        "--scene-dir",
+        str(scene),
+        "--out-dir",
+        str(out),
+        "--local-scheduler",
+        "--batch-size",
+        str(BATCH),
+        "--tagger-threads",
+        "1",
+        "--depth-filter",
+        "false",
+    ]
 
 
 @pytest.fixture(scope="module")
@@ -37,9 +49,14 @@ def scene_and_reference(sevenscenes, tmp_path_factory) -> tuple[Path, Path]:
 def _run_and_kill_when(scene: Path, out: Path, pattern: str, timeout: float = 300) -> list[Path]:
     """Start the build in its own process group and SIGKILL the group once ``pattern`` matches
     under OUT/stages (polled every 20 ms). Returns the matches seen."""
-    killed = subprocess.Popen([LUIGI, "--module", "pipeline", *_args(scene, out)], cwd=REPO,
-                              env={**os.environ, "OMP_NUM_THREADS": "1"}, stdout=subprocess.DEVNULL,
-                              stderr=subprocess.DEVNULL, start_new_session=True)
+    killed = subprocess.Popen(
+        [LUIGI, "--module", "pipeline", *_args(scene, out)],
+        cwd=REPO,
+        env={**os.environ, "OMP_NUM_THREADS": "1"},
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+        start_new_session=True,
+    )
     deadline = time.monotonic() + timeout
     found: list[Path] = []
     try:

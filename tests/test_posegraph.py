@@ -22,11 +22,22 @@ def viewpoints_at(centres, kept=None) -> ViewpointTable:
     T = np.tile(np.eye(4), (n, 1, 1))
     T[:, :3, 3] = centres
     return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)], image_path=[""] * n, T_world_cam=T,
-        fx=np.full(n, 500.0), fy=np.full(n, 500.0), cx=np.full(n, 320.0), cy=np.full(n, 240.0),
-        width=np.full(n, 640), height=np.full(n, 480), near_m=np.full(n, 0.2), far_m=np.full(n, 3.0),
-        depth_mean_m=np.ones(n), depth_median_m=np.ones(n), depth_p80_m=np.ones(n),
-        kept=np.ones(n, bool) if kept is None else kept, filter_reason=[None] * n,
+        viewpoint_id=[f"v{i}" for i in range(n)],
+        image_path=[""] * n,
+        T_world_cam=T,
+        fx=np.full(n, 500.0),
+        fy=np.full(n, 500.0),
+        cx=np.full(n, 320.0),
+        cy=np.full(n, 240.0),
+        width=np.full(n, 640),
+        height=np.full(n, 480),
+        near_m=np.full(n, 0.2),
+        far_m=np.full(n, 3.0),
+        depth_mean_m=np.ones(n),
+        depth_median_m=np.ones(n),
+        depth_p80_m=np.ones(n),
+        kept=np.ones(n, bool) if kept is None else kept,
+        filter_reason=[None] * n,
     )
 
 
@@ -124,10 +135,22 @@ def test_kept_viewpoints_only_and_weights_from_tables():
     g = graph_of([(0, 0, 1), (1, 0, 1), (2, 0, 1)], kept=np.array([True, False, True]), radius=1.1)
     assert g.n_nodes == 2 and g.n_edges == 0 and g.viewpoint_ids == ["v0", "v2"]
     # hand-built tables with non-contiguous ids: the long edge loses to two short ones
-    nodes = pa.table({"node_id": pa.array([10, 20, 30], pa.int32()), "viewpoint_id": ["a", "b", "c"],
-                      "x": [0.0, 1.0, 2.0], "y": [0.0, 0.5, 0.0], "z": [0.0, 0.0, 0.0]})
-    edges = pa.table({"src": pa.array([10, 10, 20], pa.int32()), "dst": pa.array([30, 20, 30], pa.int32()),
-                      "length_m": [5.0, 1.0, 1.0]})
+    nodes = pa.table(
+        {
+            "node_id": pa.array([10, 20, 30], pa.int32()),
+            "viewpoint_id": ["a", "b", "c"],
+            "x": [0.0, 1.0, 2.0],
+            "y": [0.0, 0.5, 0.0],
+            "z": [0.0, 0.0, 0.0],
+        }
+    )
+    edges = pa.table(
+        {
+            "src": pa.array([10, 10, 20], pa.int32()),
+            "dst": pa.array([30, 20, 30], pa.int32()),
+            "length_m": [5.0, 1.0, 1.0],
+        }
+    )
     g2 = PoseGraph.from_tables(nodes, edges)
     p = g2.path((0, 0, 0), (2, 0, 0))
     assert p.length_m == pytest.approx(2.0) and p.nodes == [10, 20, 30]
@@ -147,7 +170,9 @@ def test_round_trip_through_map_directory_with_mesh(tmp_path):
     assert g.path_length(A, B) == pytest.approx(2 * math.sqrt(2))
     # the loaded mesh matters for legs: from (1.2, 0, 1) node F (0.5 m) is behind the wall
     assert g.entry((1.2, 0, 1))[0] == 2
-    rows = duckdb.sql(f"SELECT src, dst, length_m FROM '{tmp_path / 'pose_graph_edges.parquet'}' ORDER BY src, dst").fetchall()
+    rows = duckdb.sql(
+        f"SELECT src, dst, length_m FROM '{tmp_path / 'pose_graph_edges.parquet'}' ORDER BY src, dst"
+    ).fetchall()
     # F-A, F-D, A-D, D-B; F-B and A-B cross the wall
     assert [(r[0], r[1]) for r in rows] == [(0, 1), (0, 3), (1, 3), (2, 3)]
     assert rows[2][2] == pytest.approx(math.sqrt(2))

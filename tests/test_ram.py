@@ -142,7 +142,9 @@ def test_relative_position_index_and_shift_mask_by_hand(ram_reference):
     assert shift_attention_mask(96, 96, 12, 6).shape == (64, 144, 144)
     # The computed buffers equal the ones upstream stored in the tiny checkpoint.
     stored = torch.load(ram_reference / "tiny_ram.pth", weights_only=True)["model"]
-    assert torch.equal(stored["visual_encoder.layers.0.blocks.0.attn.relative_position_index"], relative_position_index(7))
+    assert torch.equal(
+        stored["visual_encoder.layers.0.blocks.0.attn.relative_position_index"], relative_position_index(7)
+    )
     assert torch.equal(stored["visual_encoder.layers.0.blocks.1.attn_mask"], shift_attention_mask(56, 56, 7, 3))
 
 
@@ -170,13 +172,22 @@ def test_tiny_checkpoint_loads_strictly(tiny, ram_reference, name):
 def test_tiny_logits_and_intermediates_match_upstream(tiny, name):
     tagger, ref = tiny[name]
     recorded: dict[str, torch.Tensor] = {}
-    hooks = [tagger.model.visual_encoder.patch_embed.register_forward_hook(
-        lambda _m, _i, out: recorded.__setitem__("swin_patch_embed_out", out))]
+    hooks = [
+        tagger.model.visual_encoder.patch_embed.register_forward_hook(
+            lambda _m, _i, out: recorded.__setitem__("swin_patch_embed_out", out)
+        )
+    ]
     for index, stage in enumerate(tagger.model.visual_encoder.layers):
-        hooks.append(stage.register_forward_hook(
-            lambda _m, _i, out, index=index: recorded.__setitem__(f"swin_layers{index}_out", out)))
-    hooks.append(tagger.model.visual_encoder.norm.register_forward_hook(
-        lambda _m, _i, out: recorded.__setitem__("swin_final_norm_out", out)))
+        hooks.append(
+            stage.register_forward_hook(
+                lambda _m, _i, out, index=index: recorded.__setitem__(f"swin_layers{index}_out", out)
+            )
+        )
+    hooks.append(
+        tagger.model.visual_encoder.norm.register_forward_hook(
+            lambda _m, _i, out: recorded.__setitem__("swin_final_norm_out", out)
+        )
+    )
     intermediates: dict[str, torch.Tensor] = {}
     try:
         with torch.inference_mode():
@@ -196,8 +207,9 @@ def test_tiny_logits_and_intermediates_match_upstream(tiny, name):
     for key, value in recorded.items():  # Swin stages, image 0 only
         assert np.abs(value[:1].numpy() - ref[f"{key}_image0"]).max() <= LOGIT_TOLERANCE, key
     # One image at a time gives the same logits (fixed batch boundaries are not needed for exactness).
-    single = np.concatenate([tagger.forward_logits(torch.from_numpy(ref["pixel_values"][i : i + 1])).numpy()
-                             for i in range(4)])
+    single = np.concatenate(
+        [tagger.forward_logits(torch.from_numpy(ref["pixel_values"][i : i + 1])).numpy() for i in range(4)]
+    )
     assert np.abs(single - ref["logits_batch1"]).max() <= LOGIT_TOLERANCE
 
 
@@ -278,24 +290,35 @@ def test_tag_list_and_thresholds_from_files_override_the_config(ram_reference, s
     # A tag list that does not fit the checkpoint is refused, naming the file.
     (tmp_path / "short.txt").write_text("\n".join(tags[:10]), encoding="utf-8")
     with pytest.raises(InputError, match="short.txt: 10 tags"):
-        RamTagger(checkpoint=ram_reference / "tiny_ram.pth", model_config=ram_reference / "tiny_ram_config.json",
-                  tag_list=tmp_path / "short.txt")
+        RamTagger(
+            checkpoint=ram_reference / "tiny_ram.pth",
+            model_config=ram_reference / "tiny_ram_config.json",
+            tag_list=tmp_path / "short.txt",
+        )
     # Fewer thresholds than tags: the rest take upstream's default 0.68.
     (tmp_path / "thr60.txt").write_text("\n".join(thresholds[:60]), encoding="utf-8")
-    partial = RamTagger(checkpoint=ram_reference / "tiny_ram.pth", model_config=ram_reference / "tiny_ram_config.json",
-                        thresholds=tmp_path / "thr60.txt")
+    partial = RamTagger(
+        checkpoint=ram_reference / "tiny_ram.pth",
+        model_config=ram_reference / "tiny_ram_config.json",
+        thresholds=tmp_path / "thr60.txt",
+    )
     np.testing.assert_array_equal(partial.thresholds.numpy()[60:], np.float32(0.68))
     np.testing.assert_array_equal(partial.thresholds.numpy()[:60], ref["thresholds"][:60])
     (tmp_path / "bad_thr.txt").write_text("0.65\nabc\n", encoding="utf-8")
     with pytest.raises(InputError, match=r"bad_thr.txt:2: 'abc' is not a number"):
-        RamTagger(checkpoint=ram_reference / "tiny_ram.pth", model_config=ram_reference / "tiny_ram_config.json",
-                  thresholds=tmp_path / "bad_thr.txt")
+        RamTagger(
+            checkpoint=ram_reference / "tiny_ram.pth",
+            model_config=ram_reference / "tiny_ram_config.json",
+            thresholds=tmp_path / "bad_thr.txt",
+        )
 
 
 def test_wrong_files_give_clear_errors(ram_reference, shared_data, tmp_path):
     vocabulary = shared_data / "ram-vocabulary"
     with pytest.raises(InputError, match="use --tagger ram_plus"):
-        RamTagger(checkpoint=ram_reference / "tiny_ram_plus.pth", model_config=ram_reference / "tiny_ram_plus_config.json")
+        RamTagger(
+            checkpoint=ram_reference / "tiny_ram_plus.pth", model_config=ram_reference / "tiny_ram_plus_config.json"
+        )
     # A checkpoint alone takes the official tag list and thresholds shipped in data/ram/ ...
     with pytest.raises(InputError, match="label_embed has 64 rows but 4585 tags"):
         RamTagger(checkpoint=ram_reference / "tiny_ram.pth")
@@ -311,8 +334,11 @@ def test_wrong_files_give_clear_errors(ram_reference, shared_data, tmp_path):
         RamPlusTagger(checkpoint=ram_reference / "tiny_ram.pth")
     # Full size with the real 4585-tag list, but a tiny checkpoint: the label_embed rows disagree.
     with pytest.raises(InputError, match="label_embed has 64 rows but 4585 tags"):
-        RamTagger(checkpoint=ram_reference / "tiny_ram.pth", tag_list=vocabulary / "ram_tag_list.txt",
-                  thresholds=vocabulary / "ram_tag_list_threshold.txt")
+        RamTagger(
+            checkpoint=ram_reference / "tiny_ram.pth",
+            tag_list=vocabulary / "ram_tag_list.txt",
+            thresholds=vocabulary / "ram_tag_list_threshold.txt",
+        )
     with pytest.raises(InputError, match="checkpoint not found"):
         RamTagger(checkpoint=tmp_path / "nope.pth", model_config=ram_reference / "tiny_ram_config.json")
     (tmp_path / "garbage.pth").write_bytes(b"not a checkpoint")
@@ -353,7 +379,9 @@ def test_pickled_checkpoint_is_refused_and_converted_with_trust(ram_reference, t
     assert np.abs(logits - ref["logits"]).max() <= LOGIT_TOLERANCE
 
     slim = tmp_path / "ram_slim.pth"
-    assert tagmap_main(["convert-ram-checkpoint", "--trust-checkpoint", "--drop-captioning", str(pickled), str(slim)]) == 0
+    assert (
+        tagmap_main(["convert-ram-checkpoint", "--trust-checkpoint", "--drop-captioning", str(pickled), str(slim)]) == 0
+    )
     assert not any(k.startswith("tag_encoder.") for k in torch.load(slim, weights_only=True)["model"])
     assert RamTagger(checkpoint=slim, model_config=config).load_report.ignored_captioning == []
 
@@ -368,12 +396,17 @@ def test_cuda_float32_and_autocast(ram_reference, name):
     ref = np.load(ram_reference / f"{stem}_io.npz")
     torch.backends.cuda.matmul.allow_tf32 = False
     torch.backends.cudnn.allow_tf32 = False
-    exact = cls(checkpoint=ram_reference / f"{stem}.pth", model_config=ram_reference / f"{stem}_config.json",
-                device="cuda", autocast=False)
+    exact = cls(
+        checkpoint=ram_reference / f"{stem}.pth",
+        model_config=ram_reference / f"{stem}_config.json",
+        device="cuda",
+        autocast=False,
+    )
     logits = exact.forward_logits(torch.from_numpy(ref["pixel_values"])).numpy()
     assert np.abs(logits - ref["logits"]).max() <= 1e-4
-    mixed = cls(checkpoint=ram_reference / f"{stem}.pth", model_config=ram_reference / f"{stem}_config.json",
-                device="cuda")
+    mixed = cls(
+        checkpoint=ram_reference / f"{stem}.pth", model_config=ram_reference / f"{stem}_config.json", device="cuda"
+    )
     logits = mixed.forward_logits(torch.from_numpy(ref["pixel_values"])).numpy()
     assert np.abs(logits - ref["logits"]).max() <= 0.1
 
@@ -393,8 +426,11 @@ def test_full_size_checkpoint_round_trip(shared_data, tmp_path):
     torch.save({"model": source.state_dict()}, tmp_path / "ram_plus_full.pth")
     del source
     vocabulary = shared_data / "ram-vocabulary"
-    tagger = RamPlusTagger(checkpoint=tmp_path / "ram_plus_full.pth", tag_list=vocabulary / "ram_tag_list.txt",
-                           thresholds=vocabulary / "ram_tag_list_threshold.txt")
+    tagger = RamPlusTagger(
+        checkpoint=tmp_path / "ram_plus_full.pth",
+        tag_list=vocabulary / "ram_tag_list.txt",
+        thresholds=vocabulary / "ram_tag_list_threshold.txt",
+    )
     assert len(tagger.load_report.consumed) == 367 and len(tagger.load_report.checked_buffers) == 35
     logits = tagger.forward_logits(pixel_values)
     assert logits.shape == (1, 4585) and torch.equal(logits, expected)
@@ -404,7 +440,9 @@ def test_full_size_checkpoint_round_trip(shared_data, tmp_path):
 
 
 @pytest.mark.parametrize("name", list(MODELS))
-def test_tagmap_tag_command_reproduces_reference_tags_from_photo_files(ram_reference, shared_data, tmp_path, capsys, name):
+def test_tagmap_tag_command_reproduces_reference_tags_from_photo_files(
+    ram_reference, shared_data, tmp_path, capsys, name
+):
     import json
 
     from PIL import Image
@@ -412,15 +450,26 @@ def test_tagmap_tag_command_reproduces_reference_tags_from_photo_files(ram_refer
     _, stem = MODELS[name]
     ref = np.load(ram_reference / f"{stem}_io.npz")
     pets_crop = tmp_path / "pets_crop.png"  # lossless, so the crop reaches the tagger unchanged
-    Image.fromarray(np.asarray(Image.open(shared_data / "coral-tflite" / "images" / "pets.jpg").convert("RGB"))[100:260, 150:350]).save(pets_crop)
+    Image.fromarray(
+        np.asarray(Image.open(shared_data / "coral-tflite" / "images" / "pets.jpg").convert("RGB"))[100:260, 150:350]
+    ).save(pets_crop)
     photos = [
         shared_data / "7scenes_redkitchen_tsdf_subset" / "frames" / "frame-000000.color.jpg",
         shared_data / "coral-tflite" / "images" / "grace_hopper.bmp",
         shared_data / "coral-tflite" / "images" / "hot_dog.jpg",
         pets_crop,
     ]
-    argv = ["tag", "--tagger", name, "--checkpoint", str(ram_reference / f"{stem}.pth"),
-            "--model-config", str(ram_reference / f"{stem}_config.json"), *map(str, photos), "--json"]
+    argv = [
+        "tag",
+        "--tagger",
+        name,
+        "--checkpoint",
+        str(ram_reference / f"{stem}.pth"),
+        "--model-config",
+        str(ram_reference / f"{stem}_config.json"),
+        *map(str, photos),
+        "--json",
+    ]
     assert tagmap_main(argv) == 0
     records = json.loads(capsys.readouterr().out)
     assert [r["image"] for r in records] == [str(p) for p in photos]

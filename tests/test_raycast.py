@@ -24,5 +24,6 @@ def test_wall_blocks_and_tolerances_forgive_the_ends():
     np.testing.assert_array_equal(segments_free(scene, a, b, end_tolerance_m=0.05), [False, True, True, False])
     # segments no longer than the tolerances together are free; batching changes nothing
     np.testing.assert_array_equal(
-        segments_free(scene, [[0.9, 0, 1]], [[1.0, 0, 1]], start_tolerance_m=0.05, end_tolerance_m=0.05), [True])
+        segments_free(scene, [[0.9, 0, 1]], [[1.0, 0, 1]], start_tolerance_m=0.05, end_tolerance_m=0.05), [True]
+    )
     np.testing.assert_array_equal(segments_free(scene, a, b, batch=1), segments_free(scene, a, b))

@@ -73,7 +73,7 @@ def test_layout_is_consistent(n_rooms):
     assert all(r.class_name in procedural.ROOM_FURNITURE for r in apt.rooms)
     # Rooms do not overlap; consecutive rooms of the walk share a door.
     for i, a in enumerate(apt.rooms):
-        for b in apt.rooms[i + 1:]:
+        for b in apt.rooms[i + 1 :]:
             assert not procedural._boxes_overlap(a.box, b.box)
     pairs = {frozenset((d.room_a, d.room_b)) for d in apt.doors}
     for a, b in zip(apt.walk_order[:-1], apt.walk_order[1:]):
@@ -84,7 +84,7 @@ def test_layout_is_consistent(n_rooms):
         rb, fb = room_box[item.room], item.box
         assert all(fb[k] >= rb[k] - 1e-6 for k in range(3)) and all(fb[k] <= rb[k] + 1e-6 for k in range(3, 6)), item
     for i, a in enumerate(apt.furniture):
-        for b in apt.furniture[i + 1:]:
+        for b in apt.furniture[i + 1 :]:
             for pa, _ in a.parts:
                 for pb, _ in b.parts:
                     assert not procedural._boxes_overlap(pa, pb, margin=-1e-6), (a.class_name, b.class_name)
@@ -108,7 +108,8 @@ def test_room_surfaces_face_the_room():
     for room in apt.rooms:
         b = np.asarray(room.box)
         mine = (apt.triangle_instance == room.instance_id) & np.all(
-            (centroid >= b[:3] - 1e-6) & (centroid <= b[3:] + 1e-6), axis=1)
+            (centroid >= b[:3] - 1e-6) & (centroid <= b[3:] + 1e-6), axis=1
+        )
         centre = (b[:3] + b[3:]) / 2
         assert mine.sum() >= 12  # floor, ceiling, 4 walls (2 triangles each) at least
         assert np.all(np.einsum("ij,ij->i", normal[mine], centre - centroid[mine]) > 0)
@@ -136,7 +137,9 @@ def test_bad_room_count():
 def test_same_seed_gives_identical_bytes(tmp_path):
     a, b = tmp_path / "a", tmp_path / "b"
     for out in (a, b):
-        render_walkthrough(generate_apartment(seed=7, n_rooms=2), out, n_frames=4, width=160, height=120, progress=False)
+        render_walkthrough(
+            generate_apartment(seed=7, n_rooms=2), out, n_frames=4, width=160, height=120, progress=False
+        )
     files = sorted(p.relative_to(a) for p in a.rglob("*") if p.is_file())
     assert {"instances.json", "cameras.json", "mesh.ply", "scene.json"} <= {str(f) for f in files}
     assert len([f for f in files if f.parts[0] == "images"]) == 4
@@ -177,8 +180,9 @@ def test_depth_lies_on_the_mesh(scene, apartment):
     import open3d as o3d
 
     rs = o3d.t.geometry.RaycastingScene()
-    rs.add_triangles(o3d.core.Tensor(apartment.vertices.astype(np.float32)),
-                     o3d.core.Tensor(apartment.triangles.astype(np.uint32)))
+    rs.add_triangles(
+        o3d.core.Tensor(apartment.vertices.astype(np.float32)), o3d.core.Tensor(apartment.triangles.astype(np.uint32))
+    )
     frame = scene.frames[5]
     points, _ = _backproject(load_depth_m(frame, scene.depth_scale), frame)
     dist = rs.compute_distance(o3d.core.Tensor(points.astype(np.float32))).numpy()
@@ -277,22 +281,25 @@ def _edit_json(path: Path, edit) -> None:
     path.write_text(json.dumps(doc))
 
 
-@pytest.mark.parametrize("case, file, message", [
-    ("no_cameras", "cameras.json", "missing"),
-    ("bad_json", "cameras.json", "not valid JSON"),
-    ("wrong_format", "cameras.json", "tagmap-scene"),
-    ("newer_version", "cameras.json", "newer"),
-    ("non_rigid", "cameras.json", "non-rigid"),
-    ("nan_pose", "cameras.json", "finite"),
-    ("no_frames", "cameras.json", "non-empty"),
-    ("missing_image", "images/000002.png", "missing"),
-    ("missing_intrinsics", "cameras.json", "intrinsics"),
-    ("duplicate_frame", "cameras.json", "duplicate frame_id"),
-    ("duplicate_id", "instances.json", "duplicate instance id"),
-    ("bad_kind", "instances.json", "\"object\" or \"region\""),
-    ("bad_box", "instances.json", "min above its max"),
-    ("unknown_room", "instances.json", "not in \"rooms\""),
-])
+@pytest.mark.parametrize(
+    "case, file, message",
+    [
+        ("no_cameras", "cameras.json", "missing"),
+        ("bad_json", "cameras.json", "not valid JSON"),
+        ("wrong_format", "cameras.json", "tagmap-scene"),
+        ("newer_version", "cameras.json", "newer"),
+        ("non_rigid", "cameras.json", "non-rigid"),
+        ("nan_pose", "cameras.json", "finite"),
+        ("no_frames", "cameras.json", "non-empty"),
+        ("missing_image", "images/000002.png", "missing"),
+        ("missing_intrinsics", "cameras.json", "intrinsics"),
+        ("duplicate_frame", "cameras.json", "duplicate frame_id"),
+        ("duplicate_id", "instances.json", "duplicate instance id"),
+        ("bad_kind", "instances.json", '"object" or "region"'),
+        ("bad_box", "instances.json", "min above its max"),
+        ("unknown_room", "instances.json", 'not in "rooms"'),
+    ],
+)
 def test_bad_scene_folder_names_the_file(scene_dir, tmp_path, case, file, message):
     copy = _corrupt_copy(scene_dir, tmp_path)
     cams, insts = copy / "cameras.json", copy / "instances.json"
@@ -305,7 +312,9 @@ def test_bad_scene_folder_names_the_file(scene_dir, tmp_path, case, file, messag
     elif case == "newer_version":
         _edit_json(cams, lambda d: d.update(version=2))
     elif case == "non_rigid":
-        _edit_json(cams, lambda d: d["frames"][1].update(T_world_cam=[2.0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1]))
+        _edit_json(
+            cams, lambda d: d["frames"][1].update(T_world_cam=[2.0, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1, 0, 0, 0, 0, 1])
+        )
     elif case == "nan_pose":
         _edit_json(cams, lambda d: d["frames"][1]["T_world_cam"].__setitem__(3, float("nan")))
     elif case == "no_frames":
@@ -368,8 +377,26 @@ def test_crash_leaves_nothing_and_replace_is_atomic(tmp_path, monkeypatch):
 
 def test_cli_generate_scene(tmp_path, capsys):
     out = tmp_path / "cli_scene"
-    assert cli_main(["generate-scene", str(out), "--seed", "2", "--rooms", "2", "--frames", "3",
-                     "--width", "64", "--height", "48", "--quiet"]) == 0
+    assert (
+        cli_main(
+            [
+                "generate-scene",
+                str(out),
+                "--seed",
+                "2",
+                "--rooms",
+                "2",
+                "--frames",
+                "3",
+                "--width",
+                "64",
+                "--height",
+                "48",
+                "--quiet",
+            ]
+        )
+        == 0
+    )
     scene = read_scene_folder(out, require_instances=True)
     assert len(scene.frames) == 3 and len(scene.rooms) == 2
     assert scene.params["seed"] == 2
@@ -408,8 +435,14 @@ def _register_fraction(scene_dir: Path, work: Path, known_intrinsics: bool) -> f
         options.ba_refine_focal_length = False
         options.ba_refine_principal_point = False
         options.ba_refine_extra_params = False
-    pycolmap.extract_features(db, scene_dir / "images", camera_mode=pycolmap.CameraMode.SINGLE,
-                              reader_options=reader, extraction_options=extraction, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        db,
+        scene_dir / "images",
+        camera_mode=pycolmap.CameraMode.SINGLE,
+        reader_options=reader,
+        extraction_options=extraction,
+        device=pycolmap.Device.cpu,
+    )
     matching = pycolmap.FeatureMatchingOptions()
     matching.num_threads = 1
     pairing = pycolmap.SequentialPairingOptions()
@@ -429,9 +462,15 @@ def test_sfm_registers_a_short_walkthrough(tmp_path):
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("seed, n_rooms, n_frames, known_intrinsics", [
-    (0, 4, 60, False), (1, 4, 60, False), (7, 6, 120, True), (5, 10, 200, True),
-])
+@pytest.mark.parametrize(
+    "seed, n_rooms, n_frames, known_intrinsics",
+    [
+        (0, 4, 60, False),
+        (1, 4, 60, False),
+        (7, 6, 120, True),
+        (5, 10, 200, True),
+    ],
+)
 def test_sfm_registers_the_default_walkthrough(tmp_path, seed, n_rooms, n_frames, known_intrinsics):
     """15 frames per room for 4 rooms, 20 beyond. Beyond 4 rooms SfM needs the scene's
     intrinsics: with the focal length free, 6 rooms / 90 frames registered only 47 (seed 7) in

@@ -113,9 +113,11 @@ def test_sevenscenes_sfm_metric_from_depth(sevenscenes_sfm):
     assert result.n_registered >= 0.95 * len(frames)
     assert result.scale_source == "depth_fit"
     s_gt, err = centre_errors(result, gt)
-    print(f"\n7-Scenes SfM: {result.n_registered}/{len(frames)} registered, median centre error "
-          f"{100 * np.median(err):.1f} cm (max {100 * err.max():.1f}), fitted scale {result.scale:.4f}, "
-          f"similarity scale to GT {s_gt:.4f}, scale fit {result.scale_fit}")
+    print(
+        f"\n7-Scenes SfM: {result.n_registered}/{len(frames)} registered, median centre error "
+        f"{100 * np.median(err):.1f} cm (max {100 * err.max():.1f}), fitted scale {result.scale:.4f}, "
+        f"similarity scale to GT {s_gt:.4f}, scale fit {result.scale_fit}"
+    )
     assert np.median(err) <= 0.05
     assert abs(s_gt - 1.0) <= 0.02  # the depth-fitted model is metric to within 2 %
     assert result.scale_fit["n_inliers"] > 1000
@@ -194,7 +196,9 @@ def test_sevenscenes_100_frames_sequential(sevenscenes, tmp_path):
     frames = ingest_scene(sevenscenes, stride=2, ignore_poses=True, progress=False)
     result = run_sfm(frames, tmp_path, matching="auto", progress=False)
     s_gt, err = centre_errors(result, gt)
-    print(f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt {s_gt:.4f}")
+    print(
+        f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt {s_gt:.4f}"
+    )
     assert result.options["matching"] == "sequential"
     assert result.n_registered >= 95 and np.median(err) <= 0.05 and abs(s_gt - 1) <= 0.02
 
@@ -235,8 +239,14 @@ def test_known_per_image_intrinsics_go_into_the_database(tmp_path):
     db_path = tmp_path / "db.db"
     reader = pycolmap.ImageReaderOptions()
     reader.camera_model = "PINHOLE"
-    pycolmap.extract_features(str(db_path), str(tmp_path), image_names=list(ks), camera_mode=pycolmap.CameraMode.PER_IMAGE,
-                              reader_options=reader, device=pycolmap.Device.cpu)
+    pycolmap.extract_features(
+        str(db_path),
+        str(tmp_path),
+        image_names=list(ks),
+        camera_mode=pycolmap.CameraMode.PER_IMAGE,
+        reader_options=reader,
+        device=pycolmap.Device.cpu,
+    )
     _set_database_cameras(db_path, {n: Frame(n, str(tmp_path / n), intrinsics=k) for n, k in ks.items()})
     db = pycolmap.Database.open(str(db_path))
     try:

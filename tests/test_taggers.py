@@ -47,7 +47,8 @@ def test_unknown_tagger_and_unknown_option_are_one_line_errors():
 
 def test_third_party_tagger_registered_through_the_entry_point_group(tmp_path, monkeypatch):
     """A package installed beside tagmap declares `tagmap.taggers`; create_tagger finds it by name."""
-    (tmp_path / "mytaggers.py").write_text(textwrap.dedent("""
+    (tmp_path / "mytaggers.py").write_text(
+        textwrap.dedent("""
         from tagmap.taggers.base import Tagger
 
         class RedTagger(Tagger):
@@ -61,7 +62,8 @@ def test_third_party_tagger_registered_through_the_entry_point_group(tmp_path, m
                 return ["red"]
             def tag_batch(self, inputs):
                 return [[("red", float((i.image[..., 0] > 128).mean()))] if (i.image[..., 0] > 128).mean() >= self.share else [] for i in inputs]
-    """))
+    """)
+    )
     dist = tmp_path / "mytaggers-0.1.dist-info"
     dist.mkdir()
     (dist / "METADATA").write_text("Metadata-Version: 2.1\nName: mytaggers\nVersion: 0.1\n")
@@ -101,7 +103,11 @@ def test_every_tag_table_target_is_a_ram_tag(shared_data):
 
 
 def test_tag_table_rows_name_the_classes_file_in_order():
-    rows = [ln.split("\t") for ln in TAG_TABLE_FILE.read_text(encoding="utf-8").splitlines() if ln and not ln.startswith("#")]
+    rows = [
+        ln.split("\t")
+        for ln in TAG_TABLE_FILE.read_text(encoding="utf-8").splitlines()
+        if ln and not ln.startswith("#")
+    ]
     names = CLASSES_FILE.read_text(encoding="utf-8").splitlines()
     assert [r[1] for r in rows[1:]] == names
 
@@ -119,7 +125,9 @@ def test_bad_tag_table_is_an_input_error(tmp_path):
 def test_view_boxes_by_hand():
     boxes = view_boxes(640, 480, 2)
     np.testing.assert_allclose(boxes[0], [80, 0, 560, 480])  # centre square
-    np.testing.assert_allclose(boxes[1:], [[0, 0, 320, 320], [320, 0, 640, 320], [0, 160, 320, 480], [320, 160, 640, 480]])
+    np.testing.assert_allclose(
+        boxes[1:], [[0, 0, 320, 320], [320, 0, 640, 320], [0, 160, 320, 480], [320, 160, 640, 480]]
+    )
     assert view_boxes(300, 300, 3).shape == (10, 4)
     np.testing.assert_allclose(view_boxes(300, 300, 3)[1:, 2] - view_boxes(300, 300, 3)[1:, 0], 150)
     assert view_boxes(100, 50, 0).shape == (1, 4)
@@ -132,7 +140,9 @@ def lite0() -> EfficientNetLite0Tagger:
 
 def test_lite0_known_photos(lite0, shared_data):
     coral = shared_data / "coral-tflite" / "images"
-    cat, hopper = lite0.tag_batch([TaggerInput(load_rgb(coral / "cat.bmp")), TaggerInput(load_rgb(coral / "grace_hopper.bmp"))])
+    cat, hopper = lite0.tag_batch(
+        [TaggerInput(load_rgb(coral / "cat.bmp")), TaggerInput(load_rgb(coral / "grace_hopper.bmp"))]
+    )
     assert cat[0][0] == "cat" and cat[0][1] > 0.5
     assert "military uniform" in dict(hopper) and "cat" not in dict(hopper)
     assert all(0.0 < c <= 1.0 for _, c in cat + hopper)
@@ -145,7 +155,9 @@ def test_lite0_real_indoor_frames(lite0, shared_data, sevenscenes):
         shared_data / "scannet_scene0000_00_mmdet3d" / "posed_images" / "00102.jpg",  # TV and couch
         shared_data / "scannet_pairs_superglue" / "images" / "scene0722_00_frame-000045.jpg",  # desk with computer
     ]
-    kitchen, living, office = (dict(t) for t in lite0.tag_batch([TaggerInput(load_rgb(p), path=str(p)) for p in frames]))
+    kitchen, living, office = (
+        dict(t) for t in lite0.tag_batch([TaggerInput(load_rgb(p), path=str(p)) for p in frames])
+    )
     assert "table" in kitchen
     assert {"television", "couch"} <= set(living)
     assert {"office desk", "computer"} <= set(office)
@@ -260,12 +272,16 @@ def test_labels_tagger_pixel_shares_by_hand(tmp_path):
     tagger = create_tagger("labels", instances=scene / "instances.json")
     assert isinstance(tagger, LabelsTagger)
     assert tagger.vocabulary == ["bedroom", "chair", "cup", "fridge", "kitchen"]
-    a, b = tagger.tag_batch([TaggerInput(np.zeros((100, 100, 3), np.uint8), _labels_of(scene, f), f) for f in ("000000", "000001")])
+    a, b = tagger.tag_batch(
+        [TaggerInput(np.zeros((100, 100, 3), np.uint8), _labels_of(scene, f), f) for f in ("000000", "000001")]
+    )
     assert a == [("kitchen", pytest.approx(0.5)), ("fridge", pytest.approx(0.06)), ("chair", pytest.approx(0.03))]
     assert b == [("bedroom", 1.0)]  # the region of room "bedroom 2" tags the room's class
     # a higher floor drops the 1 % chair instance: only the 2 % one counts
     strict = LabelsTagger(instances=scene, min_pixel_fraction=0.015)
-    assert dict(strict.tag_batch([TaggerInput(np.zeros((100, 100, 3), np.uint8), _labels_of(scene, "000000"))])[0])["chair"] == pytest.approx(0.02)
+    assert dict(strict.tag_batch([TaggerInput(np.zeros((100, 100, 3), np.uint8), _labels_of(scene, "000000"))])[0])[
+        "chair"
+    ] == pytest.approx(0.02)
 
 
 def test_label_tables_json_tsv_and_errors(tmp_path):
@@ -284,7 +300,8 @@ def test_label_tables_json_tsv_and_errors(tmp_path):
     with pytest.raises(InputError, match="f.png: label ids 9 are not in"):
         tagger.tag_batch([TaggerInput(np.zeros((2, 2, 3), np.uint8), lab, "f.png")])
     assert LabelsTagger(label_table=tmp_path / "t.tsv", unknown_ids="ignore").tag_batch(
-        [TaggerInput(np.zeros((2, 2, 3), np.uint8), lab, "f.png")]) == [[("chair", 0.25), ("table", 0.25)]]
+        [TaggerInput(np.zeros((2, 2, 3), np.uint8), lab, "f.png")]
+    ) == [[("chair", 0.25), ("table", 0.25)]]
     with pytest.raises(InputError, match="needs a label image"):
         tagger.tag_batch([TaggerInput(np.zeros((2, 2, 3), np.uint8), None, "nolabels.png")])
 
@@ -295,7 +312,9 @@ def test_labels_noise_model_rates_and_determinism(tmp_path):
     lab = np.zeros((20, 20), np.uint16)
     lab[:10] = np.arange(1, 11, dtype=np.uint16).repeat(20)[:200].reshape(10, 20)  # ids 1..10 present, 11..20 absent
     noisy = LabelsTagger(label_table=tmp_path / "t.json", false_positive_rate=0.2, false_negative_rate=0.3, seed=7)
-    clean = dict(LabelsTagger(label_table=tmp_path / "t.json").tag_batch([TaggerInput(np.zeros((20, 20, 3), np.uint8), lab)])[0])
+    clean = dict(
+        LabelsTagger(label_table=tmp_path / "t.json").tag_batch([TaggerInput(np.zeros((20, 20, 3), np.uint8), lab)])[0]
+    )
     assert set(clean) == {f"c{i}" for i in range(1, 11)}
     inputs = [TaggerInput(np.zeros((20, 20, 3), np.uint8), lab, f"frame{k:04d}.png") for k in range(400)]
     out = noisy.tag_batch(inputs)
@@ -330,7 +349,9 @@ def test_cli_labels_json_from_scene_folder(tmp_path, capsys):
     assert [t["tag"] for t in out[0]["tags"]] == ["kitchen", "fridge", "chair"]
     assert out[0]["tags"][1]["confidence"] == pytest.approx(0.06)
     assert out[1]["tags"] == [{"tag": "bedroom", "confidence": 1.0}]
-    assert cli_main(["tag", "--tagger", "labels", "--crop-ensemble", "--option", "min_pixel_fraction=0.2", images[0]]) == 0
+    assert (
+        cli_main(["tag", "--tagger", "labels", "--crop-ensemble", "--option", "min_pixel_fraction=0.2", images[0]]) == 0
+    )
     assert capsys.readouterr().out.strip() == f"{images[0]}: kitchen 0.500"
 
 

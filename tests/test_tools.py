@@ -17,16 +17,25 @@ from tagmap.tools import TagMapTools, tool_schemas
 from tagmap.viewpoints import ViewpointTable, look_at
 
 
-
-
 def viewpoints(poses) -> ViewpointTable:
     n = len(poses)
     return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)], image_path=[f"{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses), fx=np.full(n, 200.0), fy=np.full(n, 200.0), cx=np.full(n, 50.0),
-        cy=np.full(n, 50.0), width=np.full(n, 100), height=np.full(n, 100), near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0), depth_mean_m=np.ones(n), depth_median_m=np.ones(n), depth_p80_m=np.ones(n),
-        kept=np.ones(n, bool), filter_reason=[None] * n,
+        viewpoint_id=[f"v{i}" for i in range(n)],
+        image_path=[f"{i}.png" for i in range(n)],
+        T_world_cam=np.stack(poses),
+        fx=np.full(n, 200.0),
+        fy=np.full(n, 200.0),
+        cx=np.full(n, 50.0),
+        cy=np.full(n, 50.0),
+        width=np.full(n, 100),
+        height=np.full(n, 100),
+        near_m=np.full(n, 0.2),
+        far_m=np.full(n, 4.0),
+        depth_mean_m=np.ones(n),
+        depth_median_m=np.ones(n),
+        depth_p80_m=np.ones(n),
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
     )
 
 
@@ -37,8 +46,14 @@ def crossing_map() -> TagMap:
 
 
 def boxes_table(boxes: dict[str, list[float]]) -> pa.Table:
-    rows = {"tag": [], "proposal_id": [], "votes": [], "level": [], "n_voxels": [],
-            **{c: [] for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")}}
+    rows = {
+        "tag": [],
+        "proposal_id": [],
+        "votes": [],
+        "level": [],
+        "n_voxels": [],
+        **{c: [] for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")},
+    }
     for pid, b in boxes.items():
         rows["tag"].append(pid.rsplit("#", 1)[0])
         rows["proposal_id"].append(pid)
@@ -52,8 +67,9 @@ def boxes_table(boxes: dict[str, list[float]]) -> pa.Table:
 
 @pytest.fixture
 def box_map(crossing_map) -> TagMapTools:
-    proposals = boxes_table({"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1],
-                             "coffee table#0": [0.5, 0.5, 0.5, 2, 2, 2]})
+    proposals = boxes_table(
+        {"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1], "coffee table#0": [0.5, 0.5, 0.5, 2, 2, 2]}
+    )
     return TagMapTools(crossing_map, proposals)
 
 
@@ -81,8 +97,12 @@ def test_unknown_tags_snap_by_meaning_or_list_the_nearest_by_meaning(crossing_ma
     assert out["found"] and out["tag"] == "sofa" and out["requested"] == "couch" and out["used"] == "sofa"
     assert out["similarity"] >= 0.8 and [p["id"] for p in out["proposals"]] == ["sofa#0"]
     miss = tools.localize_tag("fridge")
-    assert miss == {"found": False, "tag": "fridge", "message": "'fridge' is not in the map",
-                    "nearest_tags": miss["nearest_tags"]}
+    assert miss == {
+        "found": False,
+        "tag": "fridge",
+        "message": "'fridge' is not in the map",
+        "nearest_tags": miss["nearest_tags"],
+    }
     assert sorted(miss["nearest_tags"]) == ["coffee table", "mug", "sofa"]
     scores = dict(tools.resolver.nearest("fridge", 3))
     assert miss["nearest_tags"] == sorted(scores, key=lambda t: -scores[t])
@@ -117,16 +137,25 @@ def test_bad_regions_and_points_are_results(box_map):
 
 def corridor_graph() -> PoseGraph:
     xs = [0.5, 1.5, 2.5, 3.5]
-    nodes = pa.table({"node_id": pa.array(range(4), pa.int32()), "viewpoint_id": [f"v{i}" for i in range(4)],
-                      "x": xs, "y": [2.0] * 4, "z": [0.5] * 4})
-    edges = pa.table({"src": pa.array([0, 1, 2], pa.int32()), "dst": pa.array([1, 2, 3], pa.int32()),
-                      "length_m": [1.0, 1.0, 1.0]})
+    nodes = pa.table(
+        {
+            "node_id": pa.array(range(4), pa.int32()),
+            "viewpoint_id": [f"v{i}" for i in range(4)],
+            "x": xs,
+            "y": [2.0] * 4,
+            "z": [0.5] * 4,
+        }
+    )
+    edges = pa.table(
+        {"src": pa.array([0, 1, 2], pa.int32()), "dst": pa.array([1, 2, 3], pa.int32()), "length_m": [1.0, 1.0, 1.0]}
+    )
     return PoseGraph.from_tables(nodes, edges)
 
 
 def test_pose_graph_distances(crossing_map, box_map):
-    tools = TagMapTools(crossing_map, boxes_table({"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1]}),
-                        corridor_graph())
+    tools = TagMapTools(
+        crossing_map, boxes_table({"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1]}), corridor_graph()
+    )
     d = tools.region_region_dist("mug#0", "sofa#0")
     # legs of 1 m from each box's face to the corridor (y = 2), 3 m along it
     assert d["method"] == "pose_graph" and d["distance_m"] == pytest.approx(5.0)
@@ -138,8 +167,9 @@ def test_pose_graph_distances(crossing_map, box_map):
     # a graph that falls apart: unreachable, still a result
     g = corridor_graph()
     broken = PoseGraph(g.positions, [0, 2], [1, 3], [1.0, 1.0])
-    u = TagMapTools(crossing_map, boxes_table({"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1]}),
-                    broken).region_region_dist("mug#0", "sofa#0")
+    u = TagMapTools(
+        crossing_map, boxes_table({"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1]}), broken
+    ).region_region_dist("mug#0", "sofa#0")
     assert u["method"] == "pose_graph" and u["reachable"] is False and u["distance_m"] is None
     assert u["euclidean_m"] == pytest.approx(2.0) and "unconnected" in u["message"]
 

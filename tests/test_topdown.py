@@ -19,10 +19,19 @@ def angle_deg(a, b) -> float:
 
 
 def test_manifest_up_forms():
-    assert manifest_up({"conventions": {"world_up": {"vector": [0, 0, 2], "source": "gravity"}}})[0].tolist() == [0, 0, 1]
+    assert manifest_up({"conventions": {"world_up": {"vector": [0, 0, 2], "source": "gravity"}}})[0].tolist() == [
+        0,
+        0,
+        1,
+    ]
     assert manifest_up({"conventions": {"world_up": [0, -1, 0]}})[0].tolist() == [0, -1, 0]
     assert manifest_up({"conventions": {"world_up": "-y"}})[0].tolist() == [0, -1, 0]
-    for unknown in ({"conventions": {"world_up": "unknown"}}, {"conventions": {"world_up": {"vector": None}}}, None, {}):
+    for unknown in (
+        {"conventions": {"world_up": "unknown"}},
+        {"conventions": {"world_up": {"vector": None}}},
+        None,
+        {},
+    ):
         assert manifest_up(unknown)[0] is None
 
 
@@ -86,7 +95,9 @@ def test_topdown_puts_boxes_where_they_are_and_draws_a_scale_bar(tmp_path):
 def test_topdown_of_a_turned_room_matches_the_upright_one(tmp_path):
     """Estimated up gives the same floor plan: the slice covers the same area."""
     up_right = MapScene.open(make_room_map(tmp_path / "a", with_proposals=False))
-    turned = MapScene.open(make_room_map(tmp_path / "b", rotation=rotation_about([1, 2, 0.5], 35.0), with_proposals=False))
+    turned = MapScene.open(
+        make_room_map(tmp_path / "b", rotation=rotation_about([1, 2, 0.5], 35.0), with_proposals=False)
+    )
     areas = []
     for scene in (up_right, turned):
         fig, info = plotting.topdown_figure(scene, plotting.TopdownOptions())
@@ -130,9 +141,20 @@ def test_cli_topdown_errors_and_known_up(tmp_path, capsys):
 def test_cli_topdown_draws_an_ask_path(tmp_path, capsys):
     d = make_room_map(tmp_path / "room")
     ask = tmp_path / "ask.json"
-    ask.write_text(json.dumps({"goal": {"tag": "sofa", "proposal_id": "sofa#0", "box": list(PROPOSALS["sofa"][0][2]),
-                                        "votes": 5, "point": [4.9, 1.5, 0.4]},
-                               "path": {"length_m": 2.0, "points": [[3, 2, 1.4], [4.9, 1.5, 0.4]]}}))
+    ask.write_text(
+        json.dumps(
+            {
+                "goal": {
+                    "tag": "sofa",
+                    "proposal_id": "sofa#0",
+                    "box": list(PROPOSALS["sofa"][0][2]),
+                    "votes": 5,
+                    "point": [4.9, 1.5, 0.4],
+                },
+                "path": {"length_m": 2.0, "points": [[3, 2, 1.4], [4.9, 1.5, 0.4]]},
+            }
+        )
+    )
     from tagmap.cli import main
 
     assert main(["topdown", str(d), "--path", str(ask), "-o", str(tmp_path / "p.png")]) == 0
@@ -164,17 +186,26 @@ def test_memory_and_precision_recall_plots(tmp_path, monkeypatch):
 
     figs = []
     real_save = plotting.save
-    monkeypatch.setattr(plotting, "save", lambda fig, path: (fig.canvas.draw(), figs.append(fig), real_save(fig, path))[-1])
-    rows = [MemoryRow(f"s{i}", 10.0 * (i + 1), 10 ** (5 + i), 20, 100, 50, 30_000, 60_000, 10 ** (8 + i), 10 ** (6 + i))
-            for i in range(3)]
+    monkeypatch.setattr(
+        plotting, "save", lambda fig, path: (fig.canvas.draw(), figs.append(fig), real_save(fig, path))[-1]
+    )
+    rows = [
+        MemoryRow(f"s{i}", 10.0 * (i + 1), 10 ** (5 + i), 20, 100, 50, 30_000, 60_000, 10 ** (8 + i), 10 ** (6 + i))
+        for i in range(3)
+    ]
     assert plot_memory(rows, tmp_path / "m.png").stat().st_size > 5000
     ax = figs[-1].axes[0]
-    assert "bytes" in ax.get_ylabel() and any("MB" in t.get_text() or "GB" in t.get_text() for t in ax.get_yticklabels())
+    assert "bytes" in ax.get_ylabel() and any(
+        "MB" in t.get_text() or "GB" in t.get_text() for t in ax.get_yticklabels()
+    )
     assert len(ax.get_legend().get_texts()) == 4
-    report = {"kind": "objects", "thresholds_m": [0.5, 1.0],
-              "precision": {"0.5": {"mean": 0.4, "per_class": {"bed": 0.4}}, "1.0": {"mean": 0.6, "per_class": {"bed": 0.6}}},
-              "recall": {"0.5": {"mean": 0.3, "per_class": {"bed": 0.3}}, "1.0": {"mean": 0.7, "per_class": {"bed": 0.7}}},
-              "paper_tag_map": {"precision": {"0.5": 0.39, "1.0": 0.46}, "recall": {"0.5": 0.42, "1.0": 0.65}}}
+    report = {
+        "kind": "objects",
+        "thresholds_m": [0.5, 1.0],
+        "precision": {"0.5": {"mean": 0.4, "per_class": {"bed": 0.4}}, "1.0": {"mean": 0.6, "per_class": {"bed": 0.6}}},
+        "recall": {"0.5": {"mean": 0.3, "per_class": {"bed": 0.3}}, "1.0": {"mean": 0.7, "per_class": {"bed": 0.7}}},
+        "paper_tag_map": {"precision": {"0.5": 0.39, "1.0": 0.46}, "recall": {"0.5": 0.42, "1.0": 0.65}},
+    }
     assert plot_precision_recall(report, tmp_path / "pr.png").stat().st_size > 5000
     legend = [t.get_text() for t in figs[-1].axes[0].get_legend().get_texts()]
     assert {"precision (mean)", "recall (mean)", "precision, paper", "recall, paper"} <= set(legend), legend

@@ -20,9 +20,17 @@ from tagmap.viz.scene import MAX_FRUSTA_PER_TAG, TOP_VOTES_RGB, MapScene, votes_
 from tagmap.viz.viewer import build_view, plotly_js, write_view
 from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
-CHROMIUM_FLAGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
-                  "--disable-background-networking", "--disable-component-update", "--disable-sync",
-                  "--enable-unsafe-swiftshader"]
+CHROMIUM_FLAGS = [
+    "--headless",
+    "--no-sandbox",
+    "--disable-gpu",
+    "--disable-quic",
+    "--no-first-run",
+    "--disable-background-networking",
+    "--disable-component-update",
+    "--disable-sync",
+    "--enable-unsafe-swiftshader",
+]
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +105,9 @@ def test_cli_view_writes_the_file_and_refuses_bad_input(room, tmp_path):
     out = tmp_path / "v.html"
     proc = tagmap_cli("view", room, "-o", out, "--tag", "Coffee_Table")
     assert proc.returncode == 0, proc.stderr
-    assert "wrote" in proc.stderr and "MB" in proc.stderr and page_data(out.read_text())["initial_tag"] == "coffee table"
+    assert (
+        "wrote" in proc.stderr and "MB" in proc.stderr and page_data(out.read_text())["initial_tag"] == "coffee table"
+    )
     bad = tagmap_cli("view", room, "-o", out, "--tag", "armchair")
     assert bad.returncode == 2 and "--tag 'armchair'" in bad.stderr and "Traceback" not in bad.stderr
     ask = tmp_path / "ask.json"
@@ -109,9 +119,21 @@ def test_cli_view_writes_the_file_and_refuses_bad_input(room, tmp_path):
 
 def test_view_draws_an_ask_path_and_goal(room, tmp_path):
     ask = tmp_path / "ask.json"
-    ask.write_text(json.dumps({"query": "somewhere to sit", "goal": {
-        "tag": "sofa", "proposal_id": "sofa#0", "box": list(PROPOSALS["sofa"][0][2]), "votes": 5, "point": [4.9, 1.5, 0.4]},
-        "path": {"length_m": 3.2, "points": [[3.0, 2.0, 1.4], [4.0, 1.8, 1.4], [4.9, 1.5, 0.4]]}}))
+    ask.write_text(
+        json.dumps(
+            {
+                "query": "somewhere to sit",
+                "goal": {
+                    "tag": "sofa",
+                    "proposal_id": "sofa#0",
+                    "box": list(PROPOSALS["sofa"][0][2]),
+                    "votes": 5,
+                    "point": [4.9, 1.5, 0.4],
+                },
+                "path": {"length_m": 3.2, "points": [[3.0, 2.0, 1.4], [4.0, 1.8, 1.4], [4.9, 1.5, 0.4]]},
+            }
+        )
+    )
     from tagmap.viz.scene import read_ask_json
 
     data = page_data(build_view(MapScene.open(room), ask=read_ask_json(ask))[0])
@@ -131,8 +153,15 @@ def chromium() -> str:
 
 def run_chromium(tmp_path: Path, url: str, *args: str) -> subprocess.CompletedProcess:
     profile = tmp_path / f"profile-{len(list(tmp_path.glob('profile-*')))}"
-    cmd = [chromium(), *CHROMIUM_FLAGS, f"--user-data-dir={profile}", "--window-size=1280,900",
-           "--virtual-time-budget=20000", *args, url]
+    cmd = [
+        chromium(),
+        *CHROMIUM_FLAGS,
+        f"--user-data-dir={profile}",
+        "--window-size=1280,900",
+        "--virtual-time-budget=20000",
+        *args,
+        url,
+    ]
     return subprocess.run(cmd, capture_output=True, text=True, timeout=180)
 
 
@@ -207,8 +236,10 @@ def test_browser_error_hook_reports_a_failing_script(page, tmp_path):
 
 def test_view_accepts_nan_fields_in_an_ask_answer(room, tmp_path):
     ask = tmp_path / "ask.json"  # Python's json writes NaN; the page's JSON must not carry it
-    ask.write_text('{"goal": {"tag": "sofa", "proposal_id": "sofa#0", "box": [4, 0.3, 0, 5.8, 1.1, 0.8], '
-                   '"point": [4.9, 1.5, 0.4], "yaw_rad": NaN}, "path": null}')
+    ask.write_text(
+        '{"goal": {"tag": "sofa", "proposal_id": "sofa#0", "box": [4, 0.3, 0, 5.8, 1.1, 0.8], '
+        '"point": [4.9, 1.5, 0.4], "yaw_rad": NaN}, "path": null}'
+    )
     from tagmap.viz.scene import read_ask_json
 
     data = page_data(build_view(MapScene.open(room), ask=read_ask_json(ask))[0])

@@ -27,10 +27,14 @@ def room_mesh(subdivisions: int = 4):
     """Floor, four walls 2.5 m high and a table, as one open3d legacy mesh (many small triangles)."""
     import open3d as o3d
 
-    parts = [((6.0, 4.0, 0.02), (0.0, 0.0, -0.02)),
-             ((6.0, 0.1, 2.5), (0.0, -0.1, 0.0)), ((6.0, 0.1, 2.5), (0.0, 4.0, 0.0)),
-             ((0.1, 4.0, 2.5), (-0.1, 0.0, 0.0)), ((0.1, 4.0, 2.5), (6.0, 0.0, 0.0)),
-             ((1.0, 1.0, 0.75), (2.5, 1.5, 0.0))]
+    parts = [
+        ((6.0, 4.0, 0.02), (0.0, 0.0, -0.02)),
+        ((6.0, 0.1, 2.5), (0.0, -0.1, 0.0)),
+        ((6.0, 0.1, 2.5), (0.0, 4.0, 0.0)),
+        ((0.1, 4.0, 2.5), (-0.1, 0.0, 0.0)),
+        ((0.1, 4.0, 2.5), (6.0, 0.0, 0.0)),
+        ((1.0, 1.0, 0.75), (2.5, 1.5, 0.0)),
+    ]
     mesh = o3d.geometry.TriangleMesh()
     for size, origin in parts:
         box = o3d.geometry.TriangleMesh.create_box(*size)
@@ -42,8 +46,9 @@ def room_mesh(subdivisions: int = 4):
     return mesh
 
 
-def room_viewpoints(rotation: np.ndarray | None = None, pitch_deg: float = 15.0, n: int = N_VIEWS,
-                    image_dir: str = "images") -> ViewpointTable:
+def room_viewpoints(
+    rotation: np.ndarray | None = None, pitch_deg: float = 15.0, n: int = N_VIEWS, image_dir: str = "images"
+) -> ViewpointTable:
     poses = []
     for k in range(n):
         a = 2 * np.pi * k / n
@@ -58,15 +63,30 @@ def room_viewpoints(rotation: np.ndarray | None = None, pitch_deg: float = 15.0,
             T = R @ T
         poses.append(T)
     return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)], image_path=[f"{image_dir}/v{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses), fx=np.full(n, 160.0), fy=np.full(n, 160.0), cx=np.full(n, 80.0),
-        cy=np.full(n, 60.0), width=np.full(n, 160), height=np.full(n, 120), near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0), depth_mean_m=np.full(n, 2.0), depth_median_m=np.full(n, 2.0),
-        depth_p80_m=np.full(n, 3.0), kept=np.ones(n, bool), filter_reason=[None] * n)
+        viewpoint_id=[f"v{i}" for i in range(n)],
+        image_path=[f"{image_dir}/v{i}.png" for i in range(n)],
+        T_world_cam=np.stack(poses),
+        fx=np.full(n, 160.0),
+        fy=np.full(n, 160.0),
+        cx=np.full(n, 80.0),
+        cy=np.full(n, 60.0),
+        width=np.full(n, 160),
+        height=np.full(n, 120),
+        near_m=np.full(n, 0.2),
+        far_m=np.full(n, 4.0),
+        depth_mean_m=np.full(n, 2.0),
+        depth_median_m=np.full(n, 2.0),
+        depth_p80_m=np.full(n, 3.0),
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
+    )
 
 
 def proposals_table(proposals: dict = PROPOSALS) -> pa.Table:
-    cols = {k: [] for k in ("tag", "proposal_id", "votes", "level", "n_voxels", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")}
+    cols = {
+        k: []
+        for k in ("tag", "proposal_id", "votes", "level", "n_voxels", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
+    }
     for tag, rows in proposals.items():
         for pid, votes, box in rows:
             cols["tag"].append(tag)
@@ -79,9 +99,19 @@ def proposals_table(proposals: dict = PROPOSALS) -> pa.Table:
     return pa.table(cols)
 
 
-def make_room_map(d: Path, rotation: np.ndarray | None = None, up_known: bool = True, with_proposals: bool = True,
-                  with_graph: bool = True, with_mesh: bool = True, with_images: bool = True, missing_image: int | None = 11,
-                  tag_views: dict | None = None, manifest: bool = True, proposals: dict = PROPOSALS) -> Path:
+def make_room_map(
+    d: Path,
+    rotation: np.ndarray | None = None,
+    up_known: bool = True,
+    with_proposals: bool = True,
+    with_graph: bool = True,
+    with_mesh: bool = True,
+    with_images: bool = True,
+    missing_image: int | None = 11,
+    tag_views: dict | None = None,
+    manifest: bool = True,
+    proposals: dict = PROPOSALS,
+) -> Path:
     """Write the room map into ``d``; ``rotation`` turns the whole world (then up is unknown)."""
     import open3d as o3d
 
@@ -89,8 +119,11 @@ def make_room_map(d: Path, rotation: np.ndarray | None = None, up_known: bool = 
     vt = room_viewpoints(rotation)
     views = TAG_VIEWS if tag_views is None else tag_views
     tm = TagMap.from_dict(vt, {t: [f"v{i}" for i in rows] for t, rows in views.items()})
-    up = {"vector": [0.0, 0.0, 1.0], "source": "test: ground truth"} if (up_known and rotation is None) else \
-        {"vector": None, "source": "SfM frame (up unknown)"}
+    up = (
+        {"vector": [0.0, 0.0, 1.0], "source": "test: ground truth"}
+        if (up_known and rotation is None)
+        else {"vector": None, "source": "SfM frame (up unknown)"}
+    )
     conventions = dict(artifacts.CONVENTIONS, world_up=up)
     artifacts.save_map(d, tm, artifacts.build_manifest(conventions=conventions) if manifest else None)
     mesh = room_mesh()

@@ -14,16 +14,24 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("ablate", help="ablations: crop ensemble, depth filter, label noise, top-K views",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "ablate",
+        help="ablations: crop ensemble, depth filter, label noise, top-K views",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="procedural scene folders (docs/scene-format.md)")
     p.add_argument("--procedural", type=int, default=0, metavar="N", help="also generate N seeded apartments")
     p.add_argument("--rooms", type=int, default=4, help="rooms per generated apartment (default 4)")
     p.add_argument("--frames", type=int, default=60, help="frames per generated apartment (default 60)")
     p.add_argument("--seed", type=int, default=0, help="first seed of generated apartments (default 0)")
-    p.add_argument("--top-k", default="1,5,10,20", help="comma-separated K values (default 1,5,10,20; 'all' is always run)")
-    p.add_argument("--noise", default="0.01:0,0.05:0,0:0.2,0.02:0.2",
-                   help="comma-separated fp:fn label-noise rates (default 0.01:0,0.05:0,0:0.2,0.02:0.2)")
+    p.add_argument(
+        "--top-k", default="1,5,10,20", help="comma-separated K values (default 1,5,10,20; 'all' is always run)"
+    )
+    p.add_argument(
+        "--noise",
+        default="0.01:0,0.05:0,0:0.2,0.02:0.2",
+        help="comma-separated fp:fn label-noise rates (default 0.01:0,0.05:0,0:0.2,0.02:0.2)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
 

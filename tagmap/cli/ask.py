@@ -27,16 +27,33 @@ EXIT_LLM_UNAVAILABLE = 3
 def add_llm_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("LLM server (any OpenAI-compatible Chat Completions API)")
     g.add_argument("--no-llm", action="store_true", help="use the offline baseline, even if a server is configured")
-    g.add_argument("--base-url", metavar="URL", help="server API root, e.g. http://127.0.0.1:8080/v1 "
-                   "(default: TAGMAP_LLM_BASE_URL, OPENAI_BASE_URL, or the config file)")
-    g.add_argument("--model", metavar="NAME", help="model name (default: TAGMAP_LLM_MODEL, the config file, "
-                   "or the server's only model)")
+    g.add_argument(
+        "--base-url",
+        metavar="URL",
+        help="server API root, e.g. http://127.0.0.1:8080/v1 "
+        "(default: TAGMAP_LLM_BASE_URL, OPENAI_BASE_URL, or the config file)",
+    )
+    g.add_argument(
+        "--model",
+        metavar="NAME",
+        help="model name (default: TAGMAP_LLM_MODEL, the config file, or the server's only model)",
+    )
     g.add_argument("--timeout", type=float, metavar="S", help="seconds to wait for each answer (default 60)")
-    g.add_argument("--max-retries", type=int, metavar="N", help="retries on 429/5xx/dropped connections, with "
-                   "exponential backoff (default 3)")
-    g.add_argument("--max-steps", type=int, metavar="N", help="model requests per turn before it must answer (default 8)")
-    g.add_argument("--transcript", metavar="PATH", help="write the conversation here (JSONL; default "
-                   "MAP/transcripts/, or the XDG state folder when MAP is read-only)")
+    g.add_argument(
+        "--max-retries",
+        type=int,
+        metavar="N",
+        help="retries on 429/5xx/dropped connections, with exponential backoff (default 3)",
+    )
+    g.add_argument(
+        "--max-steps", type=int, metavar="N", help="model requests per turn before it must answer (default 8)"
+    )
+    g.add_argument(
+        "--transcript",
+        metavar="PATH",
+        help="write the conversation here (JSONL; default "
+        "MAP/transcripts/, or the XDG state folder when MAP is read-only)",
+    )
     s = p.add_argument_group("where the robot starts (paths to the goal begin here)")
     s.add_argument("--start", metavar="X,Y,Z", help="a point in metres (default: the first kept viewpoint)")
     s.add_argument("--start-viewpoint", metavar="ID", help="a viewpoint's camera centre")
@@ -63,12 +80,15 @@ def llm_config(args: argparse.Namespace):
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("ask", help="ask a map for a navigation goal (LLM or offline baseline)",
-                              description=__doc__.split("\n\nexamples:")[0],
-                              epilog="examples:" + __doc__.split("examples:")[1],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "ask",
+        help="ask a map for a navigation goal (LLM or offline baseline)",
+        description=__doc__.split("\n\nexamples:")[0],
+        epilog="examples:" + __doc__.split("examples:")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
-    p.add_argument("query", metavar="QUERY", help="what the user asks, e.g. \"please heat up my lunch\"")
+    p.add_argument("query", metavar="QUERY", help='what the user asks, e.g. "please heat up my lunch"')
     p.add_argument("--json", action="store_true", help="print one JSON object (see above)")
     add_llm_arguments(p)
     p.set_defaults(func=run)
@@ -95,8 +115,15 @@ def run(args: argparse.Namespace) -> int:
     start = parse_start(args.start)
     config = None if args.no_llm else llm_config(args)
     try:
-        res = api.ask(args.map_dir, args.query, no_llm=args.no_llm, config=config, start=start,
-                      start_viewpoint=args.start_viewpoint, transcript=args.transcript)
+        res = api.ask(
+            args.map_dir,
+            args.query,
+            no_llm=args.no_llm,
+            config=config,
+            start=start,
+            start_viewpoint=args.start_viewpoint,
+            transcript=args.transcript,
+        )
     except LLMUnavailable as exc:
         print(f"tagmap ask: error: {exc}", file=sys.stderr)
         return EXIT_LLM_UNAVAILABLE

@@ -20,13 +20,23 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("catalog", help="write a Parquet catalog of every (scene, tag) below a folder",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "catalog",
+        help="write a Parquet catalog of every (scene, tag) below a folder",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("root", metavar="ROOT", help="folder holding map directories (at any depth)")
-    p.add_argument("-o", "--output", default="catalog.parquet", metavar="FILE",
-                   help="Parquet file to write (default catalog.parquet)")
-    p.add_argument("--no-localize", action="store_true",
-                   help="leave the proposal columns null for maps without proposals.parquet")
+    p.add_argument(
+        "-o",
+        "--output",
+        default="catalog.parquet",
+        metavar="FILE",
+        help="Parquet file to write (default catalog.parquet)",
+    )
+    p.add_argument(
+        "--no-localize", action="store_true", help="leave the proposal columns null for maps without proposals.parquet"
+    )
     p.add_argument("--progress", action="store_true", help="show a progress bar on stderr")
     p.set_defaults(func=run)
 
@@ -42,7 +52,10 @@ def run(args: argparse.Namespace) -> int:
     for scene, why in info["skipped"]:
         print(f"tagmap catalog: skipped {scene}: {why}", file=sys.stderr)
     write_catalog(args.output, table)
-    print(f"wrote {args.output}: {info['n_rows']} rows (scene, tag) from {info['n_maps']} maps "
-          f"({info['n_localized']} localized on the fly, {len(info['skipped'])} skipped) in "
-          f"{time.perf_counter() - t0:.2f} s", file=sys.stderr)
+    print(
+        f"wrote {args.output}: {info['n_rows']} rows (scene, tag) from {info['n_maps']} maps "
+        f"({info['n_localized']} localized on the fly, {len(info['skipped'])} skipped) in "
+        f"{time.perf_counter() - t0:.2f} s",
+        file=sys.stderr,
+    )
     return 0

@@ -25,10 +25,13 @@ HELP = "commands: /tags [N]  /goal  /help  /quit"
 def register(subparsers: argparse._SubParsersAction) -> None:
     from tagmap.cli.ask import add_llm_arguments
 
-    p = subparsers.add_parser("chat", help="interactive LLM chat over a map (goals, follow-ups, /tags /goal /quit)",
-                              description=__doc__.split("\n\nexamples:")[0],
-                              epilog="examples:" + __doc__.split("examples:")[1],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "chat",
+        help="interactive LLM chat over a map (goals, follow-ups, /tags /goal /quit)",
+        description=__doc__.split("\n\nexamples:")[0],
+        epilog="examples:" + __doc__.split("examples:")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
     add_llm_arguments(p)
     p.set_defaults(func=run)
@@ -72,8 +75,13 @@ def run(args: argparse.Namespace) -> int:
     if config is not None:
         path = Path(args.transcript) if args.transcript else default_path(args.map_dir, "chat")
         transcript = Transcript(path, [config.api_key])
-        transcript.write("session", map_dir=str(Path(args.map_dir)), run_hash=api.run_hash(args.map_dir), mode="chat",
-                         server=config.public())
+        transcript.write(
+            "session",
+            map_dir=str(Path(args.map_dir)),
+            run_hash=api.run_hash(args.map_dir),
+            mode="chat",
+            server=config.public(),
+        )
         session = ChatSession(tools, config, system_prompt(tools.resolver.tags), transcript)
         api.pick_model(session)
     interactive = sys.stdin.isatty()
@@ -99,8 +107,10 @@ def run(args: argparse.Namespace) -> int:
                 elif cmd == "/tags":
                     n = int(rest) if rest.strip().isdigit() else 30
                     counts = tools.tag_map.tag_counts()
-                    print(", ".join(f"{t} ({c})" for t, c in list(counts.items())[:n])
-                          + (f" ... ({len(counts)} tags)" if len(counts) > n else ""))
+                    print(
+                        ", ".join(f"{t} ({c})" for t, c in list(counts.items())[:n])
+                        + (f" ... ({len(counts)} tags)" if len(counts) > n else "")
+                    )
                 elif cmd == "/goal":
                     print(format_goal({"goal": tools.goal, "path": tools.path}))
                     if tools.goal:
@@ -110,8 +120,15 @@ def run(args: argparse.Namespace) -> int:
                 continue
             before = tools.goal
             if session is None:
-                res = api.ask(args.map_dir, line, no_llm=True, tools=tools, start=parse_start(args.start),
-                              start_viewpoint=args.start_viewpoint, transcript=False)
+                res = api.ask(
+                    args.map_dir,
+                    line,
+                    no_llm=True,
+                    tools=tools,
+                    start=parse_start(args.start),
+                    start_viewpoint=args.start_viewpoint,
+                    transcript=False,
+                )
                 print(res["answer"])
             else:
                 try:

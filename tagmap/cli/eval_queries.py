@@ -24,10 +24,13 @@ import sys
 def register(subparsers: argparse._SubParsersAction) -> None:
     from tagmap.cli.ask import add_llm_arguments
 
-    p = subparsers.add_parser("eval-queries", help="success rate of grounding test queries on a map",
-                              description=__doc__.split("\n\nexamples:")[0],
-                              epilog="examples:" + __doc__.split("examples:")[1],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "eval-queries",
+        help="success rate of grounding test queries on a map",
+        description=__doc__.split("\n\nexamples:")[0],
+        epilog="examples:" + __doc__.split("examples:")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP", nargs="?", help="map directory")
     p.add_argument("--queries", metavar="FILE", help="queries file (default: the paper's 25, data/paper_queries.tsv)")
     p.add_argument("--synthetic", metavar="DIR", help="write the seeded synthetic query map to DIR and use it")
@@ -40,8 +43,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def _table(result: dict) -> str:
     lines = [f"{'query':<58} {'entity':<16} {'ok':>2} {'map':>3} {'goal':<18} success"]
     for r in result["queries"]:
-        lines.append(f"{r['query'][:58]:<58} {str(r['entity'])[:16]:<16} {'y' if r['acceptable'] else 'n':>2} "
-                     f"{'y' if r['in_map'] else 'n':>3} {str(r['goal'])[:18]:<18} {'yes' if r['success'] else 'NO'}")
+        lines.append(
+            f"{r['query'][:58]:<58} {str(r['entity'])[:16]:<16} {'y' if r['acceptable'] else 'n':>2} "
+            f"{'y' if r['in_map'] else 'n':>3} {str(r['goal'])[:18]:<18} {'yes' if r['success'] else 'NO'}"
+        )
     return "\n".join(lines)
 
 
@@ -69,15 +74,21 @@ def run(args: argparse.Namespace) -> int:
     progress = sys.stderr.isatty()
     try:
         if config is None:
-            results = [evaluate(map_dir, queries, "baseline", progress=progress),
-                       evaluate(map_dir, queries, "plain", progress=progress)]
+            results = [
+                evaluate(map_dir, queries, "baseline", progress=progress),
+                evaluate(map_dir, queries, "plain", progress=progress),
+            ]
         else:
             results = [evaluate(map_dir, queries, "llm", config=config, progress=progress)]
     except LLMUnavailable as exc:
         print(f"tagmap eval-queries: error: {exc}", file=sys.stderr)
         return 3
-    out = {"map_dir": map_dir, "queries_file": str(args.queries or PAPER_QUERIES), "run_hash": api.run_hash(map_dir),
-           "results": results}
+    out = {
+        "map_dir": map_dir,
+        "queries_file": str(args.queries or PAPER_QUERIES),
+        "run_hash": api.run_hash(map_dir),
+        "results": results,
+    }
     if args.json:
         print(json.dumps(out, indent=2))
         return 0

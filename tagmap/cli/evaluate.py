@@ -28,24 +28,48 @@ DESCRIPTION = __doc__.split("\n\n", 1)[1].replace("``", "")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("evaluate", help="precision/recall of a map's proposals against ground truth (paper sec. 4)",
-                              description=DESCRIPTION,
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet, tags.parquet, proposals.parquet)")
-    p.add_argument("--gt", required=True, metavar="GT",
-                   help="scene folder with instances.json + mesh.ply, mmdet3d prefix (.../instance_data/scene0000_00), or box file")
-    p.add_argument("--kind", choices=("objects", "regions"), default="objects", help="label kind to evaluate (default objects)")
-    p.add_argument("--protocol", choices=PROTOCOLS, default="authors",
-                   help="scoring rules: authors (default; the authors' evaluation code, as the paper's tables) or tagmap")
-    p.add_argument("--protocol-option", action="append", default=[], metavar="NAME=VALUE",
-                   help="change one protocol constant, e.g. connectivity=26 or threshold_comparison='<=' (repeatable; "
-                        "docs/evaluation.md lists them)")
-    p.add_argument("--out", metavar="REPORT_DIR", default=None,
-                   help="report folder (default MAP_DIR/evaluation-KIND-PROTOCOL)")
-    p.add_argument("--spacing", type=float, default=None,
-                   help="grid graph spacing in metres (default: the protocol's, 0.5 as the paper)")
-    p.add_argument("--relocalize", action="store_true",
-                   help="localize the tags now even when proposals.parquet exists")
+    p = subparsers.add_parser(
+        "evaluate",
+        help="precision/recall of a map's proposals against ground truth (paper sec. 4)",
+        description=DESCRIPTION,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument(
+        "map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet, tags.parquet, proposals.parquet)"
+    )
+    p.add_argument(
+        "--gt",
+        required=True,
+        metavar="GT",
+        help="scene folder with instances.json + mesh.ply, mmdet3d prefix (.../instance_data/scene0000_00), or box file",
+    )
+    p.add_argument(
+        "--kind", choices=("objects", "regions"), default="objects", help="label kind to evaluate (default objects)"
+    )
+    p.add_argument(
+        "--protocol",
+        choices=PROTOCOLS,
+        default="authors",
+        help="scoring rules: authors (default; the authors' evaluation code, as the paper's tables) or tagmap",
+    )
+    p.add_argument(
+        "--protocol-option",
+        action="append",
+        default=[],
+        metavar="NAME=VALUE",
+        help="change one protocol constant, e.g. connectivity=26 or threshold_comparison='<=' (repeatable; "
+        "docs/evaluation.md lists them)",
+    )
+    p.add_argument(
+        "--out", metavar="REPORT_DIR", default=None, help="report folder (default MAP_DIR/evaluation-KIND-PROTOCOL)"
+    )
+    p.add_argument(
+        "--spacing",
+        type=float,
+        default=None,
+        help="grid graph spacing in metres (default: the protocol's, 0.5 as the paper)",
+    )
+    p.add_argument("--relocalize", action="store_true", help="localize the tags now even when proposals.parquet exists")
     p.set_defaults(func=run)
 
 
@@ -65,8 +89,10 @@ def run(args: argparse.Namespace) -> int:
     map_dir = Path(args.map_dir)
     gt = load_ground_truth(args.gt)
     if not gt.of_kind(args.kind):
-        raise InputError(f"{args.gt}: has no {args.kind[:-1]} labels; use --kind "
-                         f"{'regions' if args.kind == 'objects' else 'objects'} (ScanNet has objects only)")
+        raise InputError(
+            f"{args.gt}: has no {args.kind[:-1]} labels; use --kind "
+            f"{'regions' if args.kind == 'objects' else 'objects'} (ScanNet has objects only)"
+        )
     if args.relocalize:
         from tagmap.localize import LocalizationParams
 
@@ -75,10 +101,21 @@ def run(args: argparse.Namespace) -> int:
         proposals = load_or_localize_proposals(map_dir)
     graph = grid_graph_for(gt, protocol)
     result = evaluate_scene(gt, proposals, args.kind, graph=graph, protocol=protocol)
-    report = build_report(result.per_class, args.kind, protocol=protocol,
-                          scenes=[{"name": gt.name, "gt": gt.source, "map_dir": str(map_dir),
-                                   "grid_nodes": result.graph_nodes, "grid_edges": result.graph_edges,
-                                   "grid_spacing_m": protocol.spacing_m}])
+    report = build_report(
+        result.per_class,
+        args.kind,
+        protocol=protocol,
+        scenes=[
+            {
+                "name": gt.name,
+                "gt": gt.source,
+                "map_dir": str(map_dir),
+                "grid_nodes": result.graph_nodes,
+                "grid_edges": result.graph_edges,
+                "grid_spacing_m": protocol.spacing_m,
+            }
+        ],
+    )
     out = Path(args.out) if args.out else map_dir / f"evaluation-{args.kind}-{protocol.base}"
     paths = write_report(out, report)
     print(report_markdown(report).split("\n## Per class")[0])

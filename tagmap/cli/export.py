@@ -20,15 +20,23 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("export", help="export boxes, frusta, pose graph and mesh as PLY, GLB or a Rerun recording",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "export",
+        help="export boxes, frusta, pose graph and mesh as PLY, GLB or a Rerun recording",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
     p.add_argument("--format", required=True, choices=("ply", "glb", "rrd"), help="output format")
     p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
-    p.add_argument("--tag", action="append", default=[], metavar="TAG", help="only this tag's boxes and frusta (repeatable)")
+    p.add_argument(
+        "--tag", action="append", default=[], metavar="TAG", help="only this tag's boxes and frusta (repeatable)"
+    )
     p.add_argument("--path", metavar="ASK_JSON", help="add the goal and path of `tagmap ask --json` output")
     p.add_argument("--no-mesh", action="store_true", help="leave the mesh out")
-    p.add_argument("--max-triangles", type=int, default=None, metavar="N", help="decimate the mesh to at most N triangles")
+    p.add_argument(
+        "--max-triangles", type=int, default=None, metavar="N", help="decimate the mesh to at most N triangles"
+    )
     p.add_argument("--frustum-depth", type=float, default=0.3, metavar="M", help="frusta M metres deep (default 0.3)")
     p.add_argument("--no-thumbnails", action="store_true", help="rrd: leave the cameras' image thumbnails out")
     p.set_defaults(func=run)
@@ -42,20 +50,34 @@ def run(args: argparse.Namespace) -> int:
     if not args.frustum_depth > 0:
         raise InputError(f"--frustum-depth must be > 0 m (got {args.frustum_depth})")
     if args.max_triangles is not None and args.max_triangles < 1:
-        raise InputError(f"--max-triangles must be >= 1 (got {args.max_triangles}); use --no-mesh to leave the mesh out")
+        raise InputError(
+            f"--max-triangles must be >= 1 (got {args.max_triangles}); use --no-mesh to leave the mesh out"
+        )
     suffix = "." + args.format
     if not str(args.output).lower().endswith(suffix):
         raise InputError(f"-o {args.output}: a {args.format} file should end in {suffix}")
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
-    info = export(scene, args.format, args.output, tags=args.tag, ask=ask, with_mesh=not args.no_mesh,
-                  max_triangles=args.max_triangles, frustum_depth_m=args.frustum_depth,
-                  thumbnails=not args.no_thumbnails, progress=sys.stderr.isatty())
+    info = export(
+        scene,
+        args.format,
+        args.output,
+        tags=args.tag,
+        ask=ask,
+        with_mesh=not args.no_mesh,
+        max_triangles=args.max_triangles,
+        frustum_depth_m=args.frustum_depth,
+        thumbnails=not args.no_thumbnails,
+        progress=sys.stderr.isatty(),
+    )
     for note in info["notes"]:
         print(f"tagmap export: {note}", file=sys.stderr)
     extra = ""
     if args.format == "rrd":
         extra = f", {info['cameras']} cameras ({info['thumbnails']} with thumbnails)"
-    print(f"wrote {info['path']}: {info['boxes']} boxes, {info['frusta']} frusta, mesh {info['mesh_triangles']:,} "
-          f"triangles{extra}", file=sys.stderr)
+    print(
+        f"wrote {info['path']}: {info['boxes']} boxes, {info['frusta']} frusta, mesh {info['mesh_triangles']:,} "
+        f"triangles{extra}",
+        file=sys.stderr,
+    )
     return 0

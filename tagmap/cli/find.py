@@ -23,8 +23,12 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("find", help="find a tag's proposals across every map below a folder",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "find",
+        help="find a tag's proposals across every map below a folder",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("root", metavar="ROOT", help="folder holding map directories (at any depth)")
     p.add_argument("tag", metavar="TAG", help="the tag to find, e.g. fridge")
     p.add_argument("--near", metavar="TAG2", help="pair each proposal with the nearest proposal of TAG2 in its map")
@@ -46,14 +50,20 @@ def run(args: argparse.Namespace) -> int:
     else:
         for m in res.matches:
             b = m["box"]
-            line = (f"{m['scene']}\t{m['proposal_id']}\t{m['votes']} votes\t"
-                    f"[{b[0]:.2f} {b[1]:.2f} {b[2]:.2f}] - [{b[3]:.2f} {b[4]:.2f} {b[5]:.2f}]")
+            line = (
+                f"{m['scene']}\t{m['proposal_id']}\t{m['votes']} votes\t"
+                f"[{b[0]:.2f} {b[1]:.2f} {b[2]:.2f}] - [{b[3]:.2f} {b[4]:.2f} {b[5]:.2f}]"
+            )
             if m["near"]:
                 n = m["near"]
                 line += f"\t{n['distance_m']:.2f} m from {n['proposal_id']} ({n['method']})"
             print(line)
-    near = f" near {args.near!r}" + (f" within {args.within:g} m" if args.within is not None else "") if args.near else ""
-    print(f"{len(res.matches)} proposals of {args.tag!r}{near} in {res.n_maps_with_tag} of {res.n_maps} maps "
-          f"({res.n_localized} localized on the fly, {len(res.skipped)} skipped) in {time.perf_counter() - t0:.2f} s",
-          file=sys.stderr)
+    near = (
+        f" near {args.near!r}" + (f" within {args.within:g} m" if args.within is not None else "") if args.near else ""
+    )
+    print(
+        f"{len(res.matches)} proposals of {args.tag!r}{near} in {res.n_maps_with_tag} of {res.n_maps} maps "
+        f"({res.n_localized} localized on the fly, {len(res.skipped)} skipped) in {time.perf_counter() - t0:.2f} s",
+        file=sys.stderr,
+    )
     return 0

@@ -23,13 +23,21 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to write (new, empty, or an earlier scene folder)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the layout and furniture (default 0)")
     p.add_argument("--rooms", type=int, default=4, help="number of rooms, 1 to 10 (default 4)")
-    p.add_argument("--frames", type=int, default=60,
-                   help="frames along the walk-through (default 60; for SfM about 15 per room, 20 beyond 4 rooms)")
+    p.add_argument(
+        "--frames",
+        type=int,
+        default=60,
+        help="frames along the walk-through (default 60; for SfM about 15 per room, 20 beyond 4 rooms)",
+    )
     p.add_argument("--width", type=int, default=320, help="image width in pixels (default 320)")
     p.add_argument("--height", type=int, default=240, help="image height in pixels (default 240)")
     p.add_argument("--hfov", type=float, default=80.0, help="horizontal field of view in degrees (default 80)")
-    p.add_argument("--supersample", type=int, default=1,
-                   help="colour rays per pixel along each axis (default 1; 2 looks smoother, 4x slower)")
+    p.add_argument(
+        "--supersample",
+        type=int,
+        default=1,
+        help="colour rays per pixel along each axis (default 1; 2 looks smoother, 4x slower)",
+    )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -43,10 +51,21 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--hfov {args.hfov}: use a field of view between 20 and 150 degrees")
     started = time.perf_counter()
     apartment = generate_apartment(seed=args.seed, n_rooms=args.rooms)
-    out = render_walkthrough(apartment, args.out_dir, n_frames=args.frames, width=args.width, height=args.height,
-                             hfov_deg=args.hfov, supersample=args.supersample, progress=not args.quiet)
+    out = render_walkthrough(
+        apartment,
+        args.out_dir,
+        n_frames=args.frames,
+        width=args.width,
+        height=args.height,
+        hfov_deg=args.hfov,
+        supersample=args.supersample,
+        progress=not args.quiet,
+    )
     rooms = ", ".join(r.name for r in apartment.rooms)
-    print(f"wrote {out}: {args.frames} frames {args.width}x{args.height}, {len(apartment.rooms)} rooms ({rooms}), "
-          f"{len(apartment.furniture)} objects, {len(apartment.triangles)} triangles "
-          f"in {time.perf_counter() - started:.1f} s", file=sys.stderr)
+    print(
+        f"wrote {out}: {args.frames} frames {args.width}x{args.height}, {len(apartment.rooms)} rooms ({rooms}), "
+        f"{len(apartment.furniture)} objects, {len(apartment.triangles)} triangles "
+        f"in {time.perf_counter() - started:.1f} s",
+        file=sys.stderr,
+    )
     return 0

@@ -9,7 +9,9 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("info", help="counts, bytes on disk and in memory of a map", description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "info", help="counts, bytes on disk and in memory of a map", description=__doc__.splitlines()[0]
+    )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
     p.set_defaults(func=run)
@@ -26,8 +28,12 @@ def summarize(map_dir: str | Path) -> dict:
     vt = tm.viewpoints
     reasons = Counter(str(r).split(":")[0] for r, k in zip(vt.filter_reason, vt.kept) if not k)
     counts = {
-        "viewpoints": len(vt), "viewpoints_kept": int(vt.kept.sum()), "viewpoints_dropped": int((~vt.kept).sum()),
-        "unique_tags": len(tm), "tags_with_kept_viewpoints": len(tm.tag_counts()), "tag_viewpoint_pairs": tm.n_pairs,
+        "viewpoints": len(vt),
+        "viewpoints_kept": int(vt.kept.sum()),
+        "viewpoints_dropped": int((~vt.kept).sum()),
+        "unique_tags": len(tm),
+        "tags_with_kept_viewpoints": len(tm.tag_counts()),
+        "tag_viewpoint_pairs": tm.n_pairs,
     }
     if (d / artifacts.PROPOSALS_FILE).exists():
         props = artifacts.read_proposals(d / artifacts.PROPOSALS_FILE)
@@ -37,17 +43,29 @@ def summarize(map_dir: str | Path) -> dict:
         counts["pose_graph_nodes"] = pq.read_metadata(d / artifacts.POSE_GRAPH_NODES_FILE).num_rows
     if (d / artifacts.POSE_GRAPH_EDGES_FILE).exists():
         counts["pose_graph_edges"] = pq.read_metadata(d / artifacts.POSE_GRAPH_EDGES_FILE).num_rows
-    names = (artifacts.VIEWPOINTS_FILE, artifacts.TAGS_FILE, artifacts.PROPOSALS_FILE, artifacts.POSE_GRAPH_NODES_FILE,
-             artifacts.POSE_GRAPH_EDGES_FILE, artifacts.MANIFEST_FILE, artifacts.MESH_FILE)
+    names = (
+        artifacts.VIEWPOINTS_FILE,
+        artifacts.TAGS_FILE,
+        artifacts.PROPOSALS_FILE,
+        artifacts.POSE_GRAPH_NODES_FILE,
+        artifacts.POSE_GRAPH_EDGES_FILE,
+        artifacts.MANIFEST_FILE,
+        artifacts.MESH_FILE,
+    )
     disk = artifacts.disk_bytes(d, names)
     tag_map_disk = sum(disk.get(n, 0) for n in (artifacts.VIEWPOINTS_FILE, artifacts.TAGS_FILE))
     memory = tm.nbytes()
     manifest = artifacts.read_manifest(d / artifacts.MANIFEST_FILE) or {}
     return {
-        "map_dir": str(d), "counts": counts, "dropped_reasons": dict(reasons),
-        "bytes_on_disk": disk, "tag_map_bytes_on_disk": tag_map_disk, "bytes_in_memory": memory,
+        "map_dir": str(d),
+        "counts": counts,
+        "dropped_reasons": dict(reasons),
+        "bytes_on_disk": disk,
+        "tag_map_bytes_on_disk": tag_map_disk,
+        "bytes_in_memory": memory,
         "bytes_per_viewpoint": {"disk": tag_map_disk / max(1, len(vt)), "memory": memory["total"] / max(1, len(vt))},
-        "tagger": (manifest.get("tagger") or {}).get("id"), "created_utc": manifest.get("created_utc"),
+        "tagger": (manifest.get("tagger") or {}).get("id"),
+        "created_utc": manifest.get("created_utc"),
     }
 
 

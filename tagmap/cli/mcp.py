@@ -15,10 +15,13 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("mcp", help="serve a map's tools over MCP (stdio)",
-                              description=__doc__.split("\n\nexamples:")[0],
-                              epilog="examples:" + __doc__.split("examples:")[1],
-                              formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "mcp",
+        help="serve a map's tools over MCP (stdio)",
+        description=__doc__.split("\n\nexamples:")[0],
+        epilog="examples:" + __doc__.split("examples:")[1],
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
     p.set_defaults(func=run)
 

@@ -27,14 +27,28 @@ def _room_range(text: str) -> list[int]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("memory", help="tag map bytes vs OpenScene/OpenMask3D-style maps over scene sizes",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "memory",
+        help="tag map bytes vs OpenScene/OpenMask3D-style maps over scene sizes",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="scene folders (docs/scene-format.md)")
-    p.add_argument("--procedural", metavar="ROOMS", default=None, help="also generate apartments with these room counts (e.g. 1-10)")
-    p.add_argument("--frames-per-room", type=int, default=15, help="frames per room of generated apartments (default 15)")
+    p.add_argument(
+        "--procedural",
+        metavar="ROOMS",
+        default=None,
+        help="also generate apartments with these room counts (e.g. 1-10)",
+    )
+    p.add_argument(
+        "--frames-per-room", type=int, default=15, help="frames per room of generated apartments (default 15)"
+    )
     p.add_argument("--seed", type=int, default=0, help="seed of generated apartments (default 0)")
-    p.add_argument("--density-from", metavar="PREFIX", default=None,
-                   help="mmdet3d scan whose vertex density sizes procedural point clouds (default: a simulated scan among SCENE_DIR)")
+    p.add_argument(
+        "--density-from",
+        metavar="PREFIX",
+        default=None,
+        help="mmdet3d scan whose vertex density sizes procedural point clouds (default: a simulated scan among SCENE_DIR)",
+    )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
 

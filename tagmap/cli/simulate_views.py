@@ -14,13 +14,20 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("simulate-views", help="simulate a walk through an mmdet3d (ScanNet) scene into a scene folder",
-                              description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "simulate-views",
+        help="simulate a walk through an mmdet3d (ScanNet) scene into a scene folder",
+        description=__doc__.splitlines()[0],
+    )
     p.add_argument("prefix", metavar="PREFIX", help="mmdet3d instance-data prefix, e.g. .../instance_data/scene0000_00")
     p.add_argument("--out", required=True, metavar="SCENE_DIR", help="scene folder to write (replaced if it is one)")
-    p.add_argument("--spacing", type=float, default=1.0, help="grid step of the standing points in metres (default 1.0)")
+    p.add_argument(
+        "--spacing", type=float, default=1.0, help="grid step of the standing points in metres (default 1.0)"
+    )
     p.add_argument("--yaws", type=int, default=8, help="headings per standing point (default 8)")
-    p.add_argument("--pitch", type=float, default=-20.0, help="camera tilt in degrees, negative looks down (default -20)")
+    p.add_argument(
+        "--pitch", type=float, default=-20.0, help="camera tilt in degrees, negative looks down (default -20)"
+    )
     p.add_argument("--scale", type=float, default=0.25, help="image size relative to the dataset camera (default 0.25)")
     p.add_argument("--no-real-images", action="store_true", help="leave out the dataset's real posed images")
     p.add_argument("--no-mesh", action="store_true", help="do not write mesh.ply (the splat surface)")
@@ -30,7 +37,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tagmap.evaluation.simulate import simulate_views
 
-    out = simulate_views(args.prefix, args.out, spacing_m=args.spacing, n_yaws=args.yaws, pitch_deg=args.pitch,
-                         scale=args.scale, include_real_images=not args.no_real_images, write_mesh=not args.no_mesh)
+    out = simulate_views(
+        args.prefix,
+        args.out,
+        spacing_m=args.spacing,
+        n_yaws=args.yaws,
+        pitch_deg=args.pitch,
+        scale=args.scale,
+        include_real_images=not args.no_real_images,
+        write_mesh=not args.no_mesh,
+    )
     print(f"wrote scene folder {out}", file=sys.stderr)
     return 0

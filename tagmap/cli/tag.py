@@ -24,28 +24,46 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "and that folder's instances.json unless --instances or --label-table is given. "
             "--tagger ram_plus (or ram) alone uses the model registered with `tagmap models download`."
         ),
-        epilog=("examples:\n  tagmap tag photo.jpg\n  tagmap models download ram_plus_swin_large_14m && "
-                "tagmap tag --tagger ram_plus photo.jpg --json\n"
-                "  tagmap tag --tagger ram --checkpoint ram_swin_large_14m.pth photo.jpg"),
+        epilog=(
+            "examples:\n  tagmap tag photo.jpg\n  tagmap models download ram_plus_swin_large_14m && "
+            "tagmap tag --tagger ram_plus photo.jpg --json\n"
+            "  tagmap tag --tagger ram --checkpoint ram_swin_large_14m.pth photo.jpg"
+        ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
-    p.add_argument("--tagger", default=DEFAULT_TAGGER, help=f"tagger name (default {DEFAULT_TAGGER}; see docs/taggers.md)")
-    p.add_argument("--json", action="store_true", help='print [{"image": PATH, "tags": [{"tag": T, "confidence": C}, ...]}, ...]')
-    p.add_argument("--tagger-model", metavar="NAME",
-                   help="ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
-                        "ram_swin_large_14m); --checkpoint wins")
+    p.add_argument(
+        "--tagger", default=DEFAULT_TAGGER, help=f"tagger name (default {DEFAULT_TAGGER}; see docs/taggers.md)"
+    )
+    p.add_argument(
+        "--json", action="store_true", help='print [{"image": PATH, "tags": [{"tag": T, "confidence": C}, ...]}, ...]'
+    )
+    p.add_argument(
+        "--tagger-model",
+        metavar="NAME",
+        help="ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
+        "ram_swin_large_14m); --checkpoint wins",
+    )
     p.add_argument("--checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
     p.add_argument("--model-config", help="model config JSON (e.g. a tiny RAM config)")
     p.add_argument("--tag-list", help="tag list TXT, one tag per line")
     p.add_argument("--thresholds", help="per-tag thresholds TXT, one per line")
-    p.add_argument("--crop-ensemble", action="store_true", help="keep only tags the full image and its 5%% and 10%% centre crops agree on")
+    p.add_argument(
+        "--crop-ensemble",
+        action="store_true",
+        help="keep only tags the full image and its 5%% and 10%% centre crops agree on",
+    )
     p.add_argument("--device", help="torch device (cpu, cuda, ...)")
     p.add_argument("--batch-size", type=int, help="images per forward pass")
     p.add_argument("--instances", help="labels tagger: instances.json (id -> class)")
     p.add_argument("--label-table", help="labels tagger: JSON/TSV id -> tag table")
-    p.add_argument("--option", action="append", default=[], metavar="KEY=VALUE",
-                   help="any other constructor option (VALUE parsed as JSON when it can be), repeatable")
+    p.add_argument(
+        "--option",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="any other constructor option (VALUE parsed as JSON when it can be), repeatable",
+    )
     p.set_defaults(func=run)
 
 
@@ -70,9 +88,17 @@ def _labels_path(image: Path) -> Path:
 def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
     """Constructor keywords from the command line (only the options actually given)."""
     options: dict[str, Any] = {}
-    for flag, key in (("tagger_model", "model"), ("checkpoint", "checkpoint"), ("model_config", "model_config"), ("tag_list", "tag_list"),
-                      ("thresholds", "thresholds"), ("device", "device"), ("batch_size", "batch_size"),
-                      ("instances", "instances"), ("label_table", "label_table")):
+    for flag, key in (
+        ("tagger_model", "model"),
+        ("checkpoint", "checkpoint"),
+        ("model_config", "model_config"),
+        ("tag_list", "tag_list"),
+        ("thresholds", "thresholds"),
+        ("device", "device"),
+        ("batch_size", "batch_size"),
+        ("instances", "instances"),
+        ("label_table", "label_table"),
+    ):
         value = getattr(args, flag)
         if value is not None:
             options[key] = value
@@ -82,7 +108,9 @@ def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
     if args.tagger == "labels" and "instances" not in options and "label_table" not in options:
         scene = Path(args.images[0]).resolve().parent.parent
         if not (scene / "instances.json").is_file():
-            raise InputError(f"{args.images[0]}: the labels tagger needs --instances or --label-table (no {scene / 'instances.json'})")
+            raise InputError(
+                f"{args.images[0]}: the labels tagger needs --instances or --label-table (no {scene / 'instances.json'})"
+            )
         options["instances"] = str(scene / "instances.json")
     return options
 
@@ -99,8 +127,13 @@ def run(args: argparse.Namespace) -> int:
         tagger = CropEnsemble(tagger)
     batch = max(int(getattr(tagger, "batch_size", None) or 8), 1)
     results: list[dict[str, Any]] = []
-    with tqdm(total=len(args.images), desc=f"tagging ({tagger.tagger_id})", unit="img", file=sys.stderr,
-              disable=len(args.images) < 2 or not sys.stderr.isatty()) as bar:
+    with tqdm(
+        total=len(args.images),
+        desc=f"tagging ({tagger.tagger_id})",
+        unit="img",
+        file=sys.stderr,
+        disable=len(args.images) < 2 or not sys.stderr.isatty(),
+    ) as bar:
         for start in range(0, len(args.images), batch):
             paths = args.images[start : start + batch]
             inputs = []
@@ -108,7 +141,9 @@ def run(args: argparse.Namespace) -> int:
                 labels = load_labels(_labels_path(Path(path))) if args.tagger == "labels" else None
                 inputs.append(TaggerInput(image=load_rgb(path), labels=labels, path=str(path)))
             for path, tags in zip(paths, tagger.tag_batch(inputs)):
-                results.append({"image": str(path), "tags": [{"tag": t, "confidence": round(float(c), 6)} for t, c in tags]})
+                results.append(
+                    {"image": str(path), "tags": [{"tag": t, "confidence": round(float(c), 6)} for t, c in tags]}
+                )
             bar.update(len(paths))
     if args.json:
         json.dump(results, sys.stdout, indent=1)

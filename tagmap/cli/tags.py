@@ -9,7 +9,9 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("tags", help="list the tags of a map with viewpoint counts", description=__doc__.splitlines()[0])
+    p = subparsers.add_parser(
+        "tags", help="list the tags of a map with viewpoint counts", description=__doc__.splitlines()[0]
+    )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
     p.add_argument("--json", action="store_true", help="print a JSON object {tag: count}")
     p.add_argument("--include-dropped", action="store_true", help="also count viewpoints that were filtered out")

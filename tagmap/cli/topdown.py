@@ -18,10 +18,16 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("topdown", help="write a top-down floor-plan picture (PNG) of a map",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "topdown",
+        help="write a top-down floor-plan picture (PNG) of a map",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
-    p.add_argument("-o", "--output", default="topdown.png", metavar="PNG", help="PNG file to write (default topdown.png)")
+    p.add_argument(
+        "-o", "--output", default="topdown.png", metavar="PNG", help="PNG file to write (default topdown.png)"
+    )
     p.add_argument("--tag", action="append", default=[], metavar="TAG", help="draw this tag's proposals (repeatable)")
     p.add_argument("--path", metavar="ASK_JSON", help="draw the goal and path of `tagmap ask --json` output")
     p.add_argument("--best-only", action="store_true", help="draw only each tag's best proposal")
@@ -46,8 +52,14 @@ def run(args: argparse.Namespace) -> int:
     up = scene.world_up()
     if not up.known:
         print(f"tagmap topdown: {up.note()}", file=sys.stderr)
-    info = write_topdown(scene, args.output, TopdownOptions(tags=tags, ask=ask, max_proposals=1 if args.best_only else None,
-                                                            show_graph=not args.no_graph))
-    print(f"wrote {info['path']}: {info.get('n_boxes', 0)} boxes of {len(tags)} tags, "
-          f"{info.get('n_viewpoints', 0)} cameras, scale bar {info['scale_bar_m']:g} m", file=sys.stderr)
+    info = write_topdown(
+        scene,
+        args.output,
+        TopdownOptions(tags=tags, ask=ask, max_proposals=1 if args.best_only else None, show_graph=not args.no_graph),
+    )
+    print(
+        f"wrote {info['path']}: {info.get('n_boxes', 0)} boxes of {len(tags)} tags, "
+        f"{info.get('n_viewpoints', 0)} cameras, scale bar {info['scale_bar_m']:g} m",
+        file=sys.stderr,
+    )
     return 0

@@ -20,17 +20,37 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser("view", help="write a self-contained 3D viewer (HTML) of a map",
-                              description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = subparsers.add_parser(
+        "view",
+        help="write a self-contained 3D viewer (HTML) of a map",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
     p.add_argument("-o", "--output", default="view.html", metavar="FILE", help="HTML file to write (default view.html)")
-    p.add_argument("--tag", metavar="TAG", help="tag shown first (default: the goal's tag of --path, else the most-seen tag with a region)")
+    p.add_argument(
+        "--tag",
+        metavar="TAG",
+        help="tag shown first (default: the goal's tag of --path, else the most-seen tag with a region)",
+    )
     p.add_argument("--path", metavar="ASK_JSON", help="draw the goal and path of `tagmap ask --json` output")
-    p.add_argument("--max-triangles", type=int, default=200_000, metavar="N",
-                   help="decimate the mesh to at most N triangles (default 200000; 0 leaves the mesh out)")
-    p.add_argument("--max-mb", type=float, default=20.0, metavar="MB",
-                   help="budget for the whole file in MB; the mesh is decimated further to fit (default 20)")
-    p.add_argument("--frustum-depth", type=float, default=0.3, metavar="M", help="draw frusta M metres deep (default 0.3)")
+    p.add_argument(
+        "--max-triangles",
+        type=int,
+        default=200_000,
+        metavar="N",
+        help="decimate the mesh to at most N triangles (default 200000; 0 leaves the mesh out)",
+    )
+    p.add_argument(
+        "--max-mb",
+        type=float,
+        default=20.0,
+        metavar="MB",
+        help="budget for the whole file in MB; the mesh is decimated further to fit (default 20)",
+    )
+    p.add_argument(
+        "--frustum-depth", type=float, default=0.3, metavar="M", help="draw frusta M metres deep (default 0.3)"
+    )
     p.set_defaults(func=run)
 
 
@@ -50,11 +70,24 @@ def run(args: argparse.Namespace) -> int:
     up = scene.world_up()
     if not up.known:
         print(f"tagmap view: {up.note()}", file=sys.stderr)
-    info = write_view(scene, args.output, tag=args.tag, ask=ask, max_triangles=args.max_triangles,
-                      max_bytes=int(args.max_mb * 1e6), frustum_depth_m=args.frustum_depth,
-                      progress=sys.stderr.isatty())
-    mesh = "no mesh" if not info["n_triangles"] else \
-        f"mesh {info['n_triangles']:,} of {info['n_triangles_original']:,} triangles"
-    print(f"wrote {info['path']}: {info['bytes'] / 1e6:.1f} MB (budget {info['max_bytes'] / 1e6:.0f} MB), {mesh}, "
-          f"{info['n_tags']} tags, showing {info['initial_tag']!r}", file=sys.stderr)
+    info = write_view(
+        scene,
+        args.output,
+        tag=args.tag,
+        ask=ask,
+        max_triangles=args.max_triangles,
+        max_bytes=int(args.max_mb * 1e6),
+        frustum_depth_m=args.frustum_depth,
+        progress=sys.stderr.isatty(),
+    )
+    mesh = (
+        "no mesh"
+        if not info["n_triangles"]
+        else f"mesh {info['n_triangles']:,} of {info['n_triangles_original']:,} triangles"
+    )
+    print(
+        f"wrote {info['path']}: {info['bytes'] / 1e6:.1f} MB (budget {info['max_bytes'] / 1e6:.0f} MB), {mesh}, "
+        f"{info['n_tags']} tags, showing {info['initial_tag']!r}",
+        file=sys.stderr,
+    )
     return 0

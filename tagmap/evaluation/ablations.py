@@ -48,25 +48,39 @@ class Variant:
     params: LocalizationParams = field(default_factory=LocalizationParams)
 
 
-def default_variants(noise_rates: Sequence[tuple[float, float]] = ((0.01, 0.0), (0.05, 0.0), (0.0, 0.2), (0.02, 0.2)),
-                     top_ks: Sequence[int] = (1, 5, 10, 20)) -> list[Variant]:
+def default_variants(
+    noise_rates: Sequence[tuple[float, float]] = ((0.01, 0.0), (0.05, 0.0), (0.0, 0.2), (0.02, 0.2)),
+    top_ks: Sequence[int] = (1, 5, 10, 20),
+) -> list[Variant]:
     full = MapOptions(crop_ensemble=True, depth_filter=True)
-    variants = [Variant("full (ensemble + depth filter)", full),
-                Variant("w/o ensemble", replace(full, crop_ensemble=False)),
-                Variant("w/o depth filter", replace(full, depth_filter=False)),
-                Variant("w/o ensemble, w/o depth filter", replace(full, crop_ensemble=False, depth_filter=False))]
+    variants = [
+        Variant("full (ensemble + depth filter)", full),
+        Variant("w/o ensemble", replace(full, crop_ensemble=False)),
+        Variant("w/o depth filter", replace(full, depth_filter=False)),
+        Variant("w/o ensemble, w/o depth filter", replace(full, crop_ensemble=False, depth_filter=False)),
+    ]
     for fp, fn in noise_rates:
-        variants.append(Variant(f"noise fp={fp:g} fn={fn:g}", replace(full, false_positive_rate=fp, false_negative_rate=fn)))
-        variants.append(Variant(f"noise fp={fp:g} fn={fn:g}, w/o ensemble",
-                                replace(full, crop_ensemble=False, false_positive_rate=fp, false_negative_rate=fn)))
+        variants.append(
+            Variant(f"noise fp={fp:g} fn={fn:g}", replace(full, false_positive_rate=fp, false_negative_rate=fn))
+        )
+        variants.append(
+            Variant(
+                f"noise fp={fp:g} fn={fn:g}, w/o ensemble",
+                replace(full, crop_ensemble=False, false_positive_rate=fp, false_negative_rate=fn),
+            )
+        )
     for k in top_ks:
         variants.append(Variant(f"top-{k} views", full, LocalizationParams(top_k=k)))
     variants.append(Variant("top-all views", full, LocalizationParams(top_k=None)))
     return variants
 
 
-def run_ablations(scene_dirs: Sequence[str | Path], variants: Sequence[Variant] | None = None,
-                  out_dir: str | Path | None = None, progress: bool = True) -> dict:
+def run_ablations(
+    scene_dirs: Sequence[str | Path],
+    variants: Sequence[Variant] | None = None,
+    out_dir: str | Path | None = None,
+    progress: bool = True,
+) -> dict:
     """Evaluate every variant on every scene; returns (and writes, with ``out_dir``) the results:
     ``ablations.json`` (per variant and kind: the report dict), ``ablations.md`` (the tables)."""
     from tagmap.evaluation.ground_truth import load_ground_truth

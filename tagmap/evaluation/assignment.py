@@ -68,8 +68,13 @@ def _split(mask: np.ndarray) -> list[np.ndarray]:
     return [np.flatnonzero(row) for row in mask]
 
 
-def assign_proposals(graph: GridGraph, boxes: np.ndarray, delta: float | None = None, fallback: str = "pad",
-                     min_extent_factor: float = 2 * 1.414) -> list[np.ndarray]:
+def assign_proposals(
+    graph: GridGraph,
+    boxes: np.ndarray,
+    delta: float | None = None,
+    fallback: str = "pad",
+    min_extent_factor: float = 2 * 1.414,
+) -> list[np.ndarray]:
     """Node indices of each proposal box (empty array: the proposal is skipped).
 
     ``fallback`` for a box with no node inside: ``"pad"`` (``delta``, default the spacing) or
@@ -110,8 +115,9 @@ def _own_voxel_candidates(graph: GridGraph, boxes: np.ndarray, min_extent_factor
     return keep
 
 
-def assign_object_labels(graph: GridGraph, boxes: np.ndarray,
-                         delta: float = OBJECT_LABEL_INFLATION_M) -> list[np.ndarray]:
+def assign_object_labels(
+    graph: GridGraph, boxes: np.ndarray, delta: float = OBJECT_LABEL_INFLATION_M
+) -> list[np.ndarray]:
     """Node indices of each object label: inside the box, or within ``delta`` metres of it with a
     free line to its nearest point."""
     boxes = _as_boxes(boxes)
@@ -134,14 +140,17 @@ def assign_region_labels(graph: GridGraph, boxes: np.ndarray) -> list[np.ndarray
     return _split(inside_mask(graph.nodes, boxes))
 
 
-def assign_labels(graph: GridGraph, boxes: np.ndarray, kinds: list[str] | np.ndarray,
-                  object_delta: float = OBJECT_LABEL_INFLATION_M) -> list[np.ndarray]:
+def assign_labels(
+    graph: GridGraph, boxes: np.ndarray, kinds: list[str] | np.ndarray, object_delta: float = OBJECT_LABEL_INFLATION_M
+) -> list[np.ndarray]:
     """Node indices per label, by its kind (``"object"`` or ``"region"``)."""
     boxes = _as_boxes(boxes)
     kinds = np.asarray(kinds, dtype=object)
     out: list[np.ndarray] = [np.zeros(0, np.int64)] * len(boxes)
-    for kind, fn in (("object", lambda b: assign_object_labels(graph, b, object_delta)),
-                     ("region", lambda b: assign_region_labels(graph, b))):
+    for kind, fn in (
+        ("object", lambda b: assign_object_labels(graph, b, object_delta)),
+        ("region", lambda b: assign_region_labels(graph, b)),
+    ):
         rows = np.flatnonzero(kinds == kind)
         if len(rows):
             for r, nodes in zip(rows, fn(boxes[rows])):

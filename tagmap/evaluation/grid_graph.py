@@ -68,8 +68,14 @@ class SceneGeometry:
             raise ValueError("scene geometry has no vertices or no triangles")
 
     @classmethod
-    def from_mesh(cls, mesh: o3d.geometry.TriangleMesh, samples_per_m2: float = 400.0,
-                  min_samples: int = 20000, max_samples: int = 2_000_000, seed: int = 0) -> "SceneGeometry":
+    def from_mesh(
+        cls,
+        mesh: o3d.geometry.TriangleMesh,
+        samples_per_m2: float = 400.0,
+        min_samples: int = 20000,
+        max_samples: int = 2_000_000,
+        seed: int = 0,
+    ) -> "SceneGeometry":
         """Sample a triangle mesh densely (large flat triangles have no interior vertices) and
         take the sample normals from the triangles (their winding must face free space)."""
         mesh = o3d.geometry.TriangleMesh(mesh)
@@ -78,8 +84,9 @@ class SceneGeometry:
         n = int(np.clip(area * samples_per_m2, min_samples, max_samples))
         o3d.utility.random.seed(seed)
         pcd = mesh.sample_points_uniformly(number_of_points=n, use_triangle_normal=True)
-        return cls(np.asarray(pcd.points), np.asarray(pcd.normals),
-                   np.asarray(mesh.vertices), np.asarray(mesh.triangles))
+        return cls(
+            np.asarray(pcd.points), np.asarray(pcd.normals), np.asarray(mesh.vertices), np.asarray(mesh.triangles)
+        )
 
     @property
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -93,8 +100,9 @@ class SceneGeometry:
     def kdtree(self) -> cKDTree:
         return cKDTree(self.vertices)
 
-    def segments_free(self, a: np.ndarray, b: np.ndarray, tolerance_m: float = DEFAULT_HIT_TOLERANCE_M,
-                      batch: int = 1_000_000) -> np.ndarray:
+    def segments_free(
+        self, a: np.ndarray, b: np.ndarray, tolerance_m: float = DEFAULT_HIT_TOLERANCE_M, batch: int = 1_000_000
+    ) -> np.ndarray:
         """Per segment a[i] -> b[i], True when the mesh is not hit before ``b`` (minus a tolerance)."""
         return segments_free(self.raycaster, a, b, end_tolerance_m=tolerance_m, batch=batch)
 
@@ -130,13 +138,25 @@ class GridGraph:
     def subgraph(self, keep: np.ndarray) -> "GridGraph":
         """The graph on the nodes where ``keep`` (bool mask) is True, renumbered in order."""
         idx = np.flatnonzero(keep)
-        return GridGraph(self.nodes[idx], self.adjacency[idx][:, idx].tocsr(), self.spacing, self.geometry,
-                         self.line_end_tolerance_m, self.key)
+        return GridGraph(
+            self.nodes[idx],
+            self.adjacency[idx][:, idx].tocsr(),
+            self.spacing,
+            self.geometry,
+            self.line_end_tolerance_m,
+            self.key,
+        )
 
     @classmethod
-    def from_edges(cls, nodes: np.ndarray, edges: np.ndarray, lengths: np.ndarray | float | None = None,
-                   spacing: float = DEFAULT_SPACING_M, geometry: SceneGeometry | None = None,
-                   line_end_tolerance_m: float = DEFAULT_HIT_TOLERANCE_M) -> "GridGraph":
+    def from_edges(
+        cls,
+        nodes: np.ndarray,
+        edges: np.ndarray,
+        lengths: np.ndarray | float | None = None,
+        spacing: float = DEFAULT_SPACING_M,
+        geometry: SceneGeometry | None = None,
+        line_end_tolerance_m: float = DEFAULT_HIT_TOLERANCE_M,
+    ) -> "GridGraph":
         """A graph from explicit undirected edges (i, j); lengths default to Euclidean distances
         (a scalar gives every edge that length: hop counts times the spacing)."""
         nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 3)
@@ -164,8 +184,9 @@ def grid_points(lo: np.ndarray, hi: np.ndarray, spacing: float) -> tuple[np.ndar
     return grid, (int(counts[0]), int(counts[1]), int(counts[2]))
 
 
-def lattice_points(lo: np.ndarray, hi: np.ndarray, spacing: float,
-                   outer_pad: float = 0.1) -> tuple[np.ndarray, tuple[int, int, int]]:
+def lattice_points(
+    lo: np.ndarray, hi: np.ndarray, spacing: float, outer_pad: float = 0.1
+) -> tuple[np.ndarray, tuple[int, int, int]]:
     """The authors' lattice: anchored at ``lo - outer_pad``, ``ceil((hi - lo + 2 pad) / spacing)``
     points per axis (the last may stop short of ``hi + pad``), C order of the index grid."""
     lo = np.asarray(lo, float) - outer_pad
@@ -186,8 +207,13 @@ def _nearest_vertices(points: np.ndarray, geometry: SceneGeometry, k: int) -> tu
     return points, dist, np.einsum("nkd,nkd->nk", offsets, geometry.normals[idx])
 
 
-def inside_scene(points: np.ndarray, geometry: SceneGeometry, k: int = DEFAULT_K_NEIGHBORS,
-                 max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M, min_side_m: float = 1e-3) -> np.ndarray:
+def inside_scene(
+    points: np.ndarray,
+    geometry: SceneGeometry,
+    k: int = DEFAULT_K_NEIGHBORS,
+    max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
+    min_side_m: float = 1e-3,
+) -> np.ndarray:
     """The InsideScene test with the mean-dot rule (protocol ``tagmap``), vectorised over points.
 
     A point is inside when the mean distance to its ``k`` nearest geometry vertices is at most
@@ -200,9 +226,13 @@ def inside_scene(points: np.ndarray, geometry: SceneGeometry, k: int = DEFAULT_K
     return (dist.mean(axis=1) <= max_mean_distance_m) & (dots.mean(axis=1) > min_side_m)
 
 
-def inside_scene_fraction(points: np.ndarray, geometry: SceneGeometry, k: int = 10,
-                          max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
-                          min_fraction: float = 0.0) -> np.ndarray:
+def inside_scene_fraction(
+    points: np.ndarray,
+    geometry: SceneGeometry,
+    k: int = 10,
+    max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
+    min_fraction: float = 0.0,
+) -> np.ndarray:
     """The InsideScene test of the authors' code (protocol ``authors``).
 
     A point is inside when the mean distance to its ``k`` nearest vertices is at most
@@ -226,13 +256,22 @@ def _neighbour_offsets(connectivity: int) -> np.ndarray:
     raise ValueError("connectivity must be 6 or 26")
 
 
-def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M,
-                     k: int = DEFAULT_K_NEIGHBORS, max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
-                     connectivity: int = 26, within_boxes: np.ndarray | None = None,
-                     largest_component: bool = True, edge_length: str = "euclidean",
-                     inside_rule: str = "mean_dot", min_mean_dot_m: float = 1e-3, min_fraction: float = 0.0,
-                     lattice_origin: str = "centred", outer_pad_m: float = 0.1,
-                     line_end_tolerance_m: float = DEFAULT_HIT_TOLERANCE_M) -> GridGraph:
+def build_grid_graph(
+    geometry: SceneGeometry,
+    spacing: float = DEFAULT_SPACING_M,
+    k: int = DEFAULT_K_NEIGHBORS,
+    max_mean_distance_m: float = DEFAULT_MAX_MEAN_DISTANCE_M,
+    connectivity: int = 26,
+    within_boxes: np.ndarray | None = None,
+    largest_component: bool = True,
+    edge_length: str = "euclidean",
+    inside_rule: str = "mean_dot",
+    min_mean_dot_m: float = 1e-3,
+    min_fraction: float = 0.0,
+    lattice_origin: str = "centred",
+    outer_pad_m: float = 0.1,
+    line_end_tolerance_m: float = DEFAULT_HIT_TOLERANCE_M,
+) -> GridGraph:
     """Algorithm "Scene Grid Graph Generation" of the paper.
 
     The defaults are protocol ``tagmap``; ``protocol.AUTHORS`` lists the authors' values.
@@ -266,8 +305,9 @@ def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M
     if inside_rule == "mean_dot":
         keep = inside_scene(points, geometry, k=k, max_mean_distance_m=max_mean_distance_m, min_side_m=min_mean_dot_m)
     else:
-        keep = inside_scene_fraction(points, geometry, k=k, max_mean_distance_m=max_mean_distance_m,
-                                     min_fraction=min_fraction)
+        keep = inside_scene_fraction(
+            points, geometry, k=k, max_mean_distance_m=max_mean_distance_m, min_fraction=min_fraction
+        )
     if within_boxes is not None and len(within_boxes):
         boxes = np.asarray(within_boxes, dtype=np.float64).reshape(-1, 6)
         in_any = ((points[:, None, :] >= boxes[None, :, :3]) & (points[:, None, :] <= boxes[None, :, 3:])).all(2).any(1)
@@ -289,12 +329,16 @@ def build_grid_graph(geometry: SceneGeometry, spacing: float = DEFAULT_SPACING_M
         dst_list.append(dst[has])
     src = np.concatenate(src_list) if src_list else np.zeros(0, np.int64)
     dst = np.concatenate(dst_list) if dst_list else np.zeros(0, np.int64)
-    free = (geometry.segments_free(nodes[src], nodes[dst], tolerance_m=line_end_tolerance_m) if len(src)
-            else np.zeros(0, bool))
+    free = (
+        geometry.segments_free(nodes[src], nodes[dst], tolerance_m=line_end_tolerance_m)
+        if len(src)
+        else np.zeros(0, bool)
+    )
     edges = np.stack([src[free], dst[free]], axis=1)
     lengths = float(spacing) if edge_length == "hops" else None
-    graph = GridGraph.from_edges(nodes, edges, lengths, spacing=spacing, geometry=geometry,
-                                 line_end_tolerance_m=line_end_tolerance_m)
+    graph = GridGraph.from_edges(
+        nodes, edges, lengths, spacing=spacing, geometry=geometry, line_end_tolerance_m=line_end_tolerance_m
+    )
     if largest_component and len(nodes):
         graph = graph.subgraph(_largest_component(graph))
     return graph

@@ -140,8 +140,9 @@ def from_mmdet3d(path: str | os.PathLike) -> GroundTruth:
     for i, (box, name, nyu) in enumerate(zip(scene.boxes, scene.box_names, scene.box_nyu40), start=1):
         instances.append(LabelledInstance(i, name, "object", tuple(float(v) for v in box)))
         class_tags.setdefault(name, {name}).update(nyu_tags.get(int(nyu), set()))
-    return GroundTruth(scene.scene_id, instances, class_tags, lambda: scene.surface.geometry, None,
-                       f"mmdet3d:{scene.prefix}")
+    return GroundTruth(
+        scene.scene_id, instances, class_tags, lambda: scene.surface.geometry, None, f"mmdet3d:{scene.prefix}"
+    )
 
 
 def from_scene_folder(path: str | os.PathLike) -> GroundTruth:
@@ -173,9 +174,9 @@ def from_box_file(path: str | os.PathLike) -> GroundTruth:
     except (OSError, json.JSONDecodeError) as exc:
         raise InputError(f"{p}: not a readable JSON box file ({exc}); see docs/evaluation.md") from None
     if not isinstance(doc, dict) or doc.get("format") != BOX_FILE_FORMAT:
-        raise InputError(f"{p}: \"format\" must be \"{BOX_FILE_FORMAT}\" (see docs/evaluation.md)")
+        raise InputError(f'{p}: "format" must be "{BOX_FILE_FORMAT}" (see docs/evaluation.md)')
     if "mesh" not in doc:
-        raise InputError(f"{p}: needs \"mesh\": the scene mesh (relative path) for the grid graph")
+        raise InputError(f'{p}: needs "mesh": the scene mesh (relative path) for the grid graph')
     instances = []
     for i, rec in enumerate(doc.get("instances", []), start=1):
         try:
@@ -183,10 +184,12 @@ def from_box_file(path: str | os.PathLike) -> GroundTruth:
             kind = rec.get("kind", "object")
             cls = str(rec["class"])
         except (KeyError, TypeError, ValueError):
-            raise InputError(f"{p}: instances[{i - 1}] needs \"class\" and a 6-number \"box\"") from None
+            raise InputError(f'{p}: instances[{i - 1}] needs "class" and a 6-number "box"') from None
         if len(box) != 6 or any(box[k] > box[k + 3] for k in range(3)) or kind not in ("object", "region"):
-            raise InputError(f"{p}: instances[{i - 1}] has a bad box or kind; box = [xmin, ymin, zmin, xmax, ymax, zmax], "
-                             "kind = object | region")
+            raise InputError(
+                f"{p}: instances[{i - 1}] has a bad box or kind; box = [xmin, ymin, zmin, xmax, ymax, zmax], "
+                "kind = object | region"
+            )
         instances.append(LabelledInstance(int(rec.get("id", i)), cls, kind, box))
     class_tags: dict[str, set[str]] = {}
     if doc.get("class_table"):
@@ -209,5 +212,7 @@ def load_ground_truth(path: str | os.PathLike) -> GroundTruth:
         return from_box_file(p)
     if is_mmdet3d(p):
         return from_mmdet3d(p)
-    raise InputError(f"{p}: not a ground truth tagmap reads; give a scene folder with instances.json, an mmdet3d "
-                     "instance-data prefix (.../instance_data/scene0000_00) or a box file (docs/evaluation.md)")
+    raise InputError(
+        f"{p}: not a ground truth tagmap reads; give a scene folder with instances.json, an mmdet3d "
+        "instance-data prefix (.../instance_data/scene0000_00) or a box file (docs/evaluation.md)"
+    )

@@ -65,7 +65,7 @@ class CropsWithOwnNoise(CropEnsemble):
         tagged = self.tagger.tag_batch(expanded)
         out: list[TagList] = []
         for k in range(len(inputs)):
-            full, *crops = tagged[k * views:(k + 1) * views]
+            full, *crops = tagged[k * views : (k + 1) * views]
             agreed = set.intersection(*({t for t, _ in c} for c in crops))
             out.append([(t, c) for t, c in full if t in agreed])
         return out
@@ -93,9 +93,17 @@ def load_frames(scene_dir: str | Path, progress: bool = False) -> list[FrameData
     for f in iterator:
         depth = load_depth_m(f, scene.depth_scale)
         stats = depth_statistics(depth) if depth is not None else {"mean": np.nan, "median": np.nan, "p80": np.nan}
-        vp = Viewpoint(f.frame_id, str(f.image_path), f.T_world_cam, f.intrinsics, near_m=DEFAULT_NEAR_M,
-                       far_m=stats["p80"], depth_mean_m=stats["mean"], depth_median_m=stats["median"],
-                       depth_p80_m=stats["p80"])
+        vp = Viewpoint(
+            f.frame_id,
+            str(f.image_path),
+            f.T_world_cam,
+            f.intrinsics,
+            near_m=DEFAULT_NEAR_M,
+            far_m=stats["p80"],
+            depth_mean_m=stats["mean"],
+            depth_median_m=stats["median"],
+            depth_p80_m=stats["p80"],
+        )
         frames.append(FrameData(f.frame_id, vp, load_image(f), load_labels(f), str(f.image_path)))
     return frames
 
@@ -110,16 +118,20 @@ def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptio
             vp.kept, vp.filter_reason = reason is None, reason
         vps.append(vp)
     vt = ViewpointTable.from_viewpoints(vps)
-    tagger = LabelsTagger(instances=Path(scene_dir) / "instances.json", min_pixel_fraction=options.min_pixel_fraction,
-                          false_positive_rate=options.false_positive_rate,
-                          false_negative_rate=options.false_negative_rate, seed=options.seed)
+    tagger = LabelsTagger(
+        instances=Path(scene_dir) / "instances.json",
+        min_pixel_fraction=options.min_pixel_fraction,
+        false_positive_rate=options.false_positive_rate,
+        false_negative_rate=options.false_negative_rate,
+        seed=options.seed,
+    )
     if options.crop_ensemble:
         tagger = CropsWithOwnNoise(tagger) if options.independent_crop_noise else CropEnsemble(tagger)
     kept = [fd for fd, vp in zip(frames, vps) if vp.kept]
     tags, vids, conf = [], [], []
     batch = 16
     for s in range(0, len(kept), batch):
-        part = kept[s:s + batch]
+        part = kept[s : s + batch]
         out = tagger.tag_batch([TaggerInput(fd.image, fd.labels, fd.path) for fd in part])
         for fd, tag_list in zip(part, out):
             for t, c in tag_list:
@@ -129,9 +141,14 @@ def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptio
     return TagMap(vt, tags, vids, conf)
 
 
-def build_map(scene_dir: str | Path, map_dir: str | Path | None = None, options: MapOptions = MapOptions(),
-              params: LocalizationParams = LocalizationParams(), frames: list[FrameData] | None = None,
-              progress: bool = False) -> tuple[TagMap, pa.Table]:
+def build_map(
+    scene_dir: str | Path,
+    map_dir: str | Path | None = None,
+    options: MapOptions = MapOptions(),
+    params: LocalizationParams = LocalizationParams(),
+    frames: list[FrameData] | None = None,
+    progress: bool = False,
+) -> tuple[TagMap, pa.Table]:
     """Tag map + proposals of a scene folder; written to ``map_dir`` when given."""
     frames = frames if frames is not None else load_frames(scene_dir, progress=progress)
     tm = tag_frames(frames, scene_dir, options)

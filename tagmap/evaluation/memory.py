@@ -83,16 +83,22 @@ def mesh_surface_points(mesh_path: str | Path, samples_per_m2: float = 1600.0) -
     return np.asarray(mesh.sample_points_uniformly(number_of_points=n).points)
 
 
-def memory_row(name: str, map_dir: str | Path, surface_points: np.ndarray, n_points: int, n_instances: int) -> MemoryRow:
+def memory_row(
+    name: str, map_dir: str | Path, surface_points: np.ndarray, n_points: int, n_instances: int
+) -> MemoryRow:
     tm = artifacts.load_map(map_dir)
     disk = artifacts.disk_bytes(map_dir)["total"]
     return MemoryRow(
         scene=name,
-        scene_volume_m3=occupied_voxels(surface_points, SIZE_VOXEL_M) * SIZE_VOXEL_M ** 3,
-        n_points=int(n_points), n_instances=int(n_instances),
-        n_viewpoints=len(tm.viewpoints), n_tags=len(tm),
-        tag_map_disk_bytes=int(disk), tag_map_memory_bytes=tag_map_memory_bytes(tm),
-        openscene_bytes=openscene_bytes(n_points), openmask3d_bytes=openmask3d_bytes(n_points, n_instances),
+        scene_volume_m3=occupied_voxels(surface_points, SIZE_VOXEL_M) * SIZE_VOXEL_M**3,
+        n_points=int(n_points),
+        n_instances=int(n_instances),
+        n_viewpoints=len(tm.viewpoints),
+        n_tags=len(tm),
+        tag_map_disk_bytes=int(disk),
+        tag_map_memory_bytes=tag_map_memory_bytes(tm),
+        openscene_bytes=openscene_bytes(n_points),
+        openmask3d_bytes=openmask3d_bytes(n_points, n_instances),
     )
 
 
@@ -105,15 +111,18 @@ def _human(n: float) -> str:
 
 
 def memory_markdown(rows: list[MemoryRow]) -> str:
-    head = ("| scene | volume [m³] | points | instances | viewpoints | tags | tag map disk | tag map memory | "
-            "OpenScene-style | OpenMask3D-style | OpenScene / tag map | OpenMask3D / tag map |\n|" + "---|" * 12 + "\n")
+    head = (
+        "| scene | volume [m³] | points | instances | viewpoints | tags | tag map disk | tag map memory | "
+        "OpenScene-style | OpenMask3D-style | OpenScene / tag map | OpenMask3D / tag map |\n|" + "---|" * 12 + "\n"
+    )
     lines = []
     for r in rows:
         lines.append(
             f"| {r.scene} | {r.scene_volume_m3:.1f} | {r.n_points} | {r.n_instances} | {r.n_viewpoints} | {r.n_tags} | "
             f"{_human(r.tag_map_disk_bytes)} | {_human(r.tag_map_memory_bytes)} | {_human(r.openscene_bytes)} | "
             f"{_human(r.openmask3d_bytes)} | {r.openscene_bytes / r.tag_map_memory_bytes:.0f}x | "
-            f"{r.openmask3d_bytes / r.tag_map_memory_bytes:.0f}x |")
+            f"{r.openmask3d_bytes / r.tag_map_memory_bytes:.0f}x |"
+        )
     return head + "\n".join(lines) + "\n"
 
 
@@ -124,8 +133,9 @@ def plot_memory(rows: list[MemoryRow], path: str | Path) -> Path:
     return _plot(rows, path)
 
 
-def compare_scenes(scene_dirs: list[str | Path], out_dir: str | Path, density_prefix: str | Path | None = None,
-                   progress: bool = True) -> list[MemoryRow]:
+def compare_scenes(
+    scene_dirs: list[str | Path], out_dir: str | Path, density_prefix: str | Path | None = None, progress: bool = True
+) -> list[MemoryRow]:
     """Build (labels tagger) or reuse a map per scene folder under ``out_dir/maps``, then write
     ``memory.json``, ``memory.md`` and ``memory.png`` in ``out_dir``.
 
@@ -167,8 +177,10 @@ def compare_scenes(scene_dirs: list[str | Path], out_dir: str | Path, density_pr
             n_inst = len(read_scene_folder(d, check_files=False).instances)
         rows.append(memory_row(d.name, map_dir, pts, n_points, n_inst))
     out.mkdir(parents=True, exist_ok=True)
-    write_text_atomic(out / "memory.json", json.dumps({"density_vertices_per_5cm_voxel": density,
-                                                       "rows": [r.to_dict() for r in rows]}, indent=2) + "\n")
+    write_text_atomic(
+        out / "memory.json",
+        json.dumps({"density_vertices_per_5cm_voxel": density, "rows": [r.to_dict() for r in rows]}, indent=2) + "\n",
+    )
     write_text_atomic(out / "memory.md", memory_markdown(rows))
     plot_memory(rows, out / "memory.png")
     return rows

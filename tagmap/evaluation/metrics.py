@@ -93,15 +93,26 @@ class ClassDistances:
         return int(np.isnan(self.e2p).sum())
 
     def merged(self, other: "ClassDistances") -> "ClassDistances":
-        return ClassDistances(self.class_name, np.concatenate([self.p2e, other.p2e]),
-                              np.concatenate([self.e2p, other.e2p]),
-                              self.proposal_ids + other.proposal_ids, self.instance_ids + other.instance_ids)
+        return ClassDistances(
+            self.class_name,
+            np.concatenate([self.p2e, other.p2e]),
+            np.concatenate([self.e2p, other.e2p]),
+            self.proposal_ids + other.proposal_ids,
+            self.instance_ids + other.instance_ids,
+        )
 
 
-def class_distances(graph: GridGraph, class_name: str, proposal_nodes: Sequence[np.ndarray],
-                    instance_nodes: Sequence[np.ndarray], proposal_ids: Sequence[str] = (),
-                    instance_ids: Sequence[int] = (), unreachable: str = "miss",
-                    no_proposals: str = "recall_zero", no_gt_nodes: str = "miss") -> ClassDistances:
+def class_distances(
+    graph: GridGraph,
+    class_name: str,
+    proposal_nodes: Sequence[np.ndarray],
+    instance_nodes: Sequence[np.ndarray],
+    proposal_ids: Sequence[str] = (),
+    instance_ids: Sequence[int] = (),
+    unreachable: str = "miss",
+    no_proposals: str = "recall_zero",
+    no_gt_nodes: str = "miss",
+) -> ClassDistances:
     """P2E and E2P for one class of one scene, from the node sets already assigned.
 
     The defaults are protocol ``tagmap``; the authors' code is ``unreachable="ignore"``,
@@ -110,8 +121,12 @@ def class_distances(graph: GridGraph, class_name: str, proposal_nodes: Sequence[
         raise ValueError(f"no_proposals must be one of {NO_PROPOSAL_RULES}")
     if no_gt_nodes not in NO_GT_NODE_RULES:
         raise ValueError(f"no_gt_nodes must be one of {NO_GT_NODE_RULES}")
-    all_instance = np.concatenate([np.asarray(n, np.int64) for n in instance_nodes]) if instance_nodes else np.zeros(0, np.int64)
-    all_proposal = np.concatenate([np.asarray(n, np.int64) for n in proposal_nodes]) if proposal_nodes else np.zeros(0, np.int64)
+    all_instance = (
+        np.concatenate([np.asarray(n, np.int64) for n in instance_nodes]) if instance_nodes else np.zeros(0, np.int64)
+    )
+    all_proposal = (
+        np.concatenate([np.asarray(n, np.int64) for n in proposal_nodes]) if proposal_nodes else np.zeros(0, np.int64)
+    )
     if not len(proposal_nodes):
         p2e = np.zeros(0)
     elif len(all_instance) == 0 and no_gt_nodes == "skip":
@@ -145,8 +160,9 @@ def _share_below(values: np.ndarray, t: float, comparison: str = "<") -> float |
     return float(((v <= t) if comparison == "<=" else (v < t)).mean())
 
 
-def precision_recall(per_class: Mapping[str, ClassDistances], thresholds: Sequence[float],
-                     comparison: str = "<") -> dict:
+def precision_recall(
+    per_class: Mapping[str, ClassDistances], thresholds: Sequence[float], comparison: str = "<"
+) -> dict:
     """``{"precision": {t: {"mean", "per_class"}}, "recall": {...}, "counts": {...}}``.
 
     Threshold keys are strings of the metres ("1.0"). ``mean`` averages over the classes that
@@ -172,8 +188,12 @@ def precision_recall(per_class: Mapping[str, ClassDistances], thresholds: Sequen
         "skipped_proposals": int(sum(cd.skipped_proposals for cd in per_class.values())),
         "skipped_labels": int(sum(cd.skipped_labels for cd in per_class.values())),
         "per_class": {
-            name: {"proposals": len(cd.p2e), "instances": len(cd.e2p),
-                   "skipped_proposals": cd.skipped_proposals, "skipped_labels": cd.skipped_labels}
+            name: {
+                "proposals": len(cd.p2e),
+                "instances": len(cd.e2p),
+                "skipped_proposals": cd.skipped_proposals,
+                "skipped_labels": cd.skipped_labels,
+            }
             for name, cd in per_class.items()
         },
     }

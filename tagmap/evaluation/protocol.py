@@ -72,9 +72,20 @@ _CHOICES = {
 }
 
 # Fields that shape the grid graph (a graph built for one protocol serves another with the same).
-GRID_FIELDS = ("spacing_m", "lattice_origin", "lattice_outer_pad_m", "connectivity", "edge_length", "inside_rule",
-               "inside_k", "inside_min_fraction", "inside_min_mean_dot_m", "inside_max_mean_distance_m",
-               "largest_component", "line_end_tolerance_m")
+GRID_FIELDS = (
+    "spacing_m",
+    "lattice_origin",
+    "lattice_outer_pad_m",
+    "connectivity",
+    "edge_length",
+    "inside_rule",
+    "inside_k",
+    "inside_min_fraction",
+    "inside_min_mean_dot_m",
+    "inside_max_mean_distance_m",
+    "largest_component",
+    "line_end_tolerance_m",
+)
 
 
 @dataclass(frozen=True)
@@ -106,8 +117,9 @@ class EvalProtocol:
     def __post_init__(self) -> None:
         for key, allowed in _CHOICES.items():
             if getattr(self, key) not in allowed:
-                raise InputError(f"protocol option {key}={getattr(self, key)!r}: choose one of "
-                                 f"{', '.join(map(str, allowed))}")
+                raise InputError(
+                    f"protocol option {key}={getattr(self, key)!r}: choose one of {', '.join(map(str, allowed))}"
+                )
         for key in ("spacing_m", "inside_k", "inside_max_mean_distance_m", "proposal_min_extent_factor"):
             if not getattr(self, key) > 0:
                 raise InputError(f"protocol option {key}={getattr(self, key)!r}: must be positive")
@@ -142,8 +154,9 @@ class EvalProtocol:
         """A copy with some constants changed; named ``base+key=value,...`` unless ``name`` is given."""
         unknown = set(options) - {f.name for f in fields(self)} - {"name"}
         if unknown:
-            raise InputError(f"unknown protocol option(s) {', '.join(sorted(unknown))}; options: "
-                             f"{', '.join(OPTION_NAMES)}")
+            raise InputError(
+                f"unknown protocol option(s) {', '.join(sorted(unknown))}; options: {', '.join(OPTION_NAMES)}"
+            )
         new = replace(self, **options)
         if name is None:
             diff = new.overrides()
@@ -224,7 +237,9 @@ DIFFERENCES: tuple[tuple[str, tuple[str, ...]], ...] = (
 )
 
 
-def get_protocol(name: str | EvalProtocol = DEFAULT_PROTOCOL, options: Mapping[str, object] | None = None) -> EvalProtocol:
+def get_protocol(
+    name: str | EvalProtocol = DEFAULT_PROTOCOL, options: Mapping[str, object] | None = None
+) -> EvalProtocol:
     """A preset by name (``authors`` | ``tagmap``), optionally with some constants changed."""
     if isinstance(name, EvalProtocol):
         proto = name

@@ -25,16 +25,25 @@ from tagmap.viz.plotting import plot_precision_recall  # noqa: F401  (the one pl
 
 # The paper's Tag Map rows (RAM, Matterport3D; tables 1 and 2): reference for comparisons.
 PAPER_TAG_MAP = {
-    "objects": {"precision": {"0.1": 0.28, "0.5": 0.39, "1.0": 0.46, "2.0": 0.53},
-                "recall": {"0.1": 0.13, "0.5": 0.42, "1.0": 0.65, "2.0": 0.82}},
-    "regions": {"precision": {"0.5": 0.46, "1.0": 0.50, "2.0": 0.54, "3.0": 0.56},
-                "recall": {"0.5": 0.11, "1.0": 0.22, "2.0": 0.44, "3.0": 0.64}},
+    "objects": {
+        "precision": {"0.1": 0.28, "0.5": 0.39, "1.0": 0.46, "2.0": 0.53},
+        "recall": {"0.1": 0.13, "0.5": 0.42, "1.0": 0.65, "2.0": 0.82},
+    },
+    "regions": {
+        "precision": {"0.5": 0.46, "1.0": 0.50, "2.0": 0.54, "3.0": 0.56},
+        "recall": {"0.5": 0.11, "1.0": 0.22, "2.0": 0.44, "3.0": 0.64},
+    },
 }
 PAPER_ROW_NAME = "Tag Map, paper (RAM, Matterport3D)"
 
 
-def build_report(per_class: Mapping[str, ClassDistances], kind: str, scenes: Sequence[Mapping] = (),
-                 extra: Mapping | None = None, protocol=None) -> dict:
+def build_report(
+    per_class: Mapping[str, ClassDistances],
+    kind: str,
+    scenes: Sequence[Mapping] = (),
+    extra: Mapping | None = None,
+    protocol=None,
+) -> dict:
     """``protocol`` (an ``EvalProtocol``): its threshold comparison is applied and it is recorded."""
     thresholds = thresholds_for(kind)
     pr = precision_recall(per_class, thresholds, protocol.threshold_comparison if protocol is not None else "<")
@@ -65,7 +74,13 @@ def markdown_table(rows: Sequence[tuple[str, Mapping]], kind: str) -> str:
     out its tables: precision at the four thresholds, then recall at the same thresholds."""
     ts = [str(float(t)) for t in thresholds_for(kind)]
     title = "Object" if kind == "objects" else "Region"
-    head = f"| {title} Precision-Recall | " + " | ".join(f"P@{t} m" for t in ts) + " | " + " | ".join(f"R@{t} m" for t in ts) + " |"
+    head = (
+        f"| {title} Precision-Recall | "
+        + " | ".join(f"P@{t} m" for t in ts)
+        + " | "
+        + " | ".join(f"R@{t} m" for t in ts)
+        + " |"
+    )
     sep = "|" + "---|" * (1 + 2 * len(ts))
     lines = [head, sep]
     for name, rep in rows:
@@ -85,7 +100,9 @@ def per_class_table(report: Mapping) -> str:
     classes = sorted(report["counts"]["per_class"])
     rows = []
     for c in classes:
-        rows.append((c, {m: {t: {"mean": report[m][t]["per_class"].get(c)} for t in ts} for m in ("precision", "recall")}))
+        rows.append(
+            (c, {m: {t: {"mean": report[m][t]["per_class"].get(c)} for t in ts} for m in ("precision", "recall")})
+        )
     return markdown_table(rows, kind)
 
 
@@ -95,15 +112,19 @@ def report_markdown(report: Mapping, name: str = "Tag Map (this map)") -> str:
     c = report["counts"]
     proto = report.get("protocol")
     drop = bool(proto) and proto["constants"].get("class_without_proposals") == "drop"
-    text = [f"# Evaluation: {kind}\n",
-            (f"\nProtocol `{proto['name']}`: " + ", ".join(f"{k}={v}" for k, v in proto["constants"].items()) + "\n\n")
-            if proto else "",
-            markdown_table([(name, report), (PAPER_ROW_NAME, paper)], kind),
-            f"\n{c['classes']} classes, {c['proposals']} proposals ({report['skipped_proposals']} skipped: no grid node), "
-            f"{c['instances']} labelled instances ({report['skipped_labels']} skipped). Mean over classes; "
-            "precision has no entry for a class without proposals, "
-            + ("which has no recall entry either.\n" if drop else "whose instances count as recall 0.\n"),
-            "\n## Per class\n\n", per_class_table(report)]
+    text = [
+        f"# Evaluation: {kind}\n",
+        (f"\nProtocol `{proto['name']}`: " + ", ".join(f"{k}={v}" for k, v in proto["constants"].items()) + "\n\n")
+        if proto
+        else "",
+        markdown_table([(name, report), (PAPER_ROW_NAME, paper)], kind),
+        f"\n{c['classes']} classes, {c['proposals']} proposals ({report['skipped_proposals']} skipped: no grid node), "
+        f"{c['instances']} labelled instances ({report['skipped_labels']} skipped). Mean over classes; "
+        "precision has no entry for a class without proposals, "
+        + ("which has no recall entry either.\n" if drop else "whose instances count as recall 0.\n"),
+        "\n## Per class\n\n",
+        per_class_table(report),
+    ]
     return "".join(text)
 
 
@@ -115,4 +136,3 @@ def write_report(out_dir: str | Path, report: Mapping, name: str = "Tag Map (thi
     write_text_atomic(out / "report.md", report_markdown(report, name))
     plot_precision_recall(report, out / "precision_recall.png")
     return {"json": out / "report.json", "markdown": out / "report.md", "plot": out / "precision_recall.png"}
-

@@ -40,9 +40,24 @@ from tagmap.viewpoints import Intrinsics
 
 # mmdetection3d's 18 ScanNet detection classes and their nyu40 ids.
 DETECTION_CLASSES = {
-    3: "cabinet", 4: "bed", 5: "chair", 6: "sofa", 7: "table", 8: "door", 9: "window", 10: "bookshelf",
-    11: "picture", 12: "counter", 14: "desk", 16: "curtain", 24: "refrigerator", 28: "showercurtrain",
-    33: "toilet", 34: "sink", 36: "bathtub", 39: "garbagebin",
+    3: "cabinet",
+    4: "bed",
+    5: "chair",
+    6: "sofa",
+    7: "table",
+    8: "door",
+    9: "window",
+    10: "bookshelf",
+    11: "picture",
+    12: "counter",
+    14: "desk",
+    16: "curtain",
+    24: "refrigerator",
+    28: "showercurtrain",
+    33: "toilet",
+    34: "sink",
+    36: "bathtub",
+    39: "garbagebin",
 }
 NYU40_FLOOR = 2
 NYU40_STRUCTURE = (1, 2, 22)  # wall, floor, ceiling
@@ -112,8 +127,10 @@ def resolve_prefix(path: str | Path) -> Path:
             hits = sorted(folder.glob("*" + SUFFIXES[0]))
             if len(hits) == 1:
                 return hits[0].with_name(hits[0].name[: -len(SUFFIXES[0])])
-    raise InputError(f"{p}: no mmdet3d instance data here; give the prefix of PREFIX_vert_all.npy "
-                     f"(e.g. .../instance_data/scene0000_00)")
+    raise InputError(
+        f"{p}: no mmdet3d instance data here; give the prefix of PREFIX_vert_all.npy "
+        f"(e.g. .../instance_data/scene0000_00)"
+    )
 
 
 def is_mmdet3d(path: str | Path) -> bool:
@@ -136,10 +153,16 @@ def _load_npy(path: Path) -> np.ndarray:
 class _NumpyOnlyUnpickler(pickle.Unpickler):
     """mmdet3d's info pickles hold only dicts, lists, strings and numpy arrays: refuse anything else."""
 
-    ALLOWED = {("numpy", "ndarray"), ("numpy", "dtype"), ("numpy.core.multiarray", "_reconstruct"),
-               ("numpy._core.multiarray", "_reconstruct"), ("numpy.core.multiarray", "scalar"),
-               ("numpy._core.multiarray", "scalar"), ("collections", "OrderedDict"),
-               ("_codecs", "encode")}  # how protocol-2 pickles store raw bytes
+    ALLOWED = {
+        ("numpy", "ndarray"),
+        ("numpy", "dtype"),
+        ("numpy.core.multiarray", "_reconstruct"),
+        ("numpy._core.multiarray", "_reconstruct"),
+        ("numpy.core.multiarray", "scalar"),
+        ("numpy._core.multiarray", "scalar"),
+        ("collections", "OrderedDict"),
+        ("_codecs", "encode"),
+    }  # how protocol-2 pickles store raw bytes
 
     def find_class(self, module: str, name: str):
         if (module, name) in self.ALLOWED:
@@ -161,7 +184,10 @@ def _metadata(prefix: Path, scene_id: str) -> dict | None:
                 "root": folder,
                 "K": np.asarray(doc["color_intrinsics_4x4"], float),
                 "size": tuple(doc.get("image_size_wh", (0, 0))),
-                "images": [(im["file"], np.asarray(im["cam_to_world_scannet_frame_4x4"], float)) for im in doc.get("images", [])],
+                "images": [
+                    (im["file"], np.asarray(im["cam_to_world_scannet_frame_4x4"], float))
+                    for im in doc.get("images", [])
+                ],
                 "axis_align": np.asarray(doc["axis_align_matrix_4x4"], float),
                 "names": [b["name"] for b in doc.get("boxes", [])],
             }
@@ -175,11 +201,18 @@ def _metadata(prefix: Path, scene_id: str) -> dict | None:
                 raise InputError(f"{path}: not a plain mmdet3d info pickle ({exc})") from None
             for info in infos:
                 if scene_id in str(info.get("pts_path", "")) or len(infos) == 1:
-                    images = [(str(p).replace(f"posed_images/{scene_id}/", "posed_images/"), np.asarray(T, float))
-                              for p, T in zip(info.get("img_paths", []), info.get("extrinsics", []))]
-                    return {"root": folder, "K": np.asarray(info["intrinsics"], float), "size": (0, 0), "images": images,
-                            "axis_align": np.asarray(info["annos"]["axis_align_matrix"], float),
-                            "names": [str(n) for n in info["annos"].get("name", [])]}
+                    images = [
+                        (str(p).replace(f"posed_images/{scene_id}/", "posed_images/"), np.asarray(T, float))
+                        for p, T in zip(info.get("img_paths", []), info.get("extrinsics", []))
+                    ]
+                    return {
+                        "root": folder,
+                        "K": np.asarray(info["intrinsics"], float),
+                        "size": (0, 0),
+                        "images": images,
+                        "axis_align": np.asarray(info["annos"]["axis_align_matrix"], float),
+                        "names": [str(n) for n in info["annos"].get("name", [])],
+                    }
     return None
 
 
@@ -192,9 +225,13 @@ def read_mmdet3d(path: str | Path) -> MMDet3DScene:
     ins = _load_npy(prefix.with_name(scene_id + "_ins_label_all.npy")).astype(np.int64).reshape(-1)
     bbox = _load_npy(prefix.with_name(scene_id + "_bbox.npy")).astype(np.float64).reshape(-1, 7)
     if vert.ndim != 2 or vert.shape[1] < 3 or len(sem) != len(vert) or len(ins) != len(vert):
-        raise InputError(f"{prefix}_vert_all.npy: shape {vert.shape} does not match the label arrays "
-                         f"({len(sem)}, {len(ins)}); the four files must come from one scene")
-    colors = np.clip(vert[:, 3:6], 0, 255).astype(np.uint8) if vert.shape[1] >= 6 else np.full((len(vert), 3), 128, np.uint8)
+        raise InputError(
+            f"{prefix}_vert_all.npy: shape {vert.shape} does not match the label arrays "
+            f"({len(sem)}, {len(ins)}); the four files must come from one scene"
+        )
+    colors = (
+        np.clip(vert[:, 3:6], 0, 255).astype(np.uint8) if vert.shape[1] >= 6 else np.full((len(vert), 3), 128, np.uint8)
+    )
     centre, size = bbox[:, :3], bbox[:, 3:6]
     boxes = np.concatenate([centre - size / 2, centre + size / 2], axis=1)
     nyu = bbox[:, 6].astype(np.int64)
@@ -219,8 +256,9 @@ def read_mmdet3d(path: str | Path) -> MMDet3DScene:
                 w, h = im.size
         if w and h:
             intr = Intrinsics(float(K[0, 0]), float(K[1, 1]), float(K[0, 2]), float(K[1, 2]), int(w), int(h))
-    return MMDet3DScene(prefix, scene_id, vert[:, :3].astype(np.float64), colors, sem, ins, boxes, nyu, names,
-                        axis_align, intr, images)
+    return MMDet3DScene(
+        prefix, scene_id, vert[:, :3].astype(np.float64), colors, sem, ins, boxes, nyu, names, axis_align, intr, images
+    )
 
 
 # --- surface from labelled vertices ---------------------------------------------------------------
@@ -238,8 +276,15 @@ def splat_mesh(vertices: np.ndarray, normals: np.ndarray, half_size: np.ndarray)
     """Square splats: (4V, 3) corners and (2V, 3) triangles; triangle t belongs to vertex t // 2."""
     t1, t2 = _tangent_frames(normals)
     h = half_size[:, None]
-    corners = np.stack([vertices - h * t1 - h * t2, vertices + h * t1 - h * t2,
-                        vertices + h * t1 + h * t2, vertices - h * t1 + h * t2], axis=1).reshape(-1, 3)
+    corners = np.stack(
+        [
+            vertices - h * t1 - h * t2,
+            vertices + h * t1 - h * t2,
+            vertices + h * t1 + h * t2,
+            vertices - h * t1 + h * t2,
+        ],
+        axis=1,
+    ).reshape(-1, 3)
     base = 4 * np.arange(len(vertices))[:, None]
     tris = np.concatenate([base + np.array([[0, 1, 2]]), base + np.array([[0, 2, 3]])], axis=1).reshape(-1, 3)
     return corners, tris
@@ -265,8 +310,14 @@ class VertexSurface:
         return self.geometry.raycaster
 
     @classmethod
-    def build(cls, vertices: np.ndarray, floor_mask: np.ndarray, spacing_m: float = 0.75,
-              head_height_m: float = HEAD_HEIGHT_M, knn: int = 20) -> "VertexSurface":
+    def build(
+        cls,
+        vertices: np.ndarray,
+        floor_mask: np.ndarray,
+        spacing_m: float = 0.75,
+        head_height_m: float = HEAD_HEIGHT_M,
+        knn: int = 20,
+    ) -> "VertexSurface":
         vertices = np.asarray(vertices, dtype=np.float64)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vertices))
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
@@ -303,8 +354,13 @@ class VertexSurface:
         return cls(vertices, normals, corners, tris, standing, seen)
 
 
-def standing_points(vertices: np.ndarray, floor_mask: np.ndarray, scene: o3d.t.geometry.RaycastingScene,
-                    spacing_m: float = 0.5, head_height_m: float = HEAD_HEIGHT_M) -> np.ndarray:
+def standing_points(
+    vertices: np.ndarray,
+    floor_mask: np.ndarray,
+    scene: o3d.t.geometry.RaycastingScene,
+    spacing_m: float = 0.5,
+    head_height_m: float = HEAD_HEIGHT_M,
+) -> np.ndarray:
     """Head-height positions on an xy grid above floor vertices, kept when the ray straight down
     reaches the floor (not a bed, table or cabinet top)."""
     floor = vertices[floor_mask]

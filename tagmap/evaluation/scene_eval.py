@@ -32,13 +32,21 @@ _GRAPH_CACHE: dict[tuple, GridGraph] = {}
 def build_protocol_graph(geometry, protocol: EvalProtocol, within_boxes: np.ndarray | None = None) -> GridGraph:
     """The grid graph of ``geometry`` with the protocol's lattice, inside test and edges."""
     graph = build_grid_graph(
-        geometry, spacing=protocol.spacing_m, k=protocol.inside_k,
-        max_mean_distance_m=protocol.inside_max_mean_distance_m, connectivity=protocol.connectivity,
-        within_boxes=within_boxes, largest_component=protocol.largest_component,
-        edge_length=protocol.edge_length, inside_rule=protocol.inside_rule,
-        min_mean_dot_m=protocol.inside_min_mean_dot_m, min_fraction=protocol.inside_min_fraction,
-        lattice_origin=protocol.lattice_origin, outer_pad_m=protocol.lattice_outer_pad_m,
-        line_end_tolerance_m=protocol.line_end_tolerance_m)
+        geometry,
+        spacing=protocol.spacing_m,
+        k=protocol.inside_k,
+        max_mean_distance_m=protocol.inside_max_mean_distance_m,
+        connectivity=protocol.connectivity,
+        within_boxes=within_boxes,
+        largest_component=protocol.largest_component,
+        edge_length=protocol.edge_length,
+        inside_rule=protocol.inside_rule,
+        min_mean_dot_m=protocol.inside_min_mean_dot_m,
+        min_fraction=protocol.inside_min_fraction,
+        lattice_origin=protocol.lattice_origin,
+        outer_pad_m=protocol.lattice_outer_pad_m,
+        line_end_tolerance_m=protocol.line_end_tolerance_m,
+    )
     graph.key = protocol.grid_key()
     return graph
 
@@ -65,12 +73,19 @@ class SceneEvaluation:
 def proposal_boxes(proposals: pa.Table) -> np.ndarray:
     if proposals.num_rows == 0:
         return np.zeros((0, 6))
-    return np.stack([proposals.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(np.float64)
+    return np.stack([proposals.column(c).to_numpy(zero_copy_only=False) for c in BOX_COLUMNS], axis=1).astype(
+        np.float64
+    )
 
 
-def evaluate_scene(gt: GroundTruth, proposals: pa.Table, kind: str = "objects",
-                   graph: GridGraph | None = None, extra_classes: Sequence[str] = (),
-                   protocol: EvalProtocol | str = DEFAULT_PROTOCOL) -> SceneEvaluation:
+def evaluate_scene(
+    gt: GroundTruth,
+    proposals: pa.Table,
+    kind: str = "objects",
+    graph: GridGraph | None = None,
+    extra_classes: Sequence[str] = (),
+    protocol: EvalProtocol | str = DEFAULT_PROTOCOL,
+) -> SceneEvaluation:
     """P2E / E2P per class of ``kind`` ("objects" | "regions") under ``protocol``.
 
     The evaluated classes are the scene's labelled classes of that kind plus ``extra_classes``
@@ -81,8 +96,10 @@ def evaluate_scene(gt: GroundTruth, proposals: pa.Table, kind: str = "objects",
     if graph is None:
         graph = grid_graph_for(gt, protocol)
     elif graph.key is not None and graph.key != protocol.grid_key():
-        raise ValueError(f"the grid graph was built for other grid constants than protocol {protocol.name!r}; "
-                         "build it with grid_graph_for(gt, protocol)")
+        raise ValueError(
+            f"the grid graph was built for other grid constants than protocol {protocol.name!r}; "
+            "build it with grid_graph_for(gt, protocol)"
+        )
     labels = gt.of_kind(kind)
     classes = sorted({lab.class_name for lab in labels} | set(extra_classes))
     tags = proposals.column("tag").to_pylist() if proposals.num_rows else []
@@ -91,19 +108,30 @@ def evaluate_scene(gt: GroundTruth, proposals: pa.Table, kind: str = "objects",
     wanted_tags = set().union(*(gt.tags_for(c) for c in classes)) if classes else set()
     rows = [i for i, t in enumerate(tags) if t in wanted_tags]
     boxes = proposal_boxes(proposals)[rows] if rows else np.zeros((0, 6))
-    prop_nodes = dict(zip(rows, assign_proposals(graph, boxes, delta=protocol.proposal_pad_m,
-                                                 fallback=protocol.proposal_fallback,
-                                                 min_extent_factor=protocol.proposal_min_extent_factor)))
+    prop_nodes = dict(
+        zip(
+            rows,
+            assign_proposals(
+                graph,
+                boxes,
+                delta=protocol.proposal_pad_m,
+                fallback=protocol.proposal_fallback,
+                min_extent_factor=protocol.proposal_min_extent_factor,
+            ),
+        )
+    )
     label_boxes = np.array([lab.box for lab in labels], dtype=np.float64).reshape(-1, 6)
-    label_nodes = assign_labels(graph, label_boxes, [lab.kind for lab in labels],
-                                object_delta=protocol.object_label_inflation_m)
+    label_nodes = assign_labels(
+        graph, label_boxes, [lab.kind for lab in labels], object_delta=protocol.object_label_inflation_m
+    )
     per_class: dict[str, ClassDistances] = {}
     for cls in classes:
         cls_tags = gt.tags_for(cls)
         p_rows = [i for i in rows if tags[i] in cls_tags]
         l_idx = [j for j, lab in enumerate(labels) if lab.class_name == cls]
         per_class[cls] = class_distances(
-            graph, cls,
+            graph,
+            cls,
             proposal_nodes=[prop_nodes[i] for i in p_rows],
             instance_nodes=[label_nodes[j] for j in l_idx],
             proposal_ids=[pids[i] for i in p_rows],

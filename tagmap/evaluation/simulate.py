@@ -120,10 +120,18 @@ def scene_instances(scene: MMDet3DScene) -> list[SceneInstance]:
     return out
 
 
-def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os.PathLike, spacing_m: float = 1.0,
-                   n_yaws: int = 8, pitch_deg: float = -20.0, scale: float = 0.25,
-                   include_real_images: bool = True, write_mesh: bool = True, progress: bool = True,
-                   min_valid_depth_fraction: float = 0.2) -> Path:
+def simulate_views(
+    prefix: "str | os.PathLike | MMDet3DScene",
+    out_dir: str | os.PathLike,
+    spacing_m: float = 1.0,
+    n_yaws: int = 8,
+    pitch_deg: float = -20.0,
+    scale: float = 0.25,
+    include_real_images: bool = True,
+    write_mesh: bool = True,
+    progress: bool = True,
+    min_valid_depth_fraction: float = 0.2,
+) -> Path:
     """Write a scene folder of simulated views through an mmdet3d scene (see the module doc).
 
     ``prefix``: the mmdet3d prefix, or an already read scene (its surface is reused).
@@ -168,8 +176,14 @@ def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os
         skipped: list[str] = []
         frames = [(f"{i:06d}", T, None) for i, T in enumerate(poses)]
         if include_real_images:
-            frames += [(f"real_{Path(im.path).stem}", im.T_world_cam, im.path) for im in scene.images if Path(im.path).is_file()]
-        for frame_id, T, real in tqdm(frames, desc="simulate views", unit="frame", disable=not progress, file=sys.stderr):
+            frames += [
+                (f"real_{Path(im.path).stem}", im.T_world_cam, im.path)
+                for im in scene.images
+                if Path(im.path).is_file()
+            ]
+        for frame_id, T, real in tqdm(
+            frames, desc="simulate views", unit="frame", disable=not progress, file=sys.stderr
+        ):
             rgb, depth, labels = renderer.render(T)
             if real is None and (depth > 0).mean() < min_valid_depth_fraction:
                 skipped.append(frame_id)
@@ -180,23 +194,35 @@ def simulate_views(prefix: "str | os.PathLike | MMDet3DScene", out_dir: str | os
                 with Image.open(real) as im:
                     rgb = np.asarray(im.convert("RGB").resize((w, h), Image.BILINEAR))
             write_rgb_png(tmp / "images" / f"{frame_id}.png", rgb)
-            write_uint16_png(tmp / "depth" / f"{frame_id}.png", np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16))
+            write_uint16_png(
+                tmp / "depth" / f"{frame_id}.png", np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
+            )
             write_uint16_png(tmp / "labels" / f"{frame_id}.png", labels)
             records.append(frame_record(frame_id, T, intr))
         write_cameras_json(tmp, records, depth_scale=1000.0, world_up=(0.0, 0.0, 1.0))
         write_instances_json(tmp, scene_instances(scene), [])
         if write_mesh:
-            mesh = o3d.geometry.TriangleMesh(o3d.utility.Vector3dVector(surface.corners),
-                                             o3d.utility.Vector3iVector(surface.triangles.astype(np.int32)))
+            mesh = o3d.geometry.TriangleMesh(
+                o3d.utility.Vector3dVector(surface.corners),
+                o3d.utility.Vector3iVector(surface.triangles.astype(np.int32)),
+            )
             mesh.vertex_colors = o3d.utility.Vector3dVector(np.repeat(scene.colors / 255.0, 4, axis=0))
             mesh.compute_vertex_normals()
             o3d.io.write_triangle_mesh(str(tmp / "mesh.ply"), mesh, write_ascii=False)
         params = {
-            "format": "tagmap-simulated-views", "version": SIMULATION_VERSION,
-            "gt_source": str(Path(scene.prefix).resolve()), "scene_id": scene.scene_id,
-            "standing_points": int(len(points)), "spacing_m": spacing_m, "n_yaws": n_yaws, "pitch_deg": pitch_deg,
+            "format": "tagmap-simulated-views",
+            "version": SIMULATION_VERSION,
+            "gt_source": str(Path(scene.prefix).resolve()),
+            "scene_id": scene.scene_id,
+            "standing_points": int(len(points)),
+            "spacing_m": spacing_m,
+            "n_yaws": n_yaws,
+            "pitch_deg": pitch_deg,
             "skipped_frames_no_depth": skipped,
-            "head_height_m": HEAD_HEIGHT_M, "width": w, "height": h, "real_images": include_real_images,
+            "head_height_m": HEAD_HEIGHT_M,
+            "width": w,
+            "height": h,
+            "real_images": include_real_images,
             "visibility": "raycast z-buffer of per-vertex splats (tagmap.evaluation.scannet.VertexSurface)",
         }
         (tmp / "scene.json").write_text(json.dumps(params, indent=1) + "\n")

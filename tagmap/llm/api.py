@@ -43,8 +43,10 @@ def run_hash(map_dir: str | os.PathLike) -> str | None:
 def no_server_note() -> str:
     from tagmap.llm.config import config_file
 
-    return ("no LLM server configured (--base-url, TAGMAP_LLM_BASE_URL or OPENAI_BASE_URL, or [llm] base_url in "
-            f"{config_file()}); running the offline baseline (--no-llm)")
+    return (
+        "no LLM server configured (--base-url, TAGMAP_LLM_BASE_URL or OPENAI_BASE_URL, or [llm] base_url in "
+        f"{config_file()}); running the offline baseline (--no-llm)"
+    )
 
 
 def pick_model(session) -> None:
@@ -68,11 +70,24 @@ def pick_model(session) -> None:
     raise InputError(f"no model configured: give --model, TAGMAP_LLM_MODEL or [llm] model{listed}")
 
 
-def ask(map_dir: str | os.PathLike, query: str, *, no_llm: bool = False, method: str | None = None,
-        base_url: str | None = None, model: str | None = None, api_key: str | None = None, config=None,
-        start: Any = None, start_viewpoint: str | None = None, transcript: str | os.PathLike | bool | None = None,
-        timeout_s: float | None = None, max_steps: int | None = None, max_retries: int | None = None,
-        tools=None) -> dict:
+def ask(
+    map_dir: str | os.PathLike,
+    query: str,
+    *,
+    no_llm: bool = False,
+    method: str | None = None,
+    base_url: str | None = None,
+    model: str | None = None,
+    api_key: str | None = None,
+    config=None,
+    start: Any = None,
+    start_viewpoint: str | None = None,
+    transcript: str | os.PathLike | bool | None = None,
+    timeout_s: float | None = None,
+    max_steps: int | None = None,
+    max_retries: int | None = None,
+    tools=None,
+) -> dict:
     """One request to a map: an LLM with the map's tools when a server is configured (or given),
     else (or with ``no_llm``) the offline baseline. ``method`` forces 'llm', 'baseline' or 'plain'
     (plain MiniLM over tag names, the baseline's reference). ``transcript``: a path, False for
@@ -96,7 +111,7 @@ def ask(map_dir: str | os.PathLike, query: str, *, no_llm: bool = False, method:
             method = "llm"
     query = str(query)
     if not query.strip():
-        raise InputError("the query is empty: say what the robot should do, e.g. \"go to the fridge\"")
+        raise InputError('the query is empty: say what the robot should do, e.g. "go to the fridge"')
     tools = tools if tools is not None else open_tools(map_dir)
     tools.set_start(start, start_viewpoint)
     tools.goal = tools.path = None
@@ -114,8 +129,13 @@ def ask(map_dir: str | os.PathLike, query: str, *, no_llm: bool = False, method:
                 tr.write("session", map_dir=str(Path(map_dir)), run_hash=run_hash(map_dir), mode=method)
                 tr.write("result", **{k: v for k, v in res.items()})
             path_written = str(tr.path)
-        out.update(answer=res["answer"], suggested_tags=res["suggested_tags"], goal=res["goal"], path=res["path"],
-                   tool_calls=res["tool_calls"])
+        out.update(
+            answer=res["answer"],
+            suggested_tags=res["suggested_tags"],
+            goal=res["goal"],
+            path=res["path"],
+            tool_calls=res["tool_calls"],
+        )
     else:
         from tagmap.llm.client import ChatSession
         from tagmap.llm.prompt import system_prompt
@@ -123,13 +143,23 @@ def ask(map_dir: str | os.PathLike, query: str, *, no_llm: bool = False, method:
         tr = _open_transcript(map_dir, transcript, "ask", config, default=True)
         try:
             if tr is not None:
-                tr.write("session", map_dir=str(Path(map_dir)), run_hash=run_hash(map_dir), mode="llm",
-                         server=config.public())
+                tr.write(
+                    "session",
+                    map_dir=str(Path(map_dir)),
+                    run_hash=run_hash(map_dir),
+                    mode="llm",
+                    server=config.public(),
+                )
             session = ChatSession(tools, config, system_prompt(tools.resolver.tags), tr)
             pick_model(session)
             turn = session.ask(query)
-            out.update(answer=turn.answer, suggested_tags=list(tools.localized), goal=tools.goal, path=tools.path,
-                       tool_calls=turn.tool_calls)
+            out.update(
+                answer=turn.answer,
+                suggested_tags=list(tools.localized),
+                goal=tools.goal,
+                path=tools.path,
+                tool_calls=turn.tool_calls,
+            )
             if turn.stopped:
                 out["stopped"] = turn.stopped
             if tr is not None:
@@ -138,8 +168,7 @@ def ask(map_dir: str | os.PathLike, query: str, *, no_llm: bool = False, method:
             if tr is not None:
                 tr.close()
                 path_written = str(tr.path)
-    out.update(transcript=path_written, map_dir=str(Path(map_dir).resolve()), run_hash=run_hash(map_dir),
-               mode=method)
+    out.update(transcript=path_written, map_dir=str(Path(map_dir).resolve()), run_hash=run_hash(map_dir), mode=method)
     return out
 
 

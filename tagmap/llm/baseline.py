@@ -42,8 +42,34 @@ UBIQUITOUS_SHARE = 0.6
 UBIQUITOUS_MIN_VIEWS = 10
 
 _POSSESSIVE = re.compile(r"\b(?:my|these|this|those|our|your)\s+((?:[a-z][a-z'-]*\s*){1,3})")
-_STOP = {"and", "or", "is", "are", "on", "in", "to", "for", "with", "it", "at", "from", "of", "please", "up",
-         "down", "out", "away", "off", "into", "onto", "that", "which", "while", "before", "after"}
+_STOP = {
+    "and",
+    "or",
+    "is",
+    "are",
+    "on",
+    "in",
+    "to",
+    "for",
+    "with",
+    "it",
+    "at",
+    "from",
+    "of",
+    "please",
+    "up",
+    "down",
+    "out",
+    "away",
+    "off",
+    "into",
+    "onto",
+    "that",
+    "which",
+    "while",
+    "before",
+    "after",
+}
 
 
 def read_uses(path: str | Path = USES_FILE) -> dict[str, str]:
@@ -57,8 +83,11 @@ def read_uses(path: str | Path = USES_FILE) -> dict[str, str]:
 
 
 def read_generic(path: str | Path = GENERIC_FILE) -> set[str]:
-    return {normalise(line) for line in Path(path).read_text(encoding="utf-8").splitlines()
-            if line.strip() and not line.startswith("#")}
+    return {
+        normalise(line)
+        for line in Path(path).read_text(encoding="utf-8").splitlines()
+        if line.strip() and not line.startswith("#")
+    }
 
 
 def _stem(word: str) -> str:
@@ -78,7 +107,7 @@ def _words(text: str) -> list[str]:
 
 def _contains(seq: list[str], sub: list[str]) -> bool:
     n = len(sub)
-    return n > 0 and any(seq[i:i + n] == sub for i in range(len(seq) - n + 1))
+    return n > 0 and any(seq[i : i + n] == sub for i in range(len(seq) - n + 1))
 
 
 def held_phrases(query: str) -> list[list[str]]:
@@ -98,15 +127,20 @@ def held_phrases(query: str) -> list[list[str]]:
 class Baseline:
     """Ranks one map's tags against requests (the tag and use embeddings are computed once)."""
 
-    def __init__(self, resolver: TagResolver, counts: dict[str, int] | None = None, n_kept: int = 0,
-                 uses: dict[str, str] | None = None, generic: set[str] | None = None) -> None:
+    def __init__(
+        self,
+        resolver: TagResolver,
+        counts: dict[str, int] | None = None,
+        n_kept: int = 0,
+        uses: dict[str, str] | None = None,
+        generic: set[str] | None = None,
+    ) -> None:
         self.resolver = resolver
         self.tags = resolver.tags
         self.uses = read_uses() if uses is None else uses
         self.generic = read_generic() if generic is None else generic
         counts = counts or {}
-        ubiquitous = {t for t, n in counts.items()
-                      if n_kept >= UBIQUITOUS_MIN_VIEWS and n >= UBIQUITOUS_SHARE * n_kept}
+        ubiquitous = {t for t, n in counts.items() if n_kept >= UBIQUITOUS_MIN_VIEWS and n >= UBIQUITOUS_SHARE * n_kept}
         self.generic_mask = np.array([normalise(t) in self.generic or t in ubiquitous for t in self.tags], bool)
         self.use_text = [self.uses.get(normalise(t)) for t in self.tags]
         self._use_emb: tuple[np.ndarray, np.ndarray] | None = None
@@ -217,23 +251,37 @@ def answer(tools, query: str, k: int = 5, ranking: Sequence[dict] | None = None)
     suggested = [r["tag"] for r in ranking[:3]]
     if chosen is None:
         names = ", ".join(suggested) or "none"
-        return {"answer": (f"Offline baseline (no LLM): no tag of the map with a region fits {query!r}; "
-                           f"nearest tags: {names}."),
-                "suggested_tags": suggested, "goal": None, "path": None, "tool_calls": n_calls, "ranking": ranking}
+        return {
+            "answer": (
+                f"Offline baseline (no LLM): no tag of the map with a region fits {query!r}; nearest tags: {names}."
+            ),
+            "suggested_tags": suggested,
+            "goal": None,
+            "path": None,
+            "tool_calls": n_calls,
+            "ranking": ranking,
+        }
     cand, loc = chosen
     best = loc["proposals"][0]
     goal = tools.call("set_navigation_goal", {"target": best["id"]})
     n_calls += 1
     others = [t for t in suggested if t != cand["tag"]]
-    text = (f"Offline baseline (no LLM): for {query!r} the best-matching tag is {cand['tag']!r} "
-            f"(score {cand['score']:.2f}); its most confident region {best['id']} has {best['votes']} votes "
-            f"({loc['n_viewpoints']} viewpoints saw the tag).")
+    text = (
+        f"Offline baseline (no LLM): for {query!r} the best-matching tag is {cand['tag']!r} "
+        f"(score {cand['score']:.2f}); its most confident region {best['id']} has {best['votes']} votes "
+        f"({loc['n_viewpoints']} viewpoints saw the tag)."
+    )
     if goal.get("found") and goal.get("path"):
         text += f" Goal set; the path there is {goal['path']['length_m']:.1f} m."
     elif goal.get("found"):
         text += f" Goal set; {goal.get('message', 'no path from the start')}."
     if others:
         text += f" Other candidates: {', '.join(others)}."
-    return {"answer": text, "suggested_tags": [cand["tag"]] + others,
-            "goal": goal.get("goal") if goal.get("found") else None,
-            "path": goal.get("path") if goal.get("found") else None, "tool_calls": n_calls, "ranking": ranking}
+    return {
+        "answer": text,
+        "suggested_tags": [cand["tag"]] + others,
+        "goal": goal.get("goal") if goal.get("found") else None,
+        "path": goal.get("path") if goal.get("found") else None,
+        "tool_calls": n_calls,
+        "ranking": ranking,
+    }

@@ -91,8 +91,12 @@ class ChatSession:
             import openai
 
             _install_retry_notes()
-            self._client = openai.OpenAI(base_url=self.config.base_url, api_key=self.config.api_key,
-                                         timeout=self.config.timeout_s, max_retries=self.config.max_retries)
+            self._client = openai.OpenAI(
+                base_url=self.config.base_url,
+                api_key=self.config.api_key,
+                timeout=self.config.timeout_s,
+                max_retries=self.config.max_retries,
+            )
         return self._client
 
     def _append(self, msg: dict) -> None:
@@ -116,16 +120,20 @@ class ChatSession:
         url = safe_url(self.config.base_url)
         tries = self.config.max_retries + 1
         if isinstance(exc, openai.APITimeoutError):
-            msg = (f"the LLM server at {url} did not answer within {self.config.timeout_s:g} s "
-                   f"({tries} tries); check that it is running, or raise --timeout")
+            msg = (
+                f"the LLM server at {url} did not answer within {self.config.timeout_s:g} s "
+                f"({tries} tries); check that it is running, or raise --timeout"
+            )
         elif isinstance(exc, openai.APIConnectionError):
             cause = exc.__cause__ or exc
             msg = f"cannot reach the LLM server at {url} ({type(cause).__name__}: {cause}); check --base-url and that the server is running"
         elif isinstance(exc, openai.AuthenticationError):
             msg = f"the LLM server at {url} refused the API key (HTTP 401); set TAGMAP_LLM_API_KEY or OPENAI_API_KEY"
         elif isinstance(exc, openai.NotFoundError):
-            msg = (f"the LLM server at {url} answered HTTP 404 for model {self.config.model!r}; check --model "
-                   "and that --base-url ends with the API root (often /v1)")
+            msg = (
+                f"the LLM server at {url} answered HTTP 404 for model {self.config.model!r}; check --model "
+                "and that --base-url ends with the API root (often /v1)"
+            )
         elif isinstance(exc, openai.APIStatusError):
             body = " ".join(str(getattr(exc, "message", exc)).split())[:200]
             again = f" after {tries} tries" if exc.status_code in (408, 409, 429) or exc.status_code >= 500 else ""
@@ -140,8 +148,11 @@ class ChatSession:
     def _request(self, final: bool = False):
         import openai
 
-        kwargs: dict[str, Any] = {"model": self.config.model or "default", "messages": self.messages,
-                                  "tools": self._schemas}
+        kwargs: dict[str, Any] = {
+            "model": self.config.model or "default",
+            "messages": self.messages,
+            "tools": self._schemas,
+        }
         if final:
             kwargs["tool_choice"] = "none"
         try:
@@ -191,11 +202,23 @@ class ChatSession:
             calls = list(getattr(msg, "tool_calls", None) or [])
             if calls and not final:
                 ids = [str(getattr(tc, "id", None) or f"call_{len(self.messages)}_{i}") for i, tc in enumerate(calls)]
-                self._append({"role": "assistant", "content": "", "tool_calls": [
-                    {"id": cid, "type": "function",
-                     "function": {"name": str(getattr(getattr(tc, "function", None), "name", "") or ""),
-                                  "arguments": str(getattr(getattr(tc, "function", None), "arguments", "") or "")}}
-                    for cid, tc in zip(ids, calls)]})
+                self._append(
+                    {
+                        "role": "assistant",
+                        "content": "",
+                        "tool_calls": [
+                            {
+                                "id": cid,
+                                "type": "function",
+                                "function": {
+                                    "name": str(getattr(getattr(tc, "function", None), "name", "") or ""),
+                                    "arguments": str(getattr(getattr(tc, "function", None), "arguments", "") or ""),
+                                },
+                            }
+                            for cid, tc in zip(ids, calls)
+                        ],
+                    }
+                )
                 self._run_calls(calls, ids, result)
                 continue
             answer = msg.content or ""

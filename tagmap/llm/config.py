@@ -70,9 +70,15 @@ class LLMConfig:
 
     def public(self) -> dict:
         """What may be recorded: no key, no credentials in the URL."""
-        return {"base_url": safe_url(self.base_url), "model": self.model, "timeout_s": self.timeout_s,
-                "max_retries": self.max_retries, "max_steps": self.max_steps, "sources": dict(self.sources),
-                "api_key": "set" if self.api_key != NO_KEY else "none"}
+        return {
+            "base_url": safe_url(self.base_url),
+            "model": self.model,
+            "timeout_s": self.timeout_s,
+            "max_retries": self.max_retries,
+            "max_steps": self.max_steps,
+            "sources": dict(self.sources),
+            "api_key": "set" if self.api_key != NO_KEY else "none",
+        }
 
 
 def _number(value, name: str, kind=float, lo: float = 0.0):
@@ -85,9 +91,16 @@ def _number(value, name: str, kind=float, lo: float = 0.0):
     return v
 
 
-def resolve(base_url: str | None = None, model: str | None = None, timeout_s: float | None = None,
-            max_retries: int | None = None, max_steps: int | None = None, api_key: str | None = None,
-            env: dict | None = None, file: Path | None = None) -> LLMConfig | None:
+def resolve(
+    base_url: str | None = None,
+    model: str | None = None,
+    timeout_s: float | None = None,
+    max_retries: int | None = None,
+    max_steps: int | None = None,
+    api_key: str | None = None,
+    env: dict | None = None,
+    file: Path | None = None,
+) -> LLMConfig | None:
     """The configured server (flag > environment > config file), or None when no base URL is set."""
     env = os.environ if env is None else env
     conf = read_config_file(file)
@@ -111,8 +124,10 @@ def resolve(base_url: str | None = None, model: str | None = None, timeout_s: fl
         return None
     url = str(url)
     if urlsplit(url).scheme not in ("http", "https") or not urlsplit(url).hostname:
-        raise InputError(f"LLM base URL {safe_url(url)!r} ({sources['base_url']}): give an http(s) URL such as "
-                         "http://127.0.0.1:8080/v1")
+        raise InputError(
+            f"LLM base URL {safe_url(url)!r} ({sources['base_url']}): give an http(s) URL such as "
+            "http://127.0.0.1:8080/v1"
+        )
     mdl = pick("model", model, ("TAGMAP_LLM_MODEL",), "model")
     key = api_key or env.get("TAGMAP_LLM_API_KEY")
     if not key and conf.get("api_key_env"):

@@ -25,7 +25,9 @@ Region = Annotated[str, Field(max_length=256, description="A region id from loca
 Point = Annotated[list[float], Field(min_length=3, max_length=3, description="[x, y, z] in metres, world frame.")]
 Text = Annotated[str, Field(max_length=256, description="What to look for.")]
 K = Annotated[int, Field(ge=1, le=50, description="How many tags (default 10).")]
-Target = Annotated[Region | Point, Field(description="a proposal id such as 'fridge#0', or a point [x, y, z] in metres")]
+Target = Annotated[
+    Region | Point, Field(description="a proposal id such as 'fridge#0', or a point [x, y, z] in metres")
+]
 
 PROMPT_URI = "tagmap://prompt"
 TAGS_URI = "tagmap://tags"
@@ -42,9 +44,13 @@ def build_server(map_dir: str | os.PathLike, tools=None):
     d = Path(map_dir)
     tools = tools or TagMapTools.open(d)
     descriptions = {s["function"]["name"]: s["function"]["description"] for s in tool_schemas(True, True)}
-    app = MCPServer(name="tagmap", instructions=(
-        f"Tools over the tag map {d.resolve()}: localize tags, measure distances, set navigation goals. "
-        f"Read {PROMPT_URI} for the system prompt with the map's tags, {TAGS_URI} for the tag list."))
+    app = MCPServer(
+        name="tagmap",
+        instructions=(
+            f"Tools over the tag map {d.resolve()}: localize tags, measure distances, set navigation goals. "
+            f"Read {PROMPT_URI} for the system prompt with the map's tags, {TAGS_URI} for the tag list."
+        ),
+    )
 
     def run(name: str, args: dict) -> str:
         out = tools.call(name, args)
@@ -76,13 +82,21 @@ def build_server(map_dir: str | os.PathLike, tools=None):
     def list_tags() -> str:
         return run("list_tags", {})
 
-    @app.resource(PROMPT_URI, name="system_prompt", mime_type="text/plain",
-                  description="The system prompt tagmap sends to an LLM for this map (the paper's, with the tags).")
+    @app.resource(
+        PROMPT_URI,
+        name="system_prompt",
+        mime_type="text/plain",
+        description="The system prompt tagmap sends to an LLM for this map (the paper's, with the tags).",
+    )
     def prompt_resource() -> str:
         return system_prompt(tools.resolver.tags)
 
-    @app.resource(TAGS_URI, name="tags", mime_type="application/json",
-                  description="The map's tags, most-seen first, with the number of viewpoints that saw each.")
+    @app.resource(
+        TAGS_URI,
+        name="tags",
+        mime_type="application/json",
+        description="The map's tags, most-seen first, with the number of viewpoints that saw each.",
+    )
     def tags_resource() -> str:
         counts = tools.tag_map.tag_counts()
         return json.dumps({"n_tags": len(counts), "tags": [{"tag": t, "n_viewpoints": n} for t, n in counts.items()]})
@@ -93,4 +107,3 @@ def build_server(map_dir: str | os.PathLike, tools=None):
 def serve(map_dir: str | os.PathLike) -> None:
     """Serve one map on stdio until the client closes the connection."""
     build_server(map_dir).run()
-

@@ -27,14 +27,20 @@ def tag_lines(tags: Sequence[str], max_tags: int = MAX_PROMPT_TAGS, max_chars: i
     return lines
 
 
-def system_prompt(tags: Sequence[str], max_tags: int = MAX_PROMPT_TAGS, max_chars: int = MAX_PROMPT_CHARS,
-                  template: str | Path | None = None) -> str:
+def system_prompt(
+    tags: Sequence[str],
+    max_tags: int = MAX_PROMPT_TAGS,
+    max_chars: int = MAX_PROMPT_CHARS,
+    template: str | Path | None = None,
+) -> str:
     """The prompt for a map whose tags are ``tags`` (most-seen first)."""
     text = Path(template or PROMPT_FILE).read_text(encoding="utf-8")
     lines = tag_lines(list(tags), max_tags, max_chars)
     n_left = len(tags) - len(lines)
     note = ""
     if n_left > 0:
-        note = (f"\nThe map has {len(tags)} tags; only the {len(lines)} seen from the most viewpoints are listed "
-                f"below. The other {n_left} are not listed: find them with search_tags(text).\n")
+        note = (
+            f"\nThe map has {len(tags)} tags; only the {len(lines)} seen from the most viewpoints are listed "
+            f"below. The other {n_left} are not listed: find them with search_tags(text).\n"
+        )
     return Template(text).safe_substitute(tags="\n".join(lines), tag_note=note).rstrip() + "\n"

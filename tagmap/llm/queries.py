@@ -26,7 +26,9 @@ HOUSEHOLD_QUERIES = DATA_DIR / "household_queries.tsv"
 def read_queries(path: str | os.PathLike) -> list[dict]:
     p = Path(path)
     if not p.is_file():
-        raise InputError(f"{p}: queries file not found (lines of query<TAB>acceptable|tags; see data/paper_queries.tsv)")
+        raise InputError(
+            f"{p}: queries file not found (lines of query<TAB>acceptable|tags; see data/paper_queries.tsv)"
+        )
     out = []
     for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
@@ -51,13 +53,18 @@ def judge(result: dict, acceptable: list[str], map_tags: set[str]) -> dict:
     ok_names = {normalise(t) for t in acceptable}
     is_ok = entity is not None and normalise(entity) in ok_names
     present = entity in map_tags
-    return {"entity": entity, "acceptable": is_ok, "in_map": present,
-            "goal": goal.get("proposal_id") if goal else None,
-            "success": bool(is_ok and present and goal is not None)}
+    return {
+        "entity": entity,
+        "acceptable": is_ok,
+        "in_map": present,
+        "goal": goal.get("proposal_id") if goal else None,
+        "success": bool(is_ok and present and goal is not None),
+    }
 
 
-def evaluate(map_dir: str | os.PathLike, queries: list[dict], method: str = "baseline", config=None,
-             progress: bool = False) -> dict:
+def evaluate(
+    map_dir: str | os.PathLike, queries: list[dict], method: str = "baseline", config=None, progress: bool = False
+) -> dict:
     """Run ``method`` ('baseline', 'plain' or 'llm' with ``config``) on every query of a map."""
     from tagmap.llm import api
 
@@ -72,13 +79,23 @@ def evaluate(map_dir: str | os.PathLike, queries: list[dict], method: str = "bas
     for q in it:
         t0 = time.perf_counter()
         res = api.ask(map_dir, q["query"], method=method, config=config, tools=tools, transcript=False)
-        row = {"query": q["query"], "acceptable_tags": q["acceptable"], **judge(res, q["acceptable"], tags),
-               "suggested_tags": res["suggested_tags"], "tool_calls": res["tool_calls"],
-               "seconds": round(time.perf_counter() - t0, 3)}
+        row = {
+            "query": q["query"],
+            "acceptable_tags": q["acceptable"],
+            **judge(res, q["acceptable"], tags),
+            "suggested_tags": res["suggested_tags"],
+            "tool_calls": res["tool_calls"],
+            "seconds": round(time.perf_counter() - t0, 3),
+        }
         if "paper_success" in q:
             row["paper_success"] = q["paper_success"]
         rows.append(row)
         tools.goal = tools.path = None
     n_ok = sum(r["success"] for r in rows)
-    return {"method": method, "n_queries": len(rows), "n_success": n_ok,
-            "success_rate": round(n_ok / len(rows), 4) if rows else None, "queries": rows}
+    return {
+        "method": method,
+        "n_queries": len(rows),
+        "n_success": n_ok,
+        "success_rate": round(n_ok / len(rows), 4) if rows else None,
+        "queries": rows,
+    }

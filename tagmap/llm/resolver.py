@@ -72,8 +72,9 @@ def tag_list_hash(tags: Sequence[str]) -> str:
 class TagResolver:
     """Exact, then by-meaning lookups in one vocabulary (tags in the order given: most-seen first)."""
 
-    def __init__(self, tags: Sequence[str], cache_dir: "str | os.PathLike | Callable[[], Path] | None" = None,
-                 model=None) -> None:
+    def __init__(
+        self, tags: Sequence[str], cache_dir: "str | os.PathLike | Callable[[], Path] | None" = None, model=None
+    ) -> None:
         """``cache_dir``: where embeddings are cached (a folder, or a function giving it, called on
         the first cache access so that exact lookups create nothing), None for memory only."""
         self.tags = list(dict.fromkeys(str(t) for t in tags))

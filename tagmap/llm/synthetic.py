@@ -26,9 +26,24 @@ from tagmap.llm.baseline import DATA_DIR, read_uses
 
 ROOMS = ("living room", "kitchen", "bedroom", "bathroom", "office", "dining room", "hallway", "terrace", "stairwell")
 ROOM_SIZE_M = 5.0
-GENERIC_RATES = {"floor": 0.85, "wall": 0.9, "indoor": 0.8, "white": 0.6, "room": 0.55, "ceiling": 0.4,
-                 "home": 0.5, "wood": 0.35, "light": 0.45, "interior design": 0.3, "furniture": 0.35,
-                 "sit": 0.1, "sleep": 0.06, "person": 0.05, "black": 0.3, "apartment": 0.2}
+GENERIC_RATES = {
+    "floor": 0.85,
+    "wall": 0.9,
+    "indoor": 0.8,
+    "white": 0.6,
+    "room": 0.55,
+    "ceiling": 0.4,
+    "home": 0.5,
+    "wood": 0.35,
+    "light": 0.45,
+    "interior design": 0.3,
+    "furniture": 0.35,
+    "sit": 0.1,
+    "sleep": 0.06,
+    "person": 0.05,
+    "black": 0.3,
+    "apartment": 0.2,
+}
 VIEWS_PER_OBJECT = 6
 FX = 320.0 / (2 * math.tan(math.radians(30)))  # 60 degree horizontal field of view at 320 px
 
@@ -65,8 +80,12 @@ def apartment_objects() -> list[str]:
     return out
 
 
-def build_query_map(out_dir: str | os.PathLike, seed: int = 0, n_tags: int | None = None,
-                    extra_objects: list[str] | tuple[str, ...] = ()) -> Path:
+def build_query_map(
+    out_dir: str | os.PathLike,
+    seed: int = 0,
+    n_tags: int | None = None,
+    extra_objects: list[str] | tuple[str, ...] = (),
+) -> Path:
     """Write the synthetic map to ``out_dir`` (a normal map directory) and return its path."""
     from tagmap import artifacts
     from tagmap.localize import localize_all
@@ -75,13 +94,20 @@ def build_query_map(out_dir: str | os.PathLike, seed: int = 0, n_tags: int | Non
     from tagmap.viewpoints import ViewpointTable, look_at
 
     rng = np.random.default_rng(seed)
-    rooms = {name: (np.array([(i % 3) * ROOM_SIZE_M, (i // 3) * ROOM_SIZE_M, 0.0]),
-                    np.array([(i % 3 + 1) * ROOM_SIZE_M, (i // 3 + 1) * ROOM_SIZE_M, 2.6]))
-             for i, name in enumerate(ROOMS)}
+    rooms = {
+        name: (
+            np.array([(i % 3) * ROOM_SIZE_M, (i // 3) * ROOM_SIZE_M, 0.0]),
+            np.array([(i % 3 + 1) * ROOM_SIZE_M, (i // 3 + 1) * ROOM_SIZE_M, 2.6]),
+        )
+        for i, name in enumerate(ROOMS)
+    }
     objects = [t for t in dict.fromkeys(paper_entities() + apartment_objects() + list(extra_objects)) if t not in rooms]
     if n_tags is not None:
-        pool = [t for t in read_uses(DATA_DIR / "llm_tag_uses.tsv") if t not in objects and t not in rooms
-                and t not in GENERIC_RATES]
+        pool = [
+            t
+            for t in read_uses(DATA_DIR / "llm_tag_uses.tsv")
+            if t not in objects and t not in rooms and t not in GENERIC_RATES
+        ]
         while len(objects) + len(rooms) + len(GENERIC_RATES) < n_tags and pool:
             objects.append(pool.pop(0))
     boxes: dict[str, list[float]] = {}
@@ -91,8 +117,14 @@ def build_query_map(out_dir: str | os.PathLike, seed: int = 0, n_tags: int | Non
         size = rng.uniform([0.3, 0.3, 0.3], [1.2, 1.0, 1.2])
         c = rng.uniform(lo[:2] + 0.8, hi[:2] - 0.8)
         z0 = float(rng.choice([0.0, 0.0, 0.8, 1.2]))
-        boxes[t] = [float(c[0] - size[0] / 2), float(c[1] - size[1] / 2), z0,
-                    float(c[0] + size[0] / 2), float(c[1] + size[1] / 2), z0 + float(size[2])]
+        boxes[t] = [
+            float(c[0] - size[0] / 2),
+            float(c[1] - size[1] / 2),
+            z0,
+            float(c[0] + size[0] / 2),
+            float(c[1] + size[1] / 2),
+            z0 + float(size[2]),
+        ]
     poses, vids = [], []
     for t in objects:
         b = np.asarray(boxes[t])
@@ -112,11 +144,22 @@ def build_query_map(out_dir: str | os.PathLike, seed: int = 0, n_tags: int | Non
     n = len(poses)
     T = np.stack(poses)
     vt = ViewpointTable(
-        viewpoint_id=vids, image_path=[f"synthetic/{v}.png" for v in vids], T_world_cam=T,
-        fx=np.full(n, FX), fy=np.full(n, FX), cx=np.full(n, 160.0), cy=np.full(n, 120.0),
-        width=np.full(n, 320), height=np.full(n, 240), near_m=np.full(n, 0.2), far_m=np.full(n, 3.5),
-        depth_mean_m=np.full(n, 2.0), depth_median_m=np.full(n, 2.0), depth_p80_m=np.full(n, 2.8),
-        kept=np.ones(n, bool), filter_reason=[None] * n,
+        viewpoint_id=vids,
+        image_path=[f"synthetic/{v}.png" for v in vids],
+        T_world_cam=T,
+        fx=np.full(n, FX),
+        fy=np.full(n, FX),
+        cx=np.full(n, 160.0),
+        cy=np.full(n, 120.0),
+        width=np.full(n, 320),
+        height=np.full(n, 240),
+        near_m=np.full(n, 0.2),
+        far_m=np.full(n, 3.5),
+        depth_mean_m=np.full(n, 2.0),
+        depth_median_m=np.full(n, 2.0),
+        depth_p80_m=np.full(n, 2.8),
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
     )
     tag_views: dict[str, dict[str, float]] = {}
     R = T[:, :3, :3]
@@ -140,8 +183,14 @@ def build_query_map(out_dir: str | os.PathLike, seed: int = 0, n_tags: int | Non
     tag_views = {t: v for t, v in tag_views.items() if v}
     tm = TagMap.from_dict(vt, tag_views)
     d = Path(out_dir)
-    manifest = artifacts.build_manifest(scene={"synthetic": "tagmap.llm.synthetic.build_query_map", "seed": int(seed),
-                                               "n_tags": len(tm), "n_viewpoints": n})
+    manifest = artifacts.build_manifest(
+        scene={
+            "synthetic": "tagmap.llm.synthetic.build_query_map",
+            "seed": int(seed),
+            "n_tags": len(tm),
+            "n_viewpoints": n,
+        }
+    )
     artifacts.save_map(d, tm, manifest)
     artifacts.write_proposals(d / artifacts.PROPOSALS_FILE, localize_all(tm))
     nodes, edges, _info = build_pose_graph(vt, mesh=None, radius_m=2.0)

@@ -54,7 +54,9 @@ def shipped_vocabulary() -> tuple[Path, Path]:
     for ref in (RAM_TAG_LIST, RAM_THRESHOLDS):
         path = REPO_DATA / ref.data
         if not path.is_file() or sha256_file(path) != ref.sha256:
-            raise TagmapError(f"{path}: missing or not the upstream file (sha256 {ref.sha256[:12]}... expected); "
-                              "reinstall tagmap (`make setup`)")
+            raise TagmapError(
+                f"{path}: missing or not the upstream file (sha256 {ref.sha256[:12]}... expected); "
+                "reinstall tagmap (`make setup`)"
+            )
         paths.append(path)
     return paths[0], paths[1]

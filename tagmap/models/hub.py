@@ -94,35 +94,54 @@ def _hub_error(source: HubSource, filename: str, exc: Exception, fix: str) -> Ta
     """One line for anything huggingface_hub or the network raises."""
     from huggingface_hub import errors
 
-    where = f"{source.repo_type} repository {source.repo_id}, file {filename}, revision {source.revision} at {endpoint()}"
+    where = (
+        f"{source.repo_type} repository {source.repo_id}, file {filename}, revision {source.revision} at {endpoint()}"
+    )
     if isinstance(exc, errors.GatedRepoError):
-        return InputError(f"{where}: the repository is gated: accept its terms on the hub and log in "
-                          f"(HF_TOKEN or `hf auth login`), then run again")
+        return InputError(
+            f"{where}: the repository is gated: accept its terms on the hub and log in "
+            f"(HF_TOKEN or `hf auth login`), then run again"
+        )
     if isinstance(exc, errors.RepositoryNotFoundError):
         return InputError(f"{where}: repository not found (or private: set HF_TOKEN); {fix}")
     if isinstance(exc, errors.RevisionNotFoundError):
         return InputError(f"{where}: revision not found; {fix}")
     if isinstance(exc, (errors.OfflineModeIsEnabled, errors.LocalEntryNotFoundError)) and offline():
-        return InputError(f"{where}: HF_HUB_OFFLINE is set and the file is not in the cache {cache_dir()}; "
-                          f"unset HF_HUB_OFFLINE to download, or {fix}")
+        return InputError(
+            f"{where}: HF_HUB_OFFLINE is set and the file is not in the cache {cache_dir()}; "
+            f"unset HF_HUB_OFFLINE to download, or {fix}"
+        )
     if isinstance(exc, errors.LocalEntryNotFoundError):
-        return TagmapError(f"{where}: the hub could not be reached and the file is not in the cache "
-                           f"{cache_dir()}; check the network, proxy or HF_ENDPOINT, or {fix}")
+        return TagmapError(
+            f"{where}: the hub could not be reached and the file is not in the cache "
+            f"{cache_dir()}; check the network, proxy or HF_ENDPOINT, or {fix}"
+        )
     if isinstance(exc, errors.EntryNotFoundError):
         return InputError(f"{where}: file not found in the repository; {fix}")
     if isinstance(exc, errors.HfHubHTTPError):
         status = getattr(getattr(exc, "response", None), "status_code", "?")
-        return TagmapError(f"{where}: the hub answered HTTP {status} ({str(exc).splitlines()[0]}); try again later, or {fix}")
-    return TagmapError(f"{where}: cannot download ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
-                       f"check the network, proxy or HF_ENDPOINT, then run again, or {fix}")
+        return TagmapError(
+            f"{where}: the hub answered HTTP {status} ({str(exc).splitlines()[0]}); try again later, or {fix}"
+        )
+    return TagmapError(
+        f"{where}: cannot download ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+        f"check the network, proxy or HF_ENDPOINT, then run again, or {fix}"
+    )
 
 
 def _hub_exceptions() -> tuple[type[BaseException], ...]:
     import httpx2
     from huggingface_hub import errors
 
-    return (errors.HfHubHTTPError, errors.EntryNotFoundError, errors.OfflineModeIsEnabled,
-            errors.FileMetadataError, httpx2.HTTPError, ConnectionError, TimeoutError)
+    return (
+        errors.HfHubHTTPError,
+        errors.EntryNotFoundError,
+        errors.OfflineModeIsEnabled,
+        errors.FileMetadataError,
+        httpx2.HTTPError,
+        ConnectionError,
+        TimeoutError,
+    )
 
 
 def fetch_small(source: HubSource, filename: str, fix: str) -> Fetched:
@@ -134,8 +153,9 @@ def fetch_small(source: HubSource, filename: str, fix: str) -> Fetched:
     except _hub_exceptions() as exc:
         raise _hub_error(source, filename, exc, fix) from None
     path = Path(path)
-    return Fetched(path=path, commit=_commit_of_snapshot(path), etag=None, size=path.stat().st_size,
-                   from_cache=offline())
+    return Fetched(
+        path=path, commit=_commit_of_snapshot(path), etag=None, size=path.stat().st_size, from_cache=offline()
+    )
 
 
 def _commit_of_snapshot(path: Path) -> str | None:
@@ -169,12 +189,18 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
 
     if offline():
         try:
-            path = Path(hf_hub_download(source.repo_id, source.filename, repo_type=source.repo_type,
-                                        revision=source.revision))
+            path = Path(
+                hf_hub_download(source.repo_id, source.filename, repo_type=source.repo_type, revision=source.revision)
+            )
         except _hub_exceptions() as exc:
             raise _hub_error(source, source.filename, exc, fix) from None
-        return Fetched(path=path, commit=_commit_of_snapshot(path), etag=_blob_name(path), size=path.stat().st_size,
-                       from_cache=True)
+        return Fetched(
+            path=path,
+            commit=_commit_of_snapshot(path),
+            etag=_blob_name(path),
+            size=path.stat().st_size,
+            from_cache=True,
+        )
 
     url = hf_hub_url(source.repo_id, source.filename, repo_type=source.repo_type, revision=source.revision)
     try:
@@ -182,14 +208,17 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
     except _hub_exceptions() as exc:
         raise _hub_error(source, source.filename, exc, fix) from None
     if not meta.commit_hash or not meta.etag:
-        raise TagmapError(f"{url}: the answer lacks X-Repo-Commit or ETag, so it is not a Hugging Face hub "
-                          f"endpoint; check HF_ENDPOINT ({endpoint()})")
+        raise TagmapError(
+            f"{url}: the answer lacks X-Repo-Commit or ETag, so it is not a Hugging Face hub "
+            f"endpoint; check HF_ENDPOINT ({endpoint()})"
+        )
     etag, commit, size = meta.etag, meta.commit_hash, meta.size
     cached = _cached(source, commit)
     if cached is not None:
         _write_ref(cached, source.revision, commit)
-        return Fetched(path=cached, commit=commit, etag=etag, size=cached.stat().st_size, from_cache=True, url=url,
-                       hub_size=size)
+        return Fetched(
+            path=cached, commit=commit, etag=etag, size=cached.stat().st_size, from_cache=True, url=url, hub_size=size
+        )
 
     storage = cache_dir() / repo_folder_name(repo_id=source.repo_id, repo_type=source.repo_type)
     blob = storage / "blobs" / etag
@@ -208,8 +237,10 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
             if size is not None:
                 free = shutil.disk_usage(partial.parent).free
                 if free < size - have:
-                    raise InputError(f"{partial.parent}: {human_size(free)} free but {human_size(size - have)} more "
-                                     f"are needed; free space there or set HF_HOME to a larger disk")
+                    raise InputError(
+                        f"{partial.parent}: {human_size(free)} free but {human_size(size - have)} more "
+                        f"are needed; free space there or set HF_HOME to a larger disk"
+                    )
             resumed_from = have
             headers = build_hf_headers()
             location = meta.location or url
@@ -218,18 +249,25 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
             try:
                 with open(partial, "r+b" if have else "wb", buffering=0) as handle, _chunk_size(CHUNK_BYTES):
                     handle.seek(have)
-                    http_get(location, handle, resume_size=have, headers=headers, expected_size=size,
-                             displayed_filename=source.filename)
+                    http_get(
+                        location,
+                        handle,
+                        resume_size=have,
+                        headers=headers,
+                        expected_size=size,
+                        displayed_filename=source.filename,
+                    )
             except KeyboardInterrupt:
                 kept = partial.stat().st_size if partial.exists() else 0
                 raise DownloadInterrupted(
-                    f"interrupted: {size_pair_text(kept, size)} kept in {partial}; run the same command again to "
-                    "resume") from None
+                    f"interrupted: {size_pair_text(kept, size)} kept in {partial}; run the same command again to resume"
+                ) from None
             except _hub_exceptions() + (OSError,) as exc:
                 kept = partial.stat().st_size if partial.exists() else 0
                 raise TagmapError(
                     f"{source.filename}: download stopped ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
-                    f"{size_pair_text(kept, size)} kept in {partial}: run the same command again to resume") from None
+                    f"{size_pair_text(kept, size)} kept in {partial}: run the same command again to resume"
+                ) from None
             transferred = partial.stat().st_size - have
             digest = sha256_file(partial)
             verdict = matches_hub_etag(partial, etag, digest)
@@ -237,7 +275,8 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
                 partial.unlink()
                 raise InputError(
                     f"{source.filename}: the downloaded file's hash ({digest[:12]}...) is not the hub's ({etag[:12]}...): "
-                    "the download was corrupted (partial file removed); run the same command again")
+                    "the download was corrupted (partial file removed); run the same command again"
+                )
             os.replace(partial, blob)
     # the snapshot link and the refs, written by huggingface_hub itself (the blob is there: no transfer)
     try:
@@ -245,8 +284,17 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
     except _hub_exceptions() as exc:
         raise _hub_error(source, source.filename, exc, fix) from None
     _write_ref(path, source.revision, commit)
-    return Fetched(path=path, commit=commit, etag=etag, size=path.stat().st_size, resumed_from=resumed_from,
-                   transferred=transferred, sha256=digest, url=url, hub_size=size)
+    return Fetched(
+        path=path,
+        commit=commit,
+        etag=etag,
+        size=path.stat().st_size,
+        resumed_from=resumed_from,
+        transferred=transferred,
+        sha256=digest,
+        url=url,
+        hub_size=size,
+    )
 
 
 def _blob_name(snapshot_file: Path) -> str | None:

@@ -118,8 +118,9 @@ BUILTIN_SPECS: dict[str, ModelSpec] = {
             name="ram_swin_large_14m",
             tagger="ram",
             title="RAM (Recognize Anything, the paper's tagger), Swin-L 384 px, 4585 tags",
-            source=HubSource(repo_id="xinyu1205/Recognize_Anything-Tag2Text", filename="ram_swin_large_14m.pth",
-                             repo_type="space"),
+            source=HubSource(
+                repo_id="xinyu1205/Recognize_Anything-Tag2Text", filename="ram_swin_large_14m.pth", repo_type="space"
+            ),
             tag_list=RAM_TAG_LIST,
             thresholds=RAM_THRESHOLDS,
             licence="Apache-2.0 (recognize-anything)",
@@ -159,7 +160,9 @@ def spec_from_json(data: dict[str, Any], path: str | Path) -> ModelSpec:
         tag_list = _file_ref(data["tag_list"], f"{where}: tag_list")
         thresholds = _file_ref(data["thresholds"], f"{where}: thresholds")
     except KeyError as exc:
-        raise InputError(f"{where}: model spec lacks {exc.args[0]!r} (needs name, tagger, source, tag_list, thresholds)") from None
+        raise InputError(
+            f"{where}: model spec lacks {exc.args[0]!r} (needs name, tagger, source, tag_list, thresholds)"
+        ) from None
     if not NAME_PATTERN.match(name):
         raise InputError(f"{where}: model name {name!r} must be letters, digits, '_', '.', '-'")
     if name in BUILTIN_SPECS:
@@ -179,8 +182,12 @@ def spec_from_json(data: dict[str, Any], path: str | Path) -> ModelSpec:
         name=name,
         tagger=tagger,
         title=str(data.get("title", name)),
-        source=HubSource(repo_id=str(source["repo_id"]), filename=str(source["filename"]), repo_type=repo_type,
-                         revision=str(source.get("revision", "main"))),
+        source=HubSource(
+            repo_id=str(source["repo_id"]),
+            filename=str(source["filename"]),
+            repo_type=repo_type,
+            revision=str(source.get("revision", "main")),
+        ),
         tag_list=tag_list,
         thresholds=thresholds,
         licence=str(data.get("licence", "unknown")),

@@ -25,8 +25,10 @@ PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
 
 
 def _is_model_dir(d: Path) -> bool:
-    return d.is_dir() and any((d / f"cameras.{ext}").is_file() for ext in ("bin", "txt")) and any(
-        (d / f"images.{ext}").is_file() for ext in ("bin", "txt")
+    return (
+        d.is_dir()
+        and any((d / f"cameras.{ext}").is_file() for ext in ("bin", "txt"))
+        and any((d / f"images.{ext}").is_file() for ext in ("bin", "txt"))
     )
 
 
@@ -78,7 +80,9 @@ def undistort_model(model_dir: Path, images_dir: Path, out_dir: Path, max_image_
     out_dir.mkdir(parents=True, exist_ok=True)
     opts = pycolmap.UndistortCameraOptions()
     opts.max_image_size = int(max_image_size)
-    pycolmap.undistort_images(str(out_dir), str(model_dir), str(images_dir), output_type="COLMAP", undistort_options=opts)
+    pycolmap.undistort_images(
+        str(out_dir), str(model_dir), str(images_dir), output_type="COLMAP", undistort_options=opts
+    )
     done.write_text("ok\n")
     return out_dir / "sparse"
 
@@ -90,7 +94,9 @@ def read_reconstruction(model_dir: Path):
         rec = pycolmap.Reconstruction()
         rec.read(str(model_dir))
     except Exception as e:
-        raise InputError(f"{model_dir}: unreadable COLMAP model ({type(e).__name__}: {e}); re-export it from COLMAP") from None
+        raise InputError(
+            f"{model_dir}: unreadable COLMAP model ({type(e).__name__}: {e}); re-export it from COLMAP"
+        ) from None
     return rec
 
 
@@ -108,13 +114,17 @@ def read_colmap_model(
         candidates = [scene / "images", scene.parent / "images", scene.parent.parent / "images"]
         images = next((c for c in candidates if c.is_dir() and any(c.iterdir())), None)
         if images is None:
-            raise InputError(f"{scene}: COLMAP model found but no images/ folder beside it; pass the image folder explicitly")
+            raise InputError(
+                f"{scene}: COLMAP model found but no images/ folder beside it; pass the image folder explicitly"
+            )
     else:
         images = Path(images_dir).resolve()
     rec = read_reconstruction(model_dir)
     registered = [im for im in rec.images.values() if im.has_pose]
     if not registered:
-        raise InputError(f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a model")
+        raise InputError(
+            f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a model"
+        )
     non_pinhole = sorted({rec.cameras[im.camera_id].model_name for im in registered} - set(PINHOLE_MODELS))
     extra = {"colmap_model": str(model_dir), "colmap_images": str(images), "colmap_points3D": int(rec.num_points3D())}
     if non_pinhole:
@@ -123,16 +133,20 @@ def read_colmap_model(
         images = out / "images"
         rec = read_reconstruction(model_dir)
         registered = [im for im in rec.images.values() if im.has_pose]
-        extra.update({"undistorted_from": non_pinhole, "undistorted_model": str(model_dir), "undistorted_images": str(images)})
+        extra.update(
+            {"undistorted_from": non_pinhole, "undistorted_model": str(model_dir), "undistorted_images": str(images)}
+        )
     frames = []
     for im in sorted(registered, key=lambda im: natural_key(im.name)):
         stem = im.name.rsplit(".", 1)[0]
-        frames.append(Frame(
-            frame_id=stem,
-            image_path=str(images / im.name),
-            T_world_cam=cam_to_world(im),
-            intrinsics=pinhole_intrinsics(rec.cameras[im.camera_id]),
-        ))
+        frames.append(
+            Frame(
+                frame_id=stem,
+                image_path=str(images / im.name),
+                T_world_cam=cam_to_world(im),
+                intrinsics=pinhole_intrinsics(rec.cameras[im.camera_id]),
+            )
+        )
     return FrameTable(
         frames=frames,
         source_format="colmap",

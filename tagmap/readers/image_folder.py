@@ -17,14 +17,18 @@ from tagmap.readers import DEPTH_EXTENSIONS, image_size, list_images, read_intri
 IMAGE_SUBFOLDERS = ("images", "rgb", "color")
 
 
-def read_image_folder(scene_dir: str | Path, intrinsics_file: str | Path | None = None, depth_scale: float | None = None) -> FrameTable:
+def read_image_folder(
+    scene_dir: str | Path, intrinsics_file: str | Path | None = None, depth_scale: float | None = None
+) -> FrameTable:
     scene = Path(scene_dir).resolve()
     if not scene.is_dir():
         raise InputError(f"{scene}: scene folder not found; pass an existing folder of images")
     image_dir = next((scene / sub for sub in IMAGE_SUBFOLDERS if list_images(scene / sub)), scene)
     images = list_images(image_dir)
     if not images:
-        raise InputError(f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another --input-format")
+        raise InputError(
+            f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another --input-format"
+        )
     depth_dir = scene / "depth"
     depth_by_stem: dict[str, Path] = {}
     if depth_dir.is_dir():
@@ -47,10 +51,14 @@ def read_image_folder(scene_dir: str | Path, intrinsics_file: str | Path | None 
                     )
                 k = intr.scaled(w, h)
         depth = depth_by_stem.get(img.stem)
-        frames.append(Frame(frame_id=img.stem, image_path=str(img), depth_path=str(depth) if depth else None, intrinsics=k))
+        frames.append(
+            Frame(frame_id=img.stem, image_path=str(img), depth_path=str(depth) if depth else None, intrinsics=k)
+        )
     if depth_by_stem and not all(f.depth_path for f in frames):
         missing = next(f for f in frames if not f.depth_path)
-        raise InputError(f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or remove depth/")
+        raise InputError(
+            f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or remove depth/"
+        )
     return FrameTable(
         frames=frames,
         source_format="image_folder",

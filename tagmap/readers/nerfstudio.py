@@ -49,7 +49,9 @@ def _intrinsics(entry: dict, top: dict, image_path: Path, src: Path) -> Intrinsi
     return Intrinsics(fx, fy, cx, cy, int(w), int(h))
 
 
-def read_nerfstudio(scene_dir: str | Path, transforms_file: str = "transforms.json", depth_scale: float | None = None) -> FrameTable:
+def read_nerfstudio(
+    scene_dir: str | Path, transforms_file: str = "transforms.json", depth_scale: float | None = None
+) -> FrameTable:
     scene = Path(scene_dir).resolve()
     src = scene / transforms_file
     try:
@@ -76,13 +78,15 @@ def read_nerfstudio(scene_dir: str | Path, transforms_file: str = "transforms.js
             raise InputError(f"{src}: frame {i} transform_matrix has shape {T_gl.shape}; expected 4x4")
         depth = entry.get("depth_file_path")
         has_depth |= depth is not None
-        frames.append(Frame(
-            frame_id=Path(entry["file_path"]).stem,
-            image_path=str(image),
-            depth_path=str((scene / depth).resolve()) if depth else None,
-            T_world_cam=opengl_to_opencv(T_gl),
-            intrinsics=_intrinsics(entry, doc, image, src),
-        ))
+        frames.append(
+            Frame(
+                frame_id=Path(entry["file_path"]).stem,
+                image_path=str(image),
+                depth_path=str((scene / depth).resolve()) if depth else None,
+                T_world_cam=opengl_to_opencv(T_gl),
+                intrinsics=_intrinsics(entry, doc, image, src),
+            )
+        )
     if len({f.frame_id for f in frames}) < len(frames):  # same stems in several folders: keep the path
         for f, entry in zip(frames, entries):
             f.frame_id = Path(entry["file_path"]).with_suffix("").as_posix().lstrip("./")

@@ -53,11 +53,15 @@ def read_sevenscenes(scene_dir: str | Path, pose_convention: str | None = None) 
         raise InputError(f"{scene}: no frame-*.color.jpg files; not a 7-Scenes-style folder")
     convention = pose_convention or "camera_to_world"
     if convention not in ("camera_to_world", "world_to_camera"):
-        raise InputError(f"pose convention {convention!r} is not valid for 7-Scenes; use camera_to_world or world_to_camera")
+        raise InputError(
+            f"pose convention {convention!r} is not valid for 7-Scenes; use camera_to_world or world_to_camera"
+        )
     frames: list[Frame] = []
     multi = len(dirs) > 1
     for folder in dirs:
-        k_file = next((p for p in (folder / "camera-intrinsics.txt", scene / "camera-intrinsics.txt") if p.is_file()), None)
+        k_file = next(
+            (p for p in (folder / "camera-intrinsics.txt", scene / "camera-intrinsics.txt") if p.is_file()), None
+        )
         colors = sorted(_color_files(folder), key=lambda p: natural_key(p.name))
         # One camera per folder: K from the file, image size from the first colour image.
         intr = read_intrinsics_file(k_file, *image_size(colors[0])) if k_file is not None else NOMINAL_INTRINSICS
@@ -69,13 +73,15 @@ def read_sevenscenes(scene_dir: str | Path, pose_convention: str | None = None) 
             if T is not None and convention == "world_to_camera" and np.all(np.isfinite(T)):
                 T = np.linalg.inv(T)
             frame_id = f"{folder.name}/{stem}" if multi else stem
-            frames.append(Frame(
-                frame_id=frame_id,
-                image_path=str(color),
-                depth_path=str(depth) if depth.is_file() else None,
-                T_world_cam=T,
-                intrinsics=intr,
-            ))
+            frames.append(
+                Frame(
+                    frame_id=frame_id,
+                    image_path=str(color),
+                    depth_path=str(depth) if depth.is_file() else None,
+                    T_world_cam=T,
+                    intrinsics=intr,
+                )
+            )
     return FrameTable(
         frames=frames,
         source_format="7scenes",

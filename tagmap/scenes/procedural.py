@@ -62,8 +62,16 @@ MIN_ORBIT_SWEEP_RAD = math.pi / 2  # an orbit shorter than this goes the long wa
 
 # Room classes in the order rooms are added (RAM tags); repeated classes get "bedroom 2" names.
 ROOM_CLASS_ORDER = (
-    "living room", "kitchen", "bedroom", "bathroom", "office",
-    "dining room", "hallway", "bedroom", "bathroom", "bedroom",
+    "living room",
+    "kitchen",
+    "bedroom",
+    "bathroom",
+    "office",
+    "dining room",
+    "hallway",
+    "bedroom",
+    "bathroom",
+    "bedroom",
 )
 
 Box = tuple[float, float, float, float, float, float]
@@ -79,12 +87,24 @@ PALETTES: dict[str, tuple[int, Sequence[tuple[float, float, float]], float, floa
     "tile_floor": (PATTERN_TILES, [(0.78, 0.78, 0.74), (0.62, 0.66, 0.70), (0.70, 0.62, 0.55)], 0.40, 3.0, 0.30),
     "carpet": (PATTERN_NOISE, [(0.50, 0.42, 0.40), (0.40, 0.45, 0.52), (0.52, 0.50, 0.38)], 0.65, 7.0, 0.0),
     "wallpaper_spots": (PATTERN_SPOTS, [(0.86, 0.82, 0.72), (0.78, 0.84, 0.86), (0.88, 0.80, 0.80)], 0.55, 3.0, 0.0),
-    "wallpaper_stripes": (PATTERN_STRIPES, [(0.84, 0.80, 0.70), (0.74, 0.80, 0.74), (0.80, 0.78, 0.86)], 0.45, 2.5, 0.22),
+    "wallpaper_stripes": (
+        PATTERN_STRIPES,
+        [(0.84, 0.80, 0.70), (0.74, 0.80, 0.74), (0.80, 0.78, 0.86)],
+        0.45,
+        2.5,
+        0.22,
+    ),
     "plaster": (PATTERN_NOISE, [(0.88, 0.86, 0.80), (0.80, 0.84, 0.86), (0.86, 0.82, 0.78)], 0.60, 5.0, 0.0),
     "wall_tiles": (PATTERN_TILES, [(0.80, 0.86, 0.88), (0.86, 0.86, 0.82)], 0.40, 3.0, 0.20),
     "ceiling": (PATTERN_NOISE, [(0.92, 0.92, 0.90)], 0.50, 4.0, 0.0),
     "wood": (PATTERN_PLANKS, [(0.50, 0.32, 0.18), (0.62, 0.45, 0.28), (0.36, 0.24, 0.16)], 0.45, 3.0, 0.10),
-    "fabric": (PATTERN_NOISE, [(0.30, 0.38, 0.55), (0.55, 0.28, 0.25), (0.35, 0.50, 0.35), (0.50, 0.48, 0.45)], 0.65, 5.0, 0.0),
+    "fabric": (
+        PATTERN_NOISE,
+        [(0.30, 0.38, 0.55), (0.55, 0.28, 0.25), (0.35, 0.50, 0.35), (0.50, 0.48, 0.45)],
+        0.65,
+        5.0,
+        0.0,
+    ),
     "white_appliance": (PATTERN_NOISE, [(0.86, 0.87, 0.88), (0.80, 0.80, 0.78)], 0.35, 3.0, 0.0),
     "metal": (PATTERN_STRIPES, [(0.55, 0.57, 0.60), (0.35, 0.36, 0.38)], 0.40, 4.0, 0.05),
     "ceramic": (PATTERN_NOISE, [(0.93, 0.93, 0.92)], 0.30, 4.0, 0.0),
@@ -149,8 +169,15 @@ class MeshBuilder:
     material_ids: list[np.ndarray] = field(default_factory=list)
     n_vertices: int = 0
 
-    def quad(self, origin: Sequence[float], u: Sequence[float], v: Sequence[float],
-             normal: Sequence[float], instance_id: int, material_id: int) -> None:
+    def quad(
+        self,
+        origin: Sequence[float],
+        u: Sequence[float],
+        v: Sequence[float],
+        normal: Sequence[float],
+        instance_id: int,
+        material_id: int,
+    ) -> None:
         """Rectangle ``origin + s*u + t*v`` (s, t in [0, 1]) whose triangles face ``normal``."""
         o, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
         if np.linalg.norm(u) < 1e-9 or np.linalg.norm(v) < 1e-9:
@@ -262,10 +289,14 @@ class Apartment:
 
     def instances(self) -> list[SceneInstance]:
         """Ground-truth instances: one region per room, then the furniture objects."""
-        out = [SceneInstance(r.instance_id, r.class_name, "region", r.name, tuple(float(v) for v in r.box))
-               for r in self.rooms]
-        out += [SceneInstance(f.instance_id, f.class_name, "object", f.room, tuple(round(float(v), 6) for v in f.box))
-                for f in self.furniture]
+        out = [
+            SceneInstance(r.instance_id, r.class_name, "region", r.name, tuple(float(v) for v in r.box))
+            for r in self.rooms
+        ]
+        out += [
+            SceneInstance(f.instance_id, f.class_name, "object", f.room, tuple(round(float(v), 6) for v in f.box))
+            for f in self.furniture
+        ]
         return sorted(out, key=lambda i: i.id)
 
     def scene_rooms(self) -> list[SceneRoom]:
@@ -314,6 +345,7 @@ def _shared_wall(a: Room, b: Room) -> tuple[int, float, float, float] | None:
 # shape, palette, probability. Placement "wall": back against a wall; "centre": near the room
 # centre; "mounted": on a wall at height z0; "window": on an exterior wall.
 
+
 @dataclass(frozen=True)
 class Spec:
     class_name: str
@@ -334,15 +366,27 @@ ROOM_FURNITURE: dict[str, tuple[Spec, ...]] = {
         Spec("fridge", (0.7, 0.68, 1.8), "wall", "fridge", "white_appliance"),
         Spec("oven", (0.6, 0.6, 0.9), "wall", "oven", "metal"),
         Spec("sink", (0.8, 0.6, 0.9), "wall", "sink", "white_appliance"),
-        Spec("kitchen cabinet", (1.2, 0.6, 0.9), "wall", "cabinet", "wood",
-             on_top=(Spec("microwave", (0.5, 0.38, 0.3), "top", "oven", "metal"),)),
+        Spec(
+            "kitchen cabinet",
+            (1.2, 0.6, 0.9),
+            "wall",
+            "cabinet",
+            "wood",
+            on_top=(Spec("microwave", (0.5, 0.38, 0.3), "top", "oven", "metal"),),
+        ),
         Spec("table", (1.1, 0.75, 0.75), "centre", "table", "wood", probability=0.8, chairs=2),
         Spec("houseplant", (0.4, 0.4, 0.9), "wall", "plant", "leaves", probability=0.5),
     ),
     "living room": (
         Spec("couch", (2.0, 0.9, 0.85), "wall", "couch", "fabric"),
-        Spec("tv cabinet", (1.5, 0.45, 0.5), "wall", "cabinet", "wood",
-             on_top=(Spec("television", (1.2, 0.12, 0.7), "top", "tv", "screen"),)),
+        Spec(
+            "tv cabinet",
+            (1.5, 0.45, 0.5),
+            "wall",
+            "cabinet",
+            "wood",
+            on_top=(Spec("television", (1.2, 0.12, 0.7), "top", "tv", "screen"),),
+        ),
         Spec("side table", (1.0, 0.6, 0.45), "centre", "table", "wood"),
         Spec("armchair", (0.85, 0.85, 0.9), "wall", "couch", "fabric", probability=0.7),
         Spec("bookshelf", (1.0, 0.35, 1.9), "wall", "bookshelf", "wood", probability=0.8),
@@ -352,8 +396,14 @@ ROOM_FURNITURE: dict[str, tuple[Spec, ...]] = {
     ),
     "bedroom": (
         Spec("bed", (1.6, 2.0, 1.0), "wall", "bed", "linen"),
-        Spec("nightstand", (0.45, 0.4, 0.55), "wall", "cabinet", "wood",
-             on_top=(Spec("lamp", (0.25, 0.25, 0.45), "top", "lamp", "shade"),)),
+        Spec(
+            "nightstand",
+            (0.45, 0.4, 0.55),
+            "wall",
+            "cabinet",
+            "wood",
+            on_top=(Spec("lamp", (0.25, 0.25, 0.45), "top", "lamp", "shade"),),
+        ),
         Spec("closet", (1.2, 0.6, 2.1), "wall", "cabinet", "wood"),
         Spec("dresser", (1.0, 0.5, 0.9), "wall", "cabinet", "wood", probability=0.6),
         Spec("picture frame", (0.7, 0.04, 0.5), "mounted", "panel", "art", z0=1.4, probability=0.6),
@@ -366,8 +416,14 @@ ROOM_FURNITURE: dict[str, tuple[Spec, ...]] = {
         Spec("towel", (0.5, 0.05, 0.7), "mounted", "panel", "linen", z0=1.0, probability=0.7),
     ),
     "office": (
-        Spec("office desk", (1.4, 0.7, 0.75), "wall", "table", "wood",
-             on_top=(Spec("computer monitor", (0.6, 0.2, 0.45), "top", "monitor", "screen"),)),
+        Spec(
+            "office desk",
+            (1.4, 0.7, 0.75),
+            "wall",
+            "table",
+            "wood",
+            on_top=(Spec("computer monitor", (0.6, 0.2, 0.45), "top", "monitor", "screen"),),
+        ),
         OFFICE_CHAIR,
         Spec("bookshelf", (1.0, 0.35, 1.9), "wall", "bookshelf", "wood"),
         Spec("houseplant", (0.45, 0.45, 1.0), "wall", "plant", "leaves", probability=0.7),
@@ -413,26 +469,43 @@ def _parts(shape: str, w: float, d: float, h: float) -> list[tuple[Box, str]]:
         return parts
     if shape == "couch":
         seat = 0.45
-        return [((0, 0, 0.1, w, d, seat), "main"), ((0, 0, seat, w, 0.22, h), "main"),
-                ((0, 0.22, seat, 0.18, d, seat + 0.2), "main"), ((w - 0.18, 0.22, seat, w, d, seat + 0.2), "main"),
-                ((0.05, 0.05, 0, w - 0.05, d - 0.05, 0.1), "dark_wood")]
+        return [
+            ((0, 0, 0.1, w, d, seat), "main"),
+            ((0, 0, seat, w, 0.22, h), "main"),
+            ((0, 0.22, seat, 0.18, d, seat + 0.2), "main"),
+            ((w - 0.18, 0.22, seat, w, d, seat + 0.2), "main"),
+            ((0.05, 0.05, 0, w - 0.05, d - 0.05, 0.1), "dark_wood"),
+        ]
     if shape == "bed":
         # Head against the wall: x along the wall is the bed's width, y its length.
-        return [((0, 0, 0, w, d, 0.3), "dark_wood"), ((0.03, 0.05, 0.3, w - 0.03, d - 0.03, 0.52), "main"),
-                ((0, 0, 0, w, 0.08, h), "dark_wood"), ((0.15, 0.12, 0.52, w / 2 - 0.05, 0.5, 0.64), "pillow"),
-                ((w / 2 + 0.05, 0.12, 0.52, w - 0.15, 0.5, 0.64), "pillow"),
-                ((0.02, 0.9, 0.3, w - 0.02, d - 0.01, 0.56), "blanket")]
+        return [
+            ((0, 0, 0, w, d, 0.3), "dark_wood"),
+            ((0.03, 0.05, 0.3, w - 0.03, d - 0.03, 0.52), "main"),
+            ((0, 0, 0, w, 0.08, h), "dark_wood"),
+            ((0.15, 0.12, 0.52, w / 2 - 0.05, 0.5, 0.64), "pillow"),
+            ((w / 2 + 0.05, 0.12, 0.52, w - 0.15, 0.5, 0.64), "pillow"),
+            ((0.02, 0.9, 0.3, w - 0.02, d - 0.01, 0.56), "blanket"),
+        ]
     if shape == "cabinet":
-        return [((0, 0, 0.05, w, d, h), "main"), ((0.02, d - 0.01, 0.3 * h, w - 0.02, d + 0.01, 0.33 * h), "metal"),
-                ((0.03, 0.03, 0, w - 0.03, d - 0.03, 0.05), "dark_wood")]
+        return [
+            ((0, 0, 0.05, w, d, h), "main"),
+            ((0.02, d - 0.01, 0.3 * h, w - 0.02, d + 0.01, 0.33 * h), "metal"),
+            ((0.03, 0.03, 0, w - 0.03, d - 0.03, 0.05), "dark_wood"),
+        ]
     if shape == "fridge":
-        return [((0, 0, 0, w, d, h), "main"), ((0, d, 0.62 * h, w, d + 0.01, 0.635 * h), "metal"),
-                ((w - 0.1, d, 0.68 * h, w - 0.07, d + 0.04, 0.85 * h), "metal")]
+        return [
+            ((0, 0, 0, w, d, h), "main"),
+            ((0, d, 0.62 * h, w, d + 0.01, 0.635 * h), "metal"),
+            ((w - 0.1, d, 0.68 * h, w - 0.07, d + 0.04, 0.85 * h), "metal"),
+        ]
     if shape == "oven":
         return [((0, 0, 0, w, d, h), "main"), ((0.06, d, 0.15 * h, w - 0.06, d + 0.01, 0.7 * h), "screen")]
     if shape == "sink":
-        return [((0, 0, 0, w, d, h - 0.05), "main"), ((0, 0, h - 0.05, w, d, h), "counter"),
-                ((w / 2 - 0.03, 0.03, h, w / 2 + 0.03, 0.1, h + 0.25), "metal")]
+        return [
+            ((0, 0, 0, w, d, h - 0.05), "main"),
+            ((0, 0, h - 0.05, w, d, h), "counter"),
+            ((w / 2 - 0.03, 0.03, h, w / 2 + 0.03, 0.1, h + 0.25), "metal"),
+        ]
     if shape == "bookshelf":
         side = 0.03
         parts = [((0, 0, 0, side, d, h), "main"), ((w - side, 0, 0, w, d, h), "main"), ((0, 0, 0, w, 0.02, h), "main")]
@@ -444,12 +517,13 @@ def _parts(shape: str, w: float, d: float, h: float) -> list[tuple[Box, str]]:
                 parts.append(((side + 0.02, 0.03, z + 0.03, w - side - 0.1, d - 0.05, z + 0.28), "books"))
         return parts
     if shape == "lamp":
-        return [((w * 0.3, d * 0.3, 0, w * 0.7, d * 0.7, 0.04), "metal"),
-                ((w * 0.45, d * 0.45, 0.04, w * 0.55, d * 0.55, h * 0.75), "metal"),
-                ((0, 0, h * 0.75, w, d, h), "main")]
+        return [
+            ((w * 0.3, d * 0.3, 0, w * 0.7, d * 0.7, 0.04), "metal"),
+            ((w * 0.45, d * 0.45, 0.04, w * 0.55, d * 0.55, h * 0.75), "metal"),
+            ((0, 0, h * 0.75, w, d, h), "main"),
+        ]
     if shape == "plant":
-        return [((w * 0.2, d * 0.2, 0, w * 0.8, d * 0.8, h * 0.35), "terracotta"),
-                ((0, 0, h * 0.35, w, d, h), "main")]
+        return [((w * 0.2, d * 0.2, 0, w * 0.8, d * 0.8, h * 0.35), "terracotta"), ((0, 0, h * 0.35, w, d, h), "main")]
     if shape == "tv":
         return [((0, d * 0.3, 0.06, w, d, h), "main"), ((w * 0.4, 0, 0, w * 0.6, d, 0.06), "metal")]
     if shape == "monitor":
@@ -458,23 +532,40 @@ def _parts(shape: str, w: float, d: float, h: float) -> list[tuple[Box, str]]:
         return [((0, 0, 0, w, 0.2, h), "main"), ((0.05, 0.2, 0, w - 0.05, d, 0.42), "main")]
     if shape == "tub":
         rim = 0.08
-        return [((0, 0, 0, w, rim, h), "main"), ((0, d - rim, 0, w, d, h), "main"),
-                ((0, rim, 0, rim, d - rim, h), "main"), ((w - rim, rim, 0, w, d - rim, h), "main"),
-                ((rim, rim, 0, w - rim, d - rim, 0.12), "main")]
+        return [
+            ((0, 0, 0, w, rim, h), "main"),
+            ((0, d - rim, 0, w, d, h), "main"),
+            ((0, rim, 0, rim, d - rim, h), "main"),
+            ((w - rim, rim, 0, w, d - rim, h), "main"),
+            ((rim, rim, 0, w - rim, d - rim, 0.12), "main"),
+        ]
     if shape == "window":
         f = 0.06
-        return [((f, 0, f, w - f, d, h - f), "main"), ((0, 0, 0, w, d + 0.01, f), "frame"),
-                ((0, 0, h - f, w, d + 0.01, h), "frame"), ((0, 0, f, f, d + 0.01, h - f), "frame"),
-                ((w - f, 0, f, w, d + 0.01, h - f), "frame"), ((w / 2 - 0.02, 0, f, w / 2 + 0.02, d + 0.01, h - f), "frame")]
+        return [
+            ((f, 0, f, w - f, d, h - f), "main"),
+            ((0, 0, 0, w, d + 0.01, f), "frame"),
+            ((0, 0, h - f, w, d + 0.01, h), "frame"),
+            ((0, 0, f, f, d + 0.01, h - f), "frame"),
+            ((w - f, 0, f, w, d + 0.01, h - f), "frame"),
+            ((w / 2 - 0.02, 0, f, w / 2 + 0.02, d + 0.01, h - f), "frame"),
+        ]
     if shape == "panel":
         f = 0.03
         return [((f, 0, f, w - f, d, h - f), "main"), ((0, 0, 0, w, d * 0.8, h), "frame")]
     raise ValueError(f"unknown furniture shape {shape!r}")
 
 
-ROLE_PALETTES = {"dark_wood": "wood", "pillow": "linen", "blanket": "fabric", "metal": "metal",
-                 "counter": "tile_floor", "books": "books", "terracotta": "terracotta", "frame": "wood",
-                 "screen": "screen"}
+ROLE_PALETTES = {
+    "dark_wood": "wood",
+    "pillow": "linen",
+    "blanket": "fabric",
+    "metal": "metal",
+    "counter": "tile_floor",
+    "books": "books",
+    "terracotta": "terracotta",
+    "frame": "wood",
+    "screen": "screen",
+}
 
 
 def _to_world(local: Box, origin_xy: np.ndarray, inward: np.ndarray, z_base: float) -> Box:
@@ -485,8 +576,14 @@ def _to_world(local: Box, origin_xy: np.ndarray, inward: np.ndarray, z_base: flo
         for ly in (local[1], local[4]):
             corners.append(origin_xy + lx * along + ly * inward)
     c = np.array(corners)
-    return (float(c[:, 0].min()), float(c[:, 1].min()), z_base + local[2],
-            float(c[:, 0].max()), float(c[:, 1].max()), z_base + local[5])
+    return (
+        float(c[:, 0].min()),
+        float(c[:, 1].min()),
+        z_base + local[2],
+        float(c[:, 0].max()),
+        float(c[:, 1].max()),
+        z_base + local[5],
+    )
 
 
 def _union(boxes: Sequence[Box]) -> Box:
@@ -499,8 +596,12 @@ def _boxes_overlap(a: Box, b: Box, margin: float = 0.0) -> bool:
 
 
 def _inside_xy(box: Box, xy: np.ndarray, margin: float) -> np.ndarray:
-    return ((xy[:, 0] > box[0] - margin) & (xy[:, 0] < box[3] + margin)
-            & (xy[:, 1] > box[1] - margin) & (xy[:, 1] < box[4] + margin))
+    return (
+        (xy[:, 0] > box[0] - margin)
+        & (xy[:, 0] < box[3] + margin)
+        & (xy[:, 1] > box[1] - margin)
+        & (xy[:, 1] < box[4] + margin)
+    )
 
 
 WALL_INWARD = (np.array([0.0, 1.0]), np.array([-1.0, 0.0]), np.array([0.0, -1.0]), np.array([1.0, 0.0]))
@@ -539,8 +640,14 @@ class _Placer:
                 self.occupied.append((c[0] - half, c[1] - 1.1, 0.0, c[0] + half, c[1] + 1.1, h))
 
     def _free(self, parts: list[Box], tall: bool) -> bool:
-        whole = (min(p[0] for p in parts), min(p[1] for p in parts), min(p[2] for p in parts),
-                 max(p[3] for p in parts), max(p[4] for p in parts), max(p[5] for p in parts))
+        whole = (
+            min(p[0] for p in parts),
+            min(p[1] for p in parts),
+            min(p[2] for p in parts),
+            max(p[3] for p in parts),
+            max(p[4] for p in parts),
+            max(p[5] for p in parts),
+        )
         rb = self.room.box
         if whole[0] < rb[0] - 1e-6 or whole[1] < rb[1] - 1e-6 or whole[3] > rb[3] + 1e-6 or whole[4] > rb[4] + 1e-6:
             return False
@@ -550,8 +657,9 @@ class _Placer:
             return False
         return True
 
-    def try_wall(self, spec: Spec, sides: Sequence[int] | None = None, z_base: float = 0.0,
-                 tries: int = 40) -> tuple[list[tuple[Box, str]], np.ndarray] | None:
+    def try_wall(
+        self, spec: Spec, sides: Sequence[int] | None = None, z_base: float = 0.0, tries: int = 40
+    ) -> tuple[list[tuple[Box, str]], np.ndarray] | None:
         w, d, h = spec.size
         local = _parts(spec.shape, w, d, h)
         for _ in range(tries):
@@ -707,8 +815,9 @@ def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, in
 # --- generation -------------------------------------------------------------------------------
 
 
-def generate_apartment(seed: int = 0, n_rooms: int = 4, room_classes: Sequence[str] | None = None,
-                       extra_door_probability: float = 0.35) -> Apartment:
+def generate_apartment(
+    seed: int = 0, n_rooms: int = 4, room_classes: Sequence[str] | None = None, extra_door_probability: float = 0.35
+) -> Apartment:
     """A seeded apartment of ``n_rooms`` (1..10) rooms with doors, furniture and one mesh.
 
     The same arguments always give the same apartment (numpy ``default_rng(seed)``).
@@ -739,8 +848,14 @@ def generate_apartment(seed: int = 0, n_rooms: int = 4, room_classes: Sequence[s
     half_t = WALL_THICKNESS_M / 2
     rooms: list[Room] = []
     for i, (r, c) in enumerate(cells):
-        box = (round(float(col_x[c] + half_t), 6), round(float(row_y[r] + half_t), 6), 0.0,
-               round(float(col_x[c + 1] - half_t), 6), round(float(row_y[r + 1] - half_t), 6), height)
+        box = (
+            round(float(col_x[c] + half_t), 6),
+            round(float(row_y[r] + half_t), 6),
+            0.0,
+            round(float(col_x[c + 1] - half_t), 6),
+            round(float(row_y[r + 1] - half_t), 6),
+            height,
+        )
         rooms.append(Room(i, names[i], classes[i], box, (r, c), instance_id=i + 1))
 
     # Doors: between consecutive rooms of the walk (snake order) and some other neighbours.
@@ -819,9 +934,19 @@ def generate_apartment(seed: int = 0, n_rooms: int = 4, room_classes: Sequence[s
     vertices, triangles, tri_instance, tri_material = mesh.arrays()
     lights = np.array([[*r.centre_xy, height - 0.3] for r in rooms])
     return Apartment(
-        seed=int(seed), height=height, rooms=rooms, doors=doors, furniture=furniture, walk_order=order,
-        walk_xy_yaw=walk, vertices=vertices, triangles=triangles, triangle_instance=tri_instance,
-        triangle_material=tri_material, materials=materials, lights=lights,
+        seed=int(seed),
+        height=height,
+        rooms=rooms,
+        doors=doors,
+        furniture=furniture,
+        walk_order=order,
+        walk_xy_yaw=walk,
+        vertices=vertices,
+        triangles=triangles,
+        triangle_instance=tri_instance,
+        triangle_material=tri_material,
+        materials=materials,
+        lights=lights,
     )
 
 
@@ -860,9 +985,17 @@ def _chair_sides(n_chairs: int, table: Box) -> list[tuple[int, float]]:
     return sides[:n_chairs]
 
 
-def _place_desk_chair(placer: _Placer, desk: Furniture, inward: np.ndarray, instance_id: int, room: Room,
-                      materials: MaterialTable, mesh: MeshBuilder, rng: np.random.Generator,
-                      furniture: list[Furniture]) -> None:
+def _place_desk_chair(
+    placer: _Placer,
+    desk: Furniture,
+    inward: np.ndarray,
+    instance_id: int,
+    room: Room,
+    materials: MaterialTable,
+    mesh: MeshBuilder,
+    rng: np.random.Generator,
+    furniture: list[Furniture],
+) -> None:
     spec = OFFICE_CHAIR
     # The side of the desk that faces the room: inward (0,1) -> chair on the +y side, facing -y.
     side = {(0.0, 1.0): 2, (-1.0, 0.0): 3, (0.0, -1.0): 0, (1.0, 0.0): 1}[(float(inward[0]), float(inward[1]))]
@@ -874,8 +1007,15 @@ def _place_desk_chair(placer: _Placer, desk: Furniture, inward: np.ndarray, inst
     placer.occupied.append(item.box)
 
 
-def _add_furniture(spec: Spec, parts: list[tuple[Box, str]], instance_id: int, room: Room,
-                   materials: MaterialTable, mesh: MeshBuilder, rng: np.random.Generator) -> Furniture:
+def _add_furniture(
+    spec: Spec,
+    parts: list[tuple[Box, str]],
+    instance_id: int,
+    room: Room,
+    materials: MaterialTable,
+    mesh: MeshBuilder,
+    rng: np.random.Generator,
+) -> Furniture:
     main = materials.add(spec.palette, rng)
     role_material: dict[str, int] = {"main": main}
     world_parts: list[tuple[Box, int]] = []
@@ -888,8 +1028,9 @@ def _add_furniture(spec: Spec, parts: list[tuple[Box, str]], instance_id: int, r
     return Furniture(instance_id, spec.class_name, room.name, world_parts)
 
 
-def _build_room_structure(rooms: list[Room], doors: list[Door], materials: MaterialTable,
-                          mesh: MeshBuilder, rng: np.random.Generator) -> None:
+def _build_room_structure(
+    rooms: list[Room], doors: list[Door], materials: MaterialTable, mesh: MeshBuilder, rng: np.random.Generator
+) -> None:
     """Floor, ceiling, walls with door openings, jambs and thresholds of every room; all
     triangles face the room interior and carry the room's region instance id."""
     t_half = WALL_THICKNESS_M / 2
@@ -897,7 +1038,9 @@ def _build_room_structure(rooms: list[Room], doors: list[Door], materials: Mater
         rid = room.instance_id
         x0, y0, _, x1, y1, h = room.box
         floor = materials.add(FLOOR_PALETTE.get(room.class_name, "wood_floor"), rng)
-        wall_palette = WALL_PALETTE.get(room.class_name) or str(rng.choice(["wallpaper_spots", "wallpaper_stripes", "plaster"]))
+        wall_palette = WALL_PALETTE.get(room.class_name) or str(
+            rng.choice(["wallpaper_spots", "wallpaper_stripes", "plaster"])
+        )
         wall = materials.add(wall_palette, rng)
         ceiling = materials.add("ceiling", rng)
         jamb = materials.add("wood", rng)
@@ -919,10 +1062,16 @@ def _build_room_structure(rooms: list[Room], doors: list[Door], materials: Mater
                 if abs(door.wall_coord - wall_coord) > WALL_THICKNESS_M:
                     continue
                 # along-wall coordinate of the door interval
-                a0 = np.dot(np.array([door.lo, wall_coord]) - origin, along) if wall_axis == 1 \
+                a0 = (
+                    np.dot(np.array([door.lo, wall_coord]) - origin, along)
+                    if wall_axis == 1
                     else np.dot(np.array([wall_coord, door.lo]) - origin, along)
-                a1 = np.dot(np.array([door.hi, wall_coord]) - origin, along) if wall_axis == 1 \
+                )
+                a1 = (
+                    np.dot(np.array([door.hi, wall_coord]) - origin, along)
+                    if wall_axis == 1
                     else np.dot(np.array([wall_coord, door.hi]) - origin, along)
+                )
                 openings.append((min(a0, a1), max(a0, a1), door.height))
             openings.sort()
             o3 = np.array([origin[0], origin[1], 0.0])
@@ -1005,8 +1154,9 @@ def _edge(frac: np.ndarray, width: float, footprint: np.ndarray) -> np.ndarray:
     return np.clip(cover / fp, 0.0, 1.0)
 
 
-def shade_hits(points: np.ndarray, normals: np.ndarray, material_ids: np.ndarray, apartment: Apartment,
-               footprint_m: np.ndarray) -> np.ndarray:
+def shade_hits(
+    points: np.ndarray, normals: np.ndarray, material_ids: np.ndarray, apartment: Apartment, footprint_m: np.ndarray
+) -> np.ndarray:
     """Colours (N, 3 float32 in [0, 1]) of surface points: world-anchored procedural texture
     (evaluated at the 3D point, band-limited to ``footprint_m``, the pixel's size on the surface
     in metres) times view-independent Lambert shading."""
@@ -1074,7 +1224,7 @@ def shade_hits(points: np.ndarray, normals: np.ndarray, material_ids: np.ndarray
         to_light = light[None, :] - p
         dist2 = np.einsum("ij,ij->i", to_light, to_light)
         cos = np.einsum("ij,ij->i", to_light, nrm) / np.sqrt(np.maximum(dist2, 1e-6))
-        diffuse += np.clip(cos, 0.0, None) / (1.0 + dist2 / np.float32(2.2 ** 2))
+        diffuse += np.clip(cos, 0.0, None) / (1.0 + dist2 / np.float32(2.2**2))
     light_level = 0.35 + 0.9 * np.clip(diffuse, 0.0, 1.2)
     return np.clip(albedo * light_level[:, None], 0.0, 1.0)
 
@@ -1090,8 +1240,9 @@ def camera_pose(x: float, y: float, z: float, yaw: float, pitch: float) -> np.nd
     return T
 
 
-def walkthrough_poses(apartment: Apartment, n_frames: int, metres_per_radian: float = 0.6,
-                      camera_height: float = CAMERA_HEIGHT_M) -> np.ndarray:
+def walkthrough_poses(
+    apartment: Apartment, n_frames: int, metres_per_radian: float = 0.6, camera_height: float = CAMERA_HEIGHT_M
+) -> np.ndarray:
     """``n_frames`` camera-to-world poses spaced evenly along the walk, where a metre of walking
     counts as much as ``1/metres_per_radian`` radians of turning (so both overlap between frames);
     the camera bobs slightly and looks 8-22 degrees down."""
@@ -1206,9 +1357,18 @@ def _prepare_output(out_dir: Path) -> None:
             )
 
 
-def render_walkthrough(apartment: Apartment, out_dir: str | os.PathLike, n_frames: int = 60,
-                       width: int = 320, height: int = 240, fx: float | None = None, fy: float | None = None,
-                       hfov_deg: float = 80.0, supersample: int = 1, progress: bool = True) -> Path:
+def render_walkthrough(
+    apartment: Apartment,
+    out_dir: str | os.PathLike,
+    n_frames: int = 60,
+    width: int = 320,
+    height: int = 240,
+    fx: float | None = None,
+    fy: float | None = None,
+    hfov_deg: float = 80.0,
+    supersample: int = 1,
+    progress: bool = True,
+) -> Path:
     """Render ``n_frames`` along the apartment's walk and write the scene folder ``out_dir``.
 
     Frames are spread evenly along the walk, so fewer frames mean larger steps between them:
@@ -1264,8 +1424,11 @@ def render_walkthrough(apartment: Apartment, out_dir: str | os.PathLike, n_frame
             "rooms": [r.name for r in apartment.rooms],
             "walk_order": [apartment.rooms[i].name for i in apartment.walk_order],
             "n_frames": int(n_frames),
-            "width": int(width), "height": int(height),
-            "fx": intrinsics.fx, "fy": intrinsics.fy, "hfov_deg": hfov_deg,
+            "width": int(width),
+            "height": int(height),
+            "fx": intrinsics.fx,
+            "fy": intrinsics.fy,
+            "hfov_deg": hfov_deg,
             "supersample": int(supersample),
             "camera_height_m": CAMERA_HEIGHT_M,
             "ceiling_height_m": apartment.height,
@@ -1280,9 +1443,18 @@ def render_walkthrough(apartment: Apartment, out_dir: str | os.PathLike, n_frame
     return out_dir
 
 
-def generate_scene(out_dir: str | os.PathLike, seed: int = 0, n_rooms: int = 4, n_frames: int = 60,
-                   width: int = 320, height: int = 240, progress: bool = True, **render_options) -> Path:
+def generate_scene(
+    out_dir: str | os.PathLike,
+    seed: int = 0,
+    n_rooms: int = 4,
+    n_frames: int = 60,
+    width: int = 320,
+    height: int = 240,
+    progress: bool = True,
+    **render_options,
+) -> Path:
     """``generate_apartment`` + ``render_walkthrough``: one call for the CLI, the demo and tests."""
     apartment = generate_apartment(seed=seed, n_rooms=n_rooms)
-    return render_walkthrough(apartment, out_dir, n_frames=n_frames, width=width, height=height,
-                              progress=progress, **render_options)
+    return render_walkthrough(
+        apartment, out_dir, n_frames=n_frames, width=width, height=height, progress=progress, **render_options
+    )

@@ -64,8 +64,13 @@ class SceneInstance:
     box: tuple[float, float, float, float, float, float]
 
     def to_json(self) -> dict:
-        return {"id": int(self.id), "class": self.class_name, "kind": self.kind, "room": self.room,
-                "box": [float(v) for v in self.box]}
+        return {
+            "id": int(self.id),
+            "class": self.class_name,
+            "kind": self.kind,
+            "room": self.room,
+            "box": [float(v) for v in self.box],
+        }
 
 
 @dataclass(frozen=True)
@@ -128,9 +133,12 @@ def frame_record(
         "depth": f"depth/{frame_id}.png" if depth == "default" else depth,
         "labels": f"labels/{frame_id}.png" if labels == "default" else labels,
         "T_world_cam": [float(v) for v in T.reshape(16)],
-        "fx": float(intrinsics.fx), "fy": float(intrinsics.fy),
-        "cx": float(intrinsics.cx), "cy": float(intrinsics.cy),
-        "width": int(intrinsics.width), "height": int(intrinsics.height),
+        "fx": float(intrinsics.fx),
+        "fy": float(intrinsics.fy),
+        "cx": float(intrinsics.cx),
+        "cy": float(intrinsics.cy),
+        "width": int(intrinsics.width),
+        "height": int(intrinsics.height),
     }
 
 
@@ -182,15 +190,15 @@ def _load_json(path: Path, what: str) -> Any:
 
 def _check_header(path: Path, doc: Any, expected_format: str) -> None:
     if not isinstance(doc, dict):
-        raise InputError(f"{path}: expected a JSON object with \"format\": \"{expected_format}\"")
+        raise InputError(f'{path}: expected a JSON object with "format": "{expected_format}"')
     if doc.get("format") != expected_format:
         raise InputError(
-            f"{path}: \"format\" is {doc.get('format')!r}, expected {expected_format!r}; "
+            f'{path}: "format" is {doc.get("format")!r}, expected {expected_format!r}; '
             "write it as described in docs/scene-format.md"
         )
     version = doc.get("version")
     if not isinstance(version, int) or version < 1:
-        raise InputError(f"{path}: \"version\" must be a positive integer (got {version!r})")
+        raise InputError(f'{path}: "version" must be a positive integer (got {version!r})')
     if version > FORMAT_VERSION:
         raise InputError(
             f"{path}: version {version} is newer than this tagmap reads ({FORMAT_VERSION}); upgrade tagmap"
@@ -207,7 +215,7 @@ def _number(path: Path, where: str, value: Any, positive: bool = False) -> float
 
 def _box(path: Path, where: str, value: Any) -> tuple[float, float, float, float, float, float]:
     if not isinstance(value, (list, tuple)) or len(value) != 6:
-        raise InputError(f"{path}: {where} \"box\" must be [xmin, ymin, zmin, xmax, ymax, zmax]")
+        raise InputError(f'{path}: {where} "box" must be [xmin, ymin, zmin, xmax, ymax, zmax]')
     box = tuple(_number(path, f"{where} box", v) for v in value)
     if any(box[i] > box[i + 3] for i in range(3)):
         raise InputError(f"{path}: {where} box {list(box)} has a min above its max; swap them")
@@ -230,20 +238,20 @@ def read_cameras_json(root: Path, check_files: bool = True) -> tuple[list[SceneF
     path = root / CAMERAS_FILE
     doc = _load_json(path, "cameras.json with the frames' poses and intrinsics")
     _check_header(path, doc, CAMERAS_FORMAT)
-    depth_scale = _number(path, "\"depth_scale\"", doc.get("depth_scale", 1000.0), positive=True)
+    depth_scale = _number(path, '"depth_scale"', doc.get("depth_scale", 1000.0), positive=True)
     up_raw = doc.get("world_up")
     world_up = None
     if up_raw is not None:
         if not isinstance(up_raw, list) or len(up_raw) != 3:
-            raise InputError(f"{path}: \"world_up\" must be [x, y, z] or null (got {up_raw!r})")
-        world_up = np.array([_number(path, "\"world_up\"", v) for v in up_raw])
+            raise InputError(f'{path}: "world_up" must be [x, y, z] or null (got {up_raw!r})')
+        world_up = np.array([_number(path, '"world_up"', v) for v in up_raw])
         norm = np.linalg.norm(world_up)
         if norm < 1e-9:
-            raise InputError(f"{path}: \"world_up\" is the zero vector; give a unit vector or null")
+            raise InputError(f'{path}: "world_up" is the zero vector; give a unit vector or null')
         world_up = world_up / norm
     raw_frames = doc.get("frames")
     if not isinstance(raw_frames, list) or not raw_frames:
-        raise InputError(f"{path}: \"frames\" must be a non-empty list of frames (see docs/scene-format.md)")
+        raise InputError(f'{path}: "frames" must be a non-empty list of frames (see docs/scene-format.md)')
     frames: list[SceneFrame] = []
     seen: set[str] = set()
     for index, rec in enumerate(raw_frames):
@@ -252,14 +260,14 @@ def read_cameras_json(root: Path, check_files: bool = True) -> tuple[list[SceneF
             raise InputError(f"{path}: {where} must be an object")
         frame_id = rec.get("frame_id")
         if not isinstance(frame_id, str) or not frame_id:
-            raise InputError(f"{path}: {where} needs a string \"frame_id\"")
+            raise InputError(f'{path}: {where} needs a string "frame_id"')
         where = f"frame {frame_id!r}"
         if frame_id in seen:
             raise InputError(f"{path}: duplicate frame_id {frame_id!r}; frame ids must be unique")
         seen.add(frame_id)
         pose = rec.get("T_world_cam")
         if not isinstance(pose, list) or len(pose) != 16:
-            raise InputError(f"{path}: {where} \"T_world_cam\" must be 16 numbers (row-major 4x4 camera-to-world)")
+            raise InputError(f'{path}: {where} "T_world_cam" must be 16 numbers (row-major 4x4 camera-to-world)')
         T = np.array([_number(path, f"{where} T_world_cam", v) for v in pose]).reshape(4, 4)
         reason = check_rigid(T)
         if reason is not None:
@@ -275,16 +283,23 @@ def read_cameras_json(root: Path, check_files: bool = True) -> tuple[list[SceneF
             _number(path, f"{where} fy", rec["fy"], positive=True),
             _number(path, f"{where} cx", rec["cx"]),
             _number(path, f"{where} cy", rec["cy"]),
-            width, height,
+            width,
+            height,
         )
-        frames.append(SceneFrame(
-            frame_id=frame_id,
-            image_path=_relative_file(root, path, f"{where} \"image\"", rec.get("image"), check_files, optional=False),
-            depth_path=_relative_file(root, path, f"{where} \"depth\"", rec.get("depth"), check_files, optional=True),
-            labels_path=_relative_file(root, path, f"{where} \"labels\"", rec.get("labels"), check_files, optional=True),
-            T_world_cam=T,
-            intrinsics=intrinsics,
-        ))
+        frames.append(
+            SceneFrame(
+                frame_id=frame_id,
+                image_path=_relative_file(
+                    root, path, f'{where} "image"', rec.get("image"), check_files, optional=False
+                ),
+                depth_path=_relative_file(root, path, f'{where} "depth"', rec.get("depth"), check_files, optional=True),
+                labels_path=_relative_file(
+                    root, path, f'{where} "labels"', rec.get("labels"), check_files, optional=True
+                ),
+                T_world_cam=T,
+                intrinsics=intrinsics,
+            )
+        )
     return frames, depth_scale, world_up
 
 
@@ -294,22 +309,22 @@ def read_instances_json(path: Path) -> tuple[list[SceneInstance], list[SceneRoom
     _check_header(path, doc, INSTANCES_FORMAT)
     raw_rooms = doc.get("rooms", [])
     if not isinstance(raw_rooms, list):
-        raise InputError(f"{path}: \"rooms\" must be a list")
+        raise InputError(f'{path}: "rooms" must be a list')
     rooms: list[SceneRoom] = []
     for index, rec in enumerate(raw_rooms):
         if not isinstance(rec, dict) or not isinstance(rec.get("name"), str) or not rec["name"]:
-            raise InputError(f"{path}: rooms[{index}] needs a string \"name\"")
+            raise InputError(f'{path}: rooms[{index}] needs a string "name"')
         name = rec["name"]
         if any(r.name == name for r in rooms):
             raise InputError(f"{path}: duplicate room name {name!r}; room names must be unique (e.g. 'bedroom 2')")
         class_name = rec.get("class", name)
         if not isinstance(class_name, str) or not class_name:
-            raise InputError(f"{path}: room {name!r} \"class\" must be a non-empty string")
+            raise InputError(f'{path}: room {name!r} "class" must be a non-empty string')
         rooms.append(SceneRoom(name, class_name, _box(path, f"room {name!r}", rec.get("box"))))
     room_names = {r.name for r in rooms}
     raw_instances = doc.get("instances")
     if not isinstance(raw_instances, list):
-        raise InputError(f"{path}: \"instances\" must be a list of instances (see docs/scene-format.md)")
+        raise InputError(f'{path}: "instances" must be a list of instances (see docs/scene-format.md)')
     instances: list[SceneInstance] = []
     seen: set[int] = set()
     for index, rec in enumerate(raw_instances):
@@ -317,27 +332,33 @@ def read_instances_json(path: Path) -> tuple[list[SceneInstance], list[SceneRoom
             raise InputError(f"{path}: instances[{index}] must be an object")
         inst_id = rec.get("id")
         if isinstance(inst_id, bool) or not isinstance(inst_id, int) or not 1 <= inst_id <= MAX_INSTANCE_ID:
-            raise InputError(f"{path}: instances[{index}] \"id\" must be an integer in 1..{MAX_INSTANCE_ID} (got {inst_id!r})")
+            raise InputError(
+                f'{path}: instances[{index}] "id" must be an integer in 1..{MAX_INSTANCE_ID} (got {inst_id!r})'
+            )
         if inst_id in seen:
             raise InputError(f"{path}: duplicate instance id {inst_id}; ids must be unique")
         seen.add(inst_id)
         where = f"instance {inst_id}"
         class_name = rec.get("class")
         if not isinstance(class_name, str) or not class_name:
-            raise InputError(f"{path}: {where} needs a non-empty string \"class\"")
+            raise InputError(f'{path}: {where} needs a non-empty string "class"')
         kind = rec.get("kind")
         if kind not in INSTANCE_KINDS:
-            raise InputError(f"{path}: {where} \"kind\" is {kind!r}; use \"object\" or \"region\"")
+            raise InputError(f'{path}: {where} "kind" is {kind!r}; use "object" or "region"')
         room = rec.get("room")
         if room is not None and not isinstance(room, str):
-            raise InputError(f"{path}: {where} \"room\" must be a room name or null")
+            raise InputError(f'{path}: {where} "room" must be a room name or null')
         if room is not None and rooms and room not in room_names:
-            raise InputError(f"{path}: {where} names room {room!r}, which is not in \"rooms\"; add the room or fix the name")
+            raise InputError(
+                f'{path}: {where} names room {room!r}, which is not in "rooms"; add the room or fix the name'
+            )
         instances.append(SceneInstance(inst_id, class_name, kind, room, _box(path, where, rec.get("box"))))
     return instances, rooms
 
 
-def read_scene_folder(path: str | os.PathLike, check_files: bool = True, require_instances: bool = False) -> SceneFolder:
+def read_scene_folder(
+    path: str | os.PathLike, check_files: bool = True, require_instances: bool = False
+) -> SceneFolder:
     """Parse and validate a scene folder.
 
     ``check_files``: every image/depth/labels file named in ``cameras.json`` must exist.
@@ -428,4 +449,6 @@ def write_rgb_png(path: str | os.PathLike, array: np.ndarray) -> None:
     """Write an RGB uint8 (H, W, 3) image as PNG."""
     from PIL import Image
 
-    Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(path, format="PNG", compress_level=PNG_COMPRESS_LEVEL)
+    Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(
+        path, format="PNG", compress_level=PNG_COMPRESS_LEVEL
+    )

@@ -72,7 +72,9 @@ def create_tagger(name: str, **options: Any) -> Tagger:
     signature = inspect.signature(cls.__init__)
     params = list(signature.parameters.values())[1:]  # drop self
     takes_any = any(p.kind is inspect.Parameter.VAR_KEYWORD for p in params)
-    accepted = [p.name for p in params if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)]
+    accepted = [
+        p.name for p in params if p.kind in (inspect.Parameter.KEYWORD_ONLY, inspect.Parameter.POSITIONAL_OR_KEYWORD)
+    ]
     unknown = [k for k in options if k not in accepted]
     if unknown and not takes_any:
         raise InputError(

@@ -44,11 +44,15 @@ def read_label_table(path: str | Path) -> dict[int, str]:
             raise InputError(f"{p}: invalid JSON ({exc.msg} at line {exc.lineno}); fix the label table") from None
         if isinstance(doc, dict) and isinstance(doc.get("labels"), (dict, list)):
             doc = doc["labels"]
-        items = doc.items() if isinstance(doc, dict) else (
-            ((r.get("id"), r.get("tag", r.get("class"))) if isinstance(r, dict) else (None, None)) for r in doc
-        ) if isinstance(doc, list) else None
+        items = (
+            doc.items()
+            if isinstance(doc, dict)
+            else (((r.get("id"), r.get("tag", r.get("class"))) if isinstance(r, dict) else (None, None)) for r in doc)
+            if isinstance(doc, list)
+            else None
+        )
         if items is None:
-            raise InputError(f"{p}: label table must be a JSON object {{id: tag}} or a list of {{\"id\", \"tag\"}}")
+            raise InputError(f'{p}: label table must be a JSON object {{id: tag}} or a list of {{"id", "tag"}}')
         for key, tag in items:
             _add_row(p, table, key, tag)
     else:
@@ -141,7 +145,9 @@ class LabelsTagger(Tagger):
     ) -> None:
         super().__init__(device=device)
         if (instances is None) == (label_table is None):
-            raise InputError("labels tagger: pass exactly one of instances= (a scene's instances.json) or label_table= (JSON/TSV id -> tag)")
+            raise InputError(
+                "labels tagger: pass exactly one of instances= (a scene's instances.json) or label_table= (JSON/TSV id -> tag)"
+            )
         for name, rate in (("false_positive_rate", false_positive_rate), ("false_negative_rate", false_negative_rate)):
             if not 0.0 <= float(rate) <= 1.0:
                 raise InputError(f"labels tagger: {name} must be in [0, 1], got {rate}")

@@ -34,8 +34,19 @@ import numpy as np
 import tagmap
 from tagmap.atomic import atomic_path
 from tagmap.errors import InputError, TagmapError
-from tagmap.viz.scene import (BOX_EDGES, FRUSTUM_DEPTH_M, FRUSTUM_EDGES, AskResult, MapScene, MeshArrays, Proposal,
-                              box_corners, frustum_corners, up_basis, votes_rgb)
+from tagmap.viz.scene import (
+    BOX_EDGES,
+    FRUSTUM_DEPTH_M,
+    FRUSTUM_EDGES,
+    AskResult,
+    MapScene,
+    MeshArrays,
+    Proposal,
+    box_corners,
+    frustum_corners,
+    up_basis,
+    votes_rgb,
+)
 
 FORMATS = ("ply", "glb", "rrd")
 KIND_BOX, KIND_FRUSTUM, KIND_GRAPH, KIND_PATH = 0, 1, 2, 3
@@ -43,8 +54,10 @@ FRUSTUM_RGB = (31, 119, 180)
 GRAPH_RGB = (44, 160, 44)
 PATH_RGB = (255, 0, 255)
 MESH_RGB = (180, 180, 180)
-RERUN_EXTRA_MESSAGE = ("--format rrd needs the optional extra tagmap[rerun] (rerun-sdk): "
-                       "pip install 'tagmap[rerun]' (make setup installs it)")
+RERUN_EXTRA_MESSAGE = (
+    "--format rrd needs the optional extra tagmap[rerun] (rerun-sdk): "
+    "pip install 'tagmap[rerun]' (make setup installs it)"
+)
 THUMBNAIL_WIDTH = 160
 
 
@@ -62,13 +75,19 @@ class ExportContent:
     notes: list[str] = field(default_factory=list)
 
 
-def gather(scene: MapScene, tags: Sequence[str] = (), ask: AskResult | None = None, with_mesh: bool = True,
-           max_triangles: int | None = None, frustum_depth_m: float = FRUSTUM_DEPTH_M,
-           progress: bool = False) -> ExportContent:
+def gather(
+    scene: MapScene,
+    tags: Sequence[str] = (),
+    ask: AskResult | None = None,
+    with_mesh: bool = True,
+    max_triangles: int | None = None,
+    frustum_depth_m: float = FRUSTUM_DEPTH_M,
+    progress: bool = False,
+) -> ExportContent:
     wanted = [scene.require_tag(t) for t in tags]
     props = scene.all_proposals(wanted or None, progress=progress)
     boxes = []
-    for tag in (wanted or list(props)):
+    for tag in wanted or list(props):
         plist = props.get(tag, [])
         if not plist:
             continue
@@ -82,10 +101,16 @@ def gather(scene: MapScene, tags: Sequence[str] = (), ask: AskResult | None = No
     rows_a = np.asarray(rows, dtype=np.int64)
     mesh = scene.mesh_arrays(max_triangles) if with_mesh else None
     content = ExportContent(
-        boxes=boxes, frustum_rows=rows_a, frusta=frustum_corners(vt, rows_a, frustum_depth_m),
-        frustum_ids=[str(vt.viewpoint_id[r]) for r in rows_a], graph=scene.pose_graph(),
-        path=None if ask is None else ask.path_points, goal=None if ask is None else ask.goal, mesh=mesh,
-        up=scene.world_up().vector)
+        boxes=boxes,
+        frustum_rows=rows_a,
+        frusta=frustum_corners(vt, rows_a, frustum_depth_m),
+        frustum_ids=[str(vt.viewpoint_id[r]) for r in rows_a],
+        graph=scene.pose_graph(),
+        path=None if ask is None else ask.path_points,
+        goal=None if ask is None else ask.goal,
+        mesh=mesh,
+        up=scene.world_up().vector,
+    )
     if with_mesh and mesh is None:
         content.notes.append("the map has no mesh.ply: exported without a mesh")
     return content
@@ -138,8 +163,17 @@ def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
     VC = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
     E = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
     vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    edt = np.dtype([("vertex1", "<i4"), ("vertex2", "<i4"), ("red", "u1"), ("green", "u1"), ("blue", "u1"),
-                    ("box_index", "<i4"), ("kind", "u1")])
+    edt = np.dtype(
+        [
+            ("vertex1", "<i4"),
+            ("vertex2", "<i4"),
+            ("red", "u1"),
+            ("green", "u1"),
+            ("blue", "u1"),
+            ("box_index", "<i4"),
+            ("kind", "u1"),
+        ]
+    )
     va = np.empty(len(V), vdt)
     va["x"], va["y"], va["z"] = V[:, 0], V[:, 1], V[:, 2]
     va["red"], va["green"], va["blue"] = VC[:, 0], VC[:, 1], VC[:, 2]
@@ -154,17 +188,35 @@ def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
     fa = np.empty(len(faces), np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
     fa["n"] = 3
     fa["v"] = faces
-    head = ["ply", "format binary_little_endian 1.0", _comment(f"tagmap {tagmap.__version__} export of {source}"),
-            _comment("world frame, metres; up " + ", ".join(f"{v:.4f}" for v in c.up)),
-            _comment("edge kind: 0 box, 1 frustum, 2 pose graph, 3 path; box_index -1 = not a box"),
-            _comment(f"mesh: the first {n_mesh_v} vertices and every face")]
+    head = [
+        "ply",
+        "format binary_little_endian 1.0",
+        _comment(f"tagmap {tagmap.__version__} export of {source}"),
+        _comment("world frame, metres; up " + ", ".join(f"{v:.4f}" for v in c.up)),
+        _comment("edge kind: 0 box, 1 frustum, 2 pose graph, 3 path; box_index -1 = not a box"),
+        _comment(f"mesh: the first {n_mesh_v} vertices and every face"),
+    ]
     head += [_comment(f"box {i}: {p.proposal_id} (tag {p.tag}, votes {p.votes})") for i, (p, _) in enumerate(c.boxes)]
-    head += [f"element vertex {len(va)}", "property float x", "property float y", "property float z",
-             "property uchar red", "property uchar green", "property uchar blue",
-             f"element edge {len(ea)}", "property int vertex1", "property int vertex2",
-             "property uchar red", "property uchar green", "property uchar blue", "property int box_index",
-             "property uchar kind",
-             f"element face {len(fa)}", "property list uchar int vertex_indices", "end_header"]
+    head += [
+        f"element vertex {len(va)}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        f"element edge {len(ea)}",
+        "property int vertex1",
+        "property int vertex2",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        "property int box_index",
+        "property uchar kind",
+        f"element face {len(fa)}",
+        "property list uchar int vertex_indices",
+        "end_header",
+    ]
     with atomic_path(path, suffix=".ply") as tmp:
         with open(tmp, "wb") as fh:
             fh.write(("\n".join(head) + "\n").encode("utf-8"))
@@ -180,26 +232,50 @@ class _Gltf:
         self.buffer = bytearray()
         self.doc: dict[str, Any] = {
             "asset": {"version": "2.0", "generator": f"tagmap {tagmap.__version__}"},
-            "buffers": [], "bufferViews": [], "accessors": [], "meshes": [], "nodes": [],
+            "buffers": [],
+            "bufferViews": [],
+            "accessors": [],
+            "meshes": [],
+            "nodes": [],
             "materials": [
-                {"name": "lines", "pbrMetallicRoughness": {"baseColorFactor": [1, 1, 1, 1], "metallicFactor": 0.0,
-                                                           "roughnessFactor": 1.0}},
-                {"name": "mesh", "doubleSided": True,
-                 "pbrMetallicRoughness": {"baseColorFactor": [1, 1, 1, 1], "metallicFactor": 0.0, "roughnessFactor": 1.0}},
+                {
+                    "name": "lines",
+                    "pbrMetallicRoughness": {
+                        "baseColorFactor": [1, 1, 1, 1],
+                        "metallicFactor": 0.0,
+                        "roughnessFactor": 1.0,
+                    },
+                },
+                {
+                    "name": "mesh",
+                    "doubleSided": True,
+                    "pbrMetallicRoughness": {
+                        "baseColorFactor": [1, 1, 1, 1],
+                        "metallicFactor": 0.0,
+                        "roughnessFactor": 1.0,
+                    },
+                },
             ],
         }
 
     def _view(self, data: bytes, target: int) -> int:
         while len(self.buffer) % 4:
             self.buffer.append(0)
-        self.doc["bufferViews"].append({"buffer": 0, "byteOffset": len(self.buffer), "byteLength": len(data), "target": target})
+        self.doc["bufferViews"].append(
+            {"buffer": 0, "byteOffset": len(self.buffer), "byteLength": len(data), "target": target}
+        )
         self.buffer.extend(data)
         return len(self.doc["bufferViews"]) - 1
 
-    def _accessor(self, a: np.ndarray, component: int, kind: str, target: int, normalized: bool = False,
-                  bounds: bool = False) -> int:
-        acc = {"bufferView": self._view(a.tobytes(), target), "componentType": component,
-               "count": int(a.shape[0]) if kind != "SCALAR" else int(a.size), "type": kind}
+    def _accessor(
+        self, a: np.ndarray, component: int, kind: str, target: int, normalized: bool = False, bounds: bool = False
+    ) -> int:
+        acc = {
+            "bufferView": self._view(a.tobytes(), target),
+            "componentType": component,
+            "count": int(a.shape[0]) if kind != "SCALAR" else int(a.size),
+            "type": kind,
+        }
         if normalized:
             acc["normalized"] = True
         if bounds:
@@ -208,14 +284,28 @@ class _Gltf:
         self.doc["accessors"].append(acc)
         return len(self.doc["accessors"]) - 1
 
-    def primitive_node(self, name: str, positions: np.ndarray, colors: np.ndarray, indices: np.ndarray, mode: int,
-                       material: int, extras: dict | None = None) -> int:
+    def primitive_node(
+        self,
+        name: str,
+        positions: np.ndarray,
+        colors: np.ndarray,
+        indices: np.ndarray,
+        mode: int,
+        material: int,
+        extras: dict | None = None,
+    ) -> int:
         pos = np.ascontiguousarray(positions, dtype="<f4").reshape(-1, 3)
         rgba = np.ascontiguousarray(np.column_stack([colors, np.full(len(colors), 255)]), dtype=np.uint8)
         idx = np.ascontiguousarray(indices, dtype="<u4").reshape(-1)
-        prim = {"attributes": {"POSITION": self._accessor(pos, 5126, "VEC3", 34962, bounds=True),
-                               "COLOR_0": self._accessor(rgba, 5121, "VEC4", 34962, normalized=True)},
-                "indices": self._accessor(idx, 5125, "SCALAR", 34963), "mode": mode, "material": material}
+        prim = {
+            "attributes": {
+                "POSITION": self._accessor(pos, 5126, "VEC3", 34962, bounds=True),
+                "COLOR_0": self._accessor(rgba, 5121, "VEC4", 34962, normalized=True),
+            },
+            "indices": self._accessor(idx, 5125, "SCALAR", 34963),
+            "mode": mode,
+            "material": material,
+        }
         self.doc["meshes"].append({"name": name, "primitives": [prim]})
         node = {"name": name, "mesh": len(self.doc["meshes"]) - 1}
         if extras:
@@ -224,8 +314,14 @@ class _Gltf:
         return len(self.doc["nodes"]) - 1
 
     def finish(self, root_name: str, children: list[int], matrix: np.ndarray, extras: dict) -> bytes:
-        self.doc["nodes"].append({"name": root_name, "children": children,
-                                  "matrix": [float(v) for v in np.asarray(matrix).T.reshape(-1)], "extras": extras})
+        self.doc["nodes"].append(
+            {
+                "name": root_name,
+                "children": children,
+                "matrix": [float(v) for v in np.asarray(matrix).T.reshape(-1)],
+                "extras": extras,
+            }
+        )
         root = len(self.doc["nodes"]) - 1
         self.doc["scenes"] = [{"name": "tagmap", "nodes": [root]}]
         self.doc["scene"] = 0
@@ -235,8 +331,13 @@ class _Gltf:
         js = json.dumps(self.doc, separators=(",", ":")).encode("utf-8")
         js += b" " * (-len(js) % 4)
         total = 12 + 8 + len(js) + 8 + len(self.buffer)
-        return (struct.pack("<III", 0x46546C67, 2, total) + struct.pack("<II", len(js), 0x4E4F534A) + js
-                + struct.pack("<II", len(self.buffer), 0x004E4942) + bytes(self.buffer))
+        return (
+            struct.pack("<III", 0x46546C67, 2, total)
+            + struct.pack("<II", len(js), 0x4E4F534A)
+            + js
+            + struct.pack("<II", len(self.buffer), 0x004E4942)
+            + bytes(self.buffer)
+        )
 
 
 def y_up_matrix(up: Sequence[float]) -> np.ndarray:
@@ -252,29 +353,65 @@ def write_glb(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
     children = []
     for p, rgb in c.boxes:
         corners = box_corners(p.box)
-        children.append(g.primitive_node(p.proposal_id, corners, np.tile(rgb, (8, 1)), BOX_EDGES, 1, 0,
-                                         {"tag": p.tag, "proposal_id": p.proposal_id, "votes": int(p.votes),
-                                          "box": [float(v) for v in p.box]}))
+        children.append(
+            g.primitive_node(
+                p.proposal_id,
+                corners,
+                np.tile(rgb, (8, 1)),
+                BOX_EDGES,
+                1,
+                0,
+                {"tag": p.tag, "proposal_id": p.proposal_id, "votes": int(p.votes), "box": [float(v) for v in p.box]},
+            )
+        )
     if len(c.frusta):
         k = len(c.frusta)
         idx = (FRUSTUM_EDGES[None, :, :] + 5 * np.arange(k)[:, None, None]).reshape(-1, 2)
-        children.append(g.primitive_node("frusta", c.frusta.reshape(-1, 3), np.tile(FRUSTUM_RGB, (5 * k, 1)), idx, 1, 0,
-                                         {"viewpoint_ids": c.frustum_ids}))
+        children.append(
+            g.primitive_node(
+                "frusta",
+                c.frusta.reshape(-1, 3),
+                np.tile(FRUSTUM_RGB, (5 * k, 1)),
+                idx,
+                1,
+                0,
+                {"viewpoint_ids": c.frustum_ids},
+            )
+        )
     if c.graph is not None and len(c.graph[1]):
         pos, edges = c.graph
         children.append(g.primitive_node("pose_graph", pos, np.tile(GRAPH_RGB, (len(pos), 1)), edges, 1, 0))
     if c.path is not None and len(c.path) >= 2:
         n = len(c.path)
-        children.append(g.primitive_node("path", c.path, np.tile(PATH_RGB, (n, 1)),
-                                         np.column_stack([np.arange(n - 1), np.arange(1, n)]), 1, 0,
-                                         {"goal": c.goal} if c.goal else None))
+        children.append(
+            g.primitive_node(
+                "path",
+                c.path,
+                np.tile(PATH_RGB, (n, 1)),
+                np.column_stack([np.arange(n - 1), np.arange(1, n)]),
+                1,
+                0,
+                {"goal": c.goal} if c.goal else None,
+            )
+        )
     if c.mesh is not None:
-        col = np.tile(MESH_RGB, (len(c.mesh.vertices), 1)) if c.mesh.colors is None else \
-            np.clip(np.round(c.mesh.colors * 255), 0, 255)
+        col = (
+            np.tile(MESH_RGB, (len(c.mesh.vertices), 1))
+            if c.mesh.colors is None
+            else np.clip(np.round(c.mesh.colors * 255), 0, 255)
+        )
         children.append(g.primitive_node("mesh", c.mesh.vertices, col, c.mesh.triangles, 4, 1))
-    data = g.finish("world", children, y_up_matrix(c.up),
-                    {"source": source, "units": "m", "up": [float(v) for v in c.up],
-                     "note": "vertices are in the map's world frame; this node turns its up onto glTF +Y"})
+    data = g.finish(
+        "world",
+        children,
+        y_up_matrix(c.up),
+        {
+            "source": source,
+            "units": "m",
+            "up": [float(v) for v in c.up],
+            "note": "vertices are in the map's world frame; this node turns its up onto glTF +Y",
+        },
+    )
     with atomic_path(path, suffix=".glb") as tmp:
         tmp.write_bytes(data)
     return {"nodes": len(children) + 1, "boxes": len(c.boxes), "bytes": len(data)}
@@ -296,7 +433,9 @@ def resolve_image(scene: MapScene, image_path: str) -> Path | None:
         return None
     p = Path(image_path)
     candidates = [p] if p.is_absolute() else []
-    scene_dir = ((scene.manifest or {}).get("scene") or {}).get("scene_dir") if isinstance(scene.manifest, dict) else None
+    scene_dir = (
+        ((scene.manifest or {}).get("scene") or {}).get("scene_dir") if isinstance(scene.manifest, dict) else None
+    )
     if not p.is_absolute():
         if scene_dir:
             candidates.append(Path(scene_dir) / p)
@@ -326,16 +465,24 @@ def _entity_part(name: str) -> str:
     return rr.escape_entity_path_part(str(name))
 
 
-def write_rrd(path: str | os.PathLike, c: ExportContent, scene: MapScene, thumbnails: bool = True,
-              frustum_depth_m: float = FRUSTUM_DEPTH_M) -> dict:
+def write_rrd(
+    path: str | os.PathLike,
+    c: ExportContent,
+    scene: MapScene,
+    thumbnails: bool = True,
+    frustum_depth_m: float = FRUSTUM_DEPTH_M,
+) -> dict:
     rr = _rerun()
     info = {"boxes": len(c.boxes), "cameras": 0, "thumbnails": 0, "missing_images": 0}
     with atomic_path(path, suffix=".rrd") as tmp:
         rec = rr.RecordingStream("tagmap", recording_id=f"tagmap-{scene.name}")
         rec.save(str(tmp))
         up = np.asarray(c.up)
-        axes = {(0, 0, 1): rr.ViewCoordinates.RIGHT_HAND_Z_UP, (0, 1, 0): rr.ViewCoordinates.RIGHT_HAND_Y_UP,
-                (1, 0, 0): rr.ViewCoordinates.RIGHT_HAND_X_UP}
+        axes = {
+            (0, 0, 1): rr.ViewCoordinates.RIGHT_HAND_Z_UP,
+            (0, 1, 0): rr.ViewCoordinates.RIGHT_HAND_Y_UP,
+            (1, 0, 0): rr.ViewCoordinates.RIGHT_HAND_X_UP,
+        }
         key = tuple(int(round(v)) for v in up) if np.allclose(np.abs(up), np.round(np.abs(up)), atol=1e-6) else None
         if key in axes:
             rec.log("world", axes[key], static=True)
@@ -343,18 +490,32 @@ def write_rrd(path: str | os.PathLike, c: ExportContent, scene: MapScene, thumbn
             kw = {}
             if c.mesh.colors is not None:
                 kw["vertex_colors"] = np.clip(np.round(c.mesh.colors * 255), 0, 255).astype(np.uint8)
-            rec.log("world/mesh", rr.Mesh3D(vertex_positions=c.mesh.vertices.astype(np.float32),
-                                            triangle_indices=c.mesh.triangles.astype(np.uint32), **kw), static=True)
+            rec.log(
+                "world/mesh",
+                rr.Mesh3D(
+                    vertex_positions=c.mesh.vertices.astype(np.float32),
+                    triangle_indices=c.mesh.triangles.astype(np.uint32),
+                    **kw,
+                ),
+                static=True,
+            )
         by_tag: dict[str, list] = {}
         for p, rgb in c.boxes:
             by_tag.setdefault(p.tag, []).append((p, rgb))
         for tag, items in by_tag.items():
             b = np.array([p.box for p, _ in items], dtype=np.float64)
-            rec.log(f"world/proposals/{_entity_part(tag)}",
-                    rr.Boxes3D(centers=(b[:, :3] + b[:, 3:]) / 2, half_sizes=(b[:, 3:] - b[:, :3]) / 2,
-                               labels=[p.proposal_id for p, _ in items], colors=[rgb for _, rgb in items],
-                               show_labels=True),
-                    rr.AnyValues(votes=[int(p.votes) for p, _ in items], tag=[tag] * len(items)), static=True)
+            rec.log(
+                f"world/proposals/{_entity_part(tag)}",
+                rr.Boxes3D(
+                    centers=(b[:, :3] + b[:, 3:]) / 2,
+                    half_sizes=(b[:, 3:] - b[:, :3]) / 2,
+                    labels=[p.proposal_id for p, _ in items],
+                    colors=[rgb for _, rgb in items],
+                    show_labels=True,
+                ),
+                rr.AnyValues(votes=[int(p.votes) for p, _ in items], tag=[tag] * len(items)),
+                static=True,
+            )
         vt = scene.viewpoints
         for row, vid in zip(c.frustum_rows, c.frustum_ids):
             ent = f"world/cameras/{_entity_part(vid)}"
@@ -372,8 +533,16 @@ def write_rrd(path: str | os.PathLike, c: ExportContent, scene: MapScene, thumbn
                 data, tw, th = thumb
                 S = np.diag([tw / w, th / h, 1.0])
                 K, w, h = S @ K, tw, th
-            rec.log(ent, rr.Pinhole(image_from_camera=K, resolution=[w, h], camera_xyz=rr.ViewCoordinates.RDF,
-                                    image_plane_distance=frustum_depth_m), static=True)
+            rec.log(
+                ent,
+                rr.Pinhole(
+                    image_from_camera=K,
+                    resolution=[w, h],
+                    camera_xyz=rr.ViewCoordinates.RDF,
+                    image_plane_distance=frustum_depth_m,
+                ),
+                static=True,
+            )
             if thumb is not None:
                 rec.log(f"{ent}/image", rr.EncodedImage(contents=thumb[0], media_type="image/jpeg"), static=True)
                 info["thumbnails"] += 1
@@ -382,23 +551,44 @@ def write_rrd(path: str | os.PathLike, c: ExportContent, scene: MapScene, thumbn
             pos, edges = c.graph
             rec.log("world/pose_graph/nodes", rr.Points3D(pos, radii=0.02, colors=[GRAPH_RGB]), static=True)
             if len(edges):
-                rec.log("world/pose_graph/edges", rr.LineStrips3D(pos[edges], colors=[GRAPH_RGB], radii=0.005), static=True)
+                rec.log(
+                    "world/pose_graph/edges", rr.LineStrips3D(pos[edges], colors=[GRAPH_RGB], radii=0.005), static=True
+                )
         if c.path is not None and len(c.path) >= 2:
             rec.log("world/path", rr.LineStrips3D([c.path], colors=[PATH_RGB], radii=0.02), static=True)
         if c.goal and c.goal.get("point") is not None:
-            rec.log("world/goal", rr.Points3D([c.goal["point"]], colors=[PATH_RGB], radii=0.08,
-                                              labels=[str(c.goal.get("proposal_id") or "goal")]), static=True)
+            rec.log(
+                "world/goal",
+                rr.Points3D(
+                    [c.goal["point"]], colors=[PATH_RGB], radii=0.08, labels=[str(c.goal.get("proposal_id") or "goal")]
+                ),
+                static=True,
+            )
         counts = scene.tag_counts()
-        rec.log("tags", rr.TextDocument("\n".join(f"- {t}: {n} viewpoints" for t, n in counts.items()),
-                                        media_type=rr.MediaType.MARKDOWN), static=True)
+        rec.log(
+            "tags",
+            rr.TextDocument(
+                "\n".join(f"- {t}: {n} viewpoints" for t, n in counts.items()), media_type=rr.MediaType.MARKDOWN
+            ),
+            static=True,
+        )
         rec.flush()
         rec.disconnect()
     return info
 
 
-def export(scene: MapScene, fmt: str, path: str | os.PathLike, tags: Sequence[str] = (), ask: AskResult | None = None,
-           with_mesh: bool = True, max_triangles: int | None = None, frustum_depth_m: float = FRUSTUM_DEPTH_M,
-           thumbnails: bool = True, progress: bool = False) -> dict:
+def export(
+    scene: MapScene,
+    fmt: str,
+    path: str | os.PathLike,
+    tags: Sequence[str] = (),
+    ask: AskResult | None = None,
+    with_mesh: bool = True,
+    max_triangles: int | None = None,
+    frustum_depth_m: float = FRUSTUM_DEPTH_M,
+    thumbnails: bool = True,
+    progress: bool = False,
+) -> dict:
     """Write ``path`` in ``fmt`` (ply, glb, rrd); returns counts of what went in."""
     if fmt not in FORMATS:
         raise InputError(f"--format {fmt!r}: choose one of {', '.join(FORMATS)}")
@@ -412,6 +602,11 @@ def export(scene: MapScene, fmt: str, path: str | os.PathLike, tags: Sequence[st
         info = write_glb(path, c, source)
     else:
         info = write_rrd(path, c, scene, thumbnails, frustum_depth_m)
-    info.update(frusta=int(len(c.frusta)), mesh_triangles=0 if c.mesh is None else c.mesh.n_triangles,
-                notes=c.notes, path=str(path), format=fmt)
+    info.update(
+        frusta=int(len(c.frusta)),
+        mesh_triangles=0 if c.mesh is None else c.mesh.n_triangles,
+        notes=c.notes,
+        path=str(path),
+        format=fmt,
+    )
     return info

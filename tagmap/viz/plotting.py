@@ -20,7 +20,16 @@ import numpy as np
 
 FLOOR_BAND_M = 0.25  # up to this height above the floor: floor
 OBSTACLE_TOP_M = 1.9  # from FLOOR_BAND_M to this: walls and furniture (the ceiling is left out)
-TAG_COLOURS = ("tab:orange", "tab:purple", "tab:brown", "tab:pink", "tab:cyan", "tab:olive", "tab:red", "tab:gray")  # green is the pose graph
+TAG_COLOURS = (
+    "tab:orange",
+    "tab:purple",
+    "tab:brown",
+    "tab:pink",
+    "tab:cyan",
+    "tab:olive",
+    "tab:red",
+    "tab:gray",
+)  # green is the pose graph
 
 
 def _pyplot():
@@ -78,11 +87,19 @@ def plot_precision_recall(report: Mapping, path: str | Path) -> Path:
         first = True
         for vals in per_class.values():
             if len(vals) == len(keys):
-                ax.plot(ts, [float("nan") if v is None else v for v in vals], color=colour, alpha=0.12, lw=1,
-                        label=f"{metric}, one class" if first else None)
+                ax.plot(
+                    ts,
+                    [float("nan") if v is None else v for v in vals],
+                    color=colour,
+                    alpha=0.12,
+                    lw=1,
+                    label=f"{metric}, one class" if first else None,
+                )
                 first = False
         means = [report[metric][k]["mean"] for k in keys]
-        ax.plot(ts, [float("nan") if m is None else m for m in means], "o-", color=colour, lw=2, label=f"{metric} (mean)")
+        ax.plot(
+            ts, [float("nan") if m is None else m for m in means], "o-", color=colour, lw=2, label=f"{metric} (mean)"
+        )
         paper = report.get("paper_tag_map", {}).get(metric)
         if paper:
             ax.plot(ts, [paper.get(k, float("nan")) for k in keys], "--", color=colour, lw=1, label=f"{metric}, paper")
@@ -104,10 +121,12 @@ def plot_memory(rows: Sequence[Any], path: str | Path) -> Path:
     rows = sorted(rows, key=lambda r: r.scene_volume_m3)
     x = [r.scene_volume_m3 for r in rows]
     fig, ax = plt.subplots(figsize=(5.5, 3.8), dpi=110)
-    for attr, label, style in (("openscene_bytes", "OpenScene-style (768 fp16 / point)", "s-"),
-                               ("openmask3d_bytes", "OpenMask3D-style (768 fp16 + mask / instance)", "^-"),
-                               ("tag_map_memory_bytes", "tag map (in memory)", "o-"),
-                               ("tag_map_disk_bytes", "tag map (Parquet on disk)", "o--")):
+    for attr, label, style in (
+        ("openscene_bytes", "OpenScene-style (768 fp16 / point)", "s-"),
+        ("openmask3d_bytes", "OpenMask3D-style (768 fp16 + mask / instance)", "^-"),
+        ("tag_map_memory_bytes", "tag map (in memory)", "o-"),
+        ("tag_map_disk_bytes", "tag map (Parquet on disk)", "o--"),
+    ):
         ax.plot(x, [getattr(r, attr) for r in rows], style, label=label, ms=4)
     ax.set_xscale("log")
     ax.set_yscale("log")
@@ -151,9 +170,9 @@ def nice_length(span_m: float) -> float:
     target = max(span_m / 5.0, 1e-3)
     k = math.floor(math.log10(target))
     for m in (5, 2, 1):
-        if m * 10 ** k <= target:
-            return float(m * 10 ** k)
-    return float(10 ** k)
+        if m * 10**k <= target:
+            return float(m * 10**k)
+    return float(10**k)
 
 
 def _axis_name(e: np.ndarray) -> str:
@@ -225,8 +244,13 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             mask = np.zeros(shape, dtype=bool)
             mask[ij[sel, 1], ij[sel, 0]] = True
             img[binary_closing(mask, iterations=1) | mask] = grey  # close the gaps between samples
-        ax.imshow(img, origin="lower", extent=(lo[0], lo[0] + shape[1] * cell, lo[1], lo[1] + shape[0] * cell),
-                  interpolation="nearest", zorder=0)
+        ax.imshow(
+            img,
+            origin="lower",
+            extent=(lo[0], lo[0] + shape[1] * cell, lo[1], lo[1] + shape[0] * cell),
+            interpolation="nearest",
+            zorder=0,
+        )
         ax.plot([], [], "s", color="0.35", ms=6, label=f"mesh {FLOOR_BAND_M:g}-{OBSTACLE_TOP_M:g} m above floor")
         ax.plot([], [], "s", color="0.88", ms=6, label="floor")
         info.update(floor_height_m=floor, n_surface_points=int(len(pts)))
@@ -236,15 +260,31 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
         ax.add_patch(Polygon(poly, closed=True, fill=False, ec=o.colour, lw=o.width, ls=o.style, zorder=2))
         if o.label:
             top = poly[:, 1].max() if o.label_inside_top else poly[:, 1].min()
-            ax.text(poly[:, 0].mean(), top - 0.25 if o.label_inside_top else top, o.label, ha="center",
-                    va="top", fontsize=9, color=o.colour, zorder=2)
+            ax.text(
+                poly[:, 0].mean(),
+                top - 0.25 if o.label_inside_top else top,
+                o.label,
+                ha="center",
+                va="top",
+                fontsize=9,
+                color=o.colour,
+                zorder=2,
+            )
 
     graph = scene.pose_graph() if options.show_graph else None
     if graph is not None and len(graph[1]):
         pos, edges = graph
         segs = proj(pos)[edges]
-        ax.add_collection(LineCollection(segs, colors="tab:green", linewidths=0.5, alpha=0.45, zorder=3,
-                                         label=f"pose graph ({len(pos)} nodes, {len(edges)} edges)"))
+        ax.add_collection(
+            LineCollection(
+                segs,
+                colors="tab:green",
+                linewidths=0.5,
+                alpha=0.45,
+                zorder=3,
+                label=f"pose graph ({len(pos)} nodes, {len(edges)} edges)",
+            )
+        )
         info["n_graph_edges"] = int(len(edges))
 
     if len(centres):
@@ -256,27 +296,63 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
         norm = np.linalg.norm(forward, axis=1, keepdims=True)
         forward = np.where(norm > 1e-9, forward / np.maximum(norm, 1e-9), 0.0)
         span = float(np.ptp(np.concatenate(extent_pts), axis=0).max()) if extent_pts else 1.0
-        ax.quiver(c[kept, 0], c[kept, 1], forward[kept, 0], forward[kept, 1], color="tab:blue", angles="xy",
-                  scale_units="xy", scale=1.0 / max(0.03 * span, 0.05), width=0.002, alpha=0.6, zorder=5)
+        ax.quiver(
+            c[kept, 0],
+            c[kept, 1],
+            forward[kept, 0],
+            forward[kept, 1],
+            color="tab:blue",
+            angles="xy",
+            scale_units="xy",
+            scale=1.0 / max(0.03 * span, 0.05),
+            width=0.002,
+            alpha=0.6,
+            zorder=5,
+        )
         if (~kept).any():
-            ax.scatter(c[~kept, 0], c[~kept, 1], s=18, marker="x", c="tab:red",
-                       label=f"camera (dropped by a filter, {int((~kept).sum())})", zorder=5)
+            ax.scatter(
+                c[~kept, 0],
+                c[~kept, 1],
+                s=18,
+                marker="x",
+                c="tab:red",
+                label=f"camera (dropped by a filter, {int((~kept).sum())})",
+                zorder=5,
+            )
         info["n_viewpoints"] = int(len(c))
 
     n_boxes = 0
     for tag, colour in zip(options.tags, _cycle(TAG_COLOURS)):
         props = scene.proposals(tag)
         if options.max_proposals is not None:
-            props = props[:options.max_proposals]
+            props = props[: options.max_proposals]
         for k, p in enumerate(props):
             poly = _hull(proj(box_corners(p.box)))
             label = options.tag_legend.get(tag) if k == 0 else None
             if k == 0 and label is None:
                 label = f"{tag}: {len(props)} proposal{'s' if len(props) != 1 else ''} (label: id, votes)"
-            ax.add_patch(Polygon(poly, closed=True, fc=colour, alpha=0.25 if k == 0 else 0.12, ec=colour,
-                                 lw=2 if k == 0 else 1, zorder=6, label=label))
-            ax.text(poly[:, 0].min(), poly[:, 1].max(), f"{p.proposal_id} ({p.votes})", fontsize=7, color=colour,
-                    va="bottom", ha="left", zorder=7)
+            ax.add_patch(
+                Polygon(
+                    poly,
+                    closed=True,
+                    fc=colour,
+                    alpha=0.25 if k == 0 else 0.12,
+                    ec=colour,
+                    lw=2 if k == 0 else 1,
+                    zorder=6,
+                    label=label,
+                )
+            )
+            ax.text(
+                poly[:, 0].min(),
+                poly[:, 1].max(),
+                f"{p.proposal_id} ({p.votes})",
+                fontsize=7,
+                color=colour,
+                va="bottom",
+                ha="left",
+                zorder=7,
+            )
             extent_pts.append(poly)
             n_boxes += 1
     info["n_boxes"] = n_boxes
@@ -296,8 +372,16 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
                 extent_pts.append(poly)
             if goal.get("point") is not None:
                 g = proj(goal["point"])[0]
-                ax.plot([g[0]], [g[1]], "*", c="magenta", ms=16, mec="k", zorder=9,
-                        label=f"goal: {goal.get('proposal_id') or goal.get('tag') or ''}")
+                ax.plot(
+                    [g[0]],
+                    [g[1]],
+                    "*",
+                    c="magenta",
+                    ms=16,
+                    mec="k",
+                    zorder=9,
+                    label=f"goal: {goal.get('proposal_id') or goal.get('tag') or ''}",
+                )
         info["has_path"] = ask.path_points is not None
 
     if extent_pts:
@@ -322,8 +406,20 @@ def _scale_bar(ax: Any, length_m: float) -> None:
     from mpl_toolkits.axes_grid1.anchored_artists import AnchoredSizeBar
 
     label = f"{length_m:g} m" if length_m >= 1 else f"{length_m * 100:g} cm"
-    ax.add_artist(AnchoredSizeBar(ax.transData, length_m, label, "lower right", pad=0.6, sep=4, frameon=True,
-                                  size_vertical=length_m / 40, color="black", fontproperties={"size": 9}))
+    ax.add_artist(
+        AnchoredSizeBar(
+            ax.transData,
+            length_m,
+            label,
+            "lower right",
+            pad=0.6,
+            sep=4,
+            frameon=True,
+            size_vertical=length_m / 40,
+            color="black",
+            fontproperties={"size": 9},
+        )
+    )
 
 
 def _cycle(items: Sequence[str]) -> Iterable[str]:
@@ -336,8 +432,10 @@ def topdown_figure(scene: Any, options: TopdownOptions) -> tuple[Any, dict]:
     fig, ax = plt.subplots(figsize=(9, 9), dpi=110)
     info = draw_topdown(ax, scene, options)
     up = scene.world_up()
-    title = options.title or f"{scene.name}: top-down view ({len(scene.viewpoints)} views, " \
-                             f"{int(scene.viewpoints.kept.sum())} kept)"
+    title = (
+        options.title
+        or f"{scene.name}: top-down view ({len(scene.viewpoints)} views, {int(scene.viewpoints.kept.sum())} kept)"
+    )
     sub = "up from the manifest" if up.known else "up estimated from " + up.source
     ax.set_title(f"{title}\n{sub}", fontsize=10)
     ax.legend(loc="upper left", fontsize=7, framealpha=0.9)

@@ -47,8 +47,9 @@ def box_corners(box: Sequence[float]) -> np.ndarray:
     """(8, 3) corners of ``[xmin, ymin, zmin, xmax, ymax, zmax]``, numbered as ``BOX_EDGES`` expects."""
     b = np.asarray(box, dtype=np.float64).reshape(6)
     lo, hi = b[:3], b[3:]
-    return np.array([[hi[0] if i & 1 else lo[0], hi[1] if i & 2 else lo[1], hi[2] if i & 4 else lo[2]]
-                     for i in range(8)])
+    return np.array(
+        [[hi[0] if i & 1 else lo[0], hi[1] if i & 2 else lo[1], hi[2] if i & 4 else lo[2]] for i in range(8)]
+    )
 
 
 def votes_rgb(votes: float, vmin: float, vmax: float) -> tuple[int, int, int]:
@@ -72,8 +73,14 @@ class Proposal:
     box: tuple[float, ...]
 
     def to_json(self) -> dict:
-        return {"tag": self.tag, "proposal_id": self.proposal_id, "box": [round(float(v), 6) for v in self.box],
-                "votes": int(self.votes), "level": round(float(self.level), 6), "n_voxels": int(self.n_voxels)}
+        return {
+            "tag": self.tag,
+            "proposal_id": self.proposal_id,
+            "box": [round(float(v), 6) for v in self.box],
+            "votes": int(self.votes),
+            "level": round(float(self.level), 6),
+            "n_voxels": int(self.n_voxels),
+        }
 
 
 def proposals_from_table(table) -> dict[str, list[Proposal]]:
@@ -81,12 +88,21 @@ def proposals_from_table(table) -> dict[str, list[Proposal]]:
     out: dict[str, list[Proposal]] = {}
     if table is None or table.num_rows == 0:
         return out
-    cols = {c: table.column(c).to_pylist() for c in ("tag", "proposal_id", "votes", "level", "n_voxels",
-                                                      "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")}
+    cols = {
+        c: table.column(c).to_pylist()
+        for c in ("tag", "proposal_id", "votes", "level", "n_voxels", "xmin", "ymin", "zmin", "xmax", "ymax", "zmax")
+    }
     for i, tag in enumerate(cols["tag"]):
-        out.setdefault(tag, []).append(Proposal(
-            tag, cols["proposal_id"][i], int(cols["votes"][i]), float(cols["level"][i]), int(cols["n_voxels"][i]),
-            tuple(float(cols[c][i]) for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax"))))
+        out.setdefault(tag, []).append(
+            Proposal(
+                tag,
+                cols["proposal_id"][i],
+                int(cols["votes"][i]),
+                float(cols["level"][i]),
+                int(cols["n_voxels"][i]),
+                tuple(float(cols[c][i]) for c in ("xmin", "ymin", "zmin", "xmax", "ymax", "zmax")),
+            )
+        )
     for rows in out.values():
         rows.sort(key=lambda p: _rank(p.proposal_id))
     return out
@@ -154,8 +170,9 @@ def manifest_up(manifest: dict | None) -> tuple[np.ndarray | None, str]:
     return (_unit(raw) if raw is not None else None), source
 
 
-def estimate_up(T_world_cam: np.ndarray, vertices: np.ndarray | None = None,
-                triangles: np.ndarray | None = None) -> tuple[np.ndarray, str]:
+def estimate_up(
+    T_world_cam: np.ndarray, vertices: np.ndarray | None = None, triangles: np.ndarray | None = None
+) -> tuple[np.ndarray, str]:
     """Up from the cameras (OpenCV: image y points down, so a camera's up is minus its y axis;
     hand-held and robot cameras are mostly upright), refined by the mesh's horizontal surfaces
     (floor, tables, ceiling: the area-weighted normals within 25 degrees of that estimate)."""
@@ -248,8 +265,10 @@ def _numbers(value: Any, n: int, what: str, path: Path) -> list[float]:
     except (TypeError, ValueError):
         a = np.zeros(0)
     if a.shape != (n,) or not np.all(np.isfinite(a)):
-        raise InputError(f"{path}: {what} must be {n} finite numbers (got {value!r}); pass the output of "
-                         "`tagmap ask MAP QUERY --json`")
+        raise InputError(
+            f"{path}: {what} must be {n} finite numbers (got {value!r}); pass the output of "
+            "`tagmap ask MAP QUERY --json`"
+        )
     return [float(x) for x in a]
 
 
@@ -263,12 +282,12 @@ def read_ask_json(path: str | os.PathLike) -> AskResult:
     except (json.JSONDecodeError, UnicodeDecodeError) as exc:
         raise InputError(f"{p}: not valid JSON ({exc}); pass the output of `tagmap ask MAP QUERY --json`") from None
     if not isinstance(doc, dict) or not ({"goal", "path"} & set(doc)):
-        raise InputError(f"{p}: has no \"goal\" or \"path\"; pass the output of `tagmap ask MAP QUERY --json`")
+        raise InputError(f'{p}: has no "goal" or "path"; pass the output of `tagmap ask MAP QUERY --json`')
     out = AskResult(p, query=doc.get("query") if isinstance(doc.get("query"), str) else None)
     goal = doc.get("goal")
     if goal is not None:
         if not isinstance(goal, dict):
-            raise InputError(f"{p}: \"goal\" must be an object or null")
+            raise InputError(f'{p}: "goal" must be an object or null')
         g = dict(goal)
         if g.get("box") is not None:
             g["box"] = _numbers(g["box"], 6, "goal.box", p)
@@ -278,7 +297,7 @@ def read_ask_json(path: str | os.PathLike) -> AskResult:
     route = doc.get("path")
     if route is not None:
         if not isinstance(route, dict) or not isinstance(route.get("points"), list):
-            raise InputError(f"{p}: \"path\" must be null or an object with \"points\": [[x, y, z], ...]")
+            raise InputError(f'{p}: "path" must be null or an object with "points": [[x, y, z], ...]')
         pts = [_numbers(q, 3, f"path.points[{i}]", p) for i, q in enumerate(route["points"])]
         out.path_points = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
         length = route.get("length_m")
@@ -353,8 +372,10 @@ class MapScene:
             import difflib
 
             near = difflib.get_close_matches(normalise_tag(name), list(self.tag_counts()), n=5, cutoff=0.0)
-            raise InputError(f"{flag} {name!r}: not a tag of {self.map_dir / artifacts.TAGS_FILE}; "
-                             f"nearest tags: {', '.join(near) or '(the map has no tags)'}")
+            raise InputError(
+                f"{flag} {name!r}: not a tag of {self.map_dir / artifacts.TAGS_FILE}; "
+                f"nearest tags: {', '.join(near) or '(the map has no tags)'}"
+            )
         return tag
 
     def proposals(self, tag: str) -> list[Proposal]:
@@ -387,7 +408,11 @@ class MapScene:
             else:
                 nodes, edges = tables
                 ids = nodes.column("node_id").to_numpy().astype(np.int64)
-                pos = np.column_stack([nodes.column(c).to_numpy() for c in ("x", "y", "z")]) if len(ids) else np.zeros((0, 3))
+                pos = (
+                    np.column_stack([nodes.column(c).to_numpy() for c in ("x", "y", "z")])
+                    if len(ids)
+                    else np.zeros((0, 3))
+                )
                 row = {int(i): r for r, i in enumerate(ids)}
                 src = edges.column("src").to_pylist()
                 dst = edges.column("dst").to_pylist()
@@ -424,8 +449,12 @@ class MapScene:
                 m = m.simplify_vertex_clustering(voxel_size=voxel)
             m.remove_unreferenced_vertices()
         colors = np.asarray(m.vertex_colors) if m.has_vertex_colors() else None
-        return MeshArrays(np.asarray(m.vertices, dtype=np.float64), np.asarray(m.triangles, dtype=np.int64),
-                          None if colors is None or not len(colors) else colors, n0)
+        return MeshArrays(
+            np.asarray(m.vertices, dtype=np.float64),
+            np.asarray(m.triangles, dtype=np.int64),
+            None if colors is None or not len(colors) else colors,
+            n0,
+        )
 
     def world_up(self) -> WorldUp:
         if self._up is None:

@@ -116,9 +116,13 @@ def read_checkpoint(path: str | Path) -> dict[str, torch.Tensor]:
     """Read a checkpoint with ``weights_only=True`` and return its model state dict."""
     path = Path(path)
     if not path.is_file():
-        raise InputError(f"{path}: checkpoint not found; pass the path of ram_swin_large_14m.pth / ram_plus_swin_large_14m.pth")
+        raise InputError(
+            f"{path}: checkpoint not found; pass the path of ram_swin_large_14m.pth / ram_plus_swin_large_14m.pth"
+        )
     if not _looks_like_torch_file(path):
-        raise InputError(f"{path}: not a torch checkpoint (neither a torch.save zip archive nor a pickle); download the file again")
+        raise InputError(
+            f"{path}: not a torch checkpoint (neither a torch.save zip archive nor a pickle); download the file again"
+        )
     try:
         container = _torch_load(path, weights_only=True)
     except pickle.UnpicklingError as exc:
@@ -204,8 +208,10 @@ def load_into_model(
     computed = dict(model.named_buffers())
     for key, stored in stored_buffers.items():
         reference = computed.get(key)
-        if reference is None or tuple(stored.shape) != tuple(reference.shape) or not torch.equal(
-            stored.to(reference.dtype), reference
+        if (
+            reference is None
+            or tuple(stored.shape) != tuple(reference.shape)
+            or not torch.equal(stored.to(reference.dtype), reference)
         ):
             raise InputError(
                 f"{path}: stored buffer {key} differs from the one computed for this architecture "

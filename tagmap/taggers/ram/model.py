@@ -65,7 +65,11 @@ class RamArchitecture:
             plus = "plus" in kind.lower() or "++" in kind
             swin = config["swin"]
             head = next(
-                (config[key] for key in ("tagging_head_bert (q2l_config)", "tagging_head", "q2l_config") if key in config),
+                (
+                    config[key]
+                    for key in ("tagging_head_bert (q2l_config)", "tagging_head", "q2l_config")
+                    if key in config
+                ),
                 None,
             )
             if head is None:
@@ -92,7 +96,9 @@ class RamArchitecture:
             if swin.get("qk_scale") is not None:
                 raise InputError(f"{source}: a custom qk_scale is not supported; RAM uses head_dim**-0.5 (null)")
             if head.get("hidden_act", "gelu") != "gelu":
-                raise InputError(f"{source}: tagging head activation {head['hidden_act']!r} is not supported (only 'gelu')")
+                raise InputError(
+                    f"{source}: tagging head activation {head['hidden_act']!r} is not supported (only 'gelu')"
+                )
             head_config = TaggingHeadConfig(
                 hidden_size=int(head["hidden_size"]),
                 num_layers=int(head["num_hidden_layers"]),
@@ -149,7 +155,9 @@ class RamModel(nn.Module):
         hidden = architecture.head.hidden_size
         # Upstream keeps the 512-d label embeddings as they are when the head is 512 wide.
         self.wordvec_proj: nn.Module = (
-            nn.Identity() if hidden == architecture.label_embed_width else nn.Linear(architecture.label_embed_width, hidden)
+            nn.Identity()
+            if hidden == architecture.label_embed_width
+            else nn.Linear(architecture.label_embed_width, hidden)
         )
         self.tagging_head = TaggingHead(architecture.head)
         self.fc = nn.Linear(hidden, 1)

@@ -67,7 +67,9 @@ def window_reverse(windows: torch.Tensor, window_size: int, height: int, width: 
 def relative_position_index(window_size: int, device: torch.device | str | None = "cpu") -> torch.Tensor:
     """(w*w, w*w) int64: table row of token pair (i, j) = (yi-yj+w-1)*(2w-1) + (xi-xj+w-1)."""
     coords = torch.stack(
-        torch.meshgrid(torch.arange(window_size, device=device), torch.arange(window_size, device=device), indexing="ij")
+        torch.meshgrid(
+            torch.arange(window_size, device=device), torch.arange(window_size, device=device), indexing="ij"
+        )
     ).flatten(1)  # (2, w*w): y, x of each token, row-major
     relative = (coords[:, :, None] - coords[:, None, :]).permute(1, 2, 0) + (window_size - 1)
     return relative[:, :, 0] * (2 * window_size - 1) + relative[:, :, 1]
@@ -176,9 +178,9 @@ class SwinBlock(nn.Module):
         self.attn.compute_buffers()
         if self.shift_size > 0:
             device = self.attn.relative_position_bias_table.device
-            self.attn_mask = shift_attention_mask(self.resolution, self.resolution, self.window_size, self.shift_size).to(
-                device
-            )
+            self.attn_mask = shift_attention_mask(
+                self.resolution, self.resolution, self.window_size, self.shift_size
+            ).to(device)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         h = w = self.resolution
@@ -246,7 +248,9 @@ class PatchEmbed(nn.Module):
 
     def __init__(self, config: SwinConfig) -> None:
         super().__init__()
-        self.proj = nn.Conv2d(config.in_chans, config.embed_dim, kernel_size=config.patch_size, stride=config.patch_size)
+        self.proj = nn.Conv2d(
+            config.in_chans, config.embed_dim, kernel_size=config.patch_size, stride=config.patch_size
+        )
         self.norm = nn.LayerNorm(config.embed_dim, eps=config.layer_norm_eps)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
