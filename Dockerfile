@@ -30,14 +30,14 @@ WORKDIR /opt/tagmap
 COPY requirements.txt constraints.txt ./
 RUN pip install -r requirements.txt -c constraints.txt
 
-COPY pyproject.toml README.md luigi.cfg pipeline.py ./
+COPY pyproject.toml README.md ./
 COPY tagmap ./tagmap
-COPY tasks ./tasks
+COPY pipeline ./pipeline
 COPY schemas ./schemas
 COPY data ./data
 RUN pip install --no-deps -e . && pip check
 
 USER 1000:1000
-# luigi reads ./luigi.cfg: keep the working directory at the project so [retcode] and [tagger] apply.
+# the pipeline package reads its own luigi.cfg ([retcode], [tagger]) when the working folder has none.
 ENTRYPOINT ["luigi", "--module", "pipeline"]
 CMD ["--help"]

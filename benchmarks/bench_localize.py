@@ -27,7 +27,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from tagmap import artifacts  # noqa: E402
-from tagmap.localize import LocalizationParams, localize_all  # noqa: E402
+from tagmap.localization import LocalizationOptions, localize_all  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
 from tagmap.viewpoints import ViewpointTable  # noqa: E402
 
@@ -90,7 +90,7 @@ def synthetic_map(n_viewpoints: int, n_tags: int = 1000, seed: int = 0) -> TagMa
 
 def bench_one(n: int, n_tags: int, memory: bool) -> dict:
     tm = synthetic_map(n, n_tags)
-    params = LocalizationParams()
+    params = LocalizationOptions()
     gc.collect()
     t0, c0 = time.perf_counter(), time.process_time()
     proposals = localize_all(tm, params)
@@ -129,7 +129,7 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     print(
         f"# localize_all: {args.tags} tags, 640x480 f=525 far {FAR} m, {AREA_M:.0f}x{AREA_M:.0f} m, "
-        f"voxel {LocalizationParams().voxel_size_m} m",
+        f"voxel {LocalizationOptions().voxel_size_m} m",
         flush=True,
     )
     header = (

@@ -46,7 +46,7 @@ def _run(scene: Path, out: Path, **params) -> float:
 
 
 def _stage_seconds(out: Path) -> dict[str, float]:
-    from tagmap.build import read_build_log
+    from tagmap.workspace import read_build_log
 
     return {e["stage"]: e["seconds"] for e in read_build_log(out) if e["event"] == "done" and "seconds" in e}
 

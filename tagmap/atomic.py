@@ -105,3 +105,10 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
             p.unlink()
             removed.append(p)
     return removed
+
+
+def write_json_atomic(path: str | os.PathLike, value: Any) -> None:
+    """``value`` as indented JSON (numpy values and paths converted), written atomically."""
+    import json
+
+    write_text_atomic(path, json.dumps(value, indent=1, default=json_default) + "\n")

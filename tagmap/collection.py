@@ -114,7 +114,7 @@ class MapEntry:
             return self._proposals.filter(
                 pc.is_in(self._proposals.column("tag"), value_set=pa.array(tags, pa.string()))
             )
-        from tagmap.localize import localize_all
+        from tagmap.localization import localize_all
 
         todo = [t for t in tags if t not in self._localized]
         if todo:
@@ -125,7 +125,7 @@ class MapEntry:
             self.localized_on_the_fly = True
         parts = [self._localized[t] for t in tags]
         if not parts:
-            from tagmap.localize import empty_proposals
+            from tagmap.localization import empty_proposals
 
             return empty_proposals()
         return pa.concat_tables(parts)

@@ -1,13 +1,15 @@
 """`make demo`: the whole pipeline on the project's procedural apartment, and a picture of it.
 
-    python -m tagmap.demo [--out demo_out] [--seed 0] [--rooms 3] [--frames 36]
+    python -m tagmap.demo [--out demo_out] [--seed 0] [--rooms 3] [--frames 36] [--luigi]
 
 1. generates a small apartment (named rooms, furniture with class names and boxes, textured
    walls) and renders a walk-through into a label-carrying scene folder (RGB, depth, instance
    ids, poses) under ``OUT/scene`` (kept when it already matches the arguments);
-2. runs ``BuildTagMap`` on it with ``--poses sfm-aligned``: SfM on the images with the scale
-   fitted to depth (every stage really runs), then a similarity fit onto the rendered poses so
-   the map is in the scene's frame, and the ``labels`` tagger (instance ids -> class names);
+2. builds the map with ``tagmap.driver.build_map`` (the pipeline's stages in plain Python;
+   ``--luigi`` runs ``BuildTagMap`` through Luigi instead) with ``--poses sfm-aligned``: SfM on
+   the images with the scale fitted to depth (every stage really runs), then a similarity fit onto
+   the rendered poses so the map is in the scene's frame, and the ``labels`` tagger (instance ids
+   -> class names);
 3. prints the tags, localizes two of them through the tool API (``tagmap.tools``);
 4. writes ``OUT/demo.png``: top-down view of the mesh, the rooms, the camera path (kept and
    dropped views), the proposal boxes of the two tags and their ground-truth boxes;
@@ -56,25 +58,48 @@ def generate(scene_dir: Path, seed: int, rooms: int, frames: int, width: int, he
     return scene_dir
 
 
-def build_map(scene_dir: Path, map_dir: Path, workers: int = 1) -> None:
-    """Run BuildTagMap (SfM aligned to the rendered poses, labels tagger) with a local scheduler."""
-    import luigi
+DEMO_OPTIONS = {"poses": "sfm-aligned", "tagger": "labels", "tagger_threads": 1}
 
-    import pipeline
 
-    task = pipeline.BuildTagMap(
-        scene_dir=str(scene_dir), out_dir=str(map_dir), poses="sfm-aligned", tagger="labels", tagger_threads=1
-    )
+def build_map(scene_dir: Path, map_dir: Path, use_luigi: bool = False, workers: int = 1) -> None:
+    """Build the map: SfM aligned to the rendered poses, the labels tagger.
+
+    By default with ``tagmap.driver.build_map`` (plain Python, the same stage folders as the
+    pipeline); ``use_luigi`` runs ``luigi --module pipeline BuildTagMap`` in a subprocess instead
+    (the library itself never imports Luigi).
+    """
     t0 = time.perf_counter()
-    result = luigi.build([task], local_scheduler=True, detailed_summary=True, workers=workers, log_level="WARNING")
-    if result.status not in (
-        luigi.execution_summary.LuigiStatusCode.SUCCESS,
-        luigi.execution_summary.LuigiStatusCode.SUCCESS_WITH_RETRY,
-    ):
-        status = (
-            json.loads((map_dir / "build-status.json").read_text()) if (map_dir / "build-status.json").exists() else {}
-        )
-        raise SystemExit(f"demo: BuildTagMap failed: {status.get('message') or result.summary_text}")
+    if use_luigi:
+        import subprocess
+
+        flags = [x for name, value in DEMO_OPTIONS.items() for x in (f"--{name.replace('_', '-')}", str(value))]
+        command = [
+            str(Path(sys.executable).with_name("luigi")),
+            "--module",
+            "pipeline",
+            "BuildTagMap",
+            "--scene-dir",
+            str(scene_dir),
+            "--out-dir",
+            str(map_dir),
+            *flags,
+            "--workers",
+            str(workers),
+            "--local-scheduler",
+            "--log-level",
+            "WARNING",
+        ]
+        if subprocess.run(command).returncode != 0:
+            raise SystemExit("demo: BuildTagMap failed (see the lines above)")
+    else:
+        from tagmap.driver import build_map as build
+        from tagmap.errors import TagmapError
+        from tagmap.stages.options import BuildOptions
+
+        try:
+            build(scene_dir, map_dir, BuildOptions.from_flat(DEMO_OPTIONS))
+        except TagmapError as exc:
+            raise SystemExit(f"demo: the build failed: {exc}") from None
     print(f"map: {map_dir} in {time.perf_counter() - t0:.0f} s")
 
 
@@ -158,7 +183,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--frames", type=int, default=36)
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--height", type=int, default=240)
-    parser.add_argument("--workers", type=int, default=1)
+    parser.add_argument("--luigi", action="store_true", help="build through `luigi --module pipeline` (a subprocess)")
+    parser.add_argument("--workers", type=int, default=1, help="Luigi workers (with --luigi)")
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
     out = Path(args.out).resolve()
@@ -166,7 +192,7 @@ def main(argv: list[str] | None = None) -> int:
     t0 = time.perf_counter()
     scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width, args.height)
     map_dir = out / "map"
-    build_map(scene, map_dir, args.workers)
+    build_map(scene, map_dir, args.luigi, args.workers)
 
     from tagmap.artifacts import read_manifest
     from tagmap.tools import TagMapTools

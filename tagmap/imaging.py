@@ -1,5 +1,7 @@
 """Image loading with clear errors: RGB photos, depth maps and per-pixel label images.
 
+Depth in metres is ``tagmap.depth.load_depth_m`` (on top of :func:`read_depth_raw`, the one decoder).
+
 Every loader decodes the whole file (``Image.load()``), so a truncated or corrupt file fails here,
 with an :class:`~tagmap.errors.InputError` naming the file, instead of later inside a model or a
 voxel grid. Pixels are returned as they are stored: no EXIF rotation is applied, because SfM and
@@ -99,24 +101,6 @@ def read_depth_raw(path: PathLike) -> tuple[np.ndarray, bool]:
     return arr, is_float
 
 
-def load_depth(path: PathLike, scale: float = 1000.0) -> np.ndarray:
-    """Load a depth map as float32 metres ``(H, W)``; 0 and NaN mark invalid pixels.
-
-    - 16-bit integer images (PNG, PGM, TIFF; millimetres for ``scale=1000``) are divided by
-      ``scale`` (stored units per metre).
-    - Float images (32-bit TIFF, mode ``F``) and float ``.npy`` arrays are taken as metres already
-      (``scale`` is ignored for them); negative and infinite values become 0 (invalid).
-    """
-    p = Path(path)
-    if not scale > 0:
-        raise InputError(f"{p}: depth scale must be positive (stored units per metre), got {scale}")
-    raw, is_float = read_depth_raw(p)
-    depth = raw.astype(np.float32) if is_float else raw.astype(np.float32) / np.float32(scale)
-    depth[~np.isfinite(depth) & ~np.isnan(depth)] = 0.0  # +-inf -> invalid
-    depth[depth < 0] = 0.0
-    return depth
-
-
 def load_labels(path: PathLike) -> np.ndarray:
     """Load a per-pixel instance-id image as uint16 ``(H, W)``; 0 = no instance.
 
@@ -132,15 +116,3 @@ def load_labels(path: PathLike) -> np.ndarray:
     if raw.size and (int(raw.min()) < 0 or int(raw.max()) > 65535):
         raise InputError(f"{path}: label ids outside 0..65535; expected uint16 instance ids")
     return raw.astype(np.uint16)
-
-
-def image_size(path: PathLike) -> tuple[int, int]:
-    """``(width, height)`` of an image file without decoding its pixels (header only)."""
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: image not found (check the path)")
-    try:
-        with Image.open(p) as img:
-            return int(img.width), int(img.height)
-    except (UnidentifiedImageError, OSError) as exc:
-        raise InputError(f"{p}: not a readable image file ({exc})") from None

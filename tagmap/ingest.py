@@ -21,8 +21,6 @@ table with ``tagmap.frames.write_frame_table``.
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Callable
-
 import numpy as np
 from PIL import Image
 from tqdm import tqdm
@@ -30,10 +28,11 @@ from tqdm import tqdm
 from tagmap.depth import default_depth_scale, load_depth_m
 from tagmap.errors import InputError
 from tagmap.frames import DroppedFrame, Frame, FrameTable
-from tagmap.readers import FORMATS, detect_format
+from tagmap.imaging import load_rgb
+from tagmap.readers import ReadRequest, detect_format, get_reader
+from tagmap.stages.options import POSE_CONVENTIONS
 from tagmap.viewpoints import check_rigid
 
-POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
 # Real trackers store slightly non-orthonormal rotations (7-Scenes KinectFusion: |R R^T - I| up to
 # 5e-4), so the rigidity check is loose and accepted poses are re-orthonormalised (nearest
 # rotation, SVD); a scale or shear beyond this tolerance is an error.
@@ -62,23 +61,7 @@ class _BadFrame(Exception):
         self.message = message
 
 
-def _image_loader() -> Callable[[str], np.ndarray]:
-    """``tagmap.imaging.load_rgb`` when the taggers helper provides it, else PIL with a full decode."""
-    try:
-        from tagmap.imaging import load_rgb  # type: ignore[import-not-found]
-
-        return lambda p: np.asarray(load_rgb(p))
-    except ImportError:
-
-        def load(path: str) -> np.ndarray:
-            with Image.open(path) as im:
-                im.load()  # decodes everything: a truncated file fails here, not later
-                return np.asarray(im.convert("RGB"))
-
-        return load
-
-
-def _check_image(frame: Frame, load_rgb: Callable[[str], np.ndarray]) -> tuple[int, int]:
+def _check_image(frame: Frame) -> tuple[int, int]:
     path = frame.image_path
     if not Path(path).is_file():
         raise _BadFrame(path, f"{path}: image not found; restore the file or remove it from the input")
@@ -98,9 +81,9 @@ def _same_aspect(w1: int, h1: int, w2: int, h2: int, tol: float = 0.01) -> bool:
     return abs(w1 / h1 - w2 / h2) <= tol * (w1 / h1)
 
 
-def _check_frame(frame: Frame, table: FrameTable, load_rgb: Callable[[str], np.ndarray]) -> Frame:
+def _check_frame(frame: Frame, table: FrameTable) -> Frame:
     """Validate one frame; returns it (intrinsics scaled to the decoded image size if needed)."""
-    w, h = _check_image(frame, load_rgb)
+    w, h = _check_image(frame)
     intr = frame.intrinsics
     if intr is not None and (intr.width, intr.height) != (w, h):
         if not _same_aspect(w, h, intr.width, intr.height):
@@ -163,63 +146,6 @@ def _pose_file_of(table: FrameTable, frame: Frame) -> str:
     return frame.image_path
 
 
-def _read_scene_folder(scene: Path) -> FrameTable:
-    from tagmap.scenes.scene_folder import read_scene_folder
-
-    sf = read_scene_folder(scene, check_files=False)
-    frames = [
-        Frame(
-            frame_id=f.frame_id,
-            image_path=str(Path(f.image_path).resolve()),
-            depth_path=None if f.depth_path is None else str(Path(f.depth_path).resolve()),
-            labels_path=None if f.labels_path is None else str(Path(f.labels_path).resolve()),
-            T_world_cam=f.T_world_cam,
-            intrinsics=f.intrinsics,
-        )
-        for f in sf.frames
-    ]
-    instances = scene / "instances.json"
-    return FrameTable(
-        frames=frames,
-        source_format="scene_folder",
-        depth_scale=float(sf.depth_scale),
-        pose_convention="camera_to_world OpenCV (tagmap scene folder)",
-        world_up=None if sf.world_up is None else [float(v) for v in np.asarray(sf.world_up).reshape(3)],
-        instances_path=str(instances) if instances.is_file() else None,
-        mesh_path=None if sf.mesh_path is None else str(Path(sf.mesh_path).resolve()),
-        scene_dir=str(scene),
-    )
-
-
-def read_input(
-    scene: Path,
-    input_format: str,
-    depth_scale: float | None,
-    pose_convention: str | None,
-    intrinsics_file: str | Path | None,
-    undistort_dir: str | Path | None,
-    images_dir: str | Path | None,
-) -> FrameTable:
-    """Dispatch to the reader of ``input_format`` (no validation)."""
-    if input_format == "7scenes":
-        from tagmap.readers.sevenscenes import read_sevenscenes
-
-        return read_sevenscenes(scene, pose_convention=pose_convention)
-    if input_format == "colmap":
-        from tagmap.readers.colmap_model import read_colmap_model
-
-        return read_colmap_model(scene, images_dir=images_dir, undistort_dir=undistort_dir)
-    if input_format == "nerfstudio":
-        from tagmap.readers.nerfstudio import read_nerfstudio
-
-        return read_nerfstudio(scene, depth_scale=depth_scale)
-    if input_format == "scene_folder":
-        return _read_scene_folder(scene)
-    from tagmap.readers.image_folder import read_image_folder
-
-    return read_image_folder(scene, intrinsics_file=intrinsics_file, depth_scale=depth_scale)
-
-
 def ingest_scene(
     scene_dir: str | Path,
     input_format: str = "auto",
@@ -238,7 +164,7 @@ def ingest_scene(
 ) -> FrameTable:
     """Read and validate a scene folder into the canonical frame table.
 
-    input_format:    "auto" or one of ``tagmap.readers.FORMATS``.
+    input_format:    "auto" or the name of a registered reader (``tagmap.readers.reader_names()``).
     depth_scale:     stored depth units per metre (default: the format's own, 1000 for mm PNG).
     depth_max_m:     depths beyond this are invalid (recorded; applied wherever depth is read).
     pose_convention: "camera_to_world" / "world_to_camera" for 7-Scenes-style pose files.
@@ -256,10 +182,8 @@ def ingest_scene(
         raise InputError(f"{scene}: not a folder; --scene-dir must name the scene folder")
     if not any(p for p in scene.iterdir() if not p.name.startswith(".")):
         raise InputError(f"{scene}: scene folder is empty; put images (or an RGB-D / COLMAP / nerfstudio scene) in it")
-    if input_format == "auto":
-        input_format = detect_format(scene)
-    elif input_format not in FORMATS:
-        raise InputError(f"input format {input_format!r} is unknown; use auto or one of {', '.join(FORMATS)}")
+    reader = get_reader(detect_format(scene) if input_format == "auto" else input_format)
+    input_format = reader.name
     if pose_convention is not None and pose_convention not in POSE_CONVENTIONS:
         raise InputError(f"pose convention {pose_convention!r} is unknown; use one of {', '.join(POSE_CONVENTIONS)}")
     if stride < 1:
@@ -267,7 +191,8 @@ def ingest_scene(
     if depth_max_m is not None and not depth_max_m > 0:
         raise InputError(f"depth_max_m must be positive (got {depth_max_m})")
 
-    table = read_input(scene, input_format, depth_scale, pose_convention, intrinsics_file, undistort_dir, images_dir)
+    request = ReadRequest(depth_scale, pose_convention, intrinsics_file, undistort_dir, images_dir)
+    table = reader.read(scene, request)
     if depth_scale is not None:
         table.depth_scale = float(depth_scale)
     if table.depth_scale is None and any(f.depth_path for f in table.frames):
@@ -285,7 +210,6 @@ def ingest_scene(
             f"{scene}: no frames to ingest ({input_format}); check the folder contents, --stride and --max-frames"
         )
 
-    load_rgb = _image_loader()
     kept: list[Frame] = []
     dropped: list[DroppedFrame] = list(table.dropped)
     for frame in tqdm(frames, desc="ingest: checking frames", unit="frame", disable=not progress, leave=False):
@@ -298,7 +222,7 @@ def ingest_scene(
                         where, f"{where}: {reason} (frame {frame.frame_id}); fix the pose or use --skip-bad-frames"
                     )
                 frame.T_world_cam = orthonormalize_pose(frame.T_world_cam)
-            kept.append(_check_frame(frame, table, load_rgb))
+            kept.append(_check_frame(frame, table))
         except _BadFrame as bad:
             if not skip_bad_frames:
                 raise InputError(bad.message) from None

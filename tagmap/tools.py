@@ -32,6 +32,7 @@ import numpy as np
 import pyarrow as pa
 
 from tagmap import artifacts
+from tagmap.errors import TagmapError
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 
@@ -68,10 +69,10 @@ class TagMapTools:
     ) -> None:
         """``proposals`` None: each tag is localized on first use with ``params`` (default ones).
         ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
-        from tagmap.localize import LocalizationParams
+        from tagmap.localization import LocalizationOptions
 
         self.tag_map = tag_map
-        self.params = params or LocalizationParams()
+        self.params = params or LocalizationOptions()
         self.pose_graph = pose_graph
         self.map_dir = Path(map_dir) if map_dir is not None else None
         self._resolver = resolver
@@ -160,7 +161,7 @@ class TagMapTools:
             if self._precomputed:
                 self._by_tag[tag] = []
             else:
-                from tagmap.localize import localize_tag as _localize_tag
+                from tagmap.localization import localize_tag as _localize_tag
 
                 self._by_tag[tag] = _localize_tag(self.tag_map, tag, self.params).to_pylist()
         return self._by_tag[tag]
@@ -474,16 +475,16 @@ class TagMapTools:
 
 
 def _params_from_manifest(manifest: dict | None):
-    from tagmap.localize import LocalizationParams
+    from tagmap.localization import LocalizationOptions
 
     params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
     for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
             try:
-                return LocalizationParams.from_dict(params[key])
-            except (TypeError, ValueError):
+                return LocalizationOptions.from_dict(params[key], ignore_unknown=True)
+            except TagmapError:
                 break
-    return LocalizationParams()
+    return LocalizationOptions()
 
 
 def tool_schemas(include_list_tags: bool = False, include_llm_tools: bool = False) -> list[dict]:

@@ -12,10 +12,9 @@ import pytest
 
 from tagmap import artifacts
 from tagmap.cli import main
-from tagmap.localize import LocalizationParams, localize_all
+from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
-
 
 POSES = [
     look_at([0, 0, 0], [1, 0, 0]),
@@ -98,7 +97,7 @@ def test_localize_all_writes_proposals_atomically(map_dir, capsys):
     path = map_dir / "proposals.parquet"
     assert path.exists() and not list(map_dir.glob(".*.tmp*"))
     rows = duckdb.sql(f"SELECT tag, proposal_id, votes FROM '{path}' ORDER BY tag, proposal_id").fetchall()
-    ref = localize_all(small_map(), LocalizationParams(voxel_size_m=0.25))
+    ref = localize_all(small_map(), LocalizationOptions(voxel_size_m=0.25))
     assert [r[1] for r in rows] == sorted(ref.column("proposal_id").to_pylist())
     assert {r[0] for r in rows} == {"mug", "lamp", "sofa"}
     assert pq.read_schema(path).metadata[b"tagmap"]

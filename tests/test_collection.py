@@ -13,12 +13,12 @@ import duckdb
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
 from tagmap import artifacts
 from tagmap.collection import catalog, find, iter_map_dirs, write_catalog
-from tagmap.localize import localize_all
+from tagmap.localization import localize_all
 from tagmap.tools import TagMapTools
-from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
 REPO = Path(__file__).resolve().parents[1]
 

@@ -50,8 +50,8 @@ def test_dockerfile_runs_the_pipeline_as_non_root_with_libusb():
     assert re.search(r"apt-get install[^\n]*libusb-1\.0-0", text)
     entry = re.findall(r"^ENTRYPOINT\s+(.+)$", text, flags=re.M)
     assert entry == ['["luigi", "--module", "pipeline"]']
-    # what the image copies is what the package needs at run time (and luigi.cfg for [retcode])
-    for needed in ("pyproject.toml", "luigi.cfg", "pipeline.py", "tagmap", "tasks", "schemas", "data"):
+    # what the image copies is what the package needs at run time (pipeline/ holds luigi.cfg)
+    for needed in ("pyproject.toml", "pipeline", "tagmap", "schemas", "data"):
         assert re.search(rf"^COPY[^\n]*\b{re.escape(needed)}\b", text, flags=re.M), needed
 
 

@@ -121,12 +121,12 @@ def test_memory_formulas_and_tag_map_bytes(scene_and_map, tmp_path):
 def test_ablation_variants_change_the_map(scene_and_map, tmp_path):
     from tagmap.evaluation.ablations import Variant, run_ablations
     from tagmap.evaluation.mapping import MapOptions
-    from tagmap.localize import LocalizationParams
+    from tagmap.localization import LocalizationOptions
 
     scene, _, _, _ = scene_and_map
     variants = [
         Variant("full"),
-        Variant("top-1", params=LocalizationParams(top_k=1)),
+        Variant("top-1", params=LocalizationOptions(top_k=1)),
         Variant("noisy", MapOptions(crop_ensemble=False, false_positive_rate=0.3, seed=1)),
     ]
     res = run_ablations([scene], variants, tmp_path / "abl", progress=False)

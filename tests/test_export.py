@@ -10,9 +10,9 @@ import sys
 
 import numpy as np
 import pytest
+from viz_maps import N_VIEWS, PROPOSALS, make_room_map, tagmap_cli
 
 from tagmap.viz.scene import TOP_VOTES_RGB, MapScene, box_corners
-from viz_maps import N_VIEWS, PROPOSALS, make_room_map, tagmap_cli
 
 N_BOXES = sum(len(v) for v in PROPOSALS.values())
 

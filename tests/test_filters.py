@@ -120,9 +120,9 @@ def test_depth_filter_arrays_matches_scalar():
 
 def test_depth_filter_on_real_depth(sevenscenes):
     """A real 7-Scenes frame is kept; the same frame seen 'through' a close wall (depth scaled) is dropped."""
-    from tagmap.imaging import load_depth
+    from tagmap.depth import load_depth_m
 
-    depth = load_depth(sevenscenes / "frames" / "frame-000000.depth.png")
+    depth = load_depth_m(sevenscenes / "frames" / "frame-000000.depth.png")
     valid = depth[depth > 0]
     mean, median = float(valid.mean()), float(np.median(valid))
     assert depth_filter(mean, median) is None

@@ -7,7 +7,9 @@ import pytest
 from PIL import Image
 
 from tagmap.errors import InputError
-from tagmap.imaging import image_size, load_depth, load_labels, load_rgb
+from tagmap.depth import default_depth_scale, load_depth_m
+from tagmap.imaging import load_labels, load_rgb
+from tagmap.readers.common import image_size
 
 
 def _photo(h: int = 48, w: int = 64) -> np.ndarray:
@@ -72,38 +74,42 @@ def test_truncated_png_and_garbage_and_missing(tmp_path):
 def test_load_depth_uint16_millimetres_to_metres(tmp_path):
     mm = np.array([[0, 1000, 2500], [600, 65535, 1]], dtype=np.uint16)
     Image.fromarray(mm).save(tmp_path / "d.png")
-    d = load_depth(tmp_path / "d.png", scale=1000.0)
+    d = load_depth_m(tmp_path / "d.png", 1000.0)
     assert d.dtype == np.float32
     np.testing.assert_allclose(d, mm.astype(np.float64) / 1000.0, rtol=1e-7, atol=1e-6)
     assert d[0, 0] == 0.0  # invalid stays 0
     # TUM-style scale: 5000 units per metre
-    np.testing.assert_allclose(load_depth(tmp_path / "d.png", scale=5000.0)[0, 1], 0.2, atol=1e-7)
+    np.testing.assert_allclose(load_depth_m(tmp_path / "d.png", 5000.0)[0, 1], 0.2, atol=1e-7)
 
 
 def test_load_depth_real_7scenes_and_big_endian_pgm(sevenscenes, shared_data):
-    d = load_depth(sevenscenes / "frames" / "frame-000000.depth.png")
+    d = load_depth_m(sevenscenes / "frames" / "frame-000000.depth.png")
     assert d.shape == (480, 640)
     valid = d[d > 0]
     # README: 0 = invalid on about 4-11 % of pixels; indoor kitchen depths are a few metres.
     assert 0.02 < 1 - valid.size / d.size < 0.15
     assert 0.4 < float(np.median(valid)) < 4.0
-    pgm = load_depth(shared_data / "nyu_dining_room_slambook2" / "depth" / "1.pgm")
+    pgm = load_depth_m(shared_data / "nyu_dining_room_slambook2" / "depth" / "1.pgm")
     assert pgm.shape == (480, 640) and 0.5 < float(np.median(pgm[pgm > 0])) < 6.0
 
 
 def test_load_depth_float_tiff_and_npy_are_metres(tmp_path):
     m = np.array([[0.0, 1.25], [np.nan, -3.0]], dtype=np.float32)
     Image.fromarray(m, mode="F").save(tmp_path / "d.tif")
-    d = load_depth(tmp_path / "d.tif", scale=1000.0)
-    assert d[0, 1] == pytest.approx(1.25) and np.isnan(d[1, 0]) and d[1, 1] == 0.0
+    # float files are metres: their natural depth scale is 1 (the pipeline's default for them)
+    assert default_depth_scale(tmp_path / "d.tif") == 1.0
+    d = load_depth_m(tmp_path / "d.tif", default_depth_scale(tmp_path / "d.tif"))
+    # NaN and negative depths are invalid, stored as 0 (the one depth loader; the old second one kept NaN)
+    assert d[0, 1] == pytest.approx(1.25) and d[1, 0] == 0.0 and d[1, 1] == 0.0
     np.save(tmp_path / "d.npy", np.array([[2.0, np.inf]], np.float64))
-    np.testing.assert_array_equal(load_depth(tmp_path / "d.npy"), np.array([[2.0, 0.0]], np.float32))
+    npy = load_depth_m(tmp_path / "d.npy", default_depth_scale(tmp_path / "d.npy"))
+    np.testing.assert_array_equal(npy, np.array([[2.0, 0.0]], np.float32))
 
 
 def test_load_depth_rejects_rgb(tmp_path):
     Image.fromarray(_photo()).save(tmp_path / "rgb.png")
     with pytest.raises(InputError, match="rgb.png: depth map has RGB pixels"):
-        load_depth(tmp_path / "rgb.png")
+        load_depth_m(tmp_path / "rgb.png")
 
 
 def test_load_labels_uint16_round_trip_and_errors(tmp_path):

@@ -13,7 +13,8 @@ from PIL import Image
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable, read_frame_table, write_frame_table
 from tagmap.ingest import ingest_scene, orthonormalize_pose
-from tagmap.readers import detect_format, read_intrinsics_file
+from tagmap.readers import detect_format
+from tagmap.readers.common import read_intrinsics_file
 from tagmap.viewpoints import Intrinsics, check_rigid
 
 GL_TO_CV = np.diag([1.0, -1.0, -1.0, 1.0])

@@ -7,8 +7,8 @@ import json
 
 import numpy as np
 import pytest
-
 from llm_helpers import no_network, query_map  # noqa: F401
+
 from tagmap.llm import ask
 from tagmap.llm.baseline import Baseline, held_phrases
 from tagmap.llm.queries import HOUSEHOLD_QUERIES, PAPER_QUERIES, evaluate, read_queries

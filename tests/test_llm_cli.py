@@ -9,8 +9,8 @@ import subprocess
 import sys
 
 import pytest
-
 from llm_helpers import NetworkUsed, no_network, offline_env, query_map  # noqa: F401
+
 from tagmap.llm import config as llm_config
 from tagmap.llm.prompt import system_prompt
 

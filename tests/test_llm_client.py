@@ -10,8 +10,8 @@ import subprocess
 import sys
 
 import pytest
-
 from llm_helpers import Reply, StubServer, call, completion, free_port, no_network, offline_env, query_map  # noqa: F401
+
 from tagmap.llm import ask
 from tagmap.llm.client import LLMUnavailable
 from tagmap.llm.transcript import read as read_transcript

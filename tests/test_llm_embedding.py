@@ -5,8 +5,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-
 from llm_helpers import no_network  # noqa: F401
+
 from tagmap.llm import paths
 from tagmap.llm.embedding import MiniLM, default_model_dir
 from tagmap.llm.resolver import SNAP_THRESHOLD, TagResolver, tag_list_hash
@@ -90,10 +90,11 @@ def test_read_only_maps_use_the_xdg_folders(tmp_path, monkeypatch):
 
 
 def test_exact_lookups_write_nothing_into_the_map(tmp_path):
-    from tagmap import artifacts
-    from tagmap.tools import TagMapTools
     from test_tools import viewpoints
+
+    from tagmap import artifacts
     from tagmap.tag_map import TagMap
+    from tagmap.tools import TagMapTools
     from tagmap.viewpoints import look_at
 
     tm = TagMap.from_dict(viewpoints([look_at([0, 0, 0], [1, 0, 0])]), {"mug": ["v0"]})

@@ -7,7 +7,6 @@ import sys
 
 import anyio
 import pytest
-
 from llm_helpers import no_network, offline_env, query_map  # noqa: F401
 
 pytestmark = pytest.mark.usefixtures("no_network")

@@ -1,6 +1,6 @@
 """Localization on hand-built cases with answers known by construction, plus the DBSCAN proof.
 
-The oracle for "voxels in a frustum" is written here independently of tagmap.localize: every
+The oracle for "voxels in a frustum" is written here independently of tagmap.localization: every
 global-grid voxel centre of a generous region is projected with docs/conventions.md's formula.
 """
 
@@ -16,16 +16,11 @@ from sklearn.cluster import DBSCAN
 
 from tagmap import artifacts
 from tagmap.errors import TagmapError
-from tagmap.localize import (
-    FrustumVoxels,
-    LocalizationParams,
-    _level_threshold,
-    frustum_voxel_ijk,
-    grid_dbscan,
-    localize_all,
-    localize_tag,
-    multi_level_dbscan,
-)
+from tagmap.localization.clustering import grid_dbscan, multi_level_dbscan
+from tagmap.localization.frusta import FrustumVoxels, frustum_voxel_ijk
+from tagmap.localization.options import LocalizationOptions
+from tagmap.localization.proposals import localize_all, localize_tag
+from tagmap.localization.voting import _level_threshold
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 
@@ -106,7 +101,7 @@ def test_principal_point_off_centre_shifts_the_frustum():
     far, fx, w = 3.0, 100.0, 100
     centred = table([np.eye(4)], far=far, fx=fx, w=w, h=w)
     left = table([np.eye(4)], far=far, fx=fx, w=w, h=w, cx=0.0)
-    params = LocalizationParams(levels=(0.0,))
+    params = LocalizationOptions(levels=(0.0,))
     pc = rows_of(localize_all(TagMap.from_dict(centred, {"x": ["v0"]}), params))
     pl = rows_of(localize_all(TagMap.from_dict(left, {"x": ["v0"]}), params))
     assert len(pc) == len(pl) == 1
@@ -203,7 +198,7 @@ def test_kept_false_never_votes_and_nan_far_uses_the_cap(crossing):
 
     nan_far = table([look_at([0, 0, 0], [1, 0, 0])], far=np.nan)
     capped = table([look_at([0, 0, 0], [1, 0, 0])], far=3.0)
-    p = LocalizationParams(far_cap_m=3.0)
+    p = LocalizationOptions(far_cap_m=3.0)
     assert localize_all(TagMap.from_dict(nan_far, {"t": ["v0"]}), p).equals(
         localize_all(TagMap.from_dict(capped, {"t": ["v0"]}), p)
     )
@@ -217,21 +212,21 @@ def test_refuses_a_frustum_that_needs_too_many_voxels():
     vt = table([look_at([0, 0, 0], [1, 0, 0])], far=100.0)
     tm = TagMap.from_dict(vt, {"sky": ["v0"]})
     with pytest.raises(TagmapError, match="max_frustum_voxels"):
-        localize_all(tm, LocalizationParams(far_cap_m=100.0, max_frustum_voxels=100_000))
+        localize_all(tm, LocalizationOptions(far_cap_m=100.0, max_frustum_voxels=100_000))
     with pytest.raises(TagmapError, match="voxel_size_m"):
-        LocalizationParams(voxel_size_m=0)
+        LocalizationOptions(voxel_size_m=0)
 
 
 def test_confidence_weighting_and_top_k(crossing):
     tm = TagMap.from_dict(crossing, {"mug": {"v0": 0.9, "v1": 0.5, "v2": 0.2}})
-    t = localize_all(tm, LocalizationParams(weight_by_confidence=True))
+    t = localize_all(tm, LocalizationOptions(weight_by_confidence=True))
     assert "score" in t.column_names and str(t.schema.field("score").type) == "float"
     top = t.to_pylist()[0]
     assert top["votes"] == 2  # unweighted
     assert top["score"] == pytest.approx(1.4, rel=1e-6)  # 0.9 + 0.5 where the frusta cross
     assert "score" not in localize_all(tm).column_names
     # top-2 by confidence drops v2 (0.2): only the crossing remains
-    k2 = localize_all(tm, LocalizationParams(top_k=2))
+    k2 = localize_all(tm, LocalizationOptions(top_k=2))
     assert k2.equals(localize_all(TagMap.from_dict(crossing, {"mug": ["v0", "v1"]})))
 
 
@@ -254,9 +249,9 @@ def test_deterministic_and_independent_of_order_and_of_other_tags(crossing):
     with pytest.raises(TagmapError, match="not in the map"):
         localize_tag(tm, "sofa")
     # votes counted by bincount over all voxels or by sorting: the same table, weighted or not
-    import tagmap.localize as loc
+    import tagmap.localization.voting as loc
 
-    for params in (LocalizationParams(), LocalizationParams(weight_by_confidence=True)):
+    for params in (LocalizationOptions(), LocalizationOptions(weight_by_confidence=True)):
         tables = []
         for ratio in (0, 10**9):
             old, loc._BINCOUNT_RATIO = loc._BINCOUNT_RATIO, ratio
@@ -274,7 +269,7 @@ def pa_equal(t, col, value):
 
 
 def test_shared_frustum_voxels_are_computed_once_per_viewpoint(crossing):
-    fv = FrustumVoxels.compute(crossing, [0, 1, 1, 0], LocalizationParams())
+    fv = FrustumVoxels.compute(crossing, [0, 1, 1, 0], LocalizationOptions())
     assert sorted(fv.ids_of) == [0, 1]
     back = set(map(tuple, fv.voxel_ijk[fv.ids_of[1]]))
     assert back == oracle_voxels(crossing, 1, 4.0)

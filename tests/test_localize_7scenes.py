@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tagmap.localize import localize_all
+from tagmap.localization import localize_all
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable
 

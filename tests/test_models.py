@@ -24,9 +24,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch
-
 from fake_hub import FakeHub
 from pipeline_helpers import run_luigi, sevenscenes_subset
+
 from tagmap.errors import InputError
 
 REPO = Path(__file__).resolve().parents[1]

@@ -13,12 +13,15 @@ from pathlib import Path
 import luigi
 import numpy as np
 import pytest
+from pipeline_helpers import final_artifacts, procedural_scene, sevenscenes_subset, stages_run
 
 import pipeline
-from pipeline_helpers import final_artifacts, procedural_scene, sevenscenes_subset, stages_run
-from tagmap import build
-from tagmap.sfm import similarity_align
+from tagmap import hashing, stages, workspace
 from tagmap.errors import InputError
+from tagmap.sfm import similarity_align
+from tagmap.stages import poses as poses_stage
+from tagmap.stages import tagging
+from tagmap.stages.options import TaggingOptions
 
 DOWNSTREAM_OF_DEPTH = ["depth", "tagging", "export", "pose_graph", "proposals"]
 
@@ -29,12 +32,12 @@ def _build(task: luigi.Task, workers: int = 1) -> luigi.execution_summary.LuigiR
 
 # --- constructed cases ------------------------------------------------------------------------
 def test_config_hash_depends_on_params_and_upstream():
-    a = build.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "x"})
-    assert a == build.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "x"})
-    assert a != build.config_hash("depth", {"min_depth_m": 0.7}, {"mesh": "x"})
-    assert a != build.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "y"})
-    assert a != build.config_hash("tagging", {"min_depth_m": 0.6}, {"mesh": "x"})
-    assert len(a) == build.HASH_LENGTH
+    a = hashing.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "x"})
+    assert a == hashing.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "x"})
+    assert a != hashing.config_hash("depth", {"min_depth_m": 0.7}, {"mesh": "x"})
+    assert a != hashing.config_hash("depth", {"min_depth_m": 0.6}, {"mesh": "y"})
+    assert a != hashing.config_hash("tagging", {"min_depth_m": 0.6}, {"mesh": "x"})
+    assert len(a) == hashing.HASH_LENGTH
 
 
 def test_changed_parameter_changes_exactly_the_affected_stage_hashes(tmp_path):
@@ -53,25 +56,25 @@ def test_changed_parameter_changes_exactly_the_affected_stage_hashes(tmp_path):
     assert changed(graph_radius_m=3.0) == ["pose_graph"]
     assert changed(dbscan_eps_m=0.5) == ["proposals"]
     assert changed(far_cap_m=5.0) == sorted(DOWNSTREAM_OF_DEPTH)  # far planes and the localization cap
-    assert changed(stride=2) == sorted(build.STAGES)
+    assert changed(stride=2) == sorted(stages.STAGES)
     (scene / "a.txt").write_text("y")  # an edited input re-ingests everything
     assert sorted(
         s
         for s, h in pipeline.BuildTagMap(scene_dir=str(scene), out_dir=str(tmp_path / "out")).stage_hashes.items()
         if h != h0[s]
-    ) == sorted(build.STAGES)
+    ) == sorted(stages.STAGES)
 
 
 def test_building_stage_dir_is_all_or_nothing(tmp_path):
     final = tmp_path / "stages" / "mesh-abc"
     with pytest.raises(RuntimeError):
-        with build.building_stage_dir(final) as tmp:
+        with workspace.building_stage_dir(final) as tmp:
             (tmp / "mesh.ply").write_text("half")
             raise RuntimeError("killed")
     assert not final.exists() and not list((tmp_path / "stages").iterdir())
-    with build.building_stage_dir(final, {"stage": "mesh"}) as tmp:
+    with workspace.building_stage_dir(final, {"stage": "mesh"}) as tmp:
         (tmp / "mesh.ply").write_text("whole")
-    assert build.stage_complete(final) and (final / "mesh.ply").read_text() == "whole"
+    assert workspace.stage_complete(final) and (final / "mesh.ply").read_text() == "whole"
 
 
 def test_claim_out_dir_refuses_another_scene(tmp_path):
@@ -79,45 +82,45 @@ def test_claim_out_dir_refuses_another_scene(tmp_path):
     for d, text in ((a, "A"), (b, "B")):
         d.mkdir()
         (d / "img.txt").write_text(text)
-    build.claim_out_dir(out, a, build.fingerprint_inputs(a))
-    build.claim_out_dir(out, a, build.fingerprint_inputs(a))  # same scene: fine
+    workspace.claim_out_dir(out, a, hashing.fingerprint_inputs(a))
+    workspace.claim_out_dir(out, a, hashing.fingerprint_inputs(a))  # same scene: fine
     with pytest.raises(InputError, match="belongs to another scene"):
-        build.claim_out_dir(out, b, build.fingerprint_inputs(b))
+        workspace.claim_out_dir(out, b, hashing.fingerprint_inputs(b))
     moved = tmp_path / "a_moved"
     a.rename(moved)  # same contents elsewhere: same scene
-    build.claim_out_dir(out, moved, build.fingerprint_inputs(moved))
+    workspace.claim_out_dir(out, moved, hashing.fingerprint_inputs(moved))
     stranger = tmp_path / "stranger"
     stranger.mkdir()
     (stranger / "notes.txt").write_text("mine")
     with pytest.raises(InputError, match="not made by this pipeline"):
-        build.claim_out_dir(stranger, a.parent / "a_moved", build.fingerprint_inputs(moved))
+        workspace.claim_out_dir(stranger, a.parent / "a_moved", hashing.fingerprint_inputs(moved))
 
 
 def test_tag_in_chunks_resumes_only_missing_batches(tmp_path):
-    items = [build.TagItem(f"v{i}", f"img{i}") for i in range(7)]
+    items = [tagging.TagItem(f"v{i}", f"img{i}") for i in range(7)]
     calls: list[list[str]] = []
 
     def tag_batch(inputs):
         calls.append([it.viewpoint_id for it in inputs])
         return [[(f"tag{int(it.viewpoint_id[1:]) % 3}", 0.5 + 0.01 * int(it.viewpoint_id[1:]))] for it in inputs]
 
-    full = build.tag_in_chunks(items, tag_batch, lambda it: it, tmp_path / "a", batch_size=3)
+    full = tagging.tag_in_chunks(items, tag_batch, lambda it: it, tmp_path / "a", batch_size=3)
     assert calls == [["v0", "v1", "v2"], ["v3", "v4", "v5"], ["v6"]]
     assert full[4] == ("tag1", "v4", pytest.approx(0.54))
     # a killed run left chunk 0 and chunk 2: only batch 1 is tagged again, same rows
     part = tmp_path / "b"
     part.mkdir()
     for k in (0, 2):
-        (part / build.chunk_name(k)).write_text((tmp_path / "a" / build.chunk_name(k)).read_text())
+        (part / tagging.chunk_name(k)).write_text((tmp_path / "a" / tagging.chunk_name(k)).read_text())
     (part / ".chunk-00001.json.x.tmp").write_text("half-written")
     calls.clear()
-    resumed = build.tag_in_chunks(items, tag_batch, lambda it: it, part, batch_size=3)
+    resumed = tagging.tag_in_chunks(items, tag_batch, lambda it: it, part, batch_size=3)
     assert calls == [["v3", "v4", "v5"]]
     assert resumed == full
     assert not list(part.glob(".*tmp*"))
     # a chunk for other frames (another kept set) is not reused
     calls.clear()
-    build.tag_in_chunks(items[1:], tag_batch, lambda it: it, part, batch_size=3)
+    tagging.tag_in_chunks(items[1:], tag_batch, lambda it: it, part, batch_size=3)
     assert calls[0] == ["v1", "v2", "v3"]
 
 
@@ -178,17 +181,17 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
     assert nodes.num_rows == int(vps.kept.sum())
     assert np.all(edges.column("length_m").to_numpy() <= 2.0 + 1e-9)
     manifest = read_manifest(out / "manifest.json")
-    assert set(manifest["parameters"]) == set(build.STAGES)
+    assert set(manifest["parameters"]) == set(stages.STAGES)
     assert manifest["parameters"]["depth"]["min_depth_m"] == 0.6
     assert manifest["parameters"]["proposals"]["voxel_size_m"] == 0.2
     assert manifest["tagger"]["id"].startswith("efficientnet-lite0")
     assert manifest["scale"]["source"] == "given" and manifest["scale"]["sfm_ran"] is False
-    assert manifest["inputs"]["scene"]["sha256"] == build.fingerprint_inputs(kitchen20)["sha256"]
+    assert manifest["inputs"]["scene"]["sha256"] == hashing.fingerprint_inputs(kitchen20)["sha256"]
     assert manifest["conventions"]["world_up"]["source"]
     assert (out / "mesh.ply").stat().st_size > 10_000
     assert not (out / "sparse").exists()
-    assert build.leftover_temporaries(out) == []
-    log = build.read_build_log(out)
+    assert workspace.leftover_temporaries(out) == []
+    log = workspace.read_build_log(out)
     assert any(e["event"] == "note" and "SfM skipped" in e["message"] for e in log)
 
 
@@ -244,8 +247,8 @@ def test_procedural_scene_with_labels_tagger_and_two_workers(apartment, tmp_path
     out = tmp_path / "out"
     result = _build(pipeline.BuildTagMap(scene_dir=str(apartment), out_dir=str(out)), workers=2)
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
-    assert sorted(set(stages_run(out))) == sorted(build.STAGES)
-    assert len(stages_run(out)) == len(build.STAGES)  # each stage exactly once
+    assert sorted(set(stages_run(out))) == sorted(stages.STAGES)
+    assert len(stages_run(out)) == len(stages.STAGES)  # each stage exactly once
     tm = load_map(out)
     instances = json.loads((apartment / "instances.json").read_text())["instances"]
     classes = {i["class"] for i in instances}
@@ -291,18 +294,14 @@ def test_tagger_section_of_luigi_cfg_feeds_the_ram_options(tmp_path, monkeypatch
         task = pipeline.BuildTagMap(scene_dir=str(tmp_path), out_dir=str(tmp_path / "out"))
         assert task.tagger_checkpoint == "/models/ram.pth" and task.tag_list == "/models/tags.txt"
         assert task.thresholds == "/models/th.txt" and task.tagger_config == "/models/ram.json"
-        opts = build.tagger_options(
-            "ram",
-            None,
-            {
-                "checkpoint": task.tagger_checkpoint,
-                "config": task.tagger_config,
-                "tag_list": task.tag_list,
-                "thresholds": task.thresholds,
-                "batch_size": 4,
-                "device": "cpu",
-            },
-        )
+        opts = TaggingOptions(
+            tagger_checkpoint=task.tagger_checkpoint,
+            tagger_config=task.tagger_config,
+            tag_list=task.tag_list,
+            thresholds=task.thresholds,
+            batch_size=4,
+            tagger_device="cpu",
+        ).tagger_kwargs("ram")
         assert opts == {
             "checkpoint": "/models/ram.pth",
             "model_config": "/models/ram.json",
@@ -326,7 +325,7 @@ def test_sfm_on_images_and_depth_registers_and_is_accurate(sevenscenes, tmp_path
     task = pipeline.Poses(scene_dir=str(scene), out_dir=str(out), poses="sfm-aligned", sfm_max_image_size=480)
     result = _build(task)
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
-    record = json.loads((task.stage_path / build.POSES_RECORD).read_text())
+    record = json.loads((task.stage_path / poses_stage.RECORD_FILE).read_text())
     print(
         "SfM 24 frames:",
         {k: record[k] for k in ("n_registered", "alignment_residual_scale", "alignment_median_centre_error_m")},
@@ -413,7 +412,7 @@ def test_sevenscenes_all_200_frames_gt_poses(sevenscenes, tmp_path):
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
     tm = load_map(out)
     assert len(tm.viewpoints) == 200 and tm.viewpoints.kept.sum() >= 100 and len(tm) > 0
-    assert build.leftover_temporaries(out) == []
+    assert workspace.leftover_temporaries(out) == []
 
 
 def test_demo_runs_and_draws(tmp_path):
@@ -423,7 +422,7 @@ def test_demo_runs_and_draws(tmp_path):
 
     proc = subprocess.run(
         [sys.executable, "-m", "tagmap.demo", "--out", str(tmp_path / "demo"), "--frames", "24", "--rooms", "2"],
-        cwd=Path(pipeline.__file__).parent,
+        cwd=Path(pipeline.__file__).parent.parent,
         capture_output=True,
         text=True,
         timeout=900,

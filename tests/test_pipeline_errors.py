@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-
 from pipeline_helpers import run_luigi, sevenscenes_subset
-from tagmap import build
+
+from tagmap import workspace
 
 FINAL = ("viewpoints.parquet", "tags.parquet", "proposals.parquet", "manifest.json", "mesh.ply")
 
@@ -132,12 +132,12 @@ def test_out_dir_of_another_scene_is_refused(sevenscenes, tmp_path):
     out = tmp_path / "out"
     proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    record = (out / build.SCENE_RECORD).read_text()
+    record = (out / workspace.SCENE_RECORD).read_text()
     proc = run_luigi(_build_args(b, out))
     line = _assert_clean_failure(proc, out, str(out), ("choose another --out-dir",))
     assert "belongs to another scene" in line
-    assert (out / build.SCENE_RECORD).read_text() == record  # still scene a's
-    assert not (out / build.BUILD_STATUS).exists()  # nothing of b's written into a's folder
+    assert (out / workspace.SCENE_RECORD).read_text() == record  # still scene a's
+    assert not (out / workspace.BUILD_STATUS).exists()  # nothing of b's written into a's folder
 
 
 def test_out_dir_not_made_by_the_pipeline_is_refused_and_left_alone(small_kitchen, tmp_path):

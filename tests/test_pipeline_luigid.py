@@ -14,9 +14,9 @@ from collections import Counter
 from pathlib import Path
 
 import pytest
-
 from pipeline_helpers import LUIGI, REPO, procedural_scene
-from tagmap import build
+
+from tagmap import stages, workspace
 
 LUIGID = str(Path(sys.executable).with_name("luigid"))
 
@@ -98,12 +98,12 @@ def test_luigid_two_workers_build_each_scene_once(three_scenes, tmp_path):
     pids = set()
     for scene in three_scenes:
         out = maps / scene.name
-        log = build.read_build_log(out)
+        log = workspace.read_build_log(out)
         starts = Counter(e["stage"] for e in log if e["event"] == "start")
-        assert starts == Counter({s: 1 for s in build.STAGES}), (scene.name, starts)
+        assert starts == Counter({s: 1 for s in stages.STAGES}), (scene.name, starts)
         assert sum(e["event"] == "published" for e in log) == 1
         assert (out / "tags.parquet").exists() and (out / "proposals.parquet").exists()
-        assert build.read_build_status(out)["status"] == "ok"
+        assert workspace.read_build_status(out)["status"] == "ok"
         pids |= {e["pid"] for e in log}
     assert len(pids) >= 2  # both worker processes did some of the work
     summaries = [o[1] for o in outputs]

@@ -10,9 +10,9 @@ import time
 from pathlib import Path
 
 import pytest
-
 from pipeline_helpers import LUIGI, REPO, assert_frames_equal, final_artifacts, run_luigi, sevenscenes_subset
-from tagmap import build
+
+from tagmap import workspace
 
 N_FRAMES = 10
 BATCH = 2
@@ -77,7 +77,7 @@ def test_sigkill_during_tagging_then_rerun_gives_identical_artifacts(scene_and_r
     chunks = _run_and_kill_when(scene, out, "tagging-*.partial/chunk-*.json")
     assert chunks, "tagging never started before the deadline"
     # the kill really interrupted tagging: no finished tagging folder, some batches still to do
-    assert not [p for p in (out / "stages").glob("tagging-*") if build.stage_complete(p)]
+    assert not [p for p in (out / "stages").glob("tagging-*") if workspace.stage_complete(p)]
     partial = chunks[0].parent
     n_done = len(list(partial.glob("chunk-*.json")))
     assert 1 <= n_done < N_FRAMES // BATCH
@@ -88,9 +88,9 @@ def test_sigkill_during_tagging_then_rerun_gives_identical_artifacts(scene_and_r
     a, b = final_artifacts(reference), final_artifacts(out)
     for name in a:
         assert_frames_equal(a[name], b[name])
-    notes = [e for e in build.read_build_log(out) if e["stage"] == "tagging" and e["event"] == "note"]
+    notes = [e for e in workspace.read_build_log(out) if e["stage"] == "tagging" and e["event"] == "note"]
     assert notes[-1]["reused"] == n_done and notes[-1]["tagged"] == N_FRAMES // BATCH - notes[-1]["reused"]
-    assert build.leftover_temporaries(out) == []
+    assert workspace.leftover_temporaries(out) == []
     assert not partial.exists()
     # and a third run does nothing
     proc = run_luigi(_args(scene, out))
@@ -104,10 +104,10 @@ def test_sigkill_inside_a_stage_leaves_no_half_folder_and_rerun_is_identical(sce
     out = tmp_path / "out"
     temporaries = _run_and_kill_when(scene, out, ".mesh-*.tmp-*")
     assert temporaries, "the mesh stage never started before the deadline"
-    assert not [p for p in (out / "stages").glob("mesh-*") if build.stage_complete(p)]
+    assert not [p for p in (out / "stages").glob("mesh-*") if workspace.stage_complete(p)]
     proc = run_luigi(_args(scene, out))
     assert proc.returncode == 0, proc.stderr[-3000:]
     a, b = final_artifacts(reference), final_artifacts(out)
     for name in a:
         assert_frames_equal(a[name], b[name])
-    assert build.leftover_temporaries(out) == []
+    assert workspace.leftover_temporaries(out) == []

@@ -13,13 +13,30 @@ from PIL import Image
 from tagmap.depth import viewpoint_depth_stats
 from tagmap.errors import InputError, TagmapError
 from tagmap.ingest import ingest_scene
-from tagmap.sfm import SfmResult, apply_sfm, robust_scale, run_sfm, sample_depth_at, similarity_align
+from tagmap.frames import DroppedFrame, Frame, FrameTable
+from tagmap.sfm import SfmResult, robust_scale, run_sfm, sample_depth_at, similarity_align
+from tagmap.stages.options import SfmOptions
 
 
 def _rotation(axis, angle) -> np.ndarray:
     axis = np.asarray(axis, float) / np.linalg.norm(axis)
     K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
     return np.eye(3) + np.sin(angle) * K + (1 - np.cos(angle)) * K @ K
+
+
+def apply_sfm(frames: FrameTable, result: SfmResult) -> FrameTable:
+    """The frame table with SfM poses, PINHOLE intrinsics and (undistorted) image paths; frames
+    SfM did not register are dropped (a test helper: the pipeline keeps SfM results as viewpoints)."""
+    kept, dropped = [], list(frames.dropped)
+    for f in frames:
+        if f.frame_id in result.poses:
+            image = result.image_paths.get(f.frame_id, f.image_path)
+            kept.append(
+                Frame(f.frame_id, image, f.depth_path, f.labels_path, result.poses[f.frame_id], result.intrinsics[f.frame_id])
+            )
+        else:
+            dropped.append(DroppedFrame(f.frame_id, f.image_path, "not registered by SfM"))
+    return frames.with_frames(kept, dropped=dropped, world_up=None)
 
 
 def centre_errors(result: SfmResult, gt_table) -> tuple[float, np.ndarray]:
@@ -79,7 +96,7 @@ def test_refuses_without_metric_source_before_any_work(tmp_path):
         run_sfm(frames, tmp_path / "work", progress=False)
     assert not (tmp_path / "work").exists()
     with pytest.raises(InputError, match="--scale must be a positive"):
-        run_sfm(frames, tmp_path / "work", scale=-1.0, progress=False)
+        run_sfm(frames, tmp_path / "work", SfmOptions(scale=-1.0), progress=False)
 
 
 def test_unmatchable_images_give_input_error(tmp_path):
@@ -90,7 +107,7 @@ def test_unmatchable_images_give_input_error(tmp_path):
         Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(scene / f"{i}.png")
     frames = ingest_scene(scene, progress=False)
     with pytest.raises(InputError) as e:
-        run_sfm(frames, tmp_path / "work", scale=1.0, max_image_size=160, progress=False)
+        run_sfm(frames, tmp_path / "work", SfmOptions(scale=1.0, sfm_max_image_size=160), progress=False)
     assert str(scene) in str(e.value) and "\n" not in str(e.value)
 
 
@@ -103,7 +120,7 @@ def sevenscenes_sfm(sevenscenes, tmp_path_factory):
     gt = ingest_scene(sevenscenes, stride=8, progress=False)
     frames = ingest_scene(sevenscenes, stride=8, ignore_poses=True, progress=False)
     work = tmp_path_factory.mktemp("sfm7")
-    result = run_sfm(frames, work, max_image_size=640, progress=False)
+    result = run_sfm(frames, work, SfmOptions(sfm_max_image_size=640), progress=False)
     return gt, frames, result, work
 
 
@@ -136,10 +153,6 @@ def test_sevenscenes_sfm_outputs_persist_and_agree(sevenscenes_sfm):
     for im in rec.images.values():
         fid = im.name.split("/")[-1].split(".color")[0]
         assert np.allclose(im.projection_center(), result.poses[fid][:3, 3], atol=1e-9)  # written model is metric
-    result.save(work / "result")
-    back = SfmResult.load(work / "result")
-    assert back.scale == result.scale and set(back.poses) == set(result.poses)
-    assert np.array_equal(back.points_xyz, result.points_xyz) and list(back.obs_frame) == list(result.obs_frame)
     posed = apply_sfm(frames, result)
     assert posed.has_poses and len(posed) == result.n_registered
     # SfM-point depths agree with the sensor: both are metric
@@ -153,7 +166,7 @@ def test_sevenscenes_sfm_outputs_persist_and_agree(sevenscenes_sfm):
 
 def test_tum_office_images_only_with_scale(shared_data, tmp_path):
     frames = ingest_scene(shared_data / "tum_fr3_office_superglue" / "rgb", progress=False)
-    result = run_sfm(frames, tmp_path, scale=2.0, max_image_size=640, progress=False)
+    result = run_sfm(frames, tmp_path, SfmOptions(scale=2.0, sfm_max_image_size=640), progress=False)
     print(f"\nTUM office: {result.n_registered}/{len(frames)} registered, cameras {result.options['camera_models']}")
     assert result.n_registered >= 16 and result.scale_source == "given" and result.scale == 2.0
     # unknown intrinsics -> SIMPLE_RADIAL estimated, undistorted to PINHOLE copies of the images
@@ -183,7 +196,7 @@ def test_tum_office_images_only_with_scale(shared_data, tmp_path):
 
 def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
     frames = ingest_scene(shared_data / "sacre_coeur_hloc" / "mapping", progress=False)
-    result = run_sfm(frames, tmp_path, assume_metric=True, max_image_size=640, progress=False)
+    result = run_sfm(frames, tmp_path, SfmOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
     print(f"\nSacre Coeur: {result.n_registered}/{len(frames)} registered, {len(result.points_xyz)} points")
     assert result.n_registered >= 8 and result.scale_source == "metric_declared"
     sizes = {(k.width, k.height, round(k.fx)) for k in result.intrinsics.values()}
@@ -194,7 +207,7 @@ def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
 def test_sevenscenes_100_frames_sequential(sevenscenes, tmp_path):
     gt = ingest_scene(sevenscenes, stride=2, progress=False)
     frames = ingest_scene(sevenscenes, stride=2, ignore_poses=True, progress=False)
-    result = run_sfm(frames, tmp_path, matching="auto", progress=False)
+    result = run_sfm(frames, tmp_path, SfmOptions(sfm_matching="auto"), progress=False)
     s_gt, err = centre_errors(result, gt)
     print(
         f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt {s_gt:.4f}"
@@ -229,7 +242,7 @@ def test_known_per_image_intrinsics_go_into_the_database(tmp_path):
     import pycolmap
 
     from tagmap.frames import Frame
-    from tagmap.sfm import _set_database_cameras
+    from tagmap.sfm.extract import set_database_cameras
     from tagmap.viewpoints import Intrinsics
 
     rng = np.random.default_rng(3)
@@ -247,7 +260,7 @@ def test_known_per_image_intrinsics_go_into_the_database(tmp_path):
         reader_options=reader,
         device=pycolmap.Device.cpu,
     )
-    _set_database_cameras(db_path, {n: Frame(n, str(tmp_path / n), intrinsics=k) for n, k in ks.items()})
+    set_database_cameras(db_path, {n: Frame(n, str(tmp_path / n), intrinsics=k) for n, k in ks.items()})
     db = pycolmap.Database.open(str(db_path))
     try:
         for image in db.read_all_images():

@@ -10,7 +10,7 @@ import pyarrow as pa
 import pytest
 
 from tagmap import artifacts
-from tagmap.localize import localize_all
+from tagmap.localization import localize_all
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tools import TagMapTools, tool_schemas

@@ -7,10 +7,10 @@ import json
 
 import numpy as np
 import pytest
+from viz_maps import PROPOSALS, make_room_map, rotation_about, tagmap_cli
 
 from tagmap.viz import plotting
 from tagmap.viz.scene import MapScene, estimate_up, manifest_up, up_basis
-from viz_maps import PROPOSALS, make_room_map, rotation_about, tagmap_cli
 
 
 def angle_deg(a, b) -> float:

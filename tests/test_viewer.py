@@ -15,10 +15,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
 from tagmap.viz.scene import MAX_FRUSTA_PER_TAG, TOP_VOTES_RGB, MapScene, votes_rgb
 from tagmap.viz.viewer import build_view, plotly_js, write_view
-from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
 CHROMIUM_FLAGS = [
     "--headless",
@@ -83,8 +83,9 @@ def test_at_most_200_frusta_per_tag(tmp_path):
     n = 250
     make_room_map(tmp_path, with_mesh=False, with_graph=False, with_images=False, tag_views={"chair": range(12)})
     scene = MapScene.open(tmp_path)
-    from tagmap.tag_map import TagMap
     from viz_maps import room_viewpoints
+
+    from tagmap.tag_map import TagMap
 
     vt = room_viewpoints(n=n)
     scene.tag_map = TagMap.from_dict(vt, {"chair": [f"v{i}" for i in range(n)]})

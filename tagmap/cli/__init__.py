@@ -18,7 +18,10 @@ from tagmap.errors import TagmapError
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from tagmap import __version__
+
     parser = argparse.ArgumentParser(prog="tagmap", description=__doc__.splitlines()[0])
+    parser.add_argument("--version", action="version", version=f"tagmap {__version__}")
     parser.add_argument("-q", "--quiet", action="store_true", help="only warnings and errors on stderr")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
     for info in sorted(pkgutil.iter_modules(__path__), key=lambda m: m.name):

@@ -94,9 +94,9 @@ def run(args: argparse.Namespace) -> int:
             f"{'regions' if args.kind == 'objects' else 'objects'} (ScanNet has objects only)"
         )
     if args.relocalize:
-        from tagmap.localize import LocalizationParams
+        from tagmap.localization import LocalizationOptions
 
-        proposals = load_or_localize_proposals(map_dir, LocalizationParams())
+        proposals = load_or_localize_proposals(map_dir, LocalizationOptions())
     else:
         proposals = load_or_localize_proposals(map_dir)
     graph = grid_graph_for(gt, protocol)

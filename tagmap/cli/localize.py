@@ -16,55 +16,18 @@ import time
 
 
 def add_localization_arguments(p: argparse.ArgumentParser) -> None:
-    """The flags of every LocalizationParams field (shared by commands that localize)."""
-    g = p.add_argument_group("localization parameters")
-    g.add_argument("--voxel-size", type=float, default=0.2, metavar="M", help="voxel edge in metres (default 0.2)")
-    g.add_argument(
-        "--levels",
-        default="0,0.25,0.5,0.75",
-        metavar="L,L,...",
-        help="normalized vote levels in [0, 1) (default 0,0.25,0.5,0.75)",
-    )
-    g.add_argument("--dbscan-eps", type=float, default=0.4, metavar="M", help="DBSCAN eps in metres (default 0.4)")
-    g.add_argument("--dbscan-min-samples", type=int, default=5, metavar="N", help="DBSCAN min_samples (default 5)")
-    g.add_argument(
-        "--far-cap",
-        type=float,
-        default=10.0,
-        metavar="M",
-        help="frusta end at min(far plane, this) metres (default 10)",
-    )
-    g.add_argument(
-        "--max-frustum-voxels",
-        type=int,
-        default=2_000_000,
-        metavar="N",
-        help="refuse a frustum that needs more voxels (default 2000000)",
-    )
-    g.add_argument("--weight-by-confidence", action="store_true", help="weight votes by tagger confidence")
-    g.add_argument(
-        "--top-k", type=int, default=None, metavar="K", help="use only the K most confident viewpoints of each tag"
-    )
+    """The flags of every LocalizationOptions field (shared by commands that localize)."""
+    from tagmap.cli._options import add_options
+    from tagmap.localization.options import LocalizationOptions
+
+    add_options(p, LocalizationOptions, "localization parameters")
 
 
 def params_from_args(args: argparse.Namespace):
-    from tagmap.errors import InputError
-    from tagmap.localize import LocalizationParams
+    from tagmap.cli._options import options_from_args
+    from tagmap.localization.options import LocalizationOptions
 
-    try:
-        levels = tuple(float(x) for x in str(args.levels).split(",") if x.strip())
-    except ValueError:
-        raise InputError(f"--levels {args.levels!r}: give numbers in [0, 1) separated by commas, e.g. 0,0.5") from None
-    return LocalizationParams(
-        voxel_size_m=args.voxel_size,
-        levels=levels,
-        dbscan_eps_m=args.dbscan_eps,
-        dbscan_min_samples=args.dbscan_min_samples,
-        far_cap_m=args.far_cap,
-        max_frustum_voxels=args.max_frustum_voxels,
-        weight_by_confidence=args.weight_by_confidence,
-        top_k=args.top_k,
-    )
+    return options_from_args(LocalizationOptions, args)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -96,7 +59,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tagmap import artifacts
     from tagmap.errors import InputError
-    from tagmap.localize import localize_all
+    from tagmap.localization import localize_all
 
     if bool(args.tag) == bool(args.all):
         raise InputError("give either a TAG or --all (not both)")

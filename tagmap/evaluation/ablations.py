@@ -8,7 +8,7 @@ over classes, for objects and regions):
 - ``w/o ensemble``, ``w/o depth``;
 - label noise: false-positive / false-negative rates of the labels tagger's seeded noise model;
 - ``top-K``: localize each tag from only its K most confident viewpoints
-  (``LocalizationParams.top_k``; the labels tagger's confidence is the instance's pixel share).
+  (``LocalizationOptions.top_k``; the labels tagger's confidence is the instance's pixel share).
 
 Frames are read once per scene and shared by all variants; the grid graph is built once per
 scene. What the labels tagger cannot show, and a real tagger (RAM) would add, is listed in
@@ -27,7 +27,7 @@ from tagmap.evaluation.mapping import MapOptions, build_map, load_frames
 from tagmap.evaluation.metrics import pool
 from tagmap.evaluation.report import PAPER_TAG_MAP, build_report, markdown_table
 from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
-from tagmap.localize import LocalizationParams
+from tagmap.localization import LocalizationOptions
 
 REAL_TAGGER_NOTES = (
     "Label tags are exact: every tag is a true class of a visible instance, with the class's own name. A real "
@@ -45,7 +45,7 @@ REAL_TAGGER_NOTES = (
 class Variant:
     name: str
     options: MapOptions = MapOptions(crop_ensemble=True, depth_filter=True)
-    params: LocalizationParams = field(default_factory=LocalizationParams)
+    params: LocalizationOptions = field(default_factory=LocalizationOptions)
 
 
 def default_variants(
@@ -70,8 +70,8 @@ def default_variants(
             )
         )
     for k in top_ks:
-        variants.append(Variant(f"top-{k} views", full, LocalizationParams(top_k=k)))
-    variants.append(Variant("top-all views", full, LocalizationParams(top_k=None)))
+        variants.append(Variant(f"top-{k} views", full, LocalizationOptions(top_k=k)))
+    variants.append(Variant("top-all views", full, LocalizationOptions(top_k=None)))
     return variants
 
 

@@ -20,7 +20,7 @@ import pyarrow as pa
 from tagmap import artifacts
 from tagmap.depth import depth_statistics
 from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, crop_input, depth_filter
-from tagmap.localize import LocalizationParams, localize_all
+from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 from tagmap.tag_map import TagMap
 from tagmap.taggers.base import TaggerInput, TagList
@@ -145,7 +145,7 @@ def build_map(
     scene_dir: str | Path,
     map_dir: str | Path | None = None,
     options: MapOptions = MapOptions(),
-    params: LocalizationParams = LocalizationParams(),
+    params: LocalizationOptions = LocalizationOptions(),
     frames: list[FrameData] | None = None,
     progress: bool = False,
 ) -> tuple[TagMap, pa.Table]:

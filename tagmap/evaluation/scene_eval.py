@@ -150,7 +150,7 @@ def load_or_localize_proposals(map_dir: str | Path, params=None) -> pa.Table:
     d = Path(map_dir)
     if params is None and (d / artifacts.PROPOSALS_FILE).is_file():
         return artifacts.read_proposals(d / artifacts.PROPOSALS_FILE)
-    from tagmap.localize import LocalizationParams, localize_all
+    from tagmap.localization import LocalizationOptions, localize_all
 
     tm = artifacts.load_map(d)
-    return localize_all(tm, params or LocalizationParams(), progress=True)
+    return localize_all(tm, params or LocalizationOptions(), progress=True)

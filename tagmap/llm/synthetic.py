@@ -88,7 +88,7 @@ def build_query_map(
 ) -> Path:
     """Write the synthetic map to ``out_dir`` (a normal map directory) and return its path."""
     from tagmap import artifacts
-    from tagmap.localize import localize_all
+    from tagmap.localization import localize_all
     from tagmap.posegraph import build_pose_graph
     from tagmap.tag_map import TagMap
     from tagmap.viewpoints import ViewpointTable, look_at

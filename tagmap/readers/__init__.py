@@ -1,118 +1,89 @@
-"""Input readers: each converts one source format into a ``FrameTable`` at the edge.
+"""Input readers, found by name through the ``tagmap.readers`` entry-point group.
 
-Readers only parse and convert (poses to camera-to-world OpenCV metres, intrinsics to pinhole in
-COLMAP's pixel convention, undistortion to PINHOLE); ``tagmap.ingest`` detects the format and
-validates the frames (readable images, depth sizes, rigid poses) afterwards.
+Each reader converts one source format into a ``FrameTable`` at the edge: it only parses and
+converts (poses to camera-to-world OpenCV metres, intrinsics to pinhole in COLMAP's pixel
+convention, undistortion to PINHOLE); ``tagmap.ingest`` picks the reader (``--input-format``, or
+the first whose ``detect`` recognises the folder, in ``order``) and validates the frames.
 
-Formats (``input_format`` names): ``image_folder``, ``colmap``, ``7scenes``, ``nerfstudio``,
-``scene_folder``. See docs/inputs.md.
+Built-ins (declared in pyproject.toml, like the taggers): ``scene_folder``, ``nerfstudio``,
+``colmap``, ``7scenes`` and ``image_folder`` (the fallback). A third-party package adds a format
+by declaring an entry point in the same group naming a :class:`Reader`. The input-format choices
+of the pipeline and the CLI are these names (one list). See docs/inputs.md.
+
+Standard library only: a reader's module is imported when it is used.
 """
 
 from __future__ import annotations
 
-import json
-import re
+from collections.abc import Callable
+from dataclasses import dataclass
+from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-import numpy as np
+from tagmap.errors import InputError, TagmapError
 
-from tagmap.errors import InputError
-from tagmap.viewpoints import Intrinsics
+if TYPE_CHECKING:
+    from tagmap.frames import FrameTable
 
-IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
-DEPTH_EXTENSIONS = (".png", ".pgm", ".tif", ".tiff", ".npy")
-FORMATS = ("image_folder", "colmap", "7scenes", "nerfstudio", "scene_folder")
-
-
-def natural_key(name: str) -> list:
-    """Sort key that orders ``frame2`` before ``frame10`` (capture order for numbered files)."""
-    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+ENTRY_POINT_GROUP = "tagmap.readers"
 
 
-def list_images(folder: Path) -> list[Path]:
-    """Image files directly in ``folder`` in natural order (hidden files skipped)."""
-    if not folder.is_dir():
-        return []
-    files = [
-        p
-        for p in folder.iterdir()
-        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
-    ]
-    return sorted(files, key=lambda p: natural_key(p.name))
+@dataclass(frozen=True)
+class ReadRequest:
+    """What the user said about the input; a reader uses what applies to its format."""
+
+    depth_scale: float | None = None
+    pose_convention: str | None = None
+    intrinsics_file: str | Path | None = None
+    undistort_dir: str | Path | None = None
+    images_dir: str | Path | None = None
 
 
-def read_intrinsics_file(path: str | Path, width: int | None = None, height: int | None = None) -> Intrinsics:
-    """Pinhole intrinsics from a file given with ``--intrinsics``.
+@dataclass(frozen=True)
+class Reader:
+    """One input format: ``detect(folder)`` says whether a folder holds it (cheap, no decoding),
+    ``read(folder, request)`` returns its frames. Detection tries readers by ``order`` (lower
+    first); the image folder reader, which takes any folder, comes last."""
 
-    Accepted: a JSON object with ``fx, fy, cx, cy`` (and optionally ``width, height``); or a text
-    file with a 3x3 K matrix (7-Scenes ``camera-intrinsics.txt``), or one line
-    ``fx fy cx cy [width height]``. ``width``/``height`` default to the image size given.
-    """
-    p = Path(path)
-    if not p.is_file():
-        raise InputError(f"{p}: intrinsics file not found; pass an existing file with --intrinsics")
-    text = p.read_text()
+    name: str
+    read: Callable[[Path, ReadRequest], FrameTable]
+    detect: Callable[[Path], bool]
+    order: int = 50
+
+
+def available_readers() -> dict[str, EntryPoint]:
+    """Every registered reader name -> its entry point (not loaded), sorted by name."""
+    found: dict[str, EntryPoint] = {}
+    for ep in entry_points(group=ENTRY_POINT_GROUP):
+        found.setdefault(ep.name, ep)
+    return dict(sorted(found.items()))
+
+
+def reader_names() -> tuple[str, ...]:
+    return tuple(available_readers())
+
+
+def get_reader(name: str) -> Reader:
+    """The reader registered under ``name``; one line listing the formats for an unknown one."""
+    registry = available_readers()
+    if name not in registry:
+        names = ", ".join(registry) or "(none: is tagmap installed? run `make setup`)"
+        raise InputError(f"input format {name!r} is unknown; use auto or one of {names}")
+    ep = registry[name]
     try:
-        if p.suffix.lower() == ".json" or text.lstrip().startswith("{"):
-            d = json.loads(text)
-            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
-            width, height = int(d.get("width", width or 0)), int(d.get("height", height or 0))
-        else:
-            vals = np.array(text.split(), dtype=np.float64)
-            if vals.size == 9:
-                K = vals.reshape(3, 3)
-                fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
-            elif vals.size in (4, 6):
-                fx, fy, cx, cy = vals[:4]
-                if vals.size == 6:
-                    width, height = int(vals[4]), int(vals[5])
-            else:
-                raise ValueError(f"{vals.size} numbers")
-    except (ValueError, KeyError, json.JSONDecodeError) as e:
-        raise InputError(
-            f"{p}: cannot read intrinsics ({e}); write a 3x3 K matrix, 'fx fy cx cy [w h]' or JSON {{fx, fy, cx, cy}}"
-        ) from None
-    if not width or not height:
-        raise InputError(f"{p}: intrinsics without image size; add width and height to the file")
-    if not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
-        raise InputError(f"{p}: intrinsics must be finite with positive focal lengths")
-    return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
-
-
-def image_size(path: str | Path) -> tuple[int, int]:
-    """(width, height) of an image from its header (no decoding)."""
-    from PIL import Image
-
-    try:
-        with Image.open(path) as im:
-            return im.size
-    except FileNotFoundError:
-        raise InputError(f"{path}: image not found; check the image list of the input") from None
-    except Exception as e:
-        raise InputError(f"{path}: unreadable image ({type(e).__name__}); replace or remove the file") from None
-
-
-def opengl_to_opencv(T_world_cam_gl: np.ndarray) -> np.ndarray:
-    """Camera-to-world with OpenGL camera axes (x right, y up, z back) -> OpenCV axes."""
-    return np.asarray(T_world_cam_gl, dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+        reader = ep.load()
+    except (ImportError, AttributeError) as exc:
+        raise TagmapError(f"reader {name!r} ({ep.value}) could not be loaded: {exc}") from exc
+    if not isinstance(reader, Reader):
+        raise TagmapError(f"reader {name!r}: entry point {ep.value} is not a tagmap.readers.Reader")
+    return reader
 
 
 def detect_format(scene_dir: Path) -> str:
-    """The input format of a folder, by the files it holds (first match wins)."""
-    if (scene_dir / "cameras.json").is_file():
-        try:
-            if json.loads((scene_dir / "cameras.json").read_text()).get("format") == "tagmap-scene":
-                return "scene_folder"
-        except (json.JSONDecodeError, AttributeError):
-            pass
-    if (scene_dir / "transforms.json").is_file():
-        return "nerfstudio"
-    from tagmap.readers.colmap_model import find_model_dir
-
-    if find_model_dir(scene_dir) is not None:
-        return "colmap"
-    from tagmap.readers.sevenscenes import find_frames_dir
-
-    if find_frames_dir(scene_dir) is not None:
-        return "7scenes"
-    return "image_folder"
+    """The input format of a folder: the first reader (by ``order``) that recognises it."""
+    readers = sorted((get_reader(n) for n in available_readers()), key=lambda r: (r.order, r.name))
+    for reader in readers:
+        if reader.detect(Path(scene_dir)):
+            return reader.name
+    raise InputError(f"{scene_dir}: no reader recognises this folder; pass --input-format")

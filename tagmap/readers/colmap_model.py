@@ -18,7 +18,8 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import natural_key
+from tagmap.readers import Reader
+from tagmap.readers.common import natural_key
 from tagmap.viewpoints import Intrinsics
 
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -154,3 +155,11 @@ def read_colmap_model(
         scene_dir=str(scene),
         extra=extra,
     )
+
+
+READER = Reader(
+    "colmap",
+    read=lambda scene, req: read_colmap_model(scene, images_dir=req.images_dir, undistort_dir=req.undistort_dir),
+    detect=lambda scene: find_model_dir(scene) is not None,
+    order=30,
+)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
+from tagmap.readers import Reader
+from tagmap.readers.common import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
 
 IMAGE_SUBFOLDERS = ("images", "rgb", "color")
 
@@ -67,3 +68,11 @@ def read_image_folder(
         scene_dir=str(scene),
         extra={"intrinsics_file": str(intrinsics_file) if intrinsics_file else None},
     )
+
+
+READER = Reader(
+    "image_folder",
+    read=lambda scene, req: read_image_folder(scene, intrinsics_file=req.intrinsics_file, depth_scale=req.depth_scale),
+    detect=lambda scene: True,  # any folder: the fallback, tried last
+    order=1000,
+)

@@ -21,7 +21,8 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import image_size, opengl_to_opencv
+from tagmap.readers import Reader
+from tagmap.readers.common import image_size, opengl_to_opencv
 from tagmap.viewpoints import Intrinsics
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -101,3 +102,11 @@ def read_nerfstudio(
         scene_dir=str(scene),
         extra={"transforms": str(src)},
     )
+
+
+READER = Reader(
+    "nerfstudio",
+    read=lambda scene, req: read_nerfstudio(scene, depth_scale=req.depth_scale),
+    detect=lambda scene: (scene / "transforms.json").is_file(),
+    order=20,
+)

@@ -15,7 +15,8 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import image_size, natural_key, read_intrinsics_file
+from tagmap.readers import Reader
+from tagmap.readers.common import image_size, natural_key, read_intrinsics_file
 from tagmap.viewpoints import Intrinsics
 
 NOMINAL_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480)
@@ -90,3 +91,11 @@ def read_sevenscenes(scene_dir: str | Path, pose_convention: str | None = None) 
         scene_dir=str(scene),
         extra={"frame_dirs": [str(d) for d in dirs]},
     )
+
+
+READER = Reader(
+    "7scenes",
+    read=lambda scene, req: read_sevenscenes(scene, pose_convention=req.pose_convention),
+    detect=lambda scene: find_frames_dir(scene) is not None,
+    order=40,
+)

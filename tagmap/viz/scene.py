@@ -390,7 +390,7 @@ class MapScene:
             return {t: self._proposals.get(t, []) for t in want}
         todo = [t for t in want if t not in self._localized and t in self.tag_map]
         if todo:
-            from tagmap.localize import localize_all
+            from tagmap.localization import localize_all
 
             table = localize_all(self.tag_map, map_localization_params(self.manifest), progress=progress, tags=todo)
             found = proposals_from_table(table)

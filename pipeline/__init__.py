@@ -36,7 +36,12 @@ non-zero exit when any failed)::
 Several machines: start ``luigid --port 8082`` on one and run the same command without
 ``--local-scheduler`` (``--scheduler-host HOST``) on each; every task runs exactly once. Exit codes
 come from ``[retcode]`` in luigi.cfg (a failure exits non-zero). Every parameter: luigi.cfg and
-docs/pipeline.md.
+docs/pipeline.md (both generated from ``tagmap/stages/options.py``).
+
+The package: ``pipeline.tasks`` (one small task per stage), ``pipeline.params`` (the Luigi
+parameters, generated from the options classes), ``pipeline.reporting`` (one-line errors); the
+work itself is ``tagmap.stages`` / ``tagmap.workspace``, which ``tagmap.driver.build_map`` runs
+without Luigi into the same folders.
 """
 
 from __future__ import annotations
@@ -50,16 +55,24 @@ from pathlib import Path
 
 import luigi
 
-from tagmap import build
-from tasks.base import PipelineParameters, StageOptions, install_error_reporting
-from tasks.depth_filter import DepthFilter
-from tasks.export import Export
-from tasks.ingest import Ingest
-from tasks.mesh import Mesh
-from tasks.pose_graph import PoseGraph
-from tasks.poses import Poses
-from tasks.proposals import Proposals
-from tasks.tagging import Tagging
+from pipeline.params import stage_parameters
+from pipeline.reporting import ReportError, install_error_reporting
+from pipeline.tasks import (
+    STAGE_TASKS,
+    DepthFilter,
+    Export,
+    Ingest,
+    Mesh,
+    PoseGraph,
+    Poses,
+    Proposals,
+    SceneTask,
+    Tagging,
+)
+from tagmap import workspace
+from tagmap.errors import TagmapError
+from tagmap.stages import STAGES, run_hash, stage_module
+from tagmap.stages.options import STAGE_OPTIONS
 
 __all__ = [
     "BuildTagMap",
@@ -74,37 +87,18 @@ __all__ = [
     "Proposals",
 ]
 
-REPO_CONFIG = Path(__file__).resolve().parent / "luigi.cfg"
+DEFAULT_CONFIG = Path(__file__).resolve().parent / "luigi.cfg"
 
 
-def _use_repo_config() -> None:
-    """Read the project's luigi.cfg when the caller has none of their own (any working folder)."""
-    if os.environ.get("LUIGI_CONFIG_PATH") or Path("luigi.cfg").exists() or not REPO_CONFIG.exists():
+def _use_default_config() -> None:
+    """Read the pipeline's luigi.cfg when the caller has none of their own (any working folder)."""
+    if os.environ.get("LUIGI_CONFIG_PATH") or Path("luigi.cfg").exists() or not DEFAULT_CONFIG.exists():
         return
-    luigi.configuration.add_config_path(str(REPO_CONFIG))
+    luigi.configuration.add_config_path(str(DEFAULT_CONFIG))
 
 
-_use_repo_config()
+_use_default_config()
 install_error_reporting()
-
-STAGE_TASKS = {
-    "ingest": Ingest,
-    "poses": Poses,
-    "mesh": Mesh,
-    "depth": DepthFilter,
-    "tagging": Tagging,
-    "export": Export,
-    "pose_graph": PoseGraph,
-    "proposals": Proposals,
-}
-FINAL_FILES = {  # final name in OUT -> (stage, file in the stage folder)
-    "viewpoints.parquet": ("export", "viewpoints.parquet"),
-    "tags.parquet": ("export", "tags.parquet"),
-    "proposals.parquet": ("proposals", "proposals.parquet"),
-    "pose_graph_nodes.parquet": ("pose_graph", "pose_graph_nodes.parquet"),
-    "pose_graph_edges.parquet": ("pose_graph", "pose_graph_edges.parquet"),
-    "mesh.ply": ("mesh", "mesh.ply"),
-}
 
 
 class PublishedTarget(luigi.Target):
@@ -115,19 +109,16 @@ class PublishedTarget(luigi.Target):
         self.run_hash = run_hash
 
     def exists(self) -> bool:
-        status = build.read_build_status(self.out_dir)
-        if not status or status.get("status") != "ok" or status.get("run_hash") != self.run_hash:
-            return False
-        return all((self.out_dir / name).exists() for name in (*FINAL_FILES, "manifest.json"))
+        return workspace.is_published(self.out_dir, self.run_hash)
 
 
-class BuildTagMap(PipelineParameters):
+class BuildTagMap(SceneTask, stage_parameters()):
     """Build the map directory of one scene (all eight stages, then publish)."""
 
     task_namespace = ""
 
     def requires(self) -> dict[str, luigi.Task]:
-        return {stage: self.clone(cls) for stage, cls in STAGE_TASKS.items()}
+        return {stage: self.clone(STAGE_TASKS[stage]) for stage in STAGES}
 
     @property
     def stage_hashes(self) -> dict[str, str]:
@@ -135,42 +126,22 @@ class BuildTagMap(PipelineParameters):
 
     @property
     def run_hash(self) -> str:
-        return build.config_hash("build", {}, self.stage_hashes)
+        return run_hash(self.stage_hashes)
 
     def output(self) -> PublishedTarget:
         return PublishedTarget(self.out_dir, self.run_hash)
 
     def run(self) -> None:
         self.set_status_message("publishing the map")
-        build.remove_stale_stage_temporaries(self.out_dir)
-        paths = {stage: target.path for stage, target in self.input().items()}
-        frames = build.read_frames(paths["ingest"])
-        _, poses_record = build.read_poses(paths["poses"])
-        manifest = build.build_run_manifest(
-            self.scene_dir,
-            frames,
-            build.fingerprint_inputs(self.scene_dir),
-            self.all_stage_params(),
-            self.stage_hashes,
-            poses_record,
-            build.read_json(paths["depth"] / build.DEPTH_RECORD),
-            build.read_json(paths["tagging"] / build.TAGGING_RECORD),
-            build.read_json(paths["pose_graph"] / build.POSE_GRAPH_RECORD),
-            build.read_json(paths["proposals"] / build.PROPOSALS_RECORD),
-        )
-        files = {name: paths[stage] / file for name, (stage, file) in FINAL_FILES.items()}
-        sparse = paths["poses"] / "sparse"
-        build.publish(self.out_dir, files, {"sparse": sparse if sparse.is_dir() else None}, manifest)
-        build.write_build_status(self.out_dir, "ok", self.run_hash, "built", str(Path(self.scene_dir).resolve()))
-        build.append_build_log(self.out_dir, "build", self.run_hash, "published")
+        outputs = {stage: stage_module(stage).read(target.path) for stage, target in self.input().items()}
+        options = {}
+        for stage, opts in self.stage_options(tuple(STAGE_OPTIONS)).items():
+            if isinstance(opts, TagmapError):
+                raise opts
+            options[stage] = opts.to_dict()
+        hashes = self.stage_hashes
+        workspace.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes))
         self.set_status_message("done")
-
-    def on_failure(self, exception: BaseException) -> str:
-        from tagmap.errors import TagmapError
-
-        if isinstance(exception, TagmapError):
-            return f"{type(exception).__name__}: {exception}"
-        return super().on_failure(exception)
 
 
 def scene_out_name(scene_dir: str, taken: set[str]) -> str:
@@ -183,7 +154,7 @@ def scene_out_name(scene_dir: str, taken: set[str]) -> str:
     return name
 
 
-class BuildTagMaps(StageOptions, luigi.WrapperTask):
+class BuildTagMaps(luigi.WrapperTask, stage_parameters()):
     """Build many scenes: ``--scenes-file`` (one folder per line, # comments) or ``--scenes-glob``.
 
     Each scene's map goes to ``OUT_ROOT/<scene folder name>``. A failed scene does not stop the
@@ -224,8 +195,11 @@ class BuildTagMaps(StageOptions, luigi.WrapperTask):
             for s in self.scene_dirs()
         ]
 
-    def requires(self) -> list[BuildTagMap]:
-        tasks = self.scene_tasks()
+    def requires(self) -> list[luigi.Task]:
+        try:
+            tasks = self.scene_tasks()
+        except TagmapError as exc:  # reported like any failed task: one line, non-zero exit
+            return [ReportError(message=str(exc))]
         _register_summary(self, tasks)
         return tasks
 
@@ -243,7 +217,7 @@ def scenes_summary(scenes: list[tuple[str, str]]) -> tuple[str, int]:
     """The per-scene summary text and the number of scenes that did not build."""
     lines, n_ok = [], 0
     for scene_dir, out_dir in scenes:
-        status = build.read_build_status(out_dir) or {}
+        status = workspace.read_build_status(out_dir) or {}
         if status.get("status") == "ok" and status.get("scene_dir") == str(Path(scene_dir).resolve()):
             n_ok += 1
             lines.append(f"  ok      {scene_dir} -> {out_dir}")

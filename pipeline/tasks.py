@@ -1,0 +1,169 @@
+"""The pipeline's stage tasks: each a few lines wiring its parameters to ``tagmap.stages``.
+
+A stage task declares the parameters of its own stage and of every stage upstream of it
+(``pipeline.params.stage_parameters``), requires its upstream tasks with ``self.clone``, and runs
+its stage through ``tagmap.workspace.run_stage``: the same folders and hashes as
+``tagmap.driver.build_map``.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, ClassVar
+
+import luigi
+
+from pipeline.params import options_from_task, stage_parameters
+from tagmap import workspace
+from tagmap.errors import TagmapError
+from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
+
+STAGE_TASKS: dict[str, type[StageTask]] = {}
+
+
+class SceneTask(luigi.Task):
+    """The scene folder and the map directory of one scene."""
+
+    task_namespace = "tagmap"
+
+    scene_dir = luigi.Parameter(
+        description="scene folder (images, RGB-D sequence, COLMAP model, transforms.json or a label-carrying scene folder)"
+    )
+    out_dir = luigi.Parameter(description="map directory to write (final artifacts) with stage folders under stages/")
+
+    def stage_options(self, stages: tuple[str, ...]) -> dict[str, Any]:
+        """Per stage, its options object built from this task's parameters (or the error)."""
+        return {s: options_from_task(self, s) for s in stages}
+
+    def on_failure(self, exception: BaseException) -> str:
+        """One clear line for errors users can act on; a traceback otherwise."""
+        if isinstance(exception, TagmapError):
+            return f"{type(exception).__name__}: {exception}"
+        return super().on_failure(exception)
+
+
+class StageTarget(luigi.Target):
+    """A stage folder; it exists when complete (its stage.json is written last, then renamed)."""
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+
+    def exists(self) -> bool:
+        return workspace.stage_complete(self.path)
+
+
+class StageTask(SceneTask):
+    """One stage: ``stage`` names it; everything else follows from ``tagmap.stages``."""
+
+    stage: ClassVar[str]
+
+    def __init_subclass__(cls, **kwargs: Any) -> None:
+        super().__init_subclass__(**kwargs)
+        STAGE_TASKS[cls.stage] = cls
+
+    def requires(self) -> dict[str, luigi.Task]:
+        return {u: self.clone(STAGE_TASKS[u]) for u in UPSTREAM[self.stage]}
+
+    @property
+    def stage_hashes(self) -> dict[str, str]:
+        """This stage's hash and those of its upstream stages (the scene's fingerprint is cached
+        on file names, sizes and times, so an edited scene changes them)."""
+        return stage_hashes(self.scene_dir, self.stage_options(upstream_closure(self.stage)), (self.stage,))
+
+    @property
+    def stage_hash(self) -> str:
+        return self.stage_hashes[self.stage]
+
+    @property
+    def stage_path(self) -> Path:
+        return workspace.stage_dir(self.out_dir, self.stage, self.stage_hash)
+
+    def output(self) -> StageTarget:
+        return StageTarget(self.stage_path)
+
+    def run(self) -> None:
+        options = options_from_task(self, self.stage)
+        if isinstance(options, TagmapError):
+            raise options
+        if self.stage == "ingest":
+            workspace.prepare_out_dir(self.out_dir, self.scene_dir)
+        hashes = self.stage_hashes
+        self.set_status_message(f"{self.stage}: running ({hashes[self.stage]})")
+        inputs = {u: stage_module(u).read(target.path) for u, target in self.input().items()}
+        workspace.run_stage(
+            self.out_dir,
+            self.scene_dir,
+            self.stage,
+            hashes[self.stage],
+            options,
+            {u: hashes[u] for u in UPSTREAM[self.stage]},
+            inputs,
+            note=self._note,
+            progress=self._progress,
+        )
+        self.set_progress_percentage(100)
+        self.set_status_message(f"{self.stage}: done")
+
+    def _note(self, message: str) -> None:
+        self.set_status_message(f"{self.stage}: {message}")
+        print(f"tagmap: {message}", flush=True)
+
+    def _progress(self, done: int, total: int, message: str) -> None:
+        """Forward library progress to the central scheduler's UI."""
+        self.set_status_message(f"{self.stage}: {message}")
+        self.set_progress_percentage(int(100 * done / max(total, 1)))
+
+
+class Ingest(StageTask, stage_parameters("ingest")):
+    """Stage 1: detect the input format, read frames, poses, intrinsics, depth paths (``frames.json``).
+    Its hash covers the input fingerprint, so an edited scene re-ingests and everything rebuilds."""
+
+    stage = "ingest"
+
+
+class Poses(StageTask, stage_parameters("poses")):
+    """Stage 2: the input's poses (SfM skipped, and the log says so) or SfM with a metric scale."""
+
+    stage = "poses"
+
+
+class Mesh(StageTask, stage_parameters("mesh")):
+    """Stage 3: ``mesh.ply`` in the metric world frame; an empty mesh fails the stage."""
+
+    stage = "mesh"
+
+
+class DepthFilter(StageTask, stage_parameters("depth")):
+    """Stage 4: depth mean / median / p80 (sensor, mesh raycast or SfM points), far planes, kept flags."""
+
+    stage = "depth"
+
+
+class Tagging(StageTask, stage_parameters("tagging")):
+    """Stage 5: tag every kept viewpoint, one chunk file per batch in ``stages/tagging-<hash>.partial/``.
+
+    ``resources = {"gpu": 1}``: with ``[resources] gpu: 1`` in luigi.cfg (or on luigid) at most
+    one tagging task runs at a time per GPU, however many workers there are.
+    """
+
+    stage = "tagging"
+    resources = {"gpu": 1}
+
+
+class Export(StageTask, stage_parameters("export")):
+    """Stage 6: join the filtered viewpoints and the tag rows into the map's Parquet files."""
+
+    stage = "export"
+
+
+class PoseGraph(StageTask, stage_parameters("pose_graph")):
+    """Stage 7: nodes at kept camera centres, edges within ``graph_radius_m`` that miss the mesh.
+    It reads the depth stage (kept flags), not the tags, so re-tagging does not rebuild it."""
+
+    stage = "pose_graph"
+
+
+class Proposals(StageTask, stage_parameters("proposals")):
+    """Stage 8: ``proposals.parquet``, voxel voting + DBSCAN for every tag of the map in one call."""
+
+    stage = "proposals"

@@ -1,0 +1,327 @@
+"""Typed options: the machinery behind every stage's settings (one frozen dataclass per stage).
+
+A stage's options class (``tagmap.stages.options``, ``tagmap.localization.options``) is a frozen
+``@dataclass`` deriving from :class:`Options` whose fields are declared with :func:`option`:
+a default, a one-line ``help``, and whether the setting is ``significant`` (part of the stage
+hash: it changes the result) or a run-only setting (threads, progress). Units are in the names
+(``voxel_size_m``). Field names are the Luigi parameter names of the pipeline; the command-line
+flag is the name with dashes (``--voxel-size-m``) unless ``flag`` says otherwise, and ``aliases``
+are older spellings the CLI still accepts, hidden from its help.
+
+From these declarations come the Luigi parameters (``pipeline/params.py``), the argparse flags
+(``tagmap/cli/_options.py``), the commented ``luigi.cfg`` section and the parameter table of
+docs/pipeline.md (a test fails when those two drift). Modelled on pycolmap's options objects
+(``todict``, ``summary``): ``to_dict`` / ``from_dict`` (JSON, validating, unknown keys refused),
+``validate`` (one :class:`~tagmap.errors.InputError` line naming the flag and the fix),
+``hash_dict`` (significant fields only) and ``summary``.
+
+Only the standard library is imported here: the CLI builds its flags from these classes without
+loading numpy.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import math
+import types
+import typing
+from collections.abc import Callable, Mapping
+from typing import Any, ClassVar, TypeVar
+
+from tagmap.errors import InputError
+
+_META = "tagmap_option"
+KINDS = ("bool", "int", "float", "str", "floats")
+
+T = TypeVar("T", bound="Options")
+
+
+@dataclasses.dataclass(frozen=True)
+class OptionField:
+    """What the generators need to know about one option (from the field and its metadata)."""
+
+    name: str
+    kind: str  # one of KINDS; "floats" is a tuple of floats, written "0.05,0.1" on command lines
+    optional: bool  # None is a valid value ("default: the tagger's / the format's")
+    default: Any
+    help: str
+    significant: bool
+    choices: tuple[str, ...] | Callable[[], tuple[str, ...]] | None
+    flag: str
+    aliases: tuple[str, ...]
+    config: tuple[str, str] | None  # Luigi config_path (section, name), e.g. ("tagger", "device")
+    minimum: float | None
+    exclusive_minimum: float | None
+    maximum: float | None
+    exclusive_maximum: float | None
+    metavar: str | None
+    example: Any  # a value to show in luigi.cfg for an option whose default is unset
+
+    def choice_values(self) -> tuple[str, ...] | None:
+        if self.choices is None:
+            return None
+        return tuple(self.choices() if callable(self.choices) else self.choices)
+
+    def format(self, value: Any) -> str:
+        """The value as it is written on a command line or in luigi.cfg."""
+        if value is None:
+            return ""
+        if self.kind == "bool":
+            return "true" if value else "false"
+        if self.kind == "floats":
+            return ",".join(f"{float(x):g}" for x in value)
+        if self.kind == "float":
+            return f"{float(value):g}"
+        return str(value)
+
+    def coerce(self, value: Any) -> Any:
+        """``value`` (typed, or text from a command line or config file) as this field's type."""
+        if value is None:
+            if self.optional:
+                return None
+            raise InputError(f"{self.flag}: {self.name} needs a value; pass {self.flag} {self.format(self.default)}")
+        try:
+            if self.kind == "bool":
+                if isinstance(value, str):
+                    text = value.strip().lower()
+                    if text not in ("true", "false", "1", "0", "yes", "no"):
+                        raise ValueError(value)
+                    return text in ("true", "1", "yes")
+                if not isinstance(value, (bool, int)):
+                    raise ValueError(value)
+                return bool(value)
+            if self.kind == "int":
+                if isinstance(value, bool) or (isinstance(value, float) and not value.is_integer()):
+                    raise ValueError(value)
+                return int(value)
+            if self.kind == "float":
+                if isinstance(value, bool):
+                    raise ValueError(value)
+                return float(value)
+            if self.kind == "floats":
+                return parse_floats(value, self.flag)
+            return str(value)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"{self.flag} {value!r}: {self.name} expects {_KIND_WORDS[self.kind]}; "
+                f"pass for example {self.flag} {self.format(self.default) or _KIND_EXAMPLE[self.kind]}"
+            ) from None
+
+
+_KIND_WORDS = {
+    "bool": "true or false",
+    "int": "a whole number",
+    "float": "a number",
+    "str": "text",
+    "floats": "comma-separated numbers",
+}
+_KIND_EXAMPLE = {"bool": "true", "int": "1", "float": "1.0", "str": "NAME", "floats": "0.05,0.10"}
+
+
+def option(
+    default: Any,
+    help: str,
+    *,
+    significant: bool = True,
+    choices: tuple[str, ...] | Callable[[], tuple[str, ...]] | None = None,
+    flag: str | None = None,
+    aliases: tuple[str, ...] = (),
+    config: tuple[str, str] | None = None,
+    minimum: float | None = None,
+    exclusive_minimum: float | None = None,
+    maximum: float | None = None,
+    exclusive_maximum: float | None = None,
+    metavar: str | None = None,
+    example: Any = None,
+) -> Any:
+    """A dataclass field of an :class:`Options` class (see the module docstring)."""
+    meta = {
+        "help": help,
+        "significant": significant,
+        "choices": choices,
+        "flag": flag,
+        "aliases": tuple(aliases),
+        "config": config,
+        "minimum": minimum,
+        "exclusive_minimum": exclusive_minimum,
+        "maximum": maximum,
+        "exclusive_maximum": exclusive_maximum,
+        "metavar": metavar,
+        "example": example,
+    }
+    return dataclasses.field(default=default, metadata={_META: meta})
+
+
+def parse_floats(text: Any, flag: str = "--values") -> tuple[float, ...]:
+    """``"0.05,0.10"`` (or a list of numbers) -> ``(0.05, 0.1)``; InputError naming ``flag`` otherwise."""
+    try:
+        if isinstance(text, str):
+            return tuple(float(x) for x in text.replace(" ", "").split(",") if x)
+        return tuple(float(x) for x in text)
+    except (TypeError, ValueError):
+        raise InputError(f"{flag} {text!r}: expected comma-separated numbers, e.g. 0.05,0.10") from None
+
+
+def _kind_of(annotation: Any) -> tuple[str, bool]:
+    optional = False
+    args = typing.get_args(annotation)
+    if isinstance(annotation, types.UnionType) or typing.get_origin(annotation) is typing.Union:
+        rest = [a for a in args if a is not type(None)]
+        optional = len(rest) < len(args)
+        if len(rest) != 1:
+            raise TypeError(f"option type {annotation}: only X | None unions are supported")
+        annotation = rest[0]
+    if typing.get_origin(annotation) is tuple:
+        return "floats", optional
+    kind = {bool: "bool", int: "int", float: "float", str: "str"}.get(annotation)
+    if kind is None:
+        raise TypeError(f"option type {annotation} is not one of {KINDS}")
+    return kind, optional
+
+
+class Options:
+    """Base class of the stage options dataclasses (subclasses are ``@dataclass(frozen=True)``).
+
+    ``STAGE`` names the pipeline stage the options belong to. Subclasses may add cross-field checks
+    in ``_problems`` and extra hash values in ``hash_dict``.
+    """
+
+    STAGE: ClassVar[str] = ""
+
+    def __post_init__(self) -> None:
+        for f in self.option_fields():
+            value = getattr(self, f.name)
+            coerced = f.coerce(value)
+            if coerced is not value:
+                object.__setattr__(self, f.name, coerced)
+        self.validate()
+
+    # --- description -----------------------------------------------------------------------
+    @classmethod
+    def option_fields(cls) -> tuple[OptionField, ...]:
+        return _option_fields(cls)
+
+    @classmethod
+    def option_field(cls, name: str) -> OptionField:
+        for f in cls.option_fields():
+            if f.name == name:
+                return f
+        raise KeyError(name)
+
+    # --- conversion --------------------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        """Every option as JSON values (tuples become lists)."""
+        return {f.name: _json_value(getattr(self, f.name)) for f in self.option_fields()}
+
+    @classmethod
+    def from_dict(cls: type[T], values: Mapping[str, Any], *, ignore_unknown: bool = False) -> T:
+        """Options from ``to_dict`` output, a manifest section or Luigi/CLI values (text is parsed).
+
+        An unknown key is refused with a line naming it (``ignore_unknown`` drops it instead,
+        for manifests written by other versions); missing keys take their defaults.
+        """
+        known = {f.name for f in cls.option_fields()}
+        unknown = [k for k in values if k not in known]
+        if unknown and not ignore_unknown:
+            flags = ", ".join(sorted(known))
+            raise InputError(f"{cls.__name__}: unknown option {unknown[0]!r}; the options are: {flags}")
+        return cls(**{k: v for k, v in values.items() if k in known})
+
+    def replace(self: T, **changes: Any) -> T:
+        return dataclasses.replace(self, **changes)  # type: ignore[type-var]
+
+    def hash_dict(self) -> dict[str, Any]:
+        """The significant options (JSON values): what the stage hash is made of."""
+        return {f.name: _json_value(getattr(self, f.name)) for f in self.option_fields() if f.significant}
+
+    # --- checks ------------------------------------------------------------------------------
+    def validate(self) -> None:
+        """Raise one InputError line naming the flag and the fix for the first bad value."""
+        for f in self.option_fields():
+            problem = _field_problem(f, getattr(self, f.name))
+            if problem:
+                raise InputError(problem)
+        for name, message in self._problems():
+            f = self.option_field(name)
+            raise InputError(f"{f.flag} {message} (option {name})")
+
+    def _problems(self) -> list[tuple[str, str]]:
+        """Cross-field or structural problems as (field name, 'must be ...; fix') pairs."""
+        return []
+
+    def summary(self) -> str:
+        """A readable listing of every option with its value and help (like pycolmap's)."""
+        fields = self.option_fields()
+        width = max((len(f.name) for f in fields), default=0)
+        lines = [f"{type(self).__name__}:"]
+        for f in fields:
+            shown = repr(getattr(self, f.name))
+            mark = "" if f.significant else "  (not hashed)"
+            lines.append(f"  {f.name:<{width}} = {shown:<12} {f.help}{mark}")
+        return "\n".join(lines)
+
+
+def _json_value(value: Any) -> Any:
+    return list(value) if isinstance(value, tuple) else value
+
+
+@functools.cache
+def _option_fields(cls: type) -> tuple[OptionField, ...]:
+    hints = typing.get_type_hints(cls)
+    out = []
+    for fld in dataclasses.fields(cls):
+        meta = fld.metadata.get(_META)
+        if meta is None:
+            raise TypeError(f"{cls.__name__}.{fld.name}: declare options with tagmap.options.option()")
+        kind, optional = _kind_of(hints[fld.name])
+        out.append(
+            OptionField(
+                name=fld.name,
+                kind=kind,
+                optional=optional,
+                default=fld.default,
+                help=meta["help"],
+                significant=meta["significant"],
+                choices=meta["choices"],
+                flag=meta["flag"] or "--" + fld.name.replace("_", "-"),
+                aliases=meta["aliases"],
+                config=meta["config"],
+                minimum=meta["minimum"],
+                exclusive_minimum=meta["exclusive_minimum"],
+                maximum=meta["maximum"],
+                exclusive_maximum=meta["exclusive_maximum"],
+                metavar=meta["metavar"],
+                example=meta["example"],
+            )
+        )
+    return tuple(out)
+
+
+def _field_problem(f: OptionField, value: Any) -> str | None:
+    """The one-line problem with ``value`` (flag, rule, value, fix, option name), or None."""
+    if value is None:
+        return None
+    where = f"(option {f.name})"
+    choices = f.choice_values()
+    if choices is not None and value not in choices:
+        return f"{f.flag} {value!r} is unknown; pass one of {', '.join(choices)} {where}"
+    values = value if f.kind == "floats" else (value,) if f.kind in ("int", "float") else ()
+    for v in values:
+        rule = None
+        if isinstance(v, float) and not math.isfinite(v):
+            rule, fix = "a finite number", "pass a finite value"
+        elif f.exclusive_minimum == 0 and not v > 0:
+            rule, fix = "a positive number", "pass a value above 0"
+        elif f.minimum is not None and v < f.minimum:
+            rule, fix = f">= {f.minimum:g}", f"pass a value of at least {f.minimum:g}"
+        elif f.exclusive_minimum is not None and not v > f.exclusive_minimum:
+            rule, fix = f"> {f.exclusive_minimum:g}", f"pass a value above {f.exclusive_minimum:g}"
+        elif f.maximum is not None and v > f.maximum:
+            rule, fix = f"<= {f.maximum:g}", f"pass a value of at most {f.maximum:g}"
+        elif f.exclusive_maximum is not None and not v < f.exclusive_maximum:
+            rule, fix = f"< {f.exclusive_maximum:g}", f"pass a value below {f.exclusive_maximum:g}"
+        if rule is not None:
+            shown = f"{v:g}" if isinstance(v, float) else str(v)
+            return f"{f.flag} must be {rule} (got {shown}); {fix} {where}"
+    return None

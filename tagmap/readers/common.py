@@ -1,0 +1,88 @@
+"""Helpers the readers share: natural sort order, image listing, intrinsics files, image sizes."""
+
+from __future__ import annotations
+
+import json
+import re
+from pathlib import Path
+
+import numpy as np
+
+from tagmap.errors import InputError
+from tagmap.viewpoints import Intrinsics
+
+IMAGE_EXTENSIONS = (".jpg", ".jpeg", ".png", ".bmp", ".tif", ".tiff", ".webp")
+DEPTH_EXTENSIONS = (".png", ".pgm", ".tif", ".tiff", ".npy")
+
+
+def natural_key(name: str) -> list:
+    """Sort key that orders ``frame2`` before ``frame10`` (capture order for numbered files)."""
+    return [int(tok) if tok.isdigit() else tok.lower() for tok in re.split(r"(\d+)", name)]
+
+
+def list_images(folder: Path) -> list[Path]:
+    """Image files directly in ``folder`` in natural order (hidden files skipped)."""
+    if not folder.is_dir():
+        return []
+    files = [
+        p
+        for p in folder.iterdir()
+        if p.is_file() and p.suffix.lower() in IMAGE_EXTENSIONS and not p.name.startswith(".")
+    ]
+    return sorted(files, key=lambda p: natural_key(p.name))
+
+
+def read_intrinsics_file(path: str | Path, width: int | None = None, height: int | None = None) -> Intrinsics:
+    """Pinhole intrinsics from a file given with ``--intrinsics``.
+
+    Accepted: a JSON object with ``fx, fy, cx, cy`` (and optionally ``width, height``); or a text
+    file with a 3x3 K matrix (7-Scenes ``camera-intrinsics.txt``), or one line
+    ``fx fy cx cy [width height]``. ``width``/``height`` default to the image size given.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise InputError(f"{p}: intrinsics file not found; pass an existing file with --intrinsics")
+    text = p.read_text()
+    try:
+        if p.suffix.lower() == ".json" or text.lstrip().startswith("{"):
+            d = json.loads(text)
+            fx, fy, cx, cy = (float(d[k]) for k in ("fx", "fy", "cx", "cy"))
+            width, height = int(d.get("width", width or 0)), int(d.get("height", height or 0))
+        else:
+            vals = np.array(text.split(), dtype=np.float64)
+            if vals.size == 9:
+                K = vals.reshape(3, 3)
+                fx, fy, cx, cy = K[0, 0], K[1, 1], K[0, 2], K[1, 2]
+            elif vals.size in (4, 6):
+                fx, fy, cx, cy = vals[:4]
+                if vals.size == 6:
+                    width, height = int(vals[4]), int(vals[5])
+            else:
+                raise ValueError(f"{vals.size} numbers")
+    except (ValueError, KeyError, json.JSONDecodeError) as e:
+        raise InputError(
+            f"{p}: cannot read intrinsics ({e}); write a 3x3 K matrix, 'fx fy cx cy [w h]' or JSON {{fx, fy, cx, cy}}"
+        ) from None
+    if not width or not height:
+        raise InputError(f"{p}: intrinsics without image size; add width and height to the file")
+    if not all(np.isfinite([fx, fy, cx, cy])) or fx <= 0 or fy <= 0:
+        raise InputError(f"{p}: intrinsics must be finite with positive focal lengths")
+    return Intrinsics(float(fx), float(fy), float(cx), float(cy), int(width), int(height))
+
+
+def image_size(path: str | Path) -> tuple[int, int]:
+    """(width, height) of an image from its header (no decoding)."""
+    from PIL import Image
+
+    try:
+        with Image.open(path) as im:
+            return im.size
+    except FileNotFoundError:
+        raise InputError(f"{path}: image not found; check the image list of the input") from None
+    except Exception as e:
+        raise InputError(f"{path}: unreadable image ({type(e).__name__}); replace or remove the file") from None
+
+
+def opengl_to_opencv(T_world_cam_gl: np.ndarray) -> np.ndarray:
+    """Camera-to-world with OpenGL camera axes (x right, y up, z back) -> OpenCV axes."""
+    return np.asarray(T_world_cam_gl, dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])

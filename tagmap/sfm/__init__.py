@@ -1,0 +1,36 @@
+"""Structure from motion with metric scale (pycolmap), for frames without given poses.
+
+``run_sfm(frames, work_dir, options: SfmOptions)`` runs the steps of this package over one
+``SfmOptions`` (the pipeline's poses stage options):
+
+1. ``extract``: SIFT features; known, shared intrinsics become a fixed PINHOLE prior;
+2. ``match``: exhaustive for small sets, sequential for ordered sequences;
+3. ``mapping``: incremental mapping, keeping the model with most registered images;
+4. ``scale``: the model put in metres: ``depth_fit`` (frames have sensor depth; the robust
+   median of sensor depth at keypoints over SfM depth of their 3D points, log-ratio outliers
+   beyond 3 MADs rejected), ``given`` (the caller's ``scale``, ``--scale``) or ``metric_declared``
+   (``assume_metric``). Without depth, scale or assume_metric it refuses before any work (a
+   non-metric map would give wrong far planes, voxel sizes and distances). An explicit scale wins
+   over depth;
+5. ``undistort``: when the cameras are not pinhole, undistortion to PINHOLE.
+
+The metric model is written to ``work_dir/sparse`` (binary, COLMAP 4 files); ``SfmResult``
+(``result``) holds camera-to-world poses (OpenCV axes, metres), PINHOLE intrinsics, the sparse
+points with the frames observing them, and per-frame reprojection statistics. Also
+``similarity_align`` (Umeyama) for the aligned pose mode, tests and benchmarks.
+"""
+
+from tagmap.sfm.result import SCALE_SOURCES, ScaleFit, SfmResult, sfm_result_from_model
+from tagmap.sfm.run import run_sfm
+from tagmap.sfm.scale import robust_scale, sample_depth_at, similarity_align
+
+__all__ = [
+    "SCALE_SOURCES",
+    "ScaleFit",
+    "SfmResult",
+    "robust_scale",
+    "run_sfm",
+    "sample_depth_at",
+    "sfm_result_from_model",
+    "similarity_align",
+]

@@ -1,0 +1,138 @@
+"""``run_sfm``: the SfM steps in order over one ``SfmOptions``."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+from tqdm import tqdm
+
+from tagmap.errors import InputError, TagmapError
+from tagmap.frames import FrameTable
+from tagmap.readers.colmap_model import cam_to_world
+from tagmap.sfm.extract import extract_features, known_cameras
+from tagmap.sfm.mapping import incremental_map, needed_registrations, write_model
+from tagmap.sfm.match import match_features, matching_method
+from tagmap.sfm.result import SfmResult, extract_points, reprojection_stats
+from tagmap.sfm.scale import metric_scale
+from tagmap.sfm.undistort import pinhole_frames
+from tagmap.stages.options import SfmOptions
+
+# COLMAP's glog threshold while running (0 info, 1 warnings, 2 errors): the tqdm bars show
+# progress, so the per-image INFO chatter is off.
+COLMAP_LOG_LEVEL = 1
+
+
+@contextlib.contextmanager
+def _colmap_log_level(pycolmap, level: int) -> Iterator[None]:
+    """COLMAP's glog threshold set to ``level`` for the duration of a run, then restored."""
+    previous = pycolmap.logging.minloglevel
+    pycolmap.logging.minloglevel = int(level)
+    try:
+        yield
+    finally:
+        pycolmap.logging.minloglevel = previous
+
+
+def check_metric_source(frames: FrameTable, options: SfmOptions) -> None:
+    """Refuse, before any work, SfM that could not be put in metres."""
+    any_depth = any(f.depth_path is not None for f in frames)
+    if options.scale is None and not any_depth and not options.assume_metric:
+        raise TagmapError(
+            f"{frames.scene_dir}: SfM without depth has no metric scale; pass --scale (metres per SfM unit), "
+            "add depth/ images, or declare the model metric (--assume-metric)"
+        )
+
+
+def run_sfm(
+    frames: FrameTable, work_dir: str | os.PathLike, options: SfmOptions | None = None, progress: bool = True
+) -> SfmResult:
+    """Estimate camera poses (and intrinsics) of ``frames`` with pycolmap, in metres.
+
+    ``options`` (the poses stage's): ``sfm_matching``, ``sfm_camera_mode`` ("auto": one camera
+    when the known intrinsics agree, else pycolmap's AUTO by image size / EXIF),
+    ``sfm_max_image_size``, ``sfm_min_registered`` (a fraction <= 1.0, or a count), ``sfm_seed``
+    (mapping is then repeatable on one machine), ``scale`` / ``assume_metric``. When every frame
+    has intrinsics, the camera model is fixed to PINHOLE with them.
+    """
+    import pycolmap
+
+    options = options or SfmOptions()
+    n = len(frames)
+    if n < 2:
+        raise InputError(f"{frames.scene_dir}: SfM needs at least 2 images (got {n}); add images or give poses")
+    check_metric_source(frames, options)
+    matching = matching_method(options.sfm_matching, n)
+    needed = needed_registrations(options.sfm_min_registered, n)
+    cameras = known_cameras(frames)
+
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    image_root = Path(os.path.commonpath([str(Path(f.image_path).parent) for f in frames]))
+    names = [Path(f.image_path).relative_to(image_root).as_posix() for f in frames]
+    frame_of_name = dict(zip(names, frames, strict=True))
+    database = work / "database.db"
+    for stale in (database, work / "database.db-wal", work / "database.db-shm"):
+        stale.unlink(missing_ok=True)
+    pycolmap.set_random_seed(int(options.sfm_seed))
+    with _colmap_log_level(pycolmap, COLMAP_LOG_LEVEL):
+        bar = tqdm(total=4, desc="sfm", unit="stage", disable=not progress, leave=False)
+        bar.set_description("sfm: extracting features")
+        extract_features(
+            database,
+            image_root,
+            names,
+            frame_of_name,
+            cameras,
+            options.sfm_camera_mode,
+            options.sfm_max_image_size,
+        )
+        bar.update(1)
+        bar.set_description(f"sfm: {matching} matching")
+        match_features(database, matching)
+        bar.update(1)
+        bar.set_description("sfm: incremental mapping")
+        rec = incremental_map(database, image_root, work, n, needed, options.sfm_seed, cameras.known, progress)
+        bar.update(1)
+        bar.set_description("sfm: metric scale")
+        image_to_frame = {
+            iid: frame_of_name[im.name] for iid, im in rec.images.items() if im.has_pose and im.name in frame_of_name
+        }
+        scale = metric_scale(rec, image_to_frame, frames, options.scale, progress)
+        rec.transform(pycolmap.Sim3d(scale.metres_per_unit, pycolmap.Rotation3d(), np.zeros(3)))
+        write_model(rec, work / "sparse")
+        bar.set_description("sfm: PINHOLE intrinsics")
+        intrinsics, image_paths, camera_models, undistorted = pinhole_frames(rec, image_to_frame, work, image_root)
+        bar.update(1)
+        bar.close()
+
+    xyz, rgb, obs_point, obs_frame = extract_points(rec, image_to_frame)
+    registered_ids = {f.frame_id for f in image_to_frame.values()}
+    return SfmResult(
+        poses={f.frame_id: cam_to_world(rec.images[iid]) for iid, f in image_to_frame.items()},
+        intrinsics=intrinsics,
+        image_paths=image_paths,
+        points_xyz=xyz,
+        points_rgb=rgb,
+        obs_point=obs_point,
+        obs_frame=obs_frame,
+        scale=scale.metres_per_unit,
+        scale_source=scale.source,
+        n_frames=n,
+        model_dir=str(work / "sparse"),
+        reprojection=reprojection_stats(rec, image_to_frame),
+        scale_fit=None if scale.fit is None else scale.fit.to_dict(),
+        unregistered=[f.frame_id for f in frames if f.frame_id not in registered_ids],
+        options={
+            "matching": matching,
+            "camera_mode": options.sfm_camera_mode,
+            "max_image_size": options.sfm_max_image_size,
+            "seed": options.sfm_seed,
+            "known_intrinsics": bool(cameras.known),
+            "camera_models": sorted(camera_models),
+            "undistorted_dir": None if undistorted is None else str(undistorted),
+        },
+    )

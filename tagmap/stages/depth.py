@@ -1,0 +1,85 @@
+"""Stage 4, depth: per-viewpoint depth statistics (sensor, else a mesh raycast, else SfM points),
+the far plane = 80th percentile (capped by ``far_cap_m``), and the depth filter (mean or median
+under ``min_depth_m``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagmap.atomic import write_json_atomic
+from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages.options import DepthOptions
+
+UPSTREAM = ("ingest", "poses", "mesh")
+VIEWPOINTS_FILE = "viewpoints.parquet"
+RECORD_FILE = "depth.json"
+
+
+@dataclass(frozen=True)
+class Outputs:
+    stage_dir: Path
+    viewpoints_parquet: Path
+    record_json: Path
+    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def viewpoints(self):
+        from tagmap.artifacts import read_viewpoints
+
+        return read_viewpoints(self.viewpoints_parquet)
+
+    def record(self) -> dict[str, Any]:
+        return json.loads(self.record_json.read_text())
+
+
+def read(stage_dir: Path) -> Outputs:
+    d = Path(stage_dir)
+    return Outputs(d, d / VIEWPOINTS_FILE, d / RECORD_FILE, recorded_summary(d))
+
+
+def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+    from tagmap.artifacts import write_viewpoints
+    from tagmap.depth import viewpoint_depth_stats
+    from tagmap.filters import depth_filter_arrays
+
+    frames = inputs["ingest"].frames()
+    viewpoints = inputs["poses"].viewpoints()
+    _, sfm_points = inputs["poses"].sfm_points()
+    mesh = None if frames.has_depth else inputs["mesh"].mesh()
+    ids = [str(v) for v in viewpoints.viewpoint_id]
+    poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
+    intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
+    sub = frames.with_frames([frames.by_id(vid) for vid in ids])
+    stats = viewpoint_depth_stats(
+        sub, poses, intr, mesh=mesh, sfm_points=sfm_points, far_cap_m=float(options.far_cap_m), progress=True
+    )
+    mean = np.array([stats[v].mean for v in ids], dtype=np.float64)
+    median = np.array([stats[v].median for v in ids], dtype=np.float64)
+    vt = viewpoints.select(np.arange(len(ids)))
+    vt.depth_mean_m[:] = mean
+    vt.depth_median_m[:] = median
+    vt.depth_p80_m[:] = np.array([stats[v].p80 for v in ids], dtype=np.float64)
+    vt.far_m[:] = np.array([stats[v].far_m for v in ids], dtype=np.float64)
+    if options.depth_filter:
+        kept, reasons = depth_filter_arrays(mean, median, min_depth_m=float(options.min_depth_m))
+    else:
+        kept, reasons = np.ones(len(ids), dtype=bool), [None] * len(ids)
+    vt.kept[:] = kept
+    vt.filter_reason[:] = np.array(reasons, dtype=object)
+    write_viewpoints(out_dir / VIEWPOINTS_FILE, vt)
+    sources = {v: stats[v].source for v in ids}
+    record = {
+        "n_viewpoints": len(ids),
+        "n_kept": int(kept.sum()),
+        "sources": sorted(set(sources.values())),
+        "source_by_viewpoint": sources,
+    }
+    write_json_atomic(out_dir / RECORD_FILE, record)
+    summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources")}
+    return dataclasses.replace(read(out_dir), summary=summary)

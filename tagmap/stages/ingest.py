@@ -1,0 +1,51 @@
+"""Stage 1, ingest: read the scene folder into one canonical frame table (``frames.json``)."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tagmap.errors import InputError
+from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages.options import IngestOptions
+
+UPSTREAM: tuple[str, ...] = ()
+FRAMES_FILE = "frames.json"
+
+
+@dataclass(frozen=True)
+class Outputs:
+    stage_dir: Path
+    frames_json: Path
+    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def frames(self):
+        from tagmap.frames import read_frame_table
+
+        return read_frame_table(self.frames_json)
+
+
+def run(options: IngestOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+    """Detect the format, read frames, poses, intrinsics and depth paths, validate every frame."""
+    from tagmap.frames import write_frame_table
+    from tagmap.ingest import ingest_scene
+
+    frames = ingest_scene(context.scene_dir, **options.to_dict())
+    if len(frames) == 0:
+        raise InputError(
+            f"{context.scene_dir}: no usable frames; add images to the folder (or drop --max-frames/--stride)"
+        )
+    write_frame_table(out_dir / FRAMES_FILE, frames)
+    summary = {
+        "n_frames": len(frames),
+        "source_format": frames.source_format,
+        "n_dropped": len(frames.dropped),
+        "dropped": [vars(d) for d in frames.dropped],
+    }
+    return Outputs(out_dir, out_dir / FRAMES_FILE, summary)
+
+
+def read(stage_dir: Path) -> Outputs:
+    return Outputs(Path(stage_dir), Path(stage_dir) / FRAMES_FILE, recorded_summary(stage_dir))

@@ -1,0 +1,342 @@
+"""One options class per pipeline stage, and ``BuildOptions`` bundling them.
+
+Field names are the Luigi parameter names of ``luigi --module pipeline BuildTagMap`` (a public
+contract: ``--sfm-matching``, ``--mesh-voxel-m``, ``--tagger-device`` ...); the command-line flags
+of ``tagmap`` commands use the same names. ``far_cap_m`` is one parameter that feeds two stages:
+the depth stage (far planes) and localization (frustum ends). Defaults are the paper's.
+
+Standard library only (see ``tagmap.options``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from tagmap.errors import InputError
+from tagmap.localization.options import LocalizationOptions, far_cap_option
+from tagmap.options import Options, option
+
+POSE_MODES = ("auto", "sfm", "sfm-aligned")
+POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
+SFM_MATCHING = ("auto", "sequential", "exhaustive")
+SFM_CAMERA_MODES = ("auto", "single", "per_image")
+
+
+def input_formats() -> tuple[str, ...]:
+    """``auto`` and the names of the registered readers (entry-point group ``tagmap.readers``)."""
+    from tagmap.readers import reader_names
+
+    return ("auto", *reader_names())
+
+
+@dataclass(frozen=True)
+class IngestOptions(Options):
+    """Stage 1: how the scene folder is read into the canonical frame table."""
+
+    STAGE = "ingest"
+
+    input_format: str = option("auto", "input format, detected by default", choices=input_formats)
+    depth_scale: float | None = option(
+        None,
+        "stored depth units per metre (1000 = millimetre PNG, 1 = float metres); default: the format's",
+        exclusive_minimum=0.0,
+        example=1000.0,
+    )
+    depth_max_m: float | None = option(
+        None, "depth readings beyond this many metres are invalid (default: no cap)", exclusive_minimum=0.0, example=8.0
+    )
+    pose_convention: str | None = option(
+        None,
+        "how 7-Scenes-style pose files store poses (docs/conventions.md); default: the format's",
+        choices=POSE_CONVENTIONS,
+        example="camera_to_world",
+    )
+    intrinsics_file: str | None = option(
+        None,
+        "pinhole intrinsics of an image folder (3x3 K text or JSON); default: from SfM",
+        example="/data/scene/camera-intrinsics.txt",
+    )
+    skip_bad_frames: bool = option(
+        False, "drop unreadable frames / all-zero depth with the reason in the manifest instead of stopping"
+    )
+    max_frames: int | None = option(
+        None, "use at most this many frames after the stride (default: all)", minimum=1, example=20
+    )
+    stride: int = option(1, "use every Nth frame", minimum=1)
+
+
+@dataclass(frozen=True)
+class SfmOptions(Options):
+    """Stage 2 (poses): given poses, or pycolmap SfM in metres."""
+
+    STAGE = "poses"
+
+    poses: str = option(
+        "auto",
+        "auto: given poses when every frame has one, else SfM; sfm: ignore given poses; "
+        "sfm-aligned: SfM, then a similarity fit onto the given poses",
+        choices=POSE_MODES,
+    )
+    sfm_matching: str = option(
+        "auto",
+        "SfM matching: auto (exhaustive up to 40 frames, else sequential), sequential, exhaustive",
+        choices=SFM_MATCHING,
+    )
+    sfm_camera_mode: str = option(
+        "auto", "SfM cameras: auto, single (one shared camera), per_image", choices=SFM_CAMERA_MODES
+    )
+    sfm_max_image_size: int = option(1024, "SfM works on images downscaled to this longest side (pixels)", minimum=1)
+    sfm_min_registered: float = option(
+        0.5,
+        "fail when SfM registers fewer than this fraction of the frames (a number above 1: a count)",
+        exclusive_minimum=0.0,
+    )
+    sfm_seed: int = option(0, "random seed of SfM (pycolmap)")
+    scale: float | None = option(
+        None,
+        "multiply SfM translations by this to get metres (inputs without depth)",
+        exclusive_minimum=0.0,
+        example=1.0,
+    )
+    assume_metric: bool = option(False, "accept an SfM (or input COLMAP) model as metric without depth or --scale")
+
+
+@dataclass(frozen=True)
+class MeshOptions(Options):
+    """Stage 3: the scene mesh (TSDF fusion of depth, else Poisson on the SfM points)."""
+
+    STAGE = "mesh"
+
+    mesh_voxel_m: float = option(0.03, "TSDF voxel edge in metres (depth inputs)", exclusive_minimum=0.0)
+    mesh_depth_max_m: float | None = option(
+        None,
+        "TSDF ignores depth beyond this many metres (default: depth_max_m, else 5)",
+        exclusive_minimum=0.0,
+        example=4.0,
+    )
+    mesh_poisson_depth: int = option(8, "Poisson octree depth (inputs without depth: mesh from SfM points)", minimum=1)
+
+
+@dataclass(frozen=True)
+class DepthOptions(Options):
+    """Stage 4: per-viewpoint depth statistics, far planes and the depth filter."""
+
+    STAGE = "depth"
+
+    depth_filter: bool = option(True, "drop viewpoints whose mean or median depth is under min_depth_m (paper)")
+    min_depth_m: float = option(0.6, "the depth filter's threshold in metres (paper: 0.6)", minimum=0.0)
+    far_cap_m: float = far_cap_option()
+
+
+@dataclass(frozen=True)
+class TaggingOptions(Options):
+    """Stage 5: the tagger, its files and the crop ensemble.
+
+    ``hash_dict`` adds what the names alone do not pin: the tagger implementation's version and,
+    for a registered RAM model, its checkpoint's sha256 (``tagmap models``).
+    """
+
+    STAGE = "tagging"
+
+    tagger: str = option(
+        "auto",
+        "tagger name (entry-point group tagmap.taggers); auto: labels for scene folders with labels, "
+        "else efficientnet-lite0",
+    )
+    tagger_model: str | None = option(
+        None,
+        "ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
+        "ram_swin_large_14m); --tagger-checkpoint wins",
+        config=("tagger", "model"),
+        example="ram_plus_swin_large_14m",
+    )
+    tagger_checkpoint: str | None = option(
+        None,
+        "RAM/RAM++ weights-only checkpoint (.pth)",
+        config=("tagger", "checkpoint"),
+        example="/models/ram_swin_large_14m.pth",
+    )
+    tagger_config: str | None = option(
+        None, "RAM/RAM++ model config (JSON)", config=("tagger", "config"), example="/models/ram_swin_large_14m.json"
+    )
+    tag_list: str | None = option(
+        None, "RAM tag list file, one tag per line", config=("tagger", "tag-list"), example="data/ram/ram_tag_list.txt"
+    )
+    thresholds: str | None = option(
+        None,
+        "RAM per-tag thresholds file, one per line",
+        config=("tagger", "thresholds"),
+        example="data/ram/ram_tag_list_threshold.txt",
+    )
+    tagger_device: str = option("cpu", "torch device of the tagger (cpu, cuda, cuda:0)", config=("tagger", "device"))
+    tagger_threads: int | None = option(
+        None,
+        "torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)",
+        significant=False,
+        config=("tagger", "threads"),
+        minimum=1,
+        example=1,
+    )
+    batch_size: int = option(
+        8, "images per tagging batch (= per resumable chunk file)", config=("tagger", "batch-size"), minimum=1
+    )
+    crop_ensemble: bool = option(True, "keep a tag only when the full image and both crops agree (paper)")
+    crop_fractions: tuple[float, ...] = option(
+        (0.05, 0.10),
+        "crop ensemble margins (fractions of the image side), comma-separated",
+        exclusive_minimum=0.0,
+        exclusive_maximum=0.5,
+    )
+    labels_min_pixel_fraction: float | None = option(
+        None, "labels tagger: an instance must cover this share of the image (default 0.01)", minimum=0.0, example=0.01
+    )
+    labels_false_positive_rate: float | None = option(
+        None, "labels tagger: simulated false positive rate (default 0)", minimum=0.0, maximum=1.0, example=0.0
+    )
+    labels_false_negative_rate: float | None = option(
+        None, "labels tagger: simulated false negative rate (default 0)", minimum=0.0, maximum=1.0, example=0.0
+    )
+    labels_seed: int | None = option(None, "labels tagger: noise seed (default 0)", example=0)
+
+    def hash_dict(self) -> dict[str, Any]:
+        from tagmap.stages.tagging import tagger_identity
+
+        return {**super().hash_dict(), **tagger_identity(self)}
+
+    def tagger_kwargs(self, name: str, instances_path: str | None = None) -> dict[str, Any]:
+        """Constructor options of tagger ``name`` (the resolved one, not ``auto``); unset = default."""
+        if name == "labels":
+            opts: dict[str, Any] = {
+                "min_pixel_fraction": self.labels_min_pixel_fraction,
+                "false_positive_rate": self.labels_false_positive_rate,
+                "false_negative_rate": self.labels_false_negative_rate,
+                "seed": self.labels_seed,
+                "instances": instances_path,
+            }
+        elif name in ("ram", "ram_plus"):
+            opts = {
+                "model": self.tagger_model,
+                "checkpoint": self.tagger_checkpoint,
+                "model_config": self.tagger_config,
+                "tag_list": self.tag_list,
+                "thresholds": self.thresholds,
+                "batch_size": self.batch_size,
+            }
+        elif name == "efficientnet-lite0":
+            opts = {"batch_size": self.batch_size, "num_threads": self.tagger_threads}
+        else:
+            opts = {}
+        if name != "labels":
+            opts["device"] = self.tagger_device
+        return {k: v for k, v in opts.items() if v not in (None, "")}
+
+
+@dataclass(frozen=True)
+class ExportOptions(Options):
+    """Stage 6 has no settings: it joins the depth stage's viewpoints and the tag rows."""
+
+    STAGE = "export"
+
+
+@dataclass(frozen=True)
+class PoseGraphOptions(Options):
+    """Stage 7: the pose graph over the kept viewpoints."""
+
+    STAGE = "pose_graph"
+
+    graph_radius_m: float = option(
+        2.0, "join two kept viewpoints closer than this whose segment misses the mesh", exclusive_minimum=0.0
+    )
+
+
+STAGE_OPTIONS: dict[str, type[Options]] = {
+    "ingest": IngestOptions,
+    "poses": SfmOptions,
+    "mesh": MeshOptions,
+    "depth": DepthOptions,
+    "tagging": TaggingOptions,
+    "export": ExportOptions,
+    "pose_graph": PoseGraphOptions,
+    "proposals": LocalizationOptions,
+}
+
+
+def option_names(stages: tuple[str, ...] | None = None) -> list[str]:
+    """Every option (Luigi parameter) name of ``stages`` (default all), each once, in stage order."""
+    names: list[str] = []
+    for stage, cls in STAGE_OPTIONS.items():
+        if stages is None or stage in stages:
+            names.extend(f.name for f in cls.option_fields() if f.name not in names)
+    return names
+
+
+@dataclass(frozen=True)
+class BuildOptions:
+    """The options of every stage of one build (``tagmap.driver.build_map``, ``BuildTagMap``).
+
+    ``from_flat`` takes the Luigi parameter names (``min_depth_m=0.8``); ``far_cap_m`` goes to
+    both the depth stage and localization, which must agree.
+    """
+
+    ingest: IngestOptions = field(default_factory=IngestOptions)
+    poses: SfmOptions = field(default_factory=SfmOptions)
+    mesh: MeshOptions = field(default_factory=MeshOptions)
+    depth: DepthOptions = field(default_factory=DepthOptions)
+    tagging: TaggingOptions = field(default_factory=TaggingOptions)
+    export: ExportOptions = field(default_factory=ExportOptions)
+    pose_graph: PoseGraphOptions = field(default_factory=PoseGraphOptions)
+    proposals: LocalizationOptions = field(default_factory=LocalizationOptions)
+
+    def __post_init__(self) -> None:
+        if self.depth.far_cap_m != self.proposals.far_cap_m:
+            raise InputError(
+                f"far_cap_m differs between the depth stage ({self.depth.far_cap_m:g}) and localization "
+                f"({self.proposals.far_cap_m:g}); it is one setting: pass --far-cap-m once"
+            )
+
+    @classmethod
+    def from_flat(cls, values: Mapping[str, Any] | None = None, **more: Any) -> BuildOptions:
+        """From Luigi-named values (unknown names refused, one line naming the name)."""
+        flat = {**(values or {}), **more}
+        known = set(option_names())
+        for name in flat:
+            if name not in known:
+                raise InputError(f"unknown build option {name!r}; see docs/pipeline.md for every option")
+        parts = {
+            stage: opts_cls.from_dict({f.name: flat[f.name] for f in opts_cls.option_fields() if f.name in flat})
+            for stage, opts_cls in STAGE_OPTIONS.items()
+        }
+        return cls(**parts)  # type: ignore[arg-type]
+
+    def stages(self) -> dict[str, Options]:
+        return {stage: getattr(self, stage) for stage in STAGE_OPTIONS}
+
+    def flat(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        for opts in self.stages().values():
+            out.update(opts.to_dict())
+        return out
+
+    def replace(self, **flat: Any) -> BuildOptions:
+        """A copy with some Luigi-named values changed (``far_cap_m`` in both stages)."""
+        return BuildOptions.from_flat({**self.flat(), **flat})
+
+    def to_dict(self) -> dict[str, dict[str, Any]]:
+        """Per stage, its options (what the manifest's ``parameters`` holds)."""
+        return {stage: opts.to_dict() for stage, opts in self.stages().items()}
+
+
+def _check_shared_definitions() -> None:
+    """A name two stages share (far_cap_m) must be the same definition in both."""
+    seen: dict[str, Any] = {}
+    for cls in STAGE_OPTIONS.values():
+        for f in cls.option_fields():
+            if f.name in seen and dataclasses.astuple(seen[f.name]) != dataclasses.astuple(f):
+                raise TypeError(f"option {f.name} is declared differently by two stages")
+            seen[f.name] = f
+
+
+_check_shared_definitions()

@@ -1,0 +1,51 @@
+"""Stage 8, proposals: voxel voting + DBSCAN for every tag of the map (``proposals.parquet``)."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tagmap.atomic import write_json_atomic
+from tagmap.localization.options import LocalizationOptions
+from tagmap.stages import StageContext, recorded_summary
+
+UPSTREAM = ("export",)
+PROPOSALS_FILE = "proposals.parquet"
+RECORD_FILE = "proposals.json"
+
+
+@dataclass(frozen=True)
+class Outputs:
+    stage_dir: Path
+    proposals_parquet: Path
+    record_json: Path
+    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def record(self) -> dict[str, Any]:
+        return json.loads(self.record_json.read_text())
+
+
+def read(stage_dir: Path) -> Outputs:
+    d = Path(stage_dir)
+    return Outputs(d, d / PROPOSALS_FILE, d / RECORD_FILE, recorded_summary(d))
+
+
+def run(options: LocalizationOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+    from tagmap.artifacts import write_proposals
+    from tagmap.localization import localize_all
+
+    tag_map = inputs["export"].tag_map()
+    table = localize_all(tag_map, options, progress=True)
+    write_proposals(out_dir / PROPOSALS_FILE, table)
+    record = {
+        "params": options.to_dict(),
+        "n_proposals": table.num_rows,
+        "n_tags_with_proposals": len(set(table.column("tag").to_pylist())),
+    }
+    write_json_atomic(out_dir / RECORD_FILE, record)
+    summary = {k: record[k] for k in ("n_proposals", "n_tags_with_proposals")}
+    return dataclasses.replace(read(out_dir), summary=summary)

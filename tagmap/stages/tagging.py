@@ -1,0 +1,248 @@
+"""Stage 5, tagging: tag every kept viewpoint with the (crop-ensembled) tagger, in fixed batches
+that survive a kill.
+
+Batch k always holds the same viewpoints; each batch's rows go to one chunk file
+(``<stage folder>.partial/chunk-0000k.json``, written atomically), so a killed run resumes with
+the batches it has not tagged yet and gives the same rows. The merged rows are written to the
+stage folder (``tag_rows.json``); the ``.partial`` folder is removed when the stage completes.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import os
+import sys
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from tagmap.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
+from tagmap.errors import InputError, TagmapError
+from tagmap.stages import Progress, StageContext, recorded_summary
+from tagmap.stages.options import TaggingOptions
+
+UPSTREAM = ("ingest", "depth")
+ROWS_FILE = "tag_rows.json"
+RECORD_FILE = "tagging.json"
+AUTO_TAGGERS = ("labels", "efficientnet-lite0")  # what "auto" can resolve to
+
+TagRow = tuple[str, str, float | None]  # (tag, viewpoint_id, confidence)
+
+
+@dataclass(frozen=True)
+class Outputs:
+    stage_dir: Path
+    rows_json: Path
+    record_json: Path
+    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+
+    def rows(self) -> list[TagRow]:
+        return [tuple(r) for r in json.loads(self.rows_json.read_text())["rows"]]  # type: ignore[misc]
+
+    def record(self) -> dict[str, Any]:
+        return json.loads(self.record_json.read_text())
+
+
+def read(stage_dir: Path) -> Outputs:
+    d = Path(stage_dir)
+    return Outputs(d, d / ROWS_FILE, d / RECORD_FILE, recorded_summary(d))
+
+
+# --- which tagger -------------------------------------------------------------------------------
+def default_tagger_name(frames) -> str:
+    """``labels`` for label-carrying scene folders, else the offline ImageNet tagger."""
+    from tagmap.taggers import DEFAULT_TAGGER
+
+    return "labels" if frames.has_labels and frames.instances_path else DEFAULT_TAGGER
+
+
+@functools.lru_cache(maxsize=16)
+def _implementation_versions(names: tuple[str, ...]) -> dict[str, str]:
+    from tagmap.taggers import tagger_class
+
+    versions: dict[str, str] = {}
+    for name in names:
+        try:
+            versions[name] = str(tagger_class(name).version)
+        except TagmapError as exc:  # an unknown tagger fails the stage with this message
+            versions[name] = f"unavailable: {exc}"
+    return versions
+
+
+def tagger_identity(options: TaggingOptions) -> dict[str, Any]:
+    """What the tagger's name and paths do not pin, for the stage hash: the implementation
+    version of the tagger (of both candidates for ``auto``) and, when a RAM tagger uses a model
+    registered with ``tagmap models`` (no explicit checkpoint), that checkpoint's sha256."""
+    names = AUTO_TAGGERS if options.tagger == "auto" else (options.tagger,)
+    versions = dict(_implementation_versions(names))
+    sha256 = None
+    if options.tagger in ("ram", "ram_plus") and not options.tagger_checkpoint:
+        from tagmap.models import DEFAULT_MODELS, read_record
+
+        name = options.tagger_model or DEFAULT_MODELS.get(options.tagger)
+        try:
+            record = read_record(name) if name else None
+        except TagmapError:  # an unreadable record fails the stage with its message
+            record = None
+        sha256 = ((record or {}).get("checkpoint") or {}).get("sha256")
+    return {"tagger_implementation": versions, "checkpoint_sha256": sha256}
+
+
+# --- tagging in fixed batches, resumable ---------------------------------------------------------
+@dataclass(frozen=True)
+class TagItem:
+    """One viewpoint to tag: its id, its RGB image and (labels tagger) its instance-id image."""
+
+    viewpoint_id: str
+    image_path: str
+    labels_path: str | None = None
+
+
+def chunk_name(index: int) -> str:
+    return f"chunk-{index:05d}.json"
+
+
+def tag_in_chunks(
+    items: Sequence[TagItem],
+    tag_batch: Callable[[Sequence[Any]], list[list[tuple[str, float]]]],
+    load_input: Callable[[TagItem], Any],
+    chunk_dir: str | os.PathLike,
+    batch_size: int,
+    progress: Progress | None = None,
+    stats: dict[str, int] | None = None,
+) -> list[TagRow]:
+    """Tag ``items`` in fixed batches of ``batch_size``; one chunk file per batch.
+
+    Batch k always holds items[k*B:(k+1)*B], so an interrupted run resumes exactly: a chunk file
+    whose frame list matches is reused, every other batch is tagged and its chunk written
+    atomically. Returns all (tag, viewpoint_id, confidence) rows in item order; ``stats`` (when
+    given) receives the number of batches reused from chunk files and tagged now.
+    """
+    if batch_size < 1:
+        raise InputError(f"batch size {batch_size}: must be at least 1; pass --batch-size 1 or more")
+    chunk_dir = Path(chunk_dir)
+    chunk_dir.mkdir(parents=True, exist_ok=True)
+    remove_stale_temporaries(chunk_dir)
+    n_batches = math.ceil(len(items) / batch_size)
+    rows: list[TagRow] = []
+    counts = {"batches": n_batches, "reused": 0, "tagged": 0}
+    from tqdm import tqdm
+
+    bar = tqdm(
+        total=len(items),
+        desc="tagging",
+        unit="img",
+        file=sys.stderr,
+        leave=False,
+        disable=None if sys.stderr.isatty() else False,
+        mininterval=1.0,
+    )
+    try:
+        for k in range(n_batches):
+            batch = list(items[k * batch_size : (k + 1) * batch_size])
+            ids = [it.viewpoint_id for it in batch]
+            path = chunk_dir / chunk_name(k)
+            doc = _read_chunk(path, ids)
+            if doc is None:
+                outputs = tag_batch([load_input(it) for it in batch])
+                if len(outputs) != len(batch):
+                    raise TagmapError(f"tagger returned {len(outputs)} results for a batch of {len(batch)} images")
+                doc = {
+                    "viewpoint_ids": ids,
+                    "tags": [
+                        [[str(t), None if c is None or not np.isfinite(c) else float(c)] for t, c in out]
+                        for out in outputs
+                    ],
+                }
+                write_text_atomic(path, json.dumps(doc) + "\n")
+                counts["tagged"] += 1
+            else:
+                counts["reused"] += 1
+            for vid, tags in zip(doc["viewpoint_ids"], doc["tags"]):
+                rows.extend((t, vid, c) for t, c in tags)
+            bar.update(len(batch))
+            if progress is not None:
+                progress(min((k + 1) * batch_size, len(items)), len(items), f"tagged batch {k + 1}/{n_batches}")
+    finally:
+        bar.close()
+        if stats is not None:
+            stats.update(counts)
+    return rows
+
+
+def _read_chunk(path: Path, ids: list[str]) -> dict | None:
+    if not path.exists():
+        return None
+    try:
+        doc = json.loads(path.read_text())
+    except json.JSONDecodeError:
+        return None
+    return doc if doc.get("viewpoint_ids") == ids else None
+
+
+def resolve_image_path(frames, image_path: str) -> str:
+    """A viewpoint's image path (relative to the scene folder when possible) made absolute."""
+    p = Path(image_path)
+    if p.is_absolute() or not frames.scene_dir:
+        return str(p)
+    return str(Path(frames.scene_dir) / p)
+
+
+# --- the stage ------------------------------------------------------------------------------------
+def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+    from tagmap.imaging import load_labels, load_rgb
+    from tagmap.taggers import create_tagger
+    from tagmap.taggers.base import TaggerInput
+
+    frames = inputs["ingest"].frames()
+    viewpoints = inputs["depth"].viewpoints()
+    name = options.tagger
+    if name == "auto":
+        name = default_tagger_name(frames)
+    if name == "labels" and not frames.has_labels:
+        raise InputError(
+            f"{frames.scene_dir}: --tagger labels needs labels/ images (a label-carrying scene folder); "
+            "pass another --tagger"
+        )
+    kwargs = options.tagger_kwargs(name, frames.instances_path)
+    tagger = create_tagger(name, **kwargs)
+    engine = tagger
+    crops = tuple(float(c) for c in options.crop_fractions)
+    if options.crop_ensemble and crops:
+        from tagmap.filters import CropEnsemble
+
+        engine = CropEnsemble(tagger, crop_fractions=crops)
+    items = []
+    for i in np.flatnonzero(viewpoints.kept):
+        f = frames.by_id(str(viewpoints.viewpoint_id[i]))
+        items.append(TagItem(f.frame_id, resolve_image_path(frames, str(viewpoints.image_path[i])), f.labels_path))
+
+    def load(item: TagItem) -> TaggerInput:
+        labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
+        return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
+
+    stats: dict[str, int] = {}
+    rows = tag_in_chunks(
+        items, engine.tag_batch, load, context.partial_dir, options.batch_size, context.progress, stats
+    )
+    context.note(f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats)
+    write_json_atomic(out_dir / ROWS_FILE, {"rows": [list(r) for r in rows]})
+    record = {
+        "tagger": tagger.describe(),
+        "tagger_id": tagger.tagger_id,
+        "tagger_name": name,
+        "options": kwargs,
+        "crop_ensemble": engine is not tagger,
+        "crop_fractions": list(crops),
+        "n_tagged": len(items),
+        "n_rows": len(rows),
+    }
+    write_json_atomic(out_dir / RECORD_FILE, record)
+    summary = {k: record[k] for k in ("tagger_id", "n_tagged", "n_rows", "crop_ensemble")}
+    return dataclasses.replace(read(out_dir), summary=summary)

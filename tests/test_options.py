@@ -1,0 +1,163 @@
+"""The options objects: one typed source for the Luigi parameters, the CLI flags, luigi.cfg, the
+docs' parameter table, the stage hashes and the manifest."""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import pytest
+
+import pipeline
+from pipeline.docs import generated_files
+from tagmap.cli import build_parser
+from tagmap.cli._options import add_options, options_from_args
+from tagmap.errors import InputError, TagmapError
+from tagmap.localization.options import LocalizationOptions
+from tagmap.stages import STAGES, stage_hashes, upstream_closure
+from tagmap.stages.options import (
+    STAGE_OPTIONS,
+    BuildOptions,
+    DepthOptions,
+    IngestOptions,
+    SfmOptions,
+    TaggingOptions,
+    option_names,
+)
+
+
+def test_round_trip_and_unknown_keys():
+    for cls in STAGE_OPTIONS.values():
+        opts = cls()
+        doc = json.loads(json.dumps(opts.to_dict()))
+        assert cls.from_dict(doc) == opts
+    with pytest.raises(InputError, match="unknown option 'voxel_size'"):
+        LocalizationOptions.from_dict({"voxel_size": 0.3})
+    assert LocalizationOptions.from_dict({"voxel_size": 0.3}, ignore_unknown=True) == LocalizationOptions()
+    # text from a command line or a config file is parsed
+    opts = TaggingOptions.from_dict({"crop_fractions": "0.05, 0.2", "batch_size": "4", "crop_ensemble": "false"})
+    assert opts.crop_fractions == (0.05, 0.2) and opts.batch_size == 4 and opts.crop_ensemble is False
+
+
+def test_validation_is_one_line_naming_the_flag_and_the_fix():
+    cases = [
+        (LocalizationOptions, {"voxel_size_m": 0}, "--voxel-size-m must be a positive number (got 0)"),
+        (LocalizationOptions, {"levels": (0.5, 1.0)}, "--levels must be < 1"),
+        (LocalizationOptions, {"levels": "a,b"}, "--levels 'a,b': expected comma-separated numbers"),
+        (LocalizationOptions, {"top_k": 0}, "--top-k must be >= 1"),
+        (SfmOptions, {"sfm_matching": "fast"}, "--sfm-matching 'fast' is unknown; pass one of auto, sequential"),
+        (IngestOptions, {"input_format": "ply"}, "--input-format 'ply' is unknown; pass one of auto, 7scenes"),
+        (IngestOptions, {"stride": 0}, "--stride must be >= 1"),
+        (TaggingOptions, {"crop_fractions": (0.05, 0.6)}, "--crop-fractions must be < 0.5"),
+        (TaggingOptions, {"batch_size": "many"}, "--batch-size 'many': batch_size expects a whole number"),
+    ]
+    for cls, values, message in cases:
+        with pytest.raises(InputError) as err:
+            cls(**values)
+        assert message in str(err.value) and "\n" not in str(err.value), str(err.value)
+
+
+def test_hash_dict_holds_the_significant_options_only():
+    a = TaggingOptions()
+    assert "tagger_threads" not in a.hash_dict()  # a run-only setting (DECISIONS: out of the hashes)
+    assert TaggingOptions(tagger_threads=1).hash_dict() == a.hash_dict()
+    assert TaggingOptions(batch_size=4).hash_dict() != a.hash_dict()  # fixes chunk boundaries: stays in
+    from tagmap.taggers import tagger_class
+
+    versions = {name: tagger_class(name).version for name in ("labels", "efficientnet-lite0")}
+    assert a.hash_dict()["tagger_implementation"] == versions  # "auto" may become either
+    assert "tagger_threads" in a.to_dict() and "(not hashed)" in a.summary()
+
+
+def test_tagging_hash_follows_the_implementation_version_and_the_registered_checkpoint(tmp_path, monkeypatch):
+    from tagmap.stages import tagging
+    from tagmap.taggers.labels import LabelsTagger
+
+    scene = tmp_path / "scene"
+    scene.mkdir()
+    (scene / "a.txt").write_text("x")
+    base = BuildOptions().stages()
+    h0 = stage_hashes(scene, base)
+    monkeypatch.setattr(LabelsTagger, "version", "2")
+    tagging._implementation_versions.cache_clear()
+    h1 = stage_hashes(scene, base)
+    tagging._implementation_versions.cache_clear()
+    assert sorted(s for s in STAGES if h0[s] != h1[s]) == ["export", "proposals", "tagging"]
+    # RAM++ through a model registered with `tagmap models`: the record's sha256 is in the hash
+    monkeypatch.setenv("TAGMAP_MODELS", str(tmp_path / "models"))
+    ram = {**base, "tagging": TaggingOptions(tagger="ram_plus")}
+    before = stage_hashes(scene, ram)["tagging"]
+    from tagmap.models.registry import RECORD_FORMAT, write_record
+
+    write_record("ram_plus_swin_large_14m", {"format": RECORD_FORMAT, "checkpoint": {"sha256": "ab" * 32}})
+    assert TaggingOptions(tagger="ram_plus").hash_dict()["checkpoint_sha256"] == "ab" * 32
+    after = stage_hashes(scene, ram)["tagging"]
+    write_record("ram_plus_swin_large_14m", {"format": RECORD_FORMAT, "checkpoint": {"sha256": "cd" * 32}})
+    assert len({before, after, stage_hashes(scene, ram)["tagging"]}) == 3
+
+
+def test_far_cap_is_one_setting_for_two_stages():
+    opts = BuildOptions.from_flat(far_cap_m=5.0)
+    assert opts.depth.far_cap_m == opts.proposals.far_cap_m == 5.0
+    with pytest.raises(InputError, match="far_cap_m differs"):
+        BuildOptions(depth=DepthOptions(far_cap_m=5.0))
+    with pytest.raises(InputError, match="unknown build option 'voxel_size'"):
+        BuildOptions.from_flat(voxel_size=0.3)
+    assert option_names().count("far_cap_m") == 1
+    assert BuildOptions().replace(min_depth_m=0.8).depth.min_depth_m == 0.8
+
+
+def test_luigi_parameters_are_generated_from_the_options():
+    """Every option is a BuildTagMap parameter with the same default; each stage task declares its
+    own stage's options and its upstream stages', nothing else."""
+    task = pipeline.BuildTagMap(scene_dir="/s", out_dir="/o")
+    for cls in STAGE_OPTIONS.values():
+        for f in cls.option_fields():
+            value = getattr(task, f.name)
+            assert cls.option_field(f.name).coerce(value) == f.default, f.name
+    params = dict(pipeline.BuildTagMap.get_params())
+    assert params["tagger_threads"].significant is False and params["batch_size"].significant is True
+    tasks = {
+        "ingest": pipeline.Ingest,
+        "poses": pipeline.Poses,
+        "mesh": pipeline.Mesh,
+        "depth": pipeline.DepthFilter,
+        "tagging": pipeline.Tagging,
+        "export": pipeline.Export,
+        "pose_graph": pipeline.PoseGraph,
+        "proposals": pipeline.Proposals,
+    }
+    for stage, cls in tasks.items():
+        expected = set(option_names(upstream_closure(stage))) | {"scene_dir", "out_dir"}
+        assert set(cls.get_param_names(include_significant=True)) == expected, stage
+    assert "tagger" not in pipeline.Ingest.get_param_names() and "crop_ensemble" not in pipeline.PoseGraph.get_param_names()
+
+
+def test_a_tagger_flag_does_not_change_the_identity_of_ingest():
+    a = pipeline.BuildTagMap(scene_dir="/s", out_dir="/o").requires()
+    b = pipeline.BuildTagMap(scene_dir="/s", out_dir="/o", tagger="labels").requires()
+    assert a["ingest"].task_id == b["ingest"].task_id and a["mesh"].task_id == b["mesh"].task_id
+    assert a["tagging"].task_id != b["tagging"].task_id
+    threads = pipeline.BuildTagMap(scene_dir="/s", out_dir="/o", tagger_threads=1).requires()
+    assert threads["tagging"].task_id == a["tagging"].task_id  # run-only: not part of the identity
+
+
+def test_luigi_cfg_and_the_docs_table_are_up_to_date():
+    stale = [str(p) for p, text in generated_files().items() if p.read_text() != text]
+    assert not stale, f"run `python -m pipeline.docs --write`: {stale}"
+
+
+def test_cli_flags_use_the_pipeline_names_and_keep_old_spellings_hidden():
+    parser = argparse.ArgumentParser()
+    add_options(parser, LocalizationOptions)
+    help_text = parser.format_help()
+    assert "--voxel-size-m" in help_text and "--far-cap-m" in help_text and "--dbscan-eps-m" in help_text
+    assert "--voxel-size " not in help_text and "--far-cap " not in help_text
+    args = parser.parse_args(["--voxel-size", "0.3", "--far-cap", "5", "--levels", "0,0.5", "--top-k", "3"])
+    opts = options_from_args(LocalizationOptions, args)
+    assert opts == LocalizationOptions(voxel_size_m=0.3, far_cap_m=5.0, levels=(0.0, 0.5), top_k=3)
+    assert options_from_args(LocalizationOptions, parser.parse_args([])) == LocalizationOptions()
+    localize_help = build_parser()._subparsers._group_actions[0].choices["localize"].format_help()
+    assert "--voxel-size-m" in localize_help and "--voxel-size " not in localize_help
+    with pytest.raises(TagmapError, match="--dbscan-eps-m must be a positive number"):
+        options_from_args(LocalizationOptions, parser.parse_args(["--dbscan-eps", "0"]))
