@@ -46,7 +46,7 @@ def _build_args(scene: Path, out: Path, *extra: str) -> list[str]:
 
 
 def test_empty_scene_folder(tmp_path):
-    """Also run from a folder without luigi.cfg: pipeline.py falls back to the project's, so the
+    """Also run from a folder without luigi.cfg: the pipeline package falls back to its own, so the
     exit status is still non-zero."""
     scene, out = tmp_path / "empty", tmp_path / "out"
     scene.mkdir()

@@ -17,6 +17,7 @@ from PIL import Image
 from tagmap.cli import main as cli_main
 from tagmap.errors import InputError
 from tagmap.scenes import procedural
+from tagmap.scenes.procedural import catalogue, geometry, layout, render
 from tagmap.scenes.procedural import generate_apartment, render_walkthrough
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 
@@ -74,7 +75,7 @@ def test_layout_is_consistent(n_rooms):
     # Rooms do not overlap; consecutive rooms of the walk share a door.
     for i, a in enumerate(apt.rooms):
         for b in apt.rooms[i + 1 :]:
-            assert not procedural._boxes_overlap(a.box, b.box)
+            assert not geometry._boxes_overlap(a.box, b.box)
     pairs = {frozenset((d.room_a, d.room_b)) for d in apt.doors}
     for a, b in zip(apt.walk_order[:-1], apt.walk_order[1:]):
         assert frozenset((a, b)) in pairs
@@ -87,16 +88,16 @@ def test_layout_is_consistent(n_rooms):
         for b in apt.furniture[i + 1 :]:
             for pa, _ in a.parts:
                 for pb, _ in b.parts:
-                    assert not procedural._boxes_overlap(pa, pb, margin=-1e-6), (a.class_name, b.class_name)
+                    assert not geometry._boxes_overlap(pa, pb, margin=-1e-6), (a.class_name, b.class_name)
     # The walk never passes through furniture taller than the camera's knees-to-head range.
     xy = apt.walk_xy_yaw[:, :2]
     for item in apt.furniture:
         if item.box[5] > 1.2:
-            assert not np.any(procedural._inside_xy(item.box, xy, 0.1)), item.class_name
+            assert not np.any(geometry._inside_xy(item.box, xy, 0.1)), item.class_name
     # Every walk sample is inside a room (or in a door opening between two).
     inside = np.zeros(len(xy), dtype=bool)
     for r in apt.rooms:
-        inside |= procedural._inside_xy(r.box, xy, procedural.WALL_THICKNESS_M / 2 + 1e-6)
+        inside |= geometry._inside_xy(r.box, xy, geometry.WALL_THICKNESS_M / 2 + 1e-6)
     assert inside.all()
 
 
@@ -119,8 +120,8 @@ def test_classes_are_ram_tags(shared_data):
     vocabulary = set((shared_data / "ram-vocabulary" / "ram_tag_list.txt").read_text(encoding="utf-8").splitlines())
     classes = {s.class_name for specs in procedural.ROOM_FURNITURE.values() for s in specs}
     classes |= {c.class_name for specs in procedural.ROOM_FURNITURE.values() for s in specs for c in s.on_top}
-    classes |= {procedural.CHAIR.class_name, procedural.WINDOW.class_name}
-    classes |= set(procedural.ROOM_CLASS_ORDER)
+    classes |= {catalogue.CHAIR.class_name, catalogue.WINDOW.class_name}
+    classes |= set(layout.ROOM_CLASS_ORDER)
     assert classes - vocabulary == set()
 
 
@@ -192,7 +193,7 @@ def test_depth_lies_on_the_mesh(scene, apartment):
 
 def test_labels_lie_in_their_instance_boxes(scene):
     boxes = {inst.id: np.asarray(inst.box) for inst in scene.instances}
-    tol = procedural.WALL_THICKNESS_M / 2 + 0.01  # door jambs/thresholds reach into the wall
+    tol = geometry.WALL_THICKNESS_M / 2 + 0.01  # door jambs/thresholds reach into the wall
     inside_fraction = []
     for frame in scene.frames[::3]:
         depth = load_depth_m(frame, scene.depth_scale)
@@ -356,7 +357,7 @@ def test_crash_leaves_nothing_and_replace_is_atomic(tmp_path, monkeypatch):
     render_walkthrough(apt, out, n_frames=2, width=64, height=48, progress=False)
     before = (out / "cameras.json").read_bytes()
     calls = {"n": 0}
-    real = procedural.write_rgb_png
+    real = render.write_rgb_png
 
     def failing(path, array):
         calls["n"] += 1
@@ -364,12 +365,12 @@ def test_crash_leaves_nothing_and_replace_is_atomic(tmp_path, monkeypatch):
             raise OSError("disk full")
         real(path, array)
 
-    monkeypatch.setattr(procedural, "write_rgb_png", failing)
+    monkeypatch.setattr(render, "write_rgb_png", failing)
     with pytest.raises(OSError, match="disk full"):
         render_walkthrough(apt, out, n_frames=3, width=64, height=48, progress=False)
     assert (out / "cameras.json").read_bytes() == before  # the old scene is untouched
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]  # no temporary folder left
-    monkeypatch.setattr(procedural, "write_rgb_png", real)
+    monkeypatch.setattr(render, "write_rgb_png", real)
     render_walkthrough(apt, out, n_frames=3, width=64, height=48, progress=False)
     assert len(read_scene_folder(out).frames) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]

@@ -10,10 +10,10 @@ from typing import Any
 
 from tagmap.errors import InputError
 
-DEFAULT_TAGGER = "efficientnet-lite0"
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.taggers import DEFAULT_TAGGER
+
     p = subparsers.add_parser(
         "tag",
         help="tag image files with a tagger (efficientnet-lite0, ram, ram_plus, labels, or a plug-in)",

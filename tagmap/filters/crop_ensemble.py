@@ -1,27 +1,19 @@
-"""Tagger-agnostic filters: the crop ensemble and the depth filter (paper, Sec. 3 / appendix).
+"""The crop ensemble (paper, Sec. 3; the authors' code): wraps any tagger.
 
-- :class:`CropEnsemble` wraps any tagger: the full image plus centred crops that remove 5 % and
-  10 % of each border; a tag survives only if the full image AND every crop report it, with the
-  full image's confidence (as the authors' code does). All crops of a call go through the
-  wrapped tagger in one ``tag_batch`` call, so a frame's crops share a forward pass.
-- :func:`depth_filter` drops frames whose mean or median valid depth is under 0.6 m (views of a
-  wall or a cupboard door from close up, whose frusta would smear every tag across the room).
-  Depth statistics come from :func:`tagmap.depth.depth_statistics`.
+The full image plus centred crops that remove 5 % and 10 % of each border; a tag survives only if
+the full image AND every crop report it, with the full image's confidence. All crops of a call go
+through the wrapped tagger in one ``tag_batch`` call, so a frame's crops share a forward pass.
 """
 
 from __future__ import annotations
 
 import contextlib
-import math
-from typing import Iterator, Sequence
-
-import numpy as np
+from collections.abc import Iterator, Sequence
 
 from tagmap.errors import InputError
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 
 DEFAULT_CROP_FRACTIONS = (0.05, 0.10)
-DEFAULT_MIN_DEPTH_M = 0.6
 
 
 def centre_crop_box(width: int, height: int, fraction: float) -> tuple[int, int, int, int]:
@@ -114,39 +106,3 @@ class CropEnsemble(Tagger):
             agreed = set.intersection(*({t for t, _ in c} for c in crops)) if crops else set()
             result.append([(t, c) for t, c in full if t in agreed])
         return result
-
-
-def depth_filter(mean_m: float, median_m: float, min_depth_m: float = DEFAULT_MIN_DEPTH_M) -> str | None:
-    """Why a frame is dropped for being too close to what it sees, or None to keep it.
-
-    A frame is dropped when its mean or its median valid depth is under ``min_depth_m``;
-    a frame with no valid depth (NaN statistics) is dropped too ("no valid depth").
-    """
-    if math.isnan(mean_m) or math.isnan(median_m):
-        return "no valid depth"
-    reasons = []
-    if mean_m < min_depth_m:
-        reasons.append(f"mean depth {mean_m:.2f} m < {min_depth_m:g} m")
-    if median_m < min_depth_m:
-        reasons.append(f"median depth {median_m:.2f} m < {min_depth_m:g} m")
-    return "; ".join(reasons) or None
-
-
-def depth_filter_arrays(
-    mean_m: np.ndarray, median_m: np.ndarray, min_depth_m: float = DEFAULT_MIN_DEPTH_M
-) -> tuple[np.ndarray, list[str | None]]:
-    """Vectorised :func:`depth_filter` over frames: ``(keep bool (N,), reasons)``.
-
-    ``reasons[i]`` is None for a kept frame and the same string :func:`depth_filter` gives
-    otherwise.
-    """
-    mean_m = np.asarray(mean_m, dtype=np.float64)
-    median_m = np.asarray(median_m, dtype=np.float64)
-    if mean_m.shape != median_m.shape:
-        raise ValueError(f"mean and median arrays differ in shape: {mean_m.shape} vs {median_m.shape}")
-    no_depth = np.isnan(mean_m) | np.isnan(median_m)
-    keep = ~no_depth & (mean_m >= min_depth_m) & (median_m >= min_depth_m)
-    reasons: list[str | None] = [None] * mean_m.size
-    for i in np.flatnonzero(~keep):  # only dropped frames need a message
-        reasons[i] = depth_filter(float(mean_m.flat[i]), float(median_m.flat[i]), min_depth_m)
-    return keep, reasons
