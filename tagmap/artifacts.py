@@ -25,10 +25,11 @@ import pyarrow.parquet as pq
 import tagmap
 from tagmap.atomic import atomic_path, json_default, write_text_atomic
 from tagmap.errors import InputError, SchemaError
+from tagmap.resources import schemas_dir
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import COLUMN_ORDER, ViewpointTable
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+SCHEMA_DIR = schemas_dir()
 METADATA_KEY = b"tagmap"
 READ_MAJOR = 1
 

@@ -1,4 +1,5 @@
-"""The Dockerfile: hadolint passes and it installs exactly what `make setup` installs."""
+"""The Dockerfile: hadolint passes; it installs the runtime requirements with the pins `make setup`
+uses, then the tagmap wheel, and no development tools."""
 
 from __future__ import annotations
 
@@ -31,16 +32,24 @@ def _pip_installs(text: str) -> list[str]:
     return found
 
 
-def test_dockerfile_installs_the_same_requirements_as_make_setup():
+def test_image_installs_the_runtime_requirements_and_the_wheel_only():
     docker = _pip_installs(DOCKERFILE.read_text())
     make = _pip_installs((REPO / "Makefile").read_text())
-    assert "-r requirements.txt -c constraints.txt" in make
-    assert "-r requirements.txt -c constraints.txt" in docker
-    assert "--no-deps -e ." in make and "--no-deps -e ." in docker
-    # no other package sneaks in: every install line of the image is one of make setup's
-    assert set(docker) <= set(make), (docker, make)
+    assert "-r requirements.txt -r requirements-dev.txt -c constraints.txt" in make
+    assert "--no-deps -e ." in make
+    # the image: runtime requirements with the same constraints, then the wheel without dependencies
+    assert docker == [
+        "-r /tmp/requirements/requirements.txt -c /tmp/requirements/constraints.txt",
+        "--no-deps /tmp/dist/tagmap-*.whl",
+    ], docker
     text = DOCKERFILE.read_text()
+    assert "requirements-dev" not in text
     assert "COPY requirements.txt constraints.txt" in text
+    assert re.search(r"^RUN pip wheel --no-deps -w /dist \.$", text, flags=re.M)
+    # no test or lint tool is a runtime requirement
+    runtime = (REPO / "requirements.txt").read_text()
+    for tool in ("pytest", "ruff", "mypy", "hadolint", "duckdb", "pandas", "sentence-transformers", "scikit-learn"):
+        assert not re.search(rf"^{tool}==", runtime, flags=re.M), tool
 
 
 def test_dockerfile_runs_the_pipeline_as_non_root_with_libusb():
@@ -50,9 +59,11 @@ def test_dockerfile_runs_the_pipeline_as_non_root_with_libusb():
     assert re.search(r"apt-get install[^\n]*libusb-1\.0-0", text)
     entry = re.findall(r"^ENTRYPOINT\s+(.+)$", text, flags=re.M)
     assert entry == ['["luigi", "--module", "pipeline"]']
-    # what the image copies is what the package needs at run time (pipeline/ holds luigi.cfg)
+    # the wheel is built from what the package needs (pipeline/ holds luigi.cfg)
     for needed in ("pyproject.toml", "pipeline", "tagmap", "schemas", "data"):
         assert re.search(rf"^COPY[^\n]*\b{re.escape(needed)}\b", text, flags=re.M), needed
+    # an output folder the image's user can write (README: chown 1000 OUT or --user)
+    assert "chown 1000:1000 /models /out" in text
 
 
 def test_dockerfile_keeps_models_in_a_volume_the_user_owns():

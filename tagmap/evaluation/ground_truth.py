@@ -37,8 +37,9 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.evaluation.grid_graph import SceneGeometry
+from tagmap.resources import data_dir
 
-CLASS_TAGS_DIR = Path(__file__).resolve().parents[2] / "data" / "class_tags"
+CLASS_TAGS_DIR = data_dir() / "class_tags"
 BOX_FILE_FORMAT = "tagmap-gt-boxes"
 
 

@@ -29,8 +29,9 @@ from typing import Sequence
 import numpy as np
 
 from tagmap.llm.resolver import TagResolver, normalise
+from tagmap.resources import data_dir
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "data"
+DATA_DIR = data_dir()
 USES_FILE = DATA_DIR / "llm_tag_uses.tsv"
 GENERIC_FILE = DATA_DIR / "llm_generic_tags.txt"
 

@@ -10,7 +10,9 @@ from pathlib import Path
 from string import Template
 from typing import Sequence
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "data"
+from tagmap.resources import data_dir
+
+DATA_DIR = data_dir()
 PROMPT_FILE = DATA_DIR / "llm_system_prompt.txt"
 MAX_PROMPT_TAGS = 600
 MAX_PROMPT_CHARS = 12_000

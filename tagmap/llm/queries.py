@@ -17,8 +17,9 @@ import time
 from pathlib import Path
 
 from tagmap.errors import InputError
+from tagmap.resources import data_dir
 
-DATA_DIR = Path(__file__).resolve().parents[2] / "data"
+DATA_DIR = data_dir()
 PAPER_QUERIES = DATA_DIR / "paper_queries.tsv"
 HOUSEHOLD_QUERIES = DATA_DIR / "household_queries.tsv"
 

@@ -23,8 +23,9 @@ from pathlib import Path
 from typing import Any
 
 from tagmap.errors import InputError
+from tagmap.resources import data_dir
 
-REPO_DATA = Path(__file__).resolve().parents[2] / "data"
+REPO_DATA = data_dir()
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 TAGGERS = ("ram", "ram_plus")
 REPO_TYPES = ("model", "space", "dataset")

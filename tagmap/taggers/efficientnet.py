@@ -25,9 +25,10 @@ import numpy as np
 from PIL import Image
 
 from tagmap.errors import InputError, TagmapError
+from tagmap.resources import data_dir
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 
-REPO_DATA = Path(__file__).resolve().parents[2] / "data"
+REPO_DATA = data_dir()
 CLASSES_FILE = REPO_DATA / "imagenet_classes.txt"
 TAG_TABLE_FILE = REPO_DATA / "imagenet_to_tag.tsv"
 INDOOR_FILE = REPO_DATA / "imagenet_indoor.tsv"

@@ -1,0 +1,1 @@
+"""Package data of tagmap: the artifacts' JSON schemas; read via tagmap.resources.schemas_dir()."""
