@@ -159,11 +159,12 @@ def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
     if not path.exists():
         raise InputError(f"{path}: not found; a map directory needs {artifact}.parquet")
     try:
-        schema = pq.read_schema(path)
+        parquet = pq.ParquetFile(path)  # one file: no pyarrow.dataset (which would import pandas)
+        schema = parquet.schema_arrow
     except (pa.ArrowInvalid, OSError) as exc:
         raise InputError(f"{path}: not a readable Parquet file ({exc}); re-export it") from None
     _check_version(path, schema, artifact)
-    return conform(pq.read_table(path), artifact, path)
+    return conform(parquet.read(), artifact, path)
 
 
 # --- viewpoints --------------------------------------------------------------------------------

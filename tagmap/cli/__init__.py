@@ -14,8 +14,6 @@ import logging
 import pkgutil
 import sys
 
-from tagmap.errors import TagmapError
-
 
 def build_parser() -> argparse.ArgumentParser:
     from tagmap import __version__
@@ -35,6 +33,8 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tagmap.errors import TagmapError
+
     parser = build_parser()
     args = parser.parse_args(argv)
     # tagmap's own notes (e.g. checkpoint parts ignored) go to stderr, one line each

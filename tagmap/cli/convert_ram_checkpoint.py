@@ -13,8 +13,6 @@ import argparse
 import sys
 from pathlib import Path
 
-from tagmap.errors import InputError, TagmapError
-
 COMMAND = "convert-ram-checkpoint"
 
 
@@ -22,7 +20,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     parser = subparsers.add_parser(
         COMMAND,
         help="convert a RAM / RAM++ checkpoint that needs full unpickling into a weights-only file",
-        description="Unpickle a RAM / RAM++ checkpoint once (explicit --trust-checkpoint) and write its tensors as a weights-only file, atomically.",
+        description=(
+            "Unpickle a RAM / RAM++ checkpoint once (explicit --trust-checkpoint) and write its tensors as "
+            "a weights-only file, atomically."
+        ),
+        epilog=f"example:\n  tagmap {COMMAND} --trust-checkpoint ram_swin_large_14m.pth ram_weights_only.pth",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("source", metavar="IN.pth", help="checkpoint to convert (e.g. ram_swin_large_14m.pth)")
     parser.add_argument("target", metavar="OUT.pth", help="weights-only file to write")
@@ -41,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def convert(source: str | Path, target: str | Path, trust_checkpoint: bool, drop_captioning: bool = False) -> int:
     """Convert ``source`` into a weights-only ``target``; returns the number of tensors written."""
+    from tagmap.errors import InputError, TagmapError
     from tagmap.taggers.ram.checkpoint import convert_to_weights_only
 
     source, target = Path(source), Path(target)

@@ -6,8 +6,6 @@ import argparse
 import sys
 import time
 
-from tagmap.errors import InputError
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
@@ -19,6 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "write the label-carrying scene folder of docs/scene-format.md. The same arguments give "
             "byte-identical output. An existing scene folder at OUT_DIR is replaced atomically."
         ),
+        epilog="example:\n  tagmap generate-scene flat --seed 3 --rooms 3 --frames 45",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to write (new, empty, or an earlier scene folder)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the layout and furniture (default 0)")
@@ -38,11 +38,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=1,
         help="colour rays per pixel along each axis (default 1; 2 looks smoother, 4x slower)",
     )
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    # no progress bar: the global `tagmap -q`; --quiet here too, without overriding the global one
+    p.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bar (as tagmap -q)")
     p.set_defaults(func=run)
 
 
 def run(args: argparse.Namespace) -> int:
+    from tagmap.errors import InputError
     from tagmap.scenes.procedural import generate_apartment, render_walkthrough
 
     if not 1 <= args.supersample <= 4:

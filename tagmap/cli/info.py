@@ -10,7 +10,11 @@ from pathlib import Path
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "info", help="counts, bytes on disk and in memory of a map", description=__doc__.splitlines()[0]
+        "info",
+        help="counts, bytes on disk and in memory of a map",
+        description=__doc__.splitlines()[0],
+        epilog="examples:\n  tagmap info demo_out/map\n  tagmap info demo_out/map --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

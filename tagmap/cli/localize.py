@@ -32,7 +32,14 @@ def params_from_args(args: argparse.Namespace):
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "localize", help="localize a tag (or --all tags) in 3D", description=__doc__.splitlines()[0]
+        "localize",
+        help="localize a tag (or --all tags) in 3D",
+        description=__doc__.splitlines()[0],
+        epilog=(
+            "examples:\n  tagmap localize demo_out/map fridge --json\n"
+            "  tagmap localize demo_out/map --all --voxel-size-m 0.1"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
     p.add_argument("tag", metavar="TAG", nargs="?", help="the tag to localize")

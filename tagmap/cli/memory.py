@@ -31,6 +31,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "memory",
         help="tag map bytes vs OpenScene/OpenMask3D-style maps over scene sizes",
         description=__doc__.splitlines()[0],
+        epilog="example:\n  tagmap memory --procedural 2,4,8 --out memory/",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="scene folders (docs/scene-format.md)")
     p.add_argument(

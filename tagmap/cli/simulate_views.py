@@ -18,6 +18,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "simulate-views",
         help="simulate a walk through an mmdet3d (ScanNet) scene into a scene folder",
         description=__doc__.splitlines()[0],
+        epilog=(
+            "example:\n  tagmap simulate-views ../shared/data/scannet_scene0000_00_mmdet3d/instance_data/scene0000_00 "
+            "--out scene0000_views"
+        ),
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("prefix", metavar="PREFIX", help="mmdet3d instance-data prefix, e.g. .../instance_data/scene0000_00")
     p.add_argument("--out", required=True, metavar="SCENE_DIR", help="scene folder to write (replaced if it is one)")

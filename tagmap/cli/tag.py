@@ -8,8 +8,6 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tagmap.errors import InputError
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     from tagmap.taggers import DEFAULT_TAGGER
@@ -27,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=(
             "examples:\n  tagmap tag photo.jpg\n  tagmap models download ram_plus_swin_large_14m && "
             "tagmap tag --tagger ram_plus photo.jpg --json\n"
-            "  tagmap tag --tagger ram --checkpoint ram_swin_large_14m.pth photo.jpg"
+            "  tagmap tag --tagger ram --tagger-checkpoint ram_swin_large_14m.pth photo.jpg"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -42,10 +40,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--tagger-model",
         metavar="NAME",
         help="ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
-        "ram_swin_large_14m); --checkpoint wins",
+        "ram_swin_large_14m); --tagger-checkpoint wins",
     )
-    p.add_argument("--checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
-    p.add_argument("--model-config", help="model config JSON (e.g. a tiny RAM config)")
+    # flags named like the pipeline's parameters; the older spellings stay accepted, hidden
+    p.add_argument("--tagger-checkpoint", dest="checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
+    p.add_argument("--checkpoint", dest="checkpoint", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    p.add_argument("--tagger-config", dest="model_config", help="model config JSON (e.g. a tiny RAM config)")
+    p.add_argument("--model-config", dest="model_config", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--tag-list", help="tag list TXT, one tag per line")
     p.add_argument("--thresholds", help="per-tag thresholds TXT, one per line")
     p.add_argument(
@@ -53,7 +54,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep only tags the full image and its 5%% and 10%% centre crops agree on",
     )
-    p.add_argument("--device", help="torch device (cpu, cuda, ...)")
+    p.add_argument("--tagger-device", dest="device", help="torch device (cpu, cuda, ...)")
+    p.add_argument("--device", dest="device", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--batch-size", type=int, help="images per forward pass")
     p.add_argument("--instances", help="labels tagger: instances.json (id -> class)")
     p.add_argument("--label-table", help="labels tagger: JSON/TSV id -> tag table")
@@ -68,6 +70,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _parse_option(text: str) -> tuple[str, Any]:
+    from tagmap.errors import InputError
+
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise InputError(f"--option {text!r}: expected KEY=VALUE")
@@ -86,16 +90,21 @@ def _labels_path(image: Path) -> Path:
 
 
 def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Constructor keywords from the command line (only the options actually given)."""
+    """Constructor keywords from the command line (only the options actually given; the
+    keywords the pipeline's options map to are ``TaggingOptions.CONSTRUCTOR_KEYWORDS``)."""
+    from tagmap.errors import InputError
+    from tagmap.stages.options import TaggingOptions
+
+    keywords = TaggingOptions.CONSTRUCTOR_KEYWORDS
     options: dict[str, Any] = {}
     for flag, key in (
-        ("tagger_model", "model"),
-        ("checkpoint", "checkpoint"),
-        ("model_config", "model_config"),
-        ("tag_list", "tag_list"),
-        ("thresholds", "thresholds"),
-        ("device", "device"),
-        ("batch_size", "batch_size"),
+        ("tagger_model", keywords["tagger_model"]),
+        ("checkpoint", keywords["tagger_checkpoint"]),
+        ("model_config", keywords["tagger_config"]),
+        ("tag_list", keywords["tag_list"]),
+        ("thresholds", keywords["thresholds"]),
+        ("device", keywords["tagger_device"]),
+        ("batch_size", keywords["batch_size"]),
         ("instances", "instances"),
         ("label_table", "label_table"),
     ):

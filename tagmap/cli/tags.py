@@ -10,7 +10,11 @@ import sys
 
 def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
-        "tags", help="list the tags of a map with viewpoint counts", description=__doc__.splitlines()[0]
+        "tags",
+        help="list the tags of a map with viewpoint counts",
+        description=__doc__.splitlines()[0],
+        epilog="examples:\n  tagmap tags demo_out/map\n  tagmap tags demo_out/map --json | head",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
     p.add_argument("--json", action="store_true", help="print a JSON object {tag: count}")

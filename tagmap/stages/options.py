@@ -13,7 +13,7 @@ from __future__ import annotations
 import dataclasses
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, ClassVar
 
 from tagmap.errors import InputError
 from tagmap.localization.options import LocalizationOptions, far_cap_option
@@ -140,6 +140,17 @@ class TaggingOptions(Options):
     """
 
     STAGE = "tagging"
+    # option -> constructor keyword of the model taggers (ram, ram_plus, efficientnet-lite0)
+    CONSTRUCTOR_KEYWORDS: ClassVar[dict[str, str]] = {
+        "tagger_model": "model",
+        "tagger_checkpoint": "checkpoint",
+        "tagger_config": "model_config",
+        "tag_list": "tag_list",
+        "thresholds": "thresholds",
+        "tagger_device": "device",
+        "tagger_threads": "num_threads",
+        "batch_size": "batch_size",
+    }
 
     tagger: str = option(
         "auto",
@@ -216,21 +227,12 @@ class TaggingOptions(Options):
                 "seed": self.labels_seed,
                 "instances": instances_path,
             }
-        elif name in ("ram", "ram_plus"):
-            opts = {
-                "model": self.tagger_model,
-                "checkpoint": self.tagger_checkpoint,
-                "model_config": self.tagger_config,
-                "tag_list": self.tag_list,
-                "thresholds": self.thresholds,
-                "batch_size": self.batch_size,
-            }
-        elif name == "efficientnet-lite0":
-            opts = {"batch_size": self.batch_size, "num_threads": self.tagger_threads}
         else:
-            opts = {}
-        if name != "labels":
-            opts["device"] = self.tagger_device
+            fields = {
+                "ram": ("tagger_model", "tagger_checkpoint", "tagger_config", "tag_list", "thresholds", "batch_size"),
+                "efficientnet-lite0": ("batch_size", "tagger_threads"),
+            }.get("ram" if name == "ram_plus" else name, ())
+            opts = {self.CONSTRUCTOR_KEYWORDS[f]: getattr(self, f) for f in (*fields, "tagger_device")}
         return {k: v for k, v in opts.items() if v not in (None, "")}
 
 
