@@ -40,7 +40,11 @@ test-all: setup
 bench: setup
 	$(PY) benchmarks/run_all.py
 
+# ruff (lint + format, rules and line length in pyproject.toml), mypy on the library, hadolint
 lint: setup
+	$(VENV)/bin/ruff check .
+	$(VENV)/bin/ruff format --check .
+	$(VENV)/bin/mypy
 	$(VENV)/bin/hadolint Dockerfile
 
 clean:

@@ -204,7 +204,8 @@ def print_report(results: dict) -> None:
         for label, u in e["unlabelled"].items():
             top = ", ".join(f"{t} {n}" for t, n in u["top"])
             print(
-                f"  {label}: {u['reported']} tags, {u['from_implausible_classes']} from indoor-implausible classes; top: {top}"
+                f"  {label}: {u['reported']} tags, {u['from_implausible_classes']} from indoor-implausible classes; "
+                f"top: {top}"
             )
 
 

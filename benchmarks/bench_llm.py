@@ -109,7 +109,8 @@ def main(argv: list[str] | None = None) -> int:
             times.append(time.perf_counter() - t0)
         print(f"latency, {n_tags}-tag synthetic map, medians of {n} fresh processes (target < 3 s), wall / CPU:")
         print(
-            f"  tagmap ask --no-llm, fresh process, embedding cache cold : {cold[0]:6.2f} s / {cold[1]:5.2f} s (one run)"
+            f"  tagmap ask --no-llm, fresh process, embedding cache cold : {cold[0]:6.2f} s / {cold[1]:5.2f} s (one "
+            "run)"
         )
         print(f"  tagmap ask --no-llm, fresh process, cache warm           : {warm[0]:6.2f} s / {warm[1]:5.2f} s")
         print(f"  tagmap.llm.ask(no_llm=True), fresh python process        : {api[0]:6.2f} s / {api[1]:5.2f} s")

@@ -114,7 +114,7 @@ def main(argv: list[str] | None = None) -> int:
             reg = f"{scale.get('n_registered')}/{scale.get('n_frames')}"
             resid = [r[2].get("alignment_residual_scale") for r in results]
             err = [r[2].get("alignment_median_centre_error_m") for r in results]
-            resid_txt = "%.4f" % np.median(resid) if resid[0] is not None else "-"
+            resid_txt = f"{np.median(resid):.4f}" if resid[0] is not None else "-"
             err_txt = "%.1f cm" % (100 * np.median(err)) if err[0] is not None else "-"
             print(
                 f"{label:<12} {np.median([r[0] for r in results]):>8.1f} {np.median([r[1] for r in results]):>8.1f} "

@@ -108,12 +108,14 @@ def main(argv: list[str] | None = None) -> int:
 
     print()
     print(
-        "| tagger | batch | single pass img/s | crop ensemble img/s | ensemble cost, wall (x one pass) | ensemble cost, CPU time | single pass CPU ms/img |"
+        "| tagger | batch | single pass img/s | crop ensemble img/s | ensemble cost, wall (x one pass) | ensemble "
+        "cost, CPU time | single pass CPU ms/img |"
     )
     print("| --- | --- | --- | --- | --- | --- | --- |")
     for batch, single, ensemble, wall_cost, cpu_cost, cpu_ms in rows:
         print(
-            f"| efficientnet-lite0 (full + 2x2 grid) | {batch} | {single:.2f} | {ensemble:.2f} | {wall_cost:.2f} | {cpu_cost:.2f} | {cpu_ms:.0f} |"
+            f"| efficientnet-lite0 (full + 2x2 grid) | {batch} | {single:.2f} | {ensemble:.2f} | {wall_cost:.2f} | "
+            f"{cpu_cost:.2f} | {cpu_ms:.0f} |"
         )
     print(f"| labels (640x480, 200 ids) | 8 | {labels_rate:.1f} | | | | |")
     worst = max(row[4] for row in rows)

@@ -141,7 +141,6 @@ OUTDOOR = {
     "car wheel",
     "disk brake",
     "grille",
-    "tractor",
     "chain saw",
     "swing",
     "park bench",

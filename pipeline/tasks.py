@@ -27,7 +27,8 @@ class SceneTask(luigi.Task):
     task_namespace = "tagmap"
 
     scene_dir = luigi.Parameter(
-        description="scene folder (images, RGB-D sequence, COLMAP model, transforms.json or a label-carrying scene folder)"
+        description="scene folder (images, RGB-D sequence, COLMAP model, transforms.json or a label-carrying "
+        "scene folder)"
     )
     out_dir = luigi.Parameter(description="map directory to write (final artifacts) with stage folders under stages/")
 

@@ -15,8 +15,9 @@ import datetime as _dt
 import functools
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -271,7 +272,7 @@ def build_manifest(**sections: Any) -> dict:
     manifest = {
         "schema_version": load_schema("manifest")["schema_version"],
         "tagmap_version": tagmap.__version__,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "conventions": dict(CONVENTIONS),
         "units": dict(UNITS),
         "artifacts": {

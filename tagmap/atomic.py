@@ -5,8 +5,9 @@ from __future__ import annotations
 import contextlib
 import os
 import tempfile
+from collections.abc import Iterator
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 
 @contextlib.contextmanager
@@ -96,7 +97,7 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
 
 def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     """Delete temporaries left by an interrupted ``atomic_path`` in ``folder`` (recursively)."""
-    removed = []
+    removed: list[Path] = []
     root = Path(folder)
     if not root.exists():
         return removed

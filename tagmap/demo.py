@@ -117,7 +117,7 @@ def pick_tags(tools, instances: list[dict], n: int = 2) -> list[str]:
             continue
         box = proposals[0]["box"]
         lo, hi = np.asarray(box["min"], dtype=float), np.asarray(box["max"], dtype=float)
-        if not any(np.all(lo <= h) and np.all(l <= hi) for _, l, h in picked):
+        if not any(np.all(lo <= top) and np.all(bottom <= hi) for _, bottom, top in picked):
             picked.append((tag, lo, hi))
     return [t for t, _, _ in picked]
 

@@ -14,9 +14,9 @@ filter (drop views whose mean or median is under 0.6 m).
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 from PIL import Image

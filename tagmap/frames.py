@@ -16,9 +16,10 @@ from __future__ import annotations
 
 import json
 import os
+from collections.abc import Iterator, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterator, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -66,7 +67,7 @@ class Frame:
         }
 
     @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Frame":
+    def from_dict(cls, d: dict[str, Any]) -> Frame:
         intr = d.get("intrinsics")
         pose = d.get("T_world_cam")
         return cls(
@@ -140,7 +141,7 @@ class FrameTable(Sequence[Frame]):
     def __len__(self) -> int:
         return len(self.frames)
 
-    def __getitem__(self, i):  # type: ignore[override]
+    def __getitem__(self, i):
         if isinstance(i, slice):
             return self.with_frames(self.frames[i])
         return self.frames[i]
@@ -183,7 +184,7 @@ class FrameTable(Sequence[Frame]):
     def intrinsics(self) -> dict[str, Intrinsics]:
         return {f.frame_id: f.intrinsics for f in self.frames if f.intrinsics is not None}
 
-    def with_frames(self, frames: Sequence[Frame], **changes: Any) -> "FrameTable":
+    def with_frames(self, frames: Sequence[Frame], **changes: Any) -> FrameTable:
         """A copy of the metadata with other frames (and optionally other metadata)."""
         kwargs = {name: getattr(self, name) for name in _META_FIELDS}
         kwargs["dropped"] = list(self.dropped)
@@ -211,7 +212,7 @@ class FrameTable(Sequence[Frame]):
         return json.dumps(doc, indent=1)
 
     @classmethod
-    def from_json(cls, text: str, path: str | os.PathLike = "<frame table>") -> "FrameTable":
+    def from_json(cls, text: str, path: str | os.PathLike = "<frame table>") -> FrameTable:
         try:
             doc = json.loads(text)
         except json.JSONDecodeError as e:

@@ -21,6 +21,7 @@ table with ``tagmap.frames.write_frame_table``.
 from __future__ import annotations
 
 from pathlib import Path
+
 import numpy as np
 from PIL import Image
 from tqdm import tqdm

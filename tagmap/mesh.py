@@ -15,8 +15,8 @@ frame of the poses. ``write_mesh_atomic`` writes a PLY so a crash never leaves h
 from __future__ import annotations
 
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Mapping
 
 import numpy as np
 from tqdm import tqdm
@@ -91,15 +91,15 @@ def tsdf_mesh(
         n_fused += 1
         if with_color:
             with Image.open(f.image_path) as im:
-                rgb = np.asarray(im.convert("RGB").resize((w, h), Image.BILINEAR), dtype=np.float32) / 255.0
+                rgb = np.asarray(im.convert("RGB").resize((w, h), Image.Resampling.BILINEAR), dtype=np.float32) / 255.0
             color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
             vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
         else:
             vbg.integrate(coords, depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
     if n_fused == 0:
         return o3d.geometry.TriangleMesh()  # build_mesh turns this into a clear error
-    # open3d's default weight threshold (3; the test is weight > threshold) drops surfaces seen by 3 frames or fewer: far too
-    # strict for a sparse set of views (10 frames of 7-Scenes lost ~60 % of the surface).
+    # open3d's default weight threshold (3; the test is weight > threshold) drops surfaces seen by 3
+    # frames or fewer: far too strict for a sparse set of views (10 frames of 7-Scenes lost ~60 % of the surface).
     return vbg.extract_triangle_mesh(weight_threshold=float(weight_threshold)).to_legacy()
 
 

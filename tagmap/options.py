@@ -22,7 +22,6 @@ loading numpy.
 from __future__ import annotations
 
 import dataclasses
-import functools
 import math
 import types
 import typing
@@ -266,8 +265,12 @@ def _json_value(value: Any) -> Any:
     return list(value) if isinstance(value, tuple) else value
 
 
-@functools.cache
+_FIELDS_CACHE: dict[type, tuple[OptionField, ...]] = {}
+
+
 def _option_fields(cls: type) -> tuple[OptionField, ...]:
+    if cls in _FIELDS_CACHE:
+        return _FIELDS_CACHE[cls]
     hints = typing.get_type_hints(cls)
     out = []
     for fld in dataclasses.fields(cls):
@@ -295,7 +298,8 @@ def _option_fields(cls: type) -> tuple[OptionField, ...]:
                 example=meta["example"],
             )
         )
-    return tuple(out)
+    _FIELDS_CACHE[cls] = tuple(out)
+    return _FIELDS_CACHE[cls]
 
 
 def _field_problem(f: OptionField, value: Any) -> str | None:

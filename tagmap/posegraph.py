@@ -15,9 +15,10 @@ from __future__ import annotations
 
 import math
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -176,7 +177,7 @@ class PoseGraph:
 
     # --- construction -------------------------------------------------------------------------------
     @classmethod
-    def from_tables(cls, nodes: pa.Table, edges: pa.Table, mesh: Any = None, **kw) -> "PoseGraph":
+    def from_tables(cls, nodes: pa.Table, edges: pa.Table, mesh: Any = None, **kw) -> PoseGraph:
         nodes = artifacts.conform(nodes, "pose_graph_nodes")
         edges = artifacts.conform(edges, "pose_graph_edges")
         node_ids = nodes.column("node_id").to_numpy().astype(np.int64)
@@ -212,7 +213,7 @@ class PoseGraph:
         )
 
     @classmethod
-    def load(cls, map_dir: str | os.PathLike, **kw) -> "PoseGraph | None":
+    def load(cls, map_dir: str | os.PathLike, **kw) -> PoseGraph | None:
         """The map directory's pose graph (None when it has none), with ``mesh.ply`` if present."""
         d = Path(map_dir)
         tables = artifacts.read_pose_graph(d)

@@ -7,8 +7,8 @@ and one float32 confidence (NaN = unknown) per pair, and a dict from tag to its 
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
-from typing import Iterable, Mapping
 
 import numpy as np
 
@@ -129,7 +129,7 @@ class TagMap:
         return tags, vids, self._pair_conf.copy()
 
     # --- edits (return new maps) --------------------------------------------------------------
-    def drop_viewpoints(self, viewpoint_ids: Iterable[str]) -> "TagMap":
+    def drop_viewpoints(self, viewpoint_ids: Iterable[str]) -> TagMap:
         """A map without these viewpoints and their tag rows."""
         drop = set(viewpoint_ids)
         missing = drop - set(self.viewpoints.viewpoint_id.tolist())
@@ -141,7 +141,7 @@ class TagMap:
         sel = np.array([v not in drop for v in vids], dtype=bool)
         return TagMap(new_vps, np.asarray(tags, dtype=object)[sel], vids[sel], _nan_to_none(conf[sel]))
 
-    def merge(self, other: "TagMap", prefix_self: str = "", prefix_other: str = "") -> "TagMap":
+    def merge(self, other: TagMap, prefix_self: str = "", prefix_other: str = "") -> TagMap:
         """Union of two maps of the same scene (same world frame), e.g. two capture sessions.
 
         Viewpoint ids must not collide; pass prefixes (e.g. ``"s1/"``, ``"s2/"``) when they do.

@@ -25,8 +25,9 @@ import json
 import logging
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -90,7 +91,7 @@ class TagMapTools:
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
 
     @classmethod
-    def open(cls, map_dir: str | os.PathLike, params=None) -> "TagMapTools":
+    def open(cls, map_dir: str | os.PathLike, params=None) -> TagMapTools:
         """Load a map directory: the tag map, ``proposals.parquet`` when present (else proposals
         are computed lazily, with ``params`` or the manifest's localization parameters), and the
         pose graph when present (its ``mesh.ply`` is read on the first free-line test)."""
@@ -289,6 +290,7 @@ class TagMapTools:
         b, _, err = self._region(r2)
         if err:
             return err
+        assert a is not None and b is not None  # no error: both boxes are known
         return self._distance(a, b, {"region_1": r1, "region_2": r2})
 
     def point_region_dist(self, p: Any, r: str) -> dict:
@@ -299,6 +301,7 @@ class TagMapTools:
         b, _, err = self._region(r)
         if err:
             return err
+        assert pt is not None and b is not None  # no error: the point and the box are known
         return self._distance(np.stack([pt, pt]), b, {"point": [_f(v) for v in pt], "region": r})
 
     def list_tags(self) -> dict:
@@ -335,6 +338,7 @@ class TagMapTools:
             box, row, err = self._region(target)
             if err:
                 return err
+            assert box is not None and row is not None
             tag, pid, votes = row["tag"], row["proposal_id"], int(row["votes"])
             box6 = np.r_[box[0], box[1]]
         else:
@@ -401,7 +405,7 @@ class TagMapTools:
                     message = f"no path from the start to the goal: {gp.reason}"
             else:
                 path = {
-                    "length_m": _f(np.linalg.norm(point - start)),
+                    "length_m": _f(float(np.linalg.norm(point - start))),
                     "points": [[_f(v) for v in start], [_f(v) for v in point]],
                     "method": "straight_line",
                 }

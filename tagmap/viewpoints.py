@@ -10,8 +10,8 @@ the artifacts and the pose graph use; ``Viewpoint`` is one row, for readers and 
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Sequence
 
 import numpy as np
 
@@ -31,7 +31,7 @@ class Intrinsics:
     def K(self) -> np.ndarray:
         return np.array([[self.fx, 0.0, self.cx], [0.0, self.fy, self.cy], [0.0, 0.0, 1.0]])
 
-    def scaled(self, width: int, height: int) -> "Intrinsics":
+    def scaled(self, width: int, height: int) -> Intrinsics:
         """The same camera at another resolution (same aspect ratio)."""
         sx, sy = width / self.width, height / self.height
         return Intrinsics(self.fx * sx, self.fy * sy, self.cx * sx, self.cy * sy, int(width), int(height))
@@ -109,7 +109,7 @@ class ViewpointTable:
     depth_p80_m: np.ndarray
     kept: np.ndarray  # bool
     filter_reason: np.ndarray  # object (str or None)
-    _row_of: dict = field(default=None, repr=False, compare=False)
+    _row_of: dict[str, int] = field(init=False, default_factory=dict, repr=False, compare=False)
 
     FLOAT64 = ("fx", "fy", "cx", "cy")
     INT32 = ("width", "height")
@@ -140,30 +140,30 @@ class ViewpointTable:
 
     # --- construction -------------------------------------------------------------------
     @classmethod
-    def from_viewpoints(cls, viewpoints: Sequence[Viewpoint]) -> "ViewpointTable":
+    def from_viewpoints(cls, viewpoints: Sequence[Viewpoint]) -> ViewpointTable:
         vps = list(viewpoints)
         n = len(vps)
         return cls(
-            viewpoint_id=[v.viewpoint_id for v in vps],
-            image_path=[v.image_path for v in vps],
+            viewpoint_id=np.array([v.viewpoint_id for v in vps], dtype=object),
+            image_path=np.array([v.image_path for v in vps], dtype=object),
             T_world_cam=np.stack([v.T_world_cam for v in vps]) if n else np.zeros((0, 4, 4)),
-            fx=[v.intrinsics.fx for v in vps],
-            fy=[v.intrinsics.fy for v in vps],
-            cx=[v.intrinsics.cx for v in vps],
-            cy=[v.intrinsics.cy for v in vps],
-            width=[v.intrinsics.width for v in vps],
-            height=[v.intrinsics.height for v in vps],
-            near_m=[v.near_m for v in vps],
-            far_m=[v.far_m for v in vps],
-            depth_mean_m=[v.depth_mean_m for v in vps],
-            depth_median_m=[v.depth_median_m for v in vps],
-            depth_p80_m=[v.depth_p80_m for v in vps],
-            kept=[v.kept for v in vps],
-            filter_reason=[v.filter_reason for v in vps],
+            fx=np.array([v.intrinsics.fx for v in vps]),
+            fy=np.array([v.intrinsics.fy for v in vps]),
+            cx=np.array([v.intrinsics.cx for v in vps]),
+            cy=np.array([v.intrinsics.cy for v in vps]),
+            width=np.array([v.intrinsics.width for v in vps]),
+            height=np.array([v.intrinsics.height for v in vps]),
+            near_m=np.array([v.near_m for v in vps]),
+            far_m=np.array([v.far_m for v in vps]),
+            depth_mean_m=np.array([v.depth_mean_m for v in vps]),
+            depth_median_m=np.array([v.depth_median_m for v in vps]),
+            depth_p80_m=np.array([v.depth_p80_m for v in vps]),
+            kept=np.array([v.kept for v in vps]),
+            filter_reason=np.array([v.filter_reason for v in vps], dtype=object),
         )
 
     @classmethod
-    def empty(cls) -> "ViewpointTable":
+    def empty(cls) -> ViewpointTable:
         return cls.from_viewpoints([])
 
     # --- access ---------------------------------------------------------------------------
@@ -218,14 +218,14 @@ class ViewpointTable:
         K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2], K[:, 2, 2] = self.fx, self.fy, self.cx, self.cy, 1.0
         return K
 
-    def select(self, rows: np.ndarray) -> "ViewpointTable":
+    def select(self, rows: np.ndarray) -> ViewpointTable:
         """A new table of the given rows (indices or boolean mask), in that order."""
         rows = np.asarray(rows)
         if rows.dtype == bool:
             rows = np.flatnonzero(rows)
         return ViewpointTable(**{name: getattr(self, name)[rows] for name in COLUMN_ORDER})
 
-    def concat(self, other: "ViewpointTable") -> "ViewpointTable":
+    def concat(self, other: ViewpointTable) -> ViewpointTable:
         return ViewpointTable(
             **{name: np.concatenate([getattr(self, name), getattr(other, name)]) for name in COLUMN_ORDER}
         )

@@ -346,7 +346,7 @@ def build_run_manifest(
     tagging_record = outputs["tagging"].record()
     fingerprint = fingerprint_inputs(scene_dir)
     world_up = poses_record.get("world_up")
-    conventions = dict(CONVENTIONS)
+    conventions: dict[str, Any] = dict(CONVENTIONS)
     conventions["world_up"] = (
         {"vector": list(world_up), "source": "input (ground truth / gravity)"}
         if world_up

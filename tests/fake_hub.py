@@ -91,7 +91,7 @@ class FakeHub:
         self.repos[(repo_type, repo_id)] = repo
         return repo
 
-    def start(self) -> "FakeHub":
+    def start(self) -> FakeHub:
         for t in self._threads:
             t.start()
         return self

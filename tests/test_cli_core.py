@@ -57,7 +57,7 @@ def map_dir(tmp_path):
 def test_tags(map_dir, capsys):
     assert main(["tags", str(map_dir)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert [l.split() for l in lines] == [["3", "mug"], ["1", "lamp"], ["1", "sofa"]]
+    assert [line.split() for line in lines] == [["3", "mug"], ["1", "lamp"], ["1", "sofa"]]
     assert main(["tags", str(map_dir), "--json", "--include-dropped"]) == 0
     assert json.loads(capsys.readouterr().out) == {"mug": 3, "sofa": 2, "lamp": 1}
 

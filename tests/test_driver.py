@@ -7,9 +7,9 @@ import json
 
 import luigi
 import pytest
+from pipeline_helpers import assert_frames_equal, final_artifacts, procedural_scene, stages_run
 
 import pipeline
-from pipeline_helpers import assert_frames_equal, final_artifacts, procedural_scene, stages_run
 from tagmap import workspace
 from tagmap.driver import build_map
 from tagmap.errors import InputError

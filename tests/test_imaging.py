@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tagmap.errors import InputError
 from tagmap.depth import default_depth_scale, load_depth_m
+from tagmap.errors import InputError
 from tagmap.imaging import load_labels, load_rgb
 from tagmap.readers.common import image_size
 

@@ -87,7 +87,7 @@ def test_maupertuis_colmap_text_model(shared_data):
     assert all(Path(f.image_path).is_file() for f in table)
     assert all(f.intrinsics == Intrinsics(1847.53, 1847.53, 959.5, 539.5, 1919, 1079) for f in table)
     # By hand from images.txt: centre = -R^T t with R from the (qw, qx, qy, qz) quaternion.
-    lines = [l for l in (scene / "sparse" / "images.txt").read_text().splitlines() if l and not l.startswith("#")]
+    lines = [x for x in (scene / "sparse" / "images.txt").read_text().splitlines() if x and not x.startswith("#")]
     for line in lines[::2]:
         tok = line.split()
         qw, qx, qy, qz, tx, ty, tz = map(float, tok[1:8])

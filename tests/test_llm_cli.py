@@ -141,7 +141,7 @@ def test_building_the_parser_imports_no_llm_packages():
         assert h.returncode == 0 and "examples:" in h.stdout and f"tagmap {cmd} " in h.stdout
 
 
-def test_the_network_guard_refuses_outside_addresses(no_network):
+def test_the_network_guard_refuses_outside_addresses(no_network):  # noqa: F811 (the fixture, by name)
     s = socket.socket()
     try:
         with pytest.raises(NetworkUsed):

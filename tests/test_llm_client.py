@@ -158,9 +158,8 @@ def test_http_500_then_success_is_retried(qmap, caplog):
 
 
 def test_a_server_that_keeps_failing_ends_with_one_error(qmap):
-    with StubServer([Reply(status=503)] * 3) as stub:
-        with pytest.raises(LLMUnavailable, match=r"HTTP 503 after 3 tries"):
-            ask(qmap, "hi", base_url=stub.base_url, model="stub-model", max_retries=2, transcript=False)
+    with StubServer([Reply(status=503)] * 3) as stub, pytest.raises(LLMUnavailable, match=r"HTTP 503 after 3 tries"):
+        ask(qmap, "hi", base_url=stub.base_url, model="stub-model", max_retries=2, transcript=False)
     assert len(stub.requests) == 3
 
 

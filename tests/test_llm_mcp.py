@@ -27,20 +27,19 @@ async def _round_trip(map_dir) -> dict:
         args=["-c", "import sys; from tagmap.cli import main; sys.exit(main())", "mcp", str(map_dir)],
     )
     out = {}
-    async with stdio_client(params) as (read, write):
-        async with ClientSession(read, write) as s:
-            await s.initialize()
-            out["tools"] = sorted(t.name for t in (await s.list_tools()).tools)
-            out["localize"] = await s.call_tool("localize_tag", {"tag": "refrigerator"})
-            pid = json.loads(out["localize"].content[0].text)["proposals"][0]["id"]
-            out["goal"] = await s.call_tool("set_navigation_goal", {"target": pid})
-            out["bad_type"] = await s.call_tool("localize_tag", {"tag": 12})
-            out["bad_args"] = await s.call_tool("region_region_dist", {"r1": "fridge#0"})
-            out["missing"] = await s.call_tool("localize_tag", {"tag": "spaceship"})
-            out["resources"] = sorted(str(r.uri) for r in (await s.list_resources()).resources)
-            out["prompt"] = (await s.read_resource("tagmap://prompt")).contents[0].text
-            out["tags"] = json.loads((await s.read_resource("tagmap://tags")).contents[0].text)
-            out["after"] = await s.call_tool("search_tags", {"text": "sofa", "k": 3})  # still serving
+    async with stdio_client(params) as (read, write), ClientSession(read, write) as s:
+        await s.initialize()
+        out["tools"] = sorted(t.name for t in (await s.list_tools()).tools)
+        out["localize"] = await s.call_tool("localize_tag", {"tag": "refrigerator"})
+        pid = json.loads(out["localize"].content[0].text)["proposals"][0]["id"]
+        out["goal"] = await s.call_tool("set_navigation_goal", {"target": pid})
+        out["bad_type"] = await s.call_tool("localize_tag", {"tag": 12})
+        out["bad_args"] = await s.call_tool("region_region_dist", {"r1": "fridge#0"})
+        out["missing"] = await s.call_tool("localize_tag", {"tag": "spaceship"})
+        out["resources"] = sorted(str(r.uri) for r in (await s.list_resources()).resources)
+        out["prompt"] = (await s.read_resource("tagmap://prompt")).contents[0].text
+        out["tags"] = json.loads((await s.read_resource("tagmap://tags")).contents[0].text)
+        out["after"] = await s.call_tool("search_tags", {"text": "sofa", "k": 3})  # still serving
     return out
 
 

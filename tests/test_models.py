@@ -583,7 +583,7 @@ def test_the_network_guard_records_what_goes_beyond_loopback(fresh):
         "for target in (('192.0.2.1', 80), ('huggingface.co', 443)):\n"
         "    try: socket.create_connection(target, timeout=0.5)\n"
         "    except OSError as e: print(type(e).__name__)\n"
-        "socket.create_connection(('127.0.0.1', %d), timeout=2).close()\n" % fresh.hub.hub.server_address[1]
+        f"socket.create_connection(('127.0.0.1', {fresh.hub.hub.server_address[1]}), timeout=2).close()\n"
     )
     result = subprocess.run(
         [sys.executable, "-c", code], env=fresh.environ(), capture_output=True, text=True, timeout=60

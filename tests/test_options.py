@@ -130,7 +130,10 @@ def test_luigi_parameters_are_generated_from_the_options():
     for stage, cls in tasks.items():
         expected = set(option_names(upstream_closure(stage))) | {"scene_dir", "out_dir"}
         assert set(cls.get_param_names(include_significant=True)) == expected, stage
-    assert "tagger" not in pipeline.Ingest.get_param_names() and "crop_ensemble" not in pipeline.PoseGraph.get_param_names()
+    assert (
+        "tagger" not in pipeline.Ingest.get_param_names()
+        and "crop_ensemble" not in pipeline.PoseGraph.get_param_names()
+    )
 
 
 def test_a_tagger_flag_does_not_change_the_identity_of_ingest():

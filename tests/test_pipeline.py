@@ -67,10 +67,9 @@ def test_changed_parameter_changes_exactly_the_affected_stage_hashes(tmp_path):
 
 def test_building_stage_dir_is_all_or_nothing(tmp_path):
     final = tmp_path / "stages" / "mesh-abc"
-    with pytest.raises(RuntimeError):
-        with workspace.building_stage_dir(final) as tmp:
-            (tmp / "mesh.ply").write_text("half")
-            raise RuntimeError("killed")
+    with pytest.raises(RuntimeError), workspace.building_stage_dir(final) as tmp:
+        (tmp / "mesh.ply").write_text("half")
+        raise RuntimeError("killed")
     assert not final.exists() and not list((tmp_path / "stages").iterdir())
     with workspace.building_stage_dir(final, {"stage": "mesh"}) as tmp:
         (tmp / "mesh.ply").write_text("whole")

@@ -17,8 +17,7 @@ from PIL import Image
 from tagmap.cli import main as cli_main
 from tagmap.errors import InputError
 from tagmap.scenes import procedural
-from tagmap.scenes.procedural import catalogue, geometry, layout, render
-from tagmap.scenes.procedural import generate_apartment, render_walkthrough
+from tagmap.scenes.procedural import catalogue, generate_apartment, geometry, layout, render, render_walkthrough
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 
 SEED = 3

@@ -12,8 +12,8 @@ from PIL import Image
 
 from tagmap.depth import viewpoint_depth_stats
 from tagmap.errors import InputError, TagmapError
-from tagmap.ingest import ingest_scene
 from tagmap.frames import DroppedFrame, Frame, FrameTable
+from tagmap.ingest import ingest_scene
 from tagmap.sfm import SfmResult, robust_scale, run_sfm, sample_depth_at, similarity_align
 from tagmap.stages.options import SfmOptions
 
@@ -32,7 +32,14 @@ def apply_sfm(frames: FrameTable, result: SfmResult) -> FrameTable:
         if f.frame_id in result.poses:
             image = result.image_paths.get(f.frame_id, f.image_path)
             kept.append(
-                Frame(f.frame_id, image, f.depth_path, f.labels_path, result.poses[f.frame_id], result.intrinsics[f.frame_id])
+                Frame(
+                    f.frame_id,
+                    image,
+                    f.depth_path,
+                    f.labels_path,
+                    result.poses[f.frame_id],
+                    result.intrinsics[f.frame_id],
+                )
             )
         else:
             dropped.append(DroppedFrame(f.frame_id, f.image_path, "not registered by SfM"))
@@ -210,7 +217,8 @@ def test_sevenscenes_100_frames_sequential(sevenscenes, tmp_path):
     result = run_sfm(frames, tmp_path, SfmOptions(sfm_matching="auto"), progress=False)
     s_gt, err = centre_errors(result, gt)
     print(
-        f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt {s_gt:.4f}"
+        f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt "
+        f"{s_gt:.4f}"
     )
     assert result.options["matching"] == "sequential"
     assert result.n_registered >= 95 and np.median(err) <= 0.05 and abs(s_gt - 1) <= 0.02

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import importlib
 import json
-import sys
 import textwrap
 from pathlib import Path
 
@@ -16,7 +15,7 @@ from tagmap.cli import main as cli_main
 from tagmap.errors import InputError
 from tagmap.imaging import load_rgb
 from tagmap.taggers import available_taggers, create_tagger
-from tagmap.taggers.base import Tagger, TaggerInput
+from tagmap.taggers.base import TaggerInput
 from tagmap.taggers.efficientnet import (
     CLASSES_FILE,
     TAG_TABLE_FILE,
@@ -61,7 +60,8 @@ def test_third_party_tagger_registered_through_the_entry_point_group(tmp_path, m
             def vocabulary(self):
                 return ["red"]
             def tag_batch(self, inputs):
-                return [[("red", float((i.image[..., 0] > 128).mean()))] if (i.image[..., 0] > 128).mean() >= self.share else [] for i in inputs]
+                shares = [float((i.image[..., 0] > 128).mean()) for i in inputs]
+                return [[("red", s)] if s >= self.share else [] for s in shares]
     """)
     )
     dist = tmp_path / "mytaggers-0.1.dist-info"

@@ -34,7 +34,18 @@ def wheel_env(tmp_path_factory) -> Path:
     only read in site directories)."""
     root = tmp_path_factory.mktemp("wheel")
     subprocess.run(
-        [sys.executable, "-m", "pip", "wheel", "-q", "--no-deps", "--no-build-isolation", "-w", str(root / "dist"), str(REPO)],
+        [
+            sys.executable,
+            "-m",
+            "pip",
+            "wheel",
+            "-q",
+            "--no-deps",
+            "--no-build-isolation",
+            "-w",
+            str(root / "dist"),
+            str(REPO),
+        ],
         check=True,
         capture_output=True,
         text=True,
@@ -102,4 +113,6 @@ def test_wheel_builds_and_queries_a_map_outside_the_repository(wheel_env, tmp_pa
     failed = _run(wheel_env, ["-m", "luigi", "--module", "pipeline", "BuildTagMap", "--scene-dir", "empty",
                               "--out-dir", "out_empty", "--local-scheduler"], work)  # fmt: skip
     assert failed.returncode == 30, failed.stderr[-2000:]
-    assert any(line.startswith("tagmap: error: ") and "scene folder is empty" in line for line in failed.stderr.splitlines())
+    assert any(
+        line.startswith("tagmap: error: ") and "scene folder is empty" in line for line in failed.stderr.splitlines()
+    )

@@ -56,11 +56,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("give scene folders or --procedural N")
     try:
         ks = [int(k) for k in args.top_k.split(",") if k.strip()]
-        noise = [tuple(float(x) for x in pair.split(":")) for pair in args.noise.split(",") if pair.strip()]
+        pairs = [[float(x) for x in pair.split(":")] for pair in args.noise.split(",") if pair.strip()]
     except ValueError:
         raise InputError("--top-k takes integers like 1,5,10; --noise takes fp:fn pairs like 0.01:0,0:0.2") from None
-    if any(k < 1 for k in ks) or any(len(p) != 2 or not all(0 <= x <= 1 for x in p) for p in noise):
+    if any(k < 1 for k in ks) or any(len(p) != 2 or not all(0 <= x <= 1 for x in p) for p in pairs):
         raise InputError("--top-k values must be >= 1 and --noise rates in [0, 1] as fp:fn pairs")
+    noise = [(p[0], p[1]) for p in pairs]
     results = run_ablations(scenes, default_variants(noise, ks), out)
     print(ablations_markdown(results))
     print(f"wrote {out / 'ablations.json'}, {out / 'ablations.md'}", file=sys.stderr)

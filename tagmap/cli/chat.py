@@ -14,6 +14,7 @@ examples:
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import sys
@@ -146,8 +147,6 @@ def run(args: argparse.Namespace) -> int:
             print(f"transcript: {transcript.path}", file=sys.stderr)
         if rl is not None:
             readline, hist = rl
-            try:
+            with contextlib.suppress(OSError):
                 readline.write_history_file(hist)
-            except OSError:
-                pass
     return 0

@@ -41,7 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--gt",
         required=True,
         metavar="GT",
-        help="scene folder with instances.json + mesh.ply, mmdet3d prefix (.../instance_data/scene0000_00), or box file",
+        help="scene folder with instances.json + mesh.ply, mmdet3d prefix (.../instance_data/scene0000_00), "
+        "or box file",
     )
     p.add_argument(
         "--kind", choices=("objects", "regions"), default="objects", help="label kind to evaluate (default objects)"

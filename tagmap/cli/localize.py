@@ -3,7 +3,8 @@
 With TAG: prints that tag's region proposals, most votes first (`--json`: a JSON array of objects
 with the columns of proposals.parquet). With `--all`: localizes every tag in one pass and writes
 MAP_DIR/proposals.parquet atomically (and records the parameters under `parameters.proposals`
-of manifest.json when the map has one). Localization is computed fresh with the parameters given here (defaults: the paper's).
+of manifest.json when the map has one). Localization is computed fresh with the parameters given
+here (defaults: the paper's).
 """
 
 from __future__ import annotations

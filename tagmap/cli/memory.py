@@ -49,7 +49,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--density-from",
         metavar="PREFIX",
         default=None,
-        help="mmdet3d scan whose vertex density sizes procedural point clouds (default: a simulated scan among SCENE_DIR)",
+        help="mmdet3d scan whose vertex density sizes procedural point clouds "
+        "(default: a simulated scan among SCENE_DIR)",
     )
     p.add_argument("--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)

@@ -193,9 +193,7 @@ def _defaults() -> set[str]:
 
 def run_download(args: argparse.Namespace) -> int:
     from tagmap.models import download, get_spec
-    from tagmap.models.hub import DownloadInterrupted
-
-    from tagmap.models.hub import endpoint
+    from tagmap.models.hub import DownloadInterrupted, endpoint
 
     spec = get_spec(args.name)
     print(f"{spec.name}: {spec.title}; {spec.size_note} from {spec.source.web_url(endpoint())}", file=sys.stderr)

@@ -43,7 +43,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ram_swin_large_14m); --tagger-checkpoint wins",
     )
     # flags named like the pipeline's parameters; the older spellings stay accepted, hidden
-    p.add_argument("--tagger-checkpoint", dest="checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
+    p.add_argument(
+        "--tagger-checkpoint", dest="checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth"
+    )
     p.add_argument("--checkpoint", dest="checkpoint", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--tagger-config", dest="model_config", help="model config JSON (e.g. a tiny RAM config)")
     p.add_argument("--model-config", dest="model_config", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
@@ -118,7 +120,8 @@ def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
         scene = Path(args.images[0]).resolve().parent.parent
         if not (scene / "instances.json").is_file():
             raise InputError(
-                f"{args.images[0]}: the labels tagger needs --instances or --label-table (no {scene / 'instances.json'})"
+                f"{args.images[0]}: the labels tagger needs --instances or --label-table (no "
+                f"{scene / 'instances.json'})"
             )
         options["instances"] = str(scene / "instances.json")
     return options
@@ -159,6 +162,6 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         for rec in results:
-            tags = ", ".join(f"{t['tag']} {t['confidence']:.3f}" for t in rec["tags"]) or "(no tags)"
-            print(f"{rec['image']}: {tags}")
+            shown = ", ".join(f"{t['tag']} {t['confidence']:.3f}" for t in rec["tags"]) or "(no tags)"
+            print(f"{rec['image']}: {shown}")
     return 0

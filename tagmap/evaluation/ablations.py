@@ -19,9 +19,10 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 from tagmap.evaluation.mapping import MapOptions, build_map, load_frames
 from tagmap.evaluation.metrics import pool
@@ -98,13 +99,14 @@ def run_ablations(
             _, proposals = build_map(d, None, v.options, v.params, frames=frames)
             for kind in kinds:
                 per_variant[v.name][kind].append(evaluate_scene(gt, proposals, kind, graph=graph).per_class)
-    results = {"scenes": [str(d) for d in scene_dirs], "variants": {}, "real_tagger_notes": REAL_TAGGER_NOTES}
+    variants_out: dict[str, Any] = {}
+    results = {"scenes": [str(d) for d in scene_dirs], "variants": variants_out, "real_tagger_notes": REAL_TAGGER_NOTES}
     for v in variants:
         entry = {"options": v.options.to_dict(), "top_k": v.params.top_k}
         for kind in ("objects", "regions"):
             if per_variant[v.name][kind]:
                 entry[kind] = build_report(pool(per_variant[v.name][kind]), kind)
-        results["variants"][v.name] = entry
+        variants_out[v.name] = entry
     if out_dir is not None:
         from tagmap.atomic import write_text_atomic
 

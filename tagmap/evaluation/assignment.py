@@ -43,7 +43,7 @@ def inside_mask(nodes: np.ndarray, boxes: np.ndarray, pad: float = 0.0) -> np.nd
     lo = boxes[:, None, :3] - pad
     hi = boxes[:, None, 3:] + pad
     p = np.asarray(nodes, dtype=np.float64)[None, :, :]
-    return ((p >= lo) & (p <= hi)).all(axis=2)
+    return np.asarray(np.all((p >= lo) & (p <= hi), axis=2))
 
 
 def nearest_box_points(points: np.ndarray, boxes: np.ndarray) -> np.ndarray:

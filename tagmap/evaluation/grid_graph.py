@@ -75,7 +75,7 @@ class SceneGeometry:
         min_samples: int = 20000,
         max_samples: int = 2_000_000,
         seed: int = 0,
-    ) -> "SceneGeometry":
+    ) -> SceneGeometry:
         """Sample a triangle mesh densely (large flat triangles have no interior vertices) and
         take the sample normals from the triangles (their winding must face free space)."""
         mesh = o3d.geometry.TriangleMesh(mesh)
@@ -135,7 +135,7 @@ class GridGraph:
             return np.ones(len(np.asarray(a).reshape(-1, 3)), dtype=bool)
         return self.geometry.segments_free(a, b, tolerance_m=self.line_end_tolerance_m)
 
-    def subgraph(self, keep: np.ndarray) -> "GridGraph":
+    def subgraph(self, keep: np.ndarray) -> GridGraph:
         """The graph on the nodes where ``keep`` (bool mask) is True, renumbered in order."""
         idx = np.flatnonzero(keep)
         return GridGraph(
@@ -156,7 +156,7 @@ class GridGraph:
         spacing: float = DEFAULT_SPACING_M,
         geometry: SceneGeometry | None = None,
         line_end_tolerance_m: float = DEFAULT_HIT_TOLERANCE_M,
-    ) -> "GridGraph":
+    ) -> GridGraph:
         """A graph from explicit undirected edges (i, j); lengths default to Euclidean distances
         (a scalar gives every edge that length: hop counts times the spacing)."""
         nodes = np.asarray(nodes, dtype=np.float64).reshape(-1, 3)
@@ -310,7 +310,8 @@ def build_grid_graph(
         )
     if within_boxes is not None and len(within_boxes):
         boxes = np.asarray(within_boxes, dtype=np.float64).reshape(-1, 6)
-        in_any = ((points[:, None, :] >= boxes[None, :, :3]) & (points[:, None, :] <= boxes[None, :, 3:])).all(2).any(1)
+        inside = (points[:, None, :] >= boxes[None, :, :3]) & (points[:, None, :] <= boxes[None, :, 3:])
+        in_any = np.any(np.all(inside, axis=2), axis=1)
         keep &= in_any
     grid_index = np.full(len(points), -1, dtype=np.int64)
     grid_index[keep] = np.arange(int(keep.sum()))

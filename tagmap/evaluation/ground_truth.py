@@ -28,16 +28,17 @@ from __future__ import annotations
 import csv
 import json
 import os
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.evaluation.grid_graph import SceneGeometry
 from tagmap.resources import data_dir
+from tagmap.scenes.scene_folder import as_box
 
 CLASS_TAGS_DIR = data_dir() / "class_tags"
 BOX_FILE_FORMAT = "tagmap-gt-boxes"
@@ -135,11 +136,12 @@ def _mesh_geometry(path: Path) -> SceneGeometry:
 def from_mmdet3d(path: str | os.PathLike) -> GroundTruth:
     from tagmap.evaluation.scannet import read_mmdet3d
 
-    scene = read_mmdet3d(path)
+    scene = read_mmdet3d(Path(path))
     _, nyu_tags = read_nyu40_table()
-    instances, class_tags = [], {}
+    instances: list[LabelledInstance] = []
+    class_tags: dict[str, set[str]] = {}
     for i, (box, name, nyu) in enumerate(zip(scene.boxes, scene.box_names, scene.box_nyu40), start=1):
-        instances.append(LabelledInstance(i, name, "object", tuple(float(v) for v in box)))
+        instances.append(LabelledInstance(i, name, "object", as_box(box)))
         class_tags.setdefault(name, {name}).update(nyu_tags.get(int(nyu), set()))
     return GroundTruth(
         scene.scene_id, instances, class_tags, lambda: scene.surface.geometry, None, f"mmdet3d:{scene.prefix}"
@@ -161,7 +163,7 @@ def from_scene_folder(path: str | os.PathLike) -> GroundTruth:
             src_path = Path(src) if Path(src).is_absolute() else root / src
             return from_mmdet3d(src_path)
     instances_raw, rooms = read_instances_json(root / INSTANCES_FILE)
-    instances = [LabelledInstance(i.id, i.class_name, i.kind, tuple(i.box)) for i in instances_raw]
+    instances = [LabelledInstance(i.id, i.class_name, i.kind, as_box(i.box)) for i in instances_raw]
     within = np.array([r.box for r in rooms], dtype=np.float64) if rooms else None
     if within is not None:
         within = within + np.array([-0.05, -0.05, -0.05, 0.05, 0.05, 0.05])  # nodes on the rooms' faces count

@@ -10,9 +10,9 @@ caching; this shortcut exists so an evaluation of many variants costs seconds pe
 from __future__ import annotations
 
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
@@ -23,7 +23,7 @@ from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, crop_input, depth_
 from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 from tagmap.tag_map import TagMap
-from tagmap.taggers.base import TaggerInput, TagList
+from tagmap.taggers.base import Tagger, TaggerInput, TagList
 from tagmap.taggers.labels import LabelsTagger
 from tagmap.viewpoints import DEFAULT_NEAR_M, Viewpoint, ViewpointTable
 
@@ -118,7 +118,7 @@ def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptio
             vp.kept, vp.filter_reason = reason is None, reason
         vps.append(vp)
     vt = ViewpointTable.from_viewpoints(vps)
-    tagger = LabelsTagger(
+    tagger: Tagger = LabelsTagger(
         instances=Path(scene_dir) / "instances.json",
         min_pixel_fraction=options.min_pixel_fraction,
         false_positive_rate=options.false_positive_rate,
@@ -145,11 +145,12 @@ def build_map(
     scene_dir: str | Path,
     map_dir: str | Path | None = None,
     options: MapOptions = MapOptions(),
-    params: LocalizationOptions = LocalizationOptions(),
+    params: LocalizationOptions | None = None,
     frames: list[FrameData] | None = None,
     progress: bool = False,
 ) -> tuple[TagMap, pa.Table]:
     """Tag map + proposals of a scene folder; written to ``map_dir`` when given."""
+    params = params or LocalizationOptions()
     frames = frames if frames is not None else load_frames(scene_dir, progress=progress)
     tm = tag_frames(frames, scene_dir, options)
     proposals = localize_all(tm, params, progress=progress)
@@ -157,7 +158,7 @@ def build_map(
         manifest = artifacts.build_manifest(
             source={"scene_dir": str(scene_dir), "builder": "tagmap.evaluation.mapping.build_map"},
             tagger={"name": "labels", "options": options.to_dict()},
-            localization=params.to_dict() if hasattr(params, "to_dict") else {},
+            localization=params.to_dict(),
         )
         artifacts.save_map(map_dir, tm, manifest)
         artifacts.write_proposals(Path(map_dir) / artifacts.PROPOSALS_FILE, proposals)

@@ -18,6 +18,7 @@ as the paper measures it.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
 
@@ -134,7 +135,10 @@ def plot_memory(rows: list[MemoryRow], path: str | Path) -> Path:
 
 
 def compare_scenes(
-    scene_dirs: list[str | Path], out_dir: str | Path, density_prefix: str | Path | None = None, progress: bool = True
+    scene_dirs: Sequence[str | Path],
+    out_dir: str | Path,
+    density_prefix: str | Path | None = None,
+    progress: bool = True,
 ) -> list[MemoryRow]:
     """Build (labels tagger) or reuse a map per scene folder under ``out_dir/maps``, then write
     ``memory.json``, ``memory.md`` and ``memory.png`` in ``out_dir``.

@@ -21,8 +21,8 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
-from typing import Iterable, Mapping, Sequence
 
 import numpy as np
 from scipy.sparse.csgraph import dijkstra
@@ -92,7 +92,7 @@ class ClassDistances:
     def skipped_labels(self) -> int:
         return int(np.isnan(self.e2p).sum())
 
-    def merged(self, other: "ClassDistances") -> "ClassDistances":
+    def merged(self, other: ClassDistances) -> ClassDistances:
         return ClassDistances(
             self.class_name,
             np.concatenate([self.p2e, other.p2e]),

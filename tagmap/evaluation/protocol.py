@@ -50,8 +50,8 @@ Metrics (``metrics.py``)
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from dataclasses import asdict, dataclass, fields, replace
-from typing import Mapping
 
 from tagmap.errors import InputError
 
@@ -150,7 +150,7 @@ class EvalProtocol:
     def grid_key(self) -> tuple:
         return tuple((k, getattr(self, k)) for k in GRID_FIELDS)
 
-    def with_options(self, name: str | None = None, **options) -> "EvalProtocol":
+    def with_options(self, name: str | None = None, **options) -> EvalProtocol:
         """A copy with some constants changed; named ``base+key=value,...`` unless ``name`` is given."""
         unknown = set(options) - {f.name for f in fields(self)} - {"name"}
         if unknown:
@@ -247,7 +247,7 @@ def get_protocol(
         if name not in PRESETS:
             raise InputError(f"--protocol {name!r}: choose one of {', '.join(PROTOCOL_NAMES)}")
         proto = PRESETS[name]
-    return proto.with_options(**options) if options else proto
+    return proto.with_options(**options) if options else proto  # type: ignore[arg-type]  # checked there
 
 
 def parse_option(text: str) -> tuple[str, object]:

@@ -16,8 +16,8 @@ from __future__ import annotations
 
 import json
 import math
+from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Mapping, Sequence
 
 from tagmap.atomic import json_default, write_text_atomic
 from tagmap.evaluation.metrics import ClassDistances, precision_recall, thresholds_for
@@ -111,7 +111,7 @@ def report_markdown(report: Mapping, name: str = "Tag Map (this map)") -> str:
     paper = {m: {t: {"mean": v} for t, v in PAPER_TAG_MAP[kind][m].items()} for m in ("precision", "recall")}
     c = report["counts"]
     proto = report.get("protocol")
-    drop = bool(proto) and proto["constants"].get("class_without_proposals") == "drop"
+    drop = bool(proto) and (proto or {})["constants"].get("class_without_proposals") == "drop"
     text = [
         f"# Evaluation: {kind}\n",
         (f"\nProtocol `{proto['name']}`: " + ", ".join(f"{k}={v}" for k, v in proto["constants"].items()) + "\n\n")

@@ -28,14 +28,15 @@ import pickle
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import open3d as o3d
 from scipy.spatial import cKDTree
 
 from tagmap.errors import InputError
-from tagmap.raycast import raycasting_scene
 from tagmap.evaluation.grid_graph import SceneGeometry
+from tagmap.raycast import raycasting_scene
 from tagmap.viewpoints import Intrinsics
 
 # mmdetection3d's 18 ScanNet detection classes and their nyu40 ids.
@@ -90,7 +91,7 @@ class MMDet3DScene:
     images: list[PosedImage] = field(default_factory=list)
 
     @cached_property
-    def surface(self) -> "VertexSurface":
+    def surface(self) -> VertexSurface:
         return VertexSurface.build(self.vertices, self.semantic == NYU40_FLOOR)
 
     def instance_classes(self, nyu40_names: dict[int, str]) -> dict[int, tuple[str, int]]:
@@ -237,7 +238,8 @@ def read_mmdet3d(path: str | Path) -> MMDet3DScene:
     nyu = bbox[:, 6].astype(np.int64)
     meta = _metadata(prefix, scene_id)
     names = [DETECTION_CLASSES.get(int(i), f"nyu40_{int(i)}") for i in nyu]
-    axis_align, intr, images = None, None, []
+    axis_align, intr = None, None
+    images: list[Any] = []
     if meta is not None:
         if len(meta["names"]) == len(names):
             names = list(meta["names"])
@@ -317,7 +319,7 @@ class VertexSurface:
         spacing_m: float = 0.75,
         head_height_m: float = HEAD_HEIGHT_M,
         knn: int = 20,
-    ) -> "VertexSurface":
+    ) -> VertexSurface:
         vertices = np.asarray(vertices, dtype=np.float64)
         pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(vertices))
         pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))

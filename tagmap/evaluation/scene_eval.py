@@ -12,16 +12,16 @@ labels does), so a tag with proposals but no labelled instance adds no false pos
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 
 from tagmap.evaluation.assignment import assign_labels, assign_proposals
-from tagmap.evaluation.ground_truth import GroundTruth
 from tagmap.evaluation.grid_graph import GridGraph, build_grid_graph
+from tagmap.evaluation.ground_truth import GroundTruth
 from tagmap.evaluation.metrics import ClassDistances, class_distances
 from tagmap.evaluation.protocol import DEFAULT_PROTOCOL, EvalProtocol, get_protocol
 

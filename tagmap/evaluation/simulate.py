@@ -35,6 +35,7 @@ from tagmap.evaluation.ground_truth import read_nyu40_table
 from tagmap.evaluation.scannet import HEAD_HEIGHT_M, MMDet3DScene, read_mmdet3d
 from tagmap.scenes.scene_folder import (
     SceneInstance,
+    as_box,
     frame_record,
     write_cameras_json,
     write_instances_json,
@@ -116,12 +117,12 @@ def scene_instances(scene: MMDet3DScene) -> list[SceneInstance]:
     for inst, (name, _sem) in sorted(classes.items()):
         pts = scene.vertices[ids == inst]
         box = tuple(float(v) for v in np.concatenate([pts.min(0), pts.max(0)]))
-        out.append(SceneInstance(int(inst), name, "object", None, box))
+        out.append(SceneInstance(int(inst), name, "object", None, as_box(box)))
     return out
 
 
 def simulate_views(
-    prefix: "str | os.PathLike | MMDet3DScene",
+    prefix: str | os.PathLike | MMDet3DScene,
     out_dir: str | os.PathLike,
     spacing_m: float = 1.0,
     n_yaws: int = 8,
@@ -143,7 +144,7 @@ def simulate_views(
     """
     from tqdm import tqdm
 
-    scene = prefix if isinstance(prefix, MMDet3DScene) else read_mmdet3d(prefix)
+    scene = prefix if isinstance(prefix, MMDet3DScene) else read_mmdet3d(Path(prefix))
     if n_yaws < 1 or not spacing_m > 0 or not 0 < scale <= 1:
         raise InputError("simulate-views: --yaws must be >= 1, --spacing > 0 and --scale in (0, 1]")
     base = scene.intrinsics or Intrinsics(1169.6, 1167.1, 646.3, 489.9, 1296, 968)
@@ -174,7 +175,7 @@ def simulate_views(
             (tmp / sub).mkdir()
         records = []
         skipped: list[str] = []
-        frames = [(f"{i:06d}", T, None) for i, T in enumerate(poses)]
+        frames: list[tuple[str, np.ndarray, Path | None]] = [(f"{i:06d}", T, None) for i, T in enumerate(poses)]
         if include_real_images:
             frames += [
                 (f"real_{Path(im.path).stem}", im.T_world_cam, im.path)
@@ -192,7 +193,7 @@ def simulate_views(
                 from PIL import Image
 
                 with Image.open(real) as im:
-                    rgb = np.asarray(im.convert("RGB").resize((w, h), Image.BILINEAR))
+                    rgb = np.asarray(im.convert("RGB").resize((w, h), Image.Resampling.BILINEAR))
             write_rgb_png(tmp / "images" / f"{frame_id}.png", rgb)
             write_uint16_png(
                 tmp / "depth" / f"{frame_id}.png", np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)

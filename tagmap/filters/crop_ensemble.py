@@ -45,11 +45,11 @@ def _scaled_batch_size(tagger: Tagger, factor: int) -> Iterator[None]:
     if not isinstance(original, int) or isinstance(original, bool):
         yield
         return
-    tagger.batch_size = original * factor
+    setattr(tagger, "batch_size", original * factor)  # noqa: B010 (not every Tagger has it)
     try:
         yield
     finally:
-        tagger.batch_size = original
+        setattr(tagger, "batch_size", original)  # noqa: B010
 
 
 class CropEnsemble(Tagger):

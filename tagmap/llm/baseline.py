@@ -23,8 +23,8 @@ from __future__ import annotations
 import hashlib
 import json
 import re
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -200,8 +200,8 @@ class Baseline:
         s = np.where(has_use, USE_WEIGHT * use + (1 - USE_WEIGHT) * name, name).astype(np.float64)
         why: list[list[str]] = [[] for _ in self.tags]
         s[self.generic_mask] -= GENERIC_PENALTY
-        for i in np.flatnonzero(self.generic_mask):
-            why[i].append("generic")
+        for g in np.flatnonzero(self.generic_mask):
+            why[g].append("generic")
         words = _words(query)
         held = held_phrases(query)
         for i, tw in enumerate(self._words):

@@ -126,7 +126,10 @@ class ChatSession:
             )
         elif isinstance(exc, openai.APIConnectionError):
             cause = exc.__cause__ or exc
-            msg = f"cannot reach the LLM server at {url} ({type(cause).__name__}: {cause}); check --base-url and that the server is running"
+            msg = (
+                f"cannot reach the LLM server at {url} ({type(cause).__name__}: {cause}); "
+                "check --base-url and that the server is running"
+            )
         elif isinstance(exc, openai.AuthenticationError):
             msg = f"the LLM server at {url} refused the API key (HTTP 401); set TAGMAP_LLM_API_KEY or OPENAI_API_KEY"
         elif isinstance(exc, openai.NotFoundError):

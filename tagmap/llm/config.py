@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import os
 import tomllib
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from urllib.parse import urlsplit, urlunsplit
@@ -98,11 +99,11 @@ def resolve(
     max_retries: int | None = None,
     max_steps: int | None = None,
     api_key: str | None = None,
-    env: dict | None = None,
+    env: Mapping[str, str] | None = None,
     file: Path | None = None,
 ) -> LLMConfig | None:
     """The configured server (flag > environment > config file), or None when no base URL is set."""
-    env = os.environ if env is None else env
+    env = dict(os.environ) if env is None else env
     conf = read_config_file(file)
     sources = {}
 

@@ -16,8 +16,8 @@ from __future__ import annotations
 import hashlib
 import json
 import os
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -111,7 +111,7 @@ class MiniLM:
         for i in range(self.n_layers):
             p = f"encoder.layer.{i}."
 
-            def lin(x: np.ndarray, name: str) -> np.ndarray:
+            def lin(x: np.ndarray, name: str, p: str = p) -> np.ndarray:
                 wt = self._wt(p + name + ".weight")
                 return (x.reshape(-1, x.shape[-1]) @ wt + w[p + name + ".bias"]).reshape(*x.shape[:-1], wt.shape[1])
 

@@ -6,9 +6,9 @@ them."""
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from pathlib import Path
 from string import Template
-from typing import Sequence
 
 from tagmap.resources import data_dir
 

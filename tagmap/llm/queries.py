@@ -15,6 +15,7 @@ from __future__ import annotations
 import os
 import time
 from pathlib import Path
+from typing import Any
 
 from tagmap.errors import InputError
 from tagmap.resources import data_dir
@@ -37,7 +38,10 @@ def read_queries(path: str | os.PathLike) -> list[dict]:
         cols = line.split("\t")
         if len(cols) < 2 or not cols[0].strip() or not cols[1].strip():
             raise InputError(f"{p}:{n}: expected query<TAB>acceptable tags (| between several), got {line[:60]!r}")
-        q = {"query": cols[0].strip(), "acceptable": [t.strip() for t in cols[1].split("|") if t.strip()]}
+        q: dict[str, Any] = {
+            "query": cols[0].strip(),
+            "acceptable": [t.strip() for t in cols[1].split("|") if t.strip()],
+        }
         if len(cols) > 2 and cols[2].strip():
             q["paper_success"] = cols[2].strip().lower() in ("yes", "true", "1", "y")
         out.append(q)

@@ -27,9 +27,9 @@ import hashlib
 import json
 import logging
 import os
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Callable, Sequence
 
 import numpy as np
 
@@ -73,7 +73,7 @@ class TagResolver:
     """Exact, then by-meaning lookups in one vocabulary (tags in the order given: most-seen first)."""
 
     def __init__(
-        self, tags: Sequence[str], cache_dir: "str | os.PathLike | Callable[[], Path] | None" = None, model=None
+        self, tags: Sequence[str], cache_dir: str | os.PathLike | Callable[[], Path] | None = None, model=None
     ) -> None:
         """``cache_dir``: where embeddings are cached (a folder, or a function giving it, called on
         the first cache access so that exact lookups create nothing), None for memory only."""

@@ -125,7 +125,8 @@ def build_query_map(
             float(c[1] + size[1] / 2),
             z0 + float(size[2]),
         ]
-    poses, vids = [], []
+    poses: list[np.ndarray] = []
+    vids: list[str] = []
     for t in objects:
         b = np.asarray(boxes[t])
         centre = (b[:3] + b[3:]) / 2
@@ -144,8 +145,8 @@ def build_query_map(
     n = len(poses)
     T = np.stack(poses)
     vt = ViewpointTable(
-        viewpoint_id=vids,
-        image_path=[f"synthetic/{v}.png" for v in vids],
+        viewpoint_id=np.array(vids, dtype=object),
+        image_path=np.array([f"synthetic/{v}.png" for v in vids], dtype=object),
         T_world_cam=T,
         fx=np.full(n, FX),
         fy=np.full(n, FX),
@@ -159,7 +160,7 @@ def build_query_map(
         depth_median_m=np.full(n, 2.0),
         depth_p80_m=np.full(n, 2.8),
         kept=np.ones(n, bool),
-        filter_reason=[None] * n,
+        filter_reason=np.array([None] * n, dtype=object),
     )
     tag_views: dict[str, dict[str, float]] = {}
     R = T[:, :3, :3]

@@ -9,8 +9,9 @@ from __future__ import annotations
 import datetime as _dt
 import json
 import os
+from collections.abc import Iterable
 from pathlib import Path
-from typing import Any, Iterable
+from typing import Any
 
 REDACTED = "[redacted]"
 
@@ -18,7 +19,7 @@ REDACTED = "[redacted]"
 def default_path(map_dir: str | os.PathLike, kind: str) -> Path:
     from tagmap.llm.paths import transcripts_dir
 
-    stamp = _dt.datetime.now(_dt.timezone.utc).strftime("%Y%m%dT%H%M%S%fZ")
+    stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
     return transcripts_dir(map_dir) / f"{kind}-{stamp}-{os.getpid()}.jsonl"
 
 
@@ -27,10 +28,10 @@ class Transcript:
         self.path = Path(path)
         self.secrets = [s for s in secrets if s and len(s) >= 4]
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._fh = open(self.path, "a", encoding="utf-8")
+        self._fh = open(self.path, "a", encoding="utf-8")  # noqa: SIM115 (open for the object's life; close())
 
     def write(self, kind: str, **fields: Any) -> None:
-        rec = {"type": kind, "utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), **fields}
+        rec = {"type": kind, "utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%S.%fZ"), **fields}
         line = json.dumps(rec, ensure_ascii=False, default=str)
         for s in self.secrets:
             line = line.replace(s, REDACTED)
@@ -45,7 +46,7 @@ class Transcript:
         if not self._fh.closed:
             self._fh.close()
 
-    def __enter__(self) -> "Transcript":
+    def __enter__(self) -> Transcript:
         return self
 
     def __exit__(self, *exc) -> None:

@@ -78,7 +78,7 @@ def grid_dbscan(ijk: np.ndarray, eps_cells: float, min_samples: int, dense_limit
     lo = ijk.min(0) - r
     shape = ijk.max(0) + r - lo + 1
     if int(np.prod(shape)) <= dense_limit:
-        return _dbscan_dense(ijk - lo, tuple(int(x) for x in shape), offsets, r, min_samples)
+        return _dbscan_dense(ijk - lo, (int(shape[0]), int(shape[1]), int(shape[2])), offsets, r, min_samples)
     return _dbscan_gather(ijk, eps_cells, min_samples, dense_limit)
 
 
@@ -125,8 +125,8 @@ def _ball_counts(occ: np.ndarray, offsets: np.ndarray, strides: np.ndarray, m: i
         w[h : total - h] += occ[2 * h :]  # + cell at +h
         w[h : total - h] += occ[: total - 2 * h]  # + cell at -h
         runs[h] = w
-    count = np.zeros(total, dtype=dtype)
-    target = count[m : total - m]
+    count: np.ndarray = np.zeros(total, dtype=dtype)
+    target: np.ndarray = count[m : total - m]
     for (di, dj), h in columns.items():
         o = int(di * strides[0] + dj * strides[1])
         target += runs[h][m + o : total - m + o]
@@ -243,7 +243,8 @@ def multi_level_dbscan(
     lo = ijk.min(0) - r
     shape = ijk.max(0) + r - lo + 1
     if n_layers * int(np.prod(shape)) <= dense_limit:
-        return _dbscan_dense_layers(ijk - lo, member, tuple(int(x) for x in shape), offsets, r, min_samples)
+        dims = (int(shape[0]), int(shape[1]), int(shape[2]))
+        return _dbscan_dense_layers(ijk - lo, member, dims, offsets, r, min_samples)
     for layer in range(n_layers):
         idx = np.flatnonzero(member[layer])
         labels[layer, idx] = grid_dbscan(ijk[idx], eps_cells, min_samples, dense_limit)

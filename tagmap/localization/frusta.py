@@ -70,7 +70,8 @@ def frustum_voxel_ijk(
     if np.any(hi < lo):
         return np.zeros((0, 3), dtype=np.int64)
     Rt = R.T
-    # camera coordinates of cell centres, separable per axis: X_cam = Rt[:, 0] cx_i + Rt[:, 1] cy_j + Rt[:, 2] cz_k - Rt t
+    # camera coordinates of cell centres, separable per axis:
+    # X_cam = Rt[:, 0] cx_i + Rt[:, 1] cy_j + Rt[:, 2] cz_k - Rt t
     ci = (np.arange(lo[0], hi[0] + 1) + 0.5) * s
     cj = (np.arange(lo[1], hi[1] + 1) + 0.5) * s
     ck = (np.arange(lo[2], hi[2] + 1) + 0.5) * s
@@ -114,7 +115,7 @@ class FrustumVoxels:
     @classmethod
     def compute(
         cls, viewpoints: ViewpointTable, rows: Iterable[int], params: LocalizationOptions, progress: bool = False
-    ) -> "FrustumVoxels":
+    ) -> FrustumVoxels:
         rows = np.unique(np.asarray(list(rows), dtype=np.int64))
         near, far = effective_planes(viewpoints, params)
         s = params.voxel_size_m

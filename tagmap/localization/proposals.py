@@ -70,7 +70,7 @@ def _tag_proposals(
             found["score"].append(np.maximum.reduceat(w[in_cluster][order], starts))
     if not found["level"]:
         return None
-    level = np.concatenate(found["level"])
+    levels = np.concatenate(found["level"])
     votes = np.concatenate(found["votes"])
     bmin = np.concatenate(found["bmin"])
     bmax = np.concatenate(found["bmax"])
@@ -81,9 +81,9 @@ def _tag_proposals(
     contains = np.all(bmin[:, None, :] <= bmin[None, :, :] + tol, axis=2) & np.all(
         bmax[:, None, :] >= bmax[None, :, :] - tol, axis=2
     )
-    higher = level[None, :] > level[:, None]
+    higher = levels[None, :] > levels[:, None]
     keep = ~np.any(contains & higher, axis=1)
-    level, votes, bmin, bmax, n_voxels = level[keep], votes[keep], bmin[keep], bmax[keep], n_voxels[keep]
+    levels, votes, bmin, bmax, n_voxels = levels[keep], votes[keep], bmin[keep], bmax[keep], n_voxels[keep]
     if score is not None:
         score = score[keep]
     sort_keys = [bmin[:, 2], bmin[:, 1], bmin[:, 0], -n_voxels]
@@ -92,7 +92,7 @@ def _tag_proposals(
     sort_keys.append(-votes)
     rank = np.lexsort(tuple(sort_keys))
     out = {
-        "level": level[rank],
+        "level": levels[rank],
         "votes": votes[rank],
         "bmin": bmin[rank],
         "bmax": bmax[rank],
@@ -104,7 +104,8 @@ def _tag_proposals(
 
 
 def _to_table(results: Sequence[tuple[str, dict]], weighted: bool) -> pa.Table:
-    tags, pids = [], []
+    tags: list[str] = []
+    pids: list[str] = []
     cols: dict[str, list] = {k: [] for k in ("votes", "level", "bmin", "bmax", "n_voxels", "score")}
     for tag, r in results:
         n = len(r["level"])

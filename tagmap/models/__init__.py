@@ -52,7 +52,7 @@ def shipped_vocabulary() -> tuple[Path, Path]:
 
     paths = []
     for ref in (RAM_TAG_LIST, RAM_THRESHOLDS):
-        path = REPO_DATA / ref.data
+        path = REPO_DATA / str(ref.data)
         if not path.is_file() or sha256_file(path) != ref.sha256:
             raise TagmapError(
                 f"{path}: missing or not the upstream file (sha256 {ref.sha256[:12]}... expected); "

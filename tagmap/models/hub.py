@@ -20,15 +20,14 @@ from __future__ import annotations
 import contextlib
 import os
 import shutil
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Iterator
 from urllib.parse import urlparse
 
 from tagmap.errors import InputError, TagmapError
 from tagmap.models.checks import human_size, matches_hub_etag
 from tagmap.models.specs import HubSource, sha256_file
-
 
 # Bytes per write of the partial file: what an interruption can lose at most. huggingface_hub
 # reads its DOWNLOAD_CHUNK_SIZE (10 MiB) at call time; it is set for the duration of one transfer.
@@ -90,7 +89,7 @@ def _origin(url: str) -> tuple[str, str, int | None]:
     return parsed.scheme, (parsed.hostname or "").lower(), parsed.port
 
 
-def _hub_error(source: HubSource, filename: str, exc: Exception, fix: str) -> TagmapError:
+def _hub_error(source: HubSource, filename: str, exc: BaseException, fix: str) -> TagmapError:
     """One line for anything huggingface_hub or the network raises."""
     from huggingface_hub import errors
 
@@ -149,10 +148,10 @@ def fetch_small(source: HubSource, filename: str, fix: str) -> Fetched:
     from huggingface_hub import hf_hub_download
 
     try:
-        path = hf_hub_download(source.repo_id, filename, repo_type=source.repo_type, revision=source.revision)
+        local = hf_hub_download(source.repo_id, filename, repo_type=source.repo_type, revision=source.revision)
     except _hub_exceptions() as exc:
         raise _hub_error(source, filename, exc, fix) from None
-    path = Path(path)
+    path = Path(local)
     return Fetched(
         path=path, commit=_commit_of_snapshot(path), etag=None, size=path.stat().st_size, from_cache=offline()
     )
@@ -265,7 +264,8 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
             except _hub_exceptions() + (OSError,) as exc:
                 kept = partial.stat().st_size if partial.exists() else 0
                 raise TagmapError(
-                    f"{source.filename}: download stopped ({type(exc).__name__}: {str(exc).splitlines()[0] if str(exc) else ''}); "
+                    f"{source.filename}: download stopped ({type(exc).__name__}: "
+                    f"{str(exc).splitlines()[0] if str(exc) else ''}); "
                     f"{size_pair_text(kept, size)} kept in {partial}: run the same command again to resume"
                 ) from None
             transferred = partial.stat().st_size - have
@@ -274,7 +274,8 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
             if verdict is False:
                 partial.unlink()
                 raise InputError(
-                    f"{source.filename}: the downloaded file's hash ({digest[:12]}...) is not the hub's ({etag[:12]}...): "
+                    f"{source.filename}: the downloaded file's hash ({digest[:12]}...) is not the hub's "
+                    f"({etag[:12]}...): "
                     "the download was corrupted (partial file removed); run the same command again"
                 )
             os.replace(partial, blob)

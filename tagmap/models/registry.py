@@ -14,9 +14,10 @@ import json
 import logging
 import os
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 from tagmap.errors import InputError, TagmapError
 from tagmap.models import checks
@@ -118,6 +119,7 @@ def _small_file(spec: ModelSpec, ref: FileRef, what: str, fetch: bool, known: di
     elif fetch:
         from tagmap.models.hub import fetch_small
 
+        assert ref.repo_file is not None  # a FileRef names exactly one of data / repo_file
         path = fetch_small(
             spec.source,
             ref.repo_file,
@@ -464,7 +466,8 @@ def resolve(name: str | None, tagger: str) -> ResolvedModel:
     if record is None:
         raise InputError(
             f"model {name} is not downloaded: run `{download_command(name)}` "
-            f"(or `tagmap models add {name} FILE`, or give the checkpoint's path: --tagger-checkpoint, `tagmap tag --checkpoint`)"
+            f"(or `tagmap models add {name} FILE`, or give the checkpoint's path: --tagger-checkpoint, `tagmap tag "
+            "--checkpoint`)"
         )
     verification = record.get("verification", {})
     if not verification.get("ok"):

@@ -124,7 +124,8 @@ def read_colmap_model(
     registered = [im for im in rec.images.values() if im.has_pose]
     if not registered:
         raise InputError(
-            f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a model"
+            f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a "
+            "model"
         )
     non_pinhole = sorted({rec.cameras[im.camera_id].model_name for im in registered} - set(PINHOLE_MODELS))
     extra = {"colmap_model": str(model_dir), "colmap_images": str(images), "colmap_points3D": int(rec.num_points3D())}

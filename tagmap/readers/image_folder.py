@@ -28,7 +28,8 @@ def read_image_folder(
     images = list_images(image_dir)
     if not images:
         raise InputError(
-            f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another --input-format"
+            f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another "
+            "--input-format"
         )
     depth_dir = scene / "depth"
     depth_by_stem: dict[str, Path] = {}
@@ -58,7 +59,8 @@ def read_image_folder(
     if depth_by_stem and not all(f.depth_path for f in frames):
         missing = next(f for f in frames if not f.depth_path)
         raise InputError(
-            f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or remove depth/"
+            f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or "
+            "remove depth/"
         )
     return FrameTable(
         frames=frames,

@@ -16,6 +16,7 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -29,7 +30,9 @@ DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
 def _intrinsics(entry: dict, top: dict, image_path: Path, src: Path) -> Intrinsics:
-    get = lambda k: entry.get(k, top.get(k))  # noqa: E731
+    def get(k: str) -> Any:
+        return entry.get(k, top.get(k))
+
     w, h = get("w"), get("h")
     if w is None or h is None:
         w, h = image_size(image_path)

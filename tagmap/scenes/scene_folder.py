@@ -15,9 +15,10 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -213,7 +214,18 @@ def _number(path: Path, where: str, value: Any, positive: bool = False) -> float
     return float(value)
 
 
-def _box(path: Path, where: str, value: Any) -> tuple[float, float, float, float, float, float]:
+Box = tuple[float, float, float, float, float, float]  # (xmin, ymin, zmin, xmax, ymax, zmax), metres
+
+
+def as_box(values: Any) -> Box:
+    """Six numbers ``(xmin, ymin, zmin, xmax, ymax, zmax)`` as a ``Box`` of floats."""
+    b = tuple(float(v) for v in values)
+    if len(b) != 6:
+        raise ValueError(f"a box has 6 numbers, got {len(b)}")
+    return b  # six numbers: checked above
+
+
+def _box(path: Path, where: str, value: Any) -> Box:
     if not isinstance(value, (list, tuple)) or len(value) != 6:
         raise InputError(f'{path}: {where} "box" must be [xmin, ymin, zmin, xmax, ymax, zmax]')
     box = tuple(_number(path, f"{where} box", v) for v in value)
@@ -231,6 +243,11 @@ def _relative_file(root: Path, cameras_path: Path, where: str, value: Any, check
     if check and not full.is_file():
         raise InputError(f"{full}: missing (named by {where} in {cameras_path}); add the file or fix the entry")
     return full
+
+
+def _required(path: Path | None) -> Path:
+    assert path is not None  # _relative_file(optional=False) raises instead of returning None
+    return path
 
 
 def read_cameras_json(root: Path, check_files: bool = True) -> tuple[list[SceneFrame], float, np.ndarray | None]:
@@ -289,8 +306,8 @@ def read_cameras_json(root: Path, check_files: bool = True) -> tuple[list[SceneF
         frames.append(
             SceneFrame(
                 frame_id=frame_id,
-                image_path=_relative_file(
-                    root, path, f'{where} "image"', rec.get("image"), check_files, optional=False
+                image_path=_required(
+                    _relative_file(root, path, f'{where} "image"', rec.get("image"), check_files, optional=False)
                 ),
                 depth_path=_relative_file(root, path, f'{where} "depth"', rec.get("depth"), check_files, optional=True),
                 labels_path=_relative_file(

@@ -22,8 +22,9 @@ class Cameras:
 
 def known_cameras(frames: FrameTable) -> Cameras:
     intr = [f.intrinsics for f in frames]
-    known = all(k is not None for k in intr)
-    shared = known and len({(k.fx, k.fy, k.cx, k.cy, k.width, k.height) for k in intr}) == 1
+    given = [k for k in intr if k is not None]
+    known = len(given) == len(intr)
+    shared = known and len({(k.fx, k.fy, k.cx, k.cy, k.width, k.height) for k in given}) == 1
     return Cameras(known, shared)
 
 
@@ -44,15 +45,14 @@ def extract_features(
         reader.camera_model = "PINHOLE"
         if cameras.shared:
             k = next(iter(frame_of_name.values())).intrinsics
+            assert k is not None  # known: every frame has intrinsics
             reader.camera_params = f"{k.fx},{k.fy},{k.cx},{k.cy}"
     auto = (
         pycolmap.CameraMode.SINGLE
         if cameras.shared
         else (pycolmap.CameraMode.PER_IMAGE if cameras.known else pycolmap.CameraMode.AUTO)
     )
-    mode = {"single": pycolmap.CameraMode.SINGLE, "per_image": pycolmap.CameraMode.PER_IMAGE, "auto": auto}[
-        camera_mode
-    ]
+    mode = {"single": pycolmap.CameraMode.SINGLE, "per_image": pycolmap.CameraMode.PER_IMAGE, "auto": auto}[camera_mode]
     extraction = pycolmap.FeatureExtractionOptions()
     extraction.max_image_size = int(max_image_size)
     extraction.num_threads = -1
@@ -78,6 +78,7 @@ def set_database_cameras(database: Path, frame_of_name: Mapping[str, Frame]) -> 
     try:
         for image in db.read_all_images():
             k = frame_of_name[image.name].intrinsics
+            assert k is not None  # called only when every frame has intrinsics
             cam = db.read_camera(image.camera_id)
             cam.model = pycolmap.CameraModelId.PINHOLE
             cam.width, cam.height = k.width, k.height

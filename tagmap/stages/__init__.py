@@ -21,6 +21,7 @@ the hashes of its upstream stages: a task's identity is exactly what its output 
 from __future__ import annotations
 
 import importlib
+import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -93,7 +94,7 @@ def recorded_summary(stage_dir: str | Path) -> dict[str, Any]:
     return json.loads(p.read_text()).get("result", {}) if p.is_file() else {}
 
 
-def hash_values(stage: str, options: Any, scene_dir: str | Path | None = None) -> dict[str, Any]:
+def hash_values(stage: str, options: Any, scene_dir: str | os.PathLike | None = None) -> dict[str, Any]:
     """What a stage's own hash covers: its significant options, and for ingest the scene folder
     and its input fingerprint (an edited scene re-ingests, so everything downstream rebuilds)."""
     values = dict(options.hash_dict())
@@ -109,7 +110,9 @@ def hash_values(stage: str, options: Any, scene_dir: str | Path | None = None) -
     return values
 
 
-def stage_hashes(scene_dir: str | Path, options: Mapping[str, Any], stages: tuple[str, ...] = STAGES) -> dict[str, str]:
+def stage_hashes(
+    scene_dir: str | os.PathLike, options: Mapping[str, Any], stages: tuple[str, ...] = STAGES
+) -> dict[str, str]:
     """The hash of each of ``stages`` and of every stage they depend on.
 
     ``options``: per stage name, its options object, or a ``TagmapError`` when the options could

@@ -45,18 +45,15 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
     points = viewers = None
     if sfm_points is not None and len(sfm_points.get("points", ())):
         points, viewers = sfm_points["points"], sfm_points["viewers"]
-    settings = {
-        "voxel_size_m": options.mesh_voxel_m,
-        "depth_max_m": options.mesh_depth_max_m,
-        "poisson_depth": options.mesh_poisson_depth,
-    }
     mesh = build_mesh(
         sub,
         poses,
         intr,
         points_xyz=points,
         viewer_centers=viewers,
-        **{k: v for k, v in settings.items() if v is not None},
+        voxel_size_m=options.mesh_voxel_m,
+        depth_max_m=options.mesh_depth_max_m,  # None: the frames' cap, else 5 m
+        poisson_depth=options.mesh_poisson_depth,
     )
     write_mesh_atomic(mesh, out_dir / MESH_FILE)
     summary = {

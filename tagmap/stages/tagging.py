@@ -43,7 +43,7 @@ class Outputs:
     summary: dict[str, Any] = field(default_factory=dict, compare=False)
 
     def rows(self) -> list[TagRow]:
-        return [tuple(r) for r in json.loads(self.rows_json.read_text())["rows"]]  # type: ignore[misc]
+        return [(str(t), str(v), c) for t, v, c in json.loads(self.rows_json.read_text())["rows"]]
 
     def record(self) -> dict[str, Any]:
         return json.loads(self.record_json.read_text())

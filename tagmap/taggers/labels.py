@@ -18,8 +18,8 @@ from __future__ import annotations
 import csv
 import hashlib
 import json
+from collections.abc import Sequence
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -108,7 +108,7 @@ def instances_label_table(path: str | Path) -> dict[int, str]:
 
 def _stable_seed(seed: int, key: str) -> int:
     """A 64-bit seed from ``seed`` and a string, identical across processes (unlike ``hash``)."""
-    digest = hashlib.sha256(f"{int(seed)}\0{key}".encode("utf-8")).digest()
+    digest = hashlib.sha256(f"{int(seed)}\0{key}".encode()).digest()
     return int.from_bytes(digest[:8], "little")
 
 
@@ -146,7 +146,8 @@ class LabelsTagger(Tagger):
         super().__init__(device=device)
         if (instances is None) == (label_table is None):
             raise InputError(
-                "labels tagger: pass exactly one of instances= (a scene's instances.json) or label_table= (JSON/TSV id -> tag)"
+                "labels tagger: pass exactly one of instances= (a scene's instances.json) or label_table= (JSON/TSV "
+                "id -> tag)"
             )
         for name, rate in (("false_positive_rate", false_positive_rate), ("false_negative_rate", false_negative_rate)):
             if not 0.0 <= float(rate) <= 1.0:
@@ -156,7 +157,7 @@ class LabelsTagger(Tagger):
         if unknown_ids not in ("error", "ignore"):
             raise InputError(f"labels tagger: unknown_ids must be 'error' or 'ignore', got {unknown_ids!r}")
         self.source = str(instances if instances is not None else label_table)
-        self.table = instances_label_table(instances) if instances is not None else read_label_table(label_table)
+        self.table = instances_label_table(instances) if instances is not None else read_label_table(str(label_table))
         self.min_pixel_fraction = float(min_pixel_fraction)
         self.false_positive_rate = float(false_positive_rate)
         self.false_negative_rate = float(false_negative_rate)
@@ -220,7 +221,8 @@ class LabelsTagger(Tagger):
         for item in inputs:
             if item.labels is None:
                 raise InputError(
-                    f"{item.path or '<image>'}: the labels tagger needs a label image (labels/<frame>.png of a scene folder)"
+                    f"{item.path or '<image>'}: the labels tagger needs a label image (labels/<frame>.png of a scene "
+                    "folder)"
                 )
             fractions = self._noisy(self.tag_fractions(np.asarray(item.labels), item.path), item.path)
             keep = np.flatnonzero(fractions > 0)

@@ -23,9 +23,9 @@ named), the pose graph, optionally a path and goal from ``tagmap ask --json``, a
 from __future__ import annotations
 
 import os
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 
@@ -83,7 +83,7 @@ def gather(
 ) -> ExportContent:
     wanted = [scene.require_tag(t) for t in tags]
     props = scene.all_proposals(wanted or None, progress=progress)
-    boxes = []
+    boxes: list[tuple[Proposal, tuple[int, int, int]]] = []
     for tag in wanted or list(props):
         plist = props.get(tag, [])
         if not plist:
@@ -214,12 +214,11 @@ def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
         "property list uchar int vertex_indices",
         "end_header",
     ]
-    with atomic_path(path, suffix=".ply") as tmp:
-        with open(tmp, "wb") as fh:
-            fh.write(("\n".join(head) + "\n").encode("utf-8"))
-            fh.write(va.tobytes())
-            fh.write(ea.tobytes())
-            fh.write(fa.tobytes())
+    with atomic_path(path, suffix=".ply") as tmp, open(tmp, "wb") as fh:
+        fh.write(("\n".join(head) + "\n").encode("utf-8"))
+        fh.write(va.tobytes())
+        fh.write(ea.tobytes())
+        fh.write(fa.tobytes())
     return {"vertices": int(len(va)), "edges": int(len(ea)), "faces": int(len(fa)), "boxes": len(c.boxes)}
 
 
@@ -253,8 +252,8 @@ def thumbnail_jpeg(path: Path, width: int = THUMBNAIL_WIDTH) -> tuple[bytes, int
     from PIL import Image, UnidentifiedImageError
 
     try:
-        with Image.open(path) as im:
-            im = im.convert("RGB")
+        with Image.open(path) as opened:
+            im = opened.convert("RGB")
             h = max(1, round(im.height * width / im.width))
             im = im.resize((width, h))
             import io

@@ -6,7 +6,8 @@ from __future__ import annotations
 import json
 import os
 import struct
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
 import numpy as np
 

@@ -12,9 +12,10 @@ are dots with their viewing direction, the pose graph is thin lines, a path from
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Mapping, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -396,9 +397,9 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     ax.set_aspect("equal")
     ax.set_xlabel(_axis_name(e1))
     ax.set_ylabel(_axis_name(e2))
-    length = nice_length(span)
-    _scale_bar(ax, length)
-    info["scale_bar_m"] = length
+    bar_m = nice_length(span)
+    _scale_bar(ax, bar_m)
+    info["scale_bar_m"] = bar_m
     return info
 
 

@@ -15,9 +15,10 @@ from __future__ import annotations
 import json
 import math
 import os
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any
 
 import numpy as np
 
@@ -332,7 +333,7 @@ class MapScene:
     _up: WorldUp | None = None
 
     @classmethod
-    def open(cls, map_dir: str | os.PathLike) -> "MapScene":
+    def open(cls, map_dir: str | os.PathLike) -> MapScene:
         d = Path(map_dir)
         tm = artifacts.load_map(d)
         manifest = artifacts.read_manifest(d / artifacts.MANIFEST_FILE)
@@ -460,14 +461,16 @@ class MapScene:
         if self._up is None:
             vec, source = manifest_up(self.manifest)
             if vec is not None:
-                self._up = WorldUp(tuple(float(x) for x in vec), True, source)
+                x, y, z = (float(v) for v in vec)
+                self._up = WorldUp((x, y, z), True, source)
             else:
                 vt = self.viewpoints
                 m = self.mesh()
                 verts = np.asarray(m.vertices) if m is not None else None
                 tris = np.asarray(m.triangles) if m is not None else None
                 est, source = estimate_up(vt.T_world_cam[vt.kept] if vt.kept.any() else vt.T_world_cam, verts, tris)
-                self._up = WorldUp(tuple(float(x) for x in est), False, source)
+                x, y, z = (float(v) for v in est)
+                self._up = WorldUp((x, y, z), False, source)
         return self._up
 
     def frusta_rows(self, tag: str, limit: int = MAX_FRUSTA_PER_TAG) -> tuple[np.ndarray, int]:

@@ -88,9 +88,9 @@ def initial_tag(scene: MapScene, tag: str | None, ask: AskResult | None, props: 
             )
         return resolved
     if ask is not None and ask.goal and ask.goal.get("tag"):
-        resolved = scene.resolve_tag(str(ask.goal["tag"]))
-        if resolved:
-            return resolved
+        goal_tag = scene.resolve_tag(str(ask.goal["tag"]))
+        if goal_tag:
+            return goal_tag
     counts = scene.tag_counts()
     for t in counts:
         if props.get(t):
@@ -113,13 +113,14 @@ def view_data(
     first = initial_tag(scene, tag, ask, props)
     vt = scene.viewpoints
     # frusta: the union of every tag's (capped) kept viewpoints, stored once
-    per_tag_rows, union = {}, {}
+    per_tag_rows: dict[str, tuple[np.ndarray, int]] = {}
+    union: dict[int, int] = {}
     for t in counts:
         rows, n_all = scene.frusta_rows(t, max_frusta)
         per_tag_rows[t] = (rows, n_all)
         for r in rows:
             union.setdefault(int(r), len(union))
-    union_rows = np.array(sorted(union, key=union.get), dtype=np.int64)
+    union_rows = np.array(sorted(union, key=lambda r: union[r]), dtype=np.int64)
     corners = frustum_corners(vt, union_rows, frustum_depth_m) if len(union_rows) else np.zeros((0, 5, 3))
     tags = []
     for t, n in counts.items():

@@ -98,9 +98,9 @@ def generate_apartment(
         add_door(a, b)
     for a in range(n_rooms):
         for b in range(a + 2, n_rooms):
-            if (a, b) not in doors_between and _shared_wall(rooms[a], rooms[b]) is not None:
-                if rng.random() < extra_door_probability:
-                    add_door(a, b)
+            shared = (a, b) not in doors_between and _shared_wall(rooms[a], rooms[b]) is not None
+            if shared and rng.random() < extra_door_probability:
+                add_door(a, b)
     missing = [(a, b) for a, b in zip(order[:-1], order[1:]) if (a, b) not in doors_between]
     if missing:  # cannot happen with the grid layout; guard the walk's assumption
         raise RuntimeError(f"rooms {missing[0]} of the walk share no wall")

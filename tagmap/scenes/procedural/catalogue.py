@@ -21,7 +21,7 @@ class Spec:
     palette: str
     probability: float = 1.0
     z0: float = 0.0
-    on_top: tuple["Spec", ...] = ()
+    on_top: tuple[Spec, ...] = ()
     chairs: int = 0
 
 
@@ -119,6 +119,7 @@ WINDOW = Spec("window", (1.2, 0.04, 1.2), "window", "window", "glass", z0=0.9)
 def _parts(shape: str, w: float, d: float, h: float) -> list[tuple[Box, str]]:
     """Parts of a furniture shape in local coordinates (x along the wall 0..w, y from the wall
     0..d, z up 0..h), each with a role ("main" uses the item's palette, others fixed palettes)."""
+    parts: list[tuple[Box, str]]
     if shape == "table":
         top, leg = 0.05, 0.06
         parts = [((0, 0, h - top, w, d, h), "main")]

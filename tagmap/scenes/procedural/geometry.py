@@ -7,6 +7,10 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from tagmap.scenes.scene_folder import Box, as_box
+
+__all__ = ["Box", "as_box"]
+
 WALL_THICKNESS_M = 0.1
 DOOR_WIDTH_M = 0.9
 DOOR_HEIGHT_M = 2.1
@@ -14,8 +18,6 @@ CAMERA_HEIGHT_M = 1.5
 WALL_CLEARANCE_M = 0.9  # the orbit keeps the camera this far from the walls
 MAX_ORBIT_M = 0.7  # semi-axes of the look-around orbit (small: overlap between frames)
 MIN_ORBIT_SWEEP_RAD = math.pi / 2  # an orbit shorter than this goes the long way round instead
-
-Box = tuple[float, float, float, float, float, float]
 
 
 def _to_world(local: Box, origin_xy: np.ndarray, inward: np.ndarray, z_base: float) -> Box:

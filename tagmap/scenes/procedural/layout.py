@@ -8,7 +8,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tagmap.scenes.procedural.geometry import DOOR_HEIGHT_M, DOOR_WIDTH_M, WALL_THICKNESS_M, Box
+from tagmap.scenes.procedural.geometry import DOOR_HEIGHT_M, DOOR_WIDTH_M, WALL_THICKNESS_M, Box, as_box
 from tagmap.scenes.procedural.materials import MaterialTable
 from tagmap.scenes.scene_folder import SceneInstance, SceneRoom
 
@@ -83,7 +83,7 @@ class Furniture:
     @property
     def box(self) -> Box:
         b = np.array([p[0] for p in self.parts])
-        return (*b[:, :3].min(axis=0), *b[:, 3:].max(axis=0))  # type: ignore[return-value]
+        return as_box((*b[:, :3].min(axis=0), *b[:, 3:].max(axis=0)))
 
 
 @dataclass
@@ -106,18 +106,15 @@ class Apartment:
 
     def instances(self) -> list[SceneInstance]:
         """Ground-truth instances: one region per room, then the furniture objects."""
-        out = [
-            SceneInstance(r.instance_id, r.class_name, "region", r.name, tuple(float(v) for v in r.box))
-            for r in self.rooms
-        ]
+        out = [SceneInstance(r.instance_id, r.class_name, "region", r.name, as_box(r.box)) for r in self.rooms]
         out += [
-            SceneInstance(f.instance_id, f.class_name, "object", f.room, tuple(round(float(v), 6) for v in f.box))
+            SceneInstance(f.instance_id, f.class_name, "object", f.room, as_box(round(float(v), 6) for v in f.box))
             for f in self.furniture
         ]
         return sorted(out, key=lambda i: i.id)
 
     def scene_rooms(self) -> list[SceneRoom]:
-        return [SceneRoom(r.name, r.class_name, tuple(float(v) for v in r.box)) for r in self.rooms]
+        return [SceneRoom(r.name, r.class_name, as_box(r.box)) for r in self.rooms]
 
 
 def _room_names(classes: Sequence[str]) -> list[str]:

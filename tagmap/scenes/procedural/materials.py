@@ -6,6 +6,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass, field
 
 import numpy as np
+import numpy.typing as npt
 
 from tagmap.scenes.procedural.geometry import Box
 
@@ -103,20 +104,20 @@ class MeshBuilder:
 
     def quad(
         self,
-        origin: Sequence[float],
-        u: Sequence[float],
-        v: Sequence[float],
-        normal: Sequence[float],
+        origin: npt.ArrayLike,
+        u: npt.ArrayLike,
+        v: npt.ArrayLike,
+        normal: npt.ArrayLike,
         instance_id: int,
         material_id: int,
     ) -> None:
         """Rectangle ``origin + s*u + t*v`` (s, t in [0, 1]) whose triangles face ``normal``."""
-        o, u, v = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
-        if np.linalg.norm(u) < 1e-9 or np.linalg.norm(v) < 1e-9:
+        o, uu, vv = (np.asarray(a, dtype=np.float64) for a in (origin, u, v))
+        if np.linalg.norm(uu) < 1e-9 or np.linalg.norm(vv) < 1e-9:
             return
-        verts = np.stack([o, o + u, o + u + v, o + v])
+        verts = np.stack([o, o + uu, o + uu + vv, o + vv])
         tris = np.array([[0, 1, 2], [0, 2, 3]])
-        if np.dot(np.cross(u, v), np.asarray(normal, dtype=np.float64)) < 0:
+        if np.dot(np.cross(uu, vv), np.asarray(normal, dtype=np.float64)) < 0:
             tris = tris[:, ::-1]
         self.vertices.append(verts)
         self.triangles.append(tris + self.n_vertices)

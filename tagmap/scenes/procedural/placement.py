@@ -57,9 +57,7 @@ class _Placer:
             return False
         if any(_boxes_overlap(whole, o, 0.05) for o in self.occupied):
             return False
-        if tall and np.any(_inside_xy(whole, self.walk_xy, 0.3)):
-            return False
-        return True
+        return not (tall and np.any(_inside_xy(whole, self.walk_xy, 0.3)))
 
     def try_wall(
         self, spec: Spec, sides: Sequence[int] | None = None, z_base: float = 0.0, tries: int = 40

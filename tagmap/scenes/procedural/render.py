@@ -300,7 +300,7 @@ def render_walkthrough(
     _prepare_output(out_dir)
     intrinsics = default_intrinsics(width, height, hfov_deg)
     if fx is not None or fy is not None:
-        fx_ = float(fx if fx is not None else fy)
+        fx_ = float(fx if fx is not None else fy)  # type: ignore[arg-type]  # one of them is given
         fy_ = float(fy if fy is not None else fx_)
         intrinsics = Intrinsics(fx_, fy_, width / 2.0, height / 2.0, int(width), int(height))
     poses = walkthrough_poses(apartment, n_frames)

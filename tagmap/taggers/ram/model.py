@@ -53,12 +53,12 @@ class RamArchitecture:
         return self.num_tags * self.descriptions_per_tag if self.plus else self.num_tags
 
     @classmethod
-    def full_size(cls, num_tags: int, plus: bool) -> "RamArchitecture":
+    def full_size(cls, num_tags: int, plus: bool) -> RamArchitecture:
         """The official ram_swin_large_14m / ram_plus_swin_large_14m architecture (Swin-L, 384 px)."""
         return cls(plus=plus, num_tags=num_tags)
 
     @classmethod
-    def from_config(cls, config: dict[str, Any], source: str = "model config") -> "RamArchitecture":
+    def from_config(cls, config: dict[str, Any], source: str = "model config") -> RamArchitecture:
         """Build from a ram-reference style config dict (keys ``model``, ``swin``, tagging-head BERT config)."""
         try:
             kind = str(config.get("model", ""))
@@ -127,7 +127,7 @@ class RamArchitecture:
             ) from exc
 
     @classmethod
-    def from_config_json(cls, path: str | Path) -> tuple["RamArchitecture", dict[str, Any]]:
+    def from_config_json(cls, path: str | Path) -> tuple[RamArchitecture, dict[str, Any]]:
         """Read a config file; returns the architecture and the raw dict (for its tags / thresholds)."""
         path = Path(path)
         try:

@@ -171,7 +171,7 @@ class SwinBlock(nn.Module):
                 "attn_mask", torch.zeros(n_windows, window_size * window_size, window_size * window_size)
             )
         else:
-            self.attn_mask = None
+            self.attn_mask: torch.Tensor | None = None
 
     def compute_buffers(self) -> None:
         """Fill the relative position index and (shifted blocks) the shift mask."""
@@ -283,7 +283,9 @@ class SwinTransformer(nn.Module):
     def compute_buffers(self) -> None:
         """Compute every block's relative position index and shift mask on the model's device."""
         for stage in self.layers:
+            assert isinstance(stage, SwinStage)
             for block in stage.blocks:
+                assert isinstance(block, SwinBlock)
                 block.compute_buffers()
 
     def forward(self, pixel_values: torch.Tensor) -> torch.Tensor:

@@ -14,8 +14,9 @@ from __future__ import annotations
 
 import logging
 import sys
+from collections.abc import Sequence
 from pathlib import Path
-from typing import ClassVar, Sequence
+from typing import ClassVar
 
 import numpy as np
 import torch
@@ -25,7 +26,7 @@ from tqdm import tqdm
 from tagmap.errors import InputError
 from tagmap.models.checks import checkpoint_kind, wrong_tagger_message
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
-from tagmap.taggers.ram.checkpoint import LoadReport, build_and_load, read_checkpoint
+from tagmap.taggers.ram.checkpoint import build_and_load, read_checkpoint
 from tagmap.taggers.ram.model import DEFAULT_THRESHOLD, RamArchitecture, RamModel
 
 LOG = logging.getLogger(__name__)
@@ -77,7 +78,7 @@ def preprocess_image(image: np.ndarray, size: int) -> torch.Tensor:
         raise ValueError(f"expected a uint8 RGB image (H, W, 3), got {array.dtype} {array.shape}")
     if array.ndim == 3 and array.shape[2] == 1:
         array = array[:, :, 0]
-    resized = Image.fromarray(array).convert("RGB").resize((size, size), Image.BILINEAR)
+    resized = Image.fromarray(array).convert("RGB").resize((size, size), Image.Resampling.BILINEAR)
     tensor = torch.from_numpy(np.array(resized, dtype=np.uint8)).permute(2, 0, 1).contiguous().float().div(255)
     mean = torch.tensor(IMAGENET_MEAN, dtype=torch.float32).view(3, 1, 1)
     std = torch.tensor(IMAGENET_STD, dtype=torch.float32).view(3, 1, 1)
@@ -148,9 +149,9 @@ class _RamTaggerBase(Tagger):
                 f"{architecture.label_embed_rows}; pass the tag list that belongs to this checkpoint, "
                 "or use the other tagger (ram vs ram_plus)"
             )
-        model, self.load_report = build_and_load(architecture, state_dict, checkpoint)
+        network, self.load_report = build_and_load(architecture, state_dict, checkpoint)
         del state_dict
-        self.model: RamModel = model.to(self.device)
+        self.model: RamModel = network.to(self.device)
 
     @classmethod
     def _architecture_and_vocabulary(
