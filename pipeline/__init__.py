@@ -71,7 +71,7 @@ from pipeline.tasks import (
 )
 from tagmap import workspace
 from tagmap.errors import TagmapError
-from tagmap.stages import STAGES, run_hash, stage_module
+from tagmap.stages import STAGES, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import STAGE_OPTIONS
 
 __all__ = [
@@ -118,11 +118,14 @@ class BuildTagMap(SceneTask, stage_parameters()):
     task_namespace = ""
 
     def requires(self) -> dict[str, luigi.Task]:
+        error = self.options_error(STAGES)
+        if error is not None:
+            return {"options": error}
         return {stage: self.clone(STAGE_TASKS[stage]) for stage in STAGES}
 
     @property
     def stage_hashes(self) -> dict[str, str]:
-        return {stage: task.stage_hash for stage, task in self.requires().items()}
+        return stage_hashes(self.scene_dir, self.stage_options(STAGES))
 
     @property
     def run_hash(self) -> str:

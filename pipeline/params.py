@@ -34,8 +34,9 @@ def luigi_parameter(f: OptionField) -> luigi.Parameter:
         # a flag that is on by default takes a value (--depth-filter false); one that is off is a switch
         return luigi.BoolParameter(default=f.default, parsing=EXPLICIT if f.default else IMPLICIT, **kw)
     if choices is not None:
-        cls = luigi.OptionalChoiceParameter if f.optional else luigi.ChoiceParameter
-        return cls(default=f.default, choices=list(choices), var_type=str, **kw)
+        # a plain parameter: the options class checks the value when the stage runs, one line
+        # naming the flag and the choices (Luigi's ChoiceParameter would print a traceback)
+        kw["description"] = f"{f.help} (one of {', '.join(choices)})"
     if f.kind == "floats":  # "0.05,0.10" on the command line; parsed by the options class
         return luigi.Parameter(default=f.format(f.default), **kw)
     table = {

@@ -50,6 +50,9 @@ class ReportError(luigi.Task):
 
     task_namespace = "tagmap"
     message = luigi.Parameter()
+    # the scene it stands for, if any: its OUT then records the failure like any failed stage
+    scene_dir = luigi.OptionalStrParameter(default=None)
+    out_dir = luigi.OptionalStrParameter(default=None)
 
     def complete(self) -> bool:
         return False

@@ -14,6 +14,7 @@ from typing import Any, ClassVar
 import luigi
 
 from pipeline.params import options_from_task, stage_parameters
+from pipeline.reporting import ReportError
 from tagmap import workspace
 from tagmap.errors import TagmapError
 from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
@@ -35,6 +36,14 @@ class SceneTask(luigi.Task):
     def stage_options(self, stages: tuple[str, ...]) -> dict[str, Any]:
         """Per stage, its options object built from this task's parameters (or the error)."""
         return {s: options_from_task(self, s) for s in stages}
+
+    def options_error(self, stages: tuple[str, ...]) -> ReportError | None:
+        """A task that fails with the first bad option of ``stages``, so that nothing runs
+        before a value that would fail later is fixed; None when every option is valid."""
+        for opts in self.stage_options(stages).values():
+            if isinstance(opts, TagmapError):
+                return ReportError(message=str(opts), scene_dir=self.scene_dir, out_dir=self.out_dir)
+        return None
 
     def on_failure(self, exception: BaseException) -> str:
         """One clear line for errors users can act on; a traceback otherwise."""
@@ -63,6 +72,9 @@ class StageTask(SceneTask):
         STAGE_TASKS[cls.stage] = cls
 
     def requires(self) -> dict[str, luigi.Task]:
+        error = self.options_error(upstream_closure(self.stage))
+        if error is not None:
+            return {"options": error}
         return {u: self.clone(STAGE_TASKS[u]) for u in UPSTREAM[self.stage]}
 
     @property

@@ -216,3 +216,20 @@ def test_build_tag_maps_without_scenes_is_a_clear_error(tmp_path):
     )
     assert proc.returncode != 0
     assert "missing.txt: scenes file not found" in proc.stderr
+
+
+def test_a_bad_option_value_is_one_line_before_any_stage_runs(small_kitchen, tmp_path):
+    """Checked by the options classes: one line naming the flag and the fix, exit 30, and no stage
+    runs first (a wrong --levels used to cost the whole build up to the proposals stage)."""
+    for flag, value, message in (
+        ("--levels", "0,2", "--levels must be < 1 (got 2)"),
+        ("--sfm-matching", "fast", "--sfm-matching 'fast' is unknown; pass one of auto, sequential, exhaustive"),
+        ("--crop-fractions", "0.05,abc", "--crop-fractions '0.05,abc': expected comma-separated numbers"),
+    ):
+        out = tmp_path / f"out{flag}"
+        proc = run_luigi(_build_args(small_kitchen, out, flag, value))
+        assert proc.returncode == 30, proc.stderr[-2000:]
+        line = _assert_clean_failure(proc, out, flag, (message,))
+        assert message in line
+        assert not (out / "stages").exists()
+        assert workspace.read_build_status(out)["status"] == "failed"

@@ -17,13 +17,15 @@ from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
-from importlib.metadata import EntryPoint, entry_points
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 from tagmap.errors import InputError, TagmapError
+from tagmap.plugins import entry_point, registered
 
 if TYPE_CHECKING:
+    from importlib.metadata import EntryPoint
+
     from tagmap.frames import FrameTable
 
 ENTRY_POINT_GROUP = "tagmap.readers"
@@ -54,10 +56,7 @@ class Reader:
 
 def available_readers() -> dict[str, EntryPoint]:
     """Every registered reader name -> its entry point (not loaded), sorted by name."""
-    found: dict[str, EntryPoint] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep)
-    return dict(sorted(found.items()))
+    return registered(ENTRY_POINT_GROUP)
 
 
 def reader_names() -> tuple[str, ...]:
@@ -66,11 +65,7 @@ def reader_names() -> tuple[str, ...]:
 
 def get_reader(name: str) -> Reader:
     """The reader registered under ``name``; one line listing the formats for an unknown one."""
-    registry = available_readers()
-    if name not in registry:
-        names = ", ".join(registry) or "(none: is tagmap installed? run `make setup`)"
-        raise InputError(f"input format {name!r} is unknown; use auto or one of {names}")
-    ep = registry[name]
+    ep = entry_point(ENTRY_POINT_GROUP, name, f"input format {name!r} is unknown; use auto or one of ")
     try:
         reader = ep.load()
     except (ImportError, AttributeError) as exc:

@@ -5,9 +5,9 @@ Every stage module ``tagmap.stages.<stage>`` has the same shape (in the manner o
 ``main(conf, ...) -> Path``):
 
 - ``UPSTREAM``: the stages whose outputs it reads (the DAG is :data:`UPSTREAM` below);
-- ``Outputs``: a frozen dataclass of the paths it wrote (the module owns its file names) with
-  loaders (``Outputs.frames()``, ``.viewpoints()``, ...) and the ``summary`` recorded in
-  ``stage.json``;
+- ``Outputs``: a frozen dataclass (a :class:`StageOutputs`) of the paths it wrote, each field
+  declared with :func:`stage_file` (the module owns its file names), with loaders
+  (``Outputs.frames()``, ``.viewpoints()``, ...) and the ``summary`` recorded in ``stage.json``;
 - ``run(options, inputs, out_dir, context) -> Outputs``: write the stage into ``out_dir``
   (a temporary folder that ``tagmap.workspace`` renames to ``OUT/stages/<stage>-<hash>/``),
   reading ``inputs`` (the upstream stages' ``Outputs`` by stage name);
@@ -23,7 +23,7 @@ from __future__ import annotations
 import importlib
 import os
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, fields
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -58,6 +58,33 @@ def stage_module(stage: str) -> ModuleType:
     if stage not in UPSTREAM:
         raise KeyError(f"unknown stage {stage!r}")
     return importlib.import_module(f"tagmap.stages.{stage}")
+
+
+def stage_file(name: str) -> Any:
+    """A field of a stage's ``Outputs``: the path of the file ``name`` in the stage folder."""
+    return field(metadata={"stage_file": name})
+
+
+@dataclass(frozen=True)
+class StageOutputs:
+    """Base of the stage modules' ``Outputs``: the stage folder, the files of the fields declared
+    with :func:`stage_file`, and the summary the stage recorded (``stage.json``'s ``result``)."""
+
+    stage_dir: Path
+    summary: dict[str, Any] = field(default_factory=dict, compare=False, kw_only=True)
+
+    @classmethod
+    def at(cls, stage_dir: str | os.PathLike, summary: dict[str, Any] | None = None) -> Any:
+        """The outputs of the folder ``stage_dir`` (``summary``: read from its ``stage.json``)."""
+        d = Path(stage_dir)
+        files = {f.name: d / f.metadata["stage_file"] for f in fields(cls) if "stage_file" in f.metadata}
+        return cls(d, **files, summary=recorded_summary(d) if summary is None else summary)
+
+    def record(self) -> dict[str, Any]:
+        """The stage's own JSON record (the ``record_json`` file), for stages that write one."""
+        import json
+
+        return json.loads(Path(getattr(self, "record_json")).read_text())  # noqa: B009
 
 
 Note = Callable[..., None]  # note(message, **fields): the build log and the user

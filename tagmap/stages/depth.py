@@ -4,17 +4,15 @@ under ``min_depth_m``)."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from tagmap.atomic import write_json_atomic
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import DepthOptions
 
 UPSTREAM = ("ingest", "poses", "mesh")
@@ -23,24 +21,18 @@ RECORD_FILE = "depth.json"
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    viewpoints_parquet: Path
-    record_json: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+class Outputs(StageOutputs):
+    viewpoints_parquet: Path = stage_file(VIEWPOINTS_FILE)
+    record_json: Path = stage_file(RECORD_FILE)
 
     def viewpoints(self):
         from tagmap.artifacts import read_viewpoints
 
         return read_viewpoints(self.viewpoints_parquet)
 
-    def record(self) -> dict[str, Any]:
-        return json.loads(self.record_json.read_text())
-
 
 def read(stage_dir: Path) -> Outputs:
-    d = Path(stage_dir)
-    return Outputs(d, d / VIEWPOINTS_FILE, d / RECORD_FILE, recorded_summary(d))
+    return Outputs.at(stage_dir)
 
 
 def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
@@ -82,4 +74,4 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
     }
     write_json_atomic(out_dir / RECORD_FILE, record)
     summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources")}
-    return dataclasses.replace(read(out_dir), summary=summary)
+    return Outputs.at(out_dir, summary)

@@ -2,13 +2,12 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import ExportOptions
 
 UPSTREAM = ("depth", "tagging")
@@ -17,11 +16,9 @@ TAGS_FILE = "tags.parquet"
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    viewpoints_parquet: Path
-    tags_parquet: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+class Outputs(StageOutputs):
+    viewpoints_parquet: Path = stage_file(VIEWPOINTS_FILE)
+    tags_parquet: Path = stage_file(TAGS_FILE)
 
     def tag_map(self):
         from tagmap.artifacts import load_map
@@ -30,8 +27,7 @@ class Outputs:
 
 
 def read(stage_dir: Path) -> Outputs:
-    d = Path(stage_dir)
-    return Outputs(d, d / VIEWPOINTS_FILE, d / TAGS_FILE, recorded_summary(d))
+    return Outputs.at(stage_dir)
 
 
 def run(options: ExportOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
@@ -49,4 +45,4 @@ def run(options: ExportOptions, inputs: Mapping[str, Any], out_dir: Path, contex
         "n_tags": len(tm),
         "n_pairs": tm.n_pairs,
     }
-    return dataclasses.replace(read(out_dir), summary=summary)
+    return Outputs.at(out_dir, summary)

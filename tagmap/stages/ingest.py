@@ -3,12 +3,12 @@
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from tagmap.errors import InputError
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import IngestOptions
 
 UPSTREAM: tuple[str, ...] = ()
@@ -16,10 +16,8 @@ FRAMES_FILE = "frames.json"
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    frames_json: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+class Outputs(StageOutputs):
+    frames_json: Path = stage_file(FRAMES_FILE)
 
     def frames(self):
         from tagmap.frames import read_frame_table
@@ -44,8 +42,8 @@ def run(options: IngestOptions, inputs: Mapping[str, Any], out_dir: Path, contex
         "n_dropped": len(frames.dropped),
         "dropped": [vars(d) for d in frames.dropped],
     }
-    return Outputs(out_dir, out_dir / FRAMES_FILE, summary)
+    return Outputs.at(out_dir, summary)
 
 
 def read(stage_dir: Path) -> Outputs:
-    return Outputs(Path(stage_dir), Path(stage_dir) / FRAMES_FILE, recorded_summary(stage_dir))
+    return Outputs.at(stage_dir)

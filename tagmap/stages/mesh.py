@@ -3,13 +3,12 @@ Poisson on the SfM points); an empty mesh fails the stage."""
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import MeshOptions
 
 UPSTREAM = ("ingest", "poses")
@@ -17,10 +16,8 @@ MESH_FILE = "mesh.ply"
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    mesh_ply: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+class Outputs(StageOutputs):
+    mesh_ply: Path = stage_file(MESH_FILE)
 
     def mesh(self):
         from tagmap.mesh import read_mesh
@@ -29,7 +26,7 @@ class Outputs:
 
 
 def read(stage_dir: Path) -> Outputs:
-    return Outputs(Path(stage_dir), Path(stage_dir) / MESH_FILE, recorded_summary(stage_dir))
+    return Outputs.at(stage_dir)
 
 
 def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
@@ -61,4 +58,4 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
         "n_triangles": len(mesh.triangles),
         "method": "tsdf" if sub.has_depth else "poisson",
     }
-    return dataclasses.replace(read(out_dir), summary=summary)
+    return Outputs.at(out_dir, summary)

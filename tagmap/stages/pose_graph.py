@@ -4,15 +4,13 @@ and the mesh, not the tags, so re-tagging does not rebuild it."""
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from tagmap.atomic import write_json_atomic
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import PoseGraphOptions
 
 UPSTREAM = ("depth", "mesh")
@@ -22,20 +20,14 @@ RECORD_FILE = "pose_graph.json"
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    nodes_parquet: Path
-    edges_parquet: Path
-    record_json: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
-
-    def record(self) -> dict[str, Any]:
-        return json.loads(self.record_json.read_text())
+class Outputs(StageOutputs):
+    nodes_parquet: Path = stage_file(NODES_FILE)
+    edges_parquet: Path = stage_file(EDGES_FILE)
+    record_json: Path = stage_file(RECORD_FILE)
 
 
 def read(stage_dir: Path) -> Outputs:
-    d = Path(stage_dir)
-    return Outputs(d, d / NODES_FILE, d / EDGES_FILE, d / RECORD_FILE, recorded_summary(d))
+    return Outputs.at(stage_dir)
 
 
 def run(options: PoseGraphOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
@@ -49,4 +41,4 @@ def run(options: PoseGraphOptions, inputs: Mapping[str, Any], out_dir: Path, con
     write_pose_graph(out_dir, nodes, edges)
     info = dict(info or {})
     write_json_atomic(out_dir / RECORD_FILE, info)
-    return dataclasses.replace(read(out_dir), summary=info)
+    return Outputs.at(out_dir, info)

@@ -15,10 +15,8 @@ under ``sparse/`` (in SfM's metric frame, before any alignment).
 from __future__ import annotations
 
 import contextlib
-import dataclasses
-import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -26,7 +24,7 @@ import numpy as np
 
 from tagmap.atomic import atomic_path, write_json_atomic
 from tagmap.errors import InputError
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import POSE_MODES, SfmOptions
 
 UPSTREAM = ("ingest",)
@@ -38,21 +36,16 @@ SFM_LEFTOVERS = ("database.db", "database.db-wal", "database.db-shm")  # large, 
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    poses_parquet: Path
-    record_json: Path
-    sfm_points_npz: Path
-    sparse_dir: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+class Outputs(StageOutputs):
+    poses_parquet: Path = stage_file(POSES_FILE)
+    record_json: Path = stage_file(RECORD_FILE)
+    sfm_points_npz: Path = stage_file(SFM_POINTS_FILE)
+    sparse_dir: Path = stage_file(SPARSE_DIR)
 
     def viewpoints(self):
         from tagmap.artifacts import read_viewpoints
 
         return read_viewpoints(self.poses_parquet)
-
-    def record(self) -> dict[str, Any]:
-        return json.loads(self.record_json.read_text())
 
     def sfm_points(self) -> tuple[dict[str, np.ndarray] | None, dict[str, np.ndarray] | None]:
         """``({"points", "viewers"}, {frame_id: points it observes})``, or Nones without points."""
@@ -65,15 +58,14 @@ class Outputs:
 
 
 def read(stage_dir: Path) -> Outputs:
-    d = Path(stage_dir)
-    return Outputs(d, d / POSES_FILE, d / RECORD_FILE, d / SFM_POINTS_FILE, d / SPARSE_DIR, recorded_summary(d))
+    return Outputs.at(stage_dir)
 
 
 def run(options: SfmOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     frames = inputs["ingest"].frames()
     record = run_poses(frames, out_dir, options, final_dir=context.final_dir, log=context.note)
     summary = {k: record.get(k) for k in ("source", "sfm_ran", "n_registered", "n_frames", "scale_source", "message")}
-    return dataclasses.replace(read(out_dir), summary=summary)
+    return Outputs.at(out_dir, summary)
 
 
 def check_poses(frames) -> None:

@@ -2,16 +2,14 @@
 
 from __future__ import annotations
 
-import dataclasses
-import json
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from tagmap.atomic import write_json_atomic
 from tagmap.localization.options import LocalizationOptions
-from tagmap.stages import StageContext, recorded_summary
+from tagmap.stages import StageContext, StageOutputs, stage_file
 
 UPSTREAM = ("export",)
 PROPOSALS_FILE = "proposals.parquet"
@@ -19,19 +17,13 @@ RECORD_FILE = "proposals.json"
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    proposals_parquet: Path
-    record_json: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
-
-    def record(self) -> dict[str, Any]:
-        return json.loads(self.record_json.read_text())
+class Outputs(StageOutputs):
+    proposals_parquet: Path = stage_file(PROPOSALS_FILE)
+    record_json: Path = stage_file(RECORD_FILE)
 
 
 def read(stage_dir: Path) -> Outputs:
-    d = Path(stage_dir)
-    return Outputs(d, d / PROPOSALS_FILE, d / RECORD_FILE, recorded_summary(d))
+    return Outputs.at(stage_dir)
 
 
 def run(options: LocalizationOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
@@ -48,4 +40,4 @@ def run(options: LocalizationOptions, inputs: Mapping[str, Any], out_dir: Path, 
     }
     write_json_atomic(out_dir / RECORD_FILE, record)
     summary = {k: record[k] for k in ("n_proposals", "n_tags_with_proposals")}
-    return dataclasses.replace(read(out_dir), summary=summary)
+    return Outputs.at(out_dir, summary)

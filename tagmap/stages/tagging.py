@@ -9,14 +9,13 @@ stage folder (``tag_rows.json``); the ``.partial`` folder is removed when the st
 
 from __future__ import annotations
 
-import dataclasses
 import functools
 import json
 import math
 import os
 import sys
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -24,7 +23,7 @@ import numpy as np
 
 from tagmap.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
 from tagmap.errors import InputError, TagmapError
-from tagmap.stages import Progress, StageContext, recorded_summary
+from tagmap.stages import Progress, StageContext, StageOutputs, stage_file
 from tagmap.stages.options import TaggingOptions
 
 UPSTREAM = ("ingest", "depth")
@@ -36,22 +35,16 @@ TagRow = tuple[str, str, float | None]  # (tag, viewpoint_id, confidence)
 
 
 @dataclass(frozen=True)
-class Outputs:
-    stage_dir: Path
-    rows_json: Path
-    record_json: Path
-    summary: dict[str, Any] = field(default_factory=dict, compare=False)
+class Outputs(StageOutputs):
+    rows_json: Path = stage_file(ROWS_FILE)
+    record_json: Path = stage_file(RECORD_FILE)
 
     def rows(self) -> list[TagRow]:
         return [(str(t), str(v), c) for t, v, c in json.loads(self.rows_json.read_text())["rows"]]
 
-    def record(self) -> dict[str, Any]:
-        return json.loads(self.record_json.read_text())
-
 
 def read(stage_dir: Path) -> Outputs:
-    d = Path(stage_dir)
-    return Outputs(d, d / ROWS_FILE, d / RECORD_FILE, recorded_summary(d))
+    return Outputs.at(stage_dir)
 
 
 # --- which tagger -------------------------------------------------------------------------------
@@ -245,4 +238,4 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
     }
     write_json_atomic(out_dir / RECORD_FILE, record)
     summary = {k: record[k] for k in ("tagger_id", "n_tagged", "n_rows", "crop_ensemble")}
-    return dataclasses.replace(read(out_dir), summary=summary)
+    return Outputs.at(out_dir, summary)

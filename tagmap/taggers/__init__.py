@@ -11,11 +11,14 @@ tagger is created.
 from __future__ import annotations
 
 import inspect
-from importlib.metadata import EntryPoint, entry_points
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from tagmap.errors import InputError, TagmapError
+from tagmap.plugins import entry_point, registered
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
+
+if TYPE_CHECKING:
+    from importlib.metadata import EntryPoint
 
 ENTRY_POINT_GROUP = "tagmap.taggers"
 DEFAULT_TAGGER = "efficientnet-lite0"
@@ -33,24 +36,13 @@ __all__ = [
 
 
 def available_taggers() -> dict[str, EntryPoint]:
-    """Every registered tagger name -> its entry point (not loaded), sorted by name.
-
-    When two installed distributions declare the same name, the first one importlib.metadata
-    reports wins (it is deterministic for one environment).
-    """
-    found: dict[str, EntryPoint] = {}
-    for ep in entry_points(group=ENTRY_POINT_GROUP):
-        found.setdefault(ep.name, ep)
-    return dict(sorted(found.items()))
+    """Every registered tagger name -> its entry point (not loaded), sorted by name."""
+    return registered(ENTRY_POINT_GROUP)
 
 
 def tagger_class(name: str) -> type[Tagger]:
     """Load the class registered under ``name``; InputError listing the names for an unknown one."""
-    registry = available_taggers()
-    if name not in registry:
-        names = ", ".join(registry) or "(none: is tagmap installed? run `make setup`)"
-        raise InputError(f"unknown tagger {name!r}; available taggers: {names}")
-    ep = registry[name]
+    ep = entry_point(ENTRY_POINT_GROUP, name, f"unknown tagger {name!r}; available taggers: ")
     try:
         cls = ep.load()
     except ImportError as exc:
