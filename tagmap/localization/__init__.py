@@ -15,7 +15,13 @@ The names below are imported lazily, so ``tagmap.localization.options`` stays fr
 from __future__ import annotations
 
 import importlib
-from typing import Any
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first use
+    from tagmap.localization.clustering import grid_dbscan, multi_level_dbscan
+    from tagmap.localization.frusta import FrustumVoxels, effective_planes, frustum_voxel_ijk
+    from tagmap.localization.options import LocalizationOptions
+    from tagmap.localization.proposals import empty_proposals, localize_all, localize_tag
 
 _EXPORTS = {
     "LocalizationOptions": "tagmap.localization.options",
@@ -29,7 +35,17 @@ _EXPORTS = {
     "empty_proposals": "tagmap.localization.proposals",
 }
 
-__all__ = sorted(_EXPORTS)
+__all__ = [
+    "FrustumVoxels",
+    "LocalizationOptions",
+    "effective_planes",
+    "empty_proposals",
+    "frustum_voxel_ijk",
+    "grid_dbscan",
+    "localize_all",
+    "localize_tag",
+    "multi_level_dbscan",
+]
 
 
 def __getattr__(name: str) -> Any:
