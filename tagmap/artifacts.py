@@ -15,8 +15,9 @@ import datetime as _dt
 import functools
 import json
 import os
+from collections.abc import Mapping
 from pathlib import Path
-from typing import Any, Mapping
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -25,10 +26,11 @@ import pyarrow.parquet as pq
 import tagmap
 from tagmap.atomic import atomic_path, json_default, write_text_atomic
 from tagmap.errors import InputError, SchemaError
+from tagmap.resources import schemas_dir
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import COLUMN_ORDER, ViewpointTable
 
-SCHEMA_DIR = Path(__file__).resolve().parent.parent / "schemas"
+SCHEMA_DIR = schemas_dir()
 METADATA_KEY = b"tagmap"
 READ_MAJOR = 1
 
@@ -158,11 +160,12 @@ def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
     if not path.exists():
         raise InputError(f"{path}: not found; a map directory needs {artifact}.parquet")
     try:
-        schema = pq.read_schema(path)
+        parquet = pq.ParquetFile(path)  # one file: no pyarrow.dataset (which would import pandas)
+        schema = parquet.schema_arrow
     except (pa.ArrowInvalid, OSError) as exc:
         raise InputError(f"{path}: not a readable Parquet file ({exc}); re-export it") from None
     _check_version(path, schema, artifact)
-    return conform(pq.read_table(path), artifact, path)
+    return conform(parquet.read(), artifact, path)
 
 
 # --- viewpoints --------------------------------------------------------------------------------
@@ -269,7 +272,7 @@ def build_manifest(**sections: Any) -> dict:
     manifest = {
         "schema_version": load_schema("manifest")["schema_version"],
         "tagmap_version": tagmap.__version__,
-        "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
+        "created_utc": _dt.datetime.now(_dt.UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "conventions": dict(CONVENTIONS),
         "units": dict(UNITS),
         "artifacts": {

@@ -25,19 +25,21 @@ import json
 import logging
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
 
 from tagmap import artifacts
+from tagmap.errors import TagmapError
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
+from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
 
 N_NEAREST_TAGS = 5
 MAX_PROPOSALS = 20  # per localize_tag result (the rest are counted, not listed)
-MAX_SEARCH_K = 50
 MAX_LIST_TAGS = 500
 MAX_RESULT_CHARS = 16_000
 
@@ -68,10 +70,10 @@ class TagMapTools:
     ) -> None:
         """``proposals`` None: each tag is localized on first use with ``params`` (default ones).
         ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
-        from tagmap.localize import LocalizationParams
+        from tagmap.localization import LocalizationOptions
 
         self.tag_map = tag_map
-        self.params = params or LocalizationParams()
+        self.params = params or LocalizationOptions()
         self.pose_graph = pose_graph
         self.map_dir = Path(map_dir) if map_dir is not None else None
         self._resolver = resolver
@@ -89,7 +91,7 @@ class TagMapTools:
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
 
     @classmethod
-    def open(cls, map_dir: str | os.PathLike, params=None) -> "TagMapTools":
+    def open(cls, map_dir: str | os.PathLike, params=None) -> TagMapTools:
         """Load a map directory: the tag map, ``proposals.parquet`` when present (else proposals
         are computed lazily, with ``params`` or the manifest's localization parameters), and the
         pose graph when present (its ``mesh.ply`` is read on the first free-line test)."""
@@ -160,7 +162,7 @@ class TagMapTools:
             if self._precomputed:
                 self._by_tag[tag] = []
             else:
-                from tagmap.localize import localize_tag as _localize_tag
+                from tagmap.localization import localize_tag as _localize_tag
 
                 self._by_tag[tag] = _localize_tag(self.tag_map, tag, self.params).to_pylist()
         return self._by_tag[tag]
@@ -288,6 +290,7 @@ class TagMapTools:
         b, _, err = self._region(r2)
         if err:
             return err
+        assert a is not None and b is not None  # no error: both boxes are known
         return self._distance(a, b, {"region_1": r1, "region_2": r2})
 
     def point_region_dist(self, p: Any, r: str) -> dict:
@@ -298,6 +301,7 @@ class TagMapTools:
         b, _, err = self._region(r)
         if err:
             return err
+        assert pt is not None and b is not None  # no error: the point and the box are known
         return self._distance(np.stack([pt, pt]), b, {"point": [_f(v) for v in pt], "region": r})
 
     def list_tags(self) -> dict:
@@ -334,6 +338,7 @@ class TagMapTools:
             box, row, err = self._region(target)
             if err:
                 return err
+            assert box is not None and row is not None
             tag, pid, votes = row["tag"], row["proposal_id"], int(row["votes"])
             box6 = np.r_[box[0], box[1]]
         else:
@@ -400,7 +405,7 @@ class TagMapTools:
                     message = f"no path from the start to the goal: {gp.reason}"
             else:
                 path = {
-                    "length_m": _f(np.linalg.norm(point - start)),
+                    "length_m": _f(float(np.linalg.norm(point - start))),
                     "points": [[_f(v) for v in start], [_f(v) for v in point]],
                     "method": "straight_line",
                 }
@@ -474,159 +479,13 @@ class TagMapTools:
 
 
 def _params_from_manifest(manifest: dict | None):
-    from tagmap.localize import LocalizationParams
+    from tagmap.localization import LocalizationOptions
 
     params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
     for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
             try:
-                return LocalizationParams.from_dict(params[key])
-            except (TypeError, ValueError):
+                return LocalizationOptions.from_dict(params[key], ignore_unknown=True)
+            except TagmapError:
                 break
-    return LocalizationParams()
-
-
-def tool_schemas(include_list_tags: bool = False, include_llm_tools: bool = False) -> list[dict]:
-    """OpenAI Chat Completions ``tools`` entries for the paper's three tools, plus ``list_tags``
-    and the two tools of the LLM loop (``search_tags``, ``set_navigation_goal``) when asked."""
-    region = {
-        "type": "string",
-        "maxLength": 256,
-        "description": "A region id returned by localize_tag, such as 'fridge#0'.",
-    }
-    point = {
-        "type": "array",
-        "items": {"type": "number"},
-        "minItems": 3,
-        "maxItems": 3,
-        "description": "A point [x, y, z] in metres, world frame.",
-    }
-    tools = [
-        {
-            "type": "function",
-            "function": {
-                "name": "localize_tag",
-                "description": (
-                    "Find where a tag (an object or place name from the map's vocabulary) is in the "
-                    "scene. Returns region proposals with ids, votes (how many viewpoints agree; more "
-                    "is more confident) and axis-aligned boxes in metres. A word that is not a tag is "
-                    "matched to the tag nearest in meaning (the result then has 'requested' and "
-                    "'used'), or returns found=false and the nearest tags of the map."
-                ),
-                "parameters": {
-                    "type": "object",
-                    "properties": {
-                        "tag": {
-                            "type": "string",
-                            "maxLength": 256,
-                            "description": "The tag to localize, such as 'fridge'.",
-                        }
-                    },
-                    "required": ["tag"],
-                    "additionalProperties": False,
-                },
-            },
-        },
-        {
-            "type": "function",
-            "function": {
-                "name": "region_region_dist",
-                "description": (
-                    "Distance in metres between two regions: the walking path length over the "
-                    "scene's pose graph when the map has one, else the straight-line distance between "
-                    "their boxes (0 when they overlap). The result names the method used."
-                ),
-                "parameters": {
-                    "type": "object",
-                    "properties": {"r1": region, "r2": region},
-                    "required": ["r1", "r2"],
-                    "additionalProperties": False,
-                },
-            },
-        },
-        {
-            "type": "function",
-            "function": {
-                "name": "point_region_dist",
-                "description": (
-                    "Distance in metres from a point to a region: the walking path length over the "
-                    "pose graph when the map has one, else the straight-line distance to the box."
-                ),
-                "parameters": {
-                    "type": "object",
-                    "properties": {
-                        "p": {**point, "description": "The point [x, y, z] in metres, world frame."},
-                        "r": region,
-                    },
-                    "required": ["p", "r"],
-                    "additionalProperties": False,
-                },
-            },
-        },
-    ]
-    if include_list_tags:
-        tools.append(
-            {
-                "type": "function",
-                "function": {
-                    "name": "list_tags",
-                    "description": "List every tag of the map with the number of viewpoints that saw it.",
-                    "parameters": {"type": "object", "properties": {}, "required": [], "additionalProperties": False},
-                },
-            }
-        )
-    if include_llm_tools:
-        tools += [
-            {
-                "type": "function",
-                "function": {
-                    "name": "search_tags",
-                    "description": (
-                        "Find the map's tags nearest in meaning to a word or phrase (all tags, also those "
-                        "not listed in the prompt), best first, with cosine similarity scores."
-                    ),
-                    "parameters": {
-                        "type": "object",
-                        "properties": {
-                            "text": {
-                                "type": "string",
-                                "maxLength": 256,
-                                "description": "What to look for, such as 'sofa'.",
-                            },
-                            "k": {
-                                "type": "integer",
-                                "minimum": 1,
-                                "maximum": MAX_SEARCH_K,
-                                "description": f"How many tags to return (default 10, at most {MAX_SEARCH_K}).",
-                            },
-                        },
-                        "required": ["text"],
-                        "additionalProperties": False,
-                    },
-                },
-            },
-            {
-                "type": "function",
-                "function": {
-                    "name": "set_navigation_goal",
-                    "description": (
-                        "Set the robot's navigation goal to a region (a proposal id from localize_tag) or "
-                        "to a point. Returns the goal (a free-space point from which the region is "
-                        "reachable, the heading that faces it) and the path from the robot's start, "
-                        "with its length in metres and its waypoints."
-                    ),
-                    "parameters": {
-                        "type": "object",
-                        "properties": {
-                            "target": {
-                                "anyOf": [region, point],
-                                "description": "a proposal id such as 'fridge#0', or a point [x, y, z] in metres",
-                            }
-                        },
-                        "required": ["target"],
-                        "additionalProperties": False,
-                    },
-                },
-            },
-        ]
-    return tools
+    return LocalizationOptions()

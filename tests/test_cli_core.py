@@ -12,10 +12,9 @@ import pytest
 
 from tagmap import artifacts
 from tagmap.cli import main
-from tagmap.localize import LocalizationParams, localize_all
+from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
-
 
 POSES = [
     look_at([0, 0, 0], [1, 0, 0]),
@@ -58,7 +57,7 @@ def map_dir(tmp_path):
 def test_tags(map_dir, capsys):
     assert main(["tags", str(map_dir)]) == 0
     lines = capsys.readouterr().out.splitlines()
-    assert [l.split() for l in lines] == [["3", "mug"], ["1", "lamp"], ["1", "sofa"]]
+    assert [line.split() for line in lines] == [["3", "mug"], ["1", "lamp"], ["1", "sofa"]]
     assert main(["tags", str(map_dir), "--json", "--include-dropped"]) == 0
     assert json.loads(capsys.readouterr().out) == {"mug": 3, "sofa": 2, "lamp": 1}
 
@@ -98,7 +97,7 @@ def test_localize_all_writes_proposals_atomically(map_dir, capsys):
     path = map_dir / "proposals.parquet"
     assert path.exists() and not list(map_dir.glob(".*.tmp*"))
     rows = duckdb.sql(f"SELECT tag, proposal_id, votes FROM '{path}' ORDER BY tag, proposal_id").fetchall()
-    ref = localize_all(small_map(), LocalizationParams(voxel_size_m=0.25))
+    ref = localize_all(small_map(), LocalizationOptions(voxel_size_m=0.25))
     assert [r[1] for r in rows] == sorted(ref.column("proposal_id").to_pylist())
     assert {r[0] for r in rows} == {"mug", "lamp", "sofa"}
     assert pq.read_schema(path).metadata[b"tagmap"]

@@ -9,9 +9,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 from PIL import Image
-
 from pipeline_helpers import run_luigi, sevenscenes_subset
-from tagmap import build
+
+from tagmap import workspace
 
 FINAL = ("viewpoints.parquet", "tags.parquet", "proposals.parquet", "manifest.json", "mesh.ply")
 
@@ -46,7 +46,7 @@ def _build_args(scene: Path, out: Path, *extra: str) -> list[str]:
 
 
 def test_empty_scene_folder(tmp_path):
-    """Also run from a folder without luigi.cfg: pipeline.py falls back to the project's, so the
+    """Also run from a folder without luigi.cfg: the pipeline package falls back to its own, so the
     exit status is still non-zero."""
     scene, out = tmp_path / "empty", tmp_path / "out"
     scene.mkdir()
@@ -132,12 +132,12 @@ def test_out_dir_of_another_scene_is_refused(sevenscenes, tmp_path):
     out = tmp_path / "out"
     proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
     assert proc.returncode == 0, proc.stderr[-3000:]
-    record = (out / build.SCENE_RECORD).read_text()
+    record = (out / workspace.SCENE_RECORD).read_text()
     proc = run_luigi(_build_args(b, out))
     line = _assert_clean_failure(proc, out, str(out), ("choose another --out-dir",))
     assert "belongs to another scene" in line
-    assert (out / build.SCENE_RECORD).read_text() == record  # still scene a's
-    assert not (out / build.BUILD_STATUS).exists()  # nothing of b's written into a's folder
+    assert (out / workspace.SCENE_RECORD).read_text() == record  # still scene a's
+    assert not (out / workspace.BUILD_STATUS).exists()  # nothing of b's written into a's folder
 
 
 def test_out_dir_not_made_by_the_pipeline_is_refused_and_left_alone(small_kitchen, tmp_path):
@@ -216,3 +216,20 @@ def test_build_tag_maps_without_scenes_is_a_clear_error(tmp_path):
     )
     assert proc.returncode != 0
     assert "missing.txt: scenes file not found" in proc.stderr
+
+
+def test_a_bad_option_value_is_one_line_before_any_stage_runs(small_kitchen, tmp_path):
+    """Checked by the options classes: one line naming the flag and the fix, exit 30, and no stage
+    runs first (a wrong --levels used to cost the whole build up to the proposals stage)."""
+    for flag, value, message in (
+        ("--levels", "0,2", "--levels must be < 1 (got 2)"),
+        ("--sfm-matching", "fast", "--sfm-matching 'fast' is unknown; pass one of auto, sequential, exhaustive"),
+        ("--crop-fractions", "0.05,abc", "--crop-fractions '0.05,abc': expected comma-separated numbers"),
+    ):
+        out = tmp_path / f"out{flag}"
+        proc = run_luigi(_build_args(small_kitchen, out, flag, value))
+        assert proc.returncode == 30, proc.stderr[-2000:]
+        line = _assert_clean_failure(proc, out, flag, (message,))
+        assert message in line
+        assert not (out / "stages").exists()
+        assert workspace.read_build_status(out)["status"] == "failed"

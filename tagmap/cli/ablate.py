@@ -18,6 +18,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "ablate",
         help="ablations: crop ensemble, depth filter, label noise, top-K views",
         description=__doc__.splitlines()[0],
+        epilog="example:\n  tagmap ablate --procedural 3 --rooms 3 --frames 40 --out ablations/",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="procedural scene folders (docs/scene-format.md)")
     p.add_argument("--procedural", type=int, default=0, metavar="N", help="also generate N seeded apartments")
@@ -54,11 +56,12 @@ def run(args: argparse.Namespace) -> int:
         raise InputError("give scene folders or --procedural N")
     try:
         ks = [int(k) for k in args.top_k.split(",") if k.strip()]
-        noise = [tuple(float(x) for x in pair.split(":")) for pair in args.noise.split(",") if pair.strip()]
+        pairs = [[float(x) for x in pair.split(":")] for pair in args.noise.split(",") if pair.strip()]
     except ValueError:
         raise InputError("--top-k takes integers like 1,5,10; --noise takes fp:fn pairs like 0.01:0,0:0.2") from None
-    if any(k < 1 for k in ks) or any(len(p) != 2 or not all(0 <= x <= 1 for x in p) for p in noise):
+    if any(k < 1 for k in ks) or any(len(p) != 2 or not all(0 <= x <= 1 for x in p) for p in pairs):
         raise InputError("--top-k values must be >= 1 and --noise rates in [0, 1] as fp:fn pairs")
+    noise = [(p[0], p[1]) for p in pairs]
     results = run_ablations(scenes, default_variants(noise, ks), out)
     print(ablations_markdown(results))
     print(f"wrote {out / 'ablations.json'}, {out / 'ablations.md'}", file=sys.stderr)

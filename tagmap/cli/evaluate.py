@@ -41,7 +41,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--gt",
         required=True,
         metavar="GT",
-        help="scene folder with instances.json + mesh.ply, mmdet3d prefix (.../instance_data/scene0000_00), or box file",
+        help="scene folder with instances.json + mesh.ply, mmdet3d prefix (.../instance_data/scene0000_00), "
+        "or box file",
     )
     p.add_argument(
         "--kind", choices=("objects", "regions"), default="objects", help="label kind to evaluate (default objects)"
@@ -94,9 +95,9 @@ def run(args: argparse.Namespace) -> int:
             f"{'regions' if args.kind == 'objects' else 'objects'} (ScanNet has objects only)"
         )
     if args.relocalize:
-        from tagmap.localize import LocalizationParams
+        from tagmap.localization import LocalizationOptions
 
-        proposals = load_or_localize_proposals(map_dir, LocalizationParams())
+        proposals = load_or_localize_proposals(map_dir, LocalizationOptions())
     else:
         proposals = load_or_localize_proposals(map_dir)
     graph = grid_graph_for(gt, protocol)

@@ -8,12 +8,10 @@ import sys
 from pathlib import Path
 from typing import Any
 
-from tagmap.errors import InputError
-
-DEFAULT_TAGGER = "efficientnet-lite0"
-
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.taggers import DEFAULT_TAGGER
+
     p = subparsers.add_parser(
         "tag",
         help="tag image files with a tagger (efficientnet-lite0, ram, ram_plus, labels, or a plug-in)",
@@ -27,7 +25,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog=(
             "examples:\n  tagmap tag photo.jpg\n  tagmap models download ram_plus_swin_large_14m && "
             "tagmap tag --tagger ram_plus photo.jpg --json\n"
-            "  tagmap tag --tagger ram --checkpoint ram_swin_large_14m.pth photo.jpg"
+            "  tagmap tag --tagger ram --tagger-checkpoint ram_swin_large_14m.pth photo.jpg"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -42,10 +40,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "--tagger-model",
         metavar="NAME",
         help="ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
-        "ram_swin_large_14m); --checkpoint wins",
+        "ram_swin_large_14m); --tagger-checkpoint wins",
     )
-    p.add_argument("--checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth")
-    p.add_argument("--model-config", help="model config JSON (e.g. a tiny RAM config)")
+    # flags named like the pipeline's parameters; the older spellings stay accepted, hidden
+    p.add_argument(
+        "--tagger-checkpoint", dest="checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth"
+    )
+    p.add_argument("--checkpoint", dest="checkpoint", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
+    p.add_argument("--tagger-config", dest="model_config", help="model config JSON (e.g. a tiny RAM config)")
+    p.add_argument("--model-config", dest="model_config", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--tag-list", help="tag list TXT, one tag per line")
     p.add_argument("--thresholds", help="per-tag thresholds TXT, one per line")
     p.add_argument(
@@ -53,7 +56,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         action="store_true",
         help="keep only tags the full image and its 5%% and 10%% centre crops agree on",
     )
-    p.add_argument("--device", help="torch device (cpu, cuda, ...)")
+    p.add_argument("--tagger-device", dest="device", help="torch device (cpu, cuda, ...)")
+    p.add_argument("--device", dest="device", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--batch-size", type=int, help="images per forward pass")
     p.add_argument("--instances", help="labels tagger: instances.json (id -> class)")
     p.add_argument("--label-table", help="labels tagger: JSON/TSV id -> tag table")
@@ -68,6 +72,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def _parse_option(text: str) -> tuple[str, Any]:
+    from tagmap.errors import InputError
+
     key, sep, value = text.partition("=")
     if not sep or not key.strip():
         raise InputError(f"--option {text!r}: expected KEY=VALUE")
@@ -86,16 +92,21 @@ def _labels_path(image: Path) -> Path:
 
 
 def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Constructor keywords from the command line (only the options actually given)."""
+    """Constructor keywords from the command line (only the options actually given; the
+    keywords the pipeline's options map to are ``TaggingOptions.CONSTRUCTOR_KEYWORDS``)."""
+    from tagmap.errors import InputError
+    from tagmap.stages.options import TaggingOptions
+
+    keywords = TaggingOptions.CONSTRUCTOR_KEYWORDS
     options: dict[str, Any] = {}
     for flag, key in (
-        ("tagger_model", "model"),
-        ("checkpoint", "checkpoint"),
-        ("model_config", "model_config"),
-        ("tag_list", "tag_list"),
-        ("thresholds", "thresholds"),
-        ("device", "device"),
-        ("batch_size", "batch_size"),
+        ("tagger_model", keywords["tagger_model"]),
+        ("checkpoint", keywords["tagger_checkpoint"]),
+        ("model_config", keywords["tagger_config"]),
+        ("tag_list", keywords["tag_list"]),
+        ("thresholds", keywords["thresholds"]),
+        ("device", keywords["tagger_device"]),
+        ("batch_size", keywords["batch_size"]),
         ("instances", "instances"),
         ("label_table", "label_table"),
     ):
@@ -109,7 +120,8 @@ def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
         scene = Path(args.images[0]).resolve().parent.parent
         if not (scene / "instances.json").is_file():
             raise InputError(
-                f"{args.images[0]}: the labels tagger needs --instances or --label-table (no {scene / 'instances.json'})"
+                f"{args.images[0]}: the labels tagger needs --instances or --label-table (no "
+                f"{scene / 'instances.json'})"
             )
         options["instances"] = str(scene / "instances.json")
     return options
@@ -150,6 +162,6 @@ def run(args: argparse.Namespace) -> int:
         sys.stdout.write("\n")
     else:
         for rec in results:
-            tags = ", ".join(f"{t['tag']} {t['confidence']:.3f}" for t in rec["tags"]) or "(no tags)"
-            print(f"{rec['image']}: {tags}")
+            shown = ", ".join(f"{t['tag']} {t['confidence']:.3f}" for t in rec["tags"]) or "(no tags)"
+            print(f"{rec['image']}: {shown}")
     return 0

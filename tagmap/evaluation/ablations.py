@@ -8,7 +8,7 @@ over classes, for objects and regions):
 - ``w/o ensemble``, ``w/o depth``;
 - label noise: false-positive / false-negative rates of the labels tagger's seeded noise model;
 - ``top-K``: localize each tag from only its K most confident viewpoints
-  (``LocalizationParams.top_k``; the labels tagger's confidence is the instance's pixel share).
+  (``LocalizationOptions.top_k``; the labels tagger's confidence is the instance's pixel share).
 
 Frames are read once per scene and shared by all variants; the grid graph is built once per
 scene. What the labels tagger cannot show, and a real tagger (RAM) would add, is listed in
@@ -19,15 +19,16 @@ from __future__ import annotations
 
 import json
 import sys
+from collections.abc import Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
-from typing import Sequence
+from typing import Any
 
 from tagmap.evaluation.mapping import MapOptions, build_map, load_frames
 from tagmap.evaluation.metrics import pool
 from tagmap.evaluation.report import PAPER_TAG_MAP, build_report, markdown_table
 from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
-from tagmap.localize import LocalizationParams
+from tagmap.localization import LocalizationOptions
 
 REAL_TAGGER_NOTES = (
     "Label tags are exact: every tag is a true class of a visible instance, with the class's own name. A real "
@@ -45,7 +46,7 @@ REAL_TAGGER_NOTES = (
 class Variant:
     name: str
     options: MapOptions = MapOptions(crop_ensemble=True, depth_filter=True)
-    params: LocalizationParams = field(default_factory=LocalizationParams)
+    params: LocalizationOptions = field(default_factory=LocalizationOptions)
 
 
 def default_variants(
@@ -70,8 +71,8 @@ def default_variants(
             )
         )
     for k in top_ks:
-        variants.append(Variant(f"top-{k} views", full, LocalizationParams(top_k=k)))
-    variants.append(Variant("top-all views", full, LocalizationParams(top_k=None)))
+        variants.append(Variant(f"top-{k} views", full, LocalizationOptions(top_k=k)))
+    variants.append(Variant("top-all views", full, LocalizationOptions(top_k=None)))
     return variants
 
 
@@ -98,13 +99,14 @@ def run_ablations(
             _, proposals = build_map(d, None, v.options, v.params, frames=frames)
             for kind in kinds:
                 per_variant[v.name][kind].append(evaluate_scene(gt, proposals, kind, graph=graph).per_class)
-    results = {"scenes": [str(d) for d in scene_dirs], "variants": {}, "real_tagger_notes": REAL_TAGGER_NOTES}
+    variants_out: dict[str, Any] = {}
+    results = {"scenes": [str(d) for d in scene_dirs], "variants": variants_out, "real_tagger_notes": REAL_TAGGER_NOTES}
     for v in variants:
         entry = {"options": v.options.to_dict(), "top_k": v.params.top_k}
         for kind in ("objects", "regions"):
             if per_variant[v.name][kind]:
                 entry[kind] = build_report(pool(per_variant[v.name][kind]), kind)
-        results["variants"][v.name] = entry
+        variants_out[v.name] = entry
     if out_dir is not None:
         from tagmap.atomic import write_text_atomic
 

@@ -12,16 +12,16 @@ labels does), so a tag with proposals but no labelled instance adds no false pos
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
 import numpy as np
 import pyarrow as pa
 
 from tagmap.evaluation.assignment import assign_labels, assign_proposals
-from tagmap.evaluation.ground_truth import GroundTruth
 from tagmap.evaluation.grid_graph import GridGraph, build_grid_graph
+from tagmap.evaluation.ground_truth import GroundTruth
 from tagmap.evaluation.metrics import ClassDistances, class_distances
 from tagmap.evaluation.protocol import DEFAULT_PROTOCOL, EvalProtocol, get_protocol
 
@@ -150,7 +150,7 @@ def load_or_localize_proposals(map_dir: str | Path, params=None) -> pa.Table:
     d = Path(map_dir)
     if params is None and (d / artifacts.PROPOSALS_FILE).is_file():
         return artifacts.read_proposals(d / artifacts.PROPOSALS_FILE)
-    from tagmap.localize import LocalizationParams, localize_all
+    from tagmap.localization import LocalizationOptions, localize_all
 
     tm = artifacts.load_map(d)
-    return localize_all(tm, params or LocalizationParams(), progress=True)
+    return localize_all(tm, params or LocalizationOptions(), progress=True)

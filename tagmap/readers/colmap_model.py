@@ -18,7 +18,8 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import natural_key
+from tagmap.readers import Reader
+from tagmap.readers.common import natural_key
 from tagmap.viewpoints import Intrinsics
 
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -123,7 +124,8 @@ def read_colmap_model(
     registered = [im for im in rec.images.values() if im.has_pose]
     if not registered:
         raise InputError(
-            f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a model"
+            f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a "
+            "model"
         )
     non_pinhole = sorted({rec.cameras[im.camera_id].model_name for im in registered} - set(PINHOLE_MODELS))
     extra = {"colmap_model": str(model_dir), "colmap_images": str(images), "colmap_points3D": int(rec.num_points3D())}
@@ -154,3 +156,11 @@ def read_colmap_model(
         scene_dir=str(scene),
         extra=extra,
     )
+
+
+READER = Reader(
+    "colmap",
+    read=lambda scene, req: read_colmap_model(scene, images_dir=req.images_dir, undistort_dir=req.undistort_dir),
+    detect=lambda scene: find_model_dir(scene) is not None,
+    order=30,
+)

@@ -12,7 +12,8 @@ from pathlib import Path
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
+from tagmap.readers import Reader
+from tagmap.readers.common import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
 
 IMAGE_SUBFOLDERS = ("images", "rgb", "color")
 
@@ -27,7 +28,8 @@ def read_image_folder(
     images = list_images(image_dir)
     if not images:
         raise InputError(
-            f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another --input-format"
+            f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another "
+            "--input-format"
         )
     depth_dir = scene / "depth"
     depth_by_stem: dict[str, Path] = {}
@@ -57,7 +59,8 @@ def read_image_folder(
     if depth_by_stem and not all(f.depth_path for f in frames):
         missing = next(f for f in frames if not f.depth_path)
         raise InputError(
-            f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or remove depth/"
+            f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or "
+            "remove depth/"
         )
     return FrameTable(
         frames=frames,
@@ -67,3 +70,11 @@ def read_image_folder(
         scene_dir=str(scene),
         extra={"intrinsics_file": str(intrinsics_file) if intrinsics_file else None},
     )
+
+
+READER = Reader(
+    "image_folder",
+    read=lambda scene, req: read_image_folder(scene, intrinsics_file=req.intrinsics_file, depth_scale=req.depth_scale),
+    detect=lambda scene: True,  # any folder: the fallback, tried last
+    order=1000,
+)

@@ -16,19 +16,23 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
-from tagmap.readers import image_size, opengl_to_opencv
+from tagmap.readers import Reader
+from tagmap.readers.common import image_size, opengl_to_opencv
 from tagmap.viewpoints import Intrinsics
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
 
 
 def _intrinsics(entry: dict, top: dict, image_path: Path, src: Path) -> Intrinsics:
-    get = lambda k: entry.get(k, top.get(k))  # noqa: E731
+    def get(k: str) -> Any:
+        return entry.get(k, top.get(k))
+
     w, h = get("w"), get("h")
     if w is None or h is None:
         w, h = image_size(image_path)
@@ -101,3 +105,11 @@ def read_nerfstudio(
         scene_dir=str(scene),
         extra={"transforms": str(src)},
     )
+
+
+READER = Reader(
+    "nerfstudio",
+    read=lambda scene, req: read_nerfstudio(scene, depth_scale=req.depth_scale),
+    detect=lambda scene: (scene / "transforms.json").is_file(),
+    order=20,
+)

@@ -1,0 +1,48 @@
+"""Stage 6, export: the tag map itself, ``viewpoints.parquet`` and ``tags.parquet``."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tagmap.stages import StageContext, StageOutputs, stage_file
+from tagmap.stages.options import ExportOptions
+
+UPSTREAM = ("depth", "tagging")
+VIEWPOINTS_FILE = "viewpoints.parquet"
+TAGS_FILE = "tags.parquet"
+
+
+@dataclass(frozen=True)
+class Outputs(StageOutputs):
+    viewpoints_parquet: Path = stage_file(VIEWPOINTS_FILE)
+    tags_parquet: Path = stage_file(TAGS_FILE)
+
+    def tag_map(self):
+        from tagmap.artifacts import load_map
+
+        return load_map(self.stage_dir)
+
+
+def read(stage_dir: Path) -> Outputs:
+    return Outputs.at(stage_dir)
+
+
+def run(options: ExportOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+    """Join the filtered viewpoints and the tag rows into the map's Parquet files."""
+    from tagmap.artifacts import save_map
+    from tagmap.tag_map import TagMap
+
+    viewpoints = inputs["depth"].viewpoints()
+    rows = inputs["tagging"].rows()
+    tm = TagMap(viewpoints, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows])
+    save_map(out_dir, tm)
+    summary = {
+        "n_viewpoints": len(viewpoints),
+        "n_kept": int(viewpoints.kept.sum()),
+        "n_tags": len(tm),
+        "n_pairs": tm.n_pairs,
+    }
+    return Outputs.at(out_dir, summary)
