@@ -65,14 +65,14 @@ def test_an_implausible_class_counts_only_when_confident(taggers, monkeypatch):
         probs[:, jeep], probs[:, table_class] = fake_forward.jeep, 0.3
         return probs
 
-    monkeypatch.setattr(tagger, "_forward", fake_forward)
+    monkeypatch.setattr(tagger, "_forward_array", fake_forward)  # the forward seam (normalised views)
     image = TaggerInput(np.zeros((64, 64, 3), np.uint8))
     fake_forward.jeep = 0.45
     assert dict(tagger.tag_batch([image])[0]).keys() == {"table"}
     fake_forward.jeep = 0.6
     tags = dict(tagger.tag_batch([image])[0])
     assert tags.keys() == {"jeep", "table"} and tags["jeep"] == pytest.approx(0.6)
-    monkeypatch.setattr(taggers[1], "_forward", fake_forward)
+    monkeypatch.setattr(taggers[1], "_forward_array", fake_forward)
     fake_forward.jeep = 0.45
     assert dict(taggers[1].tag_batch([image])[0]).keys() == {"jeep", "table"}
 

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 from collections.abc import Iterator, Sequence
+from typing import Any
 
 from tagmap.errors import InputError
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
@@ -90,19 +91,52 @@ class CropEnsemble(Tagger):
         )
         return d
 
-    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
-        views_per_frame = 1 + len(self.crop_fractions)
+    def _expand(self, inputs: Sequence[TaggerInput]) -> list[TaggerInput]:
         expanded: list[TaggerInput] = []
         for item in inputs:
             expanded.append(item)
             expanded.extend(crop_input(item, f) for f in self.crop_fractions)
-        with _scaled_batch_size(self.tagger, views_per_frame):
-            tagged = self.tagger.tag_batch(expanded)
-        if len(tagged) != len(expanded):
-            raise RuntimeError(f"{self.tagger.tagger_id} returned {len(tagged)} results for {len(expanded)} inputs")
+        return expanded
+
+    def _combine(self, n_inputs: int, tagged: list[TagList]) -> list[TagList]:
+        views_per_frame = 1 + len(self.crop_fractions)
+        if len(tagged) != n_inputs * views_per_frame:
+            raise RuntimeError(
+                f"{self.tagger.tagger_id} returned {len(tagged)} results for {n_inputs * views_per_frame} inputs"
+            )
         result: list[TagList] = []
-        for k in range(len(inputs)):
+        for k in range(n_inputs):
             full, *crops = tagged[k * views_per_frame : (k + 1) * views_per_frame]
             agreed = set.intersection(*({t for t, _ in c} for c in crops)) if crops else set()
             result.append([(t, c) for t, c in full if t in agreed])
         return result
+
+    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
+        views_per_frame = 1 + len(self.crop_fractions)
+        with _scaled_batch_size(self.tagger, views_per_frame):
+            tagged = self.tagger.tag_batch(self._expand(inputs))
+        return self._combine(len(inputs), tagged)
+
+    def prepare_batch(self, inputs: Sequence[TaggerInput], pass_size: int | None = None) -> Any:
+        """The wrapped tagger's preparation of every frame and its crops, with forward passes of
+        whole frames (``pass_size`` frames, default the tagger's ``batch_size``), as ``tag_batch``."""
+        views_per_frame = 1 + len(self.crop_fractions)
+        expanded = self._expand(inputs)
+        if not _prepares(self.tagger):  # run_prepared calls its tag_batch with the scaled batch size
+            return len(inputs), self.tagger.prepare_batch(expanded)
+        size = pass_size or getattr(self.tagger, "batch_size", None)
+        if isinstance(size, int) and not isinstance(size, bool):
+            return len(inputs), self.tagger.prepare_batch(expanded, pass_size=size * views_per_frame)
+        return len(inputs), self.tagger.prepare_batch(expanded)
+
+    def run_prepared(self, prepared: Any) -> list[TagList]:
+        n_inputs, inner = prepared
+        if _prepares(self.tagger):
+            return self._combine(n_inputs, self.tagger.run_prepared(inner))
+        with _scaled_batch_size(self.tagger, 1 + len(self.crop_fractions)):
+            return self._combine(n_inputs, self.tagger.run_prepared(inner))
+
+
+def _prepares(tagger: Tagger) -> bool:
+    """Whether ``tagger`` has its own ``prepare_batch`` (its passes are fixed there)."""
+    return type(tagger).prepare_batch is not Tagger.prepare_batch

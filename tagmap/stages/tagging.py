@@ -109,6 +109,8 @@ def tag_in_chunks(
     batch_size: int,
     progress: Progress | None = None,
     stats: dict[str, int] | None = None,
+    prepare: Callable[[Sequence[Any]], Any] | None = None,
+    run_prepared: Callable[[Any], list[list[tuple[str, float]]]] | None = None,
 ) -> list[TagRow]:
     """Tag ``items`` in fixed batches of ``batch_size``; one chunk file per batch.
 
@@ -116,6 +118,12 @@ def tag_in_chunks(
     whose frame list matches is reused, every other batch is tagged and its chunk written
     atomically. Returns all (tag, viewpoint_id, confidence) rows in item order; ``stats`` (when
     given) receives the number of batches reused from chunk files and tagged now.
+
+    With ``prepare`` and ``run_prepared`` (a tagger's two phases, ``run_prepared(prepare(x)) ==
+    tag_batch(x)``), one reader thread loads and prepares the next batch to tag (decoding, crops,
+    resizing, normalising: C code that releases the GIL) while this thread runs the model on the
+    current one; the reader runs at a lower priority so that it takes idle core time from the
+    model's threads rather than preempting them. The batches and their order do not change.
     """
     if batch_size < 1:
         raise InputError(f"batch size {batch_size}: must be at least 1; pass --batch-size 1 or more")
@@ -127,6 +135,22 @@ def tag_in_chunks(
     counts = {"batches": n_batches, "reused": 0, "tagged": 0}
     from tqdm import tqdm
 
+    batches = [list(items[k * batch_size : (k + 1) * batch_size]) for k in range(n_batches)]
+    docs = [_read_chunk(chunk_dir / chunk_name(k), [it.viewpoint_id for it in b]) for k, b in enumerate(batches)]
+    todo = [k for k in range(n_batches) if docs[k] is None]
+    pool = None
+    pending: dict[int, Any] = {}
+    if prepare is not None and run_prepared is not None and todo:
+        from concurrent.futures import ThreadPoolExecutor
+
+        prepare_fn = prepare
+
+        pool = ThreadPoolExecutor(max_workers=1, thread_name_prefix="tagmap-reader", initializer=_lower_priority)
+
+        def load_and_prepare(k: int) -> Any:
+            return prepare_fn([load_input(it) for it in batches[k]])
+
+        pending[todo[0]] = pool.submit(load_and_prepare, todo[0])
     bar = tqdm(
         total=len(items),
         desc="tagging",
@@ -137,13 +161,22 @@ def tag_in_chunks(
         mininterval=1.0,
     )
     try:
+        next_todo = iter(todo[1:])
         for k in range(n_batches):
-            batch = list(items[k * batch_size : (k + 1) * batch_size])
+            batch = batches[k]
             ids = [it.viewpoint_id for it in batch]
             path = chunk_dir / chunk_name(k)
-            doc = _read_chunk(path, ids)
+            doc = docs[k]
             if doc is None:
-                outputs = tag_batch([load_input(it) for it in batch])
+                if pool is not None and run_prepared is not None:
+                    prepared = pending.pop(k).result()  # a failure to load raises here, at its batch
+                    nxt = next(next_todo, None)
+                    if nxt is not None:
+                        pending[nxt] = pool.submit(load_and_prepare, nxt)
+                    outputs = run_prepared(prepared)
+                    del prepared
+                else:
+                    outputs = tag_batch([load_input(it) for it in batch])
                 if len(outputs) != len(batch):
                     raise TagmapError(f"tagger returned {len(outputs)} results for a batch of {len(batch)} images")
                 doc = {
@@ -164,9 +197,23 @@ def tag_in_chunks(
                 progress(min((k + 1) * batch_size, len(items)), len(items), f"tagged batch {k + 1}/{n_batches}")
     finally:
         bar.close()
+        if pool is not None:
+            for f in pending.values():
+                f.cancel()
+            pool.shutdown(wait=True, cancel_futures=True)
         if stats is not None:
             stats.update(counts)
     return rows
+
+
+def _lower_priority() -> None:
+    """Nice the calling thread (Linux: a thread is a task with its own nice value); best effort."""
+    try:
+        import threading
+
+        os.setpriority(os.PRIO_PROCESS, threading.get_native_id(), min(19, os.getpriority(os.PRIO_PROCESS, 0) + 10))
+    except (AttributeError, OSError):
+        pass
 
 
 def _read_chunk(path: Path, ids: list[str]) -> dict | None:
@@ -222,7 +269,15 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
 
     stats: dict[str, int] = {}
     rows = tag_in_chunks(
-        items, engine.tag_batch, load, context.partial_dir, options.batch_size, context.progress, stats
+        items,
+        engine.tag_batch,
+        load,
+        context.partial_dir,
+        options.batch_size,
+        context.progress,
+        stats,
+        prepare=engine.prepare_batch,
+        run_prepared=engine.run_prepared,
     )
     context.note(f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats)
     write_json_atomic(out_dir / ROWS_FILE, {"rows": [list(r) for r in rows]})

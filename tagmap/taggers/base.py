@@ -60,6 +60,19 @@ class Tagger:
         """
         raise NotImplementedError
 
+    # --- two phases, so a pipeline can prepare batch k+1 while batch k runs (issue 12) ------------
+    def prepare_batch(self, inputs: Sequence[TaggerInput], pass_size: int | None = None):
+        """The CPU work of ``tag_batch`` that needs no model (decoding is the caller's): resizing,
+        cropping, normalising. Thread-safe; returns what ``run_prepared`` takes. ``pass_size``:
+        inputs per forward pass (default ``self.batch_size`` where the tagger has one).
+        Default: nothing to prepare."""
+        return list(inputs)
+
+    def run_prepared(self, prepared) -> list[TagList]:
+        """``tag_batch``'s result from ``prepare_batch``'s output: ``run_prepared(prepare_batch(x))
+        == tag_batch(x)``."""
+        return self.tag_batch(prepared)
+
     def describe(self) -> dict:
         """JSON-serialisable description for the manifest (id, version, options)."""
         return {"name": self.name, "version": self.version, "id": self.tagger_id, "device": self.device}

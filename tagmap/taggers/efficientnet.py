@@ -330,48 +330,81 @@ class EfficientNetLite0Tagger(Tagger):
             [np.asarray(pil.resize((INPUT_SIZE, INPUT_SIZE), Image.Resampling.BILINEAR, box=tuple(b))) for b in boxes]
         )
 
-    def _forward(self, views: np.ndarray):
-        """Softmax class probabilities ``(V, 1000)`` of uint8 views, as a torch tensor on device."""
+    @staticmethod
+    def _input_array(views: np.ndarray) -> np.ndarray:
+        """``(V, 224, 224, 3)`` float32 normalised pixels of uint8 views (channels last, as stored).
+
+        The same float32 operations as the per-pixel torch path (``(x.float() / 255 - 0.5) / 0.5``:
+        IEEE division and subtraction, so the same bits; tests/test_tagging_prefetch.py checks all
+        256 levels), done in place in numpy: 4 passes instead of torch's 3 allocations plus the
+        permuted copy, and no torch thread pool in the reader thread."""
+        x = views.astype(np.float32)
+        x /= np.float32(255.0)
+        x -= np.float32(0.5)
+        x /= np.float32(0.5)
+        return x
+
+    def _forward_array(self, x_nhwc: np.ndarray):
+        """Softmax class probabilities ``(V, 1000)`` of normalised channels-last pixels, on device.
+        The model sees the same tensor as before (values and NHWC strides of the permuted view)."""
         import torch
 
-        x = torch.from_numpy(views).to(self._torch_device).permute(0, 3, 1, 2).float()
-        x = (x / 255.0 - 0.5) / 0.5
+        x = torch.from_numpy(x_nhwc).to(self._torch_device).permute(0, 3, 1, 2)
         with torch.inference_mode():
             return self.model(x).float().softmax(dim=1)
 
+    def _forward(self, views: np.ndarray):
+        """Softmax class probabilities ``(V, 1000)`` of uint8 views, as a torch tensor on device."""
+        return self._forward_array(self._input_array(views))
+
     # -- inference ---------------------------------------------------------------------
+
+    def prepare_batch(
+        self, inputs: Sequence[TaggerInput], pass_size: int | None = None
+    ) -> list[tuple[int, np.ndarray]]:
+        """Per forward pass of ``pass_size`` inputs (default ``batch_size``): (inputs in the pass,
+        normalised channels-last views). Resizing and normalising, no model: thread-safe."""
+        size = int(pass_size or self.batch_size)
+        passes = []
+        for start in range(0, len(inputs), size):
+            chunk = inputs[start : start + size]
+            views = np.concatenate([self._views(i.image, i.path) for i in chunk])
+            passes.append((len(chunk), self._input_array(views)))
+        return passes
+
+    def _tag_probabilities_prepared(self, passes: Sequence[tuple[int, np.ndarray]]) -> np.ndarray:
+        import torch
+
+        n_views = 1 + self.grid**2
+        out = []
+        for n, x in passes:
+            probs = self._forward_array(x)  # (n * V, 1000), all views of the pass at once
+            if self.implausible_floor is not None:
+                probs = torch.where(self._implausible & (probs < self.implausible_floor), 0.0, probs)
+            per_tag = torch.clamp(probs @ self._incidence, max=1.0).reshape(n, n_views, -1)
+            out.append(per_tag.amax(dim=1).cpu().numpy())
+        return np.concatenate(out) if out else np.zeros((0, len(self._vocabulary)), np.float32)
 
     def class_probabilities(self, inputs: Sequence[TaggerInput]) -> np.ndarray:
         """``(N, V, 1000)`` softmax per view of each input (views as in :func:`view_boxes`)."""
-        out = []
         n_views = 1 + self.grid**2
-        for start in range(0, len(inputs), self.batch_size):
-            chunk = inputs[start : start + self.batch_size]
-            views = np.concatenate([self._views(i.image, i.path) for i in chunk])
-            out.append(self._forward(views).cpu().numpy().reshape(len(chunk), n_views, NUM_CLASSES))
+        out = [
+            self._forward_array(x).cpu().numpy().reshape(n, n_views, NUM_CLASSES) for n, x in self.prepare_batch(inputs)
+        ]
         return np.concatenate(out) if out else np.zeros((0, n_views, NUM_CLASSES), np.float32)
 
     def tag_probabilities(self, inputs: Sequence[TaggerInput]) -> np.ndarray:
         """``(N, T)`` per input, per vocabulary tag: max over views of the summed class probabilities."""
-        import torch
+        return self._tag_probabilities_prepared(self.prepare_batch(inputs))
 
-        n_views = 1 + self.grid**2
-        out = []
-        for start in range(0, len(inputs), self.batch_size):
-            chunk = inputs[start : start + self.batch_size]
-            views = np.concatenate([self._views(i.image, i.path) for i in chunk])
-            probs = self._forward(views)  # (len(chunk) * V, 1000), all views of the chunk in one pass
-            if self.implausible_floor is not None:
-                probs = torch.where(self._implausible & (probs < self.implausible_floor), 0.0, probs)
-            per_tag = torch.clamp(probs @ self._incidence, max=1.0).reshape(len(chunk), n_views, -1)
-            out.append(per_tag.amax(dim=1).cpu().numpy())
-        return np.concatenate(out) if out else np.zeros((0, len(self._vocabulary)), np.float32)
-
-    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
-        probs = self.tag_probabilities(inputs)
+    def run_prepared(self, prepared: Sequence[tuple[int, np.ndarray]]) -> list[TagList]:
+        probs = self._tag_probabilities_prepared(prepared)
         result: list[TagList] = []
         for row in probs:
             keep = np.flatnonzero(row >= self.probability_floor)
             keep = keep[np.argsort(-row[keep], kind="stable")]
             result.append([(self._vocabulary[k], float(row[k])) for k in keep])
         return result
+
+    def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
+        return self.run_prepared(self.prepare_batch(inputs))
