@@ -183,18 +183,64 @@ def viewpoints_to_arrow(vt: ViewpointTable) -> pa.Table:
     return conform(pa.table(cols), "viewpoints")
 
 
+_NUMPY_OF_ARROW = {
+    pa.float64(): np.float64,
+    pa.float32(): np.float32,
+    pa.int64(): np.int64,
+    pa.int32(): np.int32,
+    pa.int16(): np.int16,
+    pa.int8(): np.int8,
+}
+
+
+def _to_numpy(col: pa.Array | pa.ChunkedArray) -> np.ndarray:
+    """A numeric Arrow column as numpy. pyarrow's ``to_numpy`` imports pandas (about 0.2 s of every
+    `tagmap` start, issue 12); fixed-width columns without nulls are read from their buffer instead
+    (the same values), booleans through ``to_pylist``, anything else through ``to_numpy``."""
+    arr = col.combine_chunks() if isinstance(col, pa.ChunkedArray) else col
+    dtype = _NUMPY_OF_ARROW.get(arr.type)
+    if dtype is not None and arr.null_count == 0:
+        buf = arr.buffers()[1]
+        if buf is None:
+            return np.zeros(0, dtype=dtype)
+        return np.frombuffer(buf, dtype=dtype, count=len(arr), offset=arr.offset * np.dtype(dtype).itemsize)
+    if pa.types.is_boolean(arr.type) and arr.null_count == 0:
+        return np.array(arr.to_pylist(), dtype=bool)
+    return arr.to_numpy(zero_copy_only=False)
+
+
+_ARROW_OF_NUMPY = {np.dtype(v): k for k, v in _NUMPY_OF_ARROW.items()}
+
+
+def arrow_array(values: Any) -> pa.Array:
+    """A numpy numeric array, or a sequence of str, as an Arrow array built from buffers.
+
+    The same array ``pa.array`` gives (NaN stays NaN, no nulls), without pyarrow's check of
+    whether pandas knows the object, which imports pandas (0.15-0.2 s of a `tagmap localize`)."""
+    if isinstance(values, np.ndarray) and values.dtype in _ARROW_OF_NUMPY:
+        a = np.ascontiguousarray(values)
+        return pa.Array.from_buffers(_ARROW_OF_NUMPY[a.dtype], len(a), [None, pa.py_buffer(a)])
+    enc = [str(v).encode("utf-8") for v in values]
+    offsets = np.zeros(len(enc) + 1, dtype=np.int64)
+    np.cumsum([len(e) for e in enc], out=offsets[1:])
+    data = pa.py_buffer(b"".join(enc))
+    if offsets[-1] < 2**31:
+        return pa.StringArray.from_buffers(len(enc), pa.py_buffer(offsets.astype(np.int32)), data)
+    return pa.LargeStringArray.from_buffers(len(enc), pa.py_buffer(offsets), data).cast(pa.string())
+
+
 def viewpoints_from_arrow(table: pa.Table) -> ViewpointTable:
     n = table.num_rows
     kw: dict[str, Any] = {}
     for name in COLUMN_ORDER:
         col = table.column(name)
         if name == "T_world_cam":
-            flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
+            flat = _to_numpy(col.combine_chunks().flatten())
             kw[name] = flat.reshape(n, 4, 4)
         elif name in ("viewpoint_id", "image_path", "filter_reason"):
             kw[name] = np.array(col.to_pylist(), dtype=object)
         else:
-            kw[name] = col.to_numpy(zero_copy_only=False)
+            kw[name] = _to_numpy(col)
     return ViewpointTable(**kw)
 
 

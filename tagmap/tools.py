@@ -67,8 +67,10 @@ class TagMapTools:
         params=None,
         map_dir: str | os.PathLike | None = None,
         resolver=None,
+        frustum_index=None,
     ) -> None:
-        """``proposals`` None: each tag is localized on first use with ``params`` (default ones).
+        """``proposals`` None: each tag is localized on first use with ``params`` (default ones),
+        through one ``localization.index.FrustumIndex`` of the map (built on first use, or given).
         ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
         from tagmap.localization import LocalizationOptions
 
@@ -77,6 +79,7 @@ class TagMapTools:
         self.pose_graph = pose_graph
         self.map_dir = Path(map_dir) if map_dir is not None else None
         self._resolver = resolver
+        self._frustum_index = frustum_index
         self._by_tag: dict[str, list[dict]] = {}
         self._precomputed = proposals is not None
         if proposals is not None:
@@ -91,17 +94,38 @@ class TagMapTools:
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
 
     @classmethod
-    def open(cls, map_dir: str | os.PathLike, params=None) -> TagMapTools:
+    def open(cls, map_dir: str | os.PathLike, params=None, precompute: bool | None = None) -> TagMapTools:
         """Load a map directory: the tag map, ``proposals.parquet`` when present (else proposals
         are computed lazily, with ``params`` or the manifest's localization parameters), and the
-        pose graph when present (its ``mesh.ply`` is read on the first free-line test)."""
+        pose graph when present (its ``mesh.ply`` is read on the first free-line test).
+
+        ``precompute``: build the frustum index now (every kept viewpoint's frustum voxels, shared
+        by all later ``localize_tag`` calls); None = only when there is no ``proposals.parquet``
+        (the only case where queries need it)."""
         d = Path(map_dir)
         tm = artifacts.load_map(d)
         proposals_path = d / artifacts.PROPOSALS_FILE
         proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
         if params is None:
             params = _params_from_manifest(artifacts.read_manifest(d / artifacts.MANIFEST_FILE))
-        return cls(tm, proposals, PoseGraph.load(d), params, map_dir=d)
+        tools = cls(tm, proposals, PoseGraph.load(d), params, map_dir=d)
+        if precompute or (precompute is None and proposals is None):
+            tools.frustum_index  # noqa: B018 - built now, at load
+        return tools
+
+    @property
+    def frustum_index(self):
+        """The map's ``localization.index.FrustumIndex`` for ``self.params`` (built on first use),
+        or None where the fast path does not serve these options."""
+        from tagmap.localization import fast
+
+        if not fast.covers(self.params):
+            return None
+        if self._frustum_index is None or not self._frustum_index.matches(self.params):
+            from tagmap.localization.index import FrustumIndex, map_rows
+
+            self._frustum_index = FrustumIndex.build(self.tag_map.viewpoints, map_rows(self.tag_map), self.params)
+        return self._frustum_index
 
     # --- the resolver ------------------------------------------------------------------------------------
     @property
@@ -164,7 +188,7 @@ class TagMapTools:
             else:
                 from tagmap.localization import localize_tag as _localize_tag
 
-                self._by_tag[tag] = _localize_tag(self.tag_map, tag, self.params).to_pylist()
+                self._by_tag[tag] = _localize_tag(self.tag_map, tag, self.params, index=self.frustum_index).to_pylist()
         return self._by_tag[tag]
 
     def _not_in_map(self, tag: str, resolution=None) -> dict:

@@ -49,6 +49,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--progress", action="store_true", help="show progress bars on stderr (default with --all on a terminal)"
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes for --all (default: the cores this process may use, at most 4; results do not depend on it)",
+    )
     add_localization_arguments(p)
     p.set_defaults(func=run)
 
@@ -77,7 +84,9 @@ def run(args: argparse.Namespace) -> int:
     if args.all:
         t0 = time.perf_counter()
         progress = args.progress or sys.stderr.isatty()
-        table = localize_all(tm, params, progress=progress)
+        if args.workers is not None and args.workers < 1:
+            raise InputError(f"--workers {args.workers}: must be at least 1; pass --workers 1 or more")
+        table = localize_all(tm, params, progress=progress, workers=args.workers)
         out = artifacts.write_proposals(d / artifacts.PROPOSALS_FILE, table)
         manifest = artifacts.read_manifest(d / artifacts.MANIFEST_FILE)
         if manifest is not None:

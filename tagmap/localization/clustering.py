@@ -11,8 +11,6 @@ import math
 
 import numpy as np
 from scipy import ndimage
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components
 
 from tagmap.localization.grid import _BITS, pack_keys
 
@@ -192,6 +190,9 @@ def _dbscan_dense_layers(
         hit = (b_lab > 0) & (b_lab != a_lab[:, None])
         if hit.any():
             e = np.unique(np.stack([np.broadcast_to(a_lab[:, None], b_lab.shape)[hit], b_lab[hit]], axis=1), axis=0)
+            from scipy.sparse import coo_matrix  # imported here: the fast path does without scipy.sparse
+            from scipy.sparse.csgraph import connected_components
+
             graph = coo_matrix((np.ones(len(e), dtype=np.int8), (e[:, 0], e[:, 1])), shape=(n_lab + 1, n_lab + 1))
             _, comp = connected_components(graph, directed=True, connection="weak")
     lab_flat = lab
@@ -273,6 +274,9 @@ def _dbscan_gather(ijk: np.ndarray, eps_cells: float, min_samples: int, dense_li
     src = np.repeat(np.arange(len(core_idx)), np.count_nonzero(valid, axis=1))
     dst = core_rank[nf[valid]]
     m = len(core_idx)
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
     graph = coo_matrix((np.ones(len(src), dtype=np.int8), (src, dst)), shape=(m, m)).tocsr()
     _, comp = connected_components(graph, directed=True, connection="weak")
     # number clusters by their lowest core index (core_idx is increasing)

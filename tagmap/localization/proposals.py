@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Iterable, Sequence
+from typing import Any
 
 import numpy as np
 import pyarrow as pa
@@ -120,22 +121,23 @@ def _to_table(results: Sequence[tuple[str, dict]], weighted: bool) -> pa.Table:
         return np.concatenate(cols[k]).astype(dtype) if cols[k] else np.zeros(shape, dtype=dtype)
 
     bmin, bmax = cat("bmin", np.float64, (0, 3)), cat("bmax", np.float64, (0, 3))
+    arr = artifacts.arrow_array  # from buffers: pa.array imports pandas (0.15-0.2 s of `tagmap localize`)
     data = {
-        "tag": pa.array(tags, pa.string()),
-        "proposal_id": pa.array(pids, pa.string()),
-        "votes": pa.array(cat("votes", np.int32)),
-        "level": pa.array(cat("level", np.float32)),
-        "xmin": pa.array(bmin[:, 0]),
-        "ymin": pa.array(bmin[:, 1]),
-        "zmin": pa.array(bmin[:, 2]),
-        "xmax": pa.array(bmax[:, 0]),
-        "ymax": pa.array(bmax[:, 1]),
-        "zmax": pa.array(bmax[:, 2]),
-        "n_voxels": pa.array(cat("n_voxels", np.int32)),
+        "tag": arr(tags),
+        "proposal_id": arr(pids),
+        "votes": arr(cat("votes", np.int32)),
+        "level": arr(cat("level", np.float32)),
+        "xmin": arr(bmin[:, 0]),
+        "ymin": arr(bmin[:, 1]),
+        "zmin": arr(bmin[:, 2]),
+        "xmax": arr(bmax[:, 0]),
+        "ymax": arr(bmax[:, 1]),
+        "zmax": arr(bmax[:, 2]),
+        "n_voxels": arr(cat("n_voxels", np.int32)),
     }
     if weighted:
-        data["score"] = pa.array(cat("score", np.float32))
-    return artifacts.conform(pa.table(data), "proposals")
+        data["score"] = arr(cat("score", np.float32))
+    return artifacts.conform(pa.Table.from_arrays(list(data.values()), names=list(data)), "proposals")
 
 
 def empty_proposals(weighted: bool = False) -> pa.Table:
@@ -148,12 +150,24 @@ def localize_all(
     progress: bool = False,
     tags: Iterable[str] | None = None,
     frustum_voxels: FrustumVoxels | None = None,
+    *,
+    index: Any = None,
+    workers: int | None = 1,
+    reference: bool = False,
 ) -> pa.Table:
     """Proposals of every tag of the map (or of ``tags``), rows sorted by tag then rank k.
 
-    Each kept viewpoint's frustum voxels are computed once and shared by all tags.
+    Each kept viewpoint's frustum voxels are computed once and shared by all tags. Where
+    ``fast.covers(params)``, the fast path computes the same table (``index``: a map's
+    ``index.FrustumIndex``; ``workers``: processes over the tags); ``reference=True`` or a given
+    ``frustum_voxels`` selects the reference implementation below.
     """
     params = params or LocalizationOptions()
+    if frustum_voxels is None and not reference:
+        from tagmap.localization import fast
+
+        if fast.covers(params):
+            return fast.localize_all_fast(tm, params, progress, tags, index=index, workers=workers)
     tag_list = sorted(tm.unique_tags() if tags is None else set(tags))
     for t in tag_list:
         if t not in tm:
@@ -176,8 +190,17 @@ def localize_all(
     return _to_table(results, params.weight_by_confidence)
 
 
-def localize_tag(tm: TagMap, tag: str, params: LocalizationOptions | None = None) -> pa.Table:
-    """Proposals of one tag (the same rows ``localize_all`` gives for it)."""
+def localize_tag(
+    tm: TagMap, tag: str, params: LocalizationOptions | None = None, *, index: Any = None, reference: bool = False
+) -> pa.Table:
+    """Proposals of one tag (the same rows ``localize_all`` gives for it); ``index``: a map-wide
+    ``index.FrustumIndex`` built once (``TagMapTools`` keeps one)."""
     if tag not in tm:
         raise TagmapError(f"tag {tag!r} is not in the map")
-    return localize_all(tm, params, tags=[tag])
+    params = params or LocalizationOptions()
+    if not reference:
+        from tagmap.localization import fast
+
+        if fast.covers(params):
+            return fast.localize_tag_fast(tm, tag, params, index=index)
+    return localize_all(tm, params, tags=[tag], reference=True)

@@ -1,0 +1,165 @@
+"""Exact DBSCAN on a dense occupancy grid (the fast localization path, issue 12).
+
+``dbscan_grid`` labels the occupied cells of a 3D bool grid as ``sklearn.cluster.DBSCAN`` (and the
+reference ``clustering.grid_dbscan``) label the cells' centres, numbering included: neighbour
+counts by separable shifted sums, core cells joined by ``scipy.ndimage.label`` (with *bridge
+cells* for the 33-cell ball of eps = 2 voxels, the paper's 0.4 m at 0.2 m), border cells given the
+lowest label among their core neighbours. Neighbourhoods it does not cover (eps below 1 or at
+least sqrt 5 voxels) return None: the caller then uses the reference DBSCAN.
+Only ``scipy.ndimage`` is imported (no scipy.sparse, no scikit-learn).
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Any
+
+import numpy as np
+
+# Relative tolerance of "distance <= eps" on the integer grid: the reference's (clustering._EPS_RTOL).
+_EPS_RTOL = 1e-9
+
+
+@functools.lru_cache(maxsize=16)
+def _ball(eps_cells: float) -> tuple[np.ndarray, str]:
+    """(offsets d with |d| <= eps_cells, zero included, as ``clustering.neighbour_offsets``; kind)."""
+    r = int(math.floor(eps_cells * (1 + _EPS_RTOL)))
+    g = np.arange(-r, r + 1)
+    d = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
+    d = d[(d**2).sum(1) <= eps_cells**2 * (1 + _EPS_RTOL)]
+    d.setflags(write=False)
+    return d, _ball_kind(d)
+
+
+def neighbour_offsets(eps_cells: float) -> np.ndarray:
+    """Integer offsets d with |d| <= eps_cells (zero included), as ``clustering.neighbour_offsets``."""
+    return _ball(float(eps_cells))[0]
+
+
+def _ball_kind(offsets: np.ndarray) -> str:
+    """'cube' (offsets within the 3x3x3 cube), 'ball33' (the full cube plus +-2 on one axis: eps
+    in [2, sqrt 5) cells) or 'other' (no exact grid labelling here)."""
+    r = int(np.abs(offsets).max()) if len(offsets) else 0
+    if r <= 1:
+        return "cube" if len(offsets) > 1 else "other"
+    if len(offsets) == 33 and r == 2:
+        far = offsets[np.abs(offsets).max(axis=1) == 2]
+        if np.all(np.count_nonzero(far, axis=1) == 1):
+            return "ball33"
+    return "other"
+
+
+def _neighbour_counts(occ: np.ndarray, offsets: np.ndarray, strides: tuple[int, int, int]) -> np.ndarray:
+    """Per flat cell the occupied cells at ``offsets`` (exact at cells at least r from the faces).
+
+    When the offsets hold the whole 3x3x3 cube it is summed separably (2 shifted adds per axis),
+    then the remaining offsets one shifted add each (12 adds for the 33-cell ball)."""
+    n = occ.size
+    dtype = np.uint8 if len(offsets) < 255 else np.uint16
+    o = occ.reshape(-1).view(np.uint8) if occ.dtype == bool else occ.reshape(-1).astype(np.uint8)
+    in_cube = np.all(np.abs(offsets) <= 1, axis=1)
+    if in_cube.sum() == 27:
+        c: Any = o.astype(dtype)
+        for st in strides[::-1]:
+            nxt = c.copy()
+            nxt[st : n - st] += c[: n - 2 * st]
+            nxt[st : n - st] += c[2 * st :]
+            c = nxt
+        rest = offsets[~in_cube]
+    else:
+        c = np.zeros(n, dtype=dtype)
+        rest = offsets
+    flat = rest @ np.asarray(strides, dtype=np.int64)
+    m = int(np.abs(flat).max()) if len(flat) else 0
+    if m:
+        target: Any = c[m : n - m]
+        for f in flat.tolist():
+            target += o[m + f : n - m + f]
+    return c
+
+
+def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np.ndarray, int] | None:
+    """DBSCAN of the occupied cells of ``occ`` (bool 3D, with at least ``r`` = floor(eps) empty
+    cells on every side): an int32 label grid (0 = not in a cluster, 1..n) and n.
+
+    Labels equal scikit-learn's ``DBSCAN(eps, min_samples)`` on the occupied cells listed in
+    C (i, j, k) order, plus one. Returns None when ``eps_cells`` gives a neighbourhood this exact
+    grid method does not cover (the caller then uses ``clustering.grid_dbscan``).
+
+    Why it is exact:
+    - neighbours are the cells at the integer offsets d with |d| <= eps (the ball, self included),
+      so "core" = at least ``min_samples`` occupied cells in the ball: counted by shifted sums;
+    - clusters are the connected components of core cells under "offset in the ball".
+      For a ball inside the 3x3x3 cube that is ``ndimage.label`` with the ball as structure.
+      For eps in [2, sqrt 5) cells (33 cells: the cube plus +-2 e_a) add a *bridge* cell at
+      x + e_a wherever x and x + 2 e_a are both core, and label core + bridges with the full cube.
+      Every cube neighbour y of a bridge b = x + e_a is a ball neighbour of x or of x + 2 e_a
+      (y_a - x_a in {0, 1, 2}: <= 1 -> cube of x, = 2 -> cube of x + 2 e_a), and two cube-adjacent
+      bridges have ends in each other's cube, so bridges join only cells the ball joins, and
+      they join every +-2 e_a pair; bridge cells themselves are not points;
+    - numbering: ``ndimage.label`` numbers components by their first cell in raster order (checked
+      below, else renumbered); a bridge x + e_a comes after its core end x, so each component's
+      first cell is a core cell: the order of first core points, scikit-learn's order;
+    - a non-core occupied cell with core cells in its ball is a border point of the cluster with
+      the lowest label among them (scikit-learn expands clusters in label order and a border
+      point keeps the first label it gets).
+    """
+    from scipy import ndimage
+
+    offsets, kind = _ball(float(eps_cells))
+    if kind == "other":
+        return None
+    shape = occ.shape
+    strides = (shape[1] * shape[2], shape[2], 1)
+    occ_f = occ.reshape(-1)
+    cnt = _neighbour_counts(occ, offsets, strides)
+    core = occ_f & (cnt >= min_samples)
+    if not core.any():
+        return np.zeros(shape, dtype=np.int32), 0
+    if kind == "cube":
+        structure = np.zeros((3, 3, 3), dtype=bool)
+        structure[tuple((offsets + 1).T)] = True
+        to_label = core
+    else:
+        structure = np.ones((3, 3, 3), dtype=bool)
+        n = core.size
+        to_label = core.copy()
+        for st in strides:
+            to_label[st : n - st] |= core[: n - 2 * st] & core[2 * st :]
+    lab, n_lab = ndimage.label(to_label.reshape(shape), structure=structure)
+    lab = lab.reshape(-1)
+    core_idx = np.flatnonzero(core)
+    core_lab = lab[core_idx]
+    # raster-order numbering of first core points: the running maximum rises by at most 1
+    run = np.maximum.accumulate(core_lab)
+    if core_lab[0] != 1 or np.any(np.diff(run) > 1) or run[-1] != n_lab:
+        uniq, first = np.unique(core_lab, return_index=True)
+        rank = np.empty(int(uniq.max()) + 1, dtype=np.int32)
+        rank[uniq[np.argsort(first, kind="stable")]] = np.arange(1, len(uniq) + 1, dtype=np.int32)
+        core_lab = rank[core_lab]
+        n_lab = len(uniq)
+    out = np.zeros(occ.size, dtype=np.int32)
+    out[core_idx] = core_lab
+    border = np.flatnonzero(occ_f & ~core)
+    if len(border):
+        flat_off = offsets @ np.asarray(strides, dtype=np.int64)
+        nb = out[border[:, None] + flat_off[None, :]]
+        big = np.iinfo(np.int32).max
+        nb[nb == 0] = big
+        best = nb.min(axis=1)
+        ok = best != big
+        out[border[ok]] = best[ok]
+    return out.reshape(shape), int(n_lab)
+
+
+def _occupied_box(occ: np.ndarray) -> tuple[slice, ...] | None:
+    """The bounding box of the True cells of a 3D bool array as slices (None if there are none)."""
+    out = []
+    for axis in range(3):
+        other = tuple(a for a in range(3) if a != axis)
+        hit = np.flatnonzero(occ.any(axis=other))
+        if len(hit) == 0:
+            return None
+        out.append(slice(int(hit[0]), int(hit[-1]) + 1))
+    return tuple(out)

@@ -1,0 +1,375 @@
+"""The fast localization path (tagmap.localization.fast) gives the reference's answers (issue 12).
+
+Every comparison is exact: the same frustum voxels, the same DBSCAN labels (numbering included),
+and ``pyarrow.Table.equals`` on the proposal tables (ids, votes, levels, boxes, n_voxels, score).
+Maps: the hand-built cases of test_localize.py, randomized maps (clustered cameras, tags seen by
+1 to all viewpoints, poses on the voxel lattice and rotated ones, off-centre principal points,
+mixed near/far), all parameter paths (weighting, top-k, other voxel sizes, eps inside the cube,
+the 33-cell ball, and one the grid labelling does not cover), and 7-Scenes' real trajectory.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from sklearn.cluster import DBSCAN
+
+from tagmap.errors import TagmapError
+from tagmap.localization.clustering import grid_dbscan
+from tagmap.localization.fast import localize_all_fast, localize_tag_fast
+from tagmap.localization.fast_clustering import dbscan_grid
+from tagmap.localization.frusta import frustum_voxel_ijk
+from tagmap.localization.index import FrustumIndex, map_rows
+from tagmap.localization.options import LocalizationOptions as LocalizationParams
+from tagmap.localization.proposals import localize_all, localize_tag
+from tagmap.tag_map import TagMap
+from tagmap.viewpoints import ViewpointTable, look_at
+
+
+def localize_all_reference(tm, params, tags=None):
+    return localize_all(tm, params, tags=tags, reference=True)
+
+
+def localize_tag_reference(tm, tag, params):
+    return localize_tag(tm, tag, params, reference=True)
+
+
+def random_table(rng, n: int, spread: float = 4.0, lattice: bool = False) -> ViewpointTable:
+    """``n`` cameras around a few centres; ``lattice``: axis-aligned poses at voxel-grid positions
+    (the cases where a cell centre lies exactly on a frustum face)."""
+    poses = []
+    for _ in range(n):
+        if lattice:
+            T = np.eye(4)
+            perm = rng.permutation(3)
+            sign = rng.choice([-1.0, 1.0], 3)
+            R = np.zeros((3, 3))
+            R[np.arange(3), perm] = sign
+            if np.linalg.det(R) < 0:
+                R[:, 0] *= -1
+            T[:3, :3] = R
+            T[:3, 3] = rng.integers(-10, 10, 3) * 0.1
+            poses.append(T)
+        else:
+            c = rng.normal(0, spread / 3, 3)
+            poses.append(look_at(c, rng.normal(0, 1, 3) + [0, 0, 0.01], up=(0, 0, 1)))
+    w = rng.choice([64, 100, 160], n)
+    h = rng.choice([48, 100, 120], n)
+    f = rng.uniform(60, 220, n)
+    cx = np.where(rng.random(n) < 0.5, w / 2, rng.uniform(0, 1, n) * w)
+    cy = np.where(rng.random(n) < 0.5, h / 2, rng.uniform(0, 1, n) * h)
+    far = rng.choice([1.0, 2.0, 2.5, 3.0, np.nan], n)
+    near = rng.choice([0.2, 0.2, 0.5, np.nan], n)
+    return ViewpointTable(
+        viewpoint_id=[f"v{i}" for i in range(n)],
+        image_path=[f"img{i}.png" for i in range(n)],
+        T_world_cam=np.stack(poses),
+        fx=f,
+        fy=f * rng.uniform(0.8, 1.2, n),
+        cx=cx,
+        cy=cy,
+        width=w,
+        height=h,
+        near_m=near,
+        far_m=far,
+        depth_mean_m=np.full(n, 1.0),
+        depth_median_m=np.full(n, 1.0),
+        depth_p80_m=np.full(n, 2.0),
+        kept=rng.random(n) < 0.9,
+        filter_reason=[None] * n,
+    )
+
+
+def random_map(rng, n_views: int, n_tags: int, lattice: bool = False) -> TagMap:
+    vt = random_table(rng, n_views, lattice=lattice)
+    tags = {}
+    for t in range(n_tags):
+        k = int(rng.choice([1, 2, 3, 5, 8, n_views]))
+        views = rng.choice(n_views, size=min(k, n_views), replace=False)
+        tags[f"t{t}"] = {f"v{v}": (None if rng.random() < 0.2 else float(rng.uniform(0, 1))) for v in views}
+    return TagMap.from_dict(vt, tags)
+
+
+PARAMS = [
+    LocalizationParams(far_cap_m=3.0),
+    LocalizationParams(far_cap_m=3.0, weight_by_confidence=True),
+    LocalizationParams(far_cap_m=3.0, top_k=3),
+    LocalizationParams(far_cap_m=3.0, levels=(0.0, 0.3, 0.6, 0.9), dbscan_min_samples=3),
+    LocalizationParams(far_cap_m=2.5, voxel_size_m=0.15, dbscan_eps_m=0.3),  # eps = 2 cells
+    LocalizationParams(far_cap_m=3.0, dbscan_eps_m=0.3),  # 1.5 cells: 18-neighbourhood
+    LocalizationParams(far_cap_m=3.0, dbscan_eps_m=0.2),  # 1 cell: 6-neighbourhood
+    LocalizationParams(far_cap_m=2.0, dbscan_eps_m=0.5),  # 2.5 cells: the reference DBSCAN fallback
+    LocalizationParams(far_cap_m=3.0, dbscan_min_samples=1),
+]
+
+
+# --- frusta ----------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("lattice", [False, True])
+def test_frustum_index_equals_reference_voxels(lattice):
+    rng = np.random.default_rng(3 + lattice)
+    vt = random_table(rng, 300, lattice=lattice)
+    for params in (LocalizationParams(far_cap_m=3.0), LocalizationParams(voxel_size_m=0.1, far_cap_m=2.0)):
+        rows = np.arange(len(vt))
+        index = FrustumIndex.build(vt, rows, params)
+        near = np.where(np.isfinite(vt.near_m) & (vt.near_m >= 0), vt.near_m.astype(np.float64), 0.2)
+        far = np.where(
+            np.isfinite(vt.far_m), np.minimum(vt.far_m.astype(np.float64), params.far_cap_m), params.far_cap_m
+        )
+        n_cells = 0
+        for p, r in enumerate(rows):
+            ref = frustum_voxel_ijk(
+                vt.T_world_cam[r], vt.fx[r], vt.fy[r], vt.cx[r], vt.cy[r], int(vt.width[r]), int(vt.height[r]),
+                near[r], far[r], params.voxel_size_m,
+            )  # fmt: skip
+            got = index.ijk_of(index.lin[index.offsets[p] : index.offsets[p + 1]])
+            np.testing.assert_array_equal(got, ref)  # same voxels, same (i, j, k) order
+            n_cells += len(ref)
+        assert n_cells > 10_000
+
+
+def test_frustum_index_marks_oversize_and_raises_like_the_reference():
+    vt = ViewpointTable(
+        viewpoint_id=["a", "b"],
+        image_path=["a.png", "b.png"],
+        T_world_cam=np.stack([look_at([0, 0, 0], [1, 0, 0]), look_at([0, 0, 0], [0, 1, 0])]),
+        fx=[100.0, 100.0],
+        fy=[100.0, 100.0],
+        cx=[50.0, 50.0],
+        cy=[50.0, 50.0],
+        width=[100, 100],
+        height=[100, 100],
+        near_m=[0.2, 0.2],
+        far_m=[100.0, 3.0],
+        depth_mean_m=[1.0, 1.0],
+        depth_median_m=[1.0, 1.0],
+        depth_p80_m=[1.0, 1.0],
+        kept=[True, True],
+        filter_reason=[None, None],
+    )
+    tm = TagMap.from_dict(vt, {"sky": ["a"], "mug": ["b"]})
+    params = LocalizationParams(far_cap_m=100.0, max_frustum_voxels=100_000)
+    with pytest.raises(TagmapError) as ref:
+        localize_all_reference(tm, params)
+    with pytest.raises(TagmapError) as fast:
+        localize_all_fast(tm, params)
+    assert str(fast.value) == str(ref.value)
+    # a map-wide index does not raise; only a query that uses the big frustum does
+    index = FrustumIndex.build(vt, map_rows(tm), params)
+    assert localize_tag_fast(tm, "mug", params, index=index).equals(localize_tag_reference(tm, "mug", params))
+    with pytest.raises(TagmapError, match="max_frustum_voxels"):
+        localize_tag_fast(tm, "sky", params, index=index)
+
+
+# --- DBSCAN ---------------------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", range(3))
+def test_dbscan_grid_equals_sklearn_and_grid_dbscan(seed):
+    rng = np.random.default_rng(seed)
+    checked = 0
+    for _ in range(60):
+        ext = int(rng.integers(3, 14))
+        density = rng.uniform(0.03, 0.7)
+        occ = rng.random((ext, ext, int(rng.integers(2, 14)))) < density
+        eps = float(rng.choice([1.0, 1.5, 1.8, 2.0, 2.1, 2.5]))
+        ms = int(rng.integers(1, 12))
+        r = int(np.floor(eps * (1 + 1e-9)))
+        padded = np.zeros(tuple(d + 2 * r for d in occ.shape), dtype=bool)
+        padded[r:-r, r:-r, r:-r] = occ
+        res = dbscan_grid(padded, eps, ms)
+        if eps == 2.5:
+            assert res is None  # not covered: callers use the reference DBSCAN
+            continue
+        labels, n = res
+        pts = np.argwhere(padded)  # (i, j, k) order
+        if len(pts) == 0:
+            assert n == 0
+            continue
+        ref = DBSCAN(eps=eps, min_samples=ms).fit(pts.astype(float)).labels_
+        np.testing.assert_array_equal(labels[tuple(pts.T)] - 1, ref)
+        np.testing.assert_array_equal(labels[tuple(pts.T)] - 1, grid_dbscan(pts, eps, ms))
+        assert n == ref.max() + 1
+        assert not labels[~padded].any()
+        checked += 1
+    assert checked > 40
+
+
+def test_dbscan_grid_bridges_join_cells_two_apart():
+    # two core blobs two cells apart along x with an empty plane between them: one cluster at eps = 2
+    occ = np.zeros((12, 7, 7), dtype=bool)
+    occ[2:5, 2:5, 2:5] = True
+    occ[6:9, 2:5, 2:5] = True  # x = 4 and x = 6 are two apart; x = 5 is empty
+    labels, n = dbscan_grid(occ, 2.0, 5)
+    assert n == 1 and labels[occ].min() == 1
+    labels, n = dbscan_grid(occ, 1.9, 5)  # the cube only: two clusters, numbered in (i, j, k) order
+    assert n == 2 and labels[3, 3, 3] == 1 and labels[7, 3, 3] == 2
+
+
+# --- whole localization ------------------------------------------------------------------------------------
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("lattice", [False, True])
+def test_random_maps_give_identical_tables(seed, lattice):
+    rng = np.random.default_rng(100 + seed)
+    tm = random_map(rng, 40, 25, lattice=lattice)
+    rows_found = 0
+    for params in PARAMS:
+        ref = localize_all_reference(tm, params)
+        fast = localize_all_fast(tm, params)
+        assert fast.equals(ref), params
+        rows_found += ref.num_rows
+    assert rows_found > 50
+
+
+def test_hand_built_cases_identical():
+    cam = [look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]), look_at([50, 50, 0], [1, 0, 0])]
+    vt = ViewpointTable(
+        viewpoint_id=["v0", "v1", "v2"],
+        image_path=["a", "b", "c"],
+        T_world_cam=np.stack(cam),
+        fx=[200.0] * 3,
+        fy=[200.0] * 3,
+        cx=[50.0, 0.0, 50.0],
+        cy=[50.0] * 3,
+        width=[100] * 3,
+        height=[100] * 3,
+        near_m=[0.2] * 3,
+        far_m=[4.0] * 3,
+        depth_mean_m=[1.0] * 3,
+        depth_median_m=[1.0] * 3,
+        depth_p80_m=[4.0] * 3,
+        kept=[True] * 3,
+        filter_reason=[None] * 3,
+    )
+    tm = TagMap.from_dict(vt, {"mug": {"v0": 0.9, "v1": 0.5, "v2": 0.2}, "lamp": ["v1"], "door": ["v2"]})
+    for params in PARAMS:
+        assert localize_all_fast(tm, params).equals(localize_all_reference(tm, params))
+
+
+def test_single_tag_with_a_shared_index_and_workers():
+    rng = np.random.default_rng(9)
+    tm = random_map(rng, 60, 80)
+    params = LocalizationParams(far_cap_m=3.0)
+    index = FrustumIndex.build(tm.viewpoints, map_rows(tm), params)
+    ref = localize_all_reference(tm, params)
+    for tag in tm.unique_tags()[:20]:
+        assert localize_tag_fast(tm, tag, params, index=index).equals(localize_tag_reference(tm, tag, params))
+    # an index serves only the parameters it was built for; another voxel size rebuilds
+    other = LocalizationParams(far_cap_m=3.0, voxel_size_m=0.25)
+    tag = tm.unique_tags()[0]
+    assert localize_tag_fast(tm, tag, other, index=index).equals(localize_tag_reference(tm, tag, other))
+    # two forked workers give the same table (80 tags: above the one-process cut-off)
+    assert localize_all_fast(tm, params, index=index, workers=2).equals(ref)
+
+
+def test_sevenscenes_trajectory_identical(sevenscenes):
+    from PIL import Image
+
+    from tests.test_localize_7scenes import CX, CY, FX, FY, NEAR, H, W, sample_points, seeing_viewpoints
+
+    frames = sevenscenes / "frames"
+    ids = sorted(p.name[: len("frame-000000")] for p in frames.glob("frame-*.pose.txt"))[::2]
+    T = np.stack([np.loadtxt(frames / f"{i}.pose.txt") for i in ids])
+    depth = np.stack([np.asarray(Image.open(frames / f"{i}.depth.png"), dtype=np.float32) / 1000.0 for i in ids])
+    depth[depth >= 65.0] = 0.0
+    far = np.array([np.percentile(d[d > 0], 80) for d in depth])
+    n = len(ids)
+    vt = ViewpointTable(
+        viewpoint_id=ids,
+        image_path=[f"{i}.color.jpg" for i in ids],
+        T_world_cam=T,
+        fx=np.full(n, FX),
+        fy=np.full(n, FY),
+        cx=np.full(n, CX),
+        cy=np.full(n, CY),
+        width=np.full(n, W),
+        height=np.full(n, H),
+        near_m=np.full(n, NEAR),
+        far_m=far,
+        depth_mean_m=np.full(n, 1.0),
+        depth_median_m=np.full(n, 1.0),
+        depth_p80_m=far,
+        kept=np.ones(n, bool),
+        filter_reason=[None] * n,
+    )
+    points = sample_points(vt, depth, 30)
+    sees = seeing_viewpoints(vt, depth, points)
+    views, pts = np.nonzero(sees)
+    tm = TagMap(vt, [f"point{p:02d}" for p in pts], vt.viewpoint_id[views])
+    for params in (LocalizationParams(), LocalizationParams(weight_by_confidence=True)):
+        ref = localize_all_reference(tm, params)
+        assert ref.num_rows >= 30
+        assert localize_all_fast(tm, params).equals(ref)
+
+
+def test_localize_all_cli_imports_no_torch_and_matches_the_reference(tmp_path):
+    """`tagmap localize MAP --all` (2 workers) writes the reference's table and never imports torch,
+    open3d, sklearn or pandas (the whole-process time of issue 12 counts every import)."""
+    import subprocess
+    import sys
+
+    from tagmap import artifacts
+
+    rng = np.random.default_rng(5)
+    tm = random_map(rng, 50, 70)
+    artifacts.save_map(tmp_path, tm)
+    code = (
+        "import sys; from tagmap.cli import main; rc = main(['localize', sys.argv[1], '--all', '--far-cap', '3', "
+        "'--workers', '2']); "
+        "heavy = [m for m in ('torch', 'open3d', 'sklearn', 'pandas', 'luigi') if m in sys.modules]; "
+        "print(heavy); sys.exit(rc)"
+    )
+    out = subprocess.run([sys.executable, "-c", code, str(tmp_path)], capture_output=True, text=True, check=True)
+    assert out.stdout.strip() == "[]"
+    ref = localize_all_reference(tm, LocalizationParams(far_cap_m=3.0))
+    assert artifacts.read_proposals(tmp_path / artifacts.PROPOSALS_FILE).equals(ref)
+
+
+def test_core_localization_tests_give_the_reference_tables(tmp_path):
+    """The core tests (test_localize.py) and the real-geometry test (test_localize_7scenes.py) run
+    with every localize_all / localize_tag call computed both ways: the fast table must equal the
+    reference's (or both raise the same message). tests/localization_crosscheck.py does the check."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[1]
+    record = tmp_path / "crosscheck.json"
+    env = dict(os.environ, TAGMAP_CROSSCHECK_RECORD=str(record))
+    cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "tests.localization_crosscheck"]
+    cmd += ["tests/test_localize.py", "tests/test_localize_7scenes.py"]
+    out = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
+    assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
+    counts = json.loads(record.read_text())
+    assert counts["compared"] >= 20 and counts["rows"] >= 100, counts
+
+
+def test_arrow_array_equals_pa_array():
+    import pyarrow as pa
+
+    from tagmap.artifacts import arrow_array
+
+    rng = np.random.default_rng(0)
+    for a in (rng.normal(size=7), np.array([1.5, np.nan, -0.0]), rng.integers(0, 9, 5).astype(np.int32)):
+        for x in (a, a[::2], a.astype(np.float32)):
+            got, ref = arrow_array(x), pa.array(x)
+            assert got.type == ref.type and got.null_count == ref.null_count == 0
+            np.testing.assert_array_equal(got.to_numpy(), ref.to_numpy())  # NaN == NaN here, bits of -0.0 too
+            assert got.to_numpy().tobytes() == ref.to_numpy().tobytes()
+    for strings in (["fridge#0", "café", ""], []):
+        assert arrow_array(strings).equals(pa.array(strings, pa.string()))
+
+
+def test_tools_keep_one_frustum_index_and_answer_as_the_reference(tmp_path):
+    from tagmap import artifacts
+    from tagmap.tools import TagMapTools
+
+    rng = np.random.default_rng(11)
+    tm = random_map(rng, 40, 30)
+    artifacts.save_map(tmp_path, tm)
+    params = LocalizationParams(far_cap_m=3.0)
+    tools = TagMapTools.open(tmp_path, params)
+    index = tools._frustum_index
+    assert index is not None  # built at load: the map has no proposals.parquet
+    for tag in tm.unique_tags()[:10]:
+        assert tools._proposals_of(tag) == localize_tag_reference(tm, tag, params).to_pylist()
+    assert tools.frustum_index is index  # reused, not rebuilt
