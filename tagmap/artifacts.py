@@ -57,6 +57,7 @@ _TYPES = {
     "float32": pa.float32(),
     "int32": pa.int32(),
     "bool": pa.bool_(),
+    "binary": pa.binary(),
     "fixed_size_list<float64>[16]": pa.list_(pa.float64(), 16),
 }
 
@@ -176,6 +177,8 @@ def viewpoints_to_arrow(vt: ViewpointTable) -> pa.Table:
         a = getattr(vt, name)
         if name == "T_world_cam":
             cols[name] = pa.FixedSizeListArray.from_arrays(pa.array(a.reshape(n * 16)), 16)
+        elif name == "depth_grid":  # surface grids (schema 1.1), bytes or null
+            cols[name] = pa.array(list(a), type=pa.binary())
         elif a.dtype == object:
             cols[name] = pa.array(list(a), type=pa.string())
         else:
@@ -191,7 +194,7 @@ def viewpoints_from_arrow(table: pa.Table) -> ViewpointTable:
         if name == "T_world_cam":
             flat = col.combine_chunks().flatten().to_numpy(zero_copy_only=False)
             kw[name] = flat.reshape(n, 4, 4)
-        elif name in ("viewpoint_id", "image_path", "filter_reason"):
+        elif name in ("viewpoint_id", "image_path", "filter_reason", "depth_grid"):
             kw[name] = np.array(col.to_pylist(), dtype=object)
         else:
             kw[name] = col.to_numpy(zero_copy_only=False)
@@ -220,6 +223,7 @@ def tags_to_arrow(tm: TagMap) -> pa.Table:
                 "tag": pa.array(tags, pa.string()),
                 "viewpoint_id": pa.array(list(vids), pa.string()),
                 "confidence": conf_arr,
+                "source": pa.array(tm.sources(), pa.string()),  # schema 1.1: null = the tagger
             }
         ),
         "tags",
@@ -238,7 +242,8 @@ def tagmap_from_tables(vt: ViewpointTable, tags: pa.Table, path: Path | str = TA
             f"{path}: viewpoint_id {unknown[0]!r} (and {len(unknown) - 1} more) not in viewpoints.parquet"
         )
     conf = tags.column("confidence").to_pylist()
-    return TagMap(vt, tags.column("tag").to_pylist(), vids, conf)
+    source = tags.column("source").to_pylist() if "source" in tags.column_names else None
+    return TagMap(vt, tags.column("tag").to_pylist(), vids, conf, source)
 
 
 # --- proposals and pose graph -----------------------------------------------------------------------

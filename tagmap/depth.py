@@ -67,14 +67,24 @@ def default_depth_scale(path: str | Path) -> float:
     return 1.0 if kind == "f" else 1000.0
 
 
-def depth_statistics(depth_m: np.ndarray) -> dict[str, float]:
+HOLE_RULES = ("ignore", "count")
+
+
+def depth_statistics(depth_m: np.ndarray, holes: str = "ignore") -> dict[str, float]:
     """Mean, median, 80th percentile of the valid (finite, > 0) depths, and the valid fraction.
 
-    With no valid pixel the statistics are NaN and ``valid_fraction`` is 0.
+    ``holes="count"`` (the authors' code, issue 13): zero-depth pixels (holes) enter the
+    statistics as 0 m (NaN / inf still do not), which shortens far planes and drops more frames at
+    the depth filter. With no valid pixel the statistics are NaN and ``valid_fraction`` is 0.
     """
+    if holes not in HOLE_RULES:
+        raise ValueError(f"holes must be one of {HOLE_RULES} (got {holes!r})")
     d = np.asarray(depth_m, dtype=np.float64).reshape(-1)
-    valid = d[np.isfinite(d) & (d > 0)]
+    finite = d[np.isfinite(d)]
+    valid = finite[finite > 0]
     frac = float(valid.size / d.size) if d.size else 0.0
+    if holes == "count" and valid.size:
+        valid = np.maximum(finite, 0.0)
     if valid.size == 0:
         return {"mean": float("nan"), "median": float("nan"), "p80": float("nan"), "valid_fraction": frac}
     return {
@@ -96,6 +106,7 @@ class ViewDepthStats:
     valid_fraction: float
     source: str  # one of SOURCES
     far_m: float  # p80 capped by far_cap_m (NaN when no depth at all)
+    depth_grid: bytes | None = None  # surface grid (tagmap.surface) of a depth image, else None
 
     def to_dict(self) -> dict:
         return dict(vars(self))
@@ -158,6 +169,8 @@ def viewpoint_depth_stats(
     far_cap_m: float = DEFAULT_FAR_CAP_M,
     raycast_width: int = 160,
     progress: bool = True,
+    grid_layout=None,
+    holes: str = "ignore",
 ) -> dict[str, ViewDepthStats]:
     """Per-frame depth statistics, from sensor depth, else a mesh raycast, else SfM points.
 
@@ -166,6 +179,9 @@ def viewpoint_depth_stats(
     intrinsics:  per frame id (default: the frames' own intrinsics); needed for raycasts.
     mesh:        open3d triangle mesh in the same metric world frame, or None.
     sfm_points:  per frame id, the (N, 3) world points the frame observes (``SfmResult.points_by_frame()``).
+    grid_layout: a ``tagmap.surface.GridLayout``: store a surface grid for every frame whose depth
+                 is an image (sensor or mesh raycast; never SfM points), or None for none.
+    holes:       ``depth_statistics``'s rule for zero-depth pixels ("ignore" or "count").
     Frames without a pose are skipped unless they have sensor depth.
     """
     frame_list = list(frames)
@@ -192,11 +208,19 @@ def viewpoint_depth_stats(
             source, depth_values = "mesh_raycast", raycast_depth(scene, poses[fid], intrinsics[fid], raycast_width)
         elif sfm_points is not None and fid in poses and fid in sfm_points and len(sfm_points[fid]):
             source, depth_values = "sfm_points", camera_depths(sfm_points[fid], poses[fid])
-        stats = depth_statistics(depth_values) if depth_values is not None else depth_statistics(np.zeros(0))
+        image = source in ("sensor", "mesh_raycast")  # holes exist only in depth images
+        stats = depth_statistics(
+            depth_values if depth_values is not None else np.zeros(0), holes if image else "ignore"
+        )
         if depth_values is not None and stats["valid_fraction"] == 0.0 and source != "sensor":
             source = "none"
         far = min(stats["p80"], far_cap_m) if np.isfinite(stats["p80"]) else float("nan")
+        grid = None
+        if grid_layout is not None and image and stats["valid_fraction"] > 0:
+            from tagmap.surface import encode_depth_grid
+
+            grid = encode_depth_grid(np.asarray(depth_values), grid_layout)
         out[fid] = ViewDepthStats(
-            fid, stats["mean"], stats["median"], stats["p80"], stats["valid_fraction"], source, far
+            fid, stats["mean"], stats["median"], stats["p80"], stats["valid_fraction"], source, far, grid
         )
     return out

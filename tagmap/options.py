@@ -99,6 +99,8 @@ class OptionField:
                     raise ValueError(value)
                 return float(value)
             if self.kind == "floats":
+                if self.optional and isinstance(value, str) and not value.strip():
+                    return None  # an unset optional list (Luigi's default text "")
                 return parse_floats(value, self.flag)
             return str(value)
         except (TypeError, ValueError):

@@ -31,10 +31,13 @@ class TagMap:
         tags: Iterable[str] = (),
         viewpoint_ids: Iterable[str] = (),
         confidence: Iterable[float | None] | None = None,
+        source: Iterable[str | None] | None = None,
     ) -> None:
-        """Build from parallel sequences of (tag, viewpoint_id, confidence) rows.
+        """Build from parallel sequences of (tag, viewpoint_id, confidence[, source]) rows.
 
-        Duplicate (tag, viewpoint) rows keep the highest confidence.
+        Duplicate (tag, viewpoint) rows keep the highest confidence (and that row's source).
+        ``source`` says where a row comes from: None (the tagger) or e.g. ``"inferred"`` (a room
+        tag inferred from the viewpoint's objects, ``tagmap.rooms``).
         """
         self.viewpoints = viewpoints
         tags = np.asarray(list(tags), dtype=object)
@@ -46,10 +49,18 @@ class TagMap:
             conf = np.full(len(tags), np.nan, dtype=np.float32)
         else:
             conf = np.array([np.nan if c is None else c for c in confidence], dtype=np.float32)
-        self._build(tags, rows, conf)
+        src = None
+        if source is not None:
+            given = [None if x is None else str(x) for x in source]
+            if len(given) != len(tags):
+                raise ValueError("source must have one entry per tag row")
+            if any(x is not None for x in given):
+                src = np.full(len(tags), None, dtype=object)
+                src[:] = given
+        self._build(tags, rows, conf, src)
 
     # --- internal storage ----------------------------------------------------------------
-    def _build(self, tags: np.ndarray, rows: np.ndarray, conf: np.ndarray) -> None:
+    def _build(self, tags: np.ndarray, rows: np.ndarray, conf: np.ndarray, src: np.ndarray | None = None) -> None:
         if len(tags):
             uniq, codes = np.unique(tags.astype(str), return_inverse=True)
         else:
@@ -58,10 +69,15 @@ class TagMap:
         conf_key = np.where(np.isnan(conf), np.inf, -conf.astype(np.float64))
         order = np.lexsort((conf_key, rows, codes))
         codes, rows, conf = codes[order], rows[order], conf[order]
+        if src is not None:
+            src = src[order]
         if len(codes):
             first = np.ones(len(codes), dtype=bool)
             first[1:] = (codes[1:] != codes[:-1]) | (rows[1:] != rows[:-1])
             codes, rows, conf = codes[first], rows[first], conf[first]
+            if src is not None:
+                src = src[first]
+        self._pair_source = src
         self._tag_names: list[str] = [str(t) for t in uniq]
         self._pair_codes = codes.astype(np.int32)
         self._pair_rows = rows.astype(np.int32)
@@ -122,6 +138,17 @@ class TagMap:
         row = self.viewpoints.row_of(viewpoint_id)
         return [self._tag_names[c] for c in self._pair_codes[self._pair_rows == row]]
 
+    def sources(self) -> list[str | None]:
+        """The source of every pair, in the order of ``pairs()`` (None = the tagger)."""
+        if self._pair_source is None:
+            return [None] * len(self._pair_rows)
+        return list(self._pair_source)
+
+    def tag_sources(self, tag: str) -> set[str | None]:
+        """The sources of a tag's rows (``{None}`` for a tagger-only tag)."""
+        a, b = self._slices[tag]
+        return {None} if self._pair_source is None else set(self._pair_source[a:b])
+
     def pairs(self) -> tuple[list[str], np.ndarray, np.ndarray]:
         """All (tag, viewpoint_id, confidence) rows, sorted by tag then viewpoint row."""
         tags = [self._tag_names[c] for c in self._pair_codes]
@@ -139,7 +166,8 @@ class TagMap:
         new_vps = self.viewpoints.select(keep)
         tags, vids, conf = self.pairs()
         sel = np.array([v not in drop for v in vids], dtype=bool)
-        return TagMap(new_vps, np.asarray(tags, dtype=object)[sel], vids[sel], _nan_to_none(conf[sel]))
+        src = np.asarray(self.sources(), dtype=object)[sel] if len(sel) else []
+        return TagMap(new_vps, np.asarray(tags, dtype=object)[sel], vids[sel], _nan_to_none(conf[sel]), src)
 
     def merge(self, other: TagMap, prefix_self: str = "", prefix_other: str = "") -> TagMap:
         """Union of two maps of the same scene (same world frame), e.g. two capture sessions.
@@ -156,7 +184,13 @@ class TagMap:
         vps = a.viewpoints.concat(b.viewpoints)
         ta, va, ca = a.pairs()
         tb, vb, cb = b.pairs()
-        return TagMap(vps, list(ta) + list(tb), list(va) + list(vb), _nan_to_none(np.concatenate([ca, cb])))
+        return TagMap(
+            vps,
+            list(ta) + list(tb),
+            list(va) + list(vb),
+            _nan_to_none(np.concatenate([ca, cb])),
+            a.sources() + b.sources(),
+        )
 
     # --- memory ---------------------------------------------------------------------------------
     def nbytes(self) -> dict[str, int]:
@@ -177,7 +211,7 @@ def _prefixed(m: TagMap, prefix: str) -> TagMap:
     vps = m.viewpoints.select(np.arange(len(m.viewpoints)))
     vps = type(vps)(**{**{k: getattr(vps, k) for k in _cols()}, "viewpoint_id": [prefix + v for v in vps.viewpoint_id]})
     tags, vids, conf = m.pairs()
-    return TagMap(vps, tags, [prefix + v for v in vids], _nan_to_none(conf))
+    return TagMap(vps, tags, [prefix + v for v in vids], _nan_to_none(conf), m.sources())
 
 
 def _cols():

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -50,6 +51,7 @@ class Viewpoint:
     depth_p80_m: float = float("nan")
     kept: bool = True
     filter_reason: str | None = None
+    depth_grid: bytes | None = None  # surface grid (tagmap.surface), None when unknown
 
     def __post_init__(self) -> None:
         self.T_world_cam = np.asarray(self.T_world_cam, dtype=np.float64).reshape(4, 4)
@@ -109,6 +111,7 @@ class ViewpointTable:
     depth_p80_m: np.ndarray
     kept: np.ndarray  # bool
     filter_reason: np.ndarray  # object (str or None)
+    depth_grid: Any = None  # given: a sequence of bytes or None, or None; stored: object ndarray (tagmap.surface)
     _row_of: dict[str, int] = field(init=False, default_factory=dict, repr=False, compare=False)
 
     FLOAT64 = ("fx", "fy", "cx", "cy")
@@ -128,6 +131,13 @@ class ViewpointTable:
             setattr(self, name, np.asarray(getattr(self, name), dtype=np.float32).reshape(n))
         self.kept = np.asarray(self.kept, dtype=bool).reshape(n)
         self.filter_reason = np.asarray(self.filter_reason, dtype=object).reshape(n)
+        grids = np.full(n, None, dtype=object)
+        if self.depth_grid is not None:
+            given = list(self.depth_grid)
+            if len(given) != n:
+                raise ValueError(f"depth_grid has {len(given)} entries for {n} viewpoints")
+            grids[:] = [None if g is None else bytes(g) for g in given]
+        self.depth_grid = grids
         self._row_of = {vid: i for i, vid in enumerate(self.viewpoint_id)}
         if len(self._row_of) != n:
             seen, dup = set(), None
@@ -160,6 +170,7 @@ class ViewpointTable:
             depth_p80_m=np.array([v.depth_p80_m for v in vps]),
             kept=np.array([v.kept for v in vps]),
             filter_reason=np.array([v.filter_reason for v in vps], dtype=object),
+            depth_grid=[v.depth_grid for v in vps],
         )
 
     @classmethod
@@ -202,6 +213,7 @@ class ViewpointTable:
             depth_p80_m=float(self.depth_p80_m[i]),
             kept=bool(self.kept[i]),
             filter_reason=self.filter_reason[i],
+            depth_grid=self.depth_grid[i],
         )
 
     def __iter__(self):
@@ -231,12 +243,15 @@ class ViewpointTable:
         )
 
     def nbytes(self) -> int:
-        """Bytes of the numeric columns plus the UTF-8 bytes of the string columns."""
+        """Bytes of the numeric columns plus the bytes of the string (UTF-8) and binary columns."""
         total = 0
         for name in COLUMN_ORDER:
             a = getattr(self, name)
             if a.dtype == object:
-                total += sum(len(s.encode()) if isinstance(s, str) else 0 for s in a) + 4 * len(a)
+                total += sum(
+                    len(s.encode()) if isinstance(s, str) else len(s) if isinstance(s, bytes) else 0 for s in a
+                )
+                total += 4 * len(a)
             else:
                 total += a.nbytes
         return total
@@ -259,4 +274,5 @@ COLUMN_ORDER = (
     "depth_p80_m",
     "kept",
     "filter_reason",
+    "depth_grid",
 )

@@ -139,7 +139,7 @@ def test_parquet_carries_schema_and_types(tmp_path, small_map):
     artifacts.save_map(tmp_path, small_map)
     schema = pq.read_schema(tmp_path / "viewpoints.parquet")
     meta = json.loads(schema.metadata[b"tagmap"])
-    assert meta["artifact"] == "viewpoints" and meta["schema_version"] == "1.0"
+    assert meta["artifact"] == "viewpoints" and meta["schema_version"] == "1.1"
     assert meta["schema"] == json.loads((artifacts.SCHEMA_DIR / "viewpoints.schema.json").read_text())
     assert schema.field("T_world_cam").type == pa.list_(pa.float64(), 16)
     assert schema.field("width").type == pa.int32()
@@ -167,7 +167,7 @@ def test_duckdb_and_pandas_read_without_tagmap(tmp_path, small_map):
     assert df["filter_reason"].isna().sum() == 2
     tags = pd.read_parquet(tmp_path / "tags.parquet")
     assert tags["confidence"].isna().sum() == 2  # chair@frame-001 and table
-    assert set(tags.columns) == {"tag", "viewpoint_id", "confidence"}
+    assert set(tags.columns) == {"tag", "viewpoint_id", "confidence", "source"}  # schema 1.1
 
 
 def test_foreign_map_directory_loads(tmp_path):
@@ -239,7 +239,8 @@ def test_check_rigid():
 def test_schemas_are_plain_json():
     for name in ("viewpoints", "tags", "proposals", "pose_graph_nodes", "pose_graph_edges", "manifest"):
         doc = json.loads((artifacts.SCHEMA_DIR / f"{name}.schema.json").read_text())
-        assert doc["artifact"] == name and doc["schema_version"] == "1.0"
+        # viewpoints 1.1: optional depth_grid; tags 1.1: optional source (issue 13)
+        assert doc["artifact"] == name and doc["schema_version"] == ("1.1" if name in ("viewpoints", "tags") else "1.0")
 
 
 def test_docs_list_every_schema_column():

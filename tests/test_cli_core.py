@@ -85,11 +85,28 @@ def test_localize_tag_json_and_text(map_dir, capsys):
     assert main(["localize", str(map_dir), "mug"]) == 0
     out = capsys.readouterr().out
     assert "mug#0" in out and "mug#1" in out
-    # a flag reaches the parameters: one level only
-    assert main(["localize", str(map_dir), "mug", "--json", "--levels", "0"]) == 0
+    # a flag reaches the parameters: one level only (levels are the paper's containment suppression)
+    assert main(["localize", str(map_dir), "mug", "--json", "--preset", "paper", "--levels", "0"]) == 0
     assert {r["level"] for r in json.loads(capsys.readouterr().out)} == {0.0}
     assert main(["localize", str(map_dir), "mug", "--json", "--weight-by-confidence"]) == 0
     assert "score" in json.loads(capsys.readouterr().out)[0]
+
+
+def test_localize_preset_and_explicit_flags(map_dir, capsys):
+    from tagmap.cli import build_parser
+    from tagmap.cli.localize import params_from_args
+
+    def params(*flags):
+        return params_from_args(build_parser().parse_args(["localize", str(map_dir), "mug", *flags]))
+
+    assert params() == LocalizationOptions()
+    assert params("--preset", "paper") == LocalizationOptions.preset("paper")
+    # a flag given beside the preset wins, even when it names the class default
+    explicit = params("--preset", "paper", "--dbscan-eps-rule", "<", "--voxel-size-m", "0.2")
+    assert explicit == LocalizationOptions.preset("paper", dbscan_eps_rule="<")
+    assert main(["localize", str(map_dir), "mug", "--json", "--preset", "paper"]) == 0
+    paper = localize_all(small_map(), LocalizationOptions.preset("paper"), tags=["mug"]).to_pylist()
+    assert json.loads(capsys.readouterr().out) == paper
 
 
 def test_localize_all_writes_proposals_atomically(map_dir, capsys):

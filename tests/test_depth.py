@@ -113,3 +113,25 @@ def test_sensor_beats_mesh_and_table_scale(tmp_path):
     )
     stats = viewpoint_depth_stats(table, mesh=_plane_mesh(2.0), progress=False)
     assert stats["a"].source == "sensor" and stats["a"].median == pytest.approx(1.4)
+
+
+def test_surface_grids_from_sensor_depth_and_mesh_raycast_but_not_sfm_points(tmp_path):
+    from tagmap.surface import GridLayout, decode_depth_grid
+
+    Image.fromarray(np.full((12, 16), 1400, np.uint16)).save(tmp_path / "d.png")
+    frames = [
+        Frame("s", "/x/s.png", depth_path=str(tmp_path / "d.png"), T_world_cam=_pose(), intrinsics=K),
+        Frame("m", "/x/m.png", T_world_cam=_pose(), intrinsics=K),
+        Frame("p", "/x/p.png", T_world_cam=_pose((0, 0, -1.0)), intrinsics=K),
+    ]
+    pts = np.array([[0, 0, 0.0], [0.1, 0, 1.0]])
+    stats = viewpoint_depth_stats(
+        frames, mesh=None, sfm_points={"p": pts}, progress=False, grid_layout=GridLayout(4, 3, (0, 100))
+    )
+    _, g = decode_depth_grid(stats["s"].depth_grid)
+    assert g.shape == (2, 3, 4) and np.allclose(g, 1.4, atol=0.04)
+    assert stats["m"].depth_grid is None and stats["p"].depth_grid is None  # no image: no grid
+    meshed = viewpoint_depth_stats(frames[1:2], mesh=_plane_mesh(2.0), progress=False, grid_layout=GridLayout())
+    _, g = decode_depth_grid(meshed["m"].depth_grid)
+    assert np.allclose(g, 2.0, atol=0.04)
+    assert viewpoint_depth_stats(frames[:1], progress=False)["s"].depth_grid is None  # off unless asked

@@ -25,6 +25,7 @@ from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 
 S = 0.2  # voxel size of the default grid
+PAPER = LocalizationOptions.preset("paper")  # the assertions below are the paper algorithm's
 
 
 def table(poses, far=4.0, fx=200.0, w=100, h=100, cx=None, cy=None, kept=None, ids=None) -> ViewpointTable:
@@ -101,7 +102,7 @@ def test_principal_point_off_centre_shifts_the_frustum():
     far, fx, w = 3.0, 100.0, 100
     centred = table([np.eye(4)], far=far, fx=fx, w=w, h=w)
     left = table([np.eye(4)], far=far, fx=fx, w=w, h=w, cx=0.0)
-    params = LocalizationOptions(levels=(0.0,))
+    params = LocalizationOptions.preset("paper", levels=(0.0,))
     pc = rows_of(localize_all(TagMap.from_dict(centred, {"x": ["v0"]}), params))
     pl = rows_of(localize_all(TagMap.from_dict(left, {"x": ["v0"]}), params))
     assert len(pc) == len(pl) == 1
@@ -128,7 +129,7 @@ def crossing():
 
 def test_two_frusta_crossing_give_a_box_where_they_cross(crossing):
     tm = TagMap.from_dict(crossing, {"mug": {"v0": 0.9, "v1": 0.5}})
-    props = rows_of(localize_all(tm))
+    props = rows_of(localize_all(tm, PAPER))
     # levels 0/0.25/0.5 keep votes >= 1 (the union, one cluster containing the crossing) and are
     # suppressed; 0.75 keeps votes >= 2: the crossing itself
     assert len(props) == 1
@@ -145,7 +146,7 @@ def test_two_frusta_crossing_give_a_box_where_they_cross(crossing):
 
 def test_containment_suppression_keeps_a_separate_lower_level_cluster(crossing):
     tm = TagMap.from_dict(crossing, {"mug": ["v0", "v1", "v2"]})
-    props = rows_of(localize_all(tm))
+    props = rows_of(localize_all(tm, PAPER))
     assert [p["proposal_id"] for p in props] == ["mug#0", "mug#1"]
     top, lone = props
     assert top["votes"] == 2 and top["level"] == pytest.approx(0.75)
@@ -161,7 +162,7 @@ def test_containment_suppression_keeps_a_separate_lower_level_cluster(crossing):
 
 def test_a_tag_seen_from_one_viewpoint():
     vt = table([look_at([1, 1, 1], [0, 1, 0])], far=3.0)
-    props = rows_of(localize_all(TagMap.from_dict(vt, {"door": ["v0"]})))
+    props = rows_of(localize_all(TagMap.from_dict(vt, {"door": ["v0"]}), PAPER))
     assert len(props) == 1
     p = props[0]
     # every level needs 1 vote: four equal boxes, the highest level survives
@@ -178,7 +179,7 @@ def test_level_thresholds_and_integer_votes():
     # four cameras side by side looking the same way: votes grow towards the shared middle
     poses = [look_at([0, y, 0], [1, 0, 0]) for y in (0.0, 0.3, 0.6, 0.9)]
     vt = table(poses, far=4.0)
-    t = localize_all(TagMap.from_dict(vt, {"wall": ["v0", "v1", "v2", "v3"]}))
+    t = localize_all(TagMap.from_dict(vt, {"wall": ["v0", "v1", "v2", "v3"]}), PAPER)
     assert str(t.schema.field("votes").type) == "int32" and str(t.schema.field("level").type) == "float"
     assert set(t.column("votes").to_pylist()) <= {1, 2, 3}
     ranked = t.to_pylist()
@@ -191,14 +192,14 @@ def test_kept_false_never_votes_and_nan_far_uses_the_cap(crossing):
     tm = TagMap.from_dict(crossing, {"mug": ["v0", "v1", "v2"]})
     dropped = crossing.select(np.arange(3))
     dropped.kept[2] = False
-    a = localize_all(TagMap.from_dict(dropped, {"mug": ["v0", "v1", "v2"]}))
-    b = localize_all(TagMap.from_dict(crossing, {"mug": ["v0", "v1"]}))
+    a = localize_all(TagMap.from_dict(dropped, {"mug": ["v0", "v1", "v2"]}), PAPER)
+    b = localize_all(TagMap.from_dict(crossing, {"mug": ["v0", "v1"]}), PAPER)
     assert a.equals(b) and a.num_rows == 1
-    assert localize_all(tm).num_rows == 2
+    assert localize_all(tm, PAPER).num_rows == 2
 
     nan_far = table([look_at([0, 0, 0], [1, 0, 0])], far=np.nan)
     capped = table([look_at([0, 0, 0], [1, 0, 0])], far=3.0)
-    p = LocalizationOptions(far_cap_m=3.0)
+    p = LocalizationOptions.preset("paper", far_cap_m=3.0)
     assert localize_all(TagMap.from_dict(nan_far, {"t": ["v0"]}), p).equals(
         localize_all(TagMap.from_dict(capped, {"t": ["v0"]}), p)
     )
@@ -212,46 +213,46 @@ def test_refuses_a_frustum_that_needs_too_many_voxels():
     vt = table([look_at([0, 0, 0], [1, 0, 0])], far=100.0)
     tm = TagMap.from_dict(vt, {"sky": ["v0"]})
     with pytest.raises(TagmapError, match="max_frustum_voxels"):
-        localize_all(tm, LocalizationOptions(far_cap_m=100.0, max_frustum_voxels=100_000))
+        localize_all(tm, LocalizationOptions.preset("paper", far_cap_m=100.0, max_frustum_voxels=100_000))
     with pytest.raises(TagmapError, match="voxel_size_m"):
-        LocalizationOptions(voxel_size_m=0)
+        LocalizationOptions.preset("paper", voxel_size_m=0)
 
 
 def test_confidence_weighting_and_top_k(crossing):
     tm = TagMap.from_dict(crossing, {"mug": {"v0": 0.9, "v1": 0.5, "v2": 0.2}})
-    t = localize_all(tm, LocalizationOptions(weight_by_confidence=True))
+    t = localize_all(tm, LocalizationOptions.preset("paper", weight_by_confidence=True))
     assert "score" in t.column_names and str(t.schema.field("score").type) == "float"
     top = t.to_pylist()[0]
     assert top["votes"] == 2  # unweighted
     assert top["score"] == pytest.approx(1.4, rel=1e-6)  # 0.9 + 0.5 where the frusta cross
-    assert "score" not in localize_all(tm).column_names
+    assert "score" not in localize_all(tm, PAPER).column_names
     # top-2 by confidence drops v2 (0.2): only the crossing remains
-    k2 = localize_all(tm, LocalizationOptions(top_k=2))
-    assert k2.equals(localize_all(TagMap.from_dict(crossing, {"mug": ["v0", "v1"]})))
+    k2 = localize_all(tm, LocalizationOptions.preset("paper", top_k=2))
+    assert k2.equals(localize_all(TagMap.from_dict(crossing, {"mug": ["v0", "v1"]}), PAPER))
 
 
 def test_deterministic_and_independent_of_order_and_of_other_tags(crossing):
     tags = {"mug": ["v0", "v1", "v2"], "lamp": ["v1"], "cup": ["v0", "v2"]}
     tm = TagMap.from_dict(crossing, tags)
-    a = localize_all(tm)
-    assert a.equals(localize_all(tm))
+    a = localize_all(tm, PAPER)
+    assert a.equals(localize_all(tm, PAPER))
     # rows sorted by tag then k
     pids = a.column("proposal_id").to_pylist()
     assert a.column("tag").to_pylist() == sorted(a.column("tag").to_pylist())
     assert pids == sorted(pids, key=lambda p: (p.rsplit("#", 1)[0], int(p.rsplit("#", 1)[1])))
     # reversed viewpoint order and tag insertion order give the same table
     rev = crossing.select(np.arange(3)[::-1])
-    b = localize_all(TagMap.from_dict(rev, dict(reversed(list(tags.items())))))
+    b = localize_all(TagMap.from_dict(rev, dict(reversed(list(tags.items())))), PAPER)
     assert a.equals(b)
     # one tag alone equals its rows of the all-tag call
-    one = localize_tag(tm, "mug")
+    one = localize_tag(tm, "mug", PAPER)
     assert one.equals(a.filter(pa_equal(a, "tag", "mug")))
     with pytest.raises(TagmapError, match="not in the map"):
-        localize_tag(tm, "sofa")
+        localize_tag(tm, "sofa", PAPER)
     # votes counted by bincount over all voxels or by sorting: the same table, weighted or not
     import tagmap.localization.voting as loc
 
-    for params in (LocalizationOptions(), LocalizationOptions(weight_by_confidence=True)):
+    for params in (PAPER, LocalizationOptions.preset("paper", weight_by_confidence=True)):
         tables = []
         for ratio in (0, 10**9):
             old, loc._BINCOUNT_RATIO = loc._BINCOUNT_RATIO, ratio
@@ -269,7 +270,7 @@ def pa_equal(t, col, value):
 
 
 def test_shared_frustum_voxels_are_computed_once_per_viewpoint(crossing):
-    fv = FrustumVoxels.compute(crossing, [0, 1, 1, 0], LocalizationOptions())
+    fv = FrustumVoxels.compute(crossing, [0, 1, 1, 0], PAPER)
     assert sorted(fv.ids_of) == [0, 1]
     back = set(map(tuple, fv.voxel_ijk[fv.ids_of[1]]))
     assert back == oracle_voxels(crossing, 1, 4.0)
@@ -313,7 +314,7 @@ def test_multi_level_dbscan_equals_sklearn_per_level():
 # --- artifacts round trip ------------------------------------------------------------------------------------
 def test_proposals_round_trip_with_duckdb_and_pandas(tmp_path, crossing):
     tm = TagMap.from_dict(crossing, {"mug": ["v0", "v1", "v2"], "lamp": ["v1"]})
-    t = localize_all(tm)
+    t = localize_all(tm, PAPER)
     path = tmp_path / "proposals.parquet"
     artifacts.write_proposals(path, t)
     assert artifacts.read_proposals(path).equals(t)

@@ -16,9 +16,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tagmap.localization import localize_all
+from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable
+
+PAPER = LocalizationOptions.preset("paper")  # the assertions below are the paper algorithm's
 
 FX = FY = 585.0
 CX, CY, W, H = 320.0, 240.0, 640, 480
@@ -89,7 +91,7 @@ def top_box_distances(vt: ViewpointTable, sees: np.ndarray, points: np.ndarray) 
     """Per point: distance to its tag's highest-vote box (inf without one), and box diagonals."""
     views, pts = np.nonzero(sees)
     tm = TagMap(vt, [f"point{p:02d}" for p in pts], vt.viewpoint_id[views])
-    top = {r["tag"]: r for r in localize_all(tm).to_pylist() if r["proposal_id"].endswith("#0")}
+    top = {r["tag"]: r for r in localize_all(tm, PAPER).to_pylist() if r["proposal_id"].endswith("#0")}
     dist, diag = np.full(len(points), np.inf), np.full(len(points), np.nan)
     for p in range(len(points)):
         r = top.get(f"point{p:02d}")

@@ -76,7 +76,7 @@ def rows(table) -> list[dict]:
 def paper(**more):
     from tagmap.localization.options import LocalizationOptions
 
-    return LocalizationOptions(**more)
+    return LocalizationOptions.preset("paper", **more)
 
 
 @pytest.mark.parametrize(
@@ -94,5 +94,5 @@ def test_paper_preset_on_a_procedural_apartment(tmp_path):
     from tagmap.scenes.procedural import generate_scene
 
     scene = generate_scene(tmp_path / "scene", seed=3, n_rooms=2, n_frames=20, width=160, height=120, progress=False)
-    _, props = build_map(scene, options=MapOptions(crop_ensemble=True), params=paper())
+    _, props = build_map(scene, options=MapOptions(crop_ensemble=True, room_inference=False), params=paper())
     assert rows(props) == GOLDEN["procedural_seed3"]

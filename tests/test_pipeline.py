@@ -166,6 +166,12 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
     # depth statistics from the sensor; far plane = p80 (under the 10 m cap)
     assert np.all((vps.depth_median_m > 0.3) & (vps.depth_median_m < 4.0))
     assert np.allclose(vps.far_m, np.minimum(vps.depth_p80_m, 10.0))
+    # every viewpoint carries its surface grid (230 B, from the sensor depth; issue 13)
+    from tagmap.surface import decode_depth_grid
+
+    assert all(g is not None and len(g) <= 256 for g in vps.depth_grid)
+    _, g = decode_depth_grid(vps.depth_grid[0])
+    assert 0.2 < np.nanmedian(g) < 5.0
     dropped = ~vps.kept
     assert np.all((vps.depth_mean_m[dropped] < 0.6) | (vps.depth_median_m[dropped] < 0.6))
     assert np.all((vps.depth_mean_m[vps.kept] >= 0.6) & (vps.depth_median_m[vps.kept] >= 0.6))

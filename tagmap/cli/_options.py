@@ -4,6 +4,11 @@
 Luigi parameter (``--voxel-size-m``), with the field's help and default; older spellings
 (``--voxel-size``) stay accepted as hidden aliases. ``options_from_args`` builds the validated
 options object back from the parsed namespace.
+
+An options class with ``PRESETS`` (``LocalizationOptions``: ``default``, ``paper``) also gets
+``--preset NAME``: the preset's values, under any flag given explicitly. The flags' argparse
+defaults are left unset (``SUPPRESS``) so that explicit flags can be told apart; the options class
+supplies the defaults.
 """
 
 from __future__ import annotations
@@ -17,6 +22,15 @@ _TYPES = {"int": int, "float": float, "str": str, "floats": str}
 def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude: tuple[str, ...] = ()) -> None:
     """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given)."""
     group = parser.add_argument_group(title) if title else parser
+    presets = getattr(options_cls, "PRESETS", None) or {}
+    if presets:
+        group.add_argument(
+            "--preset",
+            choices=list(presets),
+            default=None,
+            help="start from a named preset (paper: the paper's algorithm as this project ran it before issue 13; "
+            "flags given beside it win)",
+        )
     for f in options_cls.option_fields():
         if f.name in exclude:
             continue
@@ -35,6 +49,7 @@ def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude
                 kwargs["choices"] = list(choices)
                 kwargs.pop("metavar")
             shown = f"{f.help} (default {default})" if default is not None else f.help
+        kwargs["default"] = argparse.SUPPRESS  # the options class has the default (explicit flags stand out)
         group.add_argument(f.flag, help=shown, **kwargs)
         for alias in f.aliases:  # older spellings keep working, out of the help
             alias_kwargs = {k: v for k, v in kwargs.items() if k != "metavar"}
@@ -43,7 +58,10 @@ def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude
 
 
 def options_from_args(options_cls: Any, args: argparse.Namespace, **overrides: Any) -> Any:
-    """The options object of the parsed flags (validated: one InputError line for a bad value)."""
-    values = {f.name: getattr(args, f.name) for f in options_cls.option_fields() if hasattr(args, f.name)}
+    """The options object of the parsed flags (validated: one InputError line for a bad value):
+    the class defaults, under the ``--preset``'s values, under the flags given."""
+    preset = getattr(args, "preset", None)
+    values = dict(options_cls.PRESETS[preset]) if preset else {}
+    values.update({f.name: getattr(args, f.name) for f in options_cls.option_fields() if hasattr(args, f.name)})
     values.update(overrides)
     return options_cls.from_dict(values)

@@ -4,7 +4,8 @@ With TAG: prints that tag's region proposals, most votes first (`--json`: a JSON
 with the columns of proposals.parquet). With `--all`: localizes every tag in one pass and writes
 MAP_DIR/proposals.parquet atomically (and records the parameters under `parameters.proposals`
 of manifest.json when the map has one). Localization is computed fresh with the parameters given
-here (defaults: the paper's).
+here (defaults: the measured recommendation of docs/localization.md; `--preset paper`: the paper's
+algorithm as this project ran it before issue 13).
 """
 
 from __future__ import annotations
@@ -38,7 +39,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         description=__doc__.splitlines()[0],
         epilog=(
             "examples:\n  tagmap localize demo_out/map fridge --json\n"
-            "  tagmap localize demo_out/map --all --voxel-size-m 0.1"
+            "  tagmap localize demo_out/map --all --voxel-size-m 0.1\n"
+            "  tagmap localize demo_out/map chair --preset paper\n"
+            "  tagmap localize demo_out/map chair --voting surface"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -1,7 +1,8 @@
 """Build a map directory from a label-carrying scene folder without Luigi (for evaluation,
 ablations and benchmarks): viewpoints from the folder's poses and intrinsics, far plane = the
-80th percentile of each frame's depth (paper), optional depth filter, tags from the labels tagger
-(optionally through the crop ensemble), then ``save_map`` + ``localize_all``.
+80th percentile of each frame's depth (paper), optional depth filter, the surface grid of each
+depth image, tags from the labels tagger (optionally through the crop ensemble), room tags
+inferred from the objects, then ``save_map`` + ``localize_all``.
 
 The pipeline (``luigi --module pipeline BuildTagMap``) does the same with SfM, meshing and
 caching; this shortcut exists so an evaluation of many variants costs seconds per scene.
@@ -22,6 +23,7 @@ from tagmap.depth import depth_statistics
 from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, crop_input, depth_filter
 from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
+from tagmap.surface import GridLayout, encode_depth_grid
 from tagmap.tag_map import TagMap
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 from tagmap.taggers.labels import LabelsTagger
@@ -30,7 +32,17 @@ from tagmap.viewpoints import DEFAULT_NEAR_M, Viewpoint, ViewpointTable
 
 @dataclass(frozen=True)
 class MapOptions:
-    """How a map is built from a scene folder (the ablation axes)."""
+    """How a map is built from a scene folder (the ablation and fidelity axes).
+
+    The issue-13 fields follow the pipeline's defaults (``DepthOptions``, ``ExportOptions``):
+    depth_holes:         zero-depth pixels in mean / median / p80: "ignore", or "count" (the authors).
+    depth_grid:          surface grid per viewpoint ("16x7", "16x12:0", ... or "none"; ``tagmap.surface``).
+    room_inference:      add room tags inferred from the objects (``tagmap.rooms``);
+                         ``room_min_confidence`` its rules' floor.
+    hide_rooms:          drop the labels tagger's own room tags (it tags a room from its floor and
+                         walls, which real taggers rarely do): regions then come from inference only.
+    dropout_classes:     pixels of these classes get depth 0 (a sensor-hole model: glass, screens).
+    """
 
     crop_ensemble: bool = False
     depth_filter: bool = True
@@ -40,9 +52,23 @@ class MapOptions:
     min_pixel_fraction: float = 0.005
     seed: int = 0
     independent_crop_noise: bool = True
+    depth_holes: str = "ignore"
+    depth_grid: str = "16x7"
+    room_inference: bool = True
+    room_min_confidence: float = 0.0
+    hide_rooms: bool = False
+    dropout_classes: tuple[str, ...] = ()
+
+    def __post_init__(self) -> None:
+        from tagmap.stages.options import DepthOptions
+
+        DepthOptions(depth_holes=self.depth_holes, depth_grid=self.depth_grid)  # the same checks
+        object.__setattr__(self, "dropout_classes", tuple(self.dropout_classes))
 
     def to_dict(self) -> dict:
-        return dict(vars(self))
+        d = dict(vars(self))
+        d["dropout_classes"] = list(self.dropout_classes)
+        return d
 
 
 class CropsWithOwnNoise(CropEnsemble):
@@ -80,6 +106,7 @@ class FrameData:
     image: np.ndarray
     labels: np.ndarray | None
     path: str
+    depth: np.ndarray | None = None
 
 
 def load_frames(scene_dir: str | Path, progress: bool = False) -> list[FrameData]:
@@ -104,15 +131,45 @@ def load_frames(scene_dir: str | Path, progress: bool = False) -> list[FrameData
             depth_median_m=stats["median"],
             depth_p80_m=stats["p80"],
         )
-        frames.append(FrameData(f.frame_id, vp, load_image(f), load_labels(f), str(f.image_path)))
+        frames.append(FrameData(f.frame_id, vp, load_image(f), load_labels(f), str(f.image_path), depth))
     return frames
 
 
+def _class_ids(scene_dir: str | Path) -> dict[str, set[int]]:
+    from tagmap.scenes.scene_folder import read_instances_json
+
+    ids: dict[str, set[int]] = {}
+    for inst in read_instances_json(Path(scene_dir) / "instances.json")[0]:
+        ids.setdefault(inst.class_name, set()).add(int(inst.id))
+    return ids
+
+
+def _viewpoint(fd: FrameData, options: MapOptions, class_ids: dict[str, set[int]]) -> Viewpoint:
+    """The frame's viewpoint under the options' depth rules (holes, dropout, surface grid)."""
+    vp = Viewpoint(**{**vars(fd.viewpoint)})
+    depth = fd.depth
+    if depth is None:
+        return vp
+    dropped = set().union(*(class_ids.get(c, set()) for c in options.dropout_classes))
+    if dropped and fd.labels is not None:
+        depth = depth.copy()
+        depth[np.isin(fd.labels, sorted(dropped))] = 0.0
+    if options.depth_holes != "ignore" or depth is not fd.depth:
+        st = depth_statistics(depth, holes=options.depth_holes)
+        vp.depth_mean_m, vp.depth_median_m, vp.depth_p80_m, vp.far_m = st["mean"], st["median"], st["p80"], st["p80"]
+    layout = GridLayout.from_spec(options.depth_grid)
+    if layout is not None and np.isfinite(depth).any() and (depth > 0).any():
+        vp.depth_grid = encode_depth_grid(depth, layout)
+    return vp
+
+
 def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptions) -> TagMap:
-    """Viewpoints (depth filter applied as ``kept``) and the labels tagger's tags of kept frames."""
+    """Viewpoints (depth filter applied as ``kept``) and the labels tagger's tags of kept frames,
+    plus the room tags inferred from them when ``options.room_inference``."""
+    class_ids = _class_ids(scene_dir) if options.dropout_classes else {}
     vps = []
     for fd in frames:
-        vp = Viewpoint(**{**vars(fd.viewpoint)})
+        vp = _viewpoint(fd, options, class_ids)
         if options.depth_filter:
             reason = depth_filter(vp.depth_mean_m, vp.depth_median_m, options.min_depth_m)
             vp.kept, vp.filter_reason = reason is None, reason
@@ -128,6 +185,12 @@ def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptio
     if options.crop_ensemble:
         tagger = CropsWithOwnNoise(tagger) if options.independent_crop_noise else CropEnsemble(tagger)
     kept = [fd for fd, vp in zip(frames, vps) if vp.kept]
+    room_classes: set[str] = set()
+    if options.hide_rooms:
+        from tagmap.scenes.scene_folder import read_instances_json
+
+        rooms = read_instances_json(Path(scene_dir) / "instances.json")[1]
+        room_classes = {r.class_name for r in rooms} | {r.name for r in rooms}
     tags, vids, conf = [], [], []
     batch = 16
     for s in range(0, len(kept), batch):
@@ -135,10 +198,17 @@ def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptio
         out = tagger.tag_batch([TaggerInput(fd.image, fd.labels, fd.path) for fd in part])
         for fd, tag_list in zip(part, out):
             for t, c in tag_list:
+                if t in room_classes:
+                    continue
                 tags.append(t)
                 vids.append(fd.frame_id)
                 conf.append(c)
-    return TagMap(vt, tags, vids, conf)
+    tm = TagMap(vt, tags, vids, conf)
+    if options.room_inference:
+        from tagmap.rooms import infer_room_tags
+
+        tm = infer_room_tags(tm, min_confidence=options.room_min_confidence)
+    return tm
 
 
 def build_map(

@@ -4,6 +4,13 @@ A viewpoint votes for the voxels whose centres lie inside its frustum (full pinh
 principal point included, between ``near_m`` and ``min(far_m, far_cap_m)``). Each viewpoint's
 frustum voxels are computed once (cells of the frustum's bounding box, tested vectorised) and
 shared by every tag it saw.
+
+Surface-aware voting (``voting="surface"``, issue 13) keeps, of a viewpoint's frustum voxels,
+those whose depth lies in the surface band of the grid cell they project to (``tagmap.surface``:
+``[nearest - surface_front_m, farthest + surface_back_m]``); with ``surface_far="grid"`` the
+frustum ends behind the farthest surface the grid holds instead of at the far plane. A viewpoint
+without a grid (null ``depth_grid``) votes its whole frustum, so a map without the column votes as
+the paper does.
 """
 
 from __future__ import annotations
@@ -15,8 +22,9 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from tagmap.errors import TagmapError
-from tagmap.localization.grid import pack_keys, unpack_keys
+from tagmap.localization.grid import pack_keys, unpack_keys, voxel_centers
 from tagmap.localization.options import LocalizationOptions
+from tagmap.surface import farthest_surface, surface_keep
 from tagmap.viewpoints import DEFAULT_NEAR_M, ViewpointTable
 
 # Cells tested at once when enumerating a frustum's bounding box (bounds temporary memory).
@@ -111,6 +119,16 @@ class FrustumVoxels:
     voxel_keys: np.ndarray
     voxel_ijk: np.ndarray
     ids_of: dict[int, np.ndarray] = field(default_factory=dict)
+    voting_key: tuple = ()  # the options the voxels depend on (``voting_key(params)``)
+    _seen: np.ndarray | None = field(default=None, repr=False)
+
+    def seen_counts(self) -> np.ndarray:
+        """Per voxel id, how many of the computed viewpoints vote it (``score="ratio"``)."""
+        if self._seen is None:
+            parts = list(self.ids_of.values())
+            ids = np.concatenate(parts) if parts else np.zeros(0, dtype=np.int64)
+            self._seen = np.bincount(ids, minlength=len(self.voxel_keys))
+        return self._seen
 
     @classmethod
     def compute(
@@ -143,7 +161,14 @@ class FrustumVoxels:
             from tqdm import tqdm
 
             iterator = tqdm(rows, desc="frustum voxels", unit="view", file=sys.stderr)
+        surface = params.voting == "surface"
         for r in iterator:
+            grid = viewpoints.depth_grid[r] if surface else None
+            far_r = far[r]
+            if grid is not None and params.surface_far == "grid":
+                top = farthest_surface(grid)
+                if np.isfinite(top):
+                    far_r = min(params.far_cap_m, top + params.surface_back_m)
             ijk = frustum_voxel_ijk(
                 viewpoints.T_world_cam[r],
                 viewpoints.fx[r],
@@ -153,9 +178,11 @@ class FrustumVoxels:
                 int(viewpoints.width[r]),
                 int(viewpoints.height[r]),
                 near[r],
-                far[r],
+                far_r,
                 s,
             )
+            if grid is not None and len(ijk):
+                ijk = ijk[_surface_mask(viewpoints, int(r), ijk, s, grid, params)]
             keys_per_row.append(pack_keys(ijk))
         lengths = np.array([len(k) for k in keys_per_row], dtype=np.int64)
         all_keys = np.concatenate(keys_per_row) if keys_per_row else np.zeros(0, dtype=np.int64)
@@ -163,7 +190,37 @@ class FrustumVoxels:
         inverse = inverse.astype(np.int32 if len(voxel_keys) < 2**31 else np.int64)
         bounds = np.concatenate([[0], np.cumsum(lengths)])
         ids_of = {int(r): inverse[bounds[i] : bounds[i + 1]] for i, r in enumerate(rows)}
-        return cls(s, voxel_keys, unpack_keys(voxel_keys), ids_of)
+        return cls(s, voxel_keys, unpack_keys(voxel_keys), ids_of, voting_key(params))
 
     def nbytes(self) -> int:
         return self.voxel_keys.nbytes + self.voxel_ijk.nbytes + sum(a.nbytes for a in self.ids_of.values())
+
+
+def voting_key(params: LocalizationOptions) -> tuple:
+    """The options that decide which voxels a viewpoint votes (frusta computed with other values
+    cannot be reused)."""
+    key: tuple = (params.voxel_size_m, params.far_cap_m, params.voting)
+    if params.voting == "surface":
+        key += (params.surface_front_m, params.surface_back_m, params.surface_holes, params.surface_far)
+    return key
+
+
+def _surface_mask(
+    viewpoints: ViewpointTable, r: int, ijk: np.ndarray, s: float, grid: bytes, params: LocalizationOptions
+) -> np.ndarray:
+    """Which of a viewpoint's frustum voxels lie in its surface band (``tagmap.surface``)."""
+    T = viewpoints.T_world_cam[r]
+    cam = (voxel_centers(ijk, s) - T[:3, 3]) @ T[:3, :3]
+    return surface_keep(
+        cam,
+        float(viewpoints.fx[r]),
+        float(viewpoints.fy[r]),
+        float(viewpoints.cx[r]),
+        float(viewpoints.cy[r]),
+        int(viewpoints.width[r]),
+        int(viewpoints.height[r]),
+        grid,
+        params.surface_front_m,
+        params.surface_back_m,
+        params.surface_holes,
+    )

@@ -3,6 +3,14 @@
 A level keeps the voxels with ``votes >= max(1, ceil(level * max_votes))`` (or, with confidence
 weighting, a weighted vote of at least ``level`` times the weighted maximum). Levels with the same
 vote threshold select the same voxels and are clustered once.
+
+With ``score="ratio"`` (negative evidence, issue 13) the value a level cuts is not the vote but
+the lift of the voxel's tag ratio over the tag's base rate: with ``seen`` = the kept viewpoints
+(tagged or not) that vote the voxel and ``b`` = the tag's share of all kept viewpoints,
+``ratio = (votes + k s) / (seen + k)`` (``k = ratio_prior`` pseudo-views counted at the base rate,
+``s = b``, or as untagged, ``s = 0``) and ``lift = max(0, (ratio - b) / (1 - b))``; voxels with
+fewer than ``ratio_min_votes`` votes get 0 (they stay in level 0). A voxel that many views saw
+without the tag is unlikely to hold it.
 """
 
 from __future__ import annotations
@@ -59,7 +67,11 @@ class Votes:
 
 
 def count_votes(rows: np.ndarray, weights: np.ndarray, fv: FrustumVoxels, params: LocalizationOptions) -> Votes | None:
-    """The votes of a tag's viewpoint ``rows`` (None when they vote for no voxel)."""
+    """The votes of a tag's viewpoint ``rows`` (None when they vote for no voxel).
+
+    ``weights`` is the per-voxel value the levels cut when it is not the vote count: the
+    confidence-weighted votes, or with ``score="ratio"`` the lift (module docstring).
+    """
     if len(rows) == 0:
         return None
     parts = [fv.ids_of[int(r)] for r in rows]
@@ -80,6 +92,8 @@ def count_votes(rows: np.ndarray, weights: np.ndarray, fv: FrustumVoxels, params
         if params.weight_by_confidence:
             w = np.bincount(inverse, weights=np.repeat(weights, [len(p) for p in parts]), minlength=len(uniq))
     max_votes = int(counts.max())
+    if params.score == "ratio":
+        w = ratio_lift(counts if w is None else w, counts, uniq, len(rows), fv, params)
     thresholds = [_level_threshold(level, max_votes) for level in params.levels]
     if w is not None:
         w_max = float(w.max())
@@ -92,3 +106,25 @@ def count_votes(rows: np.ndarray, weights: np.ndarray, fv: FrustumVoxels, params
         distinct, layer_of_level = np.unique(np.asarray(thresholds), return_inverse=True)
         member = counts[None, :] >= distinct[:, None]
     return Votes(uniq, counts, w, thresholds, member, layer_of_level)
+
+
+def ratio_lift(
+    votes: np.ndarray,
+    counts: np.ndarray,
+    voxels: np.ndarray,
+    n_tagged: int,
+    fv: FrustumVoxels,
+    params: LocalizationOptions,
+) -> np.ndarray:
+    """The negative-evidence score of a tag's voxels (module docstring); ``votes`` may be weighted."""
+    n_views = len(fv.ids_of)
+    base = min(n_tagged / max(1, n_views), 0.999)
+    shrink = base if params.ratio_shrink == "base" else 0.0
+    seen = fv.seen_counts()[voxels].astype(np.float64)
+    ratio = (np.asarray(votes, dtype=np.float64) + params.ratio_prior * shrink) / (seen + params.ratio_prior)
+    lift = np.clip((ratio - base) / (1.0 - base), 0.0, None)
+    lift = np.where(counts >= params.ratio_min_votes, lift, 0.0)
+    if not (lift > 0).any():
+        # no voxel has the votes or the lift: fall back to the vote share, so the tag keeps proposals
+        lift = counts / float(counts.max()) * 1e-6
+    return lift

@@ -1,6 +1,7 @@
 """Stage 4, depth: per-viewpoint depth statistics (sensor, else a mesh raycast, else SfM points),
-the far plane = 80th percentile (capped by ``far_cap_m``), and the depth filter (mean or median
-under ``min_depth_m``)."""
+the far plane = 80th percentile (capped by ``far_cap_m``), the depth filter (mean or median
+under ``min_depth_m``), and each viewpoint's surface grid (``depth_grid``, ``tagmap.surface``:
+from sensor depth or the mesh raycast, never from SfM points; null where neither exists)."""
 
 from __future__ import annotations
 
@@ -39,6 +40,7 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
     from tagmap.artifacts import write_viewpoints
     from tagmap.depth import viewpoint_depth_stats
     from tagmap.filters import depth_filter_arrays
+    from tagmap.surface import GridLayout
 
     frames = inputs["ingest"].frames()
     viewpoints = inputs["poses"].viewpoints()
@@ -48,8 +50,17 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
     poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
     intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
     sub = frames.with_frames([frames.by_id(vid) for vid in ids])
+    layout = GridLayout.from_spec(options.depth_grid)
     stats = viewpoint_depth_stats(
-        sub, poses, intr, mesh=mesh, sfm_points=sfm_points, far_cap_m=float(options.far_cap_m), progress=True
+        sub,
+        poses,
+        intr,
+        mesh=mesh,
+        sfm_points=sfm_points,
+        far_cap_m=float(options.far_cap_m),
+        progress=True,
+        grid_layout=layout,
+        holes=options.depth_holes,
     )
     mean = np.array([stats[v].mean for v in ids], dtype=np.float64)
     median = np.array([stats[v].median for v in ids], dtype=np.float64)
@@ -58,6 +69,7 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
     vt.depth_median_m[:] = median
     vt.depth_p80_m[:] = np.array([stats[v].p80 for v in ids], dtype=np.float64)
     vt.far_m[:] = np.array([stats[v].far_m for v in ids], dtype=np.float64)
+    vt.depth_grid[:] = [stats[v].depth_grid for v in ids]
     if options.depth_filter:
         kept, reasons = depth_filter_arrays(mean, median, min_depth_m=float(options.min_depth_m))
     else:
@@ -71,7 +83,9 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
         "n_kept": int(kept.sum()),
         "sources": sorted(set(sources.values())),
         "source_by_viewpoint": sources,
+        "depth_grid": options.depth_grid,
+        "n_grids": sum(stats[v].depth_grid is not None for v in ids),
     }
     write_json_atomic(out_dir / RECORD_FILE, record)
-    summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources")}
+    summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources", "n_grids")}
     return Outputs.at(out_dir, summary)

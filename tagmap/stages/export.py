@@ -1,4 +1,5 @@
-"""Stage 6, export: the tag map itself, ``viewpoints.parquet`` and ``tags.parquet``."""
+"""Stage 6, export: the tag map itself, ``viewpoints.parquet`` and ``tags.parquet``, with the room
+tags inferred from the objects each viewpoint shows (``room_inference``, ``tagmap.rooms``)."""
 
 from __future__ import annotations
 
@@ -38,11 +39,21 @@ def run(options: ExportOptions, inputs: Mapping[str, Any], out_dir: Path, contex
     viewpoints = inputs["depth"].viewpoints()
     rows = inputs["tagging"].rows()
     tm = TagMap(viewpoints, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows])
+    n_tagger_pairs = tm.n_pairs
+    if options.room_inference:
+        from tagmap.rooms import infer_room_tags, read_room_rules
+
+        tm = infer_room_tags(tm, read_room_rules(options.room_rules), options.room_min_confidence)
+        rooms = sorted({t for t, s in zip(tm.pairs()[0], tm.sources(), strict=True) if s is not None})
+        context.note(
+            f"room tags inferred from objects: {tm.n_pairs - n_tagger_pairs} rows ({', '.join(rooms) or 'none'})"
+        )
     save_map(out_dir, tm)
     summary = {
         "n_viewpoints": len(viewpoints),
         "n_kept": int(viewpoints.kept.sum()),
         "n_tags": len(tm),
         "n_pairs": tm.n_pairs,
+        "n_inferred_pairs": tm.n_pairs - n_tagger_pairs,
     }
     return Outputs.at(out_dir, summary)

@@ -23,6 +23,8 @@ POSE_MODES = ("auto", "sfm", "sfm-aligned")
 POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
 SFM_MATCHING = ("auto", "sequential", "exhaustive")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
+DEPTH_HOLES = ("ignore", "count")
+GRID_MAX_BYTES = 256  # DECISIONS: at most 256 B of surface information per viewpoint
 
 
 def input_formats() -> tuple[str, ...]:
@@ -129,6 +131,48 @@ class DepthOptions(Options):
     depth_filter: bool = option(True, "drop viewpoints whose mean or median depth is under min_depth_m (paper)")
     min_depth_m: float = option(0.6, "the depth filter's threshold in metres (paper: 0.6)", minimum=0.0)
     far_cap_m: float = far_cap_option()
+    depth_holes: str = option(
+        "ignore",
+        "zero-depth pixels (holes) in the mean / median / p80: ignore them, or count them as 0 m (the authors' "
+        "code: shorter far planes, more views dropped)",
+        choices=DEPTH_HOLES,
+    )
+    depth_grid: str = option(
+        "16x7",
+        "surface grid stored per viewpoint (viewpoints.parquet depth_grid, for --voting surface): COLSxROWS "
+        "cells of min and max depth (16x7: 230 bytes), COLSxROWS:P,P planes by percentile, at most 256 "
+        "bytes; none: no grid",
+        metavar="GRID",
+    )
+
+    def _problems(self) -> list[tuple[str, str]]:
+        try:
+            parse_grid_spec(self.depth_grid)
+        except ValueError as exc:
+            return [("depth_grid", f"{self.depth_grid!r}: {exc}")]
+        return []
+
+
+def parse_grid_spec(spec: str) -> tuple[int, int, tuple[int, ...]] | None:
+    """``"16x7"`` -> (16, 7, (0, 100)); ``"16x12:0"`` -> (16, 12, (0,)); ``"none"`` -> None.
+
+    Raises ValueError (with the fix) when the text is malformed or the grid exceeds 256 bytes
+    (4 header bytes + one per plane + cols x rows x planes codes; ``tagmap.surface``)."""
+    text = str(spec).strip().lower()
+    if text in ("none", "off", ""):
+        return None
+    cells, _, planes = text.partition(":")
+    try:
+        cols, rows = (int(x) for x in cells.split("x"))
+        percentiles = tuple(int(q) for q in planes.split(",")) if planes else (0, 100)
+    except ValueError:
+        raise ValueError("must be COLSxROWS (e.g. 16x7), COLSxROWS:P,P (e.g. 16x12:0) or none") from None
+    if not (1 <= cols <= 255 and 1 <= rows <= 255) or not percentiles or any(not 0 <= q <= 100 for q in percentiles):
+        raise ValueError("cells must be 1..255 each way and percentiles 0..100; pass e.g. 16x7")
+    size = 4 + len(percentiles) + cols * rows * len(percentiles)
+    if size > GRID_MAX_BYTES:
+        raise ValueError(f"needs {size} bytes per viewpoint, more than {GRID_MAX_BYTES}; pass fewer cells, e.g. 16x7")
+    return cols, rows, percentiles
 
 
 @dataclass(frozen=True)
@@ -238,9 +282,35 @@ class TaggingOptions(Options):
 
 @dataclass(frozen=True)
 class ExportOptions(Options):
-    """Stage 6 has no settings: it joins the depth stage's viewpoints and the tag rows."""
+    """Stage 6: joins the depth stage's viewpoints and the tag rows, and adds the room tags
+    inferred from the objects each viewpoint shows (``tagmap.rooms``, issue 13).
+
+    ``hash_dict`` adds the sha256 of the room rule table, so an edited table rebuilds the stage.
+    """
 
     STAGE = "export"
+
+    room_inference: bool = option(
+        True,
+        "add room tags (kitchen, bedroom, ...) inferred per viewpoint from the objects it shows, as tags.parquet "
+        "rows of source 'inferred' (rules: data/room_tags.tsv or --room-rules)",
+    )
+    room_min_confidence: float = option(
+        0.0, "room inference uses only rules of at least this confidence", minimum=0.0, maximum=1.0, metavar="C"
+    )
+    room_rules: str | None = option(
+        None,
+        "room rule table (TSV: object_tag, room_tag, confidence); default: the shipped data/room_tags.tsv",
+        example="my_room_rules.tsv",
+    )
+
+    def hash_dict(self) -> dict[str, Any]:
+        values = super().hash_dict()
+        if self.room_inference:
+            from tagmap.rooms import rules_sha256
+
+            values["room_rules_sha256"] = rules_sha256(self.room_rules)
+        return values
 
 
 @dataclass(frozen=True)
