@@ -47,6 +47,7 @@ def main(argv: list[str] | None = None) -> int:
     from tagmap.evaluation.report import PAPER_ROW_NAME, PAPER_TAG_MAP, build_report, markdown_table, write_report
     from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
     from tagmap.evaluation.simulate import simulate_views
+    from tagmap.localization import LocalizationOptions
     from tagmap.scenes.procedural import generate_scene
 
     ap = argparse.ArgumentParser(prog="bench_eval")
@@ -58,7 +59,9 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out)
     n_scenes = args.scenes or (2 if args.quick else 5)
     rooms, frames, w, h = (2, 24, 160, 120) if args.quick else (4, 80, 320, 240)
-    options = MapOptions(crop_ensemble=True, depth_filter=True)
+    # the paper's algorithm (its preset; no inferred room tags): the tables compare protocols on it
+    options = MapOptions(crop_ensemble=True, depth_filter=True, room_inference=False)
+    paper = LocalizationOptions.preset("paper")
     timings: dict = {}
 
     # maps: (dataset, ground truth, proposals, info) per scene
@@ -69,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (d / "cameras.json").is_file():
             generate_scene(d, seed=seed, n_rooms=rooms, n_frames=frames, width=w, height=h, progress=False)
         t1 = time.perf_counter()
-        tm, proposals = build_map(d, out / "maps" / d.name, options)
+        tm, proposals = build_map(d, out / "maps" / d.name, options, paper)
         t2 = time.perf_counter()
         info = {
             "name": d.name,
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (sim / "cameras.json").is_file():
         simulate_views(SCANNET_PREFIX, sim, spacing_m=1.5 if args.quick else 1.0, n_yaws=8, scale=0.25, progress=False)
     t1 = time.perf_counter()
-    tm, proposals = build_map(sim, out / "maps" / sim.name, options)
+    tm, proposals = build_map(sim, out / "maps" / sim.name, options, paper)
     t2 = time.perf_counter()
     info = {
         "name": sim.name,

@@ -45,15 +45,16 @@ REAL_TAGGER_NOTES = (
 @dataclass(frozen=True)
 class Variant:
     name: str
-    options: MapOptions = MapOptions(crop_ensemble=True, depth_filter=True)
-    params: LocalizationOptions = field(default_factory=LocalizationOptions)
+    # the paper's table 3 ablates the paper's algorithm: its preset, no inferred room tags
+    options: MapOptions = MapOptions(crop_ensemble=True, depth_filter=True, room_inference=False)
+    params: LocalizationOptions = field(default_factory=lambda: LocalizationOptions.preset("paper"))
 
 
 def default_variants(
     noise_rates: Sequence[tuple[float, float]] = ((0.01, 0.0), (0.05, 0.0), (0.0, 0.2), (0.02, 0.2)),
     top_ks: Sequence[int] = (1, 5, 10, 20),
 ) -> list[Variant]:
-    full = MapOptions(crop_ensemble=True, depth_filter=True)
+    full = MapOptions(crop_ensemble=True, depth_filter=True, room_inference=False)
     variants = [
         Variant("full (ensemble + depth filter)", full),
         Variant("w/o ensemble", replace(full, crop_ensemble=False)),
@@ -71,8 +72,8 @@ def default_variants(
             )
         )
     for k in top_ks:
-        variants.append(Variant(f"top-{k} views", full, LocalizationOptions(top_k=k)))
-    variants.append(Variant("top-all views", full, LocalizationOptions(top_k=None)))
+        variants.append(Variant(f"top-{k} views", full, LocalizationOptions.preset("paper", top_k=k)))
+    variants.append(Variant("top-all views", full, LocalizationOptions.preset("paper", top_k=None)))
     return variants
 
 
