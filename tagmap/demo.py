@@ -10,9 +10,14 @@
    the images with the scale fitted to depth (every stage really runs), then a similarity fit onto
    the rendered poses so the map is in the scene's frame, and the ``labels`` tagger (instance ids
    -> class names);
-3. prints the tags, localizes two of them through the tool API (``tagmap.tools``);
+3. prints the tags, localizes two objects and a room through the tool API (``tagmap.tools``):
+   the objects with surface-aware voting (``--voting surface``: a view votes only the voxels near
+   the surface it saw, from the map's per-viewpoint depth grids; this gives the tight boxes), the
+   room with the map's own proposals (the defaults: rooms inferred from the objects, one
+   room-sized box per vote peak), and the walk between the two objects on the pose graph;
 4. writes ``OUT/demo.png``: top-down view of the mesh, the rooms, the camera path (kept and
-   dropped views), the proposal boxes of the two tags and their ground-truth boxes;
+   dropped views), the two objects' best boxes with their ground-truth boxes (dashed), the room's
+   proposal, and the walk between the objects;
 5. ends with ``OUT/view.html`` (``tagmap view``: the 3D viewer, one offline file) and
    ``OUT/topdown.png`` (``tagmap topdown``) and prints where they are.
 
@@ -59,6 +64,12 @@ def generate(scene_dir: Path, seed: int, rooms: int, frames: int, width: int, he
 
 
 DEMO_OPTIONS = {"poses": "sfm-aligned", "tagger": "labels", "tagger_threads": 1}
+# The demo's object boxes: surface-aware voting on top of the defaults (docs/localization.md). The
+# map's proposals.parquet keeps the defaults (frustum voting), which score best under the
+# authors' protocol but give boxes about as large as the paper's; surface voting with each peak's
+# top cluster (peak_extent 1) gives the smallest boxes (docs/evaluation.md, "Fidelity").
+OBJECT_BOX_OPTIONS = {"voting": "surface", "peak_extent": 1.0}
+ROOM_PREFERENCE = ("kitchen", "living room", "bedroom", "bathroom", "office", "dining room")
 
 
 def build_map(scene_dir: Path, map_dir: Path, use_luigi: bool = False, workers: int = 1) -> None:
@@ -103,47 +114,102 @@ def build_map(scene_dir: Path, map_dir: Path, use_luigi: bool = False, workers: 
     print(f"map: {map_dir} in {time.perf_counter() - t0:.0f} s")
 
 
-def pick_tags(tools, instances: list[dict], n: int = 2) -> list[str]:
-    """Object tags seen from the most viewpoints (regions are rooms: less telling) whose best
-    proposal boxes do not overlap, so the distance between them is a real walk."""
-    objects = {i["class"] for i in instances if i.get("kind") == "object"}
-    counts = [t["tag"] for t in tools.list_tags()["tags"] if t["tag"] in objects and t["tag"] != "window"]
+def pick_tags(tools, instances: list[dict], n: int = 2, candidates: int = 8) -> list[str]:
+    """Two object tags to draw: of the ``candidates`` object tags seen from the most viewpoints
+    (regions are rooms: drawn separately), the ones whose best boxes are smallest (the most
+    confident localizations; no ground truth is used) and do not overlap, so the distance between
+    them is a real walk."""
+    objects = {i["class"] for i in instances if i.get("kind", "object") == "object"}
+    seen = [t["tag"] for t in tools.list_tags()["tags"] if t["tag"] in objects and t["tag"] != "window"]
+    boxes = []
+    for tag in seen[:candidates]:
+        proposals = tools.localize_tag(tag)["proposals"]
+        if proposals:
+            box = proposals[0]["box"]
+            lo, hi = np.asarray(box["min"], dtype=float), np.asarray(box["max"], dtype=float)
+            boxes.append((float(np.prod(hi - lo)), tag, lo, hi))
     picked: list[tuple[str, np.ndarray, np.ndarray]] = []
-    for tag in counts:
+    for _, tag, lo, hi in sorted(boxes, key=lambda b: b[0]):
         if len(picked) == n:
             break
-        proposals = tools.localize_tag(tag)["proposals"]
-        if not proposals:
-            continue
-        box = proposals[0]["box"]
-        lo, hi = np.asarray(box["min"], dtype=float), np.asarray(box["max"], dtype=float)
         if not any(np.all(lo <= top) and np.all(bottom <= hi) for _, bottom, top in picked):
             picked.append((tag, lo, hi))
     return [t for t, _, _ in picked]
 
 
+def pick_room(tools) -> str | None:
+    """The room tag to draw: the first of ``ROOM_PREFERENCE`` the map holds, else its most-seen
+    region tag (``LocalizationOptions.region_tags``), else None."""
+    regions = tools.params.region_tag_set()
+    seen = [t["tag"] for t in tools.list_tags()["tags"] if t["tag"] in regions]
+    for room in ROOM_PREFERENCE:
+        if room in seen and tools.localize_tag(room)["proposals"]:
+            return room
+    return next((t for t in seen if tools.localize_tag(t)["proposals"]), None)
+
+
+def walk_points(tools, a: dict, b: dict) -> tuple[np.ndarray | None, float | None]:
+    """The pose-graph walk between two proposals (box centre, graph nodes, box centre) and its
+    length, or (None, None) without a graph or a path."""
+    graph = tools.pose_graph
+    if graph is None or not graph.n_nodes:
+        return None, None
+    box = lambda p: np.r_[p["box"]["min"], p["box"]["max"]]  # noqa: E731
+    path = graph.path(box(a), box(b))
+    if not path.reachable:
+        return None, None
+    pts = np.vstack([np.asarray(a["center"]), graph.node_positions(path.nodes), np.asarray(b["center"])])
+    return pts, float(path.length_m)
+
+
 def draw(
-    map_dir: Path, scene_dir: Path, localized: dict[str, dict], instances: list[dict], rooms: list[dict], png: Path
+    map_dir: Path,
+    localized: dict[str, dict],
+    instances: list[dict],
+    rooms: list[dict],
+    png: Path,
+    room: str | None = None,
+    walk: tuple[np.ndarray | None, float | None] = (None, None),
 ) -> Path:
     """Top-down picture (``tagmap.viz.plotting``, as ``tagmap topdown`` draws it): mesh sliced by
-    height, rooms, camera path, the best proposal of each tag and its ground-truth boxes (dashed)."""
+    height, rooms, camera path, the best proposal of each object tag in ``localized`` (with its
+    ground-truth boxes dashed), the room tag's best proposal (the map's own), and the walk."""
+    import dataclasses
+
     from tagmap.viz.plotting import TAG_COLOURS, Outline, TopdownOptions, save, topdown_figure
-    from tagmap.viz.scene import MapScene
+    from tagmap.viz.scene import AskResult, MapScene, Proposal
 
     scene = MapScene.open(map_dir)
-    outlines = [Outline(room["box"], room["name"], "0.3", ":", 0.8, label_inside_top=True) for room in rooms]
-    legend = {}
+    outlines = [Outline(r["box"], r["name"], "0.3", ":", 0.8, label_inside_top=True) for r in rooms]
+    legend, boxes = {}, {}
     for tag, colour in zip(localized, TAG_COLOURS):
         outlines += [Outline(i["box"], None, colour, "--", 1.5) for i in instances if i["class"] == tag]
         top = localized[tag]["proposals"][0]
-        legend[tag] = f"{tag}: proposal {top['id']} (votes {top['votes']}); dashed = ground truth"
+        size = " x ".join(f"{v:.1f}" for v in top["size"][:2])
+        legend[tag] = f"{tag}: {top['id']} ({size} m, surface voting); dashed: ground truth"
+        lo, hi = top["box"]["min"], top["box"]["max"]
+        boxes[tag] = [Proposal(tag, top["id"], top["votes"], top["level"], top["n_voxels"], (*lo, *hi))]
+    tags = list(localized)
+    if room is not None:
+        props = scene.proposals(room)[:1]
+        if props:
+            boxes[room], tags = props, [*tags, room]
+            legend[room] = f"{room}: {props[0].proposal_id} (a room tag: one box per vote peak, at half maximum)"
+    # the drawn proposals: the objects' surface-voted boxes and the room's own (the map's)
+    scene = dataclasses.replace(scene, _proposals={**(scene._proposals or {}), **boxes})
+    points, length = walk
+    ask = None
+    if points is not None:
+        ask = AskResult(Path("walk"), None, None, points, length)
     vps = scene.viewpoints
     options = TopdownOptions(
-        tags=list(localized),
+        tags=tags,
+        ask=ask,
         max_proposals=1,
         outlines=outlines,
         tag_legend=legend,
-        title=f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)",
+        title=f"tag map of the procedural apartment ({len(vps)} views, {int(vps.kept.sum())} kept)"
+        + (f"; walk {' -> '.join(localized)}" if points is not None else ""),
     )
     fig, _ = topdown_figure(scene, options)
     return save(fig, png)
@@ -210,22 +276,37 @@ def main(argv: list[str] | None = None) -> int:
     tags = tools.list_tags()
     print(f"\ntags ({tags['n_tags']}), with the number of viewpoints that saw each:")
     print("  " + ", ".join(f"{t['tag']} ({t['n_viewpoints']})" for t in tags["tags"]))
+    from tagmap.posegraph import PoseGraph
+
+    # object boxes: surface-aware voting (OBJECT_BOX_OPTIONS), computed here from the map
+    surface = TagMapTools(
+        tools.tag_map, None, PoseGraph.load(map_dir), tools.params.replace(**OBJECT_BOX_OPTIONS), map_dir=map_dir
+    )
     localized = {}
-    for tag in pick_tags(tools, instances):
-        result = tools.localize_tag(tag)
+    for tag in pick_tags(surface, instances):
+        result = surface.localize_tag(tag)
         localized[tag] = result
         top = result["proposals"][0]
         err = box_centre_error(top, instances, tag)
         print(
-            f"\nlocalize_tag({tag!r}): {len(result['proposals'])} proposals; best {top['id']} votes {top['votes']} "
-            f"centre {np.round(top['center'], 2).tolist()} size {np.round(top['size'], 2).tolist()} m; "
-            f"{err:.2f} m from the nearest ground-truth {tag}"
+            f"\nlocalize_tag({tag!r}) with {OBJECT_BOX_OPTIONS}: {len(result['proposals'])} proposals; "
+            f"best {top['id']} votes {top['votes']} centre {np.round(top['center'], 2).tolist()} size "
+            f"{np.round(top['size'], 2).tolist()} m; {err:.2f} m from the nearest ground-truth {tag}"
         )
+    room = pick_room(tools)
+    if room is not None:
+        top = tools.localize_tag(room)["proposals"][0]
+        print(
+            f"\nlocalize_tag({room!r}) (a room tag; the map's own proposals): best {top['id']} "
+            f"size {np.round(top['size'], 2).tolist()} m"
+        )
+    walk: tuple = (None, None)
     if len(localized) == 2:
-        a, b = (r["proposals"][0]["id"] for r in localized.values())
-        d = tools.region_region_dist(a, b)
-        print(f"\nregion_region_dist({a!r}, {b!r}): {json.dumps(d)}")
-    png = draw(map_dir, scene, localized, instances, rooms, out / "demo.png")
+        a, b = (r["proposals"][0] for r in localized.values())
+        d = surface.region_region_dist(a["id"], b["id"])
+        print(f"\nregion_region_dist({a['id']!r}, {b['id']!r}): {json.dumps(d)}")
+        walk = walk_points(surface, a, b)
+    png = draw(map_dir, localized, instances, rooms, out / "demo.png", room, walk)
     print(f"\npicture: {png}\ntotal {time.perf_counter() - t0:.0f} s")
     # a request without an explicit goal object, answered offline (what `tagmap ask --no-llm` prints)
     from tagmap.atomic import json_default, write_text_atomic

@@ -435,6 +435,10 @@ def test_demo_runs_and_draws(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "localize_tag(" in proc.stdout and "tags (" in proc.stdout
     assert "registered by SfM" in proc.stdout
+    # part 4 of issue 13: object boxes by surface voting, a room proposal, the walk between the objects
+    assert "with {'voting': 'surface'" in proc.stdout, proc.stdout[-3000:]
+    assert "(a room tag; the map's own proposals)" in proc.stdout, proc.stdout[-3000:]
+    assert "region_region_dist(" in proc.stdout and '"method": "pose_graph"' in proc.stdout
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both
