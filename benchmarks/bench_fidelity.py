@@ -18,6 +18,7 @@ proposal of 3D IoU >= 0.25, median distance from an instance's centre to its cla
 proposal centre).
 
     .venv/bin/python benchmarks/bench_fidelity.py                      # design set, paper + default
+    .venv/bin/python benchmarks/bench_fidelity.py --quick              # ScanNet walk A only
     .venv/bin/python benchmarks/bench_fidelity.py --sets design,heldout --all
     .venv/bin/python benchmarks/fidelity_report.py bench_out/fidelity/results docs/figures
 
@@ -172,7 +173,10 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--datasets", default="procedural,scannet")
     ap.add_argument("--scenes", default=str(REPO / "bench_out" / "fidelity" / "scenes"))
     ap.add_argument("--out", default=str(REPO / "bench_out" / "fidelity" / "results"))
+    ap.add_argument("--quick", action="store_true", help="ScanNet walk A only (run_all.py --quick)")
     args = ap.parse_args(argv)
+    if args.quick:
+        args.sets, args.datasets = "design", "scannet"
     table = variants()
     names = list(table) if args.all else args.variants.split(",")
     unknown = [n for n in names if n not in table]
