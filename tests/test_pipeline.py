@@ -166,6 +166,12 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
     # depth statistics from the sensor; far plane = p80 (under the 10 m cap)
     assert np.all((vps.depth_median_m > 0.3) & (vps.depth_median_m < 4.0))
     assert np.allclose(vps.far_m, np.minimum(vps.depth_p80_m, 10.0))
+    # every viewpoint carries its surface grid (230 B, from the sensor depth; issue 13)
+    from tagmap.surface import decode_depth_grid
+
+    assert all(g is not None and len(g) <= 256 for g in vps.depth_grid)
+    _, g = decode_depth_grid(vps.depth_grid[0])
+    assert 0.2 < np.nanmedian(g) < 5.0
     dropped = ~vps.kept
     assert np.all((vps.depth_mean_m[dropped] < 0.6) | (vps.depth_median_m[dropped] < 0.6))
     assert np.all((vps.depth_mean_m[vps.kept] >= 0.6) & (vps.depth_median_m[vps.kept] >= 0.6))
@@ -429,6 +435,10 @@ def test_demo_runs_and_draws(tmp_path):
     assert proc.returncode == 0, proc.stderr[-3000:]
     assert "localize_tag(" in proc.stdout and "tags (" in proc.stdout
     assert "registered by SfM" in proc.stdout
+    # part 4 of issue 13: object boxes by surface voting, a room proposal, the walk between the objects
+    assert "with {'voting': 'surface'" in proc.stdout, proc.stdout[-3000:]
+    assert "(a room tag; the map's own proposals)" in proc.stdout, proc.stdout[-3000:]
+    assert "region_region_dist(" in proc.stdout and '"method": "pose_graph"' in proc.stdout
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both
