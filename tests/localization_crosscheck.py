@@ -1,6 +1,6 @@
 """A pytest plugin (``-p tests.localization_crosscheck``): every ``localize_all`` / ``localize_tag``
 call computes the fast path's table and the reference's and fails unless they are equal (or both
-raise the same message). Used by tests/test_fast_localization.py on the core test modules; writes
+raise the same message; NaN equals NaN). Used by tests/test_fast_localization.py on the core test modules; writes
 the number of comparisons to ``$TAGMAP_CROSSCHECK_RECORD``."""
 
 from __future__ import annotations
@@ -8,11 +8,28 @@ from __future__ import annotations
 import json
 import os
 
+import pyarrow as pa
+
 from tagmap.localization import proposals
 
 COUNTS = {"compared": 0, "rows": 0}
 _ALL = proposals.localize_all
 _TAG = proposals.localize_tag
+
+
+def tables_equal(a, b) -> bool:
+    """``Table.equals`` with NaN equal to NaN (a region tag's ``score`` is NaN): the same schema,
+    the same strings, the same bits of every numeric column."""
+    if a.schema != b.schema or a.num_rows != b.num_rows:
+        return False
+    for name in a.column_names:
+        x, y = a.column(name).combine_chunks(), b.column(name).combine_chunks()
+        if x.null_count or y.null_count or not (pa.types.is_floating(x.type) or pa.types.is_integer(x.type)):
+            if x.to_pylist() != y.to_pylist():
+                return False
+        elif x.to_numpy().tobytes() != y.to_numpy().tobytes():
+            return False
+    return True
 
 
 def _both(fast, reference):
@@ -27,7 +44,7 @@ def _both(fast, reference):
             raise
         raise AssertionError(f"the fast path raised {exc!r}, the reference did not") from None
     ref = reference()
-    assert got.equals(ref), f"fast path:\n{got.to_pylist()}\nreference:\n{ref.to_pylist()}"
+    assert tables_equal(got, ref), f"fast path:\n{got.to_pylist()}\nreference:\n{ref.to_pylist()}"
     COUNTS["compared"] += 1
     COUNTS["rows"] += ref.num_rows
     return got

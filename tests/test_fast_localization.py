@@ -90,16 +90,26 @@ def random_map(rng, n_views: int, n_tags: int, lattice: bool = False) -> TagMap:
     return TagMap.from_dict(vt, tags)
 
 
+PAPER = LocalizationParams.preset("paper")
 PARAMS = [
+    # the paper's algorithm (the preset), every parameter path
+    PAPER.replace(far_cap_m=3.0),
+    PAPER.replace(far_cap_m=3.0, weight_by_confidence=True),
+    PAPER.replace(far_cap_m=3.0, top_k=3),
+    PAPER.replace(far_cap_m=3.0, levels=(0.0, 0.3, 0.6, 0.9), dbscan_min_samples=3),
+    PAPER.replace(far_cap_m=2.5, voxel_size_m=0.15, dbscan_eps_m=0.3),  # eps = 2 cells
+    PAPER.replace(far_cap_m=3.0, dbscan_eps_m=0.3),  # 1.5 cells: 18-neighbourhood
+    PAPER.replace(far_cap_m=3.0, dbscan_eps_m=0.2),  # 1 cell: 6-neighbourhood
+    PAPER.replace(far_cap_m=2.0, dbscan_eps_m=0.5),  # 2.5 cells: the reference DBSCAN fallback
+    PAPER.replace(far_cap_m=3.0, dbscan_min_samples=1),
+    # issue 13's defaults (peaks, eps rule "<", region tags) and the other suppressions / margins
     LocalizationParams(far_cap_m=3.0),
     LocalizationParams(far_cap_m=3.0, weight_by_confidence=True),
-    LocalizationParams(far_cap_m=3.0, top_k=3),
-    LocalizationParams(far_cap_m=3.0, levels=(0.0, 0.3, 0.6, 0.9), dbscan_min_samples=3),
-    LocalizationParams(far_cap_m=2.5, voxel_size_m=0.15, dbscan_eps_m=0.3),  # eps = 2 cells
-    LocalizationParams(far_cap_m=3.0, dbscan_eps_m=0.3),  # 1.5 cells: 18-neighbourhood
-    LocalizationParams(far_cap_m=3.0, dbscan_eps_m=0.2),  # 1 cell: 6-neighbourhood
-    LocalizationParams(far_cap_m=2.0, dbscan_eps_m=0.5),  # 2.5 cells: the reference DBSCAN fallback
-    LocalizationParams(far_cap_m=3.0, dbscan_min_samples=1),
+    LocalizationParams(far_cap_m=3.0, dbscan_eps_rule="<=", peak_levels=5, box_margin_m=0.1),
+    LocalizationParams(far_cap_m=3.0, region_tags="t1,t2,t3", region_suppression="contain"),
+    LocalizationParams(far_cap_m=3.0, suppression="explain"),
+    LocalizationParams(far_cap_m=3.0, suppression="none", dbscan_eps_m=0.3, top_k=4),
+    LocalizationParams(far_cap_m=3.0, suppression="contain", dbscan_eps_m=0.2),  # "<" 1 cell: fallback
 ]
 
 
@@ -293,7 +303,7 @@ def test_sevenscenes_trajectory_identical(sevenscenes):
     sees = seeing_viewpoints(vt, depth, points)
     views, pts = np.nonzero(sees)
     tm = TagMap(vt, [f"point{p:02d}" for p in pts], vt.viewpoint_id[views])
-    for params in (LocalizationParams(), LocalizationParams(weight_by_confidence=True)):
+    for params in (PAPER, PAPER.replace(weight_by_confidence=True), LocalizationParams()):
         ref = localize_all_reference(tm, params)
         assert ref.num_rows >= 30
         assert localize_all_fast(tm, params).equals(ref)
@@ -336,7 +346,12 @@ def test_core_localization_tests_give_the_reference_tables(tmp_path):
     record = tmp_path / "crosscheck.json"
     env = dict(os.environ, TAGMAP_CROSSCHECK_RECORD=str(record))
     cmd = [sys.executable, "-m", "pytest", "-q", "-x", "-p", "tests.localization_crosscheck"]
-    cmd += ["tests/test_localize.py", "tests/test_localize_7scenes.py"]
+    cmd += [
+        "tests/test_localize.py",
+        "tests/test_localize_7scenes.py",
+        "tests/test_paper_preset.py",
+        "tests/test_fidelity.py",
+    ]
     out = subprocess.run(cmd, cwd=root, env=env, capture_output=True, text=True)
     assert out.returncode == 0, out.stdout[-3000:] + out.stderr[-2000:]
     counts = json.loads(record.read_text())
@@ -373,3 +388,17 @@ def test_tools_keep_one_frustum_index_and_answer_as_the_reference(tmp_path):
     for tag in tm.unique_tags()[:10]:
         assert tools._proposals_of(tag) == localize_tag_reference(tm, tag, params).to_pylist()
     assert tools.frustum_index is index  # reused, not rebuilt
+
+
+def test_options_the_fast_path_does_not_cover_run_the_reference():
+    from tagmap.localization import fast
+
+    assert fast.covers(LocalizationParams()) and fast.covers(PAPER)
+    assert not fast.covers(LocalizationParams(score="ratio"))
+    assert not fast.covers(LocalizationParams(voting="surface"))
+    assert not fast.covers(LocalizationParams(region_score="ratio"))  # the room tags' settings
+    assert fast.covers(LocalizationParams(region_score="ratio", region_tags="none"))
+    rng = np.random.default_rng(21)
+    tm = random_map(rng, 30, 12)
+    params = LocalizationParams(far_cap_m=3.0, score="ratio")
+    assert localize_all(tm, params).equals(localize_all_reference(tm, params))

@@ -36,8 +36,15 @@ from tagmap.tag_map import TagMap
 
 
 def covers(params: LocalizationOptions) -> bool:
-    """Whether the fast path gives the reference's answers for ``params`` (every option today)."""
-    return True
+    """Whether the fast path gives the reference's answers for ``params``: whole-frustum voting
+    (``voting="frustum"``) scored by votes (``score="votes"``), for the object tags and, where
+    there are region tags, for the region settings too. Every suppression (contain, explain,
+    none, peaks), both eps rules, weighting, top-k and box margins are covered; ``score="ratio"``
+    and ``voting="surface"`` run the reference implementation."""
+    variants = [params]
+    if params.region_tag_set():
+        variants.append(params.for_region())
+    return all(p.voting == "frustum" and p.score == "votes" for p in variants)
 
 
 # --- votes -----------------------------------------------------------------------------------------
@@ -188,60 +195,22 @@ def layer_clusters(
     return bmin, bmax, n_vox, score
 
 
-def suppress_and_rank(
-    level: np.ndarray,
-    votes: np.ndarray,
-    bmin: np.ndarray,
-    bmax: np.ndarray,
-    n_voxels: np.ndarray,
-    score: np.ndarray | None,
-) -> dict[str, np.ndarray]:
-    """Containment suppression and the proposal ranking (the reference's code in ``proposals._tag_proposals``)."""
-    tol = 1e-9
-    contains = np.all(bmin[:, None, :] <= bmin[None, :, :] + tol, axis=2) & np.all(
-        bmax[:, None, :] >= bmax[None, :, :] - tol, axis=2
-    )
-    higher = level[None, :] > level[:, None]
-    keep = ~np.any(contains & higher, axis=1)
-    level, votes, bmin, bmax, n_voxels = level[keep], votes[keep], bmin[keep], bmax[keep], n_voxels[keep]
-    if score is not None:
-        score = score[keep]
-    sort_keys = [bmin[:, 2], bmin[:, 1], bmin[:, 0], -n_voxels]
-    if score is not None:
-        sort_keys.append(-score)
-    sort_keys.append(-votes)
-    rank = np.lexsort(tuple(sort_keys))
-    out = {
-        "level": level[rank],
-        "votes": votes[rank],
-        "bmin": bmin[rank],
-        "bmax": bmax[rank],
-        "n_voxels": n_voxels[rank],
-    }
-    if score is not None:
-        out["score"] = score[rank]
-    return out
+def _level_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margin: int) -> Any:
+    """The paper's candidates (a DBSCAN per distinct level threshold), after ``params.suppression``
+    (contain / explain / none, the reference's ``_suppress``): ``proposals.Candidates`` or None."""
+    from tagmap.localization.proposals import _suppress
 
-
-def tag_proposals(rows: np.ndarray, weights: np.ndarray, index: FrustumIndex, params) -> dict[str, np.ndarray] | None:
-    """Proposal columns of one tag (ranked, suppressed), or None: ``proposals._tag_proposals``'s result."""
-    if len(rows) == 0:
-        return None
     s = float(params.voxel_size_m)
-    eps_cells = params.dbscan_eps_m / s
-    margin = int(math.floor(eps_cells * (1 + _EPS_RTOL)))
     weighted = bool(params.weight_by_confidence)
-    vg = vote_grid(index, rows, weights if weighted else None, margin)
-    if vg is None:
-        return None
     counts = vg.counts
     max_votes = int(counts.max())
     thresholds = [_level_threshold(level, max_votes) for level in params.levels]
+    w: Any = vg.weights
+    layers: list[Any]
     if weighted:
         voted = counts >= 1
-        w: Any = vg.weights
         w_max = float(w[voted].max())
-        layers: list[Any] = [
+        layers = [
             ((w >= level * w_max * (1 - 1e-9)) & (w > 0) & voted) if level > 0 else voted for level in params.levels
         ]
         layer_of_level = list(range(len(params.levels)))
@@ -249,7 +218,6 @@ def tag_proposals(rows: np.ndarray, weights: np.ndarray, index: FrustumIndex, pa
         distinct, inv = np.unique(np.asarray(thresholds), return_inverse=True)
         layers = distinct.tolist()  # unweighted layers are vote thresholds
         layer_of_level = inv.tolist()
-        w = None
     proj: list[np.ndarray] = []
     if not weighted:
         proj = [counts.max(axis=(1, 2)), counts.max(axis=(0, 2)), counts.max(axis=(0, 1))]
@@ -267,10 +235,10 @@ def tag_proposals(rows: np.ndarray, weights: np.ndarray, index: FrustumIndex, pa
                 origin = vg.origin + np.array([b.start for b in sub], dtype=np.int64)
                 if weighted:
                     occ = np.ascontiguousarray(layers[layer][sub])
-                    done[layer] = layer_clusters(occ, origin, eps_cells, ms, s, w[sub], margin)
+                    done[layer] = layer_clusters(occ, origin, eps, ms, s, w[sub], margin)
                 else:
                     occ = counts[sub] >= layers[layer]
-                    done[layer] = layer_clusters(occ, origin, eps_cells, ms, s, None, margin)
+                    done[layer] = layer_clusters(occ, origin, eps, ms, s, None, margin)
         res = done[layer]
         if res is None:
             continue
@@ -284,14 +252,74 @@ def tag_proposals(rows: np.ndarray, weights: np.ndarray, index: FrustumIndex, pa
             found["score"].append(score)
     if not found["level"]:
         return None
-    return suppress_and_rank(
-        np.concatenate(found["level"]),
-        np.concatenate(found["votes"]),
-        np.concatenate(found["bmin"]),
-        np.concatenate(found["bmax"]),
-        np.concatenate(found["n_voxels"]),
-        np.concatenate(found["score"]) if weighted else None,
-    )
+    levels = np.concatenate(found["level"])
+    votes = np.concatenate(found["votes"])
+    bmin = np.concatenate(found["bmin"])
+    bmax = np.concatenate(found["bmax"])
+    n_voxels = np.concatenate(found["n_voxels"])
+    score = np.concatenate(found["score"]) if weighted else None
+    keep = _suppress(levels, bmin, bmax, n_voxels, params)
+    return levels[keep], votes[keep], bmin[keep], bmax[keep], n_voxels[keep], None if score is None else score[keep]
+
+
+def grid_multi_level_dbscan(ijk: np.ndarray, member: np.ndarray, eps_cells: float, min_samples: int) -> np.ndarray:
+    """``clustering.multi_level_dbscan``'s result (labels per layer, -1 = noise or not a member)
+    through ``dbscan_grid`` on each layer's own box. ``ijk`` must be sorted in (i, j, k) order (as a
+    tag's voted voxels are), so that the grid's raster order is the points' order."""
+    ijk = np.asarray(ijk, dtype=np.int64).reshape(-1, 3)
+    member = np.asarray(member, dtype=bool)
+    labels = np.full(member.shape, -1, dtype=np.int64)
+    r = int(math.floor(eps_cells * (1 + _EPS_RTOL)))
+    for layer in range(member.shape[0]):
+        idx = np.flatnonzero(member[layer])
+        if len(idx) == 0:
+            continue
+        pts = ijk[idx]
+        lo = pts.min(axis=0) - r
+        local = pts - lo
+        occ = np.zeros(tuple(int(x) for x in local.max(axis=0) + r + 1), dtype=bool)
+        occ[local[:, 0], local[:, 1], local[:, 2]] = True
+        res = dbscan_grid(occ, eps_cells, min_samples)
+        if res is None:  # a neighbourhood the grid labelling does not cover
+            from tagmap.localization.clustering import multi_level_dbscan
+
+            return multi_level_dbscan(ijk, member, eps_cells, min_samples)
+        grid, _ = res
+        labels[layer, idx] = grid[local[:, 0], local[:, 1], local[:, 2]].astype(np.int64) - 1
+    return labels
+
+
+def _peak_candidates(vg: VoteGrid, params: LocalizationOptions) -> Any:
+    """``suppression="peaks"``: the reference's ``_peak_proposals`` on the tag's voted voxels (taken
+    from the vote grid in (i, j, k) order, the reference's order), clustered on the grid."""
+    from tagmap.localization.proposals import _peak_proposals
+    from tagmap.localization.voting import Votes
+
+    occ = vg.counts > 0
+    local = np.argwhere(occ)  # C order = (i, j, k) order
+    counts = vg.counts[occ]
+    w = vg.weights[occ] if vg.weights is not None else None
+    none = np.zeros((0, len(counts)), dtype=bool)
+    v = Votes(np.arange(len(counts)), counts, w, [], none, np.zeros(0, dtype=np.int64))
+    return _peak_proposals(v, local + vg.origin, params, dbscan=grid_multi_level_dbscan)
+
+
+def tag_proposals(
+    rows: np.ndarray, weights: np.ndarray, index: FrustumIndex, params: LocalizationOptions
+) -> dict[str, np.ndarray] | None:
+    """Proposal columns of one tag (ranked, suppressed), or None: ``proposals._tag_proposals``'s result."""
+    from tagmap.localization.proposals import _rank, eps_cells
+
+    if len(rows) == 0:
+        return None
+    eps = eps_cells(params)
+    margin = int(math.floor(eps * (1 + _EPS_RTOL)))
+    vg = vote_grid(index, rows, weights if params.weight_by_confidence else None, margin)
+    if vg is None:
+        return None
+    peaks = params.suppression == "peaks"
+    cand = _peak_candidates(vg, params) if peaks else _level_candidates(vg, params, eps, margin)
+    return None if cand is None else _rank(cand, params)
 
 
 # --- all tags, optionally in a process pool ------------------------------------------------------------
@@ -303,7 +331,7 @@ def _pool_work(tags: list[str]) -> list[tuple[str, dict[str, np.ndarray]]]:
     out = []
     for t in tags:
         rows, weights = st["selected"][t]
-        r = tag_proposals(rows, weights, st["index"], st["params"])
+        r = tag_proposals(rows, weights, st["index"], st["region_params"] if t in st["regions"] else st["params"])
         if r is not None:
             out.append((t, r))
     return out
@@ -341,6 +369,8 @@ def localize_all_fast(
         index = FrustumIndex.build(tm.viewpoints, rows_all, params, progress=progress)
     if len(rows_all):
         index.check_sizes(tm.viewpoints, rows_all)
+    regions = params.region_tag_set()
+    region_params = params.for_region() if regions else params
     n_workers = default_workers() if workers is None else max(1, int(workers))
     if len(tag_list) < 64:
         n_workers = 1
@@ -353,7 +383,7 @@ def localize_all_fast(
     if n_workers > 1 and "fork" in _mp_methods():
         import multiprocessing as mp
 
-        _POOL_STATE.update(selected=selected, index=index, params=params)
+        _POOL_STATE.update(selected=selected, index=index, params=params, regions=regions, region_params=region_params)
         chunk = max(1, min(64, len(tag_list) // (8 * n_workers)))
         chunks = [tag_list[a : a + chunk] for a in range(0, len(tag_list), chunk)]
         try:
@@ -367,14 +397,14 @@ def localize_all_fast(
     else:
         for t in tag_list:
             rows, weights = selected[t]
-            r = tag_proposals(rows, weights, index, params)
+            r = tag_proposals(rows, weights, index, region_params if t in regions else params)
             if r is not None:
                 results.append((t, r))
             if bar is not None:
                 bar.update(1)
     if bar is not None:
         bar.close()
-    return _to_table(results, params.weight_by_confidence)
+    return _to_table(results, params.weight_by_confidence or params.score == "ratio")
 
 
 def _mp_methods() -> list[str]:
@@ -391,9 +421,9 @@ def localize_tag_fast(tm: TagMap, tag: str, params: LocalizationOptions, index: 
         raise TagmapError(f"tag {tag!r} is not in the map")
     rows, weights = _select_rows(tm, tag, params)
     if len(rows) == 0:
-        return _to_table([], params.weight_by_confidence)
+        return _to_table([], params.weight_by_confidence or params.score == "ratio")
     if index is None or not index.serves(tm.viewpoints, rows, params):
         index = FrustumIndex.build(tm.viewpoints, rows, params)
     index.check_sizes(tm.viewpoints, np.unique(rows))
-    r = tag_proposals(rows, weights, index, params)
-    return _to_table([(tag, r)] if r is not None else [], params.weight_by_confidence)
+    r = tag_proposals(rows, weights, index, params.for_region() if tag in params.region_tag_set() else params)
+    return _to_table([(tag, r)] if r is not None else [], params.weight_by_confidence or params.score == "ratio")
