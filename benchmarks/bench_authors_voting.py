@@ -21,9 +21,12 @@ the paper and that description, not from their code):
 9 x 9 m area (640x480, f = 525, near 0.2 m, far 3 m), 1,000 point tags each given to exactly the
 viewpoints whose frustum holds its point: about 32 viewpoints per tag.
 
-Printed: the whole-process time of ``tagmap localize MAP --all`` (a fresh process: imports, load,
-frustum index, all tags, writing proposals.parquet), its user+system CPU time, tagmap's in-process
-``localize_all`` (1 and 2 workers), the authors' re-implementation in this process, and the ratios;
+Printed: the whole-process time of ``tagmap localize MAP --all --preset paper`` (a fresh process:
+imports, load, frustum index, all tags, writing proposals.parquet; the authors' algorithm is the
+paper's, so the comparison is in paper mode), its user+system CPU time and peak RSS, tagmap's
+in-process ``localize_all`` (1 and 2 workers) and the reference implementation, the same for
+issue 13's defaults (peaks suppression, eps rule "<"), the authors' re-implementation in this
+process, and the ratios;
 medians over ``--runs`` runs; then how the authors' best proposal of each tag compares with ours
 (the two sample different points of each voxel, so boxes may differ by about a voxel per face and
 votes by the frusta whose border crosses a voxel).
@@ -255,11 +258,12 @@ def compare_best(ours, theirs: dict[str, list[dict]], s: float) -> dict:
 
 
 # --- timing --------------------------------------------------------------------------------------------------
-def whole_process(map_dir: Path, workers: int | None) -> tuple[float, float, float]:
+def whole_process(map_dir: Path, workers: int | None, preset: str | None = "paper") -> tuple[float, float, float]:
     """(wall s, user+sys CPU s, peak RSS MiB) of a fresh `tagmap localize MAP --all` process (its
     forked workers included: ``os.wait4`` reports the child and the descendants it waited for)."""
     exe = Path(sys.executable).with_name("tagmap")
     cmd = [str(exe), "localize", str(map_dir), "--all"] + ([] if workers is None else ["--workers", str(workers)])
+    cmd += ["--preset", preset] if preset else []
     env = {**os.environ, "OMP_NUM_THREADS": os.environ.get("OMP_NUM_THREADS", "1")}
     t0 = time.perf_counter()
     proc = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
@@ -297,7 +301,8 @@ def main(argv: list[str] | None = None) -> int:
     args = ap.parse_args(argv)
     import open3d  # noqa: F401  (imported before timing: the authors' DBSCAN)
 
-    params = LocalizationParams()
+    params = LocalizationParams.preset("paper")  # the authors' algorithm: the comparison is in paper mode
+    defaults = LocalizationParams()  # issue 13's defaults (peaks, eps rule "<", room tags): timed too
     tm = synthetic_map(args.views)
     tags = tm.unique_tags()
     n_auth = args.authors_tags or (100 if args.quick else len(tags))
@@ -313,24 +318,30 @@ def main(argv: list[str] | None = None) -> int:
         map_dir = Path(d) / "map"
         artifacts.save_map(map_dir, tm)
         whole = {}
-        for workers in (None, 1):
-            runs = [whole_process(map_dir, workers) for _ in range(args.runs)]
-            whole[workers] = tuple(float(np.median([r[k] for r in runs])) for k in range(3))
+        for key, workers, preset in ((None, None, "paper"), (1, 1, "paper"), ("default", None, None)):
+            runs = [whole_process(map_dir, workers, preset) for _ in range(args.runs)]
+            whole[key] = tuple(float(np.median([r[k] for r in runs])) for k in range(3))
         loaded = artifacts.load_map(map_dir)
     ours1 = timed(lambda: localize_all(loaded, params, workers=1), args.runs)
     ours2 = timed(lambda: localize_all(loaded, params, workers=2), args.runs)
     ref = timed(lambda: localize_all(loaded, params, reference=True), args.runs)
     same = ref[2].equals(ours1[2]) and ref[2].equals(ours2[2])
+    dflt = timed(lambda: localize_all(loaded, defaults, workers=1), args.runs)
+    dflt_ref = timed(lambda: localize_all(loaded, defaults, reference=True), args.runs)
+    same_default = dflt[2].equals(dflt_ref[2])
     # the authors' code: every run on the same tags; scaled to all tags when run on a subset
     auth = timed(lambda: authors_localize_all(loaded, params, auth_tags), args.runs)
     scale = len(tags) / len(auth_tags)
     auth_wall, auth_cpu = auth[0] * scale, auth[1] * scale
     rows = [
-        ("tagmap localize --all, whole process, auto workers", whole[None][0], whole[None][1]),
-        ("tagmap localize --all, whole process, --workers 1", whole[1][0], whole[1][1]),
-        ("localize_all in process, 1 worker", ours1[0], ours1[1]),
-        ("localize_all in process, 2 workers", ours2[0], ours2[1]),
-        ("reference implementation (main's) in process", ref[0], ref[1]),
+        ("paper: tagmap localize --all --preset paper, whole process", whole[None][0], whole[None][1]),
+        ("paper: the same, --workers 1", whole[1][0], whole[1][1]),
+        ("paper: localize_all in process, 1 worker", ours1[0], ours1[1]),
+        ("paper: localize_all in process, 2 workers", ours2[0], ours2[1]),
+        ("paper: reference implementation in process", ref[0], ref[1]),
+        ("defaults: tagmap localize --all, whole process", whole["default"][0], whole["default"][1]),
+        ("defaults: localize_all in process, 1 worker", dflt[0], dflt[1]),
+        ("defaults: reference implementation in process", dflt_ref[0], dflt_ref[1]),
         (
             f"authors' re-implementation in process{'' if scale == 1 else f' ({len(auth_tags)} tags x {scale:.0f})'}",
             auth_wall,
@@ -347,7 +358,9 @@ def main(argv: list[str] | None = None) -> int:
     )
     print(
         f"# peak RSS of the whole process: {whole[None][2]:.0f} MiB (auto workers, largest process), "
-        f"{whole[1][2]:.0f} MiB (--workers 1); fast path == reference table: {same}"
+        f"{whole[1][2]:.0f} MiB (--workers 1), {whole['default'][2]:.0f} MiB (defaults); fast path == reference "
+        f"table: paper {same}, defaults {same_default}; fast vs reference in process: paper "
+        f"{ref[0] / ours1[0]:.1f}x, defaults {dflt_ref[0] / dflt[0]:.1f}x"
     )
     cmp = compare_best(ours1[2], auth[2], params.voxel_size_m)
     print(

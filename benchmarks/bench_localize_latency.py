@@ -7,9 +7,9 @@ here also builds the frustum index; load and query times are reported separately
 
 Printed: load time (map files, frustum index), index memory and process RSS; per-query latency of
 ``localize_tag`` with the shared index (p50/p90/p99/max over the point tags; median over runs for each
-generic tag), the same through ``TagMapTools.localize_tag`` (the tool's dict), with confidence
-weighting on, and the reference implementation (today's main) on a sample; targets: median
-<= 50 ms, a 5,000-view tag <= 250 ms.
+generic tag) with issue 13's defaults and with ``--preset paper``, with confidence weighting on,
+through ``TagMapTools.localize_tag`` (the tool's dict), and the reference implementation on a
+sample (both option sets); targets: median <= 50 ms, a 5,000-view tag <= 250 ms.
 
     .venv/bin/python benchmarks/bench_localize_latency.py [--quick] [--runs 3]
 """
@@ -109,10 +109,12 @@ def main(argv: list[str] | None = None) -> int:
         rows.append((name, pt, gen))
         print(f"{name:<44} point tags: {fmt(pt)};  generic: " + ", ".join(f"{g:.0f}" for g in gen) + " ms", flush=True)
 
-    run("localize_tag, shared index", lambda t: localize_tag(tm, t, params, index=index), point_tags, generic)
+    paper = LocalizationParams.preset("paper")
+    run("defaults: localize_tag, shared index", lambda t: localize_tag(tm, t, params, index=index), point_tags, generic)
+    run("paper: localize_tag, shared index", lambda t: localize_tag(tm, t, paper, index=index), point_tags, generic)
     weighted = LocalizationParams(weight_by_confidence=True)
     run(
-        "localize_tag, shared index, weighted",
+        "defaults: localize_tag, shared index, weighted",
         lambda t: localize_tag(tm, t, weighted, index=index),
         point_tags,
         generic,
@@ -122,23 +124,24 @@ def main(argv: list[str] | None = None) -> int:
         tools._by_tag.pop(t, None)  # a first call for the tag: no cached proposals
         tools.localize_tag(t)
 
-    run("TagMapTools.localize_tag (first call)", tool_call, point_tags, generic)
+    run("defaults: TagMapTools.localize_tag (first call)", tool_call, point_tags, generic)
     peak = rss_mb("VmHWM")
     sample = point_tags[:: max(1, len(point_tags) // (5 if args.quick else 30))]
-    ref_pt = latencies(lambda t: localize_tag(tm, t, params, reference=True), sample)
-    ref_gen = latencies(lambda t: localize_tag(tm, t, params, reference=True), generic[:1])
-    fast_pt = rows[0][1]
-    print(
-        f"{'reference (main), no index':<44} point tags ({len(sample)} sampled): p50 {np.median(ref_pt):.1f} ms; "
-        f"generic: {ref_gen[0]:.0f} ms  ->  speed-up {np.median(ref_pt) / np.median(fast_pt):.0f}x (p50), "
-        f"{ref_gen[0] / rows[0][2][0]:.0f}x (generic)"
-    )
+    for k, (name, p) in enumerate((("defaults", params), ("paper", paper))):
+        ref_pt = latencies(lambda t, p=p: localize_tag(tm, t, p, reference=True), sample)
+        ref_gen = latencies(lambda t, p=p: localize_tag(tm, t, p, reference=True), generic[:1])
+        fast_pt = rows[k][1][:: max(1, len(point_tags) // (5 if args.quick else 30))]
+        print(
+            f"{name + ': reference, no index':<44} point tags ({len(sample)} sampled): p50 {np.median(ref_pt):.1f} ms "
+            f"(fast on the same tags {np.median(fast_pt):.1f} ms); generic: {ref_gen[0]:.0f} ms  ->  speed-up "
+            f"{np.median(ref_pt) / np.median(fast_pt):.0f}x (p50), {ref_gen[0] / rows[k][2][0]:.0f}x (generic)"
+        )
     print(f"# peak RSS {peak:.0f} MiB")
-    ok_med = np.median(fast_pt) <= 50
-    ok_gen = max(rows[0][2]) <= 250
+    med = max(float(np.median(rows[k][1])) for k in (0, 1))
+    gen = max(max(rows[k][2]) for k in (0, 1))
     print(
-        f"# targets: median <= 50 ms {'met' if ok_med else 'MISSED'} ({np.median(fast_pt):.1f} ms); "
-        f"5,000-view tag <= 250 ms {'met' if ok_gen else 'MISSED'} ({max(rows[0][2]):.0f} ms)"
+        f"# targets (worst of defaults and paper): median <= 50 ms {'met' if med <= 50 else 'MISSED'} "
+        f"({med:.1f} ms); 5,000-view tag <= 250 ms {'met' if gen <= 250 else 'MISSED'} ({gen:.0f} ms)"
     )
     return 0
 

@@ -272,7 +272,7 @@ def grid_multi_level_dbscan(ijk: np.ndarray, member: np.ndarray, eps_cells: floa
     r = int(math.floor(eps_cells * (1 + _EPS_RTOL)))
     for layer in range(member.shape[0]):
         idx = np.flatnonzero(member[layer])
-        if len(idx) == 0:
+        if len(idx) < min_samples:  # no point has min_samples neighbours: all noise, as DBSCAN says
             continue
         pts = ijk[idx]
         lo = pts.min(axis=0) - r
