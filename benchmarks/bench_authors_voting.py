@@ -258,9 +258,24 @@ def compare_best(ours, theirs: dict[str, list[dict]], s: float) -> dict:
 
 
 # --- timing --------------------------------------------------------------------------------------------------
-def whole_process(map_dir: Path, workers: int | None, preset: str | None = "paper") -> tuple[float, float, float]:
-    """(wall s, user+sys CPU s, peak RSS MiB) of a fresh `tagmap localize MAP --all` process (its
-    forked workers included: ``os.wait4`` reports the child and the descendants it waited for)."""
+_PEAK_SCRIPT = (
+    "import sys; from tagmap.cli import main; rc = main(sys.argv[1:]); "
+    "print([l.split()[1] for l in open('/proc/self/status') if l.startswith('VmHWM')][0]); sys.exit(rc)"
+)
+
+
+def peak_rss_mib(map_dir: Path, preset: str | None) -> float:
+    """Peak RSS (VmHWM) of `tagmap localize MAP --all --workers 1` as the process itself reports it
+    (``ru_maxrss`` of a child counts the forking parent's pages before exec: this benchmark's own)."""
+    cmd = [sys.executable, "-c", _PEAK_SCRIPT, "localize", str(map_dir), "--all", "--workers", "1"]
+    cmd += ["--preset", preset] if preset else []
+    out = subprocess.run(cmd, check=True, capture_output=True, text=True)
+    return int(out.stdout.split()[-1]) / 1024
+
+
+def whole_process(map_dir: Path, workers: int | None, preset: str | None = "paper") -> tuple[float, float]:
+    """(wall s, user+sys CPU s) of a fresh `tagmap localize MAP --all` process (its forked workers
+    included: ``os.wait4`` reports the child and the descendants it waited for)."""
     exe = Path(sys.executable).with_name("tagmap")
     cmd = [str(exe), "localize", str(map_dir), "--all"] + ([] if workers is None else ["--workers", str(workers)])
     cmd += ["--preset", preset] if preset else []
@@ -272,7 +287,7 @@ def whole_process(map_dir: Path, workers: int | None, preset: str | None = "pape
     proc.returncode = os.waitstatus_to_exitcode(status)
     if proc.returncode != 0:
         raise RuntimeError(f"{' '.join(cmd)} exited {proc.returncode}")
-    return wall, usage.ru_utime + usage.ru_stime, usage.ru_maxrss / 1024
+    return wall, usage.ru_utime + usage.ru_stime
 
 
 def _cpu() -> float:
@@ -320,7 +335,8 @@ def main(argv: list[str] | None = None) -> int:
         whole = {}
         for key, workers, preset in ((None, None, "paper"), (1, 1, "paper"), ("default", None, None)):
             runs = [whole_process(map_dir, workers, preset) for _ in range(args.runs)]
-            whole[key] = tuple(float(np.median([r[k] for r in runs])) for k in range(3))
+            whole[key] = tuple(float(np.median([r[k] for r in runs])) for k in range(2))
+        peak = {"paper": peak_rss_mib(map_dir, "paper"), "default": peak_rss_mib(map_dir, None)}
         loaded = artifacts.load_map(map_dir)
     ours1 = timed(lambda: localize_all(loaded, params, workers=1), args.runs)
     ours2 = timed(lambda: localize_all(loaded, params, workers=2), args.runs)
@@ -357,8 +373,8 @@ def main(argv: list[str] | None = None) -> int:
         f"({auth_cpu / whole[None][1]:.1f}x)"
     )
     print(
-        f"# peak RSS of the whole process: {whole[None][2]:.0f} MiB (auto workers, largest process), "
-        f"{whole[1][2]:.0f} MiB (--workers 1), {whole['default'][2]:.0f} MiB (defaults); fast path == reference "
+        f"# peak RSS of the whole process (--workers 1, VmHWM): {peak['paper']:.0f} MiB paper, "
+        f"{peak['default']:.0f} MiB defaults; fast path == reference "
         f"table: paper {same}, defaults {same_default}; fast vs reference in process: paper "
         f"{ref[0] / ours1[0]:.1f}x, defaults {dflt_ref[0] / dflt[0]:.1f}x"
     )
