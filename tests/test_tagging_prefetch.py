@@ -152,3 +152,15 @@ def test_batches_keep_their_boundaries_and_order(tmp_path):
     )
     assert rec.order == [["0.png", "1.png", "2.png", "3.png"], ["4.png", "5.png", "6.png", "7.png"], ["8.png", "9.png"]]
     assert [r[1] for r in rows] == [f"v{k}" for k in range(10)]
+
+
+def test_the_reader_thread_runs_only_where_a_core_would_idle(monkeypatch):
+    from tagmap.stages.tagging import reader_thread_pays_off
+
+    cores = len(__import__("os").sched_getaffinity(0))
+    gpu, cpu = Tagger(device="cuda:0"), Tagger(device="cpu")
+    assert reader_thread_pays_off(gpu)  # the CPU idles while the GPU runs the forward
+    monkeypatch.setattr(torch, "get_num_threads", lambda: cores)
+    assert not reader_thread_pays_off(cpu)  # torch on every core: a reader thread only competes
+    monkeypatch.setattr(torch, "get_num_threads", lambda: cores - 1)
+    assert reader_thread_pays_off(cpu) == (cores > 1)

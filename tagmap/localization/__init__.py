@@ -7,7 +7,10 @@ boxes that contain a higher level's box are suppressed, and the rest are ranked 
 ``tag#k`` (``proposals``). The settings are ``LocalizationOptions`` (``options``).
 
 Speed: each viewpoint's frustum voxels are computed once and shared by every tag it saw; a tag's
-votes are then counted over the concatenated voxel ids of its viewpoints.
+votes are then counted over the concatenated voxel ids of its viewpoints. Issue 12's fast path
+(``index``: one frustum index of the map; ``fast`` / ``fast_clustering``: bincount votes on a dense
+grid, exact grid DBSCAN) gives the same tables wherever ``fast.covers(options)``; the modules
+above are the reference (``localize_all(..., reference=True)``).
 
 The names below are imported lazily, so ``tagmap.localization.options`` stays free of numpy.
 """

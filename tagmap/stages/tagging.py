@@ -206,6 +206,24 @@ def tag_in_chunks(
     return rows
 
 
+def reader_thread_pays_off(tagger: Any) -> bool:
+    """Whether ``tag_in_chunks`` should prepare the next batch in a reader thread: only where a
+    core would otherwise idle during the forward pass (a GPU tagger, or torch using fewer threads
+    than the usable cores). Measured on 2 cores with torch on both (docs/taggers.md): the reader
+    thread made the stage slower (1.39x the model's forward time against 1.20x sequential)."""
+    device = str(getattr(tagger, "device", "cpu") or "cpu")
+    if not device.startswith("cpu"):
+        return True
+    torch = sys.modules.get("torch")  # a tagger without torch: loading is all there is
+    if torch is None:
+        return False
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    return int(torch.get_num_threads()) < cores
+
+
 def _lower_priority() -> None:
     """Nice the calling thread (Linux: a thread is a task with its own nice value); best effort."""
     try:
@@ -268,6 +286,7 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
     stats: dict[str, int] = {}
+    reader = reader_thread_pays_off(tagger)
     rows = tag_in_chunks(
         items,
         engine.tag_batch,
@@ -276,8 +295,8 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         options.batch_size,
         context.progress,
         stats,
-        prepare=engine.prepare_batch,
-        run_prepared=engine.run_prepared,
+        prepare=engine.prepare_batch if reader else None,
+        run_prepared=engine.run_prepared if reader else None,
     )
     context.note(f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats)
     write_json_atomic(out_dir / ROWS_FILE, {"rows": [list(r) for r in rows]})
