@@ -97,7 +97,22 @@ def _use_default_config() -> None:
     luigi.configuration.add_config_path(str(DEFAULT_CONFIG))
 
 
+def _no_command_lock() -> None:
+    """Luigi's own lock (one copy of a command line per machine) exits 0 at once, having built
+    nothing, when the command runs already; OUT's build lock replaces it (a second build of a
+    running OUT fails naming pid@host). A config that sets ``[core] no_lock`` keeps its value."""
+    config = luigi.configuration.get_config()
+    try:
+        if not config.has_option("core", "no_lock"):
+            if not config.has_section("core"):
+                config.add_section("core")
+            config.set("core", "no_lock", "true")
+    except (AttributeError, TypeError, ValueError):  # another config parser (TOML): its own settings
+        pass
+
+
 _use_default_config()
+_no_command_lock()
 install_error_reporting()
 
 
@@ -121,7 +136,7 @@ class BuildTagMap(SceneTask, stage_parameters()):
         error = self.options_error(STAGES)
         if error is not None:
             return {"options": error}
-        return {stage: self.clone(STAGE_TASKS[stage]) for stage in STAGES}
+        return {stage: self.clone(STAGE_TASKS[stage], build_run=self.run_hash) for stage in STAGES}
 
     @property
     def stage_hashes(self) -> dict[str, str]:
@@ -143,7 +158,8 @@ class BuildTagMap(SceneTask, stage_parameters()):
                 raise opts
             options[stage] = opts.to_dict()
         hashes = self.stage_hashes
-        workspace.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes))
+        owner = self.lock_owner()
+        workspace.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes), owner=owner)
         self.set_status_message("done")
 
 

@@ -8,7 +8,7 @@ import sys
 
 import luigi
 
-from tagmap import workspace
+from tagmap import buildlock, workspace
 from tagmap.errors import InputError, TagmapError
 
 logger = logging.getLogger("luigi-interface")
@@ -40,8 +40,10 @@ def install_error_reporting() -> None:
             print(f"tagmap: error: {exception}", file=sys.stderr, flush=True)
         out_dir = getattr(task, "out_dir", None)
         scene_dir = getattr(task, "scene_dir", None)
-        if out_dir and scene_dir:
-            workspace.record_failure(out_dir, scene_dir, exception)
+        if out_dir and scene_dir and not isinstance(exception, buildlock.BuildLockedError):
+            workspace.record_failure(out_dir, scene_dir, exception)  # (a running build's OUT is not ours)
+        if out_dir and hasattr(task, "lock_owner"):
+            buildlock.release(out_dir, owner=task.lock_owner())
 
 
 class ReportError(luigi.Task):

@@ -15,7 +15,7 @@ import luigi
 
 from pipeline.params import options_from_task, stage_parameters
 from pipeline.reporting import ReportError
-from tagmap import workspace
+from tagmap import buildlock, workspace
 from tagmap.errors import TagmapError
 from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
 
@@ -32,6 +32,20 @@ class SceneTask(luigi.Task):
         "scene folder)"
     )
     out_dir = luigi.Parameter(description="map directory to write (final artifacts) with stage folders under stages/")
+    # the run hash of the BuildTagMap that scheduled this task: its identity in OUT's build lock
+    # (not significant: the same task of the same build on two luigid workers is one task)
+    build_run = luigi.Parameter(default="", significant=False, visibility=luigi.parameter.ParameterVisibility.PRIVATE)
+
+    def lock_owner(self) -> buildlock.Owner:
+        """This build's owner in OUT's lock: the luigi worker process (a task may run in a child
+        process of it) and its scheduler (``local`` or the luigid URL: workers of one luigid
+        building the same configuration share the lock)."""
+        import multiprocessing
+
+        reporter = getattr(getattr(self, "set_status_message", None), "__self__", None)
+        url = getattr(getattr(reporter, "_scheduler", None), "_url", None)
+        parent = multiprocessing.parent_process()
+        return buildlock.Owner.this_process(f"luigid {url}" if url else buildlock.LOCAL, parent.pid if parent else None)
 
     def stage_options(self, stages: tuple[str, ...]) -> dict[str, Any]:
         """Per stage, its options object built from this task's parameters (or the error)."""
@@ -98,9 +112,13 @@ class StageTask(SceneTask):
         options = options_from_task(self, self.stage)
         if isinstance(options, TagmapError):
             raise options
-        if self.stage == "ingest":
-            workspace.prepare_out_dir(self.out_dir, self.scene_dir)
         hashes = self.stage_hashes
+        run, owner = self.build_run or f"{self.stage}-{hashes[self.stage]}", self.lock_owner()
+        if self.stage == "ingest":
+            workspace.prepare_out_dir(self.out_dir, self.scene_dir, run, owner)
+        else:
+            buildlock.acquire(workspace.check_writable_out_dir(self.out_dir), run, owner)
+        buildlock.release_at_exit(self.out_dir, owner)
         self.set_status_message(f"{self.stage}: running ({hashes[self.stage]})")
         inputs = {u: stage_module(u).read(target.path) for u, target in self.input().items()}
         workspace.run_stage(

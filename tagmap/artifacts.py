@@ -79,26 +79,69 @@ def arrow_schema(artifact: str, include_optional: bool = True) -> pa.Schema:
     return pa.schema(fields, metadata={METADATA_KEY: json.dumps(meta).encode()})
 
 
-def _check_version(path: Path, table_schema: pa.Schema, artifact: str) -> None:
+def _check_version(path: Path, table_schema: pa.Schema, artifact: str) -> dict[str, Any]:
+    """The file's ``tagmap`` metadata (empty for files of other tools), checked: JSON, the
+    artifact's name, a readable schema version this tagmap reads."""
     meta = table_schema.metadata or {}
     if METADATA_KEY not in meta:
-        return  # written by another tool: validate columns only
-    info = json.loads(meta[METADATA_KEY])
+        return {}  # written by another tool: validate columns only
+    try:
+        info = json.loads(meta[METADATA_KEY])
+    except (ValueError, UnicodeDecodeError):
+        raise SchemaError(
+            f"{path}: its 'tagmap' metadata is not JSON; re-export the file (or drop the metadata)"
+        ) from None
+    if not isinstance(info, dict):
+        raise SchemaError(f"{path}: its 'tagmap' metadata is not a JSON object; re-export the file")
     version = str(info.get("schema_version", "1.0"))
-    major = int(version.split(".")[0])
+    major = _major(version)
+    if major is None:
+        raise SchemaError(
+            f"{path}: 'tagmap' metadata schema_version {version[:40]!r} is not MAJOR.MINOR; re-export the file"
+        )
+    run = info.get("run_hash")
+    if run is not None and not isinstance(run, str):
+        raise SchemaError(f"{path}: 'tagmap' metadata run_hash {str(run)[:40]!r} is not text; rebuild the map")
     if major > READ_MAJOR:
         raise SchemaError(
             f"{path}: {info.get('artifact', artifact)} schema version {version} is newer than this "
             f"tagmap {tagmap.__version__} reads (major {READ_MAJOR}); upgrade tagmap to read it"
         )
     if info.get("artifact", artifact) != artifact:
-        raise SchemaError(f"{path}: holds a {info.get('artifact')!r} artifact, expected {artifact!r}")
+        raise SchemaError(f"{path}: holds a {str(info.get('artifact'))[:40]!r} artifact, expected {artifact!r}")
+    return info
 
 
-def conform(table: pa.Table, artifact: str, path: Path | str = "<table>") -> pa.Table:
+def _major(version: str) -> int | None:
+    head = version.split(".")[0]
+    return int(head) if head.isdigit() and len(head) < 6 else None
+
+
+def _metadata(artifact: str, run_hash: str | None = None) -> dict[bytes, bytes]:
+    """The ``tagmap`` metadata of an artifact's files (with the run hash of a published map)."""
+    doc = load_schema(artifact)
+    meta: dict[str, Any] = {"artifact": artifact, "schema_version": doc["schema_version"], "schema": doc}
+    if run_hash:
+        meta["run_hash"] = run_hash
+    return {METADATA_KEY: json.dumps(meta).encode()}
+
+
+def _carried_run_hash(table: pa.Table) -> str | None:
+    meta = table.schema.metadata or {}
+    try:
+        info = json.loads(meta.get(METADATA_KEY, b"{}"))
+    except (ValueError, UnicodeDecodeError):
+        return None
+    value = info.get("run_hash") if isinstance(info, dict) else None
+    return value if isinstance(value, str) and value else None
+
+
+def conform(table: pa.Table, artifact: str, path: Path | str = "<table>", run_hash: str | None = None) -> pa.Table:
     """Cast ``table`` to the artifact's schema: required columns must exist, optional ones are
-    filled with their defaults, extra columns are kept after the schema's columns."""
+    filled with their defaults, extra columns are kept after the schema's columns. The run hash
+    (``run_hash``, else the one ``table`` carries) stays in the metadata (docs/verify.md)."""
     path = Path(path)
+    run_hash = run_hash or _carried_run_hash(table)
     doc = load_schema(artifact)
     n = table.num_rows
     arrays, fields = [], []
@@ -110,9 +153,10 @@ def conform(table: pa.Table, artifact: str, path: Path | str = "<table>") -> pa.
                 if c["type"].startswith("fixed_size_list") and not pa.types.is_fixed_size_list(col.type):
                     col = _to_fixed_list(col, 16, path, c["name"])
                 col = col.cast(typ)
-            except (pa.ArrowInvalid, pa.ArrowNotImplementedError) as exc:
+            except (pa.ArrowException, ValueError, TypeError, OverflowError) as exc:
+                first = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
                 raise SchemaError(
-                    f"{path}: column {c['name']!r} has type {col.type}, expected {c['type']}: {exc}"
+                    f"{path}: column {c['name']!r} has type {col.type}, expected {c['type']}: {first}"
                 ) from None
             if not c["nullable"] and col.null_count:
                 raise SchemaError(f"{path}: column {c['name']!r} has {col.null_count} null values; it must not")
@@ -134,38 +178,69 @@ def conform(table: pa.Table, artifact: str, path: Path | str = "<table>") -> pa.
         if name not in known:
             arrays.append(table.column(name))
             fields.append(table.schema.field(name))
-    meta = arrow_schema(artifact).metadata
-    return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=meta))
+    return pa.Table.from_arrays(arrays, schema=pa.schema(fields, metadata=_metadata(artifact, run_hash)))
 
 
 def _to_fixed_list(col: pa.ChunkedArray, size: int, path: Path, name: str) -> pa.Array:
+    if not (pa.types.is_list(col.type) or pa.types.is_large_list(col.type)):
+        raise SchemaError(f"{path}: column {name!r} has type {col.type}, expected a list of {size} numbers per row")
     values = col.to_pylist()
     bad = [i for i, v in enumerate(values) if v is None or len(v) != size]
     if bad:
         raise SchemaError(f"{path}: column {name!r} row {bad[0]} does not hold {size} numbers")
-    return pa.FixedSizeListArray.from_arrays(pa.array(np.asarray(values, dtype=np.float64).ravel()), size)
+    try:
+        flat = np.asarray(values, dtype=np.float64).ravel()
+    except (TypeError, ValueError):
+        raise SchemaError(
+            f"{path}: column {name!r} holds values that are not numbers; write 16 floats per row"
+        ) from None
+    return pa.FixedSizeListArray.from_arrays(pa.array(flat), size)
 
 
-def write_table(path: str | os.PathLike, table: pa.Table, artifact: str) -> Path:
-    """Validate and write one artifact atomically (zstd-compressed Parquet)."""
+def write_table(path: str | os.PathLike, table: pa.Table, artifact: str, run_hash: str | None = None) -> Path:
+    """Validate and write one artifact atomically (zstd-compressed Parquet); ``run_hash``: the
+    build it is published by (publishing stamps it, docs/verify.md)."""
     path = Path(path)
-    table = conform(table, artifact, path)
+    table = conform(table, artifact, path, run_hash)
     with atomic_path(path) as tmp:
         pq.write_table(table, tmp, compression="zstd")
     return path
 
 
+def write_published(src: str | os.PathLike, dst: str | os.PathLike, artifact: str, run_hash: str) -> None:
+    """Copy the artifact ``src`` to ``dst`` (not atomically: ``dst`` is the publisher's temporary)
+    with ``run_hash`` stamped into its metadata."""
+    table = pq.read_table(src)
+    pq.write_table(conform(table, artifact, Path(src), run_hash), dst, compression="zstd")
+
+
 def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
+    """One artifact, checked: a readable Parquet file of this artifact and a schema version this
+    tagmap reads, its bytes as the manifest beside it lists them (tagmap.integrity), the columns
+    cast to the schema. The run hash it carries stays in the returned table's metadata."""
+    from tagmap import integrity
+
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: not found; a map directory needs {artifact}.parquet")
     try:
-        parquet = pq.ParquetFile(path)  # one file: no pyarrow.dataset (which would import pandas)
+        data = path.read_bytes()
+    except OSError as exc:
+        raise InputError(f"{path}: cannot be read ({exc.strerror or exc}); check its permissions") from None
+    try:
+        parquet = pq.ParquetFile(pa.BufferReader(data))  # one file: no pyarrow.dataset (which imports pandas)
         schema = parquet.schema_arrow
-    except (pa.ArrowInvalid, OSError) as exc:
-        raise InputError(f"{path}: not a readable Parquet file ({exc}); re-export it") from None
-    _check_version(path, schema, artifact)
-    return conform(parquet.read(), artifact, path)
+    except (pa.ArrowException, OSError, ValueError, TypeError, IndexError) as exc:
+        first = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+        raise InputError(f"{path}: not a readable Parquet file ({first}); re-export it") from None
+    info = _check_version(path, schema, artifact)
+    integrity.check_file(path, data, info.get("run_hash"))
+    try:
+        table = parquet.read()
+    except (pa.ArrowException, OSError, ValueError, TypeError, IndexError, MemoryError) as exc:
+        first = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
+        raise InputError(f"{path}: its data cannot be read ({first}); re-export it") from None
+    return conform(table, artifact, path, info.get("run_hash"))
 
 
 # --- viewpoints --------------------------------------------------------------------------------
@@ -203,11 +278,18 @@ def write_viewpoints(path: str | os.PathLike, vt: ViewpointTable) -> Path:
 
 
 def read_viewpoints(path: str | os.PathLike) -> ViewpointTable:
+    """The viewpoints of ``path``, values checked (``tagmap.artifact_checks``); ``run_hash``: the
+    build that published the file, if any."""
+    from tagmap.artifact_checks import check_viewpoints
+
     table = read_table(path, "viewpoints")
     try:
-        return viewpoints_from_arrow(table)
-    except ValueError as exc:
+        vt = viewpoints_from_arrow(table)
+    except (ValueError, TypeError) as exc:
         raise SchemaError(f"{path}: {exc}") from None
+    check_viewpoints(vt, path)
+    vt.run_hash = _carried_run_hash(table)  # type: ignore[attr-defined]
+    return vt
 
 
 # --- tags ----------------------------------------------------------------------------------------
@@ -238,7 +320,9 @@ def tagmap_from_tables(vt: ViewpointTable, tags: pa.Table, path: Path | str = TA
             f"{path}: viewpoint_id {unknown[0]!r} (and {len(unknown) - 1} more) not in viewpoints.parquet"
         )
     conf = tags.column("confidence").to_pylist()
-    return TagMap(vt, tags.column("tag").to_pylist(), vids, conf)
+    tm = TagMap(vt, tags.column("tag").to_pylist(), vids, conf)
+    tm.run_hash = _carried_run_hash(tags) or getattr(vt, "run_hash", None)
+    return tm
 
 
 # --- proposals and pose graph -----------------------------------------------------------------------
@@ -247,7 +331,11 @@ def write_proposals(path: str | os.PathLike, table: pa.Table) -> Path:
 
 
 def read_proposals(path: str | os.PathLike) -> pa.Table:
-    return read_table(path, "proposals")
+    from tagmap.artifact_checks import check_proposals
+
+    table = read_table(path, "proposals")
+    check_proposals(table, path)
+    return table
 
 
 def write_pose_graph(map_dir: str | os.PathLike, nodes: pa.Table, edges: pa.Table) -> None:
@@ -263,7 +351,16 @@ def read_pose_graph(map_dir: str | os.PathLike) -> tuple[pa.Table, pa.Table] | N
         return None
     if not e.exists():
         raise InputError(f"{e}: missing; a pose graph needs both {n.name} and {e.name}")
-    return read_table(n, "pose_graph_nodes"), read_table(e, "pose_graph_edges")
+    from tagmap import integrity
+    from tagmap.artifact_checks import check_pose_graph
+
+    def read() -> tuple[pa.Table, pa.Table]:
+        nodes, edges = read_table(n, "pose_graph_nodes"), read_table(e, "pose_graph_edges")
+        integrity.check_one_run(d, integrity.stamped((n.name, e.name), (nodes, edges)))
+        check_pose_graph(nodes, edges, d)
+        return nodes, edges
+
+    return integrity.consistent(d, read)
 
 
 # --- manifest ----------------------------------------------------------------------------------------
@@ -309,23 +406,56 @@ def read_manifest(path: str | os.PathLike) -> dict | None:
 
 # --- whole map directories -------------------------------------------------------------------------------
 def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = None) -> Path:
-    """Write ``viewpoints.parquet``, ``tags.parquet`` and (when given) ``manifest.json``."""
+    """Write ``viewpoints.parquet``, ``tags.parquet`` and (when given) ``manifest.json``, last,
+    listing the two files' sha256 and size (``files``), so loaders can check the map as a unit
+    (``tagmap.integrity``). The files carry no run hash: that is the pipeline's (``tagmap.publish``)."""
+    from tagmap.integrity import file_entry
+
     d = Path(map_dir)
     d.mkdir(parents=True, exist_ok=True)
     write_viewpoints(d / VIEWPOINTS_FILE, tm.viewpoints)
     write_tags(d / TAGS_FILE, tm)
+    if manifest is None:  # a manifest already there lists the new files (else it would refuse them)
+        manifest = read_manifest(d / MANIFEST_FILE)
     if manifest is not None:
-        write_manifest(d / MANIFEST_FILE, manifest)
+        doc = {k: v for k, v in dict(manifest).items() if k != "run_hash"}
+        files = {k: v for k, v in dict(doc.get("files") or {}).items() if (d / k).is_file()}
+        files.update({name: file_entry(d / name) for name in (VIEWPOINTS_FILE, TAGS_FILE)})
+        doc["files"] = files
+        write_manifest(d / MANIFEST_FILE, doc)
     return d
 
 
 def load_map(map_dir: str | os.PathLike) -> TagMap:
-    """Load the tag map of a map directory (viewpoints + tags)."""
+    """Load the tag map of a map directory (viewpoints + tags), checked as one published map
+    (``tagmap.integrity``: file hashes against the manifest, one run hash, valid values); a map
+    without a manifest (another tool's) loads with a warning."""
+    from tagmap import integrity
+
     d = Path(map_dir)
     if not d.is_dir():
         raise InputError(f"{d}: not a map directory; build one with `luigi --module pipeline BuildTagMap`")
+    return integrity.consistent(d, lambda: _load_map(d))
+
+
+def read_tag_map(viewpoints_path: str | os.PathLike, tags_path: str | os.PathLike) -> TagMap:
+    """A tag map from two files anywhere (a stage folder's), values checked; no map-level checks."""
+    from tagmap.artifact_checks import check_tags
+
+    vt = read_viewpoints(viewpoints_path)
+    tags = read_table(tags_path, "tags")
+    check_tags(tags, tags_path)
+    return tagmap_from_tables(vt, tags, Path(tags_path))
+
+
+def _load_map(d: Path) -> TagMap:
+    from tagmap import integrity
+    from tagmap.artifact_checks import check_tags
+
     vt = read_viewpoints(d / VIEWPOINTS_FILE)
     tags = read_table(d / TAGS_FILE, "tags")
+    integrity.check_one_run(d, {VIEWPOINTS_FILE: getattr(vt, "run_hash", None), TAGS_FILE: _carried_run_hash(tags)})
+    check_tags(tags, d / TAGS_FILE)
     return tagmap_from_tables(vt, tags, d / TAGS_FILE)
 
 

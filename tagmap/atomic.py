@@ -4,8 +4,9 @@ from __future__ import annotations
 
 import contextlib
 import os
+import re
 import tempfile
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
@@ -14,13 +15,14 @@ from typing import Any
 def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     """Yield a temporary path beside ``path``; on success rename it over ``path``.
 
-    The temporary name starts with ``.`` and ends with ``.tmp`` (plus ``suffix``, for writers
-    that infer a format from it), so a crash leaves at most a hidden ``*.tmp`` file that
-    ``remove_stale_temporaries`` clears. On error the temporary file is removed.
+    The temporary is ``.<name>.tmp-<host>-<pid>-<random><suffix>`` (``suffix`` for writers that
+    infer a format from it): hidden, and naming the process that made it, so a crash leaves at
+    most a temporary that a later run removes only when its process is dead
+    (:func:`is_stale_temporary`); nothing else hidden is ever touched. On error it is removed.
     """
     final = Path(path)
     final.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.", suffix=".tmp" + suffix, dir=final.parent)
+    fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.tmp-{process_tag()}-", suffix=suffix, dir=final.parent)
     os.close(fd)
     tmp = Path(tmp_name)
     os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; artifacts get the usual permissions
@@ -35,6 +37,47 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
         raise
 
 
+def process_tag() -> str:
+    """``<host>-<pid>``: what temporaries are named by, so only a dead process's are removed."""
+    import socket
+
+    return f"{socket.gethostname()}-{os.getpid()}"
+
+
+_TEMPORARY = re.compile(
+    r"^\.(?P<final>.+)\.(?P<kind>tmp|old)-(?P<host>.+)-(?P<pid>\d+)-(?P<id>[A-Za-z0-9_]+)(?:\.\w+)?$"
+)
+
+
+def parse_temporary(name: str) -> tuple[str, str, int] | None:
+    """``(final name, host, pid)`` of a temporary this module (or ``replace_dir``) names, else None."""
+    m = _TEMPORARY.match(name)
+    return (m.group("final"), m.group("host"), int(m.group("pid"))) if m else None
+
+
+def pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def is_stale_temporary(name: str, finals: Iterable[str] | None = None) -> bool:
+    """A temporary of a dead process on this host (and, with ``finals``, of one of those names)."""
+    import socket
+
+    parsed = parse_temporary(name)
+    if parsed is None:
+        return False
+    final, host, pid = parsed
+    if finals is not None and final not in set(finals):
+        return False
+    return host == socket.gethostname() and not pid_alive(pid)
+
+
 def _umask() -> int:
     mask = os.umask(0)
     os.umask(mask)
@@ -46,13 +89,12 @@ def replace_dir(new: str | os.PathLike, final: str | os.PathLike) -> Path:
     is first moved aside to a hidden ``.NAME.old-<host>-<pid>-<id>`` and deleted afterwards, so
     ``final`` is always either the old or the new folder, complete."""
     import shutil
-    import socket
     import uuid
 
     new, final = Path(new), Path(final)
     old = None
     if final.exists():
-        old = final.parent / f".{final.name}.old-{socket.gethostname()}-{os.getpid()}-{uuid.uuid4().hex[:6]}"
+        old = final.parent / f".{final.name}.old-{process_tag()}-{uuid.uuid4().hex[:6]}"
         os.replace(final, old)
     os.replace(new, final)
     if old is not None:

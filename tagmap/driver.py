@@ -39,7 +39,7 @@ def build_map(
     users can act on raise :class:`~tagmap.errors.TagmapError` (one line) after recording the
     failure in ``build-status.json`` of an OUT this scene owns.
     """
-    from tagmap import workspace
+    from tagmap import buildlock, workspace
 
     options = options or BuildOptions()
     out = Path(out_dir)
@@ -48,8 +48,9 @@ def build_map(
     published = run_hash(hashes)
     if workspace.is_published(out, published):
         return out
+    owner = buildlock.Owner.this_process()
     try:
-        workspace.prepare_out_dir(out, scene_dir)
+        workspace.prepare_out_dir(out, scene_dir, published, owner)  # a running build of OUT: refused
         outputs: dict[str, Any] = {}
         for stage in STAGES:
             final = workspace.stage_dir(out, stage, hashes[stage])
@@ -68,8 +69,12 @@ def build_map(
                 inputs,
                 note=note or _print_note,
             )
-        workspace.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published)
+        workspace.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published, owner=owner)
+    except buildlock.BuildLockedError:
+        raise  # the running build's OUT: its status is not ours to write
     except TagmapError as exc:
         workspace.record_failure(out, scene_dir, exc)
         raise
+    finally:
+        buildlock.release(out, owner=owner)
     return out

@@ -43,7 +43,11 @@ def as_tensor_mesh(mesh: Any):
     import open3d as o3d
 
     if isinstance(mesh, (str, os.PathLike)):
+        from tagmap import integrity
+
         path = Path(mesh)
+        if path.is_file():
+            integrity.check_file_on_disk(path)  # a published mesh.ply: as the manifest lists it
         if not path.exists():
             raise InputError(f"{path}: mesh not found")
         mesh = o3d.t.io.read_triangle_mesh(str(path))
@@ -167,6 +171,7 @@ class PoseGraph:
         self.dst = np.asarray(dst, dtype=np.int64)
         self.length_m = np.asarray(length_m, dtype=np.float64)
         self.tester = SegmentTester(mesh, free_line_tolerance_m)
+        self.run_hash: str | None = None  # the build that published the graph it was loaded from
         # zero-length edges would vanish in a sparse matrix: keep them with a tiny weight
         w = np.maximum(self.length_m, 1e-12)
         self.matrix = coo_matrix(
@@ -219,9 +224,13 @@ class PoseGraph:
         tables = artifacts.read_pose_graph(d)
         if tables is None:
             return None
+        from tagmap import integrity
+
         mesh_path = d / artifacts.MESH_FILE
         mesh = mesh_path if mesh_path.exists() else None
-        return cls.from_tables(*tables, mesh=mesh, **kw)
+        graph = cls.from_tables(*tables, mesh=mesh, **kw)
+        graph.run_hash = integrity.check_one_run(d, integrity.stamped(("nodes", "edges"), tables))
+        return graph
 
     def to_tables(self) -> tuple[pa.Table, pa.Table]:
         nodes = pa.table(

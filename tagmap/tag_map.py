@@ -37,6 +37,7 @@ class TagMap:
         Duplicate (tag, viewpoint) rows keep the highest confidence.
         """
         self.viewpoints = viewpoints
+        self.run_hash: str | None = None  # the build that published the map it was loaded from
         tags = np.asarray(list(tags), dtype=object)
         vids = list(viewpoint_ids)
         if len(vids) != len(tags):

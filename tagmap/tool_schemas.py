@@ -15,7 +15,7 @@ def tool_schemas(include_list_tags: bool = False, include_llm_tools: bool = Fals
     }
     point = {
         "type": "array",
-        "items": {"type": "number"},
+        "items": {"type": "number", "minimum": -1.0e7, "maximum": 1.0e7},
         "minItems": 3,
         "maxItems": 3,
         "description": "A point [x, y, z] in metres, world frame.",

@@ -33,6 +33,7 @@ import numpy as np
 import pyarrow as pa
 
 from tagmap import artifacts
+from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.errors import TagmapError
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
@@ -95,13 +96,27 @@ class TagMapTools:
         """Load a map directory: the tag map, ``proposals.parquet`` when present (else proposals
         are computed lazily, with ``params`` or the manifest's localization parameters), and the
         pose graph when present (its ``mesh.ply`` is read on the first free-line test)."""
+        from tagmap import integrity
+
         d = Path(map_dir)
-        tm = artifacts.load_map(d)
-        proposals_path = d / artifacts.PROPOSALS_FILE
-        proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
-        if params is None:
-            params = _params_from_manifest(artifacts.read_manifest(d / artifacts.MANIFEST_FILE))
-        return cls(tm, proposals, PoseGraph.load(d), params, map_dir=d)
+
+        def read() -> TagMapTools:
+            tm = artifacts.load_map(d)
+            proposals_path = d / artifacts.PROPOSALS_FILE
+            proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
+            graph = PoseGraph.load(d)
+            runs = {"viewpoints.parquet + tags.parquet": tm.run_hash}
+            if proposals is not None:
+                runs[artifacts.PROPOSALS_FILE] = integrity.run_hash_of(proposals)
+            if graph is not None:
+                runs["pose_graph_*.parquet"] = graph.run_hash
+            integrity.check_one_run(d, runs)  # one build: never viewpoints of one and proposals of another
+            opts = params
+            if opts is None:
+                opts = _params_from_manifest(artifacts.read_manifest(d / artifacts.MANIFEST_FILE))
+            return cls(tm, proposals, graph, opts, map_dir=d)
+
+        return integrity.consistent(d, read)
 
     # --- the resolver ------------------------------------------------------------------------------------
     @property
@@ -155,6 +170,16 @@ class TagMapTools:
         if not len(kept):
             return None, None
         return vps.camera_centers[kept[0]].astype(np.float64), str(vps.viewpoint_id[kept[0]])
+
+    @property
+    def has_published_proposals(self) -> bool:
+        """True when the proposals come from the map's proposals.parquet (not computed here)."""
+        return self._precomputed
+
+    def proposals_of(self, tag: str) -> list[dict]:
+        """Every proposal row of the map's tag ``tag`` (exact name), ``tag#0`` first: the rows of
+        proposals.parquet, or computed on first use with ``params`` for maps without one."""
+        return self._proposals_of(tag)
 
     # --- helpers ---------------------------------------------------------------------------------------
     def _proposals_of(self, tag: str) -> list[dict]:
@@ -210,8 +235,13 @@ class TagMapTools:
             a = np.asarray(p, dtype=np.float64).reshape(-1)
         except (TypeError, ValueError, KeyError):
             a = np.zeros(0)
-        if a.shape != (3,) or not np.all(np.isfinite(a)):
-            return None, {"found": False, "message": f"point {p!r} is not three finite numbers [x, y, z] in metres"}
+        if a.shape != (3,) or not np.all(np.isfinite(a)) or np.abs(a).max() > MAX_COORDINATE_M:
+            shown = repr(p)[:120]
+            return None, {
+                "found": False,
+                "message": f"point {shown} is not three finite numbers [x, y, z] in metres "
+                f"(|v| <= {MAX_COORDINATE_M:g})",
+            }
         return a, None
 
     def _distance(self, a: np.ndarray, b: np.ndarray, what: dict) -> dict:
@@ -453,11 +483,13 @@ class TagMapTools:
             args = validate(name, arguments, schema)
         except ArgumentError as exc:
             return {"error": str(exc)}
+        except Exception as exc:  # any input: errors are results (the contract), never exceptions
+            return {"error": f"arguments of {name} could not be read: {type(exc).__name__}"}
         try:
             return tools[name](**args)
         except Exception as exc:  # a tool result, not a crash of the conversation
-            log.warning("tool %s failed: %s: %s", name, type(exc).__name__, exc)
-            return {"error": f"{name} failed: {type(exc).__name__}: {exc}"}
+            log.warning("tool %s failed: %s: %s", name, type(exc).__name__, str(exc)[:300])
+            return {"error": f"{name} failed: {type(exc).__name__}: {str(exc)[:300]}"}
 
     def call_json(self, name: str, arguments: str | dict | None = None) -> str:
         """``call`` serialised (bounded to ``MAX_RESULT_CHARS``), the content of a ``tool`` message."""
@@ -465,8 +497,12 @@ class TagMapTools:
 
     @staticmethod
     def result_json(result: dict) -> str:
-        """A tool result as JSON text of at most about ``MAX_RESULT_CHARS`` characters."""
-        text = json.dumps(result, allow_nan=False, default=str)
+        """A tool result as strict JSON text (non-finite numbers become null) of at most about
+        ``MAX_RESULT_CHARS`` characters; never raises."""
+        try:
+            text = json.dumps(_strict(result), allow_nan=False, default=str)
+        except (TypeError, ValueError, RecursionError) as exc:
+            text = json.dumps({"error": f"the result could not be written as JSON ({type(exc).__name__})"})
         if len(text) > MAX_RESULT_CHARS:
             text = json.dumps(
                 {
@@ -476,6 +512,29 @@ class TagMapTools:
                 }
             )
         return text
+
+
+def _strict(value: Any, depth: int = 0) -> Any:
+    """``value`` with NaN / inf replaced by None (numpy numbers as Python numbers), for strict JSON."""
+    if depth > 32:
+        return str(value)[:200]
+    if isinstance(value, dict):
+        return {str(k): _strict(v, depth + 1) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_strict(v, depth + 1) for v in value]
+    if isinstance(value, np.ndarray):
+        return _strict(value.tolist(), depth + 1)
+    if isinstance(value, np.generic):
+        value = value.item()
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
+    return value
+
+
+def map_localization_options(map_dir: str | os.PathLike):
+    """The localization options a map directory records (manifest ``parameters.proposals``), else
+    the defaults: what its proposals.parquet was made with, and what a map without one uses."""
+    return _params_from_manifest(artifacts.read_manifest(Path(map_dir) / artifacts.MANIFEST_FILE))
 
 
 def _params_from_manifest(manifest: dict | None):

@@ -10,9 +10,12 @@ publishing the final artifacts under their fixed names (the one place those name
   processes are removed by the next run.
 - **Build log and status**: ``build-log.jsonl`` (one JSON line per stage start / note / finish,
   with host and pid) and ``build-status.json`` (ok or failed with the message, and the run hash).
-- **Publishing** (:func:`publish_map`): the final artifacts copied to their fixed names in OUT,
-  each atomically, then ``manifest.json`` (every stage's options, the tagger, the inputs, scale
-  and world up), then the status.
+- **The build lock** (``tagmap.buildlock``, ``OUT/build.lock``): a second build of a running OUT
+  fails naming ``pid@host``; luigid workers of the same build share it.
+- **Publishing** (:func:`publish_map`, ``tagmap.publish``): the final artifacts under their fixed
+  names, the run hash stamped into every Parquet file, then ``manifest.json`` (written last, with
+  every file's sha256 and size, every stage's options, the tagger, the inputs, scale and world
+  up), then the status; superseded stage folders are pruned (docs/verify.md).
 
 The Luigi tasks (``pipeline``) and the plain driver (``tagmap.driver``) both go through these
 functions, so both build the same folders.
@@ -32,10 +35,8 @@ from pathlib import Path
 from typing import Any
 
 from tagmap.atomic import (
-    atomic_path,
     json_default,
     remove_stale_temporaries,
-    replace_dir,
     write_json_atomic,
     write_text_atomic,
 )
@@ -47,7 +48,8 @@ SCENE_RECORD = "tagmap-scene.json"
 BUILD_LOG = "build-log.jsonl"
 BUILD_STATUS = "build-status.json"
 MANIFEST_FILE = "manifest.json"
-BOOKKEEPING = (SCENE_RECORD, BUILD_LOG, BUILD_STATUS, STAGES_DIR)
+LOCK_FILE = "build.lock"  # tagmap.buildlock.LOCK_FILE
+BOOKKEEPING = (SCENE_RECORD, BUILD_LOG, BUILD_STATUS, STAGES_DIR, LOCK_FILE)
 
 # final name in OUT -> (stage, attribute of that stage's Outputs)
 FINAL_FILES: dict[str, tuple[str, str]] = {
@@ -66,8 +68,13 @@ def _utc_now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
 
 
-def _host_pid_tag() -> str:
-    return f"{socket.gethostname()}-{os.getpid()}"
+def temporary_path(final: str | os.PathLike) -> Path:
+    """A hidden temporary beside ``final`` named by this process (``.NAME.tmp-<host>-<pid>-<id>``):
+    a later run removes it only when that process is dead (``tagmap.atomic.is_stale_temporary``)."""
+    from tagmap.atomic import process_tag
+
+    final = Path(final)
+    return final.parent / f".{final.name}.tmp-{process_tag()}-{uuid.uuid4().hex[:6]}"
 
 
 # --- ownership -------------------------------------------------------------------------------------
@@ -92,7 +99,9 @@ def owns_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, finge
     except InputError:
         return False
     if record is None:
-        return not out.exists() or all(p.name in BOOKKEEPING or p.name.startswith(".") for p in out.iterdir())
+        # only the bookkeeping of a first build that failed early (and its temporaries): hidden
+        # files of other programs (.git, .DS_Store, a user's .notes.tmp) make OUT not ours
+        return not out.exists() or all(p.name in BOOKKEEPING or _is_our_temporary(p.name) for p in out.iterdir())
     same_folder = record.get("scene_dir") == str(Path(scene_dir).resolve())
     return same_folder or (fingerprint is not None and record.get("fingerprint") == fingerprint)
 
@@ -118,12 +127,46 @@ def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fing
     return path
 
 
-def prepare_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike) -> None:
-    """Before the first stage: fingerprint the scene, claim OUT, clear dead runs' temporaries."""
+def _is_our_temporary(name: str) -> bool:
+    from tagmap.atomic import parse_temporary
+
+    parsed = parse_temporary(name)
+    return parsed is not None and parsed[0] in (*BOOKKEEPING, *FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE)
+
+
+def check_writable_out_dir(out_dir: str | os.PathLike) -> Path:
+    """OUT is a folder this process can write (or can be made): else one line naming the fix."""
+    out = Path(out_dir).absolute()
+    if out.exists() and not out.is_dir():
+        raise InputError(f"{out}: is a file, not a folder; pass a folder (new or made by this pipeline) as --out-dir")
+    probe = out
+    while not probe.exists() and probe.parent != probe:
+        probe = probe.parent
+    if not probe.is_dir():
+        raise InputError(f"{out}: {probe} is a file, not a folder; pass another --out-dir")
+    if not os.access(probe, os.W_OK | os.X_OK):
+        what = "out directory" if probe == out else f"folder {probe}"
+        raise InputError(f"{out}: the {what} is read-only; make it writable or pass another --out-dir")
+    return out
+
+
+def prepare_out_dir(
+    out_dir: str | os.PathLike, scene_dir: str | os.PathLike, run: str | None = None, owner: Any = None
+) -> None:
+    """Before the first stage: OUT writable, ours (or new), this build registered in its lock
+    (``run``: the build's identity; another running build is refused), the scene claimed, dead
+    runs' temporaries cleared."""
+    from tagmap import buildlock
     from tagmap.hashing import fingerprint_inputs
 
-    claim_out_dir(out_dir, scene_dir, fingerprint_inputs(scene_dir))
-    remove_stale_stage_temporaries(out_dir)
+    out = check_writable_out_dir(out_dir)
+    fingerprint = fingerprint_inputs(scene_dir)
+    if not owns_out_dir(out, scene_dir, fingerprint.get("sha256")):
+        claim_out_dir(out, scene_dir, fingerprint)  # raises the one-line refusal
+    if run is not None:
+        buildlock.acquire(out, run, owner)
+    claim_out_dir(out, scene_dir, fingerprint)
+    remove_stale_stage_temporaries(out)
 
 
 # --- stage folders ---------------------------------------------------------------------------------
@@ -147,7 +190,7 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
     """
     final = Path(final)
     final.parent.mkdir(parents=True, exist_ok=True)
-    tmp = final.parent / f".{final.name}.tmp-{_host_pid_tag()}-{uuid.uuid4().hex[:6]}"
+    tmp = temporary_path(final)
     tmp.mkdir()
     try:
         yield tmp
@@ -174,27 +217,13 @@ def remove_stale_stage_temporaries(out_dir: str | os.PathLike) -> list[Path]:
     stages = Path(out_dir) / STAGES_DIR
     if not stages.is_dir():
         return removed
-    host = socket.gethostname()
+    from tagmap.atomic import is_stale_temporary
+
     for p in stages.iterdir():
-        if not (p.name.startswith(".") and ".tmp-" in p.name):
-            continue
-        tag = p.name.rsplit(".tmp-", 1)[1]
-        parts = tag.rsplit("-", 2)
-        if len(parts) == 3 and parts[0] == host and parts[1].isdigit() and _pid_alive(int(parts[1])):
-            continue
-        shutil.rmtree(p, ignore_errors=True)
-        removed.append(p)
+        if is_stale_temporary(p.name):  # a dead process of this host made it; others' are left alone
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            removed.append(p)
     return removed
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
 
 
 def run_stage(
@@ -279,7 +308,15 @@ def read_build_log(out_dir: str | os.PathLike) -> list[dict]:
     p = Path(out_dir) / BUILD_LOG
     if not p.exists():
         return []
-    return [json.loads(line) for line in p.read_text().splitlines() if line.strip()]
+    entries = []
+    for line in p.read_text(errors="replace").splitlines():
+        try:
+            entry = json.loads(line) if line.strip() else None
+        except ValueError:  # a line torn by a full disk or an editor: skipped
+            continue
+        if isinstance(entry, dict):
+            entries.append(entry)
+    return entries
 
 
 def write_build_status(
@@ -302,12 +339,10 @@ def read_build_status(out_dir: str | os.PathLike) -> dict | None:
 
 
 def is_published(out_dir: str | os.PathLike, run_hash: str) -> bool:
-    """OUT holds the final artifacts of exactly this configuration."""
-    out = Path(out_dir)
-    status = read_build_status(out)
-    if not status or status.get("status") != "ok" or status.get("run_hash") != run_hash:
-        return False
-    return all((out / name).exists() for name in (*FINAL_FILES, MANIFEST_FILE))
+    """OUT holds the final artifacts of exactly this configuration, consistent (``tagmap.publish``)."""
+    from tagmap.publish import is_published as published
+
+    return published(out_dir, run_hash)
 
 
 def record_failure(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, exception: BaseException) -> None:
@@ -329,110 +364,15 @@ def leftover_temporaries(out_dir: str | os.PathLike) -> list[Path]:
     return found
 
 
-# --- manifest and publishing ----------------------------------------------------------------------
-def build_run_manifest(
-    scene_dir: str | os.PathLike,
-    outputs: Mapping[str, Any],
-    options: Mapping[str, Mapping[str, Any]],
-    stage_hashes: Mapping[str, str],
-) -> dict:
-    """The manifest of a build: every stage's options, the tagger, inputs, scale and world up."""
-    from tagmap.artifacts import CONVENTIONS, build_manifest
-    from tagmap.hashing import fingerprint_inputs
+# --- publishing (tagmap.publish) -------------------------------------------------------------------
+def publish_map(*args: Any, **kwargs: Any) -> None:
+    """Publish a finished build into OUT: see :func:`tagmap.publish.publish_map`."""
+    from tagmap.publish import publish_map as publish
 
-    frames = outputs["ingest"].frames()
-    poses_record = outputs["poses"].record()
-    depth_record = outputs["depth"].record()
-    tagging_record = outputs["tagging"].record()
-    fingerprint = fingerprint_inputs(scene_dir)
-    world_up = poses_record.get("world_up")
-    conventions: dict[str, Any] = dict(CONVENTIONS)
-    conventions["world_up"] = (
-        {"vector": list(world_up), "source": "input (ground truth / gravity)"}
-        if world_up
-        else {"vector": None, "source": "SfM frame (up unknown)"}
-    )
-    scale_keys = (
-        "source",
-        "scale",
-        "scale_source",
-        "sfm_ran",
-        "n_registered",
-        "n_frames",
-        "aligned_to_given",
-        "alignment_residual_scale",
-        "alignment_median_centre_error_m",
-    )
-    return build_manifest(
-        scene={
-            "scene_dir": str(Path(scene_dir).resolve()),
-            "input_format": frames.source_format,
-            "fingerprint": fingerprint.get("sha256"),
-            "n_frames": len(frames),
-            "dropped_frames": [vars(d) for d in frames.dropped],
-            "frames": frames.metadata(),
-        },
-        conventions=conventions,
-        tagger={
-            **dict(tagging_record.get("tagger", {})),
-            "id": tagging_record.get("tagger_id"),
-            "options": tagging_record.get("options"),
-            "crop_ensemble": tagging_record.get("crop_ensemble"),
-            "crop_fractions": tagging_record.get("crop_fractions"),
-        },
-        parameters={stage: dict(p) for stage, p in options.items()},
-        stages={stage: {"hash": h, "dir": f"{STAGES_DIR}/{stage}-{h}"} for stage, h in stage_hashes.items()},
-        inputs={"scene": dict(fingerprint)},
-        scale={k: poses_record.get(k) for k in scale_keys if k in poses_record},
-        depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources")},
-        pose_graph=outputs["pose_graph"].record(),
-        proposals={k: v for k, v in outputs["proposals"].record().items() if k != "params"},
-    )
+    publish(*args, **kwargs)
 
 
-def _copy_file_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> None:
-    with atomic_path(dst) as tmp:
-        shutil.copyfile(src, tmp)
+def build_run_manifest(*args: Any, **kwargs: Any) -> dict:
+    from tagmap.publish import build_run_manifest as build
 
-
-def _replace_dir_atomic(src: str | os.PathLike, dst: str | os.PathLike) -> None:
-    """Copy folder ``src`` to ``dst``, replacing an old ``dst`` by two renames."""
-    dst = Path(dst)
-    tmp = dst.parent / f".{dst.name}.tmp-{_host_pid_tag()}-{uuid.uuid4().hex[:6]}"
-    shutil.copytree(src, tmp)
-    replace_dir(tmp, dst)
-
-
-def publish_map(
-    out_dir: str | os.PathLike,
-    scene_dir: str | os.PathLike,
-    outputs: Mapping[str, Any],
-    options: Mapping[str, Mapping[str, Any]],
-    stage_hashes: Mapping[str, str],
-    run_hash: str,
-) -> None:
-    """Publish a finished build: the final files under their fixed names (each atomically), the
-    final folders (``sparse/`` only when SfM ran; a stale one removed), then ``manifest.json``,
-    then ``build-status.json`` and the build log's ``published`` line.
-
-    ``outputs``: every stage's ``Outputs``; ``options``: every stage's ``Options.to_dict()``.
-    """
-    from tagmap.artifacts import write_manifest
-
-    out = Path(out_dir)
-    remove_stale_stage_temporaries(out)
-    manifest = build_run_manifest(scene_dir, outputs, options, stage_hashes)
-    for name, (stage, attr) in FINAL_FILES.items():
-        _copy_file_atomic(getattr(outputs[stage], attr), out / name)
-    for name, (stage, attr) in FINAL_DIRS.items():
-        src = Path(getattr(outputs[stage], attr))
-        if src.is_dir():
-            _replace_dir_atomic(src, out / name)
-        elif (out / name).is_dir():
-            shutil.rmtree(out / name)
-    write_manifest(out / MANIFEST_FILE, manifest)
-    for p in out.iterdir():  # temporaries of an interrupted publish
-        if p.name.startswith(".") and (".tmp" in p.name or ".old-" in p.name):
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-    write_build_status(out, "ok", run_hash, "built", str(Path(scene_dir).resolve()))
-    append_build_log(out, "build", run_hash, "published")
+    return build(*args, **kwargs)

@@ -85,10 +85,13 @@ def test_localize_tag_json_and_text(map_dir, capsys):
     assert main(["localize", str(map_dir), "mug"]) == 0
     out = capsys.readouterr().out
     assert "mug#0" in out and "mug#1" in out
-    # a flag reaches the parameters: one level only
-    assert main(["localize", str(map_dir), "mug", "--json", "--levels", "0"]) == 0
+    # a localization flag needs --recompute (the published proposals are read as they are)
+    assert main(["localize", str(map_dir), "mug", "--json", "--levels", "0"]) == 2
+    assert "add --recompute" in capsys.readouterr().err
+    # with --recompute the flag reaches the parameters: one level only
+    assert main(["localize", str(map_dir), "mug", "--json", "--recompute", "--levels", "0"]) == 0
     assert {r["level"] for r in json.loads(capsys.readouterr().out)} == {0.0}
-    assert main(["localize", str(map_dir), "mug", "--json", "--weight-by-confidence"]) == 0
+    assert main(["localize", str(map_dir), "mug", "--json", "--relocalize", "--weight-by-confidence"]) == 0
     assert "score" in json.loads(capsys.readouterr().out)[0]
 
 
@@ -114,12 +117,13 @@ def test_errors_exit_2_with_one_line(map_dir, capsys):
     assert "TAG or --all" in capsys.readouterr().err
     assert main(["localize", str(map_dir), "mug", "--levels", "0,x"]) == 2
     assert "--levels" in capsys.readouterr().err
-    assert main(["localize", str(map_dir), "mug", "--far-cap", "100", "--max-frustum-voxels", "1000"]) == 0
+    cap = ["--recompute", "--far-cap", "100", "--max-frustum-voxels", "1000"]
+    assert main(["localize", str(map_dir), "mug", *cap]) == 0
     # far_m is 4 m here, so the cap does not bite; a far plane of 100 m does
     tm = small_map()
     tm.viewpoints.far_m[:] = 100.0
     artifacts.save_map(map_dir, tm)
-    assert main(["localize", str(map_dir), "mug", "--far-cap", "100", "--max-frustum-voxels", "1000"]) == 2
+    assert main(["localize", str(map_dir), "mug", *cap]) == 2
     assert "max_frustum_voxels" in capsys.readouterr().err
     assert main(["info", str(map_dir / "nope")]) == 2
 

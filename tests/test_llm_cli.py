@@ -152,5 +152,12 @@ def test_the_network_guard_refuses_outside_addresses(no_network):  # noqa: F811 
 
 
 def test_localize_names_the_nearest_tags_by_meaning(qmap):
+    """`tagmap localize` resolves like the tools (trust item 2): 'sofa' snaps to the map's 'couch'
+    (cosine 0.86, above the threshold) and says so; a tag like nothing in the map is refused with
+    the nearest tags by meaning."""
     p = tagmap("localize", qmap, "sofa")
-    assert p.returncode == 2 and "nearest tags by meaning: couch (0.86)" in p.stderr
+    assert p.returncode == 0 and "used the nearest by meaning, 'couch' (cosine 0.86)" in p.stderr
+    assert p.stdout.startswith("# couch:")
+    p = tagmap("localize", qmap, "zzqx vvbn")
+    assert p.returncode == 2 and "nearest tags by meaning: " in p.stderr
+    assert p.stderr.strip().split("nearest tags by meaning: ")[1]

@@ -128,7 +128,8 @@ def test_luigi_parameters_are_generated_from_the_options():
         "proposals": pipeline.Proposals,
     }
     for stage, cls in tasks.items():
-        expected = set(option_names(upstream_closure(stage))) | {"scene_dir", "out_dir"}
+        # build_run: the build's identity in OUT's lock (not significant)
+        expected = set(option_names(upstream_closure(stage))) | {"scene_dir", "out_dir", "build_run"}
         assert set(cls.get_param_names(include_significant=True)) == expected, stage
     assert (
         "tagger" not in pipeline.Ingest.get_param_names()

@@ -226,10 +226,12 @@ def test_changed_min_depth_rebuilds_only_affected_stages(kitchen20, kitchen_map,
     vps = load_map(out).viewpoints
     assert np.all((vps.depth_mean_m[vps.kept] >= 1.2) & (vps.depth_median_m[vps.kept] >= 1.2))
     assert read_manifest(out / "manifest.json")["parameters"]["depth"]["min_depth_m"] == 1.2
-    # going back to the old value reuses the old stage folders and republishes the old artifacts
+    # the superseded stage folders are pruned: OUT keeps one folder per stage (trust item 14)
+    assert len([p for p in (out / "stages").iterdir()]) == len(stages.STAGES)
+    # going back to the old value rebuilds the pruned stages and republishes the old artifacts
     result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
-    assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH)
+    assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH * 2)
     a, b = final_artifacts(out0), final_artifacts(out)
     for name in a:
         assert a[name].equals(b[name]), name

@@ -51,6 +51,8 @@ def main(argv: list[str] | None = None) -> int:
     except BrokenPipeError:  # e.g. `tagmap tags OUT | head`
         sys.stderr.close()
         return 0
+    finally:  # one handler per call: in-process callers (tests, notebooks) do not pile them up
+        log.removeHandler(handler)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -14,8 +14,18 @@ from typing import Any
 _TYPES = {"int": int, "float": float, "str": str, "floats": str}
 
 
-def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude: tuple[str, ...] = ()) -> None:
-    """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given)."""
+def add_options(
+    parser: Any,
+    options_cls: Any,
+    title: str | None = None,
+    exclude: tuple[str, ...] = (),
+    *,
+    only_given: bool = False,
+) -> None:
+    """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given).
+
+    ``only_given``: flags the user did not pass stay out of the namespace (their defaults come
+    from elsewhere, e.g. the map's manifest); the help still shows the options' defaults."""
     group = parser.add_argument_group(title) if title else parser
     for f in options_cls.option_fields():
         if f.name in exclude:
@@ -35,11 +45,18 @@ def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude
                 kwargs["choices"] = list(choices)
                 kwargs.pop("metavar")
             shown = f"{f.help} (default {default})" if default is not None else f.help
+        if only_given:
+            kwargs["default"] = argparse.SUPPRESS
         group.add_argument(f.flag, help=shown, **kwargs)
         for alias in f.aliases:  # older spellings keep working, out of the help
             alias_kwargs = {k: v for k, v in kwargs.items() if k != "metavar"}
             alias_kwargs["default"] = argparse.SUPPRESS
             group.add_argument(alias, help=argparse.SUPPRESS, **alias_kwargs)
+
+
+def given_options(options_cls: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The options the user passed (flags added with ``only_given``)."""
+    return {f.name: getattr(args, f.name) for f in options_cls.option_fields() if hasattr(args, f.name)}
 
 
 def options_from_args(options_cls: Any, args: argparse.Namespace, **overrides: Any) -> Any:

@@ -4,7 +4,9 @@ Precision / recall of a map's proposals against ground truth (paper section 4): 
 ``report.json``, ``report.md`` (the paper's table layout, plus per class) and
 ``precision_recall.png``. GT is a scene folder with ``instances.json`` and ``mesh.ply``, an
 mmdet3d instance-data prefix (ScanNet), or a box file (docs/evaluation.md). Proposals come from
-the map's ``proposals.parquet``, or are localized now when it has none.
+the map's ``proposals.parquet`` (as ``tagmap localize`` shows them), or are localized with the
+parameters the map records when it has none; ``--recompute`` localizes now (the map's parameters,
+changed by any localization flag given).
 
 ``--protocol authors`` (default) scores as the authors' evaluation code did for the paper's
 tables (6-neighbour lattice, hop counts, their inside test and proposal fallback; a class
@@ -70,7 +72,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=None,
         help="grid graph spacing in metres (default: the protocol's, 0.5 as the paper)",
     )
-    p.add_argument("--relocalize", action="store_true", help="localize the tags now even when proposals.parquet exists")
+    from tagmap.cli.localize import add_localization_arguments, add_recompute_argument
+
+    add_recompute_argument(p)  # --recompute (--relocalize: the older spelling), as tagmap localize
+    add_localization_arguments(p)
     p.set_defaults(func=run)
 
 
@@ -94,12 +99,10 @@ def run(args: argparse.Namespace) -> int:
             f"{args.gt}: has no {args.kind[:-1]} labels; use --kind "
             f"{'regions' if args.kind == 'objects' else 'objects'} (ScanNet has objects only)"
         )
-    if args.relocalize:
-        from tagmap.localization import LocalizationOptions
+    from tagmap.cli.localize import recompute_params
 
-        proposals = load_or_localize_proposals(map_dir, LocalizationOptions())
-    else:
-        proposals = load_or_localize_proposals(map_dir)
+    params = recompute_params(args, map_dir, allowed=args.recompute)  # the map's, changed by flags given
+    proposals = load_or_localize_proposals(map_dir, params if args.recompute else None)
     graph = grid_graph_for(gt, protocol)
     result = evaluate_scene(gt, proposals, args.kind, graph=graph, protocol=protocol)
     report = build_report(

@@ -144,13 +144,16 @@ def evaluate_scene(
 
 
 def load_or_localize_proposals(map_dir: str | Path, params=None) -> pa.Table:
-    """``proposals.parquet`` of the map directory, or localize every tag of its tag map now."""
+    """``proposals.parquet`` of the map directory (``params`` None), or every tag of its tag map
+    localized now with ``params`` (None and no proposals.parquet: the parameters the map's
+    manifest records, as ``TagMapTools`` and ``tagmap localize`` use them)."""
     from tagmap import artifacts
 
     d = Path(map_dir)
     if params is None and (d / artifacts.PROPOSALS_FILE).is_file():
         return artifacts.read_proposals(d / artifacts.PROPOSALS_FILE)
-    from tagmap.localization import LocalizationOptions, localize_all
+    from tagmap.localization import localize_all
+    from tagmap.tools import map_localization_options
 
     tm = artifacts.load_map(d)
-    return localize_all(tm, params or LocalizationOptions(), progress=True)
+    return localize_all(tm, params or map_localization_options(d), progress=True)

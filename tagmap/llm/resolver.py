@@ -169,8 +169,8 @@ class TagResolver:
         hit = self.exact(text)
         if hit is not None:
             return Resolution(str(text), hit, "exact", 1.0)
-        if not normalise(text):
-            return Resolution(str(text), None, None, None, [])
+        if not normalise(text):  # nothing to compare by meaning: suggest the most-seen tags
+            return Resolution(str(text), None, None, None, [(t, 0.0) for t in self.tags[: max(0, int(k))]])
         near = self.nearest(text, k)
         if near and near[0][1] >= SNAP_THRESHOLD:
             return Resolution(str(text), near[0][0], "meaning", near[0][1], near)

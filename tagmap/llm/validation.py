@@ -19,12 +19,41 @@ class ArgumentError(ValueError):
     pass
 
 
-def _depth(x: Any, d: int = 0) -> int:
-    if isinstance(x, dict):
-        return max([_depth(v, d + 1) for v in x.values()] or [d + 1])
-    if isinstance(x, list):
-        return max([_depth(v, d + 1) for v in x] or [d + 1])
-    return d
+def _depth(x: Any, limit: int = 64) -> int:
+    """Nesting depth of dicts and lists, without recursion (stops counting past ``limit``)."""
+    deepest, stack = 0, [(x, 0)]
+    while stack:
+        value, d = stack.pop()
+        if isinstance(value, (dict, list, tuple)):
+            d += 1
+            deepest = max(deepest, d)
+            if d > limit:
+                return d
+            stack.extend((v, d) for v in (value.values() if isinstance(value, dict) else value))
+    return deepest
+
+
+def _text_depth(text: str) -> int:
+    """Nesting depth of JSON text (brackets outside strings), without parsing it: json.loads
+    recurses and raises RecursionError on a few thousand brackets."""
+    deepest = d = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            d += 1
+            deepest = max(deepest, d)
+        elif ch in "]}":
+            d -= 1
+    return deepest
 
 
 def _reject_constant(name: str) -> Any:
@@ -38,16 +67,23 @@ def parse_arguments(name: str, arguments: str | dict | None) -> dict:
     elif isinstance(arguments, str):
         if len(arguments) > MAX_ARGUMENT_CHARS:
             raise ArgumentError(f"arguments of {name} are {len(arguments)} characters; at most {MAX_ARGUMENT_CHARS}")
+        depth = _text_depth(arguments)
+        if depth > MAX_DEPTH:
+            raise ArgumentError(f"arguments of {name} are nested {depth} deep; at most {MAX_DEPTH}")
         try:
             args = json.loads(arguments, parse_constant=_reject_constant)
-        except json.JSONDecodeError as exc:
-            raise ArgumentError(f"arguments of {name} are not valid JSON: {exc}") from None
+        except (json.JSONDecodeError, RecursionError) as exc:
+            raise ArgumentError(f"arguments of {name} are not valid JSON: {str(exc)[:200]}") from None
     else:
         args = arguments
+        depth = _depth(args)
+        if depth > MAX_DEPTH:
+            shown = "more than 64" if depth > 64 else str(depth)
+            raise ArgumentError(f"arguments of {name} are nested {shown} deep; at most {MAX_DEPTH}")
         try:
             text = json.dumps(args, allow_nan=False)
-        except (TypeError, ValueError) as exc:
-            raise ArgumentError(f"arguments of {name} are not plain JSON: {exc}") from None
+        except (TypeError, ValueError, RecursionError) as exc:
+            raise ArgumentError(f"arguments of {name} are not plain JSON: {str(exc)[:200]}") from None
         if len(text) > MAX_ARGUMENT_CHARS:
             raise ArgumentError(f"arguments of {name} are {len(text)} characters; at most {MAX_ARGUMENT_CHARS}")
     if not isinstance(args, dict):

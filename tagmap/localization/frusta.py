@@ -35,7 +35,9 @@ def effective_planes(viewpoints: ViewpointTable, params: LocalizationOptions) ->
 def frustum_voxel_estimate(fx, fy, width, height, near, far, voxel_size_m) -> np.ndarray:
     """Voxels a frustum needs: its volume (w h / (fx fy) (far^3 - near^3) / 3) over a voxel's."""
     far = np.maximum(far, near)
-    volume = (np.asarray(width) * np.asarray(height)) / (np.asarray(fx) * np.asarray(fy)) * (far**3 - near**3) / 3.0
+    # float64 before multiplying: int32 width * height wraps (2^30 x 4 = 0) and skipped this guard
+    w, h = np.asarray(width, dtype=np.float64), np.asarray(height, dtype=np.float64)
+    volume = (w * h) / (np.asarray(fx, dtype=np.float64) * np.asarray(fy, dtype=np.float64)) * (far**3 - near**3) / 3.0
     return volume / voxel_size_m**3
 
 

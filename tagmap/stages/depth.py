@@ -16,7 +16,7 @@ from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import DepthOptions
 
 UPSTREAM = ("ingest", "poses", "mesh")
-VIEWPOINTS_FILE = "viewpoints.parquet"
+VIEWPOINTS_FILE = "viewpoints.stage.parquet"  # never mistaken for the published file
 RECORD_FILE = "depth.json"
 
 

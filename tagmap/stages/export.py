@@ -11,8 +11,8 @@ from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import ExportOptions
 
 UPSTREAM = ("depth", "tagging")
-VIEWPOINTS_FILE = "viewpoints.parquet"
-TAGS_FILE = "tags.parquet"
+VIEWPOINTS_FILE = "viewpoints.stage.parquet"  # not the published names (globs over OUT)
+TAGS_FILE = "tags.stage.parquet"
 
 
 @dataclass(frozen=True)
@@ -21,9 +21,9 @@ class Outputs(StageOutputs):
     tags_parquet: Path = stage_file(TAGS_FILE)
 
     def tag_map(self):
-        from tagmap.artifacts import load_map
+        from tagmap.artifacts import read_tag_map
 
-        return load_map(self.stage_dir)
+        return read_tag_map(self.viewpoints_parquet, self.tags_parquet)
 
 
 def read(stage_dir: Path) -> Outputs:
@@ -32,13 +32,14 @@ def read(stage_dir: Path) -> Outputs:
 
 def run(options: ExportOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     """Join the filtered viewpoints and the tag rows into the map's Parquet files."""
-    from tagmap.artifacts import save_map
+    from tagmap.artifacts import write_tags, write_viewpoints
     from tagmap.tag_map import TagMap
 
     viewpoints = inputs["depth"].viewpoints()
     rows = inputs["tagging"].rows()
     tm = TagMap(viewpoints, [r[0] for r in rows], [r[1] for r in rows], [r[2] for r in rows])
-    save_map(out_dir, tm)
+    write_viewpoints(out_dir / VIEWPOINTS_FILE, tm.viewpoints)
+    write_tags(out_dir / TAGS_FILE, tm)
     summary = {
         "n_viewpoints": len(viewpoints),
         "n_kept": int(viewpoints.kept.sum()),

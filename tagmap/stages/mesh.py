@@ -12,7 +12,7 @@ from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import MeshOptions
 
 UPSTREAM = ("ingest", "poses")
-MESH_FILE = "mesh.ply"
+MESH_FILE = "mesh.stage.ply"  # not the published name
 
 
 @dataclass(frozen=True)

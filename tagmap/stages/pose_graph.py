@@ -14,8 +14,8 @@ from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import PoseGraphOptions
 
 UPSTREAM = ("depth", "mesh")
-NODES_FILE = "pose_graph_nodes.parquet"
-EDGES_FILE = "pose_graph_edges.parquet"
+NODES_FILE = "pose_graph_nodes.stage.parquet"  # not the published names
+EDGES_FILE = "pose_graph_edges.stage.parquet"
 RECORD_FILE = "pose_graph.json"
 
 
@@ -31,14 +31,15 @@ def read(stage_dir: Path) -> Outputs:
 
 
 def run(options: PoseGraphOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
-    from tagmap.artifacts import write_pose_graph
+    from tagmap.artifacts import write_table
     from tagmap.posegraph import build_pose_graph
 
     viewpoints = inputs["depth"].viewpoints()
     kept = viewpoints.select(viewpoints.kept)
     mesh = inputs["mesh"].mesh()
     nodes, edges, info = build_pose_graph(kept, mesh, radius_m=float(options.graph_radius_m))
-    write_pose_graph(out_dir, nodes, edges)
+    write_table(out_dir / NODES_FILE, nodes, "pose_graph_nodes")
+    write_table(out_dir / EDGES_FILE, edges, "pose_graph_edges")
     info = dict(info or {})
     write_json_atomic(out_dir / RECORD_FILE, info)
     return Outputs.at(out_dir, info)

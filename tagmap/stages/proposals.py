@@ -12,7 +12,7 @@ from tagmap.localization.options import LocalizationOptions
 from tagmap.stages import StageContext, StageOutputs, stage_file
 
 UPSTREAM = ("export",)
-PROPOSALS_FILE = "proposals.parquet"
+PROPOSALS_FILE = "proposals.stage.parquet"  # not the published name
 RECORD_FILE = "proposals.json"
 
 

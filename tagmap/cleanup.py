@@ -1,0 +1,91 @@
+"""``tagmap clean OUT``: what a successful build's pruning leaves behind (docs/verify.md).
+
+Removes, in a map directory made by the pipeline: stage folders (and ``.partial`` work) that the
+published map does not use (none without a published map: they are resumable work),
+temporaries of dead processes of this host named by the pipeline,
+and registrations of dead builds in ``build.lock`` (``unlock``: also those of other hosts, which
+cannot be checked from here). ``caches`` also removes ``cache/`` (embeddings, recomputed on
+demand). Never the published files, ``transcripts/``, evaluation reports or anything the
+pipeline did not make; never while a live build holds OUT.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+from pathlib import Path
+from typing import Any
+
+from tagmap import buildlock
+from tagmap.atomic import is_stale_temporary
+from tagmap.errors import InputError
+from tagmap.workspace import MANIFEST_FILE, SCENE_RECORD, STAGE_RECORD, STAGES_DIR
+
+CACHE_DIR = "cache"
+
+
+def _size(p: Path) -> int:
+    if p.is_file():
+        return p.stat().st_size
+    return sum(f.stat().st_size for f in p.rglob("*") if f.is_file())
+
+
+def clean_out_dir(
+    out_dir: str | os.PathLike, *, dry_run: bool = False, unlock: bool = False, caches: bool = False
+) -> dict[str, Any]:
+    """Clean OUT (module docstring); returns ``{"removed": [...], "bytes": n, "unlocked": [...]}``."""
+    from tagmap.artifacts import read_manifest
+
+    out = Path(out_dir)
+    if not out.is_dir():
+        raise InputError(f"{out}: not a folder; pass a map directory built by the pipeline")
+    if not (out / SCENE_RECORD).is_file() and not (out / STAGES_DIR).is_dir():
+        raise InputError(f"{out}: not a map directory of the pipeline (no {SCENE_RECORD}); nothing to clean")
+    live = [r for r in buildlock.holders(out) if not (unlock and r.owner.host != _host())]
+    if live:
+        r = live[0]
+        raise InputError(
+            f"{out}: a build is running ({r.owner.describe()}, since {r.since_utc}); clean it when the build has "
+            "finished" + (" (or pass --unlock if that host's build is dead)" if r.owner.host != _host() else "")
+        )
+    unlocked = [] if dry_run else [f"{r.owner.describe()} (build {r.run})" for r in buildlock.clear(out, unlock)]
+    manifest = read_manifest(out / MANIFEST_FILE) or {}
+    keep = {Path(v.get("dir", "")).name for v in (manifest.get("stages") or {}).values() if isinstance(v, dict)}
+    keep |= {Path(d).name for d in (manifest.get("images") or {}).get("stage_dirs", [])}
+    candidates: list[Path] = []
+    stages = out / STAGES_DIR
+    for p in sorted(stages.iterdir()) if stages.is_dir() else ():
+        base = p.name[: -len(".partial")] if p.name.endswith(".partial") else p.name
+        if is_stale_temporary(p.name) or (
+            manifest
+            and not p.name.startswith(".")
+            and p.is_dir()
+            and base not in keep
+            and ((p / STAGE_RECORD).is_file() or p.name.endswith(".partial"))
+        ):
+            candidates.append(p)
+    candidates += [p for p in sorted(out.iterdir()) if is_stale_temporary(p.name)]
+    if caches and (out / CACHE_DIR).is_dir():
+        candidates.append(out / CACHE_DIR)
+    removed, total = [], 0
+    for p in candidates:
+        total += _size(p)
+        removed.append(str(p.relative_to(out)))
+        if dry_run:
+            continue
+        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    note = "" if manifest else "no published map (manifest.json): stage folders kept, they are resumable work"
+    return {
+        "out_dir": str(out),
+        "removed": removed,
+        "bytes": total,
+        "unlocked": unlocked,
+        "dry_run": dry_run,
+        "note": note,
+    }
+
+
+def _host() -> str:
+    import socket
+
+    return socket.gethostname()

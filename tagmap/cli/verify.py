@@ -1,0 +1,51 @@
+"""`tagmap verify MAP_DIR`: check that a map directory is one consistent, valid published map.
+
+Prints one line per check: the manifest, every file it lists (size, sha256, the run hash each
+Parquet file carries), then the loaders (the tag map, the proposals, the pose graph: values valid,
+one build). Exits 0 when every check passes, 1 when one fails (each failed line says what and how
+to fix it), 2 when MAP_DIR cannot be read at all. docs/verify.md explains the checks.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    p = subparsers.add_parser(
+        "verify",
+        help="check a map directory's files against its manifest and its values",
+        description=__doc__.split("\n\n", 1)[0] + "\n\n" + __doc__.split("\n\n", 1)[1],
+        epilog="examples:\n  tagmap verify demo_out/map\n  tagmap verify demo_out/map --json",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (manifest.json, viewpoints.parquet, ...)")
+    p.add_argument("--json", action="store_true", help="print the checks as a JSON object")
+    p.set_defaults(func=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    from pathlib import Path
+
+    from tagmap.errors import InputError
+    from tagmap.integrity import verify_map
+
+    d = Path(args.map_dir)
+    if not d.is_dir():
+        raise InputError(f"{d}: not a folder; pass a map directory (the --out-dir of a build)")
+    checks = verify_map(d)
+    ok = all(c["ok"] for c in checks)
+    if args.json:
+        print(json.dumps({"map_dir": str(d), "ok": ok, "checks": checks}, indent=2, allow_nan=False))
+    else:
+        for c in checks:
+            print(f"{'ok  ' if c['ok'] else 'FAIL'}  {c['check']:<26} {c['message']}")
+        n_bad = sum(not c["ok"] for c in checks)
+        if ok:
+            print(f"{d}: consistent")
+        else:
+            from tagmap.integrity import rebuild_hint
+
+            print(f"{d}: {n_bad} of {len(checks)} checks failed; {rebuild_hint(d)}")
+    return 0 if ok else 1
