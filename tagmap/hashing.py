@@ -21,8 +21,11 @@ from tagmap.atomic import json_default
 from tagmap.errors import InputError
 
 # 1: the first pipeline; 2: options objects (issue 11): per-stage options, the tagger's
-# implementation version and registered checkpoint sha256 in the tagging hash, tagger threads out
-STAGE_FORMAT_VERSION = 2
+# implementation version and registered checkpoint sha256 in the tagging hash, tagger threads out;
+# 3: trust (issue 10): stage files named `*.stage.parquet` / `mesh.stage.ply` (never mistaken for
+# the published ones), undistorted COLMAP / nerfstudio images inside the ingest stage folder, the
+# tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options
+STAGE_FORMAT_VERSION = 3
 HASH_LENGTH = 12
 
 
@@ -41,15 +44,38 @@ def config_hash(stage: str, params: Mapping[str, Any], upstream: Mapping[str, st
     return hashlib.sha256(canonical_json(doc).encode()).hexdigest()[:HASH_LENGTH]
 
 
+# a folder holding any of these is a map directory of the pipeline (an OUT inside the scene
+# folder, `--scene-dir . --out-dir out`): never an input (tagmap.workspace names them)
+MAP_DIR_MARKERS = ("tagmap-scene.json", "build.lock", "build-log.jsonl")
+
+
 def _listing(scene_dir: Path) -> list[tuple[str, int, int]]:
+    """(relative name, size, mtime) of every regular, non-hidden file of the scene folder, except
+    inside map directories of the pipeline; FIFOs, sockets and devices are skipped with a warning
+    (reading one would hang)."""
+    import logging
+    import stat
+
     files = []
     for root, dirs, names in os.walk(scene_dir):
-        dirs[:] = sorted(d for d in dirs if not d.startswith("."))
+        here = Path(root)
+        dirs[:] = sorted(
+            d for d in dirs if not d.startswith(".") and not any((here / d / m).exists() for m in MAP_DIR_MARKERS)
+        )
         for name in sorted(names):
             if name.startswith("."):
                 continue
-            p = Path(root) / name
-            st = p.stat()
+            p = here / name
+            try:
+                st = p.stat()
+            except OSError as exc:
+                logging.getLogger("tagmap").warning("%s: skipped in the input fingerprint (%s)", p, exc.strerror)
+                continue
+            if not stat.S_ISREG(st.st_mode):
+                logging.getLogger("tagmap").warning(
+                    "%s: not a regular file (a FIFO, socket or device); skipped in the input fingerprint", p
+                )
+                continue
             files.append((p.relative_to(scene_dir).as_posix(), st.st_size, st.st_mtime_ns))
     return files
 
@@ -60,15 +86,23 @@ def _fingerprint_cached(scene_dir: str, listing: tuple[tuple[str, int, int], ...
     total = 0
     for rel, size, _mtime in listing:
         h.update(rel.encode() + b"\0" + str(size).encode() + b"\0")
-        with open(Path(scene_dir) / rel, "rb") as fh:
-            for block in iter(lambda: fh.read(1 << 20), b""):
-                h.update(block)
+        try:
+            with open(Path(scene_dir) / rel, "rb") as fh:
+                for block in iter(lambda: fh.read(1 << 20), b""):
+                    h.update(block)
+        except OSError as exc:
+            raise InputError(
+                f"{Path(scene_dir) / rel}: cannot be read ({exc.strerror or exc}); check its permissions"
+            ) from None
         total += size
     return {
         "sha256": h.hexdigest(),
         "n_files": len(listing),
         "n_bytes": total,
-        "method": "sha256 over relative file names, sizes and contents (hidden files excluded)",
+        "method": (
+            "sha256 over relative file names, sizes and contents (hidden files, non-regular files and map "
+            "directories of the pipeline excluded)"
+        ),
     }
 
 

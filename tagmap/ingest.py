@@ -31,6 +31,7 @@ from tagmap.errors import InputError
 from tagmap.frames import DroppedFrame, Frame, FrameTable
 from tagmap.imaging import load_rgb
 from tagmap.readers import ReadRequest, detect_format, get_reader
+from tagmap.readers.common import parse_up
 from tagmap.stages.options import POSE_CONVENTIONS
 from tagmap.viewpoints import check_rigid
 
@@ -157,9 +158,10 @@ def ingest_scene(
     skip_bad_frames: bool = False,
     max_frames: int | None = None,
     stride: int = 1,
+    images_dir: str | Path | None = None,
+    up: str | None = None,
     *,
     undistort_dir: str | Path | None = None,
-    images_dir: str | Path | None = None,
     ignore_poses: bool = False,
     progress: bool = True,
 ) -> FrameTable:
@@ -172,8 +174,11 @@ def ingest_scene(
     intrinsics_file: pinhole intrinsics for an image folder (else SfM estimates them).
     skip_bad_frames: drop bad frames with their reason instead of stopping.
     max_frames, stride: take every ``stride``-th frame, then at most ``max_frames`` of them.
-    undistort_dir:   cache folder for undistorted images of a non-pinhole COLMAP model.
-    images_dir:      image folder of a COLMAP model when it is not ``images/`` beside ``sparse/``.
+    images_dir:      image folder of a COLMAP model when it is not ``images/`` beside ``sparse/``
+                     (relative to the scene folder and inside it: the fingerprint covers it).
+    up:              the world's up direction (``x,y,z`` or ``+z``); overrides the input's.
+    undistort_dir:   where non-pinhole COLMAP / nerfstudio frames are undistorted (the pipeline:
+                     its ingest stage folder; default a fresh private temporary folder).
     ignore_poses:    drop given poses (e.g. to run SfM on an RGB-D sequence and compare).
     """
     scene = Path(scene_dir).expanduser().resolve()
@@ -192,8 +197,22 @@ def ingest_scene(
     if depth_max_m is not None and not depth_max_m > 0:
         raise InputError(f"depth_max_m must be positive (got {depth_max_m})")
 
+    if images_dir is not None:
+        from tagmap.readers.common import inside_folder
+
+        images_dir = inside_folder(
+            scene, str(images_dir), "--images-dir", "give a folder inside the scene folder, relative to it"
+        )
+        if not images_dir.is_dir():
+            raise InputError(f"--images-dir {images_dir}: not a folder; give the folder that holds the model's images")
+    world_up = parse_up(up)
     request = ReadRequest(depth_scale, pose_convention, intrinsics_file, undistort_dir, images_dir)
     table = reader.read(scene, request)
+    if world_up is not None:
+        table.world_up = world_up
+        table.extra["world_up_source"] = "--up"
+    elif table.world_up is not None:
+        table.extra.setdefault("world_up_source", f"input ({input_format})")
     if depth_scale is not None:
         table.depth_scale = float(depth_scale)
     if table.depth_scale is None and any(f.depth_path for f in table.frames):

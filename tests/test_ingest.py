@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import os
 from pathlib import Path
 
 import numpy as np
@@ -108,6 +107,7 @@ def test_nerfstudio_fixture_reproduces_sevenscenes_poses(sevenscenes, tmp_path):
     gt = ingest_scene(sevenscenes, stride=25, progress=False)
     scene = tmp_path / "ns"
     scene.mkdir()
+    (scene / "frames").symlink_to(Path(gt[0].image_path).parent)  # paths must stay inside the scene folder
     doc = {
         "camera_model": "OPENCV",
         "fl_x": 585.0,
@@ -122,8 +122,8 @@ def test_nerfstudio_fixture_reproduces_sevenscenes_poses(sevenscenes, tmp_path):
         "p2": 0.0,
         "frames": [
             {
-                "file_path": os.path.relpath(f.image_path, scene),
-                "depth_file_path": os.path.relpath(f.depth_path, scene),
+                "file_path": f"frames/{Path(f.image_path).name}",
+                "depth_file_path": f"frames/{Path(f.depth_path).name}",
                 "transform_matrix": (f.T_world_cam @ GL_TO_CV).tolist(),
             }  # OpenCV -> OpenGL axes
             for f in gt
@@ -155,9 +155,15 @@ def test_nerfstudio_camera_angle_and_distortion(tmp_path):
     k = table[0].intrinsics
     assert (k.width, k.height) == (80, 60) and k.fx == pytest.approx(100.0) and k.fy == pytest.approx(100.0)
     assert np.allclose(table[0].T_world_cam, GL_TO_CV)
+    # distortion: undistorted like COLMAP input (tests/test_trust.py); unknown models are refused
     doc["k1"] = 0.1
+    doc["camera_model"] = "EQUIRECTANGULAR"
     (scene / "transforms.json").write_text(json.dumps(doc))
-    with pytest.raises(InputError, match="transforms.json: distortion k1"):
+    with pytest.raises(InputError, match="transforms.json: camera_model 'EQUIRECTANGULAR' with distortion"):
+        ingest_scene(scene, progress=False)
+    doc["k1"] = "big"
+    (scene / "transforms.json").write_text(json.dumps(doc))
+    with pytest.raises(InputError, match="distortion k1='big' is not a number"):
         ingest_scene(scene, progress=False)
 
 

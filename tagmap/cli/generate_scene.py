@@ -20,7 +20,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         epilog="example:\n  tagmap generate-scene flat --seed 3 --rooms 3 --frames 45",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("out_dir", metavar="OUT_DIR", help="scene folder to write (new, empty, or an earlier scene folder)")
+    p.add_argument(
+        "out_dir",
+        metavar="OUT_DIR",
+        help="scene folder to write (new, empty, or one generate-scene made earlier; other folders are refused)",
+    )
     p.add_argument("--seed", type=int, default=0, help="random seed of the layout and furniture (default 0)")
     p.add_argument("--rooms", type=int, default=4, help="number of rooms, 1 to 10 (default 4)")
     p.add_argument(

@@ -36,8 +36,10 @@ from tagmap.evaluation.scannet import HEAD_HEIGHT_M, MMDet3DScene, read_mmdet3d
 from tagmap.scenes.scene_folder import (
     SceneInstance,
     as_box,
+    check_replaceable_output,
     frame_record,
     write_cameras_json,
+    write_generated_marker,
     write_instances_json,
     write_rgb_png,
     write_uint16_png,
@@ -166,8 +168,7 @@ def simulate_views(
             poses.append(look_pose(points[i], yaw, math.radians(pitch_deg)))
     renderer = SplatRenderer(scene, intr)
     out_dir = Path(out_dir)
-    if out_dir.exists() and any(out_dir.iterdir()) and not (out_dir / "cameras.json").is_file():
-        raise InputError(f"{out_dir}: folder is not empty and is not a scene folder; pick a new output folder")
+    check_replaceable_output(out_dir, "simulate-views")  # never a folder it did not make
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
     try:
@@ -227,6 +228,7 @@ def simulate_views(
             "visibility": "raycast z-buffer of per-vertex splats (tagmap.evaluation.scannet.VertexSurface)",
         }
         (tmp / "scene.json").write_text(json.dumps(params, indent=1) + "\n")
+        write_generated_marker(tmp, "simulate-views", scene_id=scene.scene_id)
         replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

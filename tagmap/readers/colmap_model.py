@@ -4,13 +4,15 @@ The model is looked for in ``sparse/0``, ``sparse`` or the scene folder itself; 
 ``images/`` beside ``sparse`` (or ``images_dir``). COLMAP stores world-to-camera
 (``cam_from_world``) with OpenCV axes: poses are inverted here. Only registered images become
 frames. Cameras that are not pinhole (SIMPLE_RADIAL, RADIAL, OPENCV, ...) are undistorted to
-PINHOLE with pycolmap's undistorter, which writes undistorted images and model into a cache
-folder (``undistort_dir``); frames then point at the undistorted images.
+PINHOLE with pycolmap's undistorter into ``undistort_dir`` (the pipeline gives its ingest stage
+folder, whose hash covers the model's and images' content, so an edited model is undistorted
+anew; without one, a fresh private temporary folder: nothing is ever reused from a shared
+place); frames then point at the undistorted images. Image names must stay inside the images
+folder (``../x.jpg`` is refused).
 """
 
 from __future__ import annotations
 
-import hashlib
 import tempfile
 from pathlib import Path
 
@@ -34,8 +36,15 @@ def _is_model_dir(d: Path) -> bool:
 
 
 def find_model_dir(scene_dir: Path) -> Path | None:
-    """``sparse/0``, ``sparse`` or the folder itself, whichever holds cameras + images files."""
-    for d in (scene_dir / "sparse" / "0", scene_dir / "sparse", scene_dir):
+    """``sparse/0``, ``sparse``, hloc's ``outputs/sfm`` (or ``sfm``) or the folder itself, whichever
+    holds cameras + images files first."""
+    for d in (
+        scene_dir / "sparse" / "0",
+        scene_dir / "sparse",
+        scene_dir / "outputs" / "sfm",
+        scene_dir / "sfm",
+        scene_dir,
+    ):
         if _is_model_dir(d):
             return d
     return None
@@ -62,30 +71,51 @@ def cam_to_world(image) -> np.ndarray:
     return np.linalg.inv(T)
 
 
-def default_undistort_dir(model_dir: Path) -> Path:
-    key = hashlib.sha1(str(model_dir.resolve()).encode()).hexdigest()[:12]
-    return Path(tempfile.gettempdir()) / "tagmap-undistorted" / key
+def private_undistort_dir() -> Path:
+    """A new folder only this process uses (0700, never reused): undistortion without a stage folder."""
+    return Path(tempfile.mkdtemp(prefix="tagmap-undistorted-"))
 
 
 def undistort_model(model_dir: Path, images_dir: Path, out_dir: Path, max_image_size: int = -1) -> Path:
     """Undistort a model and its images to PINHOLE with pycolmap; returns the undistorted model folder.
 
-    Writes ``out_dir/images`` and ``out_dir/sparse``. Re-uses a finished earlier run (marked by
-    ``out_dir/.complete``), so re-ingesting is cheap.
+    Writes ``out_dir/images`` and ``out_dir/sparse`` (an earlier content of ``out_dir`` is
+    replaced: nothing is reused, so an edited model never gives old images or poses).
     """
+    import shutil
+
     import pycolmap
 
-    done = out_dir / ".complete"
-    if done.is_file() and _is_model_dir(out_dir / "sparse"):
-        return out_dir / "sparse"
+    for sub in ("images", "sparse", "stereo"):
+        shutil.rmtree(out_dir / sub, ignore_errors=True)
     out_dir.mkdir(parents=True, exist_ok=True)
     opts = pycolmap.UndistortCameraOptions()
     opts.max_image_size = int(max_image_size)
-    pycolmap.undistort_images(
-        str(out_dir), str(model_dir), str(images_dir), output_type="COLMAP", undistort_options=opts
-    )
-    done.write_text("ok\n")
+    try:
+        pycolmap.undistort_images(
+            str(out_dir), str(model_dir), str(images_dir), output_type="COLMAP", undistort_options=opts
+        )
+    except Exception as exc:  # pycolmap raises plain RuntimeErrors
+        raise InputError(
+            f"{model_dir}: undistorting its images failed ({type(exc).__name__}: {str(exc)[:200]}); check the "
+            "images folder and the cameras"
+        ) from None
+    if not _is_model_dir(out_dir / "sparse"):
+        raise InputError(f"{model_dir}: undistortion wrote no model; check that the images folder holds its images")
     return out_dir / "sparse"
+
+
+def check_image_names(names, images: Path, model_dir: Path) -> None:
+    """Every image name of a model must be a relative path inside the images folder."""
+    from tagmap.readers.common import inside_folder
+
+    for name in names:
+        inside_folder(
+            images,
+            name,
+            f"{model_dir}: image name",
+            "image names must be paths relative to the images folder (fix the model, or pass --images-dir)",
+        )
 
 
 def read_reconstruction(model_dir: Path):
@@ -109,14 +139,17 @@ def read_colmap_model(
     scene = Path(scene_dir).resolve()
     model_dir = find_model_dir(scene)
     if model_dir is None:
-        raise InputError(f"{scene}: no COLMAP model (cameras + images files in sparse/0, sparse or the folder itself)")
+        raise InputError(
+            f"{scene}: no COLMAP model (cameras + images files in sparse/0, sparse, outputs/sfm, sfm or the folder "
+            "itself)"
+        )
     if images_dir is None:
         # images/ beside sparse/ (the scene folder), or beside the model folder when it was given directly
         candidates = [scene / "images", scene.parent / "images", scene.parent.parent / "images"]
         images = next((c for c in candidates if c.is_dir() and any(c.iterdir())), None)
         if images is None:
             raise InputError(
-                f"{scene}: COLMAP model found but no images/ folder beside it; pass the image folder explicitly"
+                f"{scene}: COLMAP model found but no images/ folder beside it; pass the image folder as --images-dir"
             )
     else:
         images = Path(images_dir).resolve()
@@ -127,10 +160,11 @@ def read_colmap_model(
             f"{model_dir}: the COLMAP model has no registered images; run the mapper again or give images without a "
             "model"
         )
+    check_image_names([im.name for im in registered], images, model_dir)
     non_pinhole = sorted({rec.cameras[im.camera_id].model_name for im in registered} - set(PINHOLE_MODELS))
     extra = {"colmap_model": str(model_dir), "colmap_images": str(images), "colmap_points3D": int(rec.num_points3D())}
     if non_pinhole:
-        out = Path(undistort_dir) if undistort_dir is not None else default_undistort_dir(model_dir)
+        out = Path(undistort_dir) if undistort_dir is not None else private_undistort_dir()
         model_dir = undistort_model(model_dir, images, out)
         images = out / "images"
         rec = read_reconstruction(model_dir)

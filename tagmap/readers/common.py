@@ -86,3 +86,37 @@ def image_size(path: str | Path) -> tuple[int, int]:
 def opengl_to_opencv(T_world_cam_gl: np.ndarray) -> np.ndarray:
     """Camera-to-world with OpenGL camera axes (x right, y up, z back) -> OpenCV axes."""
     return np.asarray(T_world_cam_gl, dtype=np.float64) @ np.diag([1.0, -1.0, -1.0, 1.0])
+
+
+def inside_folder(root: Path, name: str, what: str, fix: str) -> Path:
+    """``root / name`` when the relative path ``name`` stays inside ``root`` (lexically: no
+    absolute path, no ``..`` escape; symlinks inside the folder are the user's choice), else one
+    InputError line: ``what`` names the entry, ``fix`` says what to do."""
+    import os
+
+    text = str(name)
+    if not text or os.path.isabs(text) or "\0" in text:
+        raise InputError(f"{what}: {text[:200]!r} is not a relative path inside {root}; {fix}")
+    joined = os.path.normpath(os.path.join(root, text))
+    if joined != str(root) and not joined.startswith(str(root).rstrip(os.sep) + os.sep):
+        raise InputError(f"{what}: {text[:200]!r} points outside {root}; {fix}")
+    return Path(joined)
+
+
+def parse_up(text: str | None, where: str = "--up") -> list[float] | None:
+    """``"x,y,z"`` (or ``+z``, ``-y`` ...) -> a unit vector; one line naming ``where`` otherwise."""
+    if text is None or str(text).strip() == "":
+        return None
+    t = str(text).strip().lower()
+    axes = {"x": 0, "y": 1, "z": 2}
+    if len(t) in (1, 2) and t[-1] in axes and (len(t) == 1 or t[0] in "+-"):
+        v = [0.0, 0.0, 0.0]
+        v[axes[t[-1]]] = -1.0 if t[0] == "-" else 1.0
+        return v
+    try:
+        vals = np.array([float(x) for x in t.replace(" ", ",").split(",") if x], dtype=np.float64)
+    except ValueError:
+        vals = np.zeros(0)
+    if vals.shape != (3,) or not np.all(np.isfinite(vals)) or np.linalg.norm(vals) < 1e-9:
+        raise InputError(f"{where} {str(text)[:80]!r}: give the world's up direction as x,y,z (e.g. 0,0,1) or +z/-y")
+    return [float(v) for v in vals / np.linalg.norm(vals)]

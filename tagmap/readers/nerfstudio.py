@@ -4,8 +4,12 @@ Each entry of ``frames`` has ``file_path`` and a camera-to-world ``transform_mat
 camera axes (x right, y up, z backward), converted here to OpenCV: ``T @ diag(1, -1, -1, 1)``.
 Intrinsics ``fl_x, fl_y, cx, cy, w, h`` sit at the top level or per frame (per-frame values win);
 ``camera_angle_x`` alone is accepted (fx = fy from it). ``depth_file_path`` is used when present.
-Non-zero distortion (``k1, k2, p1, p2``) is refused: undistort the images first (nerfstudio's own
-``ns-process-data`` output is undistorted).
+Distortion as ``ns-process-data`` writes it (``camera_model`` OPENCV with ``k1, k2, p1, p2``, or
+OPENCV_FISHEYE with ``k1..k4``; ``k3``/``k4`` with OPENCV: FULL_OPENCV) is undistorted to PINHOLE
+like a COLMAP input: a COLMAP model of the frames is written into ``undistort_dir`` and
+pycolmap's undistorter writes the PINHOLE images beside it (``tagmap.readers.colmap_model``).
+Distorted depth images are refused (they would need the same warp). ``file_path`` and
+``depth_file_path`` must stay inside the scene folder (its fingerprint must cover every input).
 nerfstudio's ``cx, cy`` are taken as is (half a pixel is not worth more, docs/conventions.md).
 Depth: ``depth_unit_scale_factor`` (stored value x factor = metres) sets the depth scale, default
 millimetres.
@@ -47,15 +51,103 @@ def _intrinsics(entry: dict, top: dict, image_path: Path, src: Path) -> Intrinsi
     fy = float(fy if fy is not None else fx)
     cx = float(get("cx") if get("cx") is not None else float(w) / 2)
     cy = float(get("cy") if get("cy") is not None else float(h) / 2)
-    for k in DISTORTION_KEYS:
-        if abs(float(get(k) or 0.0)) > 1e-9:
-            raise InputError(f"{src}: distortion {k}={get(k)} is not supported; undistort the images and set it to 0")
     return Intrinsics(fx, fy, cx, cy, int(w), int(h))
 
 
+def _distortion(entry: dict, top: dict, src: Path) -> tuple[str, list[float]] | None:
+    """(COLMAP camera model, its distortion parameters) of a frame, or None when undistorted."""
+
+    def get(k: str) -> float:
+        v = entry.get(k, top.get(k))
+        try:
+            return float(v or 0.0)
+        except (TypeError, ValueError):
+            raise InputError(f"{src}: distortion {k}={str(v)[:40]!r} is not a number; fix the file") from None
+
+    coeffs = {k: get(k) for k in DISTORTION_KEYS}
+    if not all(math.isfinite(v) for v in coeffs.values()):
+        raise InputError(f"{src}: a distortion coefficient is not finite; fix the file")
+    if all(abs(v) <= 1e-12 for v in coeffs.values()):
+        return None
+    model = str(entry.get("camera_model", top.get("camera_model", "OPENCV"))).upper()
+    if model == "OPENCV_FISHEYE":
+        return model, [coeffs["k1"], coeffs["k2"], coeffs["k3"], coeffs["k4"]]
+    if model not in ("OPENCV", "PERSPECTIVE"):
+        raise InputError(
+            f"{src}: camera_model {model!r} with distortion is not supported; use OPENCV or OPENCV_FISHEYE"
+        )
+    if abs(coeffs["k3"]) > 1e-12 or abs(coeffs["k4"]) > 1e-12:
+        return "FULL_OPENCV", [
+            coeffs["k1"],
+            coeffs["k2"],
+            coeffs["p1"],
+            coeffs["p2"],
+            coeffs["k3"],
+            coeffs["k4"],
+            0.0,
+            0.0,
+        ]
+    return "OPENCV", [coeffs["k1"], coeffs["k2"], coeffs["p1"], coeffs["p2"]]
+
+
+def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]]], scene: Path, src: Path,
+               out_dir: Path) -> list[Frame]:  # fmt: skip
+    """PINHOLE copies of the distorted frames (pycolmap, as for COLMAP input); poses unchanged."""
+    import pycolmap
+
+    from tagmap.readers.colmap_model import cam_to_world, pinhole_intrinsics, read_reconstruction, undistort_model
+
+    rec = pycolmap.Reconstruction()
+    cameras: dict[tuple, int] = {}
+    names: dict[str, Frame] = {}
+    for i, f in enumerate(frames):
+        k = f.intrinsics
+        assert k is not None and f.T_world_cam is not None
+        model, coeffs = distortion.get(f.frame_id, ("PINHOLE", []))
+        key = (model, k.width, k.height, k.fx, k.fy, k.cx, k.cy, *coeffs)
+        if key not in cameras:
+            cameras[key] = len(cameras) + 1
+            params = [k.fx, k.fy, k.cx, k.cy, *coeffs]
+            cam = pycolmap.Camera(model=model, width=k.width, height=k.height, params=params, camera_id=cameras[key])
+            rec.add_camera_with_trivial_rig(cam)
+        name = Path(f.image_path).relative_to(scene).as_posix()
+        names[name] = f
+        image = pycolmap.Image(name=name, camera_id=cameras[key], image_id=i + 1)
+        T = np.linalg.inv(f.T_world_cam)
+        rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
+    model_dir = out_dir / "distorted_model"
+    model_dir.mkdir(parents=True, exist_ok=True)
+    rec.write(str(model_dir))
+    undistorted = read_reconstruction(undistort_model(model_dir, scene, out_dir))
+    out = []
+    for im in undistorted.images.values():
+        f = names[im.name]
+        pose = cam_to_world(im)
+        if f.T_world_cam is None or not np.allclose(pose, f.T_world_cam, atol=1e-6):  # the undistorter keeps the poses
+            raise InputError(f"{src}: undistortion moved frame {f.frame_id}'s camera; report this")
+        out.append(
+            Frame(
+                f.frame_id,
+                str(out_dir / "images" / im.name),
+                f.depth_path,
+                f.labels_path,
+                f.T_world_cam,
+                pinhole_intrinsics(undistorted.cameras[im.camera_id]),
+            )  # fmt: skip
+        )
+    order = {f.frame_id: i for i, f in enumerate(frames)}
+    return sorted(out, key=lambda fr: order[fr.frame_id])
+
+
 def read_nerfstudio(
-    scene_dir: str | Path, transforms_file: str = "transforms.json", depth_scale: float | None = None
+    scene_dir: str | Path,
+    transforms_file: str = "transforms.json",
+    depth_scale: float | None = None,
+    undistort_dir: str | Path | None = None,
 ) -> FrameTable:
+    """``undistort_dir``: where distorted frames are undistorted (default: a fresh private folder)."""
+    from tagmap.readers.common import inside_folder
+
     scene = Path(scene_dir).resolve()
     src = scene / transforms_file
     try:
@@ -68,32 +160,60 @@ def read_nerfstudio(
     if not isinstance(entries, list) or not entries:
         raise InputError(f"{src}: no frames listed; add a 'frames' list with file_path and transform_matrix")
     frames = []
+    distortion: dict[str, tuple[str, list[float]]] = {}
     has_depth = False
+    outside = "copy the files into the scene folder and list them relative to it"
     for i, entry in enumerate(entries):
-        if "file_path" not in entry or "transform_matrix" not in entry:
+        if not isinstance(entry, dict) or "file_path" not in entry or "transform_matrix" not in entry:
             raise InputError(f"{src}: frame {i} lacks file_path or transform_matrix; fix the entry")
-        image = (scene / entry["file_path"]).resolve()
+        image = inside_folder(scene, str(entry["file_path"]), f"{src}: frame {i} file_path", outside)
         if image.suffix == "" and not image.exists():  # NeRF synthetic style: no extension
             image = next((image.with_suffix(s) for s in (".png", ".jpg") if image.with_suffix(s).exists()), image)
-        T_gl = np.asarray(entry["transform_matrix"], dtype=np.float64)
+        try:
+            T_gl = np.asarray(entry["transform_matrix"], dtype=np.float64)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"{src}: frame {i} transform_matrix is not a 4x4 matrix of numbers; fix the entry"
+            ) from None
         if T_gl.shape == (3, 4):
             T_gl = np.vstack([T_gl, [0, 0, 0, 1.0]])
         if T_gl.shape != (4, 4):
             raise InputError(f"{src}: frame {i} transform_matrix has shape {T_gl.shape}; expected 4x4")
         depth = entry.get("depth_file_path")
         has_depth |= depth is not None
+        depth_path = inside_folder(scene, str(depth), f"{src}: frame {i} depth_file_path", outside) if depth else None
         frames.append(
             Frame(
                 frame_id=Path(entry["file_path"]).stem,
                 image_path=str(image),
-                depth_path=str((scene / depth).resolve()) if depth else None,
+                depth_path=str(depth_path) if depth_path else None,
                 T_world_cam=opengl_to_opencv(T_gl),
                 intrinsics=_intrinsics(entry, doc, image, src),
             )
         )
+        d = _distortion(entry, doc, src)
+        if d is not None:
+            if depth:
+                raise InputError(
+                    f"{src}: frame {i} has distortion {d[0]} and a depth image; undistort the depth as well, or give "
+                    "undistorted frames"
+                )
+            distortion[frames[-1].frame_id] = d
     if len({f.frame_id for f in frames}) < len(frames):  # same stems in several folders: keep the path
         for f, entry in zip(frames, entries):
             f.frame_id = Path(entry["file_path"]).with_suffix("").as_posix().lstrip("./")
+    extra: dict = {"transforms": str(src)}
+    if distortion:
+        from tagmap.readers.colmap_model import private_undistort_dir
+
+        for f in frames:  # checked before pycolmap reads them
+            if not Path(f.image_path).is_file():
+                raise InputError(f"{f.image_path}: image not found (listed in {src}); restore it or fix the entry")
+        out = Path(undistort_dir) if undistort_dir is not None else private_undistort_dir()
+        frames = _undistort(frames, distortion, scene, src, out)
+        extra.update(
+            undistorted_from=sorted({m for m, _ in distortion.values()}), undistorted_images=str(out / "images")
+        )
     if depth_scale is None and has_depth:
         factor = doc.get("depth_unit_scale_factor")
         depth_scale = 1.0 / float(factor) if factor else 1000.0
@@ -103,13 +223,13 @@ def read_nerfstudio(
         depth_scale=depth_scale,
         pose_convention="camera_to_world OpenGL (nerfstudio transform_matrix), converted to OpenCV",
         scene_dir=str(scene),
-        extra={"transforms": str(src)},
+        extra=extra,
     )
 
 
 READER = Reader(
     "nerfstudio",
-    read=lambda scene, req: read_nerfstudio(scene, depth_scale=req.depth_scale),
+    read=lambda scene, req: read_nerfstudio(scene, depth_scale=req.depth_scale, undistort_dir=req.undistort_dir),
     detect=lambda scene: (scene / "transforms.json").is_file(),
     order=20,
 )

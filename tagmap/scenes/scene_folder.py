@@ -469,3 +469,32 @@ def write_rgb_png(path: str | os.PathLike, array: np.ndarray) -> None:
     Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(
         path, format="PNG", compress_level=PNG_COMPRESS_LEVEL
     )
+
+
+# --- folders the generators made ------------------------------------------------------------------
+GENERATED_MARKER = "tagmap-generated.json"  # written by generate-scene / simulate-views into their output
+
+
+def check_replaceable_output(out_dir: str | os.PathLike, command: str) -> None:
+    """``out_dir`` may be (re)written by a generator: it does not exist, is empty, or holds the
+    marker a generator wrote (``GENERATED_MARKER``); any other folder (a 3D Gaussian Splatting
+    output has a ``cameras.json`` too) is refused with one line, never replaced."""
+    from tagmap.errors import InputError
+
+    out = Path(out_dir)
+    if not out.exists():
+        return
+    if not out.is_dir():
+        raise InputError(f"{out}: exists and is not a folder; pick another output folder for {command}")
+    if not any(out.iterdir()) or (out / GENERATED_MARKER).is_file():
+        return
+    raise InputError(
+        f"{out}: folder is not empty and was not made by tagmap {command} (no {GENERATED_MARKER}); "
+        "pick an empty or new output folder"
+    )
+
+
+def write_generated_marker(folder: str | os.PathLike, command: str, **info: Any) -> None:
+    """Mark a generator's output folder as replaceable by the next run of ``command``."""
+    doc = {"generator": f"tagmap {command}", **info}
+    (Path(folder) / GENERATED_MARKER).write_text(json.dumps(doc, indent=1, default=str) + "\n")

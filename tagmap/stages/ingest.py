@@ -13,6 +13,15 @@ from tagmap.stages.options import IngestOptions
 
 UPSTREAM: tuple[str, ...] = ()
 FRAMES_FILE = "frames.json"
+UNDISTORTED_DIR = "undistorted"
+
+
+def _moved(path: str, tmp: Path, final: Path) -> str:
+    """A path inside the temporary stage folder, as it will be after the rename to ``final``."""
+    try:
+        return str(final / Path(path).relative_to(tmp))
+    except ValueError:
+        return path
 
 
 @dataclass(frozen=True)
@@ -30,7 +39,14 @@ def run(options: IngestOptions, inputs: Mapping[str, Any], out_dir: Path, contex
     from tagmap.frames import write_frame_table
     from tagmap.ingest import ingest_scene
 
-    frames = ingest_scene(context.scene_dir, **options.to_dict())
+    # non-pinhole COLMAP / nerfstudio frames are undistorted into this stage folder (its hash
+    # covers the inputs' content: an edited model is undistorted anew; nothing in a shared place)
+    frames = ingest_scene(context.scene_dir, **options.to_dict(), undistort_dir=out_dir / UNDISTORTED_DIR)
+    for f in frames.frames:  # paths as they will be once the temporary folder is renamed
+        f.image_path = _moved(f.image_path, out_dir, context.final_dir)
+    for key in ("undistorted_images", "colmap_model", "colmap_images"):
+        if isinstance(frames.extra.get(key), str):
+            frames.extra[key] = _moved(frames.extra[key], out_dir, context.final_dir)
     if len(frames) == 0:
         raise InputError(
             f"{context.scene_dir}: no usable frames; add images to the folder (or drop --max-frames/--stride)"

@@ -66,6 +66,17 @@ class IngestOptions(Options):
         None, "use at most this many frames after the stride (default: all)", minimum=1, example=20
     )
     stride: int = option(1, "use every Nth frame", minimum=1)
+    images_dir: str | None = option(
+        None,
+        "image folder of a COLMAP model, relative to the scene folder and inside it (hloc: the model in "
+        "outputs/sfm, the images elsewhere); default: images/ beside the model",
+        example="datasets/images",
+    )
+    up: str | None = option(
+        None,
+        "the world's up direction as x,y,z or +z/-y (recorded in the manifest); default: the input's, if it has one",
+        example="0,0,1",
+    )
 
 
 @dataclass(frozen=True)
@@ -131,6 +142,9 @@ class DepthOptions(Options):
     far_cap_m: float = far_cap_option()
 
 
+TAGGER_NUMERICS = "float32"  # every tagger on every device (no autocast / half precision)
+
+
 @dataclass(frozen=True)
 class TaggingOptions(Options):
     """Stage 5: the tagger, its files and the crop ensemble.
@@ -182,7 +196,13 @@ class TaggingOptions(Options):
         config=("tagger", "thresholds"),
         example="data/ram/ram_tag_list_threshold.txt",
     )
-    tagger_device: str = option("cpu", "torch device of the tagger (cpu, cuda, cuda:0)", config=("tagger", "device"))
+    tagger_device: str = option(
+        "cpu",
+        "torch device of the tagger (cpu, cuda, cuda:0); run-only: every device computes in float32 (no autocast), "
+        "so it is out of the stage hash (the numerics are in)",
+        config=("tagger", "device"),
+        significant=False,
+    )
     tagger_threads: int | None = option(
         None,
         "torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)",
@@ -215,7 +235,9 @@ class TaggingOptions(Options):
     def hash_dict(self) -> dict[str, Any]:
         from tagmap.stages.tagging import tagger_identity
 
-        return {**super().hash_dict(), **tagger_identity(self)}
+        # the device is run-only (DECISIONS: out of the hashes unless it changes numerics); what it
+        # computes in is hashed, so an autocast option would rebuild the stage
+        return {**super().hash_dict(), **tagger_identity(self), "numerics": TAGGER_NUMERICS}
 
     def tagger_kwargs(self, name: str, instances_path: str | None = None) -> dict[str, Any]:
         """Constructor options of tagger ``name`` (the resolved one, not ``auto``); unset = default."""

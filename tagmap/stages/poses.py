@@ -219,7 +219,11 @@ def run_poses(frames, out_stage: Path, options: SfmOptions, final_dir: Path | No
     if options.poses not in POSE_MODES:
         raise InputError(f"--poses {options.poses!r}: unknown; use one of {', '.join(POSE_MODES)}")
     check_poses(frames)
-    record: dict[str, Any] = {"mode": options.poses, "world_up": frames.world_up}
+    record: dict[str, Any] = {
+        "mode": options.poses,
+        "world_up": frames.world_up,
+        "world_up_source": frames.extra.get("world_up_source"),
+    }
     if options.poses == "auto" and frames.has_poses and frames.has_intrinsics:
         vt = _given_poses(frames, out_stage, options, record, log)
     else:

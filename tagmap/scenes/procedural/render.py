@@ -20,11 +20,12 @@ from tagmap.scenes.procedural.layout import GENERATOR_VERSION, Apartment
 from tagmap.scenes.procedural.materials import PATTERN_PLANKS, PATTERN_SPOTS, PATTERN_STRIPES, PATTERN_TILES
 from tagmap.scenes.procedural.walk import walkthrough_poses
 from tagmap.scenes.scene_folder import (
-    CAMERAS_FILE,
     MESH_FILE,
     SCENE_PARAMS_FILE,
+    check_replaceable_output,
     frame_record,
     write_cameras_json,
+    write_generated_marker,
     write_instances_json,
     write_rgb_png,
     write_uint16_png,
@@ -258,13 +259,7 @@ def write_mesh_ply(apartment: Apartment, path: str | os.PathLike) -> None:
 
 
 def _prepare_output(out_dir: Path) -> None:
-    if out_dir.exists():
-        if not out_dir.is_dir():
-            raise InputError(f"{out_dir}: exists and is not a folder; pick another output folder")
-        if any(out_dir.iterdir()) and not (out_dir / CAMERAS_FILE).is_file():
-            raise InputError(
-                f"{out_dir}: folder is not empty and is not a scene folder; pick an empty or new output folder"
-            )
+    check_replaceable_output(out_dir, "generate-scene")
 
 
 def render_walkthrough(
@@ -346,6 +341,7 @@ def render_walkthrough(
             "n_instances": len(apartment.rooms) + len(apartment.furniture),
         }
         (tmp / SCENE_PARAMS_FILE).write_text(json.dumps(params, indent=1) + "\n")
+        write_generated_marker(tmp, "generate-scene", seed=apartment.seed)
         replace_dir(tmp, out_dir)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)

@@ -1,0 +1,355 @@
+"""Issue 10 (trust): a build killed at random points of publishing never leaves a map that a reader
+takes for a good one, and malformed artifacts and tool calls give one-line errors, no traceback.
+
+The counts (faults and bad inputs tried, all survived) are printed: ``pytest -s`` shows them.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import random
+import shutil
+import signal
+
+import numpy as np
+import pyarrow as pa
+import pyarrow.parquet as pq
+import pytest
+from pipeline_helpers import procedural_scene
+
+from tagmap import artifacts, integrity, publish, workspace
+from tagmap.cli import main
+from tagmap.driver import build_map
+from tagmap.errors import InputError, TagmapError
+from tagmap.stages import STAGES, run_hash, stage_hashes, stage_module
+from tagmap.stages.options import BuildOptions
+from tagmap.tools import TagMapTools
+
+N_FAULT_SEEDS = 40
+
+
+@pytest.fixture(scope="module")
+def two_builds(tmp_path_factory):
+    """One scene built with two configurations: OUT A (published A), B's stage folders beside it."""
+    root = tmp_path_factory.mktemp("faults")
+    scene = procedural_scene(root / "scene", seed=7, n_rooms=2, n_frames=8)
+    opts_a = BuildOptions.from_flat(tagger_threads=1)
+    opts_b = BuildOptions.from_flat(tagger_threads=1, min_depth_m=0.3, graph_radius_m=3.0)
+    out_a, out_b = root / "a", root / "b"
+    build_map(scene, out_a, opts_a, note=lambda m: None)
+    build_map(scene, out_b, opts_b, note=lambda m: None)
+    return scene, out_a, out_b, opts_a, opts_b
+
+
+def _outputs(out, scene, opts):
+    hashes = stage_hashes(scene, opts.stages())
+    outs = {s: stage_module(s).read(workspace.stage_dir(out, s, hashes[s])) for s in STAGES}
+    return outs, hashes, run_hash(hashes)
+
+
+def _read_everything(d):
+    """What readers see: (run hash, n tags) of a consistent map, or the one-line refusal."""
+    try:
+        tools = TagMapTools.open(d)
+        tm = artifacts.load_map(d)
+        graph = artifacts.read_pose_graph(d)
+        proposals = artifacts.read_proposals(d / artifacts.PROPOSALS_FILE)
+    except InputError as exc:
+        return None, str(exc)
+    runs = {tm.run_hash, tools.tag_map.run_hash, integrity.run_hash_of(proposals)}
+    runs |= {integrity.run_hash_of(t) for t in graph or ()}
+    assert len(runs) == 1, runs  # every table of one build
+    return runs.pop(), len(tm)
+
+
+def test_kill_at_random_points_of_publishing(two_builds, tmp_path):
+    scene, out_a, out_b, opts_a, opts_b = two_builds
+    _, _, run_a = _outputs(out_a, scene, opts_a)
+    expected = {run_a: _read_everything(out_a)[1]}
+    steps: list[str] = []
+    original_step = publish._step
+    publish._step = steps.append  # record the named points of one publish
+    try:
+        probe = tmp_path / "probe"
+        shutil.copytree(out_a, probe, symlinks=True)
+        shutil.copytree(out_b / "stages", probe / "stages", dirs_exist_ok=True)
+        outs_b, hashes_b, run_b = _outputs(probe, scene, opts_b)
+        publish.publish_map(probe, scene, outs_b, opts_b.to_dict(), hashes_b, run_b, prune=False)
+    finally:
+        publish._step = original_step
+    expected[run_b] = _read_everything(probe)[1]
+    assert len(steps) >= 10, steps
+    rng = random.Random(10)
+    outcomes = {"old": 0, "new": 0, "refused": 0}
+    for seed in range(N_FAULT_SEEDS):
+        d = tmp_path / f"seed{seed}"
+        shutil.copytree(out_a, d, symlinks=True)
+        shutil.copytree(out_b / "stages", d / "stages", dirs_exist_ok=True)
+        outs_b, hashes_b, run_b = _outputs(d, scene, opts_b)
+        kill_at = steps[seed % len(steps)] if seed < len(steps) else rng.choice(steps)
+        pid = os.fork()
+        if pid == 0:  # the build: SIGKILLed at the chosen point of publishing
+            try:
+
+                def step(name, _at=kill_at):
+                    if name == _at:
+                        os.kill(os.getpid(), signal.SIGKILL)
+
+                publish._step = step
+                publish.publish_map(d, scene, outs_b, opts_b.to_dict(), hashes_b, run_b, prune=False)
+            finally:
+                os._exit(3)
+        _, status = os.waitpid(pid, 0)
+        assert os.WIFSIGNALED(status) and os.WTERMSIG(status) == signal.SIGKILL, (kill_at, status)
+        run, detail = _read_everything(d)
+        if run is None:
+            assert "\n" not in detail and "rebuild" in detail, detail
+            outcomes["refused"] += 1
+            assert not (workspace.is_published(d, run_a) or workspace.is_published(d, run_b))
+            assert main(["verify", str(d)]) == 1
+        else:
+            assert run in expected and detail == expected[run], (kill_at, run)
+            outcomes["old" if run == run_a else "new"] += 1
+            assert main(["verify", str(d)]) == 0
+        # the next build republishes: a consistent new map, and only our temporaries were removed
+        (d / ".user-notes.tmp-keep").write_text("mine")
+        publish.publish_map(d, scene, outs_b, opts_b.to_dict(), hashes_b, run_b, prune=False)
+        assert _read_everything(d) == (run_b, expected[run_b])
+        assert workspace.is_published(d, run_b) and (d / ".user-notes.tmp-keep").exists()
+        assert not [p for p in d.iterdir() if p.name.startswith(".") and ".tmp-" in p.name and "keep" not in p.name]
+        shutil.rmtree(d)
+    print(f"\nfault injection: {N_FAULT_SEEDS} kills at {len(set(steps))} publishing points survived: {outcomes}")
+    assert outcomes["refused"] > 0 and outcomes["old"] > 0 and sum(outcomes.values()) == N_FAULT_SEEDS
+
+
+def test_second_build_of_a_running_out_fails_naming_it(two_builds, tmp_path):
+    import socket
+    import subprocess
+
+    from tagmap import buildlock
+
+    scene, out_a, _, opts_a, opts_b = two_builds
+    out = tmp_path / "out"
+    shutil.copytree(out_a, out, symlinks=True)
+    sleeper = subprocess.Popen(["sleep", "60"])
+    try:
+        other = buildlock.Owner.this_process(pid=sleeper.pid)
+        buildlock.acquire(out, "someotherrun", other)
+        with pytest.raises(buildlock.BuildLockedError, match=rf"pid {sleeper.pid}@{socket.gethostname()}"):
+            build_map(scene, out, opts_b, note=lambda m: None)
+        assert workspace.read_build_status(out)["status"] == "ok"  # the running build's OUT untouched
+    finally:
+        sleeper.kill()
+        sleeper.wait()
+    # its process is dead now: the registration is stale and the build goes on
+    build_map(scene, out, opts_b, note=lambda m: None)
+    assert workspace.is_published(out, run_hash(stage_hashes(scene, opts_b.stages())))
+    assert buildlock.holders(out) == []
+
+
+# --- fuzz: malformed artifacts ----------------------------------------------------------------------
+def _small_map_dir(d):
+    from test_cli_core import small_map
+
+    artifacts.save_map(d, small_map())
+    return d
+
+
+def _mutants(rng):
+    """(name, function(table) -> table or bytes) of malformed viewpoints / tags files."""
+    big = 2**30
+
+    def set_col(name, values, typ=None):
+        def f(t):
+            i = t.schema.get_field_index(name)
+            arr = pa.array(values(t.num_rows), type=typ)
+            return t.set_column(i, pa.field(name, arr.type), arr)
+
+        return f
+
+    def meta(value):
+        return lambda t: t.replace_schema_metadata({b"tagmap": value})
+
+    def pose(fn):
+        def f(t):
+            T = np.array(t.column("T_world_cam").to_pylist(), dtype=np.float64)
+            fn(T)
+            return set_col("T_world_cam", lambda n: [list(r) for r in T], pa.list_(pa.float64()))(t)
+
+        return f
+
+    viewpoints = [
+        ("width 2^30", set_col("width", lambda n: [big] * n, pa.int32())),
+        ("height -1", set_col("height", lambda n: [-1] * n, pa.int32())),
+        ("fx 0", set_col("fx", lambda n: [0.0] * n, pa.float64())),
+        ("fy NaN", set_col("fy", lambda n: [float("nan")] * n, pa.float64())),
+        ("cx inf", set_col("cx", lambda n: [float("inf")] * n, pa.float64())),
+        ("fx as strings", set_col("fx", lambda n: ["two hundred"] * n)),
+        ("width as strings", set_col("width", lambda n: ["wide"] * n)),
+        ("poses as strings", set_col("T_world_cam", lambda n: ["identity"] * n)),
+        ("poses of 15 numbers", set_col("T_world_cam", lambda n: [[0.0] * 15] * n, pa.list_(pa.float64()))),
+        ("poses NaN", pose(lambda T: T.__setitem__((0, 0), float("nan")))),
+        ("poses scaled", pose(lambda T: T.__setitem__((1, 0), T[1, 0] * 3))),
+        ("poses sheared", pose(lambda T: T.__setitem__((0, 1), 0.7))),
+        ("poses far away", pose(lambda T: T.__setitem__((0, 3), 1e12))),
+        ("poses bottom row", pose(lambda T: T.__setitem__((0, 12), 1.0))),
+        ("near -1", set_col("near_m", lambda n: [-1.0] * n, pa.float32())),
+        ("far -inf", set_col("far_m", lambda n: [-float("inf")] * n, pa.float32())),
+        ("viewpoint ids null", set_col("viewpoint_id", lambda n: [None] * n, pa.string())),
+        ("metadata not JSON", meta(b"{not json")),
+        ("metadata a list", meta(b"[1, 2]")),
+        ("schema_version v2", meta(json.dumps({"artifact": "viewpoints", "schema_version": "v2"}).encode())),
+        ("schema_version 99.0", meta(json.dumps({"artifact": "viewpoints", "schema_version": "99.0"}).encode())),
+        ("schema_version huge", meta(json.dumps({"artifact": "viewpoints", "schema_version": "9" * 400}).encode())),
+        ("artifact tags", meta(json.dumps({"artifact": "tags", "schema_version": "1.0"}).encode())),
+        ("run_hash a number", meta(json.dumps({"artifact": "viewpoints", "run_hash": 7}).encode())),
+        ("metadata binary", meta(b"\xff\xfe\x00")),
+        ("no width column", lambda t: t.drop_columns(["width"])),
+        ("no rows", lambda t: t.slice(0, 0)),
+    ]
+    tags = [
+        ("confidence 7", set_col("confidence", lambda n: [7.0] * n, pa.float32())),
+        ("tag empty", set_col("tag", lambda n: [""] * n)),
+        ("tag null", set_col("tag", lambda n: [None] * n, pa.string())),
+        ("viewpoint unknown", set_col("viewpoint_id", lambda n: ["nowhere"] * n)),
+        ("confidence strings", set_col("confidence", lambda n: ["high"] * n)),
+        ("tags metadata not JSON", meta(b"}")),
+    ]
+    raw = [
+        ("empty file", lambda b: b""),
+        ("truncated", lambda b: b[: len(b) // 2]),
+        ("not parquet", lambda b: b"PAR1 hello"),
+        ("footer only", lambda b: b[-64:]),
+    ]
+    for k in range(12):  # random byte flips (a damaged disk, a bad copy)
+        pos = rng.randrange(8, 10_000)
+        raw.append(
+            (
+                f"flip {k}",
+                lambda b, pos=pos: b[: pos % len(b)] + bytes([b[pos % len(b)] ^ 0xFF]) + b[pos % len(b) + 1 :],
+            )
+        )
+    return viewpoints, tags, raw
+
+
+def _one_line_error(capsys, rc):
+    err = capsys.readouterr().err
+    assert "Traceback" not in err
+    errors = [line for line in err.splitlines() if "error" in line]
+    assert rc == 2 and len(errors) == 1, err
+    return errors[0]
+
+
+def test_fuzz_malformed_artifacts(tmp_path, capsys):
+    viewpoints, tags, raw = _mutants(random.Random(3))
+    good = _small_map_dir(tmp_path / "good")
+    tried = refused = 0
+    cases = [("viewpoints.parquet", n, f, "table") for n, f in viewpoints]
+    cases += [("tags.parquet", n, f, "table") for n, f in tags]
+    cases += [(file, n, f, "bytes") for file in ("viewpoints.parquet", "tags.parquet") for n, f in raw]
+    for i, (file, name, mutate, kind) in enumerate(cases):
+        d = tmp_path / f"m{i}"
+        shutil.copytree(good, d)
+        if kind == "table":
+            table = mutate(pq.read_table(d / file))
+            pq.write_table(table, d / file)
+        else:
+            (d / file).write_bytes(mutate((d / file).read_bytes()))
+        for argv in (["tags", str(d)], ["localize", str(d), "mug", "--json"], ["info", str(d)]):
+            tried += 1
+            try:
+                rc = main(argv)
+            except SystemExit as exc:  # argparse
+                rc = exc.code
+            if rc == 0 and name in ("no rows",) or (name.startswith("flip") and rc == 0):
+                capsys.readouterr()  # a flip in padding or an empty map can be valid
+                continue
+            line = _one_line_error(capsys, rc)
+            assert str(d) in line, (name, line)
+            refused += 1
+        with pytest.raises(TagmapError) if name not in ("no rows",) and not name.startswith("flip") else _maybe():
+            TagMapTools.open(d)
+        tried += 1
+    print(f"\nfuzz artifacts: {tried} malformed-artifact reads, {refused} refused with one line, 0 tracebacks")
+    assert refused >= 90
+
+
+class _maybe:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, typ, exc, tb):
+        return typ is None or issubclass(typ, TagmapError)
+
+
+# --- fuzz: tool calls -------------------------------------------------------------------------------
+def _random_value(rng, depth=0):
+    kinds = ["str", "num", "nan", "inf", "int", "none", "bool", "list", "dict", "deep", "huge"]
+    k = rng.choice(kinds if depth < 3 else kinds[:7])
+    if k == "str":
+        return rng.choice(["mug", "MUG ", "sofa#0", "mug#99", "", "\x00", "a" * 5000, "#", "😀", "sofa#-1"])
+    if k == "num":
+        return rng.uniform(-1e3, 1e3)
+    if k == "nan":
+        return float("nan")
+    if k == "inf":
+        return rng.choice([float("inf"), -float("inf")])
+    if k == "int":
+        return rng.choice([0, -1, 10**30, 2**63])
+    if k == "none":
+        return None
+    if k == "bool":
+        return rng.random() < 0.5
+    if k == "list":
+        return [_random_value(rng, depth + 1) for _ in range(rng.randrange(0, 5))]
+    if k == "dict":
+        return {rng.choice(["tag", "a", "b", "point", "k"]): _random_value(rng, depth + 1) for _ in range(3)}
+    if k == "deep":
+        v: object = 1
+        for _ in range(rng.choice([50, 3000])):
+            v = [v]
+        return v
+    return list(range(rng.choice([3, 100_000])))
+
+
+def test_fuzz_tool_calls():
+    from test_tools import boxes_table, viewpoints
+
+    from tagmap.tag_map import TagMap
+    from tagmap.viewpoints import look_at
+
+    vt = viewpoints([look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]), look_at([50, 50, 0], [1, 0, 0])])
+    tm = TagMap.from_dict(vt, {"mug": ["v0", "v1"], "sofa": ["v2"], "coffee table": ["v0", "v2"]})
+    proposals = boxes_table(
+        {"mug#0": [0, 0, 0, 1, 1, 1], "sofa#0": [3, 0, 0, 4, 1, 1], "coffee table#0": [0.5, 0.5, 0.5, 2, 2, 2]}
+    )
+    tools = TagMapTools(tm, proposals)
+    rng = random.Random(5)
+    schemas = tools.tool_schemas(True, True)
+    names = [s["function"]["name"] for s in schemas] + ["nope", "", "__init__", "call"]
+    params = {s["function"]["name"]: list(s["function"]["parameters"].get("properties", {})) for s in schemas}
+    tried = 0
+
+    def strict(text):
+        return json.loads(text, parse_constant=lambda c: pytest.fail(f"non-strict JSON constant {c}"))
+
+    for _ in range(600):
+        name = rng.choice(names)
+        keys = params.get(name, []) + ["extra"]
+        args: object = {k: _random_value(rng) for k in rng.sample(keys, rng.randrange(0, len(keys) + 1))}
+        if rng.random() < 0.25:
+            try:
+                text = json.dumps(args, allow_nan=True)
+            except RecursionError:  # the deep values: as text they are deep too
+                text = "[" * 5000 + "]" * 5000
+            args = rng.choice([text, "[" * 100_000, "{", "null", "[]", "1e999", "NaN", None])
+        tried += 1
+        result = tools.call(name, args)
+        assert isinstance(result, dict)
+        text = tools.call_json(name, args)
+        assert isinstance(strict(text), dict)
+    for args in ({"tag": ["a"]}, {"tag": {"x": 1}}, "[" * 50_000 + "]" * 50_000, {"tag": [[[[[]]]]] * 3}):
+        tried += 1
+        assert "error" in tools.call("localize_tag", args) or tools.call("localize_tag", args).get("found") is False
+    print(f"\nfuzz tool calls: {tried} calls, every one a strict-JSON result, 0 exceptions")
