@@ -50,13 +50,15 @@ def _run_ingest(scene, out, options=None):
 
 
 # 1 ---------------------------------------------------------------------------------------------------
-def test_undistortion_lives_in_out_and_follows_model_edits(shared_data, tmp_path):
-    scene, out = tmp_path / "radial", tmp_path / "out"
+def test_undistortion_lives_in_out_and_follows_model_edits(shared_data, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)  # OUT relative to the working folder (DECISIONS: must work everywhere)
+    scene, out = tmp_path / "radial", Path("out")
     _radial_model(shared_data, scene)
     shared_cache = Path(tempfile.gettempdir()) / "tagmap-undistorted"
     before = set(shared_cache.iterdir()) if shared_cache.is_dir() else set()
     frames, h = _run_ingest(scene, out)
     stage = workspace.stage_dir(out, "ingest", h)
+    assert stage.is_absolute()
     assert all(Path(f.image_path).is_relative_to(stage / "undistorted") for f in frames)
     assert all(Path(f.image_path).is_file() for f in frames)
     assert (set(shared_cache.iterdir()) if shared_cache.is_dir() else set()) == before
@@ -167,21 +169,20 @@ def test_out_inside_the_scene_and_fifos_are_not_inputs(tmp_path):
     assert fingerprint_inputs(scene)["sha256"] == before
 
 
-def test_out_dir_that_is_a_file_or_read_only_is_one_line(tmp_path):
+def test_out_dir_that_is_a_file_or_read_only_is_one_line(tmp_path, monkeypatch):
     f = tmp_path / "file"
     f.write_text("x")
     with pytest.raises(InputError, match="is a file, not a folder"):
         workspace.check_writable_out_dir(f)
+    with pytest.raises(InputError, match="is a file, not a folder"):
+        workspace.check_writable_out_dir(f / "out")
     ro = tmp_path / "ro"
     ro.mkdir()
-    ro.chmod(0o500)
-    try:
-        if os.access(ro, os.W_OK):
-            pytest.skip("running as root: permissions are not enforced")
-        with pytest.raises(InputError, match="read-only"):
-            workspace.check_writable_out_dir(ro / "out")
-    finally:
-        ro.chmod(0o700)
+    real_access = os.access
+    # root ignores permission bits: the folder answers as a read-only one would
+    monkeypatch.setattr(os, "access", lambda p, mode: False if Path(p) == ro else real_access(p, mode))
+    with pytest.raises(InputError, match=r"ro/out: the folder .*ro is read-only; make it writable or pass another"):
+        workspace.check_writable_out_dir(ro / "out")
 
 
 # 6 ---------------------------------------------------------------------------------------------------

@@ -149,13 +149,6 @@ def test_second_build_of_a_running_out_fails_naming_it(two_builds, tmp_path):
 
 
 # --- fuzz: malformed artifacts ----------------------------------------------------------------------
-def _small_map_dir(d):
-    from test_cli_core import small_map
-
-    artifacts.save_map(d, small_map())
-    return d
-
-
 def _mutants(rng):
     """(name, function(table) -> table or bytes) of malformed viewpoints / tags files."""
     big = 2**30
@@ -241,38 +234,82 @@ def _one_line_error(capsys, rc):
     return errors[0]
 
 
+def _proposal_mutants():
+    def set_col(name, fn):
+        def f(t):
+            i = t.schema.get_field_index(name)
+            col = t.column(name).to_pylist()
+            arr = pa.array(fn(col), type=t.schema.field(name).type)
+            return t.set_column(i, t.schema.field(name), arr)
+
+        return f
+
+    return [
+        ("xmin > xmax", set_col("xmin", lambda c: [v + 100.0 for v in c])),
+        ("box NaN", set_col("ymax", lambda c: [float("nan")] * len(c))),
+        ("level 2", set_col("level", lambda c: [2.0] * len(c))),
+        ("id without #", set_col("proposal_id", lambda c: ["mug"] * len(c))),
+        ("ids repeated", set_col("proposal_id", lambda c: [c[0]] * len(c))),
+        ("votes -1", set_col("votes", lambda c: [-1] * len(c))),
+    ]
+
+
 def test_fuzz_malformed_artifacts(tmp_path, capsys):
+    """Every malformed file, in a map without a manifest (another tool's) and in one whose manifest
+    lists the files' hashes: tags / localize / info exit 2 with one line naming the file, and
+    TagMapTools.open raises one TagmapError; never a traceback."""
+    from tagmap.localization import localize_all
+
     viewpoints, tags, raw = _mutants(random.Random(3))
-    good = _small_map_dir(tmp_path / "good")
-    tried = refused = 0
+    counts = {"tried": 0, "refused": 0, "valid": 0}
     cases = [("viewpoints.parquet", n, f, "table") for n, f in viewpoints]
     cases += [("tags.parquet", n, f, "table") for n, f in tags]
+    cases += [("proposals.parquet", n, f, "table") for n, f in _proposal_mutants()]
     cases += [(file, n, f, "bytes") for file in ("viewpoints.parquet", "tags.parquet") for n, f in raw]
-    for i, (file, name, mutate, kind) in enumerate(cases):
-        d = tmp_path / f"m{i}"
-        shutil.copytree(good, d)
-        if kind == "table":
-            table = mutate(pq.read_table(d / file))
-            pq.write_table(table, d / file)
-        else:
-            (d / file).write_bytes(mutate((d / file).read_bytes()))
-        for argv in (["tags", str(d)], ["localize", str(d), "mug", "--json"], ["info", str(d)]):
-            tried += 1
-            try:
+    for with_manifest in (False, True):
+        good = tmp_path / f"good{int(with_manifest)}"
+        from test_cli_core import small_map
+
+        artifacts.save_map(good, small_map(), artifacts.build_manifest() if with_manifest else None)
+        artifacts.write_proposals(good / "proposals.parquet", localize_all(small_map()))
+        if with_manifest:
+            artifacts.save_map(good, small_map())  # the manifest lists proposals.parquet too
+            manifest = artifacts.read_manifest(good / "manifest.json")
+            manifest["files"]["proposals.parquet"] = integrity.file_entry(good / "proposals.parquet")
+            artifacts.write_manifest(good / "manifest.json", manifest)
+        for i, (file, name, mutate, kind) in enumerate(cases):
+            d = tmp_path / f"m{int(with_manifest)}-{i}"
+            shutil.copytree(good, d)
+            if kind == "table":
+                pq.write_table(mutate(pq.read_table(d / file)), d / file)
+            else:
+                (d / file).write_bytes(mutate((d / file).read_bytes()))
+            # without a manifest, a flip in padding or an empty map can still be a valid map
+            may_be_valid = not with_manifest and (name == "no rows" or name.startswith("flip"))
+            for argv in (["tags", str(d)], ["localize", str(d), "mug", "--json"], ["info", str(d)]):
+                counts["tried"] += 1
                 rc = main(argv)
-            except SystemExit as exc:  # argparse
-                rc = exc.code
-            if rc == 0 and name in ("no rows",) or (name.startswith("flip") and rc == 0):
-                capsys.readouterr()  # a flip in padding or an empty map can be valid
-                continue
-            line = _one_line_error(capsys, rc)
-            assert str(d) in line, (name, line)
-            refused += 1
-        with pytest.raises(TagmapError) if name not in ("no rows",) and not name.startswith("flip") else _maybe():
-            TagMapTools.open(d)
-        tried += 1
-    print(f"\nfuzz artifacts: {tried} malformed-artifact reads, {refused} refused with one line, 0 tracebacks")
-    assert refused >= 90
+                if rc == 0 and (may_be_valid or (file == "proposals.parquet" and argv[0] != "localize")):
+                    capsys.readouterr()
+                    counts["valid"] += 1
+                    continue
+                line = _one_line_error(capsys, rc)
+                assert str(d) in line, (name, line)
+                counts["refused"] += 1
+            counts["tried"] += 1
+            try:
+                TagMapTools.open(d)
+                assert may_be_valid, (name, with_manifest)
+                counts["valid"] += 1
+            except TagmapError as exc:
+                assert "\n" not in str(exc)
+                counts["refused"] += 1
+            shutil.rmtree(d)
+    print(
+        f"\nfuzz artifacts: {len(cases)} malformed files x 2 map kinds, {counts['tried']} reads: "
+        f"{counts['refused']} refused with one line, {counts['valid']} still valid maps, 0 tracebacks"
+    )
+    assert counts["refused"] >= 300
 
 
 class _maybe:
