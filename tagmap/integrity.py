@@ -127,10 +127,14 @@ def check_file(path: Path, data: bytes, run_hash: str | None) -> None:
             )
         return
     if len(data) != entry.get("bytes") or sha256_bytes(data) != entry.get("sha256"):
+        what = (
+            f"{len(data)} bytes, manifest.json lists {entry.get('bytes')}"
+            if len(data) != entry.get("bytes")
+            else "its sha256 differs from the one manifest.json lists"
+        )
         raise MixedMapError(
-            f"{path}: does not match manifest.json ({len(data)} bytes, the manifest lists {entry.get('bytes')} with "
-            f"another sha256; the map was changed or a build was interrupted while publishing); "
-            f"{rebuild_hint(path.parent, manifest)}"
+            f"{path}: does not match manifest.json ({what}: the map was changed, or a build was interrupted while "
+            f"publishing); {rebuild_hint(path.parent, manifest)}"
         )
     if expected_run is not None and run_hash != expected_run:
         raise MixedMapError(

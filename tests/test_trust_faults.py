@@ -63,7 +63,7 @@ def _read_everything(d):
     return runs.pop(), len(tm)
 
 
-def test_kill_at_random_points_of_publishing(two_builds, tmp_path):
+def test_kill_at_random_points_of_publishing(two_builds, tmp_path, capsys):
     scene, out_a, out_b, opts_a, opts_b = two_builds
     _, _, run_a = _outputs(out_a, scene, opts_a)
     expected = {run_a: _read_everything(out_a)[1]}
@@ -108,10 +108,12 @@ def test_kill_at_random_points_of_publishing(two_builds, tmp_path):
             outcomes["refused"] += 1
             assert not (workspace.is_published(d, run_a) or workspace.is_published(d, run_b))
             assert main(["verify", str(d)]) == 1
+            assert "checks failed; rebuild it" in capsys.readouterr().out
         else:
             assert run in expected and detail == expected[run], (kill_at, run)
             outcomes["old" if run == run_a else "new"] += 1
             assert main(["verify", str(d)]) == 0
+            assert capsys.readouterr().out.rstrip().endswith(": consistent")
         # the next build republishes: a consistent new map, and only our temporaries were removed
         (d / ".user-notes.tmp-keep").write_text("mine")
         publish.publish_map(d, scene, outs_b, opts_b.to_dict(), hashes_b, run_b, prune=False)
@@ -119,8 +121,46 @@ def test_kill_at_random_points_of_publishing(two_builds, tmp_path):
         assert workspace.is_published(d, run_b) and (d / ".user-notes.tmp-keep").exists()
         assert not [p for p in d.iterdir() if p.name.startswith(".") and ".tmp-" in p.name and "keep" not in p.name]
         shutil.rmtree(d)
-    print(f"\nfault injection: {N_FAULT_SEEDS} kills at {len(set(steps))} publishing points survived: {outcomes}")
+    with capsys.disabled():
+        print(f"\nfault injection: {N_FAULT_SEEDS} kills at {len(set(steps))} publishing points survived: {outcomes}")
     assert outcomes["refused"] > 0 and outcomes["old"] > 0 and sum(outcomes.values()) == N_FAULT_SEEDS
+
+
+def test_a_reader_during_publishing_waits_and_gets_the_new_map(two_builds, tmp_path):
+    """A reader that meets a half-replaced map while the build is publishing (its lock says so)
+    waits for it and reads the new map, instead of refusing or mixing."""
+    import time
+
+    scene, out_a, out_b, opts_a, opts_b = two_builds
+    d = tmp_path / "live"
+    shutil.copytree(out_a, d, symlinks=True)
+    shutil.copytree(out_b / "stages", d / "stages", dirs_exist_ok=True)
+    outs_b, hashes_b, run_b = _outputs(d, scene, opts_b)
+    reached = tmp_path / "reached"
+    pid = os.fork()
+    if pid == 0:
+        try:
+
+            def step(name):
+                if name == "replaced tags.parquet":  # viewpoints and tags new, the rest old
+                    reached.write_text("x")
+                    time.sleep(1.5)
+
+            publish._step = step
+            publish.publish_map(d, scene, outs_b, opts_b.to_dict(), hashes_b, run_b, prune=False)
+        finally:
+            os._exit(0)
+    try:
+        while not reached.exists():
+            time.sleep(0.01)
+        assert integrity.publishing_now(d)
+        started = time.monotonic()
+        tools = TagMapTools.open(d)  # mixed right now: waits for the publish to finish
+        assert time.monotonic() - started > 0.5
+        assert tools.tag_map.run_hash == run_b and tools.has_published_proposals
+    finally:
+        os.waitpid(pid, 0)
+    assert _read_everything(d)[0] == run_b
 
 
 def test_second_build_of_a_running_out_fails_naming_it(two_builds, tmp_path):
