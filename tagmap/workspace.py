@@ -94,6 +94,8 @@ def owns_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, finge
     nothing but this pipeline's bookkeeping (a first build that failed early). Never write into
     someone else's folder."""
     out = Path(out_dir).resolve()
+    if out.exists() and not out.is_dir():
+        return False  # a file (or a FIFO ...) named as OUT: never ours to write into
     try:
         record = _read_scene_record(out)
     except InputError:

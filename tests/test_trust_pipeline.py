@@ -49,3 +49,13 @@ def test_out_dir_inside_the_scene_dir_with_relative_paths(scene, tmp_path):
     assert second.returncode == 0, second.stderr[-3000:]
     assert sorted(p.name for p in (out / "stages").iterdir()) == folders  # no stage folder per run
     assert len(stages_run(out)) == len(STAGES)  # nothing ran again
+
+
+def test_out_dir_that_is_a_file_is_one_line(scene, tmp_path):
+    out = tmp_path / "out"
+    out.write_text("not a folder")
+    proc = run_luigi(["BuildTagMap", "--scene-dir", str(scene), "--out-dir", str(out), "--local-scheduler"])
+    assert proc.returncode != 0 and "Traceback" not in proc.stderr
+    errors = [line for line in proc.stderr.splitlines() if line.startswith("tagmap: error:")]
+    assert len(errors) == 1 and f"{out}: is a file, not a folder" in errors[0], proc.stderr[-2000:]
+    assert out.read_text() == "not a folder"
