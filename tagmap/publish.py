@@ -337,6 +337,7 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
             staged.append((tmp, d / name))
             pq.write_table(artifacts.conform(src, name[: -len(".parquet")], d / name, new_run), tmp, compression="zstd")
             files[name] = file_entry(tmp)
+            _step(f"staged {name}")
         tmp = temporary_path(target)
         staged.append((tmp, target))
         pq.write_table(artifacts.conform(table, "proposals", target, new_run), tmp, compression="zstd")
@@ -354,10 +355,13 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
         manifest.update(run_hash=new_run, files=dict(sorted(files.items())))
         manifest_tmp.write_text(json.dumps(manifest, indent=2, default=json_default) + "\n")
         _fsync(manifest_tmp)
+        _step("staged manifest.json")
         buildlock.set_state(d, new_run, "publishing")
         for tmp, final in staged:
             os.replace(tmp, final)
+            _step(f"replaced {final.name}")
         os.replace(manifest_tmp, d / MANIFEST_FILE)
+        _step("replaced manifest.json")
     except BaseException:
         for tmp, _final in staged:
             tmp.unlink(missing_ok=True)

@@ -126,6 +126,60 @@ def test_kill_at_random_points_of_publishing(two_builds, tmp_path, capsys):
     assert outcomes["refused"] > 0 and outcomes["old"] > 0 and sum(outcomes.values()) == N_FAULT_SEEDS
 
 
+def test_kill_while_localize_all_republishes(tmp_path):
+    """`tagmap localize --all` republishes proposals.parquet as part of the map: killed at any of its
+    points, readers see the old map, the new one, or a one-line refusal."""
+    from test_cli_core import small_map
+
+    from tagmap.localization import LocalizationOptions, localize_all
+
+    good = tmp_path / "good"
+    artifacts.save_map(good, small_map(), artifacts.build_manifest())
+    assert main(["localize", str(good), "--all"]) == 0
+    old_run = artifacts.read_manifest(good / "manifest.json")["run_hash"]
+    params = LocalizationOptions(voxel_size_m=0.3)
+    table = localize_all(small_map(), params)
+    steps: list[str] = []
+    original_step = publish._step
+    publish._step = steps.append
+    try:
+        probe = tmp_path / "probe"
+        shutil.copytree(good, probe)
+        publish.republish_proposals(probe, table, params)
+    finally:
+        publish._step = original_step
+    new_run = artifacts.read_manifest(probe / "manifest.json")["run_hash"]
+    outcomes = {"old": 0, "new": 0, "refused": 0}
+    for kill_at in steps:
+        d = tmp_path / f"k-{len(outcomes)}-{sum(outcomes.values())}"
+        shutil.copytree(good, d)
+        pid = os.fork()
+        if pid == 0:
+            try:
+
+                def step(name, _at=kill_at):
+                    if name == _at:
+                        os.kill(os.getpid(), signal.SIGKILL)
+
+                publish._step = step
+                publish.republish_proposals(d, table, params)
+            finally:
+                os._exit(3)
+        _, status = os.waitpid(pid, 0)
+        assert os.WIFSIGNALED(status), kill_at
+        try:
+            tools = TagMapTools.open(d)
+        except InputError as exc:
+            assert "\n" not in str(exc) and "rebuild" in str(exc)
+            outcomes["refused"] += 1
+            continue
+        run = tools.tag_map.run_hash
+        assert run in (old_run, new_run), kill_at
+        outcomes["old" if run == old_run else "new"] += 1
+    print(f"\nfault injection (localize --all): {len(steps)} kills survived: {outcomes}")
+    assert outcomes["refused"] and outcomes["old"] and outcomes["new"]
+
+
 def test_a_reader_during_publishing_waits_and_gets_the_new_map(two_builds, tmp_path):
     """A reader that meets a half-replaced map while the build is publishing (its lock says so)
     waits for it and reads the new map, instead of refusing or mixing."""
