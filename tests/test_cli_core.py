@@ -85,26 +85,34 @@ def test_localize_tag_json_and_text(map_dir, capsys):
     assert main(["localize", str(map_dir), "mug"]) == 0
     out = capsys.readouterr().out
     assert "mug#0" in out and "mug#1" in out
-    # a flag reaches the parameters: one level only (levels are the paper's containment suppression)
-    assert main(["localize", str(map_dir), "mug", "--json", "--preset", "paper", "--levels", "0"]) == 0
+    # a localization flag needs --recompute (the published proposals are read as they are)
+    assert main(["localize", str(map_dir), "mug", "--json", "--levels", "0"]) == 2
+    assert "add --recompute" in capsys.readouterr().err
+    # with --recompute the flag reaches the parameters: one level only (levels are the paper's
+    # containment suppression, hence the preset; a flag beside it wins)
+    assert main(["localize", str(map_dir), "mug", "--json", "--recompute", "--preset", "paper", "--levels", "0"]) == 0
     assert {r["level"] for r in json.loads(capsys.readouterr().out)} == {0.0}
-    assert main(["localize", str(map_dir), "mug", "--json", "--weight-by-confidence"]) == 0
+    assert main(["localize", str(map_dir), "mug", "--json", "--relocalize", "--weight-by-confidence"]) == 0
     assert "score" in json.loads(capsys.readouterr().out)[0]
 
 
 def test_localize_preset_and_explicit_flags(map_dir, capsys):
     from tagmap.cli import build_parser
-    from tagmap.cli.localize import params_from_args
+    from tagmap.cli.localize import recompute_params
 
     def params(*flags):
-        return params_from_args(build_parser().parse_args(["localize", str(map_dir), "mug", *flags]))
+        args = build_parser().parse_args(["localize", str(map_dir), "mug", "--recompute", *flags])
+        return recompute_params(args, map_dir, allowed=True)
 
     assert params() == LocalizationOptions()
     assert params("--preset", "paper") == LocalizationOptions.preset("paper")
     # a flag given beside the preset wins, even when it names the class default
     explicit = params("--preset", "paper", "--dbscan-eps-rule", "<", "--voxel-size-m", "0.2")
     assert explicit == LocalizationOptions.preset("paper", dbscan_eps_rule="<")
-    assert main(["localize", str(map_dir), "mug", "--json", "--preset", "paper"]) == 0
+    # a preset without --recompute is refused: the published proposals are read as they are
+    assert main(["localize", str(map_dir), "mug", "--json", "--preset", "paper"]) == 2
+    assert "--preset" in capsys.readouterr().err
+    assert main(["localize", str(map_dir), "mug", "--json", "--recompute", "--preset", "paper"]) == 0
     paper = localize_all(small_map(), LocalizationOptions.preset("paper"), tags=["mug"]).to_pylist()
     assert json.loads(capsys.readouterr().out) == paper
 
@@ -131,12 +139,13 @@ def test_errors_exit_2_with_one_line(map_dir, capsys):
     assert "TAG or --all" in capsys.readouterr().err
     assert main(["localize", str(map_dir), "mug", "--levels", "0,x"]) == 2
     assert "--levels" in capsys.readouterr().err
-    assert main(["localize", str(map_dir), "mug", "--far-cap", "100", "--max-frustum-voxels", "1000"]) == 0
+    cap = ["--recompute", "--far-cap", "100", "--max-frustum-voxels", "1000"]
+    assert main(["localize", str(map_dir), "mug", *cap]) == 0
     # far_m is 4 m here, so the cap does not bite; a far plane of 100 m does
     tm = small_map()
     tm.viewpoints.far_m[:] = 100.0
     artifacts.save_map(map_dir, tm)
-    assert main(["localize", str(map_dir), "mug", "--far-cap", "100", "--max-frustum-voxels", "1000"]) == 2
+    assert main(["localize", str(map_dir), "mug", *cap]) == 2
     assert "max_frustum_voxels" in capsys.readouterr().err
     assert main(["info", str(map_dir / "nope")]) == 2
 
