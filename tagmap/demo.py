@@ -1,6 +1,6 @@
 """`make demo`: the whole pipeline on the project's procedural apartment, and a picture of it.
 
-    python -m tagmap.demo [--out demo_out] [--seed 0] [--rooms 3] [--frames 36] [--luigi]
+    python -m tagmap.demo [--out demo_out] [--seed 0] [--rooms 3] [--frames 60] [--orbit 1.5] [--luigi]
 
 1. generates a small apartment (named rooms, furniture with class names and boxes, textured
    walls) and renders a walk-through into a label-carrying scene folder (RGB, depth, instance
@@ -48,16 +48,16 @@ def _scene_matches(scene_dir: Path, want: dict) -> bool:
         return False
 
 
-def generate(scene_dir: Path, seed: int, rooms: int, frames: int, width: int, height: int) -> Path:
+def generate(scene_dir: Path, seed: int, rooms: int, frames: int, width: int, height: int, orbit: float = 1.5) -> Path:
     """The procedural scene folder (re-generated only when the arguments changed)."""
     from tagmap.scenes.procedural import generate_scene
 
-    want = {"seed": seed, "rooms": rooms, "frames": frames, "width": width, "height": height}
+    want = {"seed": seed, "rooms": rooms, "frames": frames, "width": width, "height": height, "orbit": orbit}
     if _scene_matches(scene_dir, want):
         print(f"scene: {scene_dir} (already generated)")
         return scene_dir
     t0 = time.perf_counter()
-    generate_scene(scene_dir, seed=seed, n_rooms=rooms, n_frames=frames, width=width, height=height)
+    generate_scene(scene_dir, seed=seed, n_rooms=rooms, n_frames=frames, width=width, height=height, max_orbit_m=orbit)
     (scene_dir / ".demo-args.json").write_text(json.dumps(want))
     print(f"scene: {scene_dir} ({frames} frames {width}x{height}, {rooms} rooms) in {time.perf_counter() - t0:.0f} s")
     return scene_dir
@@ -186,7 +186,7 @@ def draw(
         outlines += [Outline(i["box"], None, colour, "--", 1.5) for i in instances if i["class"] == tag]
         top = localized[tag]["proposals"][0]
         size = " x ".join(f"{v:.1f}" for v in top["size"][:2])
-        legend[tag] = f"{tag}: {top['id']} ({size} m, surface voting); dashed: ground truth"
+        legend[tag] = f"{tag}: {top['id']} ({size} m, surface voting, peak_extent 1); dashed: ground truth"
         lo, hi = top["box"]["min"], top["box"]["max"]
         boxes[tag] = [Proposal(tag, top["id"], top["votes"], top["level"], top["n_voxels"], (*lo, *hi))]
     tags = list(localized)
@@ -241,12 +241,30 @@ def box_centre_error(proposal: dict, instances: list[dict], tag: str) -> float:
     return float(min(np.linalg.norm(c - g) for g in centres)) if centres else float("nan")
 
 
+def box_distance(proposal: dict, instances: list[dict], tag: str) -> float:
+    """Distance from the top proposal's centre to the nearest ground-truth box of the tag (0 when
+    the centre lies inside one): a small box anywhere on a large object (a bed) counts as right."""
+    c = np.asarray(proposal["center"], dtype=float)
+    gaps = [
+        np.linalg.norm(np.maximum(0.0, np.maximum(np.asarray(i["box"][:3]) - c, c - np.asarray(i["box"][3:]))))
+        for i in instances
+        if i["class"] == tag
+    ]
+    return float(min(gaps)) if gaps else float("nan")
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m tagmap.demo", description=__doc__.splitlines()[0])
     parser.add_argument("--out", default="demo_out", help="output folder (scene/, map/, demo.png)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rooms", type=int, default=3)
-    parser.add_argument("--frames", type=int, default=36)
+    parser.add_argument("--frames", type=int, default=60)
+    parser.add_argument(
+        "--orbit",
+        type=float,
+        default=1.5,
+        help="largest semi-axis (m) of the camera's look-around orbit in each room (the generator's default is 0.7)",
+    )
     parser.add_argument("--width", type=int, default=320)
     parser.add_argument("--height", type=int, default=240)
     parser.add_argument("--luigi", action="store_true", help="build through `luigi --module pipeline` (a subprocess)")
@@ -256,7 +274,7 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width, args.height)
+    scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width, args.height, args.orbit)
     map_dir = out / "map"
     build_map(scene, map_dir, args.luigi, args.workers)
 
@@ -287,11 +305,12 @@ def main(argv: list[str] | None = None) -> int:
         result = surface.localize_tag(tag)
         localized[tag] = result
         top = result["proposals"][0]
-        err = box_centre_error(top, instances, tag)
+        err, gap = box_centre_error(top, instances, tag), box_distance(top, instances, tag)
         print(
             f"\nlocalize_tag({tag!r}) with {OBJECT_BOX_OPTIONS}: {len(result['proposals'])} proposals; "
             f"best {top['id']} votes {top['votes']} centre {np.round(top['center'], 2).tolist()} size "
-            f"{np.round(top['size'], 2).tolist()} m; {err:.2f} m from the nearest ground-truth {tag}"
+            f"{np.round(top['size'], 2).tolist()} m; {err:.2f} m from the nearest ground-truth {tag}'s centre, "
+            f"{gap:.2f} m from its box{' (centre inside)' if gap == 0 else ''}"
         )
     room = pick_room(tools)
     if room is not None:

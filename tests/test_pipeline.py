@@ -439,6 +439,8 @@ def test_demo_runs_and_draws(tmp_path):
     assert "with {'voting': 'surface'" in proc.stdout, proc.stdout[-3000:]
     assert "(a room tag; the map's own proposals)" in proc.stdout, proc.stdout[-3000:]
     assert "region_region_dist(" in proc.stdout and '"method": "pose_graph"' in proc.stdout
+    # each drawn box reports how far it is from the ground truth (centre and box)
+    assert proc.stdout.count("'s centre, ") == 2 and proc.stdout.count(" m from its box") == 2, proc.stdout[-3000:]
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both

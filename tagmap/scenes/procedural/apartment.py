@@ -17,7 +17,7 @@ from tagmap.scenes.procedural.catalogue import (
     WINDOW,
     Spec,
 )
-from tagmap.scenes.procedural.geometry import DOOR_WIDTH_M, WALL_INWARD, WALL_THICKNESS_M, Box
+from tagmap.scenes.procedural.geometry import DOOR_WIDTH_M, MAX_ORBIT_M, WALL_INWARD, WALL_THICKNESS_M, Box
 from tagmap.scenes.procedural.layout import (
     MAX_ROOMS,
     ROOM_CLASS_ORDER,
@@ -37,13 +37,19 @@ from tagmap.scenes.procedural.walk import _walk
 
 
 def generate_apartment(
-    seed: int = 0, n_rooms: int = 4, room_classes: Sequence[str] | None = None, extra_door_probability: float = 0.35
+    seed: int = 0,
+    n_rooms: int = 4,
+    room_classes: Sequence[str] | None = None,
+    extra_door_probability: float = 0.35,
+    max_orbit_m: float = MAX_ORBIT_M,
 ) -> Apartment:
     """A seeded apartment of ``n_rooms`` (1..10) rooms with doors, furniture and one mesh.
 
     The same arguments always give the same apartment (numpy ``default_rng(seed)``).
     ``room_classes`` overrides the room tags (default: the first rooms of ``ROOM_CLASS_ORDER``,
-    shuffled onto the grid by the seed).
+    shuffled onto the grid by the seed). ``max_orbit_m`` caps the semi-axes of the walk's
+    look-around orbit in each room (larger: the camera circles the room's middle instead of
+    standing in it; furniture is placed around the walk, so it changes the layout too).
     """
     if not 1 <= int(n_rooms) <= MAX_ROOMS:
         raise InputError(f"--rooms {n_rooms}: an apartment has 1 to {MAX_ROOMS} rooms; pick a count in that range")
@@ -105,7 +111,7 @@ def generate_apartment(
     if missing:  # cannot happen with the grid layout; guard the walk's assumption
         raise RuntimeError(f"rooms {missing[0]} of the walk share no wall")
 
-    walk = _walk(rooms, order, doors_between)
+    walk = _walk(rooms, order, doors_between, max_orbit_m)
 
     materials = MaterialTable()
     mesh = MeshBuilder()

@@ -361,10 +361,13 @@ def generate_scene(
     width: int = 320,
     height: int = 240,
     progress: bool = True,
+    max_orbit_m: float | None = None,
     **render_options,
 ) -> Path:
-    """``generate_apartment`` + ``render_walkthrough``: one call for the CLI, the demo and tests."""
-    apartment = generate_apartment(seed=seed, n_rooms=n_rooms)
+    """``generate_apartment`` + ``render_walkthrough``: one call for the CLI, the demo and tests
+    (``max_orbit_m``: ``generate_apartment``'s, None = its default)."""
+    extra = {} if max_orbit_m is None else {"max_orbit_m": max_orbit_m}
+    apartment = generate_apartment(seed=seed, n_rooms=n_rooms, **extra)
     return render_walkthrough(
         apartment, out_dir, n_frames=n_frames, width=width, height=height, progress=progress, **render_options
     )

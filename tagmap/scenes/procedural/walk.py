@@ -12,25 +12,28 @@ from tagmap.scenes.procedural.layout import Apartment, Door, Room
 # --- walk -------------------------------------------------------------------------------------
 
 
-def _orbit_axes(room: Room) -> tuple[float, float]:
+def _orbit_axes(room: Room, max_orbit_m: float = MAX_ORBIT_M) -> tuple[float, float]:
     x0, y0, _, x1, y1, _ = room.box
     half_x, half_y = (x1 - x0) / 2 - WALL_CLEARANCE_M, (y1 - y0) / 2 - WALL_CLEARANCE_M
-    return (float(np.clip(half_x, 0.35, MAX_ORBIT_M)), float(np.clip(half_y, 0.35, MAX_ORBIT_M)))
+    return (float(np.clip(half_x, 0.35, max_orbit_m)), float(np.clip(half_y, 0.35, max_orbit_m)))
 
 
-def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, int], Door]) -> np.ndarray:
+def _walk(
+    rooms: list[Room], order: list[int], doors_between: dict[tuple[int, int], Door], max_orbit_m: float = MAX_ORBIT_M
+) -> np.ndarray:
     """Dense walk samples (x, y, yaw): in every room an inward-looking orbit (an ellipse around
     the centre, camera looking at the centre), joined by straight walks through the doors.
 
     The orbit of a room starts where the entry door's ray from the centre meets the ellipse and
     ends opposite the exit door, so the camera looks where it walks at both joins. It takes the
     shorter way round unless that is under a quarter turn; the first and last rooms get half a
-    turn, a single room a full turn.
+    turn, a single room a full turn. ``max_orbit_m`` caps the ellipse's semi-axes (the camera
+    always keeps ``WALL_CLEARANCE_M`` from the walls).
     """
     samples: list[np.ndarray] = []
 
     def orbit_point(room: Room, phi: float) -> np.ndarray:
-        ax, ay = _orbit_axes(room)
+        ax, ay = _orbit_axes(room, max_orbit_m)
         return room.centre_xy + np.array([ax * math.cos(phi), ay * math.sin(phi)])
 
     def line(p: np.ndarray, q: np.ndarray, yaw_p: float, yaw_q: float) -> None:
@@ -76,7 +79,7 @@ def _walk(rooms: list[Room], order: list[int], doors_between: dict[tuple[int, in
             line(door_xy, start_xy, mid, yaw_in)
         n = max(8, int(abs(sweep) / math.radians(0.5)))
         phis = phi_start + np.linspace(0.0, sweep, n)
-        ax, ay = _orbit_axes(room)
+        ax, ay = _orbit_axes(room, max_orbit_m)
         xy = room.centre_xy + np.column_stack([ax * np.cos(phis), ay * np.sin(phis)])
         look = room.centre_xy - xy
         yaw = np.arctan2(look[:, 1], look[:, 0])
