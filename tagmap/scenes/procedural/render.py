@@ -15,7 +15,7 @@ from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.raycast import raycasting_scene
 from tagmap.scenes.procedural.apartment import generate_apartment
-from tagmap.scenes.procedural.geometry import CAMERA_HEIGHT_M
+from tagmap.scenes.procedural.geometry import CAMERA_HEIGHT_M, MAX_ORBIT_M
 from tagmap.scenes.procedural.layout import GENERATOR_VERSION, Apartment
 from tagmap.scenes.procedural.materials import PATTERN_PLANKS, PATTERN_SPOTS, PATTERN_STRIPES, PATTERN_TILES
 from tagmap.scenes.procedural.walk import walkthrough_poses
@@ -366,8 +366,9 @@ def generate_scene(
 ) -> Path:
     """``generate_apartment`` + ``render_walkthrough``: one call for the CLI, the demo and tests
     (``max_orbit_m``: ``generate_apartment``'s, None = its default)."""
-    extra = {} if max_orbit_m is None else {"max_orbit_m": max_orbit_m}
-    apartment = generate_apartment(seed=seed, n_rooms=n_rooms, **extra)
+    apartment = generate_apartment(
+        seed=seed, n_rooms=n_rooms, max_orbit_m=MAX_ORBIT_M if max_orbit_m is None else max_orbit_m
+    )
     return render_walkthrough(
         apartment, out_dir, n_frames=n_frames, width=width, height=height, progress=progress, **render_options
     )
