@@ -441,6 +441,12 @@ def test_demo_runs_and_draws(tmp_path):
     assert "region_region_dist(" in proc.stdout and '"method": "pose_graph"' in proc.stdout
     # each drawn box reports how far it is from the ground truth (centre and box)
     assert proc.stdout.count("'s centre, ") == 2 and proc.stdout.count(" m from its box") == 2, proc.stdout[-3000:]
+    # ... and the picture claims the boxes sit on their objects: each centre within 0.3 m of a
+    # ground-truth box of its class (measured 0.05 and 0.00 m on this seed and size)
+    import re
+
+    gaps = [float(g) for g in re.findall(r"centre, (\d+\.\d+) m from its box", proc.stdout)]
+    assert len(gaps) == 2 and max(gaps) <= 0.3, proc.stdout[-3000:]
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both
