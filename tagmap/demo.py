@@ -30,6 +30,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import sys
 import time
 from pathlib import Path
@@ -56,6 +57,11 @@ def generate(scene_dir: Path, seed: int, rooms: int, frames: int, width: int, he
     if _scene_matches(scene_dir, want):
         print(f"scene: {scene_dir} (already generated)")
         return scene_dir
+    from tagmap.scenes.scene_folder import GENERATED_MARKER
+
+    if (scene_dir / ".demo-args.json").is_file() and not (scene_dir / GENERATED_MARKER).is_file():
+        # a scene an earlier version of this demo made (before generators wrote their marker): ours
+        shutil.rmtree(scene_dir)
     t0 = time.perf_counter()
     generate_scene(scene_dir, seed=seed, n_rooms=rooms, n_frames=frames, width=width, height=height, max_orbit_m=orbit)
     (scene_dir / ".demo-args.json").write_text(json.dumps(want))
@@ -274,7 +280,13 @@ def main(argv: list[str] | None = None) -> int:
     out = Path(args.out).resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width, args.height, args.orbit)
+    from tagmap.errors import TagmapError
+
+    try:
+        scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width, args.height, args.orbit)
+    except TagmapError as exc:
+        print(f"tagmap demo: {exc}", file=sys.stderr)
+        return 2
     map_dir = out / "map"
     build_map(scene, map_dir, args.luigi, args.workers)
 

@@ -454,3 +454,21 @@ def test_demo_runs_and_draws(tmp_path):
     view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both
     assert f"viewer: {view}" in proc.stdout and f"top-down: {top}" in proc.stdout
     assert 5_000_000 < view.stat().st_size <= 20_000_000 and top.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_demo_replaces_its_own_older_scene_but_not_a_foreign_folder(tmp_path, capsys):
+    from tagmap import demo
+
+    old = tmp_path / "scene"  # what an earlier demo left: its args file, no generator marker
+    old.mkdir()
+    (old / "cameras.json").write_text("{}")
+    (old / ".demo-args.json").write_text("{}")
+    demo.generate(old, seed=0, rooms=1, frames=4, width=64, height=48)
+    assert (old / "tagmap-generated.json").is_file() and (old / "scene.json").is_file()
+    foreign = tmp_path / "out" / "scene"  # e.g. a 3D Gaussian Splatting output: refused in one line, kept
+    foreign.mkdir(parents=True)
+    (foreign / "cameras.json").write_text("{}")
+    argv = ["--out", str(tmp_path / "out"), "--frames", "4", "--rooms", "1", "--width", "64", "--height", "48"]
+    assert demo.main(argv) == 2
+    assert "not made by tagmap generate-scene" in capsys.readouterr().err
+    assert (foreign / "cameras.json").read_text() == "{}"
