@@ -40,6 +40,7 @@ class TagMap:
         tag inferred from the viewpoint's objects, ``tagmap.rooms``).
         """
         self.viewpoints = viewpoints
+        self.run_hash: str | None = None  # the build that published the map it was loaded from
         tags = np.asarray(list(tags), dtype=object)
         vids = list(viewpoint_ids)
         if len(vids) != len(tags):

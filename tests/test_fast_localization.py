@@ -402,3 +402,19 @@ def test_options_the_fast_path_does_not_cover_run_the_reference():
     tm = random_map(rng, 30, 12)
     params = LocalizationParams(far_cap_m=3.0, score="ratio")
     assert localize_all(tm, params).equals(localize_all_reference(tm, params))
+
+
+def test_float_columns_with_nulls_read_from_buffers_as_to_numpy_reads_them():
+    import pyarrow as pa
+
+    from tagmap.artifact_checks import _float64
+
+    cases = (
+        pa.chunked_array([pa.array([0.5, None, 1.0], pa.float32()), pa.array([None, 0.25], pa.float32())]),
+        pa.array([0.1, 0.2, None, 0.4, None, 0.6, 0.7, 0.8, None, 1.0], pa.float64()).slice(1),
+        pa.array([0.3, 0.9], pa.float32()),
+        pa.array([], pa.float32()),
+    )
+    for a in cases:
+        ref = np.asarray(a.to_numpy(zero_copy_only=False), dtype=np.float64)
+        np.testing.assert_array_equal(_float64(a), ref)  # NaN where null, the same values elsewhere

@@ -232,10 +232,12 @@ def test_changed_min_depth_rebuilds_only_affected_stages(kitchen20, kitchen_map,
     vps = load_map(out).viewpoints
     assert np.all((vps.depth_mean_m[vps.kept] >= 1.2) & (vps.depth_median_m[vps.kept] >= 1.2))
     assert read_manifest(out / "manifest.json")["parameters"]["depth"]["min_depth_m"] == 1.2
-    # going back to the old value reuses the old stage folders and republishes the old artifacts
+    # the superseded stage folders are pruned: OUT keeps one folder per stage (trust item 14)
+    assert len([p for p in (out / "stages").iterdir()]) == len(stages.STAGES)
+    # going back to the old value rebuilds the pruned stages and republishes the old artifacts
     result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out)))
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS
-    assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH)
+    assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH * 2)
     a, b = final_artifacts(out0), final_artifacts(out)
     for name in a:
         assert a[name].equals(b[name]), name
@@ -439,8 +441,34 @@ def test_demo_runs_and_draws(tmp_path):
     assert "with {'voting': 'surface'" in proc.stdout, proc.stdout[-3000:]
     assert "(a room tag; the map's own proposals)" in proc.stdout, proc.stdout[-3000:]
     assert "region_region_dist(" in proc.stdout and '"method": "pose_graph"' in proc.stdout
+    # each drawn box reports how far it is from the ground truth (centre and box)
+    assert proc.stdout.count("'s centre, ") == 2 and proc.stdout.count(" m from its box") == 2, proc.stdout[-3000:]
+    # ... and the picture claims the boxes sit on their objects: each centre within 0.3 m of a
+    # ground-truth box of its class (measured 0.05 and 0.00 m on this seed and size)
+    import re
+
+    gaps = [float(g) for g in re.findall(r"centre, (\d+\.\d+) m from its box", proc.stdout)]
+    assert len(gaps) == 2 and max(gaps) <= 0.3, proc.stdout[-3000:]
     png = tmp_path / "demo" / "demo.png"
     assert png.stat().st_size > 20_000 and png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
     view, top = tmp_path / "demo" / "view.html", tmp_path / "demo" / "topdown.png"  # make demo ends with both
     assert f"viewer: {view}" in proc.stdout and f"top-down: {top}" in proc.stdout
     assert 5_000_000 < view.stat().st_size <= 20_000_000 and top.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_demo_replaces_its_own_older_scene_but_not_a_foreign_folder(tmp_path, capsys):
+    from tagmap import demo
+
+    old = tmp_path / "scene"  # what an earlier demo left: its args file, no generator marker
+    old.mkdir()
+    (old / "cameras.json").write_text("{}")
+    (old / ".demo-args.json").write_text("{}")
+    demo.generate(old, seed=0, rooms=1, frames=4, width=64, height=48)
+    assert (old / "tagmap-generated.json").is_file() and (old / "scene.json").is_file()
+    foreign = tmp_path / "out" / "scene"  # e.g. a 3D Gaussian Splatting output: refused in one line, kept
+    foreign.mkdir(parents=True)
+    (foreign / "cameras.json").write_text("{}")
+    argv = ["--out", str(tmp_path / "out"), "--frames", "4", "--rooms", "1", "--width", "64", "--height", "48"]
+    assert demo.main(argv) == 2
+    assert "not made by tagmap generate-scene" in capsys.readouterr().err
+    assert (foreign / "cameras.json").read_text() == "{}"

@@ -19,8 +19,19 @@ from typing import Any
 _TYPES = {"int": int, "float": float, "str": str, "floats": str}
 
 
-def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude: tuple[str, ...] = ()) -> None:
-    """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given)."""
+def add_options(
+    parser: Any,
+    options_cls: Any,
+    title: str | None = None,
+    exclude: tuple[str, ...] = (),
+    *,
+    only_given: bool = False,
+) -> None:
+    """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given).
+
+    Flags the user did not pass always stay out of the namespace (the options class, a preset or
+    e.g. the map's manifest supplies them); ``only_given`` says so at call sites that rely on it.
+    The help shows the options' defaults."""
     group = parser.add_argument_group(title) if title else parser
     presets = getattr(options_cls, "PRESETS", None) or {}
     if presets:
@@ -55,6 +66,11 @@ def add_options(parser: Any, options_cls: Any, title: str | None = None, exclude
             alias_kwargs = {k: v for k, v in kwargs.items() if k != "metavar"}
             alias_kwargs["default"] = argparse.SUPPRESS
             group.add_argument(alias, help=argparse.SUPPRESS, **alias_kwargs)
+
+
+def given_options(options_cls: Any, args: argparse.Namespace) -> dict[str, Any]:
+    """The options the user passed (flags added with ``only_given``)."""
+    return {f.name: getattr(args, f.name) for f in options_cls.option_fields() if hasattr(args, f.name)}
 
 
 def options_from_args(options_cls: Any, args: argparse.Namespace, **overrides: Any) -> Any:
