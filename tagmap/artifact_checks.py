@@ -81,9 +81,24 @@ def check_viewpoints(vt: Any, path: Path | str | os.PathLike) -> None:
             raise SchemaError(f"{_where(path, name, r, ids)} is {a[r]!r}; depths must be >= 0 (or NaN); {fix}")
 
 
+def _float64(col: Any) -> np.ndarray:
+    """A float Arrow column as float64 numpy, nulls as NaN, read from its buffers: pyarrow's
+    ``to_numpy`` of a column with nulls imports pandas (0.15-0.2 s of every `tagmap localize`)."""
+    arr = col.combine_chunks() if hasattr(col, "combine_chunks") else col
+    dtype = {"float": np.float32, "double": np.float64}.get(str(arr.type))
+    if dtype is None or len(arr) == 0:
+        return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.float64)
+    size = np.dtype(dtype).itemsize
+    values = np.frombuffer(arr.buffers()[1], dtype=dtype, count=len(arr), offset=arr.offset * size).astype(np.float64)
+    if arr.null_count:
+        bits = np.unpackbits(np.frombuffer(arr.buffers()[0], dtype=np.uint8), bitorder="little")
+        values[bits[arr.offset : arr.offset + len(arr)] == 0] = np.nan
+    return values
+
+
 def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
     """Confidences are NaN/null or within [0, 1]; tag names are non-empty."""
-    conf = np.asarray(tags.column("confidence").to_numpy(zero_copy_only=False), dtype=np.float64)
+    conf = _float64(tags.column("confidence"))
     r = _first(~np.isnan(conf) & ((conf < 0) | (conf > 1)))
     if r is not None:
         raise SchemaError(

@@ -90,6 +90,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--progress", action="store_true", help="show progress bars on stderr (default with --all on a terminal)"
     )
+    p.add_argument(
+        "--workers",
+        type=int,
+        default=None,
+        metavar="N",
+        help="processes for --all (default: the cores this process may use, at most 4; results do not depend on it)",
+    )
     add_localization_arguments(p)
     p.set_defaults(func=run)
 
@@ -117,13 +124,16 @@ def run(args: argparse.Namespace) -> int:
 
 def _localize_all(args: argparse.Namespace, d) -> int:
     from tagmap import artifacts
+    from tagmap.errors import InputError
     from tagmap.localization import localize_all
     from tagmap.publish import republish_proposals
 
     params = recompute_params(args, d, allowed=True)
     tm = artifacts.load_map(d)
     t0 = time.perf_counter()
-    table = localize_all(tm, params, progress=args.progress or sys.stderr.isatty())
+    if args.workers is not None and args.workers < 1:
+        raise InputError(f"--workers {args.workers}: must be at least 1; pass --workers 1 or more")
+    table = localize_all(tm, params, progress=args.progress or sys.stderr.isatty(), workers=args.workers)
     out = republish_proposals(d, table, params)
     n_tags = len(set(table.column("tag").to_pylist()))
     print(
