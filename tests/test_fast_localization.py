@@ -213,6 +213,21 @@ def test_dbscan_grid_bridges_join_cells_two_apart():
     assert n == 2 and labels[3, 3, 3] == 1 and labels[7, 3, 3] == 2
 
 
+@pytest.mark.parametrize("eps", [1.5, 2.0 * (1 - 1e-6), 2.0])
+def test_dbscan_grid_on_a_stack_of_slabs_equals_each_slab_alone(eps):
+    # a 4D stack clusters every slab on its own, numbered slab after slab
+    rng = np.random.default_rng(7)
+    slabs = np.zeros((5, 12, 10, 9), dtype=bool)
+    slabs[:, 2:-2, 2:-2, 2:-2] = rng.random((5, 8, 6, 5)) < np.array([0.05, 0.3, 0.5, 0.7, 0.0])[:, None, None, None]
+    labels, n = dbscan_grid(slabs, eps, 4)
+    offset = 0
+    for j in range(len(slabs)):
+        alone, n_j = dbscan_grid(np.ascontiguousarray(slabs[j]), eps, 4)
+        assert np.array_equal(labels[j], np.where(alone > 0, alone + offset, 0))
+        offset += n_j
+    assert n == offset and offset > 2
+
+
 # --- whole localization ------------------------------------------------------------------------------------
 @pytest.mark.parametrize("seed", range(4))
 @pytest.mark.parametrize("lattice", [False, True])
@@ -418,3 +433,127 @@ def test_float_columns_with_nulls_read_from_buffers_as_to_numpy_reads_them():
     for a in cases:
         ref = np.asarray(a.to_numpy(zero_copy_only=False), dtype=np.float64)
         np.testing.assert_array_equal(_float64(a), ref)  # NaN where null, the same values elsewhere
+
+
+# --- peaks on the grid (suppression="peaks") ------------------------------------------------------------------
+PEAK_PARAMS = [
+    LocalizationParams(),  # issue 13's defaults: the 27-cell cube, 24 cuts
+    LocalizationParams(dbscan_eps_rule="<="),  # the 33-cell ball (bridge cells)
+    LocalizationParams(dbscan_eps_m=0.3),  # 1.5 cells: 19-cell neighbourhood
+    LocalizationParams(peak_min_level=0.0, peak_min_prominence=0.0, peak_extent=0.2),  # every leaf, big boxes
+    LocalizationParams(peak_min_level=0.6, peak_min_prominence=0.05, peak_extent=1.0),
+    # boxes reach below the lowest cut the peaks' heights need: the grid path clusters lower cuts
+    LocalizationParams(peak_min_level=0.5, peak_min_prominence=0.0, peak_extent=0.3),
+    LocalizationParams(peak_min_level=1.0, peak_levels=2),  # nothing reaches it but the top: the fallback
+    LocalizationParams(peak_levels=256, dbscan_min_samples=1),
+    LocalizationParams(peak_levels=5, dbscan_min_samples=9, peak_min_prominence=0.1),
+    LocalizationParams(weight_by_confidence=True),
+    LocalizationParams(weight_by_confidence=True, peak_min_level=0.1, peak_min_prominence=0.05, peak_extent=0.5),
+]
+
+
+def _vote_grid(counts, weights, params):
+    """A VoteGrid of inner ``counts`` (and weights) padded by the DBSCAN radius of ``params``."""
+    from tagmap.localization.fast import VoteGrid
+    from tagmap.localization.proposals import eps_cells
+
+    r = int(np.floor(eps_cells(params) * (1 + 1e-9)))
+    c = np.pad(np.asarray(counts, dtype=np.int64), r)
+    w = None if weights is None else np.pad(np.where(counts > 0, weights, 0.0), r)
+    return VoteGrid(np.array([-3, 5, 2], dtype=np.int64) - r, c, w if params.weight_by_confidence else None, r)
+
+
+def _peaks_both_ways(vg, params):
+    """(fast grid candidates, the reference's ``_peak_proposals`` with the reference DBSCAN)."""
+    from tagmap.localization.fast import _peak_candidates
+    from tagmap.localization.proposals import _peak_proposals, eps_cells
+    from tagmap.localization.voting import Votes
+
+    occ = vg.counts > 0
+    counts = vg.counts[occ]
+    w = vg.weights[occ] if vg.weights is not None else None
+    v = Votes(np.arange(len(counts)), counts, w, [], np.zeros((0, len(counts)), bool), np.zeros(0, np.int64))
+    ref = _peak_proposals(v, np.argwhere(occ) + vg.origin, params)
+    got = _peak_candidates(vg, params, eps_cells(params), vg.margin)
+    return got, ref
+
+
+def _assert_same_candidates(got, ref):
+    assert (got is None) == (ref is None)
+    if ref is None:
+        return
+    for a, b in zip(got, ref):
+        if b is None:
+            assert a is None
+        else:
+            assert a.dtype == b.dtype and a.shape == b.shape and np.array_equal(a, b), (got, ref)
+
+
+def _bumps(rng, shape, n_bumps, noise):
+    """Integer vote counts: a few Gaussian bumps of random heights and widths plus scattered votes."""
+    g = np.stack(np.meshgrid(*[np.arange(s) for s in shape], indexing="ij"), axis=-1).astype(float)
+    f = np.zeros(shape)
+    for _ in range(n_bumps):
+        c = rng.uniform(0, np.array(shape) - 1)
+        f += rng.uniform(3, 40) * np.exp(-((g - c) ** 2).sum(-1) / (2 * rng.uniform(0.8, 3.0) ** 2))
+    counts = np.floor(f).astype(np.int64)
+    extra = rng.random(shape) < noise
+    counts[extra] += rng.integers(1, 4, size=int(extra.sum()))
+    return counts
+
+
+@pytest.mark.parametrize("seed", range(12))
+def test_peaks_on_the_grid_equal_the_reference_peak_tree(seed):
+    rng = np.random.default_rng(500 + seed)
+    shape = tuple(int(x) for x in rng.integers(6, 16, size=3))
+    counts = _bumps(rng, shape, int(rng.integers(1, 6)), float(rng.uniform(0, 0.2)))
+    if counts.max() == 0:
+        counts[0, 0, 0] = 1
+    weights = np.round(rng.uniform(0.2, 3.0, size=shape) * counts, 3)
+    for params in PEAK_PARAMS:
+        _assert_same_candidates(*_peaks_both_ways(_vote_grid(counts, weights, params), params))
+
+
+def test_peaks_edge_cases_equal_the_reference():
+    cases = {}
+    one = np.zeros((1, 1, 1), dtype=np.int64)
+    one[0, 0, 0] = 1
+    cases["single voxel"] = one
+    cases["single voxel, many votes"] = one * 40
+    # two equal, separate plateaus: ties in height and value (the first in raster order wins ties)
+    twin = np.zeros((9, 4, 4), dtype=np.int64)
+    twin[0:3, :, :] = 7
+    twin[6:9, :, :] = 7
+    cases["twins"] = twin
+    # the same twins joined by a low ridge: they merge at the bottom cut
+    ridge = twin.copy()
+    ridge[3:6, 1:3, 1:3] = 1
+    cases["twins on a ridge"] = ridge
+    # a high peak and a low one (0.3 of the maximum) joined by a valley at 1 vote: the low peak's
+    # prominence is decided only at the lowest cuts (the grid path has to reach down to them)
+    valley = np.zeros((16, 5, 5), dtype=np.int64)
+    valley[0:5, :, :] = 40
+    valley[11:16, :, :] = 12
+    valley[5:11, 1:4, 1:4] = 1
+    cases["low peak over a valley"] = valley
+    # 25 distinct counts on 24 cuts: ceil(linspace) repeats a threshold (cut once, np.unique)
+    ramp = np.repeat(np.arange(1, 26)[:, None, None], 3, axis=1).repeat(3, axis=2)
+    cases["duplicate thresholds"] = ramp
+    # votes below min_samples everywhere: no cluster at any cut
+    cases["no cluster"] = np.eye(5, dtype=np.int64)[:, :, None] * 3
+    for name, counts in cases.items():
+        weights = counts * 0.5
+        for params in PEAK_PARAMS:
+            got, ref = _peaks_both_ways(_vote_grid(counts, weights, params), params)
+            _assert_same_candidates(got, ref)
+        if name == "low peak over a valley":
+            assert ref is not None and len(ref[0]) == 2  # both peaks kept under the defaults
+
+
+def test_peaks_on_the_grid_refuse_what_they_do_not_cover():
+    from tagmap.localization.fast import _peak_candidates
+    from tagmap.localization.proposals import eps_cells
+
+    params = LocalizationParams(dbscan_eps_m=0.5)  # 2.5 cells: no exact grid labelling
+    vg = _vote_grid(np.ones((3, 3, 3), dtype=np.int64), None, params)
+    assert _peak_candidates(vg, params, eps_cells(params), vg.margin) is NotImplemented

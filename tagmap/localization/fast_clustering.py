@@ -83,6 +83,10 @@ def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np
     """DBSCAN of the occupied cells of ``occ`` (bool 3D, with at least ``r`` = floor(eps) empty
     cells on every side): an int32 label grid (0 = not in a cluster, 1..n) and n.
 
+    A 4D ``occ`` is a stack of independent 3D grids (slabs, each with its ``r`` empty cells on
+    every side): each slab is clustered on its own, the labels numbered slab after slab (slab 0's
+    clusters 1..n0, slab 1's n0+1.., each slab's in its own raster order): one pass for many cuts.
+
     Labels equal scikit-learn's ``DBSCAN(eps, min_samples)`` on the occupied cells listed in
     C (i, j, k) order, plus one. Returns None when ``eps_cells`` gives a neighbourhood this exact
     grid method does not cover (the caller then uses ``clustering.grid_dbscan``).
@@ -111,12 +115,15 @@ def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np
     if kind == "other":
         return None
     shape = occ.shape
-    strides = (shape[1] * shape[2], shape[2], 1)
+    if occ.ndim not in (3, 4):
+        raise ValueError("dbscan_grid: occ must be 3D (or 4D: a stack of 3D grids)")
+    strides = (shape[-2] * shape[-1], shape[-1], 1)
     occ_f = occ.reshape(-1)
     cnt = _neighbour_counts(occ, offsets, strides)
     core = occ_f & (cnt >= min_samples)
     if not core.any():
         return np.zeros(shape, dtype=np.int32), 0
+    structure: np.ndarray
     if kind == "cube":
         structure = np.zeros((3, 3, 3), dtype=bool)
         structure[tuple((offsets + 1).T)] = True
@@ -127,6 +134,10 @@ def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np
         to_label = core.copy()
         for st in strides:
             to_label[st : n - st] |= core[: n - 2 * st] & core[2 * st :]
+    if occ.ndim == 4:  # no connection between slabs: the 3D structure as the middle of a 4D one
+        structure4 = np.zeros((3, 3, 3, 3), dtype=bool)
+        structure4[1] = structure
+        structure = structure4
     lab, n_lab = ndimage.label(to_label.reshape(shape), structure=structure)
     lab = lab.reshape(-1)
     core_idx = np.flatnonzero(core)
