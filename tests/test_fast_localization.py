@@ -465,7 +465,7 @@ def _vote_grid(counts, weights, params):
 
 def _peaks_both_ways(vg, params):
     """(fast grid candidates, the reference's ``_peak_proposals`` with the reference DBSCAN)."""
-    from tagmap.localization.fast import _peak_candidates
+    from tagmap.localization.fast_peaks import peak_candidates
     from tagmap.localization.proposals import _peak_proposals, eps_cells
     from tagmap.localization.voting import Votes
 
@@ -474,7 +474,7 @@ def _peaks_both_ways(vg, params):
     w = vg.weights[occ] if vg.weights is not None else None
     v = Votes(np.arange(len(counts)), counts, w, [], np.zeros((0, len(counts)), bool), np.zeros(0, np.int64))
     ref = _peak_proposals(v, np.argwhere(occ) + vg.origin, params)
-    got = _peak_candidates(vg, params, eps_cells(params), vg.margin)
+    got = peak_candidates(vg, params, eps_cells(params), vg.margin)
     return got, ref
 
 
@@ -550,10 +550,22 @@ def test_peaks_edge_cases_equal_the_reference():
             assert ref is not None and len(ref[0]) == 2  # both peaks kept under the defaults
 
 
+def test_peak_parents_by_sorting_equal_those_by_bincount(monkeypatch):
+    # many nodes: parents from the sorted (node, node) pairs, the same rule (most voxels, lowest label)
+    from tagmap.localization import fast_peaks
+
+    monkeypatch.setattr(fast_peaks, "_PARENT_BINCOUNT_MAX", 0)
+    for seed in range(4):
+        rng = np.random.default_rng(900 + seed)
+        counts = _bumps(rng, (14, 12, 9), 5, 0.15)
+        for params in PEAK_PARAMS:
+            _assert_same_candidates(*_peaks_both_ways(_vote_grid(counts, counts * 0.7, params), params))
+
+
 def test_peaks_on_the_grid_refuse_what_they_do_not_cover():
-    from tagmap.localization.fast import _peak_candidates
+    from tagmap.localization.fast_peaks import peak_candidates
     from tagmap.localization.proposals import eps_cells
 
     params = LocalizationParams(dbscan_eps_m=0.5)  # 2.5 cells: no exact grid labelling
     vg = _vote_grid(np.ones((3, 3, 3), dtype=np.int64), None, params)
-    assert _peak_candidates(vg, params, eps_cells(params), vg.margin) is NotImplemented
+    assert peak_candidates(vg, params, eps_cells(params), vg.margin) is NotImplemented

@@ -6,8 +6,11 @@ by the DBSCAN radius; (2) each layer (distinct integer vote threshold; levels sh
 clustered once) is clustered on its own box by the exact grid DBSCAN of ``fast_clustering``;
 (3) boxes from ``ndimage.find_objects`` (label order), then the reference's containment
 suppression and ranking. The found order (levels in order, clusters by label) is the reference's,
-so even exact ties rank the same. ``tests/test_fast_localization.py`` checks
-``pyarrow.Table.equals`` against the reference on hand-built, randomized and 7-Scenes maps.
+so even exact ties rank the same.
+``suppression="peaks"`` (``fast_peaks.peak_candidates``): the reference's peak tree, its cuts clustered a
+group at a time in 4D ``dbscan_grid`` passes, only the cuts the answer depends on.
+``tests/test_fast_localization.py`` checks ``pyarrow.Table.equals`` against the reference on
+hand-built, randomized and 7-Scenes maps.
 
 ``covers(params)`` says which options this path serves; ``proposals.localize_all`` /
 ``localize_tag`` use it for those and the reference implementation for the rest.
@@ -29,7 +32,6 @@ import numpy as np
 
 from tagmap.errors import TagmapError
 from tagmap.localization.fast_clustering import _EPS_RTOL, dbscan_grid
-from tagmap.localization.grid import voxel_centers
 from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import LocalizationOptions
 from tagmap.localization.voting import _level_threshold, _select_rows
@@ -291,7 +293,7 @@ def grid_multi_level_dbscan(ijk: np.ndarray, member: np.ndarray, eps_cells: floa
 
 
 def _peak_candidates_points(vg: VoteGrid, params: LocalizationOptions) -> Any:
-    """``suppression="peaks"`` where ``_peak_candidates`` does not apply: the reference's
+    """``suppression="peaks"`` where ``fast_peaks.peak_candidates`` does not apply: the reference's
     ``_peak_proposals`` on the tag's voted voxels (taken from the vote grid in (i, j, k) order, the
     reference's order), each cut clustered on the grid."""
     from tagmap.localization.proposals import _peak_proposals
@@ -304,278 +306,6 @@ def _peak_candidates_points(vg: VoteGrid, params: LocalizationOptions) -> Any:
     none = np.zeros((0, len(counts)), dtype=bool)
     v = Votes(np.arange(len(counts)), counts, w, [], none, np.zeros(0, dtype=np.int64))
     return _peak_proposals(v, local + vg.origin, params, dbscan=grid_multi_level_dbscan)
-
-
-# --- peaks (suppression="peaks"): the cut tree on the grid, only the cuts the answer depends on ----------
-# a group of cuts shares one box while their own boxes are over 1/_GROUP_RATIO of its size
-_GROUP_RATIO = 4
-
-
-class _CutBatch:
-    """Labels of the cuts ``start .. stop-1`` (ascending), clustered in one 4D ``dbscan_grid`` pass on
-    the box of cut ``start`` (which holds every higher cut's cells: cuts are nested) plus the margin."""
-
-    def __init__(self, start: int, stop: int, labels: np.ndarray, lo: np.ndarray, slab_start: np.ndarray):
-        self.start, self.stop = start, stop
-        self.labels = labels  # (stop - start, X, Y, Z) int32, slab-major numbering, 0 = none
-        self.lo = lo  # (3,) the box's first cell in vote-grid coordinates
-        self.slab_start = slab_start  # labels of slab j are slab_start[j] + 1 .. slab_start[j + 1]
-        self.n = int(slab_start[-1])
-
-
-def _peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margin: int) -> Any:
-    """``suppression="peaks"``: exactly ``proposals._peak_proposals`` (same nodes, parents by the
-    same majority rule, same tie-breaking), computed on the vote grid, and only on the cuts the
-    answer depends on.
-
-    The cuts are clustered from the top down, many in one 4D ``dbscan_grid`` pass. Below the
-    lowest cut whose threshold reaches ``peak_min_level`` no leaf can be kept, so the tree is built
-    on the cuts from there up (``c_stop``); lower cuts matter only (a) for a leaf whose climb
-    reaches ``c_stop`` without meeting a better peak, when ``height - thr[c_stop - 1]`` misses the
-    prominence floor (a merge further down could still fail it: with the merge at a lower cut or 0,
-    ``height - merge`` only grows, so when it passes at ``c_stop - 1`` it passes below too), and (b)
-    for a box climb that reaches ``c_stop`` when the parent below still reaches ``peak_extent`` of
-    the height. Then the next lower cuts are clustered (one more pass) and the tree rebuilt, until
-    neither holds or every cut is in. Returns ``proposals.Candidates`` or None, or ``NotImplemented``
-    when this path does not apply (the caller then runs the reference's code)."""
-    from tagmap.localization.fast_clustering import _ball
-    from tagmap.localization.proposals import _box
-
-    if _ball(float(eps))[1] == "other":
-        return NotImplemented
-    s = float(params.voxel_size_m)
-    counts = vg.counts
-    weighted = vg.weights is not None
-    voted = counts > 0
-    w_grid: Any = vg.weights
-    value_voted = np.asarray(w_grid[voted] if weighted else counts[voted], dtype=np.float64)
-    vmax = float(value_voted.max())
-    if weighted and not (vmax > 0 and math.isfinite(vmax)):
-        return NotImplemented
-    max_votes = int(counts.max())
-    n_cuts = int(params.peak_levels)
-    if not weighted:
-        thr = np.arange(1, max_votes + 1, dtype=np.float64)
-        if len(thr) > n_cuts:
-            thr = np.unique(np.ceil(np.linspace(1, max_votes, n_cuts)))
-        proj = [counts.max(axis=(1, 2)), counts.max(axis=(0, 2)), counts.max(axis=(0, 1))]
-    else:
-        thr = vmax * np.arange(n_cuts) / n_cuts
-    n_thr = len(thr)
-    value_grid = w_grid if weighted else counts
-    ms = int(params.dbscan_min_samples)
-
-    def member(c: int, sub: tuple[slice, ...]) -> np.ndarray:
-        if c == 0:
-            return counts[sub] >= 1
-        t = thr[c]
-        return (w_grid[sub] >= t * (1 - 1e-9)) & (w_grid[sub] > 0)
-
-    def one_batch(start: int, stop: int, box: tuple[slice, ...] | None) -> _CutBatch:
-        n = stop - start
-        if box is None:
-            return _CutBatch(
-                start, stop, np.zeros((n, 1, 1, 1), np.int32), np.zeros(3, np.int64), np.zeros(n + 1, np.int64)
-            )
-        sub = tuple(slice(b.start - margin, b.stop + margin) for b in box)
-        if weighted:
-            occ = np.stack([member(c, sub) for c in range(start, stop)])
-        else:
-            occ = counts[sub][None] >= thr[start:stop, None, None, None]
-        res = dbscan_grid(occ, eps, ms)
-        assert res is not None  # the ball was checked above
-        lab, _ = res
-        slab_max = np.maximum.accumulate(lab.reshape(n, -1).max(axis=1).astype(np.int64))
-        return _CutBatch(start, stop, lab, np.array([b.start for b in sub], np.int64), np.concatenate([[0], slab_max]))
-
-    def batch(start: int, stop: int) -> list[_CutBatch]:
-        """The cuts start .. stop-1 clustered, in groups whose boxes are within 2x of the group's
-        lowest cut's box (cells cost the labelling; nested cuts shrink): the groups top-down."""
-        if weighted:
-            return [one_batch(start, stop, _occupied_box(member(start, (slice(None),) * 3)))]
-        t = thr[start:stop]
-        lo_hi = []
-        for pr in proj:  # per axis, the first and last slab reaching each threshold
-            first = np.searchsorted(np.maximum.accumulate(pr), t)
-            last = len(pr) - np.searchsorted(np.maximum.accumulate(pr[::-1]), t)
-            lo_hi.append((first, last))
-        sizes = np.prod([np.maximum(b - a, 0) + 2 * margin for a, b in lo_hi], axis=0).tolist()
-        groups = []
-        i = 0
-        while i < len(t):
-            j = i + 1
-            while j < len(t) and sizes[j] * _GROUP_RATIO > sizes[i]:
-                j += 1
-            empty = lo_hi[0][0][i] >= lo_hi[0][1][i]  # nothing reaches the threshold
-            box = None if empty else tuple(slice(int(a[i]), int(b[i])) for a, b in lo_hi)
-            groups.append(one_batch(start + i, start + j, box))
-            i = j
-        return groups[::-1]
-
-    def pairs(up: np.ndarray, dn: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(label above, label below) of every labelled cell above that is labelled below."""
-        m = (up > 0) & (dn > 0)
-        return up[m], dn[m]
-
-    def cells(b: _CutBatch, j: int, lab: int) -> np.ndarray:
-        """Vote-grid cells (N, 3) of label ``lab`` in slab ``j`` of batch ``b``."""
-        return np.argwhere(b.labels[j] == lab) + b.lo
-
-    # thr is increasing, so "thr[c] >= floor" holds on an upper range of cuts
-    hits = np.flatnonzero(thr >= params.peak_min_level * vmax)
-    c_stop0 = int(hits[0]) if len(hits) else n_thr - 1
-    batches: list[_CutBatch] = batch(c_stop0, n_thr)
-    c_stop = c_stop0
-    while True:
-        bs = batches[::-1]  # cut-ascending
-        base = np.cumsum([0] + [b.n for b in bs])
-        n_nodes = int(base[-1])
-        node_cut = np.empty(n_nodes, dtype=np.int64)
-        for b, b0 in zip(bs, base[:-1]):
-            node_cut[b0 : b0 + b.n] = b.start + np.repeat(np.arange(b.stop - b.start), np.diff(b.slab_start))
-        if n_nodes == 0:
-            if c_stop == 0:
-                return None
-            batches.extend(batch(0, c_stop))
-            c_stop = 0
-            continue
-        # parents: the cluster one cut lower holding most of the node's cells (ties: the lowest label)
-        a_parts, b_parts = [], []
-        for i, (b, b0) in enumerate(zip(bs, base[:-1])):
-            if b.stop - b.start > 1 and b.n:
-                up, dn = pairs(b.labels[1:], b.labels[:-1])
-                a_parts.append(up.astype(np.int64) + (b0 - 1))
-                b_parts.append(dn.astype(np.int64) + (b0 - 1))
-            if i > 0:  # the lowest slab of this batch over the top slab of the batch below
-                lower, l0 = bs[i - 1], base[i - 1]
-                sh = b.labels.shape[1:]
-                o = b.lo - lower.lo
-                if lower.n and b.n:
-                    dn_sl = lower.labels[-1][o[0] : o[0] + sh[0], o[1] : o[1] + sh[1], o[2] : o[2] + sh[2]]
-                    up, dn = pairs(b.labels[0], dn_sl)
-                    a_parts.append(up.astype(np.int64) + (b0 - 1))
-                    b_parts.append(dn.astype(np.int64) + (l0 - 1))
-        parent = np.full(n_nodes, -1, dtype=np.int64)
-        if a_parts:
-            pa, pb = np.concatenate(a_parts), np.concatenate(b_parts)
-            if len(pa):
-                if n_nodes * n_nodes <= 1 << 22:
-                    mat = np.bincount(pa * n_nodes + pb, minlength=n_nodes * n_nodes).reshape(n_nodes, n_nodes)
-                    has = mat.max(axis=1) > 0
-                    parent[has] = mat.argmax(axis=1)[has]
-                else:
-                    key, cnt = np.unique(pa * n_nodes + pb, return_counts=True)
-                    ka, kb = key // n_nodes, key % n_nodes
-                    order = np.lexsort((kb, -cnt, ka))
-                    first = np.ones(len(order), dtype=bool)
-                    first[1:] = ka[order][1:] != ka[order][:-1]
-                    parent[ka[order][first]] = kb[order][first]
-        # the peak value of every node (the tree compares those of leaves)
-        peak_value = np.full(n_nodes, -np.inf)
-        for b, b0 in zip(bs, base[:-1]):
-            if b.n:
-                flat = b.labels.reshape(len(b.labels), -1)
-                sl = b.labels.shape[1:]
-                vbox = value_grid[b.lo[0] : b.lo[0] + sl[0], b.lo[1] : b.lo[1] + sl[1], b.lo[2] : b.lo[2] + sl[2]]
-                vflat = np.broadcast_to(vbox.reshape(1, -1), flat.shape)
-                m = flat > 0
-                np.maximum.at(peak_value, flat[m].astype(np.int64) + (b0 - 1), vflat[m].astype(np.float64))
-        nc = node_cut.tolist()
-        par = parent.tolist()
-        pv = peak_value.tolist()
-        children: list[list[int]] = [[] for _ in range(n_nodes)]
-        for k in range(n_nodes):
-            if par[k] >= 0:
-                children[par[k]].append(k)
-        top_down = sorted(range(n_nodes), key=lambda k: -nc[k])
-        best = list(range(n_nodes))
-        for k in top_down:
-            for c in children[k]:
-                bb, cur = best[c], best[k]
-                if cur == k or (nc[bb], pv[bb]) > (nc[cur], pv[cur]):
-                    best[k] = bb
-        thr_l = thr.tolist()
-        need = c_stop  # the lowest cut the answer needs
-        below = thr_l[c_stop - 1] if c_stop > 0 else None
-        kept = []
-        for p in (k for k in range(n_nodes) if not children[k]):
-            height = thr_l[nc[p]]
-            a, merge, last = par[p], 0.0, p
-            found = False
-            while a >= 0:
-                if best[a] != p:
-                    merge = thr_l[nc[a]]
-                    found = True
-                    break
-                last, a = a, par[a]
-            if not height >= params.peak_min_level * vmax:
-                continue
-            # climbed to c_stop without a better peak: the merge is lower down (or none), and it
-            # passes wherever it passes one cut below (height - merge only grows as merge falls)
-            if (
-                not found
-                and below is not None
-                and nc[last] == c_stop
-                and not height - below >= params.peak_min_prominence * vmax
-            ):
-                ok = np.flatnonzero(height - thr[:c_stop] >= params.peak_min_prominence * vmax)
-                need = min(need, int(ok[-1]) + 1 if len(ok) else 0)
-                continue
-            if height - merge >= params.peak_min_prominence * vmax:
-                kept.append(p)
-        if not kept:
-            kept = [best[int(np.argmax(node_cut))]]
-        kept_set = set(kept)
-        n_kept_below = [0] * n_nodes
-        for k in top_down:
-            n_kept_below[k] += int(k in kept_set)
-            if par[k] >= 0:
-                n_kept_below[par[k]] += n_kept_below[k]
-        boxes = []
-        for p in kept:
-            height = thr_l[nc[p]]
-            box_node, a = p, par[p]
-            while a >= 0 and n_kept_below[a] == 1 and thr_l[nc[a]] >= params.peak_extent * height:
-                box_node, a = a, par[a]
-            if a < 0 and below is not None and nc[box_node] == c_stop and below >= params.peak_extent * height:
-                ok = np.flatnonzero(~(thr[:c_stop] >= params.peak_extent * height))
-                need = min(need, int(ok[-1]) + 1 if len(ok) else 0)
-            boxes.append(box_node)
-        if need < c_stop:
-            batches.extend(batch(need, c_stop))
-            c_stop = need
-            continue
-        break
-
-    def locate(k: int) -> tuple[_CutBatch, int, int]:
-        i = int(np.searchsorted(base, k, side="right")) - 1
-        b = bs[i]
-        lab = k - int(base[i]) + 1
-        return b, int(np.searchsorted(b.slab_start, lab, side="left")) - 1, lab
-
-    out: dict[str, list] = {k: [] for k in ("level", "votes", "bmin", "bmax", "n_voxels", "score")}
-    for p, box_node in zip(kept, boxes):
-        height = thr_l[nc[p]]
-        b, j, lab = locate(box_node)
-        ijk = cells(b, j, lab)
-        lo_hi = np.stack([ijk.min(axis=0), ijk.max(axis=0)]) + vg.origin
-        lo, hi = _box(voxel_centers(lo_hi, s), s)
-        bp, jp, labp = locate(p)
-        pc = cells(bp, jp, labp)
-        out["bmin"].append(lo)
-        out["bmax"].append(hi)
-        out["level"].append(height / vmax)
-        out["votes"].append(int(counts[pc[:, 0], pc[:, 1], pc[:, 2]].max()))
-        out["n_voxels"].append(len(ijk))
-        out["score"].append(float(peak_value[p]))
-    return (
-        np.asarray(out["level"], dtype=np.float64),
-        np.asarray(out["votes"], dtype=np.int64),
-        np.asarray(out["bmin"]).reshape(-1, 3),
-        np.asarray(out["bmax"]).reshape(-1, 3),
-        np.asarray(out["n_voxels"], dtype=np.int64),
-        np.asarray(out["score"]) if weighted else None,
-    )
 
 
 def tag_proposals(
@@ -592,7 +322,9 @@ def tag_proposals(
     if vg is None:
         return None
     if params.suppression == "peaks":
-        cand = _peak_candidates(vg, params, eps, margin)
+        from tagmap.localization.fast_peaks import peak_candidates
+
+        cand = peak_candidates(vg, params, eps, margin)
         if cand is NotImplemented:
             cand = _peak_candidates_points(vg, params)
     else:
