@@ -6,8 +6,11 @@ by the DBSCAN radius; (2) each layer (distinct integer vote threshold; levels sh
 clustered once) is clustered on its own box by the exact grid DBSCAN of ``fast_clustering``;
 (3) boxes from ``ndimage.find_objects`` (label order), then the reference's containment
 suppression and ranking. The found order (levels in order, clusters by label) is the reference's,
-so even exact ties rank the same. ``tests/test_fast_localization.py`` checks
-``pyarrow.Table.equals`` against the reference on hand-built, randomized and 7-Scenes maps.
+so even exact ties rank the same.
+``suppression="peaks"`` (``fast_peaks.peak_candidates``): the reference's peak tree, its cuts clustered a
+group at a time in 4D ``dbscan_grid`` passes, only the cuts the answer depends on.
+``tests/test_fast_localization.py`` checks ``pyarrow.Table.equals`` against the reference on
+hand-built, randomized and 7-Scenes maps.
 
 ``covers(params)`` says which options this path serves; ``proposals.localize_all`` /
 ``localize_tag`` use it for those and the reference implementation for the rest.
@@ -289,9 +292,10 @@ def grid_multi_level_dbscan(ijk: np.ndarray, member: np.ndarray, eps_cells: floa
     return labels
 
 
-def _peak_candidates(vg: VoteGrid, params: LocalizationOptions) -> Any:
-    """``suppression="peaks"``: the reference's ``_peak_proposals`` on the tag's voted voxels (taken
-    from the vote grid in (i, j, k) order, the reference's order), clustered on the grid."""
+def _peak_candidates_points(vg: VoteGrid, params: LocalizationOptions) -> Any:
+    """``suppression="peaks"`` where ``fast_peaks.peak_candidates`` does not apply: the reference's
+    ``_peak_proposals`` on the tag's voted voxels (taken from the vote grid in (i, j, k) order, the
+    reference's order), each cut clustered on the grid."""
     from tagmap.localization.proposals import _peak_proposals
     from tagmap.localization.voting import Votes
 
@@ -317,8 +321,14 @@ def tag_proposals(
     vg = vote_grid(index, rows, weights if params.weight_by_confidence else None, margin)
     if vg is None:
         return None
-    peaks = params.suppression == "peaks"
-    cand = _peak_candidates(vg, params) if peaks else _level_candidates(vg, params, eps, margin)
+    if params.suppression == "peaks":
+        from tagmap.localization.fast_peaks import peak_candidates
+
+        cand = peak_candidates(vg, params, eps, margin)
+        if cand is NotImplemented:
+            cand = _peak_candidates_points(vg, params)
+    else:
+        cand = _level_candidates(vg, params, eps, margin)
     return None if cand is None else _rank(cand, params)
 
 
