@@ -31,7 +31,7 @@ from typing import Any
 import numpy as np
 
 from tagmap.errors import TagmapError
-from tagmap.localization.fast_clustering import _EPS_RTOL, dbscan_grid
+from tagmap.localization.fast_clustering import _EPS_RTOL, _occupied_box, dbscan_grid
 from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import LocalizationOptions
 from tagmap.localization.voting import _level_threshold, _select_rows
@@ -119,18 +119,6 @@ def vote_grid(index: FrustumIndex, rows: np.ndarray, weights: np.ndarray | None,
 
 
 # --- clusters and boxes -------------------------------------------------------------------------
-def _occupied_box(occ: np.ndarray) -> tuple[slice, ...] | None:
-    """The bounding box of the True cells of a 3D bool array as slices (None if there are none)."""
-    out = []
-    for axis in range(3):
-        other = tuple(a for a in range(3) if a != axis)
-        hit = np.flatnonzero(occ.any(axis=other))
-        if len(hit) == 0:
-            return None
-        out.append(slice(int(hit[0]), int(hit[-1]) + 1))
-    return tuple(out)
-
-
 def _box_from_projections(proj: Sequence[np.ndarray], threshold) -> tuple[slice, ...] | None:
     """The box of the cells whose value reaches ``threshold``, from per-axis maxima (a slab has such a
     cell iff its maximum reaches it)."""
@@ -201,7 +189,7 @@ def layer_clusters(
 def _level_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margin: int) -> Any:
     """The paper's candidates (a DBSCAN per distinct level threshold), after ``params.suppression``
     (contain / explain / none, the reference's ``_suppress``): ``proposals.Candidates`` or None."""
-    from tagmap.localization.proposals import _suppress
+    from tagmap.localization.proposals import _suppress_found
 
     s = float(params.voxel_size_m)
     weighted = bool(params.weight_by_confidence)
@@ -253,16 +241,7 @@ def _level_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, mar
         found["n_voxels"].append(n_vox)
         if weighted:
             found["score"].append(score)
-    if not found["level"]:
-        return None
-    levels = np.concatenate(found["level"])
-    votes = np.concatenate(found["votes"])
-    bmin = np.concatenate(found["bmin"])
-    bmax = np.concatenate(found["bmax"])
-    n_voxels = np.concatenate(found["n_voxels"])
-    score = np.concatenate(found["score"]) if weighted else None
-    keep = _suppress(levels, bmin, bmax, n_voxels, params)
-    return levels[keep], votes[keep], bmin[keep], bmax[keep], n_voxels[keep], None if score is None else score[keep]
+    return _suppress_found(found, weighted, params)
 
 
 def grid_multi_level_dbscan(ijk: np.ndarray, member: np.ndarray, eps_cells: float, min_samples: int) -> np.ndarray:

@@ -11,8 +11,8 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.localization.fast import VoteGrid, _occupied_box
-from tagmap.localization.fast_clustering import dbscan_grid
+from tagmap.localization.fast import VoteGrid
+from tagmap.localization.fast_clustering import _occupied_box, dbscan_grid
 from tagmap.localization.grid import voxel_centers
 from tagmap.localization.options import LocalizationOptions
 
@@ -50,7 +50,7 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
     neither holds or every cut is in. Returns ``proposals.Candidates`` or None, or ``NotImplemented``
     when this path does not apply (the caller then runs the reference's code)."""
     from tagmap.localization.fast_clustering import _ball
-    from tagmap.localization.proposals import _box
+    from tagmap.localization.proposals import _box, _peak_columns
 
     if _ball(float(eps))[1] == "other":
         return NotImplemented
@@ -279,11 +279,4 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
         out["votes"].append(int(counts[pc[:, 0], pc[:, 1], pc[:, 2]].max()))
         out["n_voxels"].append(len(ijk))
         out["score"].append(float(peak_value[p]))
-    return (
-        np.asarray(out["level"], dtype=np.float64),
-        np.asarray(out["votes"], dtype=np.int64),
-        np.asarray(out["bmin"]).reshape(-1, 3),
-        np.asarray(out["bmax"]).reshape(-1, 3),
-        np.asarray(out["n_voxels"], dtype=np.int64),
-        np.asarray(out["score"]) if weighted else None,
-    )
+    return _peak_columns(out, weighted)

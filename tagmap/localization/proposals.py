@@ -91,6 +91,12 @@ def _level_proposals(v: Votes, ijk_all: np.ndarray, params: LocalizationOptions)
         found["n_voxels"].append(n_vox)
         if w is not None:
             found["score"].append(np.maximum.reduceat(w[in_cluster][order], starts))
+    return _suppress_found(found, w is not None, params)
+
+
+def _suppress_found(found: dict[str, list], weighted: bool, params: LocalizationOptions) -> Candidates | None:
+    """The candidates of every level (lists of per-level arrays, as ``_level_proposals`` and the
+    fast path collect them), concatenated and suppressed; None when there are none."""
     if not found["level"]:
         return None
     levels = np.concatenate(found["level"])
@@ -98,7 +104,7 @@ def _level_proposals(v: Votes, ijk_all: np.ndarray, params: LocalizationOptions)
     bmin = np.concatenate(found["bmin"])
     bmax = np.concatenate(found["bmax"])
     n_voxels = np.concatenate(found["n_voxels"])
-    score = np.concatenate(found["score"]) if w is not None else None
+    score = np.concatenate(found["score"]) if weighted else None
     keep = _suppress(levels, bmin, bmax, n_voxels, params)
     return levels[keep], votes[keep], bmin[keep], bmax[keep], n_voxels[keep], None if score is None else score[keep]
 
@@ -226,6 +232,11 @@ def _peak_proposals(
         out["votes"].append(int(counts[node_vox[p]].max()))
         out["n_voxels"].append(len(node_vox[box_node]))
         out["score"].append(float(peak_value[p]))
+    return _peak_columns(out, weighted)
+
+
+def _peak_columns(out: dict[str, list], weighted: bool) -> Candidates:
+    """The kept peaks' candidates (lists of one value per peak) as arrays."""
     return (
         np.asarray(out["level"], dtype=np.float64),
         np.asarray(out["votes"], dtype=np.int64),
