@@ -5,6 +5,7 @@ from __future__ import annotations
 import contextlib
 import os
 import re
+import shutil
 import tempfile
 from collections.abc import Iterable, Iterator
 from pathlib import Path
@@ -88,7 +89,6 @@ def replace_dir(new: str | os.PathLike, final: str | os.PathLike) -> Path:
     """Put the finished folder ``new`` under the name ``final`` by renames: an existing ``final``
     is first moved aside to a hidden ``.NAME.old-<host>-<pid>-<id>`` and deleted afterwards, so
     ``final`` is always either the old or the new folder, complete."""
-    import shutil
     import uuid
 
     new, final = Path(new), Path(final)
@@ -146,6 +146,18 @@ def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
     for p in root.rglob(".*.tmp*"):
         if p.is_file():
             p.unlink()
+            removed.append(p)
+    return removed
+
+
+def remove_dead_temporaries(folder: str | os.PathLike, finals: Iterable[str] | None = None) -> list[Path]:
+    """Remove the entries of ``folder`` (not below it) that are temporaries of dead processes of
+    this host (``is_stale_temporary``, for ``finals`` when given), files or folders; others' stay."""
+    root = Path(folder)
+    removed: list[Path] = []
+    for p in root.iterdir() if root.is_dir() else ():
+        if is_stale_temporary(p.name, finals):
+            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
             removed.append(p)
     return removed
 

@@ -23,7 +23,7 @@ from pathlib import Path
 from typing import Any
 
 from tagmap import buildlock
-from tagmap.atomic import is_stale_temporary, json_default, replace_dir
+from tagmap.atomic import json_default, remove_dead_temporaries, replace_dir
 from tagmap.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
 from tagmap.workspace import (
     FINAL_DIRS,
@@ -136,14 +136,22 @@ def _fsync(path: Path) -> None:
 
 def remove_stale_temporaries(out_dir: str | os.PathLike) -> list[Path]:
     """Temporaries of an interrupted publish: only ours (named for our final names) of dead processes."""
-    out = Path(out_dir)
-    removed: list[Path] = []
-    finals = (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE)
-    for p in out.iterdir() if out.is_dir() else ():
-        if is_stale_temporary(p.name, finals):
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-            removed.append(p)
-    return removed
+    return remove_dead_temporaries(out_dir, (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE))
+
+
+def _stage_manifest(tmp: Path, manifest: dict[str, Any], run_hash: str, files: Mapping[str, Any]) -> None:
+    """Write the new manifest (run hash, the staged files' entries) to its temporary, synced."""
+    manifest.update(run_hash=run_hash, files=dict(sorted(files.items())))
+    tmp.write_text(json.dumps(manifest, indent=2, default=json_default) + "\n")
+    _fsync(tmp)
+    _step("staged manifest.json")
+
+
+def _replace_staged(staged: list[tuple[Path, Path]]) -> None:
+    """Move each staged temporary onto its final name (one ``os.replace`` each, in order)."""
+    for tmp, final in staged:
+        os.replace(tmp, final)
+        _step(f"replaced {final.name}")
 
 
 def publish_map(
@@ -194,15 +202,10 @@ def publish_map(
                         files[f"{name}/{f.relative_to(tmp).as_posix()}"] = file_entry(f)
                 _step(f"staged {name}/")
         image_paths = [str(p) for p in artifacts.read_viewpoints(outputs["export"].viewpoints_parquet).image_path]
-        manifest.update(run_hash=run_hash, files=dict(sorted(files.items())))
         manifest["images"] = image_base(out, scene_dir, image_paths)
-        manifest_tmp.write_text(json.dumps(manifest, indent=2, default=json_default) + "\n")
-        _fsync(manifest_tmp)
-        _step("staged manifest.json")
+        _stage_manifest(manifest_tmp, manifest, run_hash, files)
         buildlock.set_state(out, run_hash, "publishing")
-        for tmp, final in staged:
-            os.replace(tmp, final)
-            _step(f"replaced {final.name}")
+        _replace_staged(staged)
         for name in FINAL_DIRS:
             if name in staged_dirs:
                 replace_dir(staged_dirs.pop(name), out / name)
@@ -352,14 +355,9 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
             "republished_utc": datetime.now(UTC).strftime("%Y-%m-%dT%H:%M:%SZ"),
             "previous_run_hash": old_run,
         }
-        manifest.update(run_hash=new_run, files=dict(sorted(files.items())))
-        manifest_tmp.write_text(json.dumps(manifest, indent=2, default=json_default) + "\n")
-        _fsync(manifest_tmp)
-        _step("staged manifest.json")
+        _stage_manifest(manifest_tmp, manifest, new_run, files)
         buildlock.set_state(d, new_run, "publishing")
-        for tmp, final in staged:
-            os.replace(tmp, final)
-            _step(f"replaced {final.name}")
+        _replace_staged(staged)
         os.replace(manifest_tmp, d / MANIFEST_FILE)
         _step("replaced manifest.json")
     except BaseException:

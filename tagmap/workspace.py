@@ -215,17 +215,9 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
 
 def remove_stale_stage_temporaries(out_dir: str | os.PathLike) -> list[Path]:
     """Remove temporary stage folders of dead processes on this host (left by a kill)."""
-    removed: list[Path] = []
-    stages = Path(out_dir) / STAGES_DIR
-    if not stages.is_dir():
-        return removed
-    from tagmap.atomic import is_stale_temporary
+    from tagmap.atomic import remove_dead_temporaries
 
-    for p in stages.iterdir():
-        if is_stale_temporary(p.name):  # a dead process of this host made it; others' are left alone
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
-            removed.append(p)
-    return removed
+    return remove_dead_temporaries(Path(out_dir) / STAGES_DIR)  # others' processes' are left alone
 
 
 def run_stage(
