@@ -22,70 +22,21 @@ import time
 import tracemalloc
 from pathlib import Path
 
-import numpy as np
-
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from bench_authors_voting import FAR  # noqa: E402
+from bench_authors_voting import synthetic_map as _synthetic_map  # noqa: E402
 
 from tagmap import artifacts  # noqa: E402
 from tagmap.localization import LocalizationOptions, localize_all  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
-from tagmap.viewpoints import ViewpointTable  # noqa: E402
 
-WIDTH, HEIGHT, F, FAR, NEAR = 640, 480, 525.0, 3.0, 0.2
 AREA_M = 20.0
 
 
-def look_poses(centres: np.ndarray, yaw: np.ndarray, pitch: np.ndarray) -> np.ndarray:
-    """Camera-to-world OpenCV poses looking along (yaw, pitch), world +z up, no roll."""
-    f = np.stack([np.cos(yaw) * np.cos(pitch), np.sin(yaw) * np.cos(pitch), np.sin(pitch)], axis=1)
-    right = np.cross(f, [0.0, 0.0, 1.0])
-    right /= np.linalg.norm(right, axis=1, keepdims=True)
-    down = np.cross(f, right)
-    T = np.tile(np.eye(4), (len(centres), 1, 1))
-    T[:, :3, 0], T[:, :3, 1], T[:, :3, 2], T[:, :3, 3] = right, down, f, centres
-    return T
-
-
 def synthetic_map(n_viewpoints: int, n_tags: int = 1000, seed: int = 0) -> TagMap:
-    rng = np.random.default_rng(seed)
-    centres = np.column_stack([rng.uniform(0, AREA_M, (n_viewpoints, 2)), rng.uniform(1.2, 1.8, n_viewpoints)])
-    T = look_poses(centres, rng.uniform(-np.pi, np.pi, n_viewpoints), rng.uniform(-0.3, 0.3, n_viewpoints))
-    n = n_viewpoints
-    vt = ViewpointTable(
-        viewpoint_id=[f"v{i:05d}" for i in range(n)],
-        image_path=[f"images/{i:05d}.png" for i in range(n)],
-        T_world_cam=T,
-        fx=np.full(n, F),
-        fy=np.full(n, F),
-        cx=np.full(n, WIDTH / 2),
-        cy=np.full(n, HEIGHT / 2),
-        width=np.full(n, WIDTH),
-        height=np.full(n, HEIGHT),
-        near_m=np.full(n, NEAR),
-        far_m=np.full(n, FAR),
-        depth_mean_m=np.full(n, 2.0),
-        depth_median_m=np.full(n, 2.0),
-        depth_p80_m=np.full(n, FAR),
-        kept=np.ones(n, bool),
-        filter_reason=[None] * n,
-    )
-    points = np.column_stack([rng.uniform(0, AREA_M, (n_tags, 2)), rng.uniform(0.3, 2.7, n_tags)])
-    tag_idx, view_idx = [], []
-    for a in range(0, n, 500):  # (views x points) projections, 500 views at a time
-        Tc = T[a : a + 500]
-        R, t = Tc[:, :3, :3], Tc[:, :3, 3]
-        cam = np.einsum("vji,vpj->vpi", R, points[None, :, :] - t[:, None, :])
-        z = cam[..., 2]
-        u = F * cam[..., 0] / np.where(z > 0, z, 1) + WIDTH / 2
-        v = F * cam[..., 1] / np.where(z > 0, z, 1) + HEIGHT / 2
-        inside = (z >= NEAR) & (z <= FAR) & (u >= 0) & (u <= WIDTH) & (v >= 0) & (v <= HEIGHT)
-        vi, pi = np.nonzero(inside)
-        view_idx.append(vi + a)
-        tag_idx.append(pi)
-    view_idx, tag_idx = np.concatenate(view_idx), np.concatenate(tag_idx)
-    names = np.array([f"tag{i:04d}" for i in range(n_tags)], dtype=object)
-    conf = rng.uniform(0.3, 1.0, len(tag_idx))
-    return TagMap(vt, names[tag_idx], vt.viewpoint_id[view_idx], conf)
+    """``bench_authors_voting.synthetic_map`` over this benchmark's larger area (20 x 20 m)."""
+    return _synthetic_map(n_viewpoints, n_tags, area_m=AREA_M, seed=seed)
 
 
 def bench_one(n: int, n_tags: int, memory: bool) -> dict:
