@@ -24,13 +24,11 @@ def add_options(
     options_cls: Any,
     title: str | None = None,
     exclude: tuple[str, ...] = (),
-    *,
-    only_given: bool = False,
 ) -> None:
     """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given).
 
     Flags the user did not pass always stay out of the namespace (the options class, a preset or
-    e.g. the map's manifest supplies them); ``only_given`` says so at call sites that rely on it.
+    e.g. the map's manifest supplies them: ``given_options``).
     The help shows the options' defaults."""
     group = parser.add_argument_group(title) if title else parser
     presets = getattr(options_cls, "PRESETS", None) or {}
@@ -69,7 +67,7 @@ def add_options(
 
 
 def given_options(options_cls: Any, args: argparse.Namespace) -> dict[str, Any]:
-    """The options the user passed (flags added with ``only_given``)."""
+    """The options the user passed (flags not given stay out of the namespace)."""
     return {f.name: getattr(args, f.name) for f in options_cls.option_fields() if hasattr(args, f.name)}
 
 

@@ -31,8 +31,7 @@ def add_localization_arguments(p: argparse.ArgumentParser) -> None:
     from tagmap.cli._options import add_options
     from tagmap.localization.options import LocalizationOptions
 
-    add_options(p, LocalizationOptions, "localization parameters (default: the map's, from its manifest)",
-                only_given=True)  # fmt: skip
+    add_options(p, LocalizationOptions, "localization parameters (default: the map's, from its manifest)")
 
 
 def add_recompute_argument(p: argparse.ArgumentParser) -> None:
