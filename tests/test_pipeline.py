@@ -193,6 +193,12 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
     assert manifest["scale"]["source"] == "given" and manifest["scale"]["sfm_ran"] is False
     assert manifest["inputs"]["scene"]["sha256"] == hashing.fingerprint_inputs(kitchen20)["sha256"]
     assert manifest["conventions"]["world_up"]["source"]
+    # every key the build writes is part of the manifest's contract (schema and docs)
+    repo = Path(__file__).resolve().parents[1]
+    schema = json.loads((repo / "schemas" / "manifest.schema.json").read_text())
+    docs = (repo / "docs" / "artifacts.md").read_text()
+    for key in manifest:
+        assert key in schema["properties"] and f"| `{key}` |" in docs, key
     assert (out / "mesh.ply").stat().st_size > 10_000
     assert not (out / "sparse").exists()
     assert workspace.leftover_temporaries(out) == []
