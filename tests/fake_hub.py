@@ -38,6 +38,8 @@ class Repo:
     files: dict[str, bytes]
     lfs: set[str]
     announced_sha256: dict[str, str] = field(default_factory=dict)  # overrides, to serve corruption
+    announced_etag: dict[str, str] = field(default_factory=dict)  # overrides of a small file's ETag
+    announced_commit: str | None = None  # overrides X-Repo-Commit (a hostile hub)
 
 
 @dataclass
@@ -174,12 +176,13 @@ class FakeHub:
                 if filename not in repo.files:
                     return self._error(entry, 404, "EntryNotFound", f"{filename} does not exist", repo.commit)
                 data = repo.files[filename]
+                commit = repo.announced_commit or repo.commit
                 if filename in repo.lfs:
                     sha = repo.announced_sha256.get(filename, hashlib.sha256(data).hexdigest())
                     real = hashlib.sha256(data).hexdigest()
                     headers = {
                         "Location": f"{hub.cdn_url}/blobs/{real}?X-Amz-Signature=test",
-                        "X-Repo-Commit": repo.commit,
+                        "X-Repo-Commit": commit,
                         "X-Linked-Etag": f'"{sha}"',
                         "X-Linked-Size": str(len(data)),
                         "ETag": f'"{git_blob_sha1(b"pointer " + sha.encode())}"',
@@ -187,8 +190,8 @@ class FakeHub:
                     }
                     return self._send(entry, 302, headers, b"", False)
                 headers = {
-                    "ETag": f'"{git_blob_sha1(data)}"',
-                    "X-Repo-Commit": repo.commit,
+                    "ETag": f'"{repo.announced_etag.get(filename, git_blob_sha1(data))}"',
+                    "X-Repo-Commit": commit,
                     "Content-Type": "application/octet-stream",
                     "Accept-Ranges": "bytes",
                 }

@@ -15,6 +15,7 @@ import argparse
 import hashlib
 import json
 import os
+import re
 import signal
 import subprocess
 import sys
@@ -330,6 +331,56 @@ def test_corrupted_download_is_rejected(fresh):
     assert not {"ab" * 32, f"{'ab' * 32}.incomplete", sha256(fresh.plus_files["tiny_ram_plus.pth"])} & blobs
     assert not any(name.endswith(".incomplete") for name in blobs)  # no partial, no checkpoint blob left
     fresh.assert_loopback_only()
+
+
+HOSTILE_NAMES = ("../../../../../ESCAPED", "..%2F..%2FESCAPED", "/tmp/ESCAPED", "ab" * 19 + "/x")
+
+
+@pytest.mark.parametrize(
+    "header",
+    ["checkpoint etag", "small file etag", "commit"],
+)
+def test_a_hub_answer_that_is_not_a_hub_hash_is_refused_and_writes_nothing(fresh, header):
+    """Issue 20 #1: the hub's ETag and commit become cache paths; only 40/64-hex hashes may."""
+    repo = fresh.hub.repos[("model", TINY_PLUS_REPO)]
+    for hostile in HOSTILE_NAMES:
+        repo.announced_sha256.clear(), repo.announced_etag.clear()
+        repo.announced_commit = None
+        if header == "checkpoint etag":
+            repo.announced_sha256["tiny_ram_plus.pth"] = hostile
+        elif header == "small file etag":
+            for name in fresh.plus_files:
+                if name not in repo.lfs:
+                    repo.announced_etag[name] = hostile
+        else:
+            repo.announced_commit = hostile
+        result = fresh.tagmap("models", "download", "tiny_ram_plus_test")
+        assert result.returncode == 2, result.stderr
+        assert "Traceback" not in result.stderr
+        errors = [line for line in result.stderr.splitlines() if "error:" in line]
+        assert len(errors) == 1 and "refused, nothing written" in errors[0], result.stderr
+        assert result.stderr.rstrip().endswith(errors[0].strip())  # the refusal is the last line, alone
+        assert "is not a hub hash" in errors[0] or "is not a commit hash" in errors[0]
+        # nothing named by the server anywhere: not in the cache, not beside it, not in /tmp
+        escaped = [p for p in fresh.root.rglob("*") if "ESCAPED" in p.name or p.name.endswith(".incomplete")]
+        assert escaped == [] and not Path("/tmp/ESCAPED").exists()
+        assert not (fresh.models / "tiny_ram_plus_test.json").exists()
+        # the cache holds only files named by hub hashes (small files fetched before the refusal)
+        cached = [p for p in (fresh.root / "hf").rglob("*") if p.is_file() and p.parent.name == "blobs"]
+        assert all(re.fullmatch(r"[0-9a-f]{40}|[0-9a-f]{64}", p.name) for p in cached), cached
+        assert sha256(fresh.plus_files["tiny_ram_plus.pth"]) not in {p.name for p in cached}
+    fresh.assert_loopback_only()
+
+
+def test_hub_metadata_check_accepts_hub_hashes_only():
+    from tagmap.errors import InputError
+    from tagmap.models.hub import check_hub_metadata
+
+    check_hub_metadata({"etag": '"' + "a" * 40 + '"', "x-repo-commit": "b" * 40}, "u")
+    check_hub_metadata({"x-linked-etag": 'W/"' + "C" * 64 + '"', "etag": "whatever"}, "u")
+    for bad in ({"etag": "a" * 39}, {"etag": "g" * 40}, {"x-linked-etag": "a" * 63}, {"x-repo-commit": "a" * 64}):
+        with pytest.raises(InputError):
+            check_hub_metadata(bad, "u")
 
 
 def test_wrong_layout_is_rejected(fresh, ram_reference, tmp_path):

@@ -13,12 +13,22 @@ is continued by the next one. The finished file is checked against the hub's has
 LFS files) before it takes its final name ``blobs/<etag>``; ``hf_hub_download`` then adds the
 snapshot link, so the cache is the one ``huggingface_hub`` itself writes and other tools find
 the file there. huggingface_hub 2.x drops partial files on failure, hence this.
+
+What the hub says never names a file of its own accord: ``huggingface_hub`` builds cache paths
+from the ETag (``blobs/<etag>``, ``.locks/.../<etag>.lock``) and the commit
+(``snapshots/<commit>/``) without checking them, so every metadata answer (``HEAD``) is checked
+as it arrives (``hub_client``, an ``httpx`` response hook on the client ``huggingface_hub``
+uses): the ETag it uses (``X-Linked-Etag``, else ``ETag``) must be a hub hash (40 or 64 hex
+characters: a git blob sha1 or an LFS sha256) and ``X-Repo-Commit`` a 40-hex commit. Anything
+else is refused in one line before a byte is written; every path written is also checked to
+stay inside the hub cache folder.
 """
 
 from __future__ import annotations
 
 import contextlib
 import os
+import re
 import shutil
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -32,6 +42,67 @@ from tagmap.models.specs import HubSource, sha256_file
 # Bytes per write of the partial file: what an interruption can lose at most. huggingface_hub
 # reads its DOWNLOAD_CHUNK_SIZE (10 MiB) at call time; it is set for the duration of one transfer.
 CHUNK_BYTES = 1 << 20
+
+
+HUB_HASH = re.compile(r"[0-9a-fA-F]{40}|[0-9a-fA-F]{64}")  # a git blob sha1 or an LFS sha256, as the hub names files
+HUB_COMMIT = re.compile(r"[0-9a-fA-F]{40}")
+
+
+class HubAnswerRefused(InputError):
+    """The hub's metadata names something that is not a hub hash: nothing is written."""
+
+
+def _normalised_etag(value: str) -> str:
+    """An ETag header as ``huggingface_hub`` turns it into a name (``W/`` and quotes dropped)."""
+    return value.strip().removeprefix("W/").strip('"')
+
+
+def check_hub_metadata(headers, url: str) -> None:
+    """Refuse a metadata answer whose ETag or commit could name a path (see the module docstring)."""
+    etag = headers.get("x-linked-etag") or headers.get("etag")
+    if etag is not None and not HUB_HASH.fullmatch(_normalised_etag(etag)):
+        raise HubAnswerRefused(
+            f"{url}: the hub's ETag {_normalised_etag(etag)[:80]!r} is not a hub hash (40 or 64 hex characters); "
+            f"refused, nothing written: check HF_ENDPOINT ({endpoint()})"
+        )
+    commit = headers.get("x-repo-commit")
+    if commit is not None and not HUB_COMMIT.fullmatch(commit.strip()):
+        raise HubAnswerRefused(
+            f"{url}: the hub's X-Repo-Commit {commit.strip()[:80]!r} is not a commit hash (40 hex characters); "
+            f"refused, nothing written: check HF_ENDPOINT ({endpoint()})"
+        )
+
+
+def _check_response(response) -> None:
+    if response.request.method == "HEAD":  # the metadata huggingface_hub names cache files after
+        check_hub_metadata(response.headers, str(response.request.url))
+
+
+_GUARDED = False
+
+
+def hub_client() -> None:
+    """Make ``huggingface_hub``'s shared HTTP client check every metadata answer (once per process)."""
+    global _GUARDED
+    if _GUARDED:
+        return
+    from huggingface_hub.utils import _http
+
+    def factory():
+        client = _http.default_client_factory()
+        client.event_hooks["response"] = [*client.event_hooks.get("response", []), _check_response]
+        return client
+
+    _http.set_client_factory(factory)
+    _GUARDED = True
+
+
+def _inside(root: Path, path: Path) -> Path:
+    """``path`` when it stays inside ``root`` (no ``..``, no absolute part), else refused."""
+    resolved = Path(os.path.abspath(path))
+    if not resolved.is_relative_to(Path(os.path.abspath(root))):
+        raise HubAnswerRefused(f"{path}: outside the hub cache {root}; refused, nothing written")
+    return path
 
 
 @contextlib.contextmanager
@@ -147,6 +218,7 @@ def fetch_small(source: HubSource, filename: str, fix: str) -> Fetched:
     """A small file of the repository through ``hf_hub_download`` (cache, offline mode, tokens)."""
     from huggingface_hub import hf_hub_download
 
+    hub_client()
     try:
         local = hf_hub_download(source.repo_id, filename, repo_type=source.repo_type, revision=source.revision)
     except _hub_exceptions() as exc:
@@ -186,6 +258,7 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
     from huggingface_hub.file_download import http_get, repo_folder_name
     from huggingface_hub.utils import build_hf_headers
 
+    hub_client()
     if offline():
         try:
             path = Path(
@@ -212,6 +285,7 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
             f"endpoint; check HF_ENDPOINT ({endpoint()})"
         )
     etag, commit, size = meta.etag, meta.commit_hash, meta.size
+    check_hub_metadata({"etag": etag, "x-repo-commit": commit}, url)  # also checked as it arrived
     cached = _cached(source, commit)
     if cached is not None:
         _write_ref(cached, source.revision, commit)
@@ -220,12 +294,13 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
         )
 
     storage = cache_dir() / repo_folder_name(repo_id=source.repo_id, repo_type=source.repo_type)
-    blob = storage / "blobs" / etag
-    partial = partial_path(storage, etag)
+    blob = _inside(cache_dir(), storage / "blobs" / etag)
+    partial = _inside(cache_dir(), partial_path(storage, etag))
     partial.parent.mkdir(parents=True, exist_ok=True)
     resumed_from = transferred = 0
     digest = None
-    lock = cache_dir() / ".locks" / storage.name / f"{etag}.incomplete.lock"  # beside huggingface_hub's own locks
+    # beside huggingface_hub's own locks
+    lock = _inside(cache_dir(), cache_dir() / ".locks" / storage.name / f"{etag}.incomplete.lock")
     lock.parent.mkdir(parents=True, exist_ok=True)
     with FileLock(str(lock)):
         if not blob.exists():
@@ -270,8 +345,7 @@ def fetch_resumable(source: HubSource, fix: str, progress: bool = True) -> Fetch
                 ) from None
             transferred = partial.stat().st_size - have
             digest = sha256_file(partial)
-            verdict = matches_hub_etag(partial, etag, digest)
-            if verdict is False:
+            if matches_hub_etag(partial, etag, digest) is not True:  # the ETag is a hub hash: always decidable
                 partial.unlink()
                 raise InputError(
                     f"{source.filename}: the downloaded file's hash ({digest[:12]}...) is not the hub's "
