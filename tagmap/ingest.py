@@ -136,6 +136,10 @@ def _check_frame(frame: Frame, table: FrameTable) -> Frame:
 
 def _pose_file_of(table: FrameTable, frame: Frame) -> str:
     """The file a frame's pose came from, for messages."""
+    if table.extra.get("pose_file_pattern"):
+        return str(table.extra["pose_file_pattern"]).format(frame_id=frame.frame_id)
+    if table.extra.get("pose_file"):
+        return str(table.extra["pose_file"])
     if table.source_format == "7scenes":
         p = Path(frame.image_path)
         return str(p.with_name(p.name.split(".color.")[0] + ".pose.txt"))
@@ -162,6 +166,7 @@ def ingest_scene(
     up: str | None = None,
     *,
     undistort_dir: str | Path | None = None,
+    work_dir: str | Path | None = None,
     ignore_poses: bool = False,
     progress: bool = True,
 ) -> FrameTable:
@@ -179,7 +184,12 @@ def ingest_scene(
     up:              the world's up direction (``x,y,z`` or ``+z``); overrides the input's.
     undistort_dir:   where non-pinhole COLMAP / nerfstudio frames are undistorted (the pipeline:
                      its ingest stage folder; default a fresh private temporary folder).
+    work_dir:        where a reader writes derived files (Stray Scanner's decoded video frames;
+                     the pipeline: its ingest stage folder; default a private temporary folder).
     ignore_poses:    drop given poses (e.g. to run SfM on an RGB-D sequence and compare).
+
+    The table's ``extra["input"]`` says which layout was read and where poses, intrinsics and
+    depth came from (``tagmap.readers.common.describe_input`` makes the build log's line of it).
     """
     scene = Path(scene_dir).expanduser().resolve()
     if not scene.exists():
@@ -188,7 +198,8 @@ def ingest_scene(
         raise InputError(f"{scene}: not a folder; --scene-dir must name the scene folder")
     if not any(p for p in scene.iterdir() if not p.name.startswith(".")):
         raise InputError(f"{scene}: scene folder is empty; put images (or an RGB-D / COLMAP / nerfstudio scene) in it")
-    reader = get_reader(detect_format(scene) if input_format == "auto" else input_format)
+    detected = input_format == "auto"
+    reader = get_reader(detect_format(scene) if detected else input_format)
     input_format = reader.name
     if pose_convention is not None and pose_convention not in POSE_CONVENTIONS:
         raise InputError(f"pose convention {pose_convention!r} is unknown; use one of {', '.join(POSE_CONVENTIONS)}")
@@ -206,8 +217,13 @@ def ingest_scene(
         if not images_dir.is_dir():
             raise InputError(f"--images-dir {images_dir}: not a folder; give the folder that holds the model's images")
     world_up = parse_up(up)
-    request = ReadRequest(depth_scale, pose_convention, intrinsics_file, undistort_dir, images_dir)
+    request = ReadRequest(
+        depth_scale, pose_convention, intrinsics_file, undistort_dir, images_dir, work_dir, stride, max_frames
+    )
     table = reader.read(scene, request)
+    info = dict(table.extra.get("input") or {"layout": input_format})
+    info.update(reader=input_format, detected=detected)
+    table.extra["input"] = info
     if world_up is not None:
         table.world_up = world_up
         table.extra["world_up_source"] = "--up"
@@ -219,9 +235,11 @@ def ingest_scene(
         # float depth images are metres, integer ones millimetres, unless --depth-scale says otherwise
         table.depth_scale = default_depth_scale(next(f.depth_path for f in table.frames if f.depth_path))
     table.depth_max_m = depth_max_m
-    frames = table.frames[::stride]
-    if max_frames is not None:
-        frames = frames[: int(max_frames)]
+    frames = table.frames
+    if not table.extra.get("selection_applied"):  # else the reader selected (it decodes only those)
+        frames = frames[::stride]
+        if max_frames is not None:
+            frames = frames[: int(max_frames)]
     if ignore_poses:
         frames = [Frame(f.frame_id, f.image_path, f.depth_path, f.labels_path, None, f.intrinsics) for f in frames]
         table.extra["poses_ignored"] = True

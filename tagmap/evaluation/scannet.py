@@ -24,7 +24,6 @@ seen from nowhere take the side of their seen neighbours.
 from __future__ import annotations
 
 import json
-import pickle
 from dataclasses import dataclass, field
 from functools import cached_property
 from pathlib import Path
@@ -37,6 +36,7 @@ from scipy.spatial import cKDTree
 from tagmap.errors import InputError
 from tagmap.evaluation.grid_graph import SceneGeometry
 from tagmap.raycast import raycasting_scene
+from tagmap.safe_pickle import load_numpy_pickle
 from tagmap.viewpoints import Intrinsics
 
 # mmdetection3d's 18 ScanNet detection classes and their nyu40 ids.
@@ -151,26 +151,6 @@ def _load_npy(path: Path) -> np.ndarray:
         raise InputError(f"{path}: not a readable .npy array ({exc}); re-export it") from None
 
 
-class _NumpyOnlyUnpickler(pickle.Unpickler):
-    """mmdet3d's info pickles hold only dicts, lists, strings and numpy arrays: refuse anything else."""
-
-    ALLOWED = {
-        ("numpy", "ndarray"),
-        ("numpy", "dtype"),
-        ("numpy.core.multiarray", "_reconstruct"),
-        ("numpy._core.multiarray", "_reconstruct"),
-        ("numpy.core.multiarray", "scalar"),
-        ("numpy._core.multiarray", "scalar"),
-        ("collections", "OrderedDict"),
-        ("_codecs", "encode"),
-    }  # how protocol-2 pickles store raw bytes
-
-    def find_class(self, module: str, name: str):
-        if (module, name) in self.ALLOWED:
-            return super().find_class(module, name)
-        raise pickle.UnpicklingError(f"refusing to load {module}.{name}")
-
-
 def _metadata(prefix: Path, scene_id: str) -> dict | None:
     """Intrinsics, poses, axis alignment and box names from the annotations JSON or infos pickle."""
     folders = [prefix.parent, prefix.parent.parent]
@@ -195,11 +175,7 @@ def _metadata(prefix: Path, scene_id: str) -> dict | None:
     for folder in folders:
         path = folder / "scannet_infos.pkl"
         if path.is_file():
-            try:
-                with open(path, "rb") as fh:
-                    infos = _NumpyOnlyUnpickler(fh).load()
-            except (pickle.UnpicklingError, EOFError, AttributeError) as exc:
-                raise InputError(f"{path}: not a plain mmdet3d info pickle ({exc})") from None
+            infos = load_numpy_pickle(path)
             for info in infos:
                 if scene_id in str(info.get("pts_path", "")) or len(infos) == 1:
                     images = [

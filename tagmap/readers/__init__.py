@@ -6,7 +6,9 @@ convention, undistortion to PINHOLE); ``tagmap.ingest`` picks the reader (``--in
 the first whose ``detect`` recognises the folder, in ``order``) and validates the frames.
 
 Built-ins (declared in pyproject.toml, like the taggers): ``scene_folder``, ``nerfstudio``,
-``colmap``, ``7scenes`` and ``image_folder`` (the fallback). A third-party package adds a format
+``colmap``, ``scannet`` (SensReader export), ``scannet_mmdet3d``, ``stray`` (Stray Scanner),
+``7scenes``, ``nyu`` (slambook2), ``tum``, ``replica`` (NICE-SLAM), ``hloc`` and
+``image_folder`` (the fallback). A third-party package adds a format
 by declaring an entry point in the same group naming a :class:`Reader`. The input-format choices
 of the pipeline and the CLI are these names (one list). See docs/inputs.md.
 
@@ -40,6 +42,9 @@ class ReadRequest:
     intrinsics_file: str | Path | None = None
     undistort_dir: str | Path | None = None
     images_dir: str | Path | None = None
+    work_dir: str | Path | None = None  # where a reader may write derived files (decoded video frames)
+    stride: int = 1  # frame selection, for readers that apply it themselves (``selection_applied``)
+    max_frames: int | None = None
 
 
 @dataclass(frozen=True)

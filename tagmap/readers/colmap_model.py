@@ -21,7 +21,7 @@ import numpy as np
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import natural_key
+from tagmap.readers.common import input_description, natural_key
 from tagmap.viewpoints import Intrinsics
 
 PINHOLE_MODELS = ("SIMPLE_PINHOLE", "PINHOLE")
@@ -163,6 +163,16 @@ def read_colmap_model(
     check_image_names([im.name for im in registered], images, model_dir)
     non_pinhole = sorted({rec.cameras[im.camera_id].model_name for im in registered} - set(PINHOLE_MODELS))
     extra = {"colmap_model": str(model_dir), "colmap_images": str(images), "colmap_points3D": int(rec.num_points3D())}
+    try:
+        model_name = model_dir.relative_to(scene).as_posix() or "."
+    except ValueError:
+        model_name = str(model_dir)
+    extra["input"] = input_description(
+        "COLMAP model",
+        f"{model_name} (cam_from_world)",
+        f"{model_name} cameras" + (f" ({', '.join(non_pinhole)} undistorted to PINHOLE)" if non_pinhole else ""),
+        "none",
+    )
     if non_pinhole:
         out = Path(undistort_dir) if undistort_dir is not None else private_undistort_dir()
         model_dir = undistort_model(model_dir, images, out)

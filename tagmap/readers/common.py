@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 import re
 from pathlib import Path
 
@@ -120,3 +121,62 @@ def parse_up(text: str | None, where: str = "--up") -> list[float] | None:
     if vals.shape != (3,) or not np.all(np.isfinite(vals)) or np.linalg.norm(vals) < 1e-9:
         raise InputError(f"{where} {str(text)[:80]!r}: give the world's up direction as x,y,z (e.g. 0,0,1) or +z/-y")
     return [float(v) for v in vals / np.linalg.norm(vals)]
+
+
+def pose_from_quaternion(t: np.ndarray | list[float], q_xyzw: np.ndarray | list[float]) -> np.ndarray:
+    """A 4x4 transform from a translation and a unit quaternion in (qx, qy, qz, qw) order (TUM,
+    slambook2, Stray Scanner). The quaternion is normalised; a zero or non-finite one gives NaNs,
+    which ingest refuses with the pose file named."""
+    x, y, z, w = (float(v) for v in q_xyzw)
+    n = math.sqrt(x * x + y * y + z * z + w * w)
+    T = np.full((4, 4), np.nan)
+    if n > 0 and math.isfinite(n):
+        x, y, z, w = x / n, y / n, z / n, w / n
+        T[:3, :3] = [
+            [1 - 2 * (y * y + z * z), 2 * (x * y - z * w), 2 * (x * z + y * w)],
+            [2 * (x * y + z * w), 1 - 2 * (x * x + z * z), 2 * (y * z - x * w)],
+            [2 * (x * z - y * w), 2 * (y * z + x * w), 1 - 2 * (x * x + y * y)],
+        ]
+    T[:3, 3] = np.asarray(t, dtype=np.float64).reshape(3)
+    T[3] = [0.0, 0.0, 0.0, 1.0]
+    return T
+
+
+def read_matrix_file(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
+    """A whitespace- or comma-separated matrix of ``shape`` from a text file; one line naming the
+    file otherwise."""
+    try:
+        vals = np.array(path.read_text().replace(",", " ").split(), dtype=np.float64)
+    except FileNotFoundError:
+        raise InputError(f"{path}: not found; the {what} needs it") from None
+    except ValueError as e:
+        raise InputError(f"{path}: not a matrix of numbers ({e}); fix the {what}") from None
+    if vals.size != shape[0] * shape[1]:
+        raise InputError(f"{path}: holds {vals.size} numbers, expected a {shape[0]}x{shape[1]} {what}")
+    return vals.reshape(shape)
+
+
+def input_description(layout: str, poses: str, intrinsics: str, depth: str, **more: str) -> dict[str, str]:
+    """What a reader found and where each part came from; ingest adds ``detected`` and logs it as
+    one line (``describe_input``), the manifest keeps it as ``scene.input``."""
+    return {"layout": layout, "poses": poses, "intrinsics": intrinsics, "depth": depth, **more}
+
+
+def describe_input(info: dict) -> str:
+    """``input: NYU/slambook2 layout, detected (poses pose.txt, depth depth/ mm, intrinsics
+    --intrinsics-file)``: the build log's line about the input."""
+    how = "detected" if info.get("detected", True) else f"--input-format {info.get('reader', '?')}"
+    parts = ", ".join(f"{k} {info[k]}" for k in ("images", "poses", "depth", "intrinsics") if info.get(k))
+    extra = "".join(f"; {info[k]}" for k in ("note",) if info.get(k))
+    return f"input: {info.get('layout', '?')} layout, {how} ({parts}){extra}"
+
+
+def layout_intrinsics(intrinsics_file: str | Path | None, first_image: Path, layout: str, where: Path) -> Intrinsics:
+    """The ``--intrinsics-file`` of a layout that carries no intrinsics of its own, read for the
+    size of its first image; without one, one line naming the flag (DECISIONS: never guessed)."""
+    if intrinsics_file is None:
+        raise InputError(
+            f"{where}: the {layout} layout holds no camera intrinsics; pass --intrinsics-file FILE "
+            "('fx fy cx cy' or a 3x3 K; docs/inputs.md lists the published values)"
+        )
+    return read_intrinsics_file(intrinsics_file, *image_size(first_image))

@@ -13,23 +13,30 @@ from pathlib import Path
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import DEPTH_EXTENSIONS, image_size, list_images, read_intrinsics_file
+from tagmap.readers.common import DEPTH_EXTENSIONS, image_size, input_description, list_images, read_intrinsics_file
 
 IMAGE_SUBFOLDERS = ("images", "rgb", "color")
 
 
 def read_image_folder(
-    scene_dir: str | Path, intrinsics_file: str | Path | None = None, depth_scale: float | None = None
+    scene_dir: str | Path,
+    intrinsics_file: str | Path | None = None,
+    depth_scale: float | None = None,
+    subfolders: tuple[str, ...] = IMAGE_SUBFOLDERS,
+    layout: str = "image folder",
+    source_format: str = "image_folder",
 ) -> FrameTable:
+    """Images of the first of ``subfolders`` that holds any (else the folder itself)."""
     scene = Path(scene_dir).resolve()
     if not scene.is_dir():
         raise InputError(f"{scene}: scene folder not found; pass an existing folder of images")
-    image_dir = next((scene / sub for sub in IMAGE_SUBFOLDERS if list_images(scene / sub)), scene)
+    image_dir = next((scene / sub for sub in subfolders if list_images(scene / sub)), scene)
     images = list_images(image_dir)
     if not images:
+        looked = ", ".join([str(scene), *(f"{sub}/" for sub in subfolders)])
         raise InputError(
-            f"{scene}: no images (.jpg/.png/...) in the folder or its images/ subfolder; add images or pick another "
-            "--input-format"
+            f"{scene}: no images (.jpg/.png/...) found; looked in {looked}; put the images in one of these folders "
+            f"or pick another --input-format (docs/inputs.md)"
         )
     depth_dir = scene / "depth"
     depth_by_stem: dict[str, Path] = {}
@@ -62,13 +69,23 @@ def read_image_folder(
             f"{depth_dir}: no depth image for {Path(missing.image_path).name}; add depth/{missing.frame_id}.png or "
             "remove depth/"
         )
+    where = "./" if image_dir == scene else f"{image_dir.name}/"
     return FrameTable(
         frames=frames,
-        source_format="image_folder",
+        source_format=source_format,
         depth_scale=depth_scale if depth_by_stem else None,  # None: ingest picks it from the file type
         pose_convention=None,
         scene_dir=str(scene),
-        extra={"intrinsics_file": str(intrinsics_file) if intrinsics_file else None},
+        extra={
+            "intrinsics_file": str(intrinsics_file) if intrinsics_file else None,
+            "input": input_description(
+                layout,
+                "SfM",
+                "--intrinsics-file" if intrinsics_file else "SfM",
+                "depth/ (same stems)" if depth_by_stem else "none",
+                images=f"{where} ({len(images)})",
+            ),
+        },
     )
 
 

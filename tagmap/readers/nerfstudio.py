@@ -27,7 +27,7 @@ import numpy as np
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import image_size, opengl_to_opencv
+from tagmap.readers.common import image_size, input_description, opengl_to_opencv
 from tagmap.viewpoints import Intrinsics
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -202,7 +202,15 @@ def read_nerfstudio(
     if len({f.frame_id for f in frames}) < len(frames):  # same stems in several folders: keep the path
         for f, entry in zip(frames, entries):
             f.frame_id = Path(entry["file_path"]).with_suffix("").as_posix().lstrip("./")
-    extra: dict = {"transforms": str(src)}
+    extra: dict = {
+        "transforms": str(src),
+        "input": input_description(
+            "nerfstudio",
+            f"{transforms_file} (OpenGL axes)",
+            transforms_file + (" (undistorted to PINHOLE)" if distortion else ""),
+            "depth_file_path" if has_depth else "none",
+        ),
+    }
     if distortion:
         from tagmap.readers.colmap_model import private_undistort_dir
 

@@ -14,6 +14,7 @@ import numpy as np
 
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
+from tagmap.readers.common import input_description
 
 
 def is_scene_folder(scene: Path) -> bool:
@@ -51,6 +52,15 @@ def read_scene_folder_frames(scene: Path) -> FrameTable:
         instances_path=str(instances) if instances.is_file() else None,
         mesh_path=None if sf.mesh_path is None else str(Path(sf.mesh_path).resolve()),
         scene_dir=str(scene),
+        extra={
+            "input": input_description(
+                "tagmap scene folder",
+                "cameras.json",
+                "cameras.json",
+                "depth/" if all(f.depth_path for f in frames) else "none",
+                labels="labels/" if frames and all(f.labels_path for f in frames) else "none",
+            )
+        },
     )
 
 

@@ -16,7 +16,7 @@ import numpy as np
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import image_size, natural_key, read_intrinsics_file
+from tagmap.readers.common import image_size, input_description, natural_key, read_intrinsics_file
 from tagmap.viewpoints import Intrinsics
 
 NOMINAL_INTRINSICS = Intrinsics(585.0, 585.0, 320.0, 240.0, 640, 480)
@@ -58,12 +58,14 @@ def read_sevenscenes(scene_dir: str | Path, pose_convention: str | None = None) 
             f"pose convention {convention!r} is not valid for 7-Scenes; use camera_to_world or world_to_camera"
         )
     frames: list[Frame] = []
+    k_files = []
     multi = len(dirs) > 1
     for folder in dirs:
         k_file = next(
             (p for p in (folder / "camera-intrinsics.txt", scene / "camera-intrinsics.txt") if p.is_file()), None
         )
         colors = sorted(_color_files(folder), key=lambda p: natural_key(p.name))
+        k_files.append(k_file)
         # One camera per folder: K from the file, image size from the first colour image.
         intr = read_intrinsics_file(k_file, *image_size(colors[0])) if k_file is not None else NOMINAL_INTRINSICS
         for color in colors:
@@ -89,7 +91,15 @@ def read_sevenscenes(scene_dir: str | Path, pose_convention: str | None = None) 
         depth_scale=1000.0,
         pose_convention=f"{convention} OpenCV (7-Scenes pose.txt)",
         scene_dir=str(scene),
-        extra={"frame_dirs": [str(d) for d in dirs]},
+        extra={
+            "frame_dirs": [str(d) for d in dirs],
+            "input": input_description(
+                "7-Scenes",
+                "frame-*.pose.txt" if any(f.T_world_cam is not None for f in frames) else "SfM",
+                "camera-intrinsics.txt" if any(k_files) else "nominal 7-Scenes K (585, 320, 240)",
+                "frame-*.depth.png mm" if any(f.depth_path for f in frames) else "none",
+            ),
+        },
     )
 
 

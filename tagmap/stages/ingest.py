@@ -14,6 +14,7 @@ from tagmap.stages.options import IngestOptions
 UPSTREAM: tuple[str, ...] = ()
 FRAMES_FILE = "frames.json"
 UNDISTORTED_DIR = "undistorted"
+DERIVED_DIR = "derived"  # files a reader makes from the input (decoded video frames, masked depth)
 
 
 def _moved(path: str, tmp: Path, final: Path) -> str:
@@ -41,10 +42,20 @@ def run(options: IngestOptions, inputs: Mapping[str, Any], out_dir: Path, contex
 
     # non-pinhole COLMAP / nerfstudio frames are undistorted into this stage folder (its hash
     # covers the inputs' content: an edited model is undistorted anew; nothing in a shared place)
-    frames = ingest_scene(context.scene_dir, **options.to_dict(), undistort_dir=out_dir / UNDISTORTED_DIR)
+    from tagmap.readers.common import describe_input
+
+    frames = ingest_scene(
+        context.scene_dir,
+        **options.to_dict(),
+        undistort_dir=out_dir / UNDISTORTED_DIR,
+        work_dir=out_dir / DERIVED_DIR,
+    )
+    context.note(describe_input(frames.extra["input"]))
     for f in frames.frames:  # paths as they will be once the temporary folder is renamed
         f.image_path = _moved(f.image_path, out_dir, context.final_dir)
-    for key in ("undistorted_images", "colmap_model", "colmap_images"):
+        if f.depth_path is not None:
+            f.depth_path = _moved(f.depth_path, out_dir, context.final_dir)
+    for key in ("undistorted_images", "colmap_model", "colmap_images", "decoded_dir"):
         if isinstance(frames.extra.get(key), str):
             frames.extra[key] = _moved(frames.extra[key], out_dir, context.final_dir)
     if len(frames) == 0:
@@ -56,6 +67,7 @@ def run(options: IngestOptions, inputs: Mapping[str, Any], out_dir: Path, contex
         "n_frames": len(frames),
         "source_format": frames.source_format,
         "n_dropped": len(frames.dropped),
+        "input": frames.extra["input"],
         "dropped": [vars(d) for d in frames.dropped],
     }
     return Outputs.at(out_dir, summary)
