@@ -8,7 +8,11 @@ statistics (mean, median, 80th percentile of valid depth) come from the first so
 3. ``sfm_points``: the camera-frame depths of the SfM points it observes.
 
 The far plane of a viewpoint is its 80th percentile (the paper's choice), capped by
-``far_cap_m`` (outdoor sets have huge depths). Pipeline stage 4 uses these numbers for the depth
+``far_cap_m`` (outdoor sets have huge depths). A posed input without depth whose frame sees too
+few triangulated points (ScanNet's three mmdet3d images) has no depth at all: its far plane is
+``DEFAULT_FAR_M`` (3 m, the far plane of the core benchmark's cameras, a typical room depth)
+and its source ``default_far`` (recorded per viewpoint and in the manifest's ``depth.sources``;
+the depth filter keeps such views: it has nothing to judge). Pipeline stage 4 uses these numbers for the depth
 filter (drop views whose mean or median is under 0.6 m).
 """
 
@@ -28,7 +32,8 @@ from tagmap.raycast import raycasting_scene
 from tagmap.viewpoints import Intrinsics
 
 DEFAULT_FAR_CAP_M = 10.0
-SOURCES = ("sensor", "mesh_raycast", "sfm_points", "none")
+DEFAULT_FAR_M = 3.0  # far plane of a view whose depth is unknown (no sensor, mesh or points)
+SOURCES = ("sensor", "mesh_raycast", "sfm_points", "default_far", "none")
 
 
 def load_depth_m(path: str | Path, depth_scale: float | None = 1000.0, depth_max_m: float | None = None) -> np.ndarray:

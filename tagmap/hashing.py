@@ -24,8 +24,10 @@ from tagmap.errors import InputError
 # implementation version and registered checkpoint sha256 in the tagging hash, tagger threads out;
 # 3: trust (issue 10): stage files named `*.stage.parquet` / `mesh.stage.ply` (never mistaken for
 # the published ones), undistorted COLMAP / nerfstudio images inside the ingest stage folder, the
-# tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options
-STAGE_FORMAT_VERSION = 3
+# tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options;
+# 4: real scans (issue 22): layout readers (frames.json records the input), given poses without
+# depth triangulate points, the far-plane stand-in mesh and the default far plane
+STAGE_FORMAT_VERSION = 4
 HASH_LENGTH = 12
 
 

@@ -103,6 +103,9 @@ def tsdf_mesh(
     return vbg.extract_triangle_mesh(weight_threshold=float(weight_threshold)).to_legacy()
 
 
+POISSON_MIN_POINTS = 50
+
+
 def poisson_mesh(
     points_xyz: np.ndarray,
     viewer_centers: np.ndarray,
@@ -122,8 +125,8 @@ def poisson_mesh(
 
     pts = np.asarray(points_xyz, dtype=np.float64).reshape(-1, 3)
     views = np.asarray(viewer_centers, dtype=np.float64).reshape(-1, 3)
-    if len(pts) < 50:
-        raise TagmapError(f"Poisson meshing needs at least 50 SfM points (got {len(pts)}); give depth or more images")
+    if len(pts) < POISSON_MIN_POINTS:
+        raise TagmapError(f"Poisson meshing needs at least {POISSON_MIN_POINTS} SfM points (got {len(pts)}); give depth or more images")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=knn, std_ratio=outlier_std)
     views = views[np.asarray(kept, dtype=np.int64)]
@@ -212,6 +215,28 @@ def build_mesh(
         raise TagmapError(
             f"the {method} mesh is empty; check poses, depth scale and --depth-max-m (or give more images / depth)"
         )
+    mesh.compute_vertex_normals()
+    return mesh
+
+
+def far_plane_mesh(poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Intrinsics], far_m: float):
+    """The far-plane rectangle of every view at ``far_m`` (two triangles each, grey): the stand-in
+    mesh of a posed input with neither depth nor enough triangulated points to mesh (docs/inputs.md).
+    It shows where each view looks and how far it is taken to see, no more."""
+    import open3d as o3d
+
+    vertices, triangles = [], []
+    for fid in sorted(poses):
+        K, T = intrinsics[fid], np.asarray(poses[fid], dtype=np.float64)
+        corners = np.array([[0, 0], [K.width, 0], [K.width, K.height], [0, K.height]], dtype=np.float64)
+        cam = np.c_[(corners[:, 0] - K.cx) / K.fx * far_m, (corners[:, 1] - K.cy) / K.fy * far_m, np.full(4, far_m)]
+        base = len(vertices) * 4
+        vertices.append(cam @ T[:3, :3].T + T[:3, 3])
+        triangles += [[base, base + 1, base + 2], [base, base + 2, base + 3]]
+    mesh = o3d.geometry.TriangleMesh()
+    mesh.vertices = o3d.utility.Vector3dVector(np.concatenate(vertices).reshape(-1, 3))
+    mesh.triangles = o3d.utility.Vector3iVector(np.asarray(triangles, dtype=np.int32).reshape(-1, 3))
+    mesh.vertex_colors = o3d.utility.Vector3dVector(np.full((len(mesh.vertices), 3), 0.6))
     mesh.compute_vertex_normals()
     return mesh
 

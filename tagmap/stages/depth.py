@@ -37,15 +37,18 @@ def read(stage_dir: Path) -> Outputs:
 
 
 def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+    from dataclasses import replace
+
     from tagmap.artifacts import write_viewpoints
-    from tagmap.depth import viewpoint_depth_stats
+    from tagmap.depth import DEFAULT_FAR_M, viewpoint_depth_stats
     from tagmap.filters import depth_filter_arrays
     from tagmap.surface import GridLayout
 
     frames = inputs["ingest"].frames()
     viewpoints = inputs["poses"].viewpoints()
     _, sfm_points = inputs["poses"].sfm_points()
-    mesh = None if frames.has_depth else inputs["mesh"].mesh()
+    stand_in = inputs["mesh"].summary.get("method") == "far_planes"  # no geometry to raycast
+    mesh = None if frames.has_depth or stand_in else inputs["mesh"].mesh()
     ids = [str(v) for v in viewpoints.viewpoint_id]
     poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
     intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
@@ -62,6 +65,10 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
         grid_layout=layout,
         holes=options.depth_holes,
     )
+    unknown = np.array([stats[v].source == "none" and frames.has_poses for v in ids], dtype=bool)
+    for v, none in zip(ids, unknown):
+        if none:  # posed, but no sensor depth, mesh or points: the documented default far plane
+            stats[v] = replace(stats[v], source="default_far", far_m=min(DEFAULT_FAR_M, float(options.far_cap_m)))
     mean = np.array([stats[v].mean for v in ids], dtype=np.float64)
     median = np.array([stats[v].median for v in ids], dtype=np.float64)
     vt = viewpoints.select(np.arange(len(ids)))
@@ -72,6 +79,8 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
     vt.depth_grid[:] = [stats[v].depth_grid for v in ids]
     if options.depth_filter:
         kept, reasons = depth_filter_arrays(mean, median, min_depth_m=float(options.min_depth_m))
+        kept = kept | unknown  # nothing to judge: a view of unknown depth stays
+        reasons = [None if u else r for r, u in zip(reasons, unknown)]
     else:
         kept, reasons = np.ones(len(ids), dtype=bool), [None] * len(ids)
     vt.kept[:] = kept
@@ -86,6 +95,12 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
         "depth_grid": options.depth_grid,
         "n_grids": sum(stats[v].depth_grid is not None for v in ids),
     }
+    if unknown.any():
+        record["default_far_m"] = min(DEFAULT_FAR_M, float(options.far_cap_m))
+        context.note(
+            f"depth: {int(unknown.sum())}/{len(ids)} views have no depth (no sensor depth, mesh or points); "
+            f"far plane {record['default_far_m']:g} m (the default)"
+        )
     write_json_atomic(out_dir / RECORD_FILE, record)
-    summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources", "n_grids")}
+    summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources", "n_grids", "default_far_m") if k in record}
     return Outputs.at(out_dir, summary)

@@ -1,5 +1,6 @@
 """Stage 3, mesh: ``mesh.ply`` in the metric world frame (open3d TSDF fusion of depth, else
-Poisson on the SfM points); an empty mesh fails the stage."""
+Poisson on the SfM points; for given poses without depth and with too few triangulated points,
+the views' far planes, ``method: far_planes``); an empty mesh fails the stage."""
 
 from __future__ import annotations
 
@@ -30,7 +31,8 @@ def read(stage_dir: Path) -> Outputs:
 
 
 def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
-    from tagmap.mesh import build_mesh, write_mesh_atomic
+    from tagmap.depth import DEFAULT_FAR_M
+    from tagmap.mesh import POISSON_MIN_POINTS, build_mesh, far_plane_mesh, write_mesh_atomic
 
     frames = inputs["ingest"].frames()
     viewpoints = inputs["poses"].viewpoints()
@@ -42,20 +44,30 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
     points = viewers = None
     if sfm_points is not None and len(sfm_points.get("points", ())):
         points, viewers = sfm_points["points"], sfm_points["viewers"]
-    mesh = build_mesh(
-        sub,
+    method = "tsdf" if sub.has_depth else "poisson"
+    if not sub.has_depth and (points is None or len(points) < POISSON_MIN_POINTS) and frames.has_poses:
+        # given poses, no depth, too few triangulated points: the views' far planes stand in
+        method = "far_planes"
+        mesh = far_plane_mesh(poses, intr, DEFAULT_FAR_M)
+        context.note(
+            f"mesh: {0 if points is None else len(points)} points are too few to mesh; the views' far planes at "
+            f"{DEFAULT_FAR_M:g} m stand in (docs/inputs.md)"
+        )
+    else:
+        mesh = build_mesh(
+            sub,
         poses,
         intr,
-        points_xyz=points,
-        viewer_centers=viewers,
-        voxel_size_m=options.mesh_voxel_m,
-        depth_max_m=options.mesh_depth_max_m,  # None: the frames' cap, else 5 m
-        poisson_depth=options.mesh_poisson_depth,
-    )
+            points_xyz=points,
+            viewer_centers=viewers,
+            voxel_size_m=options.mesh_voxel_m,
+            depth_max_m=options.mesh_depth_max_m,  # None: the frames' cap, else 5 m
+            poisson_depth=options.mesh_poisson_depth,
+        )
     write_mesh_atomic(mesh, out_dir / MESH_FILE)
     summary = {
         "n_vertices": len(mesh.vertices),
         "n_triangles": len(mesh.triangles),
-        "method": "tsdf" if sub.has_depth else "poisson",
+        "method": method,
     }
     return Outputs.at(out_dir, summary)

@@ -140,6 +140,8 @@ def _given_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str,
         points = sfm_result_from_model(model, frames, scale=scale, scale_source=scale_source)
         _write_sfm_points(out_stage, points, np.eye(4))  # mesh (Poisson) and depth statistics need them
         record["sfm_points_from"] = str(model)
+    elif not frames.has_depth:
+        _triangulate(frames, out_stage, options, record, log)
     vt = _viewpoints_from_poses(frames, poses, frames.intrinsics())
     record.update(
         source="given",
@@ -151,6 +153,40 @@ def _given_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str,
         n_frames=len(frames),
     )
     return vt
+
+
+def _triangulate(frames, out_stage: Path, options: SfmOptions, record: dict[str, Any], log) -> None:
+    """Given poses, no depth: points triangulated with the poses fixed, for the mesh and the far
+    planes; frames that see fewer than ``MIN_POINTS_PER_FRAME`` get the default far plane later."""
+    from tagmap.depth import DEFAULT_FAR_M
+    from tagmap.sfm.triangulate import MIN_POINTS_PER_FRAME, triangulate_known_poses
+
+    result = triangulate_known_poses(frames, out_stage / "triangulation", options.sfm_max_image_size, options.sfm_seed)
+    for leftover in SFM_LEFTOVERS:
+        (out_stage / "triangulation" / leftover).unlink(missing_ok=True)
+    seen = result.points_by_frame()
+    counts = {f.frame_id: len(seen.get(f.frame_id, ())) for f in frames}
+    with_points = sorted(fid for fid, n in counts.items() if n >= MIN_POINTS_PER_FRAME)
+    record["triangulated"] = {
+        "n_points": int(len(result.points_xyz)),
+        "points_per_frame": counts,
+        "frames_with_points": len(with_points),
+        "min_points_per_frame": MIN_POINTS_PER_FRAME,
+        "default_far_m": DEFAULT_FAR_M,
+    }
+    if len(result.points_xyz):
+        keep = np.isin(result.obs_frame.astype(str), with_points)
+        result.obs_point, result.obs_frame = result.obs_point[keep], result.obs_frame[keep]
+        _write_sfm_points(out_stage, result, np.eye(4))
+    log(
+        f"no depth: {len(result.points_xyz)} points triangulated with the given poses fixed; "
+        f"{len(with_points)}/{len(frames)} frames see at least {MIN_POINTS_PER_FRAME} of them"
+        + (
+            f", the others get the default far plane {DEFAULT_FAR_M:g} m"
+            if len(with_points) < len(frames)
+            else ""
+        )
+    )
 
 
 def _sfm_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, Any], final_dir, log) -> Any:
