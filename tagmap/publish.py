@@ -97,7 +97,7 @@ def build_run_manifest(
         stages={stage: {"hash": h, "dir": f"{STAGES_DIR}/{stage}-{h}"} for stage, h in stage_hashes.items()},
         inputs={"scene": dict(fingerprint)},
         scale={k: poses_record.get(k) for k in scale_keys if k in poses_record},
-        depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources", "default_far_m") if k in depth_record},
+        depth={k: depth_record[k] for k in ("n_viewpoints", "n_kept", "sources", "default_far_m") if k in depth_record},
         pose_graph=outputs["pose_graph"].record(),
         proposals={k: v for k, v in outputs["proposals"].record().items() if k != "params"},
     )
