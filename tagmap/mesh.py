@@ -127,7 +127,7 @@ def poisson_mesh(
     views = np.asarray(viewer_centers, dtype=np.float64).reshape(-1, 3)
     if len(pts) < POISSON_MIN_POINTS:
         raise TagmapError(
-            f"Poisson meshing needs at least {POISSON_MIN_POINTS} SfM points (got {len(pts)}); give depth or more images"
+            f"Poisson meshing needs at least {POISSON_MIN_POINTS} SfM points (got {len(pts)}); add depth or images"
         )
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
     pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=knn, std_ratio=outlier_std)

@@ -142,6 +142,35 @@ def test_nerfstudio_fixture_reproduces_sevenscenes_poses(sevenscenes, tmp_path):
     assert table.depth_scale == 1000.0 and table.has_depth
 
 
+def test_nerfstudio_ns_process_data_distortion_on_raw_7scenes_poses(sevenscenes, tmp_path):
+    """Issue 22 #5: OPENCV distortion as ns-process-data writes it, on 7-Scenes' own pose files
+    (KinectFusion rotations are non-orthonormal by up to 5e-4), used to fail with "undistortion
+    moved frame frame-000702.color's camera; report this"."""
+    frames_dir = sevenscenes / "frames"
+    scene = tmp_path / "ns"
+    scene.mkdir()
+    (scene / "frames").symlink_to(frames_dir)
+    stems = sorted(p.name.split(".color")[0] for p in frames_dir.glob("*.color.jpg"))[::25]
+    raw = {s: np.loadtxt(frames_dir / f"{s}.pose.txt") for s in stems}
+    doc = {
+        "camera_model": "OPENCV",
+        **{"fl_x": 585.0, "fl_y": 585.0, "cx": 320.0, "cy": 240.0, "w": 640, "h": 480},
+        **{"k1": 0.02, "k2": -0.005, "p1": 5e-4, "p2": -3e-4},
+        "frames": [
+            {"file_path": f"frames/{s}.color.jpg", "transform_matrix": (raw[s] @ GL_TO_CV).tolist()} for s in stems
+        ],
+    }
+    assert max(np.abs(T[:3, :3] @ T[:3, :3].T - np.eye(3)).max() for T in raw.values()) > 1e-6  # not orthonormal
+    (scene / "transforms.json").write_text(json.dumps(doc))
+    table = ingest_scene(scene, undistort_dir=tmp_path / "u", progress=False)
+    assert len(table) == len(stems) and table.extra["undistorted_from"] == ["OPENCV"]
+    for f, s in zip(table, stems):
+        assert np.allclose(f.T_world_cam, orthonormalize_pose(raw[s]), atol=1e-9)
+        assert Path(f.image_path).is_file() and Path(f.image_path).is_relative_to(tmp_path / "u")
+    k = table[0].intrinsics
+    assert (k.width, k.height) == Image.open(table[0].image_path).size
+
+
 def test_nerfstudio_camera_angle_and_distortion(tmp_path):
     scene = tmp_path / "ns"
     (scene / "images").mkdir(parents=True)

@@ -97,9 +97,13 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
 
     from tagmap.readers.colmap_model import cam_to_world, pinhole_intrinsics, read_reconstruction, undistort_model
 
+    from tagmap.ingest import RIGID_TOLERANCE, orthonormalize_pose
+    from tagmap.viewpoints import check_rigid
+
     rec = pycolmap.Reconstruction()
     cameras: dict[tuple, int] = {}
     names: dict[str, Frame] = {}
+    rigid: dict[str, np.ndarray] = {}
     for i, f in enumerate(frames):
         k = f.intrinsics
         assert k is not None and f.T_world_cam is not None
@@ -113,7 +117,13 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
         name = Path(f.image_path).relative_to(scene).as_posix()
         names[name] = f
         image = pycolmap.Image(name=name, camera_id=cameras[key], image_id=i + 1)
-        T = np.linalg.inv(f.T_world_cam)
+        # trackers write slightly non-orthonormal rotations (ns-process-data keeps COLMAP's floats; 7-Scenes'
+        # KinectFusion poses are off by up to 5e-4): COLMAP stores the nearest rotation, so compare with that one
+        reason = check_rigid(f.T_world_cam, tol=RIGID_TOLERANCE)
+        if reason is not None:
+            raise InputError(f"{src}: {reason} (frame {f.frame_id}); fix its transform_matrix")
+        rigid[f.frame_id] = orthonormalize_pose(f.T_world_cam)
+        T = np.linalg.inv(rigid[f.frame_id])
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
     model_dir = out_dir / "distorted_model"
     model_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +133,8 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
     for im in undistorted.images.values():
         f = names[im.name]
         pose = cam_to_world(im)
-        if f.T_world_cam is None or not np.allclose(pose, f.T_world_cam, atol=1e-6):  # the undistorter keeps the poses
+        scale = 1.0 + float(np.abs(rigid[f.frame_id][:3, 3]).max())  # float32-safe for far-out cameras
+        if not np.allclose(pose, rigid[f.frame_id], atol=1e-6 * scale):  # the undistorter keeps the poses
             raise InputError(f"{src}: undistortion moved frame {f.frame_id}'s camera; report this")
         out.append(
             Frame(
