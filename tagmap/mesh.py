@@ -227,7 +227,8 @@ def far_plane_mesh(poses: Mapping[str, np.ndarray], intrinsics: Mapping[str, Int
     It shows where each view looks and how far it is taken to see, no more."""
     import open3d as o3d
 
-    vertices, triangles = [], []
+    vertices: list[np.ndarray] = []
+    triangles: list[list[int]] = []
     for fid in sorted(poses):
         K, T = intrinsics[fid], np.asarray(poses[fid], dtype=np.float64)
         corners = np.array([[0, 0], [K.width, 0], [K.width, K.height], [0, K.height]], dtype=np.float64)

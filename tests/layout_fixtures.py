@@ -128,9 +128,7 @@ def write_stray(root: Path, r: Render, low_confidence_box: tuple[int, int, int, 
         (root / "confidence").mkdir(exist_ok=True)
         Image.fromarray(conf).save(root / "confidence" / f"{i:06d}.png")
     (root / "odometry.csv").write_text("\n".join(rows) + "\n")
-    (root / "camera_matrix.csv").write_text(
-        f"{k.fx}, 0.0, {k.cx}\n0.0, {k.fy}, {k.cy}\n0.0, 0.0, 1.0\n"
-    )
+    (root / "camera_matrix.csv").write_text(f"{k.fx}, 0.0, {k.cx}\n0.0, {k.fy}, {k.cy}\n0.0, 0.0, 1.0\n")
     return root
 
 
@@ -158,7 +156,8 @@ def write_tum(root: Path, r: Render, t0: float = 1305031102.175304) -> dict[str,
         gt_lines.append(f"{t + 0.002:.4f} {T[0, 3]:.6f} {T[1, 3]:.6f} {T[2, 3]:.6f} {q[0]} {q[1]} {q[2]} {q[3]}")
         decoy = T.copy()
         decoy[:3, 3] += 0.5
-        gt_lines.append(f"{t + 0.015:.4f} {decoy[0, 3]:.6f} {decoy[1, 3]:.6f} {decoy[2, 3]:.6f} {q[0]} {q[1]} {q[2]} {q[3]}")
+        x, y, z = decoy[:3, 3]
+        gt_lines.append(f"{t + 0.015:.4f} {x:.6f} {y:.6f} {z:.6f} {q[0]} {q[1]} {q[2]} {q[3]}")
     (root / "rgb.txt").write_text("\n".join(rgb_lines) + "\n")
     (root / "depth.txt").write_text("\n".join(depth_lines) + "\n")
     (root / "groundtruth.txt").write_text("\n".join(gt_lines) + "\n")

@@ -10,7 +10,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-
 from layout_fixtures import (
     Z_UP_TO_Y_UP,
     render,
@@ -20,6 +19,7 @@ from layout_fixtures import (
     write_stray,
     write_tum,
 )
+
 from tagmap.depth import load_depth_m
 from tagmap.errors import InputError
 from tagmap.ingest import ingest_scene

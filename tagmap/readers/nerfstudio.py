@@ -95,9 +95,8 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
     """PINHOLE copies of the distorted frames (pycolmap, as for COLMAP input); poses unchanged."""
     import pycolmap
 
-    from tagmap.readers.colmap_model import cam_to_world, pinhole_intrinsics, read_reconstruction, undistort_model
-
     from tagmap.ingest import RIGID_TOLERANCE, orthonormalize_pose
+    from tagmap.readers.colmap_model import cam_to_world, pinhole_intrinsics, read_reconstruction, undistort_model
     from tagmap.viewpoints import check_rigid
 
     rec = pycolmap.Reconstruction()

@@ -143,7 +143,7 @@ def _image_path(scene: Path, rel: str) -> Path | None:
 def _scene_record(scene: Path) -> tuple[dict[str, Any], Path, list[Path]]:
     from tagmap.safe_pickle import load_numpy_pickle
 
-    found = []
+    found: list[tuple[dict[str, Any], Path, list[Path]]] = []
     for pkl in _info_pickles(scene):
         infos = load_numpy_pickle(pkl)
         if not isinstance(infos, list):
@@ -152,8 +152,9 @@ def _scene_record(scene: Path) -> tuple[dict[str, Any], Path, list[Path]]:
             if not isinstance(info, dict) or "img_paths" not in info or "extrinsics" not in info:
                 continue
             paths = [_image_path(scene, p) for p in info["img_paths"]]
-            if paths and all(p is not None for p in paths):
-                found.append((info, pkl, paths))
+            present = [p for p in paths if p is not None]
+            if paths and len(present) == len(paths):
+                found.append((info, pkl, present))
     if not found:
         raise InputError(
             f"{scene}: no scene of {', '.join(p.name for p in _info_pickles(scene))} has its images in posed_images/; "

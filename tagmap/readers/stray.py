@@ -61,7 +61,7 @@ def read_odometry(path: Path) -> list[dict[str, float]]:
         header, body = list(POSE_COLUMNS), rows
     else:
         raise InputError(f"{path}: no header naming x, y, z, qx, qy, qz, qw; not a Stray Scanner odometry file")
-    out = []
+    out: list[dict[str, float]] = []
     for number, row in enumerate(body, 2 if body is not rows else 1):
         values: dict[str, float] = {}
         for name, cell in zip(header, row):
@@ -77,9 +77,9 @@ def read_odometry(path: Path) -> list[dict[str, float]]:
 
 
 def _row_intrinsics(row: dict[str, float], default: Intrinsics) -> Intrinsics:
-    vals = [row.get(k, math.nan) for k in ("fx", "fy", "cx", "cy")]
-    if all(math.isfinite(v) for v in vals) and vals[0] > 0 and vals[1] > 0:
-        return Intrinsics(*vals, default.width, default.height)
+    fx, fy, cx, cy = (row.get(k, math.nan) for k in ("fx", "fy", "cx", "cy"))
+    if all(math.isfinite(v) for v in (fx, fy, cx, cy)) and fx > 0 and fy > 0:
+        return Intrinsics(fx, fy, cx, cy, default.width, default.height)
     return default
 
 

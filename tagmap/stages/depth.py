@@ -102,5 +102,7 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
             f"far plane {record['default_far_m']:g} m (the default)"
         )
     write_json_atomic(out_dir / RECORD_FILE, record)
-    summary = {k: record[k] for k in ("n_viewpoints", "n_kept", "sources", "n_grids", "default_far_m") if k in record}
+    summary: dict[str, Any] = {
+        k: record[k] for k in ("n_viewpoints", "n_kept", "sources", "n_grids", "default_far_m") if k in record
+    }
     return Outputs.at(out_dir, summary)

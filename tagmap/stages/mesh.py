@@ -56,8 +56,8 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
     else:
         mesh = build_mesh(
             sub,
-        poses,
-        intr,
+            poses,
+            intr,
             points_xyz=points,
             viewer_centers=viewers,
             voxel_size_m=options.mesh_voxel_m,

@@ -181,11 +181,7 @@ def _triangulate(frames, out_stage: Path, options: SfmOptions, record: dict[str,
     log(
         f"no depth: {len(result.points_xyz)} points triangulated with the given poses fixed; "
         f"{len(with_points)}/{len(frames)} frames see at least {MIN_POINTS_PER_FRAME} of them"
-        + (
-            f", the others get the default far plane {DEFAULT_FAR_M:g} m"
-            if len(with_points) < len(frames)
-            else ""
-        )
+        + (f", the others get the default far plane {DEFAULT_FAR_M:g} m" if len(with_points) < len(frames) else "")
     )
 
 
