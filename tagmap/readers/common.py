@@ -142,6 +142,15 @@ def pose_from_quaternion(t: np.ndarray | list[float], q_xyzw: np.ndarray | list[
     return T
 
 
+def parse_matrix(text: str, shape: tuple[int, int]) -> np.ndarray | None:
+    """``shape`` numbers separated by spaces or commas, as a matrix (row-major); None otherwise."""
+    try:
+        vals = np.array(text.replace(",", " ").split(), dtype=np.float64)
+    except ValueError:
+        return None
+    return vals.reshape(shape) if vals.size == shape[0] * shape[1] else None
+
+
 def read_matrix_file(path: Path, shape: tuple[int, int], what: str) -> np.ndarray:
     """A whitespace- or comma-separated matrix of ``shape`` from a text file; one line naming the
     file otherwise."""

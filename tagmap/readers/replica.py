@@ -20,7 +20,7 @@ import numpy as np
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import image_size, input_description, natural_key, read_intrinsics_file
+from tagmap.readers.common import image_size, input_description, natural_key, parse_matrix, read_intrinsics_file
 from tagmap.viewpoints import Intrinsics
 
 LAYOUT = "Replica/NICE-SLAM"
@@ -42,13 +42,10 @@ def read_trajectory(path: Path) -> list[np.ndarray]:
     for number, line in enumerate(path.read_text().splitlines(), 1):
         if not line.strip():
             continue
-        try:
-            vals = np.array(line.split(), dtype=np.float64)
-        except ValueError:
-            vals = np.zeros(0)
-        if vals.size != 16:
+        T = parse_matrix(line, (4, 4))
+        if T is None:
             raise InputError(f"{path}: line {number} is not a 4x4 matrix (16 numbers); fix the line")
-        poses.append(vals.reshape(4, 4))
+        poses.append(T)
     return poses
 
 

@@ -33,7 +33,14 @@ import numpy as np
 from tagmap.errors import InputError
 from tagmap.frames import DroppedFrame, Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import image_size, input_description, list_images, natural_key, read_matrix_file
+from tagmap.readers.common import (
+    image_size,
+    input_description,
+    list_images,
+    natural_key,
+    parse_matrix,
+    read_matrix_file,
+)
 from tagmap.viewpoints import Intrinsics
 
 SENS_LAYOUT = "ScanNet SensReader export"
@@ -60,13 +67,10 @@ def scene_axis_alignment(scene: Path) -> tuple[np.ndarray | None, Path | None]:
         for line in meta.read_text(errors="replace").splitlines():
             key, _, value = line.partition("=")
             if key.strip() == "axisAlignment":
-                try:
-                    vals = np.array(value.split(), dtype=np.float64)
-                except ValueError:
-                    vals = np.zeros(0)
-                if vals.size != 16:
+                align = parse_matrix(value, (4, 4))
+                if align is None:
                     raise InputError(f"{meta}: axisAlignment is not 16 numbers; fix the scene's meta file")
-                return vals.reshape(4, 4), meta
+                return align, meta
     return None, None
 
 

@@ -47,6 +47,19 @@ def check_metric_source(frames: FrameTable, options: SfmOptions) -> None:
         )
 
 
+def sfm_workspace(frames: FrameTable, work_dir: str | os.PathLike) -> tuple[Path, Path, list[str], dict, Path]:
+    """The work folder, the images' common root, their names under it, name -> frame and a fresh
+    database path (stale database files removed): what SfM and the triangulation start from."""
+    work = Path(work_dir)
+    work.mkdir(parents=True, exist_ok=True)
+    image_root = Path(os.path.commonpath([str(Path(f.image_path).parent) for f in frames]))
+    names = [Path(f.image_path).relative_to(image_root).as_posix() for f in frames]
+    database = work / "database.db"
+    for stale in (database, work / "database.db-wal", work / "database.db-shm"):
+        stale.unlink(missing_ok=True)
+    return work, image_root, names, dict(zip(names, frames, strict=True)), database
+
+
 def run_sfm(
     frames: FrameTable, work_dir: str | os.PathLike, options: SfmOptions | None = None, progress: bool = True
 ) -> SfmResult:
@@ -69,14 +82,7 @@ def run_sfm(
     needed = needed_registrations(options.sfm_min_registered, n)
     cameras = known_cameras(frames)
 
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    image_root = Path(os.path.commonpath([str(Path(f.image_path).parent) for f in frames]))
-    names = [Path(f.image_path).relative_to(image_root).as_posix() for f in frames]
-    frame_of_name = dict(zip(names, frames, strict=True))
-    database = work / "database.db"
-    for stale in (database, work / "database.db-wal", work / "database.db-shm"):
-        stale.unlink(missing_ok=True)
+    work, image_root, names, frame_of_name, database = sfm_workspace(frames, work_dir)
     pycolmap.set_random_seed(int(options.sfm_seed))
     with _colmap_log_level(pycolmap, COLMAP_LOG_LEVEL):
         bar = tqdm(total=4, desc="sfm", unit="stage", disable=not progress, leave=False)

@@ -11,7 +11,6 @@ the SfM steps' own (``tagmap.sfm.extract``, ``tagmap.sfm.match``).
 from __future__ import annotations
 
 import os
-from pathlib import Path
 
 import numpy as np
 
@@ -32,16 +31,9 @@ def triangulate_known_poses(
     ``"given poses"``); it may hold no points (nothing matched), which callers handle."""
     import pycolmap
 
-    from tagmap.sfm.run import COLMAP_LOG_LEVEL, _colmap_log_level
+    from tagmap.sfm.run import COLMAP_LOG_LEVEL, _colmap_log_level, sfm_workspace
 
-    work = Path(work_dir)
-    work.mkdir(parents=True, exist_ok=True)
-    image_root = Path(os.path.commonpath([str(Path(f.image_path).parent) for f in frames]))
-    names = [Path(f.image_path).relative_to(image_root).as_posix() for f in frames]
-    frame_of_name = dict(zip(names, frames, strict=True))
-    database = work / "database.db"
-    for stale in (database, work / "database.db-wal", work / "database.db-shm"):
-        stale.unlink(missing_ok=True)
+    work, image_root, names, frame_of_name, database = sfm_workspace(frames, work_dir)
     pycolmap.set_random_seed(int(seed))
     with _colmap_log_level(pycolmap, COLMAP_LOG_LEVEL):
         cameras = known_cameras(frames)
