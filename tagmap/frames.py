@@ -113,7 +113,8 @@ class DroppedFrame:
 class FrameTable(Sequence[Frame]):
     """Frames in capture order plus the metadata every later stage needs.
 
-    source_format:   "image_folder" | "colmap" | "7scenes" | "nerfstudio" | "scene_folder".
+    source_format:   the reader's name ("image_folder", "colmap", "7scenes", "nerfstudio", "scene_folder", "nyu",
+                     "tum", "replica", "hloc", "scannet", "scannet_mmdet3d", "stray").
     depth_scale:     stored depth value per metre (1000 for millimetre PNGs, 1 for float metres).
     depth_max_m:     depth readings beyond this are treated as invalid (None: no cap).
     pose_convention: how the source stored its poses before conversion (recorded for the manifest).
