@@ -18,12 +18,15 @@ prints them escapes them (:func:`printable`). Standard library only.
 
 from __future__ import annotations
 
+import re
 import unicodedata
 
 from tagmap.errors import InputError
 
 MAX_TAG_CHARS = 200
 BIDI_CONTROLS = frozenset("\u200e\u200f\u202a\u202b\u202c\u202d\u202e\u2066\u2067\u2068\u2069")
+# every control character (Cc: C0, DEL, C1) and the bidi controls, except newline and tab
+_TERMINAL_UNSAFE = re.compile("[\x00-\x08\x0b-\x1f\x7f-\x9f\u200e\u200f\u202a-\u202e\u2066-\u2069]")
 
 
 def is_control(ch: str) -> bool:
@@ -81,6 +84,12 @@ def printable(text: object, limit: int | None = None, keep_newlines: bool = Fals
             out.append(ch)
     body = "".join(out)
     return f"'{body}'" if quote else body
+
+
+def terminal_text(text: str) -> str:
+    """``text`` with every control character but newline and tab escaped (what ``tagmap``'s own
+    terminal streams do to everything written to them, ``tagmap.terminal``)."""
+    return _TERMINAL_UNSAFE.sub(lambda m: {"\r": "\\r"}.get(m.group()) or _escape(m.group()), text)
 
 
 def _escape(ch: str) -> str:

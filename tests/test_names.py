@@ -62,3 +62,22 @@ def test_printable_escapes_every_control_character():
     assert printable("back\\slash") == "'back\\\\slash'"  # quoted: unambiguous
     assert printable("x" * 50, limit=10, quote=False) == "x" * 7 + "..."
     assert normalise_whitespace(" a \u2028 b ") == "a b"
+
+
+def test_terminal_streams_escape_everything_but_newline_tab_and_tqdm_redraws(capsys):
+    import sys
+
+    from tqdm import tqdm
+
+    from tagmap.names import terminal_text
+    from tagmap.terminal import escaped_output
+
+    assert terminal_text("a\x1b[31mb\rc\u202ed\ne\tf\x9b") == "a\\x1b[31mb\\rc\\u202ed\ne\tf\\x9b"
+    with escaped_output():
+        print("tag \x1b]0;title\x07 \r\u2066x")
+        print("\rnot tqdm", file=sys.stderr)
+        for _ in tqdm(range(2), file=sys.stderr, desc="bar", mininterval=0):
+            pass
+    out, err = capsys.readouterr()
+    assert out == "tag \\x1b]0;title\\x07 \\r\\u2066x\n"
+    assert err.startswith("\\rnot tqdm\n\rbar:") and "\\r" not in err.split("\n", 1)[1]

@@ -3,7 +3,8 @@
 Each subcommand lives in its own module of this package and exposes
 ``register(subparsers)``, which adds its parser and sets ``func`` (called with the parsed
 namespace, returning an exit code). Modules are discovered, so adding a subcommand touches no
-shared file.
+shared file. Everything a command prints goes through ``tagmap.terminal.escaped_output`` (no
+control character from a map or a server reaches the terminal), and an error is one line.
 """
 
 from __future__ import annotations
@@ -33,7 +34,15 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tagmap.terminal import escaped_output
+
+    with escaped_output():
+        return _main(argv)
+
+
+def _main(argv: list[str] | None) -> int:
     from tagmap.errors import TagmapError
+    from tagmap.names import printable
 
     parser = build_parser()
     args = parser.parse_args(argv)
@@ -46,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     try:
         return int(args.func(args) or 0)
     except TagmapError as exc:
-        print(f"tagmap {args.command}: error: {exc}", file=sys.stderr)
+        print(f"tagmap {args.command}: error: {printable(str(exc), quote=False)}", file=sys.stderr)
         return 2
     except BrokenPipeError:  # e.g. `tagmap tags OUT | head`
         sys.stderr.close()
