@@ -100,10 +100,27 @@ def call(call_id: str, name: str, arguments: Any) -> dict:
 
 
 class Reply:
-    """What the stub answers to one request: a JSON body, an HTTP error, or silence."""
+    """What the stub answers to one request: a JSON body, an HTTP error, or silence; hostile
+    servers: ``raw`` bytes sent as the body whatever they are (with ``content_type``), the body
+    sent ``trickle`` bytes at a time every ``trickle_s`` seconds (``trickle_headers``: the status
+    line and headers too)."""
 
-    def __init__(self, body: dict | None = None, status: int = 200, hang_s: float = 0.0) -> None:
+    def __init__(
+        self,
+        body: dict | None = None,
+        status: int = 200,
+        hang_s: float = 0.0,
+        raw: bytes | None = None,
+        content_type: str = "application/json",
+        trickle_s: float = 0.0,
+        trickle: int = 1,
+        trickle_headers: bool = False,
+        headers: dict[str, str] | None = None,
+    ) -> None:
         self.body, self.status, self.hang_s = body, status, hang_s
+        self.raw, self.content_type = raw, content_type
+        self.trickle_s, self.trickle, self.trickle_headers = trickle_s, trickle, trickle_headers
+        self.headers = headers or {}
 
 
 Script = Callable[[dict], "Reply | dict"]
@@ -132,7 +149,32 @@ class StubServer:
                 self.send_header("Content-Type", "application/json")
                 self.send_header("Content-Length", str(len(data)))
                 self.end_headers()
-                self.wfile.write(data)
+                try:
+                    self.wfile.write(data)
+                except (BrokenPipeError, ConnectionResetError):  # the client stopped reading (a bound)
+                    self.close_connection = True
+
+            def _send_hostile(self, reply: Reply) -> None:
+                data = reply.raw if reply.raw is not None else json.dumps(reply.body).encode()
+                extra = "".join(f"{k}: {v}\r\n" for k, v in reply.headers.items())
+                head = (
+                    f"HTTP/1.1 {reply.status} OK\r\nContent-Type: {reply.content_type}\r\n"
+                    f"Content-Length: {len(data)}\r\n{extra}Connection: close\r\n\r\n"
+                ).encode()
+                out = head + data if reply.trickle_headers else data
+                step = reply.trickle if reply.trickle_s else max(len(out), 1)
+                try:
+                    if not reply.trickle_headers:
+                        self.wfile.write(head)
+                        self.wfile.flush()
+                    for i in range(0, len(out), step):
+                        self.wfile.write(out[i : i + step])
+                        self.wfile.flush()
+                        if reply.trickle_s and stub._release.wait(reply.trickle_s):
+                            return
+                except (BrokenPipeError, ConnectionResetError):  # the client gave up: what a test wants
+                    pass
+                self.close_connection = True
 
             def do_GET(self):
                 if self.path.rstrip("/").endswith("/models"):
@@ -172,6 +214,9 @@ class StubServer:
                     reply = Reply(reply)
                 if reply.hang_s:
                     stub._release.wait(reply.hang_s)
+                    return
+                if reply.raw is not None or reply.trickle_s or reply.headers:
+                    self._send_hostile(reply)
                     return
                 self._send(
                     reply.status,

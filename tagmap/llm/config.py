@@ -1,7 +1,9 @@
 """Which LLM server, model and key: ``--base-url`` / ``--model`` flags, then the environment
 (``TAGMAP_LLM_BASE_URL`` or ``OPENAI_BASE_URL``; ``TAGMAP_LLM_MODEL``), then
 ``$XDG_CONFIG_HOME/tagmap/config.toml`` (default ``~/.config``), section ``[llm]`` with
-``base_url``, ``model``, ``api_key_env``, ``timeout_s``, ``max_retries``, ``max_steps``.
+``base_url``, ``model``, ``api_key_env``, ``timeout_s``, ``max_retries``, ``max_steps`` and the
+conversation's bounds ``max_tool_calls``, ``max_argument_bytes``, ``max_reply_bytes``,
+``max_transcript_bytes`` (docs/llm.md, "Bounds").
 
 A server is configured only by a base URL: an API key alone selects nothing (no request leaves
 the machine without a base URL the user named). The key comes from ``TAGMAP_LLM_API_KEY``, else
@@ -25,6 +27,17 @@ DEFAULT_TIMEOUT_S = 60.0
 DEFAULT_MAX_RETRIES = 3
 DEFAULT_MAX_STEPS = 8
 NO_KEY = "no-key"
+# the bounds of one conversation (docs/llm.md, "Bounds"); a breach stops the turn, stopped: "limit"
+DEFAULT_MAX_TOOL_CALLS = 16  # tool calls run per model step
+DEFAULT_MAX_ARGUMENT_BYTES = 64 * 1024  # the JSON arguments of one tool call
+DEFAULT_MAX_REPLY_BYTES = 1024 * 1024  # one answer of the server (decoded)
+DEFAULT_MAX_TRANSCRIPT_BYTES = 8 * 1024 * 1024  # every message of a conversation, as the transcript holds them
+BOUNDS = {
+    "max_tool_calls": DEFAULT_MAX_TOOL_CALLS,
+    "max_argument_bytes": DEFAULT_MAX_ARGUMENT_BYTES,
+    "max_reply_bytes": DEFAULT_MAX_REPLY_BYTES,
+    "max_transcript_bytes": DEFAULT_MAX_TRANSCRIPT_BYTES,
+}
 
 
 def config_file() -> Path:
@@ -68,6 +81,10 @@ class LLMConfig:
     max_retries: int = DEFAULT_MAX_RETRIES
     max_steps: int = DEFAULT_MAX_STEPS
     sources: dict = field(default_factory=dict)
+    max_tool_calls: int = DEFAULT_MAX_TOOL_CALLS
+    max_argument_bytes: int = DEFAULT_MAX_ARGUMENT_BYTES
+    max_reply_bytes: int = DEFAULT_MAX_REPLY_BYTES
+    max_transcript_bytes: int = DEFAULT_MAX_TRANSCRIPT_BYTES
 
     def public(self) -> dict:
         """What may be recorded: no key, no credentials in the URL."""
@@ -77,6 +94,7 @@ class LLMConfig:
             "timeout_s": self.timeout_s,
             "max_retries": self.max_retries,
             "max_steps": self.max_steps,
+            **{k: getattr(self, k) for k in BOUNDS},
             "sources": dict(self.sources),
             "api_key": "set" if self.api_key != NO_KEY else "none",
         }
@@ -101,8 +119,10 @@ def resolve(
     api_key: str | None = None,
     env: Mapping[str, str] | None = None,
     file: Path | None = None,
+    bounds: Mapping[str, int] | None = None,
 ) -> LLMConfig | None:
-    """The configured server (flag > environment > config file), or None when no base URL is set."""
+    """The configured server (flag > environment > config file), or None when no base URL is set.
+    ``bounds``: the conversation's bounds by name (``BOUNDS``), over the config file's."""
     env = dict(os.environ) if env is None else env
     conf = read_config_file(file)
     sources = {}
@@ -138,4 +158,12 @@ def resolve(
     r = pick("max_retries", max_retries, (), "max_retries")
     r = DEFAULT_MAX_RETRIES if r is None else int(_number(r, "--max-retries", int, -1))
     s = int(_number(pick("max_steps", max_steps, (), "max_steps") or DEFAULT_MAX_STEPS, "--max-steps", int))
-    return LLMConfig(url, str(mdl) if mdl else None, str(key), float(t), r, s, sources)
+    given = dict(bounds or {})
+    unknown = sorted(set(given) - set(BOUNDS))
+    if unknown:
+        raise InputError(f"unknown LLM bound {unknown[0]!r}; the bounds are {', '.join(BOUNDS)}")
+    limits = {
+        name: int(_number(pick(name, given.get(name), (), name) or default, name, int))
+        for name, default in BOUNDS.items()
+    }
+    return LLMConfig(url, str(mdl) if mdl else None, str(key), float(t), r, s, sources, **limits)

@@ -1,7 +1,8 @@
 """Conversation transcripts: JSON Lines, one record per line, appended and flushed as the
 conversation goes (a crash keeps what happened so far). Records: ``session`` (map, run hash,
 server URL without credentials, model), ``message`` (every chat message: system, user, assistant
-with its tool calls, tool results), ``error``, ``result`` (what ``ask`` returned). Secrets given to
+with its tool calls, tool results), ``error``, ``limit`` (a bound of the conversation stopped the
+turn), ``result`` (what ``ask`` returned). Secrets given to
 the writer (the API key) are replaced by ``[redacted]`` wherever they would appear."""
 
 from __future__ import annotations
