@@ -211,8 +211,10 @@ def write_table(path: str | os.PathLike, table: pa.Table, artifact: str, run_has
 def write_published(src: str | os.PathLike, dst: str | os.PathLike, artifact: str, run_hash: str) -> None:
     """Copy the artifact ``src`` to ``dst`` (not atomically: ``dst`` is the publisher's temporary)
     with ``run_hash`` stamped into its metadata."""
-    table = pq.read_table(src)
-    pq.write_table(conform(table, artifact, Path(src), run_hash), dst, compression="zstd")
+    from tagmap.files import local_path
+
+    table = pq.read_table(local_path(src))
+    pq.write_table(conform(table, artifact, Path(src), run_hash), local_path(dst), compression="zstd")
 
 
 def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
@@ -220,14 +222,12 @@ def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
     tagmap reads, its bytes as the manifest beside it lists them (tagmap.integrity), the columns
     cast to the schema. The run hash it carries stays in the returned table's metadata."""
     from tagmap import integrity
+    from tagmap.files import read_regular
 
     path = Path(path)
     if not path.exists():
         raise InputError(f"{path}: not found; a map directory needs {artifact}.parquet")
-    try:
-        data = path.read_bytes()
-    except OSError as exc:
-        raise InputError(f"{path}: cannot be read ({exc.strerror or exc}); check its permissions") from None
+    data = read_regular(path, f"a map directory needs {artifact}.parquet as a file")
     try:
         parquet = pq.ParquetFile(pa.BufferReader(data))  # one file: no pyarrow.dataset (which imports pandas)
         schema = parquet.schema_arrow
@@ -442,17 +442,29 @@ def write_manifest(path: str | os.PathLike, manifest: Mapping) -> Path:
 
 
 def read_manifest(path: str | os.PathLike) -> dict | None:
+    """``manifest.json`` as a dict, None when there is none. A manifest that is there but is not a
+    JSON object of a schema version this tagmap reads (``[]``, ``null``, nested too deeply to read,
+    a FIFO) is refused in one line: never taken for an absent one."""
+    from tagmap.files import read_json
+
     path = Path(path)
-    if not path.exists():
+    if not path.exists() and not path.is_symlink():
         return None
-    try:
-        manifest = json.loads(path.read_text())
-    except json.JSONDecodeError as exc:
-        raise InputError(f"{path}: not valid JSON ({exc}); rebuild the map") from None
-    version = str(manifest.get("schema_version", "1.0"))
-    if int(version.split(".")[0]) > READ_MAJOR:
+    fix = "rebuild the map (or remove manifest.json: a map without one loads without consistency checks)"
+    manifest = read_json(path, fix)
+    if not isinstance(manifest, dict):
+        raise InputError(f"{path}: holds a JSON {_json_kind(manifest)}, not an object; {fix}")
+    version = manifest.get("schema_version", "1.0")
+    major = _major(str(version)) if isinstance(version, (str, int, float)) and not isinstance(version, bool) else None
+    if major is None:
+        raise InputError(f"{path}: schema_version {str(version)[:40]!r} is not MAJOR.MINOR; {fix}")
+    if major > READ_MAJOR:
         raise SchemaError(f"{path}: manifest schema version {version} is newer than this tagmap reads; upgrade tagmap")
     return manifest
+
+
+def _json_kind(value: Any) -> str:
+    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean"}.get(type(value), "null")
 
 
 # --- whole map directories -------------------------------------------------------------------------------

@@ -20,8 +20,10 @@ def atomic_path(path: str | os.PathLike, suffix: str = "") -> Iterator[Path]:
     infer a format from it): hidden, and naming the process that made it, so a crash leaves at
     most a temporary that a later run removes only when its process is dead
     (:func:`is_stale_temporary`); nothing else hidden is ever touched. On error it is removed.
+    The temporary's path is absolute: writers that expand ``~`` (pyarrow does) cannot move it into
+    the home folder when ``path`` is a folder literally named ``~``.
     """
-    final = Path(path)
+    final = Path(os.path.abspath(path))
     final.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{final.name}.tmp-{process_tag()}-", suffix=suffix, dir=final.parent)
     os.close(fd)

@@ -30,6 +30,7 @@ import pyarrow.parquet as pq
 
 from tagmap import artifacts
 from tagmap.errors import InputError, TagmapError
+from tagmap.files import read_regular
 from tagmap.viz.scene import map_localization_params, normalise_tag
 
 SKIP_DIRS = {"stages"}
@@ -41,15 +42,35 @@ def is_map_dir(names: set[str] | list[str]) -> bool:
     return artifacts.MANIFEST_FILE in names or {artifacts.VIEWPOINTS_FILE, artifacts.TAGS_FILE} <= names
 
 
-def iter_map_dirs(root: str | os.PathLike) -> Iterator[Path]:
-    """Every map directory at or below ``root``, in sorted order (never inside ``stages/``)."""
+def iter_map_dirs(root: str | os.PathLike, unreadable: list[tuple[str, str]] | None = None) -> Iterator[Path]:
+    """Every map directory at or below ``root``, in sorted order (never inside ``stages/``);
+    folders that cannot be listed are added to ``unreadable`` as (path below root, why)."""
     root = Path(root)
     if not root.is_dir():
         raise InputError(f"{root}: not a folder; give the folder that holds your map directories")
-    for dirpath, dirnames, filenames in os.walk(root, followlinks=False):
+
+    def onerror(exc: OSError) -> None:
+        if unreadable is not None:
+            where = Path(exc.filename or root)
+            rel = where.relative_to(root).as_posix() if where.is_relative_to(root) else str(where)
+            unreadable.append((rel, f"folder cannot be read ({exc.strerror or exc}); skipped with what is below it"))
+
+    for dirpath, dirnames, filenames in os.walk(root, onerror=onerror, followlinks=False):
         dirnames[:] = sorted(d for d in dirnames if d not in SKIP_DIRS and not d.startswith("."))
         if is_map_dir(filenames):
             yield Path(dirpath)
+
+
+def _map_dirs(root: Path, skipped: list[tuple[str, str]]) -> list[Path]:
+    """The map directories below ``root`` (unreadable folders go to ``skipped``); none: one line."""
+    dirs = list(iter_map_dirs(root, skipped))
+    if not dirs:
+        unread = f"; {len(skipped)} folders below it could not be read" if skipped else ""
+        raise InputError(
+            f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet and "
+            f"tags.parquet){unread}"
+        )
+    return dirs
 
 
 def scene_name(root: Path, map_dir: Path) -> str:
@@ -75,8 +96,8 @@ class MapEntry:
         return scene_name(self.root, self.map_dir)
 
     @property
-    def has_proposals_file(self) -> bool:
-        return (self.map_dir / artifacts.PROPOSALS_FILE).is_file()
+    def has_proposals_file(self) -> bool:  # a FIFO or folder of that name is there too: refused when read
+        return (self.map_dir / artifacts.PROPOSALS_FILE).exists()
 
     def manifest(self) -> dict | None:
         if self._manifest is False:
@@ -87,10 +108,11 @@ class MapEntry:
         """The distinct tags of tags.parquet (read as one column)."""
         if self._tags is None:
             path = self.map_dir / artifacts.TAGS_FILE
-            if not path.is_file():
+            if not path.exists():
                 raise InputError(f"{path}: not found; the map directory is incomplete (rebuild it)")
+            data = read_regular(path, "the map directory needs tags.parquet as a file (rebuild it)")
             try:
-                col = pq.read_table(path, columns=["tag"]).column("tag")
+                col = pq.read_table(pa.BufferReader(data), columns=["tag"]).column("tag")
             except (pa.ArrowInvalid, OSError, KeyError) as exc:
                 raise InputError(f"{path}: not a readable tags.parquet ({exc})") from None
             self._tags = sorted(str(t) for t in col.unique().to_pylist() if t is not None)
@@ -164,18 +186,14 @@ def find(
     if not normalise_tag(tag):
         raise InputError("TAG is empty; give a tag such as 'fridge'")
     root = Path(root)
-    dirs = list(iter_map_dirs(root))
-    if not dirs:
-        raise InputError(
-            f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet and tags.parquet)"
-        )
+    skipped: list[tuple[str, str]] = []
+    dirs = _map_dirs(root, skipped)
     iterator: Any = dirs
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(dirs, desc="find", unit="map", file=sys.stderr)
     matches: list[dict] = []
-    skipped: list[tuple[str, str]] = []
     with_tag = localized = 0
     for d in iterator:
         entry = MapEntry(root, d)
@@ -328,18 +346,14 @@ def catalog_rows(entry: MapEntry, localize: bool = True) -> list[dict]:
 def catalog(root: str | os.PathLike, localize: bool = True, progress: bool = False) -> tuple[pa.Table, dict]:
     """One row per (scene, tag) of every map below ``root`` (``schemas/catalog.schema.json``)."""
     root = Path(root)
-    dirs = list(iter_map_dirs(root))
-    if not dirs:
-        raise InputError(
-            f"{root}: no map directories below it (folders with manifest.json, or viewpoints.parquet and tags.parquet)"
-        )
+    skipped: list[tuple[str, str]] = []
+    dirs = _map_dirs(root, skipped)
     iterator: Any = dirs
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(dirs, desc="catalog", unit="map", file=sys.stderr)
     rows: list[dict] = []
-    skipped: list[tuple[str, str]] = []
     localized = 0
     for d in iterator:
         entry = MapEntry(root, d)

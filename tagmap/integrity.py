@@ -145,15 +145,13 @@ def check_file(path: Path, data: bytes, run_hash: str | None) -> None:
 
 def check_file_on_disk(path: str | os.PathLike) -> None:
     """``check_file`` for a published file read by another library (open3d reads ``mesh.ply``)."""
+    from tagmap.files import read_regular
+
     p = Path(path)
     files = listed_files(read_manifest_quiet(p.parent))
     if files is None or p.name not in files:
         return
-    try:
-        data = p.read_bytes()
-    except OSError as exc:
-        raise InputError(f"{p}: cannot be read ({exc.strerror or exc})") from None
-    check_file(p, data, manifest_run_hash(read_manifest_quiet(p.parent)))
+    check_file(p, read_regular(p, "rebuild the map"), manifest_run_hash(read_manifest_quiet(p.parent)))
 
 
 def check_one_run(map_dir: str | os.PathLike, run_hashes: Mapping[str, str | None]) -> str | None:
@@ -281,8 +279,10 @@ def parquet_run_hash(path: str | os.PathLike) -> str | None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
+    from tagmap.files import local_path
+
     try:
-        meta = pq.read_schema(path).metadata or {}
+        meta = pq.read_schema(local_path(path)).metadata or {}
         info = json.loads(meta.get(b"tagmap", b"{}"))
     except (pa.ArrowException, OSError, ValueError):
         return None

@@ -24,6 +24,7 @@ from typing import Any
 
 from tagmap import buildlock
 from tagmap.atomic import json_default, remove_dead_temporaries, replace_dir
+from tagmap.files import local_path
 from tagmap.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
 from tagmap.workspace import (
     FINAL_DIRS,
@@ -338,12 +339,13 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
             src = artifacts.read_table(d / name, name[: -len(".parquet")])
             tmp = temporary_path(d / name)
             staged.append((tmp, d / name))
-            pq.write_table(artifacts.conform(src, name[: -len(".parquet")], d / name, new_run), tmp, compression="zstd")
+            stamped = artifacts.conform(src, name[: -len(".parquet")], d / name, new_run)
+            pq.write_table(stamped, local_path(tmp), compression="zstd")
             files[name] = file_entry(tmp)
             _step(f"staged {name}")
         tmp = temporary_path(target)
         staged.append((tmp, target))
-        pq.write_table(artifacts.conform(table, "proposals", target, new_run), tmp, compression="zstd")
+        pq.write_table(artifacts.conform(table, "proposals", target, new_run), local_path(tmp), compression="zstd")
         files[target.name] = file_entry(tmp)
         for tmp, _final in staged:
             _fsync(tmp)

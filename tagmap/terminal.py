@@ -18,6 +18,7 @@ from __future__ import annotations
 import contextlib
 import sys
 from collections.abc import Iterator
+from types import FrameType
 from typing import Any, TextIO
 
 from tagmap.names import terminal_text
@@ -46,7 +47,7 @@ class EscapingStream:
 
 
 def _from_tqdm() -> bool:
-    frame = sys._getframe(2)  # write <- the caller
+    frame: FrameType | None = sys._getframe(2)  # write <- the caller
     for _ in range(3):  # tqdm's status printer calls through its own write wrapper
         if frame is None:
             return False
@@ -61,9 +62,9 @@ def escaped_output() -> Iterator[None]:
     """``sys.stdout`` and ``sys.stderr`` escape control characters while the block runs."""
     saved = sys.stdout, sys.stderr
     if not isinstance(sys.stdout, EscapingStream):
-        sys.stdout = EscapingStream(sys.stdout)  # type: ignore[assignment]
+        sys.stdout = EscapingStream(sys.stdout)
     if not isinstance(sys.stderr, EscapingStream):
-        sys.stderr = EscapingStream(sys.stderr)  # type: ignore[assignment]
+        sys.stderr = EscapingStream(sys.stderr)
     try:
         yield
     finally:

@@ -26,6 +26,7 @@ def summarize(map_dir: str | Path) -> dict:
     import pyarrow.parquet as pq
 
     from tagmap import artifacts
+    from tagmap.files import local_path
 
     d = Path(map_dir)
     tm = artifacts.load_map(d)
@@ -44,9 +45,9 @@ def summarize(map_dir: str | Path) -> dict:
         counts["proposals"] = props.num_rows
         counts["tags_with_proposals"] = len(set(props.column("tag").to_pylist()))
     if (d / artifacts.POSE_GRAPH_NODES_FILE).exists():
-        counts["pose_graph_nodes"] = pq.read_metadata(d / artifacts.POSE_GRAPH_NODES_FILE).num_rows
+        counts["pose_graph_nodes"] = pq.read_metadata(local_path(d / artifacts.POSE_GRAPH_NODES_FILE)).num_rows
     if (d / artifacts.POSE_GRAPH_EDGES_FILE).exists():
-        counts["pose_graph_edges"] = pq.read_metadata(d / artifacts.POSE_GRAPH_EDGES_FILE).num_rows
+        counts["pose_graph_edges"] = pq.read_metadata(local_path(d / artifacts.POSE_GRAPH_EDGES_FILE)).num_rows
     names = (
         artifacts.VIEWPOINTS_FILE,
         artifacts.TAGS_FILE,

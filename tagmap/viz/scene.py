@@ -12,7 +12,6 @@ by its votes, and the reader of a ``tagmap ask --json`` file (goal and path).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Iterable, Sequence
@@ -275,13 +274,12 @@ def _numbers(value: Any, n: int, what: str, path: Path) -> list[float]:
 
 def read_ask_json(path: str | os.PathLike) -> AskResult:
     """Read ``tagmap ask --json`` output: ``{"goal": {...} | null, "path": {"length_m", "points"} | null}``."""
+    from tagmap.files import read_json
+
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise InputError(f"{p}: not found; write it with `tagmap ask MAP QUERY --json > {p.name}`")
-    try:
-        doc = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{p}: not valid JSON ({exc}); pass the output of `tagmap ask MAP QUERY --json`") from None
+    doc = read_json(p, "pass the output of `tagmap ask MAP QUERY --json`")
     if not isinstance(doc, dict) or not ({"goal", "path"} & set(doc)):
         raise InputError(f'{p}: has no "goal" or "path"; pass the output of `tagmap ask MAP QUERY --json`')
     out = AskResult(p, query=doc.get("query") if isinstance(doc.get("query"), str) else None)
