@@ -20,7 +20,7 @@ from tagmap.errors import SchemaError
 MAX_IMAGE_SIDE = 100_000  # pixels; wider images are refused (frustum sizes would overflow)
 MAX_COORDINATE_M = 1.0e7  # |x|, |y|, |z| and box sides in metres: beyond it is not a scene
 RIGID_TOLERANCE = 1e-3  # |R R^T - I| and |det R - 1| of stored poses (float32 round trips pass)
-_PROPOSAL_ID = re.compile(r"^(?P<tag>.*)#(?P<k>\d+)$")
+_PROPOSAL_ID = re.compile(r"(?P<tag>.*)#(?P<k>\d+)\Z", re.S)  # any tag name: newlines too
 
 
 def _where(path: Path | str | os.PathLike, column: str, row: int, ids: Any = None) -> str:
@@ -97,7 +97,9 @@ def _float64(col: Any) -> np.ndarray:
 
 
 def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
-    """Confidences are NaN/null or within [0, 1]; tag names are non-empty."""
+    """Confidences are NaN/null or within [0, 1]; every row has a tag (any non-empty string: a map
+    written elsewhere is never refused for its names, which are escaped wherever they are shown;
+    docs/artifacts.md, "Tag names")."""
     conf = _float64(tags.column("confidence"))
     r = _first(~np.isnan(conf) & ((conf < 0) | (conf > 1)))
     if r is not None:
@@ -106,7 +108,7 @@ def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
             "(or null); re-export the map"
         )
     names = tags.column("tag").to_pylist()
-    r = next((i for i, t in enumerate(names) if not str(t).strip()), None)
+    r = next((i for i, t in enumerate(names) if t is None or t == ""), None)
     if r is not None:
         raise SchemaError(f"{path}: column 'tag' row {r} is empty; every row needs a tag name; re-export the map")
 

@@ -24,8 +24,11 @@ from tagmap.errors import InputError
 # implementation version and registered checkpoint sha256 in the tagging hash, tagger threads out;
 # 3: trust (issue 10): stage files named `*.stage.parquet` / `mesh.stage.ply` (never mistaken for
 # the published ones), undistorted COLMAP / nerfstudio images inside the ingest stage folder, the
-# tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options
-STAGE_FORMAT_VERSION = 3
+# tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options;
+# 4: hostile inputs (issue 20): tag names checked at the edge (instances.json classes, label tables,
+# tag lists, class tables and every tagger output: whitespace normalised, others refused), so a
+# stage folder of before may hold a name the readers of the published map would not serve
+STAGE_FORMAT_VERSION = 4
 HASH_LENGTH = 12
 
 

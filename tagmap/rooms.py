@@ -28,6 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from tagmap.errors import InputError
+from tagmap.names import normalise_whitespace, tag_name
 from tagmap.resources import data_dir
 from tagmap.tag_map import TagMap
 
@@ -68,7 +69,8 @@ def read_room_rules(path: str | Path | None = None) -> list[RoomRule]:
             raise InputError(f"{p}: rule {k + 1} has an empty object_tag or room_tag")
         if not 0.0 < conf <= 1.0:
             raise InputError(f"{p}: rule {k + 1} ({obj} -> {room}): confidence {conf:g} is outside (0, 1]")
-        rules.append(RoomRule(obj, room, conf))
+        room = tag_name(room, f"{p}: rule {k + 1} room_tag", "fix the rule")  # a tag the map will publish
+        rules.append(RoomRule(normalise_whitespace(obj), room, conf))
     if not rules:
         raise InputError(f"{p}: no rules (header object_tag, room_tag, confidence, then one rule per line)")
     return rules

@@ -94,11 +94,25 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.set_defaults(func=run)
 
 
+def answer_text(answer: str, mode: str) -> str:
+    """An answer for the terminal: a model's keeps its lines (tagmap's streams escape the rest);
+    the baseline's is one sentence, so a newline in it can only come from a tag name: escaped."""
+    from tagmap.names import printable
+
+    return str(answer) if mode == "llm" else printable(answer, quote=False)
+
+
 def format_goal(res: dict) -> str:
+    from tagmap.names import printable
+
     g, path = res.get("goal"), res.get("path")
     if not g:
         return "goal: none set"
-    what = f"{g['tag']} ({g['proposal_id']}, {g['votes']} votes)" if g.get("proposal_id") else "a point"
+    what = (
+        f"{printable(g['tag'], quote=False)} ({printable(g['proposal_id'], quote=False)}, {g['votes']} votes)"
+        if g.get("proposal_id")
+        else "a point"
+    )
     x, y, z = g["point"]
     yaw = "" if g.get("yaw_rad") is None else f", facing {g['yaw_rad']:.2f} rad"
     where = f" (viewpoint {g['viewpoint_id']})" if g.get("viewpoint_id") else ""
@@ -130,7 +144,7 @@ def run(args: argparse.Namespace) -> int:
     if args.json:
         print(json.dumps(res, indent=2))
         return 0
-    print(res["answer"])
+    print(answer_text(res["answer"], res["mode"]))
     print(format_goal(res))
     if res.get("transcript"):
         print(f"transcript: {res['transcript']}", file=sys.stderr)

@@ -44,13 +44,18 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     from tagmap.collection import catalog, write_catalog
     from tagmap.errors import InputError
+    from tagmap.files import check_output_file
+    from tagmap.names import printable
 
     if not str(args.output).endswith(".parquet"):
         raise InputError(f"-o {args.output}: the catalog is a Parquet file; give a name ending in .parquet")
+    check_output_file(args.output)
     t0 = time.perf_counter()
     table, info = catalog(args.root, localize=not args.no_localize, progress=args.progress)
     for scene, why in info["skipped"]:
-        print(f"tagmap catalog: skipped {scene}: {why}", file=sys.stderr)
+        print(
+            f"tagmap catalog: skipped {printable(scene, quote=False)}: {printable(why, quote=False)}", file=sys.stderr
+        )
     write_catalog(args.output, table)
     print(
         f"wrote {args.output}: {info['n_rows']} rows (scene, tag) from {info['n_maps']} maps "

@@ -60,11 +60,12 @@ def _readline():
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagmap.cli.ask import format_goal, llm_config, parse_start
+    from tagmap.cli.ask import answer_text, format_goal, llm_config, parse_start
     from tagmap.llm import api
     from tagmap.llm.client import ChatSession, LLMUnavailable
     from tagmap.llm.prompt import system_prompt
     from tagmap.llm.transcript import Transcript, default_path
+    from tagmap.names import printable
 
     tools = api.open_tools(args.map_dir)
     tools.set_start(parse_start(args.start), args.start_viewpoint)
@@ -109,7 +110,7 @@ def run(args: argparse.Namespace) -> int:
                     n = int(rest) if rest.strip().isdigit() else 30
                     counts = tools.tag_map.tag_counts()
                     print(
-                        ", ".join(f"{t} ({c})" for t, c in list(counts.items())[:n])
+                        ", ".join(f"{printable(t, quote=False)} ({c})" for t, c in list(counts.items())[:n])
                         + (f" ... ({len(counts)} tags)" if len(counts) > n else "")
                     )
                 elif cmd == "/goal":
@@ -130,7 +131,7 @@ def run(args: argparse.Namespace) -> int:
                     start_viewpoint=args.start_viewpoint,
                     transcript=False,
                 )
-                print(res["answer"])
+                print(answer_text(res["answer"], res["mode"]))
             else:
                 try:
                     turn = session.ask(line)

@@ -40,29 +40,32 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tagmap.collection import find
+    from tagmap.names import printable
+
+    def cell(text) -> str:  # a field of a tab-separated row: no tab or newline of a name splits it
+        return printable(text, quote=False)
 
     t0 = time.perf_counter()
     res = find(args.root, args.tag, near=args.near, within_m=args.within, progress=args.progress)
     for scene, why in res.skipped:
-        print(f"tagmap find: skipped {scene}: {why}", file=sys.stderr)
+        print(f"tagmap find: skipped {printable(scene, quote=False)}: {printable(why, quote=False)}", file=sys.stderr)
     if args.json:
         print(json.dumps(res.matches, indent=2))
     else:
         for m in res.matches:
             b = m["box"]
             line = (
-                f"{m['scene']}\t{m['proposal_id']}\t{m['votes']} votes\t"
+                f"{cell(m['scene'])}\t{cell(m['proposal_id'])}\t{m['votes']} votes\t"
                 f"[{b[0]:.2f} {b[1]:.2f} {b[2]:.2f}] - [{b[3]:.2f} {b[4]:.2f} {b[5]:.2f}]"
             )
             if m["near"]:
                 n = m["near"]
-                line += f"\t{n['distance_m']:.2f} m from {n['proposal_id']} ({n['method']})"
+                line += f"\t{n['distance_m']:.2f} m from {cell(n['proposal_id'])} ({n['method']})"
             print(line)
-    near = (
-        f" near {args.near!r}" + (f" within {args.within:g} m" if args.within is not None else "") if args.near else ""
-    )
+    within = f" within {args.within:g} m" if args.within is not None else ""
+    near = f" near {printable(args.near)}{within}" if args.near else ""
     print(
-        f"{len(res.matches)} proposals of {args.tag!r}{near} in {res.n_maps_with_tag} of {res.n_maps} maps "
+        f"{len(res.matches)} proposals of {printable(args.tag)}{near} in {res.n_maps_with_tag} of {res.n_maps} maps "
         f"({res.n_localized} localized on the fly, {len(res.skipped)} skipped) in {time.perf_counter() - t0:.2f} s",
         file=sys.stderr,
     )

@@ -144,6 +144,7 @@ def _localize_all(args: argparse.Namespace, d) -> int:
 
 def _localize_one(args: argparse.Namespace, d) -> int:
     from tagmap.errors import InputError
+    from tagmap.names import printable
     from tagmap.tools import TagMapTools
 
     tools = TagMapTools.open(d)
@@ -159,7 +160,7 @@ def _localize_one(args: argparse.Namespace, d) -> int:
         near = res.nearest or [(t, None) for t in tools.tag_map.unique_tags()[:5]]
         if not near:
             raise InputError(f"{args.tag!r}: the map ({d}) has no tags")
-        shown = ", ".join(t if s is None else f"{t} ({s:.2f})" for t, s in near)
+        shown = ", ".join(printable(t) if s is None else f"{printable(t)} ({s:.2f})" for t, s in near)
         raise InputError(f"{args.tag!r} is not in the map ({d}); nearest tags by meaning: {shown}")
     tag = res.used
     if res.snapped:
@@ -170,11 +171,11 @@ def _localize_one(args: argparse.Namespace, d) -> int:
         print(json.dumps(_json_rows(rows), indent=2, allow_nan=False))
         return 0
     n_views = len(tools.tag_map.observations(tag).rows)
-    print(f"# {tag}: {n_views} viewpoints, {len(rows)} proposals, {source} (box in metres)")
+    print(f"# {printable(tag, quote=False)}: {n_views} viewpoints, {len(rows)} proposals, {source} (box in metres)")
     print(f"{'proposal_id':<24} {'votes':>5} {'level':>5} {'n_vox':>6}  box [xmin ymin zmin] - [xmax ymax zmax]")
     for r in rows:
         print(
-            f"{r['proposal_id']:<24} {r['votes']:>5} {r['level']:>5.2f} {r['n_voxels']:>6}  "
+            f"{printable(r['proposal_id'], quote=False):<24} {r['votes']:>5} {r['level']:>5.2f} {r['n_voxels']:>6}  "
             f"[{r['xmin']:.2f} {r['ymin']:.2f} {r['zmin']:.2f}] - [{r['xmax']:.2f} {r['ymax']:.2f} {r['zmax']:.2f}]"
         )
     return 0

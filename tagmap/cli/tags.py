@@ -24,6 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tagmap import artifacts
+    from tagmap.names import printable
 
     tm = artifacts.load_map(args.map_dir)
     counts = tm.tag_counts(kept_only=not args.include_dropped)
@@ -32,7 +33,7 @@ def run(args: argparse.Namespace) -> int:
         return 0
     try:
         for tag, n in counts.items():
-            print(f"{n:>7}  {tag}")
+            print(f"{n:>7}  {printable(tag, quote=False)}")  # a newline in a name cannot fake a row
         sys.stdout.flush()
     except BrokenPipeError:  # `tagmap tags MAP | head`: the reader left; not an error
         os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())

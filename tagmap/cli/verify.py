@@ -30,6 +30,7 @@ def run(args: argparse.Namespace) -> int:
 
     from tagmap.errors import InputError
     from tagmap.integrity import verify_map
+    from tagmap.names import printable
 
     d = Path(args.map_dir)
     if not d.is_dir():
@@ -40,7 +41,7 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"map_dir": str(d), "ok": ok, "checks": checks}, indent=2, allow_nan=False))
     else:
         for c in checks:
-            print(f"{'ok  ' if c['ok'] else 'FAIL'}  {c['check']:<26} {c['message']}")
+            print(f"{'ok  ' if c['ok'] else 'FAIL'}  {c['check']:<26} {printable(c['message'], quote=False)}")
         n_bad = sum(not c["ok"] for c in checks)
         if ok:
             print(f"{d}: consistent")

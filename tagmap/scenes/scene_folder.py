@@ -24,6 +24,7 @@ import numpy as np
 
 from tagmap.atomic import write_text_atomic
 from tagmap.errors import InputError
+from tagmap.names import normalise_whitespace, tag_name
 from tagmap.viewpoints import Intrinsics, check_rigid
 
 CAMERAS_FILE = "cameras.json"
@@ -331,12 +332,13 @@ def read_instances_json(path: Path) -> tuple[list[SceneInstance], list[SceneRoom
     for index, rec in enumerate(raw_rooms):
         if not isinstance(rec, dict) or not isinstance(rec.get("name"), str) or not rec["name"]:
             raise InputError(f'{path}: rooms[{index}] needs a string "name"')
-        name = rec["name"]
+        name = normalise_whitespace(rec["name"])  # as classes are: a region's class may name its room
         if any(r.name == name for r in rooms):
             raise InputError(f"{path}: duplicate room name {name!r}; room names must be unique (e.g. 'bedroom 2')")
         class_name = rec.get("class", name)
         if not isinstance(class_name, str) or not class_name:
             raise InputError(f'{path}: room {name!r} "class" must be a non-empty string')
+        class_name = tag_name(class_name, f'{path}: room {name!r} "class"', "fix the class in instances.json")
         rooms.append(SceneRoom(name, class_name, _box(path, f"room {name!r}", rec.get("box"))))
     room_names = {r.name for r in rooms}
     raw_instances = doc.get("instances")
@@ -359,12 +361,14 @@ def read_instances_json(path: Path) -> tuple[list[SceneInstance], list[SceneRoom
         class_name = rec.get("class")
         if not isinstance(class_name, str) or not class_name:
             raise InputError(f'{path}: {where} needs a non-empty string "class"')
+        class_name = tag_name(class_name, f'{path}: {where} "class"', "fix the class in instances.json")
         kind = rec.get("kind")
         if kind not in INSTANCE_KINDS:
             raise InputError(f'{path}: {where} "kind" is {kind!r}; use "object" or "region"')
         room = rec.get("room")
         if room is not None and not isinstance(room, str):
             raise InputError(f'{path}: {where} "room" must be a room name or null')
+        room = None if room is None else normalise_whitespace(room)
         if room is not None and rooms and room not in room_names:
             raise InputError(
                 f'{path}: {where} names room {room!r}, which is not in "rooms"; add the room or fix the name'

@@ -23,6 +23,7 @@ import numpy as np
 
 from tagmap.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
 from tagmap.errors import InputError, TagmapError
+from tagmap.names import tag_name
 from tagmap.stages import Progress, StageContext, StageOutputs, stage_file
 from tagmap.stages.options import TaggingOptions
 
@@ -101,6 +102,23 @@ def chunk_name(index: int) -> str:
     return f"chunk-{index:05d}.json"
 
 
+class _TagNames:
+    """The tagger's names checked at the edge (``tagmap.names.tag_name``: whitespace normalised,
+    anything else refused in one line naming the tagger's output), each distinct name once."""
+
+    def __init__(self) -> None:
+        self._seen: dict[str, str] = {}
+
+    def __call__(self, tag: object, viewpoint_id: str) -> str:
+        key = tag if isinstance(tag, str) else repr(tag)
+        if key not in self._seen:
+            where = f"the tagger's output for viewpoint {viewpoint_id!r}"
+            self._seen[key] = tag_name(
+                tag, where, "fix the tagger: docs/artifacts.md, 'Tag names', says what a tag may be"
+            )
+        return self._seen[key]
+
+
 def tag_in_chunks(
     items: Sequence[TagItem],
     tag_batch: Callable[[Sequence[Any]], list[list[tuple[str, float]]]],
@@ -130,6 +148,7 @@ def tag_in_chunks(
     chunk_dir = Path(chunk_dir)
     chunk_dir.mkdir(parents=True, exist_ok=True)
     remove_stale_temporaries(chunk_dir)
+    name = _TagNames()
     n_batches = math.ceil(len(items) / batch_size)
     rows: list[TagRow] = []
     counts = {"batches": n_batches, "reused": 0, "tagged": 0}
@@ -182,8 +201,8 @@ def tag_in_chunks(
                 doc = {
                     "viewpoint_ids": ids,
                     "tags": [
-                        [[str(t), None if c is None or not np.isfinite(c) else float(c)] for t, c in out]
-                        for out in outputs
+                        [[name(t, vid), None if c is None or not np.isfinite(c) else float(c)] for t, c in out]
+                        for vid, out in zip(ids, outputs)
                     ],
                 }
                 write_text_atomic(path, json.dumps(doc) + "\n")
@@ -191,7 +210,7 @@ def tag_in_chunks(
             else:
                 counts["reused"] += 1
             for vid, tags in zip(doc["viewpoint_ids"], doc["tags"]):
-                rows.extend((t, vid, c) for t, c in tags)
+                rows.extend((name(t, vid), vid, c) for t, c in tags)
             bar.update(len(batch))
             if progress is not None:
                 progress(min((k + 1) * batch_size, len(items)), len(items), f"tagged batch {k + 1}/{n_batches}")

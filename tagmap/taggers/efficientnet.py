@@ -25,6 +25,7 @@ import numpy as np
 from PIL import Image
 
 from tagmap.errors import InputError, TagmapError
+from tagmap.names import tag_name
 from tagmap.resources import data_dir
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 
@@ -67,7 +68,8 @@ def load_tag_table(path: str | Path = TAG_TABLE_FILE) -> list[list[str]]:
         parts = row.split("\t")
         if len(parts) != 3 or not parts[0].isdigit() or not 0 <= int(parts[0]) < NUM_CLASSES:
             raise InputError(f"{p}: row {line_no} {row!r} is not 'index<TAB>class<TAB>tags' with index 0..999")
-        table[int(parts[0])] = [t.strip() for t in parts[2].split("|") if t.strip()]
+        where = f"{p}: row {line_no}"
+        table[int(parts[0])] = [tag_name(t, where, "fix the table") for t in parts[2].split("|") if t.strip()]
     missing = [i for i, t in enumerate(table) if t is None]
     if missing:
         raise InputError(f"{p}: no row for ImageNet class index(es) {missing[:5]}{' ...' if len(missing) > 5 else ''}")

@@ -24,6 +24,7 @@ from pathlib import Path
 import numpy as np
 
 from tagmap.errors import InputError
+from tagmap.names import tag_name
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 
 MAX_ID = 65535
@@ -79,7 +80,7 @@ def _add_row(path: Path, table: dict[int, str], key: object, tag: object) -> Non
         raise InputError(f"{path}: label id {label_id} outside 1..{MAX_ID} (0 means 'no label')")
     if not isinstance(tag, str) or not tag.strip():
         raise InputError(f"{path}: label id {label_id} needs a non-empty tag name")
-    table[label_id] = tag.strip()
+    table[label_id] = tag_name(tag, f"{path}: label id {label_id}", "fix the tag name in the label table")
 
 
 def instances_label_table(path: str | Path) -> dict[int, str]:

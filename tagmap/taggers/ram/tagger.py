@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from tagmap.errors import InputError
 from tagmap.models.checks import checkpoint_kind, wrong_tagger_message
+from tagmap.names import tag_name
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 from tagmap.taggers.ram.checkpoint import build_and_load, read_checkpoint
 from tagmap.taggers.ram.model import DEFAULT_THRESHOLD, RamArchitecture, RamModel
@@ -46,7 +47,7 @@ def read_tag_list(path: str | Path) -> list[str]:
         raise InputError(f"{path}: cannot read the tag list as UTF-8 text ({exc}); pass ram_tag_list.txt") from exc
     if not tags:
         raise InputError(f"{path}: the tag list is empty; pass ram_tag_list.txt (one tag per line)")
-    return tags
+    return [tag_name(t, f"{path}: line {i + 1}", "fix that line of the tag list") for i, t in enumerate(tags)]
 
 
 def read_thresholds(path: str | Path) -> list[float]:
@@ -173,7 +174,8 @@ class _RamTaggerBase(Tagger):
                     f"tagger was chosen; use --tagger {other}"
                 )
             if tags is None and config.get("tags") is not None:
-                tags = [str(t) for t in config["tags"]]
+                where = f'{model_config}: "tags"'
+                tags = [tag_name(t, f"{where}[{i}]", "fix the config") for i, t in enumerate(config["tags"])]
             if values is None and config.get("thresholds") is not None:
                 values = [float(v) for v in config["thresholds"]]
             if tags is None:
