@@ -44,6 +44,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tagmap.errors import InputError
+    from tagmap.files import check_output_file
     from tagmap.viz.export import export
     from tagmap.viz.scene import MapScene, read_ask_json
 
@@ -56,6 +57,7 @@ def run(args: argparse.Namespace) -> int:
     suffix = "." + args.format
     if not str(args.output).lower().endswith(suffix):
         raise InputError(f"-o {args.output}: a {args.format} file should end in {suffix}")
+    check_output_file(args.output)
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
     info = export(

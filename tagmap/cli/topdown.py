@@ -37,11 +37,13 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tagmap.errors import InputError
+    from tagmap.files import check_output_file
     from tagmap.viz.plotting import TopdownOptions, write_topdown
     from tagmap.viz.scene import MapScene, read_ask_json
 
     if not str(args.output).lower().endswith(".png"):
         raise InputError(f"-o {args.output}: the picture is a PNG; give a file name ending in .png")
+    check_output_file(args.output)
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
     tags = [scene.require_tag(t) for t in args.tag]

@@ -56,6 +56,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from tagmap.errors import InputError
+    from tagmap.files import check_output_file
     from tagmap.viz.scene import MapScene, read_ask_json
     from tagmap.viz.viewer import write_view
 
@@ -63,6 +64,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--frustum-depth must be > 0 m (got {args.frustum_depth})")
     if not args.max_mb > 0:
         raise InputError(f"--max-mb must be > 0 (got {args.max_mb})")
+    check_output_file(args.output)
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
     if args.tag:
