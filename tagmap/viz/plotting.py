@@ -270,6 +270,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
                 fontsize=9,
                 color=o.colour,
                 zorder=2,
+                parse_math=False,  # a name's "$...$" is text, not maths
             )
 
     graph = scene.pose_graph() if options.show_graph else None
@@ -353,6 +354,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
                 va="bottom",
                 ha="left",
                 zorder=7,
+                parse_math=False,
             )
             extent_pts.append(poly)
             n_boxes += 1
@@ -438,8 +440,9 @@ def topdown_figure(scene: Any, options: TopdownOptions) -> tuple[Any, dict]:
         or f"{scene.name}: top-down view ({len(scene.viewpoints)} views, {int(scene.viewpoints.kept.sum())} kept)"
     )
     sub = "up from the manifest" if up.known else "up estimated from " + up.source
-    ax.set_title(f"{title}\n{sub}", fontsize=10)
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
+    ax.set_title(f"{title}\n{sub}", fontsize=10, parse_math=False)  # tags and folder names are text, not maths
+    for text in ax.legend(loc="upper left", fontsize=7, framealpha=0.9).get_texts():
+        text.set_parse_math(False)
     fig.tight_layout()
     return fig, info
 

@@ -2,7 +2,10 @@
  * Reads the map from the JSON block #tagmap-data, draws the mesh, cameras, pose graph and path once,
  * and the chosen tag's proposals (boxes coloured by votes, labelled with their ids) and frusta on
  * every selection. The tag comes from the URL fragment #tag=NAME, else from the file (--tag).
- * After each drawing, #status carries data-rendered="1", data-tag, data-proposals and data-frusta. */
+ * After each drawing, #status carries data-rendered="1", data-tag, data-proposals and data-frusta.
+ * Plotly reads trace names and text as markup (<a href>, <span style>, <br>): every name from the map
+ * goes into them through plain(), which writes & < > as entities (without < no tag can form); the
+ * page's own text uses the DOM's textContent. */
 (function () {
   "use strict";
   var D = JSON.parse(document.getElementById("tagmap-data").textContent);
@@ -42,6 +45,10 @@
 
   function fmt(v) { return (Math.round(v * 100) / 100).toFixed(2); }
 
+  function plain(s) {  // a map's text as plotly shows it: literally, never as its markup
+    return String(s).replace(/&/g, "&amp;").replace(/</g, "&lt;").replace(/>/g, "&gt;");
+  }
+
   // --- the parts drawn once -------------------------------------------------------------------------------
   var staticTraces = [];
   if (D.mesh) {
@@ -70,7 +77,7 @@
   (function () {
     var x = [], y = [], z = [], text = [];
     for (var i = 0; i < D.cameras.n; i++) {
-      x.push(centres[3 * i]); y.push(centres[3 * i + 1]); z.push(centres[3 * i + 2]); text.push(D.cameras.ids[i]);
+      x.push(centres[3 * i]); y.push(centres[3 * i + 1]); z.push(centres[3 * i + 2]); text.push(plain(D.cameras.ids[i]));
     }
     staticTraces.push({type: "scatter3d", mode: "markers", name: "cameras (" + D.cameras.n + ")", x: x, y: y, z: z,
       text: text, hoverinfo: "text", marker: {size: 2, color: "rgb(70,70,70)"}});
@@ -94,7 +101,7 @@
     var g = D.ask.goal;
     if (g && g.point) {
       staticTraces.push({type: "scatter3d", mode: "markers+text", name: "goal", x: [g.point[0]], y: [g.point[1]],
-        z: [g.point[2]], text: ["goal: " + (g.proposal_id || g.tag || "")], textposition: "top center",
+        z: [g.point[2]], text: ["goal: " + plain(g.proposal_id || g.tag || "")], textposition: "top center",
         marker: {size: 7, color: "rgb(255,0,255)", symbol: "diamond", line: {color: "black", width: 1}}});
     }
     if (g && g.box) {
@@ -117,13 +124,13 @@
     props.forEach(function (p, idx) {
       var box = p.slice(3, 9), colour = votesColour(p[1], lo, hi);
       var s = segments(function () { return BOX_EDGES; }, function (_i, k) { return corner(box, k); }, 1);
-      var hover = p[0] + "<br>" + p[1] + " votes, level " + p[2] + "<br>[" + box.slice(0, 3).map(fmt).join(", ") +
+      var hover = plain(p[0]) + "<br>" + p[1] + " votes, level " + p[2] + "<br>[" + box.slice(0, 3).map(fmt).join(", ") +
         "] - [" + box.slice(3).map(fmt).join(", ") + "] m";
-      out.push({type: "scatter3d", mode: "lines", name: p[0] + " (" + p[1] + " votes)", legendgroup: "proposals",
+      out.push({type: "scatter3d", mode: "lines", name: plain(p[0]) + " (" + p[1] + " votes)", legendgroup: "proposals",
         showlegend: idx < 8, x: s.x, y: s.y, z: s.z, text: s.x.map(function () { return hover; }),
         hoverinfo: "text", line: {color: colour, width: idx === 0 ? 8 : 5}});
       lx.push((box[0] + box[3]) / 2); ly.push((box[1] + box[4]) / 2); lz.push(box[5]);
-      lt.push(p[0]); lc.push(colour);
+      lt.push(plain(p[0])); lc.push(colour);
     });
     if (props.length) {
       out.push({type: "scatter3d", mode: "text", name: "proposal ids", x: lx, y: ly, z: lz, text: lt,

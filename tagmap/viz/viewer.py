@@ -203,8 +203,11 @@ def mesh_block(scene: MapScene, max_triangles: int) -> dict | None:
 
 
 def _script_json(doc: dict) -> str:
+    """The data block's text: JSON in which no ``<`` is left (``\\u003c``, still the same JSON),
+    so no tag, path or answer can close the script element or open a comment (``</script``,
+    ``<!--``)."""
     text = json.dumps(doc, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
-    return text.replace("</", "<\\/").replace("<!--", "<\\!--")
+    return text.replace("<", "\\u003c")
 
 
 def render_page(data: dict, plotly_source: str, plotly_version: str) -> str:
