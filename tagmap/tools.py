@@ -43,6 +43,7 @@ N_NEAREST_TAGS = 5
 MAX_PROPOSALS = 20  # per localize_tag result (the rest are counted, not listed)
 MAX_LIST_TAGS = 500
 MAX_RESULT_CHARS = 16_000
+MAX_POINT_OUTSIDE_M = 2.0  # a point goal farther outside the map's bounds is refused (docs/llm.md)
 
 log = logging.getLogger("tagmap")
 
@@ -93,6 +94,7 @@ class TagMapTools:
         self.goal: dict | None = None
         self.path: dict | None = None
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
+        self._bounds: tuple[np.ndarray, np.ndarray] | None = None
 
     @classmethod
     def open(cls, map_dir: str | os.PathLike, params=None, precompute: bool | None = None) -> TagMapTools:
@@ -399,6 +401,17 @@ class TagMapTools:
             pt, err = self._point(target)
             if err:
                 return err
+            assert pt is not None
+            lo, hi = self.bounds()
+            outside = float(np.linalg.norm(pt - np.clip(pt, lo, hi)))
+            if outside > MAX_POINT_OUTSIDE_M:
+                return {
+                    "found": False,
+                    "target": [_f(v) for v in pt],
+                    "message": f"point {[_f(v) for v in pt]} is {outside:.1f} m outside the map (its cameras, pose "
+                    f"graph and regions span {[_f(v) for v in lo]} to {[_f(v) for v in hi]}); a point goal may be at "
+                    f"most {MAX_POINT_OUTSIDE_M:g} m outside it: give a point in the map, or a region id",
+                }
             tag = pid = votes = None
             box6 = np.r_[pt, pt]
         centre = (box6[:3] + box6[3:]) / 2
@@ -440,6 +453,8 @@ class TagMapTools:
             "yaw_rad": None if yaw is None else _f(yaw),
             "method": method,
         }
+        if tag is None:  # a point: how far the goal is from it (the graph node or the point itself)
+            goal["moved_m"] = _f(float(np.linalg.norm(point - box6[:3])))
         start, start_vid = self.start
         path = None
         message = None
@@ -470,6 +485,20 @@ class TagMapTools:
         if message:
             out["message"] = message
         return out
+
+    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        """The map's box (lo, hi): its camera centres, pose graph nodes and published regions."""
+        if self._bounds is None:
+            parts = [self.tag_map.viewpoints.camera_centers.reshape(-1, 3)]
+            if self.pose_graph is not None and self.pose_graph.n_nodes:
+                parts.append(np.asarray(self.pose_graph.positions, dtype=np.float64).reshape(-1, 3))
+            for rows in self._by_tag.values():
+                for r in rows:
+                    parts.append(np.array([[r["xmin"], r["ymin"], r["zmin"]], [r["xmax"], r["ymax"], r["zmax"]]]))
+            pts = np.concatenate(parts) if parts else np.zeros((0, 3))
+            pts = pts[np.all(np.isfinite(pts), axis=1)]
+            self._bounds = (pts.min(axis=0), pts.max(axis=0)) if len(pts) else (np.zeros(3), np.zeros(3))
+        return self._bounds
 
     def set_navigation_goal(self, target: Any) -> dict:
         """Set the navigation goal to a proposal id (or a point); returns the goal and the path."""
