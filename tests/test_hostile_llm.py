@@ -283,6 +283,5 @@ def test_malformed_calls_inside_a_list_are_error_results(tools):
         results = [json.loads(m["content"]) for m in stub.requests[-1]["messages"] if m["role"] == "tool"]
     assert turn.answer == "ok" and turn.tool_calls == 3
     assert all("only function tool calls" in r["error"] for r in results)
-    with pytest.raises(LLMUnavailable):
-        with StubServer([Reply(raw=b"null")]) as stub:
-            _session(tools, stub).ask("go")
+    with pytest.raises(LLMUnavailable), StubServer([Reply(raw=b"null")]) as stub:
+        _session(tools, stub).ask("go")
