@@ -32,6 +32,7 @@ instruction by this code.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import time
@@ -336,10 +337,8 @@ class ChatSession:
         result.answer = f"(stopped: {why})"
         if self.transcript is not None:
             self.transcript.write("limit", message=why)
-        try:
+        with contextlib.suppress(_Limit):  # the transcript bound itself: nothing more is written
             self._append({"role": "assistant", "content": result.answer})
-        except _Limit:
-            pass  # the transcript bound itself: nothing more is written
         return result
 
     def _turn(self, text: str, result: TurnResult) -> TurnResult:
