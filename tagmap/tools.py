@@ -593,7 +593,8 @@ def map_localization_options(map_dir: str | os.PathLike):
 def _params_from_manifest(manifest: dict | None):
     from tagmap.localization import LocalizationOptions
 
-    params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
+    params = manifest.get("parameters") if isinstance(manifest, dict) else None
+    params = params if isinstance(params, dict) else {}  # a hand-written manifest may hold anything
     for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
             try:

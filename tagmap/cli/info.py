@@ -69,8 +69,8 @@ def summarize(map_dir: str | Path) -> dict:
         "tag_map_bytes_on_disk": tag_map_disk,
         "bytes_in_memory": memory,
         "bytes_per_viewpoint": {"disk": tag_map_disk / max(1, len(vt)), "memory": memory["total"] / max(1, len(vt))},
-        "tagger": (manifest.get("tagger") or {}).get("id"),
-        "created_utc": manifest.get("created_utc"),
+        "tagger": tagger.get("id") if isinstance(tagger := manifest.get("tagger"), dict) else None,
+        "created_utc": manifest.get("created_utc") if isinstance(manifest.get("created_utc"), str) else None,
     }
 
 

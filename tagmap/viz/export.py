@@ -238,11 +238,10 @@ def resolve_image(scene: MapScene, image_path: str) -> Path | None:
         return None
     p = Path(image_path)
     candidates = [p] if p.is_absolute() else []
-    scene_dir = (
-        ((scene.manifest or {}).get("scene") or {}).get("scene_dir") if isinstance(scene.manifest, dict) else None
-    )
+    section = scene.manifest.get("scene") if isinstance(scene.manifest, dict) else None
+    scene_dir = section.get("scene_dir") if isinstance(section, dict) else None  # a manifest may hold anything
     if not p.is_absolute():
-        if scene_dir:
+        if isinstance(scene_dir, str) and scene_dir:
             candidates.append(Path(scene_dir) / p)
         candidates.append(scene.map_dir / p)
     return next((c for c in candidates if c.is_file()), None)

@@ -264,7 +264,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             ax.text(
                 poly[:, 0].mean(),
                 top - 0.25 if o.label_inside_top else top,
-                o.label,
+                _shown(o.label),
                 ha="center",
                 va="top",
                 fontsize=9,
@@ -332,7 +332,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             poly = _hull(proj(box_corners(p.box)))
             label = options.tag_legend.get(tag) if k == 0 else None
             if k == 0 and label is None:
-                label = f"{tag}: {len(props)} proposal{'s' if len(props) != 1 else ''} (label: id, votes)"
+                label = f"{_shown(tag)}: {len(props)} proposal{'s' if len(props) != 1 else ''} (label: id, votes)"
             ax.add_patch(
                 Polygon(
                     poly,
@@ -348,7 +348,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             ax.text(
                 poly[:, 0].min(),
                 poly[:, 1].max(),
-                f"{p.proposal_id} ({p.votes})",
+                f"{_shown(p.proposal_id)} ({p.votes})",
                 fontsize=7,
                 color=colour,
                 va="bottom",
@@ -383,7 +383,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
                     ms=16,
                     mec="k",
                     zorder=9,
-                    label=f"goal: {goal.get('proposal_id') or goal.get('tag') or ''}",
+                    label=f"goal: {_shown(goal.get('proposal_id') or goal.get('tag') or '')}",
                 )
         info["has_path"] = ask.path_points is not None
 
@@ -403,6 +403,14 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     _scale_bar(ax, bar_m)
     info["scale_bar_m"] = bar_m
     return info
+
+
+def _shown(text: Any) -> str:
+    """A name as the picture shows it: control characters as escapes (a PNG has no terminal to
+    steer, but a missing glyph says nothing); ``$`` stays text (the texts do not parse maths)."""
+    from tagmap.names import printable
+
+    return printable(text, quote=False)
 
 
 def _scale_bar(ax: Any, length_m: float) -> None:
@@ -437,7 +445,8 @@ def topdown_figure(scene: Any, options: TopdownOptions) -> tuple[Any, dict]:
     up = scene.world_up()
     title = (
         options.title
-        or f"{scene.name}: top-down view ({len(scene.viewpoints)} views, {int(scene.viewpoints.kept.sum())} kept)"
+        or f"{_shown(scene.name)}: top-down view ({len(scene.viewpoints)} views, "
+        f"{int(scene.viewpoints.kept.sum())} kept)"
     )
     sub = "up from the manifest" if up.known else "up estimated from " + up.source
     ax.set_title(f"{title}\n{sub}", fontsize=10, parse_math=False)  # tags and folder names are text, not maths
