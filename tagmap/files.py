@@ -99,18 +99,19 @@ def is_map_folder(folder: str | os.PathLike) -> bool:
     return any((d / m).exists() for m in MAP_MARKERS)
 
 
-def check_output_file(path: str | os.PathLike, flag: str = "-o") -> Path:
+def check_output_file(path: str | os.PathLike, flag: str = "-o", example: str = "out") -> Path:
     """The rule of an output file (``-o FILE``): its folder exists (it is not created), it is not
-    a folder, and it is not one of a map's own files or inside one of a map's folders."""
+    a folder, and it is not one of a map's own files or inside one of a map's folders.
+    ``example``: a file name for the messages (``view.html``)."""
     p = Path(path)
     if str(path) == "" or p.name in ("", ".", ".."):
-        raise InputError(f"{flag} {str(path)!r}: give a file name, e.g. {flag} out/view.html")
+        raise InputError(f"{flag} {str(path)!r}: give a file name, e.g. {flag} {example}")
     parent = p.parent
     if not parent.is_dir():
         what = "is not a folder" if parent.exists() else "does not exist"
         raise InputError(f"{flag} {p}: the folder {parent} {what}; create it first (mkdir -p {parent})")
     if p.is_dir():
-        raise InputError(f"{flag} {p}: is a folder; give a file name inside it, e.g. {flag} {p / 'out'}")
+        raise InputError(f"{flag} {p}: is a folder; give a file name inside it, e.g. {flag} {p / example}")
     if p.exists() and not p.is_file():
         raise InputError(f"{flag} {p}: is {_kind(p.stat().st_mode)}; give a regular file name")
     resolved = p.resolve()

@@ -34,6 +34,7 @@ import pyarrow as pa
 
 from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
+from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
@@ -43,7 +44,6 @@ N_NEAREST_TAGS = 5
 MAX_PROPOSALS = 20  # per localize_tag result (the rest are counted, not listed)
 MAX_LIST_TAGS = 500
 MAX_RESULT_CHARS = 16_000
-MAX_POINT_OUTSIDE_M = 2.0  # a point goal farther outside the map's bounds is refused (docs/llm.md)
 
 log = logging.getLogger("tagmap")
 
@@ -94,7 +94,7 @@ class TagMapTools:
         self.goal: dict | None = None
         self.path: dict | None = None
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
-        self._bounds: tuple[np.ndarray, np.ndarray] | None = None
+        self._bounds: np.ndarray | None = None
 
     @classmethod
     def open(cls, map_dir: str | os.PathLike, params=None, precompute: bool | None = None) -> TagMapTools:
@@ -402,16 +402,8 @@ class TagMapTools:
             if err:
                 return err
             assert pt is not None
-            lo, hi = self.bounds()
-            outside = float(np.linalg.norm(pt - np.clip(pt, lo, hi)))
-            if outside > MAX_POINT_OUTSIDE_M:
-                return {
-                    "found": False,
-                    "target": [_f(v) for v in pt],
-                    "message": f"point {[_f(v) for v in pt]} is {outside:.1f} m outside the map (its cameras, pose "
-                    f"graph and regions span {[_f(v) for v in lo]} to {[_f(v) for v in hi]}); a point goal may be at "
-                    f"most {MAX_POINT_OUTSIDE_M:g} m outside it: give a point in the map, or a region id",
-                }
+            if (far := point_too_far(pt, self.bounds())) is not None:
+                return far
             tag = pid = votes = None
             box6 = np.r_[pt, pt]
         centre = (box6[:3] + box6[3:]) / 2
@@ -486,18 +478,12 @@ class TagMapTools:
             out["message"] = message
         return out
 
-    def bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """The map's box (lo, hi): its camera centres, pose graph nodes and published regions."""
+    def bounds(self) -> np.ndarray:
+        """The map's box, (2, 3) lo and hi (``tagmap.bounds.map_bounds``)."""
         if self._bounds is None:
-            parts = [self.tag_map.viewpoints.camera_centers.reshape(-1, 3)]
-            if self.pose_graph is not None and self.pose_graph.n_nodes:
-                parts.append(np.asarray(self.pose_graph.positions, dtype=np.float64).reshape(-1, 3))
-            for rows in self._by_tag.values():
-                for r in rows:
-                    parts.append(np.array([[r["xmin"], r["ymin"], r["zmin"]], [r["xmax"], r["ymax"], r["zmax"]]]))
-            pts = np.concatenate(parts) if parts else np.zeros((0, 3))
-            pts = pts[np.all(np.isfinite(pts), axis=1)]
-            self._bounds = (pts.min(axis=0), pts.max(axis=0)) if len(pts) else (np.zeros(3), np.zeros(3))
+            graph = self.pose_graph.positions if self.pose_graph is not None and self.pose_graph.n_nodes else None
+            regions = (r for rows in self._by_tag.values() for r in rows)
+            self._bounds = map_bounds(self.tag_map.viewpoints.camera_centers, graph, regions)
         return self._bounds
 
     def set_navigation_goal(self, target: Any) -> dict:

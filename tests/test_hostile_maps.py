@@ -19,9 +19,10 @@ import pytest
 from hostile_maps import HOSTILE_TAGS, make_fifo, terminal_clean, write_foreign_map
 from viz_maps import make_room_map
 
+from tagmap.bounds import MAX_POINT_OUTSIDE_M
 from tagmap.cli import main
 from tagmap.errors import InputError
-from tagmap.tools import MAX_POINT_OUTSIDE_M, TagMapTools
+from tagmap.tools import TagMapTools
 
 PY_MAIN = "import sys; from tagmap.cli import main; sys.exit(main())"
 

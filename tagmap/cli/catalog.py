@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not str(args.output).endswith(".parquet"):
         raise InputError(f"-o {args.output}: the catalog is a Parquet file; give a name ending in .parquet")
-    check_output_file(args.output)
+    check_output_file(args.output, example="catalog.parquet")
     t0 = time.perf_counter()
     table, info = catalog(args.root, localize=not args.no_localize, progress=args.progress)
     for scene, why in info["skipped"]:

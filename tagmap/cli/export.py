@@ -57,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
     suffix = "." + args.format
     if not str(args.output).lower().endswith(suffix):
         raise InputError(f"-o {args.output}: a {args.format} file should end in {suffix}")
-    check_output_file(args.output)
+    check_output_file(args.output, example=f"map{suffix}")
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
     info = export(

@@ -161,7 +161,9 @@ def run(args: argparse.Namespace) -> int:
         json.dump(results, sys.stdout, indent=1)
         sys.stdout.write("\n")
     else:
+        from tagmap.names import printable
+
         for rec in results:
-            shown = ", ".join(f"{t['tag']} {t['confidence']:.3f}" for t in rec["tags"]) or "(no tags)"
-            print(f"{rec['image']}: {shown}")
+            shown = ", ".join(f"{printable(t['tag'], quote=False)} {t['confidence']:.3f}" for t in rec["tags"])
+            print(f"{printable(rec['image'], quote=False)}: {shown or '(no tags)'}")
     return 0

@@ -43,7 +43,7 @@ def run(args: argparse.Namespace) -> int:
 
     if not str(args.output).lower().endswith(".png"):
         raise InputError(f"-o {args.output}: the picture is a PNG; give a file name ending in .png")
-    check_output_file(args.output)
+    check_output_file(args.output, example="topdown.png")
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
     tags = [scene.require_tag(t) for t in args.tag]

@@ -64,7 +64,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--frustum-depth must be > 0 m (got {args.frustum_depth})")
     if not args.max_mb > 0:
         raise InputError(f"--max-mb must be > 0 (got {args.max_mb})")
-    check_output_file(args.output)
+    check_output_file(args.output, example="view.html")
     ask = read_ask_json(args.path) if args.path else None
     scene = MapScene.open(args.map_dir)
     if args.tag:
