@@ -27,6 +27,9 @@ from tagmap.errors import InputError
 # tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options;
 # 4: real scans (issue 22): layout readers (frames.json records the input), given poses without
 # depth triangulate points, the far-plane stand-in mesh and the default far plane
+#    and hostile inputs (issue 20): tag names checked at the edge (instances.json classes, label tables,
+# tag lists, class tables and every tagger output: whitespace normalised, others refused), so a
+# stage folder of before may hold a name the readers of the published map would not serve
 STAGE_FORMAT_VERSION = 4
 HASH_LENGTH = 12
 

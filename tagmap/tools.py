@@ -34,6 +34,7 @@ import pyarrow as pa
 
 from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
+from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
@@ -93,6 +94,7 @@ class TagMapTools:
         self.goal: dict | None = None
         self.path: dict | None = None
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
+        self._bounds: np.ndarray | None = None
 
     @classmethod
     def open(cls, map_dir: str | os.PathLike, params=None, precompute: bool | None = None) -> TagMapTools:
@@ -399,6 +401,9 @@ class TagMapTools:
             pt, err = self._point(target)
             if err:
                 return err
+            assert pt is not None
+            if (far := point_too_far(pt, self.bounds())) is not None:
+                return far
             tag = pid = votes = None
             box6 = np.r_[pt, pt]
         centre = (box6[:3] + box6[3:]) / 2
@@ -440,6 +445,8 @@ class TagMapTools:
             "yaw_rad": None if yaw is None else _f(yaw),
             "method": method,
         }
+        if tag is None:  # a point: how far the goal is from it (the graph node or the point itself)
+            goal["moved_m"] = _f(float(np.linalg.norm(point - box6[:3])))
         start, start_vid = self.start
         path = None
         message = None
@@ -470,6 +477,14 @@ class TagMapTools:
         if message:
             out["message"] = message
         return out
+
+    def bounds(self) -> np.ndarray:
+        """The map's box, (2, 3) lo and hi (``tagmap.bounds.map_bounds``)."""
+        if self._bounds is None:
+            graph = self.pose_graph.positions if self.pose_graph is not None and self.pose_graph.n_nodes else None
+            regions = (r for rows in self._by_tag.values() for r in rows)
+            self._bounds = map_bounds(self.tag_map.viewpoints.camera_centers, graph, regions)
+        return self._bounds
 
     def set_navigation_goal(self, target: Any) -> dict:
         """Set the navigation goal to a proposal id (or a point); returns the goal and the path."""
@@ -564,7 +579,8 @@ def map_localization_options(map_dir: str | os.PathLike):
 def _params_from_manifest(manifest: dict | None):
     from tagmap.localization import LocalizationOptions
 
-    params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
+    params = manifest.get("parameters") if isinstance(manifest, dict) else None
+    params = params if isinstance(params, dict) else {}  # a hand-written manifest may hold anything
     for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
             try:
