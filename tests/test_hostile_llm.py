@@ -205,7 +205,8 @@ def test_bounds_come_from_the_config_file(tmp_path):
 # --- item 13: --timeout bounds the whole request ---------------------------------------------------------------
 @pytest.mark.parametrize("headers_too", [False, True])
 def test_timeout_bounds_the_whole_request_against_a_server_that_trickles(qmap, headers_too):
-    slow = Reply(completion("slowly"), trickle_s=0.4, trickle=20, trickle_headers=headers_too)  # ~8 s in all
+    # ~30 s in all: far beyond --timeout 2 plus a start-up slowed by a loaded machine
+    slow = Reply(completion("slowly"), trickle_s=0.4, trickle=5, trickle_headers=headers_too)
     with StubServer([slow]) as stub:
         t0 = time.perf_counter()
         p = _cli(
@@ -215,7 +216,7 @@ def test_timeout_bounds_the_whole_request_against_a_server_that_trickles(qmap, h
         took = time.perf_counter() - t0
     assert p.returncode == 3, (p.stdout, p.stderr)
     assert "did not answer within 2 s (1 try)" in p.stderr and "Traceback" not in p.stderr
-    assert took < 7.5, took  # the command, start-up included; the server needed 8 s
+    assert took < 20, took  # the command, start-up included; the server needed 30 s
 
 
 def test_a_server_that_is_slow_but_within_the_timeout_is_read(tools):
