@@ -1,19 +1,29 @@
-"""The offline baseline (``tagmap ask --no-llm``): rank a map's tags by meaning against a request,
-without an LLM, and send the robot to the best one.
+"""The offline baseline (``tagmap ask --no-llm``): rank a map's tags against a request by what
+they are, without an LLM; send the robot to the best one, or say that the map has nothing for it.
 
-Score of a tag for a query q (all cosines of all-MiniLM-L6-v2 embeddings):
+Score of a tag for a request q, one scale for every tag (cosines of all-MiniLM-L6-v2 embeddings;
+the tag knowledge is ``tagmap.llm.knowledge``: WordNet's gloss, uses, synonyms, kinds, parents and
+parts of every tag, plus the hand-written overlay):
 
-- ``0.85 * cos(q, use) + 0.15 * cos(q, name)`` when ``data/llm_tag_uses.tsv`` says what the tag
-  is for (``microwave: heats up and warms food ...``), else ``cos(q, name)``. A request rarely
-  names its goal ("please heat up my lunch"); what a thing is for is closer to it than its name.
-  ``cos(q, use)`` is the best of the whole line and each of its comma-separated uses, so a thing
-  with several uses is matched on the one that fits;
+- ``0.85 * cos(q, text) + 0.15 * cos(q, name)``, ``text`` the best-fitting of the tag's knowledge
+  texts (its gloss line, each use, each overlay clause; a tag known by nothing else than its name
+  has its name as its text). A request rarely names its goal ("please heat up my lunch"); what a
+  thing is and is for is closer to it than its name;
+- ``+ TERM_BONUS`` when the request names the tag by a word (its name or a synonym +0.25, a kind
+  of it or its parent class +0.2, one of its parts +0.15: "settee" names the couch, "mattress"
+  the bed). Words are matched whole, longest first, against the map's tags and every known tag
+  ("sewing machine" is one thing, not a kind of "machine");
 - ``- 0.5`` for generic tags (``data/llm_generic_tags.txt``: colours, surfaces, scene words,
   verbs such as floor, wall, white, sleep) and for tags seen from 60 % or more of the kept
   viewpoints of a map of at least 10: a tagger emits them everywhere and they are no place to go;
 - ``- 0.5`` for what the user already holds: a tag named right after *my / these / this / our /
-  your* ("take my phone and charge it": not the phone);
-- ``+ 0.15`` for a tag the request names otherwise ("go to the fridge").
+  your* ("take my phone and charge it": not the phone).
+
+"Not here" (``decide``): the map has nothing for the request when its best tag with a region
+scores below ``FOUND_THRESHOLD``, or when the request names a known thing that the map lacks
+(a tag of the knowledge table, e.g. "sauna") and that thing, scored the same way, beats every
+tag of the map ("play the guitar": the map's speaker is the least bad match, not a guitar).
+Then the answer is ``found: false`` with the reason and the candidates, and no goal is set.
 
 ``plain_rank`` is the reference it is measured against: ``cos(q, name)`` alone.
 """
@@ -24,10 +34,12 @@ import hashlib
 import json
 import re
 from collections.abc import Sequence
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 
+from tagmap.llm.knowledge import RELATIONS, Knowledge, TermIndex, read_overlay, shared_knowledge, stem, words_of
 from tagmap.llm.resolver import TagResolver, normalise
 from tagmap.resources import data_dir
 
@@ -38,49 +50,47 @@ GENERIC_FILE = DATA_DIR / "llm_generic_tags.txt"
 USE_WEIGHT = 0.85
 GENERIC_PENALTY = 0.5
 HELD_PENALTY = 0.5
-MENTION_BONUS = 0.15
+# what naming a tag by one of its words adds (the tag itself or a synonym, a kind of it or its
+# parent class, a part of it)
+TERM_BONUS = {"name": 0.25, "synonym": 0.25, "kind": 0.2, "parent": 0.2, "part": 0.15}
+MENTION_BONUS = TERM_BONUS["name"]
 UBIQUITOUS_SHARE = 0.6
 UBIQUITOUS_MIN_VIEWS = 10
+# below this, no tag of the map serves the request (chosen on the project's development sets,
+# docs/llm.md)
+FOUND_THRESHOLD = 0.30
+# a known thing the request names counts against the map only if it is of a kind one goes to
+# (tag_knowledge.tsv's ``kind``; not food, plants, people or abstractions)
+GOAL_KINDS = frozenset(("room", "thing", "pet", "animal", "place"))
+N_CANDIDATES = 5
 
-_POSSESSIVE = re.compile(r"\b(?:my|these|this|those|our|your)\s+((?:[a-z][a-z'-]*\s*){1,3})")
-_STOP = {
-    "and",
-    "or",
-    "is",
-    "are",
-    "on",
-    "in",
-    "to",
-    "for",
-    "with",
-    "it",
-    "at",
-    "from",
-    "of",
-    "please",
-    "up",
-    "down",
-    "out",
-    "away",
-    "off",
-    "into",
-    "onto",
-    "that",
-    "which",
-    "while",
-    "before",
-    "after",
-}
+
+def _wordset(text: str) -> frozenset[str]:
+    return frozenset(text.split())
+
+
+_POSSESSIVES = _wordset("my these this those our your")
+# words before a noun: a word that is also a verb ("iron", "store", "check") names a thing only
+# with one of these among the three words before it ("the iron", "an old store")
+_DETERMINERS = _wordset(
+    "the a an this that these those my your our his her their its some any no another each every one two three "
+    "several many few more of"
+)
+_STOP = _wordset(
+    "and or is are on in to for with it at from of please up down out away off into onto that which while before after"
+)
+# words that never name a thing by themselves, however WordNet lists them ("can" is a toilet)
+_FUNCTION = _wordset(
+    "a an the i me my you we us it can could will would should may might must do does did have has had be is am "
+    "are was get go take bring put make let want need like some something thing there here where what please now "
+    "just all one time way back over again"
+)
+_BREAKS = _STOP | _FUNCTION
 
 
 def read_uses(path: str | Path = USES_FILE) -> dict[str, str]:
-    out = {}
-    for line in Path(path).read_text(encoding="utf-8").splitlines():
-        if not line.strip() or line.startswith("#") or "\t" not in line:
-            continue
-        tag, use = line.split("\t", 1)
-        out[normalise(tag)] = use.strip()
-    return out
+    """The overlay of hand-written uses (``tagmap.llm.knowledge.read_overlay``)."""
+    return read_overlay(path)
 
 
 def read_generic(path: str | Path = GENERIC_FILE) -> set[str]:
@@ -91,19 +101,8 @@ def read_generic(path: str | Path = GENERIC_FILE) -> set[str]:
     }
 
 
-def _stem(word: str) -> str:
-    """A plural's singular, roughly (dishes -> dish, bottles -> bottle, batteries -> battery)."""
-    if len(word) > 4 and word.endswith("ies"):
-        return word[:-3] + "y"
-    if len(word) > 4 and word.endswith(("ches", "shes", "xes", "sses")):
-        return word[:-2]
-    if len(word) > 3 and word.endswith("s") and not word.endswith(("ss", "us", "is")):
-        return word[:-1]
-    return word
-
-
-def _words(text: str) -> list[str]:
-    return [_stem(w) for w in re.findall(r"[a-z][a-z'-]*", text.lower())]
+_stem = stem
+_words = words_of
 
 
 def _contains(seq: list[str], sub: list[str]) -> bool:
@@ -111,22 +110,62 @@ def _contains(seq: list[str], sub: list[str]) -> bool:
     return n > 0 and any(seq[i : i + n] == sub for i in range(len(seq) - n + 1))
 
 
+def _held_positions(query: str) -> set[int]:
+    """Word positions (as ``words_of`` counts them) right after my / these / this / those / our /
+    your, up to three words and a stop word: what the user already holds."""
+    tokens = re.findall(r"[a-z][a-z'-]*", query.lower())
+    held: set[int] = set()
+    for i, t in enumerate(tokens):
+        if t in _POSSESSIVES:
+            for j in range(i + 1, min(i + 4, len(tokens))):
+                if tokens[j] in _STOP:
+                    break
+                held.add(j)
+    return held
+
+
+def _noun_context(tokens: list[str], start: int) -> bool:
+    """True when a determiner comes right before ``start``, or two words before with another
+    word between (the word there is used as a noun, not a verb: "the iron", "the old iron", not
+    "iron my shirt" or "my phone and charge it")."""
+    for t in reversed(tokens[max(0, start - 2) : start]):
+        if t in _DETERMINERS:
+            return True
+        if t in _BREAKS:
+            return False
+    return False
+
+
 def held_phrases(query: str) -> list[list[str]]:
     """The (stemmed) words after my / these / this / our / your, up to a stop word."""
-    out = []
-    for m in _POSSESSIVE.finditer(query.lower()):
-        words = []
-        for w in m.group(1).split():
-            if w in _STOP:
-                break
-            words.append(_stem(w))
-        if words:
-            out.append(words)
+    words = words_of(query)
+    held = sorted(_held_positions(query))
+    out: list[list[str]] = []
+    for p in held:
+        if out and p - 1 in held:
+            out[-1].append(words[p])
+        else:
+            out.append([words[p]])
     return out
 
 
+@dataclass
+class Analysis:
+    """One request against one map: a score and reasons per tag, and the known things the
+    request names that the map does not have (``absent``: ``{"tag", "score", "why"}``)."""
+
+    scores: np.ndarray
+    why: list[list[str]]
+    absent: list[dict] = field(default_factory=list)
+
+
+def _outermost(spans: list[tuple[int, int]]) -> set[tuple[int, int]]:
+    """The spans not strictly inside another one (longest match wins)."""
+    return {(a, b) for a, b in spans if not any(c <= a and b <= d and (c, d) != (a, b) for c, d in spans)}
+
+
 class Baseline:
-    """Ranks one map's tags against requests (the tag and use embeddings are computed once)."""
+    """Ranks one map's tags against requests (the tag and knowledge embeddings are computed once)."""
 
     def __init__(
         self,
@@ -135,94 +174,214 @@ class Baseline:
         n_kept: int = 0,
         uses: dict[str, str] | None = None,
         generic: set[str] | None = None,
+        knowledge: Knowledge | None = None,
     ) -> None:
+        """``uses``: the overlay of hand-written uses (None: ``data/llm_tag_uses.tsv``);
+        ``knowledge``: the tag knowledge (None: the shipped tables, with ``uses`` as overlay)."""
         self.resolver = resolver
         self.tags = resolver.tags
-        self.uses = read_uses() if uses is None else uses
+        if knowledge is None:
+            knowledge = shared_knowledge() if uses is None else Knowledge(overlay=uses)
+        self.knowledge = knowledge
         self.generic = read_generic() if generic is None else generic
         counts = counts or {}
         ubiquitous = {t for t, n in counts.items() if n_kept >= UBIQUITOUS_MIN_VIEWS and n >= UBIQUITOUS_SHARE * n_kept}
         self.generic_mask = np.array([normalise(t) in self.generic or t in ubiquitous for t in self.tags], bool)
-        self.use_text = [self.uses.get(normalise(t)) for t in self.tags]
-        self._use_emb: tuple[np.ndarray, np.ndarray] | None = None
-        self._words = [_words(t) for t in self.tags]
-
-    @staticmethod
-    def _split(use: str) -> list[str]:
-        """A use line whole, then each of its comma-separated clauses ("towel: dries hands, wipes
-        up water" -> the line, "dries hands", "wipes up water")."""
-        _head, _, rest = use.partition(":")
-        clauses = [c.strip() for c in re.split(r"[,;]", rest) if c.strip()]
-        return [use] + (clauses if len(clauses) > 1 else [])
+        self.entries = knowledge.entries(self.tags)
+        self._text_emb: tuple[np.ndarray, np.ndarray] | None = None
+        self._terms = TermIndex((i, e.terms) for i, e in enumerate(self.entries))
+        # what the map has, in words: its tags, every word run of their names, and every term
+        # that names one of them (a request naming any of these is not asking for something else)
+        self._present: set[str] = set()
+        self._names = {normalise(t) for t in self.tags}
+        for t, e in zip(self.tags, self.entries):
+            w = words_of(t)
+            self._present.update(" ".join(w[a:b]) for a in range(len(w)) for b in range(a + 1, len(w) + 1))
+            self._present.update(" ".join(words_of(term)) for term in e.terms)
 
     @property
-    def use_embeddings(self) -> tuple[np.ndarray, np.ndarray]:
-        """(embeddings of the map's tags' use texts, the tag row of each).
+    def text_embeddings(self) -> tuple[np.ndarray, np.ndarray]:
+        """(embeddings of the map's tags' knowledge texts, the tag row of each).
 
-        Every line of the uses table is embedded once per user and model, in
-        ``$XDG_CACHE_HOME/tagmap/use_embeddings-<model>-<table hash>.npy`` (the same table serves
-        every map), so a map's first query only embeds its tag names."""
-        if self._use_emb is None:
+        Cached beside the map's tag embeddings (``knowledge-<model>-<texts hash>.npy`` in its
+        cache folder): a map's first request embeds its tags' texts, later ones load them."""
+        if self._text_emb is None:
+            texts, owner = [], []
+            for i, e in enumerate(self.entries):
+                texts += e.texts
+                owner += [i] * len(e.texts)
+            owner_a = np.asarray(owner, dtype=np.int64)
             hidden = self.resolver.model.hidden
-            table = sorted(self.uses.items())
-            texts, keys = [], []
-            for key, use in table:
-                parts = self._split(use)
-                texts += parts
-                keys += [key] * len(parts)
+            if not texts:
+                self._text_emb = (np.zeros((0, hidden), np.float32), owner_a)
+                return self._text_emb
             digest = hashlib.sha256(json.dumps(texts).encode()).hexdigest()[:16]
-            from tagmap.llm.paths import user_cache_dir
-
-            path = user_cache_dir() / f"use_embeddings-{self.resolver.model.model_id}-{digest}.npy"
+            d = self.resolver.cache_dir
+            path = d / f"knowledge-{self.resolver.model.model_id}-{digest}.npy" if d is not None else None
             emb = None
-            if path.is_file():
+            if path is not None and path.is_file():
                 try:
                     a = np.load(path, allow_pickle=False)
                     emb = a if a.shape == (len(texts), hidden) and a.dtype == np.float32 else None
                 except (OSError, ValueError):
                     emb = None
             if emb is None:
-                emb = self.resolver.encode(texts) if texts else np.zeros((0, hidden), np.float32)
-                TagResolver._write_cache(path, emb)
-            row_of = {normalise(t): i for i, t in enumerate(self.tags) if self.use_text[i]}
-            pick = [j for j, k in enumerate(keys) if k in row_of]
-            self._use_emb = (emb[pick], np.asarray([row_of[keys[j]] for j in pick], dtype=np.int64))
-        return self._use_emb
+                emb = self.resolver.encode(texts)
+                if path is not None:
+                    TagResolver._write_cache(path, emb)
+            self._text_emb = (emb, owner_a)
+        return self._text_emb
 
-    def scores(self, query: str) -> tuple[np.ndarray, list[list[str]]]:
-        """(score per tag, reasons per tag)."""
-        q = self.resolver.encode([query])[0]
-        name = self.resolver.embeddings @ q
-        has_use = np.array([u is not None for u in self.use_text], bool)
-        emb, owner = self.use_embeddings
-        use = np.full(len(self.tags), -1.0, dtype=np.float64)
-        np.maximum.at(use, owner, emb @ q)  # the best-fitting use of each tag
-        s = np.where(has_use, USE_WEIGHT * use + (1 - USE_WEIGHT) * name, name).astype(np.float64)
+    def _absent_candidates(
+        self, words: list[str], kept: set[tuple[int, int]], held: set[int], tokens: list[str]
+    ) -> list[tuple[str, str]]:
+        """(name, the request's words for it) of the known things the request asks for that the
+        map lacks: outermost spans, not held, used as nouns (a determiner before them), not
+        modifying a following name ("the flat screen"), of a kind one goes to (``GOAL_KINDS``),
+        and not a synonym, part or kind of a tag of the map."""
+        out: list[tuple[str, str]] = []
+        starts = {a for a, _b in kept}
+        for name, _rel, _term, a, b in self.knowledge.name_index.find(words):
+            if (a, b) not in kept or held.intersection(range(a, b)) or b in starts or not _noun_context(tokens, a):
+                continue
+            phrase = " ".join(words[a:b])
+            if phrase in self._present or " ".join(words_of(name)) in self._present or name in [n for n, _ in out]:
+                continue
+            if b - a == 1 and (words[a] in _FUNCTION or words[a] in _STOP):
+                continue
+            row = self.knowledge.table.get(normalise(name))
+            if normalise(name) in self.generic or (row is not None and row["kind"] not in GOAL_KINDS):
+                continue
+            related = (row["synonyms"] + row["parents"] + row["part_of"]) if row is not None else []
+            if any(normalise(t) in self._names for t in related):
+                continue  # a synonym, kind or part of a tag of the map
+            out.append((name, phrase))
+        return out
+
+    def _mentions(self, i: int, name: str) -> bool:
+        """True when tag ``i``'s knowledge texts mention ``name`` (the bookshelf keeps books, the
+        mailbox takes mail: a request for the thing is served by the tag)."""
+        want = words_of(name)
+        if not want:
+            return False
+        for text in self.entries[i].texts:
+            have = words_of(text)
+            for a in range(len(have) - len(want) + 1):
+                if all(h.startswith(w[: max(4, len(w) - 1)]) for h, w in zip(have[a : a + len(want)], want)):
+                    return True
+        return False
+
+    def analyse(self, query: str) -> Analysis:
+        """Scores and reasons of every tag for ``query``, and the absent things it names."""
+        query = str(query)
+        words = words_of(query)
+        tokens = re.findall(r"[a-z][a-z'-]*", query.lower())
+        held = _held_positions(query)
+        matches = [
+            m
+            for m in self._terms.find(words)
+            if not (m[4] - m[3] == 1 and m[2] in self.entries[m[0]].verbs and not _noun_context(tokens, m[3]))
+        ]
+        named_known = self.knowledge.name_index.find(words)
+        kept = _outermost([(a, b) for *_x, a, b in matches] + [(a, b) for *_x, a, b in named_known])
+        absent = self._absent_candidates(words, kept, held, tokens)
+        absent_texts: list[str] = []
+        absent_owner: list[int] = []
+        for j, (name, _phrase) in enumerate(absent):
+            texts = [name] + self.knowledge.entry(name).texts
+            absent_texts += texts
+            absent_owner += [j] * len(texts)
+        enc = self.resolver.encode([query] + absent_texts)
+        q = enc[0]
+        name_cos = self.resolver.embeddings @ q
+        emb, owner = self.text_embeddings
+        use = np.full(len(self.tags), -np.inf, dtype=np.float64)
+        np.maximum.at(use, owner, emb @ q)  # the best-fitting text of each tag
+        use = np.where(np.isfinite(use), use, name_cos)  # a tag known by its name alone
+        s = (USE_WEIGHT * use + (1 - USE_WEIGHT) * name_cos).astype(np.float64)
         why: list[list[str]] = [[] for _ in self.tags]
         s[self.generic_mask] -= GENERIC_PENALTY
         for g in np.flatnonzero(self.generic_mask):
             why[g].append("generic")
-        words = _words(query)
-        held = held_phrases(query)
-        for i, tw in enumerate(self._words):
-            if any(_contains(h, tw) for h in held):
-                s[i] -= HELD_PENALTY
-                why[i].append("held by the user")
-            elif _contains(words, tw):
-                s[i] += MENTION_BONUS
-                why[i].append("named in the request")
-        return s, why
+        best: dict[int, tuple[str, str]] = {}
+        held_rows: set[int] = set()
+        for i, rel, term, a, b in matches:
+            if (a, b) not in kept or term in self.generic:
+                continue
+            if held.intersection(range(a, b)):
+                if rel in ("name", "synonym"):
+                    held_rows.add(i)
+                continue
+            if i not in best or RELATIONS.index(rel) < RELATIONS.index(best[i][0]):
+                best[i] = (rel, term)
+        for i in held_rows:
+            s[i] -= HELD_PENALTY
+            why[i].append("held by the user")
+        for i, (rel, term) in best.items():
+            if i in held_rows:
+                continue
+            s[i] += TERM_BONUS[rel]
+            why[i].append("named in the request" if rel == "name" else f"the request names its {rel} {term!r}")
+        out = []
+        top = np.argsort(-s, kind="stable")[:3]
+        if absent:
+            a_emb = enc[1:]
+            a_own = np.asarray(absent_owner)
+            for j, (name, phrase) in enumerate(absent):
+                if any(self._mentions(int(i), name) or self._mentions(int(i), phrase) for i in top):
+                    continue  # what the map's best tags are for: not asked for elsewhere
+                rows = np.flatnonzero(a_own == j)
+                cos = a_emb[rows] @ q
+                score = USE_WEIGHT * float(cos.max()) + (1 - USE_WEIGHT) * float(cos[0]) + TERM_BONUS["name"]
+                out.append({"tag": name, "score": round(score, 4), "why": ["named in the request", "not in this map"]})
+            out.sort(key=lambda r: -r["score"])
+        return Analysis(s, why, out)
 
-    def rank(self, query: str, k: int = 5) -> list[dict]:
+    def scores(self, query: str) -> tuple[np.ndarray, list[list[str]]]:
+        """(score per tag, reasons per tag)."""
+        a = self.analyse(query)
+        return a.scores, a.why
+
+    def rank(self, query: str, k: int = N_CANDIDATES) -> list[dict]:
         """The ``k`` best tags: ``{"tag", "score", "why"}``, best first."""
+        return self._ranking(self.analyse(query), k)
+
+    def _ranking(self, a: Analysis, k: int) -> list[dict]:
         if not self.tags:
             return []
-        s, why = self.scores(str(query))
-        order = np.argsort(-s, kind="stable")[: max(1, int(k))]
-        return [{"tag": self.tags[i], "score": round(float(s[i]), 4), "why": why[i]} for i in order]
+        order = np.argsort(-a.scores, kind="stable")[: max(1, int(k))]
+        return [{"tag": self.tags[i], "score": round(float(a.scores[i]), 4), "why": a.why[i]} for i in order]
+
+    def ranked(self, query: str, k: int = N_CANDIDATES) -> tuple[list[dict], list[dict]]:
+        """(the ``k`` best tags, the absent things the request names, best first)."""
+        a = self.analyse(query)
+        return self._ranking(a, k), a.absent
 
 
-def plain_rank(resolver: TagResolver, query: str, k: int = 5) -> list[dict]:
+def not_found_reason(query: str, best: dict | None, absent: list[dict]) -> str | None:
+    """Why no tag of the map serves ``query`` (``best``: its best tag with a region, or None;
+    ``absent``: the known things it names that the map lacks), or None when ``best`` does."""
+    if best is None:
+        return f"no tag of this map with a region fits {query!r}"
+    if absent and absent[0]["score"] > best["score"]:
+        return (
+            f"the request asks for {absent[0]['tag']!r}, which is not a tag of this map; its best tag, "
+            f"{best['tag']!r}, scores {best['score']:.2f}"
+        )
+    if best["score"] < FOUND_THRESHOLD:
+        return (
+            f"no tag of this map serves {query!r}: the best, {best['tag']!r}, scores {best['score']:.2f}, "
+            f"below {FOUND_THRESHOLD:.2f}"
+        )
+    return None
+
+
+def candidates(ranking: Sequence[dict], k: int = N_CANDIDATES) -> list[dict]:
+    """``[{"tag", "score"}]`` of a ranking (the answers' ``candidates``)."""
+    return [{"tag": r["tag"], "score": r["score"]} for r in list(ranking)[:k]]
+
+
+def plain_rank(resolver: TagResolver, query: str, k: int = N_CANDIDATES) -> list[dict]:
     """Plain MiniLM over tag names: the reference the baseline is measured against."""
     return [{"tag": t, "score": s, "why": []} for t, s in resolver.nearest(str(query), k)]
 
@@ -237,10 +396,14 @@ def baseline_for(tools) -> Baseline:
     return b
 
 
-def answer(tools, query: str, k: int = 5, ranking: Sequence[dict] | None = None) -> dict:
-    """Rank, localize the best tag that has a region, set the goal. Returns the parts of the
-    ``ask`` dict: answer, suggested_tags, goal, path, tool_calls, ranking."""
-    ranking = list(ranking) if ranking is not None else baseline_for(tools).rank(query, k)
+def answer(tools, query: str, k: int = N_CANDIDATES, ranking: Sequence[dict] | None = None) -> dict:
+    """Rank, localize the best tag that has a region and, unless the map has nothing for the
+    request, set the goal there. Returns the parts of the ``ask`` dict: answer, found, reason,
+    candidates, suggested_tags, goal, path, tool_calls, ranking."""
+    absent: list[dict] = []
+    if ranking is None:
+        ranking, absent = baseline_for(tools).ranked(query, k)
+    ranking = list(ranking)
     n_calls = 0
     chosen = None
     for cand in ranking:
@@ -250,12 +413,15 @@ def answer(tools, query: str, k: int = 5, ranking: Sequence[dict] | None = None)
             chosen = (cand, loc)
             break
     suggested = [r["tag"] for r in ranking[:3]]
-    if chosen is None:
-        names = ", ".join(suggested) or "none"
+    cands = candidates(ranking, k)
+    reason = not_found_reason(query, chosen[0] if chosen else None, absent)
+    if chosen is None or reason is not None:
+        names = ", ".join(f"{c['tag']} ({c['score']:.2f})" for c in cands[:3]) or "none"
         return {
-            "answer": (
-                f"Offline baseline (no LLM): no tag of the map with a region fits {query!r}; nearest tags: {names}."
-            ),
+            "answer": f"Offline baseline (no LLM): not in this map: {reason}. Nearest tags: {names}.",
+            "found": False,
+            "reason": reason,
+            "candidates": cands,
             "suggested_tags": suggested,
             "goal": None,
             "path": None,
@@ -278,11 +444,15 @@ def answer(tools, query: str, k: int = 5, ranking: Sequence[dict] | None = None)
         text += f" Goal set; {goal.get('message', 'no path from the start')}."
     if others:
         text += f" Other candidates: {', '.join(others)}."
+    found = bool(goal.get("found"))
     return {
         "answer": text,
+        "found": found,
+        "reason": None if found else goal.get("message", "no goal could be set"),
+        "candidates": cands,
         "suggested_tags": [cand["tag"]] + others,
-        "goal": goal.get("goal") if goal.get("found") else None,
-        "path": goal.get("path") if goal.get("found") else None,
+        "goal": goal.get("goal") if found else None,
+        "path": goal.get("path") if found else None,
         "tool_calls": n_calls,
         "ranking": ranking,
     }

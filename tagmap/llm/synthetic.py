@@ -11,6 +11,11 @@ so every tool, goal and path works on it. ``truth.json`` holds each object's box
 
 ``n_tags`` pads the vocabulary with further household tags (from ``data/llm_tag_uses.tsv``) up to
 that many (the 100-tag map of the latency benchmark).
+
+``vocabulary`` builds the map of one evaluation vocabulary instead (``data/vocab_<name>.tsv``:
+``apartment``, the generated 7-room apartment's 34 label tags, or ``household_ram``, 136
+RAM-spelled tags of a home scan; or a path to such a file): its rooms laid out on a grid, its
+objects and false tags placed in them as above, its generic tags at a tagger's rates.
 """
 
 from __future__ import annotations
@@ -46,6 +51,41 @@ GENERIC_RATES = {
 }
 VIEWS_PER_OBJECT = 6
 FX = 320.0 / (2 * math.tan(math.radians(30)))  # 60 degree horizontal field of view at 320 px
+
+
+VOCABULARY_KINDS = ("object", "room", "generic", "false")
+DEFAULT_GENERIC_RATE = 0.4
+
+
+def vocabulary_file(name: str | os.PathLike) -> Path:
+    """The file of a named evaluation vocabulary (``apartment``, ``household_ram``) or a path."""
+    from tagmap.errors import InputError
+
+    p = Path(name)
+    if p.is_file():
+        return p
+    named = DATA_DIR / f"vocab_{name}.tsv"
+    if named.is_file():
+        return named
+    known = sorted(f.stem[len("vocab_") :] for f in DATA_DIR.glob("vocab_*.tsv"))
+    raise InputError(f"vocabulary {str(name)!r}: no such file; give a tag<TAB>kind file or one of {', '.join(known)}")
+
+
+def read_vocabulary(name: str | os.PathLike) -> list[tuple[str, str]]:
+    """``[(tag, kind)]`` of a vocabulary file (lines ``tag<TAB>kind``, kind one of
+    ``VOCABULARY_KINDS``; ``#`` comments and a ``tag<TAB>kind`` header are skipped)."""
+    from tagmap.errors import InputError
+
+    p = vocabulary_file(name)
+    out = []
+    for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
+        if not line.strip() or line.startswith("#") or line.split("\t")[:2] == ["tag", "kind"]:
+            continue
+        cols = line.split("\t")
+        if len(cols) < 2 or cols[1].strip() not in VOCABULARY_KINDS or not cols[0].strip():
+            raise InputError(f"{p}:{n}: expected tag<TAB>kind with kind one of {', '.join(VOCABULARY_KINDS)}")
+        out.append((cols[0].strip(), cols[1].strip()))
+    return out
 
 
 def paper_entities(queries_file: str | os.PathLike | None = None) -> list[str]:
@@ -85,6 +125,7 @@ def build_query_map(
     seed: int = 0,
     n_tags: int | None = None,
     extra_objects: list[str] | tuple[str, ...] = (),
+    vocabulary: str | os.PathLike | None = None,
 ) -> Path:
     """Write the synthetic map to ``out_dir`` (a normal map directory) and return its path."""
     from tagmap import artifacts
@@ -94,25 +135,38 @@ def build_query_map(
     from tagmap.viewpoints import ViewpointTable, look_at
 
     rng = np.random.default_rng(seed)
+    room_names: tuple[str, ...] = ROOMS
+    generic_rates = GENERIC_RATES
+    if vocabulary is not None:
+        vocab = read_vocabulary(vocabulary)
+        room_names = tuple(dict.fromkeys(t for t, k in vocab if k == "room")) or ("room",)
+        generic_rates = {t: GENERIC_RATES.get(t, DEFAULT_GENERIC_RATE) for t, k in vocab if k == "generic"}
+    cols = math.ceil(math.sqrt(len(room_names)))
     rooms = {
         name: (
-            np.array([(i % 3) * ROOM_SIZE_M, (i // 3) * ROOM_SIZE_M, 0.0]),
-            np.array([(i % 3 + 1) * ROOM_SIZE_M, (i // 3 + 1) * ROOM_SIZE_M, 2.6]),
+            np.array([(i % cols) * ROOM_SIZE_M, (i // cols) * ROOM_SIZE_M, 0.0]),
+            np.array([(i % cols + 1) * ROOM_SIZE_M, (i // cols + 1) * ROOM_SIZE_M, 2.6]),
         )
-        for i, name in enumerate(ROOMS)
+        for i, name in enumerate(room_names)
     }
-    objects = [t for t in dict.fromkeys(paper_entities() + apartment_objects() + list(extra_objects)) if t not in rooms]
+    if vocabulary is not None:
+        objects = [t for t, k in dict.fromkeys(vocab) if k in ("object", "false") and t not in rooms]
+        objects += [t for t in extra_objects if t not in objects and t not in rooms]
+    else:
+        objects = [
+            t for t in dict.fromkeys(paper_entities() + apartment_objects() + list(extra_objects)) if t not in rooms
+        ]
     if n_tags is not None:
         pool = [
             t
             for t in read_uses(DATA_DIR / "llm_tag_uses.tsv")
-            if t not in objects and t not in rooms and t not in GENERIC_RATES
+            if t not in objects and t not in rooms and t not in generic_rates
         ]
-        while len(objects) + len(rooms) + len(GENERIC_RATES) < n_tags and pool:
+        while len(objects) + len(rooms) + len(generic_rates) < n_tags and pool:
             objects.append(pool.pop(0))
     boxes: dict[str, list[float]] = {}
     for t in objects:
-        room = ROOMS[int(rng.integers(len(ROOMS)))]
+        room = room_names[int(rng.integers(len(room_names)))]
         lo, hi = rooms[room]
         size = rng.uniform([0.3, 0.3, 0.3], [1.2, 1.0, 1.2])
         c = rng.uniform(lo[:2] + 0.8, hi[:2] - 0.8)
@@ -179,7 +233,7 @@ def build_query_map(
         inside = np.all((C[:, :2] >= lo[:2]) & (C[:, :2] <= hi[:2]), axis=1)
         tag_views[room] = {vids[i]: float(rng.uniform(0.6, 1.0)) for i in np.flatnonzero(inside)}
         boxes[room] = [*map(float, lo), *map(float, hi)]
-    for g, rate in GENERIC_RATES.items():
+    for g, rate in generic_rates.items():
         tag_views[g] = {vids[i]: float(rng.uniform(0.6, 1.0)) for i in np.flatnonzero(rng.random(n) < rate)}
     tag_views = {t: v for t, v in tag_views.items() if v}
     tm = TagMap.from_dict(vt, tag_views)
@@ -190,6 +244,7 @@ def build_query_map(
             "seed": int(seed),
             "n_tags": len(tm),
             "n_viewpoints": n,
+            **({"vocabulary": str(vocabulary)} if vocabulary is not None else {}),
         }
     )
     artifacts.save_map(d, tm, manifest)
