@@ -96,6 +96,17 @@ def _float64(col: Any) -> np.ndarray:
     return values
 
 
+def _int64(col: Any) -> np.ndarray:
+    """An integer Arrow column as int64 numpy, read from its buffer when it has no nulls (as
+    ``_float64``: pyarrow's ``to_numpy`` imports pandas)."""
+    arr = col.combine_chunks() if hasattr(col, "combine_chunks") else col
+    dtype = {"int64": np.int64, "int32": np.int32, "int16": np.int16, "int8": np.int8}.get(str(arr.type))
+    if dtype is None or arr.null_count or len(arr) == 0:
+        return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.int64)
+    size = np.dtype(dtype).itemsize
+    return np.frombuffer(arr.buffers()[1], dtype=dtype, count=len(arr), offset=arr.offset * size).astype(np.int64)
+
+
 def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
     """Confidences are NaN/null or within [0, 1]; tag names are non-empty."""
     conf = _float64(tags.column("confidence"))
@@ -114,7 +125,7 @@ def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
 def check_proposals(table: Any, path: Path | str | os.PathLike) -> None:
     """Boxes finite with min <= max, ids ``tag#k``, votes and voxel counts >= 0, levels in [0, 1]."""
     fix = "re-localize (tagmap localize MAP --all) or rebuild the map"
-    cols = {c: np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=np.float64) for c in _BOX}
+    cols = {c: _float64(table.column(c)) for c in _BOX}
     for c, a in cols.items():
         r = _first(~np.isfinite(a) | (np.abs(a) > MAX_COORDINATE_M))
         if r is not None:
@@ -124,11 +135,11 @@ def check_proposals(table: Any, path: Path | str | os.PathLike) -> None:
         if r is not None:
             raise SchemaError(f"{path}: row {r} has {lo} > {hi}; {fix}")
     for c in ("votes", "n_voxels"):
-        a = np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=np.int64)
+        a = _int64(table.column(c))
         r = _first(a < 0)
         if r is not None:
             raise SchemaError(f"{path}: column {c!r} row {r} is {int(a[r])}; it must be >= 0; {fix}")
-    level = np.asarray(table.column("level").to_numpy(zero_copy_only=False), dtype=np.float64)
+    level = _float64(table.column("level"))
     r = _first(~np.isfinite(level) | (level < 0) | (level > 1))
     if r is not None:
         raise SchemaError(f"{path}: column 'level' row {r} is {level[r]!r}; levels are in [0, 1]; {fix}")
@@ -150,16 +161,16 @@ def check_pose_graph(nodes: Any, edges: Any, path: Path | str) -> None:
     are refused by ``PoseGraph.from_tables``)."""
     fix = "rebuild the map"
     for c in ("x", "y", "z"):
-        a = np.asarray(nodes.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
+        a = _float64(nodes.column(c))
         r = _first(~np.isfinite(a) | (np.abs(a) > MAX_COORDINATE_M))
         if r is not None:
             raise SchemaError(
                 f"{path}: pose_graph_nodes column {c!r} row {r} is {a[r]!r}; positions must be finite; {fix}"
             )
-    ids = np.asarray(nodes.column("node_id").to_numpy(zero_copy_only=False), dtype=np.int64)
+    ids = _int64(nodes.column("node_id"))
     if len(np.unique(ids)) != len(ids):
         raise SchemaError(f"{path}: pose_graph_nodes node_id values are not unique; {fix}")
-    length = np.asarray(edges.column("length_m").to_numpy(zero_copy_only=False), dtype=np.float64)
+    length = _float64(edges.column("length_m"))
     r = _first(~np.isfinite(length) | (length < 0))
     if r is not None:
         raise SchemaError(
@@ -167,7 +178,7 @@ def check_pose_graph(nodes: Any, edges: Any, path: Path | str) -> None:
         )
     known = set(ids.tolist())
     for c in ("src", "dst"):
-        a = np.asarray(edges.column(c).to_numpy(zero_copy_only=False), dtype=np.int64)
+        a = _int64(edges.column(c))
         r = next((i for i, v in enumerate(a.tolist()) if v not in known), None)
         if r is not None:
             raise SchemaError(

@@ -153,7 +153,8 @@ def conform(table: pa.Table, artifact: str, path: Path | str = "<table>", run_ha
             try:
                 if c["type"].startswith("fixed_size_list") and not pa.types.is_fixed_size_list(col.type):
                     col = _to_fixed_list(col, 16, path, c["name"])
-                col = col.cast(typ)
+                if not col.type.equals(typ):  # a cast (pyarrow.compute, 0.1 s to import) only when needed
+                    col = col.cast(typ)
             except (pa.ArrowException, ValueError, TypeError, OverflowError) as exc:
                 first = str(exc).splitlines()[0][:200] if str(exc) else type(exc).__name__
                 raise SchemaError(

@@ -8,27 +8,28 @@ or the point of a box nearest to the node) sees along a free line:
 total = leg + shortest path + leg. Unreachable places (disconnected components, or no node in a
 free line) give ``inf``.
 
-Collision tests are batched ray casts against an open3d ``RaycastingScene``.
+Collision tests: a mesh given as an open3d object (the build) is tested with batched ray casts
+against an open3d ``RaycastingScene``; a mesh file (a published map's ``mesh.ply``, read on the
+first test) with numpy (``tagmap.meshtest``), so the run-time tools never import open3d. Paths
+are A* searches in plain Python (``heapq``, guided by the straight-line distance, so as short as
+Dijkstra's): loading a map imports no scipy either.
 """
 
 from __future__ import annotations
 
+import heapq
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pyarrow as pa
-from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, dijkstra
-from scipy.spatial import cKDTree
 
 from tagmap import artifacts
 from tagmap.errors import InputError
-from tagmap.raycast import raycasting_scene, segments_free
 from tagmap.viewpoints import ViewpointTable
 
 # Hits closer than this to either end of a segment do not block it (a box face or a camera may
@@ -69,38 +70,71 @@ def as_tensor_mesh(mesh: Any):
 class SegmentTester:
     """Batched free-line tests of straight segments against a triangle mesh.
 
-    A mesh given as a path is read on the first test (``TagMapTools.open`` does not pay for
-    open3d and the mesh until a distance or a goal needs them); mesh objects are converted now.
+    A mesh given as a path is read on the first test, in numpy (``tagmap.meshtest.TriangleGrid``,
+    kept in ``cache_dir()`` when given: ``TagMapTools.open`` pays neither for open3d nor for the
+    mesh until a distance or a goal needs them); mesh objects are converted now and tested with
+    open3d ray casts.
     """
 
-    def __init__(self, mesh: Any = None, tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M) -> None:
+    def __init__(
+        self,
+        mesh: Any = None,
+        tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
+        cache_dir: Callable[[], Path] | None = None,
+    ) -> None:
         self.tolerance_m = float(tolerance_m)
         self._source = mesh
+        self._cache_dir = cache_dir
         self._loaded = False
         self._mesh = None
         self._scene = None
+        self._grid = None
         if mesh is not None and not isinstance(mesh, (str, os.PathLike)):
             self._load()
 
     def _load(self) -> None:
         if self._loaded:
             return
-        self._mesh = as_tensor_mesh(self._source)
-        if self._mesh is not None:
-            self._scene = raycasting_scene(self._mesh.vertex.positions.numpy(), self._mesh.triangle.indices.numpy())
+        if isinstance(self._source, (str, os.PathLike)):
+            from tagmap.meshtest import TriangleGrid
+
+            cache = self._cache_dir() if self._cache_dir is not None else None
+            grid = TriangleGrid.for_mesh_file(self._source, cache)
+            self._grid = grid if len(grid.triangles) else None
+        else:
+            self._mesh = as_tensor_mesh(self._source)
+            if self._mesh is not None:
+                from tagmap.raycast import raycasting_scene
+
+                self._scene = raycasting_scene(self._mesh.vertex.positions.numpy(), self._mesh.triangle.indices.numpy())
         self._loaded = True
 
     @property
     def mesh(self):
+        """The open3d tensor mesh of a mesh given as an object (None for a file or no mesh)."""
         self._load()
         return self._mesh
+
+    @property
+    def has_mesh(self) -> bool:
+        self._load()
+        return self._scene is not None or self._grid is not None
 
     def free(self, starts: np.ndarray, ends: np.ndarray) -> np.ndarray:
         """(k,) bool: True where the segment start->end crosses no triangle (hits within the
         tolerance of either end do not count)."""
+        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
+        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
+        long = np.linalg.norm(ends - starts, axis=1) > 2 * self.tolerance_m
+        if not long.any():  # nothing to test: no need to read the mesh
+            return np.ones(len(starts), dtype=bool)
         self._load()
+        if self._grid is not None:
+            return self._grid.segments_free(starts, ends, self.tolerance_m, self.tolerance_m)
         if self._scene is None:
-            return np.ones(len(np.asarray(starts).reshape(-1, 3)), dtype=bool)
+            return np.ones(len(starts), dtype=bool)
+        from tagmap.raycast import segments_free
+
         return segments_free(self._scene, starts, ends, self.tolerance_m, self.tolerance_m)
 
 
@@ -161,8 +195,10 @@ class PoseGraph:
         viewpoint_ids: Sequence[str | None] | None = None,
         mesh: Any = None,
         free_line_tolerance_m: float = DEFAULT_FREE_LINE_TOLERANCE_M,
+        mesh_cache_dir: Callable[[], Path] | None = None,
     ) -> None:
-        """``src``/``dst`` are row indices into ``positions`` (not node ids)."""
+        """``src``/``dst`` are row indices into ``positions`` (not node ids); ``mesh_cache_dir``:
+        where the grid of a mesh file is kept (``SegmentTester``)."""
         self.positions = np.asarray(positions, dtype=np.float64).reshape(-1, 3)
         n = len(self.positions)
         self.node_ids = np.arange(n, dtype=np.int64) if node_ids is None else np.asarray(node_ids, dtype=np.int64)
@@ -170,32 +206,34 @@ class PoseGraph:
         self.src = np.asarray(src, dtype=np.int64)
         self.dst = np.asarray(dst, dtype=np.int64)
         self.length_m = np.asarray(length_m, dtype=np.float64)
-        self.tester = SegmentTester(mesh, free_line_tolerance_m)
+        self.tester = SegmentTester(mesh, free_line_tolerance_m, mesh_cache_dir)
         self.run_hash: str | None = None  # the build that published the graph it was loaded from
-        # zero-length edges would vanish in a sparse matrix: keep them with a tiny weight
-        w = np.maximum(self.length_m, 1e-12)
-        self.matrix = coo_matrix(
-            (np.r_[w, w], (np.r_[self.src, self.dst], np.r_[self.dst, self.src])), shape=(n, n)
-        ).tocsr()
-        self.n_components, self.component = connected_components(self.matrix, directed=False)
-        self._tree = cKDTree(self.positions) if n else None
+        # adjacency in CSR form, both directions (zero-length edges keep a tiny weight)
+        heads = np.r_[self.src, self.dst]
+        order = np.argsort(heads, kind="stable")
+        self._indptr = np.searchsorted(heads[order], np.arange(n + 1)).astype(np.int64)
+        self._indices = np.r_[self.dst, self.src][order]
+        self._weights = np.maximum(np.r_[self.length_m, self.length_m], 1e-12)[order]
+        self._adjacency: dict[int, list[tuple[float, int]]] | None = None
+        self._h_scale = 0.0
+        self._component: np.ndarray | None = None
 
     # --- construction -------------------------------------------------------------------------------
     @classmethod
     def from_tables(cls, nodes: pa.Table, edges: pa.Table, mesh: Any = None, **kw) -> PoseGraph:
         nodes = artifacts.conform(nodes, "pose_graph_nodes")
         edges = artifacts.conform(edges, "pose_graph_edges")
-        node_ids = nodes.column("node_id").to_numpy().astype(np.int64)
+        node_ids = artifacts._to_numpy(nodes.column("node_id")).astype(np.int64)
         if len(np.unique(node_ids)) != len(node_ids):
             raise InputError("pose_graph_nodes.parquet: node_id values are not unique; rebuild the pose graph")
         positions = (
-            np.column_stack([nodes.column(c).to_numpy() for c in ("x", "y", "z")])
+            np.column_stack([artifacts._to_numpy(nodes.column(c)) for c in ("x", "y", "z")])
             if len(node_ids)
             else np.zeros((0, 3))
         )
         order = np.argsort(node_ids)
-        src_id = edges.column("src").to_numpy().astype(np.int64)
-        dst_id = edges.column("dst").to_numpy().astype(np.int64)
+        src_id = artifacts._to_numpy(edges.column("src")).astype(np.int64)
+        dst_id = artifacts._to_numpy(edges.column("dst")).astype(np.int64)
         pos_s = np.searchsorted(node_ids[order], src_id)
         pos_d = np.searchsorted(node_ids[order], dst_id)
         ok = (pos_s < len(order)) & (pos_d < len(order))
@@ -210,7 +248,7 @@ class PoseGraph:
             positions,
             order[pos_s],
             order[pos_d],
-            edges.column("length_m").to_numpy(),
+            artifacts._to_numpy(edges.column("length_m")).astype(np.float64),
             node_ids,
             nodes.column("viewpoint_id").to_pylist(),
             mesh=mesh,
@@ -219,7 +257,8 @@ class PoseGraph:
 
     @classmethod
     def load(cls, map_dir: str | os.PathLike, **kw) -> PoseGraph | None:
-        """The map directory's pose graph (None when it has none), with ``mesh.ply`` if present."""
+        """The map directory's pose graph (None when it has none), with ``mesh.ply`` if present
+        (read on the first free-line test; ``mesh_cache_dir=`` says where its grid is kept)."""
         d = Path(map_dir)
         tables = artifacts.read_pose_graph(d)
         if tables is None:
@@ -262,12 +301,39 @@ class PoseGraph:
 
     @property
     def has_mesh(self) -> bool:
-        return self.tester.mesh is not None
+        return self.tester.has_mesh
+
+    @property
+    def component(self) -> np.ndarray:
+        """The connected component of each node (labels 0, 1, ... in order of first node)."""
+        if self._component is None:
+            comp = np.full(self.n_nodes, -1, dtype=np.int64)
+            label = 0
+            for start in range(self.n_nodes):
+                if comp[start] >= 0:
+                    continue
+                comp[start] = label
+                stack = [start]
+                while stack:
+                    r = stack.pop()
+                    for q in self._indices[self._indptr[r] : self._indptr[r + 1]].tolist():
+                        if comp[q] < 0:
+                            comp[q] = label
+                            stack.append(q)
+                label += 1
+            self._component = comp
+        return self._component
+
+    @property
+    def n_components(self) -> int:
+        return int(self.component.max()) + 1 if self.n_nodes else 0
 
     def entry(self, place: Any, chunk: int = 512) -> tuple[int | None, float]:
         """The nearest node (row) with a free line to ``place`` and the leg length (None, inf if none).
 
-        For a box, the leg starts at the box point nearest to the node (0 inside the box).
+        For a box, the leg starts at the box point nearest to the node (0 inside the box). Nodes
+        are tested nearest first, in chunks that grow from 4 to ``chunk`` (the first free one is
+        usually among the nearest).
         """
         lo, hi = _place(place)
         if self.n_nodes == 0:
@@ -275,13 +341,61 @@ class PoseGraph:
         nearest = np.clip(self.positions, lo, hi)
         legs = np.linalg.norm(self.positions - nearest, axis=1)
         order = np.lexsort((np.arange(self.n_nodes), legs))
-        for a in range(0, len(order), chunk):
-            rows = order[a : a + chunk]
+        a, size = 0, min(4, chunk)
+        while a < len(order):
+            rows = order[a : a + size]
             free = self.tester.free(nearest[rows], self.positions[rows])
             if free.any():
                 r = int(rows[np.argmax(free)])
                 return r, float(legs[r])
+            a, size = a + size, min(chunk, size * 4)
         return None, math.inf
+
+    def _shortest(self, source: int, target: int) -> tuple[float, list[int]]:
+        """A* from row ``source`` to row ``target`` over the edges, guided by the straight-line
+        distance to the target (scaled so that it never exceeds an edge's weight: the answer is
+        the shortest path, as Dijkstra's): (length, rows on the way), or (inf, [])."""
+        if self._adjacency is None:
+            self._adjacency = {}
+            euclid = np.linalg.norm(self.positions[self.src] - self.positions[self.dst], axis=1)
+            apart = euclid > 1e-9
+            self._h_scale = float(min(1.0, (self.length_m[apart] / euclid[apart]).min())) if apart.any() else 0.0
+        adjacency, ptr, ind, wts = self._adjacency, self._indptr, self._indices, self._weights
+        gx, gy, gz = (float(v) for v in self.positions[target])
+        k, pos = self._h_scale, self.positions
+
+        def adj(r: int) -> list[tuple[float, int]]:
+            out = adjacency.get(r)
+            if out is None:
+                a, b = ptr[r], ptr[r + 1]
+                out = adjacency[r] = list(zip(wts[a:b].tolist(), ind[a:b].tolist()))
+            return out
+
+        def h(r: int) -> float:
+            x, y, z = pos[r]
+            return k * math.sqrt((x - gx) ** 2 + (y - gy) ** 2 + (z - gz) ** 2)
+
+        dist = {source: 0.0}
+        pred: dict[int, int] = {}
+        done: set[int] = set()
+        heap = [(h(source), 0.0, source)]
+        while heap:
+            _f, d, r = heapq.heappop(heap)
+            if r in done:
+                continue
+            if r == target:
+                rows = [target]
+                while rows[-1] != source:
+                    rows.append(pred[rows[-1]])
+                return d, rows[::-1]
+            done.add(r)
+            for w, q in adj(r):
+                nd = d + w
+                if nd < dist.get(q, math.inf):
+                    dist[q] = nd
+                    pred[q] = r
+                    heapq.heappush(heap, (nd + h(q), nd, q))
+        return math.inf, []
 
     def path(self, place_a: Any, place_b: Any) -> GraphPath:
         """Shortest walk from ``place_a`` to ``place_b`` (points or boxes) over the graph.
@@ -299,7 +413,8 @@ class PoseGraph:
             return GraphPath(
                 math.inf, False, ea, eb, la, lb, reason=f"no pose-graph node has a free line to the {which} place"
             )
-        if self.component[ea] != self.component[eb]:
+        g, rows = self._shortest(ea, eb)
+        if not rows:
             return GraphPath(
                 math.inf,
                 False,
@@ -309,13 +424,7 @@ class PoseGraph:
                 lb,
                 reason="the places enter different, unconnected parts of the pose graph",
             )
-        dist, pred = dijkstra(self.matrix, directed=False, indices=ea, return_predecessors=True)
-        g = float(dist[eb])
-        nodes = [eb]
-        while nodes[-1] != ea:
-            nodes.append(int(pred[nodes[-1]]))
-        nodes.reverse()
-        return GraphPath(la + g + lb, True, ea, eb, la, lb, g, [int(self.node_ids[r]) for r in nodes])
+        return GraphPath(la + g + lb, True, ea, eb, la, lb, g, [int(self.node_ids[r]) for r in rows])
 
     def node_positions(self, node_ids: Sequence[int]) -> np.ndarray:
         """(k, 3) positions of nodes given by node id (as ``GraphPath.nodes`` lists them)."""
@@ -337,7 +446,7 @@ class PoseGraph:
         return {
             "n_nodes": self.n_nodes,
             "n_edges": self.n_edges,
-            "n_components": int(self.n_components),
+            "n_components": self.n_components,
             "component_sizes": sorted((int(x) for x in sizes), reverse=True),
             "has_mesh": self.has_mesh,
         }
@@ -360,6 +469,8 @@ def build_pose_graph(
     positions = viewpoints.T_world_cam[rows, :3, 3]
     n = len(rows)
     if n:
+        from scipy.spatial import cKDTree
+
         pairs = cKDTree(positions).query_pairs(radius_m, output_type="ndarray").astype(np.int64)
     else:
         pairs = np.zeros((0, 2), dtype=np.int64)
@@ -373,7 +484,7 @@ def build_pose_graph(
     )
     nodes, edges = graph.to_tables()
     info = graph.info()
-    info["has_mesh"] = tester.mesh is not None
+    info["has_mesh"] = tester.has_mesh
     info["radius_m"] = float(radius_m)
     info["n_blocked_pairs"] = int((~free).sum())
     return nodes, edges, info

@@ -1,5 +1,6 @@
-"""all-MiniLM-L6-v2 text embeddings with numpy: the model's own safetensors and tokenizer.json,
-read by ``safetensors`` and ``tokenizers``, and a six-layer BERT written out in numpy.
+"""all-MiniLM-L6-v2 text embeddings with numpy: the model's own model.safetensors (memory-mapped:
+its header is JSON, its tensors raw little-endian arrays, so nothing is copied until a row is
+used) and tokenizer.json (read by ``tokenizers``), and a six-layer BERT written out in numpy.
 
 Why not sentence-transformers: importing it (and transformers, and torch) takes seconds, which a
 one-shot ``tagmap ask --no-llm`` cannot afford. The numbers are the same (the test suite checks
@@ -48,10 +49,43 @@ def _layer_norm(x: np.ndarray, w: np.ndarray, b: np.ndarray, eps: float) -> np.n
     return (x - mu) / np.sqrt(var + eps) * w + b
 
 
-def _gelu(x: np.ndarray) -> np.ndarray:
-    from scipy.special import erf
+def _erf(x: np.ndarray) -> np.ndarray:
+    """The error function in numpy (Abramowitz and Stegun 7.1.26, absolute error below 1.5e-7;
+    the embeddings still equal sentence-transformers' within 1e-5, a test checks)."""
+    a = np.abs(x)
+    t = 1.0 / (1.0 + 0.3275911 * a)
+    poly = t * (0.254829592 + t * (-0.284496736 + t * (1.421413741 + t * (-1.453152027 + t * 1.061405429))))
+    return np.sign(x) * (1.0 - poly * np.exp(-a * a))
 
-    return 0.5 * x * (1.0 + erf(x / np.float32(np.sqrt(2.0))))
+
+def _gelu(x: np.ndarray) -> np.ndarray:
+    return (0.5 * x * (1.0 + _erf(x / np.float32(np.sqrt(2.0))))).astype(x.dtype, copy=False)
+
+
+_ST_DTYPES = {"F32": "<f4", "F16": "<f2", "F64": "<f8", "I64": "<i8", "I32": "<i4", "BF16": None}
+
+
+def read_safetensors(path: Path) -> dict[str, np.ndarray]:
+    """The tensors of a safetensors file as read-only arrays over one memory map (format: an
+    8-byte little-endian header length, a JSON header of name -> dtype, shape, data_offsets, the
+    data)."""
+    from tagmap.errors import InputError
+
+    with open(path, "rb") as f:
+        n = int.from_bytes(f.read(8), "little")
+        header = json.loads(f.read(n))
+    data = np.memmap(path, dtype=np.uint8, mode="r")
+    base = 8 + n
+    out = {}
+    for name, info in header.items():
+        if name == "__metadata__":
+            continue
+        dt = _ST_DTYPES.get(info.get("dtype"))
+        if dt is None:
+            raise InputError(f"{path}: tensor {name} has dtype {info.get('dtype')}; expected F32 weights")
+        a, b = info["data_offsets"]
+        out[name] = data[base + a : base + b].view(dt).reshape(info["shape"])
+    return out
 
 
 class MiniLM:
@@ -65,7 +99,6 @@ class MiniLM:
         missing = [str(p) for p in files.values() if not p.is_file()]
         if missing:
             raise InputError(f"{d}: not an all-MiniLM-L6-v2 folder (missing {', '.join(missing)})")
-        import safetensors.numpy
         import tokenizers
 
         self.model_dir = d
@@ -81,19 +114,11 @@ class MiniLM:
         self.tokenizer = tokenizers.Tokenizer.from_file(str(files["tokenizer.json"]))
         self.tokenizer.enable_truncation(self.max_length)
         self.tokenizer.no_padding()
-        self.w = safetensors.numpy.load_file(str(files["model.safetensors"]))
-        self._transposed: dict[str, np.ndarray] = {}
+        self.w = read_safetensors(files["model.safetensors"])
         size = files["model.safetensors"].stat().st_size
         # what a cache of embeddings is keyed by: the model's name and its weights file's size and
         # the hash of its config (a different checkpoint in the same folder gets new caches)
         self.model_id = f"{MODEL_NAME}-{size}-{hashlib.sha256(files['config.json'].read_bytes()).hexdigest()[:8]}"
-
-    def _wt(self, name: str) -> np.ndarray:
-        """A linear layer's weight, transposed and contiguous (2-D BLAS matmuls), made once."""
-        wt = self._transposed.get(name)
-        if wt is None:
-            wt = self._transposed[name] = np.ascontiguousarray(self.w[name].T)
-        return wt
 
     # --- the encoder ------------------------------------------------------------------------------
     def _bert(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -112,7 +137,7 @@ class MiniLM:
             p = f"encoder.layer.{i}."
 
             def lin(x: np.ndarray, name: str, p: str = p) -> np.ndarray:
-                wt = self._wt(p + name + ".weight")
+                wt = w[p + name + ".weight"].T  # (in, out) view: BLAS reads it transposed, no copy
                 return (x.reshape(-1, x.shape[-1]) @ wt + w[p + name + ".bias"]).reshape(*x.shape[:-1], wt.shape[1])
 
             q = lin(h, "attention.self.query").reshape(n, t, nh, hd).transpose(0, 2, 1, 3)
