@@ -9,10 +9,12 @@ tags); ``set_navigation_goal(target)`` turns a proposal (or a point) into a goal
 to, with the path there from the start; ``list_tags()`` lists the vocabulary of the map.
 
 Tags are looked up through ``tagmap.llm.resolver``: exact after normalisation, else snapped to the
-tag nearest by meaning above a documented cosine (results then carry ``requested`` and ``used``),
-else ``found: false`` with ``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable
-dict; errors an LLM can recover from are results too (``found: false`` or ``error``), never
-exceptions.
+tag nearest by meaning above a documented cosine, else to the tag the word names in the tag
+knowledge (a WordNet synonym, kind, parent or part: ``wardrobe`` -> ``closet``; results then carry
+``requested`` and ``used``), else ``found: false`` with a ``reason``, ``candidates`` (the map's
+tags that serve the word best, ``{tag, score}`` on the offline baseline's scale) and
+``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable dict; errors an LLM can
+recover from are results too (``found: false`` or ``error``), never exceptions.
 
 ``tool_schemas()`` gives OpenAI Chat Completions function-tool definitions and ``call(name, args)``
 validates (``tagmap.llm.validation``) and dispatches a tool call (``args`` as the JSON string the
@@ -35,6 +37,7 @@ import pyarrow as pa
 from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.errors import TagmapError
+from tagmap.llm.resolver import normalise as normalise_text
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
@@ -111,7 +114,9 @@ class TagMapTools:
             tm = artifacts.load_map(d)
             proposals_path = d / artifacts.PROPOSALS_FILE
             proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
-            graph = PoseGraph.load(d)
+            from tagmap.llm.paths import cache_dir
+
+            graph = PoseGraph.load(d, mesh_cache_dir=lambda: cache_dir(d))
             runs = {"viewpoints.parquet + tags.parquet": tm.run_hash}
             if proposals is not None:
                 runs[artifacts.PROPOSALS_FILE] = integrity.run_hash_of(proposals)
@@ -218,10 +223,41 @@ class TagMapTools:
 
     def _not_in_map(self, tag: str, resolution=None) -> dict:
         res = resolution or self._resolve(tag)
-        return {"found": False, "tag": tag, "message": f"{tag!r} is not in the map", "nearest_tags": res.nearest_tags()}
+        message = f"{tag!r} is not in the map"
+        return {
+            "found": False,
+            "tag": tag,
+            "message": message,
+            "reason": message,
+            "candidates": self._candidates(str(tag)),
+            "nearest_tags": res.nearest_tags(),
+        }
+
+    def _candidates(self, text: str) -> list[dict]:
+        """The map's tags that serve ``text`` best, ``[{tag, score}]`` (the baseline's ranking)."""
+        from tagmap.llm.baseline import baseline_for, candidates
+
+        if not normalise_text(text) or not self.resolver.tags:
+            return []
+        return candidates(baseline_for(self).rank(text, N_NEAREST_TAGS))
+
+    def resolve(self, tag: str):
+        """How ``tag`` maps onto the map's vocabulary (a ``tagmap.llm.resolver.Resolution``):
+        exact, else by meaning above the snap threshold, else by the tag knowledge (the tag whose
+        WordNet synonym, kind, parent or part ``tag`` is: ``method`` "synonym"), else not found."""
+        res = self.resolver.resolve(str(tag), N_NEAREST_TAGS)
+        if res.found or not normalise_text(tag):
+            return res
+        from tagmap.llm.baseline import baseline_for
+        from tagmap.llm.resolver import Resolution
+
+        used = baseline_for(self).named_by(str(tag))
+        if used is None:
+            return res
+        return Resolution(str(tag), used, "synonym", None, res.nearest)
 
     def _resolve(self, tag: str):
-        return self.resolver.resolve(str(tag), N_NEAREST_TAGS)
+        return self.resolve(tag)
 
     def _region(self, region_id: str) -> tuple[np.ndarray | None, dict | None, dict | None]:
         """((lo, hi) box, proposal row, None) for a proposal id, or (None, None, error result)."""
@@ -326,6 +362,12 @@ class TagMapTools:
                 similarity=res.score,
                 message=f"{tag!r} is not a tag of the map; used the nearest by meaning, {resolved!r}",
             )
+        elif res.method == "synonym":
+            out.update(
+                requested=str(tag),
+                used=resolved,
+                message=f"{tag!r} is not a tag of the map; used {resolved!r}, which it names (tag knowledge)",
+            )
         elif resolved != tag:
             out["matched"] = f"{tag!r} matched the map's tag {resolved!r}"
         if len(rows) > MAX_PROPOSALS:
@@ -371,13 +413,36 @@ class TagMapTools:
         return out
 
     def search_tags(self, text: str, k: int = 10) -> dict:
-        """The ``k`` tags of the map nearest to ``text`` by meaning, with cosine scores."""
+        """The ``k`` tags of the map that serve ``text`` best, by what they are (the tag knowledge)
+        and mean: ``score`` on the offline baseline's scale, ``similarity`` the cosine of the names.
+        ``found`` is false (with a ``reason``) when no tag of the map serves it."""
+        from tagmap.llm.baseline import baseline_for, candidates, not_found_reason
+
         k = max(1, min(int(k), MAX_SEARCH_K))
         counts = self.tag_map.tag_counts()
+        text = str(text)
+        if not self.resolver.tags:
+            return {"found": False, "query": text, "reason": "the map has no tags", "candidates": [], "results": []}
+        b = baseline_for(self)
+        ranking, absent = b.ranked(text, k)
+        cos = dict(zip(self.resolver.tags, self.resolver.scores(text).tolist()))
         results = [
-            {"tag": t, "score": s, "n_viewpoints": counts.get(t, 0)} for t, s in self.resolver.nearest(str(text), k)
+            {
+                "tag": r["tag"],
+                "score": r["score"],
+                "similarity": round(float(cos[r["tag"]]), 4),
+                "n_viewpoints": counts.get(r["tag"], 0),
+            }
+            for r in ranking
         ]
-        return {"found": bool(results), "query": str(text), "results": results}
+        reason = not_found_reason(text, ranking[0] if ranking else None, absent)
+        return {
+            "found": reason is None,
+            "query": text,
+            "reason": reason,
+            "candidates": candidates(ranking),
+            "results": results,
+        }
 
     def navigation_goal(self, target: Any) -> dict:
         """The goal for a proposal id (or a point): where to stand, facing what, and the path there.

@@ -41,6 +41,9 @@ def test_ask_without_a_server_runs_the_baseline_and_says_so(qmap, tmp_path):
     assert list(res) == [
         "query",
         "answer",
+        "found",
+        "reason",
+        "candidates",
         "suggested_tags",
         "goal",
         "path",
@@ -51,6 +54,7 @@ def test_ask_without_a_server_runs_the_baseline_and_says_so(qmap, tmp_path):
         "mode",
     ]
     assert res["goal"]["tag"] == "microwave" and res["mode"] == "baseline" and res["transcript"] is None
+    assert res["found"] is True and res["reason"] is None and res["candidates"][0]["tag"] == "microwave"
     assert set(res["goal"]) == {"tag", "proposal_id", "box", "votes", "point", "viewpoint_id", "yaw_rad", "method"}
     assert set(res["path"]) >= {"length_m", "points"}
     q = tagmap("ask", qmap, "go to the fridge", "--no-llm", "--start", "1,1,1.3", "--transcript", tmp_path / "b.jsonl")

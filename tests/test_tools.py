@@ -101,8 +101,11 @@ def test_unknown_tags_snap_by_meaning_or_list_the_nearest_by_meaning(crossing_ma
         "found": False,
         "tag": "fridge",
         "message": "'fridge' is not in the map",
+        "reason": "'fridge' is not in the map",
+        "candidates": miss["candidates"],
         "nearest_tags": miss["nearest_tags"],
     }
+    assert {c["tag"] for c in miss["candidates"]} <= set(crossing_map.unique_tags())
     assert sorted(miss["nearest_tags"]) == ["coffee table", "mug", "sofa"]
     scores = dict(tools.resolver.nearest("fridge", 3))
     assert miss["nearest_tags"] == sorted(scores, key=lambda t: -scores[t])

@@ -5,20 +5,24 @@ With a server (`--base-url`, TAGMAP_LLM_BASE_URL / OPENAI_BASE_URL, or [llm] bas
 $XDG_CONFIG_HOME/tagmap/config.toml; key from TAGMAP_LLM_API_KEY or OPENAI_API_KEY) the model reads
 the map's tags in the paper's prompt, calls localize_tag / region_region_dist / point_region_dist /
 search_tags and sets a navigation goal; the conversation is saved as JSONL under MAP/transcripts/.
-`--json` prints one object: query, answer, suggested_tags, goal, path, tool_calls, transcript,
-map_dir, run_hash, mode (docs/llm.md). Exit status 3: the LLM server could not be reached or kept
-failing; 2: bad input.
+`--json` prints one object: query, answer, found, reason, candidates, suggested_tags, goal, path,
+tool_calls, transcript, map_dir, run_hash, mode (docs/llm.md). When no tag of the map serves the
+request, the answer says so: found false, goal null, the reason and the nearest candidates with
+their scores; that is an answer, exit status 0. Exit status 3: the LLM server could not be
+reached or kept failing; 2: bad input.
 
 examples:
   tagmap ask demo_out/map "please heat up my lunch" --no-llm
   tagmap ask demo_out/map "go to the fridge" --json --start-viewpoint 000010
   tagmap ask demo_out/map "somewhere to sleep" --base-url http://127.0.0.1:8080/v1 --model qwen2.5
+  tagmap ask demo_out/map "play the piano" --no-llm     # not in this map: found false, the nearest tags
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 
 EXIT_LLM_UNAVAILABLE = 3
@@ -27,6 +31,13 @@ EXIT_LLM_UNAVAILABLE = 3
 def add_llm_arguments(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("LLM server (any OpenAI-compatible Chat Completions API)")
     g.add_argument("--no-llm", action="store_true", help="use the offline baseline, even if a server is configured")
+    g.add_argument(
+        "--preset",
+        choices=("default", "paper"),
+        default="default",
+        help="the LLM's system prompt: default (it may answer that the map has nothing for the request) or "
+        "paper (the paper's prompt as published)",
+    )
     g.add_argument(
         "--base-url",
         metavar="URL",
@@ -57,6 +68,15 @@ def add_llm_arguments(p: argparse.ArgumentParser) -> None:
     s = p.add_argument_group("where the robot starts (paths to the goal begin here)")
     s.add_argument("--start", metavar="X,Y,Z", help="a point in metres (default: the first kept viewpoint)")
     s.add_argument("--start-viewpoint", metavar="ID", help="a viewpoint's camera centre")
+
+
+def one_blas_thread() -> None:
+    """A request is one short sentence: BLAS threads only wait on each other (three times the CPU
+    time of one thread on a busy machine). One thread, unless the user set a count or numpy is
+    already loaded (then it is too late)."""
+    if "numpy" not in sys.modules:
+        for var in ("OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            os.environ.setdefault(var, "1")
 
 
 def parse_start(text: str | None):
@@ -97,6 +117,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 def format_goal(res: dict) -> str:
     g, path = res.get("goal"), res.get("path")
     if not g:
+        if res.get("found") is False:
+            near = ", ".join(f"{c['tag']} ({c['score']:.2f})" for c in res.get("candidates") or [])
+            return f"goal: none, not in this map ({res.get('reason')}); nearest: {near or 'none'}"
         return "goal: none set"
     what = f"{g['tag']} ({g['proposal_id']}, {g['votes']} votes)" if g.get("proposal_id") else "a point"
     x, y, z = g["point"]
@@ -109,6 +132,7 @@ def format_goal(res: dict) -> str:
 
 
 def run(args: argparse.Namespace) -> int:
+    one_blas_thread()
     from tagmap.llm import api
     from tagmap.llm.client import LLMUnavailable
 
@@ -123,6 +147,7 @@ def run(args: argparse.Namespace) -> int:
             start=start,
             start_viewpoint=args.start_viewpoint,
             transcript=args.transcript,
+            preset=args.preset,
         )
     except LLMUnavailable as exc:
         print(f"tagmap ask: error: {exc}", file=sys.stderr)

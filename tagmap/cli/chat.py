@@ -60,7 +60,9 @@ def _readline():
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagmap.cli.ask import format_goal, llm_config, parse_start
+    from tagmap.cli.ask import format_goal, llm_config, one_blas_thread, parse_start
+
+    one_blas_thread()
     from tagmap.llm import api
     from tagmap.llm.client import ChatSession, LLMUnavailable
     from tagmap.llm.prompt import system_prompt
@@ -83,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
             mode="chat",
             server=config.public(),
         )
-        session = ChatSession(tools, config, system_prompt(tools.resolver.tags), transcript)
+        session = ChatSession(tools, config, system_prompt(tools.resolver.tags, preset=args.preset), transcript)
         api.pick_model(session)
     interactive = sys.stdin.isatty()
     rl = _readline() if interactive else None
@@ -131,6 +133,8 @@ def run(args: argparse.Namespace) -> int:
                     transcript=False,
                 )
                 print(res["answer"])
+                if not res["found"]:
+                    print(format_goal(res))
             else:
                 try:
                     turn = session.ask(line)

@@ -154,7 +154,7 @@ def _localize_one(args: argparse.Namespace, d) -> int:
         source = "computed now (--recompute)"
     else:
         recompute_params(args, d, allowed=False)  # refuses localization flags without --recompute
-    res = tools.resolver.resolve(str(args.tag))
+    res = tools.resolve(str(args.tag))
     if not res.found:
         near = res.nearest or [(t, None) for t in tools.tag_map.unique_tags()[:5]]
         if not near:
@@ -165,6 +165,8 @@ def _localize_one(args: argparse.Namespace, d) -> int:
     if res.snapped:
         print(f"tagmap: {args.tag!r} is not a tag of the map; used the nearest by meaning, {tag!r} "
               f"(cosine {res.score:.2f})", file=sys.stderr)  # fmt: skip
+    elif res.method == "synonym":
+        print(f"tagmap: {args.tag!r} is not a tag of the map; used {tag!r}, which it names", file=sys.stderr)
     rows = [dict(r) for r in tools.proposals_of(tag)]
     if args.json:
         print(json.dumps(_json_rows(rows), indent=2, allow_nan=False))

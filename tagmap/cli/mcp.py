@@ -27,6 +27,9 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tagmap.cli.ask import one_blas_thread
+
+    one_blas_thread()
     from tagmap import artifacts
     from tagmap.llm.mcp_server import serve
 

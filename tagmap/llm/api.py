@@ -1,10 +1,13 @@
 """``tagmap.llm.ask(map_dir, query, ...)``: one request to a map, the dict ``tagmap ask --json``
 prints (docs/llm.md):
 
-``{"query", "answer", "suggested_tags", "goal", "path", "tool_calls", "transcript", "map_dir",
-"run_hash", "mode"}`` with ``goal = {"tag", "proposal_id", "box": [xmin, ymin, zmin, xmax, ymax,
-zmax], "votes", "point": [x, y, z], "viewpoint_id", "yaw_rad", "method"} | None`` and
-``path = {"length_m", "points", "method", "start", "start_viewpoint_id"} | None``.
+``{"query", "answer", "found", "reason", "candidates", "suggested_tags", "goal", "path",
+"tool_calls", "transcript", "map_dir", "run_hash", "mode"}`` with ``goal = {"tag", "proposal_id",
+"box": [xmin, ymin, zmin, xmax, ymax, zmax], "votes", "point": [x, y, z], "viewpoint_id",
+"yaw_rad", "method"} | None`` and ``path = {"length_m", "points", "method", "start",
+"start_viewpoint_id"} | None``. ``found`` is false when the map has nothing for the request (then
+``goal`` is null and ``reason`` says why; it is null when found); ``candidates`` are the map's
+tags that serve the request best, ``[{"tag", "score"}]`` on the offline baseline's scale.
 """
 
 from __future__ import annotations
@@ -87,17 +90,24 @@ def ask(
     max_steps: int | None = None,
     max_retries: int | None = None,
     tools=None,
+    preset: str = "default",
 ) -> dict:
     """One request to a map: an LLM with the map's tools when a server is configured (or given),
     else (or with ``no_llm``) the offline baseline. ``method`` forces 'llm', 'baseline' or 'plain'
     (plain MiniLM over tag names, the baseline's reference). ``transcript``: a path, False for
     none, None for the default (``MAP/transcripts/`` for LLM conversations, none for the
-    baseline). ``tools``: an open ``TagMapTools`` of this map to reuse."""
+    baseline). ``tools``: an open ``TagMapTools`` of this map to reuse. ``preset``: the LLM's
+    system prompt, ``default`` (it may answer that the map has nothing for the request) or
+    ``paper`` (the paper's prompt as published)."""
     from tagmap.errors import InputError
     from tagmap.llm import config as llm_config
 
     if method not in (None, "llm", "baseline", "plain"):
         raise InputError(f"method {method!r}: use 'llm', 'baseline' or 'plain'")
+    from tagmap.llm.prompt import PRESETS
+
+    if preset not in PRESETS:
+        raise InputError(f"--preset {preset!r}: use one of {', '.join(PRESETS)}")
     if no_llm:
         method = method if method in ("baseline", "plain") else "baseline"
     if method in (None, "llm"):
@@ -131,6 +141,9 @@ def ask(
             path_written = str(tr.path)
         out.update(
             answer=res["answer"],
+            found=res["found"],
+            reason=res["reason"],
+            candidates=res["candidates"],
             suggested_tags=res["suggested_tags"],
             goal=res["goal"],
             path=res["path"],
@@ -150,11 +163,12 @@ def ask(
                     mode="llm",
                     server=config.public(),
                 )
-            session = ChatSession(tools, config, system_prompt(tools.resolver.tags), tr)
+            session = ChatSession(tools, config, system_prompt(tools.resolver.tags, preset=preset), tr)
             pick_model(session)
             turn = session.ask(query)
             out.update(
                 answer=turn.answer,
+                **llm_verdict(tools, query, tools.goal),
                 suggested_tags=list(tools.localized),
                 goal=tools.goal,
                 path=tools.path,
@@ -170,6 +184,19 @@ def ask(
                 path_written = str(tr.path)
     out.update(transcript=path_written, map_dir=str(Path(map_dir).resolve()), run_hash=run_hash(map_dir), mode=method)
     return out
+
+
+def llm_verdict(tools, query: str, goal: dict | None) -> dict:
+    """``found``, ``reason`` and ``candidates`` of an LLM answer: found when the model set a goal;
+    the candidates are the baseline's, on its scale, so both modes answer alike."""
+    from tagmap.llm.baseline import baseline_for, candidates
+
+    ranking = baseline_for(tools).rank(query) if tools.resolver.tags else []
+    return {
+        "found": goal is not None,
+        "reason": None if goal is not None else "the model set no navigation goal (see its answer)",
+        "candidates": candidates(ranking),
+    }
 
 
 def _open_transcript(map_dir, transcript, kind: str, config, default: bool):

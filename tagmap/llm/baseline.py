@@ -337,6 +337,22 @@ class Baseline:
             out.sort(key=lambda r: -r["score"])
         return Analysis(s, why, out)
 
+    def named_by(self, word: str) -> str | None:
+        """The map's tag that ``word`` (as a whole) names through the tag knowledge: a tag whose
+        synonym, kind, parent or part it is (``wardrobe`` -> ``closet``, ``mattress`` -> ``bed``);
+        the strongest relation wins, then the most-seen tag. None when it names none."""
+        words = words_of(word)
+        if not words:
+            return None
+        whole = [(RELATIONS.index(rel), i) for i, rel, _t, a, b in self._terms.find(words) if (a, b) == (0, len(words))]
+        if not whole:
+            return None
+        rank, _ = min(whole)
+        rows = {i for r, i in whole if r == rank}
+        # a part of a part: the nearer whole wins (a mattress is the bed's, then the bedroom's)
+        nearer = {i for i in rows if not any(normalise(self.tags[j]) in self.entries[i].terms for j in rows - {i})}
+        return self.tags[min(nearer or rows)]
+
     def scores(self, query: str) -> tuple[np.ndarray, list[list[str]]]:
         """(score per tag, reasons per tag)."""
         a = self.analyse(query)
@@ -399,7 +415,9 @@ def baseline_for(tools) -> Baseline:
 def answer(tools, query: str, k: int = N_CANDIDATES, ranking: Sequence[dict] | None = None) -> dict:
     """Rank, localize the best tag that has a region and, unless the map has nothing for the
     request, set the goal there. Returns the parts of the ``ask`` dict: answer, found, reason,
-    candidates, suggested_tags, goal, path, tool_calls, ranking."""
+    candidates, suggested_tags, goal, path, tool_calls, ranking. A ``ranking`` given (the plain
+    reference) is followed as it is: its best tag with a region is the goal."""
+    decide = ranking is None
     absent: list[dict] = []
     if ranking is None:
         ranking, absent = baseline_for(tools).ranked(query, k)
@@ -414,7 +432,7 @@ def answer(tools, query: str, k: int = N_CANDIDATES, ranking: Sequence[dict] | N
             break
     suggested = [r["tag"] for r in ranking[:3]]
     cands = candidates(ranking, k)
-    reason = not_found_reason(query, chosen[0] if chosen else None, absent)
+    reason = not_found_reason(query, chosen[0] if chosen else None, absent) if decide or chosen is None else None
     if chosen is None or reason is not None:
         names = ", ".join(f"{c['tag']} ({c['score']:.2f})" for c in cands[:3]) or "none"
         return {

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import hashlib
 import re
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -71,21 +71,32 @@ def words_of(text: str) -> list[str]:
 
 class TermIndex:
     """Phrases that name things, by their first word: ``find(words)`` lists ``(owner, relation,
-    term, start, end)`` for every phrase that occurs in ``words`` as a contiguous run."""
+    term, start, end)`` for every phrase that occurs in ``words`` as a contiguous run. A phrase is
+    split into words only when its first word occurs in a request (building the index of every
+    known tag's names stays cheap)."""
 
     def __init__(self, owners: Iterable[tuple[object, dict[str, str]]]) -> None:
-        self._by_first: dict[str, list[tuple[list[str], object, str, str]]] = {}
+        self._by_first: dict[str, list[tuple[object, str, str]]] = {}
         for owner, terms in owners:
             for term, rel in terms.items():
-                tw = words_of(term)
-                if tw:
-                    self._by_first.setdefault(tw[0], []).append((tw, owner, rel, term))
+                head = term.split(None, 1)[0] if term else ""
+                if head.isalpha():
+                    key = stem(head.lower())
+                else:
+                    first = words_of(term)
+                    key = first[0] if first else ""
+                if key:
+                    self._by_first.setdefault(key, []).append((owner, rel, term))
+        self._words: dict[str, list[str]] = {}
 
     def find(self, words: list[str]) -> list[tuple]:
         out = []
         for a, w in enumerate(words):
-            for tw, owner, rel, term in self._by_first.get(w, ()):
-                if words[a : a + len(tw)] == tw:
+            for owner, rel, term in self._by_first.get(w, ()):
+                tw = self._words.get(term)
+                if tw is None:
+                    tw = self._words[term] = words_of(term)
+                if tw and words[a : a + len(tw)] == tw:
                     out.append((owner, rel, term, a, a + len(tw)))
         return out
 
@@ -103,20 +114,60 @@ class Entry:
     verbs: frozenset[str] = frozenset()  # its one-word terms that are also verbs ("iron", "store")
 
 
-def read_table(path: str | Path = KNOWLEDGE_FILE) -> dict[str, dict]:
-    """``{normalised tag: row}`` of a knowledge table (list columns split on ``|``)."""
-    out: dict[str, dict] = {}
-    for line in Path(path).read_text(encoding="utf-8").splitlines():
-        if not line or line.startswith("#") or line.startswith("tag\t"):
-            continue
-        cols = line.split("\t")
-        if len(cols) != len(COLUMNS):
-            continue
-        r = dict(zip(COLUMNS, cols))
-        for c in LIST_COLUMNS:
-            r[c] = [v for v in r[c].split("|") if v]
-        out[normalise(r["tag"])] = r
-    return out
+def _parse(line: str) -> dict | None:
+    cols = line.split("\t")
+    if len(cols) != len(COLUMNS):
+        return None
+    r = dict(zip(COLUMNS, cols))
+    for c in LIST_COLUMNS:
+        r[c] = [v for v in r[c].split("|") if v]
+    return r
+
+
+class Table(Mapping):
+    """``{normalised tag: row}`` of a knowledge table (list columns split on ``|``), each row
+    parsed when first asked for: a request needs a few dozen of its 4558 rows."""
+
+    def __init__(self, text: str) -> None:
+        self._lines: dict[str, str] = {}
+        self._rows: dict[str, dict | None] = {}
+        for line in text.splitlines():
+            if not line or line.startswith("#") or line.startswith("tag\t"):
+                continue
+            self._lines.setdefault(line.split("\t", 1)[0], line)  # the generator writes names normalised
+        self.digest = hashlib.sha256(text.encode()).hexdigest()[:16]
+
+    def __getitem__(self, name: str) -> dict:
+        if name not in self._rows:
+            line = self._lines.get(name)
+            self._rows[name] = _parse(line) if line is not None else None
+        row = self._rows[name]
+        if row is None:
+            raise KeyError(name)
+        return row
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._lines
+
+    def __iter__(self):
+        return iter(self._lines)
+
+    def __len__(self) -> int:
+        return len(self._lines)
+
+    def name_terms(self) -> list[tuple[str, str, list[str]]]:
+        """(name, kind, synonyms) of every row, read without parsing the whole row."""
+        out = []
+        for name, line in self._lines.items():
+            cols = line.split("\t", 6)
+            if len(cols) == 7:
+                out.append((name, cols[4], [v for v in cols[5].split("|") if v] if cols[1] == "wordnet" else []))
+        return out
+
+
+def read_table(path: str | Path = KNOWLEDGE_FILE) -> Table:
+    """The knowledge table of ``path`` (``Table``)."""
+    return Table(Path(path).read_text(encoding="utf-8"))
 
 
 def read_overlay(path: str | Path = OVERLAY_FILE) -> dict[str, str]:
@@ -149,7 +200,7 @@ class Knowledge:
     ) -> None:
         """``table`` / ``overlay``: already-read tables (None: the shipped files; an empty dict:
         none). ``use_table`` False leaves the WordNet table out (the overlay alone, as before)."""
-        self.table = (read_table() if table is None else table) if use_table else {}
+        self.table: Mapping[str, dict] = (read_table() if table is None else table) if use_table else {}
         self.overlay = read_overlay() if overlay is None else overlay
         self._cache: dict[str, Entry] = {}
         self._name_index: TermIndex | None = None
@@ -159,10 +210,16 @@ class Knowledge:
         """Every known tag by its name and its synonyms (what a request may ask for)."""
         if self._name_index is None:
             owners = []
-            for name, row in self.table.items():
+            if isinstance(self.table, Table):
+                named = self.table.name_terms()
+            else:
+                named = [
+                    (n, r["kind"], r["synonyms"] if r["source"] == "wordnet" else []) for n, r in self.table.items()
+                ]
+            for name, _kind, synonyms in named:
                 terms = {name: "name"}
-                for t in row["synonyms"] if row["source"] == "wordnet" else ():
-                    terms.setdefault(normalise(t), "synonym")
+                for t in synonyms:
+                    terms.setdefault(t, "synonym")
                 owners.append((name, terms))
             owners += [(name, {name: "name"}) for name in self.overlay if name not in self.table]
             self._name_index = TermIndex(owners)
@@ -171,9 +228,7 @@ class Knowledge:
     @property
     def digest(self) -> str:
         """A short hash of both tables (what cached embeddings of their texts depend on)."""
-        h = hashlib.sha256()
-        for name in sorted(self.table):
-            h.update(repr(sorted(self.table[name].items())).encode())
+        h = hashlib.sha256(str(getattr(self.table, "digest", sorted(self.table))).encode())
         for name in sorted(self.overlay):
             h.update(f"{name}\t{self.overlay[name]}\n".encode())
         return h.hexdigest()[:16]
