@@ -34,11 +34,12 @@ when the name has no noun sense):
   ``dinning table``) is a compound: a kind of its head (the longest WordNet lemma that ends it),
   the head's sense chosen as above among the senses whose gloss mentions the modifier when there
   are any (``computer monitor``: the display, not the supervisor);
-- a name with neither gets no row; at run time it borrows the row of the known name it ends
-  with, if any.
+- a dataset label with neither (ScanNet's ``refridgerator``) gets the row of the tag the class
+  tables map it to (``source`` ``class:fridge``); any other name gets no row, and at run time it
+  borrows the row of the known name it ends with, if any.
 
 Columns (``|`` between several values, spaces in lemmas):
-  tag, source (wordnet | compound), sense (lemma.pos.NN of WordNet's first lemma of the synset),
+  tag, source (wordnet | compound | class:<tag>), sense (lemma.pos.NN of WordNet's first lemma of the synset),
   lexname, synonyms (the synset's other lemmas), kinds (lemmas of its hyponyms two levels down,
   at most 40), parents (lemmas of its direct hypernyms, but not of broad ones with more than 100
   descendants such as room, machine or furniture; a compound's parent is its head), parts
@@ -390,11 +391,8 @@ def vocabulary() -> list[str]:
         cols = line.split("\t")
         if len(cols) > 2:
             names += [t for t in cols[2].split("|") if t]
-    for table in sorted((data / "class_tags").glob("*.tsv")):
-        for line in table.read_text(encoding="utf-8").splitlines():
-            if line.startswith("#") or line.startswith("class\t"):
-                continue
-            names += [c for c in line.split("\t")[:2] if c and c != "relabel"]
+    for label, tags in class_pairs():
+        names += [label, *tags]
     out: list[str] = []
     seen: set[str] = set()
     for n in names:
@@ -405,6 +403,28 @@ def vocabulary() -> list[str]:
     return out
 
 
+def class_pairs() -> list[tuple[str, list[str]]]:
+    """(dataset label, the tags the class tables map it to), from the ``class`` and ``tag``
+    columns of data/class_tags/*.tsv (their headers name them)."""
+    out: dict[str, list[str]] = {}
+    for table in sorted((REPO / "data" / "class_tags").glob("*.tsv")):
+        header: list[str] = []
+        for line in table.read_text(encoding="utf-8").splitlines():
+            cols = line.split("\t")
+            if line.startswith("#") or not line.strip():
+                continue
+            if not header:
+                header = cols
+                continue
+            row = dict(zip(header, cols))
+            label, tag = row.get("class", ""), row.get("tag", "")
+            if not label or not tag or "relabel" in (label, tag):
+                continue
+            key = " ".join(label.lower().replace("_", " ").split())
+            out.setdefault(key, []).append(" ".join(tag.lower().split()))
+    return list(out.items())
+
+
 def clean(text: str) -> str:
     return " ".join(text.replace("\t", " ").split())
 
@@ -413,6 +433,12 @@ def main(folder: str = "/usr/share/wordnet", target: str = str(REPO / "data" / "
     wn = WordNet(folder)
     names = vocabulary()
     rows = [r for r in (row(wn, n) for n in names) if r is not None]
+    have_rows = {r["tag"]: r for r in rows}
+    for label, tags in class_pairs():  # a label WordNet lacks is the tag it maps to
+        tag = next((t for t in tags if t != label and t in have_rows), None)
+        if label not in have_rows and tag is not None:
+            have_rows[label] = {**have_rows[tag], "tag": label, "source": f"class:{tag}", "synonyms": [tag]}
+            rows.append(have_rows[label])
     ram = {" ".join(t.lower().split()) for t in (REPO / "data/ram/ram_tag_list.txt").read_text().splitlines()}
     have = {r["tag"] for r in rows}
     n_ram = sum(1 for t in ram if t in have)

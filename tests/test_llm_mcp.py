@@ -60,7 +60,9 @@ def test_mcp_stdio_round_trip(qmap):
     assert out["bad_type"].is_error and out["bad_args"].is_error
     missing = json.loads(out["missing"].content[0].text)
     assert not out["missing"].is_error and missing["found"] is False and len(missing["nearest_tags"]) == 5
+    assert missing["reason"] and {"tag", "score"} == set(missing["candidates"][0])  # the ask answers' words
     assert out["resources"] == ["tagmap://prompt", "tagmap://tags"]
     assert out["prompt"].startswith("You are a helpful robot assistant.") and "- fridge\n" in out["prompt"]
     assert out["tags"]["n_tags"] == len(out["tags"]["tags"]) and out["tags"]["tags"][0]["tag"] == "wall"
-    assert json.loads(out["after"].content[0].text)["results"][0]["tag"] == "couch"
+    after = json.loads(out["after"].content[0].text)
+    assert after["results"][0]["tag"] == "couch" and after["found"] is True and after["reason"] is None
