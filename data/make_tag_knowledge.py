@@ -97,6 +97,7 @@ HOME = (
         "movable barrier",
         "device",
         "electronic equipment",
+        "cleaning implement",
     ),
     ("room",),
 )

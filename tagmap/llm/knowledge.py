@@ -170,15 +170,21 @@ def read_table(path: str | Path = KNOWLEDGE_FILE) -> Table:
     return Table(Path(path).read_text(encoding="utf-8"))
 
 
-def read_overlay(path: str | Path = OVERLAY_FILE) -> dict[str, str]:
-    """``{normalised tag: use line}`` of the hand-written overlay (``tag<TAB>use``)."""
-    out = {}
+def _overlay_lines(path: str | Path):
     for line in Path(path).read_text(encoding="utf-8").splitlines():
-        if not line.strip() or line.startswith("#") or "\t" not in line:
-            continue
-        tag, use = line.split("\t", 1)
-        out[normalise(tag)] = use.strip()
-    return out
+        if line.strip() and not line.startswith("#") and "\t" in line:
+            cols = line.split("\t")
+            yield normalise(cols[0]), cols[1].strip(), (cols[2].strip() if len(cols) > 2 else "")
+
+
+def read_overlay(path: str | Path = OVERLAY_FILE) -> dict[str, str]:
+    """``{normalised tag: use line}`` of the hand-written overlay (``tag<TAB>use[<TAB>replaces]``)."""
+    return {tag: use for tag, use, _mark in _overlay_lines(path)}
+
+
+def read_replaced(path: str | Path = OVERLAY_FILE) -> set[str]:
+    """The tags whose overlay line is marked ``replaces``: WordNet's row is wrong for them."""
+    return {tag for tag, _use, mark in _overlay_lines(path) if mark == "replaces"}
 
 
 def split_use(use: str) -> list[str]:
@@ -197,11 +203,15 @@ class Knowledge:
         table: dict[str, dict] | None = None,
         overlay: dict[str, str] | None = None,
         use_table: bool = True,
+        replaced: set[str] | None = None,
     ) -> None:
         """``table`` / ``overlay``: already-read tables (None: the shipped files; an empty dict:
-        none). ``use_table`` False leaves the WordNet table out (the overlay alone, as before)."""
+        none); ``replaced``: overlay tags that replace their WordNet row (None: those the shipped
+        overlay marks, when it is the shipped overlay). ``use_table`` False leaves the WordNet
+        table out (the overlay alone, as before)."""
         self.table: Mapping[str, dict] = (read_table() if table is None else table) if use_table else {}
         self.overlay = read_overlay() if overlay is None else overlay
+        self.replaced = (read_replaced() if overlay is None else set()) if replaced is None else set(replaced)
         self._cache: dict[str, Entry] = {}
         self._name_index: TermIndex | None = None
 
@@ -250,7 +260,7 @@ class Knowledge:
         name = normalise(tag)
         if name in self._cache:
             return self._cache[name]
-        row = self.table.get(name)
+        row = self.table.get(name) if name not in self.replaced else None
         use = self.overlay.get(name)
         source = "name"
         borrowed = None

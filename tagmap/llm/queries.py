@@ -131,12 +131,14 @@ def evaluate(
     config=None,
     progress: bool = False,
     preset: str = "default",
+    tools=None,
 ) -> dict:
-    """Run ``method`` ('baseline', 'plain' or 'llm' with ``config``) on every query of a map."""
+    """Run ``method`` ('baseline', 'plain' or 'llm' with ``config``) on every query of a map
+    (``tools``: an open ``TagMapTools`` of it to reuse)."""
     from tagmap.llm import api
     from tagmap.llm.resolver import normalise
 
-    tools = api.open_tools(map_dir)
+    tools = tools if tools is not None else api.open_tools(map_dir)
     tags = set(tools.tag_map.unique_tags())
     with_region = {normalise(t) for t in tags if tools.proposals_of(t)}
     rows = []
