@@ -35,6 +35,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+# as `tagmap ask` does (tagmap/cli/ask.py, one_blas_thread): a request is one short sentence, and
+# BLAS threads only wait on each other; the in-process figures run under the same setting
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+os.environ.setdefault("MKL_NUM_THREADS", "1")
 
 QUERIES = [
     "please heat up my lunch",

@@ -60,7 +60,7 @@ def _header(data: bytes, path: Path) -> tuple[str, list[tuple[str, int, list[tup
         raise InputError(f"{path}: not a PLY file (no 'ply' ... 'end_header' header); rebuild the mesh")
     nl = data.find(b"\n", end)
     lines = data[:end].decode("ascii", "replace").splitlines()
-    fmt, elements = "", []
+    fmt, elements = "", []  # type: tuple[str, list[tuple[str, int, list[tuple]]]]
     for line in lines[1:]:
         f = line.split()
         if not f or f[0] in ("comment", "obj_info"):
@@ -97,10 +97,10 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
                 cols = [i for i, pr in enumerate(props) if pr[0] in ("x", "y", "z")]
                 vertices = np.array([[float(r.split()[i]) for i in cols] for r in part]).reshape(-1, 3)
             elif name == "face":
-                faces = [[int(v) for v in r.split()] for r in part]
-                if any(f[0] != 3 for f in faces):
+                listed = [[int(v) for v in r.split()] for r in part]
+                if any(f[0] != 3 for f in listed):
                     raise InputError(f"{p}: faces that are not triangles; triangulate the mesh")
-                triangles = np.array([f[1:4] for f in faces], np.int64).reshape(-1, 3)
+                triangles = np.array([f[1:4] for f in listed], np.int64).reshape(-1, 3)
         return vertices, triangles
     for name, count, props in elements:
         if any(pr[0] == "list" for pr in props):
@@ -118,10 +118,10 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         dtype = np.dtype([(pr[0], order + _PLY_TYPES[pr[1]]) for pr in props])
         if offset + count * dtype.itemsize > len(data):
             raise InputError(f"{p}: truncated PLY file ({name} data missing); rebuild the mesh")
-        rows = np.frombuffer(data, dtype, count, offset)
+        values = np.frombuffer(data, dtype, count, offset)
         offset += count * dtype.itemsize
         if name == "vertex":
-            vertices = np.column_stack([rows[c].astype(np.float64) for c in ("x", "y", "z")])
+            vertices = np.column_stack([values[c].astype(np.float64) for c in ("x", "y", "z")])
     if len(triangles) and (triangles.min() < 0 or triangles.max() >= len(vertices)):
         raise InputError(f"{p}: a face names a vertex the file does not have; rebuild the mesh")
     return vertices, triangles
@@ -272,7 +272,8 @@ class TriangleGrid:
             try:
                 cache.parent.mkdir(parents=True, exist_ok=True)
                 with atomic_path(cache, suffix=".npz") as tmp:
-                    np.savez(tmp, stamp=np.array(json.dumps(stamp)), **grid.to_arrays())
+                    arrays: dict = {"stamp": np.array(json.dumps(stamp)), **grid.to_arrays()}
+                    np.savez(tmp, **arrays)
             except OSError as exc:  # a cache is an optimisation: say so and go on
                 log.warning("%s: could not write the mesh grid cache (%s)", cache, exc)
         return grid

@@ -88,7 +88,7 @@ class SegmentTester:
         self._loaded = False
         self._mesh = None
         self._scene = None
-        self._grid = None
+        self._grid: Any = None
         if mesh is not None and not isinstance(mesh, (str, os.PathLike)):
             self._load()
 

@@ -8,6 +8,8 @@ import ipaddress
 import json
 import os
 import socket
+import subprocess
+import sys
 import threading
 from collections.abc import Callable
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -204,6 +206,18 @@ def free_port() -> int:
     port = s.getsockname()[1]
     s.close()
     return port
+
+
+def run_cli(*args, timeout: float = 300, **env) -> subprocess.CompletedProcess:
+    """``tagmap ARGS`` in a fresh process with ``offline_env(**env)``."""
+    main = "import sys; from tagmap.cli import main; sys.exit(main())"
+    return subprocess.run(
+        [sys.executable, "-c", main, *map(str, args)],
+        capture_output=True,
+        text=True,
+        env=offline_env(**env),
+        timeout=timeout,
+    )
 
 
 # --- maps ------------------------------------------------------------------------------------------------

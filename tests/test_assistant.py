@@ -11,7 +11,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from llm_helpers import StubServer, completion, no_network, offline_env  # noqa: F401
+from llm_helpers import StubServer, completion, no_network, offline_env, run_cli  # noqa: F401
 
 from tagmap.llm import ask
 from tagmap.llm.knowledge import KNOWLEDGE_FILE, Knowledge, read_table
@@ -19,7 +19,6 @@ from tagmap.llm.synthetic import build_query_map
 from tagmap.resources import data_dir
 
 pytestmark = pytest.mark.usefixtures("no_network")
-MAIN = "import sys; from tagmap.cli import main; sys.exit(main())"
 HEAVY = ("open3d", "torch", "plotly", "dash", "scipy", "pandas")
 
 
@@ -30,13 +29,7 @@ def apartment(tmp_path_factory):
 
 
 def tagmap(*args, **env):
-    return subprocess.run(
-        [sys.executable, "-c", MAIN, *map(str, args)],
-        capture_output=True,
-        text=True,
-        env=offline_env(**env),
-        timeout=300,
-    )
+    return run_cli(*args, **env)
 
 
 # --- "not here" ---------------------------------------------------------------------------------------

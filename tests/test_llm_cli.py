@@ -9,13 +9,12 @@ import subprocess
 import sys
 
 import pytest
-from llm_helpers import NetworkUsed, no_network, offline_env, query_map  # noqa: F401
+from llm_helpers import NetworkUsed, no_network, offline_env, query_map, run_cli  # noqa: F401
 
 from tagmap.llm import config as llm_config
 from tagmap.llm.prompt import system_prompt
 
 pytestmark = pytest.mark.usefixtures("no_network")
-MAIN = "import sys; from tagmap.cli import main; sys.exit(main())"
 
 
 @pytest.fixture(scope="module")
@@ -24,13 +23,7 @@ def qmap(tmp_path_factory):
 
 
 def tagmap(*args, **env):
-    return subprocess.run(
-        [sys.executable, "-c", MAIN, *map(str, args)],
-        capture_output=True,
-        text=True,
-        env=offline_env(**env),
-        timeout=180,
-    )
+    return run_cli(*args, timeout=180, **env)
 
 
 def test_ask_without_a_server_runs_the_baseline_and_says_so(qmap, tmp_path):

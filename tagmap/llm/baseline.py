@@ -322,7 +322,7 @@ class Baseline:
                 continue
             s[i] += TERM_BONUS[rel]
             why[i].append("named in the request" if rel == "name" else f"the request names its {rel} {term!r}")
-        out = []
+        out: list[dict] = []
         top = np.argsort(-s, kind="stable")[:3]
         if absent:
             a_emb = enc[1:]

@@ -118,7 +118,7 @@ def _parse(line: str) -> dict | None:
     cols = line.split("\t")
     if len(cols) != len(COLUMNS):
         return None
-    r = dict(zip(COLUMNS, cols))
+    r: dict = dict(zip(COLUMNS, cols))
     for c in LIST_COLUMNS:
         r[c] = [v for v in r[c].split("|") if v]
     return r

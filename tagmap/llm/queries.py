@@ -48,7 +48,7 @@ def read_queries(path: str | os.PathLike) -> list[dict]:
         raise InputError(
             f"{p}: queries file not found (lines of query<TAB>acceptable|tags; see data/paper_queries.tsv)"
         )
-    out = []
+    out: list[dict] = []
     names = ["query", "acceptable", "paper_success"]
     for n, line in enumerate(p.read_text(encoding="utf-8").splitlines(), 1):
         if not line.strip() or line.lstrip().startswith("#"):
