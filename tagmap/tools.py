@@ -37,7 +37,7 @@ import pyarrow as pa
 from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.errors import TagmapError
-from tagmap.llm.resolver import normalise as normalise_text
+from tagmap.llm import baseline
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
@@ -229,32 +229,15 @@ class TagMapTools:
             "tag": tag,
             "message": message,
             "reason": message,
-            "candidates": self._candidates(str(tag)),
+            "candidates": baseline.candidates_for(self, str(tag)),
             "nearest_tags": res.nearest_tags(),
         }
-
-    def _candidates(self, text: str) -> list[dict]:
-        """The map's tags that serve ``text`` best, ``[{tag, score}]`` (the baseline's ranking)."""
-        from tagmap.llm.baseline import baseline_for, candidates
-
-        if not normalise_text(text) or not self.resolver.tags:
-            return []
-        return candidates(baseline_for(self).rank(text, N_NEAREST_TAGS))
 
     def resolve(self, tag: str):
         """How ``tag`` maps onto the map's vocabulary (a ``tagmap.llm.resolver.Resolution``):
         exact, else by meaning above the snap threshold, else by the tag knowledge (the tag whose
         WordNet synonym, kind, parent or part ``tag`` is: ``method`` "synonym"), else not found."""
-        res = self.resolver.resolve(str(tag), N_NEAREST_TAGS)
-        if res.found or not normalise_text(tag):
-            return res
-        from tagmap.llm.baseline import baseline_for
-        from tagmap.llm.resolver import Resolution
-
-        used = baseline_for(self).named_by(str(tag))
-        if used is None:
-            return res
-        return Resolution(str(tag), used, "synonym", None, res.nearest)
+        return baseline.resolve(self, str(tag), self.resolver.resolve(str(tag), N_NEAREST_TAGS))
 
     def _resolve(self, tag: str):
         return self.resolve(tag)
@@ -416,33 +399,7 @@ class TagMapTools:
         """The ``k`` tags of the map that serve ``text`` best, by what they are (the tag knowledge)
         and mean: ``score`` on the offline baseline's scale, ``similarity`` the cosine of the names.
         ``found`` is false (with a ``reason``) when no tag of the map serves it."""
-        from tagmap.llm.baseline import baseline_for, candidates, not_found_reason
-
-        k = max(1, min(int(k), MAX_SEARCH_K))
-        counts = self.tag_map.tag_counts()
-        text = str(text)
-        if not self.resolver.tags:
-            return {"found": False, "query": text, "reason": "the map has no tags", "candidates": [], "results": []}
-        b = baseline_for(self)
-        ranking, absent = b.ranked(text, k)
-        cos = dict(zip(self.resolver.tags, self.resolver.scores(text).tolist()))
-        results = [
-            {
-                "tag": r["tag"],
-                "score": r["score"],
-                "similarity": round(float(cos[r["tag"]]), 4),
-                "n_viewpoints": counts.get(r["tag"], 0),
-            }
-            for r in ranking
-        ]
-        reason = not_found_reason(text, ranking[0] if ranking else None, absent)
-        return {
-            "found": reason is None,
-            "query": text,
-            "reason": reason,
-            "candidates": candidates(ranking),
-            "results": results,
-        }
+        return baseline.search(self, str(text), max(1, min(int(k), MAX_SEARCH_K)))
 
     def navigation_goal(self, target: Any) -> dict:
         """The goal for a proposal id (or a point): where to stand, facing what, and the path there.

@@ -474,3 +474,49 @@ def answer(tools, query: str, k: int = N_CANDIDATES, ranking: Sequence[dict] | N
         "tool_calls": n_calls,
         "ranking": ranking,
     }
+
+
+# --- what the tools say with it ------------------------------------------------------------------------
+def candidates_for(tools, text: str) -> list[dict]:
+    """The map's tags that serve ``text`` best, ``[{tag, score}]`` (a not-found result's)."""
+    if not normalise(text) or not tools.resolver.tags:
+        return []
+    return candidates(baseline_for(tools).rank(text, N_CANDIDATES))
+
+
+def resolve(tools, word: str, res):
+    """A resolver's answer ``res`` for ``word``, else the tag the word names in the tag knowledge
+    (method ``synonym``), else ``res``."""
+    if res.found or not normalise(word):
+        return res
+    from tagmap.llm.resolver import Resolution
+
+    used = baseline_for(tools).named_by(word)
+    return res if used is None else Resolution(word, used, "synonym", None, res.nearest)
+
+
+def search(tools, text: str, k: int) -> dict:
+    """``search_tags``: the ``k`` best tags by the baseline's score (with the names' cosine as
+    ``similarity``), ``found``, ``reason`` and ``candidates`` as an ``ask`` answer has them."""
+    if not tools.resolver.tags:
+        return {"found": False, "query": text, "reason": "the map has no tags", "candidates": [], "results": []}
+    counts = tools.tag_map.tag_counts()
+    ranking, absent = baseline_for(tools).ranked(text, k)
+    cos = dict(zip(tools.resolver.tags, tools.resolver.scores(text).tolist()))
+    results = [
+        {
+            "tag": r["tag"],
+            "score": r["score"],
+            "similarity": round(float(cos[r["tag"]]), 4),
+            "n_viewpoints": counts.get(r["tag"], 0),
+        }
+        for r in ranking
+    ]
+    reason = not_found_reason(text, ranking[0] if ranking else None, absent)
+    return {
+        "found": reason is None,
+        "query": text,
+        "reason": reason,
+        "candidates": candidates(ranking),
+        "results": results,
+    }
