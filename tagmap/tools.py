@@ -9,10 +9,12 @@ tags); ``set_navigation_goal(target)`` turns a proposal (or a point) into a goal
 to, with the path there from the start; ``list_tags()`` lists the vocabulary of the map.
 
 Tags are looked up through ``tagmap.llm.resolver``: exact after normalisation, else snapped to the
-tag nearest by meaning above a documented cosine (results then carry ``requested`` and ``used``),
-else ``found: false`` with ``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable
-dict; errors an LLM can recover from are results too (``found: false`` or ``error``), never
-exceptions.
+tag nearest by meaning above a documented cosine, else to the tag the word names in the tag
+knowledge (a WordNet synonym, kind, parent or part: ``wardrobe`` -> ``closet``; results then carry
+``requested`` and ``used``), else ``found: false`` with a ``reason``, ``candidates`` (the map's
+tags that serve the word best, ``{tag, score}`` on the offline baseline's scale) and
+``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable dict; errors an LLM can
+recover from are results too (``found: false`` or ``error``), never exceptions.
 
 ``tool_schemas()`` gives OpenAI Chat Completions function-tool definitions and ``call(name, args)``
 validates (``tagmap.llm.validation``) and dispatches a tool call (``args`` as the JSON string the
@@ -36,6 +38,7 @@ from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
+from tagmap.llm import baseline
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
@@ -113,7 +116,9 @@ class TagMapTools:
             tm = artifacts.load_map(d)
             proposals_path = d / artifacts.PROPOSALS_FILE
             proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
-            graph = PoseGraph.load(d)
+            from tagmap.llm.paths import cache_dir
+
+            graph = PoseGraph.load(d, mesh_cache_dir=lambda: cache_dir(d))
             runs = {"viewpoints.parquet + tags.parquet": tm.run_hash}
             if proposals is not None:
                 runs[artifacts.PROPOSALS_FILE] = integrity.run_hash_of(proposals)
@@ -220,10 +225,24 @@ class TagMapTools:
 
     def _not_in_map(self, tag: str, resolution=None) -> dict:
         res = resolution or self._resolve(tag)
-        return {"found": False, "tag": tag, "message": f"{tag!r} is not in the map", "nearest_tags": res.nearest_tags()}
+        message = f"{tag!r} is not in the map"
+        return {
+            "found": False,
+            "tag": tag,
+            "message": message,
+            "reason": message,
+            "candidates": baseline.candidates_for(self, str(tag)),
+            "nearest_tags": res.nearest_tags(),
+        }
+
+    def resolve(self, tag: str):
+        """How ``tag`` maps onto the map's vocabulary (a ``tagmap.llm.resolver.Resolution``):
+        exact, else by meaning above the snap threshold, else by the tag knowledge (the tag whose
+        WordNet synonym, kind, parent or part ``tag`` is: ``method`` "synonym"), else not found."""
+        return baseline.resolve(self, str(tag), self.resolver.resolve(str(tag), N_NEAREST_TAGS))
 
     def _resolve(self, tag: str):
-        return self.resolver.resolve(str(tag), N_NEAREST_TAGS)
+        return self.resolve(tag)
 
     def _region(self, region_id: str) -> tuple[np.ndarray | None, dict | None, dict | None]:
         """((lo, hi) box, proposal row, None) for a proposal id, or (None, None, error result)."""
@@ -328,6 +347,12 @@ class TagMapTools:
                 similarity=res.score,
                 message=f"{tag!r} is not a tag of the map; used the nearest by meaning, {resolved!r}",
             )
+        elif res.method == "synonym":
+            out.update(
+                requested=str(tag),
+                used=resolved,
+                message=f"{tag!r} is not a tag of the map; used {resolved!r}, which it names (tag knowledge)",
+            )
         elif resolved != tag:
             out["matched"] = f"{tag!r} matched the map's tag {resolved!r}"
         if len(rows) > MAX_PROPOSALS:
@@ -373,13 +398,10 @@ class TagMapTools:
         return out
 
     def search_tags(self, text: str, k: int = 10) -> dict:
-        """The ``k`` tags of the map nearest to ``text`` by meaning, with cosine scores."""
-        k = max(1, min(int(k), MAX_SEARCH_K))
-        counts = self.tag_map.tag_counts()
-        results = [
-            {"tag": t, "score": s, "n_viewpoints": counts.get(t, 0)} for t, s in self.resolver.nearest(str(text), k)
-        ]
-        return {"found": bool(results), "query": str(text), "results": results}
+        """The ``k`` tags of the map that serve ``text`` best, by what they are (the tag knowledge)
+        and mean: ``score`` on the offline baseline's scale, ``similarity`` the cosine of the names.
+        ``found`` is false (with a ``reason``) when no tag of the map serves it."""
+        return baseline.search(self, str(text), max(1, min(int(k), MAX_SEARCH_K)))
 
     def navigation_goal(self, target: Any) -> dict:
         """The goal for a proposal id (or a point): where to stand, facing what, and the path there.

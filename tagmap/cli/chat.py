@@ -60,7 +60,9 @@ def _readline():
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagmap.cli.ask import answer_text, format_goal, llm_config, parse_start
+    from tagmap.cli.ask import answer_text, format_goal, llm_config, one_blas_thread, parse_start
+
+    one_blas_thread()
     from tagmap.llm import api
     from tagmap.llm.client import ChatSession, LLMUnavailable
     from tagmap.llm.prompt import system_prompt
@@ -84,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             mode="chat",
             server=config.public(),
         )
-        session = ChatSession(tools, config, system_prompt(tools.resolver.tags), transcript)
+        session = ChatSession(tools, config, system_prompt(tools.resolver.tags, preset=args.preset), transcript)
         api.pick_model(session)
     interactive = sys.stdin.isatty()
     rl = _readline() if interactive else None
@@ -132,6 +134,8 @@ def run(args: argparse.Namespace) -> int:
                     transcript=False,
                 )
                 print(answer_text(res["answer"], res["mode"]))
+                if not res["found"]:
+                    print(format_goal(res))
             else:
                 try:
                     turn = session.ask(line)

@@ -9,7 +9,11 @@ characters, whitespace as single spaces, at most 200 characters, not starting wi
 listed as it is, the paper's ``12 - coffee table``; any other a map from elsewhere holds is
 listed as a JSON string (``13 - "line\\nbreak"``), so it can neither add lines of its own nor
 reorder text; a name over 200 characters is left out of the list (counted among those
-``search_tags`` finds), so one long tag cannot use up the budget of the others."""
+``search_tags`` finds), so one long tag cannot use up the budget of the others.
+
+Presets: ``default`` adds ``NOT_FOUND`` after the paragraph on setting the goal (the model may
+answer that the map has nothing for the request, and sets no goal then); ``paper`` is the paper's
+prompt as published."""
 
 from __future__ import annotations
 
@@ -25,6 +29,11 @@ DATA_DIR = data_dir()
 PROMPT_FILE = DATA_DIR / "llm_system_prompt.txt"
 MAX_PROMPT_TAGS = 600
 MAX_PROMPT_CHARS = 12_000
+PRESETS = ("default", "paper")
+NOT_FOUND = (
+    " If no tag of the map fits the request, do not set a navigation goal: say that it is not in this map, "
+    "and name the nearest tags."
+)
 
 
 def prompt_tag(tag: str) -> str | None:
@@ -54,6 +63,7 @@ def system_prompt(
     max_tags: int = MAX_PROMPT_TAGS,
     max_chars: int = MAX_PROMPT_CHARS,
     template: str | Path | None = None,
+    preset: str = "default",
 ) -> str:
     """The prompt for a map whose tags are ``tags`` (most-seen first)."""
     text = Path(template or PROMPT_FILE).read_text(encoding="utf-8")
@@ -65,4 +75,5 @@ def system_prompt(
             f"\nThe map has {len(tags)} tags; only the {len(lines)} seen from the most viewpoints are listed "
             f"below. The other {n_left} are not listed: find them with search_tags(text).\n"
         )
-    return Template(text).safe_substitute(tags="\n".join(lines), tag_note=note).rstrip() + "\n"
+    not_found = NOT_FOUND if preset != "paper" else ""
+    return Template(text).safe_substitute(tags="\n".join(lines), tag_note=note, not_found=not_found).rstrip() + "\n"
