@@ -169,6 +169,32 @@ class GraphPath:
         }
 
 
+def route(graph: PoseGraph | None, start: np.ndarray, goal: np.ndarray) -> tuple[dict | None, str | None]:
+    """The path from ``start`` to ``goal`` as the tools report it (``length_m``, ``points``,
+    ``method``, ``start``; coordinates rounded to the micrometre), or ``(None, reason)`` when the
+    graph has no path: over the pose graph when there is one with nodes, else a straight line."""
+
+    def pt(p: np.ndarray) -> list[float]:
+        return [round(float(v), 6) for v in p]
+
+    if graph is not None and graph.n_nodes:
+        gp = graph.path(start, goal)
+        if not gp.reachable:
+            return None, f"no path from the start to the goal: {gp.reason}"
+        mids = graph.node_positions(gp.nodes) if gp.nodes else np.zeros((0, 3))
+        pts = np.vstack([start[None], mids, goal[None]])
+        keep = np.r_[True, np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)]
+        path = {"length_m": round(float(gp.length_m), 6), "points": [pt(p) for p in pts[keep]], "method": "pose_graph"}
+    else:
+        path = {
+            "length_m": round(float(np.linalg.norm(goal - start)), 6),
+            "points": [pt(start), pt(goal)],
+            "method": "straight_line",
+        }
+    path["start"] = pt(start)
+    return path, None
+
+
 def _place(p: Any) -> tuple[np.ndarray, np.ndarray]:
     """A point (3 numbers) or a box (6 numbers: xmin, ymin, zmin, xmax, ymax, zmax) -> (lo, hi)."""
     a = np.asarray(p, dtype=np.float64).reshape(-1)

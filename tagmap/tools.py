@@ -39,7 +39,7 @@ from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
 from tagmap.llm import baseline
-from tagmap.posegraph import PoseGraph
+from tagmap.posegraph import PoseGraph, route
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
 
@@ -470,31 +470,9 @@ class TagMapTools:
         if tag is None:  # a point: how far the goal is from it (the graph node or the point itself)
             goal["moved_m"] = _f(float(np.linalg.norm(point - box6[:3])))
         start, start_vid = self.start
-        path = None
-        message = None
-        if start is not None:
-            if pg is not None and pg.n_nodes:
-                gp = pg.path(start, point)
-                if gp.reachable:
-                    mids = pg.node_positions(gp.nodes) if gp.nodes else np.zeros((0, 3))
-                    pts = np.vstack([start[None], mids, point[None]])
-                    keep = np.r_[True, np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)]
-                    path = {
-                        "length_m": _f(gp.length_m),
-                        "points": [[_f(v) for v in p] for p in pts[keep]],
-                        "method": "pose_graph",
-                    }
-                else:
-                    message = f"no path from the start to the goal: {gp.reason}"
-            else:
-                path = {
-                    "length_m": _f(float(np.linalg.norm(point - start))),
-                    "points": [[_f(v) for v in start], [_f(v) for v in point]],
-                    "method": "straight_line",
-                }
-            if path is not None:
-                path["start"] = [_f(v) for v in start]
-                path["start_viewpoint_id"] = start_vid
+        path, message = (None, None) if start is None else route(pg, start, point)
+        if path is not None:
+            path["start_viewpoint_id"] = start_vid
         out = {"found": True, "goal": goal, "path": path}
         if message:
             out["message"] = message
