@@ -37,6 +37,15 @@ def _shown(f: OptionField) -> str:
     return f.format(value) if value is not None else ""
 
 
+def _experimental_notes(f: OptionField) -> list[str]:
+    """'experimental ...' for an option or choices that were measured and lost (hidden from --help)."""
+    if f.experimental:
+        return ["experimental: docs/localization.md"]
+    if f.experimental_choices:
+        return [f"{' and '.join(f.experimental_choices)} experimental: docs/localization.md"]
+    return []
+
+
 def render_cfg_section() -> str:
     """The commented option lines of luigi.cfg's [BuildTagMap] section."""
     lines = [CFG_BEGIN]
@@ -47,12 +56,17 @@ def render_cfg_section() -> str:
             continue
         head = f"# --- {STAGE_TITLES[stage]} ({cls.__name__}) "
         lines += ["#", head + "-" * max(3, 100 - len(head))]
+        current = None
         for f in fields:
             seen.add(f.name)
+            if f.group is not None and f.group != current:  # a GroupedOptions class: a line per group
+                lines.append(f"# {cls.group_help(f.group)}")
+            current = f.group
             notes = []
             choices = f.choice_values()
             if choices is not None:
                 notes.append("one of " + " | ".join(choices))
+            notes += _experimental_notes(f)
             if f.default is None:
                 notes.append("unset by default; an example value below")
             if f.config is not None:
@@ -85,6 +99,7 @@ def render_parameter_table() -> str:
             choices = f.choice_values()
             if choices is not None:
                 meaning += f" ({', '.join(choices)})"
+            meaning += "".join(f" ({note})" for note in _experimental_notes(f))
             rows.append(
                 f"| `{f.name}` (`{f.flag}`) | {', '.join(users)} | `{default}` | "
                 f"{'yes' if f.significant else 'no'} | {meaning} |"

@@ -10,7 +10,17 @@ are older spellings the CLI still accepts, hidden from its help.
 
 From these declarations come the Luigi parameters (``pipeline/params.py``), the argparse flags
 (``tagmap/cli/_options.py``), the commented ``luigi.cfg`` section and the parameter table of
-docs/pipeline.md (a test fails when those two drift). Modelled on pycolmap's options objects
+docs/pipeline.md (a test fails when those two drift).
+
+Options may be nested (nerfstudio's configs, the authors' ``params["voxel_voting"]``): a
+:class:`GroupedOptions` class is made of :func:`group` fields, each an options class of its own.
+Its *flat* names (every field of every group) stay the public contract: ``Cls(**flat)``,
+``from_dict`` / ``to_dict``, ``hash_dict``, the Luigi parameters and the flags are flat, and
+``opts.flat_name`` reads through to the group; ``opts.group.name`` is the nested spelling.
+An option declared ``experimental`` (or a choice listed in ``experimental_choices``) is a mode that
+was measured and lost: still accepted everywhere, left out of ``--help``.
+
+Modelled on pycolmap's options objects
 (``todict``, ``summary``): ``to_dict`` / ``from_dict`` (JSON, validating, unknown keys refused),
 ``validate`` (one :class:`~tagmap.errors.InputError` line naming the flag and the fix),
 ``hash_dict`` (significant fields only) and ``summary``.
@@ -31,6 +41,7 @@ from typing import Any, ClassVar, TypeVar
 from tagmap.errors import InputError
 
 _META = "tagmap_option"
+_GROUP = "tagmap_option_group"
 KINDS = ("bool", "int", "float", "str", "floats")
 
 T = TypeVar("T", bound="Options")
@@ -56,6 +67,19 @@ class OptionField:
     exclusive_maximum: float | None
     metavar: str | None
     example: Any  # a value to show in luigi.cfg for an option whose default is unset
+    experimental: bool = False  # measured and lost: accepted, left out of --help
+    experimental_choices: tuple[str, ...] = ()  # choices that are such modes
+    group: str | None = None  # the group field of a GroupedOptions class holding this option
+
+    def visible_choices(self) -> tuple[str, ...] | None:
+        """The choices ``--help`` lists (the experimental ones left out)."""
+        choices = self.choice_values()
+        return None if choices is None else tuple(c for c in choices if c not in self.experimental_choices)
+
+    def is_experimental(self, value: Any) -> bool:
+        """Whether ``value`` of this option is an experimental mode (an experimental option set to
+        something other than its default, or an experimental choice)."""
+        return (self.experimental and value != self.default) or value in self.experimental_choices
 
     def choice_values(self) -> tuple[str, ...] | None:
         if self.choices is None:
@@ -135,6 +159,8 @@ def option(
     exclusive_maximum: float | None = None,
     metavar: str | None = None,
     example: Any = None,
+    experimental: bool = False,
+    experimental_choices: tuple[str, ...] = (),
 ) -> Any:
     """A dataclass field of an :class:`Options` class (see the module docstring)."""
     meta = {
@@ -150,8 +176,16 @@ def option(
         "exclusive_maximum": exclusive_maximum,
         "metavar": metavar,
         "example": example,
+        "experimental": experimental,
+        "experimental_choices": tuple(experimental_choices),
     }
     return dataclasses.field(default=default, metadata={_META: meta})
+
+
+def group(options_cls: type, help: str) -> Any:
+    """A field of a :class:`GroupedOptions` class holding a nested options object (default: the
+    class's defaults); ``help`` is the group's one-line description (the title of its flags)."""
+    return dataclasses.field(default_factory=options_cls, metadata={_GROUP: {"cls": options_cls, "help": help}})
 
 
 def parse_floats(text: Any, flag: str = "--values") -> tuple[float, ...]:
@@ -251,16 +285,81 @@ class Options:
         """Cross-field or structural problems as (field name, 'must be ...; fix') pairs."""
         return []
 
+    def experimental_in_use(self) -> list[OptionField]:
+        """The options whose value is an experimental mode (``OptionField.is_experimental``)."""
+        return [f for f in self.option_fields() if f.is_experimental(getattr(self, f.name))]
+
     def summary(self) -> str:
-        """A readable listing of every option with its value and help (like pycolmap's)."""
+        """A readable listing of every option with its value and help (like pycolmap's), under
+        a line per group for grouped options."""
         fields = self.option_fields()
         width = max((len(f.name) for f in fields), default=0)
         lines = [f"{type(self).__name__}:"]
+        current = None
         for f in fields:
+            if f.group != current and f.group is not None:
+                lines.append(f"  [{f.group}]")
+            current = f.group
             shown = repr(getattr(self, f.name))
             mark = "" if f.significant else "  (not hashed)"
             lines.append(f"  {f.name:<{width}} = {shown:<12} {f.help}{mark}")
         return "\n".join(lines)
+
+
+class GroupedOptions(Options):
+    """Options made of nested groups (``group`` fields, each an :class:`Options` class).
+
+    Subclasses are ``@dataclass(frozen=True, init=False)``: they are built from flat names
+    (``Cls(voxel_size_m=0.1)``, what Luigi, the flags and manifests give), from group objects
+    (``Cls(clustering=ClusteringOptions(...))``) or both (flat names win). ``opts.flat_name`` reads
+    the option from its group. Each group validates itself; ``_problems`` may add checks that
+    cross groups.
+    """
+
+    def __init__(self, **values: Any) -> None:
+        groups = type(self).groups()
+        of_name = _group_of_name(type(self))
+        given: dict[str, Any] = {}
+        flat: dict[str, dict[str, Any]] = {name: {} for name in groups}
+        for key, value in values.items():
+            if key in groups:
+                if not isinstance(value, groups[key]):
+                    raise TypeError(f"{type(self).__name__}: {key} must be a {groups[key].__name__}")
+                given[key] = value
+            elif key in of_name:
+                flat[of_name[key]][key] = value
+            else:
+                raise TypeError(f"{type(self).__name__}() got an unexpected keyword argument {key!r}")
+        for name, cls in groups.items():
+            base = given.get(name)
+            if base is None:
+                value = cls(**flat[name])
+            else:
+                value = base.replace(**flat[name]) if flat[name] else base
+            object.__setattr__(self, name, value)
+        for name, message in self._problems():
+            f = self.option_field(name)
+            raise InputError(f"{f.flag} {message} (option {name})")
+
+    def __getattr__(self, name: str) -> Any:
+        # only reached when normal lookup fails: a flat option name reads through to its group
+        group_name = _group_of_name(type(self)).get(name)
+        if group_name is None:
+            raise AttributeError(f"{type(self).__name__!r} object has no attribute {name!r}")
+        return getattr(object.__getattribute__(self, group_name), name)
+
+    @classmethod
+    def groups(cls) -> dict[str, type]:
+        """Group field name -> its options class, in declaration order."""
+        return {f.name: f.metadata[_GROUP]["cls"] for f in dataclasses.fields(cls)}  # type: ignore[arg-type]
+
+    @classmethod
+    def group_help(cls, name: str) -> str:
+        return next(f.metadata[_GROUP]["help"] for f in dataclasses.fields(cls) if f.name == name)  # type: ignore[arg-type]
+
+    def replace(self: T, **changes: Any) -> T:
+        groups = {name: getattr(self, name) for name in type(self).groups()}  # type: ignore[attr-defined]
+        return type(self)(**{**groups, **changes})
 
 
 def _json_value(value: Any) -> Any:
@@ -270,12 +369,26 @@ def _json_value(value: Any) -> Any:
 _FIELDS_CACHE: dict[type, tuple[OptionField, ...]] = {}
 
 
+_GROUP_OF_NAME: dict[type, dict[str, str]] = {}
+
+
+def _group_of_name(cls: type) -> dict[str, str]:
+    """Flat option name -> the group field holding it (a GroupedOptions class)."""
+    if cls not in _GROUP_OF_NAME:
+        _GROUP_OF_NAME[cls] = {f.name: f.group for f in _option_fields(cls) if f.group is not None}
+    return _GROUP_OF_NAME[cls]
+
+
 def _option_fields(cls: type) -> tuple[OptionField, ...]:
     if cls in _FIELDS_CACHE:
         return _FIELDS_CACHE[cls]
     hints = typing.get_type_hints(cls)
-    out = []
+    out: list[OptionField] = []
     for fld in dataclasses.fields(cls):
+        nested = fld.metadata.get(_GROUP)
+        if nested is not None:
+            out.extend(dataclasses.replace(f, group=fld.name) for f in _option_fields(nested["cls"]))
+            continue
         meta = fld.metadata.get(_META)
         if meta is None:
             raise TypeError(f"{cls.__name__}.{fld.name}: declare options with tagmap.options.option()")
@@ -298,6 +411,8 @@ def _option_fields(cls: type) -> tuple[OptionField, ...]:
                 exclusive_maximum=meta["exclusive_maximum"],
                 metavar=meta["metavar"],
                 example=meta["example"],
+                experimental=meta["experimental"],
+                experimental_choices=meta["experimental_choices"],
             )
         )
     _FIELDS_CACHE[cls] = tuple(out)

@@ -7,8 +7,9 @@ is looked up like the tools do (case and spaces ignored, else the tag nearest by
 the resolver's threshold; otherwise the nearest tags are listed). `--recompute` localizes now,
 with the map's parameters changed by any localization flag given (`--relocalize` is the older
 spelling). `--preset paper` (with `--recompute` or `--all`) starts from the paper's algorithm as
-this project ran it before issue 13. `--json`: a JSON array of objects with the columns of
-proposals.parquet.
+this project ran it before issue 13. The flags come in four groups (voxel voting, clustering,
+peaks, regions); modes that were measured and lost are accepted but not listed (docs/localization.md,
+"Experimental modes"). `--json`: a JSON array of objects with the columns of proposals.parquet.
 
 With `--all`: localizes every tag now (the map's parameters, changed by the flags given) and
 republishes MAP_DIR/proposals.parquet as part of the map: the manifest records the parameters
@@ -49,7 +50,7 @@ def add_recompute_argument(p: argparse.ArgumentParser) -> None:
 def recompute_params(args: argparse.Namespace, map_dir, allowed: bool):
     """The localization options to compute with: the map's (manifest), changed by the flags given.
     Flags given without ``allowed`` (``--recompute`` / ``--all``) are refused: they would not be used."""
-    from tagmap.cli._options import given_options
+    from tagmap.cli._options import experimental_note, given_options
     from tagmap.errors import InputError
     from tagmap.localization.options import LocalizationOptions
     from tagmap.tools import map_localization_options
@@ -64,7 +65,11 @@ def recompute_params(args: argparse.Namespace, map_dir, allowed: bool):
         )
     base = map_localization_options(map_dir)
     from_preset = dict(LocalizationOptions.PRESETS[preset]) if preset else {}
-    return LocalizationOptions.from_dict({**base.to_dict(), **from_preset, **given})
+    options = LocalizationOptions.from_dict({**base.to_dict(), **from_preset, **given})
+    note = experimental_note(LocalizationOptions.from_dict(given), preset)
+    if note:
+        print(note, file=sys.stderr)
+    return options
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -428,6 +428,7 @@ def _check_shared_definitions() -> None:
     seen: dict[str, Any] = {}
     for cls in STAGE_OPTIONS.values():
         for f in cls.option_fields():
+            f = dataclasses.replace(f, group=None)  # the same option, wherever a class nests it
             if f.name in seen and dataclasses.astuple(seen[f.name]) != dataclasses.astuple(f):
                 raise TypeError(f"option {f.name} is declared differently by two stages")
             seen[f.name] = f
