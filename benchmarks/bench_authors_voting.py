@@ -55,6 +55,7 @@ from tagmap.localization.options import LocalizationOptions as LocalizationParam
 from tagmap.localization.proposals import localize_all  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
 from tagmap.viewpoints import ViewpointTable  # noqa: E402
+from tests.localization_reference import ReferenceEngine  # noqa: E402  (the oracle, in the tests)
 
 WIDTH, HEIGHT, F, FAR, NEAR = 640, 480, 525.0, 3.0, 0.2
 AREA_M = 9.0  # 1,000 views over 9 x 9 m: about 32 viewpoints per point tag
@@ -340,10 +341,10 @@ def main(argv: list[str] | None = None) -> int:
         loaded = artifacts.load_map(map_dir)
     ours1 = timed(lambda: localize_all(loaded, params, workers=1), args.runs)
     ours2 = timed(lambda: localize_all(loaded, params, workers=2), args.runs)
-    ref = timed(lambda: localize_all(loaded, params, reference=True), args.runs)
+    ref = timed(lambda: localize_all(loaded, params, engine=ReferenceEngine()), args.runs)
     same = ref[2].equals(ours1[2]) and ref[2].equals(ours2[2])
     dflt = timed(lambda: localize_all(loaded, defaults, workers=1), args.runs)
-    dflt_ref = timed(lambda: localize_all(loaded, defaults, reference=True), args.runs)
+    dflt_ref = timed(lambda: localize_all(loaded, defaults, engine=ReferenceEngine()), args.runs)
     same_default = dflt[2].equals(dflt_ref[2])
     # the authors' code: every run on the same tags; scaled to all tags when run on a subset
     auth = timed(lambda: authors_localize_all(loaded, params, auth_tags), args.runs)

@@ -8,8 +8,9 @@ here also builds the frustum index; load and query times are reported separately
 Printed: load time (map files, frustum index), index memory and process RSS; per-query latency of
 ``localize_tag`` with the shared index (p50/p90/p99/max over the point tags; median over runs for each
 generic tag) with issue 13's defaults and with ``--preset paper``, with confidence weighting on,
-through ``TagMapTools.localize_tag`` (the tool's dict), and the reference implementation on a
-sample (both option sets); targets: median <= 50 ms, a 5,000-view tag <= 250 ms.
+through ``TagMapTools.localize_tag`` (the tool's dict), with ``score="ratio"``, and the reference
+engine (``tests/localization_reference.py``) on a sample (both option sets); targets: median
+<= 50 ms, a 5,000-view tag <= 250 ms.
 
     .venv/bin/python benchmarks/bench_localize_latency.py [--quick] [--runs 3]
 """
@@ -35,6 +36,7 @@ from tagmap import artifacts  # noqa: E402
 from tagmap.localization.options import LocalizationOptions as LocalizationParams  # noqa: E402
 from tagmap.localization.proposals import localize_tag  # noqa: E402
 from tagmap.tools import TagMapTools  # noqa: E402
+from tests.localization_reference import ReferenceEngine  # noqa: E402  (the oracle, in the tests)
 
 
 def rss_mb(field: str = "VmRSS") -> float:
@@ -125,11 +127,13 @@ def main(argv: list[str] | None = None) -> int:
         tools.localize_tag(t)
 
     run("defaults: TagMapTools.localize_tag (first call)", tool_call, point_tags, generic)
+    ratio = LocalizationParams(score="ratio")  # every kept view is tagged here: the same index serves it
+    run("ratio: localize_tag, shared index", lambda t: localize_tag(tm, t, ratio, index=index), point_tags, generic)
     peak = rss_mb("VmHWM")
     sample = point_tags[:: max(1, len(point_tags) // (5 if args.quick else 30))]
     for k, (name, p) in enumerate((("defaults", params), ("paper", paper))):
-        ref_pt = latencies(lambda t, p=p: localize_tag(tm, t, p, reference=True), sample)
-        ref_gen = latencies(lambda t, p=p: localize_tag(tm, t, p, reference=True), generic[:1])
+        ref_pt = latencies(lambda t, p=p: localize_tag(tm, t, p, engine=ReferenceEngine()), sample)
+        ref_gen = latencies(lambda t, p=p: localize_tag(tm, t, p, engine=ReferenceEngine()), generic[:1])
         fast_pt = rows[k][1][:: max(1, len(point_tags) // (5 if args.quick else 30))]
         print(
             f"{name + ': reference, no index':<44} point tags ({len(sample)} sampled): p50 {np.median(ref_pt):.1f} ms "

@@ -332,11 +332,9 @@ class GroupedOptions(Options):
                 raise TypeError(f"{type(self).__name__}() got an unexpected keyword argument {key!r}")
         for name, cls in groups.items():
             base = given.get(name)
-            if base is None:
-                value = cls(**flat[name])
-            else:
-                value = base.replace(**flat[name]) if flat[name] else base
-            object.__setattr__(self, name, value)
+            if base is not None and flat[name]:
+                base = base.replace(**flat[name])
+            object.__setattr__(self, name, cls(**flat[name]) if base is None else base)
         for name, message in self._problems():
             f = self.option_field(name)
             raise InputError(f"{f.flag} {message} (option {name})")

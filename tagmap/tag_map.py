@@ -117,6 +117,11 @@ class TagMap:
     def unique_tags(self) -> list[str]:
         return list(self._tag_names)
 
+    def tagged_rows(self, kept_only: bool = True) -> np.ndarray:
+        """The viewpoint rows with at least one tag, sorted (the kept ones only by default)."""
+        rows = np.unique(self._pair_rows) if len(self._pair_rows) else np.zeros(0, dtype=np.int32)
+        return rows[self.viewpoints.kept[rows]] if kept_only else rows
+
     def observations(self, tag: str, kept_only: bool = True) -> TagObservations:
         """The viewpoints that saw ``tag`` (KeyError if the map has no such tag)."""
         a, b = self._slices[tag]

@@ -71,7 +71,8 @@ class TagMapTools:
         frustum_index=None,
     ) -> None:
         """``proposals`` None: each tag is localized on first use with ``params`` (default ones),
-        through one ``localization.index.FrustumIndex`` of the map (built on first use, or given).
+        through one ``localization.index.FrustumIndex`` of the map (built on first use, or given:
+        ``localization.build_index``).
         ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
         from tagmap.localization import LocalizationOptions
 
@@ -81,6 +82,7 @@ class TagMapTools:
         self.map_dir = Path(map_dir) if map_dir is not None else None
         self._resolver = resolver
         self._frustum_index = frustum_index
+        self._index_params = None  # the options the index was checked for (build_index)
         self._by_tag: dict[str, list[dict]] = {}
         self._precomputed = proposals is not None
         if proposals is not None:
@@ -130,16 +132,13 @@ class TagMapTools:
 
     @property
     def frustum_index(self):
-        """The map's ``localization.index.FrustumIndex`` for ``self.params`` (built on first use),
-        or None where the fast path does not serve these options."""
-        from tagmap.localization import fast
+        """The map's ``localization.index.FrustumIndex`` for ``self.params`` (built on first use,
+        kept while it serves them: ``localization.build_index``)."""
+        from tagmap.localization import build_index
 
-        if not fast.covers(self.params):
-            return None
-        if self._frustum_index is None or not self._frustum_index.matches(self.params):
-            from tagmap.localization.index import FrustumIndex, map_rows
-
-            self._frustum_index = FrustumIndex.build(self.tag_map.viewpoints, map_rows(self.tag_map), self.params)
+        if self._frustum_index is None or self._index_params != self.params:
+            self._frustum_index = build_index(self.tag_map, self.params, index=self._frustum_index)
+            self._index_params = self.params
         return self._frustum_index
 
     # --- the resolver ------------------------------------------------------------------------------------

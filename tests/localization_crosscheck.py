@@ -1,7 +1,8 @@
 """A pytest plugin (``-p tests.localization_crosscheck``): every ``localize_all`` / ``localize_tag``
-call computes the fast path's table and the reference's and fails unless they are equal (or both
-raise the same message; NaN equals NaN). Used by tests/test_fast_localization.py on the core test modules; writes
-the number of comparisons to ``$TAGMAP_CROSSCHECK_RECORD``."""
+call computes the grid engine's table and the reference engine's (tests/localization_reference.py)
+and fails unless they are equal (or both raise the same message; NaN equals NaN). Used by
+tests/test_fast_localization.py on the core test modules; writes the number of comparisons to
+``$TAGMAP_CROSSCHECK_RECORD``."""
 
 from __future__ import annotations
 
@@ -11,7 +12,9 @@ import os
 import pyarrow as pa
 
 from tagmap.localization import proposals
+from tests.localization_reference import ReferenceEngine
 
+REFERENCE = ReferenceEngine()
 COUNTS = {"compared": 0, "rows": 0}
 _ALL = proposals.localize_all
 _TAG = proposals.localize_tag
@@ -32,9 +35,9 @@ def tables_equal(a, b) -> bool:
     return True
 
 
-def _both(fast, reference):
+def _both(grid, reference):
     try:
-        got = fast()
+        got = grid()
     except Exception as exc:  # the reference must fail the same way
         try:
             reference()
@@ -42,26 +45,26 @@ def _both(fast, reference):
             assert str(ref_exc) == str(exc)
             COUNTS["compared"] += 1
             raise
-        raise AssertionError(f"the fast path raised {exc!r}, the reference did not") from None
+        raise AssertionError(f"the grid engine raised {exc!r}, the reference did not") from None
     ref = reference()
-    assert tables_equal(got, ref), f"fast path:\n{got.to_pylist()}\nreference:\n{ref.to_pylist()}"
+    assert tables_equal(got, ref), f"grid engine:\n{got.to_pylist()}\nreference:\n{ref.to_pylist()}"
     COUNTS["compared"] += 1
     COUNTS["rows"] += ref.num_rows
     return got
 
 
-def localize_all(tm, params=None, progress=False, tags=None, frustum_voxels=None, **kw):
-    if frustum_voxels is not None or kw.get("reference"):
-        return _ALL(tm, params, progress, tags, frustum_voxels, **kw)
+def localize_all(tm, params=None, progress=False, tags=None, **kw):
+    if kw.get("engine") is not None:
+        return _ALL(tm, params, progress, tags, **kw)
     return _both(
-        lambda: _ALL(tm, params, progress, tags, **kw), lambda: _ALL(tm, params, progress, tags, reference=True)
+        lambda: _ALL(tm, params, progress, tags, **kw), lambda: _ALL(tm, params, progress, tags, engine=REFERENCE)
     )
 
 
 def localize_tag(tm, tag, params=None, **kw):
-    if kw.get("reference"):
+    if kw.get("engine") is not None:
         return _TAG(tm, tag, params, **kw)
-    return _both(lambda: _TAG(tm, tag, params, **kw), lambda: _TAG(tm, tag, params, reference=True))
+    return _both(lambda: _TAG(tm, tag, params, **kw), lambda: _TAG(tm, tag, params, engine=REFERENCE))
 
 
 proposals.localize_all = localize_all

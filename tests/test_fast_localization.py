@@ -1,14 +1,18 @@
-"""The fast localization path (tagmap.localization.fast) gives the reference's answers (issue 12).
+"""The grid engine (tagmap.localization.fast) gives the reference engine's answers (issues 12, 19).
 
-Every comparison is exact: the same frustum voxels, the same DBSCAN labels (numbering included),
-and ``pyarrow.Table.equals`` on the proposal tables (ids, votes, levels, boxes, n_voxels, score).
-Maps: the hand-built cases of test_localize.py, randomized maps (clustered cameras, tags seen by
-1 to all viewpoints, poses on the voxel lattice and rotated ones, off-centre principal points,
-mixed near/far), all parameter paths (weighting, top-k, other voxel sizes, eps inside the cube,
-the 33-cell ball, and one the grid labelling does not cover), and 7-Scenes' real trajectory.
+The reference (tests/localization_reference.py) is the oracle. Every comparison is exact: the same
+frustum voxels, the same DBSCAN labels (numbering included), and ``pyarrow.Table.equals`` on the
+proposal tables (ids, votes, levels, boxes, n_voxels, score). Maps: the hand-built cases of
+test_localize.py, randomized maps (clustered cameras, tags seen by 1 to all viewpoints, poses on
+the voxel lattice and rotated ones, off-centre principal points, mixed near/far, surface grids with
+holes), every option (each suppression, score, voting, weighting, top-k, margins, region settings,
+other voxel sizes, eps inside the cube, the 33-cell ball, and radii the grid labelling does not
+cover), and 7-Scenes' real trajectory.
 """
 
 from __future__ import annotations
+
+import itertools
 
 import numpy as np
 import pytest
@@ -16,22 +20,26 @@ from sklearn.cluster import DBSCAN
 
 from tagmap.errors import TagmapError
 from tagmap.localization.clustering import grid_dbscan
-from tagmap.localization.fast import localize_all_fast, localize_tag_fast
+from tagmap.localization.engine import recipe
 from tagmap.localization.fast_clustering import dbscan_grid
-from tagmap.localization.frusta import frustum_voxel_ijk
-from tagmap.localization.index import FrustumIndex, map_rows
+from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import LocalizationOptions as LocalizationParams
-from tagmap.localization.proposals import localize_all, localize_tag
+from tagmap.localization.proposals import build_index, localize_all, localize_tag, map_rows
+from tagmap.surface import GridLayout, encode_depth_grid
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
+from tests.localization_crosscheck import tables_equal
+from tests.localization_reference import ReferenceEngine, frustum_voxel_ijk
+
+REFERENCE = ReferenceEngine()
 
 
 def localize_all_reference(tm, params, tags=None):
-    return localize_all(tm, params, tags=tags, reference=True)
+    return localize_all(tm, params, tags=tags, engine=REFERENCE)
 
 
 def localize_tag_reference(tm, tag, params):
-    return localize_tag(tm, tag, params, reference=True)
+    return localize_tag(tm, tag, params, engine=REFERENCE)
 
 
 def random_table(rng, n: int, spread: float = 4.0, lattice: bool = False) -> ViewpointTable:
@@ -80,14 +88,32 @@ def random_table(rng, n: int, spread: float = 4.0, lattice: bool = False) -> Vie
     )
 
 
-def random_map(rng, n_views: int, n_tags: int, lattice: bool = False) -> TagMap:
+def random_map(rng, n_views: int, n_tags: int, lattice: bool = False, grids: bool = False) -> TagMap:
     vt = random_table(rng, n_views, lattice=lattice)
+    if grids:
+        vt.depth_grid[:] = random_grids(rng, n_views)
     tags = {}
     for t in range(n_tags):
         k = int(rng.choice([1, 2, 3, 5, 8, n_views]))
         views = rng.choice(n_views, size=min(k, n_views), replace=False)
         tags[f"t{t}"] = {f"v{v}": (None if rng.random() < 0.2 else float(rng.uniform(0, 1))) for v in views}
     return TagMap.from_dict(vt, tags)
+
+
+def random_grids(rng, n: int) -> list:
+    """Surface grids of random depth images (0.4-3.5 m, scattered holes, some half-empty frames,
+    two layouts), and no grid for some viewpoints."""
+    grids = []
+    for i in range(n):
+        if rng.random() < 0.15:
+            grids.append(None)
+            continue
+        d = rng.uniform(0.4, 3.5, (24, 32)) * (1 + 0.5 * np.sin(np.arange(32) / 5.0))[None, :]
+        d[rng.random((24, 32)) < 0.1] = 0.0
+        if rng.random() < 0.2:
+            d[:, :10] = 0.0
+        grids.append(encode_depth_grid(d, GridLayout(8, 6, (0, 100)) if i % 3 else GridLayout()))
+    return grids
 
 
 PAPER = LocalizationParams.preset("paper")
@@ -110,6 +136,10 @@ PARAMS = [
     LocalizationParams(far_cap_m=3.0, suppression="explain"),
     LocalizationParams(far_cap_m=3.0, suppression="none", dbscan_eps_m=0.3, top_k=4),
     LocalizationParams(far_cap_m=3.0, suppression="contain", dbscan_eps_m=0.2),  # "<" 1 cell: fallback
+    # the ratio score and surface-aware voting (the reference's only until issue 19)
+    LocalizationParams(far_cap_m=3.0, score="ratio"),
+    LocalizationParams(far_cap_m=3.0, voting="surface"),
+    PAPER.replace(far_cap_m=3.0, score="ratio", voting="surface", weight_by_confidence=True),
 ]
 
 
@@ -120,17 +150,14 @@ def test_frustum_index_equals_reference_voxels(lattice):
     vt = random_table(rng, 300, lattice=lattice)
     for params in (LocalizationParams(far_cap_m=3.0), LocalizationParams(voxel_size_m=0.1, far_cap_m=2.0)):
         rows = np.arange(len(vt))
-        index = FrustumIndex.build(vt, rows, params)
+        index = FrustumIndex.build(vt, rows, params.voxel_voting)
         near = np.where(np.isfinite(vt.near_m) & (vt.near_m >= 0), vt.near_m.astype(np.float64), 0.2)
         far = np.where(
             np.isfinite(vt.far_m), np.minimum(vt.far_m.astype(np.float64), params.far_cap_m), params.far_cap_m
         )
         n_cells = 0
         for p, r in enumerate(rows):
-            ref = frustum_voxel_ijk(
-                vt.T_world_cam[r], vt.fx[r], vt.fy[r], vt.cx[r], vt.cy[r], int(vt.width[r]), int(vt.height[r]),
-                near[r], far[r], params.voxel_size_m,
-            )  # fmt: skip
+            ref = frustum_voxel_ijk(vt, r, near[r], far[r], params.voxel_size_m)
             got = index.ijk_of(index.lin[index.offsets[p] : index.offsets[p + 1]])
             np.testing.assert_array_equal(got, ref)  # same voxels, same (i, j, k) order
             n_cells += len(ref)
@@ -160,14 +187,14 @@ def test_frustum_index_marks_oversize_and_raises_like_the_reference():
     params = LocalizationParams(far_cap_m=100.0, max_frustum_voxels=100_000)
     with pytest.raises(TagmapError) as ref:
         localize_all_reference(tm, params)
-    with pytest.raises(TagmapError) as fast:
-        localize_all_fast(tm, params)
-    assert str(fast.value) == str(ref.value)
+    with pytest.raises(TagmapError) as grid:
+        localize_all(tm, params)
+    assert str(grid.value) == str(ref.value)
     # a map-wide index does not raise; only a query that uses the big frustum does
-    index = FrustumIndex.build(vt, map_rows(tm), params)
-    assert localize_tag_fast(tm, "mug", params, index=index).equals(localize_tag_reference(tm, "mug", params))
+    index = build_index(tm, params)
+    assert localize_tag(tm, "mug", params, index=index).equals(localize_tag_reference(tm, "mug", params))
     with pytest.raises(TagmapError, match="max_frustum_voxels"):
-        localize_tag_fast(tm, "sky", params, index=index)
+        localize_tag(tm, "sky", params, index=index)
 
 
 # --- DBSCAN ---------------------------------------------------------------------------------------------
@@ -179,16 +206,13 @@ def test_dbscan_grid_equals_sklearn_and_grid_dbscan(seed):
         ext = int(rng.integers(3, 14))
         density = rng.uniform(0.03, 0.7)
         occ = rng.random((ext, ext, int(rng.integers(2, 14)))) < density
-        eps = float(rng.choice([1.0, 1.5, 1.8, 2.0, 2.1, 2.5]))
+        # 2.5 and 0.9 cells: no grid labelling of their own (clustering.grid_dbscan per slab)
+        eps = float(rng.choice([0.9, 1.0, 1.5, 1.8, 2.0, 2.1, 2.5]))
         ms = int(rng.integers(1, 12))
-        r = int(np.floor(eps * (1 + 1e-9)))
+        r = max(1, int(np.floor(eps * (1 + 1e-9))))
         padded = np.zeros(tuple(d + 2 * r for d in occ.shape), dtype=bool)
         padded[r:-r, r:-r, r:-r] = occ
-        res = dbscan_grid(padded, eps, ms)
-        if eps == 2.5:
-            assert res is None  # not covered: callers use the reference DBSCAN
-            continue
-        labels, n = res
+        labels, n = dbscan_grid(padded, eps, ms)
         pts = np.argwhere(padded)  # (i, j, k) order
         if len(pts) == 0:
             assert n == 0
@@ -237,8 +261,8 @@ def test_random_maps_give_identical_tables(seed, lattice):
     rows_found = 0
     for params in PARAMS:
         ref = localize_all_reference(tm, params)
-        fast = localize_all_fast(tm, params)
-        assert fast.equals(ref), params
+        grid = localize_all(tm, params)
+        assert grid.equals(ref), params
         rows_found += ref.num_rows
     assert rows_found > 50
 
@@ -265,23 +289,32 @@ def test_hand_built_cases_identical():
     )
     tm = TagMap.from_dict(vt, {"mug": {"v0": 0.9, "v1": 0.5, "v2": 0.2}, "lamp": ["v1"], "door": ["v2"]})
     for params in PARAMS:
-        assert localize_all_fast(tm, params).equals(localize_all_reference(tm, params))
+        assert localize_all(tm, params).equals(localize_all_reference(tm, params))
 
 
 def test_single_tag_with_a_shared_index_and_workers():
     rng = np.random.default_rng(9)
     tm = random_map(rng, 60, 80)
     params = LocalizationParams(far_cap_m=3.0)
-    index = FrustumIndex.build(tm.viewpoints, map_rows(tm), params)
+    index = build_index(tm, params)
+    assert build_index(tm, params, index=index) is index
     ref = localize_all_reference(tm, params)
     for tag in tm.unique_tags()[:20]:
-        assert localize_tag_fast(tm, tag, params, index=index).equals(localize_tag_reference(tm, tag, params))
+        assert localize_tag(tm, tag, params, index=index).equals(localize_tag_reference(tm, tag, params))
     # an index serves only the parameters it was built for; another voxel size rebuilds
     other = LocalizationParams(far_cap_m=3.0, voxel_size_m=0.25)
     tag = tm.unique_tags()[0]
-    assert localize_tag_fast(tm, tag, other, index=index).equals(localize_tag_reference(tm, tag, other))
+    assert localize_tag(tm, tag, other, index=index).equals(localize_tag_reference(tm, tag, other))
+    assert build_index(tm, other, index=index) is not index
+    # the ratio score needs every kept viewpoint, tagged or not: the tagged views' index does not serve it
+    few = TagMap.from_dict(tm.viewpoints, {t: tm.viewpoints_for(t) for t in tm.unique_tags()[:4]})
+    ratio = params.replace(score="ratio")
+    assert len(map_rows(few, ratio)) == int(tm.viewpoints.kept.sum()) > len(map_rows(few, params))
+    tagged = build_index(few, params)
+    assert build_index(few, ratio, index=tagged) is not tagged
+    assert localize_tag(few, tag, ratio, index=tagged).equals(localize_tag_reference(few, tag, ratio))
     # two forked workers give the same table (80 tags: above the one-process cut-off)
-    assert localize_all_fast(tm, params, index=index, workers=2).equals(ref)
+    assert localize_all(tm, params, index=index, workers=2).equals(ref)
 
 
 def test_sevenscenes_trajectory_identical(sevenscenes):
@@ -318,10 +351,15 @@ def test_sevenscenes_trajectory_identical(sevenscenes):
     sees = seeing_viewpoints(vt, depth, points)
     views, pts = np.nonzero(sees)
     tm = TagMap(vt, [f"point{p:02d}" for p in pts], vt.viewpoint_id[views])
-    for params in (PAPER, PAPER.replace(weight_by_confidence=True), LocalizationParams()):
+    for params in (
+        PAPER,
+        PAPER.replace(weight_by_confidence=True),
+        LocalizationParams(),
+        LocalizationParams(score="ratio"),
+    ):
         ref = localize_all_reference(tm, params)
         assert ref.num_rows >= 30
-        assert localize_all_fast(tm, params).equals(ref)
+        assert localize_all(tm, params).equals(ref)
 
 
 def test_localize_all_cli_imports_no_torch_and_matches_the_reference(tmp_path):
@@ -405,18 +443,97 @@ def test_tools_keep_one_frustum_index_and_answer_as_the_reference(tmp_path):
     assert tools.frustum_index is index  # reused, not rebuilt
 
 
-def test_options_the_fast_path_does_not_cover_run_the_reference():
-    from tagmap.localization import fast
+# every option: the grid engine and the reference give the same tables -------------------------------------
+MODES = list(
+    itertools.product(
+        ("peaks", "contain", "explain", "none"), ("votes", "ratio"), ("frustum", "surface"), (False, True)
+    )
+)
+EXTRA = [
+    {"top_k": 3, "score": "ratio", "weight_by_confidence": True},
+    {"box_margin_m": 0.1, "suppression": "contain"},
+    {"suppression": "explain", "explain_ratio": 0.3},
+    {"score": "ratio", "ratio_prior": 3.0, "ratio_shrink": "zero", "ratio_min_votes": 3},
+    {"voting": "surface", "surface_front_m": 0.4, "surface_back_m": 0.1, "surface_holes": "skip"},
+    {"voting": "surface", "surface_far": "plane", "score": "ratio"},
+    {"voting": "surface", "dbscan_eps_m": 0.5},  # 2.5 cells: no grid labelling of its own
+    {"score": "ratio", "dbscan_eps_m": 0.5, "suppression": "contain"},
+    {"region_suppression": "explain", "region_levels": (0.25, 0.5), "region_score": "ratio"},
+    {"region_peak_extent": 0.25, "voting": "surface"},
+    {"peak_levels": 5, "peak_min_level": 0.6, "score": "ratio"},
+    {"peak_min_prominence": 0.05, "peak_extent": 0.3, "weight_by_confidence": True},
+    {"levels": (0.0, 0.3, 0.6, 0.9), "dbscan_min_samples": 3, "suppression": "contain", "voting": "surface"},
+    {"voxel_size_m": 0.15, "dbscan_eps_m": 0.3, "score": "ratio"},
+    {"dbscan_eps_rule": "<=", "voting": "surface", "weight_by_confidence": True},
+]
 
-    assert fast.covers(LocalizationParams()) and fast.covers(PAPER)
-    assert not fast.covers(LocalizationParams(score="ratio"))
-    assert not fast.covers(LocalizationParams(voting="surface"))
-    assert not fast.covers(LocalizationParams(region_score="ratio"))  # the room tags' settings
-    assert fast.covers(LocalizationParams(region_score="ratio", region_tags="none"))
-    rng = np.random.default_rng(21)
-    tm = random_map(rng, 30, 12)
-    params = LocalizationParams(far_cap_m=3.0, score="ratio")
-    assert localize_all(tm, params).equals(localize_all_reference(tm, params))
+
+@pytest.mark.parametrize("mode", MODES, ids=lambda m: "-".join(map(str, m)))
+def test_every_mode_gives_the_reference_tables(mode):
+    """Each suppression x score x voting x weighting, with region tags, on a map with surface grids."""
+    suppression, score, voting, weighted = mode
+    rng = np.random.default_rng(300)
+    tm = random_map(rng, 36, 18, grids=True)
+    params = LocalizationParams(
+        far_cap_m=3.0,
+        region_tags="t1,t2,t3",
+        suppression=suppression,
+        score=score,
+        voting=voting,
+        weight_by_confidence=weighted,
+    )
+    ref = localize_all_reference(tm, params)
+    assert ref.num_rows >= 18
+    assert tables_equal(localize_all(tm, params), ref), params
+    tag = tm.unique_tags()[2]
+    assert tables_equal(
+        localize_tag(tm, tag, params, index=build_index(tm, params)), localize_tag_reference(tm, tag, params)
+    )
+
+
+@pytest.mark.parametrize("extra", EXTRA, ids=lambda e: ",".join(f"{k}={v}" for k, v in e.items()))
+def test_every_option_gives_the_reference_tables(extra):
+    rng = np.random.default_rng(301)
+    tm = random_map(rng, 36, 18, lattice=bool(len(extra) % 2), grids=True)
+    params = LocalizationParams(far_cap_m=3.0, region_tags="t1,t2,t3", **extra)
+    ref = localize_all_reference(tm, params)
+    assert ref.num_rows >= 10
+    assert tables_equal(localize_all(tm, params), ref), params
+
+
+def test_zero_confidences_give_the_reference_peaks():
+    # every weight 0: the weighted vote field is flat (the peak tree keeps each cluster at level NaN)
+    rng = np.random.default_rng(302)
+    tm = random_map(rng, 30, 10)
+    tags, vids, _ = tm.pairs()
+    zero = TagMap(tm.viewpoints, tags, vids, np.zeros(len(tags)))
+    for params in (
+        LocalizationParams(far_cap_m=3.0, weight_by_confidence=True),
+        PAPER.replace(weight_by_confidence=True),
+    ):
+        ref = localize_all_reference(zero, params)
+        assert ref.num_rows >= 10
+        assert tables_equal(localize_all(zero, params), ref)
+    assert np.isnan(
+        localize_all(zero, LocalizationParams(far_cap_m=3.0, weight_by_confidence=True)).column("level").to_numpy()
+    ).all()
+
+
+def test_surface_voting_keeps_fewer_voxels_and_rebuilds_the_index():
+    rng = np.random.default_rng(303)
+    tm = random_map(rng, 30, 10, grids=True)
+    frustum = build_index(tm, LocalizationParams(far_cap_m=3.0))
+    surface = LocalizationParams(far_cap_m=3.0, voting="surface", surface_far="plane")
+    assert not frustum.matches(surface.voxel_voting)
+    banded = build_index(tm, surface, index=frustum)
+    assert banded is not frustum and 0 < len(banded.lin) < len(frustum.lin)
+    # a viewpoint without a grid votes its whole frustum
+    no_grid = [p for p, r in enumerate(banded.rows) if tm.viewpoints.depth_grid[r] is None]
+    assert no_grid
+    for p in no_grid:
+        seg = slice(banded.offsets[p], banded.offsets[p + 1])
+        whole = slice(frustum.offsets[p], frustum.offsets[p + 1])
+        np.testing.assert_array_equal(banded.lin[seg], frustum.lin[whole])
 
 
 def test_float_columns_with_nulls_read_from_buffers_as_to_numpy_reads_them():
@@ -455,26 +572,26 @@ PEAK_PARAMS = [
 def _vote_grid(counts, weights, params):
     """A VoteGrid of inner ``counts`` (and weights) padded by the DBSCAN radius of ``params``."""
     from tagmap.localization.fast import VoteGrid
-    from tagmap.localization.proposals import eps_cells
 
-    r = int(np.floor(eps_cells(params) * (1 + 1e-9)))
+    r = int(np.floor(recipe(params).eps_cells * (1 + 1e-9)))
     c = np.pad(np.asarray(counts, dtype=np.int64), r)
     w = None if weights is None else np.pad(np.where(counts > 0, weights, 0.0), r)
     return VoteGrid(np.array([-3, 5, 2], dtype=np.int64) - r, c, w if params.weight_by_confidence else None, r)
 
 
 def _peaks_both_ways(vg, params):
-    """(fast grid candidates, the reference's ``_peak_proposals`` with the reference DBSCAN)."""
+    """(the grid engine's peak candidates, the reference's peak tree with the reference DBSCAN)."""
     from tagmap.localization.fast_peaks import peak_candidates
-    from tagmap.localization.proposals import _peak_proposals, eps_cells
-    from tagmap.localization.voting import Votes
+    from tests.localization_reference import Votes, peak_proposals
 
     occ = vg.counts > 0
     counts = vg.counts[occ]
-    w = vg.weights[occ] if vg.weights is not None else None
+    w = vg.value[occ] if vg.value is not None else None
     v = Votes(np.arange(len(counts)), counts, w, [], np.zeros((0, len(counts)), bool), np.zeros(0, np.int64))
-    ref = _peak_proposals(v, np.argwhere(occ) + vg.origin, params)
-    got = peak_candidates(vg, params, eps_cells(params), vg.margin)
+    r = recipe(params)
+    s = params.voxel_size_m
+    ref = peak_proposals(v, np.argwhere(occ) + vg.origin, params.peaks, r.eps_cells, r.min_samples, s)
+    got = peak_candidates(vg, params.peaks, r.eps_cells, r.min_samples, s)
     return got, ref
 
 
@@ -562,10 +679,13 @@ def test_peak_parents_by_sorting_equal_those_by_bincount(monkeypatch):
             _assert_same_candidates(*_peaks_both_ways(_vote_grid(counts, counts * 0.7, params), params))
 
 
-def test_peaks_on_the_grid_refuse_what_they_do_not_cover():
-    from tagmap.localization.fast_peaks import peak_candidates
-    from tagmap.localization.proposals import eps_cells
-
-    params = LocalizationParams(dbscan_eps_m=0.5)  # 2.5 cells: no exact grid labelling
-    vg = _vote_grid(np.ones((3, 3, 3), dtype=np.int64), None, params)
-    assert peak_candidates(vg, params, eps_cells(params), vg.margin) is NotImplemented
+def test_peaks_on_the_grid_cover_radii_without_a_grid_labelling():
+    # 2.5 and 0.9 cells: dbscan_grid labels through clustering.grid_dbscan, the same peaks
+    rng = np.random.default_rng(950)
+    counts = _bumps(rng, (12, 10, 8), 3, 0.1)
+    for eps, ms in ((0.5, 5), (0.18, 1)):
+        base = LocalizationParams(dbscan_eps_m=eps, dbscan_min_samples=ms)
+        for params in (base, base.replace(weight_by_confidence=True)):
+            got, ref = _peaks_both_ways(_vote_grid(counts, counts * 0.3, params), params)
+            assert ref is not None
+            _assert_same_candidates(got, ref)

@@ -13,10 +13,12 @@ import pytest
 from tagmap import artifacts
 from tagmap.depth import depth_statistics
 from tagmap.errors import InputError
-from tagmap.localization.frusta import FrustumVoxels
+from tagmap.localization.engine import recipe
+from tagmap.localization.fast import GridEngine
 from tagmap.localization.grid import pack_keys
+from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import PAPER, LocalizationOptions
-from tagmap.localization.proposals import _tag_proposals, localize_all
+from tagmap.localization.proposals import build_index, localize_all, tag_columns
 from tagmap.resources import data_dir
 from tagmap.rooms import INFERRED, infer_room_tags, read_room_rules, region_tag_names, room_tag_names
 from tagmap.surface import STEP_M, GridLayout, decode_depth_grid, encode_depth_grid, surface_keep
@@ -152,61 +154,76 @@ def test_viewpoints_with_grids_round_trip_and_old_files_read_none(tmp_path):
 
 # --- hand-made vote fields -----------------------------------------------------------------------
 def vote_field(blocks: list[tuple[tuple[int, int, int], tuple[int, int, int], int]]):
-    """FrustumVoxels where block (lo, hi, n) is voted by viewpoints 0..n-1 (inclusive cell ranges)."""
-    cells = []
+    """Hand-made frusta where block (lo, hi, n) is voted by viewpoints 0..n-1 (inclusive cell
+    ranges; overlapping blocks add up): viewpoint row -> its voxels, and the rows."""
+    cells: dict[int, list] = {}
     for lo, hi, n in blocks:
         g = [np.arange(lo[a], hi[a] + 1) for a in range(3)]
-        cells.append((np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3), n))
-    all_ijk = np.unique(np.concatenate([c for c, _ in cells]), axis=0)
-    keys = pack_keys(all_ijk)
-    order = np.argsort(keys)
-    keys, all_ijk = keys[order], all_ijk[order]
-    ids_of: dict[int, list] = {}
-    for ijk, n in cells:
-        idx = np.searchsorted(keys, pack_keys(ijk))
+        ijk = np.stack(np.meshgrid(*g, indexing="ij"), -1).reshape(-1, 3)
         for r in range(n):
-            ids_of.setdefault(r, []).append(idx)
-    ids = {r: np.sort(np.concatenate(v)).astype(np.int32) for r, v in ids_of.items()}
-    return FrustumVoxels(S, keys, all_ijk, ids), np.array(sorted(ids))
+            cells.setdefault(r, []).append(ijk)
+    return {r: np.concatenate(v) for r, v in cells.items()}, np.array(sorted(cells))
 
 
-def propose(fv, rows, **options):
-    return _tag_proposals("t", rows, np.ones(len(rows)), fv, L(**options))
+def reference_state(cells: dict[int, np.ndarray]):
+    """The reference engine's state (tests/localization_reference.py) of the same hand-made frusta."""
+    from tests.localization_reference import FrustumVoxels
+
+    every = np.unique(np.concatenate(list(cells.values())), axis=0)
+    keys = pack_keys(every)  # sorted: the keys are monotone in (i, j, k)
+    ids = {r: np.sort(np.searchsorted(keys, pack_keys(c))).astype(np.int32) for r, c in cells.items()}
+    return FrustumVoxels(S, keys, every, ids)
+
+
+def propose(cells, rows, weights=None, **options):
+    """A tag seen by ``rows`` of a hand-made vote field (``vote_field``), localized by the grid
+    engine (returned) and by the reference engine (which must agree); every viewpoint of the field
+    is a kept view (the ratio score's evidence)."""
+    from tests.localization_reference import ReferenceEngine
+
+    all_rows = np.array(sorted(cells))
+    weights = np.ones(len(rows)) if weights is None else weights
+    r = recipe(L(**options))
+    index = FrustumIndex.from_cells(int(all_rows.max()) + 1, cells, S)
+    got = tag_columns(GridEngine(), index, rows, weights, r, all_rows)
+    ref = tag_columns(ReferenceEngine(), reference_state(cells), rows, weights, r, all_rows)
+    assert got.keys() == ref.keys() and all(np.array_equal(got[k], ref[k]) for k in got), (got, ref)
+    return got
 
 
 def test_eps_rule_decides_whether_a_one_voxel_gap_joins_two_blocks():
     # two 3x3x3 blocks with one empty voxel layer between them: centres exactly 2 voxels (= eps) apart
-    fv, rows = vote_field([((0, 0, 0), (2, 2, 2), 4), ((4, 0, 0), (6, 2, 2), 4)])
-    le = propose(fv, rows, **{**PAPER, "dbscan_eps_rule": "<="})
-    lt = propose(fv, rows, **{**PAPER, "dbscan_eps_rule": "<"})
+    field, rows = vote_field([((0, 0, 0), (2, 2, 2), 4), ((4, 0, 0), (6, 2, 2), 4)])
+    le = propose(field, rows, **{**PAPER, "dbscan_eps_rule": "<="})
+    lt = propose(field, rows, **{**PAPER, "dbscan_eps_rule": "<"})
     assert len(le["level"]) == 1 and le["n_voxels"][0] == 54
     assert len(lt["level"]) == 2 and sorted(lt["n_voxels"]) == [27, 27]
 
 
 def test_the_paper_loses_a_ridge_joined_lower_peak_and_peaks_keep_it():
     # a ridge of 2 votes joins a high peak (10 votes, x 0-2) and a lower one (4 votes, x 10-12)
-    fv, rows = vote_field([((0, 0, 0), (2, 2, 2), 10), ((3, 0, 0), (9, 2, 2), 2), ((10, 0, 0), (12, 2, 2), 4)])
-    paper = propose(fv, rows, **PAPER)
+    field, rows = vote_field([((0, 0, 0), (2, 2, 2), 10), ((3, 0, 0), (9, 2, 2), 2), ((10, 0, 0), (12, 2, 2), 4)])
+    paper = propose(field, rows, **PAPER)
     # levels 0.75 / 0.5 (>= 8 / 5 votes): the high peak; 0.25 (>= 3): both peaks, the lower one's
     # box contains no higher box and survives; level 0: one box around all, it contains the rest
     assert sorted(np.round(paper["bmin"][:, 0], 6)) == [0.1, 2.1]
-    peaks = propose(fv, rows, suppression="peaks", peak_min_prominence=0.15)
+    peaks = propose(field, rows, suppression="peaks", peak_min_prominence=0.15)
     assert len(peaks["level"]) == 2
     assert sorted(np.round(peaks["bmin"][:, 0], 6)) == [0.1, 2.1]
     # heights: 10 and 4 votes (the peak's largest vote), levels 1.0 and 0.4 of the maximum
     assert sorted(peaks["votes"].tolist()) == [4, 10] and sorted(peaks["level"].tolist()) == [0.4, 1.0]
     # the lower peak rises 2 votes (0.2 of the maximum) above the ridge: a floor of 0.3 drops it
-    one = propose(fv, rows, suppression="peaks", peak_min_prominence=0.3)
+    one = propose(field, rows, suppression="peaks", peak_min_prominence=0.3)
     assert len(one["level"]) == 1 and one["votes"][0] == 10
 
 
 def test_peak_extent_sets_the_box_size():
     # a pyramid of stacked blocks (votes add up): 18 votes on the core x = 4, 8 on x = 3 and 5,
     # 2 on the rest of x 0-8
-    fv, rows = vote_field([((4, 0, 0), (4, 2, 2), 10), ((3, 0, 0), (5, 2, 2), 6), ((0, 0, 0), (8, 2, 2), 2)])
+    field, rows = vote_field([((4, 0, 0), (4, 2, 2), 10), ((3, 0, 0), (5, 2, 2), 6), ((0, 0, 0), (8, 2, 2), 2)])
     widths = {}
     for extent in (1.0, 0.4, 0.1):
-        r = propose(fv, rows, suppression="peaks", peak_extent=extent, dbscan_min_samples=1)
+        r = propose(field, rows, suppression="peaks", peak_extent=extent, dbscan_min_samples=1)
         assert len(r["level"]) == 1 and r["votes"][0] == 18
         widths[extent] = round(float(r["bmax"][0, 0] - r["bmin"][0, 0]) / S)
     # the peak's cluster down to 18 votes (the core, padded to one voxel on its flat axis), to
@@ -217,32 +234,32 @@ def test_peak_extent_sets_the_box_size():
 def test_explain_suppression_keeps_a_lower_box_its_higher_box_explains_little_of():
     # a big 2-vote slab holding a small block of 12 votes: the slab's box contains the block's
     # (the paper: the slab dies)
-    fv, rows = vote_field([((0, 0, 0), (9, 9, 0), 2), ((0, 0, 0), (2, 2, 0), 10)])
-    paper = propose(fv, rows, **PAPER)
-    explain = propose(fv, rows, **{**PAPER, "suppression": "explain", "explain_ratio": 0.5})
+    field, rows = vote_field([((0, 0, 0), (9, 9, 0), 2), ((0, 0, 0), (2, 2, 0), 10)])
+    paper = propose(field, rows, **PAPER)
+    explain = propose(field, rows, **{**PAPER, "suppression": "explain", "explain_ratio": 0.5})
     assert paper["n_voxels"].tolist() == [9]
     assert sorted(explain["n_voxels"].tolist()) == [9, 100]  # 9 of 100 voxels explained: the slab stays
     # the same block holding most of a smaller slab: explained (9 of 12), so it dies as in the paper
-    fv, rows = vote_field([((0, 0, 0), (3, 2, 0), 2), ((0, 0, 0), (2, 2, 0), 10)])
-    assert propose(fv, rows, **{**PAPER, "suppression": "explain"})["n_voxels"].tolist() == [9]
+    field, rows = vote_field([((0, 0, 0), (3, 2, 0), 2), ((0, 0, 0), (2, 2, 0), 10)])
+    assert propose(field, rows, **{**PAPER, "suppression": "explain"})["n_voxels"].tolist() == [9]
     # no suppression: every level's cluster (the block's voxels have 12 votes, the slab's 2:
     # levels 0.75, 0.5, 0.25 need 9, 6, 3 votes: the block; level 0: the slab)
-    none = propose(fv, rows, **{**PAPER, "suppression": "none"})
+    none = propose(field, rows, **{**PAPER, "suppression": "none"})
     assert sorted(none["n_voxels"].tolist()) == [9, 9, 9, 12]
 
 
 def test_ratio_score_prefers_voxels_the_untagged_views_did_not_see():
     # views 0-5 see block A, views 0-11 see block B; only views 0-5 have the tag
-    fv, rows = vote_field([((0, 0, 0), (2, 2, 2), 6), ((6, 0, 0), (8, 2, 2), 12)])
+    field, rows = vote_field([((0, 0, 0), (2, 2, 2), 6), ((6, 0, 0), (8, 2, 2), 12)])
     tagged = rows[:6]
-    out = _tag_proposals("t", tagged, np.ones(6), fv, L(**{**PAPER, "score": "ratio", "ratio_prior": 1.0}))
+    out = propose(field, tagged, **{**PAPER, "score": "ratio", "ratio_prior": 1.0})
     best = int(np.argmax(out["score"]))
     assert out["bmax"][best, 0] < 1.0  # block A (x < 0.6 m), not B
     # B: seen by all 12 views, 6 tagged = the base rate 0.5: ratio (6 + 0.5) / (12 + 1) = 0.5, lift 0
     assert out["score"][1 - best] == pytest.approx(0.0)
     # A: (6 + 0.5) / (6 + 1), lift (6.5 / 7 - 0.5) / 0.5
     assert out["score"][best] == pytest.approx((6.5 / 7 - 0.5) / 0.5, rel=1e-6)
-    votes = _tag_proposals("t", tagged, np.ones(6), fv, L(**PAPER))
+    votes = propose(field, tagged, **PAPER)
     assert len(set(votes["votes"].tolist())) == 1  # votes alone cannot tell the blocks apart
 
 
@@ -251,17 +268,19 @@ def test_ratio_score_needs_every_kept_view_and_fills_the_score_column():
     tm = TagMap(table(poses), ["picture"] * 2, ["v0", "v1"])
     t = localize_all(tm, L(score="ratio"))
     assert "score" in t.column_names and t.num_rows >= 1
-    fv = FrustumVoxels.compute(tm.viewpoints, [0, 1], L(score="ratio"))  # only the tagged views
-    with pytest.raises(Exception, match="every kept viewpoint"):
-        localize_all(tm, L(score="ratio"), frustum_voxels=fv)
-    with pytest.raises(Exception, match="other voting options"):
-        localize_all(tm, L(voting="surface"), frustum_voxels=fv)
+    # an index of the tagged views only does not serve the ratio: the untagged views are its evidence
+    tagged = build_index(tm, L())
+    assert tagged.rows.tolist() == [0, 1]
+    assert build_index(tm, L(score="ratio"), index=tagged).rows.tolist() == [0, 1, 2, 3]
+    assert localize_all(tm, L(score="ratio"), index=tagged).equals(t)
+    # nor does an index of other voting options (surface voting, here without grids: the same voxels)
+    assert build_index(tm, L(voting="surface"), index=tagged) is not tagged
 
 
 def test_box_margin_grows_every_box_by_the_margin():
-    fv, rows = vote_field([((0, 0, 0), (2, 2, 2), 6), ((6, 0, 0), (8, 2, 2), 3)])
-    a = propose(fv, rows, dbscan_eps_rule="<")
-    b = propose(fv, rows, dbscan_eps_rule="<", box_margin_m=0.25)
+    field, rows = vote_field([((0, 0, 0), (2, 2, 2), 6), ((6, 0, 0), (8, 2, 2), 3)])
+    a = propose(field, rows, dbscan_eps_rule="<")
+    b = propose(field, rows, dbscan_eps_rule="<", box_margin_m=0.25)
     np.testing.assert_allclose(b["bmin"], a["bmin"] - 0.25)
     np.testing.assert_allclose(b["bmax"], a["bmax"] + 0.25)
     assert b["votes"].tolist() == a["votes"].tolist() and b["n_voxels"].tolist() == a["n_voxels"].tolist()

@@ -17,10 +17,10 @@ from sklearn.cluster import DBSCAN
 from tagmap import artifacts
 from tagmap.errors import TagmapError
 from tagmap.localization.clustering import grid_dbscan, multi_level_dbscan
-from tagmap.localization.frusta import FrustumVoxels, frustum_voxel_ijk
+from tagmap.localization.engine import level_threshold
+from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import LocalizationOptions
 from tagmap.localization.proposals import localize_all, localize_tag
-from tagmap.localization.voting import _level_threshold
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 
@@ -88,12 +88,15 @@ def test_frustum_voxels_match_projection_oracle():
         cx=30.0,
         cy=70.0,
     )
+    from tests.localization_reference import frustum_voxel_ijk
+
+    index = FrustumIndex.build(vt, [0, 1], PAPER.voxel_voting.replace(far_cap_m=2.5))
     for row in range(2):
-        got = frustum_voxel_ijk(
-            vt.T_world_cam[row], vt.fx[row], vt.fy[row], vt.cx[row], vt.cy[row], 100, 100, 0.2, 2.5, S
-        )
-        assert set(map(tuple, got)) == oracle_voxels(vt, row, 2.5)
+        got = frustum_voxel_ijk(vt, row, 0.2, 2.5, S)
+        assert set(map(tuple, got)) == oracle_voxels(vt, row, 2.5)  # the reference engine's voxels
         assert len(got) > 100
+        lin = index.lin[index.offsets[row] : index.offsets[row + 1]]
+        assert set(map(tuple, index.ijk_of(lin))) == oracle_voxels(vt, row, 2.5)  # the grid engine's
 
 
 def test_principal_point_off_centre_shifts_the_frustum():
@@ -173,9 +176,9 @@ def test_a_tag_seen_from_one_viewpoint():
 
 
 def test_level_thresholds_and_integer_votes():
-    assert [_level_threshold(x, 7) for x in (0.0, 0.25, 0.5, 0.75)] == [1, 2, 4, 6]
-    assert [_level_threshold(x, 1) for x in (0.0, 0.25, 0.5, 0.75)] == [1, 1, 1, 1]
-    assert _level_threshold(0.1, 30) == 3  # 0.1 * 30 = 3.0000000000000004 must not round up to 4
+    assert [level_threshold(x, 7) for x in (0.0, 0.25, 0.5, 0.75)] == [1, 2, 4, 6]
+    assert [level_threshold(x, 1) for x in (0.0, 0.25, 0.5, 0.75)] == [1, 1, 1, 1]
+    assert level_threshold(0.1, 30) == 3  # 0.1 * 30 = 3.0000000000000004 must not round up to 4
     # four cameras side by side looking the same way: votes grow towards the shared middle
     poses = [look_at([0, y, 0], [1, 0, 0]) for y in (0.0, 0.3, 0.6, 0.9)]
     vt = table(poses, far=4.0)
@@ -249,18 +252,19 @@ def test_deterministic_and_independent_of_order_and_of_other_tags(crossing):
     assert one.equals(a.filter(pa_equal(a, "tag", "mug")))
     with pytest.raises(TagmapError, match="not in the map"):
         localize_tag(tm, "sofa", PAPER)
-    # votes counted by bincount over all voxels or by sorting: the same table, weighted or not
-    import tagmap.localization.voting as loc
+    # the reference engine counts votes by bincount over all voxels or by sorting: the same table
+    import tests.localization_reference as ref
 
     for params in (PAPER, LocalizationOptions.preset("paper", weight_by_confidence=True)):
         tables = []
         for ratio in (0, 10**9):
-            old, loc._BINCOUNT_RATIO = loc._BINCOUNT_RATIO, ratio
+            old, ref._BINCOUNT_RATIO = ref._BINCOUNT_RATIO, ratio
             try:
-                tables.append(localize_all(tm, params))
+                tables.append(localize_all(tm, params, engine=ref.ReferenceEngine()))
             finally:
-                loc._BINCOUNT_RATIO = old
+                ref._BINCOUNT_RATIO = old
         assert tables[0].equals(tables[1]) and tables[0].num_rows >= 3
+        assert tables[0].equals(localize_all(tm, params))
 
 
 def pa_equal(t, col, value):
@@ -270,9 +274,9 @@ def pa_equal(t, col, value):
 
 
 def test_shared_frustum_voxels_are_computed_once_per_viewpoint(crossing):
-    fv = FrustumVoxels.compute(crossing, [0, 1, 1, 0], PAPER)
-    assert sorted(fv.ids_of) == [0, 1]
-    back = set(map(tuple, fv.voxel_ijk[fv.ids_of[1]]))
+    index = FrustumIndex.build(crossing, [0, 1, 1, 0], PAPER.voxel_voting)
+    assert index.rows.tolist() == [0, 1] and index.pos_of_row.tolist() == [0, 1, -1]
+    back = set(map(tuple, index.ijk_of(index.lin[index.offsets[1] : index.offsets[2]])))
     assert back == oracle_voxels(crossing, 1, 4.0)
 
 

@@ -165,3 +165,129 @@ def test_cli_flags_use_the_pipeline_names_and_keep_old_spellings_hidden():
     assert "--voxel-size-m" in localize_help and "--voxel-size " not in localize_help
     with pytest.raises(TagmapError, match="--dbscan-eps-m must be a positive number"):
         options_from_args(LocalizationOptions, parser.parse_args(["--dbscan-eps", "0"]))
+
+
+# --- issue 19: the localization options in four groups, experimental modes hidden --------------------------
+FLAT_LOCALIZATION_NAMES = {
+    "voxel_size_m", "levels", "dbscan_eps_m", "dbscan_min_samples", "far_cap_m", "max_frustum_voxels",
+    "weight_by_confidence", "top_k", "dbscan_eps_rule", "suppression", "explain_ratio", "peak_levels",
+    "peak_min_level", "peak_min_prominence", "peak_extent", "region_tags", "region_suppression",
+    "region_peak_extent", "region_levels", "region_score", "score", "ratio_prior", "ratio_shrink",
+    "ratio_min_votes", "voting", "surface_front_m", "surface_back_m", "surface_holes", "surface_far",
+    "box_margin_m",
+}  # fmt: skip
+
+
+def test_localization_options_are_grouped_and_keep_every_flat_name():
+    from tagmap.localization.options import ClusteringOptions, PeakOptions, RegionOptions, VotingOptions
+
+    assert LocalizationOptions.groups() == {
+        "voxel_voting": VotingOptions,
+        "clustering": ClusteringOptions,
+        "peaks": PeakOptions,
+        "regions": RegionOptions,
+    }
+    flat = {f.name for f in LocalizationOptions.option_fields()}
+    assert flat == FLAT_LOCALIZATION_NAMES and set(LocalizationOptions().to_dict()) == flat
+    assert {f.group for f in LocalizationOptions.option_fields()} == set(LocalizationOptions.groups())
+    # flat and nested spellings are the same options
+    a = LocalizationOptions(voxel_size_m=0.1, peak_extent=0.5, region_tags="none", suppression="contain")
+    b = LocalizationOptions(
+        voxel_voting=VotingOptions(voxel_size_m=0.1),
+        peaks=PeakOptions(peak_extent=0.5),
+        regions=RegionOptions(region_tags="none"),
+        clustering=ClusteringOptions(suppression="contain"),
+    )
+    assert a == b and hash(a) == hash(b) and a.voxel_size_m == a.voxel_voting.voxel_size_m == 0.1
+    assert a.peak_extent == a.peaks.peak_extent == 0.5
+    assert LocalizationOptions(peaks=PeakOptions(peak_extent=0.5), peak_extent=0.25).peak_extent == 0.25  # flat wins
+    c = a.replace(top_k=3, dbscan_eps_m=0.3)
+    assert (c.top_k, c.dbscan_eps_m, c.voxel_size_m, c.peak_extent) == (3, 0.3, 0.1, 0.5)
+    assert LocalizationOptions.from_dict(a.to_dict()) == a
+    assert "[peaks]" in a.summary() and "peak_extent" in a.summary()
+    with pytest.raises(TypeError, match="unexpected keyword argument 'voxel_size'"):
+        LocalizationOptions(voxel_size=0.3)
+    with pytest.raises(TypeError, match="peaks must be a PeakOptions"):
+        LocalizationOptions(peaks=RegionOptions())
+    with pytest.raises(InputError, match="--levels must list at least one level"):
+        LocalizationOptions(levels=())
+    # a BuildOptions of flat names reaches the groups (far_cap_m: one setting of two stages)
+    assert BuildOptions.from_flat(far_cap_m=5.0, peak_levels=12).proposals.peaks.peak_levels == 12
+
+
+def test_grouping_leaves_the_stage_hash_unchanged():
+    # the stage hashes of main before the grouping (no OUT rebuilds its proposals for it)
+    from tagmap.hashing import config_hash
+
+    expected = {
+        "default": (LocalizationOptions(), "1aa7af2b4b7d"),
+        "paper": (LocalizationOptions.preset("paper"), "0a8b55b81ed5"),
+        "mixed": (LocalizationOptions(voting="surface", score="ratio", top_k=3), "f3be387e43f9"),
+    }
+    for name, (opts, digest) in expected.items():
+        assert config_hash("proposals", opts.hash_dict()) == digest, name
+
+
+def test_help_hides_experimental_modes_that_stay_accepted(capsys):
+    parser = argparse.ArgumentParser()
+    add_options(parser, LocalizationOptions)
+    text = parser.format_help()
+    for hidden in ("--explain-ratio", "--weight-by-confidence", "--top-k", "--box-margin-m", "explain", "experimental"):
+        assert hidden not in text, hidden
+    assert "{peaks,contain}" in text and "{default,paper}" in text
+    for title in ("voxel voting:", "clustering:", "peaks:", "regions:"):
+        assert title in text
+    flags = ["--suppression", "explain", "--explain-ratio", "0.3", "--weight-by-confidence", "--top-k", "3"]
+    flags += ["--box-margin-m", "0.1", "--region-suppression", "none", "--preset", "experimental"]
+    opts = options_from_args(LocalizationOptions, parser.parse_args(flags))
+    assert opts == LocalizationOptions(
+        suppression="explain",
+        explain_ratio=0.3,
+        weight_by_confidence=True,
+        top_k=3,
+        box_margin_m=0.1,
+        region_suppression="none",
+    )
+    assert {f.name for f in opts.experimental_in_use()} == {
+        "suppression",
+        "explain_ratio",
+        "weight_by_confidence",
+        "top_k",
+        "box_margin_m",
+        "region_suppression",
+    }
+    assert (
+        LocalizationOptions().experimental_in_use() == []
+        and LocalizationOptions.preset("paper").experimental_in_use() == []
+    )
+    assert LocalizationOptions.preset("experimental") == LocalizationOptions()
+    with pytest.raises(InputError, match=r"--preset 'x' is unknown; pass one of default, paper$"):
+        LocalizationOptions.preset("x")
+    # luigi.cfg and docs/pipeline.md mark them (the full reference lists every option)
+    cfg = generated_files()[pipeline.docs.LUIGI_CFG]
+    assert "# top_k: use only the K most confident viewpoints of each tag (default: all) (experimental" in cfg
+
+
+def test_localize_notes_an_experimental_flag_unless_the_preset_names_it(tmp_path, capsys):
+    from tagmap import artifacts
+    from tests.test_cli_core import small_map
+
+    d = tmp_path / "map"
+    artifacts.save_map(d, small_map(), artifacts.build_manifest())
+    localize_help = build_parser()._subparsers._group_actions[0].choices["localize"].format_help()
+    assert "--weight-by-confidence" not in localize_help and "--voting {frustum,surface}" in localize_help
+    assert main_cli(["localize", str(d), "mug", "--recompute", "--weight-by-confidence", "--json"]) == 0
+    err = capsys.readouterr().err
+    assert "tagmap: note: --weight-by-confidence true: experimental" in err and "Experimental modes" in err
+    assert (
+        main_cli(["localize", str(d), "mug", "--recompute", "--weight-by-confidence", "--preset", "experimental"]) == 0
+    )
+    assert "note" not in capsys.readouterr().err
+    assert main_cli(["localize", str(d), "mug", "--recompute", "--voting", "surface"]) == 0
+    assert "note" not in capsys.readouterr().err  # a listed option, not an experimental one
+
+
+def main_cli(argv):
+    from tagmap.cli import main
+
+    return main(argv)

@@ -89,7 +89,7 @@ def experimental_note(options: Any, preset: str | None) -> str | None:
         return None
     return (
         f"tagmap: note: {', '.join(used)}: experimental (measured and lost: docs/localization.md, "
-        "\"Experimental modes\"); --preset experimental says you mean it"
+        '"Experimental modes"); --preset experimental says you mean it'
     )
 
 

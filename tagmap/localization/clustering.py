@@ -7,26 +7,13 @@ one dense pass.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 from scipy import ndimage
 
-from tagmap.localization.grid import _BITS, pack_keys
+from tagmap.localization.grid import KEY_BITS, neighbour_offsets, pack_keys
 
-# Relative tolerance of "distance <= eps" on the integer grid (voxel-centre distances are exact
-# multiples of the voxel size; this keeps eps = 2 voxels from flipping on float rounding).
-_EPS_RTOL = 1e-9
 # Largest dense lookup grid grid_dbscan allocates; beyond it, sorted-key lookup is used.
 _DENSE_CELLS = 1 << 23
-
-
-def neighbour_offsets(eps_cells: float) -> np.ndarray:
-    """Integer offsets d with |d| <= eps_cells (the zero offset included), (m, 3) int64."""
-    r = int(math.floor(eps_cells * (1 + _EPS_RTOL)))
-    g = np.arange(-r, r + 1)
-    d = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    return d[(d**2).sum(1) <= eps_cells**2 * (1 + _EPS_RTOL)]
 
 
 def _neighbour_table(ijk: np.ndarray, offsets: np.ndarray, dense_limit: int) -> np.ndarray:
@@ -47,7 +34,7 @@ def _neighbour_table(ijk: np.ndarray, offsets: np.ndarray, dense_limit: int) -> 
     keys = pack_keys(ijk)
     order = np.argsort(keys, kind="stable")
     sorted_keys = keys[order]
-    off_keys = (offsets[:, 0] << (2 * _BITS)) + (offsets[:, 1] << _BITS) + offsets[:, 2]
+    off_keys = (offsets[:, 0] << (2 * KEY_BITS)) + (offsets[:, 1] << KEY_BITS) + offsets[:, 2]
     q = keys[:, None] + off_keys[None, :]
     pos = np.minimum(np.searchsorted(sorted_keys, q), n - 1)
     return np.where(sorted_keys[pos] == q, order[pos], -1)

@@ -5,36 +5,27 @@ reference ``clustering.grid_dbscan``) label the cells' centres, numbering includ
 counts by separable shifted sums, core cells joined by ``scipy.ndimage.label`` (with *bridge
 cells* for the 33-cell ball of eps = 2 voxels, the paper's 0.4 m at 0.2 m), border cells given the
 lowest label among their core neighbours. Neighbourhoods it does not cover (eps below 1 or at
-least sqrt 5 voxels) return None: the caller then uses the reference DBSCAN.
-Only ``scipy.ndimage`` is imported (no scipy.sparse, no scikit-learn).
+least sqrt 5 voxels) are labelled slab by slab through ``clustering.grid_dbscan`` on the occupied
+cells in raster order (the same labels, slower).
+Only ``scipy.ndimage`` is imported on the covered path (no scipy.sparse, no scikit-learn).
 """
 
 from __future__ import annotations
 
 import functools
-import math
 from typing import Any
 
 import numpy as np
 
-# Relative tolerance of "distance <= eps" on the integer grid: the reference's (clustering._EPS_RTOL).
-_EPS_RTOL = 1e-9
+from tagmap.localization.clustering import grid_dbscan
+from tagmap.localization.grid import neighbour_offsets
 
 
 @functools.lru_cache(maxsize=16)
 def _ball(eps_cells: float) -> tuple[np.ndarray, str]:
-    """(offsets d with |d| <= eps_cells, zero included, as ``clustering.neighbour_offsets``; kind)."""
-    r = int(math.floor(eps_cells * (1 + _EPS_RTOL)))
-    g = np.arange(-r, r + 1)
-    d = np.stack(np.meshgrid(g, g, g, indexing="ij"), axis=-1).reshape(-1, 3)
-    d = d[(d**2).sum(1) <= eps_cells**2 * (1 + _EPS_RTOL)]
-    d.setflags(write=False)
+    """(the offsets of ``grid.neighbour_offsets``, the kind of grid labelling that covers them)."""
+    d = neighbour_offsets(eps_cells)
     return d, _ball_kind(d)
-
-
-def neighbour_offsets(eps_cells: float) -> np.ndarray:
-    """Integer offsets d with |d| <= eps_cells (zero included), as ``clustering.neighbour_offsets``."""
-    return _ball(float(eps_cells))[0]
 
 
 def _ball_kind(offsets: np.ndarray) -> str:
@@ -79,7 +70,7 @@ def _neighbour_counts(occ: np.ndarray, offsets: np.ndarray, strides: tuple[int, 
     return c
 
 
-def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np.ndarray, int] | None:
+def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np.ndarray, int]:
     """DBSCAN of the occupied cells of ``occ`` (bool 3D, with at least ``r`` = floor(eps) empty
     cells on every side): an int32 label grid (0 = not in a cluster, 1..n) and n.
 
@@ -88,8 +79,8 @@ def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np
     clusters 1..n0, slab 1's n0+1.., each slab's in its own raster order): one pass for many cuts.
 
     Labels equal scikit-learn's ``DBSCAN(eps, min_samples)`` on the occupied cells listed in
-    C (i, j, k) order, plus one. Returns None when ``eps_cells`` gives a neighbourhood this exact
-    grid method does not cover (the caller then uses ``clustering.grid_dbscan``).
+    C (i, j, k) order, plus one. A neighbourhood this grid method does not cover (``eps_cells``
+    below 1 or at least sqrt 5) is labelled through ``clustering.grid_dbscan`` (``_dbscan_points``).
 
     Why it is exact:
     - neighbours are the cells at the integer offsets d with |d| <= eps (the ball, self included),
@@ -112,11 +103,11 @@ def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np
     from scipy import ndimage
 
     offsets, kind = _ball(float(eps_cells))
-    if kind == "other":
-        return None
-    shape = occ.shape
     if occ.ndim not in (3, 4):
         raise ValueError("dbscan_grid: occ must be 3D (or 4D: a stack of 3D grids)")
+    if kind == "other":
+        return _dbscan_points(occ, eps_cells, min_samples)
+    shape = occ.shape
     strides = (shape[-2] * shape[-1], shape[-1], 1)
     occ_f = occ.reshape(-1)
     cnt = _neighbour_counts(occ, offsets, strides)
@@ -164,7 +155,21 @@ def dbscan_grid(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np
     return out.reshape(shape), int(n_lab)
 
 
-def _occupied_box(occ: np.ndarray) -> tuple[slice, ...] | None:
+def _dbscan_points(occ: np.ndarray, eps_cells: float, min_samples: int) -> tuple[np.ndarray, int]:
+    """``dbscan_grid``'s result through ``clustering.grid_dbscan`` on each slab's occupied cells (in
+    raster order, so the numbering is the same), for the neighbourhoods the grid method does not cover."""
+    slabs = occ.reshape((-1, *occ.shape[-3:]))
+    out = np.zeros(slabs.shape, dtype=np.int32)
+    n = 0
+    for j, slab in enumerate(slabs):
+        pts = np.argwhere(slab)  # C order = (i, j, k) order
+        lab = grid_dbscan(pts, eps_cells, min_samples)
+        out[j][tuple(pts.T)] = np.where(lab >= 0, lab + 1 + n, 0)
+        n += int(lab.max()) + 1 if len(lab) else 0
+    return out.reshape(occ.shape), n
+
+
+def occupied_box(occ: np.ndarray) -> tuple[slice, ...] | None:
     """The bounding box of the True cells of a 3D bool array as slices (None if there are none)."""
     out = []
     for axis in range(3):

@@ -1,7 +1,8 @@
-"""Peaks on the vote grid (``suppression="peaks"``, the fast path of issue 12): the reference's
-peak tree (``proposals._peak_proposals``), the same answers, from a few 4D ``dbscan_grid`` passes
-over only the cuts the answer depends on (``peak_candidates``; docs/localization.md, "Peaks").
-``tests/test_fast_localization.py`` compares it array for array with the reference's tree.
+"""Peaks on the vote grid (``suppression="peaks"``, the grid engine): the reference's peak tree
+(``tests/localization_reference.py``: every cut clustered, a tree of clusters), the same answers,
+from a few 4D ``dbscan_grid`` passes over only the cuts the answer depends on (``peak_candidates``;
+docs/localization.md, "Peaks"). ``tests/test_fast_localization.py`` compares it array for array
+with the reference's tree.
 """
 
 from __future__ import annotations
@@ -11,10 +12,9 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.localization.fast import VoteGrid
-from tagmap.localization.fast_clustering import _occupied_box, dbscan_grid
-from tagmap.localization.grid import voxel_centers
-from tagmap.localization.options import LocalizationOptions
+from tagmap.localization.engine import Candidates, cell_boxes, peak_cuts, value_cut
+from tagmap.localization.fast_clustering import dbscan_grid, occupied_box
+from tagmap.localization.options import PeakOptions
 
 # a group of cuts shares one box while their own boxes are over 1/_GROUP_RATIO of its size
 _GROUP_RATIO = 4
@@ -34,10 +34,12 @@ class _CutBatch:
         self.n = int(slab_start[-1])
 
 
-def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margin: int) -> Any:
-    """``suppression="peaks"``: exactly ``proposals._peak_proposals`` (same nodes, parents by the
-    same majority rule, same tie-breaking), computed on the vote grid, and only on the cuts the
-    answer depends on.
+def peak_candidates(
+    vg: Any, peaks: PeakOptions, eps: float, min_samples: int, voxel_size_m: float
+) -> Candidates | None:
+    """``suppression="peaks"``: exactly the reference's peak tree (same nodes, parents by the same
+    majority rule, same tie-breaking), computed on the vote grid ``vg`` (``fast.VoteGrid``: counts,
+    value, origin, margin), and only on the cuts the answer depends on.
 
     The cuts are clustered from the top down, many in one 4D ``dbscan_grid`` pass. Below the
     lowest cut whose threshold reaches ``peak_min_level`` no leaf can be kept, so the tree is built
@@ -47,40 +49,31 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
     ``height - merge`` only grows, so when it passes at ``c_stop - 1`` it passes below too), and (b)
     for a box climb that reaches ``c_stop`` when the parent below still reaches ``peak_extent`` of
     the height. Then the next lower cuts are clustered (one more pass) and the tree rebuilt, until
-    neither holds or every cut is in. Returns ``proposals.Candidates`` or None, or ``NotImplemented``
-    when this path does not apply (the caller then runs the reference's code)."""
-    from tagmap.localization.fast_clustering import _ball
-    from tagmap.localization.proposals import _box, _peak_columns
-
-    if _ball(float(eps))[1] == "other":
-        return NotImplemented
-    s = float(params.voxel_size_m)
+    neither holds or every cut is in. Returns ``engine.Candidates`` or None."""
+    s = float(voxel_size_m)
+    margin = vg.margin
     counts = vg.counts
-    weighted = vg.weights is not None
+    weighted = vg.value is not None
     voted = counts > 0
-    w_grid: Any = vg.weights
+    w_grid: Any = vg.value
     value_voted = np.asarray(w_grid[voted] if weighted else counts[voted], dtype=np.float64)
     vmax = float(value_voted.max())
-    if weighted and not (vmax > 0 and math.isfinite(vmax)):
-        return NotImplemented
+    if weighted and not math.isfinite(vmax):
+        raise ValueError("peak_candidates: the vote values are not finite")
+    if weighted and not vmax > 0:
+        return _flat_value_peaks(vg, eps, min_samples, s)
     max_votes = int(counts.max())
-    n_cuts = int(params.peak_levels)
+    thr = peak_cuts(max_votes, vmax, weighted, int(peaks.peak_levels))
     if not weighted:
-        thr = np.arange(1, max_votes + 1, dtype=np.float64)
-        if len(thr) > n_cuts:
-            thr = np.unique(np.ceil(np.linspace(1, max_votes, n_cuts)))
         proj = [counts.max(axis=(1, 2)), counts.max(axis=(0, 2)), counts.max(axis=(0, 1))]
-    else:
-        thr = vmax * np.arange(n_cuts) / n_cuts
     n_thr = len(thr)
     value_grid = w_grid if weighted else counts
-    ms = int(params.dbscan_min_samples)
+    ms = int(min_samples)
 
     def member(c: int, sub: tuple[slice, ...]) -> np.ndarray:
         if c == 0:
             return counts[sub] >= 1
-        t = thr[c]
-        return (w_grid[sub] >= t * (1 - 1e-9)) & (w_grid[sub] > 0)
+        return value_cut(w_grid[sub], thr[c])
 
     def one_batch(start: int, stop: int, box: tuple[slice, ...] | None) -> _CutBatch:
         n = stop - start
@@ -93,9 +86,7 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
             occ = np.stack([member(c, sub) for c in range(start, stop)])
         else:
             occ = counts[sub][None] >= thr[start:stop, None, None, None]
-        res = dbscan_grid(occ, eps, ms)
-        assert res is not None  # the ball was checked above
-        lab, _ = res
+        lab, _ = dbscan_grid(occ, eps, ms)
         slab_max = np.maximum.accumulate(lab.reshape(n, -1).max(axis=1).astype(np.int64))
         return _CutBatch(start, stop, lab, np.array([b.start for b in sub], np.int64), np.concatenate([[0], slab_max]))
 
@@ -103,7 +94,7 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
         """The cuts start .. stop-1 clustered, in groups whose boxes are within 2x of the group's
         lowest cut's box (cells cost the labelling; nested cuts shrink): the groups top-down."""
         if weighted:
-            return [one_batch(start, stop, _occupied_box(member(start, (slice(None),) * 3)))]
+            return [one_batch(start, stop, occupied_box(member(start, (slice(None),) * 3)))]
         t = thr[start:stop]
         lo_hi = []
         for pr in proj:  # per axis, the first and last slab reaching each threshold
@@ -133,7 +124,7 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
         return np.argwhere(b.labels[j] == lab) + b.lo
 
     # thr is increasing, so "thr[c] >= floor" holds on an upper range of cuts
-    hits = np.flatnonzero(thr >= params.peak_min_level * vmax)
+    hits = np.flatnonzero(thr >= peaks.peak_min_level * vmax)
     c_stop0 = int(hits[0]) if len(hits) else n_thr - 1
     batches: list[_CutBatch] = batch(c_stop0, n_thr)
     c_stop = c_stop0
@@ -219,7 +210,7 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
                     found = True
                     break
                 last, a = a, par[a]
-            if not height >= params.peak_min_level * vmax:
+            if not height >= peaks.peak_min_level * vmax:
                 continue
             # climbed to c_stop without a better peak: the merge is lower down (or none), and it
             # passes wherever it passes one cut below (height - merge only grows as merge falls)
@@ -227,12 +218,12 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
                 not found
                 and below is not None
                 and nc[last] == c_stop
-                and not height - below >= params.peak_min_prominence * vmax
+                and not height - below >= peaks.peak_min_prominence * vmax
             ):
-                ok = np.flatnonzero(height - thr[:c_stop] >= params.peak_min_prominence * vmax)
+                ok = np.flatnonzero(height - thr[:c_stop] >= peaks.peak_min_prominence * vmax)
                 need = min(need, int(ok[-1]) + 1 if len(ok) else 0)
                 continue
-            if height - merge >= params.peak_min_prominence * vmax:
+            if height - merge >= peaks.peak_min_prominence * vmax:
                 kept.append(p)
         if not kept:
             kept = [best[int(np.argmax(node_cut))]]
@@ -246,10 +237,10 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
         for p in kept:
             height = thr_l[nc[p]]
             box_node, a = p, par[p]
-            while a >= 0 and n_kept_below[a] == 1 and thr_l[nc[a]] >= params.peak_extent * height:
+            while a >= 0 and n_kept_below[a] == 1 and thr_l[nc[a]] >= peaks.peak_extent * height:
                 box_node, a = a, par[a]
-            if a < 0 and below is not None and nc[box_node] == c_stop and below >= params.peak_extent * height:
-                ok = np.flatnonzero(~(thr[:c_stop] >= params.peak_extent * height))
+            if a < 0 and below is not None and nc[box_node] == c_stop and below >= peaks.peak_extent * height:
+                ok = np.flatnonzero(~(thr[:c_stop] >= peaks.peak_extent * height))
                 need = min(need, int(ok[-1]) + 1 if len(ok) else 0)
             boxes.append(box_node)
         if need < c_stop:
@@ -264,19 +255,33 @@ def peak_candidates(vg: VoteGrid, params: LocalizationOptions, eps: float, margi
         lab = k - int(base[i]) + 1
         return b, int(np.searchsorted(b.slab_start, lab, side="left")) - 1, lab
 
-    out: dict[str, list] = {k: [] for k in ("level", "votes", "bmin", "bmax", "n_voxels", "score")}
+    out = []
     for p, box_node in zip(kept, boxes):
         height = thr_l[nc[p]]
         b, j, lab = locate(box_node)
-        ijk = cells(b, j, lab)
-        lo_hi = np.stack([ijk.min(axis=0), ijk.max(axis=0)]) + vg.origin
-        lo, hi = _box(voxel_centers(lo_hi, s), s)
+        ijk = cells(b, j, lab) + vg.origin
+        lo, hi = cell_boxes(ijk.min(axis=0)[None], ijk.max(axis=0)[None], s)
         bp, jp, labp = locate(p)
         pc = cells(bp, jp, labp)
-        out["bmin"].append(lo)
-        out["bmax"].append(hi)
-        out["level"].append(height / vmax)
-        out["votes"].append(int(counts[pc[:, 0], pc[:, 1], pc[:, 2]].max()))
-        out["n_voxels"].append(len(ijk))
-        out["score"].append(float(peak_value[p]))
-    return _peak_columns(out, weighted)
+        votes = int(counts[pc[:, 0], pc[:, 1], pc[:, 2]].max())
+        out.append((height / vmax, votes, lo[0], hi[0], len(ijk), float(peak_value[p])))
+    return Candidates.of_peaks(out, weighted)
+
+
+def _flat_value_peaks(vg: Any, eps: float, min_samples: int, s: float) -> Candidates | None:
+    """The peak tree where no voted voxel has a positive value (every weight 0): every cut above
+    the first is empty, so each cluster of the voted voxels is a leaf of height 0 that is kept with
+    its own box (level 0 / 0 = NaN, as the reference's tree gives)."""
+    labels, n = dbscan_grid(vg.counts > 0, eps, min_samples)
+    if n == 0:
+        return None
+    out = []
+    for lab in range(1, n + 1):
+        ijk = np.argwhere(labels == lab)
+        lo, hi = cell_boxes(ijk.min(axis=0)[None] + vg.origin, ijk.max(axis=0)[None] + vg.origin, s)
+        votes = int(vg.counts[ijk[:, 0], ijk[:, 1], ijk[:, 2]].max())
+        value = float(vg.value[ijk[:, 0], ijk[:, 1], ijk[:, 2]].max())
+        with np.errstate(invalid="ignore"):
+            level = np.float64(0.0) / 0.0  # height / maximum, as the tree divides (the same NaN)
+        out.append((level, votes, lo[0], hi[0], len(ijk), value))
+    return Candidates.of_peaks(out, True)

@@ -1,10 +1,13 @@
 """The frustum index: every viewpoint's frustum voxels, computed at once, as one CSR array.
 
-The fast localization path (``tagmap.localization.fast``, issue 12) votes with this index.
-Each viewpoint's voxels are those of ``frusta.frustum_voxel_ijk`` (the reference), found for many
-viewpoints at once with the *same floating-point operations per cell*, so the sets are the same
-bit for bit (``tests/test_fast_localization.py`` checks it voxel for voxel, lattice-aligned poses
-included). They are stored as sorted *global linear cell ids*
+The grid engine (``tagmap.localization.fast``, issue 12) votes with this index, its state.
+Each viewpoint's voxels are those of the reference's per-viewpoint rasteriser
+(``tests/localization_reference.py``), found for many viewpoints at once with the *same
+floating-point operations per cell*, so the sets are the same bit for bit
+(``tests/test_fast_localization.py`` checks it voxel for voxel, lattice-aligned poses included).
+Surface-aware voting (``voting="surface"``) ends a viewpoint's frustum where ``frusta.surface_far``
+says and keeps the voxels of ``frusta.surface_mask`` (applied per viewpoint to its sorted voxels,
+as the reference does). They are stored as sorted *global linear cell ids*
 ``((i - grid_lo[0]) * shape[1] + (j - grid_lo[1])) * shape[2] + (k - grid_lo[2])`` over the box
 of all indexed frusta (int32 when it has fewer than 2^31 cells), 4 bytes per (viewpoint, voxel).
 
@@ -20,14 +23,18 @@ from __future__ import annotations
 
 import sys
 from collections.abc import Iterable, Iterator
-from dataclasses import dataclass
-from typing import Any
+from dataclasses import dataclass, field
 
 import numpy as np
 
-from tagmap.errors import TagmapError
-from tagmap.localization.frusta import effective_planes, frustum_voxel_estimate
-from tagmap.localization.options import LocalizationOptions
+from tagmap.localization.frusta import (
+    effective_planes,
+    frustum_voxel_estimate,
+    surface_far,
+    surface_mask,
+    too_many_voxels,
+)
+from tagmap.localization.options import VotingOptions
 from tagmap.viewpoints import ViewpointTable
 
 # Cells tested at once when rasterising frusta: small enough that the temporaries stay in cache
@@ -49,7 +56,7 @@ def frustum_cell_bounds(
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per viewpoint the cell range ``lo..hi`` (n, 3) int64 of its corner bounding box and whether
     it has cells at all (far > near and hi >= lo). Batched, bitwise the arithmetic of
-    ``frustum_voxel_ijk`` (``np.matmul`` on stacks gives the same bits as on one matrix)."""
+    the reference's per-viewpoint rasteriser (``np.matmul`` on stacks gives the same bits as on one matrix)."""
     n = len(T)
     R = T[:, :3, :3]
     t = T[:, :3, 3]
@@ -92,7 +99,7 @@ def frustum_cells(
     ``((i - grid_lo[0]) * shape[1] + (j - grid_lo[1])) * shape[2] + (k - grid_lo[2])`` when
     ``grid_lo`` and ``shape`` are given.
 
-    Same test and same floating-point operations per cell as ``frusta.frustum_voxel_ijk``
+    Same test and same floating-point operations per cell as the reference's ``frustum_voxel_ijk``
     (``X_cam = ((Rt0 ci + Rt1 cj) + Rt2 ck) + offset``, then the depth and pixel tests), run for
     many viewpoints at once: viewpoints are sorted by bounding-box shape and each group is padded
     to its largest shape (padding cells are masked out, never tested as inside).
@@ -178,11 +185,12 @@ class FrustumIndex:
     id is ``((i - grid_lo[0]) * shape[1] + (j - grid_lo[1])) * shape[2] + (k - grid_lo[2])``.
     ``vlo``/``vhi`` are each viewpoint's voxel bounding box (global ijk; empty frusta: vlo > vhi).
     Viewpoints whose frustum would need more than ``max_frustum_voxels`` are not rasterised;
-    ``oversize`` marks them and a query that uses one raises the reference's error.
+    ``oversize`` marks them and a query that uses one raises the reference's error. ``frusta_key``:
+    the voting settings the voxels were computed for (``VotingOptions.frusta_key``).
     """
 
     voxel_size_m: float
-    far_cap_m: float
+    frusta_key: tuple
     max_frustum_voxels: int
     grid_lo: np.ndarray
     shape: np.ndarray
@@ -195,22 +203,24 @@ class FrustumIndex:
     need: np.ndarray
     oversize: np.ndarray
     far: np.ndarray
+    _seen: dict[bytes, np.ndarray] = field(default_factory=dict, repr=False)
 
     @classmethod
     def build(
-        cls, viewpoints: ViewpointTable, rows: Iterable[int], params: LocalizationOptions, progress: bool = False
+        cls, viewpoints: ViewpointTable, rows: Iterable[int], voting: VotingOptions, progress: bool = False
     ) -> FrustumIndex:
         rows = np.unique(np.asarray(list(rows) if not isinstance(rows, np.ndarray) else rows, dtype=np.int64))
-        s = float(params.voxel_size_m)
-        near_all, far_all = effective_planes(viewpoints, params)
+        s = float(voting.voxel_size_m)
+        near_all, far_all = effective_planes(viewpoints, voting.far_cap_m)
         near, far = near_all[rows], far_all[rows]
         fx, fy = viewpoints.fx[rows], viewpoints.fy[rows]
         cx, cy = viewpoints.cx[rows], viewpoints.cy[rows]
         width, height = viewpoints.width[rows], viewpoints.height[rows]
         need = frustum_voxel_estimate(fx, fy, width, height, near, far, s)
-        oversize = need > params.max_frustum_voxels
+        oversize = need > voting.max_frustum_voxels
         T = viewpoints.T_world_cam[rows]
-        lo, hi, valid = frustum_cell_bounds(T, fx, fy, cx, cy, width, height, near, far, s)
+        ends = surface_far(viewpoints, rows, far, voting)  # far, or behind the farthest seen surface
+        lo, hi, valid = frustum_cell_bounds(T, fx, fy, cx, cy, width, height, near, ends, s)
         valid &= ~oversize
         n = len(rows)
         if valid.any():
@@ -231,7 +241,22 @@ class FrustumIndex:
 
             bar = tqdm(total=int(valid.sum()), desc="frustum voxels", unit="view", file=sys.stderr)
         cells_iter = frustum_cells(
-            T, fx, fy, cx, cy, width, height, near, far, s, lo, hi, valid, grid_lo=glo, shape=shape, lin_dtype=lin_dtype
+            T,
+            fx,
+            fy,
+            cx,
+            cy,
+            width,
+            height,
+            near,
+            ends,
+            s,
+            lo,
+            hi,
+            valid,
+            grid_lo=glo,
+            shape=shape,
+            lin_dtype=lin_dtype,
         )
         for views, c, lo_v, hi_v, lin in cells_iter:
             counts[views] = c
@@ -251,10 +276,10 @@ class FrustumIndex:
             lin_all[np.repeat(offsets[views] - first, c) + np.arange(len(lin))] = lin
         pos_of_row = np.full(len(viewpoints), -1, dtype=np.int64)
         pos_of_row[rows] = np.arange(n)
-        return cls(
+        index = cls(
             s,
-            float(params.far_cap_m),
-            int(params.max_frustum_voxels),
+            voting.frusta_key(),
+            int(voting.max_frustum_voxels),
             glo,
             shape,
             rows,
@@ -267,20 +292,105 @@ class FrustumIndex:
             oversize,
             far,
         )
+        if voting.voting == "surface":
+            index._keep_surface_bands(viewpoints, voting)
+        return index
 
-    def matches(self, params: LocalizationOptions) -> bool:
-        """Whether this index serves ``params`` (voxel size, far cap and frustum limit)."""
-        return (
-            self.voxel_size_m == float(params.voxel_size_m)
-            and self.far_cap_m == float(params.far_cap_m)
-            and self.max_frustum_voxels == int(params.max_frustum_voxels)
+    def _keep_surface_bands(self, viewpoints: ViewpointTable, voting: VotingOptions) -> None:
+        """Surface-aware voting: each viewpoint with a surface grid keeps the voxels of its band."""
+        segments, changed = [], False
+        counts = np.diff(self.offsets)
+        for p, r in enumerate(self.rows.tolist()):
+            seg = self.lin[self.offsets[p] : self.offsets[p + 1]]
+            ijk = self.ijk_of(seg)
+            keep = surface_mask(viewpoints, r, ijk, voting)
+            if keep is not None:
+                seg, ijk, changed = seg[keep], ijk[keep], True
+                counts[p] = len(seg)
+                if len(seg):
+                    self.vlo[p], self.vhi[p] = ijk.min(axis=0), ijk.max(axis=0)
+                else:
+                    self.vlo[p], self.vhi[p] = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+            segments.append(seg)
+        if changed:
+            self.offsets = np.zeros(len(self.rows) + 1, dtype=np.int64)
+            np.cumsum(counts, out=self.offsets[1:])
+            self.lin = np.concatenate(segments) if segments else self.lin[:0]
+
+    @classmethod
+    def from_cells(
+        cls, n_viewpoints: int, cells_of_row: dict[int, np.ndarray], voxel_size_m: float = 0.2
+    ) -> FrustumIndex:
+        """An index of hand-made frusta: viewpoint row -> its voxels (m, 3; a voxel listed twice gets
+        two votes from that viewpoint) (tests build vote fields with known answers this way); the
+        voting key is the default options' at ``voxel_size_m``."""
+        rows = np.array(sorted(cells_of_row), dtype=np.int64)
+        ijk = []
+        for r in rows:
+            c = np.asarray(cells_of_row[int(r)], dtype=np.int64).reshape(-1, 3)
+            ijk.append(c[np.lexsort((c[:, 2], c[:, 1], c[:, 0]))])
+        every = np.concatenate(ijk) if ijk else np.zeros((0, 3), dtype=np.int64)
+        glo = every.min(axis=0) if len(every) else np.zeros(3, dtype=np.int64)
+        shape = every.max(axis=0) - glo + 1 if len(every) else np.ones(3, dtype=np.int64)
+        lens = np.array([len(c) for c in ijk], dtype=np.int64)
+        offsets = np.zeros(len(rows) + 1, dtype=np.int64)
+        np.cumsum(lens, out=offsets[1:])
+        rel = every - glo
+        lin = ((rel[:, 0] * shape[1] + rel[:, 1]) * shape[2] + rel[:, 2]).astype(np.int64)
+        big, small = np.iinfo(np.int64).max, np.iinfo(np.int64).min
+        vlo = np.array([c.min(axis=0) if len(c) else [big] * 3 for c in ijk], dtype=np.int64).reshape(-1, 3)
+        vhi = np.array([c.max(axis=0) if len(c) else [small] * 3 for c in ijk], dtype=np.int64).reshape(-1, 3)
+        pos_of_row = np.full(n_viewpoints, -1, dtype=np.int64)
+        pos_of_row[rows] = np.arange(len(rows))
+        voting = VotingOptions(voxel_size_m=voxel_size_m)
+        zeros = np.zeros(len(rows))
+        return cls(
+            float(voxel_size_m),
+            voting.frusta_key(),
+            voting.max_frustum_voxels,
+            glo,
+            shape,
+            rows,
+            pos_of_row,
+            offsets,
+            lin,
+            vlo,
+            vhi,
+            zeros,
+            zeros.astype(bool),
+            zeros,
         )
 
-    def serves(self, viewpoints: ViewpointTable, rows: np.ndarray, params: LocalizationOptions) -> bool:
-        """Whether this index holds ``rows`` of ``viewpoints`` for ``params``."""
-        if not self.matches(params) or len(self.pos_of_row) != len(viewpoints):
+    def matches(self, voting: VotingOptions) -> bool:
+        """Whether this index serves ``voting`` (the settings that decide each viewpoint's voxels)."""
+        return self.frusta_key == voting.frusta_key()
+
+    def serves(self, viewpoints: ViewpointTable, rows: np.ndarray, voting: VotingOptions) -> bool:
+        """Whether this index holds ``rows`` of ``viewpoints`` for ``voting``."""
+        if not self.matches(voting) or len(self.pos_of_row) != len(viewpoints):
             return False
         return not len(rows) or bool(np.all(self.pos_of_row[np.asarray(rows, dtype=np.int64)] >= 0))
+
+    def seen_counts(self, views: np.ndarray, ijk: np.ndarray) -> np.ndarray:
+        """Per voxel ``ijk`` (n, 3), how many of the viewpoints ``views`` (rows) vote it (the ratio
+        score's ``seen``); the counts over ``views`` are made once and kept."""
+        key = np.asarray(views, dtype=np.int64).tobytes()
+        if key not in self._seen:
+            ids, _ = gather_segments(self.lin, self.offsets, self.positions(views))
+            cells = int(np.prod(self.shape))
+            if cells <= max(1 << 24, 4 * len(ids)):  # dense: one bincount over the index's box
+                self._seen.clear()
+                self._seen[key] = np.bincount(ids, minlength=cells).astype(np.int64)
+            else:  # sparse: sorted ids and their counts
+                self._seen.clear()
+                self._seen[key] = np.stack(np.unique(ids, return_counts=True)).astype(np.int64)
+        table = self._seen[key]
+        rel = np.asarray(ijk, dtype=np.int64) - self.grid_lo
+        lin = (rel[:, 0] * self.shape[1] + rel[:, 1]) * self.shape[2] + rel[:, 2]
+        if table.ndim == 1:
+            return table[lin]
+        at = np.minimum(np.searchsorted(table[0], lin), table.shape[1] - 1)
+        return np.where(table[0][at] == lin, table[1][at], 0)
 
     def positions(self, rows: np.ndarray) -> np.ndarray:
         pos = self.pos_of_row[np.asarray(rows, dtype=np.int64)]
@@ -289,18 +399,19 @@ class FrustumIndex:
         return pos
 
     def check_sizes(self, viewpoints: ViewpointTable, rows: np.ndarray) -> None:
-        """Raise the reference's error (``FrustumVoxels.compute``) when one of ``rows`` (sorted,
+        """Raise the refusal (``frusta.too_many_voxels``, the reference's too) when one of ``rows`` (sorted,
         unique) needs too many voxels."""
         pos = self.positions(rows)
         too_big = np.flatnonzero(self.oversize[pos])
         if len(too_big):
             p = pos[too_big[0]]
-            r = self.rows[p]
-            raise TagmapError(
-                f"viewpoint {viewpoints.viewpoint_id[r]!r} (and {len(too_big) - 1} more): its frustum to "
-                f"{self.far[p]:.1f} m needs about {int(self.need[p]):,} voxels of {self.voxel_size_m} m, more than "
-                f"max_frustum_voxels={self.max_frustum_voxels:,}; lower the far cap (--far-cap-m), raise "
-                "--voxel-size-m, or raise --max-frustum-voxels"
+            raise too_many_voxels(
+                viewpoints.viewpoint_id[self.rows[p]],
+                len(too_big) - 1,
+                self.far[p],
+                self.need[p],
+                self.voxel_size_m,
+                self.max_frustum_voxels,
             )
 
     def ijk_of(self, lin: np.ndarray) -> np.ndarray:
@@ -317,8 +428,13 @@ class FrustumIndex:
         )
 
 
-def map_rows(tm: Any) -> np.ndarray:
-    """Every kept viewpoint row that saw some tag (what a map-wide index covers)."""
-    rows = tm._pair_rows
-    rows = np.unique(rows) if len(rows) else np.zeros(0, dtype=np.int64)
-    return rows[tm.viewpoints.kept[rows]].astype(np.int64)
+def gather_segments(values: np.ndarray, offsets: np.ndarray, pos: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Concatenate ``values[offsets[p]:offsets[p+1]]`` for ``p`` in ``pos`` (in that order), and
+    each segment's length. One ``np.concatenate`` over views of the flat array (C speed)."""
+    a, b = offsets[pos], offsets[pos + 1]
+    lens = b - a
+    if len(pos) == 1:
+        return values[a[0] : b[0]], lens
+    if len(pos) == 0:
+        return values[:0], lens
+    return np.concatenate([values[i:j] for i, j in zip(a.tolist(), b.tolist())]), lens
