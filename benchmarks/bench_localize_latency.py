@@ -34,7 +34,7 @@ from bench_authors_voting import synthetic_map  # noqa: E402
 
 from tagmap import artifacts  # noqa: E402
 from tagmap.localization.options import LocalizationOptions as LocalizationParams  # noqa: E402
-from tagmap.localization.proposals import localize_tag  # noqa: E402
+from tagmap.localization.proposals import build_index, localize_tag  # noqa: E402
 from tagmap.tools import TagMapTools  # noqa: E402
 from tests.localization_reference import ReferenceEngine  # noqa: E402  (the oracle, in the tests)
 
@@ -127,8 +127,11 @@ def main(argv: list[str] | None = None) -> int:
         tools.localize_tag(t)
 
     run("defaults: TagMapTools.localize_tag (first call)", tool_call, point_tags, generic)
-    ratio = LocalizationParams(score="ratio")  # every kept view is tagged here: the same index serves it
-    run("ratio: localize_tag, shared index", lambda t: localize_tag(tm, t, ratio, index=index), point_tags, generic)
+    ratio = LocalizationParams(score="ratio")  # its index holds every kept view (what TagMapTools builds for it)
+    t0 = time.perf_counter()
+    ratio_index = build_index(tm, ratio)
+    print(f"ratio: index of every kept view {time.perf_counter() - t0:.2f} s", flush=True)
+    run("ratio: localize_tag, its index", lambda t: localize_tag(tm, t, ratio, index=ratio_index), point_tags, generic)
     peak = rss_mb("VmHWM")
     sample = point_tags[:: max(1, len(point_tags) // (5 if args.quick else 30))]
     for k, (name, p) in enumerate((("defaults", params), ("paper", paper))):

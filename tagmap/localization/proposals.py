@@ -21,6 +21,7 @@ copy-on-write; results are concatenated in tag order, so they do not depend on N
 
 from __future__ import annotations
 
+import functools
 import os
 import sys
 from collections.abc import Iterable, Sequence
@@ -55,9 +56,7 @@ class Plan:
 
     @classmethod
     def of(cls, options: LocalizationOptions) -> Plan:
-        region_tags = options.region_tag_set()
-        objects = recipe(options)
-        return cls(options, objects, recipe(options.for_region()) if region_tags else objects, region_tags)
+        return _plan(options)
 
     def recipe_of(self, tag: str) -> TagRecipe:
         return self.regions if tag in self.region_tags else self.objects
@@ -70,6 +69,14 @@ class Plan:
     def scored(self) -> bool:
         """Whether the table has a ``score`` column whatever the tags (the object settings score)."""
         return self.objects.scored
+
+
+@functools.lru_cache(maxsize=32)
+def _plan(options: LocalizationOptions) -> Plan:
+    """``Plan.of`` (kept per options: a single-tag query should not rebuild the region options)."""
+    region_tags = options.region_tag_set()
+    objects = recipe(options)
+    return Plan(options, objects, recipe(options.for_region()) if region_tags else objects, region_tags)
 
 
 def select_rows(tm: TagMap, tag: str, top_k: int | None) -> tuple[np.ndarray, np.ndarray]:
