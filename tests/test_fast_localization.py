@@ -519,6 +519,16 @@ def test_zero_confidences_give_the_reference_peaks():
     ).all()
 
 
+def test_weighting_refuses_confidences_that_are_not_probabilities():
+    rng = np.random.default_rng(304)
+    tm = random_map(rng, 12, 3)
+    tags, vids, conf = tm.pairs()
+    bad = TagMap(tm.viewpoints, tags, vids, np.where(np.arange(len(tags)) == 0, np.inf, np.nan_to_num(conf)))
+    with pytest.raises(TagmapError, match=r"tag 't0': a confidence is not a probability; weight_by_confidence"):
+        localize_all(bad, LocalizationParams(far_cap_m=3.0, weight_by_confidence=True))
+    assert localize_all(bad, LocalizationParams(far_cap_m=3.0)).num_rows > 0  # unweighted votes ignore it
+
+
 def test_surface_voting_keeps_fewer_voxels_and_rebuilds_the_index():
     rng = np.random.default_rng(303)
     tm = random_map(rng, 30, 10, grids=True)
