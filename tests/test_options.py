@@ -232,8 +232,9 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
     parser = argparse.ArgumentParser()
     add_options(parser, LocalizationOptions)
     text = parser.format_help()
-    for hidden in ("--explain-ratio", "--weight-by-confidence", "--top-k", "--box-margin-m", "explain", "experimental"):
+    for hidden in ("--explain-ratio", "--weight-by-confidence", "--box-margin-m", "explain", "experimental"):
         assert hidden not in text, hidden
+    assert "--top-k" in text  # an ablation that did not lose: listed
     assert "{peaks,contain}" in text and "{default,paper}" in text
     for title in ("voxel voting:", "clustering:", "peaks:", "regions:"):
         assert title in text
@@ -252,7 +253,6 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
         "suppression",
         "explain_ratio",
         "weight_by_confidence",
-        "top_k",
         "box_margin_m",
         "region_suppression",
     }
@@ -265,7 +265,7 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
         LocalizationOptions.preset("x")
     # luigi.cfg and docs/pipeline.md mark them (the full reference lists every option)
     cfg = generated_files()[pipeline.docs.LUIGI_CFG]
-    assert "# top_k: use only the K most confident viewpoints of each tag (default: all) (experimental" in cfg
+    assert "# box_margin_m: grow every proposal box by this many metres on each side (the paper: 0) (experimental" in cfg
 
 
 def test_localize_notes_an_experimental_flag_unless_the_preset_names_it(tmp_path, capsys):

@@ -70,7 +70,7 @@ class VotingOptions(Options):
     ratio_*:            the ratio score's prior and floor (score="ratio").
     weight_by_confidence (experimental): levels on confidence-weighted votes (unknown
                         confidence = 1); the cluster's weighted maximum goes in ``score``.
-    top_k (experimental, the ablations): use only the K most confident kept viewpoints of a tag.
+    top_k:              use only the K most confident kept viewpoints of a tag (the ablations).
     """
 
     voxel_size_m: float = option(
@@ -134,11 +134,10 @@ class VotingOptions(Options):
     )
     top_k: int | None = option(
         None,
-        "use only the K most confident viewpoints of each tag (default: all)",
+        "use only the K most confident viewpoints of each tag (default: all; the ablations of the paper's table 3)",
         minimum=1,
         metavar="K",
         example=10,
-        experimental=True,
     )
 
     def frusta_key(self) -> tuple:
@@ -367,7 +366,7 @@ class LocalizationOptions(GroupedOptions):
 # its results): grid DBSCAN with neighbours at exactly eps, containment suppression, every tag an
 # object, votes, whole frusta. "default" is the recommendation measured in docs/evaluation.md;
 # "experimental" is the defaults, the preset to name when using the modes that were measured and
-# lost (explain / none suppression, confidence weighting, top-k, box margins: docs/localization.md).
+# lost (explain / none suppression, confidence weighting, box margins: docs/localization.md).
 PAPER = {
     "dbscan_eps_rule": "<=",
     "suppression": "contain",
