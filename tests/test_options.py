@@ -265,7 +265,9 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
         LocalizationOptions.preset("x")
     # luigi.cfg and docs/pipeline.md mark them (the full reference lists every option)
     cfg = generated_files()[pipeline.docs.LUIGI_CFG]
-    assert "# box_margin_m: grow every proposal box by this many metres on each side (the paper: 0) (experimental" in cfg
+    assert (
+        "# box_margin_m: grow every proposal box by this many metres on each side (the paper: 0) (experimental" in cfg
+    )
 
 
 def test_localize_notes_an_experimental_flag_unless_the_preset_names_it(tmp_path, capsys):
