@@ -478,3 +478,20 @@ def test_sfm_registers_the_default_walkthrough(tmp_path, seed, n_rooms, n_frames
     out = tmp_path / "sfm_scene"
     render_walkthrough(generate_apartment(seed=seed, n_rooms=n_rooms), out, n_frames=n_frames, progress=False)
     assert _register_fraction(out, tmp_path, known_intrinsics) >= 0.9
+
+
+def test_vary_heights_draws_camera_and_door_heights_per_seed_and_keeps_the_layout():
+    from tagmap.scenes.procedural import generate_apartment, walkthrough_poses
+
+    heights = []
+    for seed in range(6):
+        fixed = generate_apartment(seed=seed, n_rooms=3)
+        varied = generate_apartment(seed=seed, n_rooms=3, vary_heights=True)
+        assert fixed.camera_height == 1.5 and {d.height for d in fixed.doors} == {2.1}
+        assert 1.1 <= varied.camera_height <= 1.8 and all(1.95 <= d.height <= 2.2 for d in varied.doors)
+        assert [f.box for f in varied.furniture] == [f.box for f in fixed.furniture]  # same layout
+        assert [(d.lo, d.hi) for d in varied.doors] == [(d.lo, d.hi) for d in fixed.doors]
+        z = walkthrough_poses(varied, 20)[:, 2, 3]
+        assert abs(np.median(z) - varied.camera_height) < 0.05
+        heights.append(varied.camera_height)
+    assert len(set(heights)) == 6 and max(heights) - min(heights) > 0.2

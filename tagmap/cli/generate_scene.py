@@ -17,7 +17,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "write the label-carrying scene folder of docs/scene-format.md. The same arguments give "
             "byte-identical output. An existing scene folder at OUT_DIR is replaced atomically."
         ),
-        epilog="example:\n  tagmap generate-scene flat --seed 3 --rooms 3 --frames 45",
+        epilog="examples:\n  tagmap generate-scene flat --seed 3 --rooms 3 --frames 45\n"
+        "  tagmap generate-scene flat --seed 3 --vary-heights",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
@@ -42,6 +43,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=1,
         help="colour rays per pixel along each axis (default 1; 2 looks smoother, 4x slower)",
     )
+    p.add_argument(
+        "--vary-heights",
+        action="store_true",
+        help="draw the camera height (1.1-1.8 m) and each door's height (1.95-2.2 m) from the seed "
+        "(default: 1.5 m and 2.1 m; the layout is the same either way)",
+    )
     # no progress bar: the global `tagmap -q`; --quiet here too, without overriding the global one
     p.add_argument("--quiet", action="store_true", default=argparse.SUPPRESS, help="no progress bar (as tagmap -q)")
     p.set_defaults(func=run)
@@ -56,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     if not 20.0 <= args.hfov <= 150.0:
         raise InputError(f"--hfov {args.hfov}: use a field of view between 20 and 150 degrees")
     started = time.perf_counter()
-    apartment = generate_apartment(seed=args.seed, n_rooms=args.rooms)
+    apartment = generate_apartment(seed=args.seed, n_rooms=args.rooms, vary_heights=args.vary_heights)
     out = render_walkthrough(
         apartment,
         args.out_dir,

@@ -17,7 +17,16 @@ from tagmap.scenes.procedural.catalogue import (
     WINDOW,
     Spec,
 )
-from tagmap.scenes.procedural.geometry import DOOR_WIDTH_M, MAX_ORBIT_M, WALL_INWARD, WALL_THICKNESS_M, Box
+from tagmap.scenes.procedural.geometry import (
+    CAMERA_HEIGHT_M,
+    CAMERA_HEIGHT_RANGE_M,
+    DOOR_HEIGHT_RANGE_M,
+    DOOR_WIDTH_M,
+    MAX_ORBIT_M,
+    WALL_INWARD,
+    WALL_THICKNESS_M,
+    Box,
+)
 from tagmap.scenes.procedural.layout import (
     MAX_ROOMS,
     ROOM_CLASS_ORDER,
@@ -33,6 +42,8 @@ from tagmap.scenes.procedural.materials import MaterialTable, MeshBuilder
 from tagmap.scenes.procedural.placement import _chair_sides, _exterior_sides, _place, _Placer, _wall_geometry
 from tagmap.scenes.procedural.walk import _walk
 
+HEIGHTS_STREAM = 2201  # the second seed word of vary_heights' random stream
+
 # --- generation -------------------------------------------------------------------------------
 
 
@@ -42,6 +53,7 @@ def generate_apartment(
     room_classes: Sequence[str] | None = None,
     extra_door_probability: float = 0.35,
     max_orbit_m: float = MAX_ORBIT_M,
+    vary_heights: bool = False,
 ) -> Apartment:
     """A seeded apartment of ``n_rooms`` (1..10) rooms with doors, furniture and one mesh.
 
@@ -50,6 +62,9 @@ def generate_apartment(
     shuffled onto the grid by the seed). ``max_orbit_m`` caps the semi-axes of the walk's
     look-around orbit in each room (larger: the camera circles the room's middle instead of
     standing in it; furniture is placed around the walk, so it changes the layout too).
+    ``vary_heights`` draws the walk's camera height (1.1-1.8 m) and every door's height
+    (1.95-2.2 m) from the seed, from a random stream of their own: the layout, furniture and
+    materials stay those of the same seed without it (fixed 1.5 m camera, 2.1 m doors).
     """
     if not 1 <= int(n_rooms) <= MAX_ROOMS:
         raise InputError(f"--rooms {n_rooms}: an apartment has 1 to {MAX_ROOMS} rooms; pick a count in that range")
@@ -112,6 +127,12 @@ def generate_apartment(
         raise RuntimeError(f"rooms {missing[0]} of the walk share no wall")
 
     walk = _walk(rooms, order, doors_between, max_orbit_m)
+    camera_height = CAMERA_HEIGHT_M
+    if vary_heights:
+        heights_rng = np.random.default_rng([int(seed), HEIGHTS_STREAM])
+        camera_height = float(round(heights_rng.uniform(*CAMERA_HEIGHT_RANGE_M), 3))
+        for door in doors:
+            door.height = float(round(heights_rng.uniform(*DOOR_HEIGHT_RANGE_M), 3))
 
     materials = MaterialTable()
     mesh = MeshBuilder()
@@ -174,6 +195,7 @@ def generate_apartment(
         triangle_material=tri_material,
         materials=materials,
         lights=lights,
+        camera_height=camera_height,
     )
 
 

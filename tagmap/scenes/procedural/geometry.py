@@ -15,6 +15,10 @@ WALL_THICKNESS_M = 0.1
 DOOR_WIDTH_M = 0.9
 DOOR_HEIGHT_M = 2.1
 CAMERA_HEIGHT_M = 1.5
+# ``vary_heights``: drawn per seed (camera) and per door, so a metric-scale estimate cannot lean on
+# one fixed value (docs/scene-format.md, "Generated apartments")
+CAMERA_HEIGHT_RANGE_M = (1.1, 1.8)
+DOOR_HEIGHT_RANGE_M = (1.95, 2.2)
 WALL_CLEARANCE_M = 0.9  # the orbit keeps the camera this far from the walls
 MAX_ORBIT_M = 0.7  # semi-axes of the look-around orbit (small: overlap between frames)
 MIN_ORBIT_SWEEP_RAD = math.pi / 2  # an orbit shorter than this goes the long way round instead

@@ -8,7 +8,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from tagmap.scenes.procedural.geometry import DOOR_HEIGHT_M, DOOR_WIDTH_M, WALL_THICKNESS_M, Box, as_box
+from tagmap.scenes.procedural.geometry import (
+    CAMERA_HEIGHT_M,
+    DOOR_HEIGHT_M,
+    DOOR_WIDTH_M,
+    WALL_THICKNESS_M,
+    Box,
+    as_box,
+)
 from tagmap.scenes.procedural.materials import MaterialTable
 from tagmap.scenes.scene_folder import SceneInstance, SceneRoom
 
@@ -103,6 +110,7 @@ class Apartment:
     triangle_material: np.ndarray
     materials: MaterialTable
     lights: np.ndarray  # (L, 3) point lights, one per room under the ceiling
+    camera_height: float = CAMERA_HEIGHT_M  # of the walk-through camera above the floor (m)
 
     def instances(self) -> list[SceneInstance]:
         """Ground-truth instances: one region per room, then the furniture objects."""

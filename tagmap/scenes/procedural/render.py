@@ -15,7 +15,7 @@ from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.raycast import raycasting_scene
 from tagmap.scenes.procedural.apartment import generate_apartment
-from tagmap.scenes.procedural.geometry import CAMERA_HEIGHT_M, MAX_ORBIT_M
+from tagmap.scenes.procedural.geometry import MAX_ORBIT_M
 from tagmap.scenes.procedural.layout import GENERATOR_VERSION, Apartment
 from tagmap.scenes.procedural.materials import PATTERN_PLANKS, PATTERN_SPOTS, PATTERN_STRIPES, PATTERN_TILES
 from tagmap.scenes.procedural.walk import walkthrough_poses
@@ -335,7 +335,8 @@ def render_walkthrough(
             "fy": intrinsics.fy,
             "hfov_deg": hfov_deg,
             "supersample": int(supersample),
-            "camera_height_m": CAMERA_HEIGHT_M,
+            "camera_height_m": apartment.camera_height,
+            "door_heights_m": [d.height for d in apartment.doors],
             "ceiling_height_m": apartment.height,
             "n_triangles": int(len(apartment.triangles)),
             "n_instances": len(apartment.rooms) + len(apartment.furniture),
@@ -358,12 +359,16 @@ def generate_scene(
     height: int = 240,
     progress: bool = True,
     max_orbit_m: float | None = None,
+    vary_heights: bool = False,
     **render_options,
 ) -> Path:
     """``generate_apartment`` + ``render_walkthrough``: one call for the CLI, the demo and tests
-    (``max_orbit_m``: ``generate_apartment``'s, None = its default)."""
+    (``max_orbit_m``, ``vary_heights``: ``generate_apartment``'s, None = its default)."""
     apartment = generate_apartment(
-        seed=seed, n_rooms=n_rooms, max_orbit_m=MAX_ORBIT_M if max_orbit_m is None else max_orbit_m
+        seed=seed,
+        n_rooms=n_rooms,
+        max_orbit_m=MAX_ORBIT_M if max_orbit_m is None else max_orbit_m,
+        vary_heights=vary_heights,
     )
     return render_walkthrough(
         apartment, out_dir, n_frames=n_frames, width=width, height=height, progress=progress, **render_options

@@ -6,7 +6,7 @@ import math
 
 import numpy as np
 
-from tagmap.scenes.procedural.geometry import CAMERA_HEIGHT_M, MAX_ORBIT_M, MIN_ORBIT_SWEEP_RAD, WALL_CLEARANCE_M
+from tagmap.scenes.procedural.geometry import MAX_ORBIT_M, MIN_ORBIT_SWEEP_RAD, WALL_CLEARANCE_M
 from tagmap.scenes.procedural.layout import Apartment, Door, Room
 
 # --- walk -------------------------------------------------------------------------------------
@@ -110,11 +110,11 @@ def camera_pose(x: float, y: float, z: float, yaw: float, pitch: float) -> np.nd
 
 
 def walkthrough_poses(
-    apartment: Apartment, n_frames: int, metres_per_radian: float = 0.6, camera_height: float = CAMERA_HEIGHT_M
+    apartment: Apartment, n_frames: int, metres_per_radian: float = 0.6, camera_height: float | None = None
 ) -> np.ndarray:
     """``n_frames`` camera-to-world poses spaced evenly along the walk, where a metre of walking
     counts as much as ``1/metres_per_radian`` radians of turning (so both overlap between frames);
-    the camera bobs slightly and looks 8-22 degrees down."""
+    the camera bobs slightly (about ``camera_height``, default the apartment's) and looks 8-22 degrees down."""
     walk = apartment.walk_xy_yaw
     step = np.hypot(np.diff(walk[:, 0]), np.diff(walk[:, 1])) + metres_per_radian * np.abs(np.diff(walk[:, 2]))
     cost = np.concatenate([[0.0], np.cumsum(step)])
@@ -124,5 +124,5 @@ def walkthrough_poses(
     yaw = np.interp(targets, cost, walk[:, 2])
     phase = targets / max(cost[-1], 1e-9) * 2 * math.pi * max(1.0, n_frames / 14.0)
     pitch = np.radians(-15.0 + 7.0 * np.sin(phase))
-    z = camera_height + 0.04 * np.sin(1.7 * phase)
+    z = (apartment.camera_height if camera_height is None else camera_height) + 0.04 * np.sin(1.7 * phase)
     return np.stack([camera_pose(*args) for args in zip(x, y, z, yaw, pitch)])
