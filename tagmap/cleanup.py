@@ -5,8 +5,11 @@ published map does not use (none without a published map: they are resumable wor
 temporaries of dead processes of this host named by the pipeline,
 and registrations of dead builds in ``build.lock`` (``unlock``: also those of other hosts, which
 cannot be checked from here). ``caches`` also removes ``cache/`` (embeddings, recomputed on
-demand). Never the published files, ``transcripts/``, evaluation reports or anything the
-pipeline did not make; never while a live build holds OUT.
+demand): the embedding caches tagmap wrote there, not other files. Never the published files,
+``transcripts/``, evaluation reports or anything the pipeline did not make (one predicate,
+``tagmap.workspace.is_stage_entry`` / ``is_cache_entry``, as OUT reuse uses); never while a
+live build holds OUT. A folder is cleaned only when it is a map directory of the pipeline: it
+has ``tagmap-scene.json``, or holds only the pipeline's own files.
 """
 
 from __future__ import annotations
@@ -19,9 +22,15 @@ from typing import Any
 from tagmap import buildlock
 from tagmap.atomic import is_stale_temporary
 from tagmap.errors import InputError
-from tagmap.workspace import MANIFEST_FILE, SCENE_RECORD, STAGE_RECORD, STAGES_DIR
-
-CACHE_DIR = "cache"
+from tagmap.workspace import (
+    CACHE_DIR,
+    MANIFEST_FILE,
+    SCENE_RECORD,
+    STAGES_DIR,
+    foreign_entries,
+    is_cache_entry,
+    is_stage_entry,
+)
 
 
 def _size(p: Path) -> int:
@@ -39,7 +48,7 @@ def clean_out_dir(
     out = Path(out_dir)
     if not out.is_dir():
         raise InputError(f"{out}: not a folder; pass a map directory built by the pipeline")
-    if not (out / SCENE_RECORD).is_file() and not (out / STAGES_DIR).is_dir():
+    if not (out / SCENE_RECORD).is_file() and not ((out / STAGES_DIR).is_dir() and not foreign_entries(out)):
         raise InputError(f"{out}: not a map directory of the pipeline (no {SCENE_RECORD}); nothing to clean")
     live = [r for r in buildlock.holders(out) if not (unlock and r.owner.host != _host())]
     if live:
@@ -56,17 +65,14 @@ def clean_out_dir(
     stages = out / STAGES_DIR
     for p in sorted(stages.iterdir()) if stages.is_dir() else ():
         base = p.name[: -len(".partial")] if p.name.endswith(".partial") else p.name
-        if is_stale_temporary(p.name) or (
-            manifest
-            and not p.name.startswith(".")
-            and p.is_dir()
-            and base not in keep
-            and ((p / STAGE_RECORD).is_file() or p.name.endswith(".partial"))
-        ):
+        if not is_stage_entry(p):
+            continue  # not the pipeline's: never touched
+        if is_stale_temporary(p.name) or (manifest and not p.name.startswith(".") and base not in keep):
             candidates.append(p)
     candidates += [p for p in sorted(out.iterdir()) if is_stale_temporary(p.name)]
-    if caches and (out / CACHE_DIR).is_dir():
-        candidates.append(out / CACHE_DIR)
+    cache = out / CACHE_DIR
+    if caches and cache.is_dir() and not cache.is_symlink():
+        candidates += [p for p in sorted(cache.iterdir()) if is_cache_entry(p)]
     removed, total = [], 0
     for p in candidates:
         total += _size(p)
@@ -74,6 +80,8 @@ def clean_out_dir(
         if dry_run:
             continue
         shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+    if caches and not dry_run and cache.is_dir() and not cache.is_symlink() and not any(cache.iterdir()):
+        cache.rmdir()
     note = "" if manifest else "no published map (manifest.json): stage folders kept, they are resumable work"
     return {
         "out_dir": str(out),

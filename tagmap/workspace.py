@@ -24,6 +24,7 @@ functions, so both build the same folders.
 from __future__ import annotations
 
 import contextlib
+import fnmatch
 import json
 import os
 import shutil
@@ -41,6 +42,7 @@ from tagmap.atomic import (
     write_text_atomic,
 )
 from tagmap.errors import InputError
+from tagmap.hashing import HASH_LENGTH
 
 STAGES_DIR = "stages"
 STAGE_RECORD = "stage.json"
@@ -50,6 +52,8 @@ BUILD_STATUS = "build-status.json"
 MANIFEST_FILE = "manifest.json"
 LOCK_FILE = "build.lock"  # tagmap.buildlock.LOCK_FILE
 BOOKKEEPING = (SCENE_RECORD, BUILD_LOG, BUILD_STATUS, STAGES_DIR, LOCK_FILE)
+CACHE_DIR = "cache"  # tagmap.llm.paths.CACHE_DIR: per-map caches of tagmap ask / chat / mcp
+CACHE_FILES = ("tag_embeddings-*.npy",)  # what tagmap writes there (tagmap.llm.resolver)
 
 # final name in OUT -> (stage, attribute of that stage's Outputs)
 FINAL_FILES: dict[str, tuple[str, str]] = {
@@ -108,21 +112,123 @@ def owns_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, finge
     return same_folder or (fingerprint is not None and record.get("fingerprint") == fingerprint)
 
 
+def foreign_entries(out_dir: str | os.PathLike, limit: int = 1) -> list[Path]:
+    """Up to ``limit`` entries of OUT this pipeline did not make; none: OUT holds only its own files.
+
+    The one predicate of "only this pipeline's own files" (OUT reuse, ``tagmap clean``): the
+    bookkeeping (``BOOKKEEPING``), the published map's files (``FINAL_FILES``, ``FINAL_DIRS``,
+    ``manifest.json``), the pipeline's temporaries of those names, under ``stages/`` only stage
+    folders (``<stage>-<hash>`` with their ``stage.json``, ``.partial`` work) and temporaries, and
+    under ``cache/`` only tagmap's embedding caches (``CACHE_FILES``). Anything else (a user's
+    notes, ``.git``, ``transcripts/``, an evaluation report) is foreign.
+    """
+    out = Path(out_dir)
+    found: list[Path] = []
+    if not out.is_dir():
+        return found
+    top = {*BOOKKEEPING, *FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE, CACHE_DIR}
+    for p in sorted(out.iterdir()):
+        ours = (p.name in top or _is_our_temporary(p.name)) and not (p.name == STAGES_DIR and not p.is_dir())
+        if ours and p.name == STAGES_DIR:
+            found += [q for q in sorted(p.iterdir()) if not is_stage_entry(q)]
+        elif ours and p.name == CACHE_DIR:
+            found += [q for q in (sorted(p.iterdir()) if p.is_dir() else [p]) if not is_cache_entry(q)]
+        elif not ours:
+            found.append(p)
+        if len(found) >= limit:
+            break
+    return found[:limit]
+
+
+def is_stage_entry(path: Path) -> bool:
+    """An entry of ``OUT/stages/`` this pipeline made: a stage folder ``<stage>-<hash>`` with its
+    ``stage.json``, its ``.partial`` work folder, or one of the pipeline's temporaries."""
+    from tagmap.atomic import parse_temporary
+    from tagmap.stages import STAGES
+
+    if parse_temporary(path.name) is not None:
+        return True
+    partial = path.name.endswith(".partial")
+    stage, _, digest = (path.name[: -len(".partial")] if partial else path.name).rpartition("-")
+    if stage not in STAGES or len(digest) != HASH_LENGTH or not path.is_dir() or path.is_symlink():
+        return False
+    return partial or (path / STAGE_RECORD).is_file()
+
+
+def is_cache_entry(path: Path) -> bool:
+    """A file of ``OUT/cache/`` tagmap wrote (``CACHE_FILES``, or a temporary of one)."""
+    from tagmap.atomic import parse_temporary
+
+    parsed = parse_temporary(path.name)
+    name = parsed[0] if parsed is not None else path.name
+    return path.is_file() and not path.is_symlink() and any(fnmatch.fnmatch(name, pat) for pat in CACHE_FILES)
+
+
+def pipeline_files_only(out_dir: str | os.PathLike) -> bool:
+    """OUT holds nothing this pipeline did not make (``foreign_entries``)."""
+    return not foreign_entries(out_dir)
+
+
+def reusable_failed_out(out_dir: str | os.PathLike) -> bool:
+    """OUT holds no published map (no ``manifest.json``) and only this pipeline's own files: a
+    failed build's, of any scene, which the next build reuses (its stage folders removed)."""
+    out = Path(out_dir)
+    return out.is_dir() and not (out / MANIFEST_FILE).exists() and pipeline_files_only(out)
+
+
+def clear_stage_folders(out_dir: str | os.PathLike) -> list[Path]:
+    """Remove OUT's stage folders (each renamed to a temporary first, so a kill never leaves a
+    folder that looks complete with files missing); temporaries of live processes are kept."""
+    from tagmap.atomic import is_stale_temporary, parse_temporary
+
+    stages = Path(out_dir) / STAGES_DIR
+    removed = []
+    for p in sorted(stages.iterdir()) if stages.is_dir() else ():
+        if parse_temporary(p.name) is not None and not is_stale_temporary(p.name):
+            continue  # a live process's
+        aside = temporary_path(p)
+        try:
+            os.replace(p, aside)
+        except OSError:
+            continue
+        shutil.rmtree(aside, ignore_errors=True) if aside.is_dir() else aside.unlink(missing_ok=True)
+        removed.append(p)
+    return removed
+
+
 def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fingerprint: Mapping[str, Any]) -> Path:
-    """Record in OUT which scene it belongs to, or refuse (one line) when it belongs to another."""
+    """Record in OUT which scene it belongs to, or refuse (one line) when it belongs to another.
+
+    An OUT of another scene that holds no published map and only this pipeline's own files (a
+    failed build) is taken over: its stage folders are removed, nothing else is touched."""
     out = Path(out_dir).resolve()
     scene = str(Path(scene_dir).resolve())
     sha = fingerprint.get("sha256")
     record = _read_scene_record(out)
     if not owns_out_dir(out, scene, sha):
-        if record is not None:
-            raise InputError(
-                f"{out}: this out directory belongs to another scene ({record.get('scene_dir')}); "
-                f"choose another --out-dir for {scene} or delete {out}"
+        if reusable_failed_out(out):
+            removed = clear_stage_folders(out)
+            before = (record or {}).get("scene_dir")
+            append_build_log(
+                out,
+                "build",
+                "",
+                "note",
+                message=f"reused the out directory of a build that did not finish ({before}): "
+                f"{len(removed)} stage folders removed",
             )
-        raise InputError(
-            f"{out}: out directory is not empty and was not made by this pipeline; choose an empty or new --out-dir"
-        )
+        elif record is not None and (out / MANIFEST_FILE).exists():
+            raise InputError(
+                f"{out}: this out directory holds the published map of another scene ({record.get('scene_dir')}); "
+                f"choose another --out-dir for {scene}, or delete {out} to replace that map"
+            )
+        else:
+            what = foreign_entries(out)
+            named = f" ({what[0].relative_to(out)} is not its)" if what else ""
+            raise InputError(
+                f"{out}: out directory is not empty and was not made by this pipeline{named}; "
+                "choose an empty or new --out-dir"
+            )
     path = out / SCENE_RECORD
     if record is None or record.get("scene_dir") != scene or record.get("fingerprint") != sha:
         write_json_atomic(path, {"scene_dir": scene, "fingerprint": sha, "claimed_utc": _utc_now()})
@@ -155,15 +261,16 @@ def check_writable_out_dir(out_dir: str | os.PathLike) -> Path:
 def prepare_out_dir(
     out_dir: str | os.PathLike, scene_dir: str | os.PathLike, run: str | None = None, owner: Any = None
 ) -> None:
-    """Before the first stage: OUT writable, ours (or new), this build registered in its lock
-    (``run``: the build's identity; another running build is refused), the scene claimed, dead
-    runs' temporaries cleared."""
+    """Before the first stage: OUT writable, ours (or new, or a failed build's of any scene:
+    ``reusable_failed_out``), this build registered in its lock (``run``: the build's identity;
+    another running build is refused), the scene claimed (a failed build's stage folders removed),
+    dead runs' temporaries cleared."""
     from tagmap import buildlock
     from tagmap.hashing import fingerprint_inputs
 
     out = check_writable_out_dir(out_dir)
     fingerprint = fingerprint_inputs(scene_dir)
-    if not owns_out_dir(out, scene_dir, fingerprint.get("sha256")):
+    if not owns_out_dir(out, scene_dir, fingerprint.get("sha256")) and not reusable_failed_out(out):
         claim_out_dir(out, scene_dir, fingerprint)  # raises the one-line refusal
     if run is not None:
         buildlock.acquire(out, run, owner)

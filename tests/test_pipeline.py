@@ -83,7 +83,8 @@ def test_claim_out_dir_refuses_another_scene(tmp_path):
         (d / "img.txt").write_text(text)
     workspace.claim_out_dir(out, a, hashing.fingerprint_inputs(a))
     workspace.claim_out_dir(out, a, hashing.fingerprint_inputs(a))  # same scene: fine
-    with pytest.raises(InputError, match="belongs to another scene"):
+    (out / "manifest.json").write_text("{}")  # a published map of a (an unpublished one is reused)
+    with pytest.raises(InputError, match="holds the published map of another scene"):
         workspace.claim_out_dir(out, b, hashing.fingerprint_inputs(b))
     moved = tmp_path / "a_moved"
     a.rename(moved)  # same contents elsewhere: same scene

@@ -126,18 +126,33 @@ def test_non_rigid_pose(small_kitchen, tmp_path):
     _assert_clean_failure(proc, out, bad.name, ("fix the pose",))
 
 
-def test_out_dir_of_another_scene_is_refused(sevenscenes, tmp_path):
+def test_out_dir_of_another_scene_is_refused_once_published(sevenscenes, tmp_path):
     a = sevenscenes_subset(sevenscenes, tmp_path / "a", every=50, count=2)
     b = sevenscenes_subset(sevenscenes, tmp_path / "b", every=60, count=2)
     out = tmp_path / "out"
     proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
     assert proc.returncode == 0, proc.stderr[-3000:]
+    (out / "manifest.json").write_text("{}")  # stands for a's published map
     record = (out / workspace.SCENE_RECORD).read_text()
     proc = run_luigi(_build_args(b, out))
-    line = _assert_clean_failure(proc, out, str(out), ("choose another --out-dir",))
-    assert "belongs to another scene" in line
+    line = _assert_clean_failure(proc, out, str(out), ("choose another --out-dir", f"or delete {out}"))
+    assert "holds the published map of another scene" in line
     assert (out / workspace.SCENE_RECORD).read_text() == record  # still scene a's
     assert not (out / workspace.BUILD_STATUS).exists()  # nothing of b's written into a's folder
+
+
+def test_unfinished_out_dir_of_another_scene_is_reused(sevenscenes, tmp_path):
+    """The wrong folder first (only its ingest ran), then the right one into the same OUT."""
+    a = sevenscenes_subset(sevenscenes, tmp_path / "a", every=50, count=2)
+    b = sevenscenes_subset(sevenscenes, tmp_path / "b", every=60, count=2)
+    out = tmp_path / "out"
+    proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (old,) = (out / "stages").iterdir()
+    proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(b), "--out-dir", str(out), "--local-scheduler"])
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    (new,) = (out / "stages").iterdir()
+    assert new.name != old.name and str(b.resolve()) in (out / workspace.SCENE_RECORD).read_text()
 
 
 def test_out_dir_not_made_by_the_pipeline_is_refused_and_left_alone(small_kitchen, tmp_path):

@@ -264,19 +264,22 @@ def test_clean_removes_superseded_stage_folders_only(tmp_path):
     from tagmap.cleanup import clean_out_dir
 
     out = tmp_path / "out"
-    for name in ("ingest-aaaa", "ingest-bbbb", "ingest-cccc.partial"):
+    a, b, c = "ingest-aaaaaaaaaaaa", "ingest-bbbbbbbbbbbb", "ingest-cccccccccccc.partial"
+    for name in (a, b, c):
         (out / "stages" / name).mkdir(parents=True)
-    (out / "stages" / "ingest-aaaa" / "stage.json").write_text("{}")
-    (out / "stages" / "ingest-bbbb" / "stage.json").write_text("{}")
+    (out / "stages" / a / "stage.json").write_text("{}")
+    (out / "stages" / b / "stage.json").write_text("{}")
     (out / "stages" / "user-folder").mkdir()
+    (out / "stages" / "ingest-not-a-hash").mkdir()  # a stage's name, not a stage folder's: not ours
+    (out / "stages" / "ingest-not-a-hash" / "stage.json").write_text("{}")
     (out / "tagmap-scene.json").write_text("{}")
     (out / "transcripts").mkdir()
-    (out / "manifest.json").write_text(json.dumps({"stages": {"ingest": {"dir": "stages/ingest-aaaa"}}}))
+    (out / "manifest.json").write_text(json.dumps({"stages": {"ingest": {"dir": f"stages/{a}"}}}))
     result = clean_out_dir(out, dry_run=True)
-    assert sorted(result["removed"]) == ["stages/ingest-bbbb", "stages/ingest-cccc.partial"]
-    assert (out / "stages" / "ingest-bbbb").is_dir()
+    assert sorted(result["removed"]) == [f"stages/{b}", f"stages/{c}"]
+    assert (out / "stages" / b).is_dir()
     assert main(["clean", str(out)]) == 0
     left = sorted(p.name for p in (out / "stages").iterdir())
-    assert left == ["ingest-aaaa", "user-folder"] and (out / "transcripts").is_dir()
+    assert left == [a, "ingest-not-a-hash", "user-folder"] and (out / "transcripts").is_dir()
     assert main(["clean", str(tmp_path / "nothing")]) == 2
     shutil.rmtree(out)

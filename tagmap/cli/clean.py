@@ -3,9 +3,10 @@
 Stage folders of other configurations (a successful build prunes them itself; this cleans OUT
 folders of older builds or interrupted ones), `.partial` work of other configurations,
 temporaries of dead processes and registrations of dead builds in build.lock. `--unlock` also
-drops registrations of other hosts (a build that died there), `--caches` the embedding cache
-(`cache/`). Never the published map, `transcripts/` or files the pipeline did not make; refused
-while a build is running. `--dry-run` lists what would go.
+drops registrations of other hosts (a build that died there), `--caches` the embedding caches
+tagmap wrote in `cache/`. Never the published map, `transcripts/` or files the pipeline did not
+make (other files in `cache/` or `stages/` stay); refused while a build is running, and in a folder
+that is not a map directory of the pipeline. `--dry-run` lists what would go.
 """
 
 from __future__ import annotations
@@ -28,7 +29,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--unlock", action="store_true", help="also drop build.lock entries of other hosts (builds that died there)"
     )
-    p.add_argument("--caches", action="store_true", help="also remove the embedding cache (cache/)")
+    p.add_argument("--caches", action="store_true", help="also remove the embedding caches tagmap wrote in cache/")
     p.add_argument("--json", action="store_true", help="print what was removed as JSON")
     p.set_defaults(func=run)
 
