@@ -111,10 +111,13 @@ def poisson_mesh(
     knn: int = 20,
     outlier_std: float = 2.0,
     crop_margin: float = 0.05,
+    colours: np.ndarray | None = None,
 ):
     """Poisson surface of points, normals oriented towards ``viewer_centers`` (one per point).
 
     viewer_centers: (N, 3) the centre of a camera that observed each point.
+    colours: (N, 3) uint8 RGB of the points (SfM's): the mesh's vertex colours are interpolated
+    from them, so a map without depth shows its scene in colour (viewer, top-down, exports).
     density_quantile: vertices whose Poisson density is below this quantile are removed (the
     surface Poisson invents far from any point).
     """
@@ -125,6 +128,8 @@ def poisson_mesh(
     if len(pts) < 50:
         raise TagmapError(f"Poisson meshing needs at least 50 SfM points (got {len(pts)}); give depth or more images")
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(pts))
+    if colours is not None and len(colours) == len(pts):
+        pcd.colors = o3d.utility.Vector3dVector(np.asarray(colours, dtype=np.float64).reshape(-1, 3) / 255.0)
     pcd, kept = pcd.remove_statistical_outlier(nb_neighbors=knn, std_ratio=outlier_std)
     views = views[np.asarray(kept, dtype=np.int64)]
     pcd.estimate_normals(o3d.geometry.KDTreeSearchParamKNN(knn))
@@ -152,6 +157,7 @@ def build_mesh(
     sfm=None,
     points_xyz: np.ndarray | None = None,
     viewer_centers: np.ndarray | None = None,
+    points_rgb: np.ndarray | None = None,
     voxel_size_m: float = DEFAULT_VOXEL_SIZE_M,
     depth_max_m: float | None = None,
     depth_scale: float | None = None,
@@ -164,7 +170,8 @@ def build_mesh(
 
     frames:      ``FrameTable`` (or list of ``Frame``); poses/intrinsics default to the frames' own.
     sfm:         an ``SfmResult`` giving points and their observing frames for Poisson; or pass
-                 ``points_xyz`` with ``viewer_centers`` (one camera centre per point) directly.
+                 ``points_xyz`` with ``viewer_centers`` (one camera centre per point) directly,
+                 and ``points_rgb`` (uint8) to colour the Poisson mesh.
     voxel_size_m: TSDF voxel (0.02-0.04 m is sensible indoors).
     depth_max_m: depth cap for fusion (default: the table's cap, else 5 m).
     method:      "auto" (TSDF when every frame has depth, else Poisson), "tsdf", "poisson".
@@ -204,10 +211,16 @@ def build_mesh(
         if points_xyz is None:
             if sfm is None:
                 raise TagmapError("Poisson meshing needs SfM points (no depth images): pass sfm= or points_xyz=")
-            points_xyz, viewer_centers = sfm_points_with_viewers(sfm)
+            points_xyz, viewer_centers, points_rgb = sfm_points_with_viewers(sfm, with_colours=True)
         elif viewer_centers is None:
             raise TagmapError("points_xyz needs viewer_centers (a camera centre per point) to orient normals")
-        mesh = poisson_mesh(points_xyz, viewer_centers, poisson_depth=poisson_depth, density_quantile=density_quantile)
+        mesh = poisson_mesh(
+            points_xyz,
+            viewer_centers,
+            poisson_depth=poisson_depth,
+            density_quantile=density_quantile,
+            colours=points_rgb,
+        )
     if len(mesh.triangles) == 0:
         raise TagmapError(
             f"the {method} mesh is empty; check poses, depth scale and --depth-max-m (or give more images / depth)"
@@ -216,8 +229,9 @@ def build_mesh(
     return mesh
 
 
-def sfm_points_with_viewers(sfm) -> tuple[np.ndarray, np.ndarray]:
-    """Per SfM point its position and the centre of the first camera observing it."""
+def sfm_points_with_viewers(sfm, with_colours: bool = False):
+    """Per SfM point its position and the centre of the first camera observing it (points no
+    kept frame observes are left out); ``with_colours`` adds the points' RGB (uint8) third."""
     centers = sfm.camera_centers()
     first = np.full(len(sfm.points_xyz), -1, dtype=np.int64)
     # First observation per point (observations are grouped by point).
@@ -225,6 +239,9 @@ def sfm_points_with_viewers(sfm) -> tuple[np.ndarray, np.ndarray]:
     first[sfm.obs_point[idx]] = idx
     have = first >= 0
     viewers = np.array([centers[sfm.obs_frame[i]] for i in first[have]]).reshape(-1, 3)
+    if with_colours:
+        rgb = np.asarray(getattr(sfm, "points_rgb", np.zeros((0, 3))), dtype=np.uint8).reshape(-1, 3)
+        return sfm.points_xyz[have], viewers, rgb[have] if len(rgb) == len(have) else None
     return sfm.points_xyz[have], viewers
 
 

@@ -33,6 +33,31 @@ def corners_set(points) -> set:
     return {tuple(np.round(p, 4)) for p in np.asarray(points, dtype=float)}
 
 
+def _edges(ply):
+    """The edge element joined with its edge_info rows (one per edge, same order)."""
+    from numpy.lib import recfunctions
+
+    e, info = ply["edge"].data, ply["edge_info"].data
+    assert len(e) == len(info)
+    return recfunctions.merge_arrays([e, info], flatten=True)
+
+
+def test_ply_loads_in_trimesh_with_its_boxes(room, graph, tmp_path):
+    """trimesh refused the edge element with extra properties ("edges are not (n, 2)")."""
+    import trimesh
+
+    out = tmp_path / "map.ply"
+    assert tagmap_cli("export", room, "--format", "ply", "-o", out).returncode == 0
+    from trimesh.exchange.ply import load_ply
+
+    loaded = trimesh.load(str(out), process=False)  # the mesh, with its colours
+    assert isinstance(loaded, trimesh.Trimesh) and len(loaded.faces) == len(MapScene.open(room).mesh().triangles)
+    with open(out, "rb") as fh:
+        parsed = load_ply(fh)
+    # the edges as line entities: every box, frustum and pose-graph edge
+    assert sum(len(e.points) - 1 for e in parsed["entities"]) == 12 * N_BOXES + 8 * N_VIEWS + len(graph[1])
+
+
 def test_ply_round_trip(room, graph, tmp_path):
     from plyfile import PlyData
 
@@ -42,7 +67,9 @@ def test_ply_round_trip(room, graph, tmp_path):
     ply = PlyData.read(str(out))
     mesh = MapScene.open(room).mesh()
     n_mesh_v, n_mesh_f = len(mesh.vertices), len(mesh.triangles)
-    v, e, f = ply["vertex"].data, ply["edge"].data, ply["face"].data
+    v, f = ply["vertex"].data, ply["face"].data
+    e = _edges(ply)
+    assert ply["edge"].data.dtype.names == ("vertex1", "vertex2")  # the form other tools read
     assert len(v) == n_mesh_v + 8 * N_BOXES + 5 * N_VIEWS + len(graph[0])
     assert len(f) == n_mesh_f
     kinds = np.bincount(e["kind"], minlength=4)
@@ -180,4 +207,4 @@ def test_ply_header_stays_ascii_for_any_tag(tmp_path):
     assert tagmap_cli("export", d, "--format", "ply", "-o", out).returncode == 0
     ply = PlyData.read(str(out))
     assert "box 0: caf\\xe9 table#0 (tag caf\\xe9 table, votes 3)" in ply.comments
-    assert (ply["edge"].data["box_index"] == 0).sum() == 12
+    assert (ply["edge_info"].data["box_index"] == 0).sum() == 12

@@ -99,6 +99,20 @@ def test_poisson_through_build_mesh_with_an_sfm_result():
     assert len(mesh.triangles) > 200 and near_surface.mean() > 0.8
 
 
+def test_poisson_mesh_takes_the_colours_of_the_points():
+    """A map without depth showed a flat black scene: its Poisson mesh had no colours."""
+    rng = np.random.default_rng(2)
+    dirs = rng.standard_normal((4000, 3))
+    pts = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
+    rgb = np.where(pts[:, :1] > 0, [[220, 30, 30]], [[30, 30, 220]]).astype(np.uint8)  # red where x > 0
+    mesh = poisson_mesh(pts, np.zeros_like(pts), poisson_depth=6, colours=rgb)
+    assert mesh.has_vertex_colors()
+    v, c = np.asarray(mesh.vertices), np.asarray(mesh.vertex_colors)
+    far = np.abs(v[:, 0]) > 0.3
+    red = c[:, 0] > c[:, 2]
+    assert (red[far] == (v[far, 0] > 0)).mean() > 0.98
+
+
 def test_poisson_needs_points():
     with pytest.raises(TagmapError, match="at least 50 SfM points"):
         poisson_mesh(np.zeros((10, 3)), np.ones((10, 3)))

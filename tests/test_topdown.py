@@ -209,3 +209,15 @@ def test_memory_and_precision_recall_plots(tmp_path, monkeypatch):
     assert plot_precision_recall(report, tmp_path / "pr.png").stat().st_size > 5000
     legend = [t.get_text() for t in figs[-1].axes[0].get_legend().get_texts()]
     assert {"precision (mean)", "recall (mean)", "precision, paper", "recall, paper"} <= set(legend), legend
+
+
+def test_cli_topdown_without_tag_draws_the_most_seen_tags(tmp_path, capsys):
+    """It drew "0 boxes of 0 tags"; now the best box of each of the most-seen tags, named."""
+    from tagmap.cli import main
+
+    d = make_room_map(tmp_path / "room")
+    assert main(["topdown", str(d), "-o", str(tmp_path / "a.png")]) == 0
+    err = capsys.readouterr().err
+    # tags by kept viewpoints: sofa 7, chair 8, coffee table 8, window 4 (window has no proposals)
+    assert "most-seen tags (chair, coffee table, sofa)" in err, err
+    assert "wrote" in err and "3 boxes of 3 tags" in err

@@ -4,8 +4,10 @@ An orthographic view along the world's up vector with a floor-plan look: mesh su
 sliced by height above the floor (floor light grey; 0.25 m to 1.9 m above it, walls and
 furniture, dark grey), the proposals of the given tags (outlines seen from above, labelled with
 id and votes), the cameras with their viewing directions, the pose graph, the path and goal of
-`tagmap ask --json`, and a scale bar. Up comes from the manifest's conventions.world_up; when it is
-unknown it is estimated (the cameras' mean up, refined by the mesh's floor) and said in one line.
+`tagmap ask --json`, and a scale bar. Without --tag (or an ask goal) the best box of each of the
+five most-seen tags that have proposals is drawn, and the command says which. Up comes from the
+manifest's conventions.world_up; when it is unknown it is estimated (the cameras' mean up, refined
+by the mesh's floor) and said in one line.
 
 example:
   tagmap topdown demo_out/map --tag fridge --tag bed -o map.png
@@ -15,6 +17,8 @@ from __future__ import annotations
 
 import argparse
 import sys
+
+MOST_SEEN_TAGS = 5  # drawn when no --tag is given
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -49,13 +53,25 @@ def run(args: argparse.Namespace) -> int:
         goal_tag = scene.resolve_tag(str(ask.goal["tag"]))
         if goal_tag and goal_tag not in tags:
             tags.append(goal_tag)
+    best_only = args.best_only
+    if not tags:
+        tags = most_seen_tags(scene)
+        best_only = True
+        if tags:
+            from tagmap.names import printable
+
+            shown = ", ".join(printable(t, quote=False) for t in tags)
+            print(
+                f"tagmap topdown: no --tag: drawing the best box of the {len(tags)} most-seen tags ({shown})",
+                file=sys.stderr,
+            )
     up = scene.world_up()
     if not up.known:
         print(f"tagmap topdown: {up.note()}", file=sys.stderr)
     info = write_topdown(
         scene,
         args.output,
-        TopdownOptions(tags=tags, ask=ask, max_proposals=1 if args.best_only else None, show_graph=not args.no_graph),
+        TopdownOptions(tags=tags, ask=ask, max_proposals=1 if best_only else None, show_graph=not args.no_graph),
     )
     print(
         f"wrote {info['path']}: {info.get('n_boxes', 0)} boxes of {len(tags)} tags, "
@@ -63,3 +79,10 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def most_seen_tags(scene, n: int = MOST_SEEN_TAGS) -> list[str]:
+    """The ``n`` tags seen by the most kept viewpoints that have at least one proposal."""
+    counts = scene.tag_counts()
+    props = scene.all_proposals(list(counts))
+    return [t for t in counts if props.get(t)][:n]

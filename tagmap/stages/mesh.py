@@ -1,5 +1,5 @@
 """Stage 3, mesh: ``mesh.ply`` in the metric world frame (open3d TSDF fusion of depth, else
-Poisson on the SfM points); an empty mesh fails the stage."""
+Poisson on the SfM points, coloured by them); an empty mesh fails the stage."""
 
 from __future__ import annotations
 
@@ -39,15 +39,16 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
     sub = frames.with_frames([frames.by_id(v) for v in ids])
     poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
     intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
-    points = viewers = None
+    points = viewers = rgb = None
     if sfm_points is not None and len(sfm_points.get("points", ())):
-        points, viewers = sfm_points["points"], sfm_points["viewers"]
+        points, viewers, rgb = sfm_points["points"], sfm_points["viewers"], sfm_points.get("rgb")
     mesh = build_mesh(
         sub,
         poses,
         intr,
         points_xyz=points,
         viewer_centers=viewers,
+        points_rgb=rgb,
         voxel_size_m=options.mesh_voxel_m,
         depth_max_m=options.mesh_depth_max_m,  # None: the frames' cap, else 5 m
         poisson_depth=options.mesh_poisson_depth,

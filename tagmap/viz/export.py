@@ -6,10 +6,13 @@ most), the frusta of the kept viewpoints that saw those tags (all kept viewpoint
 named), the pose graph, optionally a path and goal from ``tagmap ask --json``, and the mesh
 (unless left out; optionally decimated). World frame, metres.
 
-- PLY (binary little-endian): ``vertex`` (x, y, z, red, green, blue), ``edge`` (vertex1, vertex2,
-  red, green, blue, ``box_index``, ``kind``) and ``face`` (the mesh). ``box_index`` is the box an
-  edge belongs to (-1 for other edges); header comments ``box I: ID (tag T, votes V)`` map each
-  index to its proposal id, and ``kind`` is 0 box, 1 frustum, 2 pose graph, 3 path.
+- PLY (binary little-endian): ``vertex`` (x, y, z, red, green, blue), ``face`` (the mesh), ``edge``
+  (vertex1, vertex2: the two properties trimesh, MeshLab and Blender read as line segments) and
+  ``edge_info`` (red, green, blue, ``box_index``, ``kind``: row i describes edge i; readers that do
+  not know the element skip it). ``box_index`` is the box an edge belongs to (-1 for other
+  edges); header comments ``box I: ID (tag T, votes V)`` map each index to its proposal id, and
+  ``kind`` is 0 box, 1 frustum, 2 pose graph, 3 path. (Until issue 22 the edge element held these
+  properties itself, which trimesh refused: "edges are not (n, 2)".)
 - GLB: one node per box, named by its proposal id (12 line segments, vertex colours, ``extras``
   with tag, votes and box), nodes ``frusta``, ``pose_graph``, ``path`` and ``mesh``, all children
   of a root node ``world`` whose matrix turns the world's up onto glTF's +Y (the vertices stay in
@@ -160,27 +163,19 @@ def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
     VC = np.concatenate(cols) if cols else np.zeros((0, 3), np.uint8)
     E = np.concatenate(edges) if edges else np.zeros((0, 2), np.int64)
     vdt = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"), ("green", "u1"), ("blue", "u1")])
-    edt = np.dtype(
-        [
-            ("vertex1", "<i4"),
-            ("vertex2", "<i4"),
-            ("red", "u1"),
-            ("green", "u1"),
-            ("blue", "u1"),
-            ("box_index", "<i4"),
-            ("kind", "u1"),
-        ]
-    )
+    edt = np.dtype([("vertex1", "<i4"), ("vertex2", "<i4")])
+    idt = np.dtype([("red", "u1"), ("green", "u1"), ("blue", "u1"), ("box_index", "<i4"), ("kind", "u1")])
     va = np.empty(len(V), vdt)
     va["x"], va["y"], va["z"] = V[:, 0], V[:, 1], V[:, 2]
     va["red"], va["green"], va["blue"] = VC[:, 0], VC[:, 1], VC[:, 2]
     ea = np.empty(len(E), edt)
+    ia = np.empty(len(E), idt)
     if len(E):
         EC = np.concatenate(ecols)
         ea["vertex1"], ea["vertex2"] = E[:, 0], E[:, 1]
-        ea["red"], ea["green"], ea["blue"] = EC[:, 0], EC[:, 1], EC[:, 2]
-        ea["box_index"] = np.concatenate(box_index)
-        ea["kind"] = np.concatenate(kinds)
+        ia["red"], ia["green"], ia["blue"] = EC[:, 0], EC[:, 1], EC[:, 2]
+        ia["box_index"] = np.concatenate(box_index)
+        ia["kind"] = np.concatenate(kinds)
     faces = c.mesh.triangles if c.mesh is not None else np.zeros((0, 3), np.int64)
     fa = np.empty(len(faces), np.dtype([("n", "u1"), ("v", "<i4", (3,))]))
     fa["n"] = 3
@@ -190,6 +185,7 @@ def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
         "format binary_little_endian 1.0",
         _comment(f"tagmap {tagmap.__version__} export of {source}"),
         _comment("world frame, metres; up " + ", ".join(f"{v:.4f}" for v in c.up)),
+        _comment("edge_info row i: colour, box_index and kind of edge i"),
         _comment("edge kind: 0 box, 1 frustum, 2 pose graph, 3 path; box_index -1 = not a box"),
         _comment(f"mesh: the first {n_mesh_v} vertices and every face"),
     ]
@@ -202,23 +198,25 @@ def write_ply(path: str | os.PathLike, c: ExportContent, source: str = "") -> di
         "property uchar red",
         "property uchar green",
         "property uchar blue",
+        f"element face {len(fa)}",
+        "property list uchar int vertex_indices",
         f"element edge {len(ea)}",
         "property int vertex1",
         "property int vertex2",
+        f"element edge_info {len(ia)}",
         "property uchar red",
         "property uchar green",
         "property uchar blue",
         "property int box_index",
         "property uchar kind",
-        f"element face {len(fa)}",
-        "property list uchar int vertex_indices",
         "end_header",
     ]
     with atomic_path(path, suffix=".ply") as tmp, open(tmp, "wb") as fh:
         fh.write(("\n".join(head) + "\n").encode("utf-8"))
         fh.write(va.tobytes())
-        fh.write(ea.tobytes())
         fh.write(fa.tobytes())
+        fh.write(ea.tobytes())
+        fh.write(ia.tobytes())
     return {"vertices": int(len(va)), "edges": int(len(ea)), "faces": int(len(fa)), "boxes": len(c.boxes)}
 
 

@@ -21,6 +21,8 @@ import numpy as np
 
 FLOOR_BAND_M = 0.25  # up to this height above the floor: floor
 OBSTACLE_TOP_M = 1.9  # from FLOOR_BAND_M to this: walls and furniture (the ceiling is left out)
+SCENE_COLOUR_MIN_STD = 0.02  # mesh colours varying less than this are one paint, not the scene's
+OBSTACLE_SHADE = 0.6  # scene colours above the floor band are darkened by this (the floor plan still reads)
 TAG_COLOURS = (
     "tab:orange",
     "tab:purple",
@@ -211,6 +213,28 @@ def floor_height(heights: np.ndarray) -> float:
     return float(np.percentile(heights, 2.0)) if len(heights) else 0.0
 
 
+def _paint_scene_colours(img: np.ndarray, ij: np.ndarray, rel: np.ndarray, colours: np.ndarray) -> None:
+    """Each cell takes the colour of its highest sample up to OBSTACLE_TOP_M (what is seen from
+    above), darkened to OBSTACLE_SHADE where that sample is above the floor band."""
+    from scipy.ndimage import binary_closing, grey_dilation
+
+    sel = np.flatnonzero(rel <= OBSTACLE_TOP_M)
+    order = sel[np.argsort(rel[sel], kind="stable")]  # later (higher) samples overwrite lower ones
+    shape = img.shape[:2]
+    seen = np.zeros(shape, dtype=bool)
+    top = np.full(shape, -np.inf)
+    rgb = np.ones(shape + (3,))
+    r, c = ij[order, 1], ij[order, 0]
+    rgb[r, c] = colours[order] * np.where(rel[order, None] >= FLOOR_BAND_M, OBSTACLE_SHADE, 1.0)
+    top[r, c] = rel[order]
+    seen[r, c] = True
+    filled = binary_closing(seen, iterations=1) & ~seen  # close the gaps between samples
+    if filled.any():
+        for k in range(3):
+            rgb[..., k] = np.where(filled, grey_dilation(np.where(seen, rgb[..., k], 0.0), size=3), rgb[..., k])
+    img[seen | filled] = np.clip(rgb[seen | filled], 0.0, 1.0)
+
+
 def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     """Draw a map from above into ``ax``; returns what was drawn (counts, up, floor height)."""
     from matplotlib.collections import LineCollection
@@ -227,7 +251,10 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     centres = vt.camera_centers
     extent_pts = [proj(centres)] if len(centres) else []
 
-    pts = scene.surface_points(options.max_points)
+    samples = scene.surface_samples(options.max_points)
+    pts, colours = samples if samples is not None else (None, None)
+    if colours is not None and float(colours.std(axis=0).max()) < SCENE_COLOUR_MIN_STD:
+        colours = None  # one painted colour, not the scene's: the grey floor plan reads better
     if pts is not None and len(pts):
         h = pts @ u
         floor = floor_height(h)
@@ -241,10 +268,13 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
         from scipy.ndimage import binary_closing
 
         img = np.ones(shape + (3,))
-        for sel, grey in ((rel < FLOOR_BAND_M, 0.88), ((rel >= FLOOR_BAND_M) & (rel <= OBSTACLE_TOP_M), 0.35)):
-            mask = np.zeros(shape, dtype=bool)
-            mask[ij[sel, 1], ij[sel, 0]] = True
-            img[binary_closing(mask, iterations=1) | mask] = grey  # close the gaps between samples
+        if colours is None:
+            for sel, grey in ((rel < FLOOR_BAND_M, 0.88), ((rel >= FLOOR_BAND_M) & (rel <= OBSTACLE_TOP_M), 0.35)):
+                mask = np.zeros(shape, dtype=bool)
+                mask[ij[sel, 1], ij[sel, 0]] = True
+                img[binary_closing(mask, iterations=1) | mask] = grey  # close the gaps between samples
+        else:
+            _paint_scene_colours(img, ij, rel, colours)
         ax.imshow(
             img,
             origin="lower",
@@ -252,8 +282,19 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             interpolation="nearest",
             zorder=0,
         )
-        ax.plot([], [], "s", color="0.35", ms=6, label=f"mesh {FLOOR_BAND_M:g}-{OBSTACLE_TOP_M:g} m above floor")
-        ax.plot([], [], "s", color="0.88", ms=6, label="floor")
+        if colours is None:
+            ax.plot([], [], "s", color="0.35", ms=6, label=f"mesh {FLOOR_BAND_M:g}-{OBSTACLE_TOP_M:g} m above floor")
+            ax.plot([], [], "s", color="0.88", ms=6, label="floor")
+        else:
+            ax.plot(
+                [],
+                [],
+                "s",
+                color="0.5",
+                ms=6,
+                label=f"scene colours from above (to {OBSTACLE_TOP_M:g} m; darker: above the floor)",
+            )
+        info["scene_colours"] = colours is not None
         info.update(floor_height_m=floor, n_surface_points=int(len(pts)))
 
     for o in options.outlines:

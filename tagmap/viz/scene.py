@@ -491,13 +491,21 @@ class MapScene:
 
     def surface_points(self, n: int = 200_000, seed: int = 0) -> np.ndarray | None:
         """Uniform samples of the mesh surface (large flat triangles get their share), or None."""
+        samples = self.surface_samples(n, seed)
+        return None if samples is None else samples[0]
+
+    def surface_samples(self, n: int = 200_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """``(points, colours in [0, 1] or None)``: uniform samples of the mesh surface with the
+        mesh's vertex colours interpolated (None when the mesh has none), or None without a mesh."""
         m = self.mesh()
         if m is None:
             return None
         import open3d as o3d
 
         o3d.utility.random.seed(seed)
-        return np.asarray(m.sample_points_uniformly(number_of_points=int(n)).points)
+        pcd = m.sample_points_uniformly(number_of_points=int(n))
+        colours = np.asarray(pcd.colors) if pcd.has_colors() else None
+        return np.asarray(pcd.points), colours if colours is not None and len(colours) else None
 
 
 def _cluster_voxel(vertices: np.ndarray, max_triangles: int) -> float:
