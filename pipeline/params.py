@@ -39,6 +39,8 @@ def luigi_parameter(f: OptionField) -> luigi.Parameter:
         kw["description"] = f"{f.help} (one of {', '.join(choices)})"
     if f.kind == "floats":  # "0.05,0.10" on the command line; parsed by the options class
         return luigi.Parameter(default=f.format(f.default), **kw)
+    if f.unset_words:  # "--scale auto" or a number: text, parsed (one line on a bad value) by the options class
+        return luigi.OptionalParameter(default=None if f.default is None else f.format(f.default), **kw)
     table = {
         ("int", False): luigi.IntParameter,
         ("int", True): luigi.OptionalIntParameter,

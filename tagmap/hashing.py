@@ -25,7 +25,10 @@ from tagmap.errors import InputError
 # 3: trust (issue 10): stage files named `*.stage.parquet` / `mesh.stage.ply` (never mistaken for
 # the published ones), undistorted COLMAP / nerfstudio images inside the ingest stage folder, the
 # tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options
-STAGE_FORMAT_VERSION = 3
+# 4: real scans (issue 22): the poses stage records metric_scale, the estimated world up and the
+# geometry report; SfM shares cameras per folder / size / EXIF, bounds focal lengths and runs the
+# mapper single-threaded (new options); the scale of a model without depth is estimated
+STAGE_FORMAT_VERSION = 4
 HASH_LENGTH = 12
 
 

@@ -273,7 +273,52 @@ def verify_map(map_dir: str | os.PathLike) -> list[dict[str, Any]]:
             add(name, False, str(exc))
         else:
             add(name, True, "loads, values valid")
+    checks.extend(geometry_checks(manifest))
     return checks
+
+
+def geometry_checks(manifest: Mapping[str, Any] | None) -> list[dict[str, Any]]:
+    """The manifest's metric scale and geometry report as ``verify`` lines: facts and warnings
+    (``"warning": true``), never failures (a build with a geometry error was never published)."""
+    out: list[dict[str, Any]] = []
+    if not manifest:
+        return out
+    metric = manifest.get("metric_scale")
+    if isinstance(metric, Mapping):
+        out.append({"check": "metric scale", "ok": True, "message": describe_metric_scale(metric)})
+        warning = (metric.get("check") or {}).get("warning") if isinstance(metric.get("check"), Mapping) else None
+        if warning:
+            out.append({"check": "metric scale", "ok": True, "warning": True, "message": str(warning)})
+    geometry = manifest.get("geometry")
+    if isinstance(geometry, Mapping):
+        out.append({"check": "geometry", "ok": True, "message": describe_geometry(geometry)})
+        for w in geometry.get("warnings") or []:
+            out.append({"check": "geometry", "ok": True, "warning": True, "message": str(w)})
+    return out
+
+
+def describe_metric_scale(metric: Mapping[str, Any]) -> str:
+    """``0.1658 m per unit, prior (camera height), +/- 11 %``."""
+    value, source = metric.get("value"), metric.get("source")
+    cues = [str(c.get("cue")) for c in metric.get("cues") or [] if isinstance(c, Mapping)]
+    unc = metric.get("uncertainty")
+    text = f"{value:.4g} m per unit" if isinstance(value, (int, float)) else "unknown"
+    text += f", {source}" + (f" ({', '.join(cues)})" if cues else "")
+    return text + (f", +/- {100 * unc:.1f} %" if isinstance(unc, (int, float)) else "")
+
+
+def describe_geometry(g: Mapping[str, Any]) -> str:
+    """``25/25 frames posed, reprojection 0.62 px, 4.1 m across, cameras 1.41 m above the floor``."""
+    parts = [f"{g.get('n_registered')}/{g.get('n_frames')} frames posed"]
+    if g.get("median_reprojection_error_px") is not None:
+        parts.append(f"reprojection {g['median_reprojection_error_px']:.2f} px")
+    if g.get("focal_spread") is not None:
+        parts.append(f"focal spread {g['focal_spread']:.2f}x")
+    if g.get("scene_extent_m") is not None:
+        parts.append(f"{g['scene_extent_m']:.1f} m across")
+    if g.get("camera_to_floor_m") is not None:
+        parts.append(f"cameras {g['camera_to_floor_m']:.2f} m above the floor")
+    return ", ".join(parts)
 
 
 def parquet_run_hash(path: str | os.PathLike) -> str | None:

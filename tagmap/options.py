@@ -56,6 +56,7 @@ class OptionField:
     exclusive_maximum: float | None
     metavar: str | None
     example: Any  # a value to show in luigi.cfg for an option whose default is unset
+    unset_words: tuple[str, ...] = ()  # words meaning "unset" (None) on command lines, e.g. "auto"
 
     def choice_values(self) -> tuple[str, ...] | None:
         if self.choices is None:
@@ -76,6 +77,8 @@ class OptionField:
 
     def coerce(self, value: Any) -> Any:
         """``value`` (typed, or text from a command line or config file) as this field's type."""
+        if isinstance(value, str) and self.optional and value.strip().lower() in self.unset_words:
+            return None
         if value is None:
             if self.optional:
                 return None
@@ -135,8 +138,10 @@ def option(
     exclusive_maximum: float | None = None,
     metavar: str | None = None,
     example: Any = None,
+    unset_words: tuple[str, ...] = (),
 ) -> Any:
-    """A dataclass field of an :class:`Options` class (see the module docstring)."""
+    """A dataclass field of an :class:`Options` class (see the module docstring). ``unset_words``:
+    words an optional option also accepts for "unset" (``--scale auto``)."""
     meta = {
         "help": help,
         "significant": significant,
@@ -150,6 +155,7 @@ def option(
         "exclusive_maximum": exclusive_maximum,
         "metavar": metavar,
         "example": example,
+        "unset_words": tuple(w.lower() for w in unset_words),
     }
     return dataclasses.field(default=default, metadata={_META: meta})
 
@@ -298,6 +304,7 @@ def _option_fields(cls: type) -> tuple[OptionField, ...]:
                 exclusive_maximum=meta["exclusive_maximum"],
                 metavar=meta["metavar"],
                 example=meta["example"],
+                unset_words=meta["unset_words"],
             )
         )
     _FIELDS_CACHE[cls] = tuple(out)

@@ -49,6 +49,7 @@ def build_run_manifest(
     stage_hashes: Mapping[str, str],
 ) -> dict:
     """The manifest of a build: every stage's options, the tagger, inputs, scale and world up."""
+    from tagmap import artifacts
     from tagmap.artifacts import CONVENTIONS, build_manifest
     from tagmap.hashing import fingerprint_inputs
 
@@ -75,6 +76,15 @@ def build_run_manifest(
         "alignment_residual_scale",
         "alignment_median_centre_error_m",
     )
+    metric_scale = dict(poses_record.get("metric_scale") or {})
+    if metric_scale:
+        from tagmap.sfm.cues import check_object_sizes
+
+        proposals = artifacts.read_proposals(outputs["proposals"].proposals_parquet)
+        metric_scale["check"] = check_object_sizes(proposals, world_up)
+    extra = {"metric_scale": metric_scale} if metric_scale else {}
+    if poses_record.get("geometry") is not None:
+        extra["geometry"] = poses_record["geometry"]
     return build_manifest(
         scene={
             "scene_dir": str(Path(scene_dir).resolve()),
@@ -96,6 +106,7 @@ def build_run_manifest(
         stages={stage: {"hash": h, "dir": f"{STAGES_DIR}/{stage}-{h}"} for stage, h in stage_hashes.items()},
         inputs={"scene": dict(fingerprint)},
         scale={k: poses_record.get(k) for k in scale_keys if k in poses_record},
+        **extra,
         depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources")},
         pose_graph=outputs["pose_graph"].record(),
         proposals={k: v for k, v in outputs["proposals"].record().items() if k != "params"},

@@ -95,15 +95,19 @@ def test_sample_depth_at_skips_depth_edges():
     assert np.allclose(out, [2.0, 0.0, 4.0, 0.0, 0.0])  # edge, hole and image border are invalid
 
 
-def test_refuses_without_metric_source_before_any_work(tmp_path):
+def test_bad_scale_is_refused_before_any_work_and_auto_is_the_default(tmp_path):
     for i in range(3):
         Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / f"{i}.png")
     frames = ingest_scene(tmp_path, progress=False)
-    with pytest.raises(TagmapError, match="no metric scale; pass --scale"):
-        run_sfm(frames, tmp_path / "work", progress=False)
-    assert not (tmp_path / "work").exists()
     with pytest.raises(InputError, match="--scale must be a positive"):
         run_sfm(frames, tmp_path / "work", SfmOptions(scale=-1.0), progress=False)
+    assert not (tmp_path / "work").exists()
+    # --scale stays an optional float; unset or the literal "auto": from depth, else estimated
+    assert SfmOptions().scale is None and SfmOptions(scale="auto").scale is None
+    assert SfmOptions(scale="AUTO").scale is None
+    assert SfmOptions(scale="0.25").scale == 0.25
+    with pytest.raises(InputError, match="--scale 'big': scale expects a number"):
+        SfmOptions(scale="big")
 
 
 def test_unmatchable_images_give_input_error(tmp_path):

@@ -1,4 +1,5 @@
-"""`tagmap info MAP_DIR`: counts, bytes on disk and bytes in memory of a map directory."""
+"""`tagmap info MAP_DIR`: counts, bytes on disk and bytes in memory of a map directory, and its
+metric scale, world up and geometry report (with their warnings) when the manifest has them."""
 
 from __future__ import annotations
 
@@ -12,7 +13,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "info",
         help="counts, bytes on disk and in memory of a map",
-        description=__doc__.splitlines()[0],
+        description=" ".join(__doc__.split("\n\n", 1)[0].split()),
         epilog="examples:\n  tagmap info demo_out/map\n  tagmap info demo_out/map --json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -70,6 +71,9 @@ def summarize(map_dir: str | Path) -> dict:
         "bytes_per_viewpoint": {"disk": tag_map_disk / max(1, len(vt)), "memory": memory["total"] / max(1, len(vt))},
         "tagger": (manifest.get("tagger") or {}).get("id"),
         "created_utc": manifest.get("created_utc"),
+        "metric_scale": manifest.get("metric_scale"),
+        "world_up": (manifest.get("conventions") or {}).get("world_up"),
+        "geometry": manifest.get("geometry"),
     }
 
 
@@ -99,4 +103,23 @@ def run(args: argparse.Namespace) -> int:
         print(f"  {k:<28} {v:>12,}  {_human(v)}")
     b = s["bytes_per_viewpoint"]
     print(f"per viewpoint: {b['disk']:.1f} B on disk, {b['memory']:.1f} B in memory")
+    _print_geometry(s)
     return 0
+
+
+def _print_geometry(s: dict) -> None:
+    """The metric scale, world up and geometry report of the manifest (maps built before have none)."""
+    from tagmap.integrity import describe_geometry, describe_metric_scale
+
+    metric, geometry, up = s.get("metric_scale"), s.get("geometry"), s.get("world_up")
+    if isinstance(metric, dict):
+        print(f"metric scale: {describe_metric_scale(metric)}")
+        warning = (metric.get("check") or {}).get("warning") if isinstance(metric.get("check"), dict) else None
+        if warning:
+            print(f"  warning: {warning}")
+    if isinstance(up, dict) and up.get("vector"):
+        print(f"world up: {', '.join(f'{v:.3f}' for v in up['vector'])} ({up.get('source')})")
+    if isinstance(geometry, dict):
+        print(f"geometry: {describe_geometry(geometry)}")
+        for w in geometry.get("warnings") or []:
+            print(f"  warning: {w}")

@@ -2,8 +2,9 @@
 
 Prints one line per check: the manifest, every file it lists (size, sha256, the run hash each
 Parquet file carries), then the loaders (the tag map, the proposals, the pose graph: values valid,
-one build). Exits 0 when every check passes, 1 when one fails (each failed line says what and how
-to fix it), 2 when MAP_DIR cannot be read at all. docs/verify.md explains the checks.
+one build), then the map's metric scale and geometry report (warnings are printed as `warn` and
+leave the exit code at 0). Exits 0 when every check passes, 1 when one fails (each failed line
+says what and how to fix it), 2 when MAP_DIR cannot be read at all. docs/verify.md explains the checks.
 """
 
 from __future__ import annotations
@@ -40,7 +41,8 @@ def run(args: argparse.Namespace) -> int:
         print(json.dumps({"map_dir": str(d), "ok": ok, "checks": checks}, indent=2, allow_nan=False))
     else:
         for c in checks:
-            print(f"{'ok  ' if c['ok'] else 'FAIL'}  {c['check']:<26} {c['message']}")
+            mark = "FAIL" if not c["ok"] else "warn" if c.get("warning") else "ok  "
+            print(f"{mark}  {c['check']:<26} {c['message']}")
         n_bad = sum(not c["ok"] for c in checks)
         if ok:
             print(f"{d}: consistent")

@@ -19,9 +19,24 @@ def needed_registrations(min_registered: float, n: int) -> int:
 
 
 def incremental_map(
-    database: Path, image_root: Path, work: Path, n: int, needed: int, seed: int, known: bool, progress: bool
+    database: Path,
+    image_root: Path,
+    work: Path,
+    n: int,
+    needed: int,
+    seed: int,
+    known: bool,
+    progress: bool,
+    *,
+    focal_ratio: tuple[float, float] = (0.1, 10.0),
+    threads: int = -1,
 ):
     """The largest model of pycolmap's incremental mapper; InputError when too few images register.
+
+    ``focal_ratio``: (min, max) focal length over the image's longer side; cameras outside are
+    dropped by the mapper (pycolmap's ``min/max_focal_length_ratio``). ``threads``: the mapper's
+    and bundle adjustment's threads (1: the same images and seed give the same model; -1: all
+    cores, faster, and the model varies from run to run).
 
     Given intrinsics are trusted as calibrated: refining them lets bundle adjustment trade focal
     length against depth (on 7-Scenes it moved f from 585 to 538 and biased the depth-fitted
@@ -33,7 +48,12 @@ def incremental_map(
     opts.random_seed = int(seed)
     opts.mapper.random_seed = int(seed)
     opts.triangulation.random_seed = int(seed)
-    opts.num_threads = -1
+    opts.num_threads = int(threads)
+    opts.mapper.num_threads = int(threads)
+    opts.min_focal_length_ratio = opts.mapper.min_focal_length_ratio = float(focal_ratio[0])
+    opts.max_focal_length_ratio = opts.mapper.max_focal_length_ratio = float(focal_ratio[1])
+    opts.triangulation.min_focal_length_ratio = float(focal_ratio[0])
+    opts.triangulation.max_focal_length_ratio = float(focal_ratio[1])
     opts.min_model_size = int(min(opts.min_model_size, max(2, needed)))
     opts.ba_refine_focal_length = not known
     opts.mapper.abs_pose_refine_focal_length = not known

@@ -19,16 +19,26 @@ def matching_method(matching: str, n_frames: int) -> str:
     return matching
 
 
-def match_features(database: Path, matching: str) -> None:
+def match_features(database: Path, matching: str, seed: int = 0) -> None:
+    """Match on all cores; geometric verification's RANSAC is seeded (``seed``), so the verified
+    matches do not depend on which thread verified which pair (unseeded, they varied run to run)."""
     import pycolmap
 
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = -1
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(seed)
     if matching == "exhaustive":
-        pycolmap.match_exhaustive(str(database), matching_options=options, device=pycolmap.Device.cpu)
+        pycolmap.match_exhaustive(
+            str(database), matching_options=options, verification_options=verification, device=pycolmap.Device.cpu
+        )
     else:
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = SEQUENTIAL_OVERLAP
         pycolmap.match_sequential(
-            str(database), matching_options=options, pairing_options=pairing, device=pycolmap.Device.cpu
+            str(database),
+            matching_options=options,
+            pairing_options=pairing,
+            verification_options=verification,
+            device=pycolmap.Device.cpu,
         )

@@ -14,7 +14,7 @@ from tagmap.frames import Frame, FrameTable
 from tagmap.readers.colmap_model import cam_to_world, read_reconstruction
 from tagmap.viewpoints import Intrinsics
 
-SCALE_SOURCES = ("depth_fit", "given", "metric_declared")
+SCALE_SOURCES = ("depth_fit", "given", "metric_declared", "prior")
 
 
 @dataclass
@@ -57,6 +57,9 @@ class SfmResult:
     scale_fit: dict[str, float] | None = None
     unregistered: list[str] = field(default_factory=list)
     options: dict[str, Any] = field(default_factory=dict)
+    metric: Any = None  # tagmap.sfm.scale.MetricScale (run_sfm)
+    focal_lengths: dict[str, float] = field(default_factory=dict)  # per frame id, pixels
+    camera_groups: list[list[str]] = field(default_factory=list)  # frame ids of one physical camera
 
     @property
     def n_registered(self) -> int:

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from tagmap.errors import InputError, TagmapError
+from tagmap.errors import InputError
 from tagmap.frames import FrameTable
 from tagmap.readers.colmap_model import cam_to_world
 from tagmap.sfm.extract import extract_features, known_cameras
@@ -20,6 +20,8 @@ from tagmap.sfm.result import SfmResult, extract_points, reprojection_stats
 from tagmap.sfm.scale import metric_scale
 from tagmap.sfm.undistort import pinhole_frames
 from tagmap.stages.options import SfmOptions
+
+DETERMINISTIC_MAX_IMAGES = 300  # sfm_deterministic auto: a single-threaded mapper up to this many images
 
 # COLMAP's glog threshold while running (0 info, 1 warnings, 2 errors): the tqdm bars show
 # progress, so the per-image INFO chatter is off.
@@ -37,14 +39,12 @@ def _colmap_log_level(pycolmap, level: int) -> Iterator[None]:
         pycolmap.logging.minloglevel = previous
 
 
-def check_metric_source(frames: FrameTable, options: SfmOptions) -> None:
-    """Refuse, before any work, SfM that could not be put in metres."""
-    any_depth = any(f.depth_path is not None for f in frames)
-    if options.scale is None and not any_depth and not options.assume_metric:
-        raise TagmapError(
-            f"{frames.scene_dir}: SfM without depth has no metric scale; pass --scale (metres per SfM unit), "
-            "add depth/ images, or declare the model metric (--assume-metric)"
-        )
+def mapper_threads(options: SfmOptions, n_images: int) -> int:
+    """1 when SfM must be repeatable (``sfm_deterministic``: on, or auto up to
+    DETERMINISTIC_MAX_IMAGES images), else all cores (-1)."""
+    mode = options.sfm_deterministic
+    on = mode == "on" or (mode == "auto" and n_images <= DETERMINISTIC_MAX_IMAGES)
+    return 1 if on else -1
 
 
 def run_sfm(
@@ -53,10 +53,13 @@ def run_sfm(
     """Estimate camera poses (and intrinsics) of ``frames`` with pycolmap, in metres.
 
     ``options`` (the poses stage's): ``sfm_matching``, ``sfm_camera_mode`` ("auto": one camera
-    when the known intrinsics agree, else pycolmap's AUTO by image size / EXIF),
+    when the known intrinsics agree, else one per folder, image size and EXIF camera),
     ``sfm_max_image_size``, ``sfm_min_registered`` (a fraction <= 1.0, or a count), ``sfm_seed``
-    (mapping is then repeatable on one machine), ``scale`` / ``assume_metric``. When every frame
-    has intrinsics, the camera model is fixed to PINHOLE with them.
+    and ``sfm_deterministic`` (the same images and seed give the same poses), the focal bounds
+    ``sfm_min/max_focal_length_ratio``, ``scale`` / ``assume_metric`` / ``camera_height_m``
+    (``tagmap.sfm.scale.metric_scale``). When every frame has intrinsics, the camera model is
+    fixed to PINHOLE with them. Without depth, ``--scale`` or ``--assume-metric`` the scale is
+    estimated from the model's geometry, or refused in one line (``tagmap.sfm.cues``).
     """
     import pycolmap
 
@@ -64,10 +67,10 @@ def run_sfm(
     n = len(frames)
     if n < 2:
         raise InputError(f"{frames.scene_dir}: SfM needs at least 2 images (got {n}); add images or give poses")
-    check_metric_source(frames, options)
     matching = matching_method(options.sfm_matching, n)
     needed = needed_registrations(options.sfm_min_registered, n)
     cameras = known_cameras(frames)
+    threads = mapper_threads(options, n)
 
     work = Path(work_dir)
     work.mkdir(parents=True, exist_ok=True)
@@ -81,7 +84,7 @@ def run_sfm(
     with _colmap_log_level(pycolmap, COLMAP_LOG_LEVEL):
         bar = tqdm(total=4, desc="sfm", unit="stage", disable=not progress, leave=False)
         bar.set_description("sfm: extracting features")
-        extract_features(
+        groups = extract_features(
             database,
             image_root,
             names,
@@ -92,18 +95,42 @@ def run_sfm(
         )
         bar.update(1)
         bar.set_description(f"sfm: {matching} matching")
-        match_features(database, matching)
+        match_features(database, matching, options.sfm_seed)
         bar.update(1)
         bar.set_description("sfm: incremental mapping")
-        rec = incremental_map(database, image_root, work, n, needed, options.sfm_seed, cameras.known, progress)
+        rec = incremental_map(
+            database,
+            image_root,
+            work,
+            n,
+            needed,
+            options.sfm_seed,
+            cameras.known,
+            progress,
+            focal_ratio=(options.sfm_min_focal_length_ratio, options.sfm_max_focal_length_ratio),
+            threads=threads,
+        )
         bar.update(1)
         bar.set_description("sfm: metric scale")
         image_to_frame = {
             iid: frame_of_name[im.name] for iid, im in rec.images.items() if im.has_pose and im.name in frame_of_name
         }
-        scale = metric_scale(rec, image_to_frame, frames, options.scale, progress)
+        scale = metric_scale(
+            rec,
+            image_to_frame,
+            frames,
+            options.scale,
+            progress,
+            assume_metric=options.assume_metric,
+            camera_height_m=options.camera_height_m,
+            where=str(frames.scene_dir or image_root),
+        )
         rec.transform(pycolmap.Sim3d(scale.metres_per_unit, pycolmap.Rotation3d(), np.zeros(3)))
         write_model(rec, work / "sparse")
+        focals = {
+            f.frame_id: float(rec.cameras[rec.images[iid].camera_id].mean_focal_length())
+            for iid, f in image_to_frame.items()
+        }
         bar.set_description("sfm: PINHOLE intrinsics")
         intrinsics, image_paths, camera_models, undistorted = pinhole_frames(rec, image_to_frame, work, image_root)
         bar.update(1)
@@ -131,8 +158,13 @@ def run_sfm(
             "camera_mode": options.sfm_camera_mode,
             "max_image_size": options.sfm_max_image_size,
             "seed": options.sfm_seed,
+            "mapper_threads": threads,
             "known_intrinsics": bool(cameras.known),
             "camera_models": sorted(camera_models),
+            "n_cameras": len({rec.images[iid].camera_id for iid in image_to_frame}),
             "undistorted_dir": None if undistorted is None else str(undistorted),
         },
+        metric=scale,
+        focal_lengths=focals,
+        camera_groups=[[frame_of_name[name].frame_id for name in g] for g in groups],
     )

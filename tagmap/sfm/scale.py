@@ -2,6 +2,7 @@
 
 ``depth_fit``: frames have sensor depth; the scale is the robust median of the ratios of sensor
 depth at keypoints to SfM depth of their 3D points (log-ratio outliers beyond 3 MADs rejected).
+``prior``: no depth, no ``--scale``: estimated from the model's geometry (``tagmap.sfm.cues``).
 """
 
 from __future__ import annotations
@@ -9,6 +10,7 @@ from __future__ import annotations
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm import tqdm
@@ -17,6 +19,9 @@ from tagmap.depth import load_depth_m
 from tagmap.errors import TagmapError
 from tagmap.frames import Frame, FrameTable
 from tagmap.sfm.result import ScaleFit
+
+if TYPE_CHECKING:
+    from tagmap.sfm.cues import PriorScale
 
 MIN_SCALE_SAMPLES = 20
 
@@ -115,23 +120,79 @@ def _keypoint_depth_pairs(
     return np.concatenate(sensor_all), np.concatenate(sfm_all)
 
 
+# scale_source (manifest ``scale.scale_source``) -> ``metric_scale.source``
+METRIC_SOURCES = {"depth_fit": "depth", "given": "given", "prior": "prior", "metric_declared": "assumed"}
+
+
 @dataclass(frozen=True)
 class MetricScale:
-    """Metres per model unit, where it came from, and the depth fit behind it (if any)."""
+    """Metres per model unit, where it came from, the depth fit or scale cues behind it (if any)
+    and its relative uncertainty (1 sigma; None when given or assumed)."""
 
     metres_per_unit: float
-    source: str
+    source: str  # scale_source: depth_fit | given | prior | metric_declared
     fit: ScaleFit | None = None
+    prior: PriorScale | None = None
+    uncertainty: float | None = None
+
+    def to_dict(self) -> dict[str, Any]:
+        """The manifest's ``metric_scale``: ``{value, source, cues, uncertainty}`` (and details)."""
+        out: dict[str, Any] = {
+            "value": float(self.metres_per_unit),
+            "source": METRIC_SOURCES[self.source],
+            "cues": [c.to_dict() for c in self.prior.cues] if self.prior is not None else [],
+            "uncertainty": None if self.uncertainty is None else round(float(self.uncertainty), 4),
+        }
+        if self.source == "depth_fit":
+            out["cues"] = [{"cue": "sensor_depth", **(self.fit.to_dict() if self.fit else {})}]
+        if self.prior is not None:
+            out["estimate"] = self.prior.to_dict()
+        return out
+
+    def describe(self) -> str:
+        """The build log's line: ``scale 0.27 +/- 12 % from camera height; override with --scale``."""
+        if self.source == "prior" and self.prior is not None:
+            return f"scale {self.prior.describe()}; override with --scale"
+        if self.source == "depth_fit":
+            pm = "" if self.uncertainty is None else f" +/- {100 * self.uncertainty:.1f} %"
+            return f"scale {self.metres_per_unit:.4g}{pm} from sensor depth; override with --scale"
+        if self.source == "given":
+            return f"scale {self.metres_per_unit:.4g} given (--scale)"
+        return f"scale {self.metres_per_unit:.4g} assumed: the model is taken as metric (--assume-metric)"
+
+
+def depth_uncertainty(fit: ScaleFit) -> float:
+    """Standard error of a median of log ratios (1.2533 sigma / sqrt(n)), at least 0.5 %: the
+    depth sensor's own calibration."""
+    return max(1.2533 * fit.spread / math.sqrt(max(fit.n_inliers, 1)), 0.005)
 
 
 def metric_scale(
-    rec, image_to_frame: Mapping[int, Frame], frames: FrameTable, scale: float | None, progress: bool
+    rec,
+    image_to_frame: Mapping[int, Frame],
+    frames: FrameTable,
+    scale: float | None,
+    progress: bool,
+    *,
+    assume_metric: bool = False,
+    camera_height_m: float | None = None,
+    where: str = "SfM",
 ) -> MetricScale:
-    """The scale of ``rec``: the given one, else fitted to sensor depth, else declared metric."""
+    """The scale of ``rec``: given (``--scale``), else fitted to sensor depth, else declared metric
+    (``--assume-metric``), else estimated from the model's geometry (``tagmap.sfm.cues``; raises
+    ``ScaleRefusal`` when no cue fits)."""
     if scale is not None:
         return MetricScale(float(scale), "given")
     if any(f.depth_path is not None for f in frames):  # frames without depth just add no samples
         sensor, sfm_z = _keypoint_depth_pairs(rec, image_to_frame, frames.depth_scale, frames.depth_max_m, progress)
         fit = robust_scale(sensor, sfm_z)
-        return MetricScale(fit.scale, "depth_fit", fit)
-    return MetricScale(1.0, "metric_declared")
+        return MetricScale(fit.scale, "depth_fit", fit, uncertainty=depth_uncertainty(fit))
+    if assume_metric:
+        return MetricScale(1.0, "metric_declared")
+    from tagmap.readers.colmap_model import cam_to_world
+    from tagmap.sfm.cues import estimate_scale
+
+    poses = np.stack([cam_to_world(rec.images[iid]) for iid in image_to_frame])
+    points = np.array([p.xyz for p in rec.points3D.values()], dtype=np.float64).reshape(-1, 3)
+    prior = estimate_scale(poses, points, where, camera_height_m)
+    return MetricScale(prior.scale, "prior", prior=prior, uncertainty=prior.uncertainty)

@@ -23,6 +23,7 @@ POSE_MODES = ("auto", "sfm", "sfm-aligned")
 POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
 SFM_MATCHING = ("auto", "sequential", "exhaustive")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
+SFM_DETERMINISTIC = ("auto", "on", "off")
 DEPTH_HOLES = ("ignore", "count")
 GRID_MAX_BYTES = 256  # DECISIONS: at most 256 B of surface information per viewpoint
 
@@ -99,7 +100,9 @@ class SfmOptions(Options):
         choices=SFM_MATCHING,
     )
     sfm_camera_mode: str = option(
-        "auto", "SfM cameras: auto, single (one shared camera), per_image", choices=SFM_CAMERA_MODES
+        "auto",
+        "SfM cameras: auto (one per folder, image size and EXIF camera), single (one shared camera), per_image",
+        choices=SFM_CAMERA_MODES,
     )
     sfm_max_image_size: int = option(1024, "SfM works on images downscaled to this longest side (pixels)", minimum=1)
     sfm_min_registered: float = option(
@@ -108,13 +111,55 @@ class SfmOptions(Options):
         exclusive_minimum=0.0,
     )
     sfm_seed: int = option(0, "random seed of SfM (pycolmap)")
+    sfm_deterministic: str = option(
+        "auto",
+        "same images and seed, same poses: the mapper runs on one thread (extraction and matching use all "
+        "cores); auto: on up to 300 images, off beyond (faster, poses vary slightly between runs)",
+        choices=SFM_DETERMINISTIC,
+    )
+    sfm_min_focal_length_ratio: float = option(
+        0.25,
+        "SfM drops cameras whose focal length is under this many times the image's longer side (ultra-wide: 0.35)",
+        exclusive_minimum=0.0,
+    )
+    sfm_max_focal_length_ratio: float = option(
+        4.0,
+        "SfM drops cameras whose focal length is over this many times the image's longer side (3x tele: 2.1)",
+        exclusive_minimum=0.0,
+    )
     scale: float | None = option(
         None,
-        "multiply SfM translations by this to get metres (inputs without depth)",
+        "metres per SfM (or input COLMAP model) unit; unset or auto: from depth when the frames have it, else "
+        "estimated from the camera height and floor-to-ceiling height (data/scale_priors.tsv)",
         exclusive_minimum=0.0,
         example=1.0,
+        unset_words=("auto",),
+    )
+    camera_height_m: float | None = option(
+        None,
+        "height of the camera above the floor in metres (a robot's): the metric scale of a model without depth "
+        "then comes from it instead of a hand-held capture's typical 1.40 m",
+        exclusive_minimum=0.0,
+        example=0.6,
     )
     assume_metric: bool = option(False, "accept an SfM (or input COLMAP) model as metric without depth or --scale")
+    max_scene_extent_m: float = option(
+        100.0,
+        "the build fails when the posed scene is wider than this many metres (an indoor scene is not; a failed "
+        "metric scale makes it so); raise it for a large site",
+        exclusive_minimum=0.0,
+    )
+
+    def _problems(self) -> list[tuple[str, str]]:
+        if self.sfm_min_focal_length_ratio >= self.sfm_max_focal_length_ratio:
+            return [
+                (
+                    "sfm_min_focal_length_ratio",
+                    f"{self.sfm_min_focal_length_ratio:g} must be below --sfm-max-focal-length-ratio "
+                    f"{self.sfm_max_focal_length_ratio:g}; pass a smaller minimum",
+                )
+            ]
+        return []
 
 
 @dataclass(frozen=True)

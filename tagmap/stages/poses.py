@@ -8,7 +8,7 @@ and comparable with it. A COLMAP model given as input needs ``scale`` or ``assum
 points feed the mesh and depth statistics.
 
 Writes ``poses.parquet`` (viewpoints without depth statistics), ``poses.json``, ``sfm_points.npz``
-(SfM or input-model points, with the frames observing them) and, when SfM ran, the COLMAP model
+(SfM or input-model points, their colours and the frames observing them) and, when SfM ran, the COLMAP model
 under ``sparse/`` (in SfM's metric frame, before any alignment).
 """
 
@@ -54,6 +54,8 @@ class Outputs(StageOutputs):
         with np.load(self.sfm_points_npz) as z:
             by_frame = {k.split("/", 1)[1]: z[k] for k in z.files if k.startswith("frame/")}
             points = {"points": z["points"], "viewers": z["viewers"]}
+            if "rgb" in z.files:
+                points["rgb"] = z["rgb"]
         return points, by_frame
 
 
@@ -64,7 +66,10 @@ def read(stage_dir: Path) -> Outputs:
 def run(options: SfmOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     frames = inputs["ingest"].frames()
     record = run_poses(frames, out_dir, options, final_dir=context.final_dir, log=context.note)
-    summary = {k: record.get(k) for k in ("source", "sfm_ran", "n_registered", "n_frames", "scale_source", "message")}
+    keys = ("source", "sfm_ran", "n_registered", "n_frames", "scale_source", "message")
+    summary = {k: record.get(k) for k in keys}
+    summary["metric_scale_source"] = (record.get("metric_scale") or {}).get("source")
+    summary["geometry_warnings"] = len((record.get("geometry") or {}).get("warnings", []))
     return Outputs.at(out_dir, summary)
 
 
@@ -122,21 +127,33 @@ def _given_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str,
     log(message)
     poses = frames.poses()
     scale, scale_source = 1.0, f"given poses ({frames.pose_convention or frames.source_format}), metric"
+    metric: dict[str, Any] = {"value": 1.0, "source": "given", "cues": [], "uncertainty": None}
+    metric["note"] = "the input's poses, in metres"
     model = frames.extra.get("colmap_model") if frames.source_format == "colmap" else None
+    points = None
     if model is not None:
-        # a COLMAP model is metric only when the user says so (or gives the scale)
+        from tagmap.sfm import sfm_result_from_model
+        from tagmap.sfm.scale import MetricScale
+
+        # a COLMAP model is metric only when the user says so, gives the scale, or its geometry shows it
+        points = sfm_result_from_model(model, frames)
         if options.scale is not None:
             scale, scale_source = float(options.scale), "given (--scale) on the input COLMAP model"
+            found = MetricScale(scale, "given")
         elif options.assume_metric:
             scale_source = "metric_declared (--assume-metric) for the input COLMAP model"
+            found = MetricScale(1.0, "metric_declared")
         else:
-            raise InputError(
-                f"{model}: a COLMAP model has no metric scale; pass --scale (metres per model "
-                "unit) or --assume-metric if it is already in metres"
-            )
-        poses = {fid: similarity_pose(T, scale, np.eye(3), np.zeros(3)) for fid, T in poses.items()}
-        from tagmap.sfm import sfm_result_from_model
+            from tagmap.sfm.cues import estimate_scale
 
+            prior = estimate_scale(points.poses, points.points_xyz, str(model), options.camera_height_m)
+            found = MetricScale(prior.scale, "prior", prior=prior, uncertainty=prior.uncertainty)
+            scale, scale_source = prior.scale, "prior (scale cues) on the input COLMAP model"
+            if frames.world_up is None:
+                record.update(world_up=[float(v) for v in prior.up.vector], world_up_source=prior.up.source)
+        metric = found.to_dict()
+        log(found.describe())
+        poses = {fid: similarity_pose(T, scale, np.eye(3), np.zeros(3)) for fid, T in poses.items()}
         points = sfm_result_from_model(model, frames, scale=scale, scale_source=scale_source)
         _write_sfm_points(out_stage, points, np.eye(4))  # mesh (Poisson) and depth statistics need them
         record["sfm_points_from"] = str(model)
@@ -147,10 +164,71 @@ def _given_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str,
         message=message,
         scale=scale,
         scale_source=scale_source,
+        metric_scale=metric,
         n_registered=len(vt),
         n_frames=len(frames),
     )
+    record["geometry"] = _geometry(
+        frames,
+        options,
+        record,
+        poses,
+        None if points is None else points.points_xyz,
+        reprojection=None if points is None else points.reprojection,
+        metric=metric["source"] != "assumed",
+        up_given=frames.world_up is not None,
+    )
     return vt
+
+
+def _geometry(
+    frames,
+    options: SfmOptions,
+    record: Mapping[str, Any],
+    poses: Mapping[str, np.ndarray],
+    points: np.ndarray | None,
+    *,
+    reprojection=None,
+    focals=None,
+    groups=(),
+    metric: bool = True,
+    planes=None,
+    up_given: bool = False,
+) -> dict[str, Any]:
+    """The geometry sanity report (``tagmap.sfm.sanity``) of the posed frames, in metres; its first
+    error fails the stage (one line), its warnings stay in the record and the manifest.
+    ``up_given``: the record's world up is the input's (cameras may then be under the floor)."""
+    from tagmap.errors import TagmapError
+    from tagmap.sfm.gravity import angle_deg, floor_and_ceiling, up_from_cameras
+    from tagmap.sfm.sanity import geometry_report
+
+    centres = np.array([T[:3, 3] for T in poses.values()]).reshape(-1, 3)
+    up = record.get("world_up")
+    cameras_up = None
+    if up is not None and up_given and poses:
+        cameras_up = angle_deg(up_from_cameras(np.stack([T[:3, :3] for T in poses.values()])), np.asarray(up))
+    heights = None
+    if up is not None and points is not None and len(points):
+        fc = planes or floor_and_ceiling(np.asarray(up, dtype=np.float64), centres, points, under_cameras=not up_given)
+        if fc.floor is not None:
+            heights = fc.camera_heights - fc.floor.height
+    report = geometry_report(
+        str(frames.scene_dir),
+        n_frames=len(frames),
+        centres=centres,
+        points=points,
+        reprojection=reprojection,
+        focals=focals,
+        camera_groups=groups,
+        camera_to_floor_m=heights,
+        floor_known_up=up_given,
+        cameras_up_deg=cameras_up,
+        max_scene_extent_m=options.max_scene_extent_m,
+        metric=metric,
+    )
+    if report["errors"]:
+        raise TagmapError(report["errors"][0])
+    return report
 
 
 def _sfm_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, Any], final_dir, log) -> Any:
@@ -165,11 +243,13 @@ def _sfm_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, A
     poses = dict(result.poses)
     summary = result.summary()
     summary.pop("model_dir", None)
+    metric = result.metric
     record.update(
         source="sfm",
         sfm_ran=True,
         scale=float(result.scale),
         scale_source=result.scale_source,
+        metric_scale=metric.to_dict(),
         n_registered=len(poses),
         n_frames=len(frames),
         unregistered=list(result.unregistered),
@@ -177,8 +257,7 @@ def _sfm_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, A
         message=f"SfM registered {len(poses)}/{len(frames)} frames (scale {result.scale:.4g}, {result.scale_source})",
     )
     log(record["message"])
-    if not (frames.world_up and options.poses == "sfm-aligned"):
-        record["world_up"] = None
+    log(metric.describe())
     if options.poses == "sfm-aligned":
         given = frames.poses()
         common = [fid for fid in poses if fid in given]
@@ -205,11 +284,52 @@ def _sfm_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, A
             f"SfM aligned to the given poses: residual scale {s:.4f}, "
             f"median camera-centre error {np.median(err) * 100:.1f} cm"
         )
+    S = np.asarray(record.get("points_transform", np.eye(4).reshape(16))).reshape(4, 4)
+    points_world = result.points_xyz @ S[:3, :3].T + S[:3, 3]
+    planes = None
+    up_given = bool(frames.world_up) and options.poses == "sfm-aligned"
+    if not up_given:
+        # no gravity in an SfM frame: up from the cameras, the dominant plane and the floor
+        from tagmap.sfm.gravity import up_and_floor
+
+        if metric.prior is not None and options.poses != "sfm-aligned":
+            up, planes = metric.prior.up, _metric_planes(metric.prior.planes, metric.metres_per_unit)
+        else:
+            up, planes = up_and_floor(poses, points_world)
+        record.update(world_up=[float(v) for v in up.vector], world_up_source=up.source)
+    record["geometry"] = _geometry(
+        frames,
+        options,
+        record,
+        poses,
+        points_world,
+        reprojection=result.reprojection,
+        focals=result.focal_lengths,
+        groups=result.camera_groups,
+        metric=metric.source != "metric_declared",
+        planes=planes,
+        up_given=up_given,
+    )
     image_paths = {fid: _moved(p, out_stage, final_dir) for fid, p in result.image_paths.items()}
     vt = _viewpoints_from_poses(frames, poses, dict(result.intrinsics), image_paths)
-    transform = np.asarray(record.get("points_transform", np.eye(4).reshape(16))).reshape(4, 4)
-    _write_sfm_points(out_stage, result, transform)
+    _write_sfm_points(out_stage, result, S)
     return vt
+
+
+def _metric_planes(planes, metres_per_unit: float):
+    """A model-unit ``FloorCeiling`` in metres."""
+    from dataclasses import replace
+
+    def scaled(p):
+        return None if p is None else replace(p, height=p.height * metres_per_unit)
+
+    return replace(
+        planes,
+        floor=scaled(planes.floor),
+        ceiling=scaled(planes.ceiling),
+        tolerance=planes.tolerance * metres_per_unit,
+        camera_heights=planes.camera_heights * metres_per_unit,
+    )
 
 
 def run_poses(frames, out_stage: Path, options: SfmOptions, final_dir: Path | None = None, log=print) -> dict:
@@ -241,8 +361,10 @@ def _write_sfm_points(out_stage: Path, result, transform: np.ndarray) -> None:
     for fid, pts in result.points_by_frame().items():
         pts = np.asarray(pts, dtype=np.float64).reshape(-1, 3)
         arrays[f"frame/{fid}"] = pts @ transform[:3, :3].T + transform[:3, 3]
-    pts, viewers = sfm_points_with_viewers(result)
+    pts, viewers, rgb = sfm_points_with_viewers(result, with_colours=True)
     arrays["points"] = np.asarray(pts, dtype=np.float64).reshape(-1, 3) @ transform[:3, :3].T + transform[:3, 3]
     arrays["viewers"] = np.asarray(viewers, dtype=np.float64).reshape(-1, 3) @ transform[:3, :3].T + transform[:3, 3]
+    if rgb is not None:
+        arrays["rgb"] = rgb  # colours of the Poisson mesh of a map without depth
     with atomic_path(out_stage / SFM_POINTS_FILE, suffix=".npz") as tmp:
         np.savez(tmp, **arrays)
