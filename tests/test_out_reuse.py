@@ -108,3 +108,30 @@ def test_clean_refuses_a_folder_that_only_has_a_stages_folder(tmp_path, capsys):
     assert main(["clean", str(d), "--caches"]) == 2
     assert "not a map directory of the pipeline" in capsys.readouterr().err
     assert (d / "cache" / "thumbnails.db").exists() and (d / "stages" / "chapter-1").is_dir()
+
+
+@pytest.mark.parametrize("inside", ["out", "frames/out"])
+def test_out_dir_inside_the_scene_folder_builds_and_reruns_add_no_stage_folders(sevenscenes, tmp_path, inside):
+    """Issue 22 item 5 (reported: Ingest done, then Poses 'Unfulfilled dependency at run time', stage
+    folders piling up on re-runs). OUT inside the scene folder, also inside its frames/ folder."""
+    from pipeline_helpers import run_luigi, sevenscenes_subset
+
+    scene = sevenscenes_subset(sevenscenes, tmp_path / "scene", every=40, count=3)
+    out = scene / inside
+    args = [
+        "BuildTagMap",
+        "--scene-dir",
+        str(scene),
+        "--out-dir",
+        str(out),
+        "--mesh-voxel-m",
+        "0.05",
+        "--local-scheduler",
+    ]
+    first = run_luigi(args)
+    assert first.returncode == 0 and "Unfulfilled dependency" not in first.stderr, first.stderr[-3000:]
+    stages = sorted(p.name for p in (out / "stages").iterdir())
+    again = run_luigi(args)
+    assert again.returncode == 0 and "Unfulfilled dependency" not in again.stderr, again.stderr[-3000:]
+    assert sorted(p.name for p in (out / "stages").iterdir()) == stages
+    assert (out / "manifest.json").is_file()
