@@ -239,8 +239,10 @@ def test_check_rigid():
 def test_schemas_are_plain_json():
     for name in ("viewpoints", "tags", "proposals", "pose_graph_nodes", "pose_graph_edges", "manifest"):
         doc = json.loads((artifacts.SCHEMA_DIR / f"{name}.schema.json").read_text())
-        # viewpoints 1.1: optional depth_grid; tags 1.1: optional source (issue 13)
-        assert doc["artifact"] == name and doc["schema_version"] == ("1.1" if name in ("viewpoints", "tags") else "1.0")
+        # viewpoints 1.1: optional depth_grid; tags 1.1: optional source (issue 13); manifest 1.1:
+        # metric_scale and geometry (issue 22)
+        minor = ("viewpoints", "tags", "manifest")
+        assert doc["artifact"] == name and doc["schema_version"] == ("1.1" if name in minor else "1.0")
 
 
 def test_docs_list_every_schema_column():

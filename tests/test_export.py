@@ -134,7 +134,7 @@ def test_export_of_one_tag(room, tmp_path):
     proc = tagmap_cli("export", room, "--format", "ply", "-o", out, "--tag", "SOFA", "--no-mesh")
     assert proc.returncode == 0, proc.stderr
     ply = PlyData.read(str(out))
-    e = ply["edge"].data
+    e = _edges(ply)
     assert (e["kind"] == 0).sum() == 12 and (e["kind"] == 1).sum() == 8 * 7  # sofa: 1 box, seen by 7 views
     assert len(ply["face"].data) == 0
 

@@ -207,6 +207,26 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
     assert any(e["event"] == "note" and "SfM skipped" in e["message"] for e in log)
 
 
+def test_info_and_verify_show_the_metric_scale_and_geometry(kitchen_map, capsys):
+    from tagmap.cli import main
+    from tagmap.integrity import geometry_checks
+
+    out, _ = kitchen_map
+    manifest = json.loads((out / "manifest.json").read_text())
+    assert manifest["metric_scale"]["source"] == "given" and manifest["geometry"]["errors"] == []
+    assert manifest["geometry"]["registered_fraction"] == 1.0
+    assert main(["info", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "metric scale: 1 m per unit, given" in text and "geometry: 20/20 frames posed" in text
+    assert main(["verify", str(out)]) == 0
+    text = capsys.readouterr().out
+    assert "ok    metric scale" in text and "ok    geometry" in text and text.rstrip().endswith("consistent")
+    # warnings are printed as warn lines and keep the exit code at 0 (a published map has no errors)
+    warned = {**manifest, "geometry": {**manifest["geometry"], "warnings": ["only 6 of 10 frames (60 %) have poses"]}}
+    checks = geometry_checks(warned)
+    assert [c.get("warning", False) for c in checks] == [False, False, True] and all(c["ok"] for c in checks)
+
+
 def test_rerun_of_finished_scene_does_nothing_quickly(kitchen20, kitchen_map):
     out, _ = kitchen_map
     before = stages_run(out)

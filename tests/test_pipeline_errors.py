@@ -20,7 +20,9 @@ def _error_lines(stderr: str) -> list[str]:
     return [line for line in stderr.splitlines() if line.startswith("tagmap: error: ")]
 
 
-def _assert_clean_failure(proc, out: Path, must_name: str, fix_words: tuple[str, ...]) -> str:
+def _assert_clean_failure(proc, out: Path, must_name: str, fix_words: tuple[str, ...], kept=()) -> str:
+    """One error line naming ``must_name`` and a fix; no final artifact written (``kept``: ones
+    that were there before)."""
     assert proc.returncode != 0, proc.stdout + proc.stderr
     lines = _error_lines(proc.stderr)
     assert len(lines) == 1, proc.stderr[-3000:]
@@ -29,7 +31,7 @@ def _assert_clean_failure(proc, out: Path, must_name: str, fix_words: tuple[str,
     assert any(w in line for w in fix_words), line
     assert "Traceback" not in proc.stderr
     for name in FINAL:
-        assert not (out / name).exists(), name
+        assert name in kept or not (out / name).exists(), name
     stages = out / "stages"
     if stages.exists():
         assert not [p for p in stages.iterdir() if p.name.startswith(".")]  # no temporary stage folders
@@ -126,16 +128,25 @@ def test_non_rigid_pose(small_kitchen, tmp_path):
     _assert_clean_failure(proc, out, bad.name, ("fix the pose",))
 
 
-def test_out_dir_of_another_scene_is_refused_once_published(sevenscenes, tmp_path):
+def _ingest_of_scene_a(sevenscenes, tmp_path):
+    """Two small scenes and an OUT where only scene a's ingest ran: (a, b, out)."""
     a = sevenscenes_subset(sevenscenes, tmp_path / "a", every=50, count=2)
     b = sevenscenes_subset(sevenscenes, tmp_path / "b", every=60, count=2)
     out = tmp_path / "out"
     proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return a, b, out
+
+
+def test_out_dir_of_another_scene_is_refused_once_published(sevenscenes, tmp_path):
+    _, b, out = _ingest_of_scene_a(sevenscenes, tmp_path)
     (out / "manifest.json").write_text("{}")  # stands for a's published map
     record = (out / workspace.SCENE_RECORD).read_text()
     proc = run_luigi(_build_args(b, out))
-    line = _assert_clean_failure(proc, out, str(out), ("choose another --out-dir", f"or delete {out}"))
+    line = _assert_clean_failure(
+        proc, out, str(out), ("choose another --out-dir", f"or delete {out}"), ("manifest.json",)
+    )
+    assert (out / "manifest.json").read_text() == "{}"  # a's map untouched
     assert "holds the published map of another scene" in line
     assert (out / workspace.SCENE_RECORD).read_text() == record  # still scene a's
     assert not (out / workspace.BUILD_STATUS).exists()  # nothing of b's written into a's folder
@@ -143,11 +154,7 @@ def test_out_dir_of_another_scene_is_refused_once_published(sevenscenes, tmp_pat
 
 def test_unfinished_out_dir_of_another_scene_is_reused(sevenscenes, tmp_path):
     """The wrong folder first (only its ingest ran), then the right one into the same OUT."""
-    a = sevenscenes_subset(sevenscenes, tmp_path / "a", every=50, count=2)
-    b = sevenscenes_subset(sevenscenes, tmp_path / "b", every=60, count=2)
-    out = tmp_path / "out"
-    proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(a), "--out-dir", str(out), "--local-scheduler"])
-    assert proc.returncode == 0, proc.stderr[-3000:]
+    _, b, out = _ingest_of_scene_a(sevenscenes, tmp_path)
     (old,) = (out / "stages").iterdir()
     proc = run_luigi(["tagmap.Ingest", "--scene-dir", str(b), "--out-dir", str(out), "--local-scheduler"])
     assert proc.returncode == 0, proc.stderr[-3000:]

@@ -237,10 +237,14 @@ def test_object_sizes_only_check():
         "ymax": 1,
         "zmax": 0.9,
     }
+    from tagmap.sfm.cues import CHECK_BOX_INFLATION as k
+
     ok = check_object_sizes(table([door, small, desk]), [0, 0, 1])
     assert ok["warning"] is None and [o["tag"] for o in ok["objects"]] == ["door", "desk"]
-    assert ok["ratio"] == pytest.approx(math.sqrt((2.2 / 2.03) * (0.9 / 0.74)), rel=1e-3)
-    huge = check_object_sizes(table([{**door, "zmax": 8.0}, {**desk, "zmax": 3.5}]), [0, 0, 1])
-    assert "4.3x their typical sizes" in huge["warning"] and "--scale" in huge["warning"]
+    assert ok["ratio"] == pytest.approx(math.sqrt((2.2 / 2.03) * (0.9 / 0.74)) / k, rel=1e-3)
+    huge = check_object_sizes(table([{**door, "zmax": 16.0}, {**desk, "zmax": 7.0}]), [0, 0, 1])
+    assert "4.3x what the metric scale leads to expect" in huge["warning"] and "--scale" in huge["warning"]
+    small_map = check_object_sizes(table([{**door, "zmax": 0.5}, {**desk, "zmax": 0.2}]), [0, 0, 1])
+    assert small_map["ratio"] < 0.2 and small_map["warning"]
     assert check_object_sizes(table([door]), None)["objects"] == []  # no up: nothing to measure along
     json.dumps(huge)

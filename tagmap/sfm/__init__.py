@@ -3,15 +3,17 @@
 ``run_sfm(frames, work_dir, options: SfmOptions)`` runs the steps of this package over one
 ``SfmOptions`` (the pipeline's poses stage options):
 
-1. ``extract``: SIFT features; known, shared intrinsics become a fixed PINHOLE prior;
+1. ``extract``: SIFT features; known, shared intrinsics become a fixed PINHOLE prior, unknown ones
+   one camera per folder, image size and EXIF camera;
 2. ``match``: exhaustive for small sets, sequential for ordered sequences;
 3. ``mapping``: incremental mapping, keeping the model with most registered images;
 4. ``scale``: the model put in metres: ``depth_fit`` (frames have sensor depth; the robust
    median of sensor depth at keypoints over SfM depth of their 3D points, log-ratio outliers
-   beyond 3 MADs rejected), ``given`` (the caller's ``scale``, ``--scale``) or ``metric_declared``
-   (``assume_metric``). Without depth, scale or assume_metric it refuses before any work (a
-   non-metric map would give wrong far planes, voxel sizes and distances). An explicit scale wins
-   over depth;
+   beyond 3 MADs rejected), ``given`` (the caller's ``scale``, ``--scale``), ``metric_declared``
+   (``assume_metric``) or, with none of these, ``prior``: estimated from the model's geometry
+   (``cues``, ``gravity``: camera height above the fitted floor, floor-to-ceiling), refused in one
+   line when no cue fits (a non-metric map would give wrong far planes, voxel sizes and
+   distances). An explicit scale wins over depth. ``sanity`` then checks the geometry;
 5. ``undistort``: when the cameras are not pinhole, undistortion to PINHOLE.
 
 The metric model is written to ``work_dir/sparse`` (binary, COLMAP 4 files); ``SfmResult``

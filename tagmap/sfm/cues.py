@@ -227,14 +227,19 @@ def estimate_scale(
 
 
 CHECK_MAX_FACTOR = 2.5  # object sizes warn when they put the scale off by more than this factor
+# frustum-voting boxes are taller than their objects: on 25 7-Scenes colour frames with the scale
+# within 3 % the table's and the desk's top boxes were 2.4x the typical table height
+CHECK_BOX_INFLATION = 2.0
 
 
 def check_object_sizes(proposals: Any, up: Any) -> dict[str, Any]:
     """Compare the heights of tagged objects' top proposals (doors, tables, counters, fridges:
     ``use = check`` rows of the priors) with their typical heights. Proposal boxes come from
-    frustum voting on a 0.2 m grid and are looser than the objects, so only a factor over
-    CHECK_MAX_FACTOR (the median over the objects found) gives a warning; the scale is never
-    changed here. ``proposals``: a proposals table; ``up``: the world up (None: not checked)."""
+    frustum voting on a 0.2 m grid and are taller than the objects (CHECK_BOX_INFLATION), so
+    ``ratio`` is the median over the objects of box height / (typical height x that inflation):
+    1 when the sizes agree with the scale, 4 when the map looks four times too large. Only a
+    factor over CHECK_MAX_FACTOR gives a warning; the scale is never changed here.
+    ``proposals``: a proposals table; ``up``: the world up (None: not checked)."""
     out: dict[str, Any] = {"objects": [], "ratio": None, "warning": None}
     if up is None or proposals is None or proposals.num_rows == 0:
         return out
@@ -255,7 +260,7 @@ def check_object_sizes(proposals: Any, up: Any) -> dict[str, Any]:
             i = best[tag]
             ext = np.array([cols[f"{a}max"][i] - cols[f"{a}min"][i] for a in "xyz"], dtype=np.float64)
             height = float(ext @ u)  # the box's extent along up
-            ratio = height / prior.typical_m
+            ratio = height / (prior.typical_m * CHECK_BOX_INFLATION)
             ratios.append(ratio)
             out["objects"].append(
                 {
@@ -273,7 +278,7 @@ def check_object_sizes(proposals: Any, up: Any) -> dict[str, Any]:
         if not 1 / CHECK_MAX_FACTOR <= ratio <= CHECK_MAX_FACTOR:
             said = ", ".join(f"{o['tag']} {o['height_m']:.2f} m" for o in out["objects"][:4])
             out["warning"] = (
-                f"object heights ({said}) are {ratio:.2g}x their typical sizes: the metric scale may be off by that "
-                "factor; check it or pass --scale"
+                f"object heights ({said}) are {ratio:.2g}x what the metric scale leads to expect: the scale may be off "
+                "by that factor; check it or pass --scale"
             )
     return out

@@ -4,8 +4,13 @@
 given poses; ``sfm-aligned`` runs SfM and then moves the metric SfM result onto the given poses
 with a similarity fitted to the camera centres (its residual scale, i.e. the error of SfM's own
 metric scale, and the centre error are recorded), so a map from SfM is in the ground-truth frame
-and comparable with it. A COLMAP model given as input needs ``scale`` or ``assume_metric``; its
-points feed the mesh and depth statistics.
+and comparable with it. A COLMAP model given as input takes ``scale``, ``assume_metric`` or a scale
+estimated from its geometry (``tagmap.sfm.cues``); its points feed the mesh and depth statistics.
+
+Also recorded (``poses.json``, then the manifest): ``metric_scale`` (value, source ``depth | given |
+prior | assumed``, cues, uncertainty), the world up of a model without gravity (from the cameras,
+the dominant plane and the floor, ``world_up_source``) and the geometry sanity report
+(``tagmap.sfm.sanity``), whose first error fails the stage.
 
 Writes ``poses.parquet`` (viewpoints without depth statistics), ``poses.json``, ``sfm_points.npz``
 (SfM or input-model points, their colours and the frames observing them) and, when SfM ran, the COLMAP model
