@@ -248,3 +248,12 @@ def test_object_sizes_only_check():
     assert small_map["ratio"] < 0.2 and small_map["warning"]
     assert check_object_sizes(table([door]), None)["objects"] == []  # no up: nothing to measure along
     json.dumps(huge)
+
+
+def test_cameras_at_very_different_heights_refuse():
+    """Sacre Coeur's photos came from all over the hill: its 'floor' was under cameras 0.05-3.2x apart."""
+    poses, points, up = room()
+    poses = poses.copy()
+    poses[::2, :3, 3] += (3.0 / UNIT_M) * up  # every other camera 3 m higher
+    with pytest.raises(ScaleRefusal, match="very different heights above the fitted ground.*--assume-metric"):
+        estimate_scale(poses, points, "hill")

@@ -13,7 +13,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p = subparsers.add_parser(
         "info",
         help="counts, bytes on disk and in memory of a map",
-        description=" ".join(__doc__.split("\n\n", 1)[0].split()),
+        description=__doc__,
         epilog="examples:\n  tagmap info demo_out/map\n  tagmap info demo_out/map --json",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )

@@ -2,12 +2,13 @@
 
 An orthographic view along the world's up vector with a floor-plan look: mesh surface samples
 sliced by height above the floor (floor light grey; 0.25 m to 1.9 m above it, walls and
-furniture, dark grey), the proposals of the given tags (outlines seen from above, labelled with
-id and votes), the cameras with their viewing directions, the pose graph, the path and goal of
-`tagmap ask --json`, and a scale bar. Without --tag (or an ask goal) the best box of each of the
-five most-seen tags that have proposals is drawn, and the command says which. Up comes from the
-manifest's conventions.world_up; when it is unknown it is estimated (the cameras' mean up, refined
-by the mesh's floor) and said in one line.
+furniture, dark grey; a mesh with the scene's colours is drawn in them, seen from above), the
+proposals of the given tags (outlines seen from above, labelled with id and votes), the cameras
+with their viewing directions, the pose graph, the path and goal of `tagmap ask --json`, and a
+scale bar. Without --tag (or an ask goal) the best box of each of the five most-seen tags that
+have proposals is drawn, and the command says which. Up comes from the manifest's
+conventions.world_up; when it is unknown it is estimated (the cameras' mean up, refined by the
+mesh's floor) and said in one line.
 
 example:
   tagmap topdown demo_out/map --tag fridge --tag bed -o map.png
