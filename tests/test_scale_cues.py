@@ -255,5 +255,5 @@ def test_cameras_at_very_different_heights_refuse():
     poses, points, up = room()
     poses = poses.copy()
     poses[::2, :3, 3] += (3.0 / UNIT_M) * up  # every other camera 3 m higher
-    with pytest.raises(ScaleRefusal, match="very different heights above the fitted ground.*--assume-metric"):
+    with pytest.raises(ScaleRefusal, match="very different heights above the lowest surface seen.*--assume-metric"):
         estimate_scale(poses, points, "hill")

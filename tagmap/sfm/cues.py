@@ -14,8 +14,9 @@ inverse-variance weighting in log space, and the combined uncertainty is reporte
 
 Refused, in one line naming ``--scale`` and ``--assume-metric`` (``ScaleRefusal``): views mostly
 downward (aerial), no floor under the cameras (no cue can be fitted), cameras at very different
-heights above the fitted ground (outdoor sets taken from a hillside, stairs, several storeys), cues
-that disagree, and a result that would make the scene larger than an indoor scene.
+heights above the lowest surface seen (it is not their floor: a table top seen from close by, a
+hillside, stairs), cues that disagree, and a result that would make the scene larger than an
+indoor scene.
 """
 
 from __future__ import annotations
@@ -38,7 +39,8 @@ MAX_DOWNWARD_DEG = 45.0  # median view elevation below this (degrees under the h
 MAX_INDOOR_EXTENT_M = 60.0  # a prior-scaled scene wider than this is not an indoor capture
 MAX_CUE_DISAGREEMENT_SIGMA = 3.0
 # hand-held or robot capture on one floor: the cameras' heights above it vary little (10-90 %
-# range at most 0.27 of the median on 7-Scenes and the generated apartments, 2.7 on Sacre Coeur)
+# range at most 0.27 of the median on 7-Scenes and the generated apartments); 2.7 on Sacre Coeur
+# (a hillside), 0.72 on the Mip-NeRF kitchen, whose floor is never in view (the table top was taken)
 MAX_CAMERA_HEIGHT_SPREAD = 0.6
 FIX_HINT = "pass --scale (metres per model unit) or --assume-metric if the model is already in metres"
 
@@ -208,9 +210,9 @@ def estimate_scale(
     spread = float(np.percentile(heights, 90) - np.percentile(heights, 10)) / max(cam_h, 1e-12)
     if spread > MAX_CAMERA_HEIGHT_SPREAD:
         raise ScaleRefusal(
-            f"{where}: the cameras stand at very different heights above the fitted ground "
-            f"({heights.min() / cam_h:.2f} to {heights.max() / cam_h:.2f} times their median): an outdoor set, stairs "
-            f"or several storeys, which indoor scale cues do not fit; {FIX_HINT}"
+            f"{where}: the cameras stand at very different heights above the lowest surface seen "
+            f"({heights.min() / cam_h:.2f} to {heights.max() / cam_h:.2f} times their median), so it is not the "
+            f"floor under a capture (a table top seen from close by, an outdoor set, stairs); {FIX_HINT}"
         )
     # what the measurement adds: the floor's thickness, as a share of the camera height
     measured = planes.floor.thickness / max(cam_h, 1e-12)
