@@ -124,7 +124,8 @@ def apartments(seeds, tmp: Path, group: str) -> list[dict]:
 
 def _print(r: dict) -> None:
     if "refused" in r:
-        print(f"  {r['scene']:<34} {r['frames']:>3} frames  REFUSED: {r['refused'][-110:]}", flush=True)
+        reason = r["refused"].split(": ", 1)[-1].split("; pass --scale")[0]  # the cause, without the path and fix
+        print(f"  {r['scene']:<34} {r['frames']:>3} frames  REFUSED: {reason[:110]} ({r['seconds']:.0f} s)", flush=True)
         return
     h = ""
     if r["camera_height_true_m"] is not None:
