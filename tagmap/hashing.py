@@ -30,6 +30,9 @@ from tagmap.errors import InputError
 #    and hostile inputs (issue 20): tag names checked at the edge (instances.json classes, label tables,
 # tag lists, class tables and every tagger output: whitespace normalised, others refused), so a
 # stage folder of before may hold a name the readers of the published map would not serve
+#    and the poses stage records metric_scale, the estimated world up and the geometry report; SfM
+# shares cameras per folder / size / EXIF, bounds focal lengths and runs the mapper
+# single-threaded (new options); the scale of a model without depth is estimated
 STAGE_FORMAT_VERSION = 4
 HASH_LENGTH = 12
 

@@ -70,6 +70,7 @@ class OptionField:
     experimental: bool = False  # measured and lost: accepted, left out of --help
     experimental_choices: tuple[str, ...] = ()  # choices that are such modes
     group: str | None = None  # the group field of a GroupedOptions class holding this option
+    unset_words: tuple[str, ...] = ()  # words meaning "unset" (None) on command lines, e.g. "auto"
 
     def visible_choices(self) -> tuple[str, ...] | None:
         """The choices ``--help`` lists (the experimental ones left out)."""
@@ -100,6 +101,8 @@ class OptionField:
 
     def coerce(self, value: Any) -> Any:
         """``value`` (typed, or text from a command line or config file) as this field's type."""
+        if isinstance(value, str) and self.optional and value.strip().lower() in self.unset_words:
+            return None
         if value is None:
             if self.optional:
                 return None
@@ -161,8 +164,10 @@ def option(
     example: Any = None,
     experimental: bool = False,
     experimental_choices: tuple[str, ...] = (),
+    unset_words: tuple[str, ...] = (),
 ) -> Any:
-    """A dataclass field of an :class:`Options` class (see the module docstring)."""
+    """A dataclass field of an :class:`Options` class (see the module docstring). ``unset_words``:
+    words an optional option also accepts for "unset" (``--scale auto``)."""
     meta = {
         "help": help,
         "significant": significant,
@@ -178,6 +183,7 @@ def option(
         "example": example,
         "experimental": experimental,
         "experimental_choices": tuple(experimental_choices),
+        "unset_words": tuple(w.lower() for w in unset_words),
     }
     return dataclasses.field(default=default, metadata={_META: meta})
 
@@ -411,6 +417,7 @@ def _option_fields(cls: type) -> tuple[OptionField, ...]:
                 example=meta["example"],
                 experimental=meta["experimental"],
                 experimental_choices=meta["experimental_choices"],
+                unset_words=meta["unset_words"],
             )
         )
     _FIELDS_CACHE[cls] = tuple(out)

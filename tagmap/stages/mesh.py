@@ -1,6 +1,6 @@
 """Stage 3, mesh: ``mesh.ply`` in the metric world frame (open3d TSDF fusion of depth, else
-Poisson on the SfM points; for given poses without depth and with too few triangulated points,
-the views' far planes, ``method: far_planes``); an empty mesh fails the stage."""
+Poisson on the SfM points, coloured by them; for given poses without depth and with too few
+triangulated points, the views' far planes, ``method: far_planes``); an empty mesh fails the stage."""
 
 from __future__ import annotations
 
@@ -41,9 +41,9 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
     sub = frames.with_frames([frames.by_id(v) for v in ids])
     poses = {vid: viewpoints.T_world_cam[i] for i, vid in enumerate(ids)}
     intr = {vid: viewpoints[i].intrinsics for i, vid in enumerate(ids)}
-    points = viewers = None
+    points = viewers = rgb = None
     if sfm_points is not None and len(sfm_points.get("points", ())):
-        points, viewers = sfm_points["points"], sfm_points["viewers"]
+        points, viewers, rgb = sfm_points["points"], sfm_points["viewers"], sfm_points.get("rgb")
     method = "tsdf" if sub.has_depth else "poisson"
     if not sub.has_depth and (points is None or len(points) < POISSON_MIN_POINTS) and frames.has_poses:
         # given poses, no depth, too few triangulated points: the views' far planes stand in
@@ -60,6 +60,7 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
             intr,
             points_xyz=points,
             viewer_centers=viewers,
+            points_rgb=rgb,
             voxel_size_m=options.mesh_voxel_m,
             depth_max_m=options.mesh_depth_max_m,  # None: the frames' cap, else 5 m
             poisson_depth=options.mesh_poisson_depth,
