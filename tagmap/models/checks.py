@@ -19,7 +19,6 @@ from __future__ import annotations
 import hashlib
 import re
 import zipfile
-from collections.abc import Mapping
 from pathlib import Path
 
 from tagmap.errors import InputError
@@ -111,22 +110,3 @@ def matches_hub_etag(path: str | Path, etag: str, sha256: str) -> bool | None:
     if re.fullmatch(r"[0-9a-f]{40}", etag):
         return etag == git_blob_sha1(path)
     return None
-
-
-def checkpoint_kind(state_dict: Mapping[str, object]) -> str | None:
-    """``ram_plus`` (has ``reweight_scale``, the description re-weighting), ``ram`` (label_embed
-    but no re-weighting) or None (neither)."""
-    if "reweight_scale" in state_dict:
-        return "ram_plus"
-    if "label_embed" in state_dict:
-        return "ram"
-    return None
-
-
-def wrong_tagger_message(path: str | Path, kind: str | None, tagger: str) -> str | None:
-    """The one line for a RAM++ file given to the RAM tagger (or the reverse), else None."""
-    if kind is None or kind == tagger:
-        return None
-    if kind == "ram_plus":
-        return f"{path}: this is a RAM++ checkpoint: use --tagger ram_plus (model ram_plus_swin_large_14m)"
-    return f"{path}: this is a RAM checkpoint: use --tagger ram (model ram_swin_large_14m)"

@@ -169,9 +169,9 @@ def check_layout(spec: ModelSpec, state_dict, files: dict[str, Path], path: str 
     Built-in models (no model config) are checked against the official full-size architecture
     with the 4585-tag list: the exact key set and shapes of upstream's ``state_dict()``.
     """
-    from tagmap.taggers.ram.checkpoint import build_and_load
+    from tagmap.taggers.ram.checkpoint import build_and_load, checkpoint_kind, wrong_tagger_message
 
-    message = checks.wrong_tagger_message(path, checks.checkpoint_kind(state_dict), spec.tagger)
+    message = wrong_tagger_message(path, checkpoint_kind(state_dict), spec.tagger)
     if message:
         raise InputError(f"{message}; it is not model {spec.name}")
     architecture, tags, _ = _tagger_class(spec)._architecture_and_vocabulary(

@@ -263,3 +263,22 @@ def convert_to_weights_only(source: str | Path, target: str | Path, drop_caption
         torch.save({"model": state_dict}, tmp)
     written = read_checkpoint(target)  # proves the result loads with weights_only=True
     return len(written), dropped
+
+
+def checkpoint_kind(state_dict: Mapping[str, object]) -> str | None:
+    """``ram_plus`` (has ``reweight_scale``, the description re-weighting), ``ram`` (label_embed
+    but no re-weighting) or None (neither)."""
+    if "reweight_scale" in state_dict:
+        return "ram_plus"
+    if "label_embed" in state_dict:
+        return "ram"
+    return None
+
+
+def wrong_tagger_message(path: str | Path, kind: str | None, tagger: str) -> str | None:
+    """The one line for a RAM++ file given to the RAM tagger (or the reverse), else None."""
+    if kind is None or kind == tagger:
+        return None
+    if kind == "ram_plus":
+        return f"{path}: this is a RAM++ checkpoint: use --tagger ram_plus (model ram_plus_swin_large_14m)"
+    return f"{path}: this is a RAM checkpoint: use --tagger ram (model ram_swin_large_14m)"

@@ -24,10 +24,9 @@ from PIL import Image
 from tqdm import tqdm
 
 from tagmap.errors import InputError
-from tagmap.models.checks import checkpoint_kind, wrong_tagger_message
 from tagmap.names import tag_name
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
-from tagmap.taggers.ram.checkpoint import build_and_load, read_checkpoint
+from tagmap.taggers.ram.checkpoint import build_and_load, checkpoint_kind, read_checkpoint, wrong_tagger_message
 from tagmap.taggers.ram.model import DEFAULT_THRESHOLD, RamArchitecture, RamModel
 
 LOG = logging.getLogger(__name__)
