@@ -314,7 +314,10 @@ def viewpoints_from_arrow(table: pa.Table) -> ViewpointTable:
     for name in COLUMN_ORDER:
         col = table.column(name)
         if name == "T_world_cam":
-            flat = _to_numpy(col.combine_chunks().flatten())
+            arr = col.combine_chunks()
+            # the child values of an unsliced list without nulls: flatten() imports pyarrow.compute
+            plain = arr.offset == 0 and arr.null_count == 0
+            flat = _to_numpy(arr.values[: 16 * len(arr)] if plain else arr.flatten())
             kw[name] = flat.reshape(n, 4, 4)
         elif name in ("viewpoint_id", "image_path", "filter_reason", "depth_grid"):
             kw[name] = np.array(col.to_pylist(), dtype=object)

@@ -4,16 +4,19 @@ longer to import than a whole ``tagmap ask`` may take).
 
 - ``read_ply(path)``: vertices and triangles of a PLY file (binary little or big endian, or
   ASCII; triangle faces, as open3d writes them);
-- ``TriangleGrid``: the triangles binned in a uniform grid of cells, so that a segment is tested
-  only against the triangles of the cells it passes; ``segments_free`` has the semantics of
-  ``tagmap.raycast.segments_free`` (hits within a tolerance of either end do not block), with a
-  Moller-Trumbore test per candidate triangle;
-- ``TriangleGrid.for_mesh_file(path, cache_dir)``: read (and check against the manifest) once,
-  then keep the grid as ``mesh_grid-<sha256 prefix>.npz`` in the map's cache folder; a later
-  process loads it when the mesh file has the same size, modification time and listed sha256.
+- ``TriangleSet``: the triangles and their axis-aligned boxes (computed on the first test, about
+  0.1 s for a million triangles); ``segments_free`` tests a segment only against the triangles
+  whose boxes meet the boxes of its short pieces, with a Moller-Trumbore test per candidate, and
+  has the semantics of ``tagmap.raycast.segments_free`` (hits within a tolerance of either end do
+  not block);
+- ``TriangleSet.for_mesh_file(path, cache_dir)``: read the file and check it against the manifest
+  (its sha256); the check is recorded as ``mesh_checked-<sha256 prefix>.json`` in the map's cache
+  folder, so a later process trusts the file while it keeps its size and modification time.
 
-The build (``build_pose_graph``, thousands of segments) keeps open3d's BVH ray casts; the two
-agree on the project's meshes (a test compares them segment by segment).
+Nothing is binned or written per mesh: a fresh process reads the PLY (tens of ms for a 40 MB
+mesh) and needs no cache to be fast. The build (``build_pose_graph``, thousands of segments) keeps
+open3d's BVH ray casts; the two agree on the project's meshes (a test compares them segment by
+segment).
 """
 
 from __future__ import annotations
@@ -29,9 +32,8 @@ from tagmap.errors import InputError
 
 log = logging.getLogger("tagmap")
 
-GRID_FORMAT = 1
-MAX_CELLS_PER_AXIS = 256
-MIN_CELL_M = 0.05
+CHECK_FORMAT = 1
+PIECE_M = 0.5  # a segment's boxes are those of pieces this long
 _PLY_TYPES = {
     "char": "i1",
     "int8": "i1",
@@ -82,11 +84,16 @@ def _header(data: bytes, path: Path) -> tuple[str, list[tuple[str, int, list[tup
 def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
     """(vertices (n, 3) float64, triangles (m, 3) int64) of a PLY mesh with triangle faces."""
     p = Path(path)
-    data = p.read_bytes()
+    v, t = parse_ply(p.read_bytes(), p)
+    return v.astype(np.float64), t.astype(np.int64)
+
+
+def parse_ply(data: bytes, p: Path) -> tuple[np.ndarray, np.ndarray]:
+    """(vertices (n, 3) float32, triangles (m, 3) intp) of the bytes of a PLY mesh file ``p``."""
     fmt, elements, offset = _header(data, p)
     order = "<" if fmt == "binary_little_endian" else ">"
-    vertices = np.zeros((0, 3))
-    triangles = np.zeros((0, 3), np.int64)
+    vertices = np.zeros((0, 3), np.float32)
+    triangles = np.zeros((0, 3), np.intp)
     if fmt == "ascii":
         rows = data[offset:].decode("ascii", "replace").split("\n")
         at = 0
@@ -95,12 +102,12 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             at += count
             if name == "vertex":
                 cols = [i for i, pr in enumerate(props) if pr[0] in ("x", "y", "z")]
-                vertices = np.array([[float(r.split()[i]) for i in cols] for r in part]).reshape(-1, 3)
+                vertices = np.array([[float(r.split()[i]) for i in cols] for r in part], np.float32).reshape(-1, 3)
             elif name == "face":
                 listed = [[int(v) for v in r.split()] for r in part]
                 if any(f[0] != 3 for f in listed):
                     raise InputError(f"{p}: faces that are not triangles; triangulate the mesh")
-                triangles = np.array([f[1:4] for f in listed], np.int64).reshape(-1, 3)
+                triangles = np.array([f[1:4] for f in listed], np.intp).reshape(-1, 3)
         return vertices, triangles
     for name, count, props in elements:
         if any(pr[0] == "list" for pr in props):
@@ -112,7 +119,7 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
             faces = np.frombuffer(data, dtype, count, offset) if need <= len(data) else None
             if faces is None or np.any(faces["n"] != 3):
                 raise InputError(f"{p}: faces that are not triangles (or a truncated file); rebuild the mesh")
-            triangles = faces["i"].astype(np.int64)
+            triangles = faces["i"].astype(np.intp)
             offset = need
             continue
         dtype = np.dtype([(pr[0], order + _PLY_TYPES[pr[1]]) for pr in props])
@@ -121,76 +128,58 @@ def read_ply(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
         values = np.frombuffer(data, dtype, count, offset)
         offset += count * dtype.itemsize
         if name == "vertex":
-            vertices = np.column_stack([values[c].astype(np.float64) for c in ("x", "y", "z")])
+            vertices = np.empty((count, 3), np.float32)
+            for k, c in enumerate(("x", "y", "z")):
+                vertices[:, k] = values[c]
     if len(triangles) and (triangles.min() < 0 or triangles.max() >= len(vertices)):
         raise InputError(f"{p}: a face names a vertex the file does not have; rebuild the mesh")
     return vertices, triangles
 
 
-class TriangleGrid:
-    """Triangles binned by the grid cells their bounding boxes touch."""
+class TriangleSet:
+    """A mesh's triangles and their axis-aligned boxes (computed on the first test)."""
 
     def __init__(self, vertices: np.ndarray, triangles: np.ndarray, cell_m: float | None = None) -> None:
+        """``cell_m``: the length of the pieces a segment's candidate triangles are gathered by
+        (default ``PIECE_M``)."""
         self.vertices = np.ascontiguousarray(vertices, dtype=np.float32).reshape(-1, 3)
-        self.triangles = np.ascontiguousarray(triangles, dtype=np.int32).reshape(-1, 3)
-        m = len(self.triangles)
-        if m == 0:
-            self.origin, self.cell, self.dims = np.zeros(3), 1.0, np.ones(3, np.int64)
-            self.keys = self.offsets = self.ids = np.zeros(0, np.int64)
-            self.offsets = np.zeros(1, np.int64)
-            return
-        tri = self.vertices[self.triangles].astype(np.float64)  # (m, 3, 3)
-        lo, hi = tri.min(axis=1), tri.max(axis=1)
-        self.origin = lo.min(axis=0) - 1e-6
-        extent = hi.max(axis=0) - self.origin + 1e-6
-        self.cell = float(cell_m) if cell_m else max(MIN_CELL_M, float(extent.max()) / MAX_CELLS_PER_AXIS)
-        self.dims = np.maximum(1, np.ceil(extent / self.cell).astype(np.int64))
-        c0 = self._cells(lo)
-        c1 = self._cells(hi)
-        span = c1 - c0 + 1
-        n = span.prod(axis=1)
-        tid = np.repeat(np.arange(m), n)
-        k = np.arange(int(n.sum())) - np.repeat(np.cumsum(n) - n, n)  # index within each triangle's box
-        sx, sy = np.repeat(span[:, 0], n), np.repeat(span[:, 1], n)
-        cx = np.repeat(c0[:, 0], n) + k % sx
-        cy = np.repeat(c0[:, 1], n) + (k // sx) % sy
-        cz = np.repeat(c0[:, 2], n) + k // (sx * sy)
-        key = self._key(np.column_stack([cx, cy, cz]))
-        order = np.argsort(key, kind="stable")
-        key, self.ids = key[order], tid[order].astype(np.int32)
-        self.keys, starts = np.unique(key, return_index=True)
-        self.offsets = np.r_[starts, len(key)].astype(np.int64)
+        self.triangles = np.ascontiguousarray(triangles, dtype=np.intp).reshape(-1, 3)
+        self.piece_m = float(cell_m) if cell_m else PIECE_M
+        self._boxes: tuple[np.ndarray, np.ndarray] | None = None
 
-    def _cells(self, p: np.ndarray) -> np.ndarray:
-        return np.clip(np.floor((p - self.origin) / self.cell).astype(np.int64), 0, self.dims - 1)
+    def boxes(self) -> tuple[np.ndarray, np.ndarray]:
+        """(lo, hi): (3, m) float32, each triangle's box per axis."""
+        if self._boxes is None:
+            m = len(self.triangles)
+            lo, hi = np.empty((3, m), np.float32), np.empty((3, m), np.float32)
+            corners = [np.ascontiguousarray(self.triangles[:, j]) for j in range(3)]
+            for k in range(3):
+                c = np.ascontiguousarray(self.vertices[:, k])
+                a, b, d = c[corners[0]], c[corners[1]], c[corners[2]]
+                np.minimum(np.minimum(a, b, out=lo[k]), d, out=lo[k])
+                np.maximum(np.maximum(a, b, out=hi[k]), d, out=hi[k])
+            self._boxes = (lo, hi)
+        return self._boxes
 
-    def _key(self, c: np.ndarray) -> np.ndarray:
-        return c[:, 0] + self.dims[0] * (c[:, 1] + self.dims[1] * c[:, 2])
+    @staticmethod
+    def _meets(lo: np.ndarray, hi: np.ndarray, box_lo: np.ndarray, box_hi: np.ndarray) -> np.ndarray:
+        """Which of the boxes (lo, hi: (3, k)) meet the box [box_lo, box_hi]."""
+        ok = (hi[0] >= box_lo[0]) & (lo[0] <= box_hi[0])
+        for k in (1, 2):
+            ok &= (hi[k] >= box_lo[k]) & (lo[k] <= box_hi[k])
+        return ok
 
-    def _candidates(self, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """Triangles in the cells a segment's short pieces touch (a superset of those it can hit)."""
-        n = max(1, int(np.ceil(np.linalg.norm(b - a) / (0.5 * self.cell))))
+    def _candidates(self, a: np.ndarray, b: np.ndarray, rows: np.ndarray) -> np.ndarray:
+        """Of the triangles ``rows``, those whose boxes meet the box of a piece of a -> b."""
+        lo, hi = self.boxes()
+        lo, hi = lo[:, rows], hi[:, rows]
+        n = max(1, int(np.ceil(np.linalg.norm(b - a) / self.piece_m)))
         t = np.linspace(0.0, 1.0, n + 1)[:, None]
         pts = a + t * (b - a)
-        lo = self._cells(np.minimum(pts[:-1], pts[1:]) - 1e-9)
-        hi = self._cells(np.maximum(pts[:-1], pts[1:]) + 1e-9)
-        corners = np.concatenate(
-            [
-                np.column_stack([(lo, hi)[i][:, 0], (lo, hi)[j][:, 1], (lo, hi)[k][:, 2]])
-                for i in (0, 1)
-                for j in (0, 1)
-                for k in (0, 1)
-            ]
-        )
-        keys = np.unique(self._key(corners))
-        pos = np.searchsorted(self.keys, keys)
-        ok = pos < len(self.keys)
-        ok[ok] &= self.keys[pos[ok]] == keys[ok]
-        pos = pos[ok]
-        if not len(pos):
-            return np.zeros(0, np.int64)
-        parts = [self.ids[self.offsets[q] : self.offsets[q + 1]] for q in pos]
-        return np.unique(np.concatenate(parts))
+        hit = np.zeros(len(rows), bool)
+        for p, q in zip(pts[:-1], pts[1:]):
+            hit |= self._meets(lo, hi, np.minimum(p, q) - 1e-6, np.maximum(p, q) + 1e-6)
+        return rows[hit]
 
     def segments_free(
         self,
@@ -206,77 +195,67 @@ class TriangleGrid:
         starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
         ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
         free = np.ones(len(starts), dtype=bool)
-        if not len(self.keys):
+        if not len(self.triangles):
             return free
-        for i in range(len(starts)):
-            d = ends[i] - starts[i]
-            length = float(np.linalg.norm(d))
-            if length <= start_tolerance_m + end_tolerance_m:
-                continue
-            u = d / length
-            a = starts[i] + u * start_tolerance_m
-            span = length - start_tolerance_m - end_tolerance_m
-            cand = self._candidates(a, a + u * span)
+        d = ends - starts
+        length = np.linalg.norm(d, axis=1)
+        todo = np.flatnonzero(length > start_tolerance_m + end_tolerance_m)
+        if not len(todo):
+            return free
+        u = d[todo] / length[todo, None]
+        a = starts[todo] + u * start_tolerance_m
+        span = length[todo] - start_tolerance_m - end_tolerance_m
+        b = a + u * span[:, None]
+        lo, hi = self.boxes()
+        near = np.flatnonzero(self._meets(lo, hi, np.minimum(a, b).min(0) - 1e-6, np.maximum(a, b).max(0) + 1e-6))
+        if not len(near):
+            return free
+        for j, i in enumerate(todo):
+            cand = self._candidates(a[j], b[j], near)
             if len(cand):
-                free[i] = not _hits(self.vertices[self.triangles[cand]].astype(np.float64), a, u, span)
+                tri = self.vertices[self.triangles[cand]].astype(np.float64)
+                free[i] = not _hits(tri, a[j], u[j], float(span[j]))
         return free
 
-    # --- the cache ------------------------------------------------------------------------------
-    def to_arrays(self) -> dict[str, np.ndarray]:
-        return {
-            "vertices": self.vertices,
-            "triangles": self.triangles,
-            "origin": self.origin,
-            "cell": np.array([self.cell]),
-            "dims": self.dims,
-            "keys": self.keys,
-            "offsets": self.offsets,
-            "ids": self.ids,
-        }
-
     @classmethod
-    def from_arrays(cls, a) -> TriangleGrid:
-        g = cls.__new__(cls)
-        g.vertices, g.triangles = a["vertices"], a["triangles"]
-        g.origin, g.cell, g.dims = a["origin"], float(a["cell"][0]), a["dims"]
-        g.keys, g.offsets, g.ids = a["keys"], a["offsets"], a["ids"]
-        return g
-
-    @classmethod
-    def for_mesh_file(cls, path: str | os.PathLike, cache_dir: Path | None = None) -> TriangleGrid:
-        """The grid of a mesh file: from the cache folder when it holds one for this very file
-        (same size, modification time and manifest sha256), else read (checked against the
-        manifest beside it), binned and written there."""
+    def for_mesh_file(cls, path: str | os.PathLike, cache_dir: Path | None = None) -> TriangleSet:
+        """The triangles of a published mesh file, checked against the manifest beside it (its
+        sha256) unless ``cache_dir`` records that this very file (same size and modification
+        time, same listed sha256) was checked before."""
         from tagmap import integrity
+        from tagmap.files import read_regular
 
         p = Path(path)
         if not p.is_file():
             raise InputError(f"{p}: mesh not found")
+        data = read_regular(p, "rebuild the map")
         st = p.stat()
-        listed = (integrity.listed_files(integrity.read_manifest_quiet(p.parent)) or {}).get(p.name, {})
-        stamp = {"format": GRID_FORMAT, "bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": listed.get("sha256")}
+        manifest = integrity.read_manifest_quiet(p.parent)
+        listed = (integrity.listed_files(manifest) or {}).get(p.name, {})
+        stamp = {"format": CHECK_FORMAT, "bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": listed.get("sha256")}
         digest = str(listed.get("sha256") or f"{st.st_size}-{st.st_mtime_ns}")[:16]
-        cache = cache_dir / f"mesh_grid-{digest}.npz" if cache_dir is not None else None
-        if cache is not None and cache.is_file():
+        record = cache_dir / f"mesh_checked-{digest}.json" if cache_dir is not None else None
+        checked = False
+        if record is not None and record.is_file():
             try:
-                with np.load(cache, allow_pickle=False) as a:
-                    if json.loads(str(a["stamp"])) == stamp:
-                        return cls.from_arrays(a)
-            except (OSError, ValueError, KeyError):
-                pass
-        integrity.check_file_on_disk(p)  # a published mesh.ply: as the manifest lists it
-        grid = cls(*read_ply(p))
-        if cache is not None:
-            from tagmap.atomic import atomic_path
+                checked = json.loads(record.read_text()) == stamp
+            except (OSError, ValueError):
+                checked = False
+        if not checked:
+            integrity.check_file(p, data, integrity.manifest_run_hash(manifest))  # as the manifest lists it
+            if record is not None and listed.get("sha256"):
+                from tagmap.atomic import atomic_path
 
-            try:
-                cache.parent.mkdir(parents=True, exist_ok=True)
-                with atomic_path(cache, suffix=".npz") as tmp:
-                    arrays: dict = {"stamp": np.array(json.dumps(stamp)), **grid.to_arrays()}
-                    np.savez(tmp, **arrays)
-            except OSError as exc:  # a cache is an optimisation: say so and go on
-                log.warning("%s: could not write the mesh grid cache (%s)", cache, exc)
-        return grid
+                try:
+                    record.parent.mkdir(parents=True, exist_ok=True)
+                    with atomic_path(record, suffix=".json") as tmp:
+                        Path(tmp).write_text(json.dumps(stamp))
+                except OSError as exc:  # a record is an optimisation: say so and go on
+                    log.warning("%s: could not record the mesh check (%s)", record, exc)
+        return cls(*parse_ply(data, p))
+
+
+TriangleGrid = TriangleSet  # the name of the set when it binned its triangles in a grid
 
 
 def _hits(tri: np.ndarray, origin: np.ndarray, u: np.ndarray, span: float) -> bool:

@@ -70,9 +70,9 @@ def as_tensor_mesh(mesh: Any):
 class SegmentTester:
     """Batched free-line tests of straight segments against a triangle mesh.
 
-    A mesh given as a path is read on the first test, in numpy (``tagmap.meshtest.TriangleGrid``,
-    kept in ``cache_dir()`` when given: ``TagMapTools.open`` pays neither for open3d nor for the
-    mesh until a distance or a goal needs them); mesh objects are converted now and tested with
+    A mesh given as a path is read on the first test, in numpy (``tagmap.meshtest.TriangleSet``;
+    its manifest check is recorded in ``cache_dir()`` when given: ``TagMapTools.open`` pays neither
+    for open3d nor for the mesh until a distance or a goal needs them); mesh objects are converted now and tested with
     open3d ray casts.
     """
 
@@ -96,10 +96,10 @@ class SegmentTester:
         if self._loaded:
             return
         if isinstance(self._source, (str, os.PathLike)):
-            from tagmap.meshtest import TriangleGrid
+            from tagmap.meshtest import TriangleSet
 
             cache = self._cache_dir() if self._cache_dir is not None else None
-            grid = TriangleGrid.for_mesh_file(self._source, cache)
+            grid = TriangleSet.for_mesh_file(self._source, cache)
             self._grid = grid if len(grid.triangles) else None
         else:
             self._mesh = as_tensor_mesh(self._source)

@@ -221,7 +221,7 @@ def test_ask_no_llm_on_a_built_map_imports_no_open3d_torch_or_plotly(built_map):
         rc, res, loaded = json.loads(p.stdout.strip().splitlines()[-1])
         assert rc == 0 and loaded == [], loaded
         assert res["found"] and res["goal"]["tag"] == tag and res["goal"]["method"] == "pose_graph"
-    assert list((built_map / "cache").glob("mesh_grid-*.npz"))  # the goal was tested against the mesh
+    assert list((built_map / "cache").glob("mesh_checked-*.json"))  # the goal was tested against the mesh
 
 
 def test_the_numpy_goal_is_the_open3d_goal_on_the_built_map(built_map):

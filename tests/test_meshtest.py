@@ -1,6 +1,6 @@
 """Free-line tests in numpy (``tagmap.meshtest``): the wall's known answers, PLY files as open3d
 writes them (binary and ASCII) and broken ones refused in one line, the same answers as open3d's
-ray casts on a real TSDF mesh of 7-Scenes, and the grid cache of a published mesh."""
+ray casts on a real TSDF mesh of 7-Scenes, and the manifest check of a published mesh, done once."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ import open3d as o3d
 import pytest
 
 from tagmap.errors import InputError
-from tagmap.meshtest import TriangleGrid, read_ply
+from tagmap.meshtest import TriangleSet, read_ply
 from tagmap.raycast import raycasting_scene, segments_free
 
 
@@ -28,17 +28,17 @@ B = np.array([[2.0, 0.0, 1.0], [0.9, 0.0, 1.0], [0.97, 0.0, 1.0], [2.0, 1.5, 1.0
 
 def test_wall_blocks_and_tolerances_forgive_the_ends():
     m = wall()
-    g = TriangleGrid(np.asarray(m.vertices), np.asarray(m.triangles))
+    g = TriangleSet(np.asarray(m.vertices), np.asarray(m.triangles))
     # through the wall; stops short; ends 2 cm inside the wall's face; crosses it obliquely
     np.testing.assert_array_equal(g.segments_free(A, B), [False, True, False, False])
     np.testing.assert_array_equal(g.segments_free(A, B, end_tolerance_m=0.05), [False, True, True, False])
     np.testing.assert_array_equal(g.segments_free([[0.9, 0, 1]], [[1.0, 0, 1]], 0.05, 0.05), [True])
-    # a coarse grid (one cell) gives the same answers
+    # coarse pieces (one per segment) give the same answers
     np.testing.assert_array_equal(
-        TriangleGrid(np.asarray(m.vertices), np.asarray(m.triangles), cell_m=10.0).segments_free(A, B),
+        TriangleSet(np.asarray(m.vertices), np.asarray(m.triangles), cell_m=10.0).segments_free(A, B),
         g.segments_free(A, B),
     )
-    assert TriangleGrid(np.zeros((0, 3)), np.zeros((0, 3), int)).segments_free(A, B).all()
+    assert TriangleSet(np.zeros((0, 3)), np.zeros((0, 3), int)).segments_free(A, B).all()
 
 
 @pytest.mark.parametrize("ascii_ply", [False, True])
@@ -81,30 +81,37 @@ def test_same_answers_as_open3d_on_a_real_tsdf_mesh(sevenscenes):
     lo, hi = v.min(axis=0), v.max(axis=0)
     a = rng.uniform(lo, hi, (600, 3))
     b = a + rng.normal(0, 1.0, (600, 3))
-    ours = TriangleGrid(v, t).segments_free(a, b, 0.05, 0.05)
+    ours = TriangleSet(v, t).segments_free(a, b, 0.05, 0.05)
     theirs = segments_free(raycasting_scene(v, t), a, b, 0.05, 0.05)
     assert 0.2 < theirs.mean() < 0.95  # both kinds of answer occur
     assert (ours == theirs).mean() >= 0.995, np.flatnonzero(ours != theirs)
 
 
-def test_the_grid_of_a_mesh_file_is_cached_and_follows_the_file(tmp_path, monkeypatch):
-    from tagmap import meshtest
+def test_a_published_mesh_is_checked_once_and_again_when_it_changes(tmp_path, monkeypatch):
+    """The first read checks mesh.ply against the manifest's sha256 and records it in the cache
+    folder; later processes trust the record while the file keeps its size and modification time;
+    a changed file is checked again (and a changed mesh is refused). Nothing else is cached."""
+    from tagmap import integrity
 
     m = wall()
     p = tmp_path / "mesh.ply"
     o3d.io.write_triangle_mesh(str(p), m)
+    data = p.read_bytes()
+    manifest = {"files": {"mesh.ply": {"bytes": len(data), "sha256": integrity.sha256_bytes(data)}}}
+    (tmp_path / "manifest.json").write_text(json.dumps(manifest))
     cache = tmp_path / "cache"
-    g = TriangleGrid.for_mesh_file(p, cache)
-    files = list(cache.glob("mesh_grid-*.npz"))
-    assert len(files) == 1
-    with np.load(files[0]) as a:
-        assert json.loads(str(a["stamp"]))["bytes"] == p.stat().st_size
     calls = []
-    real = meshtest.read_ply
-    monkeypatch.setattr(meshtest, "read_ply", lambda path: calls.append(path) or real(path))
-    again = TriangleGrid.for_mesh_file(p, cache)  # from the cache: the file is not read
-    assert calls == [] and (again.segments_free(A, B) == g.segments_free(A, B)).all()
+    real = integrity.check_file
+    monkeypatch.setattr(integrity, "check_file", lambda *a: calls.append(a[0]) or real(*a))
+    g = TriangleSet.for_mesh_file(p, cache)
+    record = f"mesh_checked-{manifest['files']['mesh.ply']['sha256'][:16]}.json"
+    assert calls == [p] and [f.name for f in cache.iterdir()] == [record]
+    again = TriangleSet.for_mesh_file(p, cache)  # recorded: not hashed again
+    assert calls == [p] and (again.segments_free(A, B) == g.segments_free(A, B)).all()
     st = p.stat()
-    os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a changed file is read again
-    TriangleGrid.for_mesh_file(p, cache)
-    assert calls == [p]
+    os.utime(p, ns=(st.st_atime_ns, st.st_mtime_ns + 10**9))  # a touched file is checked again
+    TriangleSet.for_mesh_file(p, cache)
+    assert calls == [p, p]
+    p.write_bytes(data[:-4] + bytes(255 - c for c in data[-4:]))  # same size, other bytes: refused
+    with pytest.raises(integrity.MixedMapError, match="does not match manifest.json"):
+        TriangleSet.for_mesh_file(p, cache)
