@@ -137,6 +137,7 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_llm.py", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 repeats, fewer query sets, no model-loading figures")
     ap.add_argument("--repeat", type=int, default=None, help="fresh processes per figure (default 5, --quick 3)")
+    ap.add_argument("--latency-only", action="store_true", help="only the timings (no grounding figures)")
     args = ap.parse_args(argv)
     n = args.repeat or (3 if args.quick else 5)
     print(f"machine: {_load()}")
@@ -188,6 +189,8 @@ def main(argv: list[str] | None = None) -> int:
         helps = _runs(n, lambda i: [*cli, "--help"])
         print(f"  tagmap --help                             : {helps[0]:6.2f} s wall / {helps[1]:5.2f} s CPU")
 
+        if args.latency_only:
+            return 0
         print(f"\ngrounding, offline baseline ({_load()}):")
         s0 = build_query_map(Path(tmp) / "s0", seed=0)
         a = build_query_map(Path(tmp) / "vocab_apartment", seed=0, vocabulary="apartment")
@@ -229,7 +232,10 @@ def main(argv: list[str] | None = None) -> int:
             model = MiniLM()
             t = time.perf_counter()
             model.encode(names)
-            print(f"  embedding RAM's {len(names)} tags (a RAM map's first request) : {time.perf_counter() - t:6.2f} s")
+            print(f"  embedding RAM's {len(names)} tags with the model              : {time.perf_counter() - t:6.2f} s")
+            t = time.perf_counter()
+            model.encode_known(names)
+            print(f"  the same from the shipped embeddings (a RAM map's first request): {time.perf_counter() - t:6.2f} s")
     return 0
 
 

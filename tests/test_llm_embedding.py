@@ -63,7 +63,8 @@ def test_tag_embeddings_are_cached_by_model_and_tag_list(tmp_path, model):
     e = r.embeddings
     path = r.cache_path()
     assert path.exists() and tag_list_hash(tags) in path.name and model.model_id in path.name
-    assert np.allclose(e, model.encode(tags), atol=1e-6)
+    # shipped (int8) rows: within a quantisation step of the model's own embeddings
+    assert (np.sum(e * model.encode(tags), axis=1) > 0.999).all()
     # the cache is what a second resolver reads (order of the tags does not matter)
     np.save(path, np.load(path) * 0 + 1)  # marked, still the right shape
     again = TagResolver(["mug", "couch", "fridge"], cache_dir=tmp_path, model=model)
@@ -74,6 +75,42 @@ def test_tag_embeddings_are_cached_by_model_and_tag_list(tmp_path, model):
     # a broken cache is recomputed
     path.write_bytes(b"junk")
     assert np.allclose(TagResolver(tags, cache_dir=tmp_path, model=model).embeddings, e, atol=1e-6)
+
+
+def test_the_shipped_embeddings_are_the_models_and_only_for_that_model(tmp_path, model):
+    """data/tag_knowledge_emb.npz holds every known tag name and knowledge text, int8: within a
+    quantisation step of the model; texts it lacks are embedded; another model's file is ignored."""
+    from tagmap.llm.embedding import Shipped, quantise, text_keys
+    from tagmap.llm.knowledge import Knowledge
+
+    texts = ["couch", "3D CG rendering", *Knowledge().entry("fridge").texts]
+    shipped = Shipped(model.model_id)
+    emb, found = shipped.lookup(texts + ["zzqx not a tag"])
+    assert found.tolist() == [True] * len(texts) + [False]
+    assert (np.sum(emb[: len(texts)] * model.encode(texts), axis=1) > 0.999).all()
+    both = model.encode_known(["couch", "zzqx not a tag"])
+    assert np.allclose(both[1], model.encode(["zzqx not a tag"])[0], atol=1e-6)
+    codes, scale = quantise(model.encode(["couch"]))
+    other = tmp_path / "other.npz"
+    np.savez(other, keys=text_keys(["couch"]), codes=codes, scale=scale, model_id=np.array("another-model"))
+    assert not Shipped(model.model_id, other).lookup(["couch"])[1].any()
+    assert not Shipped(model.model_id, tmp_path / "missing.npz").lookup(["couch"])[1].any()
+
+
+def test_the_shipped_embeddings_are_up_to_date(model):
+    """Every text data/make_knowledge_embeddings.py embeds is in the shipped file (regenerate it
+    after changing the knowledge table or the overlay)."""
+    import importlib.util
+
+    from tagmap.llm.embedding import Shipped
+    from tagmap.resources import data_dir
+
+    spec = importlib.util.spec_from_file_location("mke", data_dir() / "make_knowledge_embeddings.py")
+    mke = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mke)
+    texts = mke.texts()
+    found = Shipped(model.model_id).lookup(texts)[1]
+    assert found.all(), [t for t, ok in zip(texts, found) if not ok][:10]
 
 
 def test_read_only_maps_use_the_xdg_folders(tmp_path, monkeypatch):

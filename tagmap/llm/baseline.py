@@ -203,8 +203,9 @@ class Baseline:
     def text_embeddings(self) -> tuple[np.ndarray, np.ndarray]:
         """(embeddings of the map's tags' knowledge texts, the tag row of each).
 
-        Cached beside the map's tag embeddings (``knowledge-<model>-<texts hash>.npy`` in its
-        cache folder): a map's first request embeds its tags' texts, later ones load them."""
+        The texts of the tags the tables know ship embedded (``data/tag_knowledge_emb.npz``);
+        others (a user's overlay lines) are embedded on the map's first request. Cached beside the
+        map's tag embeddings (``knowledge-<model>-<texts hash>.npy`` in its cache folder)."""
         if self._text_emb is None:
             texts, owner = [], []
             for i, e in enumerate(self.entries):
@@ -225,8 +226,9 @@ class Baseline:
                     emb = a if a.shape == (len(texts), hidden) and a.dtype == np.float32 else None
                 except (OSError, ValueError):
                     emb = None
-            if emb is None:
-                emb = self.resolver.encode(texts)
+            if emb is None:  # the texts of known tags ship embedded (data/tag_knowledge_emb.npz)
+                model = self.resolver.model
+                emb = getattr(model, "encode_known", model.encode)(texts)
                 if path is not None:
                     TagResolver._write_cache(path, emb)
             self._text_emb = (emb, owner_a)

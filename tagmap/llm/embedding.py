@@ -119,6 +119,7 @@ class MiniLM:
         # what a cache of embeddings is keyed by: the model's name and its weights file's size and
         # the hash of its config (a different checkpoint in the same folder gets new caches)
         self.model_id = f"{MODEL_NAME}-{size}-{hashlib.sha256(files['config.json'].read_bytes()).hexdigest()[:8]}"
+        self._shipped: Shipped | None = None
 
     # --- the encoder ------------------------------------------------------------------------------
     def _bert(self, ids: np.ndarray, mask: np.ndarray) -> np.ndarray:
@@ -157,6 +158,18 @@ class MiniLM:
             h = _layer_norm(f + h, w[p + "output.LayerNorm.weight"], w[p + "output.LayerNorm.bias"], self.eps)
         return h
 
+    def encode_known(self, texts: Sequence[str]) -> np.ndarray:
+        """``encode``, but texts the package ships embeddings of (tag names and knowledge texts,
+        ``Shipped``) come from that file: a map's first request need not embed its tags."""
+        texts = [str(t) for t in texts]
+        if self._shipped is None:
+            self._shipped = Shipped(self.model_id)
+        out, found = self._shipped.lookup(texts)
+        missing = np.flatnonzero(~found)
+        if len(missing):
+            out[missing] = self.encode([texts[i] for i in missing])
+        return out
+
     def encode(self, texts: Sequence[str], batch_size: int = 128) -> np.ndarray:
         """Unit-length embeddings, one row per text (batched by token length)."""
         texts = [str(t) for t in texts]
@@ -180,6 +193,58 @@ class MiniLM:
             pooled /= np.maximum(np.linalg.norm(pooled, axis=1, keepdims=True), 1e-12)
             out[rows] = pooled
         return out
+
+
+def quantise(emb: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(int8 codes, float32 scale per row) of unit rows: ``codes * scale`` is each row within
+    half a step (``scale / 2``) per component."""
+    scale = np.maximum(np.abs(emb).max(axis=1), 1e-12).astype(np.float32) / 127.0
+    codes = np.clip(np.rint(emb / scale[:, None]), -127, 127).astype(np.int8)
+    return codes, scale
+
+
+def text_keys(texts: Sequence[str]) -> np.ndarray:
+    """uint64 keys of texts (the first 8 bytes of each one's BLAKE2b hash, little endian)."""
+    return np.array(
+        [int.from_bytes(hashlib.blake2b(t.encode("utf-8"), digest_size=8).digest(), "little") for t in texts],
+        dtype=np.uint64,
+    )
+
+
+SHIPPED_FILE = "tag_knowledge_emb.npz"
+
+
+class Shipped:
+    """The embeddings shipped in ``data/tag_knowledge_emb.npz`` (``data/make_knowledge_embeddings.py``:
+    every tag name and knowledge text the tables know, int8 with a scale per row), for one model:
+    a file made with another model (``model_id``) is not used."""
+
+    def __init__(self, model_id: str, path: str | os.PathLike | None = None) -> None:
+        from tagmap.resources import data_dir
+
+        p = Path(path) if path is not None else data_dir() / SHIPPED_FILE
+        self.keys = np.zeros(0, np.uint64)
+        try:
+            with np.load(p, allow_pickle=False) as a:
+                if str(a["model_id"]) == model_id:
+                    self.keys, self.codes, self.scale = a["keys"], a["codes"], a["scale"]
+        except (OSError, KeyError, ValueError):
+            pass  # no file (or a broken one): every text is embedded when needed
+
+    def lookup(self, texts: Sequence[str]) -> tuple[np.ndarray, np.ndarray]:
+        """(embeddings (n, hidden) float32, found (n,) bool): the shipped rows of ``texts``, unit
+        length; rows not found are zero."""
+        n = len(texts)
+        if not len(self.keys) or not n:
+            return np.zeros((n, DIM), np.float32), np.zeros(n, bool)
+        keys = text_keys(texts)
+        pos = np.minimum(np.searchsorted(self.keys, keys), len(self.keys) - 1)
+        found = self.keys[pos] == keys
+        out = np.zeros((n, self.codes.shape[1]), np.float32)
+        rows = pos[found]
+        v = self.codes[rows].astype(np.float32) * self.scale[rows, None]
+        out[found] = v / np.maximum(np.linalg.norm(v, axis=1, keepdims=True), 1e-12)
+        return out, found
 
 
 _MODEL: MiniLM | None = None

@@ -16,7 +16,9 @@ grill 0.83, fire extinguisher/extinguisher 0.87, refrigerator/fridge 0.96, tv/te
 while related but different things stay below (table/side table 0.77, kitchen/kitchen cabinet
 0.73, chair/armchair 0.73, cup/mug 0.71, bed/bedroom 0.70, fridge/printer 0.31).
 
-Tag embeddings are cached in the map's cache folder (``tagmap.llm.paths``) as
+Tag embeddings come from the package's shipped embeddings where it has the name
+(``tagmap.llm.embedding.Shipped``: every tag name the knowledge tables know), else from the model,
+and are cached in the map's cache folder (``tagmap.llm.paths``) as
 ``tag_embeddings-<model id>-<tag-list hash>.npy``: a new model or a changed tag list makes a new
 file; a cache that does not load is recomputed.
 """
@@ -125,8 +127,9 @@ class TagResolver:
                 sorted_emb = None
             if sorted_emb is None:
                 log.warning("%s: unreadable embedding cache; recomputing it", path)
-        if sorted_emb is None:
-            sorted_emb = self.model.encode([self.tags[i] for i in order])
+        if sorted_emb is None:  # the names the package ships embeddings of are not embedded again
+            encode = getattr(self.model, "encode_known", self.model.encode)
+            sorted_emb = encode([self.tags[i] for i in order])
             if path is not None:
                 self._write_cache(path, sorted_emb)
         emb = np.empty_like(sorted_emb)
