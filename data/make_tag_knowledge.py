@@ -381,7 +381,171 @@ def row(wn: WordNet, tag: str) -> dict | None:
         "uses": uses[:4],
         "verbs": verbs,
         "gloss": gloss,
+        "_synset": s,  # for the lexicon (not a column)
     }
+
+
+# --- the lexicon: every WordNet word a request may use, and the tags it reaches ----------------------
+# A request word reaches a tag when one of the word's concrete senses is the tag's sense (or
+# another concrete sense of the tag's name of the same kind, room or thing: weaker, "alt"), a kind of it (hyponyms down to
+# KIND_DEPTH levels, for tag senses with at most KIND_BROAD descendants), its parent (hypernyms up
+# to PARENT_DEPTH levels that are not broad), the head of its compound name (a coffee machine is a
+# machine), a part of it (its part meronyms two levels down and
+# their kinds: a water closet is a kind of toilet, a part of the bathroom), the whole it is a part
+# of (its part holonyms), or, for a verb, a verb WordNet derives the tag's noun from or to (all
+# lemmas of that verb's synset: hoover and vacuum).
+KIND_DEPTH = 3
+KIND_BROAD = 60
+PARENT_DEPTH = 2
+PART_KIND_DEPTH = 1
+LEX_RELATIONS = ("synonym", "kind", "parent", "head", "part", "whole", "use")
+LEXICON_GLOSS_CHARS = 160
+
+
+_DESCENDANTS: dict[tuple[str, int], int] = {}
+
+
+def descendants(wn: WordNet, s: dict, limit: int) -> int:
+    """How many hyponyms ``s`` has at any depth (counted up to ``limit + 1``)."""
+    key = (s["pos"], s["offset"])
+    if key not in _DESCENDANTS:
+        _DESCENDANTS[key] = len(wn.closure(s, ("~", "~i"), 32, limit + 1))
+    return _DESCENDANTS[key]
+
+
+def _sense_key(s: dict) -> str:
+    return f"@{s['pos']}{s['offset']:08d}"
+
+
+def tag_relations(wn: WordNet, rows: list[dict]) -> dict[str, dict[str, tuple]]:
+    """``{synset key: {tag: (relation index, depth, alt)}}``: which tags each WordNet sense reaches
+    (the strongest relation per tag: not alt first, then the relation's order, then the depth)."""
+    out: dict[str, dict[str, tuple]] = {}
+
+    def add(s: dict, tag: str, rel: str, depth: int, alt: bool) -> None:
+        cand = (LEX_RELATIONS.index(rel), depth, alt)
+        d = out.setdefault(_sense_key(s), {})
+        old = d.get(tag)
+        if old is None or (cand[2], cand[0], cand[1]) < (old[2], old[0], old[1]):
+            d[tag] = cand
+
+    for r in rows:
+        s0 = r.get("_synset")
+        if s0 is None or s0["pos"] != "n":
+            continue
+        tag, compound = r["tag"], r["source"] == "compound"
+        senses = [(s0, False)]
+        if r["source"] == "wordnet":
+            for base in wn.base_forms(tag)[:1]:
+                senses += [
+                    (t, True)
+                    for t in wn.senses(base)
+                    if t["offset"] != s0["offset"] and t["lexname"] in CONCRETE and kind_of(wn, t) == kind_of(wn, s0)
+                ]
+        if compound:  # a kind of its head: the head names it ("head"); the head's parts are its parts
+            add(s0, tag, "head", 1, False)
+            if descendants(wn, s0, KIND_BROAD) <= KIND_BROAD:
+                for p in wn.related(s0, ("%p",)):
+                    add(p, tag, "part", 1, False)
+            continue
+        for s, alt in senses:
+            add(s, tag, "synonym", 0, alt)
+            if descendants(wn, s, KIND_BROAD) > KIND_BROAD:
+                continue  # room, furniture, device: too broad to say which thing a kind of them means
+            frontier = [s]
+            for depth in range(1, KIND_DEPTH + 1):
+                frontier = [k for f in frontier for k in wn.related(f, ("~", "~i"))]
+                for k in frontier:
+                    add(k, tag, "kind", depth, alt)
+            if alt:
+                continue  # another sense of the tag's name: only what it is and its kinds
+            frontier = [s]
+            for depth in range(1, PARENT_DEPTH + 1):
+                frontier = [h for f in frontier for h in wn.related(f, ("@", "@i"))]
+                frontier = [h for h in frontier if descendants(wn, h, BROAD_DESCENDANTS) <= BROAD_DESCENDANTS]
+                for h in frontier:
+                    add(h, tag, "parent", depth, alt)
+            for p in wn.related(s, ("%p",)):
+                for d, q in [(1, p)] + [(2, q) for q in wn.related(p, ("%p",))]:
+                    add(q, tag, "part", d, alt)
+                    for k in wn.closure(q, ("~", "~i"), PART_KIND_DEPTH, 200):
+                        add(k, tag, "part", d, alt)  # a kind of a part is as much a part
+            for w in wn.related(s, ("#p",)):
+                add(w, tag, "whole", 1, alt)
+            for _lemma, v in wn.derived_verbs(s):
+                add(v, tag, "use", 0, alt)
+    return out
+
+
+def _proper(s: dict, lemma: str) -> bool:
+    """True when ``lemma`` is written with a capital in ``s`` (a proper name: Davenport, Iowa)."""
+    for w in s["words"]:
+        if w.lower().replace(" ", "_") == lemma or w.lower() == lemma.replace("_", " "):
+            return w[:1].isupper()
+    return False
+
+
+def lexicon_lines(wn: WordNet, rows: list[dict]) -> list[str]:
+    """The lines of data/tag_lexicon.tsv, sorted by their first column (module docstring)."""
+    rel = tag_relations(wn, rows)
+    senses: dict[str, dict] = {}
+    words: dict[str, dict[str, list[str]]] = {}
+    verbs_only: set[str] = set()
+    first_kind: dict[str, str] = {}
+    for (lemma, pos), offsets in wn.index.items():
+        if pos not in ("n", "v"):
+            continue
+        keep = []
+        for o in offsets:
+            s = wn.synset(pos, o)
+            key = _sense_key(s)
+            if pos == "v":
+                if key in rel:
+                    keep.append(key)
+                    senses[key] = s
+                continue
+            if s["lexname"] not in CONCRETE or _proper(s, lemma):
+                continue
+            kind = kind_of(wn, s)
+            if key not in rel and kind in ("plant", "other") and s["lexname"] in ("noun.plant", "noun.animal"):
+                continue  # a species that reaches no tag: nothing a request for a home needs
+            keep.append(key)
+            senses[key] = s
+        if keep:
+            words.setdefault(lemma.replace("_", " "), {})[pos] = keep
+            if pos == "n":  # what the word mostly means (its first sense, concrete or not)
+                first_kind[lemma.replace("_", " ")] = kind_of(wn, wn.synset("n", offsets[0]))
+        elif pos == "v":
+            verbs_only.add(lemma.replace("_", " "))  # a verb that reaches no tag (a noun after it is read as such)
+    for line in (wn.dir / "noun.exc").read_text(encoding="latin-1").splitlines() + (
+        wn.dir / "verb.exc"
+    ).read_text(encoding="latin-1").splitlines():
+        f = line.split()
+        for base in f[1:]:
+            for p in ("n", "v"):
+                got = words.get(base.replace("_", " "), {}).get(p)
+                inflected = f[0].replace("_", " ")
+                if got and p not in words.get(inflected, {}):
+                    words.setdefault(inflected, {})[p] = got
+                    if p == "n":
+                        first_kind.setdefault(inflected, first_kind.get(base.replace("_", " "), ""))
+    lines = []
+    for lemma, by_pos in words.items():
+        if "\t" in lemma or lemma.startswith("@"):
+            continue
+        verb = ",".join(by_pos.get("v", [])) or ("v" if lemma in verbs_only else "")
+        lines.append(f"{lemma}\t{','.join(by_pos.get('n', []))}\t{verb}\t{first_kind.get(lemma, '')}")
+    for key, s in senses.items():
+        reached = rel.get(key, {})
+        rels = "|".join(
+            f"{t}:{LEX_RELATIONS[r]}:{d}{':alt' if alt else ''}"
+            for t, (r, d, alt) in sorted(reached.items(), key=lambda kv: (kv[1][2], kv[1][0], kv[1][1], kv[0]))
+        )
+        kind = kind_of(wn, s) if s["pos"] == "n" else "act"
+        gloss = clean(definition(s["gloss"]))[:LEXICON_GLOSS_CHARS]
+        lines.append(f"{key}\t{kind}\t{clean(s['words'][0].lower())}\t{rels}\t{gloss}")
+    lines.sort(key=lambda line: line.split("\t", 1)[0].encode("utf-8"))
+    return lines
 
 
 def vocabulary() -> list[str]:
@@ -430,7 +594,11 @@ def clean(text: str) -> str:
     return " ".join(text.replace("\t", " ").split())
 
 
-def main(folder: str = "/usr/share/wordnet", target: str = str(REPO / "data" / "tag_knowledge.tsv")) -> None:
+def main(
+    folder: str = "/usr/share/wordnet",
+    target: str = str(REPO / "data" / "tag_knowledge.tsv"),
+    lexicon_target: str | None = None,
+) -> None:
     wn = WordNet(folder)
     names = vocabulary()
     rows = [r for r in (row(wn, n) for n in names) if r is not None]
@@ -456,6 +624,20 @@ def main(folder: str = "/usr/share/wordnet", target: str = str(REPO / "data" / "
         lines.append("\t".join(clean("|".join(r[c])) if isinstance(r[c], list) else clean(str(r[c])) for c in cols))
     Path(target).write_text("\n".join(lines) + "\n", encoding="utf-8")
     print(f"{target}: {len(rows)} rows of {len(names)} names; RAM: {n_ram}/{len(ram)} ({100 * n_ram / len(ram):.1f} %)")
+    lex = lexicon_lines(wn, rows)
+    n_words = sum(1 for line in lex if not line.startswith("@"))
+    lex_target = Path(lexicon_target) if lexicon_target else Path(target).with_name("tag_lexicon.tsv")
+    header = [
+        "# The words a request may use and the tags they reach, generated by data/make_tag_knowledge.py from",
+        "# WordNet 3.0 (Princeton University; licence: data/LICENSE-wordnet.txt) beside data/tag_knowledge.tsv.",
+        "# Do not edit: regenerate it. Lines are sorted by their first column (the run time bisects them):",
+        "#   word<TAB>noun senses<TAB>verb senses<TAB>kind of its first noun sense",
+        "#     (sense keys, most frequent first; v: a verb reaching no tag; the first sense may be abstract)",
+        "#   @<pos><offset><TAB>kind<TAB>first lemma<TAB>tag:relation:depth[:alt]|...<TAB>gloss",
+        f"# {n_words} words, {len(lex) - n_words} senses.",
+    ]
+    lex_target.write_text("\n".join(header + lex) + "\n", encoding="utf-8")
+    print(f"{lex_target}: {n_words} words, {len(lex) - n_words} senses")
 
 
 if __name__ == "__main__":

@@ -129,6 +129,39 @@ def test_synonyms_kinds_and_parts_resolve_from_the_table(apartment):
         assert out["found"] and out["tag"] == tag and out["requested"] == word, (word, out)
 
 
+def test_the_lexicon_reaches_tags_from_request_words():
+    """data/tag_lexicon.tsv: a WordNet word reaches the tags whose senses it is, a kind of, or a
+    part of; inflections are undone; a word no sense of which is concrete is not a line."""
+    from tagmap.llm.lexicon import Lexicon
+
+    lex = Lexicon()
+
+    def reached(phrase):
+        got = lex.lookup(phrase)
+        return {} if got is None else {t: rel for s in got[1] for t, rel, _d, _alt in s.reaches}
+
+    assert reached("settee")["couch"] == "kind"  # WordNet's settee is a kind of sofa
+    assert reached("lounge")["couch"] == "synonym" and reached("bookcase")["shelf"] == "whole"
+    assert reached("loo")["bathroom"] == "kind"  # a toilet room: a kind of another sense of bathroom
+    assert lex.lookup("cupboards")[0] == "cupboard" and lex.lookup("sofas")[0] == "sofa"
+    assert reached("knives")["knife"] == "synonym"  # an irregular plural (WordNet's noun.exc)
+    assert lex.lookup("happiness") is None
+
+
+@pytest.mark.parametrize(
+    "query, tag",
+    [
+        ("Take me to the settee", "couch"),  # before the lexicon: the bed
+        ("Where is the loo", "bathroom"),  # the couch (the apartment has no toilet tag)
+        ("Find the bookcase", "bookshelf"),  # "not found"
+        ("Go to the study", "office"),  # the office desk, not the room
+    ],
+)
+def test_request_words_resolve_through_wordnet(apartment, query, tag):
+    res = ask(apartment, query, no_llm=True)
+    assert res["found"] and res["goal"]["tag"] == tag, (query, res["candidates"])
+
+
 def test_a_tag_without_a_row_borrows_its_head_and_is_scored_on_the_same_scale():
     k = Knowledge()
     e = k.entry("kallax shelf")
@@ -145,6 +178,7 @@ def test_the_table_is_what_the_generator_writes(tmp_path):
         capture_output=True,
     )
     assert out.read_text() == KNOWLEDGE_FILE.read_text()
+    assert (tmp_path / "tag_lexicon.tsv").read_text() == (data_dir() / "tag_lexicon.tsv").read_text()
 
 
 # --- measuring ----------------------------------------------------------------------------------------------

@@ -12,7 +12,10 @@ parts of every tag, plus the hand-written overlay):
 - ``+ TERM_BONUS`` when the request names the tag by a word (its name or a synonym +0.25, a kind
   of it or its parent class +0.2, one of its parts +0.15: "settee" names the couch, "mattress"
   the bed). Words are matched whole, longest first, against the map's tags and every known tag
-  ("sewing machine" is one thing, not a kind of "machine");
+  ("sewing machine" is one thing, not a kind of "machine"); a request word WordNet knows
+  (``tagmap.llm.lexicon``: every concrete noun and the verbs of tags' uses) reaches tags by its
+  own senses instead (``LEXICON_BONUS``: synonym, kind, parent, part, whole, use), and a word that
+  names where to go is also compared by its gloss with the map's rooms or things;
 - ``- 0.5`` for generic tags (``data/llm_generic_tags.txt``: colours, surfaces, scene words,
   verbs such as floor, wall, white, sleep) and for tags seen from 60 % or more of the kept
   viewpoints of a map of at least 10: a tagger emits them everywhere and they are no place to go;
@@ -40,8 +43,10 @@ from pathlib import Path
 import numpy as np
 
 from tagmap.llm.knowledge import RELATIONS, Knowledge, TermIndex, read_overlay, shared_knowledge, stem, words_of
+from tagmap.llm.lexicon import Lexicon, shared_lexicon
 from tagmap.llm.resolver import TagResolver, normalise
 from tagmap.resources import data_dir
+from tagmap.rooms import region_tag_names
 
 DATA_DIR = data_dir()
 USES_FILE = DATA_DIR / "llm_tag_uses.tsv"
@@ -54,6 +59,23 @@ HELD_PENALTY = 0.5
 # parent class, a part of it)
 TERM_BONUS = {"name": 0.25, "synonym": 0.25, "kind": 0.2, "parent": 0.2, "part": 0.15}
 MENTION_BONUS = TERM_BONUS["name"]
+# what a request word adds when WordNet relates one of its senses to a tag (data/tag_lexicon.tsv):
+# the tag's own sense, a kind of it, its parent, a part of it, the whole it belongs to, a verb of
+# its use; less per level further away, x ALT_FACTOR through another sense of the tag's name (alt)
+LEXICON_BONUS = {"synonym": 0.25, "kind": 0.2, "parent": 0.2, "part": 0.15, "whole": 0.1, "use": 0.0}
+DEPTH_STEP = 0.03
+ALT_FACTOR = 0.8
+SENSE_DECAY = 0.9
+# the senses of a request word whose glosses are compared with the tags' texts
+GLOSS_SENSES = 2
+# a request word that reaches a tag of the map this strongly (a synonym, kind, parent or near
+# part) is not asking for something the map lacks
+ABSENT_BLOCK = 0.125
+# a thing the request names that the map lacks is served by the map's tag of its group (rooms
+# and places, or things) whose texts come this close to its gloss (cosine); else "not here"
+SUBSTITUTE_THRESHOLD = 0.70
+ROOMISH = frozenset(("room", "place"))
+GLOSS_KINDS = frozenset(("room", "thing", "pet", "animal", "place", "plant"))
 UBIQUITOUS_SHARE = 0.6
 UBIQUITOUS_MIN_VIEWS = 10
 # below this, no tag of the map serves the request (chosen on the project's development sets,
@@ -86,6 +108,10 @@ _FUNCTION = _wordset(
     "just all one time way back over again"
 )
 _BREAKS = _STOP | _FUNCTION
+_DEFINITE = _wordset("the that those")
+_ROOM_PREPOSITIONS = _wordset("in into inside within")
+# words after which a request names its goal (verbs of going and finding, "to", "where")
+_GOAL_WORDS = _wordset("to toward towards where where's find locate show see check visit reach")
 
 
 def read_uses(path: str | Path = USES_FILE) -> dict[str, str]:
@@ -136,6 +162,47 @@ def _noun_context(tokens: list[str], start: int) -> bool:
     return False
 
 
+def _definite(tokens: list[str], start: int) -> bool:
+    """True when the word at ``start`` refers to a thing the speaker takes to be there: a definite
+    article or demonstrative among the two words before it ("the guitar", "that old chair"), or
+    an existence question ("is there a sauna", "do you have any ..."). An indefinite thing ("play a
+    board game", "do a puzzle") is what an activity needs, not a place to go."""
+    before = tokens[max(0, start - 2) : start]
+    for t in reversed(before):
+        if t in _DEFINITE:
+            return True
+        if t in _BREAKS and t not in _DETERMINERS:
+            break
+    lead = tokens[max(0, start - 5) : start]
+    return any(lead[i : i + 2] in (["is", "there"], ["are", "there"], ["you", "have"]) for i in range(len(lead)))
+
+
+def _goal_frame(tokens: list[str], start: int) -> bool:
+    """True when the word at ``start`` names where to go: after a verb of going or finding or a
+    preposition of place ("take me to the settee", "where is the bookcase", "find the loo", "wait
+    in the lounge"), at most a determiner and one more word between, or as the request's first
+    word; not the object of another verb ("wash the dishes", "cook some pasta")."""
+    if _room_context(tokens, start) or _definite(tokens, start) and "there" in tokens[max(0, start - 4) : start]:
+        return True
+    for t in reversed(tokens[max(0, start - 3) : start]):
+        if t in _GOAL_WORDS:
+            return True
+        if t not in _DETERMINERS:
+            return start == 0
+    return start == 0
+
+
+def _room_context(tokens: list[str], start: int) -> bool:
+    """True when a preposition of place comes before the word at ``start``, at most a determiner
+    and one more word between ("meet me in the lounge", "wait inside the hall")."""
+    for t in reversed(tokens[max(0, start - 3) : start]):
+        if t in _ROOM_PREPOSITIONS:
+            return True
+        if t in _BREAKS and t not in _DETERMINERS:
+            return False
+    return False
+
+
 def held_phrases(query: str) -> list[list[str]]:
     """The (stemmed) words after my / these / this / our / your, up to a stop word."""
     words = words_of(query)
@@ -175,9 +242,12 @@ class Baseline:
         uses: dict[str, str] | None = None,
         generic: set[str] | None = None,
         knowledge: Knowledge | None = None,
+        lexicon: Lexicon | None = None,
     ) -> None:
         """``uses``: the overlay of hand-written uses (None: ``data/llm_tag_uses.tsv``);
-        ``knowledge``: the tag knowledge (None: the shipped tables, with ``uses`` as overlay)."""
+        ``knowledge``: the tag knowledge (None: the shipped tables, with ``uses`` as overlay);
+        ``lexicon``: the request words WordNet knows (None: ``data/tag_lexicon.tsv``; an empty
+        ``Lexicon`` of a missing file: none)."""
         self.resolver = resolver
         self.tags = resolver.tags
         if knowledge is None:
@@ -192,12 +262,25 @@ class Baseline:
         self._terms = TermIndex((i, e.terms) for i, e in enumerate(self.entries))
         # what the map has, in words: its tags, every word run of their names, and every term
         # that names one of them (a request naming any of these is not asking for something else)
+        self.lexicon = shared_lexicon() if lexicon is None else lexicon
+        # a name the lexicon knows -> the map's rows it is (their tag) or whose row they borrow
+        self._rows_of: dict[str, list[tuple[int, bool]]] = {}
+        for i, (t, e) in enumerate(zip(self.tags, self.entries)):
+            name = normalise(t)
+            self._rows_of.setdefault(name, []).append((i, False))
+            words = name.split()
+            for k in range(1, len(words)):  # "bathroom sink" is a kind of sink, "home office" of office
+                if " ".join(words[k:]) not in self.generic:  # not every "... room" of a "room"
+                    self._rows_of.setdefault(" ".join(words[k:]), []).append((i, True))
+        rooms = region_tag_names()
+        self.is_room = np.array([e.kind == "room" or normalise(t) in rooms for t, e in zip(self.tags, self.entries)], bool)
+        # what the map has, in words: every word run of its tags' names (a request naming one, or
+        # a term of a tag, is not asking for something else)
         self._present: set[str] = set()
         self._names = {normalise(t) for t in self.tags}
-        for t, e in zip(self.tags, self.entries):
+        for t in self.tags:
             w = words_of(t)
             self._present.update(" ".join(w[a:b]) for a in range(len(w)) for b in range(a + 1, len(w) + 1))
-            self._present.update(" ".join(words_of(term)) for term in e.terms)
 
     @property
     def text_embeddings(self) -> tuple[np.ndarray, np.ndarray]:
@@ -235,30 +318,46 @@ class Baseline:
         return self._text_emb
 
     def _absent_candidates(
-        self, words: list[str], kept: set[tuple[int, int]], held: set[int], tokens: list[str]
+        self,
+        words: list[str],
+        kept: set[tuple[int, int]],
+        held: set[int],
+        tokens: list[str],
+        termed: set[tuple[int, int]] = frozenset(),
     ) -> list[tuple[str, str]]:
-        """(name, the request's words for it) of the known things the request asks for that the
-        map lacks: outermost spans, not held, used as nouns (a determiner before them), not
-        modifying a following name ("the flat screen"), of a kind one goes to (``GOAL_KINDS``),
-        and not a synonym, part or kind of a tag of the map."""
+        """(name, the request's words for it) of the known tags the request asks for that the map
+        lacks: outermost spans, not held, after a definite article or in an existence question
+        (``_definite``), not modifying a following name ("the flat screen") nor measuring
+        ("a pot of tea"), of a kind one goes to (``GOAL_KINDS``), and not a synonym, part or kind
+        of a tag of the map (``termed``: the spans that name one of the map's tags by a term)."""
         out: list[tuple[str, str]] = []
         starts = {a for a, _b in kept}
-        for name, _rel, _term, a, b in self.knowledge.name_index.find(words):
-            if (a, b) not in kept or held.intersection(range(a, b)) or b in starts or not _noun_context(tokens, a):
+        for name, _rel, _term, a, b in self.knowledge.find_names(words):
+            if (a, b) not in kept or not self._asks_for(tokens, a, b, held, starts):
                 continue
             phrase = " ".join(words[a:b])
-            if phrase in self._present or " ".join(words_of(name)) in self._present or name in [n for n, _ in out]:
+            if phrase in self._present or (a, b) in termed or name in [n for n, _ in out]:
                 continue
             if b - a == 1 and (words[a] in _FUNCTION or words[a] in _STOP):
                 continue
             row = self.knowledge.table.get(normalise(name))
             if normalise(name) in self.generic or (row is not None and row["kind"] not in GOAL_KINDS):
                 continue
+            word = self.lexicon.word(phrase) if self.lexicon else None
+            if word is not None and word[3] not in GOAL_KINDS:
+                continue  # the request's word mostly means something else ("trash" is not chalk)
             related = (row["synonyms"] + row["parents"] + row["part_of"]) if row is not None else []
             if any(normalise(t) in self._names for t in related):
                 continue  # a synonym, kind or part of a tag of the map
             out.append((name, phrase))
         return out
+
+    def _asks_for(self, tokens: list[str], a: int, b: int, held: set[int], starts: set[int]) -> bool:
+        """True when the words ``[a, b)`` ask for a thing: not held, after a definite article or
+        in an existence question, not modifying a following name, not a measure ("a pot of")."""
+        if held.intersection(range(a, b)) or b in starts or not _definite(tokens, a):
+            return False
+        return not (b < len(tokens) and tokens[b] == "of")
 
     def _mentions(self, i: int, name: str) -> bool:
         """True when tag ``i``'s knowledge texts mention ``name`` (the bookshelf keeps books, the
@@ -273,43 +372,132 @@ class Baseline:
                     return True
         return False
 
+    def _lexicon_reach(self, senses, modified: bool = False) -> dict[int, tuple[float, str]]:
+        """{map row: (bonus, relation)} of the tags ``senses`` reach (the best per row; the
+        ``modified`` word of a request, "the karaoke machine", does not reach the map's other
+        kinds of it by their head, the coffee machine)."""
+        out: dict[int, tuple[float, str]] = {}
+        for rank, sense in enumerate(senses):
+            for tag, rel, depth, alt in sense.reaches:
+                for i, via_head in self._rows_of.get(tag, ()):
+                    if (via_head or rel in ("head", "parent")) and modified:
+                        continue  # "the bedside table" is not the kitchen table (a kind of table)
+                    if rel == "head":
+                        rel = "parent"
+                    if via_head:  # a tag whose name ends in this one: a kind of it
+                        rel, depth = ("parent", 1) if rel == "synonym" else (rel, depth + 1)
+                    elif not alt and tag in self.knowledge.replaced:
+                        continue  # the overlay says WordNet's sense of this tag is not a home's
+                    bonus = LEXICON_BONUS[rel] - DEPTH_STEP * max(0, depth - 1)
+                    bonus *= (ALT_FACTOR if alt else 1.0) * SENSE_DECAY**rank
+                    if bonus > out.get(i, (0.0, ""))[0]:
+                        out[i] = (bonus, rel)
+        return out
+
     def analyse(self, query: str) -> Analysis:
         """Scores and reasons of every tag for ``query``, and the absent things it names."""
         query = str(query)
         words = words_of(query)
         tokens = re.findall(r"[a-z][a-z'-]*", query.lower())
+        bare = [t[:-2] if t.endswith("'s") else t for t in tokens]
         held = _held_positions(query)
         matches = [
             m
             for m in self._terms.find(words)
             if not (m[4] - m[3] == 1 and m[2] in self.entries[m[0]].verbs and not _noun_context(tokens, m[3]))
         ]
-        named_known = self.knowledge.name_index.find(words)
-        kept = _outermost([(a, b) for *_x, a, b in matches] + [(a, b) for *_x, a, b in named_known])
-        absent = self._absent_candidates(words, kept, held, tokens)
+        termed = {(a, b) for *_x, a, b in matches}
+        named_known = self.knowledge.find_names(words)
+        phrases = self.lexicon.find(bare, _BREAKS) if self.lexicon else []
+        kept = _outermost(
+            [(a, b) for *_x, a, b in matches] + [(a, b) for *_x, a, b in named_known] + [(p.start, p.end) for p in phrases]
+        )
+        starts = {a for a, _b in kept}
+        # the request's WordNet words: what each reaches, the glosses to compare, the absent things
+        lex_best: dict[int, tuple[float, str, str]] = {}
+        lex_spans: set[tuple[int, int]] = set()
+        lex_held: set[int] = set()
+        glosses: list[tuple[str, bool]] = []  # (text, of a room or place)
+        lex_absent: list[tuple[str, str, list]] = []
+        lex_served: set[str] = set()  # the request's words (as ``words_of`` spells them) a tag of the map serves
+        for ph in phrases:
+            span = (ph.start, ph.end)
+            if span not in kept:
+                continue
+            one = ph.end - ph.start == 1
+            noun = bool(ph.nouns) and (not ph.verb or not one or _noun_context(tokens, ph.start))
+            senses = list(ph.nouns if noun else (ph.verbs if one else ()))
+            if not senses:
+                continue
+            lex_spans.add(span)
+            if noun and _room_context(tokens, ph.start):  # "in the lounge": a room, not the sofa
+                senses = [x for x in senses if x.kind in ROOMISH or self._reaches_room(x)] or senses
+            modified = ph.start > 0 and tokens[ph.start - 1] not in _BREAKS | _DETERMINERS
+            reach = self._lexicon_reach(senses, modified) if normalise(ph.lemma) not in self.generic else {}
+            if held.intersection(range(*span)):  # "my coat": not the coat, nor a jacket (a kind of coat)
+                lex_held.update(i for i, (_b, rel) in reach.items() if rel in ("synonym", "parent"))
+                continue
+            term = " ".join(tokens[ph.start : ph.end])
+            for i, (bonus, rel) in reach.items():
+                if bonus > lex_best.get(i, (0.0, "", ""))[0]:
+                    lex_best[i] = (bonus, rel, term)
+            if not noun:
+                continue
+            direct = any(rel == "synonym" and bonus >= LEXICON_BONUS["synonym"] for bonus, rel in reach.values())
+            if not direct and _goal_frame(tokens, ph.start) and normalise(ph.lemma) not in self.generic:
+                # what the word means, when it names where to go (not the dishes one washes)
+                glosses += [(x.text, x.kind in ROOMISH) for x in senses[:GLOSS_SENSES] if x.kind in GLOSS_KINDS]
+            real = {i for i, (bonus, _r) in reach.items() if not self.generic_mask[i] and bonus >= ABSENT_BLOCK}
+            if real:
+                lex_served.add(" ".join(words[ph.start : ph.end]))
+            goal = [x for x in senses if x.kind in GOAL_KINDS]
+            if (
+                goal
+                and ph.first_kind in GOAL_KINDS
+                and not real
+                and self._asks_for(tokens, ph.start, ph.end, held, starts)
+                and span not in termed
+                and " ".join(words[ph.start : ph.end]) not in self._present
+                and " ".join(words_of(ph.lemma)) not in self._present
+                and normalise(ph.lemma) not in self.generic
+            ):
+                lex_absent.append((ph.lemma, term, goal[:GLOSS_SENSES]))
+        absent = [(n, p) for n, p in self._absent_candidates(words, kept, held, tokens, termed) if p not in lex_served]
         absent_texts: list[str] = []
         absent_owner: list[int] = []
         for j, (name, _phrase) in enumerate(absent):
             texts = [name] + self.knowledge.entry(name).texts
             absent_texts += texts
             absent_owner += [j] * len(texts)
-        enc = self.resolver.encode([query] + absent_texts)
+        for name, phrase, senses in lex_absent:
+            if name in [n for n, _ in absent] or any(phrase == p for _n, p in absent):
+                continue
+            j = len(absent)
+            absent.append((name, phrase))
+            texts = [name] + [x.text for x in senses]
+            absent_texts += texts
+            absent_owner += [j] * len(texts)
+        enc = self.resolver.encode([query] + [g for g, _r in glosses] + absent_texts)
         q = enc[0]
+        g_emb = enc[1 : 1 + len(glosses)]
         name_cos = self.resolver.embeddings @ q
         emb, owner = self.text_embeddings
-        use = np.full(len(self.tags), -np.inf, dtype=np.float64)
-        np.maximum.at(use, owner, emb @ q)  # the best-fitting text of each tag
-        use = np.where(np.isfinite(use), use, name_cos)  # a tag known by its name alone
+        use = self._best_text(emb, owner, q, name_cos)
+        for (_text, roomish), g in zip(glosses, g_emb):
+            # a word of the request, said as WordNet defines it: compared with the tags of its group
+            fit = self._best_text(emb, owner, g, self.resolver.embeddings @ g)
+            group = self.is_room if roomish else ~self.is_room
+            use = np.where(group, np.maximum(use, fit), use)
         s = (USE_WEIGHT * use + (1 - USE_WEIGHT) * name_cos).astype(np.float64)
         why: list[list[str]] = [[] for _ in self.tags]
         s[self.generic_mask] -= GENERIC_PENALTY
         for g in np.flatnonzero(self.generic_mask):
             why[g].append("generic")
         best: dict[int, tuple[str, str]] = {}
-        held_rows: set[int] = set()
+        held_rows: set[int] = set(lex_held)
         for i, rel, term, a, b in matches:
-            if (a, b) not in kept or term in self.generic:
-                continue
+            if (a, b) not in kept or term in self.generic or ((a, b) in lex_spans and rel != "name"):
+                continue  # a WordNet word of the request: its senses decide what it names
             if held.intersection(range(a, b)):
                 if rel in ("name", "synonym"):
                     held_rows.add(i)
@@ -319,25 +507,64 @@ class Baseline:
         for i in held_rows:
             s[i] -= HELD_PENALTY
             why[i].append("held by the user")
-        for i, (rel, term) in best.items():
+        for i in set(best) | set(lex_best):
             if i in held_rows:
                 continue
-            s[i] += TERM_BONUS[rel]
-            why[i].append("named in the request" if rel == "name" else f"the request names its {rel} {term!r}")
+            term_bonus = TERM_BONUS[best[i][0]] if i in best else 0.0
+            lex_bonus = lex_best[i][0] if i in lex_best else 0.0
+            if term_bonus >= lex_bonus:
+                rel, term = best[i]
+                s[i] += term_bonus
+                why[i].append("named in the request" if rel == "name" else f"the request names its {rel} {term!r}")
+            else:
+                _b, rel, term = lex_best[i]
+                s[i] += lex_bonus
+                why[i].append(f"WordNet: the request's {term!r} is its {rel}")
         out: list[dict] = []
         top = np.argsort(-s, kind="stable")[:3]
         if absent:
-            a_emb = enc[1:]
+            a_emb = enc[1 + len(glosses) :]
             a_own = np.asarray(absent_owner)
             for j, (name, phrase) in enumerate(absent):
                 if any(self._mentions(int(i), name) or self._mentions(int(i), phrase) for i in top):
                     continue  # what the map's best tags are for: not asked for elsewhere
                 rows = np.flatnonzero(a_own == j)
+                if self._substitute(emb, owner, a_emb[rows[1:]], name) is not None:
+                    continue  # the map has its near equivalent
                 cos = a_emb[rows] @ q
                 score = USE_WEIGHT * float(cos.max()) + (1 - USE_WEIGHT) * float(cos[0]) + TERM_BONUS["name"]
                 out.append({"tag": name, "score": round(score, 4), "why": ["named in the request", "not in this map"]})
             out.sort(key=lambda r: -r["score"])
         return Analysis(s, why, out)
+
+    def _reaches_room(self, sense) -> bool:
+        return any(self.is_room[i] for tag, *_r in sense.reaches for i, _h in self._rows_of.get(tag, ()))
+
+    def _best_text(self, emb: np.ndarray, owner: np.ndarray, v: np.ndarray, name_cos: np.ndarray) -> np.ndarray:
+        """Per tag, the cosine of ``v`` with its best-fitting knowledge text (its name's,
+        ``name_cos``, for a tag known by its name alone)."""
+        use = np.full(len(self.tags), -np.inf, dtype=np.float64)
+        if len(owner):
+            np.maximum.at(use, owner, emb @ v)
+        return np.where(np.isfinite(use), use, name_cos)
+
+    def _substitute(self, emb: np.ndarray, owner: np.ndarray, gloss_emb: np.ndarray, name: str) -> int | None:
+        """The map's tag that serves as the absent thing ``name`` (its gloss embeddings
+        ``gloss_emb``): the non-generic tag of its group whose texts come closest to one of them,
+        when that is at least ``SUBSTITUTE_THRESHOLD``; else None."""
+        if not len(gloss_emb):
+            return None
+        row = self.knowledge.table.get(normalise(name))
+        roomish = row is not None and row["kind"] in ROOMISH
+        best, best_i = -1.0, None
+        for g in gloss_emb:
+            fit = self._best_text(emb, owner, g, self.resolver.embeddings @ g)
+            ok = ~self.generic_mask & (self.is_room if roomish else ~self.is_room)
+            if ok.any():
+                i = int(np.argmax(np.where(ok, fit, -np.inf)))
+                if fit[i] > best:
+                    best, best_i = float(fit[i]), i
+        return best_i if best >= SUBSTITUTE_THRESHOLD else None
 
     def named_by(self, word: str) -> str | None:
         """The map's tag that ``word`` (as a whole) names through the tag knowledge: a tag whose

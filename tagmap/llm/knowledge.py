@@ -20,6 +20,7 @@ counter`` -> ``counter``, ``kallax shelf`` -> ``shelf``); otherwise it has only 
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import re
 from collections.abc import Iterable, Mapping
@@ -64,9 +65,14 @@ def stem(word: str) -> str:
     return word
 
 
+@functools.lru_cache(maxsize=1 << 16)
+def _words(text: str) -> tuple[str, ...]:
+    return tuple(stem(w) for w in re.findall(r"[a-z][a-z'-]*", text.lower()))
+
+
 def words_of(text: str) -> list[str]:
     """The words of ``text``, lower case, plurals made singular (``stem``)."""
-    return [stem(w) for w in re.findall(r"[a-z][a-z'-]*", str(text).lower())]
+    return list(_words(str(text)))
 
 
 class TermIndex:
@@ -112,6 +118,8 @@ class Entry:
     sense: str | None = None
     gloss: str | None = None
     verbs: frozenset[str] = frozenset()  # its one-word terms that are also verbs ("iron", "store")
+    kind: str | None = None  # the row's kind (room, thing, ...; a replaced or borrowed row: its head's)
+    borrowed: str | None = None  # the known name whose row it borrows (its head)
 
 
 def _parse(line: str) -> dict | None:
@@ -154,15 +162,6 @@ class Table(Mapping):
 
     def __len__(self) -> int:
         return len(self._lines)
-
-    def name_terms(self) -> list[tuple[str, str, list[str]]]:
-        """(name, kind, synonyms) of every row, read without parsing the whole row."""
-        out = []
-        for name, line in self._lines.items():
-            cols = line.split("\t", 6)
-            if len(cols) == 7:
-                out.append((name, cols[4], [v for v in cols[5].split("|") if v] if cols[1] == "wordnet" else []))
-        return out
 
 
 def read_table(path: str | Path = KNOWLEDGE_FILE) -> Table:
@@ -213,27 +212,18 @@ class Knowledge:
         self.overlay = read_overlay() if overlay is None else overlay
         self.replaced = (read_replaced() if overlay is None else set()) if replaced is None else set(replaced)
         self._cache: dict[str, Entry] = {}
-        self._name_index: TermIndex | None = None
 
-    @property
-    def name_index(self) -> TermIndex:
-        """Every known tag by its name and its synonyms (what a request may ask for)."""
-        if self._name_index is None:
-            owners = []
-            if isinstance(self.table, Table):
-                named = self.table.name_terms()
-            else:
-                named = [
-                    (n, r["kind"], r["synonyms"] if r["source"] == "wordnet" else []) for n, r in self.table.items()
-                ]
-            for name, _kind, synonyms in named:
-                terms = {name: "name"}
-                for t in synonyms:
-                    terms.setdefault(t, "synonym")
-                owners.append((name, terms))
-            owners += [(name, {name: "name"}) for name in self.overlay if name not in self.table]
-            self._name_index = TermIndex(owners)
-        return self._name_index
+    def find_names(self, words: list[str], longest: int = 6) -> list[tuple[str, str, str, int, int]]:
+        """``(name, "name", name, start, end)`` for every run of ``words`` (as ``words_of`` gives
+        them) that is the name of a tag the tables know (what a request may ask for); WordNet's
+        other words for them are the lexicon's (``tagmap.llm.lexicon``)."""
+        out = []
+        for a in range(len(words)):
+            for b in range(a + 1, min(len(words), a + longest) + 1):
+                name = " ".join(words[a:b])
+                if name in self.table or name in self.overlay:
+                    out.append((name, "name", name, a, b))
+        return out
 
     @property
     def digest(self) -> str:
@@ -291,7 +281,12 @@ class Knowledge:
             texts += split_use(use)
             if not borrowed:
                 source = "overlay" if row is None else f"{source}+overlay"
-        e = Entry(tag, source, list(dict.fromkeys(texts)), terms, sense, gloss, verbs)
+        kind = row["kind"] if row is not None else None
+        if kind is None:  # an overlay row (replaced or new): the kind of the known name it ends with
+            head = self._borrow(name)
+            head_row = self.table.get(head) if head is not None and head not in self.replaced else None
+            kind = head_row["kind"] if head_row is not None else None
+        e = Entry(tag, source, list(dict.fromkeys(texts)), terms, sense, gloss, verbs, kind, borrowed)
         self._cache[name] = e
         return e
 
