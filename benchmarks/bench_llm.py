@@ -144,7 +144,7 @@ def main(argv: list[str] | None = None) -> int:
     # the package's bytecode, once: an environment with PYTHONDONTWRITEBYTECODE would otherwise
     # compile every tagmap module in every fresh process (about 0.2 s that installs do not pay)
     subprocess.run([sys.executable, "-m", "compileall", "-q", str(REPO / "tagmap")], check=False, env=_env())
-    from tagmap.llm.queries import DEV_QUERIES, HELDOUT_QUERIES, HOUSEHOLD_QUERIES, PAPER_QUERIES
+    from tagmap.llm.queries import DEV_QUERIES, HELDOUT2_QUERIES, HELDOUT_QUERIES, HOUSEHOLD_QUERIES, PAPER_QUERIES
     from tagmap.llm.synthetic import build_query_map
 
     cli = ["-c", "import sys; from tagmap.cli import main; sys.exit(main())"]
@@ -206,7 +206,8 @@ def main(argv: list[str] | None = None) -> int:
         )
         _quality("paper's 25, same map, without the overlay", s0, PAPER_QUERIES, plain=False, tools=no_overlay)
         _quality("household requests, seed-0 synthetic map", s0, HOUSEHOLD_QUERIES)
-        sets = [("held-out", HELDOUT_QUERIES)] + ([] if args.quick else [("development", DEV_QUERIES)])
+        sets = [("held-out 2 (untouched)", HELDOUT2_QUERIES)]
+        sets += [] if args.quick else [("held-out 1 (development now)", HELDOUT_QUERIES), ("development", DEV_QUERIES)]
         for set_name, f in sets:
             _quality(f"{set_name} set, apartment vocabulary (34 tags)", a, f)
             _quality(f"{set_name} set, RAM-spelled vocabulary (136 tags)", b, f)

@@ -37,6 +37,7 @@ PAPER_QUERIES = DATA_DIR / "paper_queries.tsv"
 HOUSEHOLD_QUERIES = DATA_DIR / "household_queries.tsv"
 DEV_QUERIES = DATA_DIR / "assistant_queries_dev.tsv"
 HELDOUT_QUERIES = DATA_DIR / "assistant_queries_heldout.tsv"
+HELDOUT2_QUERIES = DATA_DIR / "assistant_queries_heldout2.tsv"  # the untouched one (issue 21, second round)
 COLUMNS = ("query", "acceptable", "category", "paper_success")
 NOTHING = "-"  # the acceptable column of a request no tag serves
 
