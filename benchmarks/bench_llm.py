@@ -236,7 +236,9 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  embedding RAM's {len(names)} tags with the model              : {time.perf_counter() - t:6.2f} s")
             t = time.perf_counter()
             model.encode_known(names)
-            print(f"  the same from the shipped embeddings (a RAM map's first request): {time.perf_counter() - t:6.2f} s")
+            print(
+                f"  the same from the shipped embeddings (a RAM map's first request): {time.perf_counter() - t:6.2f} s"
+            )
     return 0
 
 

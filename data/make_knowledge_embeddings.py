@@ -6,13 +6,14 @@ Run from the repository root after changing data/tag_knowledge.tsv or data/llm_t
     .venv/bin/python data/make_knowledge_embeddings.py
 
 Texts: every name of the knowledge table and of the overlay, and RAM's tags as RAM spells them
-(the tag names a map holds, what ``TagResolver`` embeds), and every knowledge text of each (``Knowledge.entry(name).texts``: the
-WordNet line, its uses, the overlay's lines and clauses), in the exact spelling the run time
-builds them. Stored quantised: per text an int8 vector and its float32 scale (the largest
-component / 127; a cosine moves by at most about 0.002), keyed by the first 8 bytes of the
-text's BLAKE2b hash (little endian, sorted), with the model's id (``MiniLM.model_id``): a
-different model ignores the file. Texts not in the file (a user's overlay lines, a tag no table
-knows) are embedded at run time, as before, and cached in the map's cache folder.
+(the tag names a map holds, what ``TagResolver`` embeds), and every knowledge text of each
+(``Knowledge.entry(name).texts``: the WordNet line, its uses, the overlay's lines and clauses),
+in the exact spelling the run time builds them. Stored quantised: per text an int8 vector and
+its float32 scale (the largest component / 127; a cosine moves by less than 0.001), keyed by
+the first 8 bytes of the text's BLAKE2b hash (little endian, sorted), with the model's id
+(``MiniLM.model_id``): a different model ignores the file. Texts not in the file (a user's
+overlay lines, a tag no table knows) are embedded at run time, as before, and cached in the
+map's cache folder.
 """
 
 from __future__ import annotations

@@ -387,12 +387,12 @@ def row(wn: WordNet, tag: str) -> dict | None:
 
 # --- the lexicon: every WordNet word a request may use, and the tags it reaches ----------------------
 # A request word reaches a tag when one of the word's concrete senses is the tag's sense (or
-# another concrete sense of the tag's name of the same kind, room or thing: weaker, "alt"), a kind of it (hyponyms down to
-# KIND_DEPTH levels, for tag senses with at most KIND_BROAD descendants), its parent (hypernyms up
-# to PARENT_DEPTH levels that are not broad), the head of its compound name (a coffee machine is a
-# machine), a part of it (its part meronyms two levels down and
-# their kinds: a water closet is a kind of toilet, a part of the bathroom), the whole it is a part
-# of (its part holonyms), or, for a verb, a verb WordNet derives the tag's noun from or to (all
+# another concrete sense of the tag's name of the same kind, room or thing: weaker, "alt"), a kind
+# of it (hyponyms down to KIND_DEPTH levels, for tag senses with at most KIND_BROAD descendants),
+# its parent (hypernyms up to PARENT_DEPTH levels that are not broad), the head of its compound
+# name (a coffee machine is a machine), a part of it (its part meronyms two levels down and their
+# kinds: a water closet is a kind of toilet, a part of the bathroom), the whole it is a part of
+# (its part holonyms), or, for a verb, a verb WordNet derives the tag's noun from or to (all
 # lemmas of that verb's synset: hoover and vacuum).
 KIND_DEPTH = 3
 KIND_BROAD = 60
@@ -517,9 +517,9 @@ def lexicon_lines(wn: WordNet, rows: list[dict]) -> list[str]:
                 first_kind[lemma.replace("_", " ")] = kind_of(wn, wn.synset("n", offsets[0]))
         elif pos == "v":
             verbs_only.add(lemma.replace("_", " "))  # a verb that reaches no tag (a noun after it is read as such)
-    for line in (wn.dir / "noun.exc").read_text(encoding="latin-1").splitlines() + (
-        wn.dir / "verb.exc"
-    ).read_text(encoding="latin-1").splitlines():
+    for line in (wn.dir / "noun.exc").read_text(encoding="latin-1").splitlines() + (wn.dir / "verb.exc").read_text(
+        encoding="latin-1"
+    ).splitlines():
         f = line.split()
         for base in f[1:]:
             for p in ("n", "v"):

@@ -232,7 +232,12 @@ class TriangleSet:
         st = p.stat()
         manifest = integrity.read_manifest_quiet(p.parent)
         listed = (integrity.listed_files(manifest) or {}).get(p.name, {})
-        stamp = {"format": CHECK_FORMAT, "bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": listed.get("sha256")}
+        stamp = {
+            "format": CHECK_FORMAT,
+            "bytes": st.st_size,
+            "mtime_ns": st.st_mtime_ns,
+            "sha256": listed.get("sha256"),
+        }
         digest = str(listed.get("sha256") or f"{st.st_size}-{st.st_mtime_ns}")[:16]
         record = cache_dir / f"mesh_checked-{digest}.json" if cache_dir is not None else None
         checked = False

@@ -265,7 +265,7 @@ class Baseline:
         self.lexicon = shared_lexicon() if lexicon is None else lexicon
         # a name the lexicon knows -> the map's rows it is (their tag) or whose row they borrow
         self._rows_of: dict[str, list[tuple[int, bool]]] = {}
-        for i, (t, e) in enumerate(zip(self.tags, self.entries)):
+        for i, t in enumerate(self.tags):
             name = normalise(t)
             self._rows_of.setdefault(name, []).append((i, False))
             words = name.split()
@@ -273,7 +273,9 @@ class Baseline:
                 if " ".join(words[k:]) not in self.generic:  # not every "... room" of a "room"
                     self._rows_of.setdefault(" ".join(words[k:]), []).append((i, True))
         rooms = region_tag_names()
-        self.is_room = np.array([e.kind == "room" or normalise(t) in rooms for t, e in zip(self.tags, self.entries)], bool)
+        self.is_room = np.array(
+            [e.kind == "room" or normalise(t) in rooms for t, e in zip(self.tags, self.entries)], bool
+        )
         # what the map has, in words: every word run of its tags' names (a request naming one, or
         # a term of a tag, is not asking for something else)
         self._present: set[str] = set()
@@ -323,7 +325,7 @@ class Baseline:
         kept: set[tuple[int, int]],
         held: set[int],
         tokens: list[str],
-        termed: set[tuple[int, int]] = frozenset(),
+        termed: frozenset[tuple[int, int]] | set[tuple[int, int]] = frozenset(),
     ) -> list[tuple[str, str]]:
         """(name, the request's words for it) of the known tags the request asks for that the map
         lacks: outermost spans, not held, after a definite article or in an existence question
@@ -378,12 +380,11 @@ class Baseline:
         kinds of it by their head, the coffee machine)."""
         out: dict[int, tuple[float, str]] = {}
         for rank, sense in enumerate(senses):
-            for tag, rel, depth, alt in sense.reaches:
+            for tag, rel0, depth0, alt in sense.reaches:
                 for i, via_head in self._rows_of.get(tag, ()):
-                    if (via_head or rel in ("head", "parent")) and modified:
+                    rel, depth = ("parent" if rel0 == "head" else rel0), depth0
+                    if (via_head or rel0 in ("head", "parent")) and modified:
                         continue  # "the bedside table" is not the kitchen table (a kind of table)
-                    if rel == "head":
-                        rel = "parent"
                     if via_head:  # a tag whose name ends in this one: a kind of it
                         rel, depth = ("parent", 1) if rel == "synonym" else (rel, depth + 1)
                     elif not alt and tag in self.knowledge.replaced:
@@ -410,7 +411,9 @@ class Baseline:
         named_known = self.knowledge.find_names(words)
         phrases = self.lexicon.find(bare, _BREAKS) if self.lexicon else []
         kept = _outermost(
-            [(a, b) for *_x, a, b in matches] + [(a, b) for *_x, a, b in named_known] + [(p.start, p.end) for p in phrases]
+            [(a, b) for *_x, a, b in matches]
+            + [(a, b) for *_x, a, b in named_known]
+            + [(p.start, p.end) for p in phrases]
         )
         starts = {a for a, _b in kept}
         # the request's WordNet words: what each reaches, the glosses to compare, the absent things

@@ -281,7 +281,7 @@ class Knowledge:
             texts += split_use(use)
             if not borrowed:
                 source = "overlay" if row is None else f"{source}+overlay"
-        kind = row["kind"] if row is not None else None
+        kind: str | None = row["kind"] if row is not None else None
         if kind is None:  # an overlay row (replaced or new): the kind of the known name it ends with
             head = self._borrow(name)
             head_row = self.table.get(head) if head is not None and head not in self.replaced else None

@@ -28,8 +28,8 @@ LEXICON_FILE = data_dir() / "tag_lexicon.tsv"
 RELATIONS = ("synonym", "kind", "parent", "head", "part", "whole", "use")
 MAX_WORDS = 4  # the longest phrase looked up
 # WordNet's detachment rules (morphy): the endings of inflected forms and what replaces them
-_NOUN_RULES = (("ses", "s"), ("xes", "x"), ("zes", "z"), ("ches", "ch"), ("shes", "sh"), ("men", "man"), ("ies", "y"))
-_NOUN_RULES += (("s", ""),)
+_NOUN_RULES: tuple[tuple[str, str], ...] = (("ses", "s"), ("xes", "x"), ("zes", "z"), ("ches", "ch"), ("shes", "sh"))
+_NOUN_RULES += (("men", "man"), ("ies", "y"), ("s", ""))
 _VERB_RULES = (("ies", "y"), ("es", "e"), ("es", ""), ("ed", "e"), ("ed", ""), ("ing", "e"), ("ing", ""), ("s", ""))
 
 
