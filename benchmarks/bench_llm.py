@@ -2,8 +2,8 @@
 
 1. The one-second path: a fresh ``tagmap ask MAP QUERY --no-llm --json`` on a built map with a
    mesh and a pose graph (the procedural 7-room apartment, labels tagger, built here with
-   ``tagmap.driver.build_map``): one warm-up run (it fills the map's caches: the knowledge
-   embeddings of its tags and the grid of its mesh), then the median of fresh processes (target
+   ``tagmap.driver.build_map``): the first request on the fresh map (the shipped embeddings
+   leave it nothing to embed, the mesh is read and checked once), then the median of fresh processes (target
    1.0 s on a quiet 2-core machine), wall and CPU; inside one fresh process the split into
    imports, opening the map and the request (encoding, ranking, goal), and the heavy packages it
    imported (none of open3d, torch, plotly, scipy, pandas); warm requests in one process
@@ -168,13 +168,14 @@ def main(argv: list[str] | None = None) -> int:
 
         tools = llm_api.open_tools(built)
         llm_api.ask(built, QUERIES[0], no_llm=True, tools=tools)
-        times = []
+        times, cpu = [], []
         for i in range(max(n, 5) * 4):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             llm_api.ask(built, QUERIES[i % len(QUERIES)], no_llm=True, tools=tools)
             times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
         print(f"`tagmap ask MAP QUERY --no-llm --json`, {_load()}:")
-        print(f"  first run on the map (fills its caches)   : {warm_up[0]:6.2f} s wall / {warm_up[1]:5.2f} s CPU")
+        print(f"  first request on the fresh map            : {warm_up[0]:6.2f} s wall / {warm_up[1]:5.2f} s CPU")
         print(f"  fresh process, median of {n} (target 1.0 s) : {cold[0]:6.2f} s wall / {cold[1]:5.2f} s CPU")
         print(
             f"  inside one fresh process                  : imports {split['imports']:.2f} s, open the map "
@@ -183,8 +184,8 @@ def main(argv: list[str] | None = None) -> int:
         heavy = ", ".join(split["heavy"]) or "none"
         print(f"  heavy packages imported                   : {heavy} (of {', '.join(HEAVY)})")
         print(
-            f"  warm request, map open (target 50 ms)     : {1000 * statistics.median(times):6.1f} ms "
-            f"(median of {len(times)})"
+            f"  warm request, map open (target 50 ms)     : {1000 * statistics.median(times):6.1f} ms wall / "
+            f"{1000 * statistics.median(cpu):.1f} ms CPU (median of {len(times)})"
         )
         helps = _runs(n, lambda i: [*cli, "--help"])
         print(f"  tagmap --help                             : {helps[0]:6.2f} s wall / {helps[1]:5.2f} s CPU")

@@ -283,8 +283,9 @@ class Knowledge:
                 source = "overlay" if row is None else f"{source}+overlay"
         kind: str | None = row["kind"] if row is not None else None
         if kind is None:  # an overlay row (replaced or new): the kind of the known name it ends with
-            head = self._borrow(name)
-            head_row = self.table.get(head) if head is not None and head not in self.replaced else None
+            head_name = self._borrow(name)
+            known = head_name is not None and head_name not in self.replaced
+            head_row = self.table.get(head_name) if known and head_name is not None else None
             kind = head_row["kind"] if head_row is not None else None
         e = Entry(tag, source, list(dict.fromkeys(texts)), terms, sense, gloss, verbs, kind, borrowed)
         self._cache[name] = e
