@@ -197,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         a = build_query_map(Path(tmp) / "vocab_apartment", seed=0, vocabulary="apartment")
         b = build_query_map(Path(tmp) / "vocab_ram", seed=0, vocabulary="household_ram")
         _quality("paper's 25, seed-0 synthetic map", s0, PAPER_QUERIES)
-        from tagmap.llm.baseline import Baseline
+        from tagmap.grounding.baseline import Baseline
         from tagmap.tools import TagMapTools
 
         no_overlay = TagMapTools.open(s0)
@@ -215,20 +215,22 @@ def main(argv: list[str] | None = None) -> int:
             _quality(f"{set_name} set, the built apartment", built, f)
 
         if not args.quick:
-            load = _runs(n, lambda i: ["-c", "from tagmap.llm.embedding import MiniLM; MiniLM().encode(['fridge'])"])
+            load = _runs(
+                n, lambda i: ["-c", "from tagmap.grounding.embedding import MiniLM; MiniLM().encode(['fridge'])"]
+            )
             st = _runs(
                 max(1, n // 2),
                 lambda i: [
                     "-c",
                     "from sentence_transformers import SentenceTransformer as S; "
-                    "from tagmap.llm.embedding import default_model_dir as d; "
+                    "from tagmap.grounding.embedding import default_model_dir as d; "
                     "S(str(d()), device='cpu').encode(['fridge'])",
                 ],
             )
             print(f"\nall-MiniLM-L6-v2, fresh process: import, load, one embedding ({_load()}):")
-            print(f"  numpy + tokenizers (tagmap.llm.embedding) : {load[0]:6.2f} s wall / {load[1]:5.2f} s CPU")
+            print(f"  numpy + tokenizers (tagmap.grounding.embedding) : {load[0]:6.2f} s wall / {load[1]:5.2f} s CPU")
             print(f"  sentence-transformers                     : {st[0]:6.2f} s wall / {st[1]:5.2f} s CPU")
-            from tagmap.llm.embedding import MiniLM
+            from tagmap.grounding.embedding import MiniLM
 
             names = (REPO / "data" / "ram" / "ram_tag_list.txt").read_text().splitlines()
             model = MiniLM()

@@ -28,7 +28,7 @@ sys.path.insert(0, str(REPO))
 
 
 def texts() -> list[str]:
-    from tagmap.llm.knowledge import Knowledge
+    from tagmap.grounding.knowledge import Knowledge
 
     k = Knowledge()
     names = list(k.table) + [n for n in k.overlay if n not in k.table]
@@ -44,7 +44,7 @@ def texts() -> list[str]:
 
 
 def main(target: str = str(REPO / "data" / "tag_knowledge_emb.npz")) -> None:
-    from tagmap.llm.embedding import MiniLM, quantise, text_keys
+    from tagmap.grounding.embedding import MiniLM, quantise, text_keys
 
     model = MiniLM()
     all_texts = texts()

@@ -8,7 +8,7 @@ Euclidean distance between boxes (0 when they overlap); every answer says which 
 tags); ``set_navigation_goal(target)`` turns a proposal (or a point) into a goal a robot can drive
 to, with the path there from the start; ``list_tags()`` lists the vocabulary of the map.
 
-Tags are looked up through ``tagmap.llm.resolver``: exact after normalisation, else snapped to the
+Tags are looked up through ``tagmap.grounding.resolver``: exact after normalisation, else snapped to the
 tag nearest by meaning above a documented cosine, else to the tag the word names in the tag
 knowledge (a WordNet synonym, kind, parent or part: ``wardrobe`` -> ``closet``; results then carry
 ``requested`` and ``used``), else ``found: false`` with a ``reason``, ``candidates`` (the map's
@@ -17,7 +17,7 @@ tags that serve the word best, ``{tag, score}`` on the offline baseline's scale)
 recover from are results too (``found: false`` or ``error``), never exceptions.
 
 ``tool_schemas()`` gives OpenAI Chat Completions function-tool definitions and ``call(name, args)``
-validates (``tagmap.llm.validation``) and dispatches a tool call (``args`` as the JSON string the
+validates (``tagmap.grounding.validation``) and dispatches a tool call (``args`` as the JSON string the
 API delivers, or a dict), so an LLM client plugs in without glue.
 """
 
@@ -38,7 +38,7 @@ from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
-from tagmap.llm import baseline
+from tagmap.grounding import baseline
 from tagmap.posegraph import PoseGraph, route
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
@@ -118,7 +118,7 @@ class TagMapTools:
             tm = artifacts.load_map(d)
             proposals_path = d / artifacts.PROPOSALS_FILE
             proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
-            from tagmap.llm.paths import cache_dir
+            from tagmap.grounding.paths import cache_dir
 
             graph = PoseGraph.load(d, mesh_cache_dir=lambda: cache_dir(d))
             runs = {"viewpoints.parquet + tags.parquet": tm.run_hash}
@@ -153,8 +153,8 @@ class TagMapTools:
     def resolver(self):
         """The map's ``TagResolver`` (tags most-seen first; embedding cache beside the map)."""
         if self._resolver is None:
-            from tagmap.llm.paths import cache_dir
-            from tagmap.llm.resolver import TagResolver
+            from tagmap.grounding.paths import cache_dir
+            from tagmap.grounding.resolver import TagResolver
 
             counts = self.tag_map.tag_counts()
             tags = list(counts) + [t for t in self.tag_map.unique_tags() if t not in counts]
@@ -235,7 +235,7 @@ class TagMapTools:
         }
 
     def resolve(self, tag: str):
-        """How ``tag`` maps onto the map's vocabulary (a ``tagmap.llm.resolver.Resolution``):
+        """How ``tag`` maps onto the map's vocabulary (a ``tagmap.grounding.resolver.Resolution``):
         exact, else by meaning above the snap threshold, else by the tag knowledge (the tag whose
         WordNet synonym, kind, parent or part ``tag`` is: ``method`` "synonym"), else not found."""
         return baseline.resolve(self, str(tag), self.resolver.resolve(str(tag), N_NEAREST_TAGS))
@@ -511,7 +511,7 @@ class TagMapTools:
     def call(self, name: str, arguments: str | dict | None = None) -> dict:
         """Run one tool call; ``arguments`` is the JSON string from the API, a dict, or None.
         Bad calls (unknown tool, bad JSON, wrong types or sizes) are ``{"error": ...}`` results."""
-        from tagmap.llm.validation import ArgumentError, validate
+        from tagmap.grounding.validation import ArgumentError, validate
 
         tools = self._dispatch()
         if not isinstance(name, str) or name not in tools:

@@ -52,8 +52,8 @@ BUILD_STATUS = "build-status.json"
 MANIFEST_FILE = "manifest.json"
 LOCK_FILE = "build.lock"  # tagmap.buildlock.LOCK_FILE
 BOOKKEEPING = (SCENE_RECORD, BUILD_LOG, BUILD_STATUS, STAGES_DIR, LOCK_FILE)
-CACHE_DIR = "cache"  # tagmap.llm.paths.CACHE_DIR: per-map caches of tagmap ask / chat / mcp
-CACHE_FILES = ("tag_embeddings-*.npy",)  # what tagmap writes there (tagmap.llm.resolver)
+CACHE_DIR = "cache"  # tagmap.grounding.paths.CACHE_DIR: per-map caches of tagmap ask / chat / mcp
+CACHE_FILES = ("tag_embeddings-*.npy",)  # what tagmap writes there (tagmap.grounding.resolver)
 
 # final name in OUT -> (stage, attribute of that stage's Outputs)
 FINAL_FILES: dict[str, tuple[str, str]] = {

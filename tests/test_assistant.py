@@ -13,8 +13,8 @@ from pathlib import Path
 import pytest
 from llm_helpers import StubServer, completion, no_network, offline_env, run_cli  # noqa: F401
 
+from tagmap.grounding.knowledge import KNOWLEDGE_FILE, Knowledge, read_table
 from tagmap.llm import ask
-from tagmap.llm.knowledge import KNOWLEDGE_FILE, Knowledge, read_table
 from tagmap.llm.synthetic import build_query_map
 from tagmap.resources import data_dir
 
@@ -132,7 +132,7 @@ def test_synonyms_kinds_and_parts_resolve_from_the_table(apartment):
 def test_the_lexicon_reaches_tags_from_request_words():
     """data/tag_lexicon.tsv: a WordNet word reaches the tags whose senses it is, a kind of, or a
     part of; inflections are undone; a word no sense of which is concrete is not a line."""
-    from tagmap.llm.lexicon import Lexicon
+    from tagmap.grounding.lexicon import Lexicon
 
     lex = Lexicon()
 

@@ -9,10 +9,10 @@ import numpy as np
 import pytest
 from llm_helpers import no_network, query_map  # noqa: F401
 
+from tagmap.grounding.baseline import Baseline, held_phrases
+from tagmap.grounding.resolver import TagResolver
 from tagmap.llm import ask
-from tagmap.llm.baseline import Baseline, held_phrases
 from tagmap.llm.queries import HOUSEHOLD_QUERIES, PAPER_QUERIES, evaluate, read_queries
-from tagmap.llm.resolver import TagResolver
 
 pytestmark = pytest.mark.usefixtures("no_network")
 

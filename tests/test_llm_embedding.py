@@ -7,9 +7,9 @@ import numpy as np
 import pytest
 from llm_helpers import no_network  # noqa: F401
 
-from tagmap.llm import paths
-from tagmap.llm.embedding import MiniLM, default_model_dir
-from tagmap.llm.resolver import SNAP_THRESHOLD, TagResolver, tag_list_hash
+from tagmap.grounding import paths
+from tagmap.grounding.embedding import MiniLM, default_model_dir
+from tagmap.grounding.resolver import SNAP_THRESHOLD, TagResolver, tag_list_hash
 
 pytestmark = pytest.mark.usefixtures("no_network")
 
@@ -80,8 +80,8 @@ def test_tag_embeddings_are_cached_by_model_and_tag_list(tmp_path, model):
 def test_the_shipped_embeddings_are_the_models_and_only_for_that_model(tmp_path, model):
     """data/tag_knowledge_emb.npz holds every known tag name and knowledge text, int8: within a
     quantisation step of the model; texts it lacks are embedded; another model's file is ignored."""
-    from tagmap.llm.embedding import Shipped, quantise, text_keys
-    from tagmap.llm.knowledge import Knowledge
+    from tagmap.grounding.embedding import Shipped, quantise, text_keys
+    from tagmap.grounding.knowledge import Knowledge
 
     texts = ["couch", "3D CG rendering", *Knowledge().entry("fridge").texts]
     shipped = Shipped(model.model_id)
@@ -102,7 +102,7 @@ def test_the_shipped_embeddings_are_up_to_date(model):
     after changing the knowledge table or the overlay)."""
     import importlib.util
 
-    from tagmap.llm.embedding import Shipped
+    from tagmap.grounding.embedding import Shipped
     from tagmap.resources import data_dir
 
     spec = importlib.util.spec_from_file_location("mke", data_dir() / "make_knowledge_embeddings.py")

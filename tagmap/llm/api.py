@@ -99,8 +99,8 @@ def ask(
     baseline). ``tools``: an open ``TagMapTools`` of this map to reuse. ``preset``: the LLM's
     system prompt, ``default`` (it may answer that the map has nothing for the request) or
     ``paper`` (the paper's prompt as published)."""
+    import tagmap.llm.config as llm_config
     from tagmap.errors import InputError
-    from tagmap.llm import config as llm_config
 
     if method not in (None, "llm", "baseline", "plain"):
         raise InputError(f"method {method!r}: use 'llm', 'baseline' or 'plain'")
@@ -129,7 +129,7 @@ def ask(
     out: dict[str, Any] = {"query": query}
     path_written = None
     if method in ("baseline", "plain"):
-        from tagmap.llm import baseline
+        from tagmap.grounding import baseline
 
         ranking = baseline.plain_rank(tools.resolver, query) if method == "plain" else None
         res = baseline.answer(tools, query, ranking=ranking)
@@ -189,7 +189,7 @@ def ask(
 def llm_verdict(tools, query: str, goal: dict | None) -> dict:
     """``found``, ``reason`` and ``candidates`` of an LLM answer: found when the model set a goal;
     the candidates are the baseline's, on its scale, so both modes answer alike."""
-    from tagmap.llm.baseline import baseline_for, candidates
+    from tagmap.grounding.baseline import baseline_for, candidates
 
     ranking = baseline_for(tools).rank(query) if tools.resolver.tags else []
     return {

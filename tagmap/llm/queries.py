@@ -81,7 +81,7 @@ def read_queries(path: str | os.PathLike) -> list[dict]:
 def judge(result: dict, acceptable: list[str], map_tags: set[str], servable: bool | None = None) -> dict:
     """One answer against its acceptable tags (``servable``: whether one of them is a tag of the
     map with a region; None: assumed, as before unservable requests were counted)."""
-    from tagmap.llm.resolver import normalise
+    from tagmap.grounding.resolver import normalise
 
     goal = result.get("goal")
     entity = goal.get("tag") if goal else (result.get("suggested_tags") or [None])[0]
@@ -136,8 +136,8 @@ def evaluate(
 ) -> dict:
     """Run ``method`` ('baseline', 'plain' or 'llm' with ``config``) on every query of a map
     (``tools``: an open ``TagMapTools`` of it to reuse)."""
-    from tagmap.llm import api
-    from tagmap.llm.resolver import normalise
+    import tagmap.llm.api as api
+    from tagmap.grounding.resolver import normalise
 
     tools = tools if tools is not None else api.open_tools(map_dir)
     tags = set(tools.tag_map.unique_tags())

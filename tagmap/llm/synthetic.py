@@ -27,7 +27,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tagmap.llm.baseline import DATA_DIR, read_uses
+from tagmap.grounding.baseline import DATA_DIR, read_uses
 
 ROOMS = ("living room", "kitchen", "bedroom", "bathroom", "office", "dining room", "hallway", "terrace", "stairwell")
 ROOM_SIZE_M = 5.0

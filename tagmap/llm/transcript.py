@@ -18,7 +18,7 @@ REDACTED = "[redacted]"
 
 
 def default_path(map_dir: str | os.PathLike, kind: str) -> Path:
-    from tagmap.llm.paths import transcripts_dir
+    from tagmap.grounding.paths import transcripts_dir
 
     stamp = _dt.datetime.now(_dt.UTC).strftime("%Y%m%dT%H%M%S%fZ")
     return transcripts_dir(map_dir) / f"{kind}-{stamp}-{os.getpid()}.jsonl"

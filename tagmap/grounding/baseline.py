@@ -2,7 +2,7 @@
 they are, without an LLM; send the robot to the best one, or say that the map has nothing for it.
 
 Score of a tag for a request q, one scale for every tag (cosines of all-MiniLM-L6-v2 embeddings;
-the tag knowledge is ``tagmap.llm.knowledge``: WordNet's gloss, uses, synonyms, kinds, parents and
+the tag knowledge is ``tagmap.grounding.knowledge``: WordNet's gloss, uses, synonyms, kinds, parents and
 parts of every tag, plus the hand-written overlay):
 
 - ``0.85 * cos(q, text) + 0.15 * cos(q, name)``, ``text`` the best-fitting of the tag's knowledge
@@ -13,7 +13,7 @@ parts of every tag, plus the hand-written overlay):
   of it or its parent class +0.2, one of its parts +0.15: "settee" names the couch, "mattress"
   the bed). Words are matched whole, longest first, against the map's tags and every known tag
   ("sewing machine" is one thing, not a kind of "machine"); a request word WordNet knows
-  (``tagmap.llm.lexicon``: every concrete noun and the verbs of tags' uses) reaches tags by its
+  (``tagmap.grounding.lexicon``: every concrete noun and the verbs of tags' uses) reaches tags by its
   own senses instead (``LEXICON_BONUS``: synonym, kind, parent, part, whole, use), and a word that
   names where to go is also compared by its gloss with the map's rooms or things;
 - ``- 0.5`` for generic tags (``data/llm_generic_tags.txt``: colours, surfaces, scene words,
@@ -42,9 +42,9 @@ from pathlib import Path
 
 import numpy as np
 
-from tagmap.llm.knowledge import RELATIONS, Knowledge, TermIndex, read_overlay, shared_knowledge, stem, words_of
-from tagmap.llm.lexicon import Lexicon, shared_lexicon
-from tagmap.llm.resolver import TagResolver, normalise
+from tagmap.grounding.knowledge import RELATIONS, Knowledge, TermIndex, read_overlay, shared_knowledge, stem, words_of
+from tagmap.grounding.lexicon import Lexicon, shared_lexicon
+from tagmap.grounding.resolver import TagResolver, normalise
 from tagmap.resources import data_dir
 from tagmap.rooms import region_tag_names
 
@@ -115,7 +115,7 @@ _GOAL_WORDS = _wordset("to toward towards where where's find locate show see che
 
 
 def read_uses(path: str | Path = USES_FILE) -> dict[str, str]:
-    """The overlay of hand-written uses (``tagmap.llm.knowledge.read_overlay``)."""
+    """The overlay of hand-written uses (``tagmap.grounding.knowledge.read_overlay``)."""
     return read_overlay(path)
 
 
@@ -721,7 +721,7 @@ def resolve(tools, word: str, res):
     (method ``synonym``), else ``res``."""
     if res.found or not normalise(word):
         return res
-    from tagmap.llm.resolver import Resolution
+    from tagmap.grounding.resolver import Resolution
 
     used = baseline_for(tools).named_by(word)
     return res if used is None else Resolution(word, used, "synonym", None, res.nearest)

@@ -27,7 +27,7 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from tagmap.llm.resolver import normalise
+from tagmap.grounding.resolver import normalise
 from tagmap.resources import data_dir
 
 DATA_DIR = data_dir()
@@ -216,7 +216,7 @@ class Knowledge:
     def find_names(self, words: list[str], longest: int = 6) -> list[tuple[str, str, str, int, int]]:
         """``(name, "name", name, start, end)`` for every run of ``words`` (as ``words_of`` gives
         them) that is the name of a tag the tables know (what a request may ask for); WordNet's
-        other words for them are the lexicon's (``tagmap.llm.lexicon``)."""
+        other words for them are the lexicon's (``tagmap.grounding.lexicon``)."""
         out = []
         for a in range(len(words)):
             for b in range(a + 1, min(len(words), a + longest) + 1):

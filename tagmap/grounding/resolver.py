@@ -17,8 +17,8 @@ while related but different things stay below (table/side table 0.77, kitchen/ki
 0.73, chair/armchair 0.73, cup/mug 0.71, bed/bedroom 0.70, fridge/printer 0.31).
 
 Tag embeddings come from the package's shipped embeddings where it has the name
-(``tagmap.llm.embedding.Shipped``: every tag name the knowledge tables know), else from the model,
-and are cached in the map's cache folder (``tagmap.llm.paths``) as
+(``tagmap.grounding.embedding.Shipped``: every tag name the knowledge tables know), else from the model,
+and are cached in the map's cache folder (``tagmap.grounding.paths``) as
 ``tag_embeddings-<model id>-<tag-list hash>.npy``: a new model or a changed tag list makes a new
 file; a cache that does not load is recomputed.
 """
@@ -93,7 +93,7 @@ class TagResolver:
     @property
     def model(self):
         if self._model is None:
-            from tagmap.llm.embedding import shared_model
+            from tagmap.grounding.embedding import shared_model
 
             self._model = shared_model()
         return self._model
