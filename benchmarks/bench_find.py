@@ -193,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
             )
         )
         t, res = timed(lambda: find(root, "FRIDGE", near="microwave", within_m=2.0), repeat)
-        rows.append(("find ROOT FRIDGE --near microwave --within 2", t, f"{len(res.matches)} proposals (euclidean)"))
+        rows.append(("find ROOT FRIDGE --near microwave --within-m 2", t, f"{len(res.matches)} proposals (euclidean)"))
         t, res = timed(lambda: find(root, "piano"), repeat)
         rows.append(("find ROOT piano (in no map)", t, f"{len(res.matches)} proposals"))
         exe = Path(sys.executable).with_name("tagmap")

@@ -1,6 +1,6 @@
 """`make demo`: the whole pipeline on the project's procedural apartment, and a picture of it.
 
-    python -m tagmap.demo [--out demo_out] [--seed 0] [--rooms 3] [--frames 60] [--orbit 1.5] [--luigi]
+    python -m tagmap.demo [--out-dir demo_out] [--seed 0] [--rooms 3] [--frames 60] [--orbit-m 1.5] [--luigi]
 
 1. generates a small apartment (named rooms, furniture with class names and boxes, textured
    walls) and renders a walk-through into a label-carrying scene folder (RGB, depth, instance
@@ -260,30 +260,34 @@ def box_distance(proposal: dict, instances: list[dict], tag: str) -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
+    from tagmap.cli._options import add_flag
+
     parser = argparse.ArgumentParser(prog="python -m tagmap.demo", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", default="demo_out", help="output folder (scene/, map/, demo.png)")
+    add_flag(parser, "--out-dir", "--out", default="demo_out", help="output folder (scene/, map/, demo.png)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--rooms", type=int, default=3)
     parser.add_argument("--frames", type=int, default=60)
-    parser.add_argument(
+    add_flag(
+        parser,
+        "--orbit-m",
         "--orbit",
         type=float,
         default=1.5,
         help="largest semi-axis (m) of the camera's look-around orbit in each room (the generator's default is 0.7)",
     )
-    parser.add_argument("--width", type=int, default=320)
-    parser.add_argument("--height", type=int, default=240)
+    add_flag(parser, "--width-px", "--width", type=int, default=320, help="image width in pixels")
+    add_flag(parser, "--height-px", "--height", type=int, default=240, help="image height in pixels")
     parser.add_argument("--luigi", action="store_true", help="build through `luigi --module pipeline` (a subprocess)")
     parser.add_argument("--workers", type=int, default=1, help="Luigi workers (with --luigi)")
     args = parser.parse_args(argv)
     os.environ.setdefault("OMP_NUM_THREADS", "1")
-    out = Path(args.out).resolve()
+    out = Path(args.out_dir).resolve()
     out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     from tagmap.errors import TagmapError
 
     try:
-        scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width, args.height, args.orbit)
+        scene = generate(out / "scene", args.seed, args.rooms, args.frames, args.width_px, args.height_px, args.orbit_m)
     except TagmapError as exc:
         print(f"tagmap demo: {exc}", file=sys.stderr)
         return 2

@@ -343,7 +343,7 @@ def test_instances_label_table_from_scene_folder(tmp_path):
 def test_cli_labels_json_from_scene_folder(tmp_path, capsys):
     scene = _scene(tmp_path)
     images = [str(scene / "images" / "000000.png"), str(scene / "images" / "000001.png")]
-    assert cli_main(["tag", "--tagger", "labels", "--json", *images]) == 0
+    assert cli_main(["tag", "--tagger", "labels", "--no-crop-ensemble", "--json", *images]) == 0
     out = json.loads(capsys.readouterr().out)
     assert [r["image"] for r in out] == images
     assert [t["tag"] for t in out[0]["tags"]] == ["kitchen", "fridge", "chair"]

@@ -26,20 +26,24 @@ def add_options(
     options_cls: Any,
     title: str | None = None,
     exclude: tuple[str, ...] = (),
+    presets: bool = True,
+    bool_values: bool = False,
 ) -> None:
     """Add a flag for every field of ``options_cls`` (in a group titled ``title``, if given; grouped
-    options add one section per group after it).
+    options add one section per group after it), and ``--preset`` when the class has presets
+    (unless ``presets`` is false). With ``bool_values`` an option that is on by default also
+    takes Luigi's spelling, ``--NAME false``, beside ``--no-NAME``.
 
     Flags the user did not pass always stay out of the namespace (the options class, a preset or
     e.g. the map's manifest supplies them: ``given_options``).
     The help shows the options' defaults."""
     group = parser.add_argument_group(title) if title else parser
-    presets = getattr(options_cls, "PRESETS", None) or {}
-    if presets:
-        shown = [p for p in presets if p not in getattr(options_cls, "HIDDEN_PRESETS", ())]
+    named = (getattr(options_cls, "PRESETS", None) or {}) if presets else {}
+    if named:
+        shown = [p for p in named if p not in getattr(options_cls, "HIDDEN_PRESETS", ())]
         group.add_argument(
             "--preset",
-            choices=list(presets),
+            choices=list(named),
             metavar="{" + ",".join(shown) + "}",
             default=None,
             help="start from a named preset (paper: the paper's algorithm as this project ran it before issue 13; "
@@ -53,17 +57,39 @@ def add_options(
             sections[f.group] = (
                 parser.add_argument_group(options_cls.group_help(f.group)) if f.group is not None else group
             )
-        _add_flag(sections[f.group], f)
+        _add_flag(sections[f.group], f, bool_values)
 
 
-def _add_flag(group: Any, f: Any) -> None:
+class _OnOffFlag(argparse.Action):
+    """An option on by default: ``--NAME``, ``--NAME true|false`` (as Luigi spells it) and
+    ``--no-NAME``."""
+
+    def __init__(self, option_strings: list[str], dest: str, **kwargs: Any) -> None:
+        strings = [*option_strings, *(f"--no-{s[2:]}" for s in option_strings if s.startswith("--"))]
+        kwargs.pop("metavar", None)
+        super().__init__(strings, dest, nargs="?", metavar="true|false", **kwargs)
+
+    def __call__(self, parser: Any, namespace: Any, values: Any, option_string: str | None = None) -> None:
+        if option_string is not None and option_string.startswith("--no-"):
+            if values is not None:
+                parser.error(f"{option_string} takes no value")
+            setattr(namespace, self.dest, False)
+            return
+        text = "true" if values is None else str(values).strip().lower()
+        if text not in ("true", "false", "1", "0", "yes", "no"):
+            parser.error(f"argument {option_string}: expected true or false, got {values!r}")
+        setattr(namespace, self.dest, text in ("true", "1", "yes"))
+
+
+def _add_flag(group: Any, f: Any, bool_values: bool = False) -> None:
     """One option's flag (and its hidden older spellings); an experimental option stays out of the
     help, an experimental choice out of the listed choices."""
     kwargs: dict[str, Any] = {"dest": f.name}
     default = f.format(f.default) if f.default is not None else None
     if f.kind == "bool":
-        kwargs["action"] = argparse.BooleanOptionalAction if f.default else "store_true"
-        shown = f.help
+        on_off = _OnOffFlag if bool_values else argparse.BooleanOptionalAction
+        kwargs["action"] = on_off if f.default else "store_true"
+        shown = f"{f.help} (default on)" if f.default else f.help
     else:
         kwargs["type"] = _TYPES[f.kind]
         kwargs["metavar"] = f.metavar or f.name.split("_")[-1].upper()
@@ -106,3 +132,41 @@ def options_from_args(options_cls: Any, args: argparse.Namespace, **overrides: A
     values.update({f.name: getattr(args, f.name) for f in options_cls.option_fields() if hasattr(args, f.name)})
     values.update(overrides)
     return options_cls.from_dict(values)
+
+
+def add_flag(parser: Any, flag: str, *old: str, required: bool = False, **kwargs: Any) -> argparse.Action:
+    """A hand-written flag whose older spellings ``old`` stay accepted, hidden from ``--help``
+    (the command-line conventions came after them: docs/architecture.md, "Command line").
+
+    ``dest`` defaults to the flag's name (pass it for a short flag: ``add_flag(p, "-o", "--output",
+    dest="output")``). A required flag is required in one of its spellings; two spellings of one
+    flag given together are refused."""
+    kwargs.setdefault("dest", flag.lstrip("-").replace("-", "_"))
+    target = parser.add_mutually_exclusive_group(required=required) if old else parser
+    if required and not old:
+        kwargs["required"] = True
+    action = target.add_argument(flag, **kwargs)
+    hidden = {k: v for k, v in kwargs.items() if k not in ("metavar", "help", "default")}
+    for spelling in old:
+        target.add_argument(spelling, help=argparse.SUPPRESS, default=argparse.SUPPRESS, **hidden)
+    return action
+
+
+def add_out_dir(parser: Any, help: str, metavar: str = "OUT_DIR") -> None:
+    """The folder a command makes, as its last operand or as ``--out-dir`` (the Luigi parameter's
+    name); ``out_dir_of`` reads it back (one of the two is required)."""
+    parser.add_argument("out_positional", metavar=metavar, nargs="?", help=f"{help} (or --out-dir {metavar})")
+    parser.add_argument("--out-dir", dest="out_flag", metavar=metavar, help=argparse.SUPPRESS)
+
+
+def out_dir_of(args: argparse.Namespace, metavar: str = "OUT_DIR") -> str:
+    """The folder of ``add_out_dir``: the operand or ``--out-dir``, exactly one of them."""
+    from tagmap.errors import InputError
+
+    given = [v for v in (args.out_positional, args.out_flag) if v is not None]
+    if len(given) != 1:
+        raise InputError(
+            f"give the output folder once: {metavar} or --out-dir {metavar}"
+            + (f" (got {given[0]!r} and {given[1]!r})" if given else "")
+        )
+    return str(given[0])

@@ -1,4 +1,4 @@
-"""`tagmap ablate SCENE_DIR... --out DIR`: ablations of map construction (paper table 3, fig. 6).
+"""`tagmap ablate SCENE_DIR... --out-dir DIR`: ablations of map construction (paper table 3, fig. 6).
 
 On procedural scenes with the labels tagger: crop ensemble on/off, depth filter on/off, label
 noise rates, and top-K viewpoints by confidence (K = 1, 5, 10, 20, all); object and region
@@ -14,11 +14,13 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "ablate",
         help="ablations: crop ensemble, depth filter, label noise, top-K views",
         description=__doc__.splitlines()[0],
-        epilog="example:\n  tagmap ablate --procedural 3 --rooms 3 --frames 40 --out ablations/",
+        epilog="example:\n  tagmap ablate --procedural 3 --rooms 3 --frames 40 --out-dir ablations/",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="procedural scene folders (docs/scene-format.md)")
@@ -34,7 +36,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default="0.01:0,0.05:0,0:0.2,0.02:0.2",
         help="comma-separated fp:fn label-noise rates (default 0.01:0,0.05:0,0:0.2,0.02:0.2)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_flag(p, "--out-dir", "--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
 
 
@@ -42,7 +44,7 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.errors import InputError
     from tagmap.evaluation.ablations import ablations_markdown, default_variants, run_ablations
 
-    out = Path(args.out)
+    out = Path(args.out_dir)
     scenes = [Path(s) for s in args.scenes]
     if args.procedural:
         from tagmap.scenes.procedural import generate_scene

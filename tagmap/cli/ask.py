@@ -29,6 +29,8 @@ EXIT_LLM_UNAVAILABLE = 3
 
 
 def add_llm_arguments(p: argparse.ArgumentParser) -> None:
+    from tagmap.cli._options import add_flag
+
     g = p.add_argument_group("LLM server (any OpenAI-compatible Chat Completions API)")
     g.add_argument("--no-llm", action="store_true", help="use the offline baseline, even if a server is configured")
     g.add_argument(
@@ -49,7 +51,9 @@ def add_llm_arguments(p: argparse.ArgumentParser) -> None:
         metavar="NAME",
         help="model name (default: TAGMAP_LLM_MODEL, the config file, or the server's only model)",
     )
-    g.add_argument("--timeout", type=float, metavar="S", help="seconds to wait for each answer (default 60)")
+    add_flag(
+        g, "--timeout-s", "--timeout", type=float, metavar="S", help="seconds to wait for each answer (default 60)"
+    )
     g.add_argument(
         "--max-retries",
         type=int,
@@ -96,7 +100,7 @@ def parse_start(text: str | None):
 def llm_config(args: argparse.Namespace):
     from tagmap.llm import config
 
-    return config.resolve(args.base_url, args.model, args.timeout, args.max_retries, args.max_steps)
+    return config.resolve(args.base_url, args.model, args.timeout_s, args.max_retries, args.max_steps)
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

@@ -20,6 +20,8 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "catalog",
         help="write a Parquet catalog of every (scene, tag) below a folder",
@@ -27,9 +29,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("root", metavar="ROOT", help="folder holding map directories (at any depth)")
-    p.add_argument(
+    add_flag(
+        p,
         "-o",
         "--output",
+        dest="output",
         default="catalog.parquet",
         metavar="FILE",
         help="Parquet file to write (default catalog.parquet)",

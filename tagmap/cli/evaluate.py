@@ -1,4 +1,4 @@
-"""`tagmap evaluate MAP_DIR --gt GT [--kind objects|regions] [--protocol authors|tagmap] [--out REPORT_DIR]`.
+"""`tagmap evaluate MAP_DIR --gt GT [--kind objects|regions] [--protocol authors|tagmap] [--out-dir REPORT_DIR]`.
 
 Precision / recall of a map's proposals against ground truth (paper section 4): writes
 ``report.json``, ``report.md`` (the paper's table layout, plus per class) and
@@ -30,6 +30,8 @@ DESCRIPTION = __doc__.split("\n\n", 1)[1].replace("``", "")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "evaluate",
         help="precision/recall of a map's proposals against ground truth (paper sec. 4)",
@@ -63,12 +65,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="change one protocol constant, e.g. connectivity=26 or threshold_comparison='<=' (repeatable; "
         "docs/evaluation.md lists them)",
     )
-    p.add_argument(
-        "--out", metavar="REPORT_DIR", default=None, help="report folder (default MAP_DIR/evaluation-KIND-PROTOCOL)"
-    )
-    p.add_argument(
+    add_flag(
+        p, "--out-dir", "--out", metavar="REPORT_DIR", default=None,
+        help="report folder (default MAP_DIR/evaluation-KIND-PROTOCOL)",
+    )  # fmt: skip
+    add_flag(
+        p,
+        "--spacing-m",
         "--spacing",
         type=float,
+        metavar="M",
         default=None,
         help="grid graph spacing in metres (default: the protocol's, 0.5 as the paper)",
     )
@@ -87,10 +93,10 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for, load_or_localize_proposals
 
     options = dict(parse_option(o) for o in args.protocol_option)
-    if args.spacing is not None:
-        if not args.spacing > 0:
-            raise InputError(f"--spacing {args.spacing}: give a positive grid spacing in metres")
-        options["spacing_m"] = float(args.spacing)
+    if args.spacing_m is not None:
+        if not args.spacing_m > 0:
+            raise InputError(f"--spacing-m {args.spacing_m}: give a positive grid spacing in metres")
+        options["spacing_m"] = float(args.spacing_m)
     protocol = get_protocol(args.protocol, options)
     map_dir = Path(args.map_dir)
     gt = load_ground_truth(args.gt)
@@ -120,7 +126,7 @@ def run(args: argparse.Namespace) -> int:
             }
         ],
     )
-    out = Path(args.out) if args.out else map_dir / f"evaluation-{args.kind}-{protocol.base}"
+    out = Path(args.out_dir) if args.out_dir else map_dir / f"evaluation-{args.kind}-{protocol.base}"
     paths = write_report(out, report)
     print(report_markdown(report).split("\n## Per class")[0])
     print(f"wrote {paths['json']}, {paths['markdown']}, {paths['plot']}", file=sys.stderr)

@@ -20,6 +20,8 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "export",
         help="export boxes, frusta, pose graph and mesh as PLY, GLB or a Rerun recording",
@@ -28,7 +30,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
     p.add_argument("--format", required=True, choices=("ply", "glb", "rrd"), help="output format")
-    p.add_argument("-o", "--output", required=True, metavar="FILE", help="file to write")
+    add_flag(p, "-o", "--output", dest="output", required=True, metavar="FILE", help="file to write")
     p.add_argument(
         "--tag", action="append", default=[], metavar="TAG", help="only this tag's boxes and frusta (repeatable)"
     )
@@ -37,7 +39,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     p.add_argument(
         "--max-triangles", type=int, default=None, metavar="N", help="decimate the mesh to at most N triangles"
     )
-    p.add_argument("--frustum-depth", type=float, default=0.3, metavar="M", help="frusta M metres deep (default 0.3)")
+    add_flag(
+        p, "--frustum-depth-m", "--frustum-depth", type=float, default=0.3, metavar="M",
+        help="frusta M metres deep (default 0.3)",
+    )  # fmt: skip
     p.add_argument("--no-thumbnails", action="store_true", help="rrd: leave the cameras' image thumbnails out")
     p.set_defaults(func=run)
 
@@ -48,8 +53,8 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.viz.export import export
     from tagmap.viz.scene import MapScene, read_ask_json
 
-    if not args.frustum_depth > 0:
-        raise InputError(f"--frustum-depth must be > 0 m (got {args.frustum_depth})")
+    if not args.frustum_depth_m > 0:
+        raise InputError(f"--frustum-depth-m must be > 0 (got {args.frustum_depth_m})")
     if args.max_triangles is not None and args.max_triangles < 1:
         raise InputError(
             f"--max-triangles must be >= 1 (got {args.max_triangles}); use --no-mesh to leave the mesh out"
@@ -68,7 +73,7 @@ def run(args: argparse.Namespace) -> int:
         ask=ask,
         with_mesh=not args.no_mesh,
         max_triangles=args.max_triangles,
-        frustum_depth_m=args.frustum_depth,
+        frustum_depth_m=args.frustum_depth_m,
         thumbnails=not args.no_thumbnails,
         progress=sys.stderr.isatty(),
     )

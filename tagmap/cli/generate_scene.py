@@ -1,4 +1,5 @@
-"""`tagmap generate-scene OUT_DIR`: a seeded procedural apartment rendered into a scene folder."""
+"""`tagmap generate-scene OUT_DIR` (or `--out-dir OUT_DIR`): a seeded procedural apartment rendered into a
+scene folder."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag, add_out_dir
+
     p = subparsers.add_parser(
         "generate-scene",
         help="generate a seeded procedural apartment and render a walk-through into a scene folder",
@@ -21,11 +24,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "  tagmap generate-scene flat --seed 3 --vary-heights",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument(
-        "out_dir",
-        metavar="OUT_DIR",
-        help="scene folder to write (new, empty, or one generate-scene made earlier; other folders are refused)",
-    )
+    add_out_dir(p, "scene folder to write (new, empty, or one generate-scene made earlier; other folders are refused)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the layout and furniture (default 0)")
     p.add_argument("--rooms", type=int, default=4, help="number of rooms, 1 to 10 (default 4)")
     p.add_argument(
@@ -34,9 +33,16 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         default=60,
         help="frames along the walk-through (default 60; for SfM about 15 per room, 20 beyond 4 rooms)",
     )
-    p.add_argument("--width", type=int, default=320, help="image width in pixels (default 320)")
-    p.add_argument("--height", type=int, default=240, help="image height in pixels (default 240)")
-    p.add_argument("--hfov", type=float, default=80.0, help="horizontal field of view in degrees (default 80)")
+    add_flag(
+        p, "--width-px", "--width", type=int, default=320, metavar="PX", help="image width in pixels (default 320)"
+    )
+    add_flag(
+        p, "--height-px", "--height", type=int, default=240, metavar="PX", help="image height in pixels (default 240)"
+    )
+    add_flag(
+        p, "--hfov-deg", "--hfov", type=float, default=80.0, metavar="DEG",
+        help="horizontal field of view in degrees (default 80)",
+    )  # fmt: skip
     p.add_argument(
         "--supersample",
         type=int,
@@ -55,28 +61,30 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tagmap.cli._options import out_dir_of
     from tagmap.errors import InputError
     from tagmap.scenes.procedural import generate_apartment, render_walkthrough
 
     if not 1 <= args.supersample <= 4:
         raise InputError(f"--supersample {args.supersample}: use 1 to 4")
-    if not 20.0 <= args.hfov <= 150.0:
-        raise InputError(f"--hfov {args.hfov}: use a field of view between 20 and 150 degrees")
+    out_dir = out_dir_of(args)
+    if not 20.0 <= args.hfov_deg <= 150.0:
+        raise InputError(f"--hfov-deg {args.hfov_deg}: use a field of view between 20 and 150 degrees")
     started = time.perf_counter()
     apartment = generate_apartment(seed=args.seed, n_rooms=args.rooms, vary_heights=args.vary_heights)
     out = render_walkthrough(
         apartment,
-        args.out_dir,
+        out_dir,
         n_frames=args.frames,
-        width=args.width,
-        height=args.height,
-        hfov_deg=args.hfov,
+        width=args.width_px,
+        height=args.height_px,
+        hfov_deg=args.hfov_deg,
         supersample=args.supersample,
         progress=not args.quiet,
     )
     rooms = ", ".join(r.name for r in apartment.rooms)
     print(
-        f"wrote {out}: {args.frames} frames {args.width}x{args.height}, {len(apartment.rooms)} rooms ({rooms}), "
+        f"wrote {out}: {args.frames} frames {args.width_px}x{args.height_px}, {len(apartment.rooms)} rooms ({rooms}), "
         f"{len(apartment.furniture)} objects, {len(apartment.triangles)} triangles "
         f"in {time.perf_counter() - started:.1f} s",
         file=sys.stderr,

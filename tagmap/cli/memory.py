@@ -1,4 +1,4 @@
-"""`tagmap memory SCENE_DIR... --out DIR`: tag-map memory against embedding maps (paper fig. 5).
+"""`tagmap memory SCENE_DIR... --out-dir DIR`: tag-map memory against embedding maps (paper fig. 5).
 
 For each scene folder (procedural apartment or `tagmap simulate-views` output) a tag map is built
 with the labels tagger (or reused from DIR/maps), and its bytes on disk and in memory are
@@ -27,11 +27,13 @@ def _room_range(text: str) -> list[int]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "memory",
         help="tag map bytes vs OpenScene/OpenMask3D-style maps over scene sizes",
         description=__doc__.splitlines()[0],
-        epilog="example:\n  tagmap memory --procedural 2,4,8 --out memory/",
+        epilog="example:\n  tagmap memory --procedural 2,4,8 --out-dir memory/",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="scene folders (docs/scene-format.md)")
@@ -52,7 +54,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         help="mmdet3d scan whose vertex density sizes procedural point clouds "
         "(default: a simulated scan among SCENE_DIR)",
     )
-    p.add_argument("--out", required=True, metavar="DIR", help="output folder")
+    add_flag(p, "--out-dir", "--out", required=True, metavar="DIR", help="output folder")
     p.set_defaults(func=run)
 
 
@@ -61,7 +63,7 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.evaluation.memory import compare_scenes, memory_markdown
 
     scenes = [Path(s) for s in args.scenes]
-    out = Path(args.out)
+    out = Path(args.out_dir)
     if args.procedural:
         from tagmap.scenes.procedural import generate_scene
 

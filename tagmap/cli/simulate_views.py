@@ -1,4 +1,4 @@
-"""`tagmap simulate-views PREFIX --out SCENE_DIR`: a scene folder of simulated views through a
+"""`tagmap simulate-views PREFIX --out-dir SCENE_DIR`: a scene folder of simulated views through a
 scene given as labelled vertices (ScanNet, mmdet3d instance-data format).
 
 A walk at head height looks around from standing points above visible floor; depth, instance
@@ -14,25 +14,36 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "simulate-views",
         help="simulate a walk through an mmdet3d (ScanNet) scene into a scene folder",
         description=__doc__.splitlines()[0],
         epilog=(
             "example:\n  tagmap simulate-views ../shared/data/scannet_scene0000_00_mmdet3d/instance_data/scene0000_00 "
-            "--out scene0000_views"
+            "--out-dir scene0000_views"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("prefix", metavar="PREFIX", help="mmdet3d instance-data prefix, e.g. .../instance_data/scene0000_00")
-    p.add_argument("--out", required=True, metavar="SCENE_DIR", help="scene folder to write (replaced if it is one)")
-    p.add_argument(
-        "--spacing", type=float, default=1.0, help="grid step of the standing points in metres (default 1.0)"
+    add_flag(
+        p,
+        "--out-dir",
+        "--out",
+        required=True,
+        metavar="SCENE_DIR",
+        help="scene folder to write (replaced if it is one)",
     )
+    add_flag(
+        p, "--spacing-m", "--spacing", type=float, default=1.0, metavar="M",
+        help="grid step of the standing points in metres (default 1.0)",
+    )  # fmt: skip
     p.add_argument("--yaws", type=int, default=8, help="headings per standing point (default 8)")
-    p.add_argument(
-        "--pitch", type=float, default=-20.0, help="camera tilt in degrees, negative looks down (default -20)"
-    )
+    add_flag(
+        p, "--pitch-deg", "--pitch", type=float, default=-20.0, metavar="DEG",
+        help="camera tilt in degrees, negative looks down (default -20)",
+    )  # fmt: skip
     p.add_argument("--scale", type=float, default=0.25, help="image size relative to the dataset camera (default 0.25)")
     p.add_argument("--no-real-images", action="store_true", help="leave out the dataset's real posed images")
     p.add_argument("--no-mesh", action="store_true", help="do not write mesh.ply (the splat surface)")
@@ -44,10 +55,10 @@ def run(args: argparse.Namespace) -> int:
 
     out = simulate_views(
         args.prefix,
-        args.out,
-        spacing_m=args.spacing,
+        args.out_dir,
+        spacing_m=args.spacing_m,
         n_yaws=args.yaws,
-        pitch_deg=args.pitch,
+        pitch_deg=args.pitch_deg,
         scale=args.scale,
         include_real_images=not args.no_real_images,
         write_mesh=not args.no_mesh,

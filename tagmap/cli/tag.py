@@ -10,55 +10,41 @@ from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.taggers import DEFAULT_TAGGER
+    from tagmap.cli._options import add_options
+    from tagmap.stages.options import TaggingOptions
 
     p = subparsers.add_parser(
         "tag",
         help="tag image files with a tagger (efficientnet-lite0, ram, ram_plus, labels, or a plug-in)",
         description=(
-            "Tag image files and print each image's tags with confidences. Options map to the "
-            "tagger's constructor keywords; --option KEY=VALUE passes any other one. "
-            "The labels tagger reads labels/<name>.png beside images/<name>.png of a scene folder "
-            "and that folder's instances.json unless --instances or --label-table is given. "
+            "Tag image files and print each image's tags with confidences. The tagging options are the "
+            "pipeline's (the same names and defaults as BuildTagMap's: tagger auto, crop ensemble on; "
+            "--no-crop-ensemble tags the full image only); --option KEY=VALUE passes any other constructor "
+            "keyword of the tagger. tagger auto is labels when every image has its labels/<name>.png beside "
+            "images/<name>.png of a scene folder with instances.json, else efficientnet-lite0. The labels "
+            "tagger reads that folder's instances.json unless --instances or --label-table is given. "
             "--tagger ram_plus (or ram) alone uses the model registered with `tagmap models download`."
         ),
         epilog=(
             "examples:\n  tagmap tag photo.jpg\n  tagmap models download ram_plus_swin_large_14m && "
             "tagmap tag --tagger ram_plus photo.jpg --json\n"
-            "  tagmap tag --tagger ram --tagger-checkpoint ram_swin_large_14m.pth photo.jpg"
+            "  tagmap tag --tagger ram --tagger-checkpoint ram_swin_large_14m.pth photo.jpg\n"
+            "  tagmap tag --tagger labels --no-crop-ensemble flat/images/000000.png"
         ),
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
     p.add_argument(
-        "--tagger", default=DEFAULT_TAGGER, help=f"tagger name (default {DEFAULT_TAGGER}; see docs/taggers.md)"
-    )
-    p.add_argument(
         "--json", action="store_true", help='print [{"image": PATH, "tags": [{"tag": T, "confidence": C}, ...]}, ...]'
     )
-    p.add_argument(
-        "--tagger-model",
-        metavar="NAME",
-        help="ram/ram_plus: a model registered with `tagmap models` (default ram_plus_swin_large_14m / "
-        "ram_swin_large_14m); --tagger-checkpoint wins",
-    )
-    # flags named like the pipeline's parameters; the older spellings stay accepted, hidden
-    p.add_argument(
-        "--tagger-checkpoint", dest="checkpoint", help="model checkpoint (.pth), e.g. ram_swin_large_14m.pth"
-    )
-    p.add_argument("--checkpoint", dest="checkpoint", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    p.add_argument("--tagger-config", dest="model_config", help="model config JSON (e.g. a tiny RAM config)")
-    p.add_argument("--model-config", dest="model_config", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    p.add_argument("--tag-list", help="tag list TXT, one tag per line")
-    p.add_argument("--thresholds", help="per-tag thresholds TXT, one per line")
-    p.add_argument(
-        "--crop-ensemble",
-        action="store_true",
-        help="keep only tags the full image and its 5%% and 10%% centre crops agree on",
-    )
-    p.add_argument("--tagger-device", dest="device", help="torch device (cpu, cuda, ...)")
-    p.add_argument("--device", dest="device", default=argparse.SUPPRESS, help=argparse.SUPPRESS)
-    p.add_argument("--batch-size", type=int, help="images per forward pass")
+    add_options(p, TaggingOptions, "tagging options (the pipeline's, with its defaults)")
+    # the spellings of this command before its flags came from TaggingOptions, accepted, hidden
+    for old, dest in (
+        ("--checkpoint", "tagger_checkpoint"),
+        ("--model-config", "tagger_config"),
+        ("--device", "tagger_device"),
+    ):
+        p.add_argument(old, dest=dest, default=argparse.SUPPRESS, help=argparse.SUPPRESS)
     p.add_argument("--instances", help="labels tagger: instances.json (id -> class)")
     p.add_argument("--label-table", help="labels tagger: JSON/TSV id -> tag table")
     p.add_argument(
@@ -91,40 +77,50 @@ def _labels_path(image: Path) -> Path:
     return image.with_name(f"{image.stem}.labels.png")
 
 
-def tagger_options(args: argparse.Namespace) -> dict[str, Any]:
-    """Constructor keywords from the command line (only the options actually given; the
-    keywords the pipeline's options map to are ``TaggingOptions.CONSTRUCTOR_KEYWORDS``)."""
-    from tagmap.errors import InputError
+def tagging_options(args: argparse.Namespace):
+    """The pipeline's ``TaggingOptions`` of the flags given (its defaults for the others)."""
+    from tagmap.cli._options import options_from_args
     from tagmap.stages.options import TaggingOptions
 
-    keywords = TaggingOptions.CONSTRUCTOR_KEYWORDS
-    options: dict[str, Any] = {}
-    for flag, key in (
-        ("tagger_model", keywords["tagger_model"]),
-        ("checkpoint", keywords["tagger_checkpoint"]),
-        ("model_config", keywords["tagger_config"]),
-        ("tag_list", keywords["tag_list"]),
-        ("thresholds", keywords["thresholds"]),
-        ("device", keywords["tagger_device"]),
-        ("batch_size", keywords["batch_size"]),
-        ("instances", "instances"),
-        ("label_table", "label_table"),
-    ):
-        value = getattr(args, flag)
-        if value is not None:
-            options[key] = value
+    return options_from_args(TaggingOptions, args)
+
+
+def tagger_name(args: argparse.Namespace, options) -> str:
+    """The tagger to run: ``auto`` resolved as the pipeline resolves it for a scene folder
+    (labels when every image has its labels image and an id table is known, else the default)."""
+    from tagmap.taggers import DEFAULT_TAGGER
+
+    if options.tagger != "auto":
+        return options.tagger
+    labelled = all(_labels_path(Path(p)).is_file() for p in args.images)
+    tables = args.instances or args.label_table or _scene_instances(args.images[0]).is_file()
+    return "labels" if labelled and tables else DEFAULT_TAGGER
+
+
+def _scene_instances(image: str) -> Path:
+    return Path(image).resolve().parent.parent / "instances.json"
+
+
+def tagger_options(args: argparse.Namespace, options=None, name: str | None = None) -> dict[str, Any]:
+    """Constructor keywords of the tagger from the command line: those the pipeline's options
+    give (``TaggingOptions.tagger_kwargs``), the labels tagger's tables and ``--option``s."""
+    from tagmap.errors import InputError
+
+    options = options if options is not None else tagging_options(args)
+    name = name or tagger_name(args, options)
+    kwargs = options.tagger_kwargs(name)
+    for flag in ("instances", "label_table"):
+        if getattr(args, flag) is not None:
+            kwargs[flag] = getattr(args, flag)
     for text in args.option:
         key, value = _parse_option(text)
-        options[key] = value
-    if args.tagger == "labels" and "instances" not in options and "label_table" not in options:
-        scene = Path(args.images[0]).resolve().parent.parent
-        if not (scene / "instances.json").is_file():
-            raise InputError(
-                f"{args.images[0]}: the labels tagger needs --instances or --label-table (no "
-                f"{scene / 'instances.json'})"
-            )
-        options["instances"] = str(scene / "instances.json")
-    return options
+        kwargs[key] = value
+    if name == "labels" and "instances" not in kwargs and "label_table" not in kwargs:
+        instances = _scene_instances(args.images[0])
+        if not instances.is_file():
+            raise InputError(f"{args.images[0]}: the labels tagger needs --instances or --label-table (no {instances})")
+        kwargs["instances"] = str(instances)
+    return kwargs
 
 
 def run(args: argparse.Namespace) -> int:
@@ -134,9 +130,12 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.imaging import load_labels, load_rgb
     from tagmap.taggers import TaggerInput, create_tagger
 
-    tagger = create_tagger(args.tagger, **tagger_options(args))
-    if args.crop_ensemble:
-        tagger = CropEnsemble(tagger)
+    options = tagging_options(args)
+    name = tagger_name(args, options)
+    tagger = create_tagger(name, **tagger_options(args, options, name))
+    crops = tuple(float(c) for c in options.crop_fractions)
+    if options.crop_ensemble and crops:  # as the pipeline's tagging stage
+        tagger = CropEnsemble(tagger, crop_fractions=crops)
     batch = max(int(getattr(tagger, "batch_size", None) or 8), 1)
     results: list[dict[str, Any]] = []
     with tqdm(
@@ -150,7 +149,7 @@ def run(args: argparse.Namespace) -> int:
             paths = args.images[start : start + batch]
             inputs = []
             for path in paths:
-                labels = load_labels(_labels_path(Path(path))) if args.tagger == "labels" else None
+                labels = load_labels(_labels_path(Path(path))) if name == "labels" else None
                 inputs.append(TaggerInput(image=load_rgb(path), labels=labels, path=str(path)))
             for path, tags in zip(paths, tagger.tag_batch(inputs)):
                 results.append(

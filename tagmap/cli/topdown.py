@@ -23,6 +23,8 @@ MOST_SEEN_TAGS = 5  # drawn when no --tag is given
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "topdown",
         help="write a top-down floor-plan picture (PNG) of a map",
@@ -30,9 +32,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
-    p.add_argument(
-        "-o", "--output", default="topdown.png", metavar="PNG", help="PNG file to write (default topdown.png)"
-    )
+    add_flag(
+        p, "-o", "--output", dest="output", default="topdown.png", metavar="PNG",
+        help="PNG file to write (default topdown.png)",
+    )  # fmt: skip
     p.add_argument("--tag", action="append", default=[], metavar="TAG", help="draw this tag's proposals (repeatable)")
     p.add_argument("--path", metavar="ASK_JSON", help="draw the goal and path of `tagmap ask --json` output")
     p.add_argument("--best-only", action="store_true", help="draw only each tag's best proposal")

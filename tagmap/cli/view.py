@@ -20,6 +20,8 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_flag
+
     p = subparsers.add_parser(
         "view",
         help="write a self-contained 3D viewer (HTML) of a map",
@@ -27,7 +29,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
-    p.add_argument("-o", "--output", default="view.html", metavar="FILE", help="HTML file to write (default view.html)")
+    add_flag(
+        p, "-o", "--output", dest="output", default="view.html", metavar="FILE",
+        help="HTML file to write (default view.html)",
+    )  # fmt: skip
     p.add_argument(
         "--tag",
         metavar="TAG",
@@ -48,9 +53,10 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         metavar="MB",
         help="budget for the whole file in MB; the mesh is decimated further to fit (default 20)",
     )
-    p.add_argument(
-        "--frustum-depth", type=float, default=0.3, metavar="M", help="draw frusta M metres deep (default 0.3)"
-    )
+    add_flag(
+        p, "--frustum-depth-m", "--frustum-depth", type=float, default=0.3, metavar="M",
+        help="draw frusta M metres deep (default 0.3)",
+    )  # fmt: skip
     p.set_defaults(func=run)
 
 
@@ -60,8 +66,8 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.viz.scene import MapScene, read_ask_json
     from tagmap.viz.viewer import write_view
 
-    if not args.frustum_depth > 0:
-        raise InputError(f"--frustum-depth must be > 0 m (got {args.frustum_depth})")
+    if not args.frustum_depth_m > 0:
+        raise InputError(f"--frustum-depth-m must be > 0 (got {args.frustum_depth_m})")
     if not args.max_mb > 0:
         raise InputError(f"--max-mb must be > 0 (got {args.max_mb})")
     check_output_file(args.output, example="view.html")
@@ -79,7 +85,7 @@ def run(args: argparse.Namespace) -> int:
         ask=ask,
         max_triangles=args.max_triangles,
         max_bytes=int(args.max_mb * 1e6),
-        frustum_depth_m=args.frustum_depth,
+        frustum_depth_m=args.frustum_depth_m,
         progress=sys.stderr.isatty(),
     )
     mesh = (

@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 from tagmap.errors import InputError
 from tagmap.localization.options import LocalizationOptions, far_cap_option
 from tagmap.options import Options, option
+from tagmap.taggers import LABELS_MIN_PIXEL_FRACTION
 
 POSE_MODES = ("auto", "sfm", "sfm-aligned")
 POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
@@ -311,7 +312,10 @@ class TaggingOptions(Options):
         exclusive_maximum=0.5,
     )
     labels_min_pixel_fraction: float | None = option(
-        None, "labels tagger: an instance must cover this share of the image (default 0.01)", minimum=0.0, example=0.01
+        None,
+        f"labels tagger: an instance must cover this share of the image (default {LABELS_MIN_PIXEL_FRACTION:g})",
+        minimum=0.0,
+        example=LABELS_MIN_PIXEL_FRACTION,
     )
     labels_false_positive_rate: float | None = option(
         None, "labels tagger: simulated false positive rate (default 0)", minimum=0.0, maximum=1.0, example=0.0

@@ -22,6 +22,8 @@ if TYPE_CHECKING:
 
 ENTRY_POINT_GROUP = "tagmap.taggers"
 DEFAULT_TAGGER = "efficientnet-lite0"
+# the labels tagger's default: an instance must cover this share of the image (the option's help shows it)
+LABELS_MIN_PIXEL_FRACTION = 0.005
 
 __all__ = [
     "DEFAULT_TAGGER",

@@ -25,6 +25,7 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.names import tag_name
+from tagmap.taggers import LABELS_MIN_PIXEL_FRACTION
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 
 MAX_ID = 65535
@@ -137,7 +138,7 @@ class LabelsTagger(Tagger):
         *,
         instances: str | Path | None = None,
         label_table: str | Path | None = None,
-        min_pixel_fraction: float = 0.005,
+        min_pixel_fraction: float = LABELS_MIN_PIXEL_FRACTION,
         false_positive_rate: float = 0.0,
         false_negative_rate: float = 0.0,
         seed: int = 0,
