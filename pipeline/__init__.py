@@ -56,7 +56,7 @@ from pathlib import Path
 import luigi
 
 from pipeline.params import stage_parameters
-from pipeline.reporting import ReportError, install_error_reporting
+from pipeline.reporting import ReportError, install_error_reporting, short_task_str
 from pipeline.tasks import (
     STAGE_TASKS,
     DepthFilter,
@@ -185,6 +185,9 @@ class BuildTagMaps(luigi.WrapperTask, stage_parameters()):
     scenes_file = luigi.OptionalStrParameter(default=None, description="text file, one scene folder per line")
     scenes_glob = luigi.OptionalStrParameter(default=None, description="glob pattern of scene folders")
     out_root = luigi.Parameter(description="folder for the map directories, one per scene")
+
+    def __repr__(self) -> str:
+        return short_task_str(self, STAGES)  # short log lines, as the scene tasks'
 
     def scene_dirs(self) -> list[str]:
         from tagmap.errors import InputError

@@ -64,3 +64,52 @@ class ReportError(luigi.Task):
 
     def on_failure(self, exception: BaseException) -> str:
         return f"{type(exception).__name__}: {exception}"
+
+
+LOG_LINE_CHARS = 300  # a task as Luigi's log lines print it: at most this long (issue 19)
+_PATH_CHARS = 60  # a scene or OUT path longer than this shows its end
+
+
+def _shorten(text: str, limit: int = _PATH_CHARS) -> str:
+    return text if len(text) <= limit else "..." + text[-(limit - 3) :]
+
+
+def short_task_str(task: luigi.Task, stages: tuple[str, ...]) -> str:
+    """How a task prints in Luigi's log (``[pid ...] Worker ... running   <task>``): its family,
+    its folders, the significant options of ``stages`` that differ from their defaults, and the
+    hash of its task id, in at most ``LOG_LINE_CHARS`` characters, e.g.
+    ``tagmap.Tagging(scene_dir=flat, out_dir=out, tagger=labels; id 3f2a9c01d4)``.
+
+    Only the printing changes: the task id (and so which task is which) is Luigi's, built from
+    every significant parameter as before."""
+    from tagmap.stages.options import STAGE_OPTIONS
+
+    params = dict(task.get_params())
+    head = [
+        f"{name}={_shorten(str(getattr(task, name)))}"
+        for name in ("scene_dir", "out_dir", "scenes_file", "scenes_glob", "out_root")
+        if name in params and getattr(task, name, None) not in (None, "")
+    ]
+    changed: list[str] = []
+    for stage in stages:
+        for f in STAGE_OPTIONS[stage].option_fields():
+            if not f.significant or f.name not in params:
+                continue
+            value = getattr(task, f.name)
+            try:
+                same = f.coerce(value) == f.default
+            except (TagmapError, TypeError, ValueError):
+                same = False  # a bad value: show it (the task reports it when it runs)
+            text = f"{f.name}={_shorten(params[f.name].serialize(value), 40)}"
+            if not same and text not in changed:
+                changed.append(text)
+    tail = f"; id {task.task_id.rsplit('_', 1)[-1]})"
+    family = task.get_task_family()
+    shown = list(changed)
+    while True:
+        more = len(changed) - len(shown)
+        parts = [*head, *shown] + ([f"+{more} more"] if more else [])
+        line = f"{family}({', '.join(parts)}{tail}"
+        if len(line) <= LOG_LINE_CHARS or not shown:
+            return line
+        shown.pop()

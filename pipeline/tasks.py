@@ -14,10 +14,10 @@ from typing import Any, ClassVar
 import luigi
 
 from pipeline.params import options_from_task, stage_parameters
-from pipeline.reporting import ReportError
+from pipeline.reporting import ReportError, short_task_str
 from tagmap import buildlock, workspace
 from tagmap.errors import TagmapError
-from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
+from tagmap.stages import STAGES, UPSTREAM, stage_hashes, stage_module, upstream_closure
 
 STAGE_TASKS: dict[str, type[StageTask]] = {}
 
@@ -35,6 +35,12 @@ class SceneTask(luigi.Task):
     # the run hash of the BuildTagMap that scheduled this task: its identity in OUT's build lock
     # (not significant: the same task of the same build on two luigid workers is one task)
     build_run = luigi.Parameter(default="", significant=False, visibility=luigi.parameter.ParameterVisibility.PRIVATE)
+
+    def __repr__(self) -> str:
+        """A short line in Luigi's log: the scene, OUT and this task's own non-default options
+        (``pipeline.reporting.short_task_str``); the task id is unchanged."""
+        stage = getattr(self, "stage", None)
+        return short_task_str(self, (stage,) if stage else STAGES)
 
     def lock_owner(self) -> buildlock.Owner:
         """This build's owner in OUT's lock: the luigi worker process (a task may run in a child
