@@ -2,8 +2,9 @@
 
 The map (``bench_authors_voting.synthetic_map``): 10,000 viewpoints over 9 x 9 m (640x480, f = 525,
 far 3 m), 1,000 point tags (about 315 viewpoints each) and 3 generic tags seen by 5,000 random
-viewpoints each (RAM's "floor", "wall"). "Loaded" = after ``TagMapTools.open`` (DECISIONS.md), which
-here also builds the frustum index; load and query times are reported separately.
+viewpoints each (RAM's "floor", "wall"). "Loaded" = after ``TagMapTools.open``
+(docs/localization.md, "The grid engine"), which here also builds the frustum index; load and
+query times are reported separately.
 
 Printed: load time (map files, frustum index), index memory and process RSS; per-query latency of
 ``localize_tag`` with the shared index (p50/p90/p99/max over the point tags; median over runs for each

@@ -59,7 +59,7 @@ def test_validation_is_one_line_naming_the_flag_and_the_fix():
 
 def test_hash_dict_holds_the_significant_options_only():
     a = TaggingOptions()
-    assert "tagger_threads" not in a.hash_dict()  # a run-only setting (DECISIONS: out of the hashes)
+    assert "tagger_threads" not in a.hash_dict()  # a run-only setting (docs/pipeline.md: out of the hashes)
     assert TaggingOptions(tagger_threads=1).hash_dict() == a.hash_dict()
     assert TaggingOptions(batch_size=4).hash_dict() != a.hash_dict()  # fixes chunk boundaries: stays in
     from tagmap.taggers import tagger_class

@@ -51,7 +51,7 @@ def _run_ingest(scene, out, options=None):
 
 # 1 ---------------------------------------------------------------------------------------------------
 def test_undistortion_lives_in_out_and_follows_model_edits(shared_data, tmp_path, monkeypatch):
-    monkeypatch.chdir(tmp_path)  # OUT relative to the working folder (DECISIONS: must work everywhere)
+    monkeypatch.chdir(tmp_path)  # OUT relative to the working folder (docs/pipeline.md: it must work)
     scene, out = tmp_path / "radial", Path("out")
     _radial_model(shared_data, scene)
     shared_cache = Path(tempfile.gettempdir()) / "tagmap-undistorted"

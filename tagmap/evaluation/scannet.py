@@ -7,11 +7,11 @@ A scene is given by its instance-data prefix, e.g. ``.../instance_data/scene0000
 prefix's folder or the one above): ``<scene>_annotations.json`` or mmdet3d's
 ``scannet_infos.pkl`` with the intrinsics, the image poses and ``axis_align_matrix``.
 
-Conventions (DECISIONS, docs/conventions.md): image poses are camera-to-world in the *original*
+Conventions (docs/conventions.md, "ScanNet (mmdet3d)"): image poses are camera-to-world in the *original*
 ScanNet frame while vertices and boxes are in the axis-aligned frame, so the reader returns
 ``T_world_cam = axis_align_matrix @ cam_to_world``: every pose is in the vertices' frame. ScanNet
 poses use OpenCV camera axes; intrinsics are taken as given (ScanNet's principal point is in
-pixel-index units; the half-pixel difference to COLMAP's convention is ignored, per DECISIONS).
+pixel-index units; the half-pixel difference to COLMAP's convention is ignored, as docs/conventions.md says).
 
 The surface: the vertices have no faces, so each vertex becomes a small square splat (two
 triangles) in its tangent plane, sized to its neighbour spacing so splats overlap; this mesh

@@ -182,7 +182,7 @@ def describe_input(info: dict) -> str:
 
 def layout_intrinsics(intrinsics_file: str | Path | None, first_image: Path, layout: str, where: Path) -> Intrinsics:
     """The ``--intrinsics-file`` of a layout that carries no intrinsics of its own, read for the
-    size of its first image; without one, one line naming the flag (DECISIONS: never guessed)."""
+    size of its first image; without one, one line naming the flag (never guessed: docs/inputs.md)."""
     if intrinsics_file is None:
         raise InputError(
             f"{where}: the {layout} layout holds no camera intrinsics; pass --intrinsics-file FILE "

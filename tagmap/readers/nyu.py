@@ -6,7 +6,7 @@ accepted too) and ``pose.txt`` with one line per colour image in natural order,
 ``tx ty tz qx qy qz qw``: camera-to-world, OpenCV axes, metres (``pose_convention
 world_to_camera`` inverts them). The layout carries no intrinsics (the sample's are in its
 README and the source's ``joinMap.cpp``), so ``--intrinsics-file`` is required: without it the
-reader refuses in one line (DECISIONS: no guessed camera).
+reader refuses in one line (no guessed camera: docs/inputs.md).
 """
 
 from __future__ import annotations

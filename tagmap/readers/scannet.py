@@ -15,7 +15,7 @@ holds ``intrinsics`` (4x4), ``extrinsics`` (camera-to-world per image in the *or
 frame), ``img_paths`` and ``annos.axis_align_matrix``. The pickle is loaded only through the
 allow-listed unpickler (``tagmap.safe_pickle``); anything else in it is refused. Poses are
 moved into the axis-aligned frame of mmdet3d's vertices and boxes: ``T = axis_align @ T_orig``
-(DECISIONS, docs/conventions.md). A 16-bit PNG of an image's stem beside it is its depth (mm);
+(docs/conventions.md, "ScanNet (mmdet3d)"). A 16-bit PNG of an image's stem beside it is its depth (mm);
 the shared sample has none, so the poses stage triangulates points with these poses fixed.
 
 ScanNet's axis-aligned and original frames both have +z up (the alignment turns about z): the

@@ -26,7 +26,7 @@ SFM_MATCHING = ("auto", "sequential", "exhaustive")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
 SFM_DETERMINISTIC = ("auto", "on", "off")
 DEPTH_HOLES = ("ignore", "count")
-GRID_MAX_BYTES = 256  # DECISIONS: at most 256 B of surface information per viewpoint
+GRID_MAX_BYTES = 256  # at most 256 B of surface information per viewpoint (docs/pipeline.md, depth_grid)
 
 
 def input_formats() -> tuple[str, ...]:
@@ -328,7 +328,7 @@ class TaggingOptions(Options):
     def hash_dict(self) -> dict[str, Any]:
         from tagmap.stages.tagging import tagger_identity
 
-        # the device is run-only (DECISIONS: out of the hashes unless it changes numerics); what it
+        # the device is run-only (docs/pipeline.md: out of the hashes unless it changes numerics); what it
         # computes in is hashed, so an autocast option would rebuild the stage
         return {**super().hash_dict(), **tagger_identity(self), "numerics": TAGGER_NUMERICS}
 

@@ -27,7 +27,7 @@ from tagmap.errors import InputError
 # Frusta are drawn this deep (metres) unless a command says otherwise: a far plane of several
 # metres per camera would hide the scene.
 FRUSTUM_DEPTH_M = 0.3
-# At most this many frusta per tag (DECISIONS: viewer).
+# At most this many frusta per tag (docs/viewer.md, "Decisions taken here").
 MAX_FRUSTA_PER_TAG = 200
 
 # Box colour by votes: few votes -> pale yellow, most votes of the tag -> red.
