@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -35,85 +34,26 @@ import numpy as np
 import tagmap
 from tagmap.atomic import atomic_path
 from tagmap.errors import InputError, TagmapError
-from tagmap.viz.scene import (
-    BOX_EDGES,
-    FRUSTUM_DEPTH_M,
-    FRUSTUM_EDGES,
-    AskResult,
-    MapScene,
-    MeshArrays,
-    Proposal,
-    box_corners,
-    frustum_corners,
-    votes_rgb,
+from tagmap.viz.content import (  # noqa: F401  (gather, ExportContent: this module's API before issue 19)
+    FRUSTUM_RGB,
+    GRAPH_RGB,
+    KIND_BOX,
+    KIND_FRUSTUM,
+    KIND_GRAPH,
+    KIND_PATH,
+    MESH_RGB,
+    PATH_RGB,
+    ExportContent,
+    gather,
 )
+from tagmap.viz.scene import BOX_EDGES, FRUSTUM_DEPTH_M, FRUSTUM_EDGES, AskResult, MapScene, box_corners
 
 FORMATS = ("ply", "glb", "rrd")
-KIND_BOX, KIND_FRUSTUM, KIND_GRAPH, KIND_PATH = 0, 1, 2, 3
-FRUSTUM_RGB = (31, 119, 180)
-GRAPH_RGB = (44, 160, 44)
-PATH_RGB = (255, 0, 255)
-MESH_RGB = (180, 180, 180)
 RERUN_EXTRA_MESSAGE = (
     "--format rrd needs the optional extra tagmap[rerun] (rerun-sdk): "
     "pip install 'tagmap[rerun]' (make setup installs it)"
 )
 THUMBNAIL_WIDTH = 160
-
-
-@dataclass
-class ExportContent:
-    boxes: list[tuple[Proposal, tuple[int, int, int]]]
-    frustum_rows: np.ndarray
-    frusta: np.ndarray  # (k, 5, 3)
-    frustum_ids: list[str]
-    graph: tuple[np.ndarray, np.ndarray] | None
-    path: np.ndarray | None
-    goal: dict | None
-    mesh: MeshArrays | None
-    up: tuple[float, float, float]
-    notes: list[str] = field(default_factory=list)
-
-
-def gather(
-    scene: MapScene,
-    tags: Sequence[str] = (),
-    ask: AskResult | None = None,
-    with_mesh: bool = True,
-    max_triangles: int | None = None,
-    frustum_depth_m: float = FRUSTUM_DEPTH_M,
-    progress: bool = False,
-) -> ExportContent:
-    wanted = [scene.require_tag(t) for t in tags]
-    props = scene.all_proposals(wanted or None, progress=progress)
-    boxes: list[tuple[Proposal, tuple[int, int, int]]] = []
-    for tag in wanted or list(props):
-        plist = props.get(tag, [])
-        if not plist:
-            continue
-        lo, hi = min(p.votes for p in plist), max(p.votes for p in plist)
-        boxes.extend((p, votes_rgb(p.votes, lo, hi)) for p in plist)
-    vt = scene.viewpoints
-    if wanted:
-        rows = sorted({int(r) for t in wanted for r in scene.tag_map.observations(t).rows})
-    else:
-        rows = np.flatnonzero(vt.kept).tolist()
-    rows_a = np.asarray(rows, dtype=np.int64)
-    mesh = scene.mesh_arrays(max_triangles) if with_mesh else None
-    content = ExportContent(
-        boxes=boxes,
-        frustum_rows=rows_a,
-        frusta=frustum_corners(vt, rows_a, frustum_depth_m),
-        frustum_ids=[str(vt.viewpoint_id[r]) for r in rows_a],
-        graph=scene.pose_graph(),
-        path=None if ask is None else ask.path_points,
-        goal=None if ask is None else ask.goal,
-        mesh=mesh,
-        up=scene.world_up().vector,
-    )
-    if with_mesh and mesh is None:
-        content.notes.append("the map has no mesh.ply: exported without a mesh")
-    return content
 
 
 # --- PLY -------------------------------------------------------------------------------------------------------
