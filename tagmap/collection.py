@@ -19,7 +19,7 @@ import json
 import math
 import os
 import sys
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -180,34 +180,39 @@ def find(
     """Proposals of ``tag`` in every map below ``root``; with ``near``, each with its nearest
     proposal of ``near`` (``region_region_dist``), kept only within ``within_m`` metres when given."""
     if within_m is not None and near is None:
-        raise InputError("--within needs --near TAG2: within how many metres of which tag?")
+        raise InputError("--within-m needs --near TAG2: within how many metres of which tag?")
     if within_m is not None and not (within_m >= 0 and math.isfinite(within_m)):
-        raise InputError(f"--within must be a distance >= 0 in metres (got {within_m})")
+        raise InputError(f"--within-m must be a distance >= 0 in metres (got {within_m})")
     if not normalise_tag(tag):
         raise InputError("TAG is empty; give a tag such as 'fridge'")
-    root = Path(root)
+    visited, n_maps, skipped = _each_map(Path(root), "find", progress, lambda e: _find_in_map(e, tag, near, within_m))
+    found = [(entry, rows) for entry, rows in visited if rows is not None]
+    matches = [row for _, rows in found for row in rows]
+    localized = sum(int(entry.localized_on_the_fly) for entry, _ in found)
+    return FindResult(matches, n_maps, len(found), localized, skipped)
+
+
+def _each_map(
+    root: Path, desc: str, progress: bool, visit: Callable[[MapEntry], Any]
+) -> tuple[list[tuple[MapEntry, Any]], int, list[tuple[str, str]]]:
+    """``visit`` every map directory below ``root`` (a progress bar on stderr when asked): the
+    maps with what ``visit`` returned, the number of maps, and the (scene, reason) of the maps
+    skipped, unreadable ones and those whose ``visit`` raised a TagmapError."""
     skipped: list[tuple[str, str]] = []
     dirs = _map_dirs(root, skipped)
     iterator: Any = dirs
     if progress:
         from tqdm import tqdm
 
-        iterator = tqdm(dirs, desc="find", unit="map", file=sys.stderr)
-    matches: list[dict] = []
-    with_tag = localized = 0
+        iterator = tqdm(dirs, desc=desc, unit="map", file=sys.stderr)
+    visited: list[tuple[MapEntry, Any]] = []
     for d in iterator:
         entry = MapEntry(root, d)
         try:
-            found = _find_in_map(entry, tag, near, within_m)
+            visited.append((entry, visit(entry)))
         except TagmapError as exc:
             skipped.append((entry.scene, str(exc)))
-            continue
-        if found is None:
-            continue
-        with_tag += 1
-        localized += int(entry.localized_on_the_fly)
-        matches.extend(found)
-    return FindResult(matches, len(dirs), with_tag, localized, skipped)
+    return visited, len(dirs), skipped
 
 
 def _find_in_map(entry: MapEntry, tag: str, near: str | None, within_m: float | None) -> list[dict] | None:
@@ -345,26 +350,11 @@ def catalog_rows(entry: MapEntry, localize: bool = True) -> list[dict]:
 
 def catalog(root: str | os.PathLike, localize: bool = True, progress: bool = False) -> tuple[pa.Table, dict]:
     """One row per (scene, tag) of every map below ``root`` (``schemas/catalog.schema.json``)."""
-    root = Path(root)
-    skipped: list[tuple[str, str]] = []
-    dirs = _map_dirs(root, skipped)
-    iterator: Any = dirs
-    if progress:
-        from tqdm import tqdm
-
-        iterator = tqdm(dirs, desc="catalog", unit="map", file=sys.stderr)
-    rows: list[dict] = []
-    localized = 0
-    for d in iterator:
-        entry = MapEntry(root, d)
-        try:
-            rows.extend(catalog_rows(entry, localize))
-        except TagmapError as exc:
-            skipped.append((entry.scene, str(exc)))
-            continue
-        localized += int(entry.localized_on_the_fly)
+    visited, n_maps, skipped = _each_map(Path(root), "catalog", progress, lambda e: catalog_rows(e, localize))
+    rows = [row for _, map_rows in visited for row in map_rows]
+    localized = sum(int(entry.localized_on_the_fly) for entry, _ in visited)
     table = artifacts.conform(pa.Table.from_pylist(rows, schema=artifacts.arrow_schema("catalog")), "catalog")
-    return table, {"n_maps": len(dirs), "n_rows": table.num_rows, "n_localized": localized, "skipped": skipped}
+    return table, {"n_maps": n_maps, "n_rows": table.num_rows, "n_localized": localized, "skipped": skipped}
 
 
 def write_catalog(path: str | os.PathLike, table: pa.Table) -> Path:

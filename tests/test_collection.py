@@ -128,7 +128,7 @@ def test_cli_find(root):
     text = tagmap_cli("find", root, "bed")
     assert text.returncode == 0 and text.stdout.splitlines()[0].startswith("bedroom\tbed#0\t7 votes")
     bad = tagmap_cli("find", root, "bed", "--within", "2")
-    assert bad.returncode == 2 and "--within needs --near" in bad.stderr
+    assert bad.returncode == 2 and "--within-m needs --near" in bad.stderr
     bad = tagmap_cli("find", root / "notes", "bed")
     assert bad.returncode == 2 and "no map directories" in bad.stderr and "Traceback" not in bad.stderr
 

@@ -49,8 +49,12 @@ class Tagger:
 
     @property
     def vocabulary(self) -> list[str]:
-        """Every tag this tagger can emit."""
-        raise NotImplementedError
+        """Every tag this tagger can emit: a tagger with a fixed list sets ``self._vocabulary``,
+        others override this."""
+        fixed = getattr(self, "_vocabulary", None)
+        if fixed is None:
+            raise NotImplementedError
+        return list(fixed)
 
     def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
         """Per input, the (tag, confidence) pairs it fires, confidence in [0, 1].
@@ -75,4 +79,14 @@ class Tagger:
 
     def describe(self) -> dict:
         """JSON-serialisable description for the manifest (id, version, options)."""
-        return {"name": self.name, "version": self.version, "id": self.tagger_id, "device": self.device}
+        return {
+            "name": self.name,
+            "version": self.version,
+            "id": self.tagger_id,
+            "device": self.device,
+            **self.described_options(),
+        }
+
+    def described_options(self) -> dict:
+        """The tagger's own settings in ``describe`` (after name, version, id and device)."""
+        return {}

@@ -298,13 +298,8 @@ class EfficientNetLite0Tagger(Tagger):
         _fold_batch_norms(model)
         return model.to(self._torch_device)
 
-    @property
-    def vocabulary(self) -> list[str]:
-        return list(self._vocabulary)
-
-    def describe(self) -> dict:
-        d = super().describe()
-        d.update(
+    def described_options(self) -> dict:
+        return dict(
             batch_size=self.batch_size,
             probability_floor=self.probability_floor,
             implausible_floor=self.implausible_floor,
@@ -315,7 +310,6 @@ class EfficientNetLite0Tagger(Tagger):
             tag_table_sha256=hashlib.sha256(self.tag_table_path.read_bytes()).hexdigest(),
             indoor_table_sha256=hashlib.sha256(INDOOR_FILE.read_bytes()).hexdigest(),
         )
-        return d
 
     # -- preprocessing -----------------------------------------------------------------
 

@@ -173,20 +173,14 @@ class LabelsTagger(Tagger):
         ids = np.fromiter(self.table.keys(), dtype=np.int64)
         self._id_to_tag[ids] = [tag_index[self.table[i]] for i in ids]
 
-    @property
-    def vocabulary(self) -> list[str]:
-        return list(self._vocabulary)
-
-    def describe(self) -> dict:
-        d = super().describe()
-        d.update(
+    def described_options(self) -> dict:
+        return dict(
             source=self.source,
             min_pixel_fraction=self.min_pixel_fraction,
             false_positive_rate=self.false_positive_rate,
             false_negative_rate=self.false_negative_rate,
             seed=self.seed,
         )
-        return d
 
     def tag_fractions(self, labels: np.ndarray, path: str | None = None) -> np.ndarray:
         """``(T,)`` per vocabulary tag: pixel share of its instances that pass the size floor."""
