@@ -9,12 +9,13 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from viewpoint_helpers import viewpoint_table
 
 from tagmap import artifacts
 from tagmap.cli import main
 from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.tag_map import TagMap
-from tagmap.viewpoints import ViewpointTable, look_at
+from tagmap.viewpoints import look_at
 
 POSES = [
     look_at([0, 0, 0], [1, 0, 0]),
@@ -25,25 +26,8 @@ POSES = [
 
 
 def small_map(kept=(True, True, True, False)) -> TagMap:
-    n = len(POSES)
-    vt = ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)],
-        image_path=[f"images/{i}.png" for i in range(n)],
-        T_world_cam=np.stack(POSES),
-        fx=np.full(n, 200.0),
-        fy=np.full(n, 200.0),
-        cx=np.full(n, 50.0),
-        cy=np.full(n, 50.0),
-        width=np.full(n, 100),
-        height=np.full(n, 100),
-        near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0),
-        depth_mean_m=np.ones(n),
-        depth_median_m=np.ones(n),
-        depth_p80_m=np.full(n, 4.0),
-        kept=np.array(kept),
-        filter_reason=[None if k else "mean depth 0.10 m < 0.6 m" for k in kept],
-    )
+    reasons = [None if k else "mean depth 0.10 m < 0.6 m" for k in kept]
+    vt = viewpoint_table(POSES, image_path="images/{i}.png", kept=kept, filter_reason=reasons)
     return TagMap.from_dict(vt, {"mug": {"v0": 0.9, "v1": 0.8, "v2": 0.4}, "sofa": ["v2", "v3"], "lamp": ["v1"]})
 
 

@@ -17,6 +17,7 @@ import itertools
 import numpy as np
 import pytest
 from sklearn.cluster import DBSCAN
+from viewpoint_helpers import viewpoint_table
 
 from tagmap.errors import TagmapError
 from tagmap.localization.clustering import grid_dbscan
@@ -165,24 +166,8 @@ def test_frustum_index_equals_reference_voxels(lattice):
 
 
 def test_frustum_index_marks_oversize_and_raises_like_the_reference():
-    vt = ViewpointTable(
-        viewpoint_id=["a", "b"],
-        image_path=["a.png", "b.png"],
-        T_world_cam=np.stack([look_at([0, 0, 0], [1, 0, 0]), look_at([0, 0, 0], [0, 1, 0])]),
-        fx=[100.0, 100.0],
-        fy=[100.0, 100.0],
-        cx=[50.0, 50.0],
-        cy=[50.0, 50.0],
-        width=[100, 100],
-        height=[100, 100],
-        near_m=[0.2, 0.2],
-        far_m=[100.0, 3.0],
-        depth_mean_m=[1.0, 1.0],
-        depth_median_m=[1.0, 1.0],
-        depth_p80_m=[1.0, 1.0],
-        kept=[True, True],
-        filter_reason=[None, None],
-    )
+    poses = [look_at([0, 0, 0], [1, 0, 0]), look_at([0, 0, 0], [0, 1, 0])]
+    vt = viewpoint_table(poses, fx=100.0, far=[100.0, 3.0], depth_p80=1.0, ids=["a", "b"], image_path="{i}.png")
     tm = TagMap.from_dict(vt, {"sky": ["a"], "mug": ["b"]})
     params = LocalizationParams(far_cap_m=100.0, max_frustum_voxels=100_000)
     with pytest.raises(TagmapError) as ref:
@@ -269,24 +254,7 @@ def test_random_maps_give_identical_tables(seed, lattice):
 
 def test_hand_built_cases_identical():
     cam = [look_at([0, 0, 0], [1, 0, 0]), look_at([2, -2, 0], [0, 1, 0]), look_at([50, 50, 0], [1, 0, 0])]
-    vt = ViewpointTable(
-        viewpoint_id=["v0", "v1", "v2"],
-        image_path=["a", "b", "c"],
-        T_world_cam=np.stack(cam),
-        fx=[200.0] * 3,
-        fy=[200.0] * 3,
-        cx=[50.0, 0.0, 50.0],
-        cy=[50.0] * 3,
-        width=[100] * 3,
-        height=[100] * 3,
-        near_m=[0.2] * 3,
-        far_m=[4.0] * 3,
-        depth_mean_m=[1.0] * 3,
-        depth_median_m=[1.0] * 3,
-        depth_p80_m=[4.0] * 3,
-        kept=[True] * 3,
-        filter_reason=[None] * 3,
-    )
+    vt = viewpoint_table(cam, cx=[50.0, 0.0, 50.0], image_path=["a", "b", "c"])
     tm = TagMap.from_dict(vt, {"mug": {"v0": 0.9, "v1": 0.5, "v2": 0.2}, "lamp": ["v1"], "door": ["v2"]})
     for params in PARAMS:
         assert localize_all(tm, params).equals(localize_all_reference(tm, params))
@@ -328,25 +296,10 @@ def test_sevenscenes_trajectory_identical(sevenscenes):
     depth = np.stack([np.asarray(Image.open(frames / f"{i}.depth.png"), dtype=np.float32) / 1000.0 for i in ids])
     depth[depth >= 65.0] = 0.0
     far = np.array([np.percentile(d[d > 0], 80) for d in depth])
-    n = len(ids)
-    vt = ViewpointTable(
-        viewpoint_id=ids,
+    vt = viewpoint_table(
+        T, fx=FX, fy=FY, cx=CX, cy=CY, width=W, height=H, near=NEAR, far=far, ids=ids,
         image_path=[f"{i}.color.jpg" for i in ids],
-        T_world_cam=T,
-        fx=np.full(n, FX),
-        fy=np.full(n, FY),
-        cx=np.full(n, CX),
-        cy=np.full(n, CY),
-        width=np.full(n, W),
-        height=np.full(n, H),
-        near_m=np.full(n, NEAR),
-        far_m=far,
-        depth_mean_m=np.full(n, 1.0),
-        depth_median_m=np.full(n, 1.0),
-        depth_p80_m=far,
-        kept=np.ones(n, bool),
-        filter_reason=[None] * n,
-    )
+    )  # fmt: skip
     points = sample_points(vt, depth, 30)
     sees = seeing_viewpoints(vt, depth, points)
     views, pts = np.nonzero(sees)

@@ -9,6 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pyarrow.parquet as pq
 import pytest
+from viewpoint_helpers import viewpoint_table
 
 from tagmap import artifacts
 from tagmap.depth import depth_statistics
@@ -30,26 +31,7 @@ L = LocalizationOptions
 
 
 def table(poses, far=6.0, fx=100.0, w=100, h=100, grids=None) -> ViewpointTable:
-    n = len(poses)
-    return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)],
-        image_path=[f"img{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses),
-        fx=np.full(n, fx),
-        fy=np.full(n, fx),
-        cx=np.full(n, w / 2),
-        cy=np.full(n, h / 2),
-        width=np.full(n, w),
-        height=np.full(n, h),
-        near_m=np.full(n, 0.2),
-        far_m=np.full(n, far),
-        depth_mean_m=np.full(n, 1.0),
-        depth_median_m=np.full(n, 1.0),
-        depth_p80_m=np.full(n, far),
-        kept=np.ones(n, bool),
-        filter_reason=[None] * n,
-        depth_grid=grids,
-    )
+    return viewpoint_table(poses, fx=fx, width=w, height=h, far=far, depth_grid=grids)
 
 
 # --- surface grids ---------------------------------------------------------------------------------

@@ -13,6 +13,7 @@ import numpy as np
 import pandas as pd
 import pytest
 from sklearn.cluster import DBSCAN
+from viewpoint_helpers import viewpoint_table
 
 from tagmap import artifacts
 from tagmap.errors import TagmapError
@@ -29,25 +30,7 @@ PAPER = LocalizationOptions.preset("paper")  # the assertions below are the pape
 
 
 def table(poses, far=4.0, fx=200.0, w=100, h=100, cx=None, cy=None, kept=None, ids=None) -> ViewpointTable:
-    n = len(poses)
-    return ViewpointTable(
-        viewpoint_id=ids or [f"v{i}" for i in range(n)],
-        image_path=[f"img{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses),
-        fx=np.full(n, fx),
-        fy=np.full(n, fx),
-        cx=np.full(n, w / 2 if cx is None else cx),
-        cy=np.full(n, h / 2 if cy is None else cy),
-        width=np.full(n, w),
-        height=np.full(n, h),
-        near_m=np.full(n, 0.2),
-        far_m=np.broadcast_to(far, n),
-        depth_mean_m=np.full(n, 1.0),
-        depth_median_m=np.full(n, 1.0),
-        depth_p80_m=np.broadcast_to(far, n),
-        kept=np.ones(n, bool) if kept is None else kept,
-        filter_reason=[None] * n,
-    )
+    return viewpoint_table(poses, fx=fx, width=w, height=h, cx=cx, cy=cy, far=far, kept=kept, ids=ids)
 
 
 def oracle_voxels(vt: ViewpointTable, row: int, far: float, s: float = S) -> set[tuple[int, int, int]]:

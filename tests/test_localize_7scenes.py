@@ -15,6 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 from PIL import Image
+from viewpoint_helpers import viewpoint_table
 
 from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.tag_map import TagMap
@@ -37,25 +38,11 @@ def kitchen(sevenscenes):
     depth = np.stack([np.asarray(Image.open(frames / f"{i}.depth.png"), dtype=np.float32) / 1000.0 for i in ids])
     depth[depth >= 65.0] = 0.0  # 65535 = invalid in some Kinect exports
     far = np.array([np.percentile(d[d > 0], 80) for d in depth])
-    n = len(ids)
-    vt = ViewpointTable(
-        viewpoint_id=ids,
+    vt = viewpoint_table(
+        T, fx=FX, fy=FY, cx=CX, cy=CY, width=W, height=H, near=NEAR, far=far, ids=ids,
         image_path=[f"frames/{i}.color.jpg" for i in ids],
-        T_world_cam=T,
-        fx=np.full(n, FX),
-        fy=np.full(n, FY),
-        cx=np.full(n, CX),
-        cy=np.full(n, CY),
-        width=np.full(n, W),
-        height=np.full(n, H),
-        near_m=np.full(n, NEAR),
-        far_m=far,
-        depth_mean_m=[d[d > 0].mean() for d in depth],
-        depth_median_m=[np.median(d[d > 0]) for d in depth],
-        depth_p80_m=far,
-        kept=np.ones(n, bool),
-        filter_reason=[None] * n,
-    )
+        depth_mean=[d[d > 0].mean() for d in depth], depth_median=[np.median(d[d > 0]) for d in depth],
+    )  # fmt: skip
     return vt, depth
 
 

@@ -14,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from viewpoint_helpers import viewpoint_table
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "paper_golden.json").read_text())
 
 
 def synthetic_map():
     from tagmap.tag_map import TagMap
-    from tagmap.viewpoints import ViewpointTable, look_at
+    from tagmap.viewpoints import look_at
 
     rng = np.random.default_rng(1234)
     n = 90
@@ -48,24 +49,11 @@ def synthetic_map():
                     break
     far = rng.uniform(2.5, 5.0, n)
     far[3] = np.nan
-    vt = ViewpointTable(
-        viewpoint_id=[f"v{i:02d}" for i in range(n)],
-        image_path=[f"img{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses),
-        fx=np.full(n, 160.0),
-        fy=np.full(n, 160.0),
-        cx=np.full(n, 80.0),
-        cy=np.full(n, 60.0),
-        width=np.full(n, 160),
-        height=np.full(n, 120),
-        near_m=np.full(n, 0.2),
-        far_m=far,
-        depth_mean_m=np.full(n, 2.0),
-        depth_median_m=np.full(n, 2.0),
-        depth_p80_m=far,
-        kept=np.array([i % 11 != 5 for i in range(n)]),
-        filter_reason=[None if i % 11 != 5 else "near" for i in range(n)],
-    )
+    kept = [i % 11 != 5 for i in range(n)]
+    vt = viewpoint_table(
+        poses, fx=160.0, width=160, height=120, far=far, depth_mean=2.0, kept=kept,
+        filter_reason=[None if k else "near" for k in kept], ids=[f"v{i:02d}" for i in range(n)],
+    )  # fmt: skip
     return TagMap(vt, tags, vids, conf)
 
 

@@ -10,6 +10,7 @@ import numpy as np
 import open3d as o3d
 import pyarrow as pa
 import pytest
+from viewpoint_helpers import viewpoint_table
 
 from tagmap import artifacts
 from tagmap.errors import InputError
@@ -18,27 +19,9 @@ from tagmap.viewpoints import ViewpointTable
 
 
 def viewpoints_at(centres, kept=None) -> ViewpointTable:
-    n = len(centres)
-    T = np.tile(np.eye(4), (n, 1, 1))
+    T = np.tile(np.eye(4), (len(centres), 1, 1))
     T[:, :3, 3] = centres
-    return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)],
-        image_path=[""] * n,
-        T_world_cam=T,
-        fx=np.full(n, 500.0),
-        fy=np.full(n, 500.0),
-        cx=np.full(n, 320.0),
-        cy=np.full(n, 240.0),
-        width=np.full(n, 640),
-        height=np.full(n, 480),
-        near_m=np.full(n, 0.2),
-        far_m=np.full(n, 3.0),
-        depth_mean_m=np.ones(n),
-        depth_median_m=np.ones(n),
-        depth_p80_m=np.ones(n),
-        kept=np.ones(n, bool) if kept is None else kept,
-        filter_reason=[None] * n,
-    )
+    return viewpoint_table(T, fx=500.0, width=640, height=480, far=3.0, depth_p80=1.0, kept=kept, image_path="")
 
 
 def wall(x0=0.95, x1=1.05, y0=-1.0, y1=0.5, z0=0.0, z1=2.0) -> o3d.geometry.TriangleMesh:

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 import math
 
-import numpy as np
 import pyarrow as pa
 import pytest
+from viewpoint_helpers import viewpoint_table
 
 from tagmap import artifacts
 from tagmap.localization import localize_all
@@ -18,25 +18,7 @@ from tagmap.viewpoints import ViewpointTable, look_at
 
 
 def viewpoints(poses) -> ViewpointTable:
-    n = len(poses)
-    return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)],
-        image_path=[f"{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses),
-        fx=np.full(n, 200.0),
-        fy=np.full(n, 200.0),
-        cx=np.full(n, 50.0),
-        cy=np.full(n, 50.0),
-        width=np.full(n, 100),
-        height=np.full(n, 100),
-        near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0),
-        depth_mean_m=np.ones(n),
-        depth_median_m=np.ones(n),
-        depth_p80_m=np.ones(n),
-        kept=np.ones(n, bool),
-        filter_reason=[None] * n,
-    )
+    return viewpoint_table(poses, image_path="{i}.png", depth_p80=1.0)
 
 
 @pytest.fixture

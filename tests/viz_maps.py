@@ -8,6 +8,7 @@ from pathlib import Path
 
 import numpy as np
 import pyarrow as pa
+from viewpoint_helpers import viewpoint_table
 
 from tagmap import artifacts
 from tagmap.tag_map import TagMap
@@ -62,24 +63,8 @@ def room_viewpoints(
             R[:3, :3] = rotation
             T = R @ T
         poses.append(T)
-    return ViewpointTable(
-        viewpoint_id=[f"v{i}" for i in range(n)],
-        image_path=[f"{image_dir}/v{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses),
-        fx=np.full(n, 160.0),
-        fy=np.full(n, 160.0),
-        cx=np.full(n, 80.0),
-        cy=np.full(n, 60.0),
-        width=np.full(n, 160),
-        height=np.full(n, 120),
-        near_m=np.full(n, 0.2),
-        far_m=np.full(n, 4.0),
-        depth_mean_m=np.full(n, 2.0),
-        depth_median_m=np.full(n, 2.0),
-        depth_p80_m=np.full(n, 3.0),
-        kept=np.ones(n, bool),
-        filter_reason=[None] * n,
-    )
+    path = image_dir + "/v{i}.png"
+    return viewpoint_table(poses, fx=160.0, width=160, height=120, depth_mean=2.0, depth_p80=3.0, image_path=path)
 
 
 def proposals_table(proposals: dict = PROPOSALS) -> pa.Table:
