@@ -61,20 +61,14 @@ def add_options(
 
 
 class _OnOffFlag(argparse.Action):
-    """An option on by default: ``--NAME``, ``--NAME true|false`` (as Luigi spells it) and
-    ``--no-NAME``."""
+    """An option on by default, as Luigi spells it: ``--NAME`` or ``--NAME true|false`` (``_add_flag``
+    adds ``--no-NAME`` beside it)."""
 
     def __init__(self, option_strings: list[str], dest: str, **kwargs: Any) -> None:
-        strings = [*option_strings, *(f"--no-{s[2:]}" for s in option_strings if s.startswith("--"))]
         kwargs.pop("metavar", None)
-        super().__init__(strings, dest, nargs="?", metavar="true|false", **kwargs)
+        super().__init__(option_strings, dest, nargs="?", metavar="true|false", **kwargs)
 
     def __call__(self, parser: Any, namespace: Any, values: Any, option_string: str | None = None) -> None:
-        if option_string is not None and option_string.startswith("--no-"):
-            if values is not None:
-                parser.error(f"{option_string} takes no value")
-            setattr(namespace, self.dest, False)
-            return
         text = "true" if values is None else str(values).strip().lower()
         if text not in ("true", "false", "1", "0", "yes", "no"):
             parser.error(f"argument {option_string}: expected true or false, got {values!r}")
@@ -90,6 +84,8 @@ def _add_flag(group: Any, f: Any, bool_values: bool = False) -> None:
         on_off = _OnOffFlag if bool_values else argparse.BooleanOptionalAction
         kwargs["action"] = on_off if f.default else "store_true"
         shown = f"{f.help} (default on)" if f.default else f.help
+        if bool_values and f.default:
+            shown = f"{f.help} (default on; --no-{f.flag[2:]} = false)"
     else:
         kwargs["type"] = _TYPES[f.kind]
         kwargs["metavar"] = f.metavar or f.name.split("_")[-1].upper()
@@ -100,6 +96,10 @@ def _add_flag(group: Any, f: Any, bool_values: bool = False) -> None:
         shown = f"{f.help} (default {default})" if default is not None else f.help
     kwargs["default"] = argparse.SUPPRESS  # the options class has the default (explicit flags stand out)
     group.add_argument(f.flag, help=argparse.SUPPRESS if f.experimental else shown, **kwargs)
+    if kwargs.get("action") is _OnOffFlag:
+        group.add_argument(
+            f"--no-{f.flag[2:]}", dest=f.name, action="store_false", default=argparse.SUPPRESS, help=argparse.SUPPRESS
+        )
     for alias in f.aliases:  # older spellings keep working, out of the help
         alias_kwargs = {k: v for k, v in kwargs.items() if k != "metavar"}
         group.add_argument(alias, help=argparse.SUPPRESS, **alias_kwargs)

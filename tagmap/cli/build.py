@@ -27,6 +27,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     p = subparsers.add_parser(
         "build",
+        usage="tagmap build SCENE OUT [options]",
         help="build a scene's map without Luigi (the same folders as BuildTagMap)",
         description=__doc__.split("\n\n", 1)[1].replace("``", "").split("\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
