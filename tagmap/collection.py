@@ -227,19 +227,19 @@ def _find_in_map(entry: MapEntry, tag: str, near: str | None, within_m: float | 
     own = sorted((r for r in rows if r["tag"] in tags), key=lambda r: (r["tag"], _rank(r["proposal_id"])))
     out = []
     base = {"scene": entry.scene, "map_dir": str(entry.map_dir.resolve())}
+
+    def match(r: dict, near_match: dict | None) -> dict:
+        return {
+            **base,
+            "tag": r["tag"],
+            "proposal_id": r["proposal_id"],
+            "box": _box(r),
+            "votes": int(r["votes"]),
+            "near": near_match,
+        }
+
     if not near:
-        for r in own:
-            out.append(
-                {
-                    **base,
-                    "tag": r["tag"],
-                    "proposal_id": r["proposal_id"],
-                    "box": _box(r),
-                    "votes": int(r["votes"]),
-                    "near": None,
-                }
-            )
-        return out
+        return [match(r, None) for r in own]
     others = [r for r in rows if r["tag"] in near_tags and r["proposal_id"] not in {o["proposal_id"] for o in own}]
     if not own or not others:
         return []
@@ -254,16 +254,7 @@ def _find_in_map(entry: MapEntry, tag: str, near: str | None, within_m: float | 
                 best = {"proposal_id": o["proposal_id"], "distance_m": float(d["distance_m"]), "method": d["method"]}
         if best is None or (within_m is not None and best["distance_m"] > within_m):
             continue
-        out.append(
-            {
-                **base,
-                "tag": r["tag"],
-                "proposal_id": r["proposal_id"],
-                "box": _box(r),
-                "votes": int(r["votes"]),
-                "near": best,
-            }
-        )
+        out.append(match(r, best))
     return out
 
 
