@@ -148,7 +148,7 @@ def simulate_views(
 
     scene = prefix if isinstance(prefix, MMDet3DScene) else read_mmdet3d(Path(prefix))
     if n_yaws < 1 or not spacing_m > 0 or not 0 < scale <= 1:
-        raise InputError("simulate-views: --yaws must be >= 1, --spacing > 0 and --scale in (0, 1]")
+        raise InputError("simulate-views: --yaws must be >= 1, --spacing-m > 0 and --scale in (0, 1]")
     base = scene.intrinsics or Intrinsics(1169.6, 1167.1, 646.3, 489.9, 1296, 968)
     w, h = max(16, int(round(base.width * scale))), max(16, int(round(base.height * scale)))
     intr = base.scaled(w, h)

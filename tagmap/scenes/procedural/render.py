@@ -290,7 +290,7 @@ def render_walkthrough(
     if n_frames < 1:
         raise InputError(f"--frames {n_frames}: render at least one frame")
     if width < 16 or height < 16:
-        raise InputError(f"--width/--height {width}x{height}: images must be at least 16x16 pixels")
+        raise InputError(f"--width-px/--height-px {width}x{height}: images must be at least 16x16 pixels")
     out_dir = Path(out_dir)
     _prepare_output(out_dir)
     intrinsics = default_intrinsics(width, height, hfov_deg)
