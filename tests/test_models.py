@@ -233,9 +233,10 @@ def test_tag_by_name_reproduces_the_reference_tags_offline(downloaded, ram_refer
     env = downloaded
     ref = np.load(ram_reference / "tiny_ram_plus_io.npz")
     photo = shared_data / "7scenes_redkitchen_tsdf_subset" / "frames" / "frame-000000.color.jpg"
-    result = env.tagmap(
-        "tag", "--tagger", "ram_plus", "--tagger-model", "tiny_ram_plus_test", str(photo), "--json", HF_HUB_OFFLINE="1"
-    )
+    result = env.tagmap(  # the reference is one pass over the full image: no crop ensemble
+        "tag", "--tagger", "ram_plus", "--tagger-model", "tiny_ram_plus_test", "--no-crop-ensemble", str(photo),
+        "--json", HF_HUB_OFFLINE="1",
+    )  # fmt: skip
     assert result.returncode == 0, result.stderr
     tags = [t["tag"] for t in json.loads(result.stdout)[0]["tags"]]
     assert " | ".join(tags) == str(ref["tags"][0])
@@ -427,7 +428,9 @@ def test_space_repository_and_a_pickled_checkpoint_converted_with_trust(fresh, r
     assert fresh.tagmap("models", "verify", "tiny_ram_test").returncode == 0
     ref = np.load(ram_reference / "tiny_ram_io.npz")
     photo = shared_data / "7scenes_redkitchen_tsdf_subset" / "frames" / "frame-000000.color.jpg"
-    tagged = fresh.tagmap("tag", "--tagger", "ram", "--tagger-model", "tiny_ram_test", str(photo), "--json")
+    tagged = fresh.tagmap(
+        "tag", "--tagger", "ram", "--tagger-model", "tiny_ram_test", "--no-crop-ensemble", str(photo), "--json"
+    )
     assert tagged.returncode == 0, tagged.stderr
     assert " | ".join(t["tag"] for t in json.loads(tagged.stdout)[0]["tags"]) == str(ref["tags"][0])
     fresh.assert_loopback_only()

@@ -467,6 +467,7 @@ def test_tagmap_tag_command_reproduces_reference_tags_from_photo_files(
         str(ram_reference / f"{stem}.pth"),
         "--model-config",
         str(ram_reference / f"{stem}_config.json"),
+        "--no-crop-ensemble",  # the reference tags are one pass over the full image
         *map(str, photos),
         "--json",
     ]
