@@ -18,6 +18,7 @@ from typing import Any, ClassVar
 from tagmap.errors import InputError
 from tagmap.localization.options import LocalizationOptions, far_cap_option
 from tagmap.options import Options, option
+from tagmap.taggers import LABELS_MIN_PIXEL_FRACTION
 
 POSE_MODES = ("auto", "sfm", "sfm-aligned")
 POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
@@ -25,7 +26,7 @@ SFM_MATCHING = ("auto", "sequential", "exhaustive")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
 SFM_DETERMINISTIC = ("auto", "on", "off")
 DEPTH_HOLES = ("ignore", "count")
-GRID_MAX_BYTES = 256  # DECISIONS: at most 256 B of surface information per viewpoint
+GRID_MAX_BYTES = 256  # at most 256 B of surface information per viewpoint (docs/pipeline.md, depth_grid)
 
 
 def input_formats() -> tuple[str, ...]:
@@ -311,7 +312,10 @@ class TaggingOptions(Options):
         exclusive_maximum=0.5,
     )
     labels_min_pixel_fraction: float | None = option(
-        None, "labels tagger: an instance must cover this share of the image (default 0.01)", minimum=0.0, example=0.01
+        None,
+        f"labels tagger: an instance must cover this share of the image (default {LABELS_MIN_PIXEL_FRACTION:g})",
+        minimum=0.0,
+        example=LABELS_MIN_PIXEL_FRACTION,
     )
     labels_false_positive_rate: float | None = option(
         None, "labels tagger: simulated false positive rate (default 0)", minimum=0.0, maximum=1.0, example=0.0
@@ -324,7 +328,7 @@ class TaggingOptions(Options):
     def hash_dict(self) -> dict[str, Any]:
         from tagmap.stages.tagging import tagger_identity
 
-        # the device is run-only (DECISIONS: out of the hashes unless it changes numerics); what it
+        # the device is run-only (docs/pipeline.md: out of the hashes unless it changes numerics); what it
         # computes in is hashed, so an autocast option would rebuild the stage
         return {**super().hash_dict(), **tagger_identity(self), "numerics": TAGGER_NUMERICS}
 
