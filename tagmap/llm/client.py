@@ -237,7 +237,7 @@ class ChatSession:
         elif isinstance(exc, openai.APITimeoutError):
             msg = (
                 f"the LLM server at {url} did not answer within {self.config.timeout_s:g} s "
-                f"({tries}); check that it is running, or raise --timeout"
+                f"({tries}); check that it is running, or raise --timeout-s"
             )
         elif isinstance(exc, openai.APIConnectionError):
             cause = exc.__cause__ or exc
