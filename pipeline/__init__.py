@@ -4,16 +4,16 @@ One scene::
 
     luigi --module pipeline BuildTagMap --scene-dir SCENE --out-dir OUT [--tagger NAME] --local-scheduler
 
-runs the stages ingest -> poses (SfM, or skipped when the input has poses) -> mesh -> depth
-filter -> tagging -> export -> pose graph -> proposals, each one task with one atomic folder
+runs the stages ingest -> poses (SfM, or skipped when the input has poses) -> keyframes -> mesh ->
+depth filter -> tagging -> export -> pose graph -> proposals, each one task with one atomic folder
 ``OUT/stages/<stage>-<hash>/``, then publishes the final artifacts with fixed names in OUT
 (``viewpoints.parquet``, ``tags.parquet``, ``proposals.parquet``, ``pose_graph_nodes.parquet``,
 ``pose_graph_edges.parquet``, ``mesh.ply``, ``sparse/`` when SfM ran, ``manifest.json``). The
 first run ends with Luigi's summary::
 
     ===== Luigi Execution Summary =====
-    Scheduled 9 tasks of which:
-    * 9 ran successfully:
+    Scheduled 10 tasks of which:
+    * 10 ran successfully:
         - 1 BuildTagMap(...)
         - 1 tagmap.DepthFilter(...)
         ...
@@ -62,6 +62,7 @@ from pipeline.tasks import (
     DepthFilter,
     Export,
     Ingest,
+    Keyframes,
     Mesh,
     PoseGraph,
     Poses,
@@ -79,6 +80,7 @@ __all__ = [
     "BuildTagMaps",
     "Ingest",
     "Poses",
+    "Keyframes",
     "Mesh",
     "DepthFilter",
     "Tagging",
@@ -128,7 +130,7 @@ class PublishedTarget(luigi.Target):
 
 
 class BuildTagMap(SceneTask, stage_parameters()):
-    """Build the map directory of one scene (all eight stages, then publish)."""
+    """Build the map directory of one scene (all nine stages, then publish)."""
 
     task_namespace = ""
 

@@ -23,6 +23,7 @@ PIPELINE_DOC = REPO / "docs" / "pipeline.md"
 STAGE_TITLES = {
     "ingest": "1 ingest",
     "poses": "2 poses (SfM)",
+    "keyframes": "2b keyframes",
     "mesh": "3 mesh",
     "depth": "4 depth statistics and filter",
     "tagging": "5 tagging",

@@ -158,6 +158,12 @@ class Poses(StageTask, stage_parameters("poses")):
     stage = "poses"
 
 
+class Keyframes(StageTask, stage_parameters("keyframes")):
+    """Stage 2b: the frames that add views (``keyframes.json``); later stages see only these."""
+
+    stage = "keyframes"
+
+
 class Mesh(StageTask, stage_parameters("mesh")):
     """Stage 3: ``mesh.ply`` in the metric world frame; an empty mesh fails the stage."""
 

@@ -96,10 +96,21 @@ def build_run_manifest(
         stages={stage: {"hash": h, "dir": f"{STAGES_DIR}/{stage}-{h}"} for stage, h in stage_hashes.items()},
         inputs={"scene": dict(fingerprint)},
         scale={k: poses_record.get(k) for k in scale_keys if k in poses_record},
+        keyframes=keyframes_summary(outputs["keyframes"].record()),
         depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources")},
         pose_graph=outputs["pose_graph"].record(),
         proposals={k: v for k, v in outputs["proposals"].record().items() if k != "params"},
     )
+
+
+KEYFRAME_KEYS = ("enabled", "why", "n_frames", "n_keyframes", "n_dropped")
+KEYFRAME_RULE_KEYS = ("max_translation_m", "max_rotation_deg", "min_overlap", "reasons")
+
+
+def keyframes_summary(record: Mapping[str, Any]) -> dict[str, Any]:
+    """The manifest's ``keyframes``: on or off and why, the counts and, when on, the rule."""
+    keys = KEYFRAME_KEYS + (KEYFRAME_RULE_KEYS if record.get("enabled") else ())
+    return {k: record[k] for k in keys if k in record}
 
 
 def image_base(out_dir: Path, scene_dir: str | os.PathLike, image_paths: list[str]) -> dict[str, Any]:

@@ -30,12 +30,13 @@ from typing import Any
 
 from tagmap.errors import TagmapError
 
-STAGES = ("ingest", "poses", "mesh", "depth", "tagging", "export", "pose_graph", "proposals")
+STAGES = ("ingest", "poses", "keyframes", "mesh", "depth", "tagging", "export", "pose_graph", "proposals")
 UPSTREAM: dict[str, tuple[str, ...]] = {
     "ingest": (),
     "poses": ("ingest",),
-    "mesh": ("ingest", "poses"),
-    "depth": ("ingest", "poses", "mesh"),
+    "keyframes": ("ingest", "poses"),  # the frames every later stage sees
+    "mesh": ("ingest", "poses", "keyframes"),
+    "depth": ("ingest", "poses", "mesh", "keyframes"),
     "tagging": ("ingest", "depth"),
     "export": ("depth", "tagging"),
     "pose_graph": ("depth", "mesh"),  # the kept views and the mesh, not the tags: re-tagging keeps it

@@ -16,7 +16,7 @@ from tagmap.atomic import write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import DepthOptions
 
-UPSTREAM = ("ingest", "poses", "mesh")
+UPSTREAM = ("ingest", "poses", "mesh", "keyframes")
 VIEWPOINTS_FILE = "viewpoints.stage.parquet"  # never mistaken for the published file
 RECORD_FILE = "depth.json"
 
@@ -43,7 +43,7 @@ def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context
     from tagmap.surface import GridLayout
 
     frames = inputs["ingest"].frames()
-    viewpoints = inputs["poses"].viewpoints()
+    viewpoints = inputs["keyframes"].select(inputs["poses"].viewpoints())  # frames left out are not viewpoints
     _, sfm_points = inputs["poses"].sfm_points()
     mesh = None if frames.has_depth else inputs["mesh"].mesh()
     ids = [str(v) for v in viewpoints.viewpoint_id]

@@ -1,5 +1,5 @@
-"""Stage 3, mesh: ``mesh.ply`` in the metric world frame (open3d TSDF fusion of depth, else
-Poisson on the SfM points); an empty mesh fails the stage."""
+"""Stage 3, mesh: ``mesh.ply`` in the metric world frame (open3d TSDF fusion of the keyframes'
+depth, else Poisson on the SfM points); an empty mesh fails the stage."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ from typing import Any
 from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import MeshOptions
 
-UPSTREAM = ("ingest", "poses")
+UPSTREAM = ("ingest", "poses", "keyframes")
 MESH_FILE = "mesh.stage.ply"  # not the published name
 
 
@@ -33,7 +33,7 @@ def run(options: MeshOptions, inputs: Mapping[str, Any], out_dir: Path, context:
     from tagmap.mesh import build_mesh, write_mesh_atomic
 
     frames = inputs["ingest"].frames()
-    viewpoints = inputs["poses"].viewpoints()
+    viewpoints = inputs["keyframes"].select(inputs["poses"].viewpoints())
     sfm_points, _ = inputs["poses"].sfm_points()
     ids = [str(v) for v in viewpoints.viewpoint_id]
     sub = frames.with_frames([frames.by_id(v) for v in ids])

@@ -24,6 +24,7 @@ POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
 SFM_MATCHING = ("auto", "sequential", "exhaustive")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
 DEPTH_HOLES = ("ignore", "count")
+KEYFRAME_MODES = ("auto", "true", "false")
 GRID_MAX_BYTES = 256  # DECISIONS: at most 256 B of surface information per viewpoint
 
 
@@ -115,6 +116,40 @@ class SfmOptions(Options):
         example=1.0,
     )
     assume_metric: bool = option(False, "accept an SfM (or input COLMAP) model as metric without depth or --scale")
+
+
+@dataclass(frozen=True)
+class KeyframeOptions(Options):
+    """Stage 2b (keyframes): the frames that add views (``tagmap.keyframes``); the others are left
+    out of every later stage (mesh, depth statistics, tagging, the map, the pose graph)."""
+
+    STAGE = "keyframes"
+
+    keyframes: str = option(
+        "auto",
+        "keep only keyframes (frames that add views, by pose change and view overlap); auto: on for sequences "
+        "(RGB-D and tracked captures, images whose names sort as a video), off for unordered photo sets",
+        choices=KEYFRAME_MODES,
+    )
+    keyframe_max_translation_m: float = option(
+        0.3, "a keyframe covers a frame only when its camera centre is within this many metres", exclusive_minimum=0.0
+    )
+    keyframe_max_rotation_deg: float = option(
+        20.0, "... and its viewing direction within this many degrees", exclusive_minimum=0.0, maximum=180.0
+    )
+    keyframe_min_overlap: float = option(
+        0.8,
+        "... and it sees at least this share of the frame's view (depth samples or SfM points; 1: keep every frame "
+        "that shows anything new)",
+        minimum=0.0,
+        maximum=1.0,
+    )
+
+    def hash_dict(self) -> dict[str, Any]:
+        values = super().hash_dict()
+        if self.keyframes == "false":  # the thresholds change nothing: switching them does not rebuild
+            values = {"keyframes": "false"}
+        return values
 
 
 @dataclass(frozen=True)
@@ -349,6 +384,7 @@ class PoseGraphOptions(Options):
 STAGE_OPTIONS: dict[str, type[Options]] = {
     "ingest": IngestOptions,
     "poses": SfmOptions,
+    "keyframes": KeyframeOptions,
     "mesh": MeshOptions,
     "depth": DepthOptions,
     "tagging": TaggingOptions,
@@ -377,6 +413,7 @@ class BuildOptions:
 
     ingest: IngestOptions = field(default_factory=IngestOptions)
     poses: SfmOptions = field(default_factory=SfmOptions)
+    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     mesh: MeshOptions = field(default_factory=MeshOptions)
     depth: DepthOptions = field(default_factory=DepthOptions)
     tagging: TaggingOptions = field(default_factory=TaggingOptions)
