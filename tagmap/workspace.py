@@ -240,6 +240,7 @@ def run_stage(
     """
     from tagmap.hashing import STAGE_FORMAT_VERSION
     from tagmap.stages import StageContext, hash_values, stage_module
+    from tagmap.stages.process import run_stage_function
 
     module = stage_module(stage)
     final = stage_dir(out_dir, stage, stage_hash)
@@ -262,10 +263,11 @@ def run_stage(
         "upstream": dict(upstream),
     }
     with building_stage_dir(final, record) as tmp:
-        outputs = module.run(options, inputs, tmp, context)
-        record["result"] = outputs.summary
+        ran = run_stage_function(stage, module, options, inputs, tmp, context)  # heavy stages: a child process
+        record["result"] = ran.summary
     shutil.rmtree(context.partial_dir, ignore_errors=True)  # resumable work is merged into the folder
-    append_build_log(out_dir, stage, stage_hash, "done", seconds=round(time.perf_counter() - started, 3))
+    seconds = round(time.perf_counter() - started, 3)
+    append_build_log(out_dir, stage, stage_hash, "done", seconds=seconds, **ran.log_fields())
     return module.read(final)
 
 

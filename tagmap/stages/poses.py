@@ -35,6 +35,13 @@ SPARSE_DIR = "sparse"
 SFM_LEFTOVERS = ("database.db", "database.db-wal", "database.db-shm")  # large, not needed after mapping
 
 
+def runs_in_child(options: SfmOptions, inputs: Mapping[str, Any]) -> bool:
+    """In a child process when pycolmap runs (SfM, or the points of an input COLMAP model)."""
+    frames = inputs["ingest"].frames()
+    given = options.poses == "auto" and frames.has_poses and frames.has_intrinsics
+    return not given or frames.source_format == "colmap"
+
+
 @dataclass(frozen=True)
 class Outputs(StageOutputs):
     poses_parquet: Path = stage_file(POSES_FILE)

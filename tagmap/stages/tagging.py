@@ -30,6 +30,12 @@ UPSTREAM = ("ingest", "depth")
 ROWS_FILE = "tag_rows.json"
 RECORD_FILE = "tagging.json"
 AUTO_TAGGERS = ("labels", "efficientnet-lite0")  # what "auto" can resolve to
+RUNS_IN_CHILD = True  # torch (tagmap.stages.process)
+# images per forward pass on a CPU (with the crop ensemble: one frame and its crops, 15 views of
+# the default tagger): as fast per image as 8 frames (120 views) on one or two threads, and the
+# pass's activations stay small (peak RSS of the stage 0.8 GB instead of 2.2 GB). A GPU keeps
+# passes of --batch-size frames. The chunk files still hold --batch-size frames each.
+CPU_PASS_IMAGES = 1
 
 TagRow = tuple[str, str, float | None]  # (tag, viewpoint_id, confidence)
 
@@ -252,6 +258,15 @@ def resolve_image_path(frames, image_path: str) -> str:
     return str(Path(frames.scene_dir) / p)
 
 
+def forward_pass_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """A model tagger's constructor options with its forward-pass size: ``CPU_PASS_IMAGES`` on a
+    CPU, ``batch_size`` (the chunk size) on a GPU."""
+    out = dict(kwargs)
+    if "batch_size" in out and str(out.get("device", "cpu")).startswith("cpu"):
+        out["batch_size"] = min(int(out["batch_size"]), CPU_PASS_IMAGES)
+    return out
+
+
 # --- the stage ------------------------------------------------------------------------------------
 def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     from tagmap.imaging import load_labels, load_rgb
@@ -269,7 +284,7 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
             "pass another --tagger"
         )
     kwargs = options.tagger_kwargs(name, frames.instances_path)
-    tagger = create_tagger(name, **kwargs)
+    tagger = create_tagger(name, **forward_pass_kwargs(kwargs))
     engine = tagger
     crops = tuple(float(c) for c in options.crop_fractions)
     if options.crop_ensemble and crops:
