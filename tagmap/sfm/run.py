@@ -15,7 +15,7 @@ from tagmap.frames import FrameTable
 from tagmap.readers.colmap_model import cam_to_world
 from tagmap.sfm.extract import extract_features, known_cameras
 from tagmap.sfm.mapping import incremental_map, needed_registrations, write_model
-from tagmap.sfm.match import match_features, matching_method
+from tagmap.sfm.match import match_features, matching_plan
 from tagmap.sfm.result import SfmResult, extract_points, reprojection_stats
 from tagmap.sfm.scale import metric_scale
 from tagmap.sfm.undistort import pinhole_frames
@@ -65,7 +65,6 @@ def run_sfm(
     if n < 2:
         raise InputError(f"{frames.scene_dir}: SfM needs at least 2 images (got {n}); add images or give poses")
     check_metric_source(frames, options)
-    matching = matching_method(options.sfm_matching, n)
     needed = needed_registrations(options.sfm_min_registered, n)
     cameras = known_cameras(frames)
 
@@ -91,8 +90,9 @@ def run_sfm(
             options.sfm_max_image_size,
         )
         bar.update(1)
-        bar.set_description(f"sfm: {matching} matching")
-        match_features(database, matching)
+        plan = matching_plan(options, frames, database, work)
+        bar.set_description(f"sfm: {plan.method} matching")
+        match_features(database, plan)
         bar.update(1)
         bar.set_description("sfm: incremental mapping")
         rec = incremental_map(database, image_root, work, n, needed, options.sfm_seed, cameras.known, progress)
@@ -127,7 +127,8 @@ def run_sfm(
         scale_fit=None if scale.fit is None else scale.fit.to_dict(),
         unregistered=[f.frame_id for f in frames if f.frame_id not in registered_ids],
         options={
-            "matching": matching,
+            "matching": plan.method,
+            "matching_plan": plan.to_dict(),
             "camera_mode": options.sfm_camera_mode,
             "max_image_size": options.sfm_max_image_size,
             "seed": options.sfm_seed,

@@ -21,7 +21,7 @@ from tagmap.options import Options, option
 
 POSE_MODES = ("auto", "sfm", "sfm-aligned")
 POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
-SFM_MATCHING = ("auto", "sequential", "exhaustive")
+SFM_MATCHING = ("auto", "sequential", "exhaustive", "spatial", "vocab_tree")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
 DEPTH_HOLES = ("ignore", "count")
 KEYFRAME_MODES = ("auto", "true", "false")
@@ -96,8 +96,16 @@ class SfmOptions(Options):
     )
     sfm_matching: str = option(
         "auto",
-        "SfM matching: auto (exhaustive up to 40 frames, else sequential), sequential, exhaustive",
+        "SfM matching: auto (exhaustive up to 40 images; sequences: sequential, with loop detection beyond 100; "
+        "unordered sets: exhaustive up to 250, then spatial from pose priors or vocab_tree retrieval), sequential, "
+        "exhaustive, spatial, vocab_tree",
         choices=SFM_MATCHING,
+    )
+    sfm_vocab_tree: str | None = option(
+        None,
+        "a COLMAP visual index (vocabulary tree) file for loop detection and retrieval; default: one is built "
+        "from the scan's own features when needed",
+        example="/models/vocab_tree_faiss_flickr100K_words256K.bin",
     )
     sfm_camera_mode: str = option(
         "auto", "SfM cameras: auto, single (one shared camera), per_image", choices=SFM_CAMERA_MODES
