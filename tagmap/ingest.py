@@ -20,6 +20,7 @@ table with ``tagmap.frames.write_frame_table``.
 
 from __future__ import annotations
 
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -39,6 +40,7 @@ from tagmap.viewpoints import check_rigid
 # 5e-4), so the rigidity check is loose and accepted poses are re-orthonormalised (nearest
 # rotation, SVD); a scale or shear beyond this tolerance is an error.
 RIGID_TOLERANCE = 1e-2
+CHECK_THREADS = 4  # frames validated (decoded) at once
 
 
 def orthonormalize_pose(T: np.ndarray) -> np.ndarray:
@@ -232,7 +234,8 @@ def ingest_scene(
 
     kept: list[Frame] = []
     dropped: list[DroppedFrame] = list(table.dropped)
-    for frame in tqdm(frames, desc="ingest: checking frames", unit="frame", disable=not progress, leave=False):
+
+    def checked(frame: Frame) -> Frame | _BadFrame:
         try:
             if frame.T_world_cam is not None:
                 reason = check_rigid(frame.T_world_cam, tol=RIGID_TOLERANCE)
@@ -242,11 +245,25 @@ def ingest_scene(
                         where, f"{where}: {reason} (frame {frame.frame_id}); fix the pose or use --skip-bad-frames"
                     )
                 frame.T_world_cam = orthonormalize_pose(frame.T_world_cam)
-            kept.append(_check_frame(frame, table))
+            return _check_frame(frame, table)
         except _BadFrame as bad:
-            if not skip_bad_frames:
-                raise InputError(bad.message) from None
-            dropped.append(DroppedFrame(frame.frame_id, bad.path, bad.message))
+            return bad
+
+    # images decode in threads (PIL releases the GIL), a few at a time; results in frame order
+    pool = ThreadPoolExecutor(max_workers=CHECK_THREADS)
+    try:
+        results = pool.map(checked, frames)
+        bar = tqdm(results, total=len(frames), desc="ingest: checking frames", unit="frame", disable=not progress,
+                   leave=False)  # fmt: skip
+        for frame, result in zip(frames, bar):
+            if isinstance(result, Frame):
+                kept.append(result)
+            elif not skip_bad_frames:
+                raise InputError(result.message) from None
+            else:
+                dropped.append(DroppedFrame(frame.frame_id, result.path, result.message))
+    finally:
+        pool.shutdown(wait=True, cancel_futures=True)  # a bad frame stops the rest at once
     if not kept:
         raise InputError(f"{scene}: every frame was bad (first: {dropped[0].reason})")
     with_pose = [f.T_world_cam is not None for f in kept]

@@ -38,6 +38,85 @@ def _o3d_intrinsic(k: Intrinsics):
     return o3d.core.Tensor(np.array([[k.fx, 0, k.cx - 0.5], [0, k.fy, k.cy - 0.5], [0, 0, 1]], dtype=np.float64))
 
 
+class TsdfFusion:
+    """A tensor ``VoxelBlockGrid`` that integrates depth images one by one (metres, 0 = none) and
+    extracts a legacy triangle mesh; what ``tsdf_mesh`` runs, callable with frames decoded
+    elsewhere (``benchmarks/bench_pipeline.py`` times integration alone with it)."""
+
+    def __init__(
+        self,
+        voxel_size_m: float = DEFAULT_VOXEL_SIZE_M,
+        depth_max_m: float = DEFAULT_DEPTH_MAX_M,
+        block_resolution: int = 8,
+        block_count: int = 20000,
+        trunc_voxel_multiplier: float = 4.0,
+        with_color: bool = True,
+    ) -> None:
+        import open3d as o3d
+
+        o3c = o3d.core
+        names, channels = ["tsdf", "weight"], [[1], [1]]
+        if with_color:
+            names.append("color")
+            channels.append([3])
+        self.vbg = o3d.t.geometry.VoxelBlockGrid(
+            names,
+            [o3c.float32] * len(names),
+            channels,
+            voxel_size=float(voxel_size_m),
+            block_resolution=int(block_resolution),
+            block_count=int(block_count),
+            device=o3c.Device("CPU:0"),
+        )
+        self.depth_max_m = float(depth_max_m)
+        self.trunc = float(trunc_voxel_multiplier)
+        self.with_color = with_color
+        self.n_fused = 0
+
+    def integrate(self, depth_m: np.ndarray, rgb: np.ndarray | None, k: Intrinsics, T_world_cam: np.ndarray) -> bool:
+        """Fuse one depth image (``k``: intrinsics at its size; ``rgb``: float32 0-1 at its size);
+        False when nothing lies within the cap (open3d would abort: "no block is touched")."""
+        import open3d as o3d
+
+        o3c = o3d.core
+        if not np.any(depth_m > 0):
+            return False
+        K = _o3d_intrinsic(k)
+        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(T_world_cam, dtype=np.float64)))
+        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_m)))
+        coords = self.vbg.compute_unique_block_coordinates(depth, K, extrinsic, 1.0, self.depth_max_m, self.trunc)
+        if self.with_color and rgb is not None:
+            color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
+            self.vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, self.depth_max_m, self.trunc)
+        else:
+            self.vbg.integrate(coords, depth, K, extrinsic, 1.0, self.depth_max_m, self.trunc)
+        self.n_fused += 1
+        return True
+
+    def extract(self, weight_threshold: float = 0.5):
+        """The surface as a legacy mesh (empty when nothing was fused). open3d's default weight
+        threshold (3; the test is weight > threshold) drops surfaces seen by 3 frames or fewer: far
+        too strict for a sparse set of views (10 frames of 7-Scenes lost ~60 % of the surface)."""
+        import open3d as o3d
+
+        if self.n_fused == 0:
+            return o3d.geometry.TriangleMesh()  # build_mesh turns this into a clear error
+        return self.vbg.extract_triangle_mesh(weight_threshold=float(weight_threshold)).to_legacy()
+
+
+def load_fusion_frame(frame, k: Intrinsics, depth_scale: float | None, depth_max_m: float, with_color: bool = True):
+    """``(depth metres, rgb float32 0-1 at the depth's size or None, intrinsics at that size)``."""
+    from PIL import Image
+
+    depth_np = load_depth_m(frame.depth_path, depth_scale, depth_max_m)
+    h, w = depth_np.shape
+    rgb = None
+    if with_color:
+        with Image.open(frame.image_path) as im:
+            rgb = np.asarray(im.convert("RGB").resize((w, h), Image.Resampling.BILINEAR), dtype=np.float32) / 255.0
+    return depth_np, rgb, k.scaled(w, h)
+
+
 def tsdf_mesh(
     frames,
     poses: Mapping[str, np.ndarray],
@@ -52,55 +131,28 @@ def tsdf_mesh(
     weight_threshold: float = 0.5,
     progress: bool = True,
 ):
-    """Fuse the depth images of ``frames`` (those with a pose) into a TSDF and extract a legacy mesh."""
-    import open3d as o3d
-    from PIL import Image
+    """Fuse the depth images of ``frames`` (those with a pose) into a TSDF and extract a legacy mesh.
 
-    o3c = o3d.core
-    device = o3c.Device("CPU:0")
-    names, channels = ["tsdf", "weight"], [[1], [1]]
-    if with_color:
-        names.append("color")
-        channels.append([3])
-    dtypes = [o3c.float32] * len(names)
-    vbg = o3d.t.geometry.VoxelBlockGrid(
-        names,
-        dtypes,
-        channels,
-        voxel_size=float(voxel_size_m),
-        block_resolution=int(block_resolution),
-        block_count=int(block_count),
-        device=device,
-    )
+    The next frame's depth and colour are decoded in a thread while open3d integrates this one
+    (both release the GIL); one frame is held at a time."""
+    from concurrent.futures import ThreadPoolExecutor
+
     used = [f for f in frames if f.depth_path is not None and f.frame_id in poses and f.frame_id in intrinsics]
     if not used:
         raise TagmapError("TSDF fusion needs frames with depth images and poses; none has both")
-    n_fused = 0
-    for f in tqdm(used, desc="mesh: TSDF fusion", unit="frame", disable=not progress, leave=False):
-        depth_np = load_depth_m(f.depth_path, depth_scale, depth_max_m)
-        h, w = depth_np.shape
-        k = intrinsics[f.frame_id].scaled(w, h)
-        K = _o3d_intrinsic(k)
-        extrinsic = o3c.Tensor(np.linalg.inv(np.asarray(poses[f.frame_id], dtype=np.float64)))
-        if not np.any(depth_np > 0):
-            continue  # nothing within the cap: open3d would abort ("no block is touched")
-        depth = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(depth_np)))
-        coords = vbg.compute_unique_block_coordinates(
-            depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier
-        )
-        n_fused += 1
-        if with_color:
-            with Image.open(f.image_path) as im:
-                rgb = np.asarray(im.convert("RGB").resize((w, h), Image.Resampling.BILINEAR), dtype=np.float32) / 255.0
-            color = o3d.t.geometry.Image(o3c.Tensor(np.ascontiguousarray(rgb)))
-            vbg.integrate(coords, depth, color, K, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
-        else:
-            vbg.integrate(coords, depth, K, extrinsic, 1.0, float(depth_max_m), trunc_voxel_multiplier)
-    if n_fused == 0:
-        return o3d.geometry.TriangleMesh()  # build_mesh turns this into a clear error
-    # open3d's default weight threshold (3; the test is weight > threshold) drops surfaces seen by 3
-    # frames or fewer: far too strict for a sparse set of views (10 frames of 7-Scenes lost ~60 % of the surface).
-    return vbg.extract_triangle_mesh(weight_threshold=float(weight_threshold)).to_legacy()
+    fusion = TsdfFusion(voxel_size_m, depth_max_m, block_resolution, block_count, trunc_voxel_multiplier, with_color)
+
+    def load(f):
+        return load_fusion_frame(f, intrinsics[f.frame_id], depth_scale, depth_max_m, with_color)
+
+    with ThreadPoolExecutor(max_workers=1) as pool:
+        pending = pool.submit(load, used[0])
+        for i, f in enumerate(tqdm(used, desc="mesh: TSDF fusion", unit="frame", disable=not progress, leave=False)):
+            depth_np, rgb, k = pending.result()
+            if i + 1 < len(used):
+                pending = pool.submit(load, used[i + 1])
+            fusion.integrate(depth_np, rgb, k, poses[f.frame_id])
+    return fusion.extract(weight_threshold)
 
 
 def poisson_mesh(

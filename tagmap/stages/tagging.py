@@ -14,6 +14,7 @@ import json
 import math
 import os
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -284,7 +285,9 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
             "pass another --tagger"
         )
     kwargs = options.tagger_kwargs(name, frames.instances_path)
+    started = time.perf_counter()
     tagger = create_tagger(name, **forward_pass_kwargs(kwargs))
+    model_s = time.perf_counter() - started
     engine = tagger
     crops = tuple(float(c) for c in options.crop_fractions)
     if options.crop_ensemble and crops:
@@ -300,8 +303,9 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
-    stats: dict[str, int] = {}
+    stats: dict[str, Any] = {}
     reader = reader_thread_pays_off(tagger)
+    started = time.perf_counter()
     rows = tag_in_chunks(
         items,
         engine.tag_batch,
@@ -313,7 +317,10 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         prepare=engine.prepare_batch if reader else None,
         run_prepared=engine.run_prepared if reader else None,
     )
-    context.note(f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats)
+    timing = {"model_s": round(model_s, 3), "tagging_s": round(time.perf_counter() - started, 3)}
+    context.note(
+        f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats, **timing
+    )
     write_json_atomic(out_dir / ROWS_FILE, {"rows": [list(r) for r in rows]})
     record = {
         "tagger": tagger.describe(),
