@@ -1,5 +1,6 @@
 """Build a map directory from a label-carrying scene folder without Luigi (for evaluation,
-ablations and benchmarks): viewpoints from the folder's poses and intrinsics, far plane = the
+ablations and benchmarks): the keyframes (the pipeline's selector, ``tagmap.keyframes``: a scene
+folder is a sequence), viewpoints from the folder's poses and intrinsics, far plane = the
 80th percentile of each frame's depth (paper), optional depth filter, the surface grid of each
 depth image, tags from the labels tagger (optionally through the crop ensemble), room tags
 inferred from the objects, then ``save_map`` + ``localize_all``.
@@ -21,6 +22,7 @@ import pyarrow as pa
 from tagmap import artifacts
 from tagmap.depth import depth_statistics
 from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, crop_input, depth_filter
+from tagmap.keyframes import FrameView, KeyframeRule, depth_samples, select_keyframes
 from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 from tagmap.surface import GridLayout, encode_depth_grid
@@ -42,6 +44,8 @@ class MapOptions:
     hide_rooms:          drop the labels tagger's own room tags (it tags a room from its floor and
                          walls, which real taggers rarely do): regions then come from inference only.
     dropout_classes:     pixels of these classes get depth 0 (a sensor-hole model: glass, screens).
+    keyframes:           keep only keyframes (``tagmap.keyframes``, the pipeline's default for
+                         sequences), with the ``keyframe_*`` rule; False: every frame.
     """
 
     crop_ensemble: bool = False
@@ -58,6 +62,10 @@ class MapOptions:
     room_min_confidence: float = 0.0
     hide_rooms: bool = False
     dropout_classes: tuple[str, ...] = ()
+    keyframes: bool = True
+    keyframe_max_translation_m: float = KeyframeRule.max_translation_m
+    keyframe_max_rotation_deg: float = KeyframeRule.max_rotation_deg
+    keyframe_min_overlap: float = KeyframeRule.min_overlap
 
     def __post_init__(self) -> None:
         from tagmap.stages.options import DepthOptions
@@ -163,9 +171,30 @@ def _viewpoint(fd: FrameData, options: MapOptions, class_ids: dict[str, set[int]
     return vp
 
 
+def keyframes_of(frames: list[FrameData], options: MapOptions) -> list[FrameData]:
+    """The frames the pipeline's keyframes stage would keep (all of them with keyframes off)."""
+    if not options.keyframes:
+        return list(frames)
+    views = [
+        FrameView(
+            fd.frame_id,
+            fd.viewpoint.T_world_cam,
+            fd.viewpoint.intrinsics,
+            depth=None if fd.depth is None else depth_samples(fd.depth),
+        )
+        for fd in frames
+    ]
+    rule = KeyframeRule(
+        options.keyframe_max_translation_m, options.keyframe_max_rotation_deg, options.keyframe_min_overlap
+    )
+    keep = set(select_keyframes(views, rule).keyframe_ids)
+    return [fd for fd in frames if fd.frame_id in keep]
+
+
 def tag_frames(frames: list[FrameData], scene_dir: str | Path, options: MapOptions) -> TagMap:
-    """Viewpoints (depth filter applied as ``kept``) and the labels tagger's tags of kept frames,
-    plus the room tags inferred from them when ``options.room_inference``."""
+    """Viewpoints of the keyframes (depth filter applied as ``kept``) and the labels tagger's tags
+    of kept frames, plus the room tags inferred from them when ``options.room_inference``."""
+    frames = keyframes_of(frames, options)
     class_ids = _class_ids(scene_dir) if options.dropout_classes else {}
     vps = []
     for fd in frames:
