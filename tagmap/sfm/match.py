@@ -40,6 +40,7 @@ MIN_PRIOR_SHARE = 0.9  # spatial matching when this share of the images has a po
 VOCAB_WORDS = 1024
 VOCAB_SAMPLE = 200_000
 VOCAB_FILE = "visual_index.bin"
+QUERY_FEATURES = 1024  # features per image in index queries (all of them cost as much as matching)
 METHODS = ("auto", "sequential", "exhaustive", "spatial", "vocab_tree")
 
 
@@ -136,7 +137,7 @@ def build_visual_index(database: Path, path: Path, seed: int = 0) -> Path:
         raise InputError(f"{database}: too few SIFT features to index; add textured, overlapping images")
     index = pycolmap.VisualIndex.create(128, 64)
     build = pycolmap.VisualIndex.BuildOptions()
-    build.num_visual_words = int(min(VOCAB_WORDS, max(16, len(sample) // 64)))
+    build.num_visual_words = int(min(VOCAB_WORDS, max(16, len(sample) // 256)))
     build.num_iterations = 10
     build.num_rounds = 1
     build.num_threads = -1
@@ -167,6 +168,7 @@ def match_features(database: Path, plan: MatchPlan | str) -> None:
             pairing.loop_detection_period = LOOP_DETECTION_PERIOD
             pairing.loop_detection_num_images = LOOP_DETECTION_IMAGES
             pairing.vocab_tree_path = plan.vocab_tree
+            pairing.loop_detection_max_num_features = QUERY_FEATURES
         pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=device)
     elif plan.method == "spatial":
         pycolmap.match_spatial(db, matching_options=options, device=device)
@@ -174,6 +176,7 @@ def match_features(database: Path, plan: MatchPlan | str) -> None:
         pairing = pycolmap.VocabTreePairingOptions()
         pairing.num_images = RETRIEVAL_NEIGHBOURS
         pairing.vocab_tree_path = str(plan.vocab_tree)
+        pairing.max_num_features = QUERY_FEATURES
         pycolmap.match_vocabtree(db, matching_options=options, pairing_options=pairing, device=device)
     else:
         raise InputError(f"matching {plan.method!r} is unknown; use one of {', '.join(METHODS)}")

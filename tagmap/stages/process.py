@@ -123,17 +123,25 @@ def run_stage_function(
     return _run_child(stage, job, context.note, context.progress)
 
 
-def _tagmap_root() -> str:
+def _tagmap_root() -> str | None:
+    """The folder holding the running ``tagmap`` when a fresh interpreter would not find it there
+    first (a checkout, another tree on ``sys.path``); None for an installed package."""
+    import site
+
     import tagmap
 
-    return str(Path(tagmap.__file__).resolve().parents[1])
+    root = Path(tagmap.__file__).resolve().parents[1]
+    installed = {Path(p).resolve() for p in [*site.getsitepackages(), site.getusersitepackages()]}
+    return None if root in installed else str(root)
 
 
 def _run_child(stage: str, job: dict[str, Any], note: Callable[..., None], progress: Any) -> StageRun:
     read_fd, write_fd = os.pipe()
     env = dict(os.environ)
     # the child imports the very tagmap this process runs (a checkout, a wheel, another tree)
-    env["PYTHONPATH"] = os.pathsep.join([_tagmap_root(), *filter(None, [env.get("PYTHONPATH")])])
+    root = _tagmap_root()
+    if root is not None:
+        env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
     try:
         proc = subprocess.Popen(
             [sys.executable, "-c", _BOOT, str(write_fd)], stdin=subprocess.PIPE, pass_fds=(write_fd,), env=env
