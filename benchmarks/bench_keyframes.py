@@ -14,7 +14,8 @@ distances pooled per class over a set's scenes, then averaged over classes):
 Then ``ask --no-llm`` (the offline baseline) on every request of ``data/paper_queries.tsv`` and
 ``data/household_queries.tsv`` against both maps of each apartment: the goal tags must be the
 same. Prints one line per set (frames, keyframes, P/R of both maps and the differences; target
-|difference| <= 0.02) and the ask comparison.
+|difference| <= 0.02), beside a map of as many evenly spaced frames (how much any thinning to that
+count moves the figures: the metric's own noise), and the ask comparison.
 
     .venv/bin/python benchmarks/bench_keyframes.py [--sets design,heldout] [--quick] [--dense 320]
 """
@@ -65,6 +66,8 @@ def scenes(set_name: str, root: Path, dense: int, quick: bool) -> list[tuple[str
 
 def main(argv: list[str] | None = None) -> int:
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    import numpy as np
+
     from tagmap.evaluation.ground_truth import load_ground_truth
     from tagmap.evaluation.mapping import MapOptions, build_map, keyframes_of, load_frames
     from tagmap.evaluation.metrics import pool, precision_recall, thresholds_for
@@ -86,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"# load: {os.getloadavg()[0]:.1f} {os.getloadavg()[1]:.1f} {os.getloadavg()[2]:.1f}; authors' protocol, "
           "objects, default localization; P/R at 0.5 m / 1 m", flush=True)  # fmt: skip
     print(f"{'set':<8} {'scenes':<34} {'frames':>7} {'keyfr.':>7}  {'all frames P/R':<24} {'keyframes P/R':<24} "
-          "max |diff|")  # fmt: skip
+          f"max |diff|   {'evenly spaced, same count':<24} max |diff|")  # fmt: skip
     asks: dict[str, list[tuple[str, str, str | None, str | None]]] = {}
     for set_name in args.sets.split(","):
         groups: dict[str, dict] = {}
@@ -95,30 +98,32 @@ def main(argv: list[str] | None = None) -> int:
             frames = load_frames(d)
             gt = load_ground_truth(d)
             graph = grid_graph_for(gt, "authors")
-            g = groups.setdefault(group, {"frames": 0, "keyframes": 0, "off": [], "on": []})
-            for kf in (False, True):
-                options = MapOptions(**MAP, keyframes=kf)
-                if kf:
-                    g["frames"] += len(frames)
-                    g["keyframes"] += len(keyframes_of(frames, options))
+            g = groups.setdefault(group, {"frames": 0, "keyframes": 0, "off": [], "on": [], "stride": []})
+            n_key = len(keyframes_of(frames, MapOptions(**MAP)))
+            g["frames"] += len(frames)
+            g["keyframes"] += n_key
+            # the same number of frames, evenly spaced: how much any thinning moves the figures
+            spaced = [frames[int(i)] for i in np.linspace(0, len(frames) - 1, n_key).round().astype(int)]
+            for side, kf, subset in (("off", False, frames), ("on", True, frames), ("stride", False, spaced)):
                 with tempfile.TemporaryDirectory() as tmp:
                     map_dir = Path(tmp) / "map"
-                    _, props = build_map(d, map_dir, options, params, frames=frames)
+                    _, props = build_map(d, map_dir, MapOptions(**MAP, keyframes=kf), params, frames=subset)
                     ev = evaluate_scene(gt, props, "objects", graph=graph, protocol="authors")
-                    g["on" if kf else "off"].append(ev.per_class)
-                    if not args.no_ask and group.startswith("apartments"):
+                    g[side].append(ev.per_class)
+                    if not args.no_ask and group.startswith("apartments") and side != "stride":
                         asks.setdefault(f"{set_name} {group}", []).extend(_asks(map_dir, d.name, kf))
             print(f"#   {set_name} {d.name}: {len(frames)} frames, {time.perf_counter() - t0:.0f} s", file=sys.stderr)
         for group, g in groups.items():
             pr = {}
-            for side in ("off", "on"):
+            for side in ("off", "on", "stride"):
                 res = precision_recall(pool(g[side]), thresholds_for("objects"), protocol.threshold_comparison)
                 pr[side] = [res[m][t]["mean"] for m in ("precision", "recall") for t in THRESHOLDS]
             diff = max(abs(a - b) for a, b in zip(pr["off"], pr["on"], strict=True))
+            noise = max(abs(a - b) for a, b in zip(pr["off"], pr["stride"], strict=True))
             fmt = lambda v: f"{v[0]:.2f} {v[1]:.2f} / {v[2]:.2f} {v[3]:.2f}"  # noqa: E731
             share = f"{100 * g['keyframes'] / max(g['frames'], 1):.0f} %"
             print(f"{set_name:<8} {group:<34} {g['frames']:>7} {share:>7}  {fmt(pr['off']):<24} {fmt(pr['on']):<24} "
-                  f"{diff:.3f}", flush=True)  # fmt: skip
+                  f"{diff:.3f}   {fmt(pr['stride']):<24} {noise:.3f}", flush=True)  # fmt: skip
     if asks:
         print("\nask --no-llm, paper's 25 + household 25 requests: goal tag with keyframes vs all frames")
         for key, rows in asks.items():

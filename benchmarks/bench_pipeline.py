@@ -24,8 +24,8 @@ Parts (``--parts``, all by default):
 - ``rss``: builds of a generated apartment at ``--rss-frames`` frames (keyframes off, the default
   tagger), peak RSS over the process tree: it must not grow with the frames.
 
-``--quick`` (one command to check the benchmark works): 40 7-Scenes frames, 10 photos at 640
-px, 20 SfM frames, apartments of 60 and 240 frames, one run. The machine's load average is
+``--quick`` (one command to check the benchmark works): 40 7-Scenes frames, the 17 TUM office
+photos instead of the kitchen's, 20 SfM frames, apartments of 60 and 240 frames, one run. The machine's load average is
 printed beside every timing; the figures in docs/pipeline.md come from a full run.
 """
 
@@ -49,6 +49,7 @@ sys.path.insert(0, str(REPO))
 SHARED = Path(os.environ.get("TAGMAP_SHARED_DATA", REPO.parent / "shared" / "data"))
 KITCHEN_7S = SHARED / "7scenes_redkitchen_tsdf_subset"
 PHOTOS = SHARED / "mipnerf360_kitchen_vggsfm" / "images"
+QUICK_PHOTOS = SHARED / "tum_fr3_office_superglue" / "rgb"  # 17 photos of 640x480: SfM in a minute
 BASELINE = "9ff4537"  # main's HEAD when issue 18 started
 FLOORS = REPO / "benchmarks" / "pipeline_floors.py"
 
@@ -205,10 +206,10 @@ def subset(src: Path, dst: Path, count: int, stride: int) -> Path:
     return dst
 
 
-def photo_subset(dst: Path, count: int) -> Path:
+def photo_subset(dst: Path, src: Path, count: int) -> Path:
     shutil.rmtree(dst, ignore_errors=True)
     (dst / "images").mkdir(parents=True)
-    for p in sorted(PHOTOS.iterdir())[:count]:
+    for p in sorted(src.iterdir())[:count]:
         os.symlink(p, dst / "images" / p.name)
     return dst
 
@@ -220,11 +221,10 @@ def part_builds(args, root: Path, trees: dict[str, Path]) -> None:
     runs = ab("7scenes", scene, [], trees, root, args.repeat)
     title = f"BuildTagMap, 7-Scenes redkitchen, {n7} frames, given poses + depth, default tagger"
     print_ab(title, runs, root, "7scenes")
-    n_photos = 10 if args.quick else 25
-    photos = photo_subset(root / f"photos_{n_photos}", n_photos)
-    extra = ["--scale", "1"] + (["--sfm-max-image-size", "640"] if args.quick else [])
-    runs = ab("photos", photos, extra, trees, root, args.repeat)
-    print_ab(f"BuildTagMap, Mip-NeRF 360 kitchen, {n_photos} photos, SfM, --scale 1", runs, root, "photos")
+    src, n_photos, what = (QUICK_PHOTOS, 17, "TUM fr3 office") if args.quick else (PHOTOS, 25, "Mip-NeRF 360 kitchen")
+    photos = photo_subset(root / f"photos_{n_photos}", src, n_photos)
+    runs = ab("photos", photos, ["--scale", "1"], trees, root, args.repeat)
+    print_ab(f"BuildTagMap, {what}, {n_photos} photos, SfM, --scale 1", runs, root, "photos")
     for arm in trees:
         m = json.loads((root / f"photos_{arm}" / "manifest.json").read_text())["scale"]
         print(f"SfM registered, {arm}: {m.get('n_registered')}/{m.get('n_frames')}")
@@ -257,7 +257,7 @@ def part_floors(args, root: Path) -> None:
           f"{t_mesh / (res['integrate_s'] + res['extract_s']):.2f}x")  # fmt: skip
     photos = root / "photos_this"
     if (photos / "manifest.json").is_file():
-        res = json.loads(_floors("sfm", photos, "640" if args.quick else "0"))
+        res = json.loads(_floors("sfm", photos))
         p = next(e for e in map(json.loads, (photos / "build-log.jsonl").read_text().splitlines())
                  if e.get("event") == "done" and e["stage"] == "poses")  # fmt: skip
         print(f"  poses stage (SfM) {p['seconds']:.1f} s; floor: pycolmap alone with the stage's settings: extraction "

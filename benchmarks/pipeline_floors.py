@@ -2,7 +2,7 @@
 
     python benchmarks/pipeline_floors.py tagging OUT        # the tagger's forward passes alone
     python benchmarks/pipeline_floors.py tsdf OUT           # TSDF integration alone
-    python benchmarks/pipeline_floors.py sfm OUT MAX_SIZE   # pycolmap extraction, matching, mapping alone
+    python benchmarks/pipeline_floors.py sfm OUT            # pycolmap extraction, matching, mapping alone
     python benchmarks/pipeline_floors.py sfm_vs_defaults SCENE N   # this tree's SfM vs pycolmap defaults
 
 OUT is a map built by this tree (``tagging``/``tsdf``: given poses; ``sfm``: photos); inputs
@@ -94,7 +94,7 @@ def tsdf(out: Path) -> dict:
     return {"n_frames": len(loaded), "integrate_s": t1 - t0, "extract_s": time.perf_counter() - t1}
 
 
-def sfm(out: Path, max_size: str) -> dict:
+def sfm(out: Path) -> dict:
     """pycolmap's steps alone with the poses stage's settings, on the photos of ``out``'s scene."""
     import pycolmap
 

@@ -253,8 +253,8 @@ def ingest_scene(
     pool = ThreadPoolExecutor(max_workers=CHECK_THREADS)
     try:
         results = pool.map(checked, frames)
-        bar = tqdm(results, total=len(frames), desc="ingest: checking frames", unit="frame", disable=not progress,
-                   leave=False)  # fmt: skip
+        desc = "ingest: checking frames"
+        bar = tqdm(results, total=len(frames), desc=desc, unit="frame", disable=not progress, leave=False)
         for frame, result in zip(frames, bar):
             if isinstance(result, Frame):
                 kept.append(result)

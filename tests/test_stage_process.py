@@ -1,6 +1,7 @@
 """Heavy stages run in child processes (issue 18 part 4): the driver stays small, torch, open3d
-and pycolmap never share one process, errors and notes come back as before, the build log
-records each stage's peak memory, and a child dies with its driver."""
+and pycolmap never share one process (the driver holds at most open3d, for raycasts), errors and
+notes come back as before, the build log records each stage's peak memory, and a child dies with
+its driver."""
 
 from __future__ import annotations
 
@@ -29,7 +30,7 @@ import json, sys
 from tagmap.driver import build_map
 from tagmap.stages.options import BuildOptions
 build_map(sys.argv[1], sys.argv[2], BuildOptions.from_flat(tagger="efficientnet-lite0", tagger_threads=1))
-heavy = [m for m in ("torch", "open3d", "pycolmap") if m in sys.modules]
+heavy = [m for m in ("torch", "pycolmap") if m in sys.modules]
 print(json.dumps({"heavy": heavy}))
 """
 
@@ -46,10 +47,10 @@ def test_heavy_stages_run_in_children_and_the_driver_stays_small(flat, tmp_path)
         [sys.executable, "-c", _DRIVER, str(flat), str(out)], capture_output=True, text=True, env=env, timeout=600
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    # the driver itself never imported torch (tagging), open3d (mesh, pose graph) or pycolmap
+    # the driver itself never imported torch (tagging) or pycolmap (open3d: the pose graph's raycasts)
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"heavy": []}
     done = _done(out)
-    assert {s for s, e in done.items() if e["process"] == "child"} == {"mesh", "tagging", "pose_graph"}
+    assert {s for s, e in done.items() if e["process"] == "child"} == {"mesh", "tagging"}
     for e in done.values():  # every stage's peak memory, and the driver's beside it
         assert e["peak_rss_mb"] > 10 and 10 < e["driver_rss_mb"] < 600
     assert done["tagging"]["peak_rss_mb"] > done["keyframes"]["peak_rss_mb"]  # torch lived in its child only

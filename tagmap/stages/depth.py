@@ -21,11 +21,6 @@ VIEWPOINTS_FILE = "viewpoints.stage.parquet"  # never mistaken for the published
 RECORD_FILE = "depth.json"
 
 
-def runs_in_child(options: DepthOptions, inputs: Mapping[str, Any]) -> bool:
-    """In a child process when some frame has no sensor depth (open3d raycasts the mesh)."""
-    return not inputs["ingest"].frames().has_depth
-
-
 @dataclass(frozen=True)
 class Outputs(StageOutputs):
     viewpoints_parquet: Path = stage_file(VIEWPOINTS_FILE)

@@ -292,7 +292,8 @@ class TaggingOptions(Options):
     )
     tagger_threads: int | None = option(
         None,
-        "torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)",
+        "torch CPU threads of the tagger (default: torch's, one per core; 1 when the machine is busy: a 1-minute "
+        "load average of at least the cores + 0.5, where threads would wait for each other)",
         significant=False,
         config=("tagger", "threads"),
         minimum=1,

@@ -17,7 +17,6 @@ UPSTREAM = ("depth", "mesh")
 NODES_FILE = "pose_graph_nodes.stage.parquet"  # not the published names
 EDGES_FILE = "pose_graph_edges.stage.parquet"
 RECORD_FILE = "pose_graph.json"
-RUNS_IN_CHILD = True  # open3d raycasts (tagmap.stages.process)
 
 
 @dataclass(frozen=True)

@@ -37,6 +37,7 @@ RUNS_IN_CHILD = True  # torch (tagmap.stages.process)
 # pass's activations stay small (peak RSS of the stage 0.8 GB instead of 2.2 GB). A GPU keeps
 # passes of --batch-size frames. The chunk files still hold --batch-size frames each.
 CPU_PASS_IMAGES = 1
+BUSY_LOAD_MARGIN = 0.5  # cpu_threads: a load average of cores + this means the cores are shared
 
 TagRow = tuple[str, str, float | None]  # (tag, viewpoint_id, confidence)
 
@@ -259,6 +260,25 @@ def resolve_image_path(frames, image_path: str) -> str:
     return str(Path(frames.scene_dir) / p)
 
 
+def cpu_threads(options: TaggingOptions) -> tuple[int | None, str]:
+    """torch's CPU threads for the tagger, and why: ``--tagger-threads``; else one thread on a
+    busy machine (a 1-minute load average of at least the cores + 0.5: measured on 2 cores at load
+    9, two threads ran the default tagger 2-4x slower than one, waiting for each other); else
+    torch's default (one per core)."""
+    if options.tagger_threads is not None:
+        return int(options.tagger_threads), "--tagger-threads"
+    if not str(options.tagger_device).startswith("cpu"):
+        return None, "a GPU tagger"
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    if cores > 1 and load >= cores + BUSY_LOAD_MARGIN:
+        return 1, f"one thread: the machine is busy (load {load:.1f} on {cores} cores)"
+    return None, f"torch's default ({cores} cores, load {load:.1f})"
+
+
 def forward_pass_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
     """A model tagger's constructor options with its forward-pass size: ``CPU_PASS_IMAGES`` on a
     CPU, ``batch_size`` (the chunk size) on a GPU."""
@@ -286,6 +306,11 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         )
     kwargs = options.tagger_kwargs(name, frames.instances_path)
     started = time.perf_counter()
+    threads, threads_why = cpu_threads(options) if name != "labels" else (None, "no model")
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
     tagger = create_tagger(name, **forward_pass_kwargs(kwargs))
     model_s = time.perf_counter() - started
     engine = tagger
@@ -318,6 +343,8 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         run_prepared=engine.run_prepared if reader else None,
     )
     timing = {"model_s": round(model_s, 3), "tagging_s": round(time.perf_counter() - started, 3)}
+    torch_threads = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+    context.note(f"tagger threads: {torch_threads} ({threads_why})", threads=torch_threads)
     context.note(
         f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats, **timing
     )
