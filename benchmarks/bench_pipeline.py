@@ -239,7 +239,8 @@ def part_floors(args, root: Path) -> None:
               if e.get("event") == "done"}  # fmt: skip
     notes = [json.loads(x) for x in (out / "build-log.jsonl").read_text().splitlines()]
     tagging_note = next((e for e in notes if e.get("stage") == "tagging" and "model_s" in e), {})
-    res = json.loads(_floors("tagging", out))
+    threads = next((e["threads"] for e in notes if e.get("stage") == "tagging" and e.get("threads")), 0)
+    res = json.loads(_floors("tagging", out, str(threads)))
     print(f"\nstages beside their floors ({load()}), 7-Scenes map of {res['n_frames']} tagged frames:")
     t_stage = stages["tagging"]["seconds"]
     t_loop = tagging_note.get("tagging_s", float("nan"))

@@ -1,6 +1,6 @@
 """The floors of bench_pipeline.py, each run in a fresh process (one JSON line on stdout).
 
-    python benchmarks/pipeline_floors.py tagging OUT        # the tagger's forward passes alone
+    python benchmarks/pipeline_floors.py tagging OUT [THREADS]   # the tagger's forward passes alone
     python benchmarks/pipeline_floors.py tsdf OUT           # TSDF integration alone
     python benchmarks/pipeline_floors.py sfm OUT            # pycolmap extraction, matching, mapping alone
     python benchmarks/pipeline_floors.py sfm_vs_defaults SCENE N   # this tree's SfM vs pycolmap defaults
@@ -34,11 +34,14 @@ def _image(scene: Path, p: str) -> str:
     return p if Path(p).is_absolute() else str(scene / p)
 
 
-def tagging(out: Path) -> dict:
+def tagging(out: Path, threads: str = "0") -> dict:
     """The default tagger's forward passes over the frames the stage tagged (its kept
-    viewpoints), batched as the stage batches them, inputs prepared beforehand."""
+    viewpoints), batched as the stage batches them, on as many torch threads as the stage used
+    (0: torch's default), inputs prepared beforehand."""
     import torch
 
+    if int(threads) > 0:
+        torch.set_num_threads(int(threads))
     from tagmap.filters import CropEnsemble
     from tagmap.imaging import load_rgb
     from tagmap.stages.tagging import forward_pass_kwargs

@@ -197,13 +197,17 @@ def viewpoint_depth_stats(
         if intrinsics is not None
         else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
     )
+    from tagmap.prefetch import prefetched
+
     scene = make_raycasting_scene(mesh) if mesh is not None else None
     out: dict[str, ViewDepthStats] = {}
-    for f in tqdm(frame_list, desc="depth statistics", unit="view", disable=not progress, leave=False):
+    bar = tqdm(frame_list, desc="depth statistics", unit="view", disable=not progress, leave=False)
+    sensor = prefetched(lambda f: None if f.depth_path is None else load_depth_m(f.depth_path, scale, cap), frame_list)
+    for f, sensor_depth in zip(bar, sensor, strict=True):  # depth images decode ahead, in threads
         fid = f.frame_id
         source, depth_values = "none", None
-        if f.depth_path is not None:
-            source, depth_values = "sensor", load_depth_m(f.depth_path, scale, cap)
+        if sensor_depth is not None:
+            source, depth_values = "sensor", sensor_depth
         elif scene is not None and fid in poses and fid in intrinsics:
             source, depth_values = "mesh_raycast", raycast_depth(scene, poses[fid], intrinsics[fid], raycast_width)
         elif sfm_points is not None and fid in poses and fid in sfm_points and len(sfm_points[fid]):

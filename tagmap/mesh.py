@@ -133,9 +133,9 @@ def tsdf_mesh(
 ):
     """Fuse the depth images of ``frames`` (those with a pose) into a TSDF and extract a legacy mesh.
 
-    The next frame's depth and colour are decoded in a thread while open3d integrates this one
-    (both release the GIL); one frame is held at a time."""
-    from concurrent.futures import ThreadPoolExecutor
+    The next frames' depth and colour are decoded in threads while open3d integrates this one
+    (``tagmap.prefetch``); at most three frames are held at a time."""
+    from tagmap.prefetch import prefetched
 
     used = [f for f in frames if f.depth_path is not None and f.frame_id in poses and f.frame_id in intrinsics]
     if not used:
@@ -145,13 +145,9 @@ def tsdf_mesh(
     def load(f):
         return load_fusion_frame(f, intrinsics[f.frame_id], depth_scale, depth_max_m, with_color)
 
-    with ThreadPoolExecutor(max_workers=1) as pool:
-        pending = pool.submit(load, used[0])
-        for i, f in enumerate(tqdm(used, desc="mesh: TSDF fusion", unit="frame", disable=not progress, leave=False)):
-            depth_np, rgb, k = pending.result()
-            if i + 1 < len(used):
-                pending = pool.submit(load, used[i + 1])
-            fusion.integrate(depth_np, rgb, k, poses[f.frame_id])
+    bar = tqdm(used, desc="mesh: TSDF fusion", unit="frame", disable=not progress, leave=False)
+    for f, (depth_np, rgb, k) in zip(bar, prefetched(load, used), strict=True):
+        fusion.integrate(depth_np, rgb, k, poses[f.frame_id])
     return fusion.extract(weight_threshold)
 
 

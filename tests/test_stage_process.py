@@ -1,5 +1,5 @@
 """Heavy stages run in child processes (issue 18 part 4): the driver stays small, torch, open3d
-and pycolmap never share one process (the driver holds at most open3d, for raycasts), errors and
+and pycolmap never share one process (the driver holds at most open3d: mesh, raycasts), errors and
 notes come back as before, the build log records each stage's peak memory, and a child dies with
 its driver."""
 
@@ -47,10 +47,10 @@ def test_heavy_stages_run_in_children_and_the_driver_stays_small(flat, tmp_path)
         [sys.executable, "-c", _DRIVER, str(flat), str(out)], capture_output=True, text=True, env=env, timeout=600
     )
     assert proc.returncode == 0, proc.stderr[-3000:]
-    # the driver itself never imported torch (tagging) or pycolmap (open3d: the pose graph's raycasts)
+    # the driver itself never imported torch (tagging) or pycolmap (it holds open3d: mesh, raycasts)
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == {"heavy": []}
     done = _done(out)
-    assert {s for s, e in done.items() if e["process"] == "child"} == {"mesh", "tagging"}
+    assert {s for s, e in done.items() if e["process"] == "child"} == {"tagging"}
     for e in done.values():  # every stage's peak memory, and the driver's beside it
         assert e["peak_rss_mb"] > 10 and 10 < e["driver_rss_mb"] < 600
     assert done["tagging"]["peak_rss_mb"] > done["keyframes"]["peak_rss_mb"]  # torch lived in its child only
@@ -79,18 +79,21 @@ def test_inline_mode_builds_the_same_folders(flat, tmp_path, monkeypatch):
 
 
 def test_an_error_in_a_child_stage_is_the_same_one_line(sevenscenes, tmp_path):
-    """The mesh stage (a child) fails on an empty mesh: the driver raises the same TagmapError,
-    records it in build-status.json, and leaves no stage folder or temporary behind."""
+    """The tagging stage (a child) refuses the labels tagger on 7-Scenes: the driver raises the
+    same InputError, records it in build-status.json, and leaves no stage folder or temporary."""
     from tagmap.driver import build_map
+    from tagmap.errors import InputError
     from tagmap.stages.options import BuildOptions
 
     scene = sevenscenes_subset(sevenscenes, tmp_path / "k3", every=20, count=3)
     out = tmp_path / "out"
-    with pytest.raises(TagmapError, match=r"the tsdf mesh is empty; check poses, depth scale and --depth-max-m"):
-        build_map(scene, out, BuildOptions.from_flat(mesh_depth_max_m=0.05, tagger_threads=1))
+    with pytest.raises(InputError, match=r"--tagger labels needs labels/ images .*; pass another --tagger"):
+        build_map(scene, out, BuildOptions.from_flat(tagger="labels", tagger_threads=1))
     status = workspace.read_build_status(out)
-    assert status["status"] == "failed" and "mesh is empty" in status["message"]
-    assert not list((out / "stages").glob("mesh-*")) and workspace.leftover_temporaries(out) == []
+    assert status["status"] == "failed" and "needs labels/ images" in status["message"]
+    done = _done(out)
+    assert done["mesh"]["process"] == "inline" and "tagging" not in done
+    assert not list((out / "stages").glob("tagging-*")) and workspace.leftover_temporaries(out) == []
 
 
 def test_a_bug_in_a_child_keeps_its_traceback():

@@ -13,7 +13,6 @@ from tagmap.stages.options import MeshOptions
 
 UPSTREAM = ("ingest", "poses", "keyframes")
 MESH_FILE = "mesh.stage.ply"  # not the published name
-RUNS_IN_CHILD = True  # open3d (tagmap.stages.process)
 
 
 @dataclass(frozen=True)

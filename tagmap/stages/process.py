@@ -1,12 +1,12 @@
 """Where a stage runs: in the driver's own process, or in a child process of its own.
 
-Heavy stages (SfM with pycolmap, the mesh with open3d, tagging with torch) run in a child process,
-so that the driver (``tagmap.driver.build_map`` or a Luigi worker) stays small and torch, open3d
-and pycolmap are never all resident in one process: each child holds the library its stage needs
-and its stage's transient memory (the TSDF grid, the tagger's activations) and returns every
-byte to the system when it exits. The light users of open3d (the raycasts of the depth stage and
-the pose graph: open3d's 140 MB, no large buffers) run in the driver, which spares a second and
-third start of open3d (0.8 s each on a quiet machine, several seconds on a busy one). The stage contract is
+SfM (pycolmap) and tagging (torch, with the tagger's activations) run in a child process each, so
+that the driver (``tagmap.driver.build_map`` or a Luigi worker) stays small and torch, open3d and
+pycolmap are never all resident in one process: each child holds the library its stage needs and
+returns every byte to the system when it exits. open3d (the mesh, the depth stage's and the pose
+graph's raycasts) stays in the driver: 140 MB of library, and the TSDF grid is freed (unmapped)
+when the mesh is written; a child would start open3d up to three times (0.8 s each on a quiet
+machine, several seconds on a busy one). The stage contract is
 unchanged (``run(options, inputs, out_dir, context) -> Outputs``): the child gets the options,
 the upstream outputs (paths) and the stage folder, runs the stage's ``run``, and sends its notes,
 its progress and its summary back over a pipe; an error users can act on (``TagmapError``)
