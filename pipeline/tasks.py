@@ -180,11 +180,24 @@ class Tagging(StageTask, stage_parameters("tagging")):
     """Stage 5: tag every kept viewpoint, one chunk file per batch in ``stages/tagging-<hash>.partial/``.
 
     ``resources = {"gpu": 1}``: with ``[resources] gpu: 1`` in luigi.cfg (or on luigid) at most
-    one tagging task runs at a time per GPU, however many workers there are.
+    one tagging task runs at a time per GPU, however many workers there are. When Luigi schedules
+    it (before the stages it needs run), its child process is started, so that torch loads while
+    they run (``tagmap.stages.process.prewarm``).
     """
 
     stage = "tagging"
     resources = {"gpu": 1}
+
+    def requires(self) -> dict[str, luigi.Task]:
+        deps = super().requires()
+        options = options_from_task(self, "tagging")
+        if "options" not in deps and not isinstance(options, TagmapError) and not self.complete():
+            from tagmap.stages import process
+            from tagmap.stages.tagging import needs_torch
+
+            if needs_torch(options, scene_dir=self.scene_dir):
+                process.prewarm("tagging")
+        return deps
 
 
 class Export(StageTask, stage_parameters("export")):

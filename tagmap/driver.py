@@ -40,6 +40,8 @@ def build_map(
     failure in ``build-status.json`` of an OUT this scene owns.
     """
     from tagmap import buildlock, workspace
+    from tagmap.stages import process
+    from tagmap.stages.tagging import needs_torch
 
     options = options or BuildOptions()
     out = Path(out_dir)
@@ -56,19 +58,20 @@ def build_map(
             final = workspace.stage_dir(out, stage, hashes[stage])
             if workspace.stage_complete(final):
                 outputs[stage] = stage_module(stage).read(final)
-                continue
-            upstream = {u: hashes[u] for u in UPSTREAM[stage]}
-            inputs = {u: outputs[u] for u in UPSTREAM[stage]}
-            outputs[stage] = workspace.run_stage(
-                out,
-                scene_dir,
-                stage,
-                hashes[stage],
-                stage_options[stage],
-                upstream,
-                inputs,
-                note=note or _print_note,
-            )
+            else:
+                outputs[stage] = workspace.run_stage(
+                    out,
+                    scene_dir,
+                    stage,
+                    hashes[stage],
+                    stage_options[stage],
+                    {u: hashes[u] for u in UPSTREAM[stage]},
+                    {u: outputs[u] for u in UPSTREAM[stage]},
+                    note=note or _print_note,
+                )
+            tagging_done = workspace.stage_complete(workspace.stage_dir(out, "tagging", hashes["tagging"]))
+            if stage == "ingest" and not tagging_done and needs_torch(options.tagging, outputs["ingest"].frames()):
+                process.prewarm("tagging")  # torch loads in its child while the next stages run
         workspace.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published, owner=owner)
     except buildlock.BuildLockedError:
         raise  # the running build's OUT: its status is not ours to write
@@ -76,5 +79,6 @@ def build_map(
         workspace.record_failure(out, scene_dir, exc)
         raise
     finally:
+        process.discard_prewarmed()
         buildlock.release(out, owner=owner)
     return out

@@ -164,3 +164,18 @@ def test_the_reader_thread_runs_only_where_a_core_would_idle(monkeypatch):
     assert not reader_thread_pays_off(cpu)  # torch on every core: a reader thread only competes
     monkeypatch.setattr(torch, "get_num_threads", lambda: cores - 1)
     assert reader_thread_pays_off(cpu) == (cores > 1)
+    assert not reader_thread_pays_off(cpu, busy=True)  # no idle core on a busy machine: the niced reader starves
+    assert reader_thread_pays_off(gpu, busy=True)
+
+
+def test_a_busy_machine_gets_one_torch_thread(monkeypatch):
+    from tagmap.stages import tagging
+    from tagmap.stages.options import TaggingOptions
+
+    monkeypatch.setattr(tagging.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
+    monkeypatch.setattr(tagging.os, "getloadavg", lambda: (2.6, 1.0, 1.0))
+    assert tagging.cpu_threads(TaggingOptions()) == (1, "one thread: the machine is busy (load 2.6 on 2 cores)")
+    assert tagging.cpu_threads(TaggingOptions(tagger_threads=2)) == (2, "--tagger-threads")
+    assert tagging.cpu_threads(TaggingOptions(tagger_device="cuda")) == (None, "a GPU tagger")
+    monkeypatch.setattr(tagging.os, "getloadavg", lambda: (1.4, 1.0, 1.0))  # this build alone
+    assert tagging.cpu_threads(TaggingOptions())[0] is None

@@ -138,7 +138,21 @@ def _tagmap_root() -> str | None:
     return None if root in installed else str(root)
 
 
-def _run_child(stage: str, job: dict[str, Any], note: Callable[..., None], progress: Any) -> StageRun:
+@dataclass
+class _Child:
+    """A started child: its process, the read end of its message pipe, who started it."""
+
+    proc: subprocess.Popen
+    read_fd: int
+    owner: int  # the pid that started it (a forked Luigi worker must not use its parent's)
+
+
+_WARM: dict[str, _Child] = {}
+
+
+def _spawn(stage: str) -> _Child:
+    """Start a child for ``stage``: it imports the stage (and its ``PREWARM`` modules), then waits
+    for its job on stdin."""
     read_fd, write_fd = os.pipe()
     env = dict(os.environ)
     # the child imports the very tagmap this process runs (a checkout, a wheel, another tree)
@@ -147,13 +161,55 @@ def _run_child(stage: str, job: dict[str, Any], note: Callable[..., None], progr
         env["PYTHONPATH"] = os.pathsep.join([root, *filter(None, [env.get("PYTHONPATH")])])
     try:
         proc = subprocess.Popen(
-            [sys.executable, "-c", _BOOT, str(write_fd)], stdin=subprocess.PIPE, pass_fds=(write_fd,), env=env
+            [sys.executable, "-c", _BOOT, str(write_fd), stage], stdin=subprocess.PIPE, pass_fds=(write_fd,), env=env
         )
     except BaseException:
         os.close(read_fd)
         os.close(write_fd)
         raise
     os.close(write_fd)
+    return _Child(proc, read_fd, os.getpid())
+
+
+def prewarm(stage: str) -> None:
+    """Start ``stage``'s child now, so that its imports (torch for tagging: seconds) overlap the
+    stages before it; the stage takes it when it runs. Idempotent; nothing when stages run inline.
+    A child never used is killed when this process exits (or dies: it gets SIGTERM)."""
+    if os.environ.get(ENV, "auto").strip().lower() == "inline":
+        return
+    warm = _WARM.get(stage)
+    if warm is not None and warm.owner == os.getpid() and warm.proc.poll() is None:
+        return
+    if not _WARM:
+        import atexit
+
+        atexit.register(discard_prewarmed)
+    _WARM[stage] = _spawn(stage)
+
+
+def discard_prewarmed() -> None:
+    """Kill the children this process prewarmed and did not use."""
+    for stage, child in list(_WARM.items()):
+        if child.owner != os.getpid():
+            continue
+        _WARM.pop(stage, None)
+        child.proc.kill()
+        child.proc.wait()
+        os.close(child.read_fd)
+
+
+def _take(stage: str) -> _Child:
+    child = _WARM.pop(stage, None)
+    if child is not None and child.owner == os.getpid() and child.proc.poll() is None:
+        return child
+    if child is not None and child.owner == os.getpid():
+        os.close(child.read_fd)  # it died while it waited: start another
+    return _spawn(stage)
+
+
+def _run_child(stage: str, job: dict[str, Any], note: Callable[..., None], progress: Any) -> StageRun:
+    child = _take(stage)
+    proc, read_fd = child.proc, child.read_fd
     result: dict[str, Any] | None = None
     try:
         assert proc.stdin is not None
@@ -220,10 +276,16 @@ def child_main() -> None:
         out.flush()
 
     try:
+        from tagmap.stages import StageContext, stage_module
+
+        if len(sys.argv) > 2:  # import the stage's heavy modules before the job comes (prewarm)
+            import importlib
+
+            for name in getattr(stage_module(sys.argv[2]), "PREWARM", ()):
+                importlib.import_module(name)
         job = pickle.load(sys.stdin.buffer)
         if os.getppid() != parent:  # the driver died while this process started
             return
-        from tagmap.stages import StageContext, stage_module
 
         def note(message: str, **fields: Any) -> None:
             send({"note": message, "fields": fields})

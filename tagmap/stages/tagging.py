@@ -32,6 +32,8 @@ ROWS_FILE = "tag_rows.json"
 RECORD_FILE = "tagging.json"
 AUTO_TAGGERS = ("labels", "efficientnet-lite0")  # what "auto" can resolve to
 RUNS_IN_CHILD = True  # torch (tagmap.stages.process)
+PREWARM = ("torch", "tagmap.taggers.efficientnet")  # imported by a prewarmed child before its job comes
+TORCH_TAGGERS = ("efficientnet-lite0", "ram", "ram_plus")  # worth prewarming a child for
 # images per forward pass on a CPU (with the crop ensemble: one frame and its crops, 15 views of
 # the default tagger): as fast per image as 8 frames (120 views) on one or two threads, and the
 # pass's activations stay small (peak RSS of the stage 0.8 GB instead of 2.2 GB). A GPU keeps
@@ -214,14 +216,18 @@ def tag_in_chunks(
     return rows
 
 
-def reader_thread_pays_off(tagger: Any) -> bool:
+def reader_thread_pays_off(tagger: Any, busy: bool = False) -> bool:
     """Whether ``tag_in_chunks`` should prepare the next batch in a reader thread: only where a
     core would otherwise idle during the forward pass (a GPU tagger, or torch using fewer threads
-    than the usable cores). Measured on 2 cores with torch on both (docs/taggers.md): the reader
-    thread made the stage slower (1.39x the model's forward time against 1.20x sequential)."""
+    than the usable cores, on a machine that is not ``busy``). Measured on 2 cores with torch on
+    both (docs/taggers.md): the reader thread made the stage slower (1.39x the model's forward time
+    against 1.20x sequential); on a busy machine (load 6, torch on one thread) the niced reader
+    starved and the loop took 2.2x the forward time."""
     device = str(getattr(tagger, "device", "cpu") or "cpu")
     if not device.startswith("cpu"):
         return True
+    if busy:
+        return False
     torch = sys.modules.get("torch")  # a tagger without torch: loading is all there is
     if torch is None:
         return False
@@ -269,14 +275,32 @@ def cpu_threads(options: TaggingOptions) -> tuple[int | None, str]:
         return int(options.tagger_threads), "--tagger-threads"
     if not str(options.tagger_device).startswith("cpu"):
         return None, "a GPU tagger"
+    busy, load, cores = machine_busy()
+    if busy:
+        return 1, f"one thread: the machine is busy (load {load:.1f} on {cores} cores)"
+    return None, f"torch's default ({cores} cores, load {load:.1f})"
+
+
+def machine_busy() -> tuple[bool, float, int]:
+    """(busy, 1-minute load average, usable cores): busy = more than one core and a load of at
+    least the cores + ``BUSY_LOAD_MARGIN`` (other processes want the cores too)."""
     try:
         cores = len(os.sched_getaffinity(0))
     except AttributeError:  # not Linux
         cores = os.cpu_count() or 1
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
-    if cores > 1 and load >= cores + BUSY_LOAD_MARGIN:
-        return 1, f"one thread: the machine is busy (load {load:.1f} on {cores} cores)"
-    return None, f"torch's default ({cores} cores, load {load:.1f})"
+    return cores > 1 and load >= cores + BUSY_LOAD_MARGIN, load, cores
+
+
+def needs_torch(options: TaggingOptions, frames=None, scene_dir: str | os.PathLike | None = None) -> bool:
+    """Whether the stage's tagger is one of the torch taggers: ``auto`` resolved on ``frames``,
+    or, before ingest, guessed from the scene folder (a label-carrying one gets the labels tagger)."""
+    if options.tagger != "auto":
+        return options.tagger in TORCH_TAGGERS
+    if frames is not None:
+        return default_tagger_name(frames) in TORCH_TAGGERS
+    scene = Path(scene_dir or ".")
+    return not ((scene / "instances.json").is_file() and (scene / "labels").is_dir())
 
 
 def forward_pass_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
@@ -329,7 +353,7 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
     stats: dict[str, Any] = {}
-    reader = reader_thread_pays_off(tagger)
+    reader = reader_thread_pays_off(tagger, busy=options.tagger_threads is None and machine_busy()[0])
     started = time.perf_counter()
     rows = tag_in_chunks(
         items,
