@@ -165,3 +165,22 @@ def test_tagging_runs_forward_passes_of_one_frame_on_a_cpu():
     assert forward_pass_kwargs({"batch_size": 8, "device": "cpu"}) == {"batch_size": 1, "device": "cpu"}
     assert forward_pass_kwargs({"batch_size": 8, "device": "cuda:0"})["batch_size"] == 8
     assert forward_pass_kwargs({"instances": "x.json"}) == {"instances": "x.json"}  # the labels tagger
+
+
+def test_a_prewarmed_child_is_taken_once_and_an_unused_one_is_killed():
+    from tagmap.stages import process
+
+    process.prewarm("tagging")
+    child = process._WARM["tagging"]
+    try:
+        process.prewarm("tagging")
+        assert process._WARM["tagging"] is child and child.proc.poll() is None  # idempotent, alive
+        assert process._take("tagging") is child and "tagging" not in process._WARM
+    finally:
+        child.proc.kill()
+        child.proc.wait()
+        os.close(child.read_fd)
+    process.prewarm("tagging")
+    again = process._WARM["tagging"]
+    process.discard_prewarmed()
+    assert again.proc.poll() is not None and process._WARM == {}
