@@ -174,8 +174,8 @@ def test_a_busy_machine_gets_one_torch_thread(monkeypatch):
 
     monkeypatch.setattr(tagging.os, "sched_getaffinity", lambda pid: {0, 1}, raising=False)
     monkeypatch.setattr(tagging.os, "getloadavg", lambda: (2.6, 1.0, 1.0))
-    assert tagging.cpu_threads(TaggingOptions()) == (1, "one thread: the machine is busy (load 2.6 on 2 cores)")
-    assert tagging.cpu_threads(TaggingOptions(tagger_threads=2)) == (2, "--tagger-threads")
-    assert tagging.cpu_threads(TaggingOptions(tagger_device="cuda")) == (None, "a GPU tagger")
+    assert tagging.cpu_threads(TaggingOptions()) == (1, "one thread: the machine is busy (load 2.6 on 2 cores)", True)
+    assert tagging.cpu_threads(TaggingOptions(tagger_threads=2)) == (2, "--tagger-threads", False)
+    assert tagging.cpu_threads(TaggingOptions(tagger_device="cuda")) == (None, "a GPU tagger", False)
     monkeypatch.setattr(tagging.os, "getloadavg", lambda: (1.4, 1.0, 1.0))  # this build alone
     assert tagging.cpu_threads(TaggingOptions())[0] is None

@@ -266,19 +266,19 @@ def resolve_image_path(frames, image_path: str) -> str:
     return str(Path(frames.scene_dir) / p)
 
 
-def cpu_threads(options: TaggingOptions) -> tuple[int | None, str]:
-    """torch's CPU threads for the tagger, and why: ``--tagger-threads``; else one thread on a
-    busy machine (a 1-minute load average of at least the cores + 0.5: measured on 2 cores at load
-    9, two threads ran the default tagger 2-4x slower than one, waiting for each other); else
-    torch's default (one per core)."""
+def cpu_threads(options: TaggingOptions) -> tuple[int | None, str, bool]:
+    """torch's CPU threads for the tagger (None: torch's default), why, and whether the machine
+    is busy: ``--tagger-threads``; else one thread on a busy machine (a 1-minute load average of at
+    least the cores + 0.5: measured on 2 cores at load 9, two threads ran the default tagger 2-4x
+    slower than one, waiting for each other); else torch's default (one per core)."""
     if options.tagger_threads is not None:
-        return int(options.tagger_threads), "--tagger-threads"
+        return int(options.tagger_threads), "--tagger-threads", False
     if not str(options.tagger_device).startswith("cpu"):
-        return None, "a GPU tagger"
+        return None, "a GPU tagger", False
     busy, load, cores = machine_busy()
     if busy:
-        return 1, f"one thread: the machine is busy (load {load:.1f} on {cores} cores)"
-    return None, f"torch's default ({cores} cores, load {load:.1f})"
+        return 1, f"one thread: the machine is busy (load {load:.1f} on {cores} cores)", True
+    return None, f"torch's default ({cores} cores, load {load:.1f})", False
 
 
 def machine_busy() -> tuple[bool, float, int]:
@@ -330,7 +330,7 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         )
     kwargs = options.tagger_kwargs(name, frames.instances_path)
     started = time.perf_counter()
-    threads, threads_why = cpu_threads(options) if name != "labels" else (None, "no model")
+    threads, threads_why, busy = cpu_threads(options) if name != "labels" else (None, "no model", False)
     if threads is not None:
         import torch
 
@@ -353,7 +353,7 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
     stats: dict[str, Any] = {}
-    reader = reader_thread_pays_off(tagger, busy=options.tagger_threads is None and machine_busy()[0])
+    reader = reader_thread_pays_off(tagger, busy=busy)
     started = time.perf_counter()
     rows = tag_in_chunks(
         items,
