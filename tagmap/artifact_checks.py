@@ -20,7 +20,7 @@ from tagmap.errors import SchemaError
 MAX_IMAGE_SIDE = 100_000  # pixels; wider images are refused (frustum sizes would overflow)
 MAX_COORDINATE_M = 1.0e7  # |x|, |y|, |z| and box sides in metres: beyond it is not a scene
 RIGID_TOLERANCE = 1e-3  # |R R^T - I| and |det R - 1| of stored poses (float32 round trips pass)
-_PROPOSAL_ID = re.compile(r"^(?P<tag>.*)#(?P<k>\d+)$")
+_PROPOSAL_ID = re.compile(r"(?P<tag>.*)#(?P<k>\d+)\Z", re.S)  # any tag name: newlines too
 
 
 def _where(path: Path | str | os.PathLike, column: str, row: int, ids: Any = None) -> str:
@@ -96,8 +96,21 @@ def _float64(col: Any) -> np.ndarray:
     return values
 
 
+def _int64(col: Any) -> np.ndarray:
+    """An integer Arrow column as int64 numpy, read from its buffer when it has no nulls (as
+    ``_float64``: pyarrow's ``to_numpy`` imports pandas)."""
+    arr = col.combine_chunks() if hasattr(col, "combine_chunks") else col
+    dtype = {"int64": np.int64, "int32": np.int32, "int16": np.int16, "int8": np.int8}.get(str(arr.type))
+    if dtype is None or arr.null_count or len(arr) == 0:
+        return np.asarray(arr.to_numpy(zero_copy_only=False), dtype=np.int64)
+    size = np.dtype(dtype).itemsize
+    return np.frombuffer(arr.buffers()[1], dtype=dtype, count=len(arr), offset=arr.offset * size).astype(np.int64)
+
+
 def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
-    """Confidences are NaN/null or within [0, 1]; tag names are non-empty."""
+    """Confidences are NaN/null or within [0, 1]; every row has a tag (any non-empty string: a map
+    written elsewhere is never refused for its names, which are escaped wherever they are shown;
+    docs/artifacts.md, "Tag names")."""
     conf = _float64(tags.column("confidence"))
     r = _first(~np.isnan(conf) & ((conf < 0) | (conf > 1)))
     if r is not None:
@@ -106,7 +119,7 @@ def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
             "(or null); re-export the map"
         )
     names = tags.column("tag").to_pylist()
-    r = next((i for i, t in enumerate(names) if not str(t).strip()), None)
+    r = next((i for i, t in enumerate(names) if t is None or t == ""), None)
     if r is not None:
         raise SchemaError(f"{path}: column 'tag' row {r} is empty; every row needs a tag name; re-export the map")
 
@@ -114,7 +127,7 @@ def check_tags(tags: Any, path: Path | str | os.PathLike) -> None:
 def check_proposals(table: Any, path: Path | str | os.PathLike) -> None:
     """Boxes finite with min <= max, ids ``tag#k``, votes and voxel counts >= 0, levels in [0, 1]."""
     fix = "re-localize (tagmap localize MAP --all) or rebuild the map"
-    cols = {c: np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=np.float64) for c in _BOX}
+    cols = {c: _float64(table.column(c)) for c in _BOX}
     for c, a in cols.items():
         r = _first(~np.isfinite(a) | (np.abs(a) > MAX_COORDINATE_M))
         if r is not None:
@@ -124,11 +137,11 @@ def check_proposals(table: Any, path: Path | str | os.PathLike) -> None:
         if r is not None:
             raise SchemaError(f"{path}: row {r} has {lo} > {hi}; {fix}")
     for c in ("votes", "n_voxels"):
-        a = np.asarray(table.column(c).to_numpy(zero_copy_only=False), dtype=np.int64)
+        a = _int64(table.column(c))
         r = _first(a < 0)
         if r is not None:
             raise SchemaError(f"{path}: column {c!r} row {r} is {int(a[r])}; it must be >= 0; {fix}")
-    level = np.asarray(table.column("level").to_numpy(zero_copy_only=False), dtype=np.float64)
+    level = _float64(table.column("level"))
     r = _first(~np.isfinite(level) | (level < 0) | (level > 1))
     if r is not None:
         raise SchemaError(f"{path}: column 'level' row {r} is {level[r]!r}; levels are in [0, 1]; {fix}")
@@ -150,16 +163,16 @@ def check_pose_graph(nodes: Any, edges: Any, path: Path | str) -> None:
     are refused by ``PoseGraph.from_tables``)."""
     fix = "rebuild the map"
     for c in ("x", "y", "z"):
-        a = np.asarray(nodes.column(c).to_numpy(zero_copy_only=False), dtype=np.float64)
+        a = _float64(nodes.column(c))
         r = _first(~np.isfinite(a) | (np.abs(a) > MAX_COORDINATE_M))
         if r is not None:
             raise SchemaError(
                 f"{path}: pose_graph_nodes column {c!r} row {r} is {a[r]!r}; positions must be finite; {fix}"
             )
-    ids = np.asarray(nodes.column("node_id").to_numpy(zero_copy_only=False), dtype=np.int64)
+    ids = _int64(nodes.column("node_id"))
     if len(np.unique(ids)) != len(ids):
         raise SchemaError(f"{path}: pose_graph_nodes node_id values are not unique; {fix}")
-    length = np.asarray(edges.column("length_m").to_numpy(zero_copy_only=False), dtype=np.float64)
+    length = _float64(edges.column("length_m"))
     r = _first(~np.isfinite(length) | (length < 0))
     if r is not None:
         raise SchemaError(
@@ -167,7 +180,7 @@ def check_pose_graph(nodes: Any, edges: Any, path: Path | str) -> None:
         )
     known = set(ids.tolist())
     for c in ("src", "dst"):
-        a = np.asarray(edges.column(c).to_numpy(zero_copy_only=False), dtype=np.int64)
+        a = _int64(edges.column(c))
         r = next((i for i, v in enumerate(a.tolist()) if v not in known), None)
         if r is not None:
             raise SchemaError(

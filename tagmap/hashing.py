@@ -25,9 +25,17 @@ from tagmap.errors import InputError
 # 3: trust (issue 10): stage files named `*.stage.parquet` / `mesh.stage.ply` (never mistaken for
 # the published ones), undistorted COLMAP / nerfstudio images inside the ingest stage folder, the
 # tagger device out of the hash (its numerics in), --images-dir and --up in the ingest options;
-# 4: builds near the floor (issue 18): the keyframes stage (mesh, depth and everything after see
+# 4: real scans (issue 22): layout readers (frames.json records the input), given poses without
+# depth triangulate points, the far-plane stand-in mesh and the default far plane
+#    and hostile inputs (issue 20): tag names checked at the edge (instances.json classes, label tables,
+# tag lists, class tables and every tagger output: whitespace normalised, others refused), so a
+# stage folder of before may hold a name the readers of the published map would not serve
+#    and the poses stage records metric_scale, the estimated world up and the geometry report; SfM
+# shares cameras per folder / size / EXIF, bounds focal lengths and runs the mapper
+# single-threaded (new options); the scale of a model without depth is estimated
+# 5: builds near the floor (issue 18): the keyframes stage (mesh, depth and everything after see
 # only keyframes), SfM matching and extraction settings, tagging forward passes of fixed size
-STAGE_FORMAT_VERSION = 4
+STAGE_FORMAT_VERSION = 5
 HASH_LENGTH = 12
 
 

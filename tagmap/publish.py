@@ -24,6 +24,7 @@ from typing import Any
 
 from tagmap import buildlock
 from tagmap.atomic import json_default, remove_dead_temporaries, replace_dir
+from tagmap.files import local_path
 from tagmap.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
 from tagmap.workspace import (
     FINAL_DIRS,
@@ -49,6 +50,7 @@ def build_run_manifest(
     stage_hashes: Mapping[str, str],
 ) -> dict:
     """The manifest of a build: every stage's options, the tagger, inputs, scale and world up."""
+    from tagmap import artifacts
     from tagmap.artifacts import CONVENTIONS, build_manifest
     from tagmap.hashing import fingerprint_inputs
 
@@ -75,6 +77,15 @@ def build_run_manifest(
         "alignment_residual_scale",
         "alignment_median_centre_error_m",
     )
+    metric_scale = dict(poses_record.get("metric_scale") or {})
+    if metric_scale:
+        from tagmap.sfm.cues import check_object_sizes
+
+        proposals = artifacts.read_proposals(outputs["proposals"].proposals_parquet)
+        metric_scale["check"] = check_object_sizes(proposals, world_up)
+    extra = {"metric_scale": metric_scale} if metric_scale else {}
+    if poses_record.get("geometry") is not None:
+        extra["geometry"] = poses_record["geometry"]
     return build_manifest(
         scene={
             "scene_dir": str(Path(scene_dir).resolve()),
@@ -83,6 +94,7 @@ def build_run_manifest(
             "n_frames": len(frames),
             "dropped_frames": [vars(d) for d in frames.dropped],
             "frames": frames.metadata(),
+            "input": frames.extra.get("input"),
         },
         conventions=conventions,
         tagger={
@@ -97,7 +109,8 @@ def build_run_manifest(
         inputs={"scene": dict(fingerprint)},
         scale={k: poses_record.get(k) for k in scale_keys if k in poses_record},
         keyframes=keyframes_summary(outputs["keyframes"].record()),
-        depth={k: depth_record.get(k) for k in ("n_viewpoints", "n_kept", "sources")},
+        **extra,
+        depth={k: depth_record[k] for k in ("n_viewpoints", "n_kept", "sources", "default_far_m") if k in depth_record},
         pose_graph=outputs["pose_graph"].record(),
         proposals={k: v for k, v in outputs["proposals"].record().items() if k != "params"},
     )
@@ -349,12 +362,13 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
             src = artifacts.read_table(d / name, name[: -len(".parquet")])
             tmp = temporary_path(d / name)
             staged.append((tmp, d / name))
-            pq.write_table(artifacts.conform(src, name[: -len(".parquet")], d / name, new_run), tmp, compression="zstd")
+            stamped = artifacts.conform(src, name[: -len(".parquet")], d / name, new_run)
+            pq.write_table(stamped, local_path(tmp), compression="zstd")
             files[name] = file_entry(tmp)
             _step(f"staged {name}")
         tmp = temporary_path(target)
         staged.append((tmp, target))
-        pq.write_table(artifacts.conform(table, "proposals", target, new_run), tmp, compression="zstd")
+        pq.write_table(artifacts.conform(table, "proposals", target, new_run), local_path(tmp), compression="zstd")
         files[target.name] = file_entry(tmp)
         for tmp, _final in staged:
             _fsync(tmp)

@@ -9,10 +9,12 @@ tags); ``set_navigation_goal(target)`` turns a proposal (or a point) into a goal
 to, with the path there from the start; ``list_tags()`` lists the vocabulary of the map.
 
 Tags are looked up through ``tagmap.llm.resolver``: exact after normalisation, else snapped to the
-tag nearest by meaning above a documented cosine (results then carry ``requested`` and ``used``),
-else ``found: false`` with ``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable
-dict; errors an LLM can recover from are results too (``found: false`` or ``error``), never
-exceptions.
+tag nearest by meaning above a documented cosine, else to the tag the word names in the tag
+knowledge (a WordNet synonym, kind, parent or part: ``wardrobe`` -> ``closet``; results then carry
+``requested`` and ``used``), else ``found: false`` with a ``reason``, ``candidates`` (the map's
+tags that serve the word best, ``{tag, score}`` on the offline baseline's scale) and
+``nearest_tags`` ranked by meaning. Every result is a JSON-serialisable dict; errors an LLM can
+recover from are results too (``found: false`` or ``error``), never exceptions.
 
 ``tool_schemas()`` gives OpenAI Chat Completions function-tool definitions and ``call(name, args)``
 validates (``tagmap.llm.validation``) and dispatches a tool call (``args`` as the JSON string the
@@ -34,8 +36,10 @@ import pyarrow as pa
 
 from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
+from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
-from tagmap.posegraph import PoseGraph
+from tagmap.llm import baseline
+from tagmap.posegraph import PoseGraph, route
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
 
@@ -71,7 +75,8 @@ class TagMapTools:
         frustum_index=None,
     ) -> None:
         """``proposals`` None: each tag is localized on first use with ``params`` (default ones),
-        through one ``localization.index.FrustumIndex`` of the map (built on first use, or given).
+        through one ``localization.index.FrustumIndex`` of the map (built on first use, or given:
+        ``localization.build_index``).
         ``map_dir``: where the tag-embedding cache goes (none: embeddings stay in memory)."""
         from tagmap.localization import LocalizationOptions
 
@@ -81,6 +86,7 @@ class TagMapTools:
         self.map_dir = Path(map_dir) if map_dir is not None else None
         self._resolver = resolver
         self._frustum_index = frustum_index
+        self._index_params = None  # the options the index was checked for (build_index)
         self._by_tag: dict[str, list[dict]] = {}
         self._precomputed = proposals is not None
         if proposals is not None:
@@ -93,6 +99,7 @@ class TagMapTools:
         self.goal: dict | None = None
         self.path: dict | None = None
         self.localized: list[str] = []  # tags localize_tag found, in call order (no repeats)
+        self._bounds: np.ndarray | None = None
 
     @classmethod
     def open(cls, map_dir: str | os.PathLike, params=None, precompute: bool | None = None) -> TagMapTools:
@@ -111,7 +118,9 @@ class TagMapTools:
             tm = artifacts.load_map(d)
             proposals_path = d / artifacts.PROPOSALS_FILE
             proposals = artifacts.read_proposals(proposals_path) if proposals_path.exists() else None
-            graph = PoseGraph.load(d)
+            from tagmap.llm.paths import cache_dir
+
+            graph = PoseGraph.load(d, mesh_cache_dir=lambda: cache_dir(d))
             runs = {"viewpoints.parquet + tags.parquet": tm.run_hash}
             if proposals is not None:
                 runs[artifacts.PROPOSALS_FILE] = integrity.run_hash_of(proposals)
@@ -130,16 +139,13 @@ class TagMapTools:
 
     @property
     def frustum_index(self):
-        """The map's ``localization.index.FrustumIndex`` for ``self.params`` (built on first use),
-        or None where the fast path does not serve these options."""
-        from tagmap.localization import fast
+        """The map's ``localization.index.FrustumIndex`` for ``self.params`` (built on first use,
+        kept while it serves them: ``localization.build_index``)."""
+        from tagmap.localization import build_index
 
-        if not fast.covers(self.params):
-            return None
-        if self._frustum_index is None or not self._frustum_index.matches(self.params):
-            from tagmap.localization.index import FrustumIndex, map_rows
-
-            self._frustum_index = FrustumIndex.build(self.tag_map.viewpoints, map_rows(self.tag_map), self.params)
+        if self._frustum_index is None or self._index_params != self.params:
+            self._frustum_index = build_index(self.tag_map, self.params, index=self._frustum_index)
+            self._index_params = self.params
         return self._frustum_index
 
     # --- the resolver ------------------------------------------------------------------------------------
@@ -218,10 +224,24 @@ class TagMapTools:
 
     def _not_in_map(self, tag: str, resolution=None) -> dict:
         res = resolution or self._resolve(tag)
-        return {"found": False, "tag": tag, "message": f"{tag!r} is not in the map", "nearest_tags": res.nearest_tags()}
+        message = f"{tag!r} is not in the map"
+        return {
+            "found": False,
+            "tag": tag,
+            "message": message,
+            "reason": message,
+            "candidates": baseline.candidates_for(self, str(tag)),
+            "nearest_tags": res.nearest_tags(),
+        }
+
+    def resolve(self, tag: str):
+        """How ``tag`` maps onto the map's vocabulary (a ``tagmap.llm.resolver.Resolution``):
+        exact, else by meaning above the snap threshold, else by the tag knowledge (the tag whose
+        WordNet synonym, kind, parent or part ``tag`` is: ``method`` "synonym"), else not found."""
+        return baseline.resolve(self, str(tag), self.resolver.resolve(str(tag), N_NEAREST_TAGS))
 
     def _resolve(self, tag: str):
-        return self.resolver.resolve(str(tag), N_NEAREST_TAGS)
+        return self.resolve(tag)
 
     def _region(self, region_id: str) -> tuple[np.ndarray | None, dict | None, dict | None]:
         """((lo, hi) box, proposal row, None) for a proposal id, or (None, None, error result)."""
@@ -326,6 +346,12 @@ class TagMapTools:
                 similarity=res.score,
                 message=f"{tag!r} is not a tag of the map; used the nearest by meaning, {resolved!r}",
             )
+        elif res.method == "synonym":
+            out.update(
+                requested=str(tag),
+                used=resolved,
+                message=f"{tag!r} is not a tag of the map; used {resolved!r}, which it names (tag knowledge)",
+            )
         elif resolved != tag:
             out["matched"] = f"{tag!r} matched the map's tag {resolved!r}"
         if len(rows) > MAX_PROPOSALS:
@@ -371,13 +397,10 @@ class TagMapTools:
         return out
 
     def search_tags(self, text: str, k: int = 10) -> dict:
-        """The ``k`` tags of the map nearest to ``text`` by meaning, with cosine scores."""
-        k = max(1, min(int(k), MAX_SEARCH_K))
-        counts = self.tag_map.tag_counts()
-        results = [
-            {"tag": t, "score": s, "n_viewpoints": counts.get(t, 0)} for t, s in self.resolver.nearest(str(text), k)
-        ]
-        return {"found": bool(results), "query": str(text), "results": results}
+        """The ``k`` tags of the map that serve ``text`` best, by what they are (the tag knowledge)
+        and mean: ``score`` on the offline baseline's scale, ``similarity`` the cosine of the names.
+        ``found`` is false (with a ``reason``) when no tag of the map serves it."""
+        return baseline.search(self, str(text), max(1, min(int(k), MAX_SEARCH_K)))
 
     def navigation_goal(self, target: Any) -> dict:
         """The goal for a proposal id (or a point): where to stand, facing what, and the path there.
@@ -399,6 +422,9 @@ class TagMapTools:
             pt, err = self._point(target)
             if err:
                 return err
+            assert pt is not None
+            if (far := point_too_far(pt, self.bounds())) is not None:
+                return far
             tag = pid = votes = None
             box6 = np.r_[pt, pt]
         centre = (box6[:3] + box6[3:]) / 2
@@ -440,36 +466,24 @@ class TagMapTools:
             "yaw_rad": None if yaw is None else _f(yaw),
             "method": method,
         }
+        if tag is None:  # a point: how far the goal is from it (the graph node or the point itself)
+            goal["moved_m"] = _f(float(np.linalg.norm(point - box6[:3])))
         start, start_vid = self.start
-        path = None
-        message = None
-        if start is not None:
-            if pg is not None and pg.n_nodes:
-                gp = pg.path(start, point)
-                if gp.reachable:
-                    mids = pg.node_positions(gp.nodes) if gp.nodes else np.zeros((0, 3))
-                    pts = np.vstack([start[None], mids, point[None]])
-                    keep = np.r_[True, np.any(np.abs(np.diff(pts, axis=0)) > 1e-9, axis=1)]
-                    path = {
-                        "length_m": _f(gp.length_m),
-                        "points": [[_f(v) for v in p] for p in pts[keep]],
-                        "method": "pose_graph",
-                    }
-                else:
-                    message = f"no path from the start to the goal: {gp.reason}"
-            else:
-                path = {
-                    "length_m": _f(float(np.linalg.norm(point - start))),
-                    "points": [[_f(v) for v in start], [_f(v) for v in point]],
-                    "method": "straight_line",
-                }
-            if path is not None:
-                path["start"] = [_f(v) for v in start]
-                path["start_viewpoint_id"] = start_vid
+        path, message = (None, None) if start is None else route(pg, start, point)
+        if path is not None:
+            path["start_viewpoint_id"] = start_vid
         out = {"found": True, "goal": goal, "path": path}
         if message:
             out["message"] = message
         return out
+
+    def bounds(self) -> np.ndarray:
+        """The map's box, (2, 3) lo and hi (``tagmap.bounds.map_bounds``)."""
+        if self._bounds is None:
+            graph = self.pose_graph.positions if self.pose_graph is not None and self.pose_graph.n_nodes else None
+            regions = (r for rows in self._by_tag.values() for r in rows)
+            self._bounds = map_bounds(self.tag_map.viewpoints.camera_centers, graph, regions)
+        return self._bounds
 
     def set_navigation_goal(self, target: Any) -> dict:
         """Set the navigation goal to a proposal id (or a point); returns the goal and the path."""
@@ -564,7 +578,8 @@ def map_localization_options(map_dir: str | os.PathLike):
 def _params_from_manifest(manifest: dict | None):
     from tagmap.localization import LocalizationOptions
 
-    params = (manifest or {}).get("parameters", {}) if isinstance(manifest, dict) else {}
+    params = manifest.get("parameters") if isinstance(manifest, dict) else None
+    params = params if isinstance(params, dict) else {}  # a hand-written manifest may hold anything
     for key in ("proposals", "localize", "localization"):  # the pipeline's stage name first
         if isinstance(params.get(key), dict):
             try:

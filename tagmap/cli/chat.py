@@ -60,11 +60,14 @@ def _readline():
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagmap.cli.ask import format_goal, llm_config, parse_start
+    from tagmap.cli.ask import answer_text, format_goal, llm_config, one_blas_thread, parse_start
+
+    one_blas_thread()
     from tagmap.llm import api
     from tagmap.llm.client import ChatSession, LLMUnavailable
     from tagmap.llm.prompt import system_prompt
     from tagmap.llm.transcript import Transcript, default_path
+    from tagmap.names import printable
 
     tools = api.open_tools(args.map_dir)
     tools.set_start(parse_start(args.start), args.start_viewpoint)
@@ -83,7 +86,7 @@ def run(args: argparse.Namespace) -> int:
             mode="chat",
             server=config.public(),
         )
-        session = ChatSession(tools, config, system_prompt(tools.resolver.tags), transcript)
+        session = ChatSession(tools, config, system_prompt(tools.resolver.tags, preset=args.preset), transcript)
         api.pick_model(session)
     interactive = sys.stdin.isatty()
     rl = _readline() if interactive else None
@@ -109,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
                     n = int(rest) if rest.strip().isdigit() else 30
                     counts = tools.tag_map.tag_counts()
                     print(
-                        ", ".join(f"{t} ({c})" for t, c in list(counts.items())[:n])
+                        ", ".join(f"{printable(t, quote=False)} ({c})" for t, c in list(counts.items())[:n])
                         + (f" ... ({len(counts)} tags)" if len(counts) > n else "")
                     )
                 elif cmd == "/goal":
@@ -130,7 +133,9 @@ def run(args: argparse.Namespace) -> int:
                     start_viewpoint=args.start_viewpoint,
                     transcript=False,
                 )
-                print(res["answer"])
+                print(answer_text(res["answer"], res["mode"]))
+                if not res["found"]:
+                    print(format_goal(res))
             else:
                 try:
                     turn = session.ask(line)

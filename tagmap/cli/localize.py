@@ -7,8 +7,9 @@ is looked up like the tools do (case and spaces ignored, else the tag nearest by
 the resolver's threshold; otherwise the nearest tags are listed). `--recompute` localizes now,
 with the map's parameters changed by any localization flag given (`--relocalize` is the older
 spelling). `--preset paper` (with `--recompute` or `--all`) starts from the paper's algorithm as
-this project ran it before issue 13. `--json`: a JSON array of objects with the columns of
-proposals.parquet.
+this project ran it before issue 13. The flags come in four groups (voxel voting, clustering,
+peaks, regions); modes that were measured and lost are accepted but not listed (docs/localization.md,
+"Experimental modes"). `--json`: a JSON array of objects with the columns of proposals.parquet.
 
 With `--all`: localizes every tag now (the map's parameters, changed by the flags given) and
 republishes MAP_DIR/proposals.parquet as part of the map: the manifest records the parameters
@@ -49,7 +50,7 @@ def add_recompute_argument(p: argparse.ArgumentParser) -> None:
 def recompute_params(args: argparse.Namespace, map_dir, allowed: bool):
     """The localization options to compute with: the map's (manifest), changed by the flags given.
     Flags given without ``allowed`` (``--recompute`` / ``--all``) are refused: they would not be used."""
-    from tagmap.cli._options import given_options
+    from tagmap.cli._options import experimental_note, given_options
     from tagmap.errors import InputError
     from tagmap.localization.options import LocalizationOptions
     from tagmap.tools import map_localization_options
@@ -64,7 +65,11 @@ def recompute_params(args: argparse.Namespace, map_dir, allowed: bool):
         )
     base = map_localization_options(map_dir)
     from_preset = dict(LocalizationOptions.PRESETS[preset]) if preset else {}
-    return LocalizationOptions.from_dict({**base.to_dict(), **from_preset, **given})
+    options = LocalizationOptions.from_dict({**base.to_dict(), **from_preset, **given})
+    note = experimental_note(LocalizationOptions.from_dict(given), preset)
+    if note:
+        print(note, file=sys.stderr)
+    return options
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
@@ -144,6 +149,7 @@ def _localize_all(args: argparse.Namespace, d) -> int:
 
 def _localize_one(args: argparse.Namespace, d) -> int:
     from tagmap.errors import InputError
+    from tagmap.names import printable
     from tagmap.tools import TagMapTools
 
     tools = TagMapTools.open(d)
@@ -154,27 +160,29 @@ def _localize_one(args: argparse.Namespace, d) -> int:
         source = "computed now (--recompute)"
     else:
         recompute_params(args, d, allowed=False)  # refuses localization flags without --recompute
-    res = tools.resolver.resolve(str(args.tag))
+    res = tools.resolve(str(args.tag))
     if not res.found:
         near = res.nearest or [(t, None) for t in tools.tag_map.unique_tags()[:5]]
         if not near:
             raise InputError(f"{args.tag!r}: the map ({d}) has no tags")
-        shown = ", ".join(t if s is None else f"{t} ({s:.2f})" for t, s in near)
+        shown = ", ".join(printable(t) if s is None else f"{printable(t)} ({s:.2f})" for t, s in near)
         raise InputError(f"{args.tag!r} is not in the map ({d}); nearest tags by meaning: {shown}")
     tag = res.used
     if res.snapped:
         print(f"tagmap: {args.tag!r} is not a tag of the map; used the nearest by meaning, {tag!r} "
               f"(cosine {res.score:.2f})", file=sys.stderr)  # fmt: skip
+    elif res.method == "synonym":
+        print(f"tagmap: {args.tag!r} is not a tag of the map; used {tag!r}, which it names", file=sys.stderr)
     rows = [dict(r) for r in tools.proposals_of(tag)]
     if args.json:
         print(json.dumps(_json_rows(rows), indent=2, allow_nan=False))
         return 0
     n_views = len(tools.tag_map.observations(tag).rows)
-    print(f"# {tag}: {n_views} viewpoints, {len(rows)} proposals, {source} (box in metres)")
+    print(f"# {printable(tag, quote=False)}: {n_views} viewpoints, {len(rows)} proposals, {source} (box in metres)")
     print(f"{'proposal_id':<24} {'votes':>5} {'level':>5} {'n_vox':>6}  box [xmin ymin zmin] - [xmax ymax zmax]")
     for r in rows:
         print(
-            f"{r['proposal_id']:<24} {r['votes']:>5} {r['level']:>5.2f} {r['n_voxels']:>6}  "
+            f"{printable(r['proposal_id'], quote=False):<24} {r['votes']:>5} {r['level']:>5.2f} {r['n_voxels']:>6}  "
             f"[{r['xmin']:.2f} {r['ymin']:.2f} {r['zmin']:.2f}] - [{r['xmax']:.2f} {r['ymax']:.2f} {r['zmax']:.2f}]"
         )
     return 0

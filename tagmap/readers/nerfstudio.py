@@ -27,7 +27,7 @@ import numpy as np
 from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.readers import Reader
-from tagmap.readers.common import image_size, opengl_to_opencv
+from tagmap.readers.common import image_size, input_description, opengl_to_opencv
 from tagmap.viewpoints import Intrinsics
 
 DISTORTION_KEYS = ("k1", "k2", "k3", "k4", "p1", "p2")
@@ -95,11 +95,14 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
     """PINHOLE copies of the distorted frames (pycolmap, as for COLMAP input); poses unchanged."""
     import pycolmap
 
+    from tagmap.ingest import RIGID_TOLERANCE, orthonormalize_pose
     from tagmap.readers.colmap_model import cam_to_world, pinhole_intrinsics, read_reconstruction, undistort_model
+    from tagmap.viewpoints import check_rigid
 
     rec = pycolmap.Reconstruction()
     cameras: dict[tuple, int] = {}
     names: dict[str, Frame] = {}
+    rigid: dict[str, np.ndarray] = {}
     for i, f in enumerate(frames):
         k = f.intrinsics
         assert k is not None and f.T_world_cam is not None
@@ -113,7 +116,13 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
         name = Path(f.image_path).relative_to(scene).as_posix()
         names[name] = f
         image = pycolmap.Image(name=name, camera_id=cameras[key], image_id=i + 1)
-        T = np.linalg.inv(f.T_world_cam)
+        # trackers write slightly non-orthonormal rotations (ns-process-data keeps COLMAP's floats; 7-Scenes'
+        # KinectFusion poses are off by up to 5e-4): COLMAP stores the nearest rotation, so compare with that one
+        reason = check_rigid(f.T_world_cam, tol=RIGID_TOLERANCE)
+        if reason is not None:
+            raise InputError(f"{src}: {reason} (frame {f.frame_id}); fix its transform_matrix")
+        rigid[f.frame_id] = orthonormalize_pose(f.T_world_cam)
+        T = np.linalg.inv(rigid[f.frame_id])
         rec.add_image_with_trivial_frame(image, pycolmap.Rigid3d(pycolmap.Rotation3d(T[:3, :3]), T[:3, 3]))
     model_dir = out_dir / "distorted_model"
     model_dir.mkdir(parents=True, exist_ok=True)
@@ -123,7 +132,8 @@ def _undistort(frames: list[Frame], distortion: dict[str, tuple[str, list[float]
     for im in undistorted.images.values():
         f = names[im.name]
         pose = cam_to_world(im)
-        if f.T_world_cam is None or not np.allclose(pose, f.T_world_cam, atol=1e-6):  # the undistorter keeps the poses
+        scale = 1.0 + float(np.abs(rigid[f.frame_id][:3, 3]).max())  # float32-safe for far-out cameras
+        if not np.allclose(pose, rigid[f.frame_id], atol=1e-6 * scale):  # the undistorter keeps the poses
             raise InputError(f"{src}: undistortion moved frame {f.frame_id}'s camera; report this")
         out.append(
             Frame(
@@ -202,7 +212,15 @@ def read_nerfstudio(
     if len({f.frame_id for f in frames}) < len(frames):  # same stems in several folders: keep the path
         for f, entry in zip(frames, entries):
             f.frame_id = Path(entry["file_path"]).with_suffix("").as_posix().lstrip("./")
-    extra: dict = {"transforms": str(src)}
+    extra: dict = {
+        "transforms": str(src),
+        "input": input_description(
+            "nerfstudio",
+            f"{transforms_file} (OpenGL axes)",
+            transforms_file + (" (undistorted to PINHOLE)" if distortion else ""),
+            "depth_file_path" if has_depth else "none",
+        ),
+    }
     if distortion:
         from tagmap.readers.colmap_model import private_undistort_dir
 

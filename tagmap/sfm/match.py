@@ -149,17 +149,21 @@ def build_visual_index(database: Path, path: Path, seed: int = 0) -> Path:
     return path
 
 
-def match_features(database: Path, plan: MatchPlan | str) -> None:
-    """Match the plan's pairs on every core (CPU; geometric verification included)."""
+def match_features(database: Path, plan: MatchPlan | str, seed: int = 0) -> None:
+    """Match the plan's pairs on every core (CPU); geometric verification's RANSAC is seeded
+    (``seed``), so the verified matches do not depend on which thread verified which pair
+    (unseeded, they varied run to run)."""
     import pycolmap
 
     if isinstance(plan, str):  # the method alone (no loop detection, no index)
         plan = MatchPlan(plan)
     options = pycolmap.FeatureMatchingOptions()
     options.num_threads = -1
+    verification = pycolmap.TwoViewGeometryOptions()
+    verification.ransac.random_seed = int(seed)
     db, device = str(database), pycolmap.Device.cpu
     if plan.method == "exhaustive":
-        pycolmap.match_exhaustive(db, matching_options=options, device=device)
+        pycolmap.match_exhaustive(db, matching_options=options, verification_options=verification, device=device)
     elif plan.method == "sequential":
         pairing = pycolmap.SequentialPairingOptions()
         pairing.overlap = SEQUENTIAL_OVERLAP
@@ -169,15 +173,19 @@ def match_features(database: Path, plan: MatchPlan | str) -> None:
             pairing.loop_detection_num_images = LOOP_DETECTION_IMAGES
             pairing.vocab_tree_path = plan.vocab_tree
             pairing.loop_detection_max_num_features = QUERY_FEATURES
-        pycolmap.match_sequential(db, matching_options=options, pairing_options=pairing, device=device)
+        pycolmap.match_sequential(
+            db, matching_options=options, pairing_options=pairing, verification_options=verification, device=device
+        )
     elif plan.method == "spatial":
-        pycolmap.match_spatial(db, matching_options=options, device=device)
+        pycolmap.match_spatial(db, matching_options=options, verification_options=verification, device=device)
     elif plan.method == "vocab_tree":
         pairing = pycolmap.VocabTreePairingOptions()
         pairing.num_images = RETRIEVAL_NEIGHBOURS
         pairing.vocab_tree_path = str(plan.vocab_tree)
         pairing.max_num_features = QUERY_FEATURES
-        pycolmap.match_vocabtree(db, matching_options=options, pairing_options=pairing, device=device)
+        pycolmap.match_vocabtree(
+            db, matching_options=options, pairing_options=pairing, verification_options=verification, device=device
+        )
     else:
         raise InputError(f"matching {plan.method!r} is unknown; use one of {', '.join(METHODS)}")
     if plan.vocab_tree_source == "built" and plan.vocab_tree:

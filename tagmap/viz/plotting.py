@@ -21,6 +21,8 @@ import numpy as np
 
 FLOOR_BAND_M = 0.25  # up to this height above the floor: floor
 OBSTACLE_TOP_M = 1.9  # from FLOOR_BAND_M to this: walls and furniture (the ceiling is left out)
+SCENE_COLOUR_MIN_STD = 0.02  # mesh colours varying less than this are one paint, not the scene's
+OBSTACLE_SHADE = 0.6  # scene colours above the floor band are darkened by this (the floor plan still reads)
 TAG_COLOURS = (
     "tab:orange",
     "tab:purple",
@@ -211,6 +213,28 @@ def floor_height(heights: np.ndarray) -> float:
     return float(np.percentile(heights, 2.0)) if len(heights) else 0.0
 
 
+def _paint_scene_colours(img: np.ndarray, ij: np.ndarray, rel: np.ndarray, colours: np.ndarray) -> None:
+    """Each cell takes the colour of its highest sample up to OBSTACLE_TOP_M (what is seen from
+    above), darkened to OBSTACLE_SHADE where that sample is above the floor band."""
+    from scipy.ndimage import binary_closing, grey_dilation
+
+    sel = np.flatnonzero(rel <= OBSTACLE_TOP_M)
+    order = sel[np.argsort(rel[sel], kind="stable")]  # later (higher) samples overwrite lower ones
+    shape = img.shape[:2]
+    seen = np.zeros(shape, dtype=bool)
+    top = np.full(shape, -np.inf)
+    rgb = np.ones(shape + (3,))
+    r, c = ij[order, 1], ij[order, 0]
+    rgb[r, c] = colours[order] * np.where(rel[order, None] >= FLOOR_BAND_M, OBSTACLE_SHADE, 1.0)
+    top[r, c] = rel[order]
+    seen[r, c] = True
+    filled = binary_closing(seen, iterations=1) & ~seen  # close the gaps between samples
+    if filled.any():
+        for k in range(3):
+            rgb[..., k] = np.where(filled, grey_dilation(np.where(seen, rgb[..., k], 0.0), size=3), rgb[..., k])
+    img[seen | filled] = np.clip(rgb[seen | filled], 0.0, 1.0)
+
+
 def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     """Draw a map from above into ``ax``; returns what was drawn (counts, up, floor height)."""
     from matplotlib.collections import LineCollection
@@ -227,7 +251,10 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     centres = vt.camera_centers
     extent_pts = [proj(centres)] if len(centres) else []
 
-    pts = scene.surface_points(options.max_points)
+    samples = scene.surface_samples(options.max_points)
+    pts, colours = samples if samples is not None else (None, None)
+    if colours is not None and float(colours.std(axis=0).max()) < SCENE_COLOUR_MIN_STD:
+        colours = None  # one painted colour, not the scene's: the grey floor plan reads better
     if pts is not None and len(pts):
         h = pts @ u
         floor = floor_height(h)
@@ -241,10 +268,13 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
         from scipy.ndimage import binary_closing
 
         img = np.ones(shape + (3,))
-        for sel, grey in ((rel < FLOOR_BAND_M, 0.88), ((rel >= FLOOR_BAND_M) & (rel <= OBSTACLE_TOP_M), 0.35)):
-            mask = np.zeros(shape, dtype=bool)
-            mask[ij[sel, 1], ij[sel, 0]] = True
-            img[binary_closing(mask, iterations=1) | mask] = grey  # close the gaps between samples
+        if colours is None:
+            for sel, grey in ((rel < FLOOR_BAND_M, 0.88), ((rel >= FLOOR_BAND_M) & (rel <= OBSTACLE_TOP_M), 0.35)):
+                mask = np.zeros(shape, dtype=bool)
+                mask[ij[sel, 1], ij[sel, 0]] = True
+                img[binary_closing(mask, iterations=1) | mask] = grey  # close the gaps between samples
+        else:
+            _paint_scene_colours(img, ij, rel, colours)
         ax.imshow(
             img,
             origin="lower",
@@ -252,8 +282,19 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             interpolation="nearest",
             zorder=0,
         )
-        ax.plot([], [], "s", color="0.35", ms=6, label=f"mesh {FLOOR_BAND_M:g}-{OBSTACLE_TOP_M:g} m above floor")
-        ax.plot([], [], "s", color="0.88", ms=6, label="floor")
+        if colours is None:
+            ax.plot([], [], "s", color="0.35", ms=6, label=f"mesh {FLOOR_BAND_M:g}-{OBSTACLE_TOP_M:g} m above floor")
+            ax.plot([], [], "s", color="0.88", ms=6, label="floor")
+        else:
+            ax.plot(
+                [],
+                [],
+                "s",
+                color="0.5",
+                ms=6,
+                label=f"scene colours from above (to {OBSTACLE_TOP_M:g} m; darker: above the floor)",
+            )
+        info["scene_colours"] = colours is not None
         info.update(floor_height_m=floor, n_surface_points=int(len(pts)))
 
     for o in options.outlines:
@@ -264,12 +305,13 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             ax.text(
                 poly[:, 0].mean(),
                 top - 0.25 if o.label_inside_top else top,
-                o.label,
+                _shown(o.label),
                 ha="center",
                 va="top",
                 fontsize=9,
                 color=o.colour,
                 zorder=2,
+                parse_math=False,  # a name's "$...$" is text, not maths
             )
 
     graph = scene.pose_graph() if options.show_graph else None
@@ -331,7 +373,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             poly = _hull(proj(box_corners(p.box)))
             label = options.tag_legend.get(tag) if k == 0 else None
             if k == 0 and label is None:
-                label = f"{tag}: {len(props)} proposal{'s' if len(props) != 1 else ''} (label: id, votes)"
+                label = f"{_shown(tag)}: {len(props)} proposal{'s' if len(props) != 1 else ''} (label: id, votes)"
             ax.add_patch(
                 Polygon(
                     poly,
@@ -347,12 +389,13 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
             ax.text(
                 poly[:, 0].min(),
                 poly[:, 1].max(),
-                f"{p.proposal_id} ({p.votes})",
+                f"{_shown(p.proposal_id)} ({p.votes})",
                 fontsize=7,
                 color=colour,
                 va="bottom",
                 ha="left",
                 zorder=7,
+                parse_math=False,
             )
             extent_pts.append(poly)
             n_boxes += 1
@@ -381,7 +424,7 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
                     ms=16,
                     mec="k",
                     zorder=9,
-                    label=f"goal: {goal.get('proposal_id') or goal.get('tag') or ''}",
+                    label=f"goal: {_shown(goal.get('proposal_id') or goal.get('tag') or '')}",
                 )
         info["has_path"] = ask.path_points is not None
 
@@ -401,6 +444,14 @@ def draw_topdown(ax: Any, scene: Any, options: TopdownOptions) -> dict:
     _scale_bar(ax, bar_m)
     info["scale_bar_m"] = bar_m
     return info
+
+
+def _shown(text: Any) -> str:
+    """A name as the picture shows it: control characters as escapes (a PNG has no terminal to
+    steer, but a missing glyph says nothing); ``$`` stays text (the texts do not parse maths)."""
+    from tagmap.names import printable
+
+    return printable(text, quote=False)
 
 
 def _scale_bar(ax: Any, length_m: float) -> None:
@@ -435,11 +486,13 @@ def topdown_figure(scene: Any, options: TopdownOptions) -> tuple[Any, dict]:
     up = scene.world_up()
     title = (
         options.title
-        or f"{scene.name}: top-down view ({len(scene.viewpoints)} views, {int(scene.viewpoints.kept.sum())} kept)"
+        or f"{_shown(scene.name)}: top-down view ({len(scene.viewpoints)} views, "
+        f"{int(scene.viewpoints.kept.sum())} kept)"
     )
     sub = "up from the manifest" if up.known else "up estimated from " + up.source
-    ax.set_title(f"{title}\n{sub}", fontsize=10)
-    ax.legend(loc="upper left", fontsize=7, framealpha=0.9)
+    ax.set_title(f"{title}\n{sub}", fontsize=10, parse_math=False)  # tags and folder names are text, not maths
+    for text in ax.legend(loc="upper left", fontsize=7, framealpha=0.9).get_texts():
+        text.set_parse_math(False)
     fig.tight_layout()
     return fig, info
 

@@ -12,7 +12,6 @@ by its votes, and the reader of a ``tagmap ask --json`` file (goal and path).
 
 from __future__ import annotations
 
-import json
 import math
 import os
 from collections.abc import Iterable, Sequence
@@ -275,13 +274,12 @@ def _numbers(value: Any, n: int, what: str, path: Path) -> list[float]:
 
 def read_ask_json(path: str | os.PathLike) -> AskResult:
     """Read ``tagmap ask --json`` output: ``{"goal": {...} | null, "path": {"length_m", "points"} | null}``."""
+    from tagmap.files import read_json
+
     p = Path(path)
-    if not p.is_file():
+    if not p.exists():
         raise InputError(f"{p}: not found; write it with `tagmap ask MAP QUERY --json > {p.name}`")
-    try:
-        doc = json.loads(p.read_text())
-    except (json.JSONDecodeError, UnicodeDecodeError) as exc:
-        raise InputError(f"{p}: not valid JSON ({exc}); pass the output of `tagmap ask MAP QUERY --json`") from None
+    doc = read_json(p, "pass the output of `tagmap ask MAP QUERY --json`")
     if not isinstance(doc, dict) or not ({"goal", "path"} & set(doc)):
         raise InputError(f'{p}: has no "goal" or "path"; pass the output of `tagmap ask MAP QUERY --json`')
     out = AskResult(p, query=doc.get("query") if isinstance(doc.get("query"), str) else None)
@@ -491,13 +489,21 @@ class MapScene:
 
     def surface_points(self, n: int = 200_000, seed: int = 0) -> np.ndarray | None:
         """Uniform samples of the mesh surface (large flat triangles get their share), or None."""
+        samples = self.surface_samples(n, seed)
+        return None if samples is None else samples[0]
+
+    def surface_samples(self, n: int = 200_000, seed: int = 0) -> tuple[np.ndarray, np.ndarray | None] | None:
+        """``(points, colours in [0, 1] or None)``: uniform samples of the mesh surface with the
+        mesh's vertex colours interpolated (None when the mesh has none), or None without a mesh."""
         m = self.mesh()
         if m is None:
             return None
         import open3d as o3d
 
         o3d.utility.random.seed(seed)
-        return np.asarray(m.sample_points_uniformly(number_of_points=int(n)).points)
+        pcd = m.sample_points_uniformly(number_of_points=int(n))
+        colours = np.asarray(pcd.colors) if pcd.has_colors() else None
+        return np.asarray(pcd.points), colours if colours is not None and len(colours) else None
 
 
 def _cluster_voxel(vertices: np.ndarray, max_triangles: int) -> float:
