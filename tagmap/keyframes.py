@@ -172,8 +172,10 @@ def select_keyframes(frames: Sequence[FrameView], rule: KeyframeRule | None = No
             continue
         dist = np.linalg.norm(centres - T[:3, 3], axis=1)
         axes = np.stack([np.asarray(frames[k].T_world_cam)[:3, 2] for k in keys])
-        near = np.flatnonzero((dist <= rule.max_translation_m + EPS_M) & (axes @ T[:3, 2] >= max_cos - 1e-9))
-        near = [j for j in near if rotation_angle_deg(frames[keys[j]].T_world_cam, T) <= rule.max_rotation_deg + 1e-6]
+        close = np.flatnonzero((dist <= rule.max_translation_m + EPS_M) & (axes @ T[:3, 2] >= max_cos - 1e-9))
+        near = [
+            int(j) for j in close if rotation_angle_deg(frames[keys[j]].T_world_cam, T) <= rule.max_rotation_deg + 1e-6
+        ]
         if not near:
             last = frames[keys[-1]].T_world_cam
             far = np.linalg.norm(np.asarray(last)[:3, 3] - T[:3, 3]) > rule.max_translation_m + EPS_M

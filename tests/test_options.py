@@ -215,9 +215,13 @@ def test_localization_options_are_grouped_and_keep_every_flat_name():
     assert BuildOptions.from_flat(far_cap_m=5.0, peak_levels=12).proposals.peaks.peak_levels == 12
 
 
-def test_grouping_leaves_the_stage_hash_unchanged():
-    # the stage hashes of main before the grouping (no OUT rebuilds its proposals for it)
+def test_grouping_leaves_the_stage_hash_unchanged(monkeypatch):
+    # the stage hashes of main before the grouping, at stage format 4 (the grouping alone made no
+    # OUT rebuild its proposals; format 5 rebuilds them once for the keyframes)
+    import tagmap.hashing
     from tagmap.hashing import config_hash
+
+    monkeypatch.setattr(tagmap.hashing, "STAGE_FORMAT_VERSION", 4)
 
     expected = {
         "default": (LocalizationOptions(), "1aa7af2b4b7d"),

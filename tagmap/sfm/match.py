@@ -179,12 +179,12 @@ def match_features(database: Path, plan: MatchPlan | str, seed: int = 0) -> None
     elif plan.method == "spatial":
         pycolmap.match_spatial(db, matching_options=options, verification_options=verification, device=device)
     elif plan.method == "vocab_tree":
-        pairing = pycolmap.VocabTreePairingOptions()
-        pairing.num_images = RETRIEVAL_NEIGHBOURS
-        pairing.vocab_tree_path = str(plan.vocab_tree)
-        pairing.max_num_features = QUERY_FEATURES
+        retrieval = pycolmap.VocabTreePairingOptions()
+        retrieval.num_images = RETRIEVAL_NEIGHBOURS
+        retrieval.vocab_tree_path = str(plan.vocab_tree)
+        retrieval.max_num_features = QUERY_FEATURES
         pycolmap.match_vocabtree(
-            db, matching_options=options, pairing_options=pairing, verification_options=verification, device=device
+            db, matching_options=options, pairing_options=retrieval, verification_options=verification, device=device
         )
     else:
         raise InputError(f"matching {plan.method!r} is unknown; use one of {', '.join(METHODS)}")
