@@ -2,7 +2,7 @@
 peak memory over the process tree (issue 18).
 
     .venv/bin/python benchmarks/bench_pipeline.py [--quick] [--repeat 3] [--baseline 9ff4537]
-        [--parts builds,floors,sfm,rss] [--rss-frames 200,2000] [--keep DIR]
+        [--parts builds,floors,sfm,rss] [--builds 7scenes,photos] [--rss-frames 200,2000] [--keep DIR]
 
 Parts (``--parts``, all by default):
 
@@ -112,7 +112,24 @@ def baseline_tree(commit: str, dest: Path) -> Path:
     tar = subprocess.run(["git", "-C", str(REPO), "archive", commit], check=True, capture_output=True).stdout
     dest.mkdir(parents=True, exist_ok=True)
     subprocess.run(["tar", "-x", "-C", str(dest)], input=tar, check=True)
+    _dist_info(dest)
     return dest
+
+
+def _dist_info(tree: Path) -> None:
+    """Package metadata with the baseline's own entry points, at the head of its ``PYTHONPATH``:
+    plugins are found through entry points, and the interpreter's installed metadata (this
+    tree's) names readers the baseline does not have (its builds failed: no tagmap.readers.hloc)."""
+    import tomllib
+
+    project = tomllib.loads((tree / "pyproject.toml").read_text())["project"]
+    info = tree / f"tagmap-{project['version']}.dist-info"
+    info.mkdir(exist_ok=True)
+    (info / "METADATA").write_text(f"Metadata-Version: 2.1\nName: tagmap\nVersion: {project['version']}\n")
+    groups = {"console_scripts": project.get("scripts", {}), **project.get("entry-points", {})}
+    (info / "entry_points.txt").write_text(
+        "".join(f"[{g}]\n" + "".join(f"{k} = {v}\n" for k, v in eps.items()) + "\n" for g, eps in groups.items())
+    )
 
 
 def build(tree: Path, scene: Path, out: Path, extra: list[str], env: dict[str, str] | None = None) -> dict:
@@ -218,9 +235,13 @@ def photo_subset(dst: Path, src: Path, count: int) -> Path:
 def part_builds(args, root: Path, trees: dict[str, Path]) -> None:
     n7 = 40 if args.quick else 200
     scene = subset(KITCHEN_7S, root / f"7scenes_{n7}", n7, 200 // n7)
-    runs = ab("7scenes", scene, [], trees, root, args.repeat)
-    title = f"BuildTagMap, 7-Scenes redkitchen, {n7} frames, given poses + depth, default tagger"
-    print_ab(title, runs, root, "7scenes")
+    builds = args.builds.split(",")
+    if "7scenes" in builds:
+        runs = ab("7scenes", scene, [], trees, root, args.repeat)
+        title = f"BuildTagMap, 7-Scenes redkitchen, {n7} frames, given poses + depth, default tagger"
+        print_ab(title, runs, root, "7scenes")
+    if "photos" not in builds:
+        return
     src, n_photos, what = (QUICK_PHOTOS, 17, "TUM fr3 office") if args.quick else (PHOTOS, 25, "Mip-NeRF 360 kitchen")
     photos = photo_subset(root / f"photos_{n_photos}", src, n_photos)
     runs = ab("photos", photos, ["--scale", "1"], trees, root, args.repeat)
@@ -308,6 +329,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--baseline", default=BASELINE, help="commit to compare with (git archive); 'none' to skip")
     ap.add_argument("--parts", default="builds,floors,sfm,rss")
     ap.add_argument("--rss-frames", default="200,2000")
+    ap.add_argument("--builds", default="7scenes,photos", help="which A/B builds the builds part runs")
     ap.add_argument("--keep", default=None, help="keep the scenes and maps in this folder")
     args = ap.parse_args(argv)
     if args.quick:

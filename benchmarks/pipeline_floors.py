@@ -105,6 +105,7 @@ def sfm(out: Path) -> dict:
     from tagmap.sfm.extract import extract_features, known_cameras
     from tagmap.sfm.mapping import incremental_map
     from tagmap.sfm.match import match_features, matching_plan
+    from tagmap.sfm.run import mapper_threads
     from tagmap.stages.options import SfmOptions
 
     _, _, manifest = _map(out)
@@ -120,9 +121,11 @@ def sfm(out: Path) -> dict:
                          options.sfm_camera_mode, options.sfm_max_image_size)  # fmt: skip
         t1 = time.perf_counter()
         plan = matching_plan(options, frames, db)
-        match_features(db, plan)
+        match_features(db, plan, options.sfm_seed)
         t2 = time.perf_counter()
-        incremental_map(db, root, Path(tmp), len(frames), 2, options.sfm_seed, False, False)
+        incremental_map(db, root, Path(tmp), len(frames), 2, options.sfm_seed, False, False,
+                        focal_ratio=(options.sfm_min_focal_length_ratio, options.sfm_max_focal_length_ratio),
+                        threads=mapper_threads(options, len(frames)))  # fmt: skip
         t3 = time.perf_counter()
     return {"extract_s": t1 - t0, "match_s": t2 - t1, "map_s": t3 - t2, "total_s": t3 - t0, "matching": plan.method}
 
