@@ -22,10 +22,11 @@ from tagmap.taggers import LABELS_MIN_PIXEL_FRACTION
 
 POSE_MODES = ("auto", "sfm", "sfm-aligned")
 POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
-SFM_MATCHING = ("auto", "sequential", "exhaustive")
+SFM_MATCHING = ("auto", "sequential", "exhaustive", "spatial", "vocab_tree")
 SFM_CAMERA_MODES = ("auto", "single", "per_image")
 SFM_DETERMINISTIC = ("auto", "on", "off")
 DEPTH_HOLES = ("ignore", "count")
+KEYFRAME_MODES = ("auto", "true", "false")
 GRID_MAX_BYTES = 256  # at most 256 B of surface information per viewpoint (docs/pipeline.md, depth_grid)
 
 
@@ -97,8 +98,16 @@ class SfmOptions(Options):
     )
     sfm_matching: str = option(
         "auto",
-        "SfM matching: auto (exhaustive up to 40 frames, else sequential), sequential, exhaustive",
+        "SfM matching: auto (exhaustive up to 40 images; sequences: sequential, with loop detection beyond 100; "
+        "unordered sets: exhaustive up to 250, then spatial from pose priors or vocab_tree retrieval), sequential, "
+        "exhaustive, spatial, vocab_tree",
         choices=SFM_MATCHING,
+    )
+    sfm_vocab_tree: str | None = option(
+        None,
+        "a COLMAP visual index (vocabulary tree) file for loop detection and retrieval; default: one is built "
+        "from the scan's own features when needed",
+        example="/models/vocab_tree_faiss_flickr100K_words256K.bin",
     )
     sfm_camera_mode: str = option(
         "auto",
@@ -161,6 +170,40 @@ class SfmOptions(Options):
                 )
             ]
         return []
+
+
+@dataclass(frozen=True)
+class KeyframeOptions(Options):
+    """Stage 2b (keyframes): the frames that add views (``tagmap.keyframes``); the others are left
+    out of every later stage (mesh, depth statistics, tagging, the map, the pose graph)."""
+
+    STAGE = "keyframes"
+
+    keyframes: str = option(
+        "auto",
+        "keep only keyframes (frames that add views, by pose change and view overlap); auto: on for sequences "
+        "(RGB-D and tracked captures, images whose names sort as a video), off for unordered photo sets",
+        choices=KEYFRAME_MODES,
+    )
+    keyframe_max_translation_m: float = option(
+        0.3, "a keyframe covers a frame only when its camera centre is within this many metres", exclusive_minimum=0.0
+    )
+    keyframe_max_rotation_deg: float = option(
+        20.0, "... and its viewing direction within this many degrees", exclusive_minimum=0.0, maximum=180.0
+    )
+    keyframe_min_overlap: float = option(
+        0.8,
+        "... and it sees at least this share of the frame's view (depth samples or SfM points; 1: keep every frame "
+        "that shows anything new)",
+        minimum=0.0,
+        maximum=1.0,
+    )
+
+    def hash_dict(self) -> dict[str, Any]:
+        values = super().hash_dict()
+        if self.keyframes == "false":  # the thresholds change nothing: switching them does not rebuild
+            values = {"keyframes": "false"}
+        return values
 
 
 @dataclass(frozen=True)
@@ -295,7 +338,8 @@ class TaggingOptions(Options):
     )
     tagger_threads: int | None = option(
         None,
-        "torch CPU threads of the tagger (default: torch's; 1 when several processes share the cores)",
+        "torch CPU threads of the tagger (default: torch's, one per core; 1 when the machine is busy: a 1-minute "
+        "load average of at least the cores + 0.5, where threads would wait for each other)",
         significant=False,
         config=("tagger", "threads"),
         minimum=1,
@@ -398,6 +442,7 @@ class PoseGraphOptions(Options):
 STAGE_OPTIONS: dict[str, type[Options]] = {
     "ingest": IngestOptions,
     "poses": SfmOptions,
+    "keyframes": KeyframeOptions,
     "mesh": MeshOptions,
     "depth": DepthOptions,
     "tagging": TaggingOptions,
@@ -426,6 +471,7 @@ class BuildOptions:
 
     ingest: IngestOptions = field(default_factory=IngestOptions)
     poses: SfmOptions = field(default_factory=SfmOptions)
+    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
     mesh: MeshOptions = field(default_factory=MeshOptions)
     depth: DepthOptions = field(default_factory=DepthOptions)
     tagging: TaggingOptions = field(default_factory=TaggingOptions)
