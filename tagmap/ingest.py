@@ -31,9 +31,8 @@ from tagmap.depth import default_depth_scale, load_depth_m
 from tagmap.errors import InputError
 from tagmap.frames import DroppedFrame, Frame, FrameTable
 from tagmap.imaging import load_rgb
-from tagmap.readers import ReadRequest, detect_format, get_reader
+from tagmap.readers import POSE_CONVENTIONS, ReadRequest, detect_format, get_reader
 from tagmap.readers.common import parse_up
-from tagmap.stages.options import POSE_CONVENTIONS
 from tagmap.viewpoints import check_rigid
 
 # Real trackers store slightly non-orthonormal rotations (7-Scenes KinectFusion: |R R^T - I| up to

@@ -35,6 +35,28 @@ HEADER_BYTES = 4
 HOLE_RULES = ("frustum", "skip")
 
 
+def parse_grid_spec(spec: str) -> tuple[int, int, tuple[int, ...]] | None:
+    """``"16x7"`` -> (16, 7, (0, 100)); ``"16x12:0"`` -> (16, 12, (0,)); ``"none"`` -> None.
+
+    Raises ValueError (with the fix) when the text is malformed or the grid exceeds 256 bytes
+    (4 header bytes + one per plane + cols x rows x planes codes); no numpy used."""
+    text = str(spec).strip().lower()
+    if text in ("none", "off", ""):
+        return None
+    cells, _, planes = text.partition(":")
+    try:
+        cols, rows = (int(x) for x in cells.split("x"))
+        percentiles = tuple(int(q) for q in planes.split(",")) if planes else (0, 100)
+    except ValueError:
+        raise ValueError("must be COLSxROWS (e.g. 16x7), COLSxROWS:P,P (e.g. 16x12:0) or none") from None
+    if not (1 <= cols <= 255 and 1 <= rows <= 255) or not percentiles or any(not 0 <= q <= 100 for q in percentiles):
+        raise ValueError("cells must be 1..255 each way and percentiles 0..100; pass e.g. 16x7")
+    size = HEADER_BYTES + len(percentiles) + cols * rows * len(percentiles)
+    if size > MAX_BYTES:
+        raise ValueError(f"needs {size} bytes per viewpoint, more than {MAX_BYTES}; pass fewer cells, e.g. 16x7")
+    return cols, rows, percentiles
+
+
 @dataclass(frozen=True)
 class GridLayout:
     """Cells across, cells down, and the percentile each plane stores (default 16 x 7 cells,
@@ -62,8 +84,6 @@ class GridLayout:
     @classmethod
     def from_spec(cls, spec: str) -> GridLayout | None:
         """``"16x7"`` (min and max planes), ``"16x12:0"`` (planes by percentile) or ``"none"``."""
-        from tagmap.stages.options import parse_grid_spec
-
         parsed = parse_grid_spec(spec)
         return None if parsed is None else cls(*parsed)
 

@@ -31,6 +31,8 @@ if TYPE_CHECKING:
     from tagmap.frames import FrameTable
 
 ENTRY_POINT_GROUP = "tagmap.readers"
+# how 7-Scenes-style pose files store poses (docs/conventions.md; IngestOptions.pose_convention)
+POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
 
 
 @dataclass(frozen=True)

@@ -1,7 +1,7 @@
 """Structure from motion with metric scale (pycolmap), for frames without given poses.
 
 ``run_sfm(frames, work_dir, options: SfmOptions)`` runs the steps of this package over one
-``SfmOptions`` (the pipeline's poses stage options):
+``SfmOptions`` (``options``: the pipeline's poses stage options):
 
 1. ``extract``: SIFT features; known, shared intrinsics become a fixed PINHOLE prior, unknown ones
    one camera per folder, image size and EXIF camera;
@@ -20,15 +20,38 @@ The metric model is written to ``work_dir/sparse`` (binary, COLMAP 4 files); ``S
 (``result``) holds camera-to-world poses (OpenCV axes, metres), PINHOLE intrinsics, the sparse
 points with the frames observing them, and per-frame reprojection statistics. Also
 ``similarity_align`` (Umeyama) for the aligned pose mode, tests and benchmarks.
+
+The names below are imported lazily, so ``tagmap.sfm.options`` stays free of numpy (the CLI
+builds its flags from it).
 """
 
-from tagmap.sfm.result import SCALE_SOURCES, ScaleFit, SfmResult, sfm_result_from_model
-from tagmap.sfm.run import run_sfm
-from tagmap.sfm.scale import robust_scale, sample_depth_at, similarity_align
+from __future__ import annotations
+
+import importlib
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first use
+    from tagmap.sfm.options import SfmOptions
+    from tagmap.sfm.result import SCALE_SOURCES, ScaleFit, SfmResult, sfm_result_from_model
+    from tagmap.sfm.run import run_sfm
+    from tagmap.sfm.scale import robust_scale, sample_depth_at, similarity_align
+
+_EXPORTS = {
+    "SCALE_SOURCES": "tagmap.sfm.result",
+    "ScaleFit": "tagmap.sfm.result",
+    "SfmOptions": "tagmap.sfm.options",
+    "SfmResult": "tagmap.sfm.result",
+    "robust_scale": "tagmap.sfm.scale",
+    "run_sfm": "tagmap.sfm.run",
+    "sample_depth_at": "tagmap.sfm.scale",
+    "sfm_result_from_model": "tagmap.sfm.result",
+    "similarity_align": "tagmap.sfm.scale",
+}
 
 __all__ = [
     "SCALE_SOURCES",
     "ScaleFit",
+    "SfmOptions",
     "SfmResult",
     "robust_scale",
     "run_sfm",
@@ -36,3 +59,9 @@ __all__ = [
     "sfm_result_from_model",
     "similarity_align",
 ]
+
+
+def __getattr__(name: str) -> Any:
+    if name in _EXPORTS:
+        return getattr(importlib.import_module(_EXPORTS[name]), name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

@@ -16,10 +16,10 @@ from tagmap.readers.colmap_model import cam_to_world
 from tagmap.sfm.extract import extract_features, known_cameras
 from tagmap.sfm.mapping import incremental_map, needed_registrations, write_model
 from tagmap.sfm.match import match_features, matching_plan
+from tagmap.sfm.options import SfmOptions
 from tagmap.sfm.result import SfmResult, extract_points, reprojection_stats
 from tagmap.sfm.scale import metric_scale
 from tagmap.sfm.undistort import pinhole_frames
-from tagmap.stages.options import SfmOptions
 
 DETERMINISTIC_MAX_IMAGES = 300  # sfm_deterministic auto: a single-threaded mapper up to this many images
 

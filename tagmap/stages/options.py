@@ -18,15 +18,11 @@ from typing import Any, ClassVar
 from tagmap.errors import InputError
 from tagmap.localization.options import LocalizationOptions, far_cap_option
 from tagmap.options import Options, option
+from tagmap.readers import POSE_CONVENTIONS
+from tagmap.sfm.options import SfmOptions  # the poses stage's options live with sfm
 
-POSE_MODES = ("auto", "sfm", "sfm-aligned")
-POSE_CONVENTIONS = ("camera_to_world", "world_to_camera")
-SFM_MATCHING = ("auto", "sequential", "exhaustive", "spatial", "vocab_tree")
-SFM_CAMERA_MODES = ("auto", "single", "per_image")
-SFM_DETERMINISTIC = ("auto", "on", "off")
 DEPTH_HOLES = ("ignore", "count")
 KEYFRAME_MODES = ("auto", "true", "false")
-GRID_MAX_BYTES = 256  # DECISIONS: at most 256 B of surface information per viewpoint
 
 
 def input_formats() -> tuple[str, ...]:
@@ -81,94 +77,6 @@ class IngestOptions(Options):
         "the world's up direction as x,y,z or +z/-y (recorded in the manifest); default: the input's, if it has one",
         example="0,0,1",
     )
-
-
-@dataclass(frozen=True)
-class SfmOptions(Options):
-    """Stage 2 (poses): given poses, or pycolmap SfM in metres."""
-
-    STAGE = "poses"
-
-    poses: str = option(
-        "auto",
-        "auto: given poses when every frame has one, else SfM; sfm: ignore given poses; "
-        "sfm-aligned: SfM, then a similarity fit onto the given poses",
-        choices=POSE_MODES,
-    )
-    sfm_matching: str = option(
-        "auto",
-        "SfM matching: auto (exhaustive up to 40 images; sequences: sequential, with loop detection beyond 100; "
-        "unordered sets: exhaustive up to 250, then spatial from pose priors or vocab_tree retrieval), sequential, "
-        "exhaustive, spatial, vocab_tree",
-        choices=SFM_MATCHING,
-    )
-    sfm_vocab_tree: str | None = option(
-        None,
-        "a COLMAP visual index (vocabulary tree) file for loop detection and retrieval; default: one is built "
-        "from the scan's own features when needed",
-        example="/models/vocab_tree_faiss_flickr100K_words256K.bin",
-    )
-    sfm_camera_mode: str = option(
-        "auto",
-        "SfM cameras: auto (one per folder, image size and EXIF camera), single (one shared camera), per_image",
-        choices=SFM_CAMERA_MODES,
-    )
-    sfm_max_image_size: int = option(1024, "SfM works on images downscaled to this longest side (pixels)", minimum=1)
-    sfm_min_registered: float = option(
-        0.5,
-        "fail when SfM registers fewer than this fraction of the frames (a number above 1: a count)",
-        exclusive_minimum=0.0,
-    )
-    sfm_seed: int = option(0, "random seed of SfM (pycolmap)")
-    sfm_deterministic: str = option(
-        "auto",
-        "same images and seed, same poses: the mapper runs on one thread (extraction and matching use all "
-        "cores); auto: on up to 300 images, off beyond (faster, poses vary slightly between runs)",
-        choices=SFM_DETERMINISTIC,
-    )
-    sfm_min_focal_length_ratio: float = option(
-        0.25,
-        "SfM drops cameras whose focal length is under this many times the image's longer side (ultra-wide: 0.35)",
-        exclusive_minimum=0.0,
-    )
-    sfm_max_focal_length_ratio: float = option(
-        4.0,
-        "SfM drops cameras whose focal length is over this many times the image's longer side (3x tele: 2.1)",
-        exclusive_minimum=0.0,
-    )
-    scale: float | None = option(
-        None,
-        "metres per SfM (or input COLMAP model) unit; unset or auto: from depth when the frames have it, else "
-        "estimated from the camera height and floor-to-ceiling height (data/scale_priors.tsv)",
-        exclusive_minimum=0.0,
-        example=1.0,
-        unset_words=("auto",),
-    )
-    camera_height_m: float | None = option(
-        None,
-        "height of the camera above the floor in metres (a robot's): the metric scale of a model without depth "
-        "then comes from it instead of a hand-held capture's typical 1.40 m",
-        exclusive_minimum=0.0,
-        example=0.6,
-    )
-    assume_metric: bool = option(False, "accept an SfM (or input COLMAP) model as metric without depth or --scale")
-    max_scene_extent_m: float = option(
-        100.0,
-        "the build fails when the posed scene is wider than this many metres (an indoor scene is not; a failed "
-        "metric scale makes it so); raise it for a large site",
-        exclusive_minimum=0.0,
-    )
-
-    def _problems(self) -> list[tuple[str, str]]:
-        if self.sfm_min_focal_length_ratio >= self.sfm_max_focal_length_ratio:
-            return [
-                (
-                    "sfm_min_focal_length_ratio",
-                    f"{self.sfm_min_focal_length_ratio:g} must be below --sfm-max-focal-length-ratio "
-                    f"{self.sfm_max_focal_length_ratio:g}; pass a smaller minimum",
-                )
-            ]
-        return []
 
 
 @dataclass(frozen=True)
@@ -245,33 +153,13 @@ class DepthOptions(Options):
     )
 
     def _problems(self) -> list[tuple[str, str]]:
+        from tagmap.surface import parse_grid_spec  # the grid's layout lives with its encoder
+
         try:
             parse_grid_spec(self.depth_grid)
         except ValueError as exc:
             return [("depth_grid", f"{self.depth_grid!r}: {exc}")]
         return []
-
-
-def parse_grid_spec(spec: str) -> tuple[int, int, tuple[int, ...]] | None:
-    """``"16x7"`` -> (16, 7, (0, 100)); ``"16x12:0"`` -> (16, 12, (0,)); ``"none"`` -> None.
-
-    Raises ValueError (with the fix) when the text is malformed or the grid exceeds 256 bytes
-    (4 header bytes + one per plane + cols x rows x planes codes; ``tagmap.surface``)."""
-    text = str(spec).strip().lower()
-    if text in ("none", "off", ""):
-        return None
-    cells, _, planes = text.partition(":")
-    try:
-        cols, rows = (int(x) for x in cells.split("x"))
-        percentiles = tuple(int(q) for q in planes.split(",")) if planes else (0, 100)
-    except ValueError:
-        raise ValueError("must be COLSxROWS (e.g. 16x7), COLSxROWS:P,P (e.g. 16x12:0) or none") from None
-    if not (1 <= cols <= 255 and 1 <= rows <= 255) or not percentiles or any(not 0 <= q <= 100 for q in percentiles):
-        raise ValueError("cells must be 1..255 each way and percentiles 0..100; pass e.g. 16x7")
-    size = 4 + len(percentiles) + cols * rows * len(percentiles)
-    if size > GRID_MAX_BYTES:
-        raise ValueError(f"needs {size} bytes per viewpoint, more than {GRID_MAX_BYTES}; pass fewer cells, e.g. 16x7")
-    return cols, rows, percentiles
 
 
 TAGGER_NUMERICS = "float32"  # every tagger on every device (no autocast / half precision)

@@ -29,8 +29,8 @@ import numpy as np
 
 from tagmap.atomic import atomic_path, write_json_atomic
 from tagmap.errors import InputError
+from tagmap.sfm.options import POSE_MODES, SfmOptions
 from tagmap.stages import StageContext, StageOutputs, stage_file
-from tagmap.stages.options import POSE_MODES, SfmOptions
 
 UPSTREAM = ("ingest",)
 POSES_FILE = "poses.parquet"
