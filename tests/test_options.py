@@ -70,7 +70,7 @@ def test_hash_dict_holds_the_significant_options_only():
 
 
 def test_tagging_hash_follows_the_implementation_version_and_the_registered_checkpoint(tmp_path, monkeypatch):
-    from tagmap.stages import tagging
+    from tagmap.stages import options as options_module
     from tagmap.taggers.labels import LabelsTagger
 
     scene = tmp_path / "scene"
@@ -79,9 +79,9 @@ def test_tagging_hash_follows_the_implementation_version_and_the_registered_chec
     base = BuildOptions().stages()
     h0 = stage_hashes(scene, base)
     monkeypatch.setattr(LabelsTagger, "version", "2")
-    tagging._implementation_versions.cache_clear()
+    options_module._implementation_versions.cache_clear()
     h1 = stage_hashes(scene, base)
-    tagging._implementation_versions.cache_clear()
+    options_module._implementation_versions.cache_clear()
     assert sorted(s for s in STAGES if h0[s] != h1[s]) == ["export", "proposals", "tagging"]
     # RAM++ through a model registered with `tagmap models`: the record's sha256 is in the hash
     monkeypatch.setenv("TAGMAP_MODELS", str(tmp_path / "models"))

@@ -386,3 +386,44 @@ def test_lite0_folded_batch_norms_give_the_packaged_model_outputs(lite0, sevensc
     with torch.inference_mode():
         expected = reference(x).softmax(dim=1).numpy()
     np.testing.assert_allclose(lite0._forward(views).numpy(), expected, atol=1e-5)
+
+
+def test_each_tagger_builds_itself_from_the_tagging_options(tmp_path):
+    """The tagger says which tagging options it reads (``Tagger.option_keywords``); the pipeline's
+    ``TaggingOptions.tagger_kwargs`` and ``Tagger.from_options`` both go through it."""
+    from tagmap.stages.options import TaggingOptions
+    from tagmap.taggers.efficientnet import EfficientNetLite0Tagger
+
+    scene = _scene(tmp_path)
+    opts = TaggingOptions(labels_seed=3, labels_false_positive_rate=0.25, tagger_device="cpu", tagger_threads=2)
+    assert LabelsTagger.option_keywords(opts) == {"seed": 3, "false_positive_rate": 0.25}  # unset: the defaults
+    tagger = LabelsTagger.from_options(opts, instances=scene / "instances.json")
+    assert (tagger.seed, tagger.false_positive_rate, tagger.min_pixel_fraction) == (3, 0.25, 0.005)
+    assert opts.tagger_kwargs("labels", str(scene / "instances.json")) == {
+        "seed": 3,
+        "false_positive_rate": 0.25,
+        "instances": str(scene / "instances.json"),
+    }
+    assert EfficientNetLite0Tagger.option_keywords(opts) == {"batch_size": 8, "num_threads": 2, "device": "cpu"}
+    ram = TaggingOptions(tagger="ram", tagger_checkpoint="/m/ram.pth", tag_list="t.txt", batch_size=4)
+    assert ram.tagger_kwargs("ram") == {
+        "checkpoint": "/m/ram.pth",
+        "tag_list": "t.txt",
+        "batch_size": 4,
+        "device": "cpu",
+    }
+
+
+def test_the_ram_tagger_does_not_look_in_the_model_store_the_factory_does(tmp_path, monkeypatch):
+    from tagmap.taggers.ram import RamPlusTagger
+
+    monkeypatch.setenv("TAGMAP_MODELS", str(tmp_path / "models"))  # an empty store
+    with pytest.raises(InputError, match=r"needs a checkpoint: pass checkpoint=PATH .*create_tagger\('ram_plus'"):
+        RamPlusTagger()
+    # create_tagger hands a registered model's files to the tagger: here none is downloaded
+    with pytest.raises(
+        InputError, match="model ram_plus_swin_large_14m is not downloaded: run `tagmap models download"
+    ):
+        create_tagger("ram_plus")
+    with pytest.raises(InputError, match="unknown model .nope.; known models: ram_plus_swin_large_14m"):
+        create_tagger("ram", model="nope")

@@ -1,15 +1,18 @@
 """Downloadable tagger models: specs, the models folder, download / add / verify, and lookup by name.
 
 ``tagmap models list|download|add|verify`` (tagmap/cli/models.py) is the command line of this
-package; ``RamTagger`` / ``RamPlusTagger`` call :func:`resolve` when no checkpoint path is given
-(``--tagger ram_plus`` alone, or with ``--tagger-model NAME``). docs/taggers.md ("Models")
+package; ``create_tagger`` hands a RAM tagger a registered model's files through :func:`registered_files`
+when no checkpoint path is given (``--tagger ram_plus`` alone, or with ``--tagger-model NAME``);
+the tagger itself never looks in the store. docs/taggers.md ("Models")
 describes the folder, the record and the checks. Importing this package is cheap (no torch, no
 huggingface_hub).
 """
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from pathlib import Path
+from typing import Any
 
 from tagmap.models.registry import (
     ResolvedModel,
@@ -24,7 +27,8 @@ from tagmap.models.registry import (
     resolve,
     verify,
 )
-from tagmap.models.specs import BUILTIN_SPECS, DEFAULT_MODELS, RAM_TAG_LIST, RAM_THRESHOLDS, REPO_DATA, ModelSpec
+from tagmap.models.specs import BUILTIN_SPECS, DEFAULT_MODELS, TAGGERS, ModelSpec
+from tagmap.resources import shipped_ram_vocabulary
 
 __all__ = [
     "BUILTIN_SPECS",
@@ -39,6 +43,7 @@ __all__ = [
     "list_rows",
     "models_folder",
     "read_record",
+    "registered_files",
     "resolve",
     "shipped_vocabulary",
     "verify",
@@ -47,16 +52,22 @@ __all__ = [
 
 def shipped_vocabulary() -> tuple[Path, Path]:
     """The official RAM tag list and thresholds shipped in ``data/ram/``, sha256-checked."""
-    from tagmap.errors import TagmapError
-    from tagmap.models.specs import sha256_file
+    return shipped_ram_vocabulary()
 
-    paths = []
-    for ref in (RAM_TAG_LIST, RAM_THRESHOLDS):
-        path = REPO_DATA / str(ref.data)
-        if not path.is_file() or sha256_file(path) != ref.sha256:
-            raise TagmapError(
-                f"{path}: missing or not the upstream file (sha256 {ref.sha256[:12]}... expected); "
-                "reinstall tagmap (`make setup`)"
-            )
-        paths.append(path)
-    return paths[0], paths[1]
+
+def registered_files(tagger: str, keywords: Mapping[str, Any]) -> dict[str, Any]:
+    """A RAM tagger's constructor keywords with a registered model's files: when no ``checkpoint``
+    is given, model ``keywords["model"]`` (default: the tagger's, ``DEFAULT_MODELS``) is looked up
+    (:func:`resolve`): its checkpoint, model config, tag list and thresholds (paths given
+    explicitly win) and ``model_info`` (the manifest's ``tagger.model``). Other taggers, or an
+    explicit checkpoint: the keywords unchanged. The factory side of ``create_tagger``."""
+    out = dict(keywords)
+    if tagger not in TAGGERS or out.get("checkpoint") is not None:
+        return out
+    resolved = resolve(out.pop("model", None), tagger)
+    out["checkpoint"] = resolved.checkpoint
+    for key in ("model_config", "tag_list", "thresholds"):
+        if out.get(key) is None:
+            out[key] = getattr(resolved, key)
+    out["model_info"] = resolved.info
+    return out

@@ -22,16 +22,14 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
+from tagmap import resources
 from tagmap.errors import InputError
-from tagmap.resources import data_dir
+from tagmap.resources import RAM_TAG_LIST_SHA256, RAM_THRESHOLDS_SHA256, data_dir
 
 REPO_DATA = data_dir()
 NAME_PATTERN = re.compile(r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,99}$")
 TAGGERS = ("ram", "ram_plus")
 REPO_TYPES = ("model", "space", "dataset")
-
-RAM_TAG_LIST_SHA256 = "5d96d2f7225527480ad773aaac76b6e5c08a18adf6eae9ca7d2ab923d5e7bd8b"
-RAM_THRESHOLDS_SHA256 = "b6f81d0de1bc7f9c251af512c413eae976c77dbfbadf700d4e3d90510f4c6447"
 
 
 @dataclass(frozen=True)
@@ -99,8 +97,8 @@ class ModelSpec:
         return out
 
 
-RAM_TAG_LIST = FileRef(sha256=RAM_TAG_LIST_SHA256, data="ram/ram_tag_list.txt")
-RAM_THRESHOLDS = FileRef(sha256=RAM_THRESHOLDS_SHA256, data="ram/ram_tag_list_threshold.txt")
+RAM_TAG_LIST = FileRef(sha256=RAM_TAG_LIST_SHA256, data=resources.RAM_TAG_LIST)
+RAM_THRESHOLDS = FileRef(sha256=RAM_THRESHOLDS_SHA256, data=resources.RAM_THRESHOLDS)
 
 BUILTIN_SPECS: dict[str, ModelSpec] = {
     spec.name: spec

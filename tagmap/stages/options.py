@@ -11,11 +11,12 @@ Standard library only (see ``tagmap.options``).
 from __future__ import annotations
 
 import dataclasses
+import functools
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
-from tagmap.errors import InputError
+from tagmap.errors import InputError, TagmapError
 from tagmap.localization.options import LocalizationOptions, far_cap_option
 from tagmap.options import Options, option
 from tagmap.readers import POSE_CONVENTIONS
@@ -254,29 +255,54 @@ class TaggingOptions(Options):
     labels_seed: int | None = option(None, "labels tagger: noise seed (default 0)", example=0)
 
     def hash_dict(self) -> dict[str, Any]:
-        from tagmap.stages.tagging import tagger_identity
-
         # the device is run-only (DECISIONS: out of the hashes unless it changes numerics); what it
         # computes in is hashed, so an autocast option would rebuild the stage
         return {**super().hash_dict(), **tagger_identity(self), "numerics": TAGGER_NUMERICS}
 
     def tagger_kwargs(self, name: str, instances_path: str | None = None) -> dict[str, Any]:
-        """Constructor options of tagger ``name`` (the resolved one, not ``auto``); unset = default."""
-        if name == "labels":
-            opts: dict[str, Any] = {
-                "min_pixel_fraction": self.labels_min_pixel_fraction,
-                "false_positive_rate": self.labels_false_positive_rate,
-                "false_negative_rate": self.labels_false_negative_rate,
-                "seed": self.labels_seed,
-                "instances": instances_path,
-            }
-        else:
-            fields = {
-                "ram": ("tagger_model", "tagger_checkpoint", "tagger_config", "tag_list", "thresholds", "batch_size"),
-                "efficientnet-lite0": ("batch_size", "tagger_threads"),
-            }.get("ram" if name == "ram_plus" else name, ())
-            opts = {self.CONSTRUCTOR_KEYWORDS[f]: getattr(self, f) for f in (*fields, "tagger_device")}
-        return {k: v for k, v in opts.items() if v not in (None, "")}
+        """Constructor options of tagger ``name`` (the resolved one, not ``auto``); unset = default.
+        Which options a tagger takes is the tagger's (``Tagger.option_keywords``)."""
+        from tagmap.taggers import tagger_class
+
+        opts = tagger_class(name).option_keywords(self)
+        if name == "labels" and instances_path:
+            opts["instances"] = instances_path
+        return opts
+
+
+AUTO_TAGGERS = ("labels", "efficientnet-lite0")  # what "auto" can resolve to
+
+
+@functools.lru_cache(maxsize=16)
+def _implementation_versions(names: tuple[str, ...]) -> dict[str, str]:
+    from tagmap.taggers import tagger_class
+
+    versions: dict[str, str] = {}
+    for name in names:
+        try:
+            versions[name] = str(tagger_class(name).version)
+        except TagmapError as exc:  # an unknown tagger fails the stage with this message
+            versions[name] = f"unavailable: {exc}"
+    return versions
+
+
+def tagger_identity(options: TaggingOptions) -> dict[str, Any]:
+    """What the tagger's name and paths do not pin, for the stage hash: the implementation
+    version of the tagger (of both candidates for ``auto``) and, when a RAM tagger uses a model
+    registered with ``tagmap models`` (no explicit checkpoint), that checkpoint's sha256."""
+    names = AUTO_TAGGERS if options.tagger == "auto" else (options.tagger,)
+    versions = dict(_implementation_versions(names))
+    sha256 = None
+    if options.tagger in ("ram", "ram_plus") and not options.tagger_checkpoint:
+        from tagmap.models import DEFAULT_MODELS, read_record
+
+        name = options.tagger_model or DEFAULT_MODELS.get(options.tagger)
+        try:
+            record = read_record(name) if name else None
+        except TagmapError:  # an unreadable record fails the stage with its message
+            record = None
+        sha256 = ((record or {}).get("checkpoint") or {}).get("sha256")
+    return {"tagger_implementation": versions, "checkpoint_sha256": sha256}
 
 
 @dataclass(frozen=True)

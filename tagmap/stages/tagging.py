@@ -9,7 +9,6 @@ stage folder (``tag_rows.json``); the ``.partial`` folder is removed when the st
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
@@ -31,7 +30,6 @@ from tagmap.stages.options import TaggingOptions
 UPSTREAM = ("ingest", "depth")
 ROWS_FILE = "tag_rows.json"
 RECORD_FILE = "tagging.json"
-AUTO_TAGGERS = ("labels", "efficientnet-lite0")  # what "auto" can resolve to
 RUNS_IN_CHILD = True  # torch (tagmap.stages.process)
 PREWARM = ("torch", "tagmap.taggers.efficientnet")  # imported by a prewarmed child before its job comes
 TORCH_TAGGERS = ("efficientnet-lite0", "ram", "ram_plus")  # worth prewarming a child for
@@ -64,38 +62,6 @@ def default_tagger_name(frames) -> str:
     from tagmap.taggers import DEFAULT_TAGGER
 
     return "labels" if frames.has_labels and frames.instances_path else DEFAULT_TAGGER
-
-
-@functools.lru_cache(maxsize=16)
-def _implementation_versions(names: tuple[str, ...]) -> dict[str, str]:
-    from tagmap.taggers import tagger_class
-
-    versions: dict[str, str] = {}
-    for name in names:
-        try:
-            versions[name] = str(tagger_class(name).version)
-        except TagmapError as exc:  # an unknown tagger fails the stage with this message
-            versions[name] = f"unavailable: {exc}"
-    return versions
-
-
-def tagger_identity(options: TaggingOptions) -> dict[str, Any]:
-    """What the tagger's name and paths do not pin, for the stage hash: the implementation
-    version of the tagger (of both candidates for ``auto``) and, when a RAM tagger uses a model
-    registered with ``tagmap models`` (no explicit checkpoint), that checkpoint's sha256."""
-    names = AUTO_TAGGERS if options.tagger == "auto" else (options.tagger,)
-    versions = dict(_implementation_versions(names))
-    sha256 = None
-    if options.tagger in ("ram", "ram_plus") and not options.tagger_checkpoint:
-        from tagmap.models import DEFAULT_MODELS, read_record
-
-        name = options.tagger_model or DEFAULT_MODELS.get(options.tagger)
-        try:
-            record = read_record(name) if name else None
-        except TagmapError:  # an unreadable record fails the stage with its message
-            record = None
-        sha256 = ((record or {}).get("checkpoint") or {}).get("sha256")
-    return {"tagger_implementation": versions, "checkpoint_sha256": sha256}
 
 
 # --- tagging in fixed batches, resumable ---------------------------------------------------------

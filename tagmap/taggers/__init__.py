@@ -73,4 +73,8 @@ def create_tagger(name: str, **options: Any) -> Tagger:
             f"tagger {name!r} does not take option(s) {', '.join(unknown)}; "
             f"it accepts: {', '.join(accepted) or '(none)'}"
         )
+    if getattr(cls, "uses_model_store", False) and options.get("checkpoint") is None:
+        from tagmap.models import registered_files  # the factory knows the model store, the tagger does not
+
+        options = registered_files(name, options)
     return cls(**options)

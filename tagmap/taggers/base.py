@@ -8,9 +8,9 @@ entry point names a ``Tagger`` subclass whose constructor takes keyword options 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:
     import numpy as np
@@ -38,9 +38,27 @@ class Tagger:
 
     name: ClassVar[str] = "base"
     version: ClassVar[str] = "0"
+    # tagging option (a ``TaggingOptions`` field, a Luigi parameter) -> constructor keyword
+    OPTION_KEYWORDS: ClassVar[Mapping[str, str]] = {"tagger_device": "device"}
+    # whether a missing checkpoint is looked up in the model store (``tagmap models``)
+    uses_model_store: ClassVar[bool] = False
 
     def __init__(self, device: str = "cpu") -> None:
         self.device = device
+
+    @classmethod
+    def option_keywords(cls, options: Any) -> dict[str, Any]:
+        """The constructor keywords that the tagging options ``options`` (``TaggingOptions``, or any
+        object with its field names) set for this tagger: ``OPTION_KEYWORDS`` of the fields that
+        are set (unset = the constructor's default)."""
+        values = {kw: getattr(options, field, None) for field, kw in cls.OPTION_KEYWORDS.items()}
+        return {kw: v for kw, v in values.items() if v not in (None, "")}
+
+    @classmethod
+    def from_options(cls, options: Any, **more: Any) -> Tagger:
+        """This tagger as the tagging options describe it; ``more`` (what the options do not hold:
+        a scene's instances, a registered model's files) adds to or overrides their keywords."""
+        return cls(**{**cls.option_keywords(options), **more})
 
     @property
     def tagger_id(self) -> str:

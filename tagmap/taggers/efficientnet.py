@@ -225,6 +225,7 @@ class EfficientNetLite0Tagger(Tagger):
 
     name = "efficientnet-lite0"
     version = "2"  # 2: implausible-indoors classes count only when confident
+    OPTION_KEYWORDS = {"batch_size": "batch_size", "tagger_threads": "num_threads", "tagger_device": "device"}
 
     def __init__(
         self,

@@ -131,6 +131,12 @@ class LabelsTagger(Tagger):
 
     name = "labels"
     version = "1"
+    OPTION_KEYWORDS = {
+        "labels_min_pixel_fraction": "min_pixel_fraction",
+        "labels_false_positive_rate": "false_positive_rate",
+        "labels_false_negative_rate": "false_negative_rate",
+        "labels_seed": "seed",
+    }
 
     def __init__(
         self,

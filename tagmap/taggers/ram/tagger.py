@@ -25,6 +25,7 @@ from tqdm import tqdm
 
 from tagmap.errors import InputError
 from tagmap.names import tag_name
+from tagmap.resources import shipped_ram_vocabulary
 from tagmap.taggers.base import Tagger, TaggerInput, TagList
 from tagmap.taggers.ram.checkpoint import build_and_load, checkpoint_kind, read_checkpoint, wrong_tagger_message
 from tagmap.taggers.ram.model import DEFAULT_THRESHOLD, RamArchitecture, RamModel
@@ -94,6 +95,16 @@ class _RamTaggerBase(Tagger):
     """Shared constructor and inference of RAM and RAM++ (``plus`` picks the model)."""
 
     plus: ClassVar[bool] = False
+    OPTION_KEYWORDS: ClassVar[dict[str, str]] = {
+        "tagger_model": "model",
+        "tagger_checkpoint": "checkpoint",
+        "tagger_config": "model_config",
+        "tag_list": "tag_list",
+        "thresholds": "thresholds",
+        "batch_size": "batch_size",
+        "tagger_device": "device",
+    }
+    uses_model_store: ClassVar[bool] = True
 
     def __init__(
         self,
@@ -105,26 +116,21 @@ class _RamTaggerBase(Tagger):
         batch_size: int | None = 8,
         autocast: bool = True,
         model: str | None = None,
+        model_info: dict | None = None,
     ) -> None:
         super().__init__(device=device or "cpu")
         batch_size = 8 if batch_size is None else int(batch_size)
-        self.model_info: dict | None = None
+        self.model_info = model_info
         if checkpoint is None:
-            # A registered model (tagmap models download/add): its checkpoint, config, tag list and
-            # thresholds; paths given explicitly still win.
-            from tagmap.models import resolve
-
-            resolved = resolve(model, self.name)
-            checkpoint = resolved.checkpoint
-            model_config = model_config if model_config is not None else resolved.model_config
-            tag_list = tag_list if tag_list is not None else resolved.tag_list
-            thresholds = thresholds if thresholds is not None else resolved.thresholds
-            self.model_info = resolved.info
-        elif model_config is None and tag_list is None and thresholds is None:
+            # a registered model's files come from the model store's factory (the tagger does not
+            # know the store): create_tagger / tagmap.models.registered_files
+            raise InputError(
+                f"the {self.name} tagger needs a checkpoint: pass checkpoint=PATH (--tagger-checkpoint), or "
+                f"create_tagger({self.name!r}, model=NAME) for a model registered with `tagmap models`"
+            )
+        if model_config is None and tag_list is None and thresholds is None:
             # an explicit full-size checkpoint: the official tag list and thresholds shipped in data/
-            from tagmap.models import shipped_vocabulary
-
-            tag_list, thresholds = shipped_vocabulary()
+            tag_list, thresholds = shipped_ram_vocabulary()
         if batch_size < 1:
             raise InputError(f"batch_size must be at least 1, got {batch_size}")
         self.batch_size = int(batch_size)
