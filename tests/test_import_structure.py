@@ -132,3 +132,97 @@ def test_the_checker_finds_a_cycle_and_a_private_import(tmp_path):
     edges, private = import_graph(pkg, "pkg")
     assert cycles(edges) == [["pkg.a", "pkg.b", "pkg.c"]]
     assert sorted(private) == ["pkg.a: pkg.b._helper", "pkg.b: pkg.c._x"]
+
+
+# --- the whole library (docs/architecture.md, "Layers") -------------------------------------------
+# The layers above the domain library: the stages, the drivers (the plain driver, the demo program,
+# the Luigi package) and the command line. The domain library imports none of them.
+UPPER_LAYERS = ("tagmap.stages", "tagmap.driver", "tagmap.demo", "tagmap.cli", "tagmap.__main__", "pipeline")
+# Upward imports and cycles that other branches are removing now; the integrator empties these
+# lists when they land. A new entry is a defect: move the code down or pass what is needed instead.
+# ``from package import submodule`` is an edge to the submodule (as in ``import_graph``): tools's
+# ``from tagmap.llm import baseline`` is not the cycle llm -> llm.api -> tools -> llm.
+ALLOWED_UPWARD = {
+    "tagmap.workspace -> tagmap.stages": "redesign-out (issue 19 item 4: one package owns OUT)",
+    "tagmap.evaluation.mapping -> tagmap.stages": "redesign-layer, next commit (issue 19 item 3: one map builder)",
+}
+ALLOWED_CYCLES = {
+    ("tagmap.artifacts", "tagmap.integrity"): "redesign-out (issue 19 item 4)",
+    ("tagmap.publish", "tagmap.stages", "tagmap.stages.process", "tagmap.workspace"): "redesign-out (item 4)",
+    ("tagmap.viz.export", "tagmap.viz.gltf"): "redesign-cli",
+}
+
+
+def _in_layer(module: str, layer: str) -> bool:
+    return module == layer or module.startswith(layer + ".")
+
+
+def is_upper_layer(module: str) -> bool:
+    return any(_in_layer(module, layer) for layer in UPPER_LAYERS)
+
+
+def absolute_imports(path: Path, module: str) -> set[str]:
+    """Every module name ``path`` (module ``module``) imports, relative imports made absolute, at
+    module level or inside a function."""
+    package = module if path.name == "__init__.py" else module.rpartition(".")[0]
+    names: set[str] = set()
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names.update(a.name for a in node.names)
+        elif isinstance(node, ast.ImportFrom):
+            base = node.module or ""
+            if node.level:
+                parts = package.split(".")
+                parts = parts[: len(parts) - (node.level - 1)]
+                base = ".".join([*parts, *([node.module] if node.module else [])])
+            names.add(base)
+            names.update(f"{base}.{a.name}" for a in node.names)  # from package import submodule
+    return names
+
+
+def upward_imports(root: Path, package: str = "tagmap") -> list[str]:
+    """'importer -> upper layer' for each import of a domain module into the layers above it."""
+    found = set()
+    for path in sorted(root.rglob("*.py")):
+        module = _module_name(path, root, package)
+        if is_upper_layer(module):
+            continue
+        for name in absolute_imports(path, module):
+            for layer in UPPER_LAYERS:
+                if _in_layer(name, layer):
+                    found.add(f"{module} -> {layer}")
+    return sorted(found)
+
+
+def test_the_domain_library_imports_nothing_from_the_stages_the_drivers_or_the_cli():
+    found = upward_imports(REPO / "tagmap")
+    new = [f for f in found if f not in ALLOWED_UPWARD]
+    assert not new, f"imports from the domain library into the layers above it (docs/architecture.md): {new}"
+    stale = sorted(set(ALLOWED_UPWARD) - set(found))
+    assert not stale, f"gone: remove from ALLOWED_UPWARD: {stale}"
+
+
+def test_the_library_has_no_import_cycle_beyond_those_being_removed():
+    edges, _ = import_graph(REPO / "tagmap", "tagmap")
+    assert len(edges) > 150
+    found = [tuple(c) for c in cycles(edges)]
+    new = [c for c in found if c not in ALLOWED_CYCLES]
+    assert not new, f"import cycles in tagmap/ (every import counts, lazy ones too): {new}"
+    stale = sorted(set(ALLOWED_CYCLES) - set(found))
+    assert not stale, f"gone: remove from ALLOWED_CYCLES: {stale}"
+
+
+def test_the_layer_checker_finds_an_upward_import(tmp_path):
+    pkg = tmp_path / "tagmap"
+    (pkg / "stages").mkdir(parents=True)
+    (pkg / "__init__.py").write_text("")
+    (pkg / "stages" / "__init__.py").write_text("from tagmap import low\n")  # downward: fine
+    (pkg / "low.py").write_text("def f():\n    from .stages import options\n")  # lazy and relative: found
+    (pkg / "sub").mkdir()
+    (pkg / "sub" / "__init__.py").write_text("")
+    (pkg / "sub" / "deep.py").write_text("import pipeline.tasks\nfrom ..cli import main\n")
+    assert upward_imports(pkg) == [
+        "tagmap.low -> tagmap.stages",
+        "tagmap.sub.deep -> pipeline",
+        "tagmap.sub.deep -> tagmap.cli",
+    ]
