@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from tagmap.evaluation.ground_truth import load_ground_truth
-    from tagmap.evaluation.mapping import MapOptions, build_map
+    from tagmap.evaluation.mapping import build_map, map_options
     from tagmap.evaluation.metrics import pool
     from tagmap.evaluation.protocol import AUTHORS, TAGMAP, ablation_variants
     from tagmap.evaluation.report import PAPER_ROW_NAME, PAPER_TAG_MAP, build_report, markdown_table, write_report
@@ -60,7 +60,7 @@ def main(argv: list[str] | None = None) -> int:
     n_scenes = args.scenes or (2 if args.quick else 5)
     rooms, frames, w, h = (2, 24, 160, 120) if args.quick else (4, 80, 320, 240)
     # the paper's algorithm (its preset; no inferred room tags): the tables compare protocols on it
-    options = MapOptions(crop_ensemble=True, depth_filter=True, room_inference=False)
+    options, _ = map_options(crop_ensemble=True, depth_filter=True, room_inference=False)
     paper = LocalizationOptions.preset("paper")
     timings: dict = {}
 

@@ -8,14 +8,14 @@ Scenes (generated on first use under ``--scenes``):
   bench_eval walk; design) and walk B (0.8 m grid, 6 headings, 12 deg down; the same room along
   another walk: the only held-back ScanNet data in ../shared/data).
 
-A variant = map options (``MapOptions``: depth holes, surface grid, rooms hidden from the labels
-tagger and inferred from objects) + localization options (``LocalizationOptions``: the defaults,
-or ``preset("paper")`` with changes). Every variant is scored under both protocols (``authors``,
-``tagmap``), objects (and regions on procedural scenes), distances pooled per class over a set's
-scenes, then averaged over classes; also over multi-instance classes (two or more instances in
-some scene of the set) and the others separately; plus box quality (share of instances with a
-proposal of 3D IoU >= 0.25, median distance from an instance's centre to its class's nearest
-proposal centre).
+A variant = map options (the pipeline's, ``tagmap.evaluation.mapping.map_options``: depth holes,
+surface grid, rooms hidden from the labels tagger and inferred from objects) + localization options
+(``LocalizationOptions``: the defaults, or ``preset("paper")`` with changes). Every variant is
+scored under both protocols (``authors``, ``tagmap``), objects (and regions on procedural scenes),
+distances pooled per class over a set's scenes, then averaged over classes; also over
+multi-instance classes (two or more instances in some scene of the set) and the others separately;
+plus box quality (share of instances with a proposal of 3D IoU >= 0.25, median distance from an
+instance's centre to its class's nearest proposal centre).
 
     .venv/bin/python benchmarks/bench_fidelity.py                      # design set, paper + default
     .venv/bin/python benchmarks/bench_fidelity.py --quick              # ScanNet walk A only
@@ -57,7 +57,7 @@ INFERRED_MAP = {"crop_ensemble": True, "depth_filter": True, "room_inference": T
 
 
 def variants() -> dict[str, tuple[dict, str, dict]]:
-    """name -> (MapOptions fields, LocalizationOptions preset, LocalizationOptions overrides)."""
+    """name -> (map_options values, LocalizationOptions preset, LocalizationOptions overrides)."""
     v: dict[str, tuple[dict, str, dict]] = {
         "paper": (PAPER_MAP, "paper", {}),
         "eps_lt": (PAPER_MAP, "paper", {"dbscan_eps_rule": "<"}),
@@ -160,7 +160,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from tagmap.evaluation.ground_truth import load_ground_truth
-    from tagmap.evaluation.mapping import MapOptions, load_frames, tag_frames
+    from tagmap.evaluation.mapping import load_frames, map_options, tag_frames
     from tagmap.evaluation.metrics import pool
     from tagmap.evaluation.protocol import get_protocol
     from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
@@ -207,7 +207,7 @@ def main(argv: list[str] | None = None) -> int:
             mo, preset, lp = table[name]
             key = json.dumps(mo, sort_keys=True)
             if key not in maps:
-                maps[key] = tag_frames(frames, d, MapOptions(**mo))
+                maps[key] = tag_frames(frames, d, *map_options(mo))
             tm = maps[key]
             params = LocalizationOptions.preset(preset, **lp)
             tl = time.perf_counter()

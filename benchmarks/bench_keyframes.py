@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from tagmap.evaluation.ground_truth import load_ground_truth
-    from tagmap.evaluation.mapping import MapOptions, build_map, keyframes_of, load_frames
+    from tagmap.evaluation.mapping import build_map, keyframes_of, load_frames, map_options
     from tagmap.evaluation.metrics import pool, precision_recall, thresholds_for
     from tagmap.evaluation.protocol import get_protocol
     from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
@@ -99,7 +99,7 @@ def main(argv: list[str] | None = None) -> int:
             gt = load_ground_truth(d)
             graph = grid_graph_for(gt, "authors")
             g = groups.setdefault(group, {"frames": 0, "keyframes": 0, "off": [], "on": [], "stride": []})
-            n_key = len(keyframes_of(frames, MapOptions(**MAP)))
+            n_key = len(keyframes_of(frames, map_options(MAP)[0].keyframes))
             g["frames"] += len(frames)
             g["keyframes"] += n_key
             # the same number of frames, evenly spaced: how much any thinning moves the figures
@@ -107,7 +107,8 @@ def main(argv: list[str] | None = None) -> int:
             for side, kf, subset in (("off", False, frames), ("on", True, frames), ("stride", False, spaced)):
                 with tempfile.TemporaryDirectory() as tmp:
                     map_dir = Path(tmp) / "map"
-                    _, props = build_map(d, map_dir, MapOptions(**MAP, keyframes=kf), params, frames=subset)
+                    options, inputs = map_options(MAP, keyframes=kf)
+                    _, props = build_map(d, map_dir, options, params, frames=subset, scene=inputs)
                     ev = evaluate_scene(gt, props, "objects", graph=graph, protocol="authors")
                     g[side].append(ev.per_class)
                     if not args.no_ask and group.startswith("apartments") and side != "stride":

@@ -11,7 +11,7 @@ keeps the tagger's row: what the tagger saw wins over a prior.
 The rows are rows of ``tags.parquet`` (the ``source`` column tells them apart), so every consumer
 (localization, ``tagmap tags``, the LLM tools) sees them like any tag. The pipeline runs the
 inference in its export stage (``ExportOptions.room_inference``, on by default);
-``tagmap.evaluation.mapping`` has the same switch (``MapOptions.room_inference``).
+``tagmap.evaluation.mapping`` builds with the same options (``ExportOptions``).
 
 ``data/region_tags.txt`` lists the tags localized as regions (room-sized proposals) when
 ``LocalizationOptions.region_tags`` is ``"rooms"``: see :func:`region_tag_names`.

@@ -15,13 +15,14 @@ from tagmap.scenes.scene_folder import read_scene_folder
 
 @pytest.fixture(scope="module")
 def scene_and_map(tmp_path_factory):
-    from tagmap.evaluation.mapping import build_map
+    from tagmap.evaluation.mapping import build_map, map_options
     from tagmap.scenes.procedural import generate_scene
 
     root = tmp_path_factory.mktemp("e2e")
     scene = generate_scene(root / "scene", seed=3, n_rooms=2, n_frames=20, width=160, height=120, progress=False)
     map_dir = root / "map"
-    tm, proposals = build_map(scene, map_dir)
+    # without the crop ensemble (the pipeline's default is on): every labelled class gets tagged
+    tm, proposals = build_map(scene, map_dir, map_options(crop_ensemble=False)[0])
     return scene, map_dir, tm, proposals
 
 
@@ -110,9 +111,12 @@ def test_memory_formulas_and_tag_map_bytes(scene_and_map, tmp_path):
     scene, map_dir, tm, _ = scene_and_map
     mem = tag_map_memory_bytes(tm)
     assert mem > tm.n_pairs * 8  # at least the (row, confidence) pairs
+    from tagmap.evaluation.mapping import load_frames, map_options, tag_frames
+
     rows = compare_scenes([scene], tmp_path / "mem", progress=False)
     (row,) = rows
-    assert row.n_viewpoints == 20 and row.n_tags == len(tm)
+    # `tagmap memory` builds with the pipeline's defaults (crop ensemble on)
+    assert row.n_viewpoints == 20 and row.n_tags == len(tag_frames(load_frames(scene), scene, map_options()[0]))
     assert row.openscene_bytes > 100 * row.tag_map_memory_bytes  # orders of magnitude apart
     assert row.scene_volume_m3 > 1.0
     assert {p.name for p in (tmp_path / "mem").iterdir()} >= {"memory.json", "memory.md", "memory.png", "maps"}
@@ -120,14 +124,15 @@ def test_memory_formulas_and_tag_map_bytes(scene_and_map, tmp_path):
 
 def test_ablation_variants_change_the_map(scene_and_map, tmp_path):
     from tagmap.evaluation.ablations import Variant, run_ablations
-    from tagmap.evaluation.mapping import MapOptions
+    from tagmap.evaluation.mapping import map_options
     from tagmap.localization import LocalizationOptions
 
     scene, _, _, _ = scene_and_map
     variants = [
         Variant("full"),
         Variant("top-1", params=LocalizationOptions(top_k=1)),
-        Variant("noisy", MapOptions(crop_ensemble=False, false_positive_rate=0.3, seed=1)),
+        # the former MapOptions names are aliases of the pipeline's (labels_false_positive_rate ...)
+        Variant("noisy", map_options(crop_ensemble=False, false_positive_rate=0.3, seed=1)[0]),
     ]
     res = run_ablations([scene], variants, tmp_path / "abl", progress=False)
     objs = {name: v["objects"] for name, v in res["variants"].items()}
@@ -168,26 +173,27 @@ def test_box_file_ground_truth_matches_the_scene_folder(scene_and_map, tmp_path)
         load_ground_truth(tmp_path / "bad.json")
 
 
-def test_crop_ensemble_filters_false_positives_only_with_per_crop_noise(scene_and_map):
-    from tagmap.evaluation.mapping import MapOptions, load_frames, tag_frames
+def test_the_evaluation_builds_with_the_pipelines_options_and_crop_noise(scene_and_map):
+    from tagmap.evaluation.mapping import load_frames, map_options, tag_frames
+    from tagmap.stages.options import BuildOptions
 
     scene, _, _, _ = scene_and_map
+    options, inputs = map_options()
+    # the pipeline's defaults (crop ensemble on, keyframes auto, depth filter 0.6 m), the labels tagger
+    assert options == BuildOptions.from_flat(tagger="labels") and not inputs.hide_rooms
+    assert map_options(false_positive_rate=0.1, keyframes=False)[0].flat() == {
+        **options.flat(),
+        "labels_false_positive_rate": 0.1,
+        "keyframes": "false",
+    }
     frames = load_frames(scene)
-    noisy = dict(false_positive_rate=0.3, seed=2)
-    plain = tag_frames(frames, scene, MapOptions(crop_ensemble=False, **noisy)).n_pairs
-    same_noise = tag_frames(
-        frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False, **noisy)
-    ).n_pairs
-    own_noise = tag_frames(frames, scene, MapOptions(crop_ensemble=True, **noisy)).n_pairs
-    clean_map = tag_frames(frames, scene, MapOptions(crop_ensemble=True))
-    clean = clean_map.n_pairs
-    # crops that repeat the frame's noise keep all its false positives; with independent noise a
-    # false positive survives only if both crops draw it too (0.3 ** 2 of them)
-    assert same_noise <= plain and same_noise - clean > 20
-    assert own_noise - clean < 0.3 * (same_noise - clean)
-    clean_b = tag_frames(frames, scene, MapOptions(crop_ensemble=True, independent_crop_noise=False)).pairs()
-    clean_a = clean_map.pairs()
-    assert clean_a[0] == clean_b[0] and list(clean_a[1]) == list(clean_b[1])  # no noise: the same tags
+    noisy = dict(labels_false_positive_rate=0.3, labels_seed=2)
+    plain = tag_frames(frames, scene, map_options(crop_ensemble=False, **noisy)[0]).n_pairs
+    own_noise = tag_frames(frames, scene, map_options(**noisy)[0]).n_pairs
+    clean = tag_frames(frames, scene, options).n_pairs
+    # the pipeline's crop ensemble gives each crop its own noise: a false positive survives only
+    # if both crops draw it too (0.3 ** 2 of them)
+    assert plain - clean > 20 and own_noise - clean < 0.3 * (plain - clean)
 
 
 def test_evaluate_names_its_protocol_and_every_constant(scene_and_map, tmp_path, capsys):

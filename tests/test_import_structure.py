@@ -137,14 +137,24 @@ def test_the_checker_finds_a_cycle_and_a_private_import(tmp_path):
 # --- the whole library (docs/architecture.md, "Layers") -------------------------------------------
 # The layers above the domain library: the stages, the drivers (the plain driver, the demo program,
 # the Luigi package) and the command line. The domain library imports none of them.
-UPPER_LAYERS = ("tagmap.stages", "tagmap.driver", "tagmap.demo", "tagmap.cli", "tagmap.__main__", "pipeline")
+UPPER_LAYERS = (
+    "tagmap.stages",
+    "tagmap.driver",
+    "tagmap.demo",
+    # the evaluation's drivers: they build maps with the pipeline's options (BuildOptions)
+    "tagmap.evaluation.mapping",
+    "tagmap.evaluation.ablations",
+    "tagmap.evaluation.memory",
+    "tagmap.cli",
+    "tagmap.__main__",
+    "pipeline",
+)
 # Upward imports and cycles that other branches are removing now; the integrator empties these
 # lists when they land. A new entry is a defect: move the code down or pass what is needed instead.
 # ``from package import submodule`` is an edge to the submodule (as in ``import_graph``): tools's
 # ``from tagmap.llm import baseline`` is not the cycle llm -> llm.api -> tools -> llm.
 ALLOWED_UPWARD = {
     "tagmap.workspace -> tagmap.stages": "redesign-out (issue 19 item 4: one package owns OUT)",
-    "tagmap.evaluation.mapping -> tagmap.stages": "redesign-layer, next commit (issue 19 item 3: one map builder)",
 }
 ALLOWED_CYCLES = {
     ("tagmap.artifacts", "tagmap.integrity"): "redesign-out (issue 19 item 4)",

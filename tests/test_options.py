@@ -78,7 +78,7 @@ def test_tagging_hash_follows_the_implementation_version_and_the_registered_chec
     (scene / "a.txt").write_text("x")
     base = BuildOptions().stages()
     h0 = stage_hashes(scene, base)
-    monkeypatch.setattr(LabelsTagger, "version", "2")
+    monkeypatch.setattr(LabelsTagger, "version", "99")
     options_module._implementation_versions.cache_clear()
     h1 = stage_hashes(scene, base)
     options_module._implementation_versions.cache_clear()

@@ -427,3 +427,24 @@ def test_the_ram_tagger_does_not_look_in_the_model_store_the_factory_does(tmp_pa
         create_tagger("ram_plus")
     with pytest.raises(InputError, match="unknown model .nope.; known models: ram_plus_swin_large_14m"):
         create_tagger("ram", model="nope")
+
+
+def test_crop_ensemble_crops_draw_their_own_label_noise(tmp_path):
+    """Each crop is tagged under its own key (``path#crop0.05``), so the labels tagger's noise
+    differs between the crops of a frame and the ensemble filters it, as a real tagger's
+    hallucinations are filtered (the evaluation's maps and the pipeline's are built this way)."""
+    from tagmap.filters import CropEnsemble
+
+    scene = _scene(tmp_path)
+    noisy = LabelsTagger(instances=scene, false_positive_rate=0.5, seed=4)
+    frames = [
+        TaggerInput(np.zeros((100, 100, 3), np.uint8), _labels_of(scene, "000000"), f"view{k}.png") for k in range(40)
+    ]
+
+    def false_positives(tagged) -> int:  # the frame shows no bedroom, and its cup is under the floor
+        return sum(t in ("bedroom", "cup") for tags in tagged for t, _ in tags)
+
+    plain = false_positives(noisy.tag_batch(frames))
+    ensemble = false_positives(CropEnsemble(noisy).tag_batch(frames))
+    # 2 absent tags x 40 frames x 0.5: about 40 false positives alone, 0.5 ** 2 of them kept
+    assert plain > 25 and ensemble < 0.45 * plain

@@ -20,15 +20,16 @@ from __future__ import annotations
 import json
 import sys
 from collections.abc import Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tagmap.evaluation.mapping import MapOptions, build_map, load_frames
+from tagmap.evaluation.mapping import SceneInputs, build_map, load_frames, map_options, options_record
 from tagmap.evaluation.metrics import pool
 from tagmap.evaluation.report import PAPER_TAG_MAP, build_report, markdown_table
 from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
 from tagmap.localization import LocalizationOptions
+from tagmap.stages.options import BuildOptions
 
 REAL_TAGGER_NOTES = (
     "Label tags are exact: every tag is a true class of a visible instance, with the class's own name. A real "
@@ -42,11 +43,19 @@ REAL_TAGGER_NOTES = (
 )
 
 
+# the paper's table 3 ablates the paper's algorithm: the pipeline's options (crop ensemble and
+# depth filter on), the labels tagger, no inferred room tags; its localization preset
+FULL = {"crop_ensemble": True, "depth_filter": True, "room_inference": False}
+
+
+def _options(**changes) -> BuildOptions:
+    return map_options({**FULL, **changes})[0]
+
+
 @dataclass(frozen=True)
 class Variant:
     name: str
-    # the paper's table 3 ablates the paper's algorithm: its preset, no inferred room tags
-    options: MapOptions = MapOptions(crop_ensemble=True, depth_filter=True, room_inference=False)
+    options: BuildOptions = field(default_factory=_options)
     params: LocalizationOptions = field(default_factory=lambda: LocalizationOptions.preset("paper"))
 
 
@@ -54,23 +63,17 @@ def default_variants(
     noise_rates: Sequence[tuple[float, float]] = ((0.01, 0.0), (0.05, 0.0), (0.0, 0.2), (0.02, 0.2)),
     top_ks: Sequence[int] = (1, 5, 10, 20),
 ) -> list[Variant]:
-    full = MapOptions(crop_ensemble=True, depth_filter=True, room_inference=False)
+    full = _options()
     variants = [
         Variant("full (ensemble + depth filter)", full),
-        Variant("w/o ensemble", replace(full, crop_ensemble=False)),
-        Variant("w/o depth filter", replace(full, depth_filter=False)),
-        Variant("w/o ensemble, w/o depth filter", replace(full, crop_ensemble=False, depth_filter=False)),
+        Variant("w/o ensemble", _options(crop_ensemble=False)),
+        Variant("w/o depth filter", _options(depth_filter=False)),
+        Variant("w/o ensemble, w/o depth filter", _options(crop_ensemble=False, depth_filter=False)),
     ]
     for fp, fn in noise_rates:
-        variants.append(
-            Variant(f"noise fp={fp:g} fn={fn:g}", replace(full, false_positive_rate=fp, false_negative_rate=fn))
-        )
-        variants.append(
-            Variant(
-                f"noise fp={fp:g} fn={fn:g}, w/o ensemble",
-                replace(full, crop_ensemble=False, false_positive_rate=fp, false_negative_rate=fn),
-            )
-        )
+        noise = {"labels_false_positive_rate": fp, "labels_false_negative_rate": fn}
+        variants.append(Variant(f"noise fp={fp:g} fn={fn:g}", _options(**noise)))
+        variants.append(Variant(f"noise fp={fp:g} fn={fn:g}, w/o ensemble", _options(crop_ensemble=False, **noise)))
     for k in top_ks:
         variants.append(Variant(f"top-{k} views", full, LocalizationOptions.preset("paper", top_k=k)))
     variants.append(Variant("top-all views", full, LocalizationOptions.preset("paper", top_k=None)))
@@ -103,7 +106,7 @@ def run_ablations(
     variants_out: dict[str, Any] = {}
     results = {"scenes": [str(d) for d in scene_dirs], "variants": variants_out, "real_tagger_notes": REAL_TAGGER_NOTES}
     for v in variants:
-        entry = {"options": v.options.to_dict(), "top_k": v.params.top_k}
+        entry = {"options": options_record(v.options, SceneInputs()), "top_k": v.params.top_k}
         for kind in ("objects", "regions"):
             if per_variant[v.name][kind]:
                 entry[kind] = build_report(pool(per_variant[v.name][kind]), kind)

@@ -92,10 +92,17 @@ class CropEnsemble(Tagger):
         return d
 
     def _expand(self, inputs: Sequence[TaggerInput]) -> list[TaggerInput]:
+        """Each frame, then its crops; a crop is an input of its own, ``path#crop0.05``: the labels
+        tagger seeds its noise by path, so each crop draws its own false positives as a real
+        tagger's hallucinations differ between crops (why the paper's ensemble raises precision)."""
         expanded: list[TaggerInput] = []
         for item in inputs:
             expanded.append(item)
-            expanded.extend(crop_input(item, f) for f in self.crop_fractions)
+            for f in self.crop_fractions:
+                crop = crop_input(item, f)
+                if item.path is not None:
+                    crop = TaggerInput(crop.image, crop.labels, f"{item.path}#crop{f:g}")
+                expanded.append(crop)
         return expanded
 
     def _combine(self, n_inputs: int, tagged: list[TagList]) -> list[TagList]:

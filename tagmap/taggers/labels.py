@@ -130,7 +130,7 @@ class LabelsTagger(Tagger):
     """
 
     name = "labels"
-    version = "1"
+    version = "2"  # 2: under the crop ensemble each crop draws its own noise (path#crop0.05)
     OPTION_KEYWORDS = {
         "labels_min_pixel_fraction": "min_pixel_fraction",
         "labels_false_positive_rate": "false_positive_rate",
