@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
 
     torch.set_num_threads(1)
     from tagmap.evaluation.ground_truth import load_ground_truth
-    from tagmap.evaluation.mapping import build_map, map_options
+    from tagmap.evaluation.mapping import build_evaluation_map, map_options
     from tagmap.evaluation.metrics import pool
     from tagmap.evaluation.protocol import AUTHORS, TAGMAP, ablation_variants
     from tagmap.evaluation.report import PAPER_ROW_NAME, PAPER_TAG_MAP, build_report, markdown_table, write_report
@@ -72,7 +72,7 @@ def main(argv: list[str] | None = None) -> int:
         if not (d / "cameras.json").is_file():
             generate_scene(d, seed=seed, n_rooms=rooms, n_frames=frames, width=w, height=h, progress=False)
         t1 = time.perf_counter()
-        tm, proposals = build_map(d, out / "maps" / d.name, options, paper)
+        tm, proposals = build_evaluation_map(d, out / "maps" / d.name, options, paper)
         t2 = time.perf_counter()
         info = {
             "name": d.name,
@@ -89,7 +89,7 @@ def main(argv: list[str] | None = None) -> int:
     if not (sim / "cameras.json").is_file():
         simulate_views(SCANNET_PREFIX, sim, spacing_m=1.5 if args.quick else 1.0, n_yaws=8, scale=0.25, progress=False)
     t1 = time.perf_counter()
-    tm, proposals = build_map(sim, out / "maps" / sim.name, options, paper)
+    tm, proposals = build_evaluation_map(sim, out / "maps" / sim.name, options, paper)
     t2 = time.perf_counter()
     info = {
         "name": sim.name,

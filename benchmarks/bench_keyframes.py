@@ -69,7 +69,7 @@ def main(argv: list[str] | None = None) -> int:
     import numpy as np
 
     from tagmap.evaluation.ground_truth import load_ground_truth
-    from tagmap.evaluation.mapping import build_map, keyframes_of, load_frames, map_options
+    from tagmap.evaluation.mapping import build_evaluation_map, keyframes_of, load_frames, map_options
     from tagmap.evaluation.metrics import pool, precision_recall, thresholds_for
     from tagmap.evaluation.protocol import get_protocol
     from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
@@ -108,7 +108,7 @@ def main(argv: list[str] | None = None) -> int:
                 with tempfile.TemporaryDirectory() as tmp:
                     map_dir = Path(tmp) / "map"
                     options, inputs = map_options(MAP, keyframes=kf)
-                    _, props = build_map(d, map_dir, options, params, frames=subset, scene=inputs)
+                    _, props = build_evaluation_map(d, map_dir, options, params, frames=subset, scene=inputs)
                     ev = evaluate_scene(gt, props, "objects", graph=graph, protocol="authors")
                     g[side].append(ev.per_class)
                     if not args.no_ask and group.startswith("apartments") and side != "stride":

@@ -78,7 +78,7 @@ OBJECT_BOX_OPTIONS = {"voting": "surface", "peak_extent": 1.0}
 ROOM_PREFERENCE = ("kitchen", "living room", "bedroom", "bathroom", "office", "dining room")
 
 
-def build_map(scene_dir: Path, map_dir: Path, use_luigi: bool = False, workers: int = 1) -> None:
+def build_demo_map(scene_dir: Path, map_dir: Path, use_luigi: bool = False, workers: int = 1) -> None:
     """Build the map: SfM aligned to the rendered poses, the labels tagger.
 
     By default with ``tagmap.driver.build_map`` (plain Python, the same stage folders as the
@@ -288,7 +288,7 @@ def main(argv: list[str] | None = None) -> int:
         print(f"tagmap demo: {exc}", file=sys.stderr)
         return 2
     map_dir = out / "map"
-    build_map(scene, map_dir, args.luigi, args.workers)
+    build_demo_map(scene, map_dir, args.luigi, args.workers)
 
     from tagmap.artifacts import read_manifest
     from tagmap.tools import TagMapTools

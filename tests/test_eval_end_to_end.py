@@ -15,14 +15,14 @@ from tagmap.scenes.scene_folder import read_scene_folder
 
 @pytest.fixture(scope="module")
 def scene_and_map(tmp_path_factory):
-    from tagmap.evaluation.mapping import build_map, map_options
+    from tagmap.evaluation.mapping import build_evaluation_map, map_options
     from tagmap.scenes.procedural import generate_scene
 
     root = tmp_path_factory.mktemp("e2e")
     scene = generate_scene(root / "scene", seed=3, n_rooms=2, n_frames=20, width=160, height=120, progress=False)
     map_dir = root / "map"
     # without the crop ensemble (the pipeline's default is on): every labelled class gets tagged
-    tm, proposals = build_map(scene, map_dir, map_options(crop_ensemble=False)[0])
+    tm, proposals = build_evaluation_map(scene, map_dir, map_options(crop_ensemble=False)[0])
     return scene, map_dir, tm, proposals
 
 
@@ -174,9 +174,11 @@ def test_box_file_ground_truth_matches_the_scene_folder(scene_and_map, tmp_path)
 
 
 def test_the_evaluation_builds_with_the_pipelines_options_and_crop_noise(scene_and_map):
+    from tagmap.evaluation import mapping
     from tagmap.evaluation.mapping import load_frames, map_options, tag_frames
     from tagmap.stages.options import BuildOptions
 
+    assert mapping.build_map is mapping.build_evaluation_map  # the name before issue 19
     scene, _, _, _ = scene_and_map
     options, inputs = map_options()
     # the pipeline's defaults (crop ensemble on, keyframes auto, depth filter 0.6 m), the labels tagger

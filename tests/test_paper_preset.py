@@ -90,9 +90,11 @@ def test_paper_preset_gives_the_earlier_proposals_bit_for_bit(key, more):
 
 
 def test_paper_preset_on_a_procedural_apartment(tmp_path):
-    from tagmap.evaluation.mapping import build_map, map_options
+    from tagmap.evaluation.mapping import build_evaluation_map, map_options
     from tagmap.scenes.procedural import generate_scene
 
     scene = generate_scene(tmp_path / "scene", seed=3, n_rooms=2, n_frames=20, width=160, height=120, progress=False)
-    _, props = build_map(scene, options=map_options(crop_ensemble=True, room_inference=False)[0], params=paper())
+    _, props = build_evaluation_map(
+        scene, options=map_options(crop_ensemble=True, room_inference=False)[0], params=paper()
+    )
     assert rows(props) == GOLDEN["procedural_seed3"]

@@ -24,7 +24,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tagmap.evaluation.mapping import SceneInputs, build_map, load_frames, map_options, options_record
+from tagmap.evaluation.mapping import SceneInputs, build_evaluation_map, load_frames, map_options, options_record
 from tagmap.evaluation.metrics import pool
 from tagmap.evaluation.report import PAPER_TAG_MAP, build_report, markdown_table
 from tagmap.evaluation.scene_eval import evaluate_scene, grid_graph_for
@@ -100,7 +100,7 @@ def run_ablations(
         for v in variants:
             if progress:
                 print(f"ablation {Path(d).name}: {v.name}", file=sys.stderr)
-            _, proposals = build_map(d, None, v.options, v.params, frames=frames)
+            _, proposals = build_evaluation_map(d, None, v.options, v.params, frames=frames)
             for kind in kinds:
                 per_variant[v.name][kind].append(evaluate_scene(gt, proposals, kind, graph=graph).per_class)
     variants_out: dict[str, Any] = {}

@@ -235,7 +235,7 @@ def tag_frames(
     return tm
 
 
-def build_map(
+def build_evaluation_map(
     scene_dir: str | Path,
     map_dir: str | Path | None = None,
     options: BuildOptions | None = None,
@@ -254,10 +254,13 @@ def build_map(
     proposals = localize_all(tm, params, progress=progress)
     if map_dir is not None:
         manifest = artifacts.build_manifest(
-            source={"scene_dir": str(scene_dir), "builder": "tagmap.evaluation.mapping.build_map"},
+            source={"scene_dir": str(scene_dir), "builder": "tagmap.evaluation.mapping.build_evaluation_map"},
             tagger={"name": options.tagging.tagger, "options": options_record(options, scene)},
             localization=params.to_dict(),
         )
         artifacts.save_map(map_dir, tm, manifest)
         artifacts.write_proposals(Path(map_dir) / artifacts.PROPOSALS_FILE, proposals)
     return tm, proposals
+
+
+build_map = build_evaluation_map  # the name before issue 19 (tagmap.driver.build_map is the pipeline's)

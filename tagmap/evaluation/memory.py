@@ -149,7 +149,7 @@ def compare_scenes(
     import json
 
     from tagmap.atomic import write_text_atomic
-    from tagmap.evaluation.mapping import build_map
+    from tagmap.evaluation.mapping import build_evaluation_map
     from tagmap.evaluation.scannet import read_mmdet3d
     from tagmap.scenes.scene_folder import read_scene_folder
 
@@ -169,7 +169,7 @@ def compare_scenes(
         d = Path(d)
         map_dir = out / "maps" / d.name
         if not (map_dir / artifacts.TAGS_FILE).is_file():
-            build_map(d, map_dir, progress=progress)
+            build_evaluation_map(d, map_dir, progress=progress)
         if str(d) in scans:
             scan = scans[str(d)]
             pts, n_points = scan.vertices, len(scan.vertices)
