@@ -159,7 +159,6 @@ ALLOWED_UPWARD = {
 ALLOWED_CYCLES = {
     ("tagmap.artifacts", "tagmap.integrity"): "redesign-out (issue 19 item 4)",
     ("tagmap.publish", "tagmap.stages", "tagmap.stages.process", "tagmap.workspace"): "redesign-out (item 4)",
-    ("tagmap.viz.export", "tagmap.viz.gltf"): "redesign-cli",
 }
 
 

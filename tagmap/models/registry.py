@@ -19,8 +19,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import tagmap.models.checks as checks
 from tagmap.errors import InputError, TagmapError
-from tagmap.models import checks
 from tagmap.models.specs import (
     BUILTIN_SPECS,
     DEFAULT_MODELS,
@@ -313,7 +313,7 @@ def _base_record(spec: ModelSpec) -> dict[str, Any]:
 
 def download(name: str, trust_checkpoint: bool = False) -> dict[str, Any]:
     """Fetch model ``name`` from its hub repository (resumable), check it, write its record."""
-    from tagmap.models import hub
+    import tagmap.models.hub as hub
 
     spec = get_spec(name)
     fix = f"run `{download_command(name)}` again"
