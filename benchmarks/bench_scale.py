@@ -52,11 +52,11 @@ def _sfm(frames, work: Path):
     """(result or None, refusal message or None, seconds)."""
     from tagmap.errors import TagmapError
     from tagmap.sfm import run_sfm
-    from tagmap.stages.options import SfmOptions
+    from tagmap.stages.options import PosesOptions
 
     t0 = time.perf_counter()
     try:
-        result = run_sfm(frames, work, SfmOptions(sfm_max_image_size=640), progress=False)
+        result = run_sfm(frames, work, PosesOptions(sfm_max_image_size=640), progress=False)
         return result, None, time.perf_counter() - t0
     except TagmapError as exc:
         return None, str(exc), time.perf_counter() - t0

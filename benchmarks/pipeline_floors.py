@@ -106,11 +106,11 @@ def sfm(out: Path) -> dict:
     from tagmap.sfm.mapping import incremental_map
     from tagmap.sfm.match import match_features, matching_plan
     from tagmap.sfm.run import mapper_threads
-    from tagmap.stages.options import SfmOptions
+    from tagmap.stages.options import PosesOptions
 
     _, _, manifest = _map(out)
     frames = read_frame_table(out / manifest["stages"]["ingest"]["dir"] / "frames.json")
-    options = SfmOptions.from_dict(manifest["parameters"]["poses"])
+    options = PosesOptions.from_dict(manifest["parameters"]["poses"])
     root = Path(frames[0].image_path).parent
     names = [Path(f.image_path).name for f in frames]
     pycolmap.logging.minloglevel = 2

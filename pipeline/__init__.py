@@ -15,7 +15,7 @@ first run ends with Luigi's summary::
     Scheduled 10 tasks of which:
     * 10 ran successfully:
         - 1 BuildTagMap(...)
-        - 1 tagmap.DepthFilter(...)
+        - 1 tagmap.Depth(...)
         ...
     This progress looks :) because there were no failed tasks or missing dependencies
 
@@ -59,6 +59,7 @@ from pipeline.params import stage_parameters
 from pipeline.reporting import ReportError, install_error_reporting, short_task_str
 from pipeline.tasks import (
     STAGE_TASKS,
+    Depth,
     DepthFilter,
     Export,
     Ingest,
@@ -82,6 +83,7 @@ __all__ = [
     "Poses",
     "Keyframes",
     "Mesh",
+    "Depth",
     "DepthFilter",
     "Tagging",
     "Export",

@@ -89,7 +89,7 @@ class StageTask(SceneTask):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        STAGE_TASKS[cls.stage] = cls
+        STAGE_TASKS.setdefault(cls.stage, cls)  # the first class of a stage; later ones are old names
 
     def requires(self) -> dict[str, luigi.Task]:
         error = self.options_error(upstream_closure(self.stage))
@@ -176,10 +176,15 @@ class Mesh(StageTask, stage_parameters("mesh")):
     stage = "mesh"
 
 
-class DepthFilter(StageTask, stage_parameters("depth")):
+class Depth(StageTask, stage_parameters("depth")):
     """Stage 4: depth mean / median / p80 (sensor, mesh raycast or SfM points), far planes, kept flags."""
 
     stage = "depth"
+
+
+class DepthFilter(Depth):
+    """Stage 4 under its name before issue 19 (``luigi --module pipeline tagmap.DepthFilter``); the
+    DAG runs :class:`Depth`, whose folder and outputs are the same."""
 
 
 class Tagging(StageTask, stage_parameters("tagging")):

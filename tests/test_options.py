@@ -20,7 +20,7 @@ from tagmap.stages.options import (
     BuildOptions,
     DepthOptions,
     IngestOptions,
-    SfmOptions,
+    PosesOptions,
     TaggingOptions,
     option_names,
 )
@@ -45,7 +45,7 @@ def test_validation_is_one_line_naming_the_flag_and_the_fix():
         (LocalizationOptions, {"levels": (0.5, 1.0)}, "--levels must be < 1"),
         (LocalizationOptions, {"levels": "a,b"}, "--levels 'a,b': expected comma-separated numbers"),
         (LocalizationOptions, {"top_k": 0}, "--top-k must be >= 1"),
-        (SfmOptions, {"sfm_matching": "fast"}, "--sfm-matching 'fast' is unknown; pass one of auto, sequential"),
+        (PosesOptions, {"sfm_matching": "fast"}, "--sfm-matching 'fast' is unknown; pass one of auto, sequential"),
         (IngestOptions, {"input_format": "ply"}, "--input-format 'ply' is unknown; pass one of auto, 7scenes"),
         (IngestOptions, {"stride": 0}, "--stride must be >= 1"),
         (TaggingOptions, {"crop_fractions": (0.05, 0.6)}, "--crop-fractions must be < 0.5"),
@@ -121,7 +121,7 @@ def test_luigi_parameters_are_generated_from_the_options():
         "ingest": pipeline.Ingest,
         "poses": pipeline.Poses,
         "mesh": pipeline.Mesh,
-        "depth": pipeline.DepthFilter,
+        "depth": pipeline.Depth,
         "tagging": pipeline.Tagging,
         "export": pipeline.Export,
         "pose_graph": pipeline.PoseGraph,
@@ -131,6 +131,9 @@ def test_luigi_parameters_are_generated_from_the_options():
         # build_run: the build's identity in OUT's lock (not significant)
         expected = set(option_names(upstream_closure(stage))) | {"scene_dir", "out_dir", "build_run"}
         assert set(cls.get_param_names(include_significant=True)) == expected, stage
+    # the old task name stays: same parameters and folder; the DAG runs the stage's own name
+    assert pipeline.DepthFilter.get_param_names() == pipeline.Depth.get_param_names()
+    assert pipeline.STAGE_TASKS["depth"] is pipeline.Depth and pipeline.DepthFilter.stage == "depth"
     assert (
         "tagger" not in pipeline.Ingest.get_param_names()
         and "crop_ensemble" not in pipeline.PoseGraph.get_param_names()

@@ -15,7 +15,7 @@ from tagmap.errors import InputError, TagmapError
 from tagmap.frames import DroppedFrame, Frame, FrameTable
 from tagmap.ingest import ingest_scene
 from tagmap.sfm import SfmResult, robust_scale, run_sfm, sample_depth_at, similarity_align
-from tagmap.stages.options import SfmOptions
+from tagmap.stages.options import PosesOptions
 
 
 def _rotation(axis, angle) -> np.ndarray:
@@ -100,14 +100,14 @@ def test_bad_scale_is_refused_before_any_work_and_auto_is_the_default(tmp_path):
         Image.fromarray(np.zeros((32, 32, 3), np.uint8)).save(tmp_path / f"{i}.png")
     frames = ingest_scene(tmp_path, progress=False)
     with pytest.raises(InputError, match="--scale must be a positive"):
-        run_sfm(frames, tmp_path / "work", SfmOptions(scale=-1.0), progress=False)
+        run_sfm(frames, tmp_path / "work", PosesOptions(scale=-1.0), progress=False)
     assert not (tmp_path / "work").exists()
     # --scale stays an optional float; unset or the literal "auto": from depth, else estimated
-    assert SfmOptions().scale is None and SfmOptions(scale="auto").scale is None
-    assert SfmOptions(scale="AUTO").scale is None
-    assert SfmOptions(scale="0.25").scale == 0.25
+    assert PosesOptions().scale is None and PosesOptions(scale="auto").scale is None
+    assert PosesOptions(scale="AUTO").scale is None
+    assert PosesOptions(scale="0.25").scale == 0.25
     with pytest.raises(InputError, match="--scale 'big': scale expects a number"):
-        SfmOptions(scale="big")
+        PosesOptions(scale="big")
 
 
 def test_unmatchable_images_give_input_error(tmp_path):
@@ -118,7 +118,7 @@ def test_unmatchable_images_give_input_error(tmp_path):
         Image.fromarray(rng.integers(0, 255, (120, 160, 3), dtype=np.uint8)).save(scene / f"{i}.png")
     frames = ingest_scene(scene, progress=False)
     with pytest.raises(InputError) as e:
-        run_sfm(frames, tmp_path / "work", SfmOptions(scale=1.0, sfm_max_image_size=160), progress=False)
+        run_sfm(frames, tmp_path / "work", PosesOptions(scale=1.0, sfm_max_image_size=160), progress=False)
     assert str(scene) in str(e.value) and "\n" not in str(e.value)
 
 
@@ -131,7 +131,7 @@ def sevenscenes_sfm(sevenscenes, tmp_path_factory):
     gt = ingest_scene(sevenscenes, stride=8, progress=False)
     frames = ingest_scene(sevenscenes, stride=8, ignore_poses=True, progress=False)
     work = tmp_path_factory.mktemp("sfm7")
-    result = run_sfm(frames, work, SfmOptions(sfm_max_image_size=640), progress=False)
+    result = run_sfm(frames, work, PosesOptions(sfm_max_image_size=640), progress=False)
     return gt, frames, result, work
 
 
@@ -177,7 +177,7 @@ def test_sevenscenes_sfm_outputs_persist_and_agree(sevenscenes_sfm):
 
 def test_tum_office_images_only_with_scale(shared_data, tmp_path):
     frames = ingest_scene(shared_data / "tum_fr3_office_superglue" / "rgb", progress=False)
-    result = run_sfm(frames, tmp_path, SfmOptions(scale=2.0, sfm_max_image_size=640), progress=False)
+    result = run_sfm(frames, tmp_path, PosesOptions(scale=2.0, sfm_max_image_size=640), progress=False)
     print(f"\nTUM office: {result.n_registered}/{len(frames)} registered, cameras {result.options['camera_models']}")
     assert result.n_registered >= 16 and result.scale_source == "given" and result.scale == 2.0
     # unknown intrinsics -> SIMPLE_RADIAL estimated, undistorted to PINHOLE copies of the images
@@ -207,7 +207,7 @@ def test_tum_office_images_only_with_scale(shared_data, tmp_path):
 
 def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
     frames = ingest_scene(shared_data / "sacre_coeur_hloc" / "mapping", progress=False)
-    result = run_sfm(frames, tmp_path, SfmOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
+    result = run_sfm(frames, tmp_path, PosesOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
     print(f"\nSacre Coeur: {result.n_registered}/{len(frames)} registered, {len(result.points_xyz)} points")
     assert result.n_registered >= 8 and result.scale_source == "metric_declared"
     sizes = {(k.width, k.height, round(k.fx)) for k in result.intrinsics.values()}
@@ -218,7 +218,7 @@ def test_sacre_coeur_per_image_cameras(shared_data, tmp_path):
 def test_sevenscenes_100_frames_sequential(sevenscenes, tmp_path):
     gt = ingest_scene(sevenscenes, stride=2, progress=False)
     frames = ingest_scene(sevenscenes, stride=2, ignore_poses=True, progress=False)
-    result = run_sfm(frames, tmp_path, SfmOptions(sfm_matching="auto"), progress=False)
+    result = run_sfm(frames, tmp_path, PosesOptions(sfm_matching="auto"), progress=False)
     s_gt, err = centre_errors(result, gt)
     print(
         f"\n7-Scenes 100 frames sequential: {result.n_registered}/100, median {100 * np.median(err):.1f} cm, s_gt "

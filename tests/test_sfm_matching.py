@@ -12,7 +12,7 @@ from tagmap.errors import InputError
 from tagmap.frames import Frame, FrameTable
 from tagmap.sfm import match
 from tagmap.sfm.match import MatchPlan, build_visual_index, match_features, matching_method, matching_plan
-from tagmap.stages.options import SfmOptions
+from tagmap.stages.options import PosesOptions
 
 
 def _table(n: int, fmt: str = "image_folder", video: bool = True) -> FrameTable:
@@ -33,15 +33,15 @@ def test_auto_matching_by_size_and_order(n, sequence, expected):
 
 
 def test_small_sets_need_no_database_and_no_index(tmp_path):
-    plan = matching_plan(SfmOptions(), _table(25), tmp_path / "missing.db")
+    plan = matching_plan(PosesOptions(), _table(25), tmp_path / "missing.db")
     assert plan == MatchPlan("exhaustive", why=plan.why) and "25 images, a sequence" in plan.why
-    plan = matching_plan(SfmOptions(), _table(60), tmp_path / "missing.db")
+    plan = matching_plan(PosesOptions(), _table(60), tmp_path / "missing.db")
     assert plan.method == "sequential" and not plan.loop_detection and plan.vocab_tree is None
 
 
 def test_a_vocab_tree_the_user_names_must_exist(tmp_path):
     with pytest.raises(InputError, match=r"--sfm-vocab-tree .*nope.bin: file not found"):
-        matching_plan(SfmOptions(sfm_vocab_tree=str(tmp_path / "nope.bin")), _table(60), tmp_path / "db.db")
+        matching_plan(PosesOptions(sfm_vocab_tree=str(tmp_path / "nope.bin")), _table(60), tmp_path / "db.db")
 
 
 @pytest.fixture(scope="module")
@@ -82,7 +82,7 @@ def test_loop_detection_and_retrieval_with_an_index_built_from_the_scan(kitchen_
     monkeypatch.setattr(match, "LOOP_DETECTION_PERIOD", 1)
     seq = tmp_path / "seq.db"
     shutil.copy(db, seq)
-    plan = matching_plan(SfmOptions(), frames, seq, tmp_path)
+    plan = matching_plan(PosesOptions(), frames, seq, tmp_path)
     assert plan.method == "sequential" and plan.loop_detection and plan.vocab_tree_source == "built"
     match_features(seq, plan)
     assert not (tmp_path / match.VOCAB_FILE).exists()  # the built index is not kept
@@ -96,7 +96,7 @@ def test_loop_detection_and_retrieval_with_an_index_built_from_the_scan(kitchen_
     unordered = _table(len(frames), video=False)  # names that do not sort as a video
     ret = tmp_path / "ret.db"
     shutil.copy(db, ret)
-    plan = matching_plan(SfmOptions(sfm_vocab_tree=str(index)), unordered, ret, tmp_path)
+    plan = matching_plan(PosesOptions(sfm_vocab_tree=str(index)), unordered, ret, tmp_path)
     assert plan.method == "vocab_tree" and plan.vocab_tree_source == "given" and "unordered" in plan.why
     match_features(ret, plan)
     assert index.is_file() and 0 < _pairs(ret) <= 24 * 5

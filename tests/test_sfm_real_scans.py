@@ -15,7 +15,7 @@ from tagmap.ingest import ingest_scene
 from tagmap.sfm import run_sfm, similarity_align
 from tagmap.sfm.cues import ScaleRefusal, estimate_scale
 from tagmap.sfm.sanity import geometry_report
-from tagmap.stages.options import SfmOptions
+from tagmap.stages.options import PosesOptions
 
 
 def _gt_scale_error(result, gt_poses) -> float:
@@ -31,7 +31,7 @@ def test_sevenscenes_colour_frames_get_a_metric_scale_without_depth(sevenscenes,
     full = ingest_scene(sevenscenes, stride=8, progress=False)  # 25 frames over the whole trajectory
     gt = {f.frame_id: f.T_world_cam for f in full}
     frames = full.with_frames([replace(f, T_world_cam=None, depth_path=None) for f in full])
-    result = run_sfm(frames, tmp_path, SfmOptions(sfm_max_image_size=640), progress=False)
+    result = run_sfm(frames, tmp_path, PosesOptions(sfm_max_image_size=640), progress=False)
     err = _gt_scale_error(result, gt)
     m = result.metric.to_dict()
     print(f"\n7-Scenes colour only: {result.n_registered}/25, scale {m['value']:.4f} (error {100 * err:+.1f} %), {m}")
@@ -52,7 +52,7 @@ def test_generated_apartment_with_a_known_camera_height(tmp_path):
     gt = {f.frame_id: f.T_world_cam for f in full}
     assert np.median([T[2, 3] for T in gt.values()]) == pytest.approx(apt.camera_height, abs=0.05)
     frames = full.with_frames([replace(f, T_world_cam=None, depth_path=None, labels_path=None) for f in full])
-    options = SfmOptions(sfm_max_image_size=320, camera_height_m=apt.camera_height)
+    options = PosesOptions(sfm_max_image_size=320, camera_height_m=apt.camera_height)
     result = run_sfm(frames, tmp_path / "sfm", options, progress=False)
     err = _gt_scale_error(result, gt)
     print(f"\napartment seed 11 (camera {apt.camera_height} m given): scale error {100 * err:+.1f} %")
@@ -64,19 +64,19 @@ def test_maupertuis_aerial_model_refuses_to_guess(shared_data, tmp_path):
 
     frames = ingest_scene(shared_data / "maupertuis_colmap_kapture", progress=False)
     with pytest.raises(ScaleRefusal) as e:
-        run_poses(frames, tmp_path, SfmOptions(), log=lambda m: None)
+        run_poses(frames, tmp_path, PosesOptions(), log=lambda m: None)
     msg = str(e.value)
     assert "look mostly down" in msg and "--scale" in msg and "--assume-metric" in msg and "\n" not in msg
     assert not (tmp_path / "poses.parquet").exists()
-    record = run_poses(frames, tmp_path, SfmOptions(assume_metric=True), log=lambda m: None)
+    record = run_poses(frames, tmp_path, PosesOptions(assume_metric=True), log=lambda m: None)
     assert record["metric_scale"]["source"] == "assumed" and record["geometry"]["errors"] == []
     with pytest.raises(TagmapError, match="m across.*--max-scene-extent-m"):  # 1 unit = 1 km: no indoor scene
-        run_poses(frames, tmp_path / "km", SfmOptions(scale=1000.0), log=lambda m: None)
+        run_poses(frames, tmp_path / "km", PosesOptions(scale=1000.0), log=lambda m: None)
 
 
 def test_sacre_coeur_outdoor_photos_refuse_and_keep_their_cameras(shared_data, tmp_path):
     frames = ingest_scene(shared_data / "sacre_coeur_hloc" / "mapping", progress=False)
-    result = run_sfm(frames, tmp_path, SfmOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
+    result = run_sfm(frames, tmp_path, PosesOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
     assert result.n_registered >= 8 and result.options["n_cameras"] >= 8  # internet photos: their own cameras
     with pytest.raises(ScaleRefusal) as e:
         estimate_scale(result.poses, result.points_xyz, "sacre_coeur")
@@ -92,7 +92,7 @@ def test_nyu_frames_share_one_camera(shared_data, tmp_path):
     names = sorted(p.name for p in color.iterdir())
     assert camera_groups(color, names) == [names]
     frames = ingest_scene(color, progress=False)
-    result = run_sfm(frames, tmp_path, SfmOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
+    result = run_sfm(frames, tmp_path, PosesOptions(assume_metric=True, sfm_max_image_size=640), progress=False)
     focals = sorted(result.focal_lengths.values())
     print(f"\nNYU: {result.n_registered}/5, {result.options['n_cameras']} camera(s), focal {focals}")
     assert result.options["n_cameras"] == 1 and np.ptp(focals) == 0.0
@@ -148,7 +148,7 @@ def test_same_images_and_seed_give_the_same_poses(shared_data, tmp_path):
     runs = []
     for k in range(2):
         work = tmp_path / f"run{k}"
-        result = run_sfm(frames, work, SfmOptions(assume_metric=True, sfm_max_image_size=320), progress=False)
+        result = run_sfm(frames, work, PosesOptions(assume_metric=True, sfm_max_image_size=320), progress=False)
         db = pycolmap.Database.open(str(work / "database.db"))
         ids = {im.name: im.image_id for im in db.read_all_images()}
         db.close()

@@ -34,7 +34,7 @@ from tagmap.filters import CropEnsemble, depth_filter_arrays
 from tagmap.keyframes import FrameView, KeyframeRule, depth_samples, select_keyframes
 from tagmap.localization import LocalizationOptions, localize_all
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
-from tagmap.stages.options import BuildOptions, DepthOptions, KeyframeOptions
+from tagmap.stages.options import BuildOptions, DepthOptions, KeyframesOptions
 from tagmap.surface import GridLayout, encode_depth_grid
 from tagmap.tag_map import TagMap
 from tagmap.taggers import create_tagger
@@ -163,7 +163,7 @@ def _viewpoint(fd: FrameData, depth: DepthOptions, scene: SceneInputs, class_ids
     return vp
 
 
-def keyframes_of(frames: list[FrameData], options: KeyframeOptions) -> list[FrameData]:
+def keyframes_of(frames: list[FrameData], options: KeyframesOptions) -> list[FrameData]:
     """The frames the pipeline's keyframes stage keeps: a scene folder is a sequence, so ``auto``
     selects keyframes; ``false``: every frame."""
     if options.keyframes == "false":

@@ -1,7 +1,7 @@
 """Structure from motion with metric scale (pycolmap), for frames without given poses.
 
-``run_sfm(frames, work_dir, options: SfmOptions)`` runs the steps of this package over one
-``SfmOptions`` (``options``: the pipeline's poses stage options):
+``run_sfm(frames, work_dir, options: PosesOptions)`` runs the steps of this package over one
+``PosesOptions`` (``options``: the pipeline's poses stage options):
 
 1. ``extract``: SIFT features; known, shared intrinsics become a fixed PINHOLE prior, unknown ones
    one camera per folder, image size and EXIF camera;
@@ -31,7 +31,7 @@ import importlib
 from typing import TYPE_CHECKING, Any
 
 if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first use
-    from tagmap.sfm.options import SfmOptions
+    from tagmap.sfm.options import PosesOptions, SfmOptions
     from tagmap.sfm.result import SCALE_SOURCES, ScaleFit, SfmResult, sfm_result_from_model
     from tagmap.sfm.run import run_sfm
     from tagmap.sfm.scale import robust_scale, sample_depth_at, similarity_align
@@ -39,6 +39,7 @@ if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first
 _EXPORTS = {
     "SCALE_SOURCES": "tagmap.sfm.result",
     "ScaleFit": "tagmap.sfm.result",
+    "PosesOptions": "tagmap.sfm.options",
     "SfmOptions": "tagmap.sfm.options",
     "SfmResult": "tagmap.sfm.result",
     "robust_scale": "tagmap.sfm.scale",
@@ -51,6 +52,7 @@ _EXPORTS = {
 __all__ = [
     "SCALE_SOURCES",
     "ScaleFit",
+    "PosesOptions",
     "SfmOptions",
     "SfmResult",
     "robust_scale",

@@ -1,4 +1,4 @@
-"""``SfmOptions``: the settings of the poses stage (given poses, or pycolmap SfM in metres).
+"""``PosesOptions``: the settings of the poses stage (given poses, or pycolmap SfM in metres).
 
 Declared with the options machinery (``tagmap.options``) beside the code that reads them
 (``tagmap.sfm.run``, ``tagmap.sfm.match``); ``tagmap.stages.options`` puts them into
@@ -19,7 +19,7 @@ SFM_DETERMINISTIC = ("auto", "on", "off")
 
 
 @dataclass(frozen=True)
-class SfmOptions(Options):
+class PosesOptions(Options):
     """Stage 2 (poses): given poses, or pycolmap SfM in metres."""
 
     STAGE = "poses"
@@ -104,3 +104,6 @@ class SfmOptions(Options):
                 )
             ]
         return []
+
+
+SfmOptions = PosesOptions  # the name before issue 19 (the options are the poses stage's)

@@ -1,4 +1,4 @@
-"""``run_sfm``: the SfM steps in order over one ``SfmOptions``."""
+"""``run_sfm``: the SfM steps in order over one ``PosesOptions``."""
 
 from __future__ import annotations
 
@@ -16,7 +16,7 @@ from tagmap.readers.colmap_model import cam_to_world
 from tagmap.sfm.extract import extract_features, known_cameras
 from tagmap.sfm.mapping import incremental_map, needed_registrations, write_model
 from tagmap.sfm.match import match_features, matching_plan
-from tagmap.sfm.options import SfmOptions
+from tagmap.sfm.options import PosesOptions
 from tagmap.sfm.result import SfmResult, extract_points, reprojection_stats
 from tagmap.sfm.scale import metric_scale
 from tagmap.sfm.undistort import pinhole_frames
@@ -39,7 +39,7 @@ def _colmap_log_level(pycolmap, level: int) -> Iterator[None]:
         pycolmap.logging.minloglevel = previous
 
 
-def mapper_threads(options: SfmOptions, n_images: int) -> int:
+def mapper_threads(options: PosesOptions, n_images: int) -> int:
     """1 when SfM must be repeatable (``sfm_deterministic``: on, or auto up to
     DETERMINISTIC_MAX_IMAGES images), else all cores (-1)."""
     mode = options.sfm_deterministic
@@ -61,7 +61,7 @@ def sfm_workspace(frames: FrameTable, work_dir: str | os.PathLike) -> tuple[Path
 
 
 def run_sfm(
-    frames: FrameTable, work_dir: str | os.PathLike, options: SfmOptions | None = None, progress: bool = True
+    frames: FrameTable, work_dir: str | os.PathLike, options: PosesOptions | None = None, progress: bool = True
 ) -> SfmResult:
     """Estimate camera poses (and intrinsics) of ``frames`` with pycolmap, in metres.
 
@@ -76,7 +76,7 @@ def run_sfm(
     """
     import pycolmap
 
-    options = options or SfmOptions()
+    options = options or PosesOptions()
     n = len(frames)
     if n < 2:
         raise InputError(f"{frames.scene_dir}: SfM needs at least 2 images (got {n}); add images or give poses")

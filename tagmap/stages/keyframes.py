@@ -16,7 +16,7 @@ import numpy as np
 
 from tagmap.atomic import write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
-from tagmap.stages.options import KeyframeOptions
+from tagmap.stages.options import KeyframesOptions
 
 UPSTREAM = ("ingest", "poses")
 RECORD_FILE = "keyframes.json"
@@ -40,7 +40,7 @@ def read(stage_dir: Path) -> Outputs:
     return Outputs.at(stage_dir)
 
 
-def enabled(options: KeyframeOptions, frames) -> tuple[bool, str]:
+def enabled(options: KeyframesOptions, frames) -> tuple[bool, str]:
     """Whether keyframes are selected, and why (the manifest's ``keyframes.why``)."""
     from tagmap.keyframes import sequence_kind
 
@@ -78,7 +78,7 @@ def frame_views(frames, viewpoints, sfm_points: Mapping[str, np.ndarray] | None)
     return views
 
 
-def run(options: KeyframeOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+def run(options: KeyframesOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     from tagmap.keyframes import KeyframeRule, select_keyframes
 
     frames = inputs["ingest"].frames()

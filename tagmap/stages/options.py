@@ -20,7 +20,7 @@ from tagmap.errors import InputError, TagmapError
 from tagmap.localization.options import LocalizationOptions, far_cap_option
 from tagmap.options import Options, option
 from tagmap.readers import POSE_CONVENTIONS
-from tagmap.sfm.options import SfmOptions  # the poses stage's options live with sfm
+from tagmap.sfm.options import PosesOptions  # the poses stage's options live with sfm
 from tagmap.taggers import LABELS_MIN_PIXEL_FRACTION
 
 DEPTH_HOLES = ("ignore", "count")
@@ -82,7 +82,7 @@ class IngestOptions(Options):
 
 
 @dataclass(frozen=True)
-class KeyframeOptions(Options):
+class KeyframesOptions(Options):
     """Stage 2b (keyframes): the frames that add views (``tagmap.keyframes``); the others are left
     out of every later stage (mesh, depth statistics, tagging, the map, the pose graph)."""
 
@@ -353,10 +353,12 @@ class PoseGraphOptions(Options):
     )
 
 
+KeyframeOptions = KeyframesOptions  # the name before issue 19
+
 STAGE_OPTIONS: dict[str, type[Options]] = {
     "ingest": IngestOptions,
-    "poses": SfmOptions,
-    "keyframes": KeyframeOptions,
+    "poses": PosesOptions,
+    "keyframes": KeyframesOptions,
     "mesh": MeshOptions,
     "depth": DepthOptions,
     "tagging": TaggingOptions,
@@ -384,8 +386,8 @@ class BuildOptions:
     """
 
     ingest: IngestOptions = field(default_factory=IngestOptions)
-    poses: SfmOptions = field(default_factory=SfmOptions)
-    keyframes: KeyframeOptions = field(default_factory=KeyframeOptions)
+    poses: PosesOptions = field(default_factory=PosesOptions)
+    keyframes: KeyframesOptions = field(default_factory=KeyframesOptions)
     mesh: MeshOptions = field(default_factory=MeshOptions)
     depth: DepthOptions = field(default_factory=DepthOptions)
     tagging: TaggingOptions = field(default_factory=TaggingOptions)

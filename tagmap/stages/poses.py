@@ -29,7 +29,7 @@ import numpy as np
 
 from tagmap.atomic import atomic_path, write_json_atomic
 from tagmap.errors import InputError
-from tagmap.sfm.options import POSE_MODES, SfmOptions
+from tagmap.sfm.options import POSE_MODES, PosesOptions
 from tagmap.stages import StageContext, StageOutputs, stage_file
 
 UPSTREAM = ("ingest",)
@@ -40,7 +40,7 @@ SPARSE_DIR = "sparse"
 SFM_LEFTOVERS = ("database.db", "database.db-wal", "database.db-shm")  # large, not needed after mapping
 
 
-def runs_in_child(options: SfmOptions, inputs: Mapping[str, Any]) -> bool:
+def runs_in_child(options: PosesOptions, inputs: Mapping[str, Any]) -> bool:
     """In a child process when pycolmap runs (SfM, or the points of an input COLMAP model)."""
     frames = inputs["ingest"].frames()
     given = options.poses == "auto" and frames.has_poses and frames.has_intrinsics
@@ -75,7 +75,7 @@ def read(stage_dir: Path) -> Outputs:
     return Outputs.at(stage_dir)
 
 
-def run(options: SfmOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
+def run(options: PosesOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     frames = inputs["ingest"].frames()
     record = run_poses(frames, out_dir, options, final_dir=context.final_dir, log=context.note)
     keys = ("source", "sfm_ran", "n_registered", "n_frames", "scale_source", "message")
@@ -134,7 +134,7 @@ def _viewpoints_from_poses(
     return ViewpointTable.from_viewpoints(vps)
 
 
-def _given_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, Any], log) -> Any:
+def _given_poses(frames, out_stage: Path, options: PosesOptions, record: dict[str, Any], log) -> Any:
     message = f"poses given by the input ({frames.source_format}); SfM skipped"
     log(message)
     poses = frames.poses()
@@ -195,7 +195,7 @@ def _given_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str,
     return vt
 
 
-def _triangulate(frames, out_stage: Path, options: SfmOptions, record: dict[str, Any], log):
+def _triangulate(frames, out_stage: Path, options: PosesOptions, record: dict[str, Any], log):
     """Given poses, no depth: points triangulated with the poses fixed, for the mesh, the far
     planes and the geometry report (returned); frames that see fewer than ``MIN_POINTS_PER_FRAME``
     get the default far plane later."""
@@ -229,7 +229,7 @@ def _triangulate(frames, out_stage: Path, options: SfmOptions, record: dict[str,
 
 def _geometry(
     frames,
-    options: SfmOptions,
+    options: PosesOptions,
     record: Mapping[str, Any],
     poses: Mapping[str, np.ndarray],
     points: np.ndarray | None,
@@ -277,7 +277,7 @@ def _geometry(
     return report
 
 
-def _sfm_poses(frames, out_stage: Path, options: SfmOptions, record: dict[str, Any], final_dir, log) -> Any:
+def _sfm_poses(frames, out_stage: Path, options: PosesOptions, record: dict[str, Any], final_dir, log) -> Any:
     from dataclasses import replace
 
     from tagmap.sfm import run_sfm, similarity_align
@@ -378,7 +378,7 @@ def _metric_planes(planes, metres_per_unit: float):
     )
 
 
-def run_poses(frames, out_stage: Path, options: SfmOptions, final_dir: Path | None = None, log=print) -> dict:
+def run_poses(frames, out_stage: Path, options: PosesOptions, final_dir: Path | None = None, log=print) -> dict:
     """Camera poses of ``frames`` into ``out_stage``; returns the record written to ``poses.json``."""
     from tagmap.artifacts import write_viewpoints
 
