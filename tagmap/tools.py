@@ -38,7 +38,7 @@ from tagmap import artifacts
 from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
-from tagmap.grounding import baseline
+from tagmap.grounding import answers
 from tagmap.posegraph import PoseGraph, route
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
@@ -230,7 +230,7 @@ class TagMapTools:
             "tag": tag,
             "message": message,
             "reason": message,
-            "candidates": baseline.candidates_for(self, str(tag)),
+            "candidates": answers.candidates_for(self, str(tag)),
             "nearest_tags": res.nearest_tags(),
         }
 
@@ -238,7 +238,7 @@ class TagMapTools:
         """How ``tag`` maps onto the map's vocabulary (a ``tagmap.grounding.resolver.Resolution``):
         exact, else by meaning above the snap threshold, else by the tag knowledge (the tag whose
         WordNet synonym, kind, parent or part ``tag`` is: ``method`` "synonym"), else not found."""
-        return baseline.resolve(self, str(tag), self.resolver.resolve(str(tag), N_NEAREST_TAGS))
+        return answers.resolve(self, str(tag), self.resolver.resolve(str(tag), N_NEAREST_TAGS))
 
     def _resolve(self, tag: str):
         return self.resolve(tag)
@@ -400,7 +400,7 @@ class TagMapTools:
         """The ``k`` tags of the map that serve ``text`` best, by what they are (the tag knowledge)
         and mean: ``score`` on the offline baseline's scale, ``similarity`` the cosine of the names.
         ``found`` is false (with a ``reason``) when no tag of the map serves it."""
-        return baseline.search(self, str(text), max(1, min(int(k), MAX_SEARCH_K)))
+        return answers.search(self, str(text), max(1, min(int(k), MAX_SEARCH_K)))
 
     def navigation_goal(self, target: Any) -> dict:
         """The goal for a proposal id (or a point): where to stand, facing what, and the path there.

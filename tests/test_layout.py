@@ -38,4 +38,6 @@ def test_every_stage_module_has_the_contract_and_one_task(stage):
     assert "stage_dir" in module.Outputs.__dataclass_fields__ and "summary" in module.Outputs.__dataclass_fields__
     assert stage == STAGE_OPTIONS[stage].STAGE
     tasks = [t for t in vars(pipeline.tasks).values() if isinstance(t, type) and getattr(t, "stage", None) == stage]
-    assert len(tasks) == 1 and tasks[0].__module__ == "pipeline.tasks"
+    # one task per stage; an old task name stays as a subclass of it (tagmap.DepthFilter of Depth)
+    own = [t for t in tasks if not any(issubclass(t, o) and t is not o for o in tasks)]
+    assert len(own) == 1 and own[0].__module__ == "pipeline.tasks" and pipeline.tasks.STAGE_TASKS[stage] is own[0]

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from llm_helpers import no_network, query_map  # noqa: F401
 
-from tagmap.grounding.baseline import Baseline, held_phrases
+from tagmap.grounding.baseline import Baseline
+from tagmap.grounding.phrases import held_phrases
 from tagmap.grounding.resolver import TagResolver
 from tagmap.llm import ask
 from tagmap.llm.queries import HOUSEHOLD_QUERIES, PAPER_QUERIES, evaluate, read_queries

@@ -36,7 +36,6 @@ from __future__ import annotations
 import hashlib
 import json
 import re
-from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -44,6 +43,17 @@ import numpy as np
 
 from tagmap.grounding.knowledge import RELATIONS, Knowledge, TermIndex, read_overlay, shared_knowledge, stem, words_of
 from tagmap.grounding.lexicon import Lexicon, shared_lexicon
+from tagmap.grounding.phrases import (
+    BREAKS,
+    DETERMINERS,
+    FUNCTION,
+    STOP,
+    definite,
+    goal_frame,
+    held_positions,
+    noun_context,
+    room_context,
+)
 from tagmap.grounding.resolver import TagResolver, normalise
 from tagmap.resources import data_dir
 from tagmap.rooms import region_tag_names
@@ -87,33 +97,6 @@ GOAL_KINDS = frozenset(("room", "thing", "pet", "animal", "place"))
 N_CANDIDATES = 5
 
 
-def _wordset(text: str) -> frozenset[str]:
-    return frozenset(text.split())
-
-
-_POSSESSIVES = _wordset("my these this those our your")
-# words before a noun: a word that is also a verb ("iron", "store", "check") names a thing only
-# with one of these among the three words before it ("the iron", "an old store")
-_DETERMINERS = _wordset(
-    "the a an this that these those my your our his her their its some any no another each every one two three "
-    "several many few more of"
-)
-_STOP = _wordset(
-    "and or is are on in to for with it at from of please up down out away off into onto that which while before after"
-)
-# words that never name a thing by themselves, however WordNet lists them ("can" is a toilet)
-_FUNCTION = _wordset(
-    "a an the i me my you we us it can could will would should may might must do does did have has had be is am "
-    "are was get go take bring put make let want need like some something thing there here where what please now "
-    "just all one time way back over again"
-)
-_BREAKS = _STOP | _FUNCTION
-_DEFINITE = _wordset("the that those")
-_ROOM_PREPOSITIONS = _wordset("in into inside within")
-# words after which a request names its goal (verbs of going and finding, "to", "where")
-_GOAL_WORDS = _wordset("to toward towards where where's find locate show see check visit reach")
-
-
 def read_uses(path: str | Path = USES_FILE) -> dict[str, str]:
     """The overlay of hand-written uses (``tagmap.grounding.knowledge.read_overlay``)."""
     return read_overlay(path)
@@ -129,91 +112,6 @@ def read_generic(path: str | Path = GENERIC_FILE) -> set[str]:
 
 _stem = stem
 _words = words_of
-
-
-def _contains(seq: list[str], sub: list[str]) -> bool:
-    n = len(sub)
-    return n > 0 and any(seq[i : i + n] == sub for i in range(len(seq) - n + 1))
-
-
-def _held_positions(query: str) -> set[int]:
-    """Word positions (as ``words_of`` counts them) right after my / these / this / those / our /
-    your, up to three words and a stop word: what the user already holds."""
-    tokens = re.findall(r"[a-z][a-z'-]*", query.lower())
-    held: set[int] = set()
-    for i, t in enumerate(tokens):
-        if t in _POSSESSIVES:
-            for j in range(i + 1, min(i + 4, len(tokens))):
-                if tokens[j] in _STOP:
-                    break
-                held.add(j)
-    return held
-
-
-def _noun_context(tokens: list[str], start: int) -> bool:
-    """True when a determiner comes right before ``start``, or two words before with another
-    word between (the word there is used as a noun, not a verb: "the iron", "the old iron", not
-    "iron my shirt" or "my phone and charge it")."""
-    for t in reversed(tokens[max(0, start - 2) : start]):
-        if t in _DETERMINERS:
-            return True
-        if t in _BREAKS:
-            return False
-    return False
-
-
-def _definite(tokens: list[str], start: int) -> bool:
-    """True when the word at ``start`` refers to a thing the speaker takes to be there: a definite
-    article or demonstrative among the two words before it ("the guitar", "that old chair"), or
-    an existence question ("is there a sauna", "do you have any ..."). An indefinite thing ("play a
-    board game", "do a puzzle") is what an activity needs, not a place to go."""
-    before = tokens[max(0, start - 2) : start]
-    for t in reversed(before):
-        if t in _DEFINITE:
-            return True
-        if t in _BREAKS and t not in _DETERMINERS:
-            break
-    lead = tokens[max(0, start - 5) : start]
-    return any(lead[i : i + 2] in (["is", "there"], ["are", "there"], ["you", "have"]) for i in range(len(lead)))
-
-
-def _goal_frame(tokens: list[str], start: int) -> bool:
-    """True when the word at ``start`` names where to go: after a verb of going or finding or a
-    preposition of place ("take me to the settee", "where is the bookcase", "find the loo", "wait
-    in the lounge"), at most a determiner and one more word between, or as the request's first
-    word; not the object of another verb ("wash the dishes", "cook some pasta")."""
-    if _room_context(tokens, start) or _definite(tokens, start) and "there" in tokens[max(0, start - 4) : start]:
-        return True
-    for t in reversed(tokens[max(0, start - 3) : start]):
-        if t in _GOAL_WORDS:
-            return True
-        if t not in _DETERMINERS:
-            return start == 0
-    return start == 0
-
-
-def _room_context(tokens: list[str], start: int) -> bool:
-    """True when a preposition of place comes before the word at ``start``, at most a determiner
-    and one more word between ("meet me in the lounge", "wait inside the hall")."""
-    for t in reversed(tokens[max(0, start - 3) : start]):
-        if t in _ROOM_PREPOSITIONS:
-            return True
-        if t in _BREAKS and t not in _DETERMINERS:
-            return False
-    return False
-
-
-def held_phrases(query: str) -> list[list[str]]:
-    """The (stemmed) words after my / these / this / our / your, up to a stop word."""
-    words = words_of(query)
-    held = sorted(_held_positions(query))
-    out: list[list[str]] = []
-    for p in held:
-        if out and p - 1 in held:
-            out[-1].append(words[p])
-        else:
-            out.append([words[p]])
-    return out
 
 
 @dataclass
@@ -329,7 +227,7 @@ class Baseline:
     ) -> list[tuple[str, str]]:
         """(name, the request's words for it) of the known tags the request asks for that the map
         lacks: outermost spans, not held, after a definite article or in an existence question
-        (``_definite``), not modifying a following name ("the flat screen") nor measuring
+        (``definite``), not modifying a following name ("the flat screen") nor measuring
         ("a pot of tea"), of a kind one goes to (``GOAL_KINDS``), and not a synonym, part or kind
         of a tag of the map (``termed``: the spans that name one of the map's tags by a term)."""
         out: list[tuple[str, str]] = []
@@ -340,7 +238,7 @@ class Baseline:
             phrase = " ".join(words[a:b])
             if phrase in self._present or (a, b) in termed or name in [n for n, _ in out]:
                 continue
-            if b - a == 1 and (words[a] in _FUNCTION or words[a] in _STOP):
+            if b - a == 1 and (words[a] in FUNCTION or words[a] in STOP):
                 continue
             row = self.knowledge.table.get(normalise(name))
             if normalise(name) in self.generic or (row is not None and row["kind"] not in GOAL_KINDS):
@@ -357,7 +255,7 @@ class Baseline:
     def _asks_for(self, tokens: list[str], a: int, b: int, held: set[int], starts: set[int]) -> bool:
         """True when the words ``[a, b)`` ask for a thing: not held, after a definite article or
         in an existence question, not modifying a following name, not a measure ("a pot of")."""
-        if held.intersection(range(a, b)) or b in starts or not _definite(tokens, a):
+        if held.intersection(range(a, b)) or b in starts or not definite(tokens, a):
             return False
         return not (b < len(tokens) and tokens[b] == "of")
 
@@ -401,15 +299,15 @@ class Baseline:
         words = words_of(query)
         tokens = re.findall(r"[a-z][a-z'-]*", query.lower())
         bare = [t[:-2] if t.endswith("'s") else t for t in tokens]
-        held = _held_positions(query)
+        held = held_positions(query)
         matches = [
             m
             for m in self._terms.find(words)
-            if not (m[4] - m[3] == 1 and m[2] in self.entries[m[0]].verbs and not _noun_context(tokens, m[3]))
+            if not (m[4] - m[3] == 1 and m[2] in self.entries[m[0]].verbs and not noun_context(tokens, m[3]))
         ]
         termed = {(a, b) for *_x, a, b in matches}
         named_known = self.knowledge.find_names(words)
-        phrases = self.lexicon.find(bare, _BREAKS) if self.lexicon else []
+        phrases = self.lexicon.find(bare, BREAKS) if self.lexicon else []
         kept = _outermost(
             [(a, b) for *_x, a, b in matches]
             + [(a, b) for *_x, a, b in named_known]
@@ -428,14 +326,14 @@ class Baseline:
             if span not in kept:
                 continue
             one = ph.end - ph.start == 1
-            noun = bool(ph.nouns) and (not ph.verb or not one or _noun_context(tokens, ph.start))
+            noun = bool(ph.nouns) and (not ph.verb or not one or noun_context(tokens, ph.start))
             senses = list(ph.nouns if noun else (ph.verbs if one else ()))
             if not senses:
                 continue
             lex_spans.add(span)
-            if noun and _room_context(tokens, ph.start):  # "in the lounge": a room, not the sofa
+            if noun and room_context(tokens, ph.start):  # "in the lounge": a room, not the sofa
                 senses = [x for x in senses if x.kind in ROOMISH or self._reaches_room(x)] or senses
-            modified = ph.start > 0 and tokens[ph.start - 1] not in _BREAKS | _DETERMINERS
+            modified = ph.start > 0 and tokens[ph.start - 1] not in BREAKS | DETERMINERS
             reach = self._lexicon_reach(senses, modified) if normalise(ph.lemma) not in self.generic else {}
             if held.intersection(range(*span)):  # "my coat": not the coat, nor a jacket (a kind of coat)
                 lex_held.update(i for i, (_b, rel) in reach.items() if rel in ("synonym", "parent"))
@@ -447,7 +345,7 @@ class Baseline:
             if not noun:
                 continue
             direct = any(rel == "synonym" and bonus >= LEXICON_BONUS["synonym"] for bonus, rel in reach.values())
-            if not direct and _goal_frame(tokens, ph.start) and normalise(ph.lemma) not in self.generic:
+            if not direct and goal_frame(tokens, ph.start) and normalise(ph.lemma) not in self.generic:
                 # what the word means, when it names where to go (not the dishes one washes)
                 glosses += [(x.text, x.kind in ROOMISH) for x in senses[:GLOSS_SENSES] if x.kind in GLOSS_KINDS]
             real = {i for i, (bonus, _r) in reach.items() if not self.generic_mask[i] and bonus >= ABSENT_BLOCK}
@@ -604,151 +502,3 @@ class Baseline:
         """(the ``k`` best tags, the absent things the request names, best first)."""
         a = self.analyse(query)
         return self._ranking(a, k), a.absent
-
-
-def not_found_reason(query: str, best: dict | None, absent: list[dict]) -> str | None:
-    """Why no tag of the map serves ``query`` (``best``: its best tag with a region, or None;
-    ``absent``: the known things it names that the map lacks), or None when ``best`` does."""
-    if best is None:
-        return f"no tag of this map with a region fits {query!r}"
-    if absent and absent[0]["score"] > best["score"]:
-        return (
-            f"the request asks for {absent[0]['tag']!r}, which is not a tag of this map; its best tag, "
-            f"{best['tag']!r}, scores {best['score']:.2f}"
-        )
-    if best["score"] < FOUND_THRESHOLD:
-        return (
-            f"no tag of this map serves {query!r}: the best, {best['tag']!r}, scores {best['score']:.2f}, "
-            f"below {FOUND_THRESHOLD:.2f}"
-        )
-    return None
-
-
-def candidates(ranking: Sequence[dict], k: int = N_CANDIDATES) -> list[dict]:
-    """``[{"tag", "score"}]`` of a ranking (the answers' ``candidates``)."""
-    return [{"tag": r["tag"], "score": r["score"]} for r in list(ranking)[:k]]
-
-
-def plain_rank(resolver: TagResolver, query: str, k: int = N_CANDIDATES) -> list[dict]:
-    """Plain MiniLM over tag names: the reference the baseline is measured against."""
-    return [{"tag": t, "score": s, "why": []} for t, s in resolver.nearest(str(query), k)]
-
-
-def baseline_for(tools) -> Baseline:
-    """The baseline of a ``TagMapTools`` (kept on it: the embeddings are computed once)."""
-    b = getattr(tools, "_baseline", None)
-    if b is None:
-        counts = tools.tag_map.tag_counts()
-        b = Baseline(tools.resolver, counts, int(tools.tag_map.viewpoints.kept.sum()))
-        tools._baseline = b
-    return b
-
-
-def answer(tools, query: str, k: int = N_CANDIDATES, ranking: Sequence[dict] | None = None) -> dict:
-    """Rank, localize the best tag that has a region and, unless the map has nothing for the
-    request, set the goal there. Returns the parts of the ``ask`` dict: answer, found, reason,
-    candidates, suggested_tags, goal, path, tool_calls, ranking. A ``ranking`` given (the plain
-    reference) is followed as it is: its best tag with a region is the goal."""
-    decide = ranking is None
-    absent: list[dict] = []
-    if ranking is None:
-        ranking, absent = baseline_for(tools).ranked(query, k)
-    ranking = list(ranking)
-    n_calls = 0
-    chosen = None
-    for cand in ranking:
-        loc = tools.call("localize_tag", {"tag": cand["tag"]})
-        n_calls += 1
-        if loc.get("found") and loc.get("proposals"):
-            chosen = (cand, loc)
-            break
-    suggested = [r["tag"] for r in ranking[:3]]
-    cands = candidates(ranking, k)
-    reason = not_found_reason(query, chosen[0] if chosen else None, absent) if decide or chosen is None else None
-    if chosen is None or reason is not None:
-        names = ", ".join(f"{c['tag']} ({c['score']:.2f})" for c in cands[:3]) or "none"
-        return {
-            "answer": f"Offline baseline (no LLM): not in this map: {reason}. Nearest tags: {names}.",
-            "found": False,
-            "reason": reason,
-            "candidates": cands,
-            "suggested_tags": suggested,
-            "goal": None,
-            "path": None,
-            "tool_calls": n_calls,
-            "ranking": ranking,
-        }
-    cand, loc = chosen
-    best = loc["proposals"][0]
-    goal = tools.call("set_navigation_goal", {"target": best["id"]})
-    n_calls += 1
-    others = [t for t in suggested if t != cand["tag"]]
-    text = (
-        f"Offline baseline (no LLM): for {query!r} the best-matching tag is {cand['tag']!r} "
-        f"(score {cand['score']:.2f}); its most confident region {best['id']} has {best['votes']} votes "
-        f"({loc['n_viewpoints']} viewpoints saw the tag)."
-    )
-    if goal.get("found") and goal.get("path"):
-        text += f" Goal set; the path there is {goal['path']['length_m']:.1f} m."
-    elif goal.get("found"):
-        text += f" Goal set; {goal.get('message', 'no path from the start')}."
-    if others:
-        text += f" Other candidates: {', '.join(others)}."
-    found = bool(goal.get("found"))
-    return {
-        "answer": text,
-        "found": found,
-        "reason": None if found else goal.get("message", "no goal could be set"),
-        "candidates": cands,
-        "suggested_tags": [cand["tag"]] + others,
-        "goal": goal.get("goal") if found else None,
-        "path": goal.get("path") if found else None,
-        "tool_calls": n_calls,
-        "ranking": ranking,
-    }
-
-
-# --- what the tools say with it ------------------------------------------------------------------------
-def candidates_for(tools, text: str) -> list[dict]:
-    """The map's tags that serve ``text`` best, ``[{tag, score}]`` (a not-found result's)."""
-    if not normalise(text) or not tools.resolver.tags:
-        return []
-    return candidates(baseline_for(tools).rank(text, N_CANDIDATES))
-
-
-def resolve(tools, word: str, res):
-    """A resolver's answer ``res`` for ``word``, else the tag the word names in the tag knowledge
-    (method ``synonym``), else ``res``."""
-    if res.found or not normalise(word):
-        return res
-    from tagmap.grounding.resolver import Resolution
-
-    used = baseline_for(tools).named_by(word)
-    return res if used is None else Resolution(word, used, "synonym", None, res.nearest)
-
-
-def search(tools, text: str, k: int) -> dict:
-    """``search_tags``: the ``k`` best tags by the baseline's score (with the names' cosine as
-    ``similarity``), ``found``, ``reason`` and ``candidates`` as an ``ask`` answer has them."""
-    if not tools.resolver.tags:
-        return {"found": False, "query": text, "reason": "the map has no tags", "candidates": [], "results": []}
-    counts = tools.tag_map.tag_counts()
-    ranking, absent = baseline_for(tools).ranked(text, k)
-    cos = dict(zip(tools.resolver.tags, tools.resolver.scores(text).tolist()))
-    results = [
-        {
-            "tag": r["tag"],
-            "score": r["score"],
-            "similarity": round(float(cos[r["tag"]]), 4),
-            "n_viewpoints": counts.get(r["tag"], 0),
-        }
-        for r in ranking
-    ]
-    reason = not_found_reason(text, ranking[0] if ranking else None, absent)
-    return {
-        "found": reason is None,
-        "query": text,
-        "reason": reason,
-        "candidates": candidates(ranking),
-        "results": results,
-    }

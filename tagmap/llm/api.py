@@ -129,10 +129,10 @@ def ask(
     out: dict[str, Any] = {"query": query}
     path_written = None
     if method in ("baseline", "plain"):
-        from tagmap.grounding import baseline
+        from tagmap.grounding import answers
 
-        ranking = baseline.plain_rank(tools.resolver, query) if method == "plain" else None
-        res = baseline.answer(tools, query, ranking=ranking)
+        ranking = answers.plain_rank(tools.resolver, query) if method == "plain" else None
+        res = answers.answer(tools, query, ranking=ranking)
         tr = _open_transcript(map_dir, transcript, "ask", None, default=False)
         if tr is not None:
             with tr:
@@ -189,7 +189,7 @@ def ask(
 def llm_verdict(tools, query: str, goal: dict | None) -> dict:
     """``found``, ``reason`` and ``candidates`` of an LLM answer: found when the model set a goal;
     the candidates are the baseline's, on its scale, so both modes answer alike."""
-    from tagmap.grounding.baseline import baseline_for, candidates
+    from tagmap.grounding.answers import baseline_for, candidates
 
     ranking = baseline_for(tools).rank(query) if tools.resolver.tags else []
     return {
