@@ -27,6 +27,7 @@ from PIL import Image
 from tqdm import tqdm
 
 from tagmap.errors import InputError, TagmapError
+from tagmap.frames import cameras_of
 from tagmap.imaging import read_depth_raw
 from tagmap.raycast import raycasting_scene
 from tagmap.viewpoints import Intrinsics
@@ -192,16 +193,7 @@ def viewpoint_depth_stats(
     frame_list = list(frames)
     scale = depth_scale if depth_scale is not None else getattr(frames, "depth_scale", None)
     cap = depth_max_m if depth_max_m is not None else getattr(frames, "depth_max_m", None)
-    poses = (
-        dict(poses)
-        if poses is not None
-        else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
-    )
-    intrinsics = (
-        dict(intrinsics)
-        if intrinsics is not None
-        else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
-    )
+    poses, intrinsics = cameras_of(frame_list, poses, intrinsics)
     from tagmap.prefetch import prefetched
 
     scene = make_raycasting_scene(mesh) if mesh is not None else None

@@ -16,7 +16,7 @@ from __future__ import annotations
 
 import json
 import os
-from collections.abc import Iterator, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -244,6 +244,23 @@ _META_FIELDS = (
     "mesh_path",
     "scene_dir",
 )
+
+
+def cameras_of(
+    frames: Sequence[Frame],
+    poses: Mapping[str, np.ndarray] | None = None,
+    intrinsics: Mapping[str, Intrinsics] | None = None,
+) -> tuple[dict[str, np.ndarray], dict[str, Intrinsics]]:
+    """Per frame id the pose and intrinsics to use: ``poses`` / ``intrinsics`` where given (copied),
+    else the frames' own (frames without one are left out)."""
+    return (
+        dict(poses) if poses is not None else {f.frame_id: f.T_world_cam for f in frames if f.T_world_cam is not None},
+        (
+            dict(intrinsics)
+            if intrinsics is not None
+            else {f.frame_id: f.intrinsics for f in frames if f.intrinsics is not None}
+        ),
+    )
 
 
 def write_frame_table(path: str | os.PathLike, table: FrameTable) -> Path:

@@ -24,6 +24,7 @@ from tqdm import tqdm
 from tagmap.atomic import atomic_path
 from tagmap.depth import load_depth_m
 from tagmap.errors import InputError, TagmapError
+from tagmap.frames import cameras_of
 from tagmap.viewpoints import Intrinsics
 
 METHODS = ("auto", "tsdf", "poisson")
@@ -232,16 +233,7 @@ def build_mesh(
     if method not in METHODS:
         raise InputError(f"mesh method {method!r} is unknown; use one of {', '.join(METHODS)}")
     frame_list = list(frames)
-    poses = (
-        dict(poses)
-        if poses is not None
-        else {f.frame_id: f.T_world_cam for f in frame_list if f.T_world_cam is not None}
-    )
-    intrinsics = (
-        dict(intrinsics)
-        if intrinsics is not None
-        else {f.frame_id: f.intrinsics for f in frame_list if f.intrinsics is not None}
-    )
+    poses, intrinsics = cameras_of(frame_list, poses, intrinsics)
     if sfm is not None:
         poses = {**sfm.poses, **poses} if poses else dict(sfm.poses)
         intrinsics = {**sfm.intrinsics, **intrinsics} if intrinsics else dict(sfm.intrinsics)
