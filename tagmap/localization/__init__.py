@@ -19,8 +19,9 @@ The names below are imported lazily, so ``tagmap.localization.options`` stays fr
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
+
+from tagmap.lazy import lazy_attribute
 
 if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first use
     from tagmap.localization.clustering import grid_dbscan, multi_level_dbscan
@@ -28,15 +29,11 @@ if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first
     from tagmap.localization.options import LocalizationOptions
     from tagmap.localization.proposals import build_index, empty_proposals, localize_all, localize_tag
 
-_EXPORTS = {
-    "LocalizationOptions": "tagmap.localization.options",
-    "effective_planes": "tagmap.localization.frusta",
-    "grid_dbscan": "tagmap.localization.clustering",
-    "multi_level_dbscan": "tagmap.localization.clustering",
-    "localize_all": "tagmap.localization.proposals",
-    "localize_tag": "tagmap.localization.proposals",
-    "empty_proposals": "tagmap.localization.proposals",
-    "build_index": "tagmap.localization.proposals",
+_EXPORTS = {  # submodule -> the names it exports
+    "tagmap.localization.options": "LocalizationOptions",
+    "tagmap.localization.frusta": "effective_planes",
+    "tagmap.localization.clustering": "grid_dbscan multi_level_dbscan",
+    "tagmap.localization.proposals": "localize_all localize_tag empty_proposals build_index",
 }
 
 __all__ = [
@@ -52,6 +49,4 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return lazy_attribute(__name__, _EXPORTS, name)

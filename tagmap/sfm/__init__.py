@@ -27,8 +27,9 @@ builds its flags from it).
 
 from __future__ import annotations
 
-import importlib
 from typing import TYPE_CHECKING, Any
+
+from tagmap.lazy import lazy_attribute
 
 if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first use
     from tagmap.sfm.options import SfmOptions
@@ -36,16 +37,11 @@ if TYPE_CHECKING:  # the names as mypy sees them; at run time they load on first
     from tagmap.sfm.run import run_sfm
     from tagmap.sfm.scale import robust_scale, sample_depth_at, similarity_align
 
-_EXPORTS = {
-    "SCALE_SOURCES": "tagmap.sfm.result",
-    "ScaleFit": "tagmap.sfm.result",
-    "SfmOptions": "tagmap.sfm.options",
-    "SfmResult": "tagmap.sfm.result",
-    "robust_scale": "tagmap.sfm.scale",
-    "run_sfm": "tagmap.sfm.run",
-    "sample_depth_at": "tagmap.sfm.scale",
-    "sfm_result_from_model": "tagmap.sfm.result",
-    "similarity_align": "tagmap.sfm.scale",
+_EXPORTS = {  # submodule -> the names it exports
+    "tagmap.sfm.options": "SfmOptions",
+    "tagmap.sfm.result": "SCALE_SOURCES ScaleFit SfmResult sfm_result_from_model",
+    "tagmap.sfm.run": "run_sfm",
+    "tagmap.sfm.scale": "robust_scale sample_depth_at similarity_align",
 }
 
 __all__ = [
@@ -62,6 +58,4 @@ __all__ = [
 
 
 def __getattr__(name: str) -> Any:
-    if name in _EXPORTS:
-        return getattr(importlib.import_module(_EXPORTS[name]), name)
-    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")
+    return lazy_attribute(__name__, _EXPORTS, name)
