@@ -139,7 +139,14 @@ def generate_apartment(
     _build_room_structure(rooms, doors, materials, mesh, rng)
 
     furniture: list[Furniture] = []
-    next_id = n_rooms + 1
+
+    def install(spec: Spec, parts: list[tuple[Box, str]], room: Room, placer: _Placer) -> Furniture:
+        """Add a placed piece to the mesh with the next instance id and mark its box taken."""
+        item = _add_furniture(spec, parts, n_rooms + 1 + len(furniture), room, materials, mesh, rng)
+        furniture.append(item)
+        placer.occupied.append(item.box)
+        return item
+
     for room in rooms:
         exterior = _exterior_sides(room, rooms)
         placer = _Placer(room, doors, walk[:, :2], rng)
@@ -153,31 +160,19 @@ def generate_apartment(
             if placed is None:
                 continue
             parts, inward = placed
-            item = _add_furniture(spec, parts, next_id, room, materials, mesh, rng)
-            furniture.append(item)
-            placer.occupied.append(item.box)
-            next_id += 1
+            item = install(spec, parts, room, placer)
             for child in spec.on_top:
                 child_parts = placer.place_on_top(child, item.box, inward)
-                if child_parts is None:
-                    continue
-                child_item = _add_furniture(child, child_parts, next_id, room, materials, mesh, rng)
-                furniture.append(child_item)
-                placer.occupied.append(child_item.box)
-                next_id += 1
-            chair_sides = _chair_sides(spec.chairs, item.box)
-            for side, offset in chair_sides:
+                if child_parts is not None:
+                    install(child, child_parts, room, placer)
+            for side, offset in _chair_sides(spec.chairs, item.box):
                 chair_parts = placer.place_facing(CHAIR, item.box, side, offset)
-                if chair_parts is None:
-                    continue
-                chair = _add_furniture(CHAIR, chair_parts, next_id, room, materials, mesh, rng)
-                furniture.append(chair)
-                placer.occupied.append(chair.box)
-                next_id += 1
+                if chair_parts is not None:
+                    install(CHAIR, chair_parts, room, placer)
             if spec.class_name in ("office desk",):
-                _place_desk_chair(placer, item, inward, next_id, room, materials, mesh, rng, furniture)
-                if furniture[-1].instance_id == next_id:
-                    next_id += 1
+                desk_chair_parts = _desk_chair_parts(placer, item, inward)
+                if desk_chair_parts is not None:
+                    install(OFFICE_CHAIR, desk_chair_parts, room, placer)
 
     vertices, triangles, tri_instance, tri_material = mesh.arrays()
     lights = np.array([[*r.centre_xy, height - 0.3] for r in rooms])
@@ -199,26 +194,11 @@ def generate_apartment(
     )
 
 
-def _place_desk_chair(
-    placer: _Placer,
-    desk: Furniture,
-    inward: np.ndarray,
-    instance_id: int,
-    room: Room,
-    materials: MaterialTable,
-    mesh: MeshBuilder,
-    rng: np.random.Generator,
-    furniture: list[Furniture],
-) -> None:
-    spec = OFFICE_CHAIR
+def _desk_chair_parts(placer: _Placer, desk: Furniture, inward: np.ndarray) -> list[tuple[Box, str]] | None:
+    """Where the office chair of ``desk`` goes (its parts), or None where it does not fit."""
     # The side of the desk that faces the room: inward (0,1) -> chair on the +y side, facing -y.
     side = {(0.0, 1.0): 2, (-1.0, 0.0): 3, (0.0, -1.0): 0, (1.0, 0.0): 1}[(float(inward[0]), float(inward[1]))]
-    parts = placer.place_facing(spec, desk.box, side, 0.0)
-    if parts is None:
-        return
-    item = _add_furniture(spec, parts, instance_id, room, materials, mesh, rng)
-    furniture.append(item)
-    placer.occupied.append(item.box)
+    return placer.place_facing(OFFICE_CHAIR, desk.box, side, 0.0)
 
 
 def _add_furniture(
