@@ -42,26 +42,33 @@ from tagmap.viewpoints import ViewpointTable
 _CHUNK_CELLS = 1 << 15
 
 
-def frustum_cell_bounds(
-    T: np.ndarray,
-    fx: np.ndarray,
-    fy: np.ndarray,
-    cx: np.ndarray,
-    cy: np.ndarray,
-    width: np.ndarray,
-    height: np.ndarray,
-    near: np.ndarray,
-    far: np.ndarray,
-    s: float,
-) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+@dataclass(frozen=True)
+class FrustumBatch:
+    """n viewing frusta: per viewpoint its pose ``T`` (n, 4, 4) camera to world, its pinhole camera
+    (``fx``, ``fy``, ``cx``, ``cy``, ``width``, ``height``: (n,)) and the depths its frustum spans
+    (``near``, ``far``: (n,))."""
+
+    T: np.ndarray
+    fx: np.ndarray
+    fy: np.ndarray
+    cx: np.ndarray
+    cy: np.ndarray
+    width: np.ndarray
+    height: np.ndarray
+    near: np.ndarray
+    far: np.ndarray
+
+
+def frustum_cell_bounds(frusta: FrustumBatch, s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Per viewpoint the cell range ``lo..hi`` (n, 3) int64 of its corner bounding box and whether
     it has cells at all (far > near and hi >= lo). Batched, bitwise the arithmetic of
     the reference's per-viewpoint rasteriser (``np.matmul`` on stacks gives the same bits as on one matrix)."""
+    T, fx, fy, cx, cy, near, far = frusta.T, frusta.fx, frusta.fy, frusta.cx, frusta.cy, frusta.near, frusta.far
     n = len(T)
     R = T[:, :3, :3]
     t = T[:, :3, 3]
-    w = np.asarray(width).astype(np.float64)
-    h = np.asarray(height).astype(np.float64)
+    w = np.asarray(frusta.width).astype(np.float64)
+    h = np.asarray(frusta.height).astype(np.float64)
     zeros = np.zeros(n)
     px = np.stack([zeros, w, zeros, w], axis=1)  # (n, 4) pixel corners (0,0) (w,0) (0,h) (w,h)
     py = np.stack([zeros, zeros, h, h], axis=1)
@@ -75,15 +82,7 @@ def frustum_cell_bounds(
 
 
 def frustum_cells(
-    T: np.ndarray,
-    fx: np.ndarray,
-    fy: np.ndarray,
-    cx: np.ndarray,
-    cy: np.ndarray,
-    width: np.ndarray,
-    height: np.ndarray,
-    near: np.ndarray,
-    far: np.ndarray,
+    frusta: FrustumBatch,
     s: float,
     lo: np.ndarray,
     hi: np.ndarray,
@@ -104,6 +103,7 @@ def frustum_cells(
     many viewpoints at once: viewpoints are sorted by bounding-box shape and each group is padded
     to its largest shape (padding cells are masked out, never tested as inside).
     """
+    T, fx, fy, cx, cy, near, far = frusta.T, frusta.fx, frusta.fy, frusta.cx, frusta.cy, frusta.near, frusta.far
     s = float(s)
     Rt = np.transpose(T[:, :3, :3], (0, 2, 1))
     offset = np.matmul(-Rt, T[:, :3, 3][:, :, None])[:, :, 0]
@@ -112,8 +112,8 @@ def frustum_cells(
     if len(todo) == 0:
         return
     order = todo[np.lexsort((dims[todo, 2], dims[todo, 1], dims[todo, 0]))]
-    w = np.asarray(width).astype(np.float64)
-    h = np.asarray(height).astype(np.float64)
+    w = np.asarray(frusta.width).astype(np.float64)
+    h = np.asarray(frusta.height).astype(np.float64)
     a = 0
     while a < len(order):
         # grow the group while its padded volume stays within the budget
@@ -220,7 +220,8 @@ class FrustumIndex:
         oversize = need > voting.max_frustum_voxels
         T = viewpoints.T_world_cam[rows]
         ends = surface_far(viewpoints, rows, far, voting)  # far, or behind the farthest seen surface
-        lo, hi, valid = frustum_cell_bounds(T, fx, fy, cx, cy, width, height, near, ends, s)
+        frusta = FrustumBatch(T, fx, fy, cx, cy, width, height, near, ends)
+        lo, hi, valid = frustum_cell_bounds(frusta, s)
         valid &= ~oversize
         n = len(rows)
         if valid.any():
@@ -241,15 +242,7 @@ class FrustumIndex:
 
             bar = tqdm(total=int(valid.sum()), desc="frustum voxels", unit="view", file=sys.stderr)
         cells_iter = frustum_cells(
-            T,
-            fx,
-            fy,
-            cx,
-            cy,
-            width,
-            height,
-            near,
-            ends,
+            frusta,
             s,
             lo,
             hi,
