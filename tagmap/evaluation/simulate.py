@@ -21,15 +21,12 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
 import sys
-import tempfile
 from pathlib import Path
 
 import numpy as np
 import open3d as o3d
 
-from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.evaluation.ground_truth import read_nyu40_table
 from tagmap.evaluation.scannet import HEAD_HEIGHT_M, MMDet3DScene, read_mmdet3d
@@ -38,11 +35,11 @@ from tagmap.scenes.scene_folder import (
     as_box,
     check_replaceable_output,
     frame_record,
+    rendering_into,
     write_cameras_json,
     write_generated_marker,
     write_instances_json,
-    write_rgb_png,
-    write_uint16_png,
+    write_rendered_view,
 )
 from tagmap.viewpoints import Intrinsics
 
@@ -169,11 +166,7 @@ def simulate_views(
     renderer = SplatRenderer(scene, intr)
     out_dir = Path(out_dir)
     check_replaceable_output(out_dir, "simulate-views")  # never a folder it did not make
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    try:
-        for sub in ("images", "depth", "labels"):
-            (tmp / sub).mkdir()
+    with rendering_into(out_dir) as tmp:
         records = []
         skipped: list[str] = []
         frames: list[tuple[str, np.ndarray, Path | None]] = [(f"{i:06d}", T, None) for i, T in enumerate(poses)]
@@ -195,11 +188,7 @@ def simulate_views(
 
                 with Image.open(real) as im:
                     rgb = np.asarray(im.convert("RGB").resize((w, h), Image.Resampling.BILINEAR))
-            write_rgb_png(tmp / "images" / f"{frame_id}.png", rgb)
-            write_uint16_png(
-                tmp / "depth" / f"{frame_id}.png", np.clip(np.round(depth * 1000.0), 0, 65535).astype(np.uint16)
-            )
-            write_uint16_png(tmp / "labels" / f"{frame_id}.png", labels)
+            write_rendered_view(tmp, frame_id, rgb, depth, labels)
             records.append(frame_record(frame_id, T, intr))
         write_cameras_json(tmp, records, depth_scale=1000.0, world_up=(0.0, 0.0, 1.0))
         write_instances_json(tmp, scene_instances(scene), [])
@@ -229,8 +218,4 @@ def simulate_views(
         }
         (tmp / "scene.json").write_text(json.dumps(params, indent=1) + "\n")
         write_generated_marker(tmp, "simulate-views", scene_id=scene.scene_id)
-        replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir

@@ -15,14 +15,17 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Iterable, Mapping, Sequence
+import shutil
+import tempfile
+from collections.abc import Iterable, Iterator, Mapping, Sequence
+from contextlib import contextmanager
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import write_text_atomic
+from tagmap.atomic import replace_dir, write_text_atomic
 from tagmap.errors import InputError
 from tagmap.names import normalise_whitespace, tag_name
 from tagmap.viewpoints import Intrinsics, check_rigid
@@ -473,6 +476,38 @@ def write_rgb_png(path: str | os.PathLike, array: np.ndarray) -> None:
     Image.fromarray(np.ascontiguousarray(array, dtype=np.uint8)).save(
         path, format="PNG", compress_level=PNG_COMPRESS_LEVEL
     )
+
+
+@contextmanager
+def rendering_into(out_dir: Path, normal_permissions: bool = False) -> Iterator[Path]:
+    """A temporary folder beside ``out_dir``, with ``images/``, ``depth/`` and ``labels/``, for a
+    generator to render a scene folder into: it replaces ``out_dir`` when the block ends and is
+    removed when the block raises. ``mkdtemp`` makes it 0700; ``normal_permissions`` gives it the
+    umask's permissions instead."""
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
+    try:
+        if normal_permissions:
+            umask = os.umask(0)
+            os.umask(umask)
+            os.chmod(tmp, 0o777 & ~umask)
+        for sub in ("images", "depth", "labels"):
+            (tmp / sub).mkdir()
+        yield tmp
+        replace_dir(tmp, out_dir)
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+
+
+def write_rendered_view(folder: Path, frame_id: str, rgb: np.ndarray, depth_m: np.ndarray, labels: np.ndarray) -> None:
+    """One rendered view into the scene folder a generator is writing: ``images/ID.png`` (RGB),
+    ``depth/ID.png`` (uint16 millimetres, clipped at 65.535 m) and ``labels/ID.png`` (instance ids)."""
+    write_rgb_png(folder / "images" / f"{frame_id}.png", rgb)
+    write_uint16_png(
+        folder / "depth" / f"{frame_id}.png", np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
+    )
+    write_uint16_png(folder / "labels" / f"{frame_id}.png", labels)
 
 
 # --- folders the generators made ------------------------------------------------------------------

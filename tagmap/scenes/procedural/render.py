@@ -5,13 +5,10 @@ from __future__ import annotations
 import json
 import math
 import os
-import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
 
-from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.raycast import raycasting_scene
 from tagmap.scenes.procedural.apartment import generate_apartment
@@ -24,11 +21,11 @@ from tagmap.scenes.scene_folder import (
     SCENE_PARAMS_FILE,
     check_replaceable_output,
     frame_record,
+    rendering_into,
     write_cameras_json,
     write_generated_marker,
     write_instances_json,
-    write_rgb_png,
-    write_uint16_png,
+    write_rendered_view,
 )
 from tagmap.viewpoints import Intrinsics
 
@@ -301,22 +298,12 @@ def render_walkthrough(
     poses = walkthrough_poses(apartment, n_frames)
     renderer = Renderer(apartment, intrinsics, supersample=supersample)
 
-    out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{out_dir.name}.", suffix=".tmp", dir=out_dir.parent))
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o777 & ~umask)  # mkdtemp makes 0700; the scene folder gets normal permissions
-    try:
-        for sub in ("images", "depth", "labels"):
-            (tmp / sub).mkdir()
+    with rendering_into(out_dir, normal_permissions=True) as tmp:  # not 0700 like mkdtemp
         records = []
         for i in tqdm(range(n_frames), desc="render", unit="frame", disable=not progress, file=None):
             frame_id = f"{i:06d}"
             rgb, depth_m, labels = renderer.render(poses[i])
-            depth_mm = np.clip(np.round(depth_m * 1000.0), 0, 65535).astype(np.uint16)
-            write_rgb_png(tmp / "images" / f"{frame_id}.png", rgb)
-            write_uint16_png(tmp / "depth" / f"{frame_id}.png", depth_mm)
-            write_uint16_png(tmp / "labels" / f"{frame_id}.png", labels)
+            write_rendered_view(tmp, frame_id, rgb, depth_m, labels)
             records.append(frame_record(frame_id, poses[i], intrinsics))
         write_cameras_json(tmp, records, depth_scale=1000.0, world_up=(0.0, 0.0, 1.0))
         write_instances_json(tmp, apartment.instances(), apartment.scene_rooms())
@@ -343,10 +330,6 @@ def render_walkthrough(
         }
         (tmp / SCENE_PARAMS_FILE).write_text(json.dumps(params, indent=1) + "\n")
         write_generated_marker(tmp, "generate-scene", seed=apartment.seed)
-        replace_dir(tmp, out_dir)
-    except BaseException:
-        shutil.rmtree(tmp, ignore_errors=True)
-        raise
     return out_dir
 
 
