@@ -170,3 +170,27 @@ def out_dir_of(args: argparse.Namespace, metavar: str = "OUT_DIR") -> str:
             + (f" (got {given[0]!r} and {given[1]!r})" if given else "")
         )
     return str(given[0])
+
+
+MAP_DIR_HELP = "map directory (viewpoints.parquet + tags.parquet)"
+
+
+def add_map_dir(parser: Any, metavar: str = "MAP_DIR", help: str = MAP_DIR_HELP) -> None:
+    """The map directory a command reads, as its first operand ``map_dir``."""
+    parser.add_argument("map_dir", metavar=metavar, help=help)
+
+
+def add_output_file(parser: Any, metavar: str, help: str, **kwargs: Any) -> None:
+    """The file a command writes: ``-o FILE``, with ``--output`` as its hidden long spelling
+    (``default=`` or ``required=True`` as the command needs)."""
+    add_flag(parser, "-o", "--output", dest="output", metavar=metavar, help=help, **kwargs)
+
+
+def add_ask_path(parser: Any, verb: str = "draw") -> None:
+    """``--path ASK_JSON``: the goal and path of a ``tagmap ask --json`` answer, to show beside the map."""
+    parser.add_argument("--path", metavar="ASK_JSON", help=f"{verb} the goal and path of `tagmap ask --json` output")
+
+
+def add_command(subparsers: Any, name: str, **kwargs: Any) -> argparse.ArgumentParser:
+    """A subcommand whose description and epilog print as written (line breaks and examples kept)."""
+    return subparsers.add_parser(name, formatter_class=argparse.RawDescriptionHelpFormatter, **kwargs)

@@ -14,14 +14,14 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_command, add_flag
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "ablate",
         help="ablations: crop ensemble, depth filter, label noise, top-K views",
         description=__doc__.splitlines()[0],
         epilog="example:\n  tagmap ablate --procedural 3 --rooms 3 --frames 40 --out-dir ablations/",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="procedural scene folders (docs/scene-format.md)")
     p.add_argument("--procedural", type=int, default=0, metavar="N", help="also generate N seeded apartments")

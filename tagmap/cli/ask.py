@@ -104,14 +104,16 @@ def llm_config(args: argparse.Namespace):
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command, add_map_dir
+
+    p = add_command(
+        subparsers,
         "ask",
         help="ask a map for a navigation goal (LLM or offline baseline)",
         description=__doc__.split("\n\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p, metavar="MAP")
     p.add_argument("query", metavar="QUERY", help='what the user asks, e.g. "please heat up my lunch"')
     p.add_argument("--json", action="store_true", help="print one JSON object (see above)")
     add_llm_arguments(p)

@@ -22,16 +22,16 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_options
+    from tagmap.cli._options import add_command, add_options
     from tagmap.stages.options import STAGE_OPTIONS
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "build",
         usage="tagmap build SCENE OUT [options]",
         help="build a scene's map without Luigi (the same folders as BuildTagMap)",
         description=__doc__.split("\n\n", 1)[1].replace("``", "").split("\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scene", metavar="SCENE", nargs="?", help="scene folder (or --scene-dir SCENE, as Luigi)")
     p.add_argument("out", metavar="OUT", nargs="?", help="map directory to write (or --out-dir OUT, as Luigi)")

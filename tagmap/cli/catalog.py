@@ -20,24 +20,13 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_command, add_output_file
 
-    p = subparsers.add_parser(
-        "catalog",
-        help="write a Parquet catalog of every (scene, tag) below a folder",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = add_command(
+        subparsers, "catalog", help="write a Parquet catalog of every (scene, tag) below a folder", description=__doc__
     )
     p.add_argument("root", metavar="ROOT", help="folder holding map directories (at any depth)")
-    add_flag(
-        p,
-        "-o",
-        "--output",
-        dest="output",
-        default="catalog.parquet",
-        metavar="FILE",
-        help="Parquet file to write (default catalog.parquet)",
-    )
+    add_output_file(p, "FILE", "Parquet file to write (default catalog.parquet)", default="catalog.parquet")
     p.add_argument(
         "--no-localize", action="store_true", help="leave the proposal columns null for maps without proposals.parquet"
     )

@@ -24,16 +24,17 @@ HELP = "commands: /tags [N]  /goal  /help  /quit"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_command, add_map_dir
     from tagmap.cli.ask import add_llm_arguments
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "chat",
         help="interactive LLM chat over a map (goals, follow-ups, /tags /goal /quit)",
         description=__doc__.split("\n\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p, metavar="MAP")
     add_llm_arguments(p)
     p.set_defaults(func=run)
 

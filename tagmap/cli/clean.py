@@ -17,12 +17,14 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command
+
+    p = add_command(
+        subparsers,
         "clean",
         help="remove superseded stage folders, dead temporaries and stale locks from a map directory",
-        description=__doc__.split("\n\n", 1)[0] + "\n\n" + __doc__.split("\n\n", 1)[1],
+        description=__doc__,
         epilog="examples:\n  tagmap clean out --dry-run\n  tagmap clean out --unlock",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("out_dir", metavar="OUT", help="map directory of the pipeline (its --out-dir)")
     p.add_argument("--dry-run", action="store_true", help="list what would be removed, remove nothing")

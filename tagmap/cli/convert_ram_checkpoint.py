@@ -17,7 +17,10 @@ COMMAND = "convert-ram-checkpoint"
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    from tagmap.cli._options import add_command
+
+    parser = add_command(
+        subparsers,
         COMMAND,
         help="convert a RAM / RAM++ checkpoint that needs full unpickling into a weights-only file",
         description=(
@@ -25,7 +28,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "a weights-only file, atomically."
         ),
         epilog=f"example:\n  tagmap {COMMAND} --trust-checkpoint ram_swin_large_14m.pth ram_weights_only.pth",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     parser.add_argument("source", metavar="IN.pth", help="checkpoint to convert (e.g. ram_swin_large_14m.pth)")
     parser.add_argument("target", metavar="OUT.pth", help="weights-only file to write")

@@ -28,14 +28,15 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
+    from tagmap.cli._options import add_command
     from tagmap.cli.ask import add_llm_arguments
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "eval-queries",
         help="success rate of grounding test queries on a map",
         description=__doc__.split("\n\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP", nargs="?", help="map directory")
     p.add_argument("--queries", metavar="FILE", help="queries file (default: the paper's 25, data/paper_queries.tsv)")

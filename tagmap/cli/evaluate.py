@@ -30,13 +30,13 @@ DESCRIPTION = __doc__.split("\n\n", 1)[1].replace("``", "")
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_command, add_flag
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "evaluate",
         help="precision/recall of a map's proposals against ground truth (paper sec. 4)",
         description=DESCRIPTION,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument(
         "map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet, tags.parquet, proposals.parquet)"

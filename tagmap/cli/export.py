@@ -20,21 +20,21 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_ask_path, add_command, add_flag, add_map_dir, add_output_file
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "export",
         help="export boxes, frusta, pose graph and mesh as PLY, GLB or a Rerun recording",
         description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p)
     p.add_argument("--format", required=True, choices=("ply", "glb", "rrd"), help="output format")
-    add_flag(p, "-o", "--output", dest="output", required=True, metavar="FILE", help="file to write")
+    add_output_file(p, "FILE", "file to write", required=True)
     p.add_argument(
         "--tag", action="append", default=[], metavar="TAG", help="only this tag's boxes and frusta (repeatable)"
     )
-    p.add_argument("--path", metavar="ASK_JSON", help="add the goal and path of `tagmap ask --json` output")
+    add_ask_path(p, verb="add")
     p.add_argument("--no-mesh", action="store_true", help="leave the mesh out")
     p.add_argument(
         "--max-triangles", type=int, default=None, metavar="N", help="decimate the mesh to at most N triangles"

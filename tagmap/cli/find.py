@@ -23,13 +23,10 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_command, add_flag
 
-    p = subparsers.add_parser(
-        "find",
-        help="find a tag's proposals across every map below a folder",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = add_command(
+        subparsers, "find", help="find a tag's proposals across every map below a folder", description=__doc__
     )
     p.add_argument("root", metavar="ROOT", help="folder holding map directories (at any depth)")
     p.add_argument("tag", metavar="TAG", help="the tag to find, e.g. fridge")

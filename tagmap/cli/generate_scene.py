@@ -9,9 +9,10 @@ import time
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag, add_out_dir
+    from tagmap.cli._options import add_command, add_flag, add_out_dir
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "generate-scene",
         help="generate a seeded procedural apartment and render a walk-through into a scene folder",
         description=(
@@ -22,7 +23,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         ),
         epilog="examples:\n  tagmap generate-scene flat --seed 3 --rooms 3 --frames 45\n"
         "  tagmap generate-scene flat --seed 3 --vary-heights",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     add_out_dir(p, "scene folder to write (new, empty, or one generate-scene made earlier; other folders are refused)")
     p.add_argument("--seed", type=int, default=0, help="random seed of the layout and furniture (default 0)")

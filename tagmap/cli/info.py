@@ -10,12 +10,14 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command
+
+    p = add_command(
+        subparsers,
         "info",
         help="counts, bytes on disk and in memory of a map",
         description=__doc__,
         epilog="examples:\n  tagmap info demo_out/map\n  tagmap info demo_out/map --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")

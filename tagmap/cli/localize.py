@@ -73,10 +73,13 @@ def recompute_params(args: argparse.Namespace, map_dir, allowed: bool):
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command, add_map_dir
+
+    p = add_command(
+        subparsers,
         "localize",
         help="a tag's region proposals in 3D (as published), or localize --all tags anew",
-        description=__doc__.split("\n\n", 1)[0] + "\n\n" + __doc__.split("\n\n", 1)[1],
+        description=__doc__,
         epilog=(
             "examples:\n  tagmap localize demo_out/map fridge --json\n"
             "  tagmap localize demo_out/map fridge --recompute --voxel-size-m 0.1\n"
@@ -84,9 +87,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "  tagmap localize demo_out/map chair --recompute --voting surface\n"
             "  tagmap localize demo_out/map --all --voxel-size-m 0.1"
         ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p)
     p.add_argument("tag", metavar="TAG", nargs="?", help="the tag to localize")
     p.add_argument("--all", action="store_true", help="localize every tag now and republish MAP_DIR/proposals.parquet")
     p.add_argument("--json", action="store_true", help="print a JSON array of proposals (with TAG)")

@@ -15,14 +15,16 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command, add_map_dir
+
+    p = add_command(
+        subparsers,
         "mcp",
         help="serve a map's tools over MCP (stdio)",
         description=__doc__.split("\n\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p, metavar="MAP")
     p.set_defaults(func=run)
 
 

@@ -27,14 +27,14 @@ def _room_range(text: str) -> list[int]:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_command, add_flag
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "memory",
         help="tag map bytes vs OpenScene/OpenMask3D-style maps over scene sizes",
         description=__doc__.splitlines()[0],
         epilog="example:\n  tagmap memory --procedural 2,4,8 --out-dir memory/",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("scenes", nargs="*", metavar="SCENE_DIR", help="scene folders (docs/scene-format.md)")
     p.add_argument(

@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import sys
+from typing import Any
 
 EXAMPLES = """examples:
   tagmap models list
@@ -26,71 +27,74 @@ EXAMPLES = """examples:
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    parser = subparsers.add_parser(
+    from tagmap.cli._options import add_command
+
+    parser = add_command(
+        subparsers,
         "models",
         help="list, download, add and verify the RAM / RAM++ taggers' checkpoints",
         description=__doc__.split("\n\n")[0].replace("``", "") + " Checkpoints stay in the huggingface_hub "
         "cache; the models folder holds one JSON record per model.",
         epilog=EXAMPLES,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sub = parser.add_subparsers(dest="models_command", metavar="ACTION", required=True)
 
-    p = sub.add_parser(
+    def action(name: str, func: Any, help: str, description: str, example: str) -> argparse.ArgumentParser:
+        p = add_command(sub, name, help=help, description=description, epilog=f"example:\n  tagmap models {example}")
+        p.set_defaults(func=func)
+        return p
+
+    p = action(
         "list",
-        help="known models, their source, size, licence and whether each is here",
-        description="List the known models (the default EfficientNet-Lite0 as installed, RAM++, RAM, "
+        run_list,
+        "known models, their source, size, licence and whether each is here",
+        "List the known models (the default EfficientNet-Lite0 as installed, RAM++, RAM, "
         "and specs in MODELS/specs/), with source, size, licence and local status; prints the "
         "models folder.",
-        epilog="example:\n  tagmap models list --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "list --json",
     )
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
-    p.set_defaults(func=run_list)
 
     trust_help = (
         "if the checkpoint does not load with torch.load(weights_only=True), unpickle it fully once "
         "(can run code stored in it: only for files you trust) and keep a weights-only copy in the "
         "models folder"
     )
-    p = sub.add_parser(
+    p = action(
         "download",
-        help="fetch a model from its Hugging Face repository, resumable, and check it",
-        description="Download NAME's checkpoint through huggingface_hub into its cache (resumable: "
+        run_download,
+        "fetch a model from its Hugging Face repository, resumable, and check it",
+        "Download NAME's checkpoint through huggingface_hub into its cache (resumable: "
         "run the command again after an interruption), check size, the hub's hash and the exact "
         "tensor layout, and register it.",
-        epilog="example:\n  tagmap models download ram_plus_swin_large_14m",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "download ram_plus_swin_large_14m",
     )
     p.add_argument("name", metavar="NAME", help="model name (see `tagmap models list`)")
     p.add_argument("--trust-checkpoint", action="store_true", help=trust_help)
-    p.set_defaults(func=run_download)
 
-    p = sub.add_parser(
+    p = action(
         "add",
-        help="register a checkpoint file downloaded by other means, with the same checks",
-        description="Check FILE as model NAME's checkpoint (not a git-lfs pointer, not truncated, "
+        run_add,
+        "register a checkpoint file downloaded by other means, with the same checks",
+        "Check FILE as model NAME's checkpoint (not a git-lfs pointer, not truncated, "
         "loads weights-only, exact tensor layout) and register it where it is (it is not copied).",
-        epilog="example:\n  tagmap models add ram_plus_swin_large_14m ~/Downloads/ram_plus_swin_large_14m.pth",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "add ram_plus_swin_large_14m ~/Downloads/ram_plus_swin_large_14m.pth",
     )
     p.add_argument("name", metavar="NAME", help="model name (see `tagmap models list`)")
     p.add_argument("file", metavar="FILE", help="the checkpoint file (.pth)")
     p.add_argument("--trust-checkpoint", action="store_true", help=trust_help)
-    p.set_defaults(func=run_add)
 
-    p = sub.add_parser(
+    p = action(
         "verify",
-        help="re-run every check of a registered model (all of them without NAME)",
-        description="Re-run the checks of registered models: size, sha256 against the record and the "
+        run_verify,
+        "re-run every check of a registered model (all of them without NAME)",
+        "Re-run the checks of registered models: size, sha256 against the record and the "
         "hub's hash, tag list and thresholds hashes, weights-only load and exact layout. The record "
         "keeps the result; a failure exits 2.",
-        epilog="example:\n  tagmap models verify ram_plus_swin_large_14m",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+        "verify ram_plus_swin_large_14m",
     )
     p.add_argument("name", metavar="NAME", nargs="?", help="model name (default: every registered model)")
     p.add_argument("--trust-checkpoint", action="store_true", help=trust_help)
-    p.set_defaults(func=run_verify)
 
 
 def _efficientnet_row() -> dict:

@@ -14,9 +14,10 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_command, add_flag
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "simulate-views",
         help="simulate a walk through an mmdet3d (ScanNet) scene into a scene folder",
         description=__doc__.splitlines()[0],
@@ -24,7 +25,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "example:\n  tagmap simulate-views ../shared/data/scannet_scene0000_00_mmdet3d/instance_data/scene0000_00 "
             "--out-dir scene0000_views"
         ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("prefix", metavar="PREFIX", help="mmdet3d instance-data prefix, e.g. .../instance_data/scene0000_00")
     add_flag(

@@ -10,10 +10,11 @@ from typing import Any
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_options
+    from tagmap.cli._options import add_command, add_options
     from tagmap.stages.options import TaggingOptions
 
-    p = subparsers.add_parser(
+    p = add_command(
+        subparsers,
         "tag",
         help="tag image files with a tagger (efficientnet-lite0, ram, ram_plus, labels, or a plug-in)",
         description=(
@@ -31,7 +32,6 @@ def register(subparsers: argparse._SubParsersAction) -> None:
             "  tagmap tag --tagger ram --tagger-checkpoint ram_swin_large_14m.pth photo.jpg\n"
             "  tagmap tag --tagger labels --no-crop-ensemble flat/images/000000.png"
         ),
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("images", nargs="+", metavar="IMAGE", help="image files")
     p.add_argument(

@@ -9,14 +9,16 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command, add_map_dir
+
+    p = add_command(
+        subparsers,
         "tags",
         help="list the tags of a map with viewpoint counts",
         description=__doc__.splitlines()[0],
         epilog="examples:\n  tagmap tags demo_out/map\n  tagmap tags demo_out/map --json | head",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p)
     p.add_argument("--json", action="store_true", help="print a JSON object {tag: count}")
     p.add_argument("--include-dropped", action="store_true", help="also count viewpoints that were filtered out")
     p.set_defaults(func=run)

@@ -23,21 +23,15 @@ MOST_SEEN_TAGS = 5  # drawn when no --tag is given
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_ask_path, add_command, add_map_dir, add_output_file
 
-    p = subparsers.add_parser(
-        "topdown",
-        help="write a top-down floor-plan picture (PNG) of a map",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
+    p = add_command(
+        subparsers, "topdown", help="write a top-down floor-plan picture (PNG) of a map", description=__doc__
     )
-    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
-    add_flag(
-        p, "-o", "--output", dest="output", default="topdown.png", metavar="PNG",
-        help="PNG file to write (default topdown.png)",
-    )  # fmt: skip
+    add_map_dir(p)
+    add_output_file(p, "PNG", "PNG file to write (default topdown.png)", default="topdown.png")
     p.add_argument("--tag", action="append", default=[], metavar="TAG", help="draw this tag's proposals (repeatable)")
-    p.add_argument("--path", metavar="ASK_JSON", help="draw the goal and path of `tagmap ask --json` output")
+    add_ask_path(p)
     p.add_argument("--best-only", action="store_true", help="draw only each tag's best proposal")
     p.add_argument("--no-graph", action="store_true", help="leave the pose graph out")
     p.set_defaults(func=run)
@@ -71,9 +65,7 @@ def run(args: argparse.Namespace) -> int:
                 f"tagmap topdown: no --tag: drawing the best box of the {len(tags)} most-seen tags ({shown})",
                 file=sys.stderr,
             )
-    up = scene.world_up()
-    if not up.known:
-        print(f"tagmap topdown: {up.note()}", file=sys.stderr)
+    note_estimated_up(scene, "topdown")
     info = write_topdown(
         scene,
         args.output,
@@ -85,6 +77,13 @@ def run(args: argparse.Namespace) -> int:
         file=sys.stderr,
     )
     return 0
+
+
+def note_estimated_up(scene, command: str) -> None:
+    """Say in one line on stderr how the world's up was estimated when the manifest does not know it."""
+    up = scene.world_up()
+    if not up.known:
+        print(f"tagmap {command}: {up.note()}", file=sys.stderr)
 
 
 def most_seen_tags(scene, n: int = MOST_SEEN_TAGS) -> list[str]:

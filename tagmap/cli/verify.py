@@ -14,12 +14,14 @@ import json
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command
+
+    p = add_command(
+        subparsers,
         "verify",
         help="check a map directory's files against its manifest and its values",
-        description=__doc__.split("\n\n", 1)[0] + "\n\n" + __doc__.split("\n\n", 1)[1],
+        description=__doc__,
         epilog="examples:\n  tagmap verify demo_out/map\n  tagmap verify demo_out/map --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (manifest.json, viewpoints.parquet, ...)")
     p.add_argument("--json", action="store_true", help="print the checks as a JSON object")

@@ -20,25 +20,17 @@ import sys
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    from tagmap.cli._options import add_flag
+    from tagmap.cli._options import add_ask_path, add_command, add_flag, add_map_dir, add_output_file
 
-    p = subparsers.add_parser(
-        "view",
-        help="write a self-contained 3D viewer (HTML) of a map",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    p.add_argument("map_dir", metavar="MAP_DIR", help="map directory (viewpoints.parquet + tags.parquet)")
-    add_flag(
-        p, "-o", "--output", dest="output", default="view.html", metavar="FILE",
-        help="HTML file to write (default view.html)",
-    )  # fmt: skip
+    p = add_command(subparsers, "view", help="write a self-contained 3D viewer (HTML) of a map", description=__doc__)
+    add_map_dir(p)
+    add_output_file(p, "FILE", "HTML file to write (default view.html)", default="view.html")
     p.add_argument(
         "--tag",
         metavar="TAG",
         help="tag shown first (default: the goal's tag of --path, else the most-seen tag with a region)",
     )
-    p.add_argument("--path", metavar="ASK_JSON", help="draw the goal and path of `tagmap ask --json` output")
+    add_ask_path(p)
     p.add_argument(
         "--max-triangles",
         type=int,
@@ -61,6 +53,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from tagmap.cli.topdown import note_estimated_up
     from tagmap.errors import InputError
     from tagmap.files import check_output_file
     from tagmap.viz.scene import MapScene, read_ask_json
@@ -75,9 +68,7 @@ def run(args: argparse.Namespace) -> int:
     scene = MapScene.open(args.map_dir)
     if args.tag:
         scene.require_tag(args.tag)
-    up = scene.world_up()
-    if not up.known:
-        print(f"tagmap view: {up.note()}", file=sys.stderr)
+    note_estimated_up(scene, "view")
     info = write_view(
         scene,
         args.output,
