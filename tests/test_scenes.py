@@ -16,8 +16,8 @@ from PIL import Image
 
 from tagmap.cli import main as cli_main
 from tagmap.errors import InputError
-from tagmap.scenes import procedural
-from tagmap.scenes.procedural import catalogue, generate_apartment, geometry, layout, render, render_walkthrough
+from tagmap.scenes import procedural, scene_folder
+from tagmap.scenes.procedural import catalogue, generate_apartment, geometry, layout, render_walkthrough
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 
 SEED = 3
@@ -356,7 +356,7 @@ def test_crash_leaves_nothing_and_replace_is_atomic(tmp_path, monkeypatch):
     render_walkthrough(apt, out, n_frames=2, width=64, height=48, progress=False)
     before = (out / "cameras.json").read_bytes()
     calls = {"n": 0}
-    real = render.write_rgb_png
+    real = scene_folder.write_rgb_png  # what write_rendered_view calls for every view
 
     def failing(path, array):
         calls["n"] += 1
@@ -364,12 +364,12 @@ def test_crash_leaves_nothing_and_replace_is_atomic(tmp_path, monkeypatch):
             raise OSError("disk full")
         real(path, array)
 
-    monkeypatch.setattr(render, "write_rgb_png", failing)
+    monkeypatch.setattr(scene_folder, "write_rgb_png", failing)
     with pytest.raises(OSError, match="disk full"):
         render_walkthrough(apt, out, n_frames=3, width=64, height=48, progress=False)
     assert (out / "cameras.json").read_bytes() == before  # the old scene is untouched
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]  # no temporary folder left
-    monkeypatch.setattr(render, "write_rgb_png", real)
+    monkeypatch.setattr(scene_folder, "write_rgb_png", real)
     render_walkthrough(apt, out, n_frames=3, width=64, height=48, progress=False)
     assert len(read_scene_folder(out).frames) == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["scene"]
