@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from tagmap.errors import InputError
+from tagmap.raycast import trimmed_segments
 
 log = logging.getLogger("tagmap")
 
@@ -192,19 +193,10 @@ class TriangleSet:
         ``start_tolerance_m`` of the start or ``end_tolerance_m`` of the end do not block, and
         segments no longer than the two tolerances together are free (as
         ``tagmap.raycast.segments_free``)."""
-        starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
-        ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
-        free = np.ones(len(starts), dtype=bool)
-        if not len(self.triangles):
+        n, todo, u, a, span = trimmed_segments(starts, ends, start_tolerance_m, end_tolerance_m)
+        free = np.ones(n, dtype=bool)
+        if not len(self.triangles) or not len(todo):
             return free
-        d = ends - starts
-        length = np.linalg.norm(d, axis=1)
-        todo = np.flatnonzero(length > start_tolerance_m + end_tolerance_m)
-        if not len(todo):
-            return free
-        u = d[todo] / length[todo, None]
-        a = starts[todo] + u * start_tolerance_m
-        span = length[todo] - start_tolerance_m - end_tolerance_m
         b = a + u * span[:, None]
         lo, hi = self.boxes()
         near = np.flatnonzero(self._meets(lo, hi, np.minimum(a, b).min(0) - 1e-6, np.maximum(a, b).max(0) + 1e-6))

@@ -36,18 +36,33 @@ def segments_free(
     """
     import open3d as o3d
 
+    n, todo, u, origin, span = trimmed_segments(starts, ends, start_tolerance_m, end_tolerance_m)
+    free = np.ones(n, dtype=bool)
+    for s in range(0, len(todo), batch):
+        part = slice(s, s + batch)
+        rays = np.concatenate([origin[part], u[part]], axis=1).astype(np.float32)
+        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
+        free[todo[part]] = ~(t_hit < span[part])
+    return free
+
+
+def trimmed_segments(
+    starts: np.ndarray, ends: np.ndarray, start_tolerance_m: float, end_tolerance_m: float
+) -> tuple[int, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The segments ``starts[i] -> ends[i]`` with ``start_tolerance_m`` cut off their start and
+    ``end_tolerance_m`` off their end, as both free-segment tests see them: how many segments there
+    are, the indices of those longer than the two tolerances together, and for those their unit
+    directions (m, 3), trimmed starts (m, 3) and trimmed lengths (m,)."""
     starts = np.asarray(starts, dtype=np.float64).reshape(-1, 3)
     ends = np.asarray(ends, dtype=np.float64).reshape(-1, 3)
-    free = np.ones(len(starts), dtype=bool)
     d = ends - starts
     length = np.linalg.norm(d, axis=1)
-    idx = np.flatnonzero(length > start_tolerance_m + end_tolerance_m)
-    for s in range(0, len(idx), batch):
-        part = idx[s : s + batch]
-        u = d[part] / length[part, None]
-        origin = starts[part] + u * start_tolerance_m
-        span = length[part] - start_tolerance_m - end_tolerance_m
-        rays = np.concatenate([origin, u], axis=1).astype(np.float32)
-        t_hit = scene.cast_rays(o3d.core.Tensor(rays))["t_hit"].numpy()
-        free[part] = ~(t_hit < span)
-    return free
+    todo = np.flatnonzero(length > start_tolerance_m + end_tolerance_m)
+    u = d[todo] / length[todo, None]
+    return (
+        len(starts),
+        todo,
+        u,
+        starts[todo] + u * start_tolerance_m,
+        length[todo] - start_tolerance_m - end_tolerance_m,
+    )
