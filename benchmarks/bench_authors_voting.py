@@ -50,9 +50,9 @@ import numpy as np
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
-from tagmap import artifacts  # noqa: E402
 from tagmap.localization.options import LocalizationOptions as LocalizationParams  # noqa: E402
 from tagmap.localization.proposals import localize_all  # noqa: E402
+from tagmap.mapdir import artifacts  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
 from tagmap.viewpoints import ViewpointTable  # noqa: E402
 from tests.localization_reference import ReferenceEngine  # noqa: E402  (the oracle, in the tests)

@@ -27,7 +27,7 @@ import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from tagmap import artifacts  # noqa: E402
+from tagmap.mapdir import artifacts  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
 from tagmap.viewpoints import ViewpointTable, look_at  # noqa: E402
 

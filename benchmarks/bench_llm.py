@@ -150,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory() as tmp:
         t0 = time.perf_counter()
         built = _built_apartment(Path(tmp) / "apartment", args.quick)
-        from tagmap import artifacts
+        from tagmap.mapdir import artifacts
 
         n_tags = len(artifacts.load_map(built))
         mesh_mb = (built / "mesh.ply").stat().st_size / 1e6

@@ -27,8 +27,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from bench_authors_voting import FAR  # noqa: E402
 from bench_authors_voting import synthetic_map as _synthetic_map  # noqa: E402
 
-from tagmap import artifacts  # noqa: E402
 from tagmap.localization import LocalizationOptions, localize_all  # noqa: E402
+from tagmap.mapdir import artifacts  # noqa: E402
 from tagmap.tag_map import TagMap  # noqa: E402
 
 AREA_M = 20.0

@@ -32,9 +32,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from bench_authors_voting import synthetic_map  # noqa: E402
 
-from tagmap import artifacts  # noqa: E402
 from tagmap.localization.options import LocalizationOptions as LocalizationParams  # noqa: E402
 from tagmap.localization.proposals import build_index, localize_tag  # noqa: E402
+from tagmap.mapdir import artifacts  # noqa: E402
 from tagmap.tools import TagMapTools  # noqa: E402
 from tests.localization_reference import ReferenceEngine  # noqa: E402  (the oracle, in the tests)
 

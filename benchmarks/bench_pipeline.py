@@ -46,7 +46,7 @@ def _run(scene: Path, out: Path, **params) -> float:
 
 
 def _stage_seconds(out: Path) -> dict[str, float]:
-    from tagmap.workspace import read_build_log
+    from tagmap.mapdir.workspace import read_build_log
 
     return {e["stage"]: e["seconds"] for e in read_build_log(out) if e["event"] == "done" and "seconds" in e}
 
@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
             f"\nposes: SfM on images + depth vs given poses, {sfm_frames} frames, same build otherwise; median of {n}"
         )
         sfm_stride = max(1, N_AVAILABLE // sfm_frames)
-        from tagmap.artifacts import read_manifest
+        from tagmap.mapdir.artifacts import read_manifest
 
         print(f"{'poses':<12} {'poses s':>8} {'build s':>8} {'registered':>11} {'resid. scale':>12} {'median err':>10}")
         for mode in ("auto", "sfm-aligned"):

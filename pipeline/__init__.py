@@ -69,8 +69,8 @@ from pipeline.tasks import (
     SceneTask,
     Tagging,
 )
-from tagmap import workspace
 from tagmap.errors import TagmapError
+from tagmap.mapdir import workspace
 from tagmap.stages import STAGES, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import STAGE_OPTIONS
 

@@ -8,8 +8,8 @@ import sys
 
 import luigi
 
-from tagmap import buildlock, workspace
 from tagmap.errors import InputError, TagmapError
+from tagmap.mapdir import buildlock, workspace
 
 logger = logging.getLogger("luigi-interface")
 

@@ -15,8 +15,8 @@ import luigi
 
 from pipeline.params import options_from_task, stage_parameters
 from pipeline.reporting import ReportError
-from tagmap import buildlock, workspace
 from tagmap.errors import TagmapError
+from tagmap.mapdir import buildlock, workspace
 from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
 
 STAGE_TASKS: dict[str, type[StageTask]] = {}

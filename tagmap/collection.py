@@ -28,9 +28,9 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from tagmap import artifacts
 from tagmap.errors import InputError, TagmapError
 from tagmap.files import read_regular
+from tagmap.mapdir import artifacts
 from tagmap.viz.scene import map_localization_params, normalise_tag
 
 SKIP_DIRS = {"stages"}

@@ -290,7 +290,7 @@ def main(argv: list[str] | None = None) -> int:
     map_dir = out / "map"
     build_map(scene, map_dir, args.luigi, args.workers)
 
-    from tagmap.artifacts import read_manifest
+    from tagmap.mapdir.artifacts import read_manifest
     from tagmap.tools import TagMapTools
 
     manifest = read_manifest(map_dir / "manifest.json") or {}
@@ -340,9 +340,9 @@ def main(argv: list[str] | None = None) -> int:
     png = draw(map_dir, localized, instances, rooms, out / "demo.png", room, walk)
     print(f"\npicture: {png}\ntotal {time.perf_counter() - t0:.0f} s")
     # a request without an explicit goal object, answered offline (what `tagmap ask --no-llm` prints)
-    from tagmap.atomic import json_default, write_text_atomic
     from tagmap.cli.ask import format_goal
     from tagmap.llm import ask
+    from tagmap.mapdir.atomic import json_default, write_text_atomic
 
     query = "please heat up my lunch"
     res = ask(map_dir, query, no_llm=True)

@@ -39,7 +39,7 @@ def build_map(
     users can act on raise :class:`~tagmap.errors.TagmapError` (one line) after recording the
     failure in ``build-status.json`` of an OUT this scene owns.
     """
-    from tagmap import buildlock, workspace
+    from tagmap.mapdir import buildlock, workspace
 
     options = options or BuildOptions()
     out = Path(out_dir)

@@ -23,8 +23,8 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import write_text_atomic
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import write_text_atomic
 from tagmap.viewpoints import Intrinsics
 
 FRAME_TABLE_FORMAT = "tagmap-frame-table"

@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 from tqdm import tqdm
 
-from tagmap.atomic import atomic_path
 from tagmap.depth import load_depth_m
 from tagmap.errors import InputError, TagmapError
+from tagmap.mapdir.atomic import atomic_path
 from tagmap.viewpoints import Intrinsics
 
 METHODS = ("auto", "tsdf", "poisson")

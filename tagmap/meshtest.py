@@ -247,7 +247,7 @@ class TriangleGrid:
         """The grid of a mesh file: from the cache folder when it holds one for this very file
         (same size, modification time and manifest sha256), else read (checked against the
         manifest beside it), binned and written there."""
-        from tagmap import integrity
+        from tagmap.mapdir import integrity
 
         p = Path(path)
         if not p.is_file():
@@ -267,7 +267,7 @@ class TriangleGrid:
         integrity.check_file_on_disk(p)  # a published mesh.ply: as the manifest lists it
         grid = cls(*read_ply(p))
         if cache is not None:
-            from tagmap.atomic import atomic_path
+            from tagmap.mapdir.atomic import atomic_path
 
             try:
                 cache.parent.mkdir(parents=True, exist_ok=True)

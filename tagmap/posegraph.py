@@ -28,8 +28,8 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from tagmap import artifacts
 from tagmap.errors import InputError
+from tagmap.mapdir import artifacts
 from tagmap.viewpoints import ViewpointTable
 
 # Hits closer than this to either end of a segment do not block it (a box face or a camera may
@@ -44,7 +44,7 @@ def as_tensor_mesh(mesh: Any):
     import open3d as o3d
 
     if isinstance(mesh, (str, os.PathLike)):
-        from tagmap import integrity
+        from tagmap.mapdir import integrity
 
         path = Path(mesh)
         if path.is_file():
@@ -289,7 +289,7 @@ class PoseGraph:
         tables = artifacts.read_pose_graph(d)
         if tables is None:
             return None
-        from tagmap import integrity
+        from tagmap.mapdir import integrity
 
         mesh_path = d / artifacts.MESH_FILE
         mesh = mesh_path if mesh_path.exists() else None

@@ -34,11 +34,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from tagmap import artifacts
-from tagmap.artifact_checks import MAX_COORDINATE_M
 from tagmap.bounds import map_bounds, point_too_far
 from tagmap.errors import TagmapError
 from tagmap.llm import baseline
+from tagmap.mapdir import artifacts
+from tagmap.mapdir.artifact_checks import MAX_COORDINATE_M
 from tagmap.posegraph import PoseGraph, route
 from tagmap.tag_map import TagMap
 from tagmap.tool_schemas import MAX_SEARCH_K, tool_schemas
@@ -110,7 +110,7 @@ class TagMapTools:
         ``precompute``: build the frustum index now (every kept viewpoint's frustum voxels, shared
         by all later ``localize_tag`` calls); None = only when there is no ``proposals.parquet``
         (the only case where queries need it)."""
-        from tagmap import integrity
+        from tagmap.mapdir import integrity
 
         d = Path(map_dir)
 

@@ -60,7 +60,7 @@ def run_luigi(
 
 def stages_run(out_dir: Path) -> list[str]:
     """Stages that started, in order, from OUT/build-log.jsonl."""
-    from tagmap.workspace import read_build_log
+    from tagmap.mapdir.workspace import read_build_log
 
     return [e["stage"] for e in read_build_log(out_dir) if e["event"] == "start"]
 

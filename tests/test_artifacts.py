@@ -11,8 +11,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tagmap import artifacts
 from tagmap.errors import InputError, SchemaError
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import Intrinsics, Viewpoint, ViewpointTable, check_rigid
 
@@ -280,7 +280,7 @@ def test_look_at_gives_opencv_camera_to_world():
 
 
 def test_replace_dir_swaps_whole_folders(tmp_path):
-    from tagmap.atomic import replace_dir
+    from tagmap.mapdir.atomic import replace_dir
 
     final = tmp_path / "scene"
     final.mkdir()

@@ -206,7 +206,7 @@ def built_map(tmp_path_factory):
 
 
 def test_ask_no_llm_on_a_built_map_imports_no_open3d_torch_or_plotly(built_map):
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     tag = next(t for t in artifacts.load_map(built_map).tag_counts() if t not in ("kitchen", "bedroom", "living room"))
     args = ["ask", str(built_map), f"go to the {tag}", "--no-llm", "--json"]

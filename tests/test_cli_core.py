@@ -10,9 +10,9 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
 
-from tagmap import artifacts
 from tagmap.cli import main
 from tagmap.localization import LocalizationOptions, localize_all
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 

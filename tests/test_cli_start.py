@@ -49,7 +49,7 @@ def test_building_the_parser_imports_no_heavy_package():
 def test_tags_info_and_localize_run_without_the_heavy_packages(tmp_path):
     from test_cli_core import small_map
 
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     artifacts.save_map(tmp_path / "map", small_map())
     for args in (["tags", "map"], ["info", "map"], ["localize", "map", "mug", "--json"], ["--help"]):

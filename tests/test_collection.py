@@ -15,9 +15,9 @@ import pyarrow.parquet as pq
 import pytest
 from viz_maps import PROPOSALS, make_room_map, tagmap_cli
 
-from tagmap import artifacts
 from tagmap.collection import catalog, find, iter_map_dirs, write_catalog
 from tagmap.localization import localize_all
+from tagmap.mapdir import artifacts
 from tagmap.tools import TagMapTools
 
 REPO = Path(__file__).resolve().parents[1]

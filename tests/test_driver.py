@@ -10,9 +10,9 @@ import pytest
 from pipeline_helpers import assert_frames_equal, final_artifacts, procedural_scene, stages_run
 
 import pipeline
-from tagmap import workspace
 from tagmap.driver import build_map
 from tagmap.errors import InputError
+from tagmap.mapdir import workspace
 from tagmap.stages import STAGES
 from tagmap.stages.options import BuildOptions
 

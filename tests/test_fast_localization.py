@@ -368,7 +368,7 @@ def test_localize_all_cli_imports_no_torch_and_matches_the_reference(tmp_path):
     import subprocess
     import sys
 
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     rng = np.random.default_rng(5)
     tm = random_map(rng, 50, 70)
@@ -414,7 +414,7 @@ def test_core_localization_tests_give_the_reference_tables(tmp_path):
 def test_arrow_array_equals_pa_array():
     import pyarrow as pa
 
-    from tagmap.artifacts import arrow_array
+    from tagmap.mapdir.artifacts import arrow_array
 
     rng = np.random.default_rng(0)
     for a in (rng.normal(size=7), np.array([1.5, np.nan, -0.0]), rng.integers(0, 9, 5).astype(np.int32)):
@@ -428,7 +428,7 @@ def test_arrow_array_equals_pa_array():
 
 
 def test_tools_keep_one_frustum_index_and_answer_as_the_reference(tmp_path):
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
     from tagmap.tools import TagMapTools
 
     rng = np.random.default_rng(11)
@@ -549,7 +549,7 @@ def test_surface_voting_keeps_fewer_voxels_and_rebuilds_the_index():
 def test_float_columns_with_nulls_read_from_buffers_as_to_numpy_reads_them():
     import pyarrow as pa
 
-    from tagmap.artifact_checks import _float64
+    from tagmap.mapdir.artifact_checks import _float64
 
     cases = (
         pa.chunked_array([pa.array([0.5, None, 1.0], pa.float32()), pa.array([None, 0.25], pa.float32())]),

@@ -10,7 +10,6 @@ import numpy as np
 import pyarrow.parquet as pq
 import pytest
 
-from tagmap import artifacts
 from tagmap.depth import depth_statistics
 from tagmap.errors import InputError
 from tagmap.localization.engine import recipe
@@ -19,6 +18,7 @@ from tagmap.localization.grid import pack_keys
 from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import PAPER, LocalizationOptions
 from tagmap.localization.proposals import build_index, localize_all, tag_columns
+from tagmap.mapdir import artifacts
 from tagmap.resources import data_dir
 from tagmap.rooms import INFERRED, infer_room_tags, read_room_rules, region_tag_names, room_tag_names
 from tagmap.surface import STEP_M, GridLayout, decode_depth_grid, encode_depth_grid, surface_keep

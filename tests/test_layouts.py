@@ -272,9 +272,9 @@ def test_triangulation_with_fixed_poses_gives_metric_points(tmp_path):
 def test_scannet_sample_builds_with_the_default_far_plane(shared_data, tmp_path):
     """The plain build of the three posed images: poses from the pickle (SfM skipped), too few
     triangulated points for a mesh, so the far planes stand in and the default far plane is recorded."""
-    from tagmap.artifacts import read_viewpoints
     from tagmap.depth import DEFAULT_FAR_M
     from tagmap.driver import build_map
+    from tagmap.mapdir.artifacts import read_viewpoints
 
     scene = shared_data / "scannet_scene0000_00_mmdet3d"
     out = build_map(scene, tmp_path / "out", note=lambda m: None)

@@ -92,7 +92,7 @@ def test_read_only_maps_use_the_xdg_folders(tmp_path, monkeypatch):
 def test_exact_lookups_write_nothing_into_the_map(tmp_path):
     from test_tools import viewpoints
 
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
     from tagmap.tag_map import TagMap
     from tagmap.tools import TagMapTools
     from tagmap.viewpoints import look_at

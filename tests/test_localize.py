@@ -14,13 +14,13 @@ import pandas as pd
 import pytest
 from sklearn.cluster import DBSCAN
 
-from tagmap import artifacts
 from tagmap.errors import TagmapError
 from tagmap.localization.clustering import grid_dbscan, multi_level_dbscan
 from tagmap.localization.engine import level_threshold
 from tagmap.localization.index import FrustumIndex
 from tagmap.localization.options import LocalizationOptions
 from tagmap.localization.proposals import localize_all, localize_tag
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 

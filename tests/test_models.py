@@ -479,7 +479,7 @@ def test_pipeline_builds_a_map_with_tagger_ram_plus_by_name(downloaded, ram_refe
     assert result.returncode == 0, result.stderr[-3000:]
     import pyarrow.parquet as pq
 
-    from tagmap.artifacts import read_manifest
+    from tagmap.mapdir.artifacts import read_manifest
 
     tags = pq.read_table(out / "tags.parquet").to_pandas()
     ref = np.load(ram_reference / "tiny_ram_plus_io.npz")

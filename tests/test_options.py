@@ -217,7 +217,7 @@ def test_localization_options_are_grouped_and_keep_every_flat_name():
 
 def test_grouping_leaves_the_stage_hash_unchanged():
     # the stage hashes of main before the grouping (no OUT rebuilds its proposals for it)
-    from tagmap.hashing import config_hash
+    from tagmap.mapdir.hashing import config_hash
 
     expected = {
         "default": (LocalizationOptions(), "1aa7af2b4b7d"),
@@ -271,7 +271,7 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
 
 
 def test_localize_notes_an_experimental_flag_unless_the_preset_names_it(tmp_path, capsys):
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
     from tests.test_cli_core import small_map
 
     d = tmp_path / "map"

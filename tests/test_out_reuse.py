@@ -7,9 +7,9 @@ import json
 
 import pytest
 
-from tagmap import hashing, workspace
 from tagmap.cli import main
 from tagmap.errors import InputError
+from tagmap.mapdir import hashing, workspace
 
 HASH_A = "0123456789ab"
 HASH_B = "ba9876543210"

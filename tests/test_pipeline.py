@@ -16,8 +16,9 @@ import pytest
 from pipeline_helpers import final_artifacts, procedural_scene, sevenscenes_subset, stages_run
 
 import pipeline
-from tagmap import hashing, stages, workspace
+from tagmap import stages
 from tagmap.errors import InputError
+from tagmap.mapdir import hashing, workspace
 from tagmap.sfm import similarity_align
 from tagmap.stages import poses as poses_stage
 from tagmap.stages import tagging
@@ -150,7 +151,7 @@ def kitchen_map(kitchen20, tmp_path_factory) -> tuple[Path, float]:
 
 
 def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
-    from tagmap.artifacts import load_map, read_manifest, read_pose_graph, read_proposals
+    from tagmap.mapdir.artifacts import load_map, read_manifest, read_pose_graph, read_proposals
     from tagmap.readers.sevenscenes import read_pose_file
 
     out, _ = kitchen_map
@@ -209,7 +210,7 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
 
 def test_info_and_verify_show_the_metric_scale_and_geometry(kitchen_map, capsys):
     from tagmap.cli import main
-    from tagmap.integrity import geometry_checks
+    from tagmap.mapdir.integrity import geometry_checks
 
     out, _ = kitchen_map
     manifest = json.loads((out / "manifest.json").read_text())
@@ -254,7 +255,7 @@ def test_changed_min_depth_rebuilds_only_affected_stages(kitchen20, kitchen_map,
     result = _build(pipeline.BuildTagMap(scene_dir=str(kitchen20), out_dir=str(out), min_depth_m=1.2))
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
     assert sorted(stages_run(out)[n_before:]) == sorted(DOWNSTREAM_OF_DEPTH)
-    from tagmap.artifacts import load_map, read_manifest
+    from tagmap.mapdir.artifacts import load_map, read_manifest
 
     vps = load_map(out).viewpoints
     assert np.all((vps.depth_mean_m[vps.kept] >= 1.2) & (vps.depth_median_m[vps.kept] >= 1.2))
@@ -276,7 +277,7 @@ def apartment(tmp_path_factory) -> Path:
 
 
 def test_procedural_scene_with_labels_tagger_and_two_workers(apartment, tmp_path):
-    from tagmap.artifacts import load_map, read_manifest, read_proposals
+    from tagmap.mapdir.artifacts import load_map, read_manifest, read_proposals
 
     out = tmp_path / "out"
     result = _build(pipeline.BuildTagMap(scene_dir=str(apartment), out_dir=str(out)), workers=2)
@@ -387,7 +388,7 @@ def test_colmap_model_input_needs_a_scale_then_builds(shared_data, tmp_path):
     )
     result = _build(task)
     assert result.status == luigi.execution_summary.LuigiStatusCode.SUCCESS, result.summary_text
-    from tagmap.artifacts import load_map, read_manifest
+    from tagmap.mapdir.artifacts import load_map, read_manifest
 
     vps = load_map(out2).viewpoints
     assert len(vps) == 4
@@ -423,7 +424,7 @@ def test_photos_only_build_with_paths_relative_to_the_working_folder(sevenscenes
         cwd=tmp_path,
     )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
-    from tagmap.artifacts import load_map, read_manifest
+    from tagmap.mapdir.artifacts import load_map, read_manifest
 
     out = tmp_path / "out"
     manifest = read_manifest(out / "manifest.json")
@@ -439,7 +440,7 @@ def test_photos_only_build_with_paths_relative_to_the_working_folder(sevenscenes
 # --- full-size runs (make test-all) --------------------------------------------------------------
 @pytest.mark.slow
 def test_sevenscenes_all_200_frames_gt_poses(sevenscenes, tmp_path):
-    from tagmap.artifacts import load_map
+    from tagmap.mapdir.artifacts import load_map
 
     out = tmp_path / "out"
     result = _build(pipeline.BuildTagMap(scene_dir=str(sevenscenes), out_dir=str(out), tagger_threads=1))

@@ -11,7 +11,7 @@ import pytest
 from PIL import Image
 from pipeline_helpers import run_luigi, sevenscenes_subset
 
-from tagmap import workspace
+from tagmap.mapdir import workspace
 
 FINAL = ("viewpoints.parquet", "tags.parquet", "proposals.parquet", "manifest.json", "mesh.ply")
 

@@ -16,7 +16,8 @@ from pathlib import Path
 import pytest
 from pipeline_helpers import LUIGI, REPO, procedural_scene
 
-from tagmap import stages, workspace
+from tagmap import stages
+from tagmap.mapdir import workspace
 
 LUIGID = str(Path(sys.executable).with_name("luigid"))
 

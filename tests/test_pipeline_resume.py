@@ -12,7 +12,7 @@ from pathlib import Path
 import pytest
 from pipeline_helpers import LUIGI, REPO, assert_frames_equal, final_artifacts, run_luigi, sevenscenes_subset
 
-from tagmap import workspace
+from tagmap.mapdir import workspace
 
 N_FRAMES = 10
 BATCH = 2

@@ -11,8 +11,8 @@ import open3d as o3d
 import pyarrow as pa
 import pytest
 
-from tagmap import artifacts
 from tagmap.errors import InputError
+from tagmap.mapdir import artifacts
 from tagmap.posegraph import PoseGraph, build_pose_graph
 from tagmap.viewpoints import ViewpointTable
 
@@ -183,7 +183,7 @@ def test_round_trip_through_map_directory_with_mesh(tmp_path):
 def test_a_mesh_file_is_read_on_the_first_free_line_test(tmp_path):
     """PoseGraph.load (and so TagMapTools.open) leaves mesh.ply unread until a path needs it;
     then the wall blocks as it does for a mesh given as an object."""
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     A, B, D = (0, 0, 1), (2, 0, 1), (1, 1, 1)
     nodes, edges, _ = build_pose_graph(viewpoints_at([A, B, D]), mesh=wall(), radius_m=2.1)

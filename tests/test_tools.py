@@ -9,8 +9,8 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from tagmap import artifacts
 from tagmap.localization import localize_all
+from tagmap.mapdir import artifacts
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tools import TagMapTools, tool_schemas

@@ -12,11 +12,11 @@ import numpy as np
 import pytest
 from PIL import Image
 
-from tagmap import workspace
 from tagmap.cli import main
 from tagmap.errors import InputError
-from tagmap.hashing import fingerprint_inputs
 from tagmap.ingest import ingest_scene
+from tagmap.mapdir import workspace
+from tagmap.mapdir.hashing import fingerprint_inputs
 from tagmap.stages import stage_hashes
 from tagmap.stages.options import BuildOptions, IngestOptions, TaggingOptions
 
@@ -187,8 +187,8 @@ def test_out_dir_that_is_a_file_or_read_only_is_one_line(tmp_path, monkeypatch):
 
 # 6 ---------------------------------------------------------------------------------------------------
 def test_only_our_temporaries_count_and_are_removed(tmp_path):
-    from tagmap.atomic import is_stale_temporary, process_tag
-    from tagmap.publish import remove_stale_temporaries
+    from tagmap.mapdir.atomic import is_stale_temporary, process_tag
+    from tagmap.mapdir.publish import remove_stale_temporaries
 
     scene = tmp_path / "s"
     _checker(scene / "a.png")
@@ -237,8 +237,8 @@ def test_run_only_settings_are_out_of_the_hashes(tmp_path):
 def test_cli_reads_the_published_proposals_like_the_tools(tmp_path, capsys):
     from test_cli_core import small_map
 
-    from tagmap import artifacts
     from tagmap.localization import LocalizationOptions, localize_all
+    from tagmap.mapdir import artifacts
     from tagmap.tools import TagMapTools
 
     d = tmp_path / "map"
@@ -261,7 +261,7 @@ def test_cli_reads_the_published_proposals_like_the_tools(tmp_path, capsys):
 
 # 14 --------------------------------------------------------------------------------------------------
 def test_clean_removes_superseded_stage_folders_only(tmp_path):
-    from tagmap.cleanup import clean_out_dir
+    from tagmap.mapdir.cleanup import clean_out_dir
 
     out = tmp_path / "out"
     a, b, c = "ingest-aaaaaaaaaaaa", "ingest-bbbbbbbbbbbb", "ingest-cccccccccccc.partial"

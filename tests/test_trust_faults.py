@@ -18,10 +18,10 @@ import pyarrow.parquet as pq
 import pytest
 from pipeline_helpers import procedural_scene
 
-from tagmap import artifacts, integrity, publish, workspace
 from tagmap.cli import main
 from tagmap.driver import build_map
 from tagmap.errors import InputError, TagmapError
+from tagmap.mapdir import artifacts, integrity, publish, workspace
 from tagmap.stages import STAGES, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import BuildOptions
 from tagmap.tools import TagMapTools
@@ -221,7 +221,7 @@ def test_second_build_of_a_running_out_fails_naming_it(two_builds, tmp_path):
     import socket
     import subprocess
 
-    from tagmap import buildlock
+    from tagmap.mapdir import buildlock
 
     scene, out_a, _, opts_a, opts_b = two_builds
     out = tmp_path / "out"

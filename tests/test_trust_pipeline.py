@@ -9,7 +9,7 @@ import subprocess
 import pytest
 from pipeline_helpers import procedural_scene, run_luigi, stages_run
 
-from tagmap import buildlock, workspace
+from tagmap.mapdir import buildlock, workspace
 from tagmap.stages import STAGES
 
 

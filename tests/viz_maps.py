@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from tagmap import artifacts
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 

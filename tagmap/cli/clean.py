@@ -35,7 +35,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagmap.cleanup import clean_out_dir
+    from tagmap.mapdir.cleanup import clean_out_dir
 
     result = clean_out_dir(args.out_dir, dry_run=args.dry_run, unlock=args.unlock, caches=args.caches)
     if args.json:

@@ -26,8 +26,8 @@ def summarize(map_dir: str | Path) -> dict:
     """Everything `tagmap info` prints, as a JSON-serialisable dict."""
     import pyarrow.parquet as pq
 
-    from tagmap import artifacts
     from tagmap.files import local_path
+    from tagmap.mapdir import artifacts
 
     d = Path(map_dir)
     tm = artifacts.load_map(d)
@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_geometry(s: dict) -> None:
     """The metric scale, world up and geometry report of the manifest (maps built before have none)."""
-    from tagmap.integrity import describe_geometry, describe_metric_scale
+    from tagmap.mapdir.integrity import describe_geometry, describe_metric_scale
 
     metric, geometry, up = s.get("metric_scale"), s.get("geometry"), s.get("world_up")
     if isinstance(metric, dict):

@@ -127,10 +127,10 @@ def run(args: argparse.Namespace) -> int:
 
 
 def _localize_all(args: argparse.Namespace, d) -> int:
-    from tagmap import artifacts
     from tagmap.errors import InputError
     from tagmap.localization import localize_all
-    from tagmap.publish import republish_proposals
+    from tagmap.mapdir import artifacts
+    from tagmap.mapdir.publish import republish_proposals
 
     params = recompute_params(args, d, allowed=True)
     tm = artifacts.load_map(d)

@@ -30,8 +30,8 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.cli.ask import one_blas_thread
 
     one_blas_thread()
-    from tagmap import artifacts
     from tagmap.llm.mcp_server import serve
+    from tagmap.mapdir import artifacts
 
     artifacts.load_map(args.map_dir)  # a bad MAP fails here, with one line, before serving
     serve(args.map_dir)

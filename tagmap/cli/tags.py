@@ -23,7 +23,7 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
     from tagmap.names import printable
 
     tm = artifacts.load_map(args.map_dir)

@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from tagmap.errors import InputError
-    from tagmap.integrity import verify_map
+    from tagmap.mapdir.integrity import verify_map
     from tagmap.names import printable
 
     d = Path(args.map_dir)
@@ -48,7 +48,7 @@ def run(args: argparse.Namespace) -> int:
         if ok:
             print(f"{d}: consistent")
         else:
-            from tagmap.integrity import rebuild_hint
+            from tagmap.mapdir.integrity import rebuild_hint
 
             print(f"{d}: {n_bad} of {len(checks)} checks failed; {rebuild_hint(d)}")
     return 0 if ok else 1

@@ -109,7 +109,7 @@ def run_ablations(
                 entry[kind] = build_report(pool(per_variant[v.name][kind]), kind)
         variants_out[v.name] = entry
     if out_dir is not None:
-        from tagmap.atomic import write_text_atomic
+        from tagmap.mapdir.atomic import write_text_atomic
 
         out = Path(out_dir)
         out.mkdir(parents=True, exist_ok=True)

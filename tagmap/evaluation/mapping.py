@@ -18,10 +18,10 @@ from pathlib import Path
 import numpy as np
 import pyarrow as pa
 
-from tagmap import artifacts
 from tagmap.depth import depth_statistics
 from tagmap.filters import DEFAULT_MIN_DEPTH_M, CropEnsemble, crop_input, depth_filter
 from tagmap.localization import LocalizationOptions, localize_all
+from tagmap.mapdir import artifacts
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 from tagmap.surface import GridLayout, encode_depth_grid
 from tagmap.tag_map import TagMap

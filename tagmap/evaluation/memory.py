@@ -24,7 +24,7 @@ from pathlib import Path
 
 import numpy as np
 
-from tagmap import artifacts
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 
 EMBEDDING_DIM = 768
@@ -148,9 +148,9 @@ def compare_scenes(
     their dense surface samples at one point per 5 cm voxel)."""
     import json
 
-    from tagmap.atomic import write_text_atomic
     from tagmap.evaluation.mapping import build_map
     from tagmap.evaluation.scannet import read_mmdet3d
+    from tagmap.mapdir.atomic import write_text_atomic
     from tagmap.scenes.scene_folder import read_scene_folder
 
     out = Path(out_dir)

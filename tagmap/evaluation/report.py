@@ -19,8 +19,8 @@ import math
 from collections.abc import Mapping, Sequence
 from pathlib import Path
 
-from tagmap.atomic import json_default, write_text_atomic
 from tagmap.evaluation.metrics import ClassDistances, precision_recall, thresholds_for
+from tagmap.mapdir.atomic import json_default, write_text_atomic
 from tagmap.viz.plotting import plot_precision_recall  # noqa: F401  (the one plotting module; kept importable here)
 
 # The paper's Tag Map rows (RAM, Matterport3D; tables 1 and 2): reference for comparisons.

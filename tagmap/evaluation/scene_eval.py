@@ -147,7 +147,7 @@ def load_or_localize_proposals(map_dir: str | Path, params=None) -> pa.Table:
     """``proposals.parquet`` of the map directory (``params`` None), or every tag of its tag map
     localized now with ``params`` (None and no proposals.parquet: the parameters the map's
     manifest records, as ``TagMapTools`` and ``tagmap localize`` use them)."""
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     d = Path(map_dir)
     if params is None and (d / artifacts.PROPOSALS_FILE).is_file():

@@ -29,10 +29,10 @@ from pathlib import Path
 import numpy as np
 import open3d as o3d
 
-from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
 from tagmap.evaluation.ground_truth import read_nyu40_table
 from tagmap.evaluation.scannet import HEAD_HEIGHT_M, MMDet3DScene, read_mmdet3d
+from tagmap.mapdir.atomic import replace_dir
 from tagmap.scenes.scene_folder import (
     SceneInstance,
     as_box,

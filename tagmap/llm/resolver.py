@@ -136,7 +136,7 @@ class TagResolver:
 
     @staticmethod
     def _write_cache(path: Path, a: np.ndarray) -> None:
-        from tagmap.atomic import atomic_path
+        from tagmap.mapdir.atomic import atomic_path
 
         try:
             with atomic_path(path, suffix=".npy") as tmp:

@@ -128,8 +128,8 @@ def build_query_map(
     vocabulary: str | os.PathLike | None = None,
 ) -> Path:
     """Write the synthetic map to ``out_dir`` (a normal map directory) and return its path."""
-    from tagmap import artifacts
     from tagmap.localization import localize_all
+    from tagmap.mapdir import artifacts
     from tagmap.posegraph import build_pose_graph
     from tagmap.tag_map import TagMap
     from tagmap.viewpoints import ViewpointTable, look_at
@@ -251,7 +251,7 @@ def build_query_map(
     artifacts.write_proposals(d / artifacts.PROPOSALS_FILE, localize_all(tm))
     nodes, edges, _info = build_pose_graph(vt, mesh=None, radius_m=2.0)
     artifacts.write_pose_graph(d, nodes, edges)
-    from tagmap.atomic import write_text_atomic
+    from tagmap.mapdir.atomic import write_text_atomic
 
     write_text_atomic(d / "truth.json", json.dumps({"seed": int(seed), "boxes": boxes}, indent=1) + "\n")
     return d

@@ -31,11 +31,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from tagmap import artifacts
 from tagmap.errors import TagmapError
 from tagmap.localization.engine import Candidates, Engine, TagRecipe, recipe
 from tagmap.localization.fast import GridEngine
 from tagmap.localization.options import LocalizationOptions
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 
 GRID = GridEngine()  # the library's engine

@@ -81,7 +81,7 @@ def read_record(name: str) -> dict[str, Any] | None:
 
 
 def write_record(name: str, record: dict[str, Any]) -> Path:
-    from tagmap.atomic import atomic_path
+    from tagmap.mapdir.atomic import atomic_path
 
     path = record_path(name)
     with atomic_path(path) as tmp:

@@ -22,8 +22,8 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import write_text_atomic
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import write_text_atomic
 from tagmap.names import normalise_whitespace, tag_name
 from tagmap.viewpoints import Intrinsics, check_rigid
 

@@ -115,7 +115,7 @@ def recorded_summary(stage_dir: str | Path) -> dict[str, Any]:
     """The ``result`` a finished stage recorded in its ``stage.json`` (empty when there is none)."""
     import json
 
-    from tagmap.workspace import STAGE_RECORD
+    from tagmap.mapdir.workspace import STAGE_RECORD
 
     p = Path(stage_dir) / STAGE_RECORD
     return json.loads(p.read_text()).get("result", {}) if p.is_file() else {}
@@ -126,7 +126,7 @@ def hash_values(stage: str, options: Any, scene_dir: str | os.PathLike | None = 
     and its input fingerprint (an edited scene re-ingests, so everything downstream rebuilds)."""
     values = dict(options.hash_dict())
     if stage == "ingest":
-        from tagmap.hashing import fingerprint_inputs
+        from tagmap.mapdir.hashing import fingerprint_inputs
 
         scene = Path(scene_dir or ".").resolve()
         values["scene_dir"] = str(scene)
@@ -145,7 +145,7 @@ def stage_hashes(
     ``options``: per stage name, its options object, or a ``TagmapError`` when the options could
     not be built (the hash then covers the error; the stage reports it when it runs).
     """
-    from tagmap.hashing import config_hash
+    from tagmap.mapdir.hashing import config_hash
 
     hashes: dict[str, str] = {}
     needed = {s for st in stages for s in upstream_closure(st)}
@@ -160,6 +160,6 @@ def stage_hashes(
 
 def run_hash(hashes: Mapping[str, str]) -> str:
     """The hash of a whole build: what ``build-status.json`` says is published."""
-    from tagmap.hashing import config_hash
+    from tagmap.mapdir.hashing import config_hash
 
     return config_hash("build", {}, {s: hashes[s] for s in STAGES})

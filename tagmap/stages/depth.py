@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import write_json_atomic
+from tagmap.mapdir.atomic import write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import DepthOptions
 
@@ -27,7 +27,7 @@ class Outputs(StageOutputs):
     record_json: Path = stage_file(RECORD_FILE)
 
     def viewpoints(self):
-        from tagmap.artifacts import read_viewpoints
+        from tagmap.mapdir.artifacts import read_viewpoints
 
         return read_viewpoints(self.viewpoints_parquet)
 
@@ -39,9 +39,9 @@ def read(stage_dir: Path) -> Outputs:
 def run(options: DepthOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     from dataclasses import replace
 
-    from tagmap.artifacts import write_viewpoints
     from tagmap.depth import DEFAULT_FAR_M, viewpoint_depth_stats
     from tagmap.filters import depth_filter_arrays
+    from tagmap.mapdir.artifacts import write_viewpoints
     from tagmap.surface import GridLayout
 
     frames = inputs["ingest"].frames()

@@ -22,7 +22,7 @@ class Outputs(StageOutputs):
     tags_parquet: Path = stage_file(TAGS_FILE)
 
     def tag_map(self):
-        from tagmap.artifacts import read_tag_map
+        from tagmap.mapdir.artifacts import read_tag_map
 
         return read_tag_map(self.viewpoints_parquet, self.tags_parquet)
 
@@ -33,7 +33,7 @@ def read(stage_dir: Path) -> Outputs:
 
 def run(options: ExportOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     """Join the filtered viewpoints and the tag rows into the map's Parquet files."""
-    from tagmap.artifacts import write_tags, write_viewpoints
+    from tagmap.mapdir.artifacts import write_tags, write_viewpoints
     from tagmap.tag_map import TagMap
 
     viewpoints = inputs["depth"].viewpoints()

@@ -9,7 +9,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tagmap.atomic import write_json_atomic
+from tagmap.mapdir.atomic import write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import PoseGraphOptions
 
@@ -31,7 +31,7 @@ def read(stage_dir: Path) -> Outputs:
 
 
 def run(options: PoseGraphOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
-    from tagmap.artifacts import write_table
+    from tagmap.mapdir.artifacts import write_table
     from tagmap.posegraph import build_pose_graph
 
     viewpoints = inputs["depth"].viewpoints()

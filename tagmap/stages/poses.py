@@ -27,8 +27,8 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import atomic_path, write_json_atomic
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import atomic_path, write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import POSE_MODES, SfmOptions
 
@@ -48,7 +48,7 @@ class Outputs(StageOutputs):
     sparse_dir: Path = stage_file(SPARSE_DIR)
 
     def viewpoints(self):
-        from tagmap.artifacts import read_viewpoints
+        from tagmap.mapdir.artifacts import read_viewpoints
 
         return read_viewpoints(self.poses_parquet)
 
@@ -373,7 +373,7 @@ def _metric_planes(planes, metres_per_unit: float):
 
 def run_poses(frames, out_stage: Path, options: SfmOptions, final_dir: Path | None = None, log=print) -> dict:
     """Camera poses of ``frames`` into ``out_stage``; returns the record written to ``poses.json``."""
-    from tagmap.artifacts import write_viewpoints
+    from tagmap.mapdir.artifacts import write_viewpoints
 
     if options.poses not in POSE_MODES:
         raise InputError(f"--poses {options.poses!r}: unknown; use one of {', '.join(POSE_MODES)}")

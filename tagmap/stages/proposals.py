@@ -7,8 +7,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from tagmap.atomic import write_json_atomic
 from tagmap.localization.options import LocalizationOptions
+from tagmap.mapdir.atomic import write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
 
 UPSTREAM = ("export",)
@@ -27,8 +27,8 @@ def read(stage_dir: Path) -> Outputs:
 
 
 def run(options: LocalizationOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
-    from tagmap.artifacts import write_proposals
     from tagmap.localization import localize_all
+    from tagmap.mapdir.artifacts import write_proposals
 
     tag_map = inputs["export"].tag_map()
     table = localize_all(tag_map, options, progress=True)

@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
 from tagmap.errors import InputError, TagmapError
+from tagmap.mapdir.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
 from tagmap.names import tag_name
 from tagmap.stages import Progress, StageContext, StageOutputs, stage_file
 from tagmap.stages.options import TaggingOptions

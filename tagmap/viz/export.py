@@ -33,8 +33,8 @@ from pathlib import Path
 import numpy as np
 
 import tagmap
-from tagmap.atomic import atomic_path
 from tagmap.errors import InputError, TagmapError
+from tagmap.mapdir.atomic import atomic_path
 from tagmap.viz.scene import (
     BOX_EDGES,
     FRUSTUM_DEPTH_M,

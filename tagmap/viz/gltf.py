@@ -12,7 +12,7 @@ from typing import Any
 import numpy as np
 
 import tagmap
-from tagmap.atomic import atomic_path
+from tagmap.mapdir.atomic import atomic_path
 from tagmap.viz.export import FRUSTUM_RGB, GRAPH_RGB, MESH_RGB, PATH_RGB, ExportContent
 from tagmap.viz.scene import BOX_EDGES, FRUSTUM_EDGES, box_corners, up_basis
 

@@ -46,7 +46,7 @@ def _pyplot():
 
 def save(fig: Any, path: str | Path) -> Path:
     """Write ``fig`` as PNG atomically and close it."""
-    from tagmap.atomic import save_figure_atomic
+    from tagmap.mapdir.atomic import save_figure_atomic
 
     plt = _pyplot()
     save_figure_atomic(fig, path)

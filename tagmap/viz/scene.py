@@ -21,8 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from tagmap import artifacts
 from tagmap.errors import InputError
+from tagmap.mapdir import artifacts
 
 # Frusta are drawn this deep (metres) unless a command says otherwise: a far plane of several
 # metres per camera would hide the scene.

@@ -306,7 +306,7 @@ def build_view(
 
 def write_view(scene: MapScene, path: str | os.PathLike, **kw) -> dict:
     """Write the page atomically; returns ``build_view``'s info plus ``path``."""
-    from tagmap.atomic import write_text_atomic
+    from tagmap.mapdir.atomic import write_text_atomic
 
     page, info = build_view(scene, **kw)
     write_text_atomic(path, page)

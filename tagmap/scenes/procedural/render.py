@@ -11,8 +11,8 @@ from pathlib import Path
 
 import numpy as np
 
-from tagmap.atomic import replace_dir
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import replace_dir
 from tagmap.raycast import raycasting_scene
 from tagmap.scenes.procedural.apartment import generate_apartment
 from tagmap.scenes.procedural.geometry import MAX_ORBIT_M

@@ -245,7 +245,7 @@ def convert_to_weights_only(source: str | Path, target: str | Path, drop_caption
     """Unpickle ``source`` fully (runs code from the file: only on the user's explicit trust) and
     write its model tensors as ``{"model": state_dict}`` to ``target``, atomically; checks that
     ``target`` loads weights-only. Returns (tensors written, captioning tensors dropped)."""
-    from tagmap.atomic import atomic_path
+    from tagmap.mapdir.atomic import atomic_path
 
     source, target = Path(source), Path(target)
     try:

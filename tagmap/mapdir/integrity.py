@@ -63,7 +63,7 @@ def file_entry(path: str | os.PathLike) -> dict[str, Any]:
 # --- the manifest's view ------------------------------------------------------------------------------
 def read_manifest_quiet(map_dir: Path) -> dict | None:
     """The manifest as a dict, None when absent; unreadable JSON raises one line."""
-    from tagmap.artifacts import read_manifest
+    from tagmap.mapdir.artifacts import read_manifest
 
     return read_manifest(map_dir / MANIFEST_FILE)
 
@@ -189,7 +189,7 @@ def check_one_run(map_dir: str | os.PathLike, run_hashes: Mapping[str, str | Non
 # --- waiting for a build that is publishing -------------------------------------------------------------
 def publishing_now(map_dir: str | os.PathLike) -> bool:
     """A live build is publishing into ``map_dir`` right now (its lock says so)."""
-    from tagmap import buildlock
+    from tagmap.mapdir import buildlock
 
     try:
         return buildlock.publishing(map_dir)
@@ -213,7 +213,7 @@ def consistent(map_dir: str | os.PathLike, read: Callable[[], T], wait_s: float 
 # --- verify: every check of a map directory --------------------------------------------------------------
 def verify_map(map_dir: str | os.PathLike) -> list[dict[str, Any]]:
     """Every check ``tagmap verify`` prints: ``{"check", "ok", "message"}`` per check, in order."""
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     d = Path(map_dir)
     checks: list[dict[str, Any]] = []

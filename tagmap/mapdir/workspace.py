@@ -35,14 +35,14 @@ from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
 
-from tagmap.atomic import (
+from tagmap.errors import InputError
+from tagmap.mapdir.atomic import (
     json_default,
     remove_stale_temporaries,
     write_json_atomic,
     write_text_atomic,
 )
-from tagmap.errors import InputError
-from tagmap.hashing import HASH_LENGTH
+from tagmap.mapdir.hashing import HASH_LENGTH
 
 STAGES_DIR = "stages"
 STAGE_RECORD = "stage.json"
@@ -75,7 +75,7 @@ def _utc_now() -> str:
 def temporary_path(final: str | os.PathLike) -> Path:
     """A hidden temporary beside ``final`` named by this process (``.NAME.tmp-<host>-<pid>-<id>``):
     a later run removes it only when that process is dead (``tagmap.atomic.is_stale_temporary``)."""
-    from tagmap.atomic import process_tag
+    from tagmap.mapdir.atomic import process_tag
 
     final = Path(final)
     return final.parent / f".{final.name}.tmp-{process_tag()}-{uuid.uuid4().hex[:6]}"
@@ -143,7 +143,7 @@ def foreign_entries(out_dir: str | os.PathLike, limit: int = 1) -> list[Path]:
 def is_stage_entry(path: Path) -> bool:
     """An entry of ``OUT/stages/`` this pipeline made: a stage folder ``<stage>-<hash>`` with its
     ``stage.json``, its ``.partial`` work folder, or one of the pipeline's temporaries."""
-    from tagmap.atomic import parse_temporary
+    from tagmap.mapdir.atomic import parse_temporary
     from tagmap.stages import STAGES
 
     if parse_temporary(path.name) is not None:
@@ -157,7 +157,7 @@ def is_stage_entry(path: Path) -> bool:
 
 def is_cache_entry(path: Path) -> bool:
     """A file of ``OUT/cache/`` tagmap wrote (``CACHE_FILES``, or a temporary of one)."""
-    from tagmap.atomic import parse_temporary
+    from tagmap.mapdir.atomic import parse_temporary
 
     parsed = parse_temporary(path.name)
     name = parsed[0] if parsed is not None else path.name
@@ -179,7 +179,7 @@ def reusable_failed_out(out_dir: str | os.PathLike) -> bool:
 def clear_stage_folders(out_dir: str | os.PathLike) -> list[Path]:
     """Remove OUT's stage folders (each renamed to a temporary first, so a kill never leaves a
     folder that looks complete with files missing); temporaries of live processes are kept."""
-    from tagmap.atomic import is_stale_temporary, parse_temporary
+    from tagmap.mapdir.atomic import is_stale_temporary, parse_temporary
 
     stages = Path(out_dir) / STAGES_DIR
     removed = []
@@ -236,7 +236,7 @@ def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fing
 
 
 def _is_our_temporary(name: str) -> bool:
-    from tagmap.atomic import parse_temporary
+    from tagmap.mapdir.atomic import parse_temporary
 
     parsed = parse_temporary(name)
     return parsed is not None and parsed[0] in (*BOOKKEEPING, *FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE)
@@ -265,8 +265,8 @@ def prepare_out_dir(
     ``reusable_failed_out``), this build registered in its lock (``run``: the build's identity;
     another running build is refused), the scene claimed (a failed build's stage folders removed),
     dead runs' temporaries cleared."""
-    from tagmap import buildlock
-    from tagmap.hashing import fingerprint_inputs
+    from tagmap.mapdir import buildlock
+    from tagmap.mapdir.hashing import fingerprint_inputs
 
     out = check_writable_out_dir(out_dir)
     fingerprint = fingerprint_inputs(scene_dir)
@@ -322,7 +322,7 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
 
 def remove_stale_stage_temporaries(out_dir: str | os.PathLike) -> list[Path]:
     """Remove temporary stage folders of dead processes on this host (left by a kill)."""
-    from tagmap.atomic import remove_dead_temporaries
+    from tagmap.mapdir.atomic import remove_dead_temporaries
 
     return remove_dead_temporaries(Path(out_dir) / STAGES_DIR)  # others' processes' are left alone
 
@@ -345,7 +345,7 @@ def run_stage(
     ``note(message)``: shows a stage's notes to the user (the build log records them always);
     ``progress(done, total, message)``: for a scheduler's UI.
     """
-    from tagmap.hashing import STAGE_FORMAT_VERSION
+    from tagmap.mapdir.hashing import STAGE_FORMAT_VERSION
     from tagmap.stages import StageContext, hash_values, stage_module
 
     module = stage_module(stage)
@@ -384,7 +384,7 @@ def partial_dir(out_dir: str | os.PathLike, stage: str, stage_hash: str) -> Path
 # --- build log and status -------------------------------------------------------------------------
 def append_build_log(out_dir: str | os.PathLike, stage: str, stage_hash: str, event: str, **info: Any) -> None:
     """Append one JSON line to OUT/build-log.jsonl (which stage ran, where, when)."""
-    from tagmap.hashing import canonical_json
+    from tagmap.mapdir.hashing import canonical_json
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -441,7 +441,7 @@ def read_build_status(out_dir: str | os.PathLike) -> dict | None:
 
 def is_published(out_dir: str | os.PathLike, run_hash: str) -> bool:
     """OUT holds the final artifacts of exactly this configuration, consistent (``tagmap.publish``)."""
-    from tagmap.publish import is_published as published
+    from tagmap.mapdir.publish import is_published as published
 
     return published(out_dir, run_hash)
 
@@ -468,12 +468,12 @@ def leftover_temporaries(out_dir: str | os.PathLike) -> list[Path]:
 # --- publishing (tagmap.publish) -------------------------------------------------------------------
 def publish_map(*args: Any, **kwargs: Any) -> None:
     """Publish a finished build into OUT: see :func:`tagmap.publish.publish_map`."""
-    from tagmap.publish import publish_map as publish
+    from tagmap.mapdir.publish import publish_map as publish
 
     publish(*args, **kwargs)
 
 
 def build_run_manifest(*args: Any, **kwargs: Any) -> dict:
-    from tagmap.publish import build_run_manifest as build
+    from tagmap.mapdir.publish import build_run_manifest as build
 
     return build(*args, **kwargs)

@@ -19,10 +19,10 @@ import shutil
 from pathlib import Path
 from typing import Any
 
-from tagmap import buildlock
-from tagmap.atomic import is_stale_temporary
 from tagmap.errors import InputError
-from tagmap.workspace import (
+from tagmap.mapdir import buildlock
+from tagmap.mapdir.atomic import is_stale_temporary
+from tagmap.mapdir.workspace import (
     CACHE_DIR,
     MANIFEST_FILE,
     SCENE_RECORD,
@@ -43,7 +43,7 @@ def clean_out_dir(
     out_dir: str | os.PathLike, *, dry_run: bool = False, unlock: bool = False, caches: bool = False
 ) -> dict[str, Any]:
     """Clean OUT (module docstring); returns ``{"removed": [...], "bytes": n, "unlocked": [...]}``."""
-    from tagmap.artifacts import read_manifest
+    from tagmap.mapdir.artifacts import read_manifest
 
     out = Path(out_dir)
     if not out.is_dir():

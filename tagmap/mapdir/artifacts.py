@@ -24,8 +24,8 @@ import pyarrow as pa
 import pyarrow.parquet as pq
 
 import tagmap
-from tagmap.atomic import atomic_path, json_default, write_text_atomic
 from tagmap.errors import InputError, SchemaError
+from tagmap.mapdir.atomic import atomic_path, json_default, write_text_atomic
 from tagmap.resources import schemas_dir
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import COLUMN_ORDER, ViewpointTable
@@ -222,8 +222,8 @@ def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
     """One artifact, checked: a readable Parquet file of this artifact and a schema version this
     tagmap reads, its bytes as the manifest beside it lists them (tagmap.integrity), the columns
     cast to the schema. The run hash it carries stays in the returned table's metadata."""
-    from tagmap import integrity
     from tagmap.files import read_regular
+    from tagmap.mapdir import integrity
 
     path = Path(path)
     if not path.exists():
@@ -330,7 +330,7 @@ def write_viewpoints(path: str | os.PathLike, vt: ViewpointTable) -> Path:
 def read_viewpoints(path: str | os.PathLike) -> ViewpointTable:
     """The viewpoints of ``path``, values checked (``tagmap.artifact_checks``); ``run_hash``: the
     build that published the file, if any."""
-    from tagmap.artifact_checks import check_viewpoints
+    from tagmap.mapdir.artifact_checks import check_viewpoints
 
     table = read_table(path, "viewpoints")
     try:
@@ -383,7 +383,7 @@ def write_proposals(path: str | os.PathLike, table: pa.Table) -> Path:
 
 
 def read_proposals(path: str | os.PathLike) -> pa.Table:
-    from tagmap.artifact_checks import check_proposals
+    from tagmap.mapdir.artifact_checks import check_proposals
 
     table = read_table(path, "proposals")
     check_proposals(table, path)
@@ -403,8 +403,8 @@ def read_pose_graph(map_dir: str | os.PathLike) -> tuple[pa.Table, pa.Table] | N
         return None
     if not e.exists():
         raise InputError(f"{e}: missing; a pose graph needs both {n.name} and {e.name}")
-    from tagmap import integrity
-    from tagmap.artifact_checks import check_pose_graph
+    from tagmap.mapdir import integrity
+    from tagmap.mapdir.artifact_checks import check_pose_graph
 
     def read() -> tuple[pa.Table, pa.Table]:
         nodes, edges = read_table(n, "pose_graph_nodes"), read_table(e, "pose_graph_edges")
@@ -473,7 +473,7 @@ def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = 
     """Write ``viewpoints.parquet``, ``tags.parquet`` and (when given) ``manifest.json``, last,
     listing the two files' sha256 and size (``files``), so loaders can check the map as a unit
     (``tagmap.integrity``). The files carry no run hash: that is the pipeline's (``tagmap.publish``)."""
-    from tagmap.integrity import file_entry
+    from tagmap.mapdir.integrity import file_entry
 
     d = Path(map_dir)
     d.mkdir(parents=True, exist_ok=True)
@@ -494,7 +494,7 @@ def load_map(map_dir: str | os.PathLike) -> TagMap:
     """Load the tag map of a map directory (viewpoints + tags), checked as one published map
     (``tagmap.integrity``: file hashes against the manifest, one run hash, valid values); a map
     without a manifest (another tool's) loads with a warning."""
-    from tagmap import integrity
+    from tagmap.mapdir import integrity
 
     d = Path(map_dir)
     if not d.is_dir():
@@ -504,7 +504,7 @@ def load_map(map_dir: str | os.PathLike) -> TagMap:
 
 def read_tag_map(viewpoints_path: str | os.PathLike, tags_path: str | os.PathLike) -> TagMap:
     """A tag map from two files anywhere (a stage folder's), values checked; no map-level checks."""
-    from tagmap.artifact_checks import check_tags
+    from tagmap.mapdir.artifact_checks import check_tags
 
     vt = read_viewpoints(viewpoints_path)
     tags = read_table(tags_path, "tags")
@@ -513,8 +513,8 @@ def read_tag_map(viewpoints_path: str | os.PathLike, tags_path: str | os.PathLik
 
 
 def _load_map(d: Path) -> TagMap:
-    from tagmap import integrity
-    from tagmap.artifact_checks import check_tags
+    from tagmap.mapdir import integrity
+    from tagmap.mapdir.artifact_checks import check_tags
 
     vt = read_viewpoints(d / VIEWPOINTS_FILE)
     tags = read_table(d / TAGS_FILE, "tags")

@@ -17,8 +17,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tagmap.atomic import json_default
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import json_default
 
 # 1: the first pipeline; 2: options objects (issue 11): per-stage options, the tagger's
 # implementation version and registered checkpoint sha256 in the tagging hash, tagger threads out;

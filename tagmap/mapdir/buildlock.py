@@ -31,8 +31,8 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
-from tagmap.atomic import pid_alive
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import pid_alive
 
 LOCK_FILE = "build.lock"
 LOCAL = "local"

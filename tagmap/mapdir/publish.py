@@ -22,11 +22,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tagmap import buildlock
-from tagmap.atomic import json_default, remove_dead_temporaries, replace_dir
 from tagmap.files import local_path
-from tagmap.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
-from tagmap.workspace import (
+from tagmap.mapdir import buildlock
+from tagmap.mapdir.atomic import json_default, remove_dead_temporaries, replace_dir
+from tagmap.mapdir.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
+from tagmap.mapdir.workspace import (
     FINAL_DIRS,
     FINAL_FILES,
     MANIFEST_FILE,
@@ -50,9 +50,9 @@ def build_run_manifest(
     stage_hashes: Mapping[str, str],
 ) -> dict:
     """The manifest of a build: every stage's options, the tagger, inputs, scale and world up."""
-    from tagmap import artifacts
-    from tagmap.artifacts import CONVENTIONS, build_manifest
-    from tagmap.hashing import fingerprint_inputs
+    from tagmap.mapdir import artifacts
+    from tagmap.mapdir.artifacts import CONVENTIONS, build_manifest
+    from tagmap.mapdir.hashing import fingerprint_inputs
 
     frames = outputs["ingest"].frames()
     poses_record = outputs["poses"].record()
@@ -181,7 +181,7 @@ def publish_map(
     """Publish a finished build (module docstring). ``outputs``: every stage's ``Outputs``;
     ``options``: every stage's ``Options.to_dict()``; ``owner``: the lock's owner of this build
     (default this process); ``prune``: remove superseded stage folders afterwards."""
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     out = Path(out_dir)
     owner = owner or buildlock.Owner.this_process()
@@ -252,8 +252,8 @@ def is_published(out_dir: str | os.PathLike, run_hash: str) -> bool:
     ok with this run hash, the manifest is of this run and lists file hashes, and every listed
     file has its listed size (Parquet files: and carry the run hash). A map left mixed by a kill,
     or one published by an older tagmap (no file hashes), is not: the build republishes it."""
-    from tagmap.artifacts import read_manifest
     from tagmap.errors import TagmapError
+    from tagmap.mapdir.artifacts import read_manifest
 
     out = Path(out_dir)
     status = read_build_status(out)
@@ -324,9 +324,9 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
 
     import pyarrow.parquet as pq
 
-    from tagmap import artifacts
-    from tagmap.hashing import config_hash
-    from tagmap.integrity import warn_once
+    from tagmap.mapdir import artifacts
+    from tagmap.mapdir.hashing import config_hash
+    from tagmap.mapdir.integrity import warn_once
 
     d = Path(map_dir)
     target = d / artifacts.PROPOSALS_FILE
