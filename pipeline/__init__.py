@@ -70,7 +70,7 @@ from pipeline.tasks import (
     Tagging,
 )
 from tagmap.errors import TagmapError
-from tagmap.mapdir import workspace
+from tagmap.mapdir import publish, workspace
 from tagmap.stages import STAGES, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import STAGE_OPTIONS
 
@@ -124,7 +124,7 @@ class PublishedTarget(luigi.Target):
         self.run_hash = run_hash
 
     def exists(self) -> bool:
-        return workspace.is_published(self.out_dir, self.run_hash)
+        return publish.is_published(self.out_dir, self.run_hash)
 
 
 class BuildTagMap(SceneTask, stage_parameters()):
@@ -159,7 +159,7 @@ class BuildTagMap(SceneTask, stage_parameters()):
             options[stage] = opts.to_dict()
         hashes = self.stage_hashes
         owner = self.lock_owner()
-        workspace.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes), owner=owner)
+        publish.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes), owner=owner)
         self.set_status_message("done")
 
 

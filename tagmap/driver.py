@@ -22,7 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from tagmap.errors import TagmapError
-from tagmap.stages import STAGES, UPSTREAM, run_hash, stage_hashes, stage_module
+from tagmap.stages import STAGES, UPSTREAM, run_hash, run_stage, stage_hashes, stage_module
 from tagmap.stages.options import BuildOptions
 
 
@@ -39,14 +39,14 @@ def build_map(
     users can act on raise :class:`~tagmap.errors.TagmapError` (one line) after recording the
     failure in ``build-status.json`` of an OUT this scene owns.
     """
-    from tagmap.mapdir import buildlock, workspace
+    from tagmap.mapdir import buildlock, publish, workspace
 
     options = options or BuildOptions()
     out = Path(out_dir)
     stage_options = options.stages()
     hashes = stage_hashes(scene_dir, stage_options)
     published = run_hash(hashes)
-    if workspace.is_published(out, published):
+    if publish.is_published(out, published):
         return out
     owner = buildlock.Owner.this_process()
     try:
@@ -59,7 +59,7 @@ def build_map(
                 continue
             upstream = {u: hashes[u] for u in UPSTREAM[stage]}
             inputs = {u: outputs[u] for u in UPSTREAM[stage]}
-            outputs[stage] = workspace.run_stage(
+            outputs[stage] = run_stage(
                 out,
                 scene_dir,
                 stage,
@@ -69,7 +69,7 @@ def build_map(
                 inputs,
                 note=note or _print_note,
             )
-        workspace.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published, owner=owner)
+        publish.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published, owner=owner)
     except buildlock.BuildLockedError:
         raise  # the running build's OUT: its status is not ours to write
     except TagmapError as exc:

@@ -253,7 +253,9 @@ class TriangleGrid:
         if not p.is_file():
             raise InputError(f"{p}: mesh not found")
         st = p.stat()
-        listed = (integrity.listed_files(integrity.read_manifest_quiet(p.parent)) or {}).get(p.name, {})
+        listed = (integrity.listed_files(integrity.read_manifest(p.parent / integrity.MANIFEST_FILE)) or {}).get(
+            p.name, {}
+        )
         stamp = {"format": GRID_FORMAT, "bytes": st.st_size, "mtime_ns": st.st_mtime_ns, "sha256": listed.get("sha256")}
         digest = str(listed.get("sha256") or f"{st.st_size}-{st.st_mtime_ns}")[:16]
         cache = cache_dir / f"mesh_grid-{digest}.npz" if cache_dir is not None else None

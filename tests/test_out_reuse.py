@@ -74,13 +74,13 @@ def test_a_file_the_pipeline_did_not_make_blocks_reuse(tmp_path, foreign):
 
 def test_only_pipeline_files_predicate(tmp_path):
     out = tmp_path / "out"
-    assert workspace.pipeline_files_only(out)  # nothing there
+    assert not workspace.foreign_entries(out)  # nothing there
     a = _scene(tmp_path / "a", "A")
     _failed_out(out, a)
     (out / "cache").mkdir()
     (out / "cache" / "tag_embeddings-minilm-abc.npy").write_bytes(b"")
     (out / "viewpoints.parquet").write_bytes(b"")
-    assert workspace.pipeline_files_only(out)
+    assert not workspace.foreign_entries(out)
     (out / "stages" / "ingest-short").mkdir()  # not a stage folder's name
     assert workspace.foreign_entries(out) == [out / "stages" / "ingest-short"]
 

@@ -210,7 +210,7 @@ def test_sevenscenes_gt_poses_end_to_end(kitchen20, kitchen_map):
 
 def test_info_and_verify_show_the_metric_scale_and_geometry(kitchen_map, capsys):
     from tagmap.cli import main
-    from tagmap.mapdir.integrity import geometry_checks
+    from tagmap.mapdir.verify import geometry_checks
 
     out, _ = kitchen_map
     manifest = json.loads((out / "manifest.json").read_text())

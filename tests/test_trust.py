@@ -17,7 +17,7 @@ from tagmap.errors import InputError
 from tagmap.ingest import ingest_scene
 from tagmap.mapdir import workspace
 from tagmap.mapdir.hashing import fingerprint_inputs
-from tagmap.stages import stage_hashes
+from tagmap.stages import run_stage, stage_hashes
 from tagmap.stages.options import BuildOptions, IngestOptions, TaggingOptions
 
 
@@ -46,7 +46,7 @@ def _radial_model(shared_data, scene, name_of=None):
 def _run_ingest(scene, out, options=None):
     options = options or BuildOptions()
     h = stage_hashes(scene, options.stages())["ingest"]
-    return workspace.run_stage(out, scene, "ingest", h, options.stages()["ingest"], {}, {}).frames(), h
+    return run_stage(out, scene, "ingest", h, options.stages()["ingest"], {}, {}).frames(), h
 
 
 # 1 ---------------------------------------------------------------------------------------------------
@@ -187,8 +187,8 @@ def test_out_dir_that_is_a_file_or_read_only_is_one_line(tmp_path, monkeypatch):
 
 # 6 ---------------------------------------------------------------------------------------------------
 def test_only_our_temporaries_count_and_are_removed(tmp_path):
-    from tagmap.mapdir.atomic import is_stale_temporary, process_tag
-    from tagmap.mapdir.publish import remove_stale_temporaries
+    from tagmap.mapdir.atomic import is_stale_temporary, process_tag, remove_temporaries
+    from tagmap.mapdir.publish import FINAL_DIRS, FINAL_FILES, MANIFEST_FILE
 
     scene = tmp_path / "s"
     _checker(scene / "a.png")
@@ -204,7 +204,7 @@ def test_only_our_temporaries_count_and_are_removed(tmp_path):
     for name in (dead, live, ".x.old-foo"):
         (out / name).write_text("t")
     assert is_stale_temporary(dead) and not is_stale_temporary(live)
-    assert [p.name for p in remove_stale_temporaries(out)] == [dead]
+    assert [p.name for p in remove_temporaries(out, (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE))] == [dead]
     assert {p.name for p in out.iterdir()} == {".git", ".notes.tmp", live, ".x.old-foo"}
 
 

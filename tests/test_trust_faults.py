@@ -106,7 +106,7 @@ def test_kill_at_random_points_of_publishing(two_builds, tmp_path, capsys):
         if run is None:
             assert "\n" not in detail and "rebuild" in detail, detail
             outcomes["refused"] += 1
-            assert not (workspace.is_published(d, run_a) or workspace.is_published(d, run_b))
+            assert not (publish.is_published(d, run_a) or publish.is_published(d, run_b))
             assert main(["verify", str(d)]) == 1
             assert "checks failed; rebuild it" in capsys.readouterr().out
         else:
@@ -118,7 +118,7 @@ def test_kill_at_random_points_of_publishing(two_builds, tmp_path, capsys):
         (d / ".user-notes.tmp-keep").write_text("mine")
         publish.publish_map(d, scene, outs_b, opts_b.to_dict(), hashes_b, run_b, prune=False)
         assert _read_everything(d) == (run_b, expected[run_b])
-        assert workspace.is_published(d, run_b) and (d / ".user-notes.tmp-keep").exists()
+        assert publish.is_published(d, run_b) and (d / ".user-notes.tmp-keep").exists()
         assert not [p for p in d.iterdir() if p.name.startswith(".") and ".tmp-" in p.name and "keep" not in p.name]
         shutil.rmtree(d)
     with capsys.disabled():
@@ -238,7 +238,7 @@ def test_second_build_of_a_running_out_fails_naming_it(two_builds, tmp_path):
         sleeper.wait()
     # its process is dead now: the registration is stale and the build goes on
     build_map(scene, out, opts_b, note=lambda m: None)
-    assert workspace.is_published(out, run_hash(stage_hashes(scene, opts_b.stages())))
+    assert publish.is_published(out, run_hash(stage_hashes(scene, opts_b.stages())))
     assert buildlock.holders(out) == []
 
 

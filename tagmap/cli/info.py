@@ -112,7 +112,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_geometry(s: dict) -> None:
     """The metric scale, world up and geometry report of the manifest (maps built before have none)."""
-    from tagmap.mapdir.integrity import describe_geometry, describe_metric_scale
+    from tagmap.mapdir.verify import describe_geometry, describe_metric_scale
 
     metric, geometry, up = s.get("metric_scale"), s.get("geometry"), s.get("world_up")
     if isinstance(metric, dict):

@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     from tagmap.errors import InputError
-    from tagmap.mapdir.integrity import verify_map
+    from tagmap.mapdir.verify import verify_map
     from tagmap.names import printable
 
     d = Path(args.map_dir)

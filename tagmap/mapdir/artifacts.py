@@ -25,21 +25,22 @@ import pyarrow.parquet as pq
 
 import tagmap
 from tagmap.errors import InputError, SchemaError
+from tagmap.mapdir import integrity
 from tagmap.mapdir.atomic import atomic_path, json_default, write_text_atomic
+from tagmap.mapdir.integrity import READ_MAJOR, read_manifest, schema_major
+from tagmap.mapdir.workspace import MANIFEST_FILE
 from tagmap.resources import schemas_dir
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import COLUMN_ORDER, ViewpointTable
 
 SCHEMA_DIR = schemas_dir()
 METADATA_KEY = b"tagmap"
-READ_MAJOR = 1
 
 VIEWPOINTS_FILE = "viewpoints.parquet"
 TAGS_FILE = "tags.parquet"
 PROPOSALS_FILE = "proposals.parquet"
 POSE_GRAPH_NODES_FILE = "pose_graph_nodes.parquet"
 POSE_GRAPH_EDGES_FILE = "pose_graph_edges.parquet"
-MANIFEST_FILE = "manifest.json"
 MESH_FILE = "mesh.ply"
 
 CONVENTIONS = {
@@ -95,7 +96,7 @@ def _check_version(path: Path, table_schema: pa.Schema, artifact: str) -> dict[s
     if not isinstance(info, dict):
         raise SchemaError(f"{path}: its 'tagmap' metadata is not a JSON object; re-export the file")
     version = str(info.get("schema_version", "1.0"))
-    major = _major(version)
+    major = schema_major(version)
     if major is None:
         raise SchemaError(
             f"{path}: 'tagmap' metadata schema_version {version[:40]!r} is not MAJOR.MINOR; re-export the file"
@@ -111,11 +112,6 @@ def _check_version(path: Path, table_schema: pa.Schema, artifact: str) -> dict[s
     if info.get("artifact", artifact) != artifact:
         raise SchemaError(f"{path}: holds a {str(info.get('artifact'))[:40]!r} artifact, expected {artifact!r}")
     return info
-
-
-def _major(version: str) -> int | None:
-    head = version.split(".")[0]
-    return int(head) if head.isdigit() and len(head) < 6 else None
 
 
 def _metadata(artifact: str, run_hash: str | None = None) -> dict[bytes, bytes]:
@@ -223,7 +219,6 @@ def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
     tagmap reads, its bytes as the manifest beside it lists them (tagmap.integrity), the columns
     cast to the schema. The run hash it carries stays in the returned table's metadata."""
     from tagmap.files import read_regular
-    from tagmap.mapdir import integrity
 
     path = Path(path)
     if not path.exists():
@@ -403,7 +398,6 @@ def read_pose_graph(map_dir: str | os.PathLike) -> tuple[pa.Table, pa.Table] | N
         return None
     if not e.exists():
         raise InputError(f"{e}: missing; a pose graph needs both {n.name} and {e.name}")
-    from tagmap.mapdir import integrity
     from tagmap.mapdir.artifact_checks import check_pose_graph
 
     def read() -> tuple[pa.Table, pa.Table]:
@@ -442,39 +436,11 @@ def write_manifest(path: str | os.PathLike, manifest: Mapping) -> Path:
     return Path(path)
 
 
-def read_manifest(path: str | os.PathLike) -> dict | None:
-    """``manifest.json`` as a dict, None when there is none. A manifest that is there but is not a
-    JSON object of a schema version this tagmap reads (``[]``, ``null``, nested too deeply to read,
-    a FIFO) is refused in one line: never taken for an absent one."""
-    from tagmap.files import read_json
-
-    path = Path(path)
-    if not path.exists() and not path.is_symlink():
-        return None
-    fix = "rebuild the map (or remove manifest.json: a map without one loads without consistency checks)"
-    manifest = read_json(path, fix)
-    if not isinstance(manifest, dict):
-        raise InputError(f"{path}: holds a JSON {_json_kind(manifest)}, not an object; {fix}")
-    version = manifest.get("schema_version", "1.0")
-    major = _major(str(version)) if isinstance(version, (str, int, float)) and not isinstance(version, bool) else None
-    if major is None:
-        raise InputError(f"{path}: schema_version {str(version)[:40]!r} is not MAJOR.MINOR; {fix}")
-    if major > READ_MAJOR:
-        raise SchemaError(f"{path}: manifest schema version {version} is newer than this tagmap reads; upgrade tagmap")
-    return manifest
-
-
-def _json_kind(value: Any) -> str:
-    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean"}.get(type(value), "null")
-
-
 # --- whole map directories -------------------------------------------------------------------------------
 def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = None) -> Path:
     """Write ``viewpoints.parquet``, ``tags.parquet`` and (when given) ``manifest.json``, last,
     listing the two files' sha256 and size (``files``), so loaders can check the map as a unit
     (``tagmap.integrity``). The files carry no run hash: that is the pipeline's (``tagmap.publish``)."""
-    from tagmap.mapdir.integrity import file_entry
-
     d = Path(map_dir)
     d.mkdir(parents=True, exist_ok=True)
     write_viewpoints(d / VIEWPOINTS_FILE, tm.viewpoints)
@@ -484,7 +450,7 @@ def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = 
     if manifest is not None:
         doc = {k: v for k, v in dict(manifest).items() if k != "run_hash"}
         files = {k: v for k, v in dict(doc.get("files") or {}).items() if (d / k).is_file()}
-        files.update({name: file_entry(d / name) for name in (VIEWPOINTS_FILE, TAGS_FILE)})
+        files.update({name: integrity.file_entry(d / name) for name in (VIEWPOINTS_FILE, TAGS_FILE)})
         doc["files"] = files
         write_manifest(d / MANIFEST_FILE, doc)
     return d
@@ -494,8 +460,6 @@ def load_map(map_dir: str | os.PathLike) -> TagMap:
     """Load the tag map of a map directory (viewpoints + tags), checked as one published map
     (``tagmap.integrity``: file hashes against the manifest, one run hash, valid values); a map
     without a manifest (another tool's) loads with a warning."""
-    from tagmap.mapdir import integrity
-
     d = Path(map_dir)
     if not d.is_dir():
         raise InputError(f"{d}: not a map directory; build one with `luigi --module pipeline BuildTagMap`")
@@ -513,7 +477,6 @@ def read_tag_map(viewpoints_path: str | os.PathLike, tags_path: str | os.PathLik
 
 
 def _load_map(d: Path) -> TagMap:
-    from tagmap.mapdir import integrity
     from tagmap.mapdir.artifact_checks import check_tags
 
     vt = read_viewpoints(d / VIEWPOINTS_FILE)

@@ -139,29 +139,59 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     write_bytes_atomic(path, text.encode("utf-8"))
 
 
-def remove_stale_temporaries(folder: str | os.PathLike) -> list[Path]:
-    """Delete temporaries left by an interrupted ``atomic_path`` in ``folder`` (recursively)."""
-    removed: list[Path] = []
+def temporary_path(final: str | os.PathLike) -> Path:
+    """A hidden temporary beside ``final`` named by this process (``.NAME.tmp-<host>-<pid>-<id>``),
+    for folders and for files written in several steps: a later run removes it only when that
+    process is dead (:func:`is_stale_temporary`)."""
+    import uuid
+
+    final = Path(final)
+    return final.parent / f".{final.name}.tmp-{process_tag()}-{uuid.uuid4().hex[:6]}"
+
+
+def remove_temporaries(
+    folder: str | os.PathLike, finals: Iterable[str] | None = None, *, live: bool = False
+) -> list[Path]:
+    """The one cleanup of temporaries: remove those in ``folder`` and return them.
+
+    By default the entries of ``folder`` itself (not below it), files or folders, that are
+    temporaries of dead processes of this host (:func:`is_stale_temporary`; with ``finals``, only
+    temporaries of those final names): what a kill left; other processes' stay. ``live=True`` is
+    for a folder only this process writes (a stage's temporary folder before it is renamed, work
+    it resumes): every hidden ``.NAME.tmp*`` file anywhere below it, whoever made it.
+    """
     root = Path(folder)
-    if not root.exists():
+    removed: list[Path] = []
+    if not root.is_dir():
         return removed
-    for p in root.rglob(".*.tmp*"):
-        if p.is_file():
-            p.unlink()
-            removed.append(p)
-    return removed
-
-
-def remove_dead_temporaries(folder: str | os.PathLike, finals: Iterable[str] | None = None) -> list[Path]:
-    """Remove the entries of ``folder`` (not below it) that are temporaries of dead processes of
-    this host (``is_stale_temporary``, for ``finals`` when given), files or folders; others' stay."""
-    root = Path(folder)
-    removed: list[Path] = []
-    for p in root.iterdir() if root.is_dir() else ():
+    if live:
+        for p in root.rglob(".*.tmp*"):
+            if p.is_file():
+                p.unlink()
+                removed.append(p)
+        return removed
+    for p in root.iterdir():
         if is_stale_temporary(p.name, finals):
-            shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+            remove_path(p)
             removed.append(p)
     return removed
+
+
+def remove_aside(path: str | os.PathLike) -> bool:
+    """Delete a file or folder by renaming it to a temporary first, so a kill never leaves a folder
+    under its name with files missing; False when it could not be renamed (gone, or busy)."""
+    aside = temporary_path(path)
+    try:
+        os.replace(path, aside)
+    except OSError:
+        return False
+    remove_path(aside)
+    return True
+
+
+def remove_path(p: Path) -> None:
+    """Remove a file or a folder tree (what is already gone is fine)."""
+    shutil.rmtree(p, ignore_errors=True) if p.is_dir() and not p.is_symlink() else p.unlink(missing_ok=True)
 
 
 def write_json_atomic(path: str | os.PathLike, value: Any) -> None:

@@ -15,13 +15,14 @@ has ``tagmap-scene.json``, or holds only the pipeline's own files.
 from __future__ import annotations
 
 import os
-import shutil
+import socket
 from pathlib import Path
 from typing import Any
 
 from tagmap.errors import InputError
 from tagmap.mapdir import buildlock
-from tagmap.mapdir.atomic import is_stale_temporary
+from tagmap.mapdir.atomic import is_stale_temporary, remove_path
+from tagmap.mapdir.integrity import read_manifest
 from tagmap.mapdir.workspace import (
     CACHE_DIR,
     MANIFEST_FILE,
@@ -43,19 +44,18 @@ def clean_out_dir(
     out_dir: str | os.PathLike, *, dry_run: bool = False, unlock: bool = False, caches: bool = False
 ) -> dict[str, Any]:
     """Clean OUT (module docstring); returns ``{"removed": [...], "bytes": n, "unlocked": [...]}``."""
-    from tagmap.mapdir.artifacts import read_manifest
-
     out = Path(out_dir)
     if not out.is_dir():
         raise InputError(f"{out}: not a folder; pass a map directory built by the pipeline")
     if not (out / SCENE_RECORD).is_file() and not ((out / STAGES_DIR).is_dir() and not foreign_entries(out)):
         raise InputError(f"{out}: not a map directory of the pipeline (no {SCENE_RECORD}); nothing to clean")
-    live = [r for r in buildlock.holders(out) if not (unlock and r.owner.host != _host())]
+    live = [r for r in buildlock.holders(out) if not (unlock and r.owner.host != socket.gethostname())]
     if live:
         r = live[0]
         raise InputError(
             f"{out}: a build is running ({r.owner.describe()}, since {r.since_utc}); clean it when the build has "
-            "finished" + (" (or pass --unlock if that host's build is dead)" if r.owner.host != _host() else "")
+            "finished"
+            + (" (or pass --unlock if that host's build is dead)" if r.owner.host != socket.gethostname() else "")
         )
     unlocked = [] if dry_run else [f"{r.owner.describe()} (build {r.run})" for r in buildlock.clear(out, unlock)]
     manifest = read_manifest(out / MANIFEST_FILE) or {}
@@ -79,7 +79,7 @@ def clean_out_dir(
         removed.append(str(p.relative_to(out)))
         if dry_run:
             continue
-        shutil.rmtree(p, ignore_errors=True) if p.is_dir() else p.unlink(missing_ok=True)
+        remove_path(p)
     if caches and not dry_run and cache.is_dir() and not cache.is_symlink() and not any(cache.iterdir()):
         cache.rmdir()
     note = "" if manifest else "no published map (manifest.json): stage folders kept, they are resumable work"
@@ -91,9 +91,3 @@ def clean_out_dir(
         "dry_run": dry_run,
         "note": note,
     }
-
-
-def _host() -> str:
-    import socket
-
-    return socket.gethostname()

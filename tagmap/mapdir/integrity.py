@@ -25,11 +25,11 @@ from collections.abc import Callable, Iterable, Mapping
 from pathlib import Path
 from typing import Any, TypeVar
 
-from tagmap.errors import InputError
+from tagmap.errors import InputError, SchemaError
+from tagmap.mapdir.workspace import MANIFEST_FILE, SCENE_RECORD
 
 RUN_HASH_KEY = "run_hash"
-MANIFEST_FILE = "manifest.json"
-SCENE_RECORD = "tagmap-scene.json"  # the pipeline's OUT marker (tagmap.workspace.SCENE_RECORD)
+READ_MAJOR = 1  # the newest major schema version (manifest, artifacts) this tagmap reads
 PUBLISH_WAIT_S = 10.0
 _POLL_S = 0.05
 
@@ -61,11 +61,38 @@ def file_entry(path: str | os.PathLike) -> dict[str, Any]:
 
 
 # --- the manifest's view ------------------------------------------------------------------------------
-def read_manifest_quiet(map_dir: Path) -> dict | None:
-    """The manifest as a dict, None when absent; unreadable JSON raises one line."""
-    from tagmap.mapdir.artifacts import read_manifest
+def read_manifest(path: str | os.PathLike) -> dict | None:
+    """``manifest.json`` as a dict, None when there is none. A manifest that is there but is not a
+    JSON object of a schema version this tagmap reads (``[]``, ``null``, nested too deeply to read,
+    a FIFO) is refused in one line: never taken for an absent one."""
+    from tagmap.files import read_json
 
-    return read_manifest(map_dir / MANIFEST_FILE)
+    path = Path(path)
+    if not path.exists() and not path.is_symlink():
+        return None
+    fix = "rebuild the map (or remove manifest.json: a map without one loads without consistency checks)"
+    manifest = read_json(path, fix)
+    if not isinstance(manifest, dict):
+        raise InputError(f"{path}: holds a JSON {_json_kind(manifest)}, not an object; {fix}")
+    version = manifest.get("schema_version", "1.0")
+    major = (
+        schema_major(str(version)) if isinstance(version, (str, int, float)) and not isinstance(version, bool) else None
+    )
+    if major is None:
+        raise InputError(f"{path}: schema_version {str(version)[:40]!r} is not MAJOR.MINOR; {fix}")
+    if major > READ_MAJOR:
+        raise SchemaError(f"{path}: manifest schema version {version} is newer than this tagmap reads; upgrade tagmap")
+    return manifest
+
+
+def _json_kind(value: Any) -> str:
+    return {list: "list", str: "string", int: "number", float: "number", bool: "boolean"}.get(type(value), "null")
+
+
+def schema_major(version: str) -> int | None:
+    """The major number of a ``MAJOR.MINOR`` schema version, None when it is not one."""
+    head = version.split(".")[0]
+    return int(head) if head.isdigit() and len(head) < 6 else None
 
 
 def listed_files(manifest: Mapping | None) -> dict[str, dict] | None:
@@ -113,7 +140,7 @@ def check_file(path: Path, data: bytes, run_hash: str | None) -> None:
     """Check one published file (its bytes ``data`` and the run hash in its metadata) against the
     manifest beside it; a folder without a manifest, or one that does not list the file, passes
     here (the map-level checks decide)."""
-    manifest = read_manifest_quiet(path.parent)
+    manifest = read_manifest(path.parent / MANIFEST_FILE)
     files = listed_files(manifest)
     if files is None:
         return
@@ -148,10 +175,10 @@ def check_file_on_disk(path: str | os.PathLike) -> None:
     from tagmap.files import read_regular
 
     p = Path(path)
-    files = listed_files(read_manifest_quiet(p.parent))
+    files = listed_files(read_manifest(p.parent / MANIFEST_FILE))
     if files is None or p.name not in files:
         return
-    check_file(p, read_regular(p, "rebuild the map"), manifest_run_hash(read_manifest_quiet(p.parent)))
+    check_file(p, read_regular(p, "rebuild the map"), manifest_run_hash(read_manifest(p.parent / MANIFEST_FILE)))
 
 
 def check_one_run(map_dir: str | os.PathLike, run_hashes: Mapping[str, str | None]) -> str | None:
@@ -164,7 +191,7 @@ def check_one_run(map_dir: str | os.PathLike, run_hashes: Mapping[str, str | Non
         raise MixedMapError(f"{d}: mixed map ({detail}); {rebuild_hint(d)}")
     run = next(iter(stamped.values()), None)
     if (d / MANIFEST_FILE).is_file():
-        manifest = read_manifest_quiet(d)
+        manifest = read_manifest(d / MANIFEST_FILE)
         if listed_files(manifest) is None:
             warn_once(
                 d,
@@ -208,115 +235,6 @@ def consistent(map_dir: str | os.PathLike, read: Callable[[], T], wait_s: float 
             if time.monotonic() >= deadline or not publishing_now(map_dir):
                 raise
         time.sleep(_POLL_S)
-
-
-# --- verify: every check of a map directory --------------------------------------------------------------
-def verify_map(map_dir: str | os.PathLike) -> list[dict[str, Any]]:
-    """Every check ``tagmap verify`` prints: ``{"check", "ok", "message"}`` per check, in order."""
-    from tagmap.mapdir import artifacts
-
-    d = Path(map_dir)
-    checks: list[dict[str, Any]] = []
-
-    def add(name: str, ok: bool, message: str) -> None:
-        checks.append({"check": name, "ok": bool(ok), "message": message})
-
-    if not d.is_dir():
-        add("map folder", False, f"{d}: not a folder")
-        return checks
-    try:
-        manifest = read_manifest_quiet(d)
-    except InputError as exc:
-        add("manifest.json", False, str(exc))
-        manifest = None
-    files = listed_files(manifest)
-    run = manifest_run_hash(manifest)
-    if manifest is None and not checks:
-        add("manifest.json", False, f"{d / MANIFEST_FILE}: missing; the map's files cannot be checked")
-    elif manifest is not None:
-        if files is None:
-            add("manifest.json", False, "lists no file hashes (an older tagmap or written by hand); rebuild the map")
-        else:
-            add("manifest.json", True, f"build {run}, {len(files)} files listed")
-    for name, entry in sorted((files or {}).items()):
-        p = d / name
-        if not p.is_file():
-            add(name, False, f"{p}: missing (the manifest lists it)")
-            continue
-        size = p.stat().st_size
-        if size != entry.get("bytes"):
-            add(name, False, f"{size} bytes, the manifest lists {entry.get('bytes')}")
-            continue
-        if sha256_file(p) != entry.get("sha256"):
-            add(name, False, "sha256 differs from the manifest's")
-            continue
-        stamped = parquet_run_hash(p) if name.endswith(".parquet") else None
-        if name.endswith(".parquet") and stamped != run:
-            add(name, False, f"carries build {stamped}, the manifest build {run}")
-            continue
-        add(name, True, f"{size} bytes, sha256 {entry['sha256'][:12]}" + (f", build {stamped}" if stamped else ""))
-    loaders: list[tuple[str, Callable[[], Any]]] = [
-        ("load_map", lambda: artifacts.load_map(d)),
-        ("proposals", lambda: artifacts.read_proposals(d / artifacts.PROPOSALS_FILE)),
-        ("pose graph", lambda: artifacts.read_pose_graph(d)),
-    ]
-    for name, fn in loaders:
-        if name == "proposals" and not (d / artifacts.PROPOSALS_FILE).exists():
-            continue
-        if name == "pose graph" and not (d / artifacts.POSE_GRAPH_NODES_FILE).exists():
-            continue
-        try:
-            fn()
-        except InputError as exc:
-            add(name, False, str(exc))
-        else:
-            add(name, True, "loads, values valid")
-    checks.extend(geometry_checks(manifest))
-    return checks
-
-
-def geometry_checks(manifest: Mapping[str, Any] | None) -> list[dict[str, Any]]:
-    """The manifest's metric scale and geometry report as ``verify`` lines: facts and warnings
-    (``"warning": true``), never failures (a build with a geometry error was never published)."""
-    out: list[dict[str, Any]] = []
-    if not manifest:
-        return out
-    metric = manifest.get("metric_scale")
-    if isinstance(metric, Mapping):
-        out.append({"check": "metric scale", "ok": True, "message": describe_metric_scale(metric)})
-        warning = (metric.get("check") or {}).get("warning") if isinstance(metric.get("check"), Mapping) else None
-        if warning:
-            out.append({"check": "metric scale", "ok": True, "warning": True, "message": str(warning)})
-    geometry = manifest.get("geometry")
-    if isinstance(geometry, Mapping):
-        out.append({"check": "geometry", "ok": True, "message": describe_geometry(geometry)})
-        for w in geometry.get("warnings") or []:
-            out.append({"check": "geometry", "ok": True, "warning": True, "message": str(w)})
-    return out
-
-
-def describe_metric_scale(metric: Mapping[str, Any]) -> str:
-    """``0.1658 m per unit, prior (camera height), +/- 11 %``."""
-    value, source = metric.get("value"), metric.get("source")
-    cues = [str(c.get("cue")) for c in metric.get("cues") or [] if isinstance(c, Mapping)]
-    unc = metric.get("uncertainty")
-    text = f"{value:.4g} m per unit" if isinstance(value, (int, float)) else "unknown"
-    text += f", {source}" + (f" ({', '.join(cues)})" if cues else "")
-    return text + (f", +/- {100 * unc:.1f} %" if isinstance(unc, (int, float)) else "")
-
-
-def describe_geometry(g: Mapping[str, Any]) -> str:
-    """``25/25 frames posed, reprojection 0.62 px, 4.1 m across, cameras 1.41 m above the floor``."""
-    parts = [f"{g.get('n_registered')}/{g.get('n_frames')} frames posed"]
-    if g.get("median_reprojection_error_px") is not None:
-        parts.append(f"reprojection {g['median_reprojection_error_px']:.2f} px")
-    if g.get("focal_spread") is not None:
-        parts.append(f"focal spread {g['focal_spread']:.2f}x")
-    if g.get("scene_extent_m") is not None:
-        parts.append(f"{g['scene_extent_m']:.1f} m across")
-    if g.get("camera_to_floor_m") is not None:
-        parts.append(f"cameras {g['camera_to_floor_m']:.2f} m above the floor")
-    return ", ".join(parts)
 
 
 def parquet_run_hash(path: str | os.PathLike) -> str | None:

@@ -24,7 +24,7 @@ from typing import Any
 
 from tagmap.files import local_path
 from tagmap.mapdir import buildlock
-from tagmap.mapdir.atomic import json_default, remove_dead_temporaries, replace_dir
+from tagmap.mapdir.atomic import json_default, remove_aside, remove_temporaries, replace_dir, temporary_path
 from tagmap.mapdir.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
 from tagmap.mapdir.workspace import (
     FINAL_DIRS,
@@ -34,7 +34,6 @@ from tagmap.mapdir.workspace import (
     STAGES_DIR,
     append_build_log,
     read_build_status,
-    temporary_path,
     write_build_status,
 )
 
@@ -147,11 +146,6 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def remove_stale_temporaries(out_dir: str | os.PathLike) -> list[Path]:
-    """Temporaries of an interrupted publish: only ours (named for our final names) of dead processes."""
-    return remove_dead_temporaries(out_dir, (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE))
-
-
 def _stage_manifest(tmp: Path, manifest: dict[str, Any], run_hash: str, files: Mapping[str, Any]) -> None:
     """Write the new manifest (run hash, the staged files' entries) to its temporary, synced."""
     manifest.update(run_hash=run_hash, files=dict(sorted(files.items())))
@@ -186,7 +180,7 @@ def publish_map(
     out = Path(out_dir)
     owner = owner or buildlock.Owner.this_process()
     buildlock.acquire(out, run_hash, owner)  # another running build is refused, naming it
-    remove_stale_temporaries(out)
+    remove_temporaries(out, (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE))  # an interrupted publish's, dead only
     manifest = build_run_manifest(scene_dir, outputs, options, stage_hashes)
     staged: list[tuple[Path, Path]] = []
     staged_dirs: dict[str, Path] = {}
@@ -223,9 +217,7 @@ def publish_map(
             if name in staged_dirs:
                 replace_dir(staged_dirs.pop(name), out / name)
             elif (out / name).is_dir():
-                aside = temporary_path(out / name)
-                os.replace(out / name, aside)
-                shutil.rmtree(aside, ignore_errors=True)
+                remove_aside(out / name)
             _step(f"replaced {name}/")
         os.replace(manifest_tmp, out / MANIFEST_FILE)  # last: the map is now the new one
         _step("replaced manifest.json")
@@ -303,13 +295,8 @@ def prune_stages(
             continue
         if not (p / STAGE_RECORD).is_file() and not name.endswith(".partial"):
             continue  # not a stage folder of this pipeline: leave it
-        aside = temporary_path(p)
-        try:
-            os.replace(p, aside)
-        except OSError:
-            continue
-        shutil.rmtree(aside, ignore_errors=True)
-        removed.append(p)
+        if remove_aside(p):
+            removed.append(p)
     return removed
 
 

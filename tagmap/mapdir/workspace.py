@@ -27,10 +27,10 @@ import contextlib
 import fnmatch
 import json
 import os
+import re
 import shutil
 import socket
 import time
-import uuid
 from collections.abc import Iterator, Mapping
 from pathlib import Path
 from typing import Any
@@ -38,10 +38,14 @@ from typing import Any
 from tagmap.errors import InputError
 from tagmap.mapdir.atomic import (
     json_default,
-    remove_stale_temporaries,
+    parse_temporary,
+    remove_aside,
+    remove_temporaries,
+    temporary_path,
     write_json_atomic,
     write_text_atomic,
 )
+from tagmap.mapdir.buildlock import LOCK_FILE
 from tagmap.mapdir.hashing import HASH_LENGTH
 
 STAGES_DIR = "stages"
@@ -50,10 +54,11 @@ SCENE_RECORD = "tagmap-scene.json"
 BUILD_LOG = "build-log.jsonl"
 BUILD_STATUS = "build-status.json"
 MANIFEST_FILE = "manifest.json"
-LOCK_FILE = "build.lock"  # tagmap.buildlock.LOCK_FILE
 BOOKKEEPING = (SCENE_RECORD, BUILD_LOG, BUILD_STATUS, STAGES_DIR, LOCK_FILE)
 CACHE_DIR = "cache"  # tagmap.llm.paths.CACHE_DIR: per-map caches of tagmap ask / chat / mcp
 CACHE_FILES = ("tag_embeddings-*.npy",)  # what tagmap writes there (tagmap.llm.resolver)
+
+STAGE_FOLDER = re.compile(rf"[a-z][a-z0-9_]*-[0-9a-f]{{{HASH_LENGTH}}}")  # <stage>-<hash> under stages/
 
 # final name in OUT -> (stage, attribute of that stage's Outputs)
 FINAL_FILES: dict[str, tuple[str, str]] = {
@@ -70,15 +75,6 @@ FINAL_DIRS: dict[str, tuple[str, str]] = {"sparse": ("poses", "sparse_dir")}
 
 def _utc_now() -> str:
     return time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
-
-
-def temporary_path(final: str | os.PathLike) -> Path:
-    """A hidden temporary beside ``final`` named by this process (``.NAME.tmp-<host>-<pid>-<id>``):
-    a later run removes it only when that process is dead (``tagmap.atomic.is_stale_temporary``)."""
-    from tagmap.mapdir.atomic import process_tag
-
-    final = Path(final)
-    return final.parent / f".{final.name}.tmp-{process_tag()}-{uuid.uuid4().hex[:6]}"
 
 
 # --- ownership -------------------------------------------------------------------------------------
@@ -142,57 +138,44 @@ def foreign_entries(out_dir: str | os.PathLike, limit: int = 1) -> list[Path]:
 
 def is_stage_entry(path: Path) -> bool:
     """An entry of ``OUT/stages/`` this pipeline made: a stage folder ``<stage>-<hash>`` with its
-    ``stage.json``, its ``.partial`` work folder, or one of the pipeline's temporaries."""
-    from tagmap.mapdir.atomic import parse_temporary
-    from tagmap.stages import STAGES
-
+    ``stage.json``, its ``.partial`` work folder, or one of the pipeline's temporaries. Told by the
+    folder's name and record, not by the list of today's stages (which lives above this package),
+    so the folder of a stage an older tagmap had is still the pipeline's."""
     if parse_temporary(path.name) is not None:
         return True
     partial = path.name.endswith(".partial")
-    stage, _, digest = (path.name[: -len(".partial")] if partial else path.name).rpartition("-")
-    if stage not in STAGES or len(digest) != HASH_LENGTH or not path.is_dir() or path.is_symlink():
+    name = path.name[: -len(".partial")] if partial else path.name
+    if not STAGE_FOLDER.fullmatch(name) or not path.is_dir() or path.is_symlink():
         return False
     return partial or (path / STAGE_RECORD).is_file()
 
 
 def is_cache_entry(path: Path) -> bool:
     """A file of ``OUT/cache/`` tagmap wrote (``CACHE_FILES``, or a temporary of one)."""
-    from tagmap.mapdir.atomic import parse_temporary
-
     parsed = parse_temporary(path.name)
     name = parsed[0] if parsed is not None else path.name
     return path.is_file() and not path.is_symlink() and any(fnmatch.fnmatch(name, pat) for pat in CACHE_FILES)
-
-
-def pipeline_files_only(out_dir: str | os.PathLike) -> bool:
-    """OUT holds nothing this pipeline did not make (``foreign_entries``)."""
-    return not foreign_entries(out_dir)
 
 
 def reusable_failed_out(out_dir: str | os.PathLike) -> bool:
     """OUT holds no published map (no ``manifest.json``) and only this pipeline's own files: a
     failed build's, of any scene, which the next build reuses (its stage folders removed)."""
     out = Path(out_dir)
-    return out.is_dir() and not (out / MANIFEST_FILE).exists() and pipeline_files_only(out)
+    return out.is_dir() and not (out / MANIFEST_FILE).exists() and not foreign_entries(out)
 
 
 def clear_stage_folders(out_dir: str | os.PathLike) -> list[Path]:
     """Remove OUT's stage folders (each renamed to a temporary first, so a kill never leaves a
     folder that looks complete with files missing); temporaries of live processes are kept."""
-    from tagmap.mapdir.atomic import is_stale_temporary, parse_temporary
+    from tagmap.mapdir.atomic import is_stale_temporary
 
     stages = Path(out_dir) / STAGES_DIR
     removed = []
     for p in sorted(stages.iterdir()) if stages.is_dir() else ():
         if parse_temporary(p.name) is not None and not is_stale_temporary(p.name):
             continue  # a live process's
-        aside = temporary_path(p)
-        try:
-            os.replace(p, aside)
-        except OSError:
-            continue
-        shutil.rmtree(aside, ignore_errors=True) if aside.is_dir() else aside.unlink(missing_ok=True)
-        removed.append(p)
+        if remove_aside(p):
+            removed.append(p)
     return removed
 
 
@@ -236,8 +219,6 @@ def claim_out_dir(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, fing
 
 
 def _is_our_temporary(name: str) -> bool:
-    from tagmap.mapdir.atomic import parse_temporary
-
     parsed = parse_temporary(name)
     return parsed is not None and parsed[0] in (*BOOKKEEPING, *FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE)
 
@@ -275,7 +256,7 @@ def prepare_out_dir(
     if run is not None:
         buildlock.acquire(out, run, owner)
     claim_out_dir(out, scene_dir, fingerprint)
-    remove_stale_stage_temporaries(out)
+    remove_temporaries(out / STAGES_DIR)  # dead runs' temporaries (other processes' stay)
 
 
 # --- stage folders ---------------------------------------------------------------------------------
@@ -307,7 +288,7 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
             tmp / STAGE_RECORD,
             json.dumps({**(record or {}), "finished_utc": _utc_now()}, indent=1, default=json_default) + "\n",
         )
-        remove_stale_temporaries(tmp)
+        remove_temporaries(tmp, live=True)
         try:
             os.rename(tmp, final)
         except OSError:
@@ -318,62 +299,6 @@ def building_stage_dir(final: str | os.PathLike, record: Mapping[str, Any] | Non
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-
-
-def remove_stale_stage_temporaries(out_dir: str | os.PathLike) -> list[Path]:
-    """Remove temporary stage folders of dead processes on this host (left by a kill)."""
-    from tagmap.mapdir.atomic import remove_dead_temporaries
-
-    return remove_dead_temporaries(Path(out_dir) / STAGES_DIR)  # others' processes' are left alone
-
-
-def run_stage(
-    out_dir: str | os.PathLike,
-    scene_dir: str | os.PathLike,
-    stage: str,
-    stage_hash: str,
-    options: Any,
-    upstream: Mapping[str, str],
-    inputs: Mapping[str, Any],
-    *,
-    note: Any = None,
-    progress: Any = None,
-) -> Any:
-    """Run one stage into ``OUT/stages/<stage>-<hash>/`` and return its ``Outputs``.
-
-    ``upstream``: the upstream stages' hashes (recorded); ``inputs``: their ``Outputs``;
-    ``note(message)``: shows a stage's notes to the user (the build log records them always);
-    ``progress(done, total, message)``: for a scheduler's UI.
-    """
-    from tagmap.mapdir.hashing import STAGE_FORMAT_VERSION
-    from tagmap.stages import StageContext, hash_values, stage_module
-
-    module = stage_module(stage)
-    final = stage_dir(out_dir, stage, stage_hash)
-    remove_stale_stage_temporaries(out_dir)  # left by killed runs (dead pids only)
-    started = time.perf_counter()
-    append_build_log(out_dir, stage, stage_hash, "start")
-
-    def stage_note(message: str, **fields: Any) -> None:
-        append_build_log(out_dir, stage, stage_hash, "note", message=message, **fields)
-        if note is not None:
-            note(message)
-
-    context = StageContext(Path(scene_dir).resolve(), final, stage_note, progress)
-    record: dict[str, Any] = {
-        "stage": stage,
-        "hash": stage_hash,
-        "format": STAGE_FORMAT_VERSION,
-        "options": options.to_dict(),
-        "hashed": hash_values(stage, options, scene_dir),
-        "upstream": dict(upstream),
-    }
-    with building_stage_dir(final, record) as tmp:
-        outputs = module.run(options, inputs, tmp, context)
-        record["result"] = outputs.summary
-    shutil.rmtree(context.partial_dir, ignore_errors=True)  # resumable work is merged into the folder
-    append_build_log(out_dir, stage, stage_hash, "done", seconds=round(time.perf_counter() - started, 3))
-    return module.read(final)
 
 
 def partial_dir(out_dir: str | os.PathLike, stage: str, stage_hash: str) -> Path:
@@ -439,13 +364,6 @@ def read_build_status(out_dir: str | os.PathLike) -> dict | None:
         return None
 
 
-def is_published(out_dir: str | os.PathLike, run_hash: str) -> bool:
-    """OUT holds the final artifacts of exactly this configuration, consistent (``tagmap.publish``)."""
-    from tagmap.mapdir.publish import is_published as published
-
-    return published(out_dir, run_hash)
-
-
 def record_failure(out_dir: str | os.PathLike, scene_dir: str | os.PathLike, exception: BaseException) -> None:
     """``build-status.json`` = failed with the message, in an OUT this scene owns (else nothing)."""
     if not owns_out_dir(out_dir, scene_dir):
@@ -463,17 +381,3 @@ def leftover_temporaries(out_dir: str | os.PathLike) -> list[Path]:
         if (n.startswith(".") and (".tmp" in n or ".old-" in n)) or n.endswith(".partial") or "-luigi-tmp-" in n:
             found.append(p)
     return found
-
-
-# --- publishing (tagmap.publish) -------------------------------------------------------------------
-def publish_map(*args: Any, **kwargs: Any) -> None:
-    """Publish a finished build into OUT: see :func:`tagmap.publish.publish_map`."""
-    from tagmap.mapdir.publish import publish_map as publish
-
-    publish(*args, **kwargs)
-
-
-def build_run_manifest(*args: Any, **kwargs: Any) -> dict:
-    from tagmap.mapdir.publish import build_run_manifest as build
-
-    return build(*args, **kwargs)

@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from tagmap.errors import InputError, TagmapError
-from tagmap.mapdir.atomic import remove_stale_temporaries, write_json_atomic, write_text_atomic
+from tagmap.mapdir.atomic import remove_temporaries, write_json_atomic, write_text_atomic
 from tagmap.names import tag_name
 from tagmap.stages import Progress, StageContext, StageOutputs, stage_file
 from tagmap.stages.options import TaggingOptions
@@ -147,7 +147,7 @@ def tag_in_chunks(
         raise InputError(f"batch size {batch_size}: must be at least 1; pass --batch-size 1 or more")
     chunk_dir = Path(chunk_dir)
     chunk_dir.mkdir(parents=True, exist_ok=True)
-    remove_stale_temporaries(chunk_dir)
+    remove_temporaries(chunk_dir, live=True)
     name = _TagNames()
     n_batches = math.ceil(len(items) / batch_size)
     rows: list[TagRow] = []
