@@ -1,13 +1,17 @@
-"""The import structure of tagmap.localization (docs/architecture.md, "Localization engines"): no
-import cycle, no private name imported across modules, engines that do not know each other, and a
-library that never imports its tests. Every import counts, at module level or inside a function
-(a lazy import is still a dependency). ``import_graph`` takes any package, so the rule can be
-extended to the whole library."""
+"""The import structure of the library (docs/architecture.md, "Localization engines" and "The map
+directory package"): in tagmap.localization no import cycle, no private name imported across
+modules, engines that do not know each other, and a library that never imports its tests; in
+tagmap.mapdir no cycle and nothing imported from the stages, drivers or CLI above it; in the whole
+library no new cycle, and no import of the module paths that moved into tagmap.mapdir. Every
+import counts, at module level or inside a function (a lazy import is still a dependency), and
+``from package import module`` counts the package too (its ``__init__`` runs first)."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
+
+import pytest
 
 REPO = Path(__file__).resolve().parents[1]
 LOCALIZATION = REPO / "tagmap" / "localization"
@@ -45,6 +49,8 @@ def import_graph(root: Path, package: str) -> tuple[dict[str, set[str]], list[st
                     sub = f"{node.module}.{a.name}"
                     if sub in modules:  # from package import submodule
                         edges[name].add(sub)
+                        if not name.startswith(node.module + "."):  # runs the package's __init__ first
+                            edges[name].add(node.module)
                         aliases[a.asname or a.name] = sub
                         continue
                     edges[name].add(node.module)
@@ -132,3 +138,72 @@ def test_the_checker_finds_a_cycle_and_a_private_import(tmp_path):
     edges, private = import_graph(pkg, "pkg")
     assert cycles(edges) == [["pkg.a", "pkg.b", "pkg.c"]]
     assert sorted(private) == ["pkg.a: pkg.b._helper", "pkg.b: pkg.c._x"]
+
+
+# --- the whole library and the map directory package (docs/architecture.md, "The map directory package")
+LIBRARY = REPO / "tagmap"
+MAPDIR = LIBRARY / "mapdir"
+MOVED = (
+    "artifacts",
+    "artifact_checks",
+    "atomic",
+    "buildlock",
+    "cleanup",
+    "hashing",
+    "integrity",
+    "publish",
+    "workspace",
+)
+ABOVE_MAPDIR = ("tagmap.stages", "tagmap.cli", "tagmap.driver", "pipeline", "luigi")
+# the cycles other parts of issue 19 still have to break; a new one fails the test below
+REMAINING_CYCLES = [
+    ["tagmap.llm", "tagmap.llm.api", "tagmap.tools"],
+    ["tagmap.models", "tagmap.models.registry", "tagmap.taggers.ram", "tagmap.taggers.ram.tagger"],
+    ["tagmap.stages.options", "tagmap.stages.tagging"],
+    ["tagmap.viz.export", "tagmap.viz.gltf"],
+]
+
+
+def _imported_names(path: Path) -> list[str]:
+    """Every module name ``path`` imports, at module level or inside a function."""
+    names: list[str] = []
+    for node in ast.walk(ast.parse(path.read_text(), str(path))):
+        if isinstance(node, ast.Import):
+            names += [a.name for a in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
+            names += [node.module, *(f"{node.module}.{a.name}" for a in node.names)]
+    return names
+
+
+def test_mapdir_has_no_import_cycle_and_imports_nothing_above_it():
+    edges, private = import_graph(MAPDIR, "tagmap.mapdir")
+    assert len(edges) >= 10
+    assert not cycles(edges), f"import cycles in tagmap/mapdir: {cycles(edges)}"
+    assert not private, f"private names imported across modules: {private}"
+    for path in sorted(MAPDIR.rglob("*.py")):
+        up = [n for n in _imported_names(path) if any(n == a or n.startswith(a + ".") for a in ABOVE_MAPDIR)]
+        assert not up, f"{path.relative_to(REPO)} imports {up}: the map directory package sits below them"
+
+
+def test_the_library_gains_no_import_cycle():
+    edges, _ = import_graph(LIBRARY, "tagmap")
+    new = [c for c in cycles(edges) if c not in REMAINING_CYCLES]
+    assert not new, f"new import cycles in tagmap/: {new}"
+
+
+@pytest.mark.xfail(strict=True, reason=f"cycles left to later parts of issue 19: {REMAINING_CYCLES}")
+def test_the_library_has_no_import_cycle():
+    edges, _ = import_graph(LIBRARY, "tagmap")
+    assert cycles(edges) == []
+
+
+def test_nothing_imports_the_old_module_paths():
+    old = {f"tagmap.{m}" for m in MOVED}
+    found = []
+    for top in ("tagmap", "pipeline", "tests", "benchmarks", "data"):
+        for path in sorted((REPO / top).rglob("*.py")):
+            if path in (LIBRARY / "__init__.py", REPO / "tests" / "test_mapdir.py"):
+                continue  # the compatibility finder and its test
+            names = _imported_names(path)
+            found += [f"{path.relative_to(REPO)}: {n}" for n in names if ".".join(n.split(".")[:2]) in old]
+    assert not found, f"imports of the old paths (import tagmap.mapdir.<module>): {found}"
