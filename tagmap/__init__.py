@@ -41,16 +41,15 @@ class _MovedModuleFinder:
     ``tagmap.mapdir.workspace`` itself: one object under two names, so state and monkeypatches
     are shared."""
 
-    @staticmethod
-    def find_spec(name: str, path: Any = None, target: Any = None) -> Any:
+    def find_spec(self, name: str, path: Any = None, target: Any = None) -> Any:
         if name not in MOVED_MODULES:
             return None
         from importlib.util import spec_from_loader
 
-        return spec_from_loader(name, _MovedModuleFinder)
+        loader: Any = self  # a loader by its two methods below
+        return spec_from_loader(name, loader)
 
-    @staticmethod
-    def create_module(spec: Any) -> Any:
+    def create_module(self, spec: Any) -> Any:
         import importlib
         import warnings
 
@@ -58,13 +57,12 @@ class _MovedModuleFinder:
         warnings.warn(f"{spec.name} is deprecated: import {new}", DeprecationWarning, stacklevel=2)
         return importlib.import_module(new)
 
-    @staticmethod
-    def exec_module(module: Any) -> None:
+    def exec_module(self, module: Any) -> None:
         """The module is the already imported ``tagmap.mapdir`` one: nothing to run."""
 
 
-if not any(isinstance(f, type) and f.__name__ == "_MovedModuleFinder" for f in sys.meta_path):
-    sys.meta_path.append(_MovedModuleFinder)  # type: ignore[arg-type]
+if not any(type(f).__name__ == "_MovedModuleFinder" for f in sys.meta_path):
+    sys.meta_path.append(_MovedModuleFinder())
 
 
 def __getattr__(name: str) -> Any:
