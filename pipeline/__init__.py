@@ -40,7 +40,7 @@ docs/pipeline.md (both generated from ``tagmap/stages/options.py``).
 
 The package: ``pipeline.tasks`` (one small task per stage), ``pipeline.params`` (the Luigi
 parameters, generated from the options classes), ``pipeline.reporting`` (one-line errors); the
-work itself is ``tagmap.stages`` / ``tagmap.workspace``, which ``tagmap.driver.build_map`` runs
+work itself is ``tagmap.stages`` / ``tagmap.mapdir``, which ``tagmap.driver.build_map`` runs
 without Luigi into the same folders.
 """
 

@@ -216,7 +216,7 @@ def write_published(src: str | os.PathLike, dst: str | os.PathLike, artifact: st
 
 def read_table(path: str | os.PathLike, artifact: str) -> pa.Table:
     """One artifact, checked: a readable Parquet file of this artifact and a schema version this
-    tagmap reads, its bytes as the manifest beside it lists them (tagmap.integrity), the columns
+    tagmap reads, its bytes as the manifest beside it lists them (``integrity``), the columns
     cast to the schema. The run hash it carries stays in the returned table's metadata."""
     from tagmap.files import read_regular
 
@@ -323,7 +323,7 @@ def write_viewpoints(path: str | os.PathLike, vt: ViewpointTable) -> Path:
 
 
 def read_viewpoints(path: str | os.PathLike) -> ViewpointTable:
-    """The viewpoints of ``path``, values checked (``tagmap.artifact_checks``); ``run_hash``: the
+    """The viewpoints of ``path``, values checked (``artifact_checks``); ``run_hash``: the
     build that published the file, if any."""
     from tagmap.mapdir.artifact_checks import check_viewpoints
 
@@ -440,7 +440,7 @@ def write_manifest(path: str | os.PathLike, manifest: Mapping) -> Path:
 def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = None) -> Path:
     """Write ``viewpoints.parquet``, ``tags.parquet`` and (when given) ``manifest.json``, last,
     listing the two files' sha256 and size (``files``), so loaders can check the map as a unit
-    (``tagmap.integrity``). The files carry no run hash: that is the pipeline's (``tagmap.publish``)."""
+    (``integrity``). The files carry no run hash: that is the pipeline's (``publish``)."""
     d = Path(map_dir)
     d.mkdir(parents=True, exist_ok=True)
     write_viewpoints(d / VIEWPOINTS_FILE, tm.viewpoints)
@@ -458,7 +458,7 @@ def save_map(map_dir: str | os.PathLike, tm: TagMap, manifest: Mapping | None = 
 
 def load_map(map_dir: str | os.PathLike) -> TagMap:
     """Load the tag map of a map directory (viewpoints + tags), checked as one published map
-    (``tagmap.integrity``: file hashes against the manifest, one run hash, valid values); a map
+    (``integrity``: file hashes against the manifest, one run hash, valid values); a map
     without a manifest (another tool's) loads with a warning."""
     d = Path(map_dir)
     if not d.is_dir():

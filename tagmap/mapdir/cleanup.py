@@ -7,7 +7,7 @@ and registrations of dead builds in ``build.lock`` (``unlock``: also those of ot
 cannot be checked from here). ``caches`` also removes ``cache/`` (embeddings, recomputed on
 demand): the embedding caches tagmap wrote there, not other files. Never the published files,
 ``transcripts/``, evaluation reports or anything the pipeline did not make (one predicate,
-``tagmap.workspace.is_stage_entry`` / ``is_cache_entry``, as OUT reuse uses); never while a
+``workspace.is_stage_entry`` / ``is_cache_entry``, as OUT reuse uses); never while a
 live build holds OUT. A folder is cleaned only when it is a map directory of the pipeline: it
 has ``tagmap-scene.json``, or holds only the pipeline's own files.
 """

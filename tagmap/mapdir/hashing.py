@@ -53,7 +53,7 @@ def config_hash(stage: str, params: Mapping[str, Any], upstream: Mapping[str, st
 
 
 # a folder holding any of these is a map directory of the pipeline (an OUT inside the scene
-# folder, `--scene-dir . --out-dir out`): never an input (tagmap.workspace names them)
+# folder, `--scene-dir . --out-dir out`): never an input (``workspace`` names them)
 MAP_DIR_MARKERS = ("tagmap-scene.json", "build.lock", "build-log.jsonl")
 
 

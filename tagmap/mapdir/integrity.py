@@ -1,7 +1,7 @@
 """A published map is one unit: the run hash in every Parquet file, the manifest's file hashes, and
 the checks every loader makes (docs/verify.md).
 
-Publishing (``tagmap.workspace.publish_map``) stamps the run's hash into the ``tagmap`` metadata of
+Publishing (``tagmap.mapdir.publish.publish_map``) stamps the run's hash into the ``tagmap`` metadata of
 every Parquet file it publishes and writes ``manifest.json`` last, listing each published file's
 sha256 and size (``files``) and the ``run_hash``. A reader then checks what it reads:
 

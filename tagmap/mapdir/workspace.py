@@ -1,24 +1,25 @@
-"""The map directory OUT of a build: ownership, stage folders, the build log and status, and
-publishing the final artifacts under their fixed names (the one place those names live).
+"""The map directory OUT of a build: its names (the one place the final names live), ownership,
+stage folders, and the build log and status. Publishing is ``publish``, the lock ``buildlock``.
 
 - **Ownership** (:func:`owns_out_dir`, :func:`claim_out_dir`): OUT records which scene it belongs
   to (``tagmap-scene.json``) and refuses another scene; a folder without that record is ours
   only when it holds nothing but this pipeline's bookkeeping.
-- **Stage folders** (:func:`run_stage`, :func:`building_stage_dir`): a stage writes into a hidden
+- **Stage folders** (:func:`building_stage_dir`, used by ``tagmap.stages.run_stage``): a stage writes into a hidden
   temporary folder and renames it to ``OUT/stages/<stage>-<hash>/`` when complete, after writing
   ``stage.json`` last: a folder under its final name is complete. Temporary folders of dead
   processes are removed by the next run.
 - **Build log and status**: ``build-log.jsonl`` (one JSON line per stage start / note / finish,
   with host and pid) and ``build-status.json`` (ok or failed with the message, and the run hash).
-- **The build lock** (``tagmap.buildlock``, ``OUT/build.lock``): a second build of a running OUT
+- **The build lock** (``buildlock``, ``OUT/build.lock``): a second build of a running OUT
   fails naming ``pid@host``; luigid workers of the same build share it.
-- **Publishing** (:func:`publish_map`, ``tagmap.publish``): the final artifacts under their fixed
+- **Publishing** (``publish.publish_map``): the final artifacts under their fixed
   names, the run hash stamped into every Parquet file, then ``manifest.json`` (written last, with
   every file's sha256 and size, every stage's options, the tagger, the inputs, scale and world
   up), then the status; superseded stage folders are pruned (docs/verify.md).
 
 The Luigi tasks (``pipeline``) and the plain driver (``tagmap.driver``) both go through these
-functions, so both build the same folders.
+functions, so both build the same folders. Nothing here imports the stages: a stage folder is
+told by its name and ``stage.json`` (:func:`is_stage_entry`).
 """
 
 from __future__ import annotations

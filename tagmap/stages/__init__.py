@@ -9,7 +9,7 @@ Every stage module ``tagmap.stages.<stage>`` has the same shape (in the manner o
   declared with :func:`stage_file` (the module owns its file names), with loaders
   (``Outputs.frames()``, ``.viewpoints()``, ...) and the ``summary`` recorded in ``stage.json``;
 - ``run(options, inputs, out_dir, context) -> Outputs``: write the stage into ``out_dir``
-  (a temporary folder that ``tagmap.workspace`` renames to ``OUT/stages/<stage>-<hash>/``),
+  (a temporary folder that ``tagmap.mapdir.workspace`` renames to ``OUT/stages/<stage>-<hash>/``),
   reading ``inputs`` (the upstream stages' ``Outputs`` by stage name);
 - ``read(stage_dir) -> Outputs``: the outputs of a finished stage folder.
 
