@@ -13,6 +13,8 @@ from pathlib import Path
 
 import pytest
 
+from tagmap import MOVED_MODULES
+
 REPO = Path(__file__).resolve().parents[1]
 LOCALIZATION = REPO / "tagmap" / "localization"
 # the grid engine's modules and the modules every engine may use; the API module drives engines
@@ -143,17 +145,7 @@ def test_the_checker_finds_a_cycle_and_a_private_import(tmp_path):
 # --- the whole library and the map directory package (docs/architecture.md, "The map directory package")
 LIBRARY = REPO / "tagmap"
 MAPDIR = LIBRARY / "mapdir"
-MOVED = (
-    "artifacts",
-    "artifact_checks",
-    "atomic",
-    "buildlock",
-    "cleanup",
-    "hashing",
-    "integrity",
-    "publish",
-    "workspace",
-)
+OLD_PATHS = set(MOVED_MODULES)  # tagmap.<module> -> tagmap.mapdir.<module>: deprecated aliases
 ABOVE_MAPDIR = ("tagmap.stages", "tagmap.cli", "tagmap.driver", "pipeline", "luigi")
 # the cycles other parts of issue 19 still have to break; a new one fails the test below
 REMAINING_CYCLES = [
@@ -198,12 +190,11 @@ def test_the_library_has_no_import_cycle():
 
 
 def test_nothing_imports_the_old_module_paths():
-    old = {f"tagmap.{m}" for m in MOVED}
     found = []
     for top in ("tagmap", "pipeline", "tests", "benchmarks", "data"):
         for path in sorted((REPO / top).rglob("*.py")):
             if path in (LIBRARY / "__init__.py", REPO / "tests" / "test_mapdir.py"):
                 continue  # the compatibility finder and its test
             names = _imported_names(path)
-            found += [f"{path.relative_to(REPO)}: {n}" for n in names if ".".join(n.split(".")[:2]) in old]
+            found += [f"{path.relative_to(REPO)}: {n}" for n in names if ".".join(n.split(".")[:2]) in OLD_PATHS]
     assert not found, f"imports of the old paths (import tagmap.mapdir.<module>): {found}"

@@ -14,6 +14,7 @@ from pathlib import Path
 
 import pytest
 
+from tagmap import MOVED_MODULES
 from tagmap.mapdir import atomic, workspace
 
 REPO = Path(__file__).resolve().parents[1]
@@ -26,10 +27,7 @@ def _dead_pid() -> int:
     return proc.pid
 
 
-@pytest.mark.parametrize(
-    "name",
-    ["artifacts", "artifact_checks", "atomic", "buildlock", "cleanup", "hashing", "integrity", "publish", "workspace"],
-)
+@pytest.mark.parametrize("name", sorted(m.split(".")[1] for m in MOVED_MODULES))
 def test_old_module_paths_are_the_new_modules(name):
     import importlib
 
