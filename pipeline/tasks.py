@@ -2,7 +2,7 @@
 
 A stage task declares the parameters of its own stage and of every stage upstream of it
 (``pipeline.params.stage_parameters``), requires its upstream tasks with ``self.clone``, and runs
-its stage through ``tagmap.stages.run_stage``: the same folders and hashes as
+its stage through ``tagmap.stages.runner.run_stage``: the same folders and hashes as
 ``tagmap.driver.build_map``.
 """
 
@@ -17,7 +17,8 @@ from pipeline.params import options_from_task, stage_parameters
 from pipeline.reporting import ReportError
 from tagmap.errors import TagmapError
 from tagmap.mapdir import buildlock, workspace
-from tagmap.stages import UPSTREAM, run_stage, stage_hashes, stage_module, upstream_closure
+from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
+from tagmap.stages.runner import run_stage
 
 STAGE_TASKS: dict[str, type[StageTask]] = {}
 

@@ -22,8 +22,9 @@ from pathlib import Path
 from typing import Any
 
 from tagmap.errors import TagmapError
-from tagmap.stages import STAGES, UPSTREAM, run_hash, run_stage, stage_hashes, stage_module
+from tagmap.stages import STAGES, UPSTREAM, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import BuildOptions
+from tagmap.stages.runner import run_stage
 
 
 def _print_note(message: str) -> None:

@@ -17,8 +17,9 @@ from tagmap.errors import InputError
 from tagmap.ingest import ingest_scene
 from tagmap.mapdir import workspace
 from tagmap.mapdir.hashing import fingerprint_inputs
-from tagmap.stages import run_stage, stage_hashes
+from tagmap.stages import stage_hashes
 from tagmap.stages.options import BuildOptions, IngestOptions, TaggingOptions
+from tagmap.stages.runner import run_stage
 
 
 def _radial_model(shared_data, scene, name_of=None):
