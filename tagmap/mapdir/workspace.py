@@ -6,8 +6,8 @@ stage folders, and the build log and status. Publishing is ``publish``, the lock
   only when it holds nothing but this pipeline's bookkeeping.
 - **Stage folders** (:func:`building_stage_dir`, used by ``tagmap.stages.runner.run_stage``):
   a stage writes into a hidden temporary folder and renames it to ``OUT/stages/<stage>-<hash>/``
-  when complete, after writing ``stage.json`` last: a folder under its final name is complete. Temporary folders of dead
-  processes are removed by the next run.
+  when complete, after writing ``stage.json`` last: a folder under its final name is complete.
+  Temporary folders of dead processes are removed by the next run.
 - **Build log and status**: ``build-log.jsonl`` (one JSON line per stage start / note / finish,
   with host and pid) and ``build-status.json`` (ok or failed with the message, and the run hash).
 - **The build lock** (``buildlock``, ``OUT/build.lock``): a second build of a running OUT
