@@ -2,7 +2,10 @@
 (issue 19's closing note: before and after). Read from the git object store, so any commit can be
 measured without a checkout; the working tree when no revision is given.
 
-    .venv/bin/python benchmarks/library_size.py [--rev main] [--rev HEAD] [--top 5] [--quick]
+    .venv/bin/python benchmarks/library_size.py [--rev main] [--rev HEAD] [--top 5] [--only REGEX] [--quick]
+
+``--only OUT`` restricts the figures to the modules that write and check OUT, before the move
+(``tagmap/{artifacts,integrity,...}.py``) and after it (``tagmap/mapdir/``).
 
 "lines" are all lines of the library's .py files, "code lines" those that are neither blank nor
 a comment; a function's size is its lines from ``def`` to its last line (nested functions count
@@ -14,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import ast
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -62,8 +66,16 @@ def import_cycles(files: dict[str, str]) -> list[list[str]]:
     return cycles(edges)
 
 
-def measure(rev: str | None, top: int) -> dict:
+OUT_MODULES = (
+    r"tagmap/(mapdir/.*|(artifacts|artifact_checks|atomic|buildlock|cleanup|hashing|integrity|publish|workspace)\.py)"
+)
+
+
+def measure(rev: str | None, top: int, only: str | None = None) -> dict:
     files = library_files(rev)
+    if only:
+        pattern = re.compile(OUT_MODULES if only == "OUT" else only)
+        files = {p: t for p, t in files.items() if pattern.fullmatch(p)}
     lines = code = 0
     functions: list[tuple[int, str]] = []
     for path, text in files.items():
@@ -80,6 +92,7 @@ def measure(rev: str | None, top: int) -> dict:
         "lines": lines,
         "code_lines": code,
         "largest": functions[:top],
+        "functions": len(functions),
         "cycles": import_cycles(files),
     }
 
@@ -88,11 +101,15 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--rev", action="append", help="a git revision (repeatable); default the working tree")
     ap.add_argument("--top", type=int, default=3, help="how many of the largest functions to list")
+    ap.add_argument("--only", help="a regular expression of the paths to count, or OUT (the OUT modules)")
     ap.add_argument("--quick", action="store_true", help="accepted for run_all.py; this is always quick")
     args = ap.parse_args(argv)
     for rev in args.rev or [None]:
-        m = measure(rev, args.top)
-        print(f"{m['rev']}: {m['files']} files, {m['lines']} lines ({m['code_lines']} code), {len(m['cycles'])} cycles")
+        m = measure(rev, args.top, args.only)
+        print(
+            f"{m['rev']}: {m['files']} files, {m['lines']} lines ({m['code_lines']} code), "
+            f"{m['functions']} functions, {len(m['cycles'])} cycles"
+        )
         for size, where in m["largest"]:
             print(f"  {size:4d} lines  {where}")
         for c in m["cycles"]:
