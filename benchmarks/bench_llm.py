@@ -2,8 +2,8 @@
 
 1. The one-second path: a fresh ``tagmap ask MAP QUERY --no-llm --json`` on a built map with a
    mesh and a pose graph (the procedural 7-room apartment, labels tagger, built here with
-   ``tagmap.driver.build_map``): one warm-up run (it fills the map's caches: the knowledge
-   embeddings of its tags and the grid of its mesh), then the median of fresh processes (target
+   ``tagmap.driver.build_map``): the first request on the fresh map (the shipped embeddings
+   leave it nothing to embed, the mesh is read and checked once), then the median of fresh processes (target
    1.0 s on a quiet 2-core machine), wall and CPU; inside one fresh process the split into
    imports, opening the map and the request (encoding, ranking, goal), and the heavy packages it
    imported (none of open3d, torch, plotly, scipy, pandas); warm requests in one process
@@ -137,13 +137,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="bench_llm.py", description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="3 repeats, fewer query sets, no model-loading figures")
     ap.add_argument("--repeat", type=int, default=None, help="fresh processes per figure (default 5, --quick 3)")
+    ap.add_argument("--latency-only", action="store_true", help="only the timings (no grounding figures)")
     args = ap.parse_args(argv)
     n = args.repeat or (3 if args.quick else 5)
     print(f"machine: {_load()}")
     # the package's bytecode, once: an environment with PYTHONDONTWRITEBYTECODE would otherwise
     # compile every tagmap module in every fresh process (about 0.2 s that installs do not pay)
     subprocess.run([sys.executable, "-m", "compileall", "-q", str(REPO / "tagmap")], check=False, env=_env())
-    from tagmap.llm.queries import DEV_QUERIES, HELDOUT_QUERIES, HOUSEHOLD_QUERIES, PAPER_QUERIES
+    from tagmap.llm.queries import DEV_QUERIES, HELDOUT2_QUERIES, HELDOUT_QUERIES, HOUSEHOLD_QUERIES, PAPER_QUERIES
     from tagmap.llm.synthetic import build_query_map
 
     cli = ["-c", "import sys; from tagmap.cli import main; sys.exit(main())"]
@@ -167,13 +168,14 @@ def main(argv: list[str] | None = None) -> int:
 
         tools = llm_api.open_tools(built)
         llm_api.ask(built, QUERIES[0], no_llm=True, tools=tools)
-        times = []
+        times, cpu = [], []
         for i in range(max(n, 5) * 4):
-            t = time.perf_counter()
+            t, c = time.perf_counter(), time.process_time()
             llm_api.ask(built, QUERIES[i % len(QUERIES)], no_llm=True, tools=tools)
             times.append(time.perf_counter() - t)
+            cpu.append(time.process_time() - c)
         print(f"`tagmap ask MAP QUERY --no-llm --json`, {_load()}:")
-        print(f"  first run on the map (fills its caches)   : {warm_up[0]:6.2f} s wall / {warm_up[1]:5.2f} s CPU")
+        print(f"  first request on the fresh map            : {warm_up[0]:6.2f} s wall / {warm_up[1]:5.2f} s CPU")
         print(f"  fresh process, median of {n} (target 1.0 s) : {cold[0]:6.2f} s wall / {cold[1]:5.2f} s CPU")
         print(
             f"  inside one fresh process                  : imports {split['imports']:.2f} s, open the map "
@@ -182,18 +184,20 @@ def main(argv: list[str] | None = None) -> int:
         heavy = ", ".join(split["heavy"]) or "none"
         print(f"  heavy packages imported                   : {heavy} (of {', '.join(HEAVY)})")
         print(
-            f"  warm request, map open (target 50 ms)     : {1000 * statistics.median(times):6.1f} ms "
-            f"(median of {len(times)})"
+            f"  warm request, map open (target 50 ms)     : {1000 * statistics.median(times):6.1f} ms wall / "
+            f"{1000 * statistics.median(cpu):.1f} ms CPU (median of {len(times)})"
         )
         helps = _runs(n, lambda i: [*cli, "--help"])
         print(f"  tagmap --help                             : {helps[0]:6.2f} s wall / {helps[1]:5.2f} s CPU")
 
+        if args.latency_only:
+            return 0
         print(f"\ngrounding, offline baseline ({_load()}):")
         s0 = build_query_map(Path(tmp) / "s0", seed=0)
         a = build_query_map(Path(tmp) / "vocab_apartment", seed=0, vocabulary="apartment")
         b = build_query_map(Path(tmp) / "vocab_ram", seed=0, vocabulary="household_ram")
         _quality("paper's 25, seed-0 synthetic map", s0, PAPER_QUERIES)
-        from tagmap.llm.baseline import Baseline
+        from tagmap.grounding.baseline import Baseline
         from tagmap.tools import TagMapTools
 
         no_overlay = TagMapTools.open(s0)
@@ -203,33 +207,41 @@ def main(argv: list[str] | None = None) -> int:
         )
         _quality("paper's 25, same map, without the overlay", s0, PAPER_QUERIES, plain=False, tools=no_overlay)
         _quality("household requests, seed-0 synthetic map", s0, HOUSEHOLD_QUERIES)
-        sets = [("held-out", HELDOUT_QUERIES)] + ([] if args.quick else [("development", DEV_QUERIES)])
+        sets = [("held-out 2 (untouched)", HELDOUT2_QUERIES)]
+        sets += [] if args.quick else [("held-out 1 (development now)", HELDOUT_QUERIES), ("development", DEV_QUERIES)]
         for set_name, f in sets:
             _quality(f"{set_name} set, apartment vocabulary (34 tags)", a, f)
             _quality(f"{set_name} set, RAM-spelled vocabulary (136 tags)", b, f)
             _quality(f"{set_name} set, the built apartment", built, f)
 
         if not args.quick:
-            load = _runs(n, lambda i: ["-c", "from tagmap.llm.embedding import MiniLM; MiniLM().encode(['fridge'])"])
+            load = _runs(
+                n, lambda i: ["-c", "from tagmap.grounding.embedding import MiniLM; MiniLM().encode(['fridge'])"]
+            )
             st = _runs(
                 max(1, n // 2),
                 lambda i: [
                     "-c",
                     "from sentence_transformers import SentenceTransformer as S; "
-                    "from tagmap.llm.embedding import default_model_dir as d; "
+                    "from tagmap.grounding.embedding import default_model_dir as d; "
                     "S(str(d()), device='cpu').encode(['fridge'])",
                 ],
             )
             print(f"\nall-MiniLM-L6-v2, fresh process: import, load, one embedding ({_load()}):")
-            print(f"  numpy + tokenizers (tagmap.llm.embedding) : {load[0]:6.2f} s wall / {load[1]:5.2f} s CPU")
+            print(f"  numpy + tokenizers (tagmap.grounding.embedding) : {load[0]:6.2f} s wall / {load[1]:5.2f} s CPU")
             print(f"  sentence-transformers                     : {st[0]:6.2f} s wall / {st[1]:5.2f} s CPU")
-            from tagmap.llm.embedding import MiniLM
+            from tagmap.grounding.embedding import MiniLM
 
             names = (REPO / "data" / "ram" / "ram_tag_list.txt").read_text().splitlines()
             model = MiniLM()
             t = time.perf_counter()
             model.encode(names)
-            print(f"  embedding RAM's {len(names)} tags (a RAM map's first request) : {time.perf_counter() - t:6.2f} s")
+            print(f"  embedding RAM's {len(names)} tags with the model              : {time.perf_counter() - t:6.2f} s")
+            t = time.perf_counter()
+            model.encode_known(names)
+            print(
+                f"  the same from the shipped embeddings (a RAM map's first request): {time.perf_counter() - t:6.2f} s"
+            )
     return 0
 
 

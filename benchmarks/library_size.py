@@ -20,12 +20,13 @@ import ast
 import re
 import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO / "tests"))
 
-from test_import_structure import cycles  # noqa: E402
+from test_import_structure import cycles, import_graph  # noqa: E402
 
 
 def library_files(rev: str | None) -> dict[str, str]:
@@ -43,27 +44,13 @@ def library_files(rev: str | None) -> dict[str, str]:
     return out
 
 
-def _module(path: str) -> str:
-    parts = list(Path(path).with_suffix("").parts)
-    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
-
-
 def import_cycles(files: dict[str, str]) -> list[list[str]]:
-    modules = {_module(p): t for p, t in files.items()}
-    edges: dict[str, set[str]] = {m: set() for m in modules}
-    for name, text in modules.items():
-        for node in ast.walk(ast.parse(text)):
-            targets: list[str] = []
-            if isinstance(node, ast.Import):
-                targets = [a.name for a in node.names]
-            elif isinstance(node, ast.ImportFrom) and node.level == 0 and node.module:
-                for a in node.names:
-                    sub = f"{node.module}.{a.name}"
-                    targets.append(sub if sub in modules else node.module)
-                    if sub in modules and not name.startswith(node.module + "."):
-                        targets.append(node.module)
-            edges[name] |= {t for t in targets if t in modules and t != name}
-    return cycles(edges)
+    """The import cycles of these files, by the rule of tests/test_import_structure.py."""
+    with tempfile.TemporaryDirectory() as tmp:
+        for path, text in files.items():
+            (Path(tmp) / path).parent.mkdir(parents=True, exist_ok=True)
+            (Path(tmp) / path).write_text(text)
+        return cycles(import_graph(Path(tmp) / "tagmap", "tagmap")[0])
 
 
 OUT_MODULES = (

@@ -14,10 +14,10 @@ from typing import Any, ClassVar
 import luigi
 
 from pipeline.params import options_from_task, stage_parameters
-from pipeline.reporting import ReportError
+from pipeline.reporting import ReportError, short_task_str
 from tagmap.errors import TagmapError
 from tagmap.mapdir import buildlock, workspace
-from tagmap.stages import UPSTREAM, stage_hashes, stage_module, upstream_closure
+from tagmap.stages import STAGES, UPSTREAM, stage_hashes, stage_module, upstream_closure
 from tagmap.stages.runner import run_stage
 
 STAGE_TASKS: dict[str, type[StageTask]] = {}
@@ -36,6 +36,12 @@ class SceneTask(luigi.Task):
     # the run hash of the BuildTagMap that scheduled this task: its identity in OUT's build lock
     # (not significant: the same task of the same build on two luigid workers is one task)
     build_run = luigi.Parameter(default="", significant=False, visibility=luigi.parameter.ParameterVisibility.PRIVATE)
+
+    def __repr__(self) -> str:
+        """A short line in Luigi's log: the scene, OUT and this task's own non-default options
+        (``pipeline.reporting.short_task_str``); the task id is unchanged."""
+        stage = getattr(self, "stage", None)
+        return short_task_str(self, (stage,) if stage else STAGES)
 
     def lock_owner(self) -> buildlock.Owner:
         """This build's owner in OUT's lock: the luigi worker process (a task may run in a child
@@ -159,6 +165,12 @@ class Poses(StageTask, stage_parameters("poses")):
     stage = "poses"
 
 
+class Keyframes(StageTask, stage_parameters("keyframes")):
+    """Stage 2b: the frames that add views (``keyframes.json``); later stages see only these."""
+
+    stage = "keyframes"
+
+
 class Mesh(StageTask, stage_parameters("mesh")):
     """Stage 3: ``mesh.ply`` in the metric world frame; an empty mesh fails the stage."""
 
@@ -175,11 +187,24 @@ class Tagging(StageTask, stage_parameters("tagging")):
     """Stage 5: tag every kept viewpoint, one chunk file per batch in ``stages/tagging-<hash>.partial/``.
 
     ``resources = {"gpu": 1}``: with ``[resources] gpu: 1`` in luigi.cfg (or on luigid) at most
-    one tagging task runs at a time per GPU, however many workers there are.
+    one tagging task runs at a time per GPU, however many workers there are. When Luigi schedules
+    it (before the stages it needs run), its child process is started, so that torch loads while
+    they run (``tagmap.stages.process.prewarm``).
     """
 
     stage = "tagging"
     resources = {"gpu": 1}
+
+    def requires(self) -> dict[str, luigi.Task]:
+        deps = super().requires()
+        options = options_from_task(self, "tagging")
+        if "options" not in deps and not isinstance(options, TagmapError) and not self.complete():
+            from tagmap.stages import process
+            from tagmap.stages.tagging import needs_torch
+
+            if needs_torch(options, scene_dir=self.scene_dir):
+                process.prewarm("tagging")
+        return deps
 
 
 class Export(StageTask, stage_parameters("export")):

@@ -59,7 +59,7 @@ def test_validation_is_one_line_naming_the_flag_and_the_fix():
 
 def test_hash_dict_holds_the_significant_options_only():
     a = TaggingOptions()
-    assert "tagger_threads" not in a.hash_dict()  # a run-only setting (DECISIONS: out of the hashes)
+    assert "tagger_threads" not in a.hash_dict()  # a run-only setting (docs/pipeline.md: out of the hashes)
     assert TaggingOptions(tagger_threads=1).hash_dict() == a.hash_dict()
     assert TaggingOptions(batch_size=4).hash_dict() != a.hash_dict()  # fixes chunk boundaries: stays in
     from tagmap.taggers import tagger_class
@@ -70,7 +70,7 @@ def test_hash_dict_holds_the_significant_options_only():
 
 
 def test_tagging_hash_follows_the_implementation_version_and_the_registered_checkpoint(tmp_path, monkeypatch):
-    from tagmap.stages import tagging
+    from tagmap.stages import options as options_module
     from tagmap.taggers.labels import LabelsTagger
 
     scene = tmp_path / "scene"
@@ -78,10 +78,10 @@ def test_tagging_hash_follows_the_implementation_version_and_the_registered_chec
     (scene / "a.txt").write_text("x")
     base = BuildOptions().stages()
     h0 = stage_hashes(scene, base)
-    monkeypatch.setattr(LabelsTagger, "version", "2")
-    tagging._implementation_versions.cache_clear()
+    monkeypatch.setattr(LabelsTagger, "version", "99")
+    options_module._implementation_versions.cache_clear()
     h1 = stage_hashes(scene, base)
-    tagging._implementation_versions.cache_clear()
+    options_module._implementation_versions.cache_clear()
     assert sorted(s for s in STAGES if h0[s] != h1[s]) == ["export", "proposals", "tagging"]
     # RAM++ through a model registered with `tagmap models`: the record's sha256 is in the hash
     monkeypatch.setenv("TAGMAP_MODELS", str(tmp_path / "models"))
@@ -215,9 +215,13 @@ def test_localization_options_are_grouped_and_keep_every_flat_name():
     assert BuildOptions.from_flat(far_cap_m=5.0, peak_levels=12).proposals.peaks.peak_levels == 12
 
 
-def test_grouping_leaves_the_stage_hash_unchanged():
-    # the stage hashes of main before the grouping (no OUT rebuilds its proposals for it)
+def test_grouping_leaves_the_stage_hash_unchanged(monkeypatch):
+    # the stage hashes of main before the grouping, at stage format 4 (the grouping alone made no
+    # OUT rebuild its proposals; format 5 rebuilds them once for the keyframes)
+    import tagmap.mapdir.hashing
     from tagmap.mapdir.hashing import config_hash
+
+    monkeypatch.setattr(tagmap.mapdir.hashing, "STAGE_FORMAT_VERSION", 4)
 
     expected = {
         "default": (LocalizationOptions(), "1aa7af2b4b7d"),

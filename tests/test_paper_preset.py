@@ -14,13 +14,14 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from viewpoint_helpers import viewpoint_table
 
 GOLDEN = json.loads((Path(__file__).parent / "data" / "paper_golden.json").read_text())
 
 
 def synthetic_map():
     from tagmap.tag_map import TagMap
-    from tagmap.viewpoints import ViewpointTable, look_at
+    from tagmap.viewpoints import look_at
 
     rng = np.random.default_rng(1234)
     n = 90
@@ -48,24 +49,11 @@ def synthetic_map():
                     break
     far = rng.uniform(2.5, 5.0, n)
     far[3] = np.nan
-    vt = ViewpointTable(
-        viewpoint_id=[f"v{i:02d}" for i in range(n)],
-        image_path=[f"img{i}.png" for i in range(n)],
-        T_world_cam=np.stack(poses),
-        fx=np.full(n, 160.0),
-        fy=np.full(n, 160.0),
-        cx=np.full(n, 80.0),
-        cy=np.full(n, 60.0),
-        width=np.full(n, 160),
-        height=np.full(n, 120),
-        near_m=np.full(n, 0.2),
-        far_m=far,
-        depth_mean_m=np.full(n, 2.0),
-        depth_median_m=np.full(n, 2.0),
-        depth_p80_m=far,
-        kept=np.array([i % 11 != 5 for i in range(n)]),
-        filter_reason=[None if i % 11 != 5 else "near" for i in range(n)],
-    )
+    kept = [i % 11 != 5 for i in range(n)]
+    vt = viewpoint_table(
+        poses, fx=160.0, width=160, height=120, far=far, depth_mean=2.0, kept=kept,
+        filter_reason=[None if k else "near" for k in kept], ids=[f"v{i:02d}" for i in range(n)],
+    )  # fmt: skip
     return TagMap(vt, tags, vids, conf)
 
 
@@ -90,9 +78,11 @@ def test_paper_preset_gives_the_earlier_proposals_bit_for_bit(key, more):
 
 
 def test_paper_preset_on_a_procedural_apartment(tmp_path):
-    from tagmap.evaluation.mapping import MapOptions, build_map
+    from tagmap.evaluation.mapping import build_evaluation_map, map_options
     from tagmap.scenes.procedural import generate_scene
 
     scene = generate_scene(tmp_path / "scene", seed=3, n_rooms=2, n_frames=20, width=160, height=120, progress=False)
-    _, props = build_map(scene, options=MapOptions(crop_ensemble=True, room_inference=False), params=paper())
+    _, props = build_evaluation_map(
+        scene, options=map_options(crop_ensemble=True, room_inference=False)[0], params=paper()
+    )
     assert rows(props) == GOLDEN["procedural_seed3"]

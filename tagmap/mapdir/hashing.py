@@ -33,7 +33,9 @@ from tagmap.mapdir.atomic import json_default
 #    and the poses stage records metric_scale, the estimated world up and the geometry report; SfM
 # shares cameras per folder / size / EXIF, bounds focal lengths and runs the mapper
 # single-threaded (new options); the scale of a model without depth is estimated
-STAGE_FORMAT_VERSION = 4
+# 5: builds near the floor (issue 18): the keyframes stage (mesh, depth and everything after see
+# only keyframes), SfM matching and extraction settings, tagging forward passes of fixed size
+STAGE_FORMAT_VERSION = 5
 HASH_LENGTH = 12
 
 

@@ -56,8 +56,8 @@ BUILD_LOG = "build-log.jsonl"
 BUILD_STATUS = "build-status.json"
 MANIFEST_FILE = "manifest.json"
 BOOKKEEPING = (SCENE_RECORD, BUILD_LOG, BUILD_STATUS, STAGES_DIR, LOCK_FILE)
-CACHE_DIR = "cache"  # tagmap.llm.paths.CACHE_DIR: per-map caches of tagmap ask / chat / mcp
-CACHE_FILES = ("tag_embeddings-*.npy",)  # what tagmap writes there (tagmap.llm.resolver)
+CACHE_DIR = "cache"  # tagmap.grounding.paths.CACHE_DIR: per-map caches of tagmap ask / chat / mcp
+CACHE_FILES = ("tag_embeddings-*.npy",)  # what tagmap writes there (tagmap.grounding.resolver)
 
 STAGE_FOLDER = re.compile(rf"[a-z][a-z0-9_]*-[0-9a-f]{{{HASH_LENGTH}}}")  # <stage>-<hash> under stages/
 

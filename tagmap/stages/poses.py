@@ -29,8 +29,8 @@ import numpy as np
 
 from tagmap.errors import InputError
 from tagmap.mapdir.atomic import atomic_path, write_json_atomic
+from tagmap.sfm.options import POSE_MODES, SfmOptions
 from tagmap.stages import StageContext, StageOutputs, stage_file
-from tagmap.stages.options import POSE_MODES, SfmOptions
 
 UPSTREAM = ("ingest",)
 POSES_FILE = "poses.parquet"
@@ -38,6 +38,13 @@ RECORD_FILE = "poses.json"
 SFM_POINTS_FILE = "sfm_points.npz"
 SPARSE_DIR = "sparse"
 SFM_LEFTOVERS = ("database.db", "database.db-wal", "database.db-shm")  # large, not needed after mapping
+
+
+def runs_in_child(options: SfmOptions, inputs: Mapping[str, Any]) -> bool:
+    """In a child process when pycolmap runs (SfM, or the points of an input COLMAP model)."""
+    frames = inputs["ingest"].frames()
+    given = options.poses == "auto" and frames.has_poses and frames.has_intrinsics
+    return not given or frames.source_format == "colmap"
 
 
 @dataclass(frozen=True)

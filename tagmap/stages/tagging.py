@@ -9,11 +9,11 @@ stage folder (``tag_rows.json``); the ``.partial`` folder is removed when the st
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import os
 import sys
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -30,7 +30,15 @@ from tagmap.stages.options import TaggingOptions
 UPSTREAM = ("ingest", "depth")
 ROWS_FILE = "tag_rows.json"
 RECORD_FILE = "tagging.json"
-AUTO_TAGGERS = ("labels", "efficientnet-lite0")  # what "auto" can resolve to
+RUNS_IN_CHILD = True  # torch (tagmap.stages.process)
+PREWARM = ("torch", "tagmap.taggers.efficientnet")  # imported by a prewarmed child before its job comes
+TORCH_TAGGERS = ("efficientnet-lite0", "ram", "ram_plus")  # worth prewarming a child for
+# images per forward pass on a CPU (with the crop ensemble: one frame and its crops, 15 views of
+# the default tagger): as fast per image as 8 frames (120 views) on one or two threads, and the
+# pass's activations stay small (peak RSS of the stage 0.8 GB instead of 2.2 GB). A GPU keeps
+# passes of --batch-size frames. The chunk files still hold --batch-size frames each.
+CPU_PASS_IMAGES = 1
+BUSY_LOAD_MARGIN = 0.5  # cpu_threads: a load average of cores + this means the cores are shared
 
 TagRow = tuple[str, str, float | None]  # (tag, viewpoint_id, confidence)
 
@@ -54,38 +62,6 @@ def default_tagger_name(frames) -> str:
     from tagmap.taggers import DEFAULT_TAGGER
 
     return "labels" if frames.has_labels and frames.instances_path else DEFAULT_TAGGER
-
-
-@functools.lru_cache(maxsize=16)
-def _implementation_versions(names: tuple[str, ...]) -> dict[str, str]:
-    from tagmap.taggers import tagger_class
-
-    versions: dict[str, str] = {}
-    for name in names:
-        try:
-            versions[name] = str(tagger_class(name).version)
-        except TagmapError as exc:  # an unknown tagger fails the stage with this message
-            versions[name] = f"unavailable: {exc}"
-    return versions
-
-
-def tagger_identity(options: TaggingOptions) -> dict[str, Any]:
-    """What the tagger's name and paths do not pin, for the stage hash: the implementation
-    version of the tagger (of both candidates for ``auto``) and, when a RAM tagger uses a model
-    registered with ``tagmap models`` (no explicit checkpoint), that checkpoint's sha256."""
-    names = AUTO_TAGGERS if options.tagger == "auto" else (options.tagger,)
-    versions = dict(_implementation_versions(names))
-    sha256 = None
-    if options.tagger in ("ram", "ram_plus") and not options.tagger_checkpoint:
-        from tagmap.models import DEFAULT_MODELS, read_record
-
-        name = options.tagger_model or DEFAULT_MODELS.get(options.tagger)
-        try:
-            record = read_record(name) if name else None
-        except TagmapError:  # an unreadable record fails the stage with its message
-            record = None
-        sha256 = ((record or {}).get("checkpoint") or {}).get("sha256")
-    return {"tagger_implementation": versions, "checkpoint_sha256": sha256}
 
 
 # --- tagging in fixed batches, resumable ---------------------------------------------------------
@@ -225,14 +201,18 @@ def tag_in_chunks(
     return rows
 
 
-def reader_thread_pays_off(tagger: Any) -> bool:
+def reader_thread_pays_off(tagger: Any, busy: bool = False) -> bool:
     """Whether ``tag_in_chunks`` should prepare the next batch in a reader thread: only where a
     core would otherwise idle during the forward pass (a GPU tagger, or torch using fewer threads
-    than the usable cores). Measured on 2 cores with torch on both (docs/taggers.md): the reader
-    thread made the stage slower (1.39x the model's forward time against 1.20x sequential)."""
+    than the usable cores, on a machine that is not ``busy``). Measured on 2 cores with torch on
+    both (docs/taggers.md): the reader thread made the stage slower (1.39x the model's forward time
+    against 1.20x sequential); on a busy machine (load 6, torch on one thread) the niced reader
+    starved and the loop took 2.2x the forward time."""
     device = str(getattr(tagger, "device", "cpu") or "cpu")
     if not device.startswith("cpu"):
         return True
+    if busy:
+        return False
     torch = sys.modules.get("torch")  # a tagger without torch: loading is all there is
     if torch is None:
         return False
@@ -271,6 +251,52 @@ def resolve_image_path(frames, image_path: str) -> str:
     return str(Path(frames.scene_dir) / p)
 
 
+def cpu_threads(options: TaggingOptions) -> tuple[int | None, str, bool]:
+    """torch's CPU threads for the tagger (None: torch's default), why, and whether the machine
+    is busy: ``--tagger-threads``; else one thread on a busy machine (a 1-minute load average of at
+    least the cores + 0.5: measured on 2 cores at load 9, two threads ran the default tagger 2-4x
+    slower than one, waiting for each other); else torch's default (one per core)."""
+    if options.tagger_threads is not None:
+        return int(options.tagger_threads), "--tagger-threads", False
+    if not str(options.tagger_device).startswith("cpu"):
+        return None, "a GPU tagger", False
+    busy, load, cores = machine_busy()
+    if busy:
+        return 1, f"one thread: the machine is busy (load {load:.1f} on {cores} cores)", True
+    return None, f"torch's default ({cores} cores, load {load:.1f})", False
+
+
+def machine_busy() -> tuple[bool, float, int]:
+    """(busy, 1-minute load average, usable cores): busy = more than one core and a load of at
+    least the cores + ``BUSY_LOAD_MARGIN`` (other processes want the cores too)."""
+    try:
+        cores = len(os.sched_getaffinity(0))
+    except AttributeError:  # not Linux
+        cores = os.cpu_count() or 1
+    load = os.getloadavg()[0] if hasattr(os, "getloadavg") else 0.0
+    return cores > 1 and load >= cores + BUSY_LOAD_MARGIN, load, cores
+
+
+def needs_torch(options: TaggingOptions, frames=None, scene_dir: str | os.PathLike | None = None) -> bool:
+    """Whether the stage's tagger is one of the torch taggers: ``auto`` resolved on ``frames``,
+    or, before ingest, guessed from the scene folder (a label-carrying one gets the labels tagger)."""
+    if options.tagger != "auto":
+        return options.tagger in TORCH_TAGGERS
+    if frames is not None:
+        return default_tagger_name(frames) in TORCH_TAGGERS
+    scene = Path(scene_dir or ".")
+    return not ((scene / "instances.json").is_file() and (scene / "labels").is_dir())
+
+
+def forward_pass_kwargs(kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """A model tagger's constructor options with its forward-pass size: ``CPU_PASS_IMAGES`` on a
+    CPU, ``batch_size`` (the chunk size) on a GPU."""
+    out = dict(kwargs)
+    if "batch_size" in out and str(out.get("device", "cpu")).startswith("cpu"):
+        out["batch_size"] = min(int(out["batch_size"]), CPU_PASS_IMAGES)
+    return out
+
+
 # --- the stage ------------------------------------------------------------------------------------
 def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, context: StageContext) -> Outputs:
     from tagmap.imaging import load_labels, load_rgb
@@ -288,7 +314,14 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
             "pass another --tagger"
         )
     kwargs = options.tagger_kwargs(name, frames.instances_path)
-    tagger = create_tagger(name, **kwargs)
+    started = time.perf_counter()
+    threads, threads_why, busy = cpu_threads(options) if name != "labels" else (None, "no model", False)
+    if threads is not None:
+        import torch
+
+        torch.set_num_threads(threads)
+    tagger = create_tagger(name, **forward_pass_kwargs(kwargs))
+    model_s = time.perf_counter() - started
     engine = tagger
     crops = tuple(float(c) for c in options.crop_fractions)
     if options.crop_ensemble and crops:
@@ -304,8 +337,9 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         labels = load_labels(item.labels_path) if item.labels_path and name == "labels" else None
         return TaggerInput(image=load_rgb(item.image_path), labels=labels, path=item.image_path)
 
-    stats: dict[str, int] = {}
-    reader = reader_thread_pays_off(tagger)
+    stats: dict[str, Any] = {}
+    reader = reader_thread_pays_off(tagger, busy=busy)
+    started = time.perf_counter()
     rows = tag_in_chunks(
         items,
         engine.tag_batch,
@@ -317,7 +351,12 @@ def run(options: TaggingOptions, inputs: Mapping[str, Any], out_dir: Path, conte
         prepare=engine.prepare_batch if reader else None,
         run_prepared=engine.run_prepared if reader else None,
     )
-    context.note(f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats)
+    timing = {"model_s": round(model_s, 3), "tagging_s": round(time.perf_counter() - started, 3)}
+    torch_threads = sys.modules["torch"].get_num_threads() if "torch" in sys.modules else None
+    context.note(f"tagger threads: {torch_threads} ({threads_why})", threads=torch_threads)
+    context.note(
+        f"tagged {stats.get('tagged', 0)} batches, reused {stats.get('reused', 0)} from chunk files", **stats, **timing
+    )
     write_json_atomic(out_dir / ROWS_FILE, {"rows": [list(r) for r in rows]})
     record = {
         "tagger": tagger.describe(),

@@ -22,6 +22,8 @@ if TYPE_CHECKING:
 
 ENTRY_POINT_GROUP = "tagmap.taggers"
 DEFAULT_TAGGER = "efficientnet-lite0"
+# the labels tagger's default: an instance must cover this share of the image (the option's help shows it)
+LABELS_MIN_PIXEL_FRACTION = 0.005
 
 __all__ = [
     "DEFAULT_TAGGER",
@@ -73,4 +75,8 @@ def create_tagger(name: str, **options: Any) -> Tagger:
             f"tagger {name!r} does not take option(s) {', '.join(unknown)}; "
             f"it accepts: {', '.join(accepted) or '(none)'}"
         )
+    if getattr(cls, "uses_model_store", False) and options.get("checkpoint") is None:
+        from tagmap.models import registered_files  # the factory knows the model store, the tagger does not
+
+        options = registered_files(name, options)
     return cls(**options)

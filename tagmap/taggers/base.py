@@ -8,9 +8,9 @@ entry point names a ``Tagger`` subclass whose constructor takes keyword options 
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING, ClassVar
+from typing import TYPE_CHECKING, Any, ClassVar
 
 if TYPE_CHECKING:
     import numpy as np
@@ -38,9 +38,27 @@ class Tagger:
 
     name: ClassVar[str] = "base"
     version: ClassVar[str] = "0"
+    # tagging option (a ``TaggingOptions`` field, a Luigi parameter) -> constructor keyword
+    OPTION_KEYWORDS: ClassVar[Mapping[str, str]] = {"tagger_device": "device"}
+    # whether a missing checkpoint is looked up in the model store (``tagmap models``)
+    uses_model_store: ClassVar[bool] = False
 
     def __init__(self, device: str = "cpu") -> None:
         self.device = device
+
+    @classmethod
+    def option_keywords(cls, options: Any) -> dict[str, Any]:
+        """The constructor keywords that the tagging options ``options`` (``TaggingOptions``, or any
+        object with its field names) set for this tagger: ``OPTION_KEYWORDS`` of the fields that
+        are set (unset = the constructor's default)."""
+        values = {kw: getattr(options, field, None) for field, kw in cls.OPTION_KEYWORDS.items()}
+        return {kw: v for kw, v in values.items() if v not in (None, "")}
+
+    @classmethod
+    def from_options(cls, options: Any, **more: Any) -> Tagger:
+        """This tagger as the tagging options describe it; ``more`` (what the options do not hold:
+        a scene's instances, a registered model's files) adds to or overrides their keywords."""
+        return cls(**{**cls.option_keywords(options), **more})
 
     @property
     def tagger_id(self) -> str:
@@ -49,8 +67,12 @@ class Tagger:
 
     @property
     def vocabulary(self) -> list[str]:
-        """Every tag this tagger can emit."""
-        raise NotImplementedError
+        """Every tag this tagger can emit: a tagger with a fixed list sets ``self._vocabulary``,
+        others override this."""
+        fixed = getattr(self, "_vocabulary", None)
+        if fixed is None:
+            raise NotImplementedError
+        return list(fixed)
 
     def tag_batch(self, inputs: Sequence[TaggerInput]) -> list[TagList]:
         """Per input, the (tag, confidence) pairs it fires, confidence in [0, 1].
@@ -75,4 +97,14 @@ class Tagger:
 
     def describe(self) -> dict:
         """JSON-serialisable description for the manifest (id, version, options)."""
-        return {"name": self.name, "version": self.version, "id": self.tagger_id, "device": self.device}
+        return {
+            "name": self.name,
+            "version": self.version,
+            "id": self.tagger_id,
+            "device": self.device,
+            **self.described_options(),
+        }
+
+    def described_options(self) -> dict:
+        """The tagger's own settings in ``describe`` (after name, version, id and device)."""
+        return {}
