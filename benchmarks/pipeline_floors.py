@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 
 
 def _map(out: Path):
-    from tagmap.artifacts import load_map
+    from tagmap.mapdir.artifacts import load_map
 
     manifest = json.loads((out / "manifest.json").read_text())
     return load_map(out), Path(manifest["scene"]["scene_dir"]), manifest

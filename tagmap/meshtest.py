@@ -214,15 +214,15 @@ class TriangleSet:
         """The triangles of a published mesh file, checked against the manifest beside it (its
         sha256) unless ``cache_dir`` records that this very file (same size and modification
         time, same listed sha256) was checked before."""
-        from tagmap import integrity
         from tagmap.files import read_regular
+        from tagmap.mapdir import integrity
 
         p = Path(path)
         if not p.is_file():
             raise InputError(f"{p}: mesh not found")
         data = read_regular(p, "rebuild the map")
         st = p.stat()
-        manifest = integrity.read_manifest_quiet(p.parent)
+        manifest = integrity.read_manifest(p.parent / integrity.MANIFEST_FILE)
         listed = (integrity.listed_files(manifest) or {}).get(p.name, {})
         stamp = {
             "format": CHECK_FORMAT,
@@ -241,7 +241,7 @@ class TriangleSet:
         if not checked:
             integrity.check_file(p, data, integrity.manifest_run_hash(manifest))  # as the manifest lists it
             if record is not None and listed.get("sha256"):
-                from tagmap.atomic import atomic_path
+                from tagmap.mapdir.atomic import atomic_path
 
                 try:
                     record.parent.mkdir(parents=True, exist_ok=True)

@@ -11,9 +11,9 @@ import pyarrow.parquet as pq
 import pytest
 from viewpoint_helpers import viewpoint_table
 
-from tagmap import artifacts
 from tagmap.cli import main
 from tagmap.localization import LocalizationOptions, localize_all
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import look_at
 

@@ -1,13 +1,17 @@
-"""The import structure of tagmap.localization (docs/architecture.md, "Localization engines"): no
-import cycle, no private name imported across modules, engines that do not know each other, and a
-library that never imports its tests. Every import counts, at module level or inside a function
-(a lazy import is still a dependency). ``import_graph`` takes any package, so the rule can be
-extended to the whole library."""
+"""The import structure of the library (docs/architecture.md): in tagmap.localization no import
+cycle, no private name imported across modules, engines that do not know each other, and a library
+that never imports its tests; in tagmap.mapdir (the map directory package) no cycle and nothing
+imported from the layers above it; in the whole library no import into the layers above the domain
+library, no cycle beyond those being removed, and no import of the module paths that moved into
+tagmap.mapdir. Every import counts, at module level or inside a function (a lazy import is still a
+dependency)."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
+
+from tagmap import MOVED_MODULES
 
 REPO = Path(__file__).resolve().parents[1]
 LOCALIZATION = REPO / "tagmap" / "localization"
@@ -153,13 +157,8 @@ UPPER_LAYERS = (
 # lists when they land. A new entry is a defect: move the code down or pass what is needed instead.
 # ``from package import submodule`` is an edge to the submodule (as in ``import_graph``): tools's
 # ``from tagmap.llm import baseline`` is not the cycle llm -> llm.api -> tools -> llm.
-ALLOWED_UPWARD = {
-    "tagmap.workspace -> tagmap.stages": "redesign-out (issue 19 item 4: one package owns OUT)",
-}
-ALLOWED_CYCLES = {
-    ("tagmap.artifacts", "tagmap.integrity"): "redesign-out (issue 19 item 4)",
-    ("tagmap.publish", "tagmap.stages", "tagmap.stages.process", "tagmap.workspace"): "redesign-out (item 4)",
-}
+ALLOWED_UPWARD: dict[str, str] = {}
+ALLOWED_CYCLES: dict[tuple[str, ...], str] = {}
 
 
 def _in_layer(module: str, layer: str) -> bool:
@@ -235,3 +234,32 @@ def test_the_layer_checker_finds_an_upward_import(tmp_path):
         "tagmap.sub.deep -> pipeline",
         "tagmap.sub.deep -> tagmap.cli",
     ]
+
+
+# --- the map directory package (docs/architecture.md, "The map directory package") -----------------
+MAPDIR = REPO / "tagmap" / "mapdir"
+OLD_PATHS = set(MOVED_MODULES)  # tagmap.<module> -> tagmap.mapdir.<module>: deprecated aliases
+
+
+def test_mapdir_has_no_import_cycle_and_imports_nothing_above_it():
+    edges, private = import_graph(MAPDIR, "tagmap.mapdir")
+    assert len(edges) >= 10
+    assert not cycles(edges), f"import cycles in tagmap/mapdir: {cycles(edges)}"
+    assert not private, f"private names imported across modules: {private}"
+    for path in sorted(MAPDIR.rglob("*.py")):
+        module = _module_name(path, MAPDIR, "tagmap.mapdir")
+        up = sorted(n for n in absolute_imports(path, module) if is_upper_layer(n) or n.split(".")[0] == "luigi")
+        assert not up, f"{module} imports {up}: the map directory package sits below them"
+
+
+def test_nothing_imports_the_old_module_paths():
+    found = []
+    for top in ("tagmap", "pipeline", "tests", "benchmarks", "data"):
+        for path in sorted((REPO / top).rglob("*.py")):
+            if path in (REPO / "tagmap" / "__init__.py", REPO / "tests" / "test_mapdir.py"):
+                continue  # the compatibility finder and its test
+            names = absolute_imports(path, _module_name(path, REPO, "").lstrip("."))
+            found += [
+                f"{path.relative_to(REPO)}: {n}" for n in sorted(names) if ".".join(n.split(".")[:2]) in OLD_PATHS
+            ]
+    assert not found, f"imports of the old paths (import tagmap.mapdir.<module>): {found}"

@@ -221,10 +221,10 @@ def test_localization_options_are_grouped_and_keep_every_flat_name():
 def test_grouping_leaves_the_stage_hash_unchanged(monkeypatch):
     # the stage hashes of main before the grouping, at stage format 4 (the grouping alone made no
     # OUT rebuild its proposals; format 5 rebuilds them once for the keyframes)
-    import tagmap.hashing
-    from tagmap.hashing import config_hash
+    import tagmap.mapdir.hashing
+    from tagmap.mapdir.hashing import config_hash
 
-    monkeypatch.setattr(tagmap.hashing, "STAGE_FORMAT_VERSION", 4)
+    monkeypatch.setattr(tagmap.mapdir.hashing, "STAGE_FORMAT_VERSION", 4)
 
     expected = {
         "default": (LocalizationOptions(), "1aa7af2b4b7d"),
@@ -278,7 +278,7 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
 
 
 def test_localize_notes_an_experimental_flag_unless_the_preset_names_it(tmp_path, capsys):
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
     from tests.test_cli_core import small_map
 
     d = tmp_path / "map"

@@ -16,8 +16,8 @@ from pathlib import Path
 import pytest
 from pipeline_helpers import REPO, procedural_scene, sevenscenes_subset
 
-from tagmap import workspace
 from tagmap.errors import TagmapError
+from tagmap.mapdir import workspace
 
 
 @pytest.fixture(scope="module")

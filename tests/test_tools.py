@@ -9,8 +9,8 @@ import pyarrow as pa
 import pytest
 from viewpoint_helpers import viewpoint_table
 
-from tagmap import artifacts
 from tagmap.localization import localize_all
+from tagmap.mapdir import artifacts
 from tagmap.posegraph import PoseGraph
 from tagmap.tag_map import TagMap
 from tagmap.tools import TagMapTools, tool_schemas

@@ -10,7 +10,7 @@ import numpy as np
 import pyarrow as pa
 from viewpoint_helpers import viewpoint_table
 
-from tagmap import artifacts
+from tagmap.mapdir import artifacts
 from tagmap.tag_map import TagMap
 from tagmap.viewpoints import ViewpointTable, look_at
 

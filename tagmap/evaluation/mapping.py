@@ -28,11 +28,11 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 
-from tagmap import artifacts
 from tagmap.depth import depth_statistics
 from tagmap.filters import CropEnsemble, depth_filter_arrays
 from tagmap.keyframes import FrameView, KeyframeRule, depth_samples, select_keyframes
 from tagmap.localization import LocalizationOptions, localize_all
+from tagmap.mapdir import artifacts
 from tagmap.scenes.scene_folder import load_depth_m, load_image, load_labels, read_scene_folder
 from tagmap.stages.options import BuildOptions, DepthOptions, KeyframesOptions
 from tagmap.surface import GridLayout, encode_depth_grid

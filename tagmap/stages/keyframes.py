@@ -14,7 +14,7 @@ from typing import Any
 
 import numpy as np
 
-from tagmap.atomic import write_json_atomic
+from tagmap.mapdir.atomic import write_json_atomic
 from tagmap.stages import StageContext, StageOutputs, stage_file
 from tagmap.stages.options import KeyframesOptions
 

@@ -32,8 +32,8 @@ from pathlib import Path
 import numpy as np
 
 import tagmap
-from tagmap.atomic import atomic_path
 from tagmap.errors import InputError, TagmapError
+from tagmap.mapdir.atomic import atomic_path
 from tagmap.viz.content import (  # noqa: F401  (gather, ExportContent: this module's API before issue 19)
     FRUSTUM_RGB,
     GRAPH_RGB,

@@ -17,8 +17,8 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tagmap.atomic import json_default
 from tagmap.errors import InputError
+from tagmap.mapdir.atomic import json_default
 
 # 1: the first pipeline; 2: options objects (issue 11): per-stage options, the tagger's
 # implementation version and registered checkpoint sha256 in the tagging hash, tagger threads out;
@@ -55,7 +55,7 @@ def config_hash(stage: str, params: Mapping[str, Any], upstream: Mapping[str, st
 
 
 # a folder holding any of these is a map directory of the pipeline (an OUT inside the scene
-# folder, `--scene-dir . --out-dir out`): never an input (tagmap.workspace names them)
+# folder, `--scene-dir . --out-dir out`): never an input (``workspace`` names them)
 MAP_DIR_MARKERS = ("tagmap-scene.json", "build.lock", "build-log.jsonl")
 
 

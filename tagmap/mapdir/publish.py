@@ -22,11 +22,11 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
 
-from tagmap import buildlock
-from tagmap.atomic import json_default, remove_dead_temporaries, replace_dir
 from tagmap.files import local_path
-from tagmap.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
-from tagmap.workspace import (
+from tagmap.mapdir import buildlock
+from tagmap.mapdir.atomic import json_default, remove_aside, remove_temporaries, replace_dir, temporary_path
+from tagmap.mapdir.integrity import file_entry, listed_files, manifest_run_hash, parquet_run_hash
+from tagmap.mapdir.workspace import (
     FINAL_DIRS,
     FINAL_FILES,
     MANIFEST_FILE,
@@ -34,7 +34,6 @@ from tagmap.workspace import (
     STAGES_DIR,
     append_build_log,
     read_build_status,
-    temporary_path,
     write_build_status,
 )
 
@@ -50,9 +49,9 @@ def build_run_manifest(
     stage_hashes: Mapping[str, str],
 ) -> dict:
     """The manifest of a build: every stage's options, the tagger, inputs, scale and world up."""
-    from tagmap import artifacts
-    from tagmap.artifacts import CONVENTIONS, build_manifest
-    from tagmap.hashing import fingerprint_inputs
+    from tagmap.mapdir import artifacts
+    from tagmap.mapdir.artifacts import CONVENTIONS, build_manifest
+    from tagmap.mapdir.hashing import fingerprint_inputs
 
     frames = outputs["ingest"].frames()
     poses_record = outputs["poses"].record()
@@ -158,11 +157,6 @@ def _fsync(path: Path) -> None:
         os.close(fd)
 
 
-def remove_stale_temporaries(out_dir: str | os.PathLike) -> list[Path]:
-    """Temporaries of an interrupted publish: only ours (named for our final names) of dead processes."""
-    return remove_dead_temporaries(out_dir, (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE))
-
-
 def _stage_manifest(tmp: Path, manifest: dict[str, Any], run_hash: str, files: Mapping[str, Any]) -> None:
     """Write the new manifest (run hash, the staged files' entries) to its temporary, synced."""
     manifest.update(run_hash=run_hash, files=dict(sorted(files.items())))
@@ -192,12 +186,12 @@ def publish_map(
     """Publish a finished build (module docstring). ``outputs``: every stage's ``Outputs``;
     ``options``: every stage's ``Options.to_dict()``; ``owner``: the lock's owner of this build
     (default this process); ``prune``: remove superseded stage folders afterwards."""
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
 
     out = Path(out_dir)
     owner = owner or buildlock.Owner.this_process()
     buildlock.acquire(out, run_hash, owner)  # another running build is refused, naming it
-    remove_stale_temporaries(out)
+    remove_temporaries(out, (*FINAL_FILES, *FINAL_DIRS, MANIFEST_FILE))  # an interrupted publish's, dead only
     manifest = build_run_manifest(scene_dir, outputs, options, stage_hashes)
     staged: list[tuple[Path, Path]] = []
     staged_dirs: dict[str, Path] = {}
@@ -234,9 +228,7 @@ def publish_map(
             if name in staged_dirs:
                 replace_dir(staged_dirs.pop(name), out / name)
             elif (out / name).is_dir():
-                aside = temporary_path(out / name)
-                os.replace(out / name, aside)
-                shutil.rmtree(aside, ignore_errors=True)
+                remove_aside(out / name)
             _step(f"replaced {name}/")
         os.replace(manifest_tmp, out / MANIFEST_FILE)  # last: the map is now the new one
         _step("replaced manifest.json")
@@ -263,8 +255,8 @@ def is_published(out_dir: str | os.PathLike, run_hash: str) -> bool:
     ok with this run hash, the manifest is of this run and lists file hashes, and every listed
     file has its listed size (Parquet files: and carry the run hash). A map left mixed by a kill,
     or one published by an older tagmap (no file hashes), is not: the build republishes it."""
-    from tagmap.artifacts import read_manifest
     from tagmap.errors import TagmapError
+    from tagmap.mapdir.artifacts import read_manifest
 
     out = Path(out_dir)
     status = read_build_status(out)
@@ -314,13 +306,8 @@ def prune_stages(
             continue
         if not (p / STAGE_RECORD).is_file() and not name.endswith(".partial"):
             continue  # not a stage folder of this pipeline: leave it
-        aside = temporary_path(p)
-        try:
-            os.replace(p, aside)
-        except OSError:
-            continue
-        shutil.rmtree(aside, ignore_errors=True)
-        removed.append(p)
+        if remove_aside(p):
+            removed.append(p)
     return removed
 
 
@@ -335,9 +322,9 @@ def republish_proposals(map_dir: str | os.PathLike, table: Any, params: Any) -> 
 
     import pyarrow.parquet as pq
 
-    from tagmap import artifacts
-    from tagmap.hashing import config_hash
-    from tagmap.integrity import warn_once
+    from tagmap.mapdir import artifacts
+    from tagmap.mapdir.hashing import config_hash
+    from tagmap.mapdir.integrity import warn_once
 
     d = Path(map_dir)
     target = d / artifacts.PROPOSALS_FILE
