@@ -24,7 +24,7 @@ sys.path.insert(0, str(REPO))
 
 
 def _map(out: Path):
-    from tagmap.artifacts import load_map
+    from tagmap.mapdir.artifacts import load_map
 
     manifest = json.loads((out / "manifest.json").read_text())
     return load_map(out), Path(manifest["scene"]["scene_dir"]), manifest
@@ -106,11 +106,11 @@ def sfm(out: Path) -> dict:
     from tagmap.sfm.mapping import incremental_map
     from tagmap.sfm.match import match_features, matching_plan
     from tagmap.sfm.run import mapper_threads
-    from tagmap.stages.options import SfmOptions
+    from tagmap.stages.options import PosesOptions
 
     _, _, manifest = _map(out)
     frames = read_frame_table(out / manifest["stages"]["ingest"]["dir"] / "frames.json")
-    options = SfmOptions.from_dict(manifest["parameters"]["poses"])
+    options = PosesOptions.from_dict(manifest["parameters"]["poses"])
     root = Path(frames[0].image_path).parent
     names = [Path(f.image_path).name for f in frames]
     pycolmap.logging.minloglevel = 2

@@ -15,7 +15,7 @@ first run ends with Luigi's summary::
     Scheduled 10 tasks of which:
     * 10 ran successfully:
         - 1 BuildTagMap(...)
-        - 1 tagmap.DepthFilter(...)
+        - 1 tagmap.Depth(...)
         ...
     This progress looks :) because there were no failed tasks or missing dependencies
 
@@ -40,7 +40,7 @@ docs/pipeline.md (both generated from ``tagmap/stages/options.py``).
 
 The package: ``pipeline.tasks`` (one small task per stage), ``pipeline.params`` (the Luigi
 parameters, generated from the options classes), ``pipeline.reporting`` (one-line errors); the
-work itself is ``tagmap.stages`` / ``tagmap.workspace``, which ``tagmap.driver.build_map`` runs
+work itself is ``tagmap.stages`` / ``tagmap.mapdir``, which ``tagmap.driver.build_map`` runs
 without Luigi into the same folders.
 """
 
@@ -59,6 +59,7 @@ from pipeline.params import stage_parameters
 from pipeline.reporting import ReportError, install_error_reporting, short_task_str
 from pipeline.tasks import (
     STAGE_TASKS,
+    Depth,
     DepthFilter,
     Export,
     Ingest,
@@ -70,8 +71,8 @@ from pipeline.tasks import (
     SceneTask,
     Tagging,
 )
-from tagmap import workspace
 from tagmap.errors import TagmapError
+from tagmap.mapdir import publish, workspace
 from tagmap.stages import STAGES, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import STAGE_OPTIONS
 
@@ -82,6 +83,7 @@ __all__ = [
     "Poses",
     "Keyframes",
     "Mesh",
+    "Depth",
     "DepthFilter",
     "Tagging",
     "Export",
@@ -126,7 +128,7 @@ class PublishedTarget(luigi.Target):
         self.run_hash = run_hash
 
     def exists(self) -> bool:
-        return workspace.is_published(self.out_dir, self.run_hash)
+        return publish.is_published(self.out_dir, self.run_hash)
 
 
 class BuildTagMap(SceneTask, stage_parameters()):
@@ -161,7 +163,7 @@ class BuildTagMap(SceneTask, stage_parameters()):
             options[stage] = opts.to_dict()
         hashes = self.stage_hashes
         owner = self.lock_owner()
-        workspace.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes), owner=owner)
+        publish.publish_map(self.out_dir, self.scene_dir, outputs, options, hashes, run_hash(hashes), owner=owner)
         self.set_status_message("done")
 
 

@@ -2,7 +2,7 @@
 
 A stage task declares the parameters of its own stage and of every stage upstream of it
 (``pipeline.params.stage_parameters``), requires its upstream tasks with ``self.clone``, and runs
-its stage through ``tagmap.workspace.run_stage``: the same folders and hashes as
+its stage through ``tagmap.stages.runner.run_stage``: the same folders and hashes as
 ``tagmap.driver.build_map``.
 """
 
@@ -15,9 +15,10 @@ import luigi
 
 from pipeline.params import options_from_task, stage_parameters
 from pipeline.reporting import ReportError, short_task_str
-from tagmap import buildlock, workspace
 from tagmap.errors import TagmapError
+from tagmap.mapdir import buildlock, workspace
 from tagmap.stages import STAGES, UPSTREAM, stage_hashes, stage_module, upstream_closure
+from tagmap.stages.runner import run_stage
 
 STAGE_TASKS: dict[str, type[StageTask]] = {}
 
@@ -89,7 +90,7 @@ class StageTask(SceneTask):
 
     def __init_subclass__(cls, **kwargs: Any) -> None:
         super().__init_subclass__(**kwargs)
-        STAGE_TASKS[cls.stage] = cls
+        STAGE_TASKS.setdefault(cls.stage, cls)  # the first class of a stage; later ones are old names
 
     def requires(self) -> dict[str, luigi.Task]:
         error = self.options_error(upstream_closure(self.stage))
@@ -127,7 +128,7 @@ class StageTask(SceneTask):
         buildlock.release_at_exit(self.out_dir, owner)
         self.set_status_message(f"{self.stage}: running ({hashes[self.stage]})")
         inputs = {u: stage_module(u).read(target.path) for u, target in self.input().items()}
-        workspace.run_stage(
+        run_stage(
             self.out_dir,
             self.scene_dir,
             self.stage,
@@ -176,10 +177,15 @@ class Mesh(StageTask, stage_parameters("mesh")):
     stage = "mesh"
 
 
-class DepthFilter(StageTask, stage_parameters("depth")):
+class Depth(StageTask, stage_parameters("depth")):
     """Stage 4: depth mean / median / p80 (sensor, mesh raycast or SfM points), far planes, kept flags."""
 
     stage = "depth"
+
+
+class DepthFilter(Depth):
+    """Stage 4 under its name before issue 19 (``luigi --module pipeline tagmap.DepthFilter``); the
+    DAG runs :class:`Depth`, whose folder and outputs are the same."""
 
 
 class Tagging(StageTask, stage_parameters("tagging")):

@@ -24,6 +24,7 @@ from typing import Any
 from tagmap.errors import TagmapError
 from tagmap.stages import STAGES, UPSTREAM, run_hash, stage_hashes, stage_module
 from tagmap.stages.options import BuildOptions
+from tagmap.stages.runner import run_stage
 
 
 def _print_note(message: str) -> None:
@@ -39,7 +40,7 @@ def build_map(
     users can act on raise :class:`~tagmap.errors.TagmapError` (one line) after recording the
     failure in ``build-status.json`` of an OUT this scene owns.
     """
-    from tagmap import buildlock, workspace
+    from tagmap.mapdir import buildlock, publish, workspace
     from tagmap.stages import process
     from tagmap.stages.tagging import needs_torch
 
@@ -48,7 +49,7 @@ def build_map(
     stage_options = options.stages()
     hashes = stage_hashes(scene_dir, stage_options)
     published = run_hash(hashes)
-    if workspace.is_published(out, published):
+    if publish.is_published(out, published):
         return out
     owner = buildlock.Owner.this_process()
     try:
@@ -59,7 +60,7 @@ def build_map(
             if workspace.stage_complete(final):
                 outputs[stage] = stage_module(stage).read(final)
             else:
-                outputs[stage] = workspace.run_stage(
+                outputs[stage] = run_stage(
                     out,
                     scene_dir,
                     stage,
@@ -72,7 +73,7 @@ def build_map(
             tagging_done = workspace.stage_complete(workspace.stage_dir(out, "tagging", hashes["tagging"]))
             if stage == "ingest" and not tagging_done and needs_torch(options.tagging, outputs["ingest"].frames()):
                 process.prewarm("tagging")  # torch loads in its child while the next stages run
-        workspace.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published, owner=owner)
+        publish.publish_map(out, scene_dir, outputs, options.to_dict(), hashes, published, owner=owner)
     except buildlock.BuildLockedError:
         raise  # the running build's OUT: its status is not ours to write
     except TagmapError as exc:

@@ -178,8 +178,8 @@ def test_the_pipeline_keeps_only_keyframes_and_says_so(sevenscenes, tmp_path):
     keyframe; --keyframes false keeps every frame."""
     from pipeline_helpers import sevenscenes_subset
 
-    from tagmap.artifacts import load_map, read_manifest, read_pose_graph
     from tagmap.driver import build_map
+    from tagmap.mapdir.artifacts import load_map, read_manifest, read_pose_graph
     from tagmap.stages.options import BuildOptions
 
     scene = sevenscenes_subset(sevenscenes, tmp_path / "dense", every=1, count=20)

@@ -91,7 +91,7 @@ def test_a_published_mesh_is_checked_once_and_again_when_it_changes(tmp_path, mo
     """The first read checks mesh.ply against the manifest's sha256 and records it in the cache
     folder; later processes trust the record while the file keeps its size and modification time;
     a changed file is checked again (and a changed mesh is refused). Nothing else is cached."""
-    from tagmap import integrity
+    from tagmap.mapdir import integrity
 
     m = wall()
     p = tmp_path / "mesh.ply"

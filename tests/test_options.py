@@ -20,7 +20,7 @@ from tagmap.stages.options import (
     BuildOptions,
     DepthOptions,
     IngestOptions,
-    SfmOptions,
+    PosesOptions,
     TaggingOptions,
     option_names,
 )
@@ -45,7 +45,7 @@ def test_validation_is_one_line_naming_the_flag_and_the_fix():
         (LocalizationOptions, {"levels": (0.5, 1.0)}, "--levels must be < 1"),
         (LocalizationOptions, {"levels": "a,b"}, "--levels 'a,b': expected comma-separated numbers"),
         (LocalizationOptions, {"top_k": 0}, "--top-k must be >= 1"),
-        (SfmOptions, {"sfm_matching": "fast"}, "--sfm-matching 'fast' is unknown; pass one of auto, sequential"),
+        (PosesOptions, {"sfm_matching": "fast"}, "--sfm-matching 'fast' is unknown; pass one of auto, sequential"),
         (IngestOptions, {"input_format": "ply"}, "--input-format 'ply' is unknown; pass one of auto, 7scenes"),
         (IngestOptions, {"stride": 0}, "--stride must be >= 1"),
         (TaggingOptions, {"crop_fractions": (0.05, 0.6)}, "--crop-fractions must be < 0.5"),
@@ -121,7 +121,7 @@ def test_luigi_parameters_are_generated_from_the_options():
         "ingest": pipeline.Ingest,
         "poses": pipeline.Poses,
         "mesh": pipeline.Mesh,
-        "depth": pipeline.DepthFilter,
+        "depth": pipeline.Depth,
         "tagging": pipeline.Tagging,
         "export": pipeline.Export,
         "pose_graph": pipeline.PoseGraph,
@@ -131,6 +131,9 @@ def test_luigi_parameters_are_generated_from_the_options():
         # build_run: the build's identity in OUT's lock (not significant)
         expected = set(option_names(upstream_closure(stage))) | {"scene_dir", "out_dir", "build_run"}
         assert set(cls.get_param_names(include_significant=True)) == expected, stage
+    # the old task name stays: same parameters and folder; the DAG runs the stage's own name
+    assert pipeline.DepthFilter.get_param_names() == pipeline.Depth.get_param_names()
+    assert pipeline.STAGE_TASKS["depth"] is pipeline.Depth and pipeline.DepthFilter.stage == "depth"
     assert (
         "tagger" not in pipeline.Ingest.get_param_names()
         and "crop_ensemble" not in pipeline.PoseGraph.get_param_names()
@@ -218,10 +221,10 @@ def test_localization_options_are_grouped_and_keep_every_flat_name():
 def test_grouping_leaves_the_stage_hash_unchanged(monkeypatch):
     # the stage hashes of main before the grouping, at stage format 4 (the grouping alone made no
     # OUT rebuild its proposals; format 5 rebuilds them once for the keyframes)
-    import tagmap.hashing
-    from tagmap.hashing import config_hash
+    import tagmap.mapdir.hashing
+    from tagmap.mapdir.hashing import config_hash
 
-    monkeypatch.setattr(tagmap.hashing, "STAGE_FORMAT_VERSION", 4)
+    monkeypatch.setattr(tagmap.mapdir.hashing, "STAGE_FORMAT_VERSION", 4)
 
     expected = {
         "default": (LocalizationOptions(), "1aa7af2b4b7d"),
@@ -275,7 +278,7 @@ def test_help_hides_experimental_modes_that_stay_accepted(capsys):
 
 
 def test_localize_notes_an_experimental_flag_unless_the_preset_names_it(tmp_path, capsys):
-    from tagmap import artifacts
+    from tagmap.mapdir import artifacts
     from tests.test_cli_core import small_map
 
     d = tmp_path / "map"

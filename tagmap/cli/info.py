@@ -10,12 +10,14 @@ from pathlib import Path
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command
+
+    p = add_command(
+        subparsers,
         "info",
         help="counts, bytes on disk and in memory of a map",
         description=__doc__,
         epilog="examples:\n  tagmap info demo_out/map\n  tagmap info demo_out/map --json",
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     p.add_argument("map_dir", metavar="MAP_DIR", help="map directory")
     p.add_argument("--json", action="store_true", help="print the summary as JSON")
@@ -26,8 +28,8 @@ def summarize(map_dir: str | Path) -> dict:
     """Everything `tagmap info` prints, as a JSON-serialisable dict."""
     import pyarrow.parquet as pq
 
-    from tagmap import artifacts
     from tagmap.files import local_path
+    from tagmap.mapdir import artifacts
 
     d = Path(map_dir)
     tm = artifacts.load_map(d)
@@ -112,7 +114,7 @@ def run(args: argparse.Namespace) -> int:
 
 def _print_geometry(s: dict) -> None:
     """The metric scale, world up and geometry report of the manifest (maps built before have none)."""
-    from tagmap.integrity import describe_geometry, describe_metric_scale
+    from tagmap.mapdir.verify import describe_geometry, describe_metric_scale
 
     metric, geometry, up = s.get("metric_scale"), s.get("geometry"), s.get("world_up")
     if isinstance(metric, dict):

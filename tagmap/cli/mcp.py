@@ -15,14 +15,16 @@ import argparse
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:
-    p = subparsers.add_parser(
+    from tagmap.cli._options import add_command, add_map_dir
+
+    p = add_command(
+        subparsers,
         "mcp",
         help="serve a map's tools over MCP (stdio)",
         description=__doc__.split("\n\nexamples:")[0],
         epilog="examples:" + __doc__.split("examples:")[1],
-        formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    p.add_argument("map_dir", metavar="MAP", help="map directory (viewpoints.parquet + tags.parquet)")
+    add_map_dir(p, metavar="MAP")
     p.set_defaults(func=run)
 
 
@@ -30,8 +32,8 @@ def run(args: argparse.Namespace) -> int:
     from tagmap.cli.ask import one_blas_thread
 
     one_blas_thread()
-    from tagmap import artifacts
     from tagmap.llm.mcp_server import serve
+    from tagmap.mapdir import artifacts
 
     artifacts.load_map(args.map_dir)  # a bad MAP fails here, with one line, before serving
     serve(args.map_dir)

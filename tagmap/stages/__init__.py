@@ -9,7 +9,7 @@ Every stage module ``tagmap.stages.<stage>`` has the same shape (in the manner o
   declared with :func:`stage_file` (the module owns its file names), with loaders
   (``Outputs.frames()``, ``.viewpoints()``, ...) and the ``summary`` recorded in ``stage.json``;
 - ``run(options, inputs, out_dir, context) -> Outputs``: write the stage into ``out_dir``
-  (a temporary folder that ``tagmap.workspace`` renames to ``OUT/stages/<stage>-<hash>/``),
+  (a temporary folder that ``tagmap.mapdir.workspace`` renames to ``OUT/stages/<stage>-<hash>/``),
   reading ``inputs`` (the upstream stages' ``Outputs`` by stage name);
 - ``read(stage_dir) -> Outputs``: the outputs of a finished stage folder.
 
@@ -116,7 +116,7 @@ def recorded_summary(stage_dir: str | Path) -> dict[str, Any]:
     """The ``result`` a finished stage recorded in its ``stage.json`` (empty when there is none)."""
     import json
 
-    from tagmap.workspace import STAGE_RECORD
+    from tagmap.mapdir.workspace import STAGE_RECORD
 
     p = Path(stage_dir) / STAGE_RECORD
     return json.loads(p.read_text()).get("result", {}) if p.is_file() else {}
@@ -127,7 +127,7 @@ def hash_values(stage: str, options: Any, scene_dir: str | os.PathLike | None = 
     and its input fingerprint (an edited scene re-ingests, so everything downstream rebuilds)."""
     values = dict(options.hash_dict())
     if stage == "ingest":
-        from tagmap.hashing import fingerprint_inputs
+        from tagmap.mapdir.hashing import fingerprint_inputs
 
         scene = Path(scene_dir or ".").resolve()
         values["scene_dir"] = str(scene)
@@ -146,7 +146,7 @@ def stage_hashes(
     ``options``: per stage name, its options object, or a ``TagmapError`` when the options could
     not be built (the hash then covers the error; the stage reports it when it runs).
     """
-    from tagmap.hashing import config_hash
+    from tagmap.mapdir.hashing import config_hash
 
     hashes: dict[str, str] = {}
     needed = {s for st in stages for s in upstream_closure(st)}
@@ -161,6 +161,6 @@ def stage_hashes(
 
 def run_hash(hashes: Mapping[str, str]) -> str:
     """The hash of a whole build: what ``build-status.json`` says is published."""
-    from tagmap.hashing import config_hash
+    from tagmap.mapdir.hashing import config_hash
 
     return config_hash("build", {}, {s: hashes[s] for s in STAGES})

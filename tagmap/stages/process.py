@@ -19,7 +19,7 @@ driver's process, e.g. under a debugger) or ``child`` (all in children).
 
 Memory is measured here for every stage: the peak resident set of the process that ran it (the
 child's own peak, or the driver's high-water mark reset at the stage's start) and the driver's
-resident set beside it; ``tagmap.workspace.run_stage`` writes both into the build log.
+resident set beside it; ``tagmap.stages.runner.run_stage`` writes both into the build log.
 """
 
 from __future__ import annotations
