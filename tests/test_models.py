@@ -280,7 +280,9 @@ def test_interrupted_download_resumes_where_it_stopped(fresh):
     partial = fresh.storage(TINY_PLUS_REPO) / "blobs" / f"{blob}.incomplete"
     proc = subprocess.Popen(
         [TAGMAP, "models", "download", "tiny_ram_plus_test"],
-        env=fresh.environ(),
+        # the read timeout (10 s by default) must not end the stall before the Ctrl-C does: on a
+        # loaded machine it once did, and huggingface_hub's retries then stalled again
+        env=fresh.environ(HF_HUB_DOWNLOAD_TIMEOUT="120"),
         cwd=fresh.root,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
