@@ -134,6 +134,11 @@ def test_luigi_parameters_are_generated_from_the_options():
     # the old task name stays: same parameters and folder; the DAG runs the stage's own name
     assert pipeline.DepthFilter.get_param_names() == pipeline.Depth.get_param_names()
     assert pipeline.STAGE_TASKS["depth"] is pipeline.Depth and pipeline.DepthFilter.stage == "depth"
+    # old option class names stay importable where they were
+    from tagmap.sfm import SfmOptions as sfm_old
+    from tagmap.stages.options import KeyframeOptions, KeyframesOptions, PosesOptions, SfmOptions
+
+    assert SfmOptions is PosesOptions is sfm_old and KeyframeOptions is KeyframesOptions
     assert (
         "tagger" not in pipeline.Ingest.get_param_names()
         and "crop_ensemble" not in pipeline.PoseGraph.get_param_names()

@@ -21,6 +21,7 @@ from tagmap.localization.options import LocalizationOptions, far_cap_option
 from tagmap.options import Options, option
 from tagmap.readers import POSE_CONVENTIONS
 from tagmap.sfm.options import PosesOptions  # the poses stage's options live with sfm
+from tagmap.sfm.options import SfmOptions as SfmOptions  # the name before issue 19, still importable here
 from tagmap.taggers import LABELS_MIN_PIXEL_FRACTION
 
 DEPTH_HOLES = ("ignore", "count")
