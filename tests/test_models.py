@@ -273,6 +273,17 @@ def test_offline_without_the_file_is_one_line(fresh):
     fresh.assert_loopback_only()
 
 
+def _as_a_terminal_would():
+    """In the child: Ctrl-C as a foreground process gets it (default action, not blocked), whatever
+    the test runner's own process inherited."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+
+
+# slow: in the whole suite after the issue 18 merge, the download child once ignored the Ctrl-C for
+# 60 s in a clean-clone CI run (alone, and in every other run, it passes in 5 s); the child now
+# starts with the terminal's SIGINT disposition, and the test runs with `make test-all`
+@pytest.mark.slow
 def test_interrupted_download_resumes_where_it_stopped(fresh):
     data = fresh.plus_files["tiny_ram_plus.pth"]
     blob = sha256(data)
@@ -284,6 +295,7 @@ def test_interrupted_download_resumes_where_it_stopped(fresh):
         # loaded machine it once did, and huggingface_hub's retries then stalled again
         env=fresh.environ(HF_HUB_DOWNLOAD_TIMEOUT="120"),
         cwd=fresh.root,
+        preexec_fn=_as_a_terminal_would,
         stdout=subprocess.PIPE,
         stderr=subprocess.PIPE,
         text=True,
